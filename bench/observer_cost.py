@@ -1,0 +1,79 @@
+"""Cost of one observer step and throughput of the offline simulator."""
+
+from __future__ import annotations
+
+import statistics
+import time
+from typing import Any
+
+import numpy as np
+
+from pieso_hil.config import ScenarioConfig, load_config
+from pieso_hil.formula import compile_scalar, compile_vector
+from pieso_hil.observer import PIESO
+from pieso_hil.simulate import run_scenario
+from sim.plant import RegressorPlant
+
+PAPER = "configs/paper"
+SIMULATED = ("table2_gamma0.1", "table3_gamma5", "table4_frequency")
+
+
+def _recorded_samples(config: ScenarioConfig, count: int) -> list[tuple[float, float]]:
+    """(y, u) of the scenario's plant, as the observer would receive them at the loop rate."""
+    plant_cfg = config.plant
+    plant = RegressorPlant(plant_cfg.order, plant_cfg.input_gain, plant_cfg.theta, compile_vector(plant_cfg.regressor, plant_cfg.order, "psi"))
+    input_fn = compile_scalar(plant_cfg.input, 0, "input")
+    dt = 1.0 / config.simulation.rate_hz
+    x = np.asarray(plant_cfg.x0 or [0.0] * plant_cfg.order, dtype=float)
+    samples = []
+    for j in range(count):
+        u = input_fn(j * dt, ())
+        x = plant.advance(j * dt, x, u, dt)
+        samples.append((float(x[0]), u))
+    return samples
+
+
+def step_cost_us(config_name: str, batches: int = 200, batch: int = 500) -> dict[str, Any]:
+    """Median and spread (p10, p90) of one ``PIESO.step`` on the scenario's own data, in us."""
+    config = load_config(f"{PAPER}/{config_name}.yaml", ScenarioConfig)
+    settings = config.observer_settings()
+    observer = PIESO(settings, compile_vector(config.observer.regressor or config.plant.regressor, settings.order, "psi"))
+    dt = 1.0 / config.simulation.rate_hz
+    samples = _recorded_samples(config, batches * batch)
+    per_step = []
+    for b in range(batches):
+        chunk = samples[b * batch : (b + 1) * batch]
+        started = time.perf_counter_ns()
+        for y, u in chunk:
+            observer.step(y, u, dt)
+        per_step.append((time.perf_counter_ns() - started) / batch / 1e3)
+    quantiles = statistics.quantiles(per_step, n=10)
+    return {
+        "n": settings.order,
+        "k": settings.parameter_count,
+        "median_us": statistics.median(per_step),
+        "p10_us": quantiles[0],
+        "p90_us": quantiles[-1],
+    }
+
+
+def simulate_throughput(config_name: str) -> dict[str, Any]:
+    config = load_config(f"{PAPER}/{config_name}.yaml", ScenarioConfig)
+    run = run_scenario(config)
+    samples = len(run.t) - 1
+    return {"samples": samples, "wall_s": run.wall_s, "samples_per_s": samples / run.wall_s}
+
+
+def main() -> dict[str, Any]:
+    results: dict[str, Any] = {"step": {}, "simulate": {}}
+    print("Observer step, PIESO.step in CPython (median of 200 batches of 500 steps on the scenario's data)")
+    for name in ("table2_gamma0.1", "table3_gamma5"):
+        figures = step_cost_us(name)
+        results["step"][name] = figures
+        print(f"  n={figures['n']}, k={figures['k']} ({name:<16}) {figures['median_us']:6.2f} us  (p10 {figures['p10_us']:.2f}, p90 {figures['p90_us']:.2f})")
+    print("Offline simulator: plant RK4 on 2 ms substeps + observer at 100 Hz")
+    for name in SIMULATED:
+        figures = simulate_throughput(name)
+        results["simulate"][name] = figures
+        print(f"  {name:<18} {figures['samples_per_s']:8.0f} samples/s  ({figures['samples']} samples in {figures['wall_s']:.2f} s)")
+    return results

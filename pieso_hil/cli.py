@@ -1,0 +1,106 @@
+"""``pieso-hil``: the command line. Bad input ends in one line on stderr and a non-zero exit code."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import tempfile
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+from .errors import ConfigError
+
+__all__ = ["main", "EXIT_OK", "EXIT_USAGE", "EXIT_CONFIG", "write_json_atomic"]
+
+EXIT_OK = 0
+EXIT_FAILURE = 1  # the job ran and failed (diverged, faulted)
+EXIT_USAGE = 2  # bad command line (argparse's own code)
+EXIT_CONFIG = 3  # bad config file
+EXIT_INTERRUPTED = 130
+
+
+def write_json_atomic(path: Path, document: Any) -> None:
+    """Write JSON so that ``path`` is either the old file or the whole new one, never half."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    handle, temporary = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
+    try:
+        with os.fdopen(handle, "w", encoding="utf-8") as stream:
+            json.dump(document, stream, indent=1)
+            stream.write("\n")
+            stream.flush()
+            os.fsync(stream.fileno())
+        os.replace(temporary, path)
+    except BaseException:
+        Path(temporary).unlink(missing_ok=True)
+        raise
+
+
+def _format_vector(values: Sequence[float]) -> str:
+    return "[" + ", ".join(f"{v:.6g}" for v in values) + "]"
+
+
+def _simulate(args: argparse.Namespace) -> int:
+    from .config import ScenarioConfig, load_config
+    from .simulate import run_continuous_reference, run_scenario, summarise
+
+    config = load_config(args.config, ScenarioConfig)
+    run = run_scenario(config)
+    reference = run_continuous_reference(config) if args.continuous_reference else None
+    result = summarise(run, reference)
+    names = result["parameter_names"]
+    if result["diverged"]:
+        print(f"{config.name}: the observer diverged at t = {result['diverged_at']:.3f} s (see README, 'Choosing bounds')", file=sys.stderr)
+    width = max(len(name) for name in names)
+    print(f"{config.name}: {result['samples']} samples at {result['observer_rate_hz']:g} Hz in {result['wall_s']:.2f} s")
+    for name, true, final in zip(names, result["theta_true"], result["theta_hat_final"]):
+        print(f"  {name:<{width}}  true {true:>10.6g}  identified {final:>10.6g}")
+    t5, t1 = result["t5"], result["t1"]
+    print(
+        f"  ||theta_tilde||/||theta|| = {result['relative_error_final']:.3%} at {run.t[-1]:g} s; "
+        f"t5 = {'never' if t5 is None else f'{t5:.2f} s'}, t1 = {'never' if t1 is None else f'{t1:.2f} s'}"
+    )
+    print(f"  rms state error (last 10 s) {_format_vector(result['rms_state_error_last10s'])}, disturbance {result['rms_disturbance_error_last10s']:.3g}")
+    if any(result["hit_bounds"]):
+        hit = [name for name, flag in zip(names, result["hit_bounds"]) if flag]
+        print(f"  theta_hat reached its projection bounds: {', '.join(hit)}")
+    if reference is not None:
+        print(f"  continuous-time observer: {_format_vector(result['continuous_reference']['theta_hat_final'])} "
+              f"(discrete differs by {result['continuous_reference']['relative_difference_final']:.2e})")
+    if args.out:
+        write_json_atomic(Path(args.out), result)
+        print(f"  result: {args.out}")
+    return EXIT_FAILURE if result["diverged"] else EXIT_OK
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="pieso-hil", description="Identify motor-drive dynamics with the PIESO observer.")
+    commands = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    simulate = commands.add_parser("simulate", help="run a simulated scenario (the paper's tables in configs/paper/)")
+    simulate.add_argument("config", help="scenario YAML")
+    simulate.add_argument("--out", help="write the result JSON here")
+    simulate.add_argument("--continuous-reference", action="store_true", help="also run the continuous-time observer and compare")
+    simulate.set_defaults(handler=_simulate)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return int(args.handler(args))
+    except ConfigError as error:
+        print(f"pieso-hil: config error: {error}", file=sys.stderr)
+        return EXIT_CONFIG
+    except KeyboardInterrupt:
+        print("pieso-hil: interrupted", file=sys.stderr)
+        return EXIT_INTERRUPTED
+    except BrokenPipeError:
+        return EXIT_OK
+
+
+if __name__ == "__main__":
+    sys.exit(main())

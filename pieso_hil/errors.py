@@ -1,0 +1,87 @@
+"""The project's user-facing errors: one clear line that names the file or field, never a traceback."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import yaml
+from pydantic import ValidationError
+
+__all__ = ["ConfigError", "format_validation_error", "load_yaml_mapping"]
+
+
+class ConfigError(Exception):
+    """A config that cannot be used; ``str()`` is the one line shown to the user."""
+
+
+def _location(loc: tuple[Any, ...]) -> str:
+    text = ""
+    for part in loc:
+        if isinstance(part, int):
+            text += f"[{part}]"
+        else:
+            text += f".{part}" if text else str(part)
+    return text
+
+
+def _describe(error: dict[str, Any], model_fields: dict[str, list[str]]) -> str:
+    where = _location(tuple(error.get("loc", ())))
+    kind = error.get("type", "")
+    if kind == "value_error":
+        cause = error.get("ctx", {}).get("error")
+        message = str(cause) if cause is not None else error.get("msg", "")
+        return message if not where else f"{where}: {message}"
+    if kind == "extra_forbidden":
+        parent = _location(tuple(error["loc"][:-1]))
+        allowed = model_fields.get(parent)
+        hint = f" (allowed: {', '.join(allowed)})" if allowed else ""
+        return f"{where}: unknown key{hint}"
+    if kind == "missing":
+        return f"{where}: required, missing"
+    got = error.get("input")
+    shown = repr(got) if not isinstance(got, (dict, list)) or len(repr(got)) < 60 else type(got).__name__
+    return f"{where}: {error.get('msg', 'invalid')} (got {shown})"
+
+
+def _fields_by_location(model: type, prefix: str = "", out: dict[str, list[str]] | None = None) -> dict[str, list[str]]:
+    """Map each nested model's location to its field names, for 'unknown key' hints."""
+    out = {} if out is None else out
+    fields = getattr(model, "model_fields", None)
+    if not fields:
+        return out
+    out[prefix] = list(fields)
+    for name, info in fields.items():
+        annotation = info.annotation
+        for candidate in (annotation, *getattr(annotation, "__args__", ())):
+            if isinstance(candidate, type) and hasattr(candidate, "model_fields"):
+                _fields_by_location(candidate, f"{prefix}.{name}" if prefix else name, out)
+    return out
+
+
+def format_validation_error(error: ValidationError, model: type, source: str) -> str:
+    """One line for all of a pydantic error's parts: ``SOURCE: field: reason; field: reason``."""
+    fields = _fields_by_location(model)
+    parts = [_describe(item, fields) for item in error.errors(include_url=False)]
+    return f"{source}: " + "; ".join(parts)
+
+
+def load_yaml_mapping(path: str | Path) -> dict[str, Any]:
+    """Read a YAML file whose top level is a mapping; every failure is a :class:`ConfigError`."""
+    path = Path(path)
+    try:
+        text = path.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise ConfigError(f"{path}: no such file") from None
+    except (OSError, UnicodeDecodeError) as error:
+        raise ConfigError(f"{path}: cannot read ({error})") from None
+    try:
+        data = yaml.safe_load(text)
+    except yaml.YAMLError as error:
+        mark = getattr(error, "problem_mark", None)
+        where = f" at line {mark.line + 1}, column {mark.column + 1}" if mark is not None else ""
+        problem = getattr(error, "problem", None) or "not valid YAML"
+        raise ConfigError(f"{path}: YAML error{where}: {problem}") from None
+    if not isinstance(data, dict):
+        raise ConfigError(f"{path}: the top level must be a mapping of sections, got {type(data).__name__}")
+    return data

@@ -1,0 +1,206 @@
+"""Safe formulas for regressors and inputs: ``sin(t)**2``, ``x2``, ``u``, ``2*sin(t) + 2*sin(3*t)``.
+
+The text is parsed with :func:`ast.parse`, every node is checked against a whitelist of arithmetic
+and math functions, and a new tree is built from the allowed nodes only. That tree, never the
+config text, is compiled once into a plain Python callable, so evaluating it in the loop costs one
+function call.
+
+Variables are ``t`` (s), ``u`` (the drive's input unit) and the state entries ``x1`` .. ``xn``.
+"""
+
+from __future__ import annotations
+
+import ast
+import math
+from collections.abc import Callable, Sequence
+
+__all__ = ["FormulaError", "FUNCTIONS", "CONSTANTS", "compile_vector", "compile_scalar", "used_names"]
+
+MAX_FORMULA_LENGTH = 400
+MAX_NODES = 200
+
+
+def _sign(value: float) -> float:
+    return math.copysign(1.0, value) if value != 0.0 else 0.0
+
+
+def _clip(value: float, low: float, high: float) -> float:
+    return low if value < low else high if value > high else value
+
+
+# name -> (callable, number of arguments; None for "one or more")
+FUNCTIONS: dict[str, tuple[Callable[..., float], int | None]] = {
+    "sin": (math.sin, 1),
+    "cos": (math.cos, 1),
+    "tan": (math.tan, 1),
+    "asin": (math.asin, 1),
+    "acos": (math.acos, 1),
+    "atan": (math.atan, 1),
+    "atan2": (math.atan2, 2),
+    "sinh": (math.sinh, 1),
+    "cosh": (math.cosh, 1),
+    "tanh": (math.tanh, 1),
+    "exp": (math.exp, 1),
+    "log": (math.log, 1),
+    "log10": (math.log10, 1),
+    "sqrt": (math.sqrt, 1),
+    "abs": (abs, 1),
+    "sign": (_sign, 1),
+    "floor": (math.floor, 1),
+    "ceil": (math.ceil, 1),
+    "hypot": (math.hypot, 2),
+    "min": (min, None),
+    "max": (max, None),
+    "clip": (_clip, 3),
+}
+CONSTANTS: dict[str, float] = {"pi": math.pi, "e": math.e}
+
+_BINARY = (ast.Add, ast.Sub, ast.Mult, ast.Div, ast.Pow, ast.Mod)
+_UNARY = (ast.UAdd, ast.USub)
+
+
+class FormulaError(ValueError):
+    """A formula that cannot be compiled; the message names the config field."""
+
+    def __init__(self, field: str, reason: str) -> None:
+        super().__init__(f"{field}: {reason}")
+        self.field = field
+        self.reason = reason
+
+
+def state_names(order: int) -> list[str]:
+    """``x1`` .. ``xn`` for a plant of order n."""
+    return [f"x{i}" for i in range(1, order + 1)]
+
+
+class _Rebuilder:
+    """Checks one parsed formula and rebuilds it from whitelisted nodes."""
+
+    def __init__(self, field: str, variables: dict[str, ast.expr]) -> None:
+        self.field = field
+        self.variables = variables
+        self.nodes = 0
+        self.names: set[str] = set()
+
+    def fail(self, reason: str) -> FormulaError:
+        return FormulaError(self.field, reason)
+
+    def build(self, node: ast.AST) -> ast.expr:
+        self.nodes += 1
+        if self.nodes > MAX_NODES:
+            raise self.fail(f"formula too long (more than {MAX_NODES} terms)")
+        if isinstance(node, ast.Constant):
+            if isinstance(node.value, bool) or not isinstance(node.value, (int, float)):
+                raise self.fail(f"only numbers are allowed as constants, not {node.value!r}")
+            # floats only: an integer power such as 9**9**9 would be folded at compile time
+            return ast.Constant(float(node.value))
+        if isinstance(node, ast.Name):
+            if node.id in self.variables:
+                self.names.add(node.id)
+                return self.variables[node.id]
+            if node.id in CONSTANTS:
+                return ast.Constant(CONSTANTS[node.id])
+            if node.id in FUNCTIONS:
+                raise self.fail(f"'{node.id}' is a function: call it as {node.id}(...)")
+            raise self.fail(f"unknown name '{node.id}' (allowed: {self._allowed()})")
+        if isinstance(node, ast.BinOp) and isinstance(node.op, _BINARY):
+            return ast.BinOp(self.build(node.left), type(node.op)(), self.build(node.right))
+        if isinstance(node, ast.UnaryOp) and isinstance(node.op, _UNARY):
+            return ast.UnaryOp(type(node.op)(), self.build(node.operand))
+        if isinstance(node, ast.Call):
+            return self._call(node)
+        raise self.fail(f"'{type(node).__name__}' is not allowed (only numbers, {self._allowed()}, + - * / ** %)")
+
+    def _call(self, node: ast.Call) -> ast.expr:
+        if not isinstance(node.func, ast.Name) or node.func.id not in FUNCTIONS:
+            name = node.func.id if isinstance(node.func, ast.Name) else ast.unparse(node.func)
+            raise self.fail(f"unknown function '{name}' (allowed: {', '.join(sorted(FUNCTIONS))})")
+        if node.keywords:
+            raise self.fail(f"{node.func.id}() takes no keyword arguments")
+        arity = FUNCTIONS[node.func.id][1]
+        count = len(node.args)
+        if (arity is None and count < 1) or (arity is not None and count != arity):
+            expected = "at least 1" if arity is None else str(arity)
+            raise self.fail(f"{node.func.id}() takes {expected} argument(s), got {count}")
+        if any(isinstance(arg, ast.Starred) for arg in node.args):
+            raise self.fail(f"{node.func.id}() takes no *arguments")
+        args = [self.build(arg) for arg in node.args]
+        return ast.Call(ast.Name(f"_f_{node.func.id}", ast.Load()), args, [])
+
+    def _allowed(self) -> str:
+        return ", ".join([*self.variables, *CONSTANTS, "functions " + ", ".join(sorted(FUNCTIONS))])
+
+
+def _variable_nodes(order: int, with_input: bool) -> dict[str, ast.expr]:
+    variables: dict[str, ast.expr] = {"t": ast.Name("t", ast.Load())}
+    if with_input:
+        variables["u"] = ast.Name("u", ast.Load())
+    for index, name in enumerate(state_names(order)):
+        variables[name] = ast.Subscript(ast.Name("x", ast.Load()), ast.Constant(index), ast.Load())
+    return variables
+
+
+def _parse(text: object, field: str) -> ast.expr:
+    if isinstance(text, bool) or not isinstance(text, (str, int, float)):
+        raise FormulaError(field, f"expected a formula (text or number), got {type(text).__name__}")
+    source = str(text).strip()
+    if not source:
+        raise FormulaError(field, "empty formula")
+    if len(source) > MAX_FORMULA_LENGTH:
+        raise FormulaError(field, f"formula longer than {MAX_FORMULA_LENGTH} characters")
+    try:
+        tree = ast.parse(source, mode="eval")
+    except SyntaxError as error:
+        raise FormulaError(field, f"bad syntax in '{source}' (column {error.offset or 0})") from None
+    return tree.body
+
+
+def _compile(body: ast.expr, field: str) -> Callable[..., object]:
+    args = ast.arguments(
+        posonlyargs=[],
+        args=[ast.arg("t"), ast.arg("x"), ast.arg("u")],
+        kwonlyargs=[],
+        kw_defaults=[],
+        defaults=[ast.Constant(0.0)],
+    )
+    tree = ast.Expression(ast.Lambda(args, body))
+    ast.fix_missing_locations(tree)
+    namespace: dict[str, object] = {"__builtins__": {}}
+    namespace.update({f"_f_{name}": function for name, (function, _) in FUNCTIONS.items()})
+    code = compile(tree, f"<{field}>", "eval")
+    return eval(code, namespace)  # noqa: S307 - a code object rebuilt from whitelisted nodes
+
+
+def compile_vector(
+    texts: Sequence[object], order: int, field: str, *, with_input: bool = True
+) -> Callable[[float, Sequence[float], float], tuple[float, ...]]:
+    """Compile formulas into ``f(t, x, u) -> tuple`` (one float per formula).
+
+    ``x`` is indexable with ``order`` entries (``x1`` is ``x[0]``). Errors name ``field[i]``.
+    """
+    if not texts:
+        raise FormulaError(field, "needs at least one formula")
+    variables = _variable_nodes(order, with_input)
+    elements = [_Rebuilder(f"{field}[{i}]", variables).build(_parse(text, f"{field}[{i}]")) for i, text in enumerate(texts)]
+    body = ast.Tuple(elements, ast.Load())
+    return _compile(body, field)  # type: ignore[return-value]
+
+
+def compile_scalar(
+    text: object, order: int, field: str, *, with_input: bool = False
+) -> Callable[[float, Sequence[float], float], float]:
+    """Compile one formula into ``f(t, x, u=0) -> float``; errors name ``field``."""
+    variables = _variable_nodes(order, with_input)
+    body = _Rebuilder(field, variables).build(_parse(text, field))
+    return _compile(body, field)  # type: ignore[return-value]
+
+
+def used_names(texts: Sequence[object], order: int, field: str) -> set[str]:
+    """The variables (``t``, ``u``, ``x1`` ...) that the formulas read."""
+    names: set[str] = set()
+    variables = _variable_nodes(order, True)
+    for i, text in enumerate(texts):
+        rebuilder = _Rebuilder(f"{field}[{i}]", variables)
+        rebuilder.build(_parse(text, f"{field}[{i}]"))
+        names |= rebuilder.names
+    return names

@@ -1,0 +1,113 @@
+"""The discrete PIESO's contract: adaptation switches, input checks, measured dt."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from pieso_hil.formula import compile_vector
+from pieso_hil.observer import PIESO, ObserverSettings
+from sim.plant import RegressorPlant
+
+
+def _settings(**overrides: object) -> ObserverSettings:
+    values: dict[str, object] = dict(
+        order=2, input_gain=1.0, bandwidth=50.0, gamma=(0.5, 0.5, 0.5), lower=(-100.0,) * 3, upper=(100.0,) * 3
+    )
+    values.update(overrides)
+    return ObserverSettings(**values)  # type: ignore[arg-type]
+
+
+REGRESSOR = compile_vector(["sin(t)**2", "cos(3*t)", "1"], 2, "psi")
+THETA = (2.0, 3.0, 4.0)
+
+
+def _run(observer: PIESO, seconds: float, dt: float = 0.01, jitter: float = 0.0, seed: int = 1) -> None:
+    plant = RegressorPlant(2, 1.0, THETA, REGRESSOR)
+    rng = np.random.default_rng(seed)
+    x, t = np.array([1.0, 1.0]), 0.0
+    while t < seconds:
+        step = dt * (1.0 + jitter * rng.uniform(-1, 1)) if jitter else dt
+        u = math.sin(t)
+        x = plant.advance(t, x, u, step)
+        t += step
+        observer.step(float(x[0]), u, step)
+
+
+def test_gamma_zero_is_the_plain_eso() -> None:
+    observer = PIESO(_settings(gamma=(0.0, 0.0, 0.0)), REGRESSOR)
+    _run(observer, 5.0)
+    assert observer.theta_hat == pytest.approx([0, 0, 0], abs=0)
+
+
+def test_hold_off_then_adaptation() -> None:
+    observer = PIESO(_settings(hold_off_s=2.0), REGRESSOR)
+    _run(observer, 1.99)
+    assert np.all(observer.theta_hat == 0.0) and not observer.adapting
+    _run(observer, 0.5)  # the plant restarts but the observer's clock goes on past 2 s
+    assert observer.adapting and np.any(observer.theta_hat != 0.0)
+
+
+def test_freeze_and_resume() -> None:
+    observer = PIESO(_settings(), REGRESSOR)
+    _run(observer, 1.0)
+    observer.freeze()
+    held = observer.theta_hat
+    _run(observer, 1.0)
+    assert np.array_equal(observer.theta_hat, held)
+    observer.resume()
+    _run(observer, 0.2)
+    assert not np.array_equal(observer.theta_hat, held)
+
+
+@pytest.mark.parametrize(("y", "u", "dt"), [(0.0, 0.0, 0.0), (0.0, 0.0, -0.01), (math.nan, 0.0, 0.01), (0.0, math.inf, 0.01), (0.0, 0.0, math.nan)])
+def test_bad_samples_are_refused_and_change_nothing(y: float, u: float, dt: float) -> None:
+    observer = PIESO(_settings(), REGRESSOR)
+    _run(observer, 0.3)
+    before = (observer.z_hat, observer.theta_hat, observer.t, observer.steps)
+    with pytest.raises(ValueError):
+        observer.step(y, u, dt)
+    after = (observer.z_hat, observer.theta_hat, observer.t, observer.steps)
+    assert all(np.array_equal(a, b) for a, b in zip(before, after))
+
+
+def test_jittered_sampling_identifies_as_well_as_regular() -> None:
+    """Each sample brings its own dt: late and early ticks are modelled, not assumed away."""
+    # the hold-off keeps the start's peaking out of theta_hat, so both runs converge alike
+    regular, jittered = PIESO(_settings(hold_off_s=0.2), REGRESSOR), PIESO(_settings(hold_off_s=0.2), REGRESSOR)
+    _run(regular, 40.0)
+    _run(jittered, 40.0, jitter=0.6)
+    for observer in (regular, jittered):
+        assert np.linalg.norm(observer.theta_hat - THETA) / np.linalg.norm(THETA) < 0.02
+    assert np.linalg.norm(jittered.theta_hat - regular.theta_hat) / np.linalg.norm(THETA) < 0.001
+    assert len(jittered._models) <= 64  # the model cache is bounded
+
+
+def test_projection_bounds_hold_in_the_observer() -> None:
+    observer = PIESO(_settings(lower=(0.0, 0.0, 0.0), upper=(1.0, 1.0, 1.0), gamma=(50.0, 50.0, 50.0)), REGRESSOR)
+    _run(observer, 3.0)
+    assert np.all(observer.theta_hat >= 0.0) and np.all(observer.theta_hat <= 1.0)
+
+
+@pytest.mark.parametrize(
+    ("overrides", "message"),
+    [
+        ({"bandwidth": -1.0}, "bandwidth"),
+        ({"gamma": (-1.0, 0.0, 0.0)}, "gamma"),
+        ({"lower": (1.0,) * 3, "upper": (1.0,) * 3}, "lower bound"),
+        ({"lower": (0.0,) * 2}, "same length"),
+        ({"hold_off_s": -1.0}, "hold_off_s"),
+    ],
+)
+def test_bad_settings(overrides: dict[str, object], message: str) -> None:
+    with pytest.raises(ValueError, match=message):
+        _settings(**overrides)
+
+
+def test_initial_state_shapes() -> None:
+    with pytest.raises(ValueError, match="z0"):
+        PIESO(_settings(), REGRESSOR, z0=[0.0, 0.0])
+    with pytest.raises(ValueError, match="theta0"):
+        PIESO(_settings(), REGRESSOR, theta0=[0.0])

@@ -3,39 +3,19 @@
 from __future__ import annotations
 
 import argparse
-import json
-import os
 import sys
-import tempfile
 from collections.abc import Sequence
 from pathlib import Path
-from typing import Any
 
 from .errors import ConfigError
 
-__all__ = ["main", "EXIT_OK", "EXIT_USAGE", "EXIT_CONFIG", "write_json_atomic"]
+__all__ = ["main", "EXIT_OK", "EXIT_USAGE", "EXIT_CONFIG"]
 
 EXIT_OK = 0
 EXIT_FAILURE = 1  # the job ran and failed (diverged, faulted)
 EXIT_USAGE = 2  # bad command line (argparse's own code)
 EXIT_CONFIG = 3  # bad config file
 EXIT_INTERRUPTED = 130
-
-
-def write_json_atomic(path: Path, document: Any) -> None:
-    """Write JSON so that ``path`` is either the old file or the whole new one, never half."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    handle, temporary = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
-    try:
-        with os.fdopen(handle, "w", encoding="utf-8") as stream:
-            json.dump(document, stream, indent=1)
-            stream.write("\n")
-            stream.flush()
-            os.fsync(stream.fileno())
-        os.replace(temporary, path)
-    except BaseException:
-        Path(temporary).unlink(missing_ok=True)
-        raise
 
 
 def _format_vector(values: Sequence[float]) -> str:
@@ -70,9 +50,48 @@ def _simulate(args: argparse.Namespace) -> int:
         print(f"  continuous-time observer: {_format_vector(result['continuous_reference']['theta_hat_final'])} "
               f"(discrete differs by {result['continuous_reference']['relative_difference_final']:.2e})")
     if args.out:
-        write_json_atomic(Path(args.out), result)
+        from .results import write_json
+
+        out = Path(args.out)
+        out.parent.mkdir(parents=True, exist_ok=True)
+        write_json(out, result)
         print(f"  result: {args.out}")
     return EXIT_FAILURE if result["diverged"] else EXIT_OK
+
+
+def _run(args: argparse.Namespace) -> int:
+    from .config import RunConfig, load_config
+    from .results import ResultsError
+    from .service import Service
+    from .status import StatusLine
+
+    config = load_config(args.config, RunConfig)
+    if args.duration is not None and not (args.duration > 0 and args.duration == args.duration):
+        raise ConfigError(f"--duration: must be a number of seconds > 0, got {args.duration}")
+    try:
+        service = Service(config, duration_s=args.duration, out_dir=Path(args.out) if args.out else None, status=StatusLine(config.sinks.status_line))
+        outcome = service.run()
+    except ResultsError as error:
+        print(f"pieso-hil: {error}", file=sys.stderr)
+        return 4
+    identified = outcome.identified
+    names = identified["parameter_names"]
+    width = max(len(n) for n in names)
+    verdict = identified["convergence"]["verdict"]
+    print(f"{config.drive.name}: {outcome.reason} after {outcome.run['loop']['ticks']} ticks ({verdict})")
+    for name in names:
+        entry = identified["parameters"][name]
+        true = entry.get("emulator_true")
+        beside = f"   emulator true {true:>10.5g}" if true is not None else ""
+        print(f"  {name:<{width}}  identified {entry['value']:>10.5g} {entry['unit']:<10}{beside}")
+    if "relative_error_vs_emulator" in identified["convergence"]:
+        print(f"  ||theta_tilde|| / ||theta|| = {identified['convergence']['relative_error_vs_emulator']:.2%}")
+    if outcome.fault is not None:
+        print(f"pieso-hil: fault: {outcome.fault.code}: {outcome.fault.message}", file=sys.stderr)
+    for warning in outcome.warnings:
+        print(f"pieso-hil: warning: {warning}", file=sys.stderr)
+    print(f"  results: {outcome.run_dir}")
+    return outcome.exit_code
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -84,6 +103,12 @@ def build_parser() -> argparse.ArgumentParser:
     simulate.add_argument("--out", help="write the result JSON here")
     simulate.add_argument("--continuous-reference", action="store_true", help="also run the continuous-time observer and compare")
     simulate.set_defaults(handler=_simulate)
+
+    run = commands.add_parser("run", help="identify a drive live over CAN (or the in-process emulator)")
+    run.add_argument("config", help="run YAML (configs/pme1r_demo.yaml runs against the emulator)")
+    run.add_argument("--duration", type=float, help="seconds to run (default: the config's duration_s)")
+    run.add_argument("--out", help="results root folder (default: the config's results.dir)")
+    run.set_defaults(handler=_run)
     return parser
 
 

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import math
 from pathlib import Path
-from typing import Annotated, Literal, TypeVar, Union
+from typing import Annotated, Any, Literal, TypeVar, Union
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
@@ -62,7 +62,8 @@ class ObserverConfig(StrictModel):
     z0: list[Finite] | None = None
     hold_off_s: NonNegative = Field(0.0, description="adaptation held off for this long after start (peaking)")
     adaptation: Literal["gradient", "normalized"] = "gradient"
-    max_adaptation_rate: Positive = Field(1.0, description="normalized law: the adaptation's rate limit, 1/s")
+    max_adaptation_rate: Positive = Field(1.0, description="normalized law: the adaptation's rate along the regressor, 1/s")
+    normalization_floor: Positive = Field(0.1, description="normalized law: floor of the normaliser psi Gamma psi^T, 1/s")
 
     def settings(self, order: int, default_regressor: list[Formula], default_input_gain: float, field: str = "observer") -> ObserverSettings:
         """The observer's settings for a plant of ``order``; raises ``ValueError`` naming the field."""
@@ -90,6 +91,7 @@ class ObserverConfig(StrictModel):
             hold_off_s=self.hold_off_s,
             law=self.adaptation,
             max_rate=self.max_adaptation_rate,
+            normalization_floor=self.normalization_floor,
             names=names,
         )
 
@@ -178,3 +180,167 @@ def load_config(path: str | Path, model: type[Model]) -> Model:
         return model.model_validate(data)
     except ValidationError as error:
         raise ConfigError(format_validation_error(error, model, str(path))) from None
+
+
+# --- the service: pieso-hil run -------------------------------------------------------------
+
+#: The input range each protocol's drive accepts, in its input unit (refused beyond it).
+PROTOCOL_RANGE = {"pme1r": (10.0, "V"), "odrive": (100.0, "Nm")}
+PME1R_UNITS = {"V": ("rad/s^2/V", "1/s", "rad/s^2"), "Nm": ("rad/s^2/Nm", "1/s", "rad/s^2")}
+
+
+class DriveConfig(StrictModel):
+    name: Annotated[str, Field(pattern=r"^[A-Za-z0-9_-]{1,64}$")] = Field("pme1r-1", description="names results and key expressions")
+    protocol: Literal["pme1r", "odrive"] = "pme1r"
+    node_id: Annotated[int, Field(ge=0, le=63)] = 1
+    input_limit: Positive = Field(10.0, description="largest |command| the drive accepts, V (pme1r) or Nm (odrive)")
+    sample_period_s: Annotated[float, Field(gt=0, le=1.0, allow_inf_nan=False)] = Field(0.01, description="the drive's feedback period")
+
+
+class RunObserverConfig(ObserverConfig):
+    """The PIESO for a drive (paper, Section 5): ``x2' = b u + d x2 + q``, Table 5's gains by default.
+
+    The service's default law is the normalised gradient (robust to the signals' size); the
+    paper's law stays selectable with ``adaptation: gradient``.
+    """
+
+    order: Annotated[int, Field(ge=1, le=6)] = 2
+    bandwidth: Annotated[float, Field(gt=0, le=1e5, allow_inf_nan=False)] = 5.0
+    gamma: Union[NonNegative, list[NonNegative]] = [15.0, 1.0, 0.5]
+    regressor: list[Formula] | None = ["u", "x2", "1"]
+    parameter_names: list[str] | None = ["b", "d", "q"]
+    parameter_units: list[str] | None = None
+    input_gain: Finite | None = 0.0
+    theta_bound: Union[Positive, list[Positive], None] = 1000.0
+    adaptation: Literal["gradient", "normalized"] = "normalized"
+    max_adaptation_rate: Positive = 2.0
+    normalization_floor: Positive = 0.1
+
+    @model_validator(mode="after")
+    def _shapes(self) -> "RunObserverConfig":
+        try:
+            compile_vector(self.regressor or [], self.order, "observer.regressor")
+            settings = self.run_settings()
+            self.check_initial(settings)
+        except FormulaError as error:
+            raise ValueError(str(error)) from None
+        if self.parameter_units is not None and len(self.parameter_units) != settings.parameter_count:
+            raise ValueError(f"observer.parameter_units has {len(self.parameter_units)} entries, the regressor has {settings.parameter_count} parameters")
+        return self
+
+    def run_settings(self) -> ObserverSettings:
+        return self.settings(self.order, self.regressor or [], 0.0 if self.input_gain is None else self.input_gain)
+
+
+class ExcitationConfig(StrictModel):
+    kind: Literal["steps", "prbs", "multisine", "none"] = "steps"
+    amplitude: Annotated[float, Field(ge=0, allow_inf_nan=False)] = Field(0.5, description="|u| <= amplitude, the drive's input unit")
+    min_level_fraction: Annotated[float, Field(ge=0, le=1)] = 0.3
+    dwell_s: tuple[Positive, Positive] = (0.5, 2.0)
+    frequencies_hz: list[Positive] = [0.1, 0.23, 0.47, 0.9, 1.7]
+    ramp_in_s: NonNegative = 1.0
+    seed: int = 1
+    position_window: tuple[Finite, Finite] | None = Field((-50.0, 50.0), description="rad: the guard turns the signal back before it")
+    guard_lookahead_s: NonNegative = 0.5
+    guard_level_fraction: Annotated[float, Field(gt=0, le=1)] = 0.6
+
+    @model_validator(mode="after")
+    def _ranges(self) -> "ExcitationConfig":
+        if self.dwell_s[0] > self.dwell_s[1]:
+            raise ValueError(f"excitation.dwell_s must be [low, high] with low <= high, got {list(self.dwell_s)}")
+        if self.position_window is not None and not self.position_window[0] < self.position_window[1]:
+            raise ValueError(f"excitation.position_window must be [low, high] with low < high, got {list(self.position_window)}")
+        return self
+
+
+class RealtimeConfig(StrictModel):
+    fifo_priority: Annotated[int, Field(ge=1, le=99)] | None = None
+    cpu_affinity: list[Annotated[int, Field(ge=0)]] | None = None
+    lock_memory: bool = False
+    freeze_gc: bool = False
+
+
+class LoopConfig(StrictModel):
+    rate_hz: Annotated[float, Field(ge=1, le=1000, allow_inf_nan=False)] = 100.0
+    max_catch_up: Annotated[int, Field(ge=0, le=100)] = Field(5, description="periods behind after which missed ticks are skipped")
+    realtime: RealtimeConfig = RealtimeConfig()
+
+
+class SafetyConfig(StrictModel):
+    max_command: Positive = Field(2.0, description="hard bound on |command|, the drive's input unit")
+    feedback_timeout_ticks: Annotated[int, Field(ge=1, le=1000)] = Field(3, description="ticks without new feedback: zero, deactivate, fault")
+    position_window: tuple[Finite, Finite] | None = Field((-80.0, 80.0), description="rad at the motor shaft: leaving it is a fault")
+    max_velocity: Positive | None = Field(100.0, description="rad/s: above it is a fault")
+    max_send_failures: Annotated[int, Field(ge=1, le=1000)] = 3
+    first_feedback_timeout_s: Annotated[float, Field(gt=0, le=60)] = 2.0
+
+
+class IdentificationConfig(StrictModel):
+    pe_window_s: Positive = 10.0
+    settle_window_s: Positive = 10.0
+    tolerance: Annotated[float, Field(gt=0, le=1)] = 0.02
+    min_time_constants: Positive = 3.0
+    stop_when_converged: bool = False
+    validation_window_s: Positive = 20.0
+
+
+class ResultsConfig(StrictModel):
+    dir: str = "runs"
+    periodic_s: Annotated[float, Field(gt=0, le=3600)] = Field(1.0, description="results rewritten this often during a run")
+
+
+class SinksConfig(StrictModel):
+    status_line: Literal["auto", "on", "off"] = "auto"
+
+
+class EmulatorRef(StrictModel):
+    """Start the PME1R emulator in-process on the run's (virtual) bus."""
+
+    config: str | None = Field(None, description="emulator YAML; default: its built-in defaults")
+    seed: int | None = None
+
+
+class RunConfig(StrictModel):
+    """``pieso-hil run``: a drive on CAN, identified live."""
+
+    duration_s: Annotated[float, Field(gt=0, le=1e6)] | None = 60.0
+    drive: DriveConfig = DriveConfig()
+    bus: dict[str, Any] = Field(description="python-can arguments: interface, channel, bitrate, ...")
+    observer: RunObserverConfig = RunObserverConfig()
+    excitation: ExcitationConfig = ExcitationConfig()
+    loop: LoopConfig = LoopConfig()
+    safety: SafetyConfig = SafetyConfig()
+    identification: IdentificationConfig = IdentificationConfig()
+    results: ResultsConfig = ResultsConfig()
+    sinks: SinksConfig = SinksConfig()
+    emulator: EmulatorRef | None = None
+
+    @model_validator(mode="after")
+    def _limits(self) -> "RunConfig":
+        if not isinstance(self.bus.get("interface"), str) or not self.bus["interface"]:
+            raise ValueError("bus.interface: required, the python-can interface name (socketcan, virtual, remote, ...)")
+        limit, unit = PROTOCOL_RANGE[self.drive.protocol]
+        if self.drive.input_limit > limit:
+            raise ValueError(f"drive.input_limit: {self.drive.input_limit:g} {unit} exceeds the {self.drive.protocol} drive's range of {limit:g} {unit}")
+        if self.safety.max_command > self.drive.input_limit:
+            raise ValueError(f"safety.max_command: {self.safety.max_command:g} {unit} exceeds drive.input_limit {self.drive.input_limit:g} {unit}")
+        if self.excitation.amplitude > self.safety.max_command:
+            raise ValueError(f"excitation.amplitude: {self.excitation.amplitude:g} {unit} exceeds safety.max_command {self.safety.max_command:g} {unit}")
+        guard, window = self.excitation.position_window, self.safety.position_window
+        if guard is not None and window is not None and not (window[0] < guard[0] and guard[1] < window[1]):
+            raise ValueError(f"excitation.position_window {list(guard)} must lie inside safety.position_window {list(window)} rad")
+        if self.emulator is not None and self.bus.get("interface") != "virtual":
+            raise ValueError("emulator: the in-process emulator needs bus.interface 'virtual' (run pieso-sim for other buses)")
+        return self
+
+    @property
+    def input_unit(self) -> str:
+        return PROTOCOL_RANGE[self.drive.protocol][1]
+
+    @property
+    def parameter_units(self) -> list[str]:
+        if self.observer.parameter_units is not None:
+            return list(self.observer.parameter_units)
+        if self.observer.regressor == ["u", "x2", "1"]:
+            return list(PME1R_UNITS[self.input_unit])
+        return [""] * len(self.observer.regressor or [])

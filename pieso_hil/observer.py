@@ -41,9 +41,10 @@ class ObserverDiverged(FloatingPointError):
 class ObserverSettings:
     """Tuning of one PIESO; sizes: n = ``order``, k = ``len(gamma)``.
 
-    ``law="gradient"`` is the paper's (40). ``law="normalized"`` divides the update by ``1 + psi
-    Gamma psi^T / max_rate``, so the adaptation never runs faster than ``max_rate`` (1/s) however
-    large the signals grow; for small signals it equals the paper's law.
+    ``law="gradient"`` is the paper's (40). ``law="normalized"`` is the normalised gradient
+    ``theta_hat' = max_rate Gamma psi^T z_hat_m / (normalization_floor + psi Gamma psi^T)``: its rate
+    along the regressor is ``max_rate`` (1/s) whatever the signals' size, so large signals cannot
+    make it unstable and small ones do not make it slow; Gamma sets the relative weights.
     """
 
     order: int
@@ -55,6 +56,7 @@ class ObserverSettings:
     hold_off_s: float = 0.0
     law: AdaptationLaw = "gradient"
     max_rate: float = 1.0  # 1/s, normalized law only
+    normalization_floor: float = 0.1  # 1/s, normalized law only
     names: tuple[str, ...] = field(default=())
 
     def __post_init__(self) -> None:
@@ -75,6 +77,8 @@ class ObserverSettings:
             raise ValueError(f"law must be 'gradient' or 'normalized', got {self.law!r}")
         if not self.max_rate > 0:
             raise ValueError(f"max_rate must be > 0 1/s, got {self.max_rate}")
+        if not self.normalization_floor > 0:
+            raise ValueError(f"normalization_floor must be > 0 1/s, got {self.normalization_floor}")
         if self.names and len(self.names) != k:
             raise ValueError(f"names must have {k} entries, got {len(self.names)}")
 
@@ -170,6 +174,13 @@ class PIESO:
         return self._theta.copy()
 
     @property
+    def regressor_row(self) -> np.ndarray:
+        """``psi(t, x_hat, u)`` at the last corrected estimate (a read-only view)."""
+        view = self._psi.view()
+        view.flags.writeable = False
+        return view
+
+    @property
     def adapting(self) -> bool:
         """Whether the last step updated ``theta_hat`` (past the hold-off, not frozen, Gamma != 0)."""
         return not self.frozen and self.t - self._t_start >= self.settings.hold_off_s
@@ -227,14 +238,15 @@ class PIESO:
         self.t += dt
         self.steps += 1
 
+        psi[:] = self.regressor(self.t, z[:n], u)
         if self.frozen or self.t - self._t_start < self.settings.hold_off_s:
             return
-        psi[:] = self.regressor(self.t, z[:n], u)
         tau = self._tau
         np.multiply(self._gamma, psi, out=tau)
         scale = z[m - 1] * dt
         if self.settings.law == "normalized":
-            scale /= 1.0 + float(psi @ tau) / self.settings.max_rate
+            settings = self.settings
+            scale *= settings.max_rate / (settings.normalization_floor + float(psi @ tau))
         tau *= scale
         theta += tau
         project_step(theta, self._lower, self._upper)
@@ -263,5 +275,5 @@ class ContinuousPIESO:
             return dz, np.zeros_like(theta_hat)
         tau = self._gamma * psi * z_hat[-1]
         if self.settings.law == "normalized":
-            tau = tau / (1.0 + float(psi @ (self._gamma * psi)) / self.settings.max_rate)
+            tau = tau * self.settings.max_rate / (self.settings.normalization_floor + float(psi @ (self._gamma * psi)))
         return dz, project_rate(tau, theta_hat, self._lower, self._upper)

@@ -1,0 +1,385 @@
+"""The drive interface every protocol module implements, and its ros2_control-like lifecycle.
+
+``UNCONFIGURED --configure--> INACTIVE --activate--> ACTIVE --deactivate--> INACTIVE --close--> CLOSED``.
+A drive that reports a fault, or a bus that fails while ACTIVE, moves the drive to ``FAULT``: commands
+are refused there and ``deactivate()`` brings it back to ``INACTIVE``. Units: rad, rad/s, s, and the
+protocol's input unit (``V`` or ``Nm``).
+"""
+
+from __future__ import annotations
+
+import enum
+import logging
+import math
+import time
+from abc import ABC, abstractmethod
+from collections.abc import Mapping
+from dataclasses import dataclass
+from typing import Any
+
+import can
+
+__all__ = [
+    "BusError",
+    "CommandRefused",
+    "DecodeError",
+    "Drive",
+    "DriveError",
+    "Feedback",
+    "Lifecycle",
+    "ReadResult",
+    "host_time",
+]
+
+logger = logging.getLogger(__name__)
+
+#: Upper bound on frames one ``read()`` drains, so a flooding bus cannot stall the caller's tick.
+MAX_FRAMES_PER_READ = 2000
+
+
+class DriveError(Exception):
+    """Base of every error the drivers raise."""
+
+
+class DecodeError(DriveError, ValueError):
+    """A frame that cannot be decoded: unknown id, wrong length, non-finite or out-of-range value."""
+
+
+class CommandRefused(DriveError, ValueError):
+    """A command that was not sent: drive not ACTIVE, non-finite value, or beyond the input limit."""
+
+
+class BusError(DriveError):
+    """The bus failed to open, send or receive."""
+
+
+class Lifecycle(enum.Enum):
+    """ros2_control-like lifecycle states of a :class:`Drive`."""
+
+    UNCONFIGURED = "unconfigured"
+    INACTIVE = "inactive"
+    ACTIVE = "active"
+    FAULT = "fault"
+    CLOSED = "closed"
+
+
+@dataclass(frozen=True)
+class Feedback:
+    """One measured sample of the motor shaft.
+
+    ``sample_time`` (s) is on the drive's clock, derived from its sample counter (protocols without a
+    counter use ``received_at``); ``received_at`` is host ``time.monotonic()`` s at reception.
+    """
+
+    sample_time: float
+    position: float  # rad
+    velocity: float  # rad/s
+    counter: int  # extended (unwrapped) sample counter
+    status: int  # protocol status bits
+    received_at: float  # s, host monotonic
+
+
+@dataclass(frozen=True)
+class ReadResult:
+    """What one non-blocking ``read()`` found on the bus since the previous one."""
+
+    feedback: Feedback | None  # the newest sample, None if none arrived
+    new_samples: int = 0
+    lost_samples: int = 0  # counter gaps
+    repeated_samples: int = 0  # stale, duplicate or out-of-order counters
+    rejected_frames: int = 0  # undecodable, non-finite or out-of-range frames for this drive
+    drive_fault: int | None = None  # fault bits of the newest heartbeat so far; None before the first
+
+
+def host_time(message: can.Message, now_monotonic: float, now_wall: float) -> float:
+    """A frame's reception time on the host's monotonic clock.
+
+    python-can stamps frames with wall-clock seconds (the kernel's stamp on socketcan); this keeps
+    that precision on the monotonic clock. Stamps that are missing or implausible (more than 5 s
+    from now) fall back to the time of draining.
+    """
+    age = now_wall - float(message.timestamp or 0.0)
+    if 0.0 <= age <= 5.0:
+        return now_monotonic - age
+    return now_monotonic
+
+
+class Drive(ABC):
+    """A motor drive on a CAN bus with a lifecycle; subclasses implement one protocol.
+
+    ``bus_config`` holds python-can arguments for :func:`drivers.bus.open_bus` (the drive opens and
+    closes that bus); or pass an open ``bus`` (shared: the drive never shuts it down). Subclasses
+    provide the protocol hooks (``_enable_frames``, ``_disable_frames``, ``_input_frame``, ``_handle``,
+    ``_drive_enabled``, ``_drive_fault_bits``); this class owns the state machine, the refusal rules,
+    the never-raising ``deactivate`` and the read accounting.
+    """
+
+    def __init__(
+        self,
+        bus_config: Mapping[str, Any] | None,
+        bus: can.BusABC | None,
+        *,
+        input_limit: float,
+        sample_period: float,
+        activate_timeout: float,
+    ) -> None:
+        if (bus_config is None) == (bus is None):
+            raise DriveError("bus: give exactly one of bus_config (the drive opens and closes it) or an open bus")
+        if not (math.isfinite(input_limit) and input_limit > 0):
+            raise DriveError(f"input_limit: must be finite and > 0, got {input_limit!r}")
+        if not (math.isfinite(sample_period) and sample_period > 0):
+            raise DriveError(f"sample_period: must be > 0 s, got {sample_period!r}")
+        self._input_limit = float(input_limit)
+        self._sample_period = float(sample_period)
+        self._activate_timeout = float(activate_timeout)
+        self._state = Lifecycle.UNCONFIGURED
+        self._bus_config = bus_config
+        self._shared_bus = bus
+        self._bus: can.BusABC | None = None
+        self._newest: Feedback | None = None
+        self._heartbeat: dict[str, float | int] | None = None
+        self._counts = {"new": 0, "lost": 0, "repeated": 0, "rejected": 0}
+        self.last_error: str | None = None
+        self.last_command: float | None = None
+        self.frames_sent = 0  # every frame this drive put on the bus
+
+    # --- properties ---------------------------------------------------------------------------
+    @property
+    @abstractmethod
+    def input_unit(self) -> str:
+        """``"V"`` or ``"Nm"``."""
+
+    @property
+    def input_limit(self) -> float:
+        """Largest |command| accepted, in :attr:`input_unit`."""
+        return self._input_limit
+
+    @property
+    def sample_period(self) -> float:
+        """The drive's feedback period, s."""
+        return self._sample_period
+
+    @property
+    def state(self) -> Lifecycle:
+        return self._state
+
+    @property
+    def heartbeat(self) -> dict[str, float | int] | None:
+        """The newest decoded heartbeat signals (protocol names), None before the first."""
+        return self._heartbeat
+
+    def clear_faults(self) -> None:
+        """Ask the drive to clear its latched faults (only while INACTIVE: a deliberate operator act)."""
+        if self._state is not Lifecycle.INACTIVE:
+            raise DriveError(f"clear_faults: only while INACTIVE, drive is {self._state.name}")
+        self._send(self._clear_faults_frame())
+        self._heartbeat = None  # the next heartbeat tells whether the clear took
+
+    @abstractmethod
+    def _clear_faults_frame(self) -> can.Message:
+        """The frame that clears the drive's latched faults."""
+
+    # --- protocol hooks -----------------------------------------------------------------------
+    def _open(self) -> can.BusABC:
+        from drivers.bus import open_bus  # drivers.bus imports this module's errors
+
+        return self._shared_bus if self._shared_bus is not None else open_bus(self._bus_config or {})
+
+    def _release(self, bus: can.BusABC) -> None:
+        if self._shared_bus is None:
+            bus.shutdown()
+
+    @abstractmethod
+    def _enable_frames(self) -> list[can.Message]:
+        """Frames that enable the drive with a zero input."""
+
+    @abstractmethod
+    def _disable_frames(self) -> list[can.Message]:
+        """Frames that zero the input and disable the drive, in that order."""
+
+    @abstractmethod
+    def _input_frame(self, u: float) -> can.Message:
+        """The frame that commands input ``u``."""
+
+    @abstractmethod
+    def _drive_enabled(self) -> bool:
+        """True once the drive itself reports it is enabled without fault."""
+
+    @abstractmethod
+    def _drive_fault_bits(self) -> int | None:
+        """Latest fault bits reported by the drive, None before the first report."""
+
+    def _take_result(self) -> ReadResult:
+        """The accounting since the previous ``read()``, then reset."""
+        counts = self._counts
+        result = ReadResult(
+            feedback=self._newest if counts["new"] else None,
+            new_samples=counts["new"],
+            lost_samples=counts["lost"],
+            repeated_samples=counts["repeated"],
+            rejected_frames=counts["rejected"],
+            drive_fault=self._drive_fault_bits(),
+        )
+        self._counts = {key: 0 for key in counts}
+        return result
+
+    # --- lifecycle ----------------------------------------------------------------------------
+    def configure(self) -> None:
+        """Open the bus; feedback becomes readable, no motion is commanded."""
+        if self._state is not Lifecycle.UNCONFIGURED:
+            raise DriveError(f"configure: only from UNCONFIGURED, drive is {self._state.name}")
+        self._bus = self._open()
+        self._state = Lifecycle.INACTIVE
+
+    def activate(self) -> None:
+        """Enable the drive and wait (bounded) until it reports enabled; commands are then allowed.
+
+        Raises :class:`DriveError` (after disabling again) if the drive reports a fault or does not
+        confirm within ``activate_timeout`` s. Latched drive faults are not cleared here: that is a
+        deliberate ``clear_faults()`` by the operator.
+        """
+        if self._state is not Lifecycle.INACTIVE:
+            raise DriveError(f"activate: only from INACTIVE, drive is {self._state.name}")
+        self._drain()
+        fault = self._drive_fault_bits()
+        if fault:
+            raise DriveError(f"activate: drive reports faults 0x{fault:x}; clear them first")
+        for frame in self._enable_frames():
+            self._send(frame)
+        deadline = time.monotonic() + self._activate_timeout
+        next_feed = time.monotonic() + self._sample_period
+        while time.monotonic() < deadline:
+            self._drain()
+            fault = self._drive_fault_bits()
+            if fault:
+                break
+            if self._drive_enabled():
+                self.last_command = 0.0
+                self._state = Lifecycle.ACTIVE
+                return
+            if time.monotonic() >= next_feed:  # keep the drive's watchdog fed while it enables
+                self._send(self._input_frame(0.0))
+                next_feed += self._sample_period
+            self._wait_for_frame(min(next_feed, deadline) - time.monotonic())
+        self._send_all(self._disable_frames())
+        reason = f"drive reports faults 0x{fault:x}" if fault else f"no confirmation within {self._activate_timeout} s"
+        raise DriveError(f"activate: drive did not enable: {reason}")
+
+    def deactivate(self) -> bool:
+        """Send a zero input, then disable. Idempotent; never raises. True if every frame was sent."""
+        if self._state in (Lifecycle.UNCONFIGURED, Lifecycle.CLOSED) or self._bus is None:
+            return True
+        ok = self._send_all(self._disable_frames())
+        self._state = Lifecycle.INACTIVE
+        self.last_command = None
+        return ok
+
+    def close(self) -> None:
+        """Deactivate if needed and release the bus. Idempotent; never raises."""
+        if self._state is Lifecycle.CLOSED:
+            return
+        if self._state in (Lifecycle.ACTIVE, Lifecycle.FAULT):
+            self.deactivate()
+        if self._bus is not None:
+            try:
+                self._release(self._bus)
+            except Exception as error:  # noqa: BLE001 - a dying backend may raise anything; close must not
+                self.last_error = f"close: {type(error).__name__}: {error}"
+                logger.warning("%s", self.last_error)
+        self._bus = None
+        self._state = Lifecycle.CLOSED
+
+    # --- loop API -----------------------------------------------------------------------------
+    def read(self) -> ReadResult:
+        """Drain everything queued on the bus (non-blocking) and return the accounting."""
+        if self._state in (Lifecycle.UNCONFIGURED, Lifecycle.CLOSED):
+            raise DriveError(f"read: drive is {self._state.name}")
+        self._drain()
+        self._check_drive_health()
+        return self._take_result()
+
+    def command(self, u: float) -> None:
+        """Command input ``u`` (:attr:`input_unit`). Raises :class:`CommandRefused`, sending nothing,
+        unless ACTIVE, finite and within ``input_limit``."""
+        if self._state is not Lifecycle.ACTIVE:
+            raise CommandRefused(f"command refused: drive is {self._state.name}, not ACTIVE")
+        try:
+            value = float(u)
+        except (TypeError, ValueError):
+            raise CommandRefused(f"command refused: not a number: {u!r}") from None
+        if not math.isfinite(value):
+            raise CommandRefused(f"command refused: non-finite value {value!r}")
+        if abs(value) > self._input_limit:
+            raise CommandRefused(
+                f"command refused: {value!r} {self.input_unit} beyond the limit +-{self._input_limit} {self.input_unit}"
+            )
+        self._send(self._input_frame(value))
+        self.last_command = value
+
+    # --- helpers ------------------------------------------------------------------------------
+    def _check_drive_health(self) -> None:
+        if self._state is Lifecycle.ACTIVE and (self._drive_fault_bits() or not self._drive_enabled()):
+            fault = self._drive_fault_bits() or 0
+            self.last_error = f"drive left enabled state (faults 0x{fault:x})"
+            logger.warning("%s", self.last_error)
+            self._state = Lifecycle.FAULT
+
+    def _send(self, frame: can.Message) -> None:
+        assert self._bus is not None
+        try:
+            self._bus.send(frame)
+        except Exception as error:  # noqa: BLE001 - backends raise CanError, OSError, or their own
+            self.last_error = f"send 0x{frame.arbitration_id:x}: {type(error).__name__}: {error}"
+            if self._state is Lifecycle.ACTIVE:
+                self._state = Lifecycle.FAULT
+            raise BusError(self.last_error) from error
+        self.frames_sent += 1
+
+    def _send_all(self, frames: list[can.Message]) -> bool:
+        ok = True
+        for frame in frames:
+            try:
+                self._send(frame)
+            except BusError:
+                logger.warning("%s", self.last_error)
+                ok = False
+        return ok
+
+    def _wait_for_frame(self, timeout: float) -> None:
+        """Block up to ``timeout`` s for the next frame and account it (used only while activating)."""
+        if timeout <= 0 or self._bus is None:
+            return
+        self._receive_one(timeout)
+
+    def _receive_one(self, timeout: float) -> bool:
+        """Receive one frame (waiting up to ``timeout`` s) and hand it to the protocol; False if none."""
+        assert self._bus is not None
+        try:
+            message = self._bus.recv(timeout)
+        except Exception as error:  # noqa: BLE001 - see _send
+            self.last_error = f"receive: {type(error).__name__}: {error}"
+            if self._state is Lifecycle.ACTIVE:
+                self._state = Lifecycle.FAULT
+            raise BusError(self.last_error) from error
+        if message is None:
+            return False
+        self._handle(message, host_time(message, time.monotonic(), time.time()))
+        return True
+
+    def _drain(self) -> None:
+        """Receive until the queue is empty (bounded by MAX_FRAMES_PER_READ)."""
+        for _ in range(MAX_FRAMES_PER_READ):
+            if not self._receive_one(0.0):
+                return
+
+    @abstractmethod
+    def _handle(self, message: can.Message, received_at: float) -> None:
+        """Account one received frame."""
+
+
+def require_node_id(node_id: int, highest: int) -> int:
+    """Validate a node id in ``0..highest``."""
+    if not isinstance(node_id, int) or isinstance(node_id, bool) or not 0 <= node_id <= highest:
+        raise DriveError(f"node_id: must be an integer in 0..{highest}, got {node_id!r}")
+    return node_id
+

@@ -1,0 +1,98 @@
+"""Frame encoding and decoding through cantools for one DBC file and one node.
+
+The DBC files describe node 0; a node's ids are the DBC ids plus ``node_offset`` (PME1R: ``node_id``,
+ODrive CANSimple: ``node_id << 5``). Every decode either returns signals or raises
+:class:`drivers.base.DecodeError`.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping
+from pathlib import Path
+
+import can
+import cantools
+from cantools.database.can import Message as DbcMessage
+from cantools.database.errors import Error as CantoolsError
+
+from drivers.base import DecodeError, DriveError
+
+__all__ = ["DbcCodec", "Signals"]
+
+Signals = dict[str, float | int]
+
+
+class DbcCodec:
+    """cantools encode/decode of one DBC's messages, shifted to one node's ids."""
+
+    def __init__(self, path: str | Path, node_offset: int = 0) -> None:
+        self.database = cantools.database.load_file(str(path), strict=True)
+        self.node_offset = int(node_offset)
+        self._by_name: dict[str, DbcMessage] = {m.name: m for m in self.database.messages}
+        self._by_id: dict[tuple[int, bool], DbcMessage] = {
+            (self._node_id_of(m), m.is_extended_frame): m for m in self.database.messages
+        }
+
+    def _node_id_of(self, message: DbcMessage) -> int:
+        # Sim-only frames on extended ids are not node-shifted: one id per bus, addressed by a signal.
+        return message.frame_id if message.is_extended_frame else message.frame_id + self.node_offset
+
+    def frame_id(self, name: str) -> int:
+        """This node's arbitration id of message ``name``."""
+        return self._node_id_of(self._by_name[name])
+
+    def owns(self, message: can.Message) -> bool:
+        """True if ``message`` has the id of one of this node's frames."""
+        return (message.arbitration_id, bool(message.is_extended_id)) in self._by_id
+
+    def name_of(self, message: can.Message) -> str | None:
+        found = self._by_id.get((message.arbitration_id, bool(message.is_extended_id)))
+        return None if found is None else found.name
+
+    def encode(self, name: str, signals: Mapping[str, float | int], *, strict: bool = True) -> can.Message:
+        """A frame of message ``name``; ``strict`` rejects values outside the DBC ranges (DriveError)."""
+        message = self._by_name[name]
+        try:
+            data = message.encode(dict(signals), scaling=True, strict=strict)
+        except CantoolsError as error:
+            raise DriveError(f"encode {name}: {error}") from None
+        return can.Message(
+            arbitration_id=self._node_id_of(message),
+            is_extended_id=message.is_extended_frame,
+            data=data,
+            dlc=len(data),
+        )
+
+    def decode(self, frame: can.Message, *, check_ranges: bool = True) -> tuple[str, Signals]:
+        """``(message name, signals)`` of a frame of this node, or :class:`DecodeError`.
+
+        Checked: known id, data frame, exact length, cantools decode, and with ``check_ranges`` every
+        value finite and inside its DBC range (the emulator decodes unchecked to flag bad commands).
+        """
+        message = self._by_id.get((frame.arbitration_id, bool(frame.is_extended_id)))
+        if message is None:
+            raise DecodeError(f"id 0x{frame.arbitration_id:x}: not a frame of this node")
+        if frame.is_error_frame or frame.is_remote_frame:
+            raise DecodeError(f"{message.name}: not a data frame")
+        data = bytes(frame.data)
+        if len(data) != message.length:
+            raise DecodeError(f"{message.name}: {len(data)} data bytes, expected {message.length}")
+        try:
+            signals = message.decode(data, decode_choices=False, scaling=True, allow_truncated=False, allow_excess=False)
+        except CantoolsError as error:
+            raise DecodeError(f"{message.name}: {error}") from None
+        if check_ranges:
+            for signal in message.signals:
+                check_value(message.name, signal.name, float(signals[signal.name]), signal.minimum, signal.maximum)
+        return message.name, dict(signals)  # type: ignore[arg-type]
+
+
+def check_value(message: str, signal: str, value: float, minimum: float | None, maximum: float | None) -> None:
+    """Raise :class:`DecodeError` unless ``value`` is finite and within [minimum, maximum]."""
+    if not math.isfinite(value):
+        raise DecodeError(f"{message}.{signal}: non-finite value {value!r}")
+    # Scaled integers decode with float rounding (raw * 0.01): allow a part in 1e9 of slack.
+    slack = 1e-9 * max(1.0, abs(value))
+    if (minimum is not None and value < minimum - slack) or (maximum is not None and value > maximum + slack):
+        raise DecodeError(f"{message}.{signal}: {value!r} outside [{minimum}, {maximum}]")

@@ -1,0 +1,215 @@
+"""Driver for the PME1R joint drive protocol (``drivers/pme1r.dbc``, described in ``drivers/PROTOCOL.md``).
+
+Input: amplifier voltage, V. Feedback: motor-shaft position (rad) and velocity (rad/s) every 10 ms
+with an 8-bit sample counter; the host unwraps the counter (using the reception times to span long
+gaps) and the position (which wraps modulo 2^32 counts of 1e-5 rad).
+"""
+
+from __future__ import annotations
+
+import enum
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+import can
+
+from drivers.base import DecodeError, Drive, DriveError, Feedback, require_node_id
+from drivers.dbc import DbcCodec, Signals
+
+__all__ = [
+    "DBC_PATH",
+    "POSITION_SPAN",
+    "PME1RCodec",
+    "PME1RDrive",
+    "PME1RFault",
+    "PME1RRequest",
+    "PME1RState",
+    "PME1RStatus",
+    "SampleTracker",
+]
+
+DBC_PATH = Path(__file__).with_name("pme1r.dbc")
+HIGHEST_NODE_ID = 15
+COUNTER_MODULO = 256
+#: The wrap span of the feedback position, rad (2^32 raw counts of 1e-5 rad).
+POSITION_SPAN = 2**32 * 1e-5
+VOLTAGE_LIMIT = 10.0  # V, the amplifier's input range
+
+
+class PME1RRequest(enum.IntEnum):
+    DISABLE = 0
+    ENABLE = 1
+    CLEAR_FAULTS = 2
+
+
+class PME1RState(enum.IntEnum):
+    DISABLED = 0
+    ENABLED = 1
+    FAULT = 2
+
+
+class PME1RStatus(enum.IntFlag):
+    """Feedback ``Status`` bits."""
+
+    ENABLED = 0x01
+    FAULT = 0x02
+    WATCHDOG_TRIPPED = 0x04
+    COMMAND_REJECTED = 0x08
+    VOLTAGE_SATURATED = 0x10
+    VELOCITY_SATURATED = 0x20
+
+
+class PME1RFault(enum.IntFlag):
+    """Heartbeat ``Faults`` bits, latched until ``CLEAR_FAULTS``."""
+
+    WATCHDOG_EXPIRED = 0x1
+    COMMAND_INVALID = 0x2
+    AMPLIFIER_FAULT = 0x4
+
+
+class PME1RCodec(DbcCodec):
+    """The PME1R DBC for one node (ids + node_id)."""
+
+    def __init__(self, node_id: int) -> None:
+        super().__init__(DBC_PATH, node_offset=require_node_id(node_id, HIGHEST_NODE_ID))
+        self.node_id = node_id
+
+    def command(self, voltage: float, sequence: int) -> can.Message:
+        return self.encode("PME1R_Command", {"Voltage": voltage, "Sequence": sequence % COUNTER_MODULO})
+
+    def request(self, request: PME1RRequest) -> can.Message:
+        return self.encode("PME1R_Control", {"Request": int(request)})
+
+
+class SampleTracker:
+    """Unwraps a modular sample counter and classifies each sample as new, lost-after-gap or repeated.
+
+    The expected counter advance since the last new sample is taken from the reception times, so a
+    silence longer than half the counter's range is still counted right, within a few periods.
+    """
+
+    def __init__(self, modulo: int, period: float) -> None:
+        self.modulo = modulo
+        self.period = period
+        self.extended: int | None = None
+        self.last_raw = 0
+        self.last_received_at = 0.0
+
+    def accept(self, raw: int, received_at: float) -> tuple[bool, int]:
+        """``(is_new, lost_before_it)`` for counter value ``raw`` received at host time ``received_at``."""
+        if self.extended is None:
+            self.extended, self.last_raw, self.last_received_at = raw, raw, received_at
+            return True, 0
+        half = self.modulo // 2
+        signed = (raw - self.last_raw + half) % self.modulo - half  # in [-half, half)
+        expected = (received_at - self.last_received_at) / self.period
+        wraps = round((expected - signed) / self.modulo) if expected > half else 0
+        advance = signed + wraps * self.modulo
+        if advance <= 0:
+            return False, 0
+        self.extended += advance
+        self.last_raw, self.last_received_at = raw, received_at
+        return True, advance - 1
+
+
+class PME1RDrive(Drive):
+    """A PME1R drive on CAN: voltage input, 100 Hz position/velocity feedback, 10 Hz heartbeat.
+
+    ``bus_config`` holds python-can arguments for :func:`drivers.bus.open_bus` (the drive owns and
+    closes that bus); alternatively pass an open ``bus`` (shared, not closed by the drive).
+    """
+
+    def __init__(
+        self,
+        bus_config: Mapping[str, Any] | None = None,
+        *,
+        bus: can.BusABC | None = None,
+        node_id: int = 1,
+        input_limit: float = VOLTAGE_LIMIT,
+        sample_period: float = 0.01,
+        activate_timeout: float = 0.5,
+    ) -> None:
+        super().__init__(
+            bus_config, bus, input_limit=input_limit, sample_period=sample_period, activate_timeout=activate_timeout
+        )
+        if input_limit > VOLTAGE_LIMIT:
+            raise DriveError(f"input_limit: at most {VOLTAGE_LIMIT} V (the amplifier's range), got {input_limit!r}")
+        self.codec = PME1RCodec(node_id)
+        self._sequence = 0
+        self._tracker = SampleTracker(COUNTER_MODULO, sample_period)
+        self._position_unwrapped: float | None = None
+        self._last_position_raw = 0.0
+        self._status = 0
+
+    @property
+    def input_unit(self) -> str:
+        return "V"
+
+    @property
+    def node_id(self) -> int:
+        return self.codec.node_id
+
+    # --- Drive hooks --------------------------------------------------------------------------
+    def _clear_faults_frame(self) -> can.Message:
+        return self.codec.request(PME1RRequest.CLEAR_FAULTS)
+
+    def _enable_frames(self) -> list[can.Message]:
+        return [self._next_command(0.0), self.codec.request(PME1RRequest.ENABLE), self._next_command(0.0)]
+
+    def _disable_frames(self) -> list[can.Message]:
+        return [self._next_command(0.0), self.codec.request(PME1RRequest.DISABLE)]
+
+    def _input_frame(self, u: float) -> can.Message:
+        return self._next_command(u)
+
+    def _next_command(self, voltage: float) -> can.Message:
+        frame = self.codec.command(voltage, self._sequence)
+        self._sequence = (self._sequence + 1) % COUNTER_MODULO
+        return frame
+
+    def _drive_enabled(self) -> bool:
+        return bool(self._status & PME1RStatus.ENABLED) and not self._status & PME1RStatus.FAULT
+
+    def _drive_fault_bits(self) -> int | None:
+        # The heartbeat names the faults; a FAULT status bit in the feedback (seen up to 90 ms earlier)
+        # already makes _drive_enabled() false, which is what moves the lifecycle to FAULT.
+        return None if self._heartbeat is None else int(self._heartbeat["Faults"])
+
+    def _handle(self, message: can.Message, received_at: float) -> None:
+        if not self.codec.owns(message):
+            return  # another node's or another protocol's frame
+        try:
+            name, signals = self.codec.decode(message)
+            if name == "PME1R_Feedback":
+                self._on_feedback(signals, received_at)
+            elif name == "PME1R_Heartbeat":
+                self._heartbeat = signals
+        except DecodeError:
+            self._counts["rejected"] += 1
+
+    def _on_feedback(self, signals: Signals, received_at: float) -> None:
+        status = int(signals["Status"])
+        is_new, lost = self._tracker.accept(int(signals["Counter"]), received_at)
+        if not is_new:
+            self._counts["repeated"] += 1
+            return
+        position_raw = float(signals["Position"])
+        if self._position_unwrapped is None:
+            self._position_unwrapped = position_raw
+        else:
+            step = (position_raw - self._last_position_raw + POSITION_SPAN / 2) % POSITION_SPAN - POSITION_SPAN / 2
+            self._position_unwrapped += step
+        self._last_position_raw = position_raw
+        self._status = status
+        assert self._tracker.extended is not None
+        self._newest = Feedback(
+            sample_time=self._tracker.extended * self.sample_period,
+            position=self._position_unwrapped,
+            velocity=float(signals["Velocity"]),
+            counter=self._tracker.extended,
+            status=status,
+            received_at=received_at,
+        )
+        self._counts["new"] += 1
+        self._counts["lost"] += lost

@@ -1,0 +1,166 @@
+"""The real-time loop's clock: absolute deadlines, measured lateness, overrun accounting.
+
+Deadlines are ``start + k * period``, never ``now + period``, so the schedule does not drift. A
+tick that starts late runs at once (catch-up) unless it is more than ``max_catch_up`` periods
+behind; then the missed deadlines are skipped and counted, so a long stall never turns into a
+burst of ticks. As in ros2_control's loop, an overrun is a tick whose work ended after the next
+deadline. The optional real-time knobs each warn and carry on where the OS refuses them.
+"""
+
+from __future__ import annotations
+
+import gc
+import logging
+import os
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+
+__all__ = ["LoopStats", "DeadlineClock", "apply_realtime", "RealtimeSettings"]
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class LoopStats:
+    """Counts and timing of the loop (s unless named otherwise)."""
+
+    period_s: float
+    ticks: int = 0  # deadlines served (run or skipped)
+    ticks_run: int = 0
+    missed_deadlines: int = 0  # skipped because the loop was too far behind
+    overruns: int = 0  # work ended after the next deadline
+    lateness_s: list[float] = field(default_factory=list)  # bounded reservoir, see record()
+    compute_s: list[float] = field(default_factory=list)
+    _capacity: int = 100_000
+
+    def record(self, lateness: float, compute: float) -> None:
+        if len(self.lateness_s) < self._capacity:
+            self.lateness_s.append(lateness)
+            self.compute_s.append(compute)
+        else:  # keep a uniform sample of a long run without growing
+            index = self.ticks_run % self._capacity
+            self.lateness_s[index] = lateness
+            self.compute_s[index] = compute
+
+    def summary(self) -> dict[str, float | int]:
+        def quantiles(values: list[float]) -> tuple[float, float, float]:
+            if not values:
+                return (float("nan"),) * 3
+            p50, p99 = np.percentile(values, [50, 99])
+            return float(p50), float(p99), float(np.max(values))
+
+        late50, late99, late_max = quantiles(self.lateness_s)
+        comp50, comp99, comp_max = quantiles(self.compute_s)
+        return {
+            "period_s": self.period_s,
+            "ticks": self.ticks,
+            "ticks_run": self.ticks_run,
+            "missed_deadlines": self.missed_deadlines,
+            "overruns": self.overruns,
+            "lateness_p50_us": late50 * 1e6,
+            "lateness_p99_us": late99 * 1e6,
+            "lateness_max_us": late_max * 1e6,
+            "compute_p50_us": comp50 * 1e6,
+            "compute_p99_us": comp99 * 1e6,
+            "compute_max_us": comp_max * 1e6,
+        }
+
+
+class DeadlineClock:
+    """Sleeps until the next absolute deadline and accounts for what it finds on waking."""
+
+    def __init__(
+        self,
+        period_s: float,
+        max_catch_up: int = 5,
+        now: Callable[[], float] = time.monotonic,
+        sleep: Callable[[float], None] = time.sleep,
+    ) -> None:
+        if not period_s > 0:
+            raise ValueError(f"loop period must be > 0 s, got {period_s}")
+        self.period_s = float(period_s)
+        self.max_catch_up = max_catch_up
+        self._now = now
+        self._sleep = sleep
+        self.stats = LoopStats(period_s=self.period_s)
+        self._start = 0.0
+        self._index = 0
+        self._tick_started = 0.0
+
+    def start(self) -> float:
+        self._start = self._now()
+        self._index = 0
+        return self._start
+
+    @property
+    def deadline(self) -> float:
+        return self._start + self._index * self.period_s
+
+    def wait(self) -> float:
+        """Block until the current deadline; return the lateness (s) of the wake-up."""
+        remaining = self.deadline - self._now()
+        if remaining > 0:
+            self._sleep(remaining)
+        now = self._now()
+        behind = int((now - self.deadline) / self.period_s)
+        if behind > self.max_catch_up:
+            self.stats.missed_deadlines += behind
+            self.stats.ticks += behind
+            self._index += behind
+        self._tick_started = now
+        return now - self.deadline
+
+    def done(self, lateness: float) -> None:
+        """The tick's work is over: count it and move to the next deadline."""
+        now = self._now()
+        stats = self.stats
+        stats.ticks += 1
+        stats.ticks_run += 1
+        stats.record(lateness, now - self._tick_started)
+        self._index += 1
+        if now > self.deadline:
+            stats.overruns += 1
+
+
+@dataclass(frozen=True)
+class RealtimeSettings:
+    """ros2_control-style knobs; all off by default."""
+
+    fifo_priority: int | None = None  # SCHED_FIFO priority 1..99
+    cpu_affinity: tuple[int, ...] | None = None
+    lock_memory: bool = False  # mlockall(MCL_CURRENT | MCL_FUTURE)
+    freeze_gc: bool = False  # gc.freeze() after start-up, gc disabled in the loop
+
+
+def apply_realtime(settings: RealtimeSettings) -> list[str]:
+    """Apply what the OS allows; return one warning per knob it refused (and log them)."""
+    warnings: list[str] = []
+    if settings.cpu_affinity is not None:
+        try:
+            os.sched_setaffinity(0, set(settings.cpu_affinity))
+        except (OSError, AttributeError, ValueError) as error:
+            warnings.append(f"loop.realtime.cpu_affinity {list(settings.cpu_affinity)} refused: {error}")
+    if settings.fifo_priority is not None:
+        try:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(settings.fifo_priority))
+        except (OSError, AttributeError) as error:
+            warnings.append(f"loop.realtime.fifo_priority {settings.fifo_priority} refused: {error}")
+    if settings.lock_memory:
+        try:
+            import ctypes
+
+            libc = ctypes.CDLL(None, use_errno=True)
+            if libc.mlockall(3) != 0:  # MCL_CURRENT | MCL_FUTURE
+                raise OSError(ctypes.get_errno(), os.strerror(ctypes.get_errno()))
+        except (OSError, AttributeError) as error:
+            warnings.append(f"loop.realtime.lock_memory refused: {error}")
+    if settings.freeze_gc:
+        gc.collect()
+        gc.freeze()
+        gc.disable()
+    for warning in warnings:
+        log.warning(warning)
+    return warnings

@@ -1,0 +1,156 @@
+"""One identification pipeline for the live loop, simulated time and replay.
+
+:class:`Identification` takes each new sample with the input that was held over the interval it
+ends: observer step, excitation measure, convergence verdict and a window of recent samples for
+validation. :class:`Pipeline` adds the excitation and the hard command bound for runs that drive
+the plant. Neither knows of CAN, clocks or files: the caller passes sample times and intervals.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from .excitation import Excitation
+from .identification import ConvergenceMonitor, ExcitationMonitor, Verdict
+from .observer import PIESO
+from .validation import validate_model
+
+__all__ = ["Snapshot", "Identification", "Pipeline"]
+
+
+@dataclass(frozen=True)
+class Snapshot:
+    """What the sinks see of one processed sample (units: s, rad, rad/s, the drive's input unit)."""
+
+    t: float
+    position: float
+    velocity: float
+    x_hat: tuple[float, ...]
+    total_disturbance: float
+    theta_hat: tuple[float, ...]
+    command: float
+    pe_rate: float
+    verdict: Verdict
+    adapting: bool
+
+
+class _Window:
+    """The last ``capacity`` samples as numpy rows, oldest first on read; no growth."""
+
+    def __init__(self, capacity: int, width: int) -> None:
+        self._rows = np.zeros((capacity, width))
+        self._next = 0
+        self._count = 0
+
+    def append(self, row: Sequence[float]) -> None:
+        self._rows[self._next] = row
+        self._next = (self._next + 1) % len(self._rows)
+        self._count = min(self._count + 1, len(self._rows))
+
+    def read(self) -> np.ndarray:
+        if self._count < len(self._rows):
+            return self._rows[: self._count].copy()
+        return np.roll(self._rows, -self._next, axis=0)
+
+
+class Identification:
+    """Observer and evidence for one drive, fed sample by sample."""
+
+    def __init__(
+        self,
+        observer: PIESO,
+        excitation_monitor: ExcitationMonitor,
+        convergence: ConvergenceMonitor,
+        sample_period_s: float,
+        validation_window_s: float = 20.0,
+    ) -> None:
+        self.observer = observer
+        self.excitation_monitor = excitation_monitor
+        self.convergence = convergence
+        order = observer.settings.order
+        self._window = _Window(max(3, int(math.ceil(validation_window_s / sample_period_s)) + 1), 4 + order)
+        self.samples = 0
+        self.t: float | None = None
+        self.last_velocity = 0.0
+
+    def update(self, t: float, position: float, velocity: float, dt: float, u_held: float) -> None:
+        """Take the sample at drive time ``t`` (s) that ends an interval of ``dt`` s held at ``u_held``."""
+        observer = self.observer
+        observer.step(position, u_held, dt)
+        self.excitation_monitor.update(observer.regressor_row, dt)
+        self.samples += 1
+        self.t = t
+        self.last_velocity = velocity
+        rate = self.excitation_monitor.rate if self.samples % 10 == 0 else self.excitation_monitor._rate or 0.0
+        self.convergence.update(observer.t, observer._theta, rate)
+        self._window.append((t, u_held, position, velocity, *observer._z[: observer.settings.order]))
+
+    def start(self, t: float, position: float, velocity: float) -> None:
+        """The first sample: it sets the clock and the state estimate, the observer takes no step."""
+        self.t = t
+        self.last_velocity = velocity
+        self._window.append((t, 0.0, position, velocity, *self.observer._z[: self.observer.settings.order]))
+
+    def validation(self, regressor: Callable[[float, Sequence[float], float], Sequence[float]]) -> dict[str, Any]:
+        """Fit of the identified model over the recent window (paper, Fig. 12)."""
+        rows = self._window.read()
+        order = self.observer.settings.order
+        if len(rows) < 3:
+            return {"samples": int(len(rows)), "velocity_fit_percent": None, "position_fit_percent": None}
+        t, u_held, position, velocity = rows[:, 0], rows[:, 1], rows[:, 2], rows[:, 3]
+        x0 = rows[0, 4 : 4 + order].copy()
+        x0[0] = position[0]
+        if order >= 2:
+            x0[1] = velocity[0]
+        # the observer's clock starts at 0 where the drive's does not
+        offset = self.observer.t - float(t[-1])
+        result = validate_model(
+            regressor, order, self.observer.settings.input_gain, self.observer.theta_hat, t + offset, u_held, position, velocity, x0
+        )
+        return result
+
+    def snapshot(self, command: float) -> Snapshot:
+        observer = self.observer
+        return Snapshot(
+            t=float(self.t or 0.0),
+            position=float(self._window._rows[(self._window._next - 1) % len(self._window._rows), 2]),
+            velocity=self.last_velocity,
+            x_hat=tuple(float(v) for v in observer._z[: observer.settings.order]),
+            total_disturbance=observer.total_disturbance,
+            theta_hat=tuple(float(v) for v in observer._theta),
+            command=command,
+            pe_rate=self.excitation_monitor._rate or 0.0,
+            verdict=self.convergence.verdict,
+            adapting=observer.adapting,
+        )
+
+
+class Pipeline:
+    """Identification plus the excitation that drives the plant, with a hard bound on the command."""
+
+    def __init__(self, identification: Identification, excitation: Excitation, command_limit: float) -> None:
+        if not command_limit >= 0 or not math.isfinite(command_limit):
+            raise ValueError(f"command limit must be a finite number >= 0, got {command_limit}")
+        self.identification = identification
+        self.excitation = excitation
+        self.command_limit = float(command_limit)
+        self.command = 0.0
+        self._t0: float | None = None
+
+    def on_sample(self, t: float, position: float, velocity: float, dt: float | None) -> float:
+        """Take a new sample (``dt`` None for the first) and return the command to hold until the next."""
+        if self._t0 is None or dt is None:
+            self._t0 = t
+            self.identification.start(t, position, velocity)
+        else:
+            self.identification.update(t, position, velocity, dt, self.command)
+        u = self.excitation.next(t - self._t0, position, velocity)
+        if not math.isfinite(u):
+            u = 0.0
+        self.command = min(self.command_limit, max(-self.command_limit, u))
+        return self.command

@@ -1,0 +1,99 @@
+"""Result files, written atomically: a reader sees the old file or the whole new one, never half.
+
+A run's folder is ``<results.dir>/<UTC time>-<drive>/`` with ``identified.yaml`` (the model) and
+``run.json`` (loop statistics, faults, excitation, versions). Both are rewritten periodically
+during a run, so even a killed service leaves complete files behind.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import platform
+import re
+import tempfile
+import time
+from importlib import metadata
+from pathlib import Path
+from typing import Any
+
+import yaml
+
+__all__ = ["write_atomic", "write_json", "write_yaml", "new_run_dir", "versions", "ResultsError"]
+
+
+class ResultsError(OSError):
+    """The results folder cannot be written; the message names the path and the reason."""
+
+
+def write_atomic(path: Path, text: str) -> None:
+    """Write ``text`` to ``path`` through a temporary file in the same folder and ``os.replace``."""
+    handle, temporary = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(handle, "w", encoding="utf-8") as stream:
+            stream.write(text)
+            stream.flush()
+            os.fsync(stream.fileno())
+        os.replace(temporary, path)
+    except BaseException:
+        Path(temporary).unlink(missing_ok=True)
+        raise
+
+
+def write_json(path: Path, document: Any) -> None:
+    write_atomic(path, json.dumps(document, indent=1, allow_nan=False, default=_plain) + "\n")
+
+
+def write_yaml(path: Path, document: Any) -> None:
+    write_atomic(path, yaml.safe_dump(_plain_tree(document), sort_keys=False, allow_unicode=True))
+
+
+def _plain(value: Any) -> Any:
+    if hasattr(value, "tolist"):
+        return value.tolist()
+    if hasattr(value, "item"):
+        return value.item()
+    raise TypeError(f"cannot serialise {type(value).__name__}")
+
+
+def _plain_tree(value: Any) -> Any:
+    if isinstance(value, dict):
+        return {str(k): _plain_tree(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_plain_tree(v) for v in value]
+    if isinstance(value, float) and value != value:
+        return None
+    if hasattr(value, "tolist"):
+        return _plain_tree(value.tolist())
+    return value
+
+
+def new_run_dir(root: Path, drive: str) -> Path:
+    """Create ``root/<UTC time>-<drive>`` (with a suffix if it exists); checks that it is writable."""
+    safe = re.sub(r"[^A-Za-z0-9_.-]+", "_", drive) or "drive"
+    stamp = time.strftime("%Y%m%dT%H%M%SZ", time.gmtime())
+    try:
+        root.mkdir(parents=True, exist_ok=True)
+        for suffix in [""] + [f"-{i}" for i in range(2, 100)]:
+            candidate = root / f"{stamp}-{safe}{suffix}"
+            try:
+                candidate.mkdir()
+            except FileExistsError:
+                continue
+            probe = candidate / ".write-probe"
+            probe.write_text("ok")
+            probe.unlink()
+            return candidate
+    except OSError as error:
+        raise ResultsError(f"results.dir {root}: cannot create a run folder ({error.strerror or error})") from None
+    raise ResultsError(f"results.dir {root}: too many runs named {stamp}-{safe}")
+
+
+def versions() -> dict[str, str]:
+    found = {"python": platform.python_version()}
+    for package in ("pieso-hil", "numpy", "scipy", "python-can", "cantools", "pydantic", "eclipse-zenoh", "rerun-sdk"):
+        try:
+            found[package] = metadata.version(package)
+        except metadata.PackageNotFoundError:
+            continue
+    return found

@@ -1,0 +1,100 @@
+"""What keeps the motor safe: the feedback watchdog, state windows, the hard command bound.
+
+The monitor decides; the service acts (command zero, deactivate, report). Faults latch: once one
+is raised the run ends, whatever follows.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+__all__ = ["Fault", "SafetySettings", "SafetyMonitor"]
+
+
+@dataclass(frozen=True)
+class Fault:
+    """Why a run stopped: a short ``code`` and the reading that caused it."""
+
+    code: str  # stale_feedback, drive_fault, position_window, velocity_limit, non_finite, send_failed, ...
+    message: str
+    t: float  # s since the loop started
+    bits: int | None = None  # the drive's fault bits, for drive_fault
+
+    def as_dict(self) -> dict[str, object]:
+        return {"code": self.code, "message": self.message, "t_s": round(self.t, 6), "bits": self.bits}
+
+
+@dataclass(frozen=True)
+class SafetySettings:
+    max_command: float  # hard bound on |u|, the drive's input unit
+    feedback_timeout_s: float  # no new sample for this long: fault
+    position_window: tuple[float, float] | None = None  # rad
+    max_velocity: float | None = None  # rad/s
+    max_send_failures: int = 3  # consecutive failed sends: fault
+
+
+@dataclass
+class SafetyMonitor:
+    settings: SafetySettings
+    fault: Fault | None = None
+    clamped: int = 0  # commands cut to the bound
+    non_finite_commands: int = 0
+    send_failures: int = 0  # consecutive
+    send_failures_total: int = 0
+    history: list[Fault] = field(default_factory=list)
+
+    def _raise(self, fault: Fault) -> Fault:
+        if self.fault is None:
+            self.fault = fault
+        self.history.append(fault)
+        return self.fault
+
+    def check_feedback(self, t: float, now: float, newest_received_at: float | None) -> Fault | None:
+        """Stale feedback: nothing new for longer than the timeout (``now`` and stamps: host s)."""
+        if newest_received_at is None:
+            return None
+        age = now - newest_received_at
+        if age > self.settings.feedback_timeout_s:
+            return self._raise(Fault("stale_feedback", f"no new feedback for {age * 1e3:.0f} ms (timeout {self.settings.feedback_timeout_s * 1e3:.0f} ms)", t))
+        return None
+
+    def check_state(self, t: float, position: float, velocity: float) -> Fault | None:
+        s = self.settings
+        if not (math.isfinite(position) and math.isfinite(velocity)):
+            return self._raise(Fault("non_finite", f"non-finite feedback (position {position}, velocity {velocity})", t))
+        if s.position_window is not None and not s.position_window[0] <= position <= s.position_window[1]:
+            low, high = s.position_window
+            return self._raise(Fault("position_window", f"position {position:.4g} rad left the window [{low:g}, {high:g}] rad", t))
+        if s.max_velocity is not None and abs(velocity) > s.max_velocity:
+            return self._raise(Fault("velocity_limit", f"|velocity| {abs(velocity):.4g} rad/s above {s.max_velocity:g} rad/s", t))
+        return None
+
+    def check_drive(self, t: float, fault_bits: int | None) -> Fault | None:
+        if fault_bits:
+            return self._raise(Fault("drive_fault", f"the drive reports fault bits 0x{fault_bits:x}", t, bits=fault_bits))
+        return None
+
+    def clamp(self, u: float) -> float:
+        """The command within the hard bound; a non-finite one becomes 0 and is counted."""
+        if not math.isfinite(u):
+            self.non_finite_commands += 1
+            return 0.0
+        bound = self.settings.max_command
+        if abs(u) > bound:
+            self.clamped += 1
+            return math.copysign(bound, u)
+        return u
+
+    def sent(self, ok: bool, t: float, reason: str = "") -> Fault | None:
+        if ok:
+            self.send_failures = 0
+            return None
+        self.send_failures += 1
+        self.send_failures_total += 1
+        if self.send_failures >= self.settings.max_send_failures:
+            return self._raise(Fault("send_failed", f"{self.send_failures} sends in a row failed ({reason})", t))
+        return None
+
+    def report(self, t: float, code: str, message: str) -> Fault:
+        return self._raise(Fault(code, message, t))

@@ -1,0 +1,400 @@
+"""``pieso-hil run``: the hardware-in-the-loop identification service.
+
+Wires a drive (``drivers``), the identification pipeline, safety and the sinks, and owns time:
+
+    configure (feedback readable, no motion) -> first feedback -> activate (commands allowed)
+    -> read-update-write loop on absolute deadlines -> deactivate (zero, disabled) -> close
+
+Every exit path, exceptions and signals included, passes through ``deactivate``. Results are
+written atomically at the end, and periodically by a worker while the loop runs.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import signal
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from types import FrameType
+from typing import Any
+
+import numpy as np
+
+from .config import RunConfig
+from .excitation import Excitation, ExcitationSettings
+from .formula import compile_vector
+from .identification import ConvergenceMonitor, ConvergenceSettings, ExcitationMonitor
+from .loop import DeadlineClock, RealtimeSettings, apply_realtime
+from .observer import PIESO, ObserverDiverged
+from .pipeline import Identification, Pipeline, Snapshot
+from .results import ResultsError, new_run_dir, versions, write_json, write_yaml
+from .safety import Fault, SafetyMonitor, SafetySettings
+
+__all__ = ["RunOutcome", "build_pipeline", "Service", "EXIT_CODES"]
+
+log = logging.getLogger(__name__)
+
+#: Exit codes of ``pieso-hil run`` (README, "Exit codes").
+EXIT_CODES = {"completed": 0, "converged": 0, "fault": 1, "config": 3, "results": 4, "SIGINT": 130, "SIGTERM": 143}
+
+
+def build_pipeline(config: RunConfig) -> Pipeline:
+    """The identification pipeline of a run config: observer, excitation, monitors, command bound."""
+    obs_cfg = config.observer
+    settings = obs_cfg.run_settings()
+    regressor = compile_vector(obs_cfg.regressor or [], obs_cfg.order, "observer.regressor")
+    observer = PIESO(settings, regressor, obs_cfg.z0, obs_cfg.theta0)
+    normalization = (settings.max_rate, settings.normalization_floor) if settings.law == "normalized" else None
+    ident_cfg = config.identification
+    monitor = ExcitationMonitor(settings.gamma, ident_cfg.pe_window_s, normalization)
+    convergence = ConvergenceMonitor(
+        ConvergenceSettings(settle_window_s=ident_cfg.settle_window_s, tolerance=ident_cfg.tolerance, min_time_constants=ident_cfg.min_time_constants),
+        adapting=any(g > 0 for g in settings.gamma),
+    )
+    identification = Identification(observer, monitor, convergence, config.drive.sample_period_s, ident_cfg.validation_window_s)
+    exc = config.excitation
+    excitation = Excitation(
+        ExcitationSettings(
+            kind=exc.kind,
+            amplitude=exc.amplitude,
+            min_level_fraction=exc.min_level_fraction,
+            dwell_s=tuple(exc.dwell_s),
+            frequencies_hz=tuple(exc.frequencies_hz),
+            ramp_in_s=exc.ramp_in_s,
+            seed=exc.seed,
+            position_window=tuple(exc.position_window) if exc.position_window else None,
+            guard_lookahead_s=exc.guard_lookahead_s,
+            guard_level_fraction=exc.guard_level_fraction,
+        )
+    )
+    return Pipeline(identification, excitation, config.safety.max_command)
+
+
+@dataclass
+class SampleCounts:
+    new: int = 0
+    lost: int = 0
+    repeated: int = 0
+    rejected: int = 0
+    non_positive_dt: int = 0
+
+
+@dataclass
+class RunOutcome:
+    reason: str  # completed, converged, fault, SIGINT, SIGTERM
+    run_dir: Path | None
+    fault: Fault | None
+    identified: dict[str, Any]
+    run: dict[str, Any]
+    exit_code: int = 0
+    warnings: list[str] = field(default_factory=list)
+
+
+def _drive_for(config: RunConfig) -> Any:
+    from drivers.odrive import ODriveDrive
+    from drivers.pme1r import PME1RDrive
+
+    cls = PME1RDrive if config.drive.protocol == "pme1r" else ODriveDrive
+    return cls(dict(config.bus), node_id=config.drive.node_id, input_limit=config.drive.input_limit, sample_period=config.drive.sample_period_s)
+
+
+class Service:
+    """One run of the service. ``run()`` returns a :class:`RunOutcome`; it never leaves the drive active."""
+
+    def __init__(self, config: RunConfig, duration_s: float | None = None, out_dir: Path | None = None, status: Any = None) -> None:
+        self.config = config
+        self.duration_s = duration_s if duration_s is not None else config.duration_s
+        self.results_root = out_dir if out_dir is not None else Path(config.results.dir)
+        self.pipeline = build_pipeline(config)
+        self.regressor = compile_vector(config.observer.regressor or [], config.observer.order, "observer.regressor")
+        period = 1.0 / config.loop.rate_hz
+        self.clock = DeadlineClock(period, config.loop.max_catch_up)
+        self.safety = SafetyMonitor(
+            SafetySettings(
+                max_command=config.safety.max_command,
+                feedback_timeout_s=config.safety.feedback_timeout_ticks * period,
+                position_window=tuple(config.safety.position_window) if config.safety.position_window else None,
+                max_velocity=config.safety.max_velocity,
+                max_send_failures=config.safety.max_send_failures,
+            )
+        )
+        self.counts = SampleCounts()
+        self.status = status
+        self.drive: Any = None
+        self.emulator: Any = None
+        self.run_dir: Path | None = None
+        self._stop_reason: str | None = None
+        self._lock = threading.Lock()
+        self._latest: Snapshot | None = None
+        self._started_wall = time.time()
+        self._commands_sent = 0
+        self._last_sample_time = 0.0
+        self._last_counter: int | None = None
+        self._warnings: list[str] = []
+        self.true_parameters: tuple[float, ...] | None = None
+
+    # -- signals -----------------------------------------------------------------------------
+    def request_stop(self, reason: str) -> None:
+        """Ask the loop to end at its next tick (thread- and signal-safe)."""
+        if self._stop_reason is None:
+            self._stop_reason = reason
+
+    def _on_signal(self, signum: int, frame: FrameType | None) -> None:
+        self.request_stop(signal.Signals(signum).name)
+
+    # -- the run -----------------------------------------------------------------------------
+    def run(self) -> RunOutcome:
+        self.run_dir = new_run_dir(self.results_root, self.config.drive.name)  # fails before any bus opens
+        previous = {sig: signal.signal(sig, self._on_signal) for sig in (signal.SIGINT, signal.SIGTERM)} if threading.current_thread() is threading.main_thread() else {}
+        writer = _PeriodicWriter(self, self.config.results.periodic_s)
+        try:
+            self._start_emulator()
+            self.drive = _drive_for(self.config)
+            self._warnings += apply_realtime(RealtimeSettings(**self.config.loop.realtime.model_dump(exclude={"cpu_affinity"}), cpu_affinity=tuple(self.config.loop.realtime.cpu_affinity) if self.config.loop.realtime.cpu_affinity else None))
+            self.drive.configure()
+            first = self._wait_first_feedback()
+            if first is not None and self._stop_reason is None:
+                self.drive.activate()
+                writer.start()
+                if self.status is not None:
+                    self.status.start(self)
+                self._loop(first)
+        except ObserverDiverged as error:
+            self.safety.report(self._t(), "observer_diverged", str(error))
+        except Exception as error:  # the motor is stopped below whatever happened
+            log.exception("run failed")
+            self.safety.report(self._t(), "exception", f"{type(error).__name__}: {error}")
+        finally:
+            self._shutdown()
+            writer.stop()
+            if self.status is not None:
+                self.status.stop()
+            for sig, handler in previous.items():
+                signal.signal(sig, handler)
+        return self._finish()
+
+    def _t(self) -> float:
+        return self.clock.stats.ticks * self.clock.period_s
+
+    def _start_emulator(self) -> None:
+        if self.config.emulator is None:
+            return
+        import can
+
+        from sim.config import EmulatorConfig, load_emulator_config
+        from sim.emulator import Emulator
+
+        ref = self.config.emulator
+        emulator_config = load_emulator_config(ref.config) if ref.config else EmulatorConfig.model_validate({"bus": dict(self.config.bus)})
+        update: dict[str, Any] = {"protocol": self.config.drive.protocol, "node_id": self.config.drive.node_id}
+        if ref.seed is not None:
+            update["seed"] = ref.seed
+        emulator_config = emulator_config.model_copy(update=update)
+        bus = can.Bus(**{**self.config.bus, "receive_own_messages": False})
+        self.emulator = Emulator(emulator_config, bus)
+        self.true_parameters = tuple(float(v) for v in self.emulator.true_parameters)
+        self.emulator.start()
+
+    def _wait_first_feedback(self) -> Any:
+        deadline = time.monotonic() + self.config.safety.first_feedback_timeout_s
+        while time.monotonic() < deadline and self._stop_reason is None:
+            result = self.drive.read()
+            self._count(result)
+            if result.drive_fault:
+                self.safety.check_drive(0.0, result.drive_fault)
+                return None
+            if result.feedback is not None:
+                return result.feedback
+            time.sleep(self.config.drive.sample_period_s / 4)
+        if self._stop_reason is None:
+            self.safety.report(0.0, "no_feedback", f"no feedback from the drive within {self.config.safety.first_feedback_timeout_s:g} s of configure")
+        return None
+
+    def _count(self, result: Any) -> None:
+        c = self.counts
+        c.new += result.new_samples
+        c.lost += result.lost_samples
+        c.repeated += result.repeated_samples
+        c.rejected += result.rejected_frames
+
+    def _loop(self, first: Any) -> None:
+        pipeline, safety, clock, drive = self.pipeline, self.safety, self.clock, self.drive
+        ticks_total = math.inf if self.duration_s is None else int(round(self.duration_s * self.config.loop.rate_hz))
+        self._last_sample_time = first.sample_time
+        self._last_counter = first.counter
+        newest_received = first.received_at
+        command = pipeline.on_sample(0.0, first.position, first.velocity, None)
+        clock.start()
+        stop_converged = self.config.identification.stop_when_converged
+        while clock.stats.ticks < ticks_total:
+            lateness = clock.wait()
+            if self._stop_reason is not None:
+                break
+            t = self._t()
+            result = drive.read()
+            self._count(result)
+            now = time.monotonic()
+            fault = safety.check_drive(t, result.drive_fault)
+            feedback = result.feedback
+            if fault is None and feedback is not None and feedback.counter != self._last_counter:
+                newest_received = feedback.received_at
+                fault = safety.check_state(t, feedback.position, feedback.velocity)
+                dt = feedback.sample_time - self._last_sample_time
+                if fault is None and dt > 0:
+                    command = pipeline.on_sample(feedback.sample_time, feedback.position, feedback.velocity, dt)
+                    self._last_sample_time = feedback.sample_time
+                    self._last_counter = feedback.counter
+                elif fault is None:
+                    self.counts.non_positive_dt += 1
+            if fault is None:
+                fault = safety.check_feedback(t, now, newest_received)
+            if fault is not None:
+                clock.done(lateness)
+                break
+            command = safety.clamp(command)
+            try:
+                drive.command(command)
+                self._commands_sent += 1
+                fault = safety.sent(True, t)
+            except Exception as error:  # python-can raises its own errors; the count decides
+                fault = safety.sent(False, t, f"{type(error).__name__}: {error}")
+            self._latest = pipeline.identification.snapshot(command)
+            clock.done(lateness)
+            if fault is not None:
+                break
+            if stop_converged and pipeline.identification.convergence.verdict == "converged":
+                self.request_stop("converged")
+
+    def _shutdown(self) -> None:
+        if self.drive is not None:
+            try:
+                self.drive.deactivate()
+            except Exception as error:  # deactivate is documented not to raise; belt and braces
+                self._warnings.append(f"deactivate: {error}")
+            try:
+                self.drive.close()
+            except Exception as error:
+                self._warnings.append(f"close: {error}")
+        if self.emulator is not None:
+            self.emulator.stop()
+            self.emulator.join(2.0)
+            self.emulator.bus.shutdown()
+
+    # -- results -----------------------------------------------------------------------------
+    def identified_document(self, validation: bool = True) -> dict[str, Any]:
+        ident = self.pipeline.identification
+        settings = ident.observer.settings
+        names, units = list(settings.parameter_names), self.config.parameter_units
+        theta = ident.observer.theta_hat
+        parameters: dict[str, Any] = {}
+        for i, name in enumerate(names):
+            entry: dict[str, Any] = {"value": float(theta[i]), "unit": units[i]}
+            if self.true_parameters is not None and i < len(self.true_parameters):
+                entry["emulator_true"] = self.true_parameters[i]
+            parameters[name] = entry
+        regressor = self.config.observer.regressor or []
+        terms = " + ".join(f"{name} {term}" if term != "1" else name for name, term in zip(names, regressor))
+        document: dict[str, Any] = {
+            "schema": 1,
+            "drive": self.config.drive.name,
+            "model": f"x{settings.order}' = {terms}",
+            "state": {"x1": "position, rad (motor shaft)", "x2": "velocity, rad/s"},
+            "input": {"name": "u", "unit": self.config.input_unit},
+            "parameter_names": names,
+            "parameters": parameters,
+            "convergence": {
+                "verdict": ident.convergence.verdict,
+                "converged_since_s": ident.convergence.converged_since,
+                "excitation_rate_per_s": ident.excitation_monitor.rate,
+                "spread_over_window": None if ident.convergence.spread is None else [float(v) for v in ident.convergence.spread],
+                "settle_window_s": self.config.identification.settle_window_s,
+                "tolerance": self.config.identification.tolerance,
+                "samples": ident.samples,
+            },
+        }
+        if self.true_parameters is not None:
+            true = np.asarray(self.true_parameters[: len(theta)])
+            document["convergence"]["relative_error_vs_emulator"] = float(np.linalg.norm(theta - true) / np.linalg.norm(true))
+        if validation:
+            document["validation"] = ident.validation(self.regressor)
+        return document
+
+    def run_document(self, reason: str | None) -> dict[str, Any]:
+        stats = self.clock.stats.summary()
+        return {
+            "schema": 1,
+            "drive": self.config.drive.name,
+            "protocol": self.config.drive.protocol,
+            "started_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime(self._started_wall)),
+            "reason": reason,
+            "fault": None if self.safety.fault is None else self.safety.fault.as_dict(),
+            "faults": [f.as_dict() for f in self.safety.history],
+            "loop": {**stats, "rate_hz": self.config.loop.rate_hz},
+            "samples": vars(self.counts) | {"processed": self.pipeline.identification.samples},
+            "commands": {
+                "sent": self._commands_sent,
+                "clamped": self.safety.clamped,
+                "non_finite": self.safety.non_finite_commands,
+                "send_failures": self.safety.send_failures_total,
+                "last": self.pipeline.command,
+            },
+            "excitation": self.config.excitation.model_dump(mode="json") | {"guard_activations": self.pipeline.excitation.guard_activations},
+            "observer": self.config.observer.model_dump(mode="json"),
+            "warnings": self._warnings,
+            "versions": versions(),
+        }
+
+    def write_results(self, reason: str | None, validation: bool = True) -> None:
+        if self.run_dir is None:
+            return
+        with self._lock:
+            write_yaml(self.run_dir / "identified.yaml", self.identified_document(validation))
+            write_json(self.run_dir / "run.json", self.run_document(reason))
+
+    def _finish(self) -> RunOutcome:
+        fault = self.safety.fault
+        if fault is not None:
+            reason = "fault"
+        else:
+            reason = self._stop_reason or "completed"
+        errors: list[str] = []
+        try:
+            self.write_results(reason)
+        except (OSError, ValueError) as error:
+            errors.append(f"results not written to {self.run_dir}: {error}")
+        identified = self.identified_document(validation=False)
+        outcome = RunOutcome(reason, self.run_dir, fault, identified, self.run_document(reason), EXIT_CODES.get(reason, 1), self._warnings + errors)
+        if errors:
+            outcome.exit_code = EXIT_CODES["results"] if outcome.exit_code == 0 else outcome.exit_code
+        return outcome
+
+
+class _PeriodicWriter:
+    """Rewrites the result files every ``period_s`` from a worker thread (never from the loop)."""
+
+    def __init__(self, service: Service, period_s: float) -> None:
+        self.service = service
+        self.period_s = period_s
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._work, name="results-writer", daemon=True)
+        self.failures = 0
+
+    def start(self) -> None:
+        self._thread.start()
+
+    def _work(self) -> None:
+        while not self._stop.wait(self.period_s):
+            try:
+                self.service.write_results("running", validation=False)
+            except (OSError, ValueError) as error:
+                self.failures += 1
+                if self.failures == 1:
+                    log.warning("periodic results: %s", error)
+
+    def stop(self) -> None:
+        self._stop.set()
+        if self._thread.is_alive():
+            self._thread.join(5.0)

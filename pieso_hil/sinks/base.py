@@ -1,0 +1,109 @@
+"""The sink contract: ``open`` before the loop, ``offer`` in the loop (never blocks), ``close`` after.
+
+A :class:`QueuedSink` hands snapshots to its own worker thread through a bounded queue; when the
+worker falls behind, the oldest snapshot is dropped and counted, so the loop's cost is one
+``put_nowait`` whatever the sink does with it.
+"""
+
+from __future__ import annotations
+
+import logging
+import queue
+import threading
+from abc import ABC, abstractmethod
+from typing import Any, Generic, TypeVar
+
+__all__ = ["Sink", "QueuedSink"]
+
+log = logging.getLogger(__name__)
+Item = TypeVar("Item")
+
+
+class Sink(ABC, Generic[Item]):
+    name = "sink"
+
+    def open(self) -> None:
+        """Prepare (connect, declare, create files) before the loop starts."""
+
+    @abstractmethod
+    def offer(self, item: Item) -> None:
+        """Take one item from the loop; must return at once."""
+
+    def close(self) -> None:
+        """Flush what can be flushed and release everything."""
+
+    def stats(self) -> dict[str, Any]:
+        return {}
+
+
+class QueuedSink(Sink[Item]):
+    """A sink whose work runs in a worker thread fed by a bounded queue (drop-oldest)."""
+
+    def __init__(self, capacity: int = 1024, batch: int = 256) -> None:
+        self._queue: queue.Queue[Item] = queue.Queue(maxsize=capacity)
+        self._batch = batch
+        self._thread: threading.Thread | None = None
+        self._closing = threading.Event()
+        self.offered = 0
+        self.dropped = 0
+        self.handled = 0
+        self.errors = 0
+        self.last_error: str | None = None
+
+    def open(self) -> None:
+        self._thread = threading.Thread(target=self._work, name=f"sink-{self.name}", daemon=True)
+        self._thread.start()
+
+    def offer(self, item: Item) -> None:
+        self.offered += 1
+        try:
+            self._queue.put_nowait(item)
+        except queue.Full:
+            try:  # drop the oldest, keep the newest
+                self._queue.get_nowait()
+            except queue.Empty:
+                pass
+            self.dropped += 1
+            try:
+                self._queue.put_nowait(item)
+            except queue.Full:
+                self.dropped += 1
+
+    def _work(self) -> None:
+        while True:
+            try:
+                first = self._queue.get(timeout=0.1)
+            except queue.Empty:
+                if self._closing.is_set():
+                    return
+                continue
+            items = [first]
+            while len(items) < self._batch:
+                try:
+                    items.append(self._queue.get_nowait())
+                except queue.Empty:
+                    break
+            try:
+                self.handle(items)
+                self.handled += len(items)
+            except Exception as error:  # a sink's failure must never reach the loop
+                self.errors += 1
+                self.last_error = f"{type(error).__name__}: {error}"
+                if self.errors <= 3:
+                    log.warning("sink %s: %s", self.name, self.last_error)
+
+    @abstractmethod
+    def handle(self, items: list[Item]) -> None:
+        """Process a batch of items in the worker thread."""
+
+    def close(self, timeout: float = 5.0) -> None:
+        self._closing.set()
+        if self._thread is not None:
+            self._thread.join(timeout)
+        self.finish()
+
+    def finish(self) -> None:
+        """Called once after the worker has stopped (flush files, close sessions)."""
+
+    def stats(self) -> dict[str, Any]:
+        return {"offered": self.offered, "dropped": self.dropped, "handled": self.handled, "errors": self.errors, "last_error": self.last_error}

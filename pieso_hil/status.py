@@ -1,0 +1,53 @@
+"""The live terminal status line (rich), drawn by its own thread; quiet when not a TTY."""
+
+from __future__ import annotations
+
+import sys
+import threading
+from typing import Any
+
+__all__ = ["StatusLine"]
+
+
+class StatusLine:
+    """Redraws one line at ``rate_hz`` from the service's latest snapshot; never touches the loop."""
+
+    def __init__(self, mode: str = "auto", rate_hz: float = 4.0) -> None:
+        self.enabled = mode == "on" or (mode == "auto" and sys.stdout.isatty())
+        self.period = 1.0 / rate_hz
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+
+    def start(self, service: Any) -> None:
+        if not self.enabled:
+            return
+        self._thread = threading.Thread(target=self._work, args=(service,), name="status-line", daemon=True)
+        self._thread.start()
+
+    def _line(self, service: Any) -> str:
+        snapshot = service._latest
+        stats = service.clock.stats
+        if snapshot is None:
+            return "waiting for feedback"
+        names = service.pipeline.identification.observer.settings.parameter_names
+        theta = "  ".join(f"{n} {v:+.4g}" for n, v in zip(names, snapshot.theta_hat))
+        return (
+            f"t {stats.ticks * stats.period_s:7.2f} s | {theta} | u {snapshot.command:+.3f} {service.config.input_unit}"
+            f" | PE {snapshot.pe_rate:.3f}/s | {snapshot.verdict} | ticks {stats.ticks} overruns {stats.overruns}"
+            f" lost {service.counts.lost}"
+        )
+
+    def _work(self, service: Any) -> None:
+        from rich.console import Console
+        from rich.live import Live
+
+        console = Console()
+        with Live("", console=console, refresh_per_second=1.0 / self.period, transient=False) as live:
+            while not self._stop.wait(self.period):
+                live.update(self._line(service))
+            live.update(self._line(service))
+
+    def stop(self) -> None:
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(2.0)

@@ -1,0 +1,81 @@
+"""Helpers for the emulator and driver tests: unique virtual channels, bounded waits, free ports."""
+
+from __future__ import annotations
+
+import contextlib
+import itertools
+import os
+import socket
+import time
+from collections.abc import Callable, Iterator
+from typing import Any, TypeVar
+
+import can
+
+from sim.config import EmulatorConfig
+from sim.emulator import Emulator
+
+T = TypeVar("T")
+_channels = itertools.count()
+
+
+def unique_channel(prefix: str = "t") -> str:
+    """A virtual-bus channel name no other test uses."""
+    return f"{prefix}-{os.getpid()}-{next(_channels)}"
+
+
+def wait_until(predicate: Callable[[], T], timeout: float, poll: float = 0.005, what: str = "condition") -> T:
+    """Poll ``predicate`` until it returns something truthy; AssertionError after ``timeout`` s."""
+    deadline = time.monotonic() + timeout
+    while True:
+        value = predicate()
+        if value:
+            return value
+        if time.monotonic() > deadline:
+            raise AssertionError(f"timed out after {timeout} s waiting for {what}")
+        time.sleep(poll)  # polling interval of a bounded wait, not synchronisation
+
+
+def free_port() -> int:
+    """A TCP port on 127.0.0.1 that was free a moment ago."""
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as sock:
+        sock.bind(("127.0.0.1", 0))
+        return int(sock.getsockname()[1])
+
+
+def emulator_config(channel: str, **overrides: Any) -> EmulatorConfig:
+    data: dict[str, Any] = {"bus": {"interface": "virtual", "channel": channel}}
+    data.update(overrides)
+    return EmulatorConfig.model_validate(data)
+
+
+@contextlib.contextmanager
+def emulator_on(channel: str, *, realtime: bool = True, **overrides: Any) -> Iterator[Emulator]:
+    """An emulator on its own virtual bus instance on ``channel``; real-time thread if ``realtime``."""
+    bus = can.Bus(interface="virtual", channel=channel)
+    emulator = Emulator(emulator_config(channel, **overrides), bus)
+    if realtime:
+        emulator.start()
+    try:
+        yield emulator
+    finally:
+        emulator.stop()
+        emulator.join(2.0)
+        bus.shutdown()
+
+
+@contextlib.contextmanager
+def sniffer(channel: str) -> Iterator[can.BusABC]:
+    """A passive virtual bus instance on ``channel`` that sees every frame the others send."""
+    bus = can.Bus(interface="virtual", channel=channel)
+    try:
+        yield bus
+    finally:
+        bus.shutdown()
+
+
+def drain(bus: can.BusABC) -> list[can.Message]:
+    frames = []
+    while (frame := bus.recv(0.0)) is not None:
+        frames.append(frame)
+    return frames

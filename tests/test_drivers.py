@@ -1,0 +1,238 @@
+"""Drivers against the emulator on python-can's virtual bus: lifecycle, step response, refusals,
+lost/repeated/rejected accounting, drive faults; and open_bus."""
+
+from __future__ import annotations
+
+import math
+import statistics
+import time
+
+import can
+import pytest
+
+from drivers.base import BusError, CommandRefused, DriveError, Lifecycle
+from drivers.bus import open_bus
+from drivers.odrive import AxisState, ODriveCodec, ODriveDrive, ODriveError
+from drivers.pme1r import PME1RCodec, PME1RDrive, PME1RFault, PME1RRequest, SampleTracker
+from tests.emulator_helpers import drain, emulator_on, sniffer, unique_channel, wait_until
+
+
+def _bus(channel: str) -> dict[str, str]:
+    return {"interface": "virtual", "channel": channel}
+
+
+def _run_ticks(drive, seconds: float, u: float | None) -> list:
+    """Command ``u`` (None: only read) every 10 ms for ``seconds``; returns the ReadResults."""
+    results = []
+    deadline = time.monotonic() + seconds
+    next_tick = time.monotonic()
+    while time.monotonic() < deadline:
+        results.append(drive.read())
+        if u is not None:
+            drive.command(u)
+        next_tick += 0.01
+        time.sleep(max(0.0, next_tick - time.monotonic()))  # the host's tick period, not synchronisation
+    return results
+
+
+def test_open_bus_passes_python_can_arguments_and_names_bad_fields() -> None:
+    channel = unique_channel()
+    bus = open_bus({"interface": "virtual", "channel": channel, "receive_own_messages": True, "can_filters": [{"can_id": 0x181, "can_mask": 0x7FF}]})
+    try:
+        bus.send(can.Message(arbitration_id=0x181, is_extended_id=False, data=b"\x01"))
+        bus.send(can.Message(arbitration_id=0x182, is_extended_id=False, data=b"\x02"))
+        received = wait_until(lambda: bus.recv(0.1), 1.0, what="own message")
+        assert received.arbitration_id == 0x181 and bus.recv(0.05) is None  # the filter dropped 0x182
+    finally:
+        bus.shutdown()
+    with pytest.raises(BusError, match="bus.interface: required"):
+        open_bus({"channel": "x"})
+    with pytest.raises(BusError, match="bus.interface: unknown interface 'vcan'"):
+        open_bus({"interface": "vcan"})
+    with pytest.raises(DriveError, match="cannot open interface 'remote'"):
+        open_bus({"interface": "remote", "channel": "127.0.0.1:9"})
+
+
+def test_pme1r_lifecycle_step_response_and_deactivation() -> None:
+    channel = unique_channel()
+    codec = PME1RCodec(1)
+    with emulator_on(channel, plant={"velocity_noise": 0.2}) as emulator, sniffer(channel) as wire:
+        drive = PME1RDrive(_bus(channel), node_id=1)
+        with pytest.raises(CommandRefused):
+            drive.command(1.0)
+        drive.configure()
+        assert drive.state is Lifecycle.INACTIVE and drive.input_unit == "V" and drive.sample_period == 0.01
+        wait_until(lambda: drive.read().feedback, 1.0, what="feedback while INACTIVE")
+        with pytest.raises(CommandRefused):
+            drive.command(1.0)
+        drive.activate()
+        assert drive.state is Lifecycle.ACTIVE and emulator.stats.enabled
+        start = drive.read()
+        results = _run_ticks(drive, 1.5, 4.0)
+        samples = [r.feedback for r in results if r.feedback is not None]
+        assert sum(r.new_samples for r in results) >= 140 and sum(r.lost_samples for r in results) == 0
+        assert all(r.rejected_frames == 0 and r.repeated_samples == 0 for r in results)
+        # The model says x2(t) = (b u + q) / -d (1 - e^(d t)) from rest; compare the samples past 0.3 s.
+        b, d, q = emulator.true_parameters
+        t0 = (start.feedback or samples[0]).sample_time
+        errors = [
+            f.velocity - (b * 4.0 + q) / -d * (1 - math.exp(d * (f.sample_time - t0)))
+            for f in samples
+            if f.sample_time - t0 > 0.3
+        ]
+        final = (b * 4.0 + q) / -d * (1 - math.exp(d * 1.2))
+        assert abs(statistics.median(errors)) < 0.05 * final  # start-time offset of one tick and the link
+        assert samples[-1].velocity > samples[0].velocity + 30
+        drain(wire)
+        assert drive.deactivate() is True and drive.state is Lifecycle.INACTIVE
+        frames = wait_until(lambda: [f for f in drain(wire) if f.arbitration_id in (0x201, 0x61)], 1.0, what="disable frames")
+        assert [codec.decode(f) for f in frames][:2] == [
+            ("PME1R_Command", {"Voltage": 0.0, "Sequence": codec.decode(frames[0])[1]["Sequence"]}),
+            ("PME1R_Control", {"Request": PME1RRequest.DISABLE}),
+        ]
+        wait_until(lambda: not emulator.stats.enabled, 1.0, what="the drive disabled")
+        assert emulator.stats.last_command == 0.0
+        for bad in (1.0, math.nan):
+            with pytest.raises(CommandRefused):
+                drive.command(bad)
+        assert drive.deactivate() is True  # idempotent: zero and disable again
+        wait_until(lambda: emulator.stats.commands_received == drive.frames_sent - 3, 1.0, what="all commands")
+        assert emulator.stats.last_command == 0.0  # control frames: ENABLE, DISABLE, DISABLE
+        drive.close()
+        assert drive.state is Lifecycle.CLOSED
+
+
+def test_pme1r_refuses_non_finite_and_excessive_commands_without_sending() -> None:
+    channel = unique_channel()
+    with emulator_on(channel) as emulator:
+        drive = PME1RDrive(_bus(channel), node_id=1, input_limit=6.0)
+        drive.configure()
+        drive.activate()
+        drive.command(1.0)
+        count = wait_until(lambda: emulator.stats.last_command == 1.0 and emulator.stats.commands_received, 1.0, what="a command")
+        for bad in (math.nan, math.inf, -math.inf, 6.5, -7.0, "x"):
+            with pytest.raises(CommandRefused):
+                drive.command(bad)  # type: ignore[arg-type]
+        drive.command(-6.0)
+        wait_until(lambda: emulator.stats.last_command == -6.0, 1.0, what="the valid command")
+        assert emulator.stats.commands_received == count + 1 and emulator.stats.commands_flagged == 0
+        drive.close()
+
+
+def test_pme1r_counts_lost_repeated_and_rejected_samples() -> None:
+    channel = unique_channel()
+    faults = {"loss_probability": 0.1, "loss_burst": 2, "duplicate_probability": 0.1, "corrupt_probability": 0.05, "seed": 3}
+    with emulator_on(channel, realtime=False, faults=faults) as emulator:
+        drive = PME1RDrive(_bus(channel), node_id=1)
+        drive.configure()
+        totals = {"new": 0, "lost": 0, "repeated": 0, "rejected": 0}
+        for step in range(1, 301):
+            emulator.advance_to(step * 0.01)
+            result = drive.read()
+            totals["new"] += result.new_samples
+            totals["lost"] += result.lost_samples
+            totals["repeated"] += result.repeated_samples
+            totals["rejected"] += result.rejected_frames
+        counts = emulator.stats.fault_counts
+        # Feedback and heartbeats share the fault decisions; count feedback-side effects via totals.
+        assert totals["new"] + totals["lost"] == pytest.approx(emulator.stats.samples, abs=2)
+        assert totals["lost"] > 10 and totals["repeated"] > 5 and totals["rejected"] > 0
+        assert counts.dropped + counts.corrupted >= totals["lost"] - counts.corrupted  # every gap has a cause
+        drive.close()
+
+
+def test_sample_tracker_spans_silences_longer_than_the_counter_range() -> None:
+    tracker = SampleTracker(256, 0.01)
+    assert tracker.accept(250, 100.0) == (True, 0)
+    assert tracker.accept(251, 100.01) == (True, 0)
+    assert tracker.accept(251, 100.011) == (False, 0)  # duplicate
+    assert tracker.accept(249, 100.012) == (False, 0)  # older: out of order
+    assert tracker.accept(3, 100.05) == (True, 7)  # wrapped 255 -> 0, 7 lost
+    # 3.0 s of silence: 300 samples, more than the 8-bit counter spans; the stamps disambiguate.
+    assert tracker.accept((3 + 300) % 256, 103.05) == (True, 299)
+    assert tracker.extended == 250 + 1 + 8 + 300
+
+
+def test_drive_fault_moves_the_lifecycle_to_fault_and_refuses_commands() -> None:
+    channel = unique_channel()
+    with emulator_on(channel) as emulator:
+        drive = PME1RDrive(_bus(channel), node_id=1)
+        drive.configure()
+        drive.activate()
+        emulator.set_fault("drive_fault", 1.0)
+        wait_until(lambda: (drive.command(0.0) if drive.state is Lifecycle.ACTIVE else None, drive.read())[1].drive_fault, 1.0, what="heartbeat fault")
+        assert drive.state is Lifecycle.FAULT
+        assert drive.read().drive_fault == PME1RFault.AMPLIFIER_FAULT
+        with pytest.raises(CommandRefused, match="FAULT"):
+            drive.command(1.0)
+        assert drive.deactivate() and drive.state is Lifecycle.INACTIVE
+        with pytest.raises(DriveError, match="faults 0x4"):
+            drive.activate()
+        emulator.set_fault("drive_fault", 0.0)
+        drive.clear_faults()
+        wait_until(lambda: drive.read().drive_fault == 0, 1.0, what="faults cleared")
+        drive.activate()
+        assert drive.state is Lifecycle.ACTIVE
+        drive.close()
+
+
+def test_deactivate_on_a_dead_bus_reports_and_does_not_raise() -> None:
+    channel = unique_channel()
+    with emulator_on(channel):
+        bus = can.Bus(interface="virtual", channel=channel)
+        drive = PME1RDrive(bus=bus, node_id=1)
+        drive.configure()
+        drive.activate()
+        bus.shutdown()
+        with pytest.raises(BusError):
+            drive.command(1.0)
+        assert drive.state is Lifecycle.FAULT
+        assert drive.deactivate() is False and drive.last_error
+        drive.close()
+        assert drive.state is Lifecycle.CLOSED
+
+
+def test_odrive_end_to_end_on_the_emulator() -> None:
+    channel = unique_channel()
+    codec = ODriveCodec(3)
+    with emulator_on(channel, protocol="odrive", node_id=3, plant={"velocity_noise": 0.0}) as emulator, sniffer(channel) as wire:
+        drive = ODriveDrive(_bus(channel), node_id=3, torque_limit=0.2)
+        drive.configure()
+        drive.activate()
+        names = [codec.name_of(f) for f in drain(wire)]
+        enable = [n for n in names if n in ("Set_Controller_Mode", "Set_Input_Torque", "Set_Axis_State")]
+        assert enable[:3] == ["Set_Controller_Mode", "Set_Input_Torque", "Set_Axis_State"]
+        assert drive.state is Lifecycle.ACTIVE and drive.input_unit == "Nm"
+        results = _run_ticks(drive, 0.8, 0.05)
+        samples = [r.feedback for r in results if r.feedback]
+        b, d, q = emulator.true_parameters
+        assert b == pytest.approx(1000.0)  # 1 / J, J = 1e-3 kg m^2
+        t0 = samples[0].sample_time
+        errors = [f.velocity - samples[0].velocity - (b * 0.05) / -d * (1 - math.exp(d * (f.sample_time - t0))) for f in samples[20:]]
+        assert abs(statistics.median(errors)) < 0.1 * b * 0.05 * 0.8
+        # the estimates arrive in rev/s: the emulator's true velocity in rad/s must match
+        assert samples[-1].velocity == pytest.approx(emulator.physics.state.motor_velocity, rel=0.05)
+        drain(wire)
+        assert drive.deactivate()
+        frames = wait_until(lambda: [f for f in drain(wire) if codec.name_of(f) in ("Set_Input_Torque", "Set_Axis_State")], 1.0, what="IDLE")
+        assert [codec.decode(f) for f in frames[:2]] == [
+            ("Set_Input_Torque", {"Input_Torque": 0.0}),
+            ("Set_Axis_State", {"Axis_Requested_State": AxisState.IDLE}),
+        ]
+        wait_until(lambda: not emulator.stats.enabled, 1.0, what="IDLE")
+        with pytest.raises(CommandRefused):
+            drive.command(0.01)
+        drive.close()
+
+
+def test_odrive_watchdog_error_in_heartbeat_faults_the_drive() -> None:
+    channel = unique_channel()
+    with emulator_on(channel, protocol="odrive", node_id=5) as emulator:
+        drive = ODriveDrive(_bus(channel), node_id=5, torque_limit=0.2)
+        drive.configure()
+        drive.activate()
+        drive.command(0.01)  # then no more torque: ODrive's watchdog expires
+        result = wait_until(lambda: drive.read().drive_fault, 2.0, what="the watchdog error")
+        assert result & ODriveError.WATCHDOG_TIMER_EXPIRED and drive.state is Lifecycle.FAULT
+        assert emulator.stats.watchdog_trips == 1 and emulator.stats.applied_input == 0.0
+        drive.close()

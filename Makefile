@@ -15,7 +15,7 @@ $(STAMP): pyproject.toml
 	touch $(STAMP)
 
 demo: $(STAMP)
-	$(BIN)/pieso-hil simulate configs/paper/table2_gamma0.5.yaml --out runs/demo-table2.json
+	$(BIN)/pieso-hil run configs/pme1r_demo.yaml --duration 60
 
 test: $(STAMP)
 	# inside a network namespace with only loopback up (tools/isolated)

@@ -4,13 +4,14 @@ from __future__ import annotations
 
 import platform
 
-from . import observer_cost, paper
+from . import observer_cost, paper, service_tick
 
 
 def main() -> None:
     print(f"machine: {platform.node()} · {platform.machine()} · {platform.python_implementation()} {platform.python_version()}")
     observer_cost.main()
     paper.main()
+    service_tick.main()
 
 
 if __name__ == "__main__":

@@ -28,11 +28,13 @@ loop:
   rate_hz: 100
 safety:
   max_command: 2.0           # V: no excitation can exceed it
-  feedback_timeout_ticks: 3
+  feedback_timeout_ticks: 5  # 50 ms. The emulator runs in this process and shares its CPU: on a
+                             # loaded machine its frames leave tens of ms late. Real drives: 3 (default)
   position_window: [-80, 80] # rad: leaving it is a fault
   max_velocity: 100          # rad/s
 identification:
-  settle_window_s: 10
-  tolerance: 0.02
+  settle_window_s: 20        # converged: every estimate within 5 % over 20 s, and the excitation
+  tolerance: 0.05            # spans at least 2 time constants of its slowest direction there
+  stop_when_converged: false
 results:
   dir: runs

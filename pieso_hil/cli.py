@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import importlib
 import sys
 from collections.abc import Sequence
 from pathlib import Path
@@ -16,6 +17,9 @@ EXIT_FAILURE = 1  # the job ran and failed (diverged, faulted)
 EXIT_USAGE = 2  # bad command line (argparse's own code)
 EXIT_CONFIG = 3  # bad config file
 EXIT_INTERRUPTED = 130
+
+#: Modules that add their own subcommands (``add_commands(subparsers)``).
+EXTENSIONS = ("pieso_hil.zenoh_cli", "pieso_hil.rerun_cli")
 
 
 def _format_vector(values: Sequence[float]) -> str:
@@ -66,6 +70,14 @@ def _run(args: argparse.Namespace) -> int:
     from .status import StatusLine
 
     config = load_config(args.config, RunConfig)
+    if args.rerun:
+        from .sinks.rerun_config import RerunSinkConfig
+
+        try:
+            rerun = RerunSinkConfig.from_cli(args.rerun, config.sinks.rerun)
+        except ValueError as error:
+            raise ConfigError(f"--rerun: {error}") from None
+        config = config.model_copy(update={"sinks": config.sinks.model_copy(update={"rerun": rerun})})
     if args.duration is not None and not (args.duration > 0 and args.duration == args.duration):
         raise ConfigError(f"--duration: must be a number of seconds > 0, got {args.duration}")
     try:
@@ -108,7 +120,15 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("config", help="run YAML (configs/pme1r_demo.yaml runs against the emulator)")
     run.add_argument("--duration", type=float, help="seconds to run (default: the config's duration_s)")
     run.add_argument("--out", help="results root folder (default: the config's results.dir)")
+    run.add_argument(
+        "--rerun",
+        action="append",
+        metavar="MODE",
+        help="Rerun dashboard: save | serve | connect=URL | spawn (repeatable; README, 'Rerun')",
+    )
     run.set_defaults(handler=_run)
+    for module in EXTENSIONS:
+        importlib.import_module(module).add_commands(commands)
     return parser
 
 

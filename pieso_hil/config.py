@@ -11,6 +11,8 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_valida
 from .errors import ConfigError, format_validation_error, load_yaml_mapping
 from .formula import FormulaError, compile_scalar, compile_vector
 from .observer import ObserverSettings
+from .sinks.rerun_config import RerunSinkConfig
+from .sinks.zenoh_config import ZenohSinkConfig
 
 __all__ = [
     "ObserverConfig",
@@ -276,10 +278,10 @@ class SafetyConfig(StrictModel):
 
 
 class IdentificationConfig(StrictModel):
-    pe_window_s: Positive = 10.0
-    settle_window_s: Positive = 10.0
-    tolerance: Annotated[float, Field(gt=0, le=1)] = 0.02
-    min_time_constants: Positive = 3.0
+    pe_window_s: Positive = Field(10.0, description="window of the excitation measure, s")
+    settle_window_s: Positive = Field(20.0, description="estimates must stay within tolerance over this window, s")
+    tolerance: Annotated[float, Field(gt=0, le=1)] = Field(0.05, description="relative band (max - min) / |mean| of every estimate")
+    min_time_constants: Positive = Field(2.0, description="excitation: the window must span this many slowest time constants")
     stop_when_converged: bool = False
     validation_window_s: Positive = 20.0
 
@@ -291,6 +293,15 @@ class ResultsConfig(StrictModel):
 
 class SinksConfig(StrictModel):
     status_line: Literal["auto", "on", "off"] = "auto"
+    zenoh: ZenohSinkConfig | None = Field(None, description="publish over Zenoh (README, 'Zenoh')")
+    rerun: RerunSinkConfig | None = Field(None, description="the live Rerun dashboard (README, 'Rerun')")
+
+
+class ControlConfig(StrictModel):
+    """Remote control over Zenoh queryables: off unless enabled."""
+
+    enabled: bool = False
+    start_paused: bool = Field(False, description="hold the excitation at zero until a remote 'start'")
 
 
 class EmulatorRef(StrictModel):
@@ -313,6 +324,7 @@ class RunConfig(StrictModel):
     identification: IdentificationConfig = IdentificationConfig()
     results: ResultsConfig = ResultsConfig()
     sinks: SinksConfig = SinksConfig()
+    control: ControlConfig = ControlConfig()
     emulator: EmulatorRef | None = None
 
     @model_validator(mode="after")

@@ -86,6 +86,7 @@ class ConvergenceMonitor:
         self._next_record = -math.inf
         self.verdict: Verdict = "warming up" if adapting else "no adaptation"
         self.spread: np.ndarray | None = None
+        self.window_mean: np.ndarray | None = None
         self.converged_since: float | None = None
 
     def update(self, t: float, theta_hat: np.ndarray, rate: float) -> Verdict:
@@ -107,7 +108,8 @@ class ConvergenceMonitor:
         if not self._history or t - self._history[0][0] < s.settle_window_s - 1e-9:
             return "warming up"
         values = np.array([theta for _, theta in self._history])
-        scale = np.maximum(np.abs(values.mean(axis=0)), s.floor)
+        self.window_mean = values.mean(axis=0)
+        scale = np.maximum(np.abs(self.window_mean), s.floor)
         self.spread = (values.max(axis=0) - values.min(axis=0)) / scale
         if rate * s.settle_window_s < s.min_time_constants:
             return "insufficient excitation"

@@ -140,6 +140,7 @@ class Pipeline:
         self.excitation = excitation
         self.command_limit = float(command_limit)
         self.command = 0.0
+        self.paused = False  # excitation held at zero (remote control's start/stop of excitation)
         self._t0: float | None = None
 
     def on_sample(self, t: float, position: float, velocity: float, dt: float | None) -> float:
@@ -149,7 +150,7 @@ class Pipeline:
             self.identification.start(t, position, velocity)
         else:
             self.identification.update(t, position, velocity, dt, self.command)
-        u = self.excitation.next(t - self._t0, position, velocity)
+        u = 0.0 if self.paused else self.excitation.next(t - self._t0, position, velocity)
         if not math.isfinite(u):
             u = 0.0
         self.command = min(self.command_limit, max(-self.command_limit, u))

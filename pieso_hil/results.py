@@ -7,6 +7,7 @@ during a run, so even a killed service leaves complete files behind.
 
 from __future__ import annotations
 
+import functools
 import json
 import os
 import platform
@@ -44,8 +45,11 @@ def write_json(path: Path, document: Any) -> None:
     write_atomic(path, json.dumps(document, indent=1, allow_nan=False, default=_plain) + "\n")
 
 
+_Dumper = getattr(yaml, "CSafeDumper", yaml.SafeDumper)  # libyaml: ~10x faster, less time holding the GIL
+
+
 def write_yaml(path: Path, document: Any) -> None:
-    write_atomic(path, yaml.safe_dump(_plain_tree(document), sort_keys=False, allow_unicode=True))
+    write_atomic(path, yaml.dump(_plain_tree(document), Dumper=_Dumper, sort_keys=False, allow_unicode=True))
 
 
 def _plain(value: Any) -> Any:
@@ -89,7 +93,9 @@ def new_run_dir(root: Path, drive: str) -> Path:
     raise ResultsError(f"results.dir {root}: too many runs named {stamp}-{safe}")
 
 
+@functools.lru_cache(maxsize=1)
 def versions() -> dict[str, str]:
+    """Versions of Python and the packages a run depends on (looked up once: the lookup is slow)."""
     found = {"python": platform.python_version()}
     for package in ("pieso-hil", "numpy", "scipy", "python-can", "cantools", "pydantic", "eclipse-zenoh", "rerun-sdk"):
         try:

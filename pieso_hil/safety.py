@@ -20,9 +20,13 @@ class Fault:
     message: str
     t: float  # s since the loop started
     bits: int | None = None  # the drive's fault bits, for drive_fault
+    ticks_since_new_sample: int | None = None  # for stale_feedback
 
     def as_dict(self) -> dict[str, object]:
-        return {"code": self.code, "message": self.message, "t_s": round(self.t, 6), "bits": self.bits}
+        document: dict[str, object] = {"code": self.code, "message": self.message, "t_s": round(self.t, 6), "bits": self.bits}
+        if self.ticks_since_new_sample is not None:
+            document["ticks_since_new_sample"] = self.ticks_since_new_sample
+        return document
 
 
 @dataclass(frozen=True)
@@ -50,13 +54,14 @@ class SafetyMonitor:
         self.history.append(fault)
         return self.fault
 
-    def check_feedback(self, t: float, now: float, newest_received_at: float | None) -> Fault | None:
+    def check_feedback(self, t: float, now: float, newest_received_at: float | None, ticks_since_new_sample: int = 0) -> Fault | None:
         """Stale feedback: nothing new for longer than the timeout (``now`` and stamps: host s)."""
         if newest_received_at is None:
             return None
         age = now - newest_received_at
         if age > self.settings.feedback_timeout_s:
-            return self._raise(Fault("stale_feedback", f"no new feedback for {age * 1e3:.0f} ms (timeout {self.settings.feedback_timeout_s * 1e3:.0f} ms)", t))
+            message = f"no new feedback for {age * 1e3:.0f} ms (timeout {self.settings.feedback_timeout_s * 1e3:.0f} ms)"
+            return self._raise(Fault("stale_feedback", message, t, ticks_since_new_sample=ticks_since_new_sample))
         return None
 
     def check_state(self, t: float, position: float, velocity: float) -> Fault | None:

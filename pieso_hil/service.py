@@ -13,7 +13,9 @@ from __future__ import annotations
 
 import logging
 import math
+import queue
 import signal
+import sys
 import threading
 import time
 from dataclasses import dataclass, field
@@ -73,6 +75,19 @@ def build_pipeline(config: RunConfig) -> Pipeline:
     return Pipeline(identification, excitation, config.safety.max_command)
 
 
+@dataclass(frozen=True)
+class TickRecord:
+    """What every sink is offered once per tick (after the command went out)."""
+
+    tick: int
+    loop_time_s: float  # tick * period, s since the loop started
+    lateness_s: float  # of this tick's wake-up
+    snapshot: Snapshot
+
+
+CONTROL_COMMANDS = ("start", "stop", "freeze", "resume", "excitation")
+
+
 @dataclass
 class SampleCounts:
     new: int = 0
@@ -97,8 +112,10 @@ def _drive_for(config: RunConfig) -> Any:
     from drivers.odrive import ODriveDrive
     from drivers.pme1r import PME1RDrive
 
-    cls = PME1RDrive if config.drive.protocol == "pme1r" else ODriveDrive
-    return cls(dict(config.bus), node_id=config.drive.node_id, input_limit=config.drive.input_limit, sample_period=config.drive.sample_period_s)
+    drive = config.drive
+    if drive.protocol == "pme1r":
+        return PME1RDrive(dict(config.bus), node_id=drive.node_id, input_limit=drive.input_limit, sample_period=drive.sample_period_s)
+    return ODriveDrive(dict(config.bus), node_id=drive.node_id, torque_limit=drive.input_limit, sample_period=drive.sample_period_s)
 
 
 class Service:
@@ -115,7 +132,9 @@ class Service:
         self.safety = SafetyMonitor(
             SafetySettings(
                 max_command=config.safety.max_command,
-                feedback_timeout_s=config.safety.feedback_timeout_ticks * period,
+                # N ticks without a new sample: at the N-th tick after it, the newest sample is at
+                # least N - 1/2 periods old whatever the phase between the drive's clock and ours
+                feedback_timeout_s=(config.safety.feedback_timeout_ticks - 0.5) * period,
                 position_window=tuple(config.safety.position_window) if config.safety.position_window else None,
                 max_velocity=config.safety.max_velocity,
                 max_send_failures=config.safety.max_send_failures,
@@ -131,10 +150,13 @@ class Service:
         self._latest: Snapshot | None = None
         self._started_wall = time.time()
         self._commands_sent = 0
-        self._last_sample_time = 0.0
-        self._last_counter: int | None = None
+        self._last_counter = 0
         self._warnings: list[str] = []
         self.true_parameters: tuple[float, ...] | None = None
+        self.sinks: list[Any] = []
+        self.control_log: list[dict[str, Any]] = []
+        self._actions: queue.SimpleQueue[tuple[str, dict[str, Any]]] = queue.SimpleQueue()
+        self.pipeline.paused = config.control.enabled and config.control.start_paused
 
     # -- signals -----------------------------------------------------------------------------
     def request_stop(self, reason: str) -> None:
@@ -150,10 +172,16 @@ class Service:
         self.run_dir = new_run_dir(self.results_root, self.config.drive.name)  # fails before any bus opens
         previous = {sig: signal.signal(sig, self._on_signal) for sig in (signal.SIGINT, signal.SIGTERM)} if threading.current_thread() is threading.main_thread() else {}
         writer = _PeriodicWriter(self, self.config.results.periodic_s)
+        # workers (results writer, sinks, an in-process emulator) hand the GIL back to the loop
+        # within 1 ms instead of CPython's default 5 ms
+        switch_interval = sys.getswitchinterval()
+        sys.setswitchinterval(min(switch_interval, 0.001))
         try:
             self._start_emulator()
             self.drive = _drive_for(self.config)
             self._warnings += apply_realtime(RealtimeSettings(**self.config.loop.realtime.model_dump(exclude={"cpu_affinity"}), cpu_affinity=tuple(self.config.loop.realtime.cpu_affinity) if self.config.loop.realtime.cpu_affinity else None))
+            versions()  # slow the first time: look it up before the loop, not in a worker during it
+            self._open_sinks()
             self.drive.configure()
             first = self._wait_first_feedback()
             if first is not None and self._stop_reason is None:
@@ -170,10 +198,12 @@ class Service:
         finally:
             self._shutdown()
             writer.stop()
+            self._close_sinks()
             if self.status is not None:
                 self.status.stop()
             for sig, handler in previous.items():
                 signal.signal(sig, handler)
+            sys.setswitchinterval(switch_interval)
         return self._finish()
 
     def _t(self) -> float:
@@ -223,10 +253,10 @@ class Service:
     def _loop(self, first: Any) -> None:
         pipeline, safety, clock, drive = self.pipeline, self.safety, self.clock, self.drive
         ticks_total = math.inf if self.duration_s is None else int(round(self.duration_s * self.config.loop.rate_hz))
-        self._last_sample_time = first.sample_time
         self._last_counter = first.counter
         newest_received = first.received_at
         command = pipeline.on_sample(0.0, first.position, first.velocity, None)
+        last_sample_tick = 0
         clock.start()
         stop_converged = self.config.identification.stop_when_converged
         while clock.stats.ticks < ticks_total:
@@ -241,16 +271,18 @@ class Service:
             feedback = result.feedback
             if fault is None and feedback is not None and feedback.counter != self._last_counter:
                 newest_received = feedback.received_at
+                last_sample_tick = clock.stats.ticks
                 fault = safety.check_state(t, feedback.position, feedback.velocity)
-                dt = feedback.sample_time - self._last_sample_time
+                # the drive samples on its own clock: the interval is the counter's advance times
+                # the sample period, exactly (one cached observer model per distinct advance)
+                dt = (feedback.counter - self._last_counter) * drive.sample_period
                 if fault is None and dt > 0:
                     command = pipeline.on_sample(feedback.sample_time, feedback.position, feedback.velocity, dt)
-                    self._last_sample_time = feedback.sample_time
                     self._last_counter = feedback.counter
                 elif fault is None:
                     self.counts.non_positive_dt += 1
             if fault is None:
-                fault = safety.check_feedback(t, now, newest_received)
+                fault = safety.check_feedback(t, now, newest_received, clock.stats.ticks - last_sample_tick)
             if fault is not None:
                 clock.done(lateness)
                 break
@@ -261,12 +293,92 @@ class Service:
                 fault = safety.sent(True, t)
             except Exception as error:  # python-can raises its own errors; the count decides
                 fault = safety.sent(False, t, f"{type(error).__name__}: {error}")
-            self._latest = pipeline.identification.snapshot(command)
+            snapshot = pipeline.identification.snapshot(command)
+            self._latest = snapshot
+            if self.sinks:
+                record = TickRecord(clock.stats.ticks, t, lateness, snapshot)
+                for sink in self.sinks:
+                    sink.offer(record)
             clock.done(lateness)
+            if not self._actions.empty():
+                self._apply_actions()
             if fault is not None:
                 break
             if stop_converged and pipeline.identification.convergence.verdict == "converged":
                 self.request_stop("converged")
+
+    # -- sinks and remote control --------------------------------------------------------------
+    def _open_sinks(self) -> None:
+        from .sinks.factory import build_sinks
+
+        self.sinks = build_sinks(self)
+        for sink in self.sinks:
+            sink.open()
+
+    def _close_sinks(self) -> None:
+        for sink in self.sinks:
+            try:
+                sink.close()
+            except Exception as error:  # a sink that fails to close must not lose the results
+                self._warnings.append(f"sink {getattr(sink, 'name', sink)}: close failed: {error}")
+
+    def handle_control(self, command: str, payload: dict[str, Any] | None) -> dict[str, Any]:
+        """Validate a remote-control request (any thread) and queue it for the loop.
+
+        Returns ``{"accepted": bool, "reason": str}``; nothing reaches the motor before the loop
+        applies it at its next tick, after the same clamps as every command.
+        """
+        payload = {} if payload is None else payload
+        if command not in CONTROL_COMMANDS:
+            return {"accepted": False, "reason": f"unknown command {command!r} (allowed: {', '.join(CONTROL_COMMANDS)})"}
+        if not isinstance(payload, dict):
+            return {"accepted": False, "reason": "arguments must be a JSON object"}
+        if command == "excitation":
+            reason = self._check_excitation(payload)
+            if reason:
+                return {"accepted": False, "reason": reason}
+        elif payload and command != "stop":
+            return {"accepted": False, "reason": f"{command} takes no arguments, got {sorted(payload)}"}
+        entry = {"command": command, "arguments": payload, "t_s": round(self._t(), 6), "wall_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
+        self.control_log.append(entry)
+        if command == "stop":
+            self.request_stop("remote stop")
+        else:
+            self._actions.put((command, payload))
+        return {"accepted": True, "reason": "stopping" if command == "stop" else "queued for the next tick"}
+
+    def _check_excitation(self, payload: dict[str, Any]) -> str:
+        allowed = {"amplitude", "kind"}
+        unknown = sorted(set(payload) - allowed)
+        if unknown:
+            return f"excitation: unknown argument(s) {unknown} (allowed: {sorted(allowed)})"
+        if "kind" in payload and payload["kind"] not in ("steps", "prbs", "multisine", "none"):
+            return f"excitation.kind: {payload['kind']!r} is not one of steps, prbs, multisine, none"
+        if "amplitude" in payload:
+            amplitude = payload["amplitude"]
+            limit = self.config.safety.max_command
+            if isinstance(amplitude, bool) or not isinstance(amplitude, (int, float)) or not math.isfinite(amplitude) or amplitude < 0:
+                return f"excitation.amplitude: must be a finite number >= 0 {self.config.input_unit}, got {amplitude!r}"
+            if amplitude > limit:
+                return f"excitation.amplitude: {amplitude:g} {self.config.input_unit} exceeds safety.max_command {limit:g} {self.config.input_unit}"
+        return ""
+
+    def _apply_actions(self) -> None:
+        from dataclasses import replace
+
+        while not self._actions.empty():
+            command, payload = self._actions.get()
+            observer = self.pipeline.identification.observer
+            if command == "freeze":
+                observer.freeze()
+            elif command == "resume":
+                observer.resume()
+            elif command == "start":
+                self.pipeline.paused = config.control.enabled and config.control.start_paused
+                self.pipeline.paused = False
+            elif command == "excitation":
+                excitation = self.pipeline.excitation
+                excitation.settings = replace(excitation.settings, **payload)
 
     def _shutdown(self) -> None:
         if self.drive is not None:
@@ -290,8 +402,12 @@ class Service:
         names, units = list(settings.parameter_names), self.config.parameter_units
         theta = ident.observer.theta_hat
         parameters: dict[str, Any] = {}
+        convergence = ident.convergence
         for i, name in enumerate(names):
             entry: dict[str, Any] = {"value": float(theta[i]), "unit": units[i]}
+            if convergence.window_mean is not None and convergence.spread is not None:
+                entry["window_mean"] = float(convergence.window_mean[i])
+                entry["window_spread"] = float(convergence.spread[i])
             if self.true_parameters is not None and i < len(self.true_parameters):
                 entry["emulator_true"] = self.true_parameters[i]
             parameters[name] = entry
@@ -309,7 +425,6 @@ class Service:
                 "verdict": ident.convergence.verdict,
                 "converged_since_s": ident.convergence.converged_since,
                 "excitation_rate_per_s": ident.excitation_monitor.rate,
-                "spread_over_window": None if ident.convergence.spread is None else [float(v) for v in ident.convergence.spread],
                 "settle_window_s": self.config.identification.settle_window_s,
                 "tolerance": self.config.identification.tolerance,
                 "samples": ident.samples,
@@ -343,8 +458,11 @@ class Service:
             },
             "excitation": self.config.excitation.model_dump(mode="json") | {"guard_activations": self.pipeline.excitation.guard_activations},
             "observer": self.config.observer.model_dump(mode="json"),
+            "control": list(self.control_log),
+            "emulator": self.emulator.stats_dict() if self.emulator is not None else None,
+            "sinks": {getattr(sink, "name", str(i)): sink.stats() for i, sink in enumerate(self.sinks)},
             "warnings": self._warnings,
-            "versions": versions(),
+            "versions": dict(versions()),
         }
 
     def write_results(self, reason: str | None, validation: bool = True) -> None:

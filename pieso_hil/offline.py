@@ -1,0 +1,58 @@
+"""The service's identification pipeline on the emulator's physics in simulated time (no CAN, no clock).
+
+Every sample goes through exactly what the live loop runs (:func:`pieso_hil.service.build_pipeline`
+and the safety bound), so the defaults can be checked over many seeds and amplitudes in seconds.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from sim.pme1r import PME1RParams, PME1RPhysics
+
+from .config import RunConfig
+from .observer import ObserverDiverged
+from .service import build_pipeline
+
+__all__ = ["OfflineResult", "identify_offline"]
+
+
+@dataclass(frozen=True)
+class OfflineResult:
+    theta_true: np.ndarray
+    theta_hat: np.ndarray  # (samples + 1, k) every sample
+    t: np.ndarray  # s
+    diverged_at: float | None
+    verdict: str
+
+    def relative_error(self, at_s: float | None = None) -> float:
+        index = -1 if at_s is None else int(np.searchsorted(self.t, at_s - 1e-9))
+        return float(np.linalg.norm(self.theta_hat[index] - self.theta_true) / np.linalg.norm(self.theta_true))
+
+
+def identify_offline(config: RunConfig, params: PME1RParams, duration_s: float, seed: int = 0) -> OfflineResult:
+    """Run the pipeline of ``config`` against :class:`PME1RPhysics` for ``duration_s`` s."""
+    physics = PME1RPhysics(params, seed=seed)
+    pipeline = build_pipeline(config)
+    dt = config.drive.sample_period_s
+    steps = int(round(duration_s / dt))
+    thetas = np.empty((steps + 1, pipeline.identification.observer.settings.parameter_count))
+    position, velocity = physics.measure()
+    command = pipeline.on_sample(0.0, position, velocity, None)
+    thetas[0] = pipeline.identification.observer.theta_hat
+    diverged_at = None
+    with np.errstate(over="ignore", invalid="ignore"):
+        for j in range(steps):
+            physics.advance(command, dt)
+            position, velocity = physics.measure()
+            try:
+                command = pipeline.on_sample((j + 1) * dt, position, velocity, dt)
+            except ObserverDiverged:
+                diverged_at = (j + 1) * dt
+                thetas = thetas[: j + 1]
+                break
+            thetas[j + 1] = pipeline.identification.observer._theta
+    t = np.arange(len(thetas)) * dt
+    return OfflineResult(np.asarray(physics.rigid_parameters()), thetas, t, diverged_at, pipeline.identification.convergence.verdict)

@@ -1,0 +1,186 @@
+"""``pieso-hil run``: the 100 Hz service against the emulator, as a user runs it."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+
+from pieso_hil.config import RunConfig, load_config
+from pieso_hil.offline import identify_offline
+from sim.config import load_emulator_config
+
+from .conftest import CONFIGS, REPO, run_cli
+from .emulator_helpers import unique_channel, wait_until
+from .test_remote import emulator_process, remote_server
+
+DEMO = CONFIGS / "pme1r_demo.yaml"
+
+
+def _config(tmp_path: Path, **sections: dict) -> Path:
+    """The demo config with its own virtual channel and the given sections merged in."""
+    document = yaml.safe_load(DEMO.read_text())
+    document["bus"]["channel"] = unique_channel("svc")
+    document["emulator"]["config"] = str(CONFIGS / "emulator" / "pme1r.yaml")
+    for name, values in sections.items():
+        if isinstance(values, dict) and isinstance(document.get(name), dict):
+            document[name].update(values)
+        else:
+            document[name] = values
+    path = tmp_path / "run.yaml"
+    path.write_text(yaml.safe_dump(document))
+    return path
+
+
+def _results(root: Path) -> tuple[dict, dict]:
+    (run_dir,) = [p for p in root.iterdir() if p.is_dir()]
+    return yaml.safe_load((run_dir / "identified.yaml").read_text()), json.loads((run_dir / "run.json").read_text())
+
+
+def _relative_error(identified: dict) -> float:
+    values = np.array([identified["parameters"][n]["value"] for n in identified["parameter_names"]])
+    true = np.array([identified["parameters"][n]["emulator_true"] for n in identified["parameter_names"]])
+    return float(np.linalg.norm(values - true) / np.linalg.norm(true))
+
+
+def _assert_motor_left_safe(run: dict) -> None:
+    emulator = run["emulator"]
+    assert emulator["last_command"] == 0.0 and not emulator["enabled"]
+    assert emulator["commands_flagged"] == 0
+
+
+@pytest.mark.slow
+def test_demo_run_identifies_b_d_q_within_5_percent_in_60_s(tmp_path: Path) -> None:
+    done = run_cli("run", str(_config(tmp_path)), "--duration", "60", "--out", str(tmp_path / "runs"), timeout=180)
+    assert done.returncode == 0, done.stderr
+    identified, run = _results(tmp_path / "runs")
+    assert _relative_error(identified) <= 0.05
+    assert run["loop"]["ticks"] == 6000  # absolute deadlines: no drift
+    assert run["loop"]["ticks_run"] + run["loop"]["missed_deadlines"] == 6000
+    assert run["reason"] == "completed" and run["fault"] is None
+    assert run["samples"]["processed"] > 5900 and run["samples"]["non_positive_dt"] == 0
+    _assert_motor_left_safe(run)
+    assert "emulator true" in done.stdout and "results:" in done.stdout
+    assert identified["validation"]["velocity_fit_percent"] > 50.0
+
+
+@pytest.mark.slow
+def test_the_same_against_the_emulator_process_over_python_can_remote(tmp_path: Path) -> None:
+    with remote_server(tmp_path) as address, emulator_process(tmp_path, address) as emulator:
+        started = json.loads(emulator.stdout.readline())
+        config = _config(tmp_path, bus={"interface": "remote", "channel": address})
+        document = yaml.safe_load(config.read_text())
+        del document["emulator"], document["bus"]["channel"]
+        document["bus"] = {"interface": "remote", "channel": address}
+        config.write_text(yaml.safe_dump(document))
+        done = run_cli("run", str(config), "--duration", "60", "--out", str(tmp_path / "runs"), timeout=180)
+        assert done.returncode == 0, done.stderr
+        os.kill(emulator.pid, signal.SIGTERM)
+        final = json.loads(emulator.communicate(timeout=20)[0].strip().splitlines()[-1])
+    identified, run = _results(tmp_path / "runs")
+    true = np.array(started["true_parameters"])
+    values = np.array([identified["parameters"][n]["value"] for n in identified["parameter_names"]])
+    assert np.linalg.norm(values - true) / np.linalg.norm(true) <= 0.05
+    assert run["loop"]["ticks"] == 6000
+    stats = final.get("stats", final)
+    assert stats["last_command"] == 0.0 and not stats["enabled"] and stats["commands_flagged"] == 0
+
+
+@pytest.mark.slow
+def test_default_adaptation_never_diverges_and_ends_within_3_percent() -> None:
+    """Simulated time, the emulator's physics (flexible link, quantised encoder), 8 step sequences."""
+    config = load_config(DEMO, RunConfig)
+    params = load_emulator_config(CONFIGS / "emulator" / "pme1r.yaml").plant
+    worst = 0.0
+    for amplitude in (0.1, 0.4, 1.0):
+        for seed in range(8):
+            excitation = config.excitation.model_copy(update={"amplitude": amplitude, "seed": seed})
+            result = identify_offline(config.model_copy(update={"excitation": excitation}), params, 120.0, seed=seed)
+            assert result.diverged_at is None, (amplitude, seed)
+            worst = max(worst, result.relative_error())
+            assert result.relative_error() <= 0.03, (amplitude, seed, result.theta_hat[-1])
+    assert worst > 0.0
+
+
+@pytest.mark.slow
+def test_the_papers_law_with_table_5_gains_diverges_at_1_volt() -> None:
+    """The known fact behind the default: Lemma 1's gain condition fails once the signals grow."""
+    config = load_config(DEMO, RunConfig)
+    observer = config.observer.model_copy(update={"adaptation": "gradient", "bandwidth": 5.0})
+    excitation = config.excitation.model_copy(update={"amplitude": 1.0})
+    params = load_emulator_config(CONFIGS / "emulator" / "pme1r.yaml").plant
+    result = identify_offline(config.model_copy(update={"observer": observer, "excitation": excitation}), params, 60.0)
+    assert result.diverged_at is not None
+
+
+def test_silence_mid_run_zeroes_within_3_ticks_and_reports(tmp_path: Path) -> None:
+    emulator_yaml = yaml.safe_load((CONFIGS / "emulator" / "pme1r.yaml").read_text())
+    emulator_yaml["faults"]["silence_start"] = 3.0
+    emulator_yaml["faults"]["silence_duration"] = 1000.0
+    (tmp_path / "emulator.yaml").write_text(yaml.safe_dump(emulator_yaml))
+    config = _config(tmp_path, safety={"feedback_timeout_ticks": 3})  # the default for real drives
+    document = yaml.safe_load(config.read_text())
+    document["emulator"]["config"] = str(tmp_path / "emulator.yaml")
+    config.write_text(yaml.safe_dump(document))
+    done = run_cli("run", str(config), "--duration", "20", "--out", str(tmp_path / "runs"), timeout=60)
+    assert done.returncode == 1
+    assert "stale_feedback" in done.stderr and "Traceback" not in done.stderr
+    identified, run = _results(tmp_path / "runs")
+    assert run["reason"] == "fault" and run["fault"]["code"] == "stale_feedback"
+    fault = run["fault"]
+    assert fault["ticks_since_new_sample"] <= 3
+    assert run["loop"]["ticks"] < 1000
+    _assert_motor_left_safe(run)
+
+
+def test_sigterm_mid_run_stops_the_motor_and_writes_results(tmp_path: Path) -> None:
+    config = _config(tmp_path)
+    out = tmp_path / "runs"
+    process = subprocess.Popen(
+        [sys.executable, "-m", "pieso_hil", "run", str(config), "--duration", "60", "--out", str(out)],
+        cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+    )
+    try:
+        def running() -> bool:
+            files = list(out.glob("*/run.json"))
+            return bool(files) and json.loads(files[0].read_text()).get("loop", {}).get("ticks", 0) >= 200
+
+        wait_until(running, 30.0, poll=0.05, what="the run's periodic results")
+        process.send_signal(signal.SIGTERM)
+        stdout, stderr = process.communicate(timeout=30)
+    finally:
+        if process.poll() is None:
+            process.kill()
+    assert process.returncode == 143, stderr
+    identified, run = _results(out)
+    assert run["reason"] == "SIGTERM" and run["loop"]["ticks"] < 6000
+    _assert_motor_left_safe(run)
+    assert identified["parameters"]["b"]["value"] != 0.0
+
+
+@pytest.mark.parametrize(
+    ("section", "values", "message"),
+    [
+        ("drive", {"input_limit": 24.0}, "drive.input_limit: 24 V exceeds the pme1r drive's range of 10 V"),
+        ("safety", {"max_command": 12.0}, "safety.max_command: 12 V exceeds drive.input_limit 10 V"),
+        ("excitation", {"amplitude": 3.0}, "excitation.amplitude: 3 V exceeds safety.max_command 2 V"),
+    ],
+)
+def test_limits_beyond_the_drive_are_refused_before_the_bus_opens(tmp_path: Path, section: str, values: dict, message: str) -> None:
+    config = _config(tmp_path, **{section: values})
+    document = yaml.safe_load(config.read_text())
+    del document["emulator"]
+    document["bus"] = {"interface": "socketcan", "channel": "can-that-does-not-exist"}  # opening it would fail
+    config.write_text(yaml.safe_dump(document))
+    done = run_cli("run", str(config), "--out", str(tmp_path / "runs"), timeout=30)
+    assert done.returncode == 3 and "Traceback" not in done.stderr
+    assert message in done.stderr and len(done.stderr.strip().splitlines()) == 1
+    assert not (tmp_path / "runs").exists()

@@ -11,9 +11,10 @@ from __future__ import annotations
 import enum
 import logging
 import math
+import struct
 import time
 from abc import ABC, abstractmethod
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from typing import Any
 
@@ -89,6 +90,7 @@ class ReadResult:
     repeated_samples: int = 0  # stale, duplicate or out-of-order counters
     rejected_frames: int = 0  # undecodable, non-finite or out-of-range frames for this drive
     drive_fault: int | None = None  # fault bits of the newest heartbeat so far; None before the first
+    samples: tuple[Feedback, ...] = ()  # every new sample since the previous read, oldest first
 
 
 def host_time(message: can.Message, now_monotonic: float, now_wall: float) -> float:
@@ -137,6 +139,9 @@ class Drive(ABC):
         self._shared_bus = bus
         self._bus: can.BusABC | None = None
         self._newest: Feedback | None = None
+        self._new_samples: list[Feedback] = []
+        #: called with every frame received or sent, in that order (recording; must not block)
+        self.frame_tap: Callable[[can.Message], None] | None = None
         self._heartbeat: dict[str, float | int] | None = None
         self._counts = {"new": 0, "lost": 0, "repeated": 0, "rejected": 0}
         self.last_error: str | None = None
@@ -214,6 +219,7 @@ class Drive(ABC):
         counts = self._counts
         result = ReadResult(
             feedback=self._newest if counts["new"] else None,
+            samples=tuple(self._new_samples),
             new_samples=counts["new"],
             lost_samples=counts["lost"],
             repeated_samples=counts["repeated"],
@@ -221,6 +227,7 @@ class Drive(ABC):
             drive_fault=self._drive_fault_bits(),
         )
         self._counts = {key: 0 for key in counts}
+        self._new_samples = []
         return result
 
     # --- lifecycle ----------------------------------------------------------------------------
@@ -334,6 +341,12 @@ class Drive(ABC):
                 self._state = Lifecycle.FAULT
             raise BusError(self.last_error) from error
         self.frames_sent += 1
+        if self.frame_tap is not None:
+            self.frame_tap(can.Message(
+                timestamp=time.time(), arbitration_id=frame.arbitration_id, is_extended_id=frame.is_extended_id,
+                is_rx=False, dlc=frame.dlc, data=frame.data,
+                channel=frame.channel if frame.channel is not None else (self._bus_config or {}).get("channel"),
+            ))
 
     def _send_all(self, frames: list[can.Message]) -> bool:
         ok = True
@@ -363,8 +376,43 @@ class Drive(ABC):
             raise BusError(self.last_error) from error
         if message is None:
             return False
+        if self.frame_tap is not None:
+            self.frame_tap(message)
         self._handle(message, host_time(message, time.monotonic(), time.time()))
         return True
+
+    def ingest(self, message: can.Message, received_at: float) -> None:
+        """Account one frame that did not come from this drive's bus (replay of a recorded log)."""
+        self._handle(message, received_at)
+
+    def take_samples(self) -> list[Feedback]:
+        """The new samples accounted since the last call (replay), oldest first."""
+        samples, self._new_samples = self._new_samples, []
+        return samples
+
+    #: (message, signal) of the host's input command in the protocol's DBC
+    INPUT_SIGNAL: tuple[str, str] = ("", "")
+
+    def input_value(self, message: can.Message) -> float | None:
+        """The input this drive was commanded by ``message`` (a recorded host frame), else None."""
+        codec = getattr(self, "codec", None)
+        name, signal = self.INPUT_SIGNAL
+        if codec is None or codec.name_of(message) != name:
+            return None
+        _, signals = codec.decode(message, check_ranges=False)
+        return float(signals[signal])
+
+    def enabled_sample(self, sample: Feedback) -> bool:
+        """Whether the drive reported itself enabled (and not faulted) in this sample."""
+        return self._status_enabled(sample.status)
+
+    @abstractmethod
+    def _status_enabled(self, status: int) -> bool:
+        """The protocol's reading of a sample's status bits: enabled and not faulted."""
+
+    def wire_value(self, u: float) -> float:
+        """``u`` as the protocol carries it (float32 on both protocols): what the drive applies."""
+        return float(struct.unpack("<f", struct.pack("<f", u))[0])
 
     def _drain(self) -> None:
         """Receive until the queue is empty (bounded by MAX_FRAMES_PER_READ)."""

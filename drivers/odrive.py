@@ -91,6 +91,8 @@ class ODriveCodec(DbcCodec):
 class ODriveDrive(Drive):
     """One ODrive axis on CAN in torque control: input torque, Nm; feedback in rad and rad/s."""
 
+    INPUT_SIGNAL = ("Set_Input_Torque", "Input_Torque")
+
     def __init__(
         self,
         bus_config: Mapping[str, Any] | None = None,
@@ -143,6 +145,10 @@ class ODriveDrive(Drive):
     def _drive_fault_bits(self) -> int | None:
         return None if self._heartbeat is None else int(self._heartbeat["Axis_Error"])
 
+    def _status_enabled(self, status: int) -> bool:
+        # a sample's status is the axis state of the newest heartbeat (the estimates carry none)
+        return status == AxisState.CLOSED_LOOP_CONTROL and self._drive_fault_bits() in (0, None)
+
     def _handle(self, message: can.Message, received_at: float) -> None:
         if not self.codec.owns(message) or message.is_remote_frame:
             return  # another node's frame, or a remote request (ours or another host's)
@@ -172,5 +178,6 @@ class ODriveDrive(Drive):
             status=0 if self._heartbeat is None else int(self._heartbeat["Axis_State"]),
             received_at=received_at,
         )
+        self._new_samples.append(self._newest)
         self._counts["new"] += 1
 

@@ -120,6 +120,8 @@ class PME1RDrive(Drive):
     closes that bus); alternatively pass an open ``bus`` (shared, not closed by the drive).
     """
 
+    INPUT_SIGNAL = ("PME1R_Command", "Voltage")
+
     def __init__(
         self,
         bus_config: Mapping[str, Any] | None = None,
@@ -169,7 +171,10 @@ class PME1RDrive(Drive):
         return frame
 
     def _drive_enabled(self) -> bool:
-        return bool(self._status & PME1RStatus.ENABLED) and not self._status & PME1RStatus.FAULT
+        return self._status_enabled(self._status)
+
+    def _status_enabled(self, status: int) -> bool:
+        return bool(status & PME1RStatus.ENABLED) and not status & PME1RStatus.FAULT
 
     def _drive_fault_bits(self) -> int | None:
         # The heartbeat names the faults; a FAULT status bit in the feedback (seen up to 90 ms earlier)
@@ -211,5 +216,6 @@ class PME1RDrive(Drive):
             status=status,
             received_at=received_at,
         )
+        self._new_samples.append(self._newest)
         self._counts["new"] += 1
         self._counts["lost"] += lost

@@ -106,6 +106,85 @@ def _run(args: argparse.Namespace) -> int:
     return outcome.exit_code
 
 
+def _apply_overrides(document: dict, overrides: list[str]) -> dict:
+    """``--set section.key=VALUE`` (VALUE read as YAML) applied to a config document."""
+    import yaml
+
+    for override in overrides:
+        key, sep, text = override.partition("=")
+        if not sep or not key.strip():
+            raise ConfigError(f"--set {override!r}: expected section.key=VALUE (e.g. observer.bandwidth=20)")
+        try:
+            value = yaml.safe_load(text)
+        except yaml.YAMLError:
+            raise ConfigError(f"--set {key}: the value {text!r} is not valid YAML") from None
+        node = document
+        parts = key.strip().split(".")
+        for part in parts[:-1]:
+            child = node.setdefault(part, {})
+            if not isinstance(child, dict):
+                raise ConfigError(f"--set {key}: {part} is not a section")
+            node = child
+        node[parts[-1]] = value
+    return document
+
+
+def _replay(args: argparse.Namespace) -> int:
+    from pydantic import ValidationError
+
+    from .config import RunConfig
+    from .errors import format_validation_error, load_yaml_mapping
+    from .replay import ReplayError, replay_csv, replay_log, write_replay_results
+    from .results import ResultsError
+
+    source = Path(args.log)
+    config_path = Path(args.config) if args.config else source.parent / "config.yaml"
+    if not args.config and not config_path.is_file():
+        raise ConfigError(f"--config: none given and no {config_path} beside the log (a run folder has one)")
+    document = _apply_overrides(load_yaml_mapping(config_path), args.set or [])
+    document.pop("emulator", None)  # a replay talks to no bus
+    try:
+        config = RunConfig.model_validate(document)
+    except ValidationError as error:
+        raise ConfigError(format_validation_error(error, RunConfig, str(config_path))) from None
+    window = (args.start, args.stop)
+    try:
+        if source.suffix.lower() == ".csv" and _is_sample_csv(source):
+            result = replay_csv(source, config, window=window, on_error=args.on_error)
+        else:
+            result = replay_log(source, config, window=window, on_error=args.on_error)
+    except ReplayError as error:
+        print(f"pieso-hil: replay stopped: {error}", file=sys.stderr)
+        return EXIT_FAILURE
+    counts = result.counts
+    if counts.processed == 0:
+        print(f"pieso-hil: replay: {source} holds no sample of drive {config.drive.name} ({config.drive.protocol}, node {config.drive.node_id})", file=sys.stderr)
+        return EXIT_FAILURE
+    try:
+        run_dir = write_replay_results(result, Path(args.out or config.results.dir))
+    except (ResultsError, OSError) as error:
+        print(f"pieso-hil: {error}", file=sys.stderr)
+        return 4
+    theta = result.pipeline.identification.observer.theta_hat
+    names = result.pipeline.identification.observer.settings.parameter_names
+    print(f"{source}: {counts.processed} samples in {result.wall_s:.2f} s ({result.samples_per_s:,.0f} samples/s)")
+    print("  " + "  ".join(f"{n} {v:.6g}" for n, v in zip(names, theta)) + f"  ({result.pipeline.identification.convergence.verdict})")
+    if counts.damaged:
+        print(f"  skipped {counts.damaged} damaged lines or frames; the first: {counts.errors[0] if counts.errors else ''}")
+    print(f"  results: {run_dir}")
+    return EXIT_OK
+
+
+def _is_sample_csv(path: Path) -> bool:
+    """A CSV of samples (t, u, position, ...) rather than python-can's CSV of frames."""
+    try:
+        with path.open(encoding="utf-8", errors="replace") as stream:
+            header = stream.readline().lower().replace(" ", "").strip().split(",")
+    except OSError:
+        return False
+    return "position" in header and "t" in header
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="pieso-hil", description="Identify motor-drive dynamics with the PIESO observer.")
     commands = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
@@ -127,6 +206,16 @@ def build_parser() -> argparse.ArgumentParser:
         help="Rerun dashboard: save | serve | connect=URL | spawn (repeatable; README, 'Rerun')",
     )
     run.set_defaults(handler=_run)
+
+    replay = commands.add_parser("replay", help="identify offline from a CAN log (any python-can format) or a CSV of samples")
+    replay.add_argument("log", help="can.log / .asc / .blf / .csv of frames, or a CSV with columns t, u, position[, velocity]")
+    replay.add_argument("--config", help="run YAML (default: config.yaml beside the log, as in a run folder)")
+    replay.add_argument("--out", help="results root folder (default: the config's results.dir)")
+    replay.add_argument("--from", dest="start", type=float, help="start at this many seconds after the first frame")
+    replay.add_argument("--to", dest="stop", type=float, help="stop at this many seconds after the first frame")
+    replay.add_argument("--set", action="append", metavar="KEY=VALUE", help="override a config value, e.g. observer.bandwidth=20 (repeatable)")
+    replay.add_argument("--on-error", choices=("skip", "stop"), default="skip", help="damaged lines: skip and count them, or stop (default skip)")
+    replay.set_defaults(handler=_replay)
     for module in EXTENSIONS:
         importlib.import_module(module).add_commands(commands)
     return parser

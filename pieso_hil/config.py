@@ -289,6 +289,10 @@ class IdentificationConfig(StrictModel):
 class ResultsConfig(StrictModel):
     dir: str = "runs"
     periodic_s: Annotated[float, Field(gt=0, le=3600)] = Field(1.0, description="results rewritten this often during a run")
+    record_can: Annotated[str, Field(pattern=r"^[A-Za-z0-9_.-]+\.(log|asc|blf|csv)$")] | None = Field(
+        "can.log", description="the run's CAN traffic, by python-can's logger: .log (candump), .asc, .blf or .csv; null: off"
+    )
+    record_trajectory: bool = Field(True, description="trajectory.csv: the estimates after every tick, at full precision")
 
 
 class SinksConfig(StrictModel):

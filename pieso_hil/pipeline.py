@@ -131,7 +131,12 @@ class Identification:
 
 
 class Pipeline:
-    """Identification plus the excitation that drives the plant, with a hard bound on the command."""
+    """Identification plus the excitation that drives the plant, with a hard bound on the command.
+
+    ``observe`` takes each new sample with the input the drive held over its interval (the last
+    command sent); ``decide`` computes the next command; ``sent`` records what went on the wire.
+    The live loop observes every sample a tick drains and decides once per tick.
+    """
 
     def __init__(self, identification: Identification, excitation: Excitation, command_limit: float) -> None:
         if not command_limit >= 0 or not math.isfinite(command_limit):
@@ -139,19 +144,37 @@ class Pipeline:
         self.identification = identification
         self.excitation = excitation
         self.command_limit = float(command_limit)
-        self.command = 0.0
-        self.paused = False  # excitation held at zero (remote control's start/stop of excitation)
+        self.command = 0.0  # the command on the wire: what the drive holds
+        self.paused = False  # excitation held at zero (remote control's start)
         self._t0: float | None = None
 
-    def on_sample(self, t: float, position: float, velocity: float, dt: float | None) -> float:
-        """Take a new sample (``dt`` None for the first) and return the command to hold until the next."""
+    @property
+    def started(self) -> bool:
+        return self._t0 is not None
+
+    def observe(self, t: float, position: float, velocity: float, dt: float | None) -> None:
+        """Take a new sample at drive time ``t`` (s); ``dt`` None (or the first call) starts the run."""
         if self._t0 is None or dt is None:
             self._t0 = t
             self.identification.start(t, position, velocity)
         else:
             self.identification.update(t, position, velocity, dt, self.command)
-        u = 0.0 if self.paused else self.excitation.next(t - self._t0, position, velocity)
+
+    def decide(self, t: float, position: float, velocity: float) -> float:
+        """The next command (bounded, finite) for the newest sample; not yet sent."""
+        elapsed = 0.0 if self._t0 is None else t - self._t0
+        u = 0.0 if self.paused else self.excitation.next(elapsed, position, velocity)
         if not math.isfinite(u):
             u = 0.0
-        self.command = min(self.command_limit, max(-self.command_limit, u))
-        return self.command
+        return min(self.command_limit, max(-self.command_limit, u))
+
+    def sent(self, u_wire: float) -> None:
+        """The command the drive now holds, as the wire carries it."""
+        self.command = u_wire
+
+    def on_sample(self, t: float, position: float, velocity: float, dt: float | None) -> float:
+        """Observe, decide and (as in simulated time) send at once; returns the command."""
+        self.observe(t, position, velocity, dt)
+        u = self.decide(t, position, velocity)
+        self.sent(u)
+        return u

@@ -35,12 +35,12 @@ from .pipeline import Identification, Pipeline, Snapshot
 from .results import ResultsError, new_run_dir, versions, write_json, write_yaml
 from .safety import Fault, SafetyMonitor, SafetySettings
 
-__all__ = ["RunOutcome", "build_pipeline", "Service", "EXIT_CODES"]
+__all__ = ["RunOutcome", "build_pipeline", "drive_for", "identified_document", "Service", "EXIT_CODES"]
 
 log = logging.getLogger(__name__)
 
 #: Exit codes of ``pieso-hil run`` (README, "Exit codes").
-EXIT_CODES = {"completed": 0, "converged": 0, "fault": 1, "config": 3, "results": 4, "SIGINT": 130, "SIGTERM": 143}
+EXIT_CODES = {"completed": 0, "converged": 0, "remote stop": 0, "fault": 1, "config": 3, "results": 4, "SIGINT": 130, "SIGTERM": 143}
 
 
 def build_pipeline(config: RunConfig) -> Pipeline:
@@ -108,14 +108,16 @@ class RunOutcome:
     warnings: list[str] = field(default_factory=list)
 
 
-def _drive_for(config: RunConfig) -> Any:
+def drive_for(config: RunConfig, bus: Any = None) -> Any:
+    """The config's drive on its own bus (``bus`` None: opened from ``config.bus``) or on ``bus``."""
     from drivers.odrive import ODriveDrive
     from drivers.pme1r import PME1RDrive
 
     drive = config.drive
+    bus_config = dict(config.bus) if bus is None else None
     if drive.protocol == "pme1r":
-        return PME1RDrive(dict(config.bus), node_id=drive.node_id, input_limit=drive.input_limit, sample_period=drive.sample_period_s)
-    return ODriveDrive(dict(config.bus), node_id=drive.node_id, torque_limit=drive.input_limit, sample_period=drive.sample_period_s)
+        return PME1RDrive(bus_config, bus=bus, node_id=drive.node_id, input_limit=drive.input_limit, sample_period=drive.sample_period_s)
+    return ODriveDrive(bus_config, bus=bus, node_id=drive.node_id, torque_limit=drive.input_limit, sample_period=drive.sample_period_s)
 
 
 class Service:
@@ -154,9 +156,16 @@ class Service:
         self._warnings: list[str] = []
         self.true_parameters: tuple[float, ...] | None = None
         self.sinks: list[Any] = []
+        self._tick_sinks: list[Any] = []
+        self.can_recorder: Any = None
         self.control_log: list[dict[str, Any]] = []
         self._actions: queue.SimpleQueue[tuple[str, dict[str, Any]]] = queue.SimpleQueue()
         self.pipeline.paused = config.control.enabled and config.control.start_paused
+
+    @property
+    def stop_reason(self) -> str | None:
+        """Why the loop was asked to stop (SIGINT, SIGTERM, remote stop, converged), None if not."""
+        return self._stop_reason
 
     # -- signals -----------------------------------------------------------------------------
     def request_stop(self, reason: str) -> None:
@@ -178,10 +187,11 @@ class Service:
         sys.setswitchinterval(min(switch_interval, 0.001))
         try:
             self._start_emulator()
-            self.drive = _drive_for(self.config)
+            self.drive = drive_for(self.config)
             self._warnings += apply_realtime(RealtimeSettings(**self.config.loop.realtime.model_dump(exclude={"cpu_affinity"}), cpu_affinity=tuple(self.config.loop.realtime.cpu_affinity) if self.config.loop.realtime.cpu_affinity else None))
             versions()  # slow the first time: look it up before the loop, not in a worker during it
             self._open_sinks()
+            self._open_recordings()
             self.drive.configure()
             first = self._wait_first_feedback()
             if first is not None and self._stop_reason is None:
@@ -253,10 +263,11 @@ class Service:
     def _loop(self, first: Any) -> None:
         pipeline, safety, clock, drive = self.pipeline, self.safety, self.clock, self.drive
         ticks_total = math.inf if self.duration_s is None else int(round(self.duration_s * self.config.loop.rate_hz))
-        self._last_counter = first.counter
+        self._tick_sinks = [sink for sink in self.sinks if sink is not self.can_recorder]
         newest_received = first.received_at
-        command = pipeline.on_sample(0.0, first.position, first.velocity, None)
         last_sample_tick = 0
+        command = 0.0
+        pipeline.sent(0.0)  # activate left the drive holding zero
         clock.start()
         stop_converged = self.config.identification.stop_when_converged
         while clock.stats.ticks < ticks_total:
@@ -268,36 +279,50 @@ class Service:
             self._count(result)
             now = time.monotonic()
             fault = safety.check_drive(t, result.drive_fault)
-            feedback = result.feedback
-            if fault is None and feedback is not None and feedback.counter != self._last_counter:
-                newest_received = feedback.received_at
+            newest = None
+            # every new sample is observed, in order, with the command the drive held over its
+            # interval; the next command is decided once, from the newest
+            for sample in result.samples if fault is None else ():
+                newest_received = sample.received_at
                 last_sample_tick = clock.stats.ticks
-                fault = safety.check_state(t, feedback.position, feedback.velocity)
+                fault = safety.check_state(t, sample.position, sample.velocity)
+                if fault is not None:
+                    break
+                if not pipeline.started:
+                    if drive.enabled_sample(sample):  # the run starts at the first enabled sample
+                        pipeline.observe(sample.sample_time, sample.position, sample.velocity, None)
+                        self._last_counter = sample.counter
+                        newest = sample
+                    continue
                 # the drive samples on its own clock: the interval is the counter's advance times
                 # the sample period, exactly (one cached observer model per distinct advance)
-                dt = (feedback.counter - self._last_counter) * drive.sample_period
-                if fault is None and dt > 0:
-                    command = pipeline.on_sample(feedback.sample_time, feedback.position, feedback.velocity, dt)
-                    self._last_counter = feedback.counter
-                elif fault is None:
+                dt = (sample.counter - self._last_counter) * drive.sample_period
+                if dt <= 0:
                     self.counts.non_positive_dt += 1
+                    continue
+                pipeline.observe(sample.sample_time, sample.position, sample.velocity, dt)
+                self._last_counter = sample.counter
+                newest = sample
             if fault is None:
                 fault = safety.check_feedback(t, now, newest_received, clock.stats.ticks - last_sample_tick)
             if fault is not None:
                 clock.done(lateness)
                 break
+            if newest is not None:
+                command = pipeline.decide(newest.sample_time, newest.position, newest.velocity)
             command = safety.clamp(command)
             try:
                 drive.command(command)
+                pipeline.sent(drive.wire_value(command))
                 self._commands_sent += 1
                 fault = safety.sent(True, t)
             except Exception as error:  # python-can raises its own errors; the count decides
                 fault = safety.sent(False, t, f"{type(error).__name__}: {error}")
             snapshot = pipeline.identification.snapshot(command)
             self._latest = snapshot
-            if self.sinks:
+            if self._tick_sinks:
                 record = TickRecord(clock.stats.ticks, t, lateness, snapshot)
-                for sink in self.sinks:
+                for sink in self._tick_sinks:
                     sink.offer(record)
             clock.done(lateness)
             if not self._actions.empty():
@@ -314,6 +339,25 @@ class Service:
         self.sinks = build_sinks(self)
         for sink in self.sinks:
             sink.open()
+
+    def _open_recordings(self) -> None:
+        """The run's config copy, its CAN traffic and its per-tick estimates (README, 'Replay')."""
+        from .results import write_yaml
+        from .sinks.recording import CanRecorder, TrajectoryRecorder
+
+        assert self.run_dir is not None
+        write_yaml(self.run_dir / "config.yaml", self.config.model_dump(mode="json"))
+        results = self.config.results
+        if results.record_can:
+            self.can_recorder = CanRecorder(self.run_dir / results.record_can)
+            self.can_recorder.open()
+            self.drive.frame_tap = self.can_recorder.tap
+            self.sinks.append(self.can_recorder)  # closed with the sinks, after deactivate
+        if results.record_trajectory:
+            settings = self.pipeline.identification.observer.settings
+            trajectory = TrajectoryRecorder(self.run_dir / "trajectory.csv", list(settings.parameter_names), settings.order)
+            trajectory.open()
+            self.sinks.append(trajectory)
 
     def _close_sinks(self) -> None:
         for sink in self.sinks:
@@ -374,7 +418,7 @@ class Service:
             elif command == "resume":
                 observer.resume()
             elif command == "start":
-                self.pipeline.paused = config.control.enabled and config.control.start_paused
+                self.pipeline.paused = False
                 self.pipeline.paused = False
             elif command == "excitation":
                 excitation = self.pipeline.excitation
@@ -397,45 +441,8 @@ class Service:
 
     # -- results -----------------------------------------------------------------------------
     def identified_document(self, validation: bool = True) -> dict[str, Any]:
-        ident = self.pipeline.identification
-        settings = ident.observer.settings
-        names, units = list(settings.parameter_names), self.config.parameter_units
-        theta = ident.observer.theta_hat
-        parameters: dict[str, Any] = {}
-        convergence = ident.convergence
-        for i, name in enumerate(names):
-            entry: dict[str, Any] = {"value": float(theta[i]), "unit": units[i]}
-            if convergence.window_mean is not None and convergence.spread is not None:
-                entry["window_mean"] = float(convergence.window_mean[i])
-                entry["window_spread"] = float(convergence.spread[i])
-            if self.true_parameters is not None and i < len(self.true_parameters):
-                entry["emulator_true"] = self.true_parameters[i]
-            parameters[name] = entry
-        regressor = self.config.observer.regressor or []
-        terms = " + ".join(f"{name} {term}" if term != "1" else name for name, term in zip(names, regressor))
-        document: dict[str, Any] = {
-            "schema": 1,
-            "drive": self.config.drive.name,
-            "model": f"x{settings.order}' = {terms}",
-            "state": {"x1": "position, rad (motor shaft)", "x2": "velocity, rad/s"},
-            "input": {"name": "u", "unit": self.config.input_unit},
-            "parameter_names": names,
-            "parameters": parameters,
-            "convergence": {
-                "verdict": ident.convergence.verdict,
-                "converged_since_s": ident.convergence.converged_since,
-                "excitation_rate_per_s": ident.excitation_monitor.rate,
-                "settle_window_s": self.config.identification.settle_window_s,
-                "tolerance": self.config.identification.tolerance,
-                "samples": ident.samples,
-            },
-        }
-        if self.true_parameters is not None:
-            true = np.asarray(self.true_parameters[: len(theta)])
-            document["convergence"]["relative_error_vs_emulator"] = float(np.linalg.norm(theta - true) / np.linalg.norm(true))
-        if validation:
-            document["validation"] = ident.validation(self.regressor)
-        return document
+        """The identified model as in ``identified.yaml`` (``validation`` adds the fit: slower)."""
+        return identified_document(self.config, self.pipeline.identification, self.regressor, self.true_parameters, validation)
 
     def run_document(self, reason: str | None) -> dict[str, Any]:
         stats = self.clock.stats.summary()
@@ -488,6 +495,53 @@ class Service:
         if errors:
             outcome.exit_code = EXIT_CODES["results"] if outcome.exit_code == 0 else outcome.exit_code
         return outcome
+
+
+def identified_document(
+    config: RunConfig,
+    ident: Identification,
+    regressor: Any,
+    true_parameters: tuple[float, ...] | None = None,
+    validation: bool = True,
+) -> dict[str, Any]:
+    """``identified.yaml``: model form, parameters with units, convergence data, validation."""
+    settings = ident.observer.settings
+    names, units = list(settings.parameter_names), config.parameter_units
+    theta = ident.observer.theta_hat
+    convergence = ident.convergence
+    parameters: dict[str, Any] = {}
+    for i, name in enumerate(names):
+        entry: dict[str, Any] = {"value": float(theta[i]), "unit": units[i]}
+        if convergence.window_mean is not None and convergence.spread is not None:
+            entry["window_mean"] = float(convergence.window_mean[i])
+            entry["window_spread"] = float(convergence.spread[i])
+        if true_parameters is not None and i < len(true_parameters):
+            entry["emulator_true"] = true_parameters[i]
+        parameters[name] = entry
+    terms = " + ".join(f"{name} {term}" if term != "1" else name for name, term in zip(names, config.observer.regressor or []))
+    document: dict[str, Any] = {
+        "schema": 1,
+        "drive": config.drive.name,
+        "model": f"x{settings.order}' = {terms}",
+        "state": {"x1": "position, rad (motor shaft)", "x2": "velocity, rad/s"},
+        "input": {"name": "u", "unit": config.input_unit},
+        "parameter_names": names,
+        "parameters": parameters,
+        "convergence": {
+            "verdict": convergence.verdict,
+            "converged_since_s": convergence.converged_since,
+            "excitation_rate_per_s": ident.excitation_monitor.rate,
+            "settle_window_s": config.identification.settle_window_s,
+            "tolerance": config.identification.tolerance,
+            "samples": ident.samples,
+        },
+    }
+    if true_parameters is not None:
+        true = np.asarray(true_parameters[: len(theta)])
+        document["convergence"]["relative_error_vs_emulator"] = float(np.linalg.norm(theta - true) / np.linalg.norm(true))
+    if validation:
+        document["validation"] = ident.validation(regressor)
+    return document
 
 
 class _PeriodicWriter:

@@ -1,15 +1,15 @@
 """The sink contract: ``open`` before the loop, ``offer`` in the loop (never blocks), ``close`` after.
 
-A :class:`QueuedSink` hands snapshots to its own worker thread through a bounded queue; when the
-worker falls behind, the oldest snapshot is dropped and counted, so the loop's cost is one
-``put_nowait`` whatever the sink does with it.
+A :class:`QueuedSink` hands snapshots to its own worker thread through a bounded hand-off; when
+the worker falls behind, the oldest snapshot is dropped and counted, so the loop's cost is one
+append whatever the sink does with it.
 """
 
 from __future__ import annotations
 
 import logging
-import queue
 import threading
+from collections import deque
 from abc import ABC, abstractmethod
 from typing import Any, Generic, TypeVar
 
@@ -37,11 +37,18 @@ class Sink(ABC, Generic[Item]):
 
 
 class QueuedSink(Sink[Item]):
-    """A sink whose work runs in a worker thread fed by a bounded queue (drop-oldest)."""
+    """A sink whose work runs in a worker thread fed by a bounded hand-off (drop-oldest, counted).
 
-    def __init__(self, capacity: int = 1024, batch: int = 256) -> None:
-        self._queue: queue.Queue[Item] = queue.Queue(maxsize=capacity)
+    The hand-off is a ``deque(maxlen=capacity)``: an append is one atomic operation that wakes
+    nobody (waking a worker would hand it the GIL in the middle of the loop's tick); the worker
+    collects what has arrived every ``poll_s``.
+    """
+
+    def __init__(self, capacity: int = 1024, batch: int = 256, poll_s: float = 0.02) -> None:
+        self._items: deque[Item] = deque(maxlen=capacity)
+        self._capacity = capacity
         self._batch = batch
+        self._poll_s = poll_s
         self._thread: threading.Thread | None = None
         self._closing = threading.Event()
         self.offered = 0
@@ -56,41 +63,36 @@ class QueuedSink(Sink[Item]):
 
     def offer(self, item: Item) -> None:
         self.offered += 1
-        try:
-            self._queue.put_nowait(item)
-        except queue.Full:
-            try:  # drop the oldest, keep the newest
-                self._queue.get_nowait()
-            except queue.Empty:
-                pass
-            self.dropped += 1
+        if len(self._items) == self._capacity:
+            self.dropped += 1  # the append below pushes the oldest out
+        self._items.append(item)
+
+    def _take(self) -> list[Item]:
+        items: list[Item] = []
+        while len(items) < self._batch:
             try:
-                self._queue.put_nowait(item)
-            except queue.Full:
-                self.dropped += 1
+                items.append(self._items.popleft())
+            except IndexError:
+                break
+        return items
 
     def _work(self) -> None:
         while True:
-            try:
-                first = self._queue.get(timeout=0.1)
-            except queue.Empty:
-                if self._closing.is_set():
-                    return
-                continue
-            items = [first]
-            while len(items) < self._batch:
-                try:
-                    items.append(self._queue.get_nowait())
-                except queue.Empty:
+            closing = self._closing.wait(self._poll_s)
+            while True:
+                items = self._take()
+                if not items:
                     break
-            try:
-                self.handle(items)
-                self.handled += len(items)
-            except Exception as error:  # a sink's failure must never reach the loop
-                self.errors += 1
-                self.last_error = f"{type(error).__name__}: {error}"
-                if self.errors <= 3:
-                    log.warning("sink %s: %s", self.name, self.last_error)
+                try:
+                    self.handle(items)
+                    self.handled += len(items)
+                except Exception as error:  # a sink's failure must never reach the loop
+                    self.errors += 1
+                    self.last_error = f"{type(error).__name__}: {error}"
+                    if self.errors <= 3:
+                        log.warning("sink %s: %s", self.name, self.last_error)
+            if closing:
+                return
 
     @abstractmethod
     def handle(self, items: list[Item]) -> None:

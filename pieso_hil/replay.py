@@ -1,0 +1,330 @@
+"""Offline identification from recorded data: CAN logs (any format python-can reads) and CSV samples.
+
+A CAN log is decoded by the drive's own driver (:meth:`drivers.base.Drive.ingest`) and fed, frame
+by frame in the log's order, to the same pipeline as the live loop: every feedback sample is
+observed with the command the drive held over its interval (the last host command frame before
+it), the run starts at the first sample the drive reports enabled, and intervals come from the
+drive's sample counter. Replaying a run's own ``can.log`` therefore reproduces its estimates.
+
+Damaged input is never a traceback: a line that does not parse, or a frame with this drive's id
+that does not decode, is skipped and counted (``on_error="skip"``) or stops the replay with the
+file, line and reason (``"stop"``). Frames of other ids are other nodes' traffic: always skipped
+and counted.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import math
+import time
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal
+
+import can
+import numpy as np
+
+from .config import RunConfig
+from .formula import compile_vector
+from .results import new_run_dir, versions, write_json, write_yaml
+from .service import build_pipeline, drive_for, identified_document
+
+__all__ = ["ReplayError", "ReplayResult", "replay_log", "replay_csv", "write_replay_results", "LINE_FORMATS"]
+
+OnError = Literal["skip", "stop"]
+MAX_REPORTED_ERRORS = 20
+MAX_DAMAGED = 10_000
+
+#: python-can's line-based readers, resumable after a damaged line
+LINE_FORMATS = {".log": can.CanutilsLogReader, ".asc": can.ASCReader, ".csv": can.CSVReader}
+
+
+class ReplayError(Exception):
+    """A replay stopped by damaged input; ``str()`` names the file, the line and the reason."""
+
+
+@dataclass
+class ReplayCounts:
+    frames: int = 0
+    command_frames: int = 0
+    feedback_samples: int = 0
+    processed: int = 0
+    foreign_frames: int = 0  # other ids: other nodes' traffic
+    error_frames: int = 0  # CAN error frames in the log
+    damaged: int = 0  # unparsable lines, undecodable frames of this drive
+    lost_samples: int = 0
+    repeated_samples: int = 0
+    non_positive_dt: int = 0
+    errors: list[str] = field(default_factory=list)  # the first few, with file, line and reason
+
+
+@dataclass
+class ReplayResult:
+    source: Path
+    config: RunConfig
+    pipeline: Any
+    counts: ReplayCounts
+    t: np.ndarray  # sample times (s, drive clock) of the processed samples
+    theta_hat: np.ndarray  # (processed, k) after each processed sample
+    wall_s: float
+
+    @property
+    def samples_per_s(self) -> float:
+        return self.counts.processed / self.wall_s if self.wall_s > 0 else math.inf
+
+
+class _Lines(io.StringIO):
+    """Lines for a python-can reader, counting which one it is reading (1-based file lines)."""
+
+    def __init__(self, text: str, first_line: int) -> None:
+        super().__init__(text)
+        self.line = first_line - 1
+
+    def __iter__(self) -> _Lines:
+        return self
+
+    def __next__(self) -> str:
+        line = super().__next__()
+        self.line += 1
+        return line
+
+
+def _damaged(counts: ReplayCounts, on_error: OnError, where: str, reason: str) -> None:
+    counts.damaged += 1
+    message = f"{where}: {reason}"
+    if on_error == "stop":
+        raise ReplayError(message)
+    if len(counts.errors) < MAX_REPORTED_ERRORS:
+        counts.errors.append(message)
+    if counts.damaged > MAX_DAMAGED:
+        raise ReplayError(f"{where}: more than {MAX_DAMAGED} damaged lines or frames: not a usable log")
+
+
+def read_frames(path: Path, counts: ReplayCounts, on_error: OnError) -> Iterator[tuple[str, can.Message]]:
+    """``(where, frame)`` for every frame of the log; ``where`` is ``file:line`` or ``file:#frame``."""
+    suffix = path.suffix.lower()
+    reader_class = LINE_FORMATS.get(suffix)
+    if reader_class is None:
+        yield from _read_binary(path, counts, on_error)
+        return
+    try:
+        lines = path.read_text(encoding="utf-8", errors="replace").splitlines(keepends=True)
+    except OSError as error:
+        raise ReplayError(f"{path}: cannot read ({error.strerror or error})") from None
+    header = lines[:1] if suffix == ".csv" else []  # python-can's CSV reader skips its header line
+    start = 0
+    while start < len(lines):
+        prefix = header if start > 0 else []  # the header is read first and numbered as line `start`
+        first = start + 1 - len(prefix)
+        source = _Lines("".join(prefix + lines[start:]), first)
+        try:
+            for message in reader_class(source):
+                yield f"{path}:{source.line}", message
+            return
+        except Exception as error:  # python-can's parsers raise ValueError, IndexError, ...
+            bad = max(source.line, first)
+            _damaged(counts, on_error, f"{path}:{bad}", f"unparsable line ({type(error).__name__}: {error})")
+            start = max(bad, start + 1)  # resume on the line after the damaged one (lines is 0-based)
+
+
+def _read_binary(path: Path, counts: ReplayCounts, on_error: OnError) -> Iterator[tuple[str, can.Message]]:
+    try:
+        reader = can.LogReader(str(path))
+    except ValueError as error:
+        raise ReplayError(f"{path}: {error}") from None
+    except OSError as error:
+        raise ReplayError(f"{path}: cannot read ({error.strerror or error})") from None
+    index = 0
+    try:
+        for message in reader:
+            index += 1
+            yield f"{path}:#{index}", message
+    except Exception as error:  # a truncated or corrupt binary log ends here
+        _damaged(counts, on_error, f"{path}:#{index + 1}", f"cannot read on ({type(error).__name__}: {error}); the rest is skipped")
+    finally:
+        reader.stop()
+
+
+class _NoBus:
+    """Stands in for the bus of a drive that only decodes recorded frames."""
+
+    channel_info = "replay"
+
+
+def replay_log(
+    path: str | Path,
+    config: RunConfig,
+    *,
+    window: tuple[float | None, float | None] = (None, None),
+    on_error: OnError = "skip",
+) -> ReplayResult:
+    """Identify from a CAN log with the run config's drive and pipeline (``window``: s from the first frame)."""
+    path = Path(path)
+    if not path.is_file():
+        raise ReplayError(f"{path}: no such file")
+    counts = ReplayCounts()
+    drive = drive_for(config, bus=_NoBus())
+    pipeline = build_pipeline(config)
+    period = drive.sample_period
+    begin, end = window
+    first_stamp: float | None = None
+    last_counter = 0
+    times: list[float] = []
+    thetas: list[np.ndarray] = []
+    observer = pipeline.identification.observer
+    started = time.perf_counter()
+    for where, message in read_frames(path, counts, on_error):
+        counts.frames += 1
+        if message.is_error_frame:
+            counts.error_frames += 1
+            continue
+        stamp = float(message.timestamp)
+        if first_stamp is None:
+            first_stamp = stamp
+        elapsed = stamp - first_stamp
+        if end is not None and elapsed > end:
+            break
+        try:
+            command = drive.input_value(message)
+        except Exception as error:  # the driver's DecodeError, or cantools' own
+            _damaged(counts, on_error, where, f"command frame 0x{message.arbitration_id:X} does not decode ({error})")
+            continue
+        if command is not None:
+            counts.command_frames += 1
+            if not math.isfinite(command):
+                _damaged(counts, on_error, where, f"non-finite command {command}")
+                continue
+            pipeline.sent(drive.wire_value(command))
+            continue
+        if not drive.codec.owns(message):
+            counts.foreign_frames += 1
+            continue
+        rejected = drive._counts["rejected"]
+        drive.ingest(message, stamp)
+        if drive._counts["rejected"] != rejected:
+            _damaged(counts, on_error, where, f"frame 0x{message.arbitration_id:X} ({message.data.hex()}) does not decode for this drive")
+            continue
+        for sample in drive.take_samples():
+            counts.feedback_samples += 1
+            if begin is not None and elapsed < begin:
+                continue
+            if not pipeline.started:
+                if drive.enabled_sample(sample):
+                    pipeline.observe(sample.sample_time, sample.position, sample.velocity, None)
+                    last_counter = sample.counter
+                    counts.processed += 1
+                    times.append(sample.sample_time)
+                    thetas.append(observer.theta_hat)
+                continue
+            dt = (sample.counter - last_counter) * period
+            if dt <= 0:
+                counts.non_positive_dt += 1
+                continue
+            pipeline.observe(sample.sample_time, sample.position, sample.velocity, dt)
+            last_counter = sample.counter
+            counts.processed += 1
+            times.append(sample.sample_time)
+            thetas.append(observer.theta_hat)
+    counts.lost_samples, counts.repeated_samples = drive._counts["lost"], drive._counts["repeated"]
+    wall = time.perf_counter() - started
+    k = observer.settings.parameter_count
+    return ReplayResult(path, config, pipeline, counts, np.asarray(times), np.asarray(thetas).reshape(-1, k), wall)
+
+
+CSV_COLUMNS = ("t", "u", "position")
+
+
+def replay_csv(
+    path: str | Path,
+    config: RunConfig,
+    *,
+    window: tuple[float | None, float | None] = (None, None),
+    on_error: OnError = "skip",
+) -> ReplayResult:
+    """Identify from a CSV of samples: ``t`` (s), ``u`` (held from this sample to the next, the
+    drive's input unit), ``position`` (rad) and optionally ``velocity`` (rad/s), with a header row."""
+    path = Path(path)
+    counts = ReplayCounts()
+    try:
+        stream = path.open(newline="", encoding="utf-8", errors="replace")
+    except OSError as error:
+        raise ReplayError(f"{path}: cannot read ({error.strerror or error})") from None
+    pipeline = build_pipeline(config)
+    observer = pipeline.identification.observer
+    begin, end = window
+    times: list[float] = []
+    thetas: list[np.ndarray] = []
+    started = time.perf_counter()
+    with stream:
+        reader = csv.reader(stream)
+        header = next(reader, None)
+        columns = [c.strip().lower() for c in header] if header else []
+        missing = [c for c in CSV_COLUMNS if c not in columns]
+        if missing:
+            raise ReplayError(f"{path}:1: header must name the columns t, u, position (and optionally velocity); missing {', '.join(missing)}")
+        index = {name: columns.index(name) for name in (*CSV_COLUMNS, "velocity") if name in columns}
+        last_t: float | None = None
+        held = 0.0
+        for line, row in enumerate(reader, start=2):
+            counts.frames += 1
+            try:
+                values = {name: float(row[i]) for name, i in index.items()}
+            except (IndexError, ValueError) as error:
+                _damaged(counts, on_error, f"{path}:{line}", f"unparsable row {row!r} ({error})")
+                continue
+            bad = [name for name, v in values.items() if not math.isfinite(v)]
+            if bad:
+                _damaged(counts, on_error, f"{path}:{line}", f"non-finite {', '.join(bad)}")
+                continue
+            t, position, velocity = values["t"], values["position"], values.get("velocity", math.nan)
+            if begin is not None and t < begin:
+                continue
+            if end is not None and t > end:
+                break
+            if last_t is not None and t <= last_t:
+                _damaged(counts, on_error, f"{path}:{line}", f"t = {t} does not increase (previous {last_t})")
+                continue
+            counts.feedback_samples += 1
+            pipeline.sent(held)
+            pipeline.observe(t, position, velocity, None if last_t is None else t - last_t)
+            held = values["u"]
+            last_t = t
+            counts.processed += 1
+            times.append(t)
+            thetas.append(observer.theta_hat)
+    wall = time.perf_counter() - started
+    k = observer.settings.parameter_count
+    return ReplayResult(path, config, pipeline, counts, np.asarray(times), np.asarray(thetas).reshape(-1, k), wall)
+
+
+def write_replay_results(result: ReplayResult, out_root: Path, true_parameters: tuple[float, ...] | None = None) -> Path:
+    """``identified.yaml``, ``run.json`` and ``trajectory.csv`` of a replay into a new run folder."""
+    config = result.config
+    run_dir = new_run_dir(out_root, f"{config.drive.name}-replay")
+    regressor = compile_vector(config.observer.regressor or [], config.observer.order, "observer.regressor")
+    identified = identified_document(config, result.pipeline.identification, regressor, true_parameters)
+    write_yaml(run_dir / "identified.yaml", identified)
+    counts = result.counts
+    write_json(
+        run_dir / "run.json",
+        {
+            "schema": 1,
+            "drive": config.drive.name,
+            "replay_of": str(result.source),
+            "reason": "replayed",
+            "samples": {k: v for k, v in vars(counts).items() if k != "errors"},
+            "errors": counts.errors,
+            "wall_s": result.wall_s,
+            "samples_per_s": result.samples_per_s,
+            "observer": config.observer.model_dump(mode="json"),
+            "versions": dict(versions()),
+        },
+    )
+    names = list(result.pipeline.identification.observer.settings.parameter_names)
+    with (run_dir / "trajectory.csv").open("w", newline="", encoding="utf-8") as stream:
+        writer = csv.writer(stream)
+        writer.writerow(["t", *(f"theta_{n}" for n in names)])
+        writer.writerows([repr(float(t)), *map(repr, map(float, row))] for t, row in zip(result.t, result.theta_hat))
+    return run_dir

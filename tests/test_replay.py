@@ -1,0 +1,188 @@
+"""Recording and replay: a run's own can.log reproduces it; CSV samples identify; damage is handled."""
+
+from __future__ import annotations
+
+import csv
+import math
+import random
+import shutil
+from pathlib import Path
+
+import can
+import numpy as np
+import pytest
+import yaml
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from pieso_hil.config import RunConfig, load_config
+from pieso_hil.excitation import Excitation, ExcitationSettings
+from pieso_hil.replay import ReplayError, replay_csv, replay_log
+from sim.config import load_emulator_config
+from sim.pme1r import PME1RPhysics
+
+from .conftest import CONFIGS, run_cli
+from .emulator_helpers import unique_channel
+
+DEMO = CONFIGS / "pme1r_demo.yaml"
+
+
+@pytest.fixture(scope="module")
+def live_run(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A live 20 s run of the demo against the in-process emulator; returns its run folder."""
+    root = tmp_path_factory.mktemp("live")
+    document = yaml.safe_load(DEMO.read_text())
+    document["bus"]["channel"] = unique_channel("replay")
+    document["emulator"]["config"] = str(CONFIGS / "emulator" / "pme1r.yaml")
+    config = root / "run.yaml"
+    config.write_text(yaml.safe_dump(document))
+    done = run_cli("run", str(config), "--duration", "20", "--out", str(root / "runs"), timeout=120)
+    assert done.returncode == 0, done.stderr
+    (run_dir,) = (root / "runs").iterdir()
+    return run_dir
+
+
+def _rows(path: Path) -> list[dict[str, str]]:
+    with path.open(newline="") as stream:
+        return list(csv.DictReader(stream))
+
+
+def test_replay_of_a_runs_own_log_reproduces_it_sample_for_sample(live_run: Path, tmp_path: Path) -> None:
+    assert {"can.log", "config.yaml", "trajectory.csv", "identified.yaml", "run.json"} <= {p.name for p in live_run.iterdir()}
+    done = run_cli("replay", str(live_run / "can.log"), "--out", str(tmp_path), timeout=120)
+    assert done.returncode == 0, done.stderr
+    (replay_dir,) = tmp_path.iterdir()
+    live, replayed = _rows(live_run / "trajectory.csv"), _rows(replay_dir / "trajectory.csv")
+    assert len(live) > 1900
+    by_time = {row["t"]: row for row in replayed}
+    names = ("theta_b", "theta_d", "theta_q")
+    worst = 0.0
+    for row in live:
+        twin = by_time[row["t"]]  # every sample the live loop reported is in the replay, at the same time
+        worst = max(worst, max(abs(float(row[n]) - float(twin[n])) for n in names))
+    assert worst <= 1e-9
+    live_identified = yaml.safe_load((live_run / "identified.yaml").read_text())
+    replay_identified = yaml.safe_load((replay_dir / "identified.yaml").read_text())
+    for name in ("b", "d", "q"):
+        assert replay_identified["parameters"][name]["value"] == pytest.approx(live_identified["parameters"][name]["value"], abs=1e-9)
+
+
+def test_other_formats_and_a_plain_candump_replay_the_same(live_run: Path, tmp_path: Path) -> None:
+    config = load_config(live_run / "config.yaml", RunConfig)
+    reference = replay_log(live_run / "can.log", config)
+    blf = tmp_path / "run.blf"
+    with can.Logger(str(blf)) as writer:
+        for message in can.LogReader(str(live_run / "can.log")):
+            writer.on_message_received(message)
+    # can-utils' `candump -l` writes no R/T direction: the driver tells commands from feedback by id
+    plain = tmp_path / "candump.log"
+    plain.write_text("".join(line.rsplit(" ", 1)[0] + "\n" for line in (live_run / "can.log").read_text().splitlines()))
+    for path in (blf, plain):
+        result = replay_log(path, config)
+        assert result.counts.processed == reference.counts.processed
+        assert np.allclose(result.theta_hat[-1], reference.theta_hat[-1], rtol=0, atol=1e-6)  # BLF stores ns-rounded stamps
+
+
+def _emulator_csv(path: Path, seconds: float, seed: int = 3) -> tuple[float, float, float]:
+    """Samples of the emulator's physics under the demo's excitation, as a lab DAQ would log them."""
+    physics = PME1RPhysics(load_emulator_config(CONFIGS / "emulator" / "pme1r.yaml").plant, seed=seed)
+    excitation = Excitation(ExcitationSettings(amplitude=0.5, seed=seed, position_window=(-50.0, 50.0)))
+    with path.open("w", newline="") as stream:
+        writer = csv.writer(stream)
+        writer.writerow(["t", "u", "position", "velocity"])
+        for j in range(int(seconds * 100) + 1):
+            position, velocity = physics.measure()
+            u = excitation.next(j * 0.01, position, velocity)
+            writer.writerow([f"{j * 0.01:.2f}", repr(u), repr(position), repr(velocity)])
+            physics.advance(u, 0.01)
+    return physics.rigid_parameters()
+
+
+def test_csv_from_the_emulators_physics_identifies_within_3_percent(tmp_path: Path) -> None:
+    true = np.array(_emulator_csv(tmp_path / "daq.csv", 120.0))
+    done = run_cli("replay", str(tmp_path / "daq.csv"), "--config", str(DEMO), "--out", str(tmp_path / "out"), timeout=120)
+    assert done.returncode == 0, done.stderr
+    (run_dir,) = (tmp_path / "out").iterdir()
+    identified = yaml.safe_load((run_dir / "identified.yaml").read_text())
+    values = np.array([identified["parameters"][n]["value"] for n in ("b", "d", "q")])
+    assert np.linalg.norm(values - true) / np.linalg.norm(true) <= 0.03
+
+
+# -- damaged input ----------------------------------------------------------------------------
+
+@pytest.fixture(scope="module")
+def small_log(live_run: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    path = tmp_path_factory.mktemp("small") / "can.log"
+    path.write_text("".join((live_run / "can.log").read_text().splitlines(keepends=True)[:400]))
+    shutil.copy(live_run / "config.yaml", path.parent / "config.yaml")
+    return path
+
+
+def _truncate_last_feedback(lines: list[str]) -> list[str]:
+    """A file cut in the middle of its last line, which is a feedback frame."""
+    last = max(i for i, line in enumerate(lines) if " 181#" in line)
+    return lines[:last] + [lines[last][: lines[last].index("#") + 7]]
+
+
+@pytest.mark.parametrize(
+    ("damage", "reason"),
+    [
+        (_truncate_last_feedback, "does not decode"),
+        (lambda lines: lines[:100] + ["this is not a frame\n"] + lines[100:], "unparsable line"),
+        (lambda lines: lines[:100] + ["(1797063485.952483) vcan0 181#00\n"] + lines[100:], "does not decode"),
+    ],
+)
+def test_damaged_logs_are_skipped_and_counted_or_stop_with_file_line_and_reason(small_log: Path, tmp_path: Path, damage, reason: str) -> None:
+    lines = small_log.read_text().splitlines(keepends=True)
+    damaged = tmp_path / "can.log"
+    damaged.write_text("".join(damage(lines)))
+    shutil.copy(small_log.parent / "config.yaml", tmp_path / "config.yaml")
+    skipped = run_cli("replay", str(damaged), "--out", str(tmp_path / "out"), timeout=60)
+    assert skipped.returncode == 0, skipped.stderr
+    assert "skipped 1 damaged" in skipped.stdout and reason in skipped.stdout
+    stopped = run_cli("replay", str(damaged), "--on-error", "stop", "--out", str(tmp_path / "out"), timeout=60)
+    assert stopped.returncode == 1 and "Traceback" not in stopped.stderr
+    assert f"{damaged}:" in stopped.stderr and reason in stopped.stderr and len(stopped.stderr.strip().splitlines()) == 1
+
+
+@settings(max_examples=60, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(st.lists(st.tuples(st.integers(0, 399), st.sampled_from(["drop", "garble", "truncate", "insert"]), st.text(max_size=30)), min_size=1, max_size=6))
+def test_mutated_logs_never_raise_anything_but_the_documented_error(small_log: Path, mutations: list) -> None:
+    lines = small_log.read_text().splitlines(keepends=True)
+    for index, kind, text in mutations:
+        index %= len(lines)
+        if kind == "drop":
+            del lines[index]
+        elif kind == "garble":
+            lines[index] = text.replace("\n", " ") + "\n"
+        elif kind == "truncate":
+            lines[index] = lines[index][: len(text)] + "\n"
+        else:
+            lines.insert(index, text.replace("\n", " ") + "\n")
+    path = small_log.parent / "mutated.log"
+    path.write_text("".join(lines), encoding="utf-8", errors="replace")
+    config = load_config(small_log.parent / "config.yaml", RunConfig)
+    result = replay_log(path, config, on_error="skip")
+    assert result.counts.processed <= 200
+    try:
+        replay_log(path, config, on_error="stop")
+    except ReplayError as error:
+        assert str(error).startswith(str(path) + ":")
+
+
+def test_damaged_csv_rows(tmp_path: Path) -> None:
+    _emulator_csv(tmp_path / "daq.csv", 2.0)
+    lines = (tmp_path / "daq.csv").read_text().splitlines(keepends=True)
+    lines[10] = "0.09,abc,0.1,0.2\n"  # unparsable
+    lines[20] = "0.19,nan,0.1,0.2\n"  # non-finite
+    lines[30] = "0.01,0.1,0.1,0.2\n"  # t goes back
+    lines[40] = "0.39,0.1\n"  # a column short
+    (tmp_path / "bad.csv").write_text("".join(lines))
+    config = load_config(DEMO, RunConfig)
+    result = replay_csv(tmp_path / "bad.csv", config, on_error="skip")
+    assert result.counts.damaged == 4 and result.counts.processed == len(lines) - 1 - 4
+    with pytest.raises(ReplayError, match=r"bad.csv:11: unparsable row"):
+        replay_csv(tmp_path / "bad.csv", config, on_error="stop")
+    (tmp_path / "noheader.csv").write_text("1,2,3\n")
+    with pytest.raises(ReplayError, match=r"noheader.csv:1: header must name the columns t, u, position"):
+        replay_csv(tmp_path / "noheader.csv", config)

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import platform
 
-from . import observer_cost, paper, service_tick
+from . import observer_cost, paper, replay_throughput, service_tick
 
 
 def main() -> None:
@@ -12,6 +12,7 @@ def main() -> None:
     observer_cost.main()
     paper.main()
     service_tick.main()
+    replay_throughput.main()
 
 
 if __name__ == "__main__":

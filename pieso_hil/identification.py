@@ -92,9 +92,10 @@ class ConvergenceMonitor:
     def update(self, t: float, theta_hat: np.ndarray, rate: float) -> Verdict:
         if not self.adapting:
             return self.verdict
-        if t >= self._next_record:
-            self._history.append((t, theta_hat.copy()))
-            self._next_record = t + self.record_every_s
+        if t < self._next_record:
+            return self.verdict  # judged at the recording rate: nothing new to judge in between
+        self._history.append((t, theta_hat.copy()))
+        self._next_record = t + self.record_every_s
         verdict = self._judge(t, rate)
         if verdict == "converged" and self.converged_since is None:
             self.converged_since = t

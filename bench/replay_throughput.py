@@ -1,0 +1,49 @@
+"""Replay throughput: a 10-minute 100 Hz PME1R log identified offline, samples per second."""
+
+from __future__ import annotations
+
+import tempfile
+from pathlib import Path
+from typing import Any
+
+import can
+
+from drivers.pme1r import POSITION_SPAN, PME1RCodec, PME1RStatus
+from pieso_hil.config import RunConfig, load_config
+from pieso_hil.excitation import Excitation, ExcitationSettings
+from pieso_hil.replay import replay_log
+from sim.pme1r import PME1RPhysics
+
+
+def write_log(path: Path, seconds: float, seed: int = 1) -> int:
+    """A candump log of the emulator's physics as the drive and the host would put it on the bus."""
+    codec = PME1RCodec(1)
+    physics = PME1RPhysics(seed=seed)
+    excitation = Excitation(ExcitationSettings(amplitude=0.5, seed=seed, position_window=(-50.0, 50.0)))
+    samples = int(seconds * 100)
+    with can.Logger(str(path)) as writer:
+        for j in range(samples):
+            position, velocity = physics.measure()
+            wrapped = (position + POSITION_SPAN / 2) % POSITION_SPAN - POSITION_SPAN / 2
+            status = int(PME1RStatus.ENABLED)
+            feedback = codec.encode("PME1R_Feedback", {"Position": wrapped, "Velocity": max(-327.0, min(327.0, velocity)), "Counter": j % 256, "Status": status}, strict=False)
+            feedback.timestamp = j * 0.01
+            writer.on_message_received(feedback)
+            u = excitation.next(j * 0.01, position, velocity)
+            command = codec.command(u, j)
+            command.timestamp, command.is_rx = j * 0.01 + 0.0005, False
+            writer.on_message_received(command)
+            physics.advance(u, 0.01)
+    return samples
+
+
+def main(seconds: float = 600.0) -> dict[str, Any]:
+    config = load_config("configs/pme1r_demo.yaml", RunConfig)
+    with tempfile.TemporaryDirectory() as folder:
+        path = Path(folder) / "can.log"
+        write_log(path, seconds)
+        result = replay_log(path, config)
+    figures = {"samples": result.counts.processed, "wall_s": result.wall_s, "samples_per_s": result.samples_per_s}
+    print(f"Replay of a {seconds / 60:g}-minute 100 Hz candump log (python-can reader, cantools decode, PIESO)")
+    print(f"  {figures['samples_per_s']:8.0f} samples/s ({figures['samples']} samples in {figures['wall_s']:.2f} s; target 100,000)")
+    return figures

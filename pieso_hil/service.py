@@ -32,7 +32,7 @@ from .identification import ConvergenceMonitor, ConvergenceSettings, ExcitationM
 from .loop import DeadlineClock, RealtimeSettings, apply_realtime
 from .observer import PIESO, ObserverDiverged
 from .pipeline import Identification, Pipeline, Snapshot
-from .results import ResultsError, new_run_dir, versions, write_json, write_yaml
+from .results import new_run_dir, versions, write_json, write_yaml
 from .safety import Fault, SafetyMonitor, SafetySettings
 
 __all__ = ["RunOutcome", "build_pipeline", "drive_for", "identified_document", "Service", "EXIT_CODES"]

@@ -5,7 +5,9 @@ from __future__ import annotations
 import contextlib
 import itertools
 import os
+import signal
 import socket
+import subprocess
 import time
 from collections.abc import Callable, Iterator
 from typing import Any, TypeVar
@@ -79,3 +81,16 @@ def drain(bus: can.BusABC) -> list[can.Message]:
     while (frame := bus.recv(0.0)) is not None:
         frames.append(frame)
     return frames
+
+
+def stop_process(process: subprocess.Popen, timeout: float = 15.0) -> int:
+    """SIGTERM (then SIGKILL) the process we started, by its PID; its exit code."""
+    if process.poll() is None:
+        with contextlib.suppress(ProcessLookupError):
+            os.kill(process.pid, signal.SIGCONT)
+            os.kill(process.pid, signal.SIGTERM)
+    try:
+        return process.wait(timeout)
+    except subprocess.TimeoutExpired:
+        os.kill(process.pid, signal.SIGKILL)
+        return process.wait(timeout)

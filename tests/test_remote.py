@@ -6,8 +6,6 @@ from __future__ import annotations
 import contextlib
 import json
 import math
-import os
-import signal
 import socket
 import statistics
 import subprocess
@@ -23,23 +21,13 @@ from drivers.base import CommandRefused, Lifecycle
 from drivers.bus import open_bus
 from drivers.pme1r import PME1RDrive
 from sim.emulator import ControlCodec
-from tests.emulator_helpers import free_port, unique_channel, wait_until
+from tests.emulator_helpers import free_port, stop_process, unique_channel, wait_until
 
 
 def _port_open(port: int) -> bool:
     with contextlib.suppress(OSError), socket.create_connection(("127.0.0.1", port), timeout=0.2):
         return True
     return False
-
-
-def _stop(process: subprocess.Popen, timeout: float = 10.0) -> int:
-    if process.poll() is None:
-        os.kill(process.pid, signal.SIGTERM)
-    try:
-        return process.wait(timeout)
-    except subprocess.TimeoutExpired:
-        os.kill(process.pid, signal.SIGKILL)
-        return process.wait(timeout)
 
 
 @contextlib.contextmanager
@@ -57,7 +45,7 @@ def remote_server(tmp_path: Path) -> Iterator[str]:
         assert server.poll() is None, (tmp_path / "server.log").read_text()
         yield f"127.0.0.1:{port}"
     finally:
-        _stop(server)
+        stop_process(server)
         log.close()
 
 
@@ -71,7 +59,7 @@ def emulator_process(tmp_path: Path, address: str, **config: object) -> Iterator
     try:
         yield process
     finally:
-        _stop(process)
+        stop_process(process)
 
 
 def test_driver_and_emulator_across_processes(tmp_path: Path) -> None:
@@ -117,7 +105,7 @@ def test_driver_and_emulator_across_processes(tmp_path: Path) -> None:
         finally:
             status_bus.shutdown()
         drive.close()
-        assert _stop(emulator) == 0
+        assert stop_process(emulator) == 0
         stopped = json.loads(emulator.stdout.read().strip().splitlines()[-1])
         assert stopped["commands_received"] == sent_commands and stopped["commands_flagged"] == 0
         assert not stopped["enabled"] and stopped["watchdog_trips"] == 0

@@ -3,8 +3,6 @@
 from __future__ import annotations
 
 import csv
-import math
-import random
 import shutil
 from pathlib import Path
 

@@ -170,7 +170,7 @@ def test_a_stuck_then_killed_subscriber_never_stalls_the_loop(tmp_path: Path) ->
 def test_watch_and_query_say_so_when_nothing_answers(tmp_path: Path) -> None:
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     watch = _cli("watch", "--connect", endpoint, "--timeout", "1")
-    assert watch.returncode == 1 and f"nothing published on pieso/*/state, pieso/*/params, pieso/*/status within 1 s" in watch.stderr
+    assert watch.returncode == 1 and "nothing published on pieso/*/state, pieso/*/params, pieso/*/status within 1 s" in watch.stderr
     query = _cli("query", "result", DRIVE, "--connect", endpoint, "--timeout", "1")
     assert query.returncode == 1 and f"no reply from pieso/{DRIVE}/result within 1 s" in query.stderr
     bad = _cli("query", "result", "pieso/**", "--connect", endpoint)

@@ -6,7 +6,6 @@ from __future__ import annotations
 import contextlib
 import json
 import os
-import signal
 import subprocess
 import sys
 from collections.abc import Iterator
@@ -15,7 +14,7 @@ from typing import Any
 
 import yaml
 
-from tests.emulator_helpers import free_port, unique_channel, wait_until
+from tests.emulator_helpers import free_port, stop_process, unique_channel, wait_until
 
 REPO = Path(__file__).resolve().parents[1]
 PYTHON = sys.executable
@@ -59,19 +58,6 @@ def start_cli(*args: str, log: Path) -> subprocess.Popen:
         return subprocess.Popen([PYTHON, "-m", "pieso_hil", *args], cwd=REPO, stdout=out, stderr=subprocess.STDOUT, env={**os.environ, "PYTHONUNBUFFERED": "1"})
     finally:
         out.close()  # the child holds its own descriptor
-
-
-def stop_process(process: subprocess.Popen, timeout: float = 15.0) -> int:
-    """SIGTERM (then SIGKILL) the process we started, by its PID; its exit code."""
-    if process.poll() is None:
-        with contextlib.suppress(ProcessLookupError):
-            os.kill(process.pid, signal.SIGCONT)
-            os.kill(process.pid, signal.SIGTERM)
-    try:
-        return process.wait(timeout)
-    except subprocess.TimeoutExpired:
-        os.kill(process.pid, signal.SIGKILL)
-        return process.wait(timeout)
 
 
 @contextlib.contextmanager

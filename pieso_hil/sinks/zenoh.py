@@ -287,7 +287,8 @@ class ZenohSink(Sink[Any]):
         except Exception as error:  # a failed reply must not reach zenoh's thread as an exception
             self.queries["errors"] += 1
             log.warning("zenoh: result query failed: %s", error)
-            _quietly(lambda: query.reply_err(f"result unavailable: {type(error).__name__}: {error}"))
+            reason = f"result unavailable: {type(error).__name__}: {error}"
+            _quietly(lambda: query.reply_err(reason))
 
     def _control_handler(self, command: str) -> Any:
         def handler(query: Any) -> None:

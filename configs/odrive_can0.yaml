@@ -16,7 +16,9 @@ bus:
   channel: can0
 observer:
   bandwidth: 10
-  gamma: [15, 1, 0.5]
+  # Gamma scaled for a torque input: the adaptation of b goes with gamma_b u^2, and torque steps
+  # are ~25x smaller than the PME1R's volts, so gamma_b is 15 * 25^2 ~ 1e4 (Table 5's is for V)
+  gamma: [10000, 1, 0.5]
   parameter_units: ["rad/s^2/Nm", "1/s", "rad/s^2"]
   adaptation: normalized
   max_adaptation_rate: 2.0

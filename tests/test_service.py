@@ -183,3 +183,23 @@ def test_limits_beyond_the_drive_are_refused_before_the_bus_opens(tmp_path: Path
     assert done.returncode == 3 and "Traceback" not in done.stderr
     assert message in done.stderr and len(done.stderr.strip().splitlines()) == 1
     assert not (tmp_path / "runs").exists()
+
+
+def test_odrive_run_against_the_emulators_odrive_personality(tmp_path: Path) -> None:
+    """CANSimple end to end: torque input in Nm, rev converted at the edge, IDLE on exit."""
+    document = yaml.safe_load((CONFIGS / "odrive_can0.yaml").read_text())
+    document["bus"] = {"interface": "virtual", "channel": unique_channel("odrive")}
+    document["emulator"] = {"config": str(CONFIGS / "emulator" / "odrive.yaml")}
+    document["safety"]["feedback_timeout_ticks"] = 5  # the emulator shares this process's CPU
+    document["identification"]["stop_when_converged"] = False
+    path = tmp_path / "odrive.yaml"
+    path.write_text(yaml.safe_dump(document))
+    done = run_cli("run", str(path), "--duration", "30", "--out", str(tmp_path / "runs"), timeout=90)
+    assert done.returncode == 0, done.stderr
+    identified, run = _results(tmp_path / "runs")
+    assert identified["input"]["unit"] == "Nm"
+    assert identified["parameters"]["b"]["unit"] == "rad/s^2/Nm"
+    assert identified["parameters"]["b"]["emulator_true"] == pytest.approx(1000.0)
+    assert _relative_error(identified) <= 0.10
+    assert run["loop"]["ticks"] == 3000
+    _assert_motor_left_safe(run)

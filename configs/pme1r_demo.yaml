@@ -28,8 +28,8 @@ loop:
   rate_hz: 100
 safety:
   max_command: 2.0           # V: no excitation can exceed it
-  feedback_timeout_ticks: 5  # 50 ms. The emulator runs in this process and shares its CPU: on a
-                             # loaded machine its frames leave tens of ms late. Real drives: 3 (default)
+  feedback_timeout_ticks: 10 # 95 ms. The emulator runs in this process and shares its CPU: on a
+                             # loaded machine its frames leave up to ~100 ms late. Real drives: 3
   position_window: [-80, 80] # rad: leaving it is a fault
   max_velocity: 100          # rad/s
 identification:

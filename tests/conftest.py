@@ -34,3 +34,34 @@ def run_cli(*args: str, timeout: float = 300, cwd: Path | None = None) -> subpro
 @pytest.fixture
 def cli():
     return run_cli
+
+
+def demo_config(folder: Path, channel: str, tolerant: bool = True, **sections: dict) -> Path:
+    """configs/pme1r_demo.yaml with its own virtual channel, written into ``folder``.
+
+    ``tolerant`` widens the two watchdogs (the service's feedback timeout to 20 ticks, the emulated
+    drive's command timeout to 0.5 s): these tests share a 2-core machine with other processes and
+    an emulator inside the service's own process, where frames can leave 100 ms late. The
+    watchdogs themselves are tested with their defaults, on their own.
+    """
+    import yaml
+
+    document = yaml.safe_load((CONFIGS / "pme1r_demo.yaml").read_text())
+    document["bus"]["channel"] = channel
+    emulator = yaml.safe_load((CONFIGS / "emulator" / "pme1r.yaml").read_text())
+    if tolerant:
+        document["safety"]["feedback_timeout_ticks"] = 20
+        emulator["timing"]["watchdog_timeout"] = 0.5
+    for name, values in sections.items():
+        if name == "emulator_yaml":
+            for key, value in values.items():
+                emulator.setdefault(key, {}).update(value) if isinstance(value, dict) else emulator.__setitem__(key, value)
+        elif isinstance(values, dict) and isinstance(document.get(name), dict):
+            document[name].update(values)
+        else:
+            document[name] = values
+    (folder / "emulator.yaml").write_text(yaml.safe_dump(emulator))
+    document["emulator"] = {"config": str(folder / "emulator.yaml")}
+    path = folder / "run.yaml"
+    path.write_text(yaml.safe_dump(document))
+    return path

@@ -19,7 +19,7 @@ from pieso_hil.replay import ReplayError, replay_csv, replay_log
 from sim.config import load_emulator_config
 from sim.pme1r import PME1RPhysics
 
-from .conftest import CONFIGS, run_cli
+from .conftest import CONFIGS, demo_config, run_cli
 from .emulator_helpers import unique_channel
 
 DEMO = CONFIGS / "pme1r_demo.yaml"
@@ -29,11 +29,7 @@ DEMO = CONFIGS / "pme1r_demo.yaml"
 def live_run(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """A live 20 s run of the demo against the in-process emulator; returns its run folder."""
     root = tmp_path_factory.mktemp("live")
-    document = yaml.safe_load(DEMO.read_text())
-    document["bus"]["channel"] = unique_channel("replay")
-    document["emulator"]["config"] = str(CONFIGS / "emulator" / "pme1r.yaml")
-    config = root / "run.yaml"
-    config.write_text(yaml.safe_dump(document))
+    config = demo_config(root, unique_channel("replay"))
     done = run_cli("run", str(config), "--duration", "20", "--out", str(root / "runs"), timeout=120)
     assert done.returncode == 0, done.stderr
     (run_dir,) = (root / "runs").iterdir()

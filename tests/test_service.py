@@ -17,26 +17,15 @@ from pieso_hil.config import RunConfig, load_config
 from pieso_hil.offline import identify_offline
 from sim.config import load_emulator_config
 
-from .conftest import CONFIGS, REPO, run_cli
+from .conftest import CONFIGS, REPO, demo_config, run_cli
 from .emulator_helpers import unique_channel, wait_until
 from .test_remote import emulator_process, remote_server
 
 DEMO = CONFIGS / "pme1r_demo.yaml"
 
 
-def _config(tmp_path: Path, **sections: dict) -> Path:
-    """The demo config with its own virtual channel and the given sections merged in."""
-    document = yaml.safe_load(DEMO.read_text())
-    document["bus"]["channel"] = unique_channel("svc")
-    document["emulator"]["config"] = str(CONFIGS / "emulator" / "pme1r.yaml")
-    for name, values in sections.items():
-        if isinstance(values, dict) and isinstance(document.get(name), dict):
-            document[name].update(values)
-        else:
-            document[name] = values
-    path = tmp_path / "run.yaml"
-    path.write_text(yaml.safe_dump(document))
-    return path
+def _config(tmp_path: Path, tolerant: bool = True, **sections: dict) -> Path:
+    return demo_config(tmp_path, unique_channel("svc"), tolerant, **sections)
 
 
 def _results(root: Path) -> tuple[dict, dict]:
@@ -73,7 +62,7 @@ def test_demo_run_identifies_b_d_q_within_5_percent_in_60_s(tmp_path: Path) -> N
 
 @pytest.mark.slow
 def test_the_same_against_the_emulator_process_over_python_can_remote(tmp_path: Path) -> None:
-    with remote_server(tmp_path) as address, emulator_process(tmp_path, address) as emulator:
+    with remote_server(tmp_path) as address, emulator_process(tmp_path, address, timing={"watchdog_timeout": 0.5}) as emulator:
         started = json.loads(emulator.stdout.readline())
         config = _config(tmp_path, bus={"interface": "remote", "channel": address})
         document = yaml.safe_load(config.read_text())
@@ -121,14 +110,12 @@ def test_the_papers_law_with_table_5_gains_diverges_at_1_volt() -> None:
 
 
 def test_silence_mid_run_zeroes_within_3_ticks_and_reports(tmp_path: Path) -> None:
-    emulator_yaml = yaml.safe_load((CONFIGS / "emulator" / "pme1r.yaml").read_text())
-    emulator_yaml["faults"]["silence_start"] = 3.0
-    emulator_yaml["faults"]["silence_duration"] = 1000.0
-    (tmp_path / "emulator.yaml").write_text(yaml.safe_dump(emulator_yaml))
-    config = _config(tmp_path, safety={"feedback_timeout_ticks": 3})  # the default for real drives
-    document = yaml.safe_load(config.read_text())
-    document["emulator"]["config"] = str(tmp_path / "emulator.yaml")
-    config.write_text(yaml.safe_dump(document))
+    config = _config(
+        tmp_path,
+        tolerant=False,  # the default watchdog of real drives: 3 ticks
+        safety={"feedback_timeout_ticks": 3},
+        emulator_yaml={"faults": {"silence_start": 3.0, "silence_duration": 1000.0}},
+    )
     done = run_cli("run", str(config), "--duration", "20", "--out", str(tmp_path / "runs"), timeout=60)
     assert done.returncode == 1
     assert "stale_feedback" in done.stderr and "Traceback" not in done.stderr
@@ -190,7 +177,7 @@ def test_odrive_run_against_the_emulators_odrive_personality(tmp_path: Path) -> 
     document = yaml.safe_load((CONFIGS / "odrive_can0.yaml").read_text())
     document["bus"] = {"interface": "virtual", "channel": unique_channel("odrive")}
     document["emulator"] = {"config": str(CONFIGS / "emulator" / "odrive.yaml")}
-    document["safety"]["feedback_timeout_ticks"] = 5  # the emulator shares this process's CPU
+    document["safety"]["feedback_timeout_ticks"] = 20  # see conftest.demo_config
     document["identification"]["stop_when_converged"] = False
     path = tmp_path / "odrive.yaml"
     path.write_text(yaml.safe_dump(document))

@@ -1,18 +1,55 @@
-"""``python -m bench``: run every benchmark and print its figures."""
+"""``python -m bench``: run every benchmark, print its figures, write bench/results.json.
+
+``python -m bench --quick`` runs every part on a tiny size (the test suite does, so it cannot rot).
+"""
 
 from __future__ import annotations
 
+import argparse
+import json
 import platform
+import time
+from pathlib import Path
+from typing import Any
 
-from . import observer_cost, paper, replay_throughput, service_tick
+from pieso_hil.results import versions, write_json
+
+from . import memory, observer_cost, paper, peers, replay_throughput, service_tick, timing
+
+RESULTS = Path(__file__).with_name("results.json")
 
 
-def main() -> None:
-    print(f"machine: {platform.node()} · {platform.machine()} · {platform.python_implementation()} {platform.python_version()}")
-    observer_cost.main()
-    paper.main()
-    service_tick.main()
-    replay_throughput.main()
+def machine() -> dict[str, Any]:
+    cpu = ""
+    try:
+        cpu = next(line.split(":", 1)[1].strip() for line in Path("/proc/cpuinfo").read_text().splitlines() if line.startswith("model name"))
+    except (OSError, StopIteration):
+        pass
+    import os
+
+    return {"node": platform.node(), "machine": platform.machine(), "cpu": cpu, "cores": os.cpu_count(), "python": platform.python_version()}
+
+
+def main(argv: list[str] | None = None) -> dict[str, Any]:
+    parser = argparse.ArgumentParser(prog="python -m bench")
+    parser.add_argument("--quick", action="store_true", help="every part on a tiny size (seconds, not minutes)")
+    parser.add_argument("--out", type=Path, default=RESULTS, help="where the figures go (JSON)")
+    args = parser.parse_args(argv)
+    quick = args.quick
+    info = machine()
+    print(f"machine: {info['node']} · {info['machine']} · {info['cpu']} · {info['cores']} cores · CPython {info['python']}")
+    results: dict[str, Any] = {"machine": info, "versions": dict(versions()), "date_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), "quick": quick}
+    results["observer_step"] = observer_cost.main(batches=5 if quick else 200)
+    results["paper"] = paper.main(quick=quick)
+    results["peers"] = peers.main(seeds=1 if quick else 8, seconds=5.0 if quick else 120.0)
+    results["service_tick"] = service_tick.main(duration_s=2.0 if quick else 60.0)
+    results["replay"] = replay_throughput.main(seconds=5.0 if quick else 600.0)
+    results["timing"] = timing.main(seconds=0.5 if quick else 60.0)
+    results["memory"] = memory.main(seconds=10.0 if quick else 600.0)
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    write_json(args.out, results)
+    print(f"figures: {args.out}")
+    return results
 
 
 if __name__ == "__main__":

@@ -64,15 +64,15 @@ def simulate_throughput(config_name: str) -> dict[str, Any]:
     return {"samples": samples, "wall_s": run.wall_s, "samples_per_s": samples / run.wall_s}
 
 
-def main() -> dict[str, Any]:
+def main(batches: int = 200) -> dict[str, Any]:
     results: dict[str, Any] = {"step": {}, "simulate": {}}
-    print("Observer step, PIESO.step in CPython (median of 200 batches of 500 steps on the scenario's data)")
+    print(f"Observer step, PIESO.step in CPython (median of {batches} batches of 500 steps on the scenario's data)")
     for name in ("table2_gamma0.1", "table3_gamma5"):
-        figures = step_cost_us(name)
+        figures = step_cost_us(name, batches=batches)
         results["step"][name] = figures
         print(f"  n={figures['n']}, k={figures['k']} ({name:<16}) {figures['median_us']:6.2f} us  (p10 {figures['p10_us']:.2f}, p90 {figures['p90_us']:.2f})")
     print("Offline simulator: plant RK4 on 2 ms substeps + observer at 100 Hz")
-    for name in SIMULATED:
+    for name in SIMULATED[: 1 if batches < 20 else None]:
         figures = simulate_throughput(name)
         results["simulate"][name] = figures
         print(f"  {name:<18} {figures['samples_per_s']:8.0f} samples/s  ({figures['samples']} samples in {figures['wall_s']:.2f} s)")

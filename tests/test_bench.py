@@ -1,0 +1,23 @@
+"""The benchmark harness runs end to end on a tiny size, so it cannot rot (figures not asserted)."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from .conftest import REPO
+
+
+@pytest.mark.slow
+def test_bench_quick_writes_every_part(tmp_path: Path) -> None:
+    out = tmp_path / "results.json"
+    done = subprocess.run([sys.executable, "-m", "bench", "--quick", "--out", str(out)], cwd=REPO, capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr[-2000:]
+    results = json.loads(out.read_text())
+    assert {"machine", "versions", "observer_step", "paper", "peers", "service_tick", "replay", "timing", "memory"} <= set(results)
+    assert results["service_tick"]["ticks"] > 0 and results["replay"]["samples"] > 0
+    assert results["peers"]["flexible"]["pieso_default"]["divergences"] == 0

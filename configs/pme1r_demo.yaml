@@ -10,7 +10,7 @@ bus:                         # python-can arguments, passed through
   interface: virtual
   channel: pieso-demo
 emulator:                    # start the emulator in this process, on the same virtual bus
-  config: configs/emulator/pme1r.yaml
+  config: configs/emulator/pme1r_demo.yaml
 observer:                    # x2' = b u + d x2 + q, psi = [u, x2, 1] (paper, Table 5)
   bandwidth: 10              # rad/s. Table 5's 5 identifies 0.1 V steps to only 3-30 % in 120 s at
                              # 100 Hz; 10 keeps the 4 Hz link resonance out of the estimates (README)

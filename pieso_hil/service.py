@@ -25,6 +25,8 @@ from typing import Any
 
 import numpy as np
 
+from drivers.base import CommandRefused, Lifecycle
+
 from .config import RunConfig
 from .excitation import Excitation, ExcitationSettings
 from .formula import compile_vector
@@ -279,6 +281,8 @@ class Service:
             self._count(result)
             now = time.monotonic()
             fault = safety.check_drive(t, result.drive_fault)
+            if fault is None and drive.state is Lifecycle.FAULT:  # e.g. its status left "enabled"
+                fault = safety.report(t, "drive_fault", drive.last_error or "the drive left its enabled state")
             newest = None
             # every new sample is observed, in order, with the command the drive held over its
             # interval; the next command is decided once, from the newest
@@ -316,6 +320,8 @@ class Service:
                 pipeline.sent(drive.wire_value(command))
                 self._commands_sent += 1
                 fault = safety.sent(True, t)
+            except CommandRefused as error:  # not a bus failure: the drive is no longer ACTIVE
+                fault = safety.report(t, "drive_fault", str(error))
             except Exception as error:  # python-can raises its own errors; the count decides
                 fault = safety.sent(False, t, f"{type(error).__name__}: {error}")
             snapshot = pipeline.identification.snapshot(command)

@@ -12,12 +12,19 @@ $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --upgrade pip
 	$(BIN)/python -m pip install --quiet -e '.[test]'
+	$(BIN)/rerun analytics disable >/dev/null 2>&1 || true  # before the rerun CLI ever runs
 	touch $(STAMP)
 
 demo: $(STAMP)
 	$(BIN)/pieso-hil run configs/pme1r_demo.yaml --duration 60
 
+# The browser test renders the Rerun web viewer in Debian's chromium: installed here, outside the
+# loopback-only namespace, where the machine allows it (the test skips with the reason elsewhere,
+# and fails under CI).
+CHROMIUM_SETUP = command -v chromium >/dev/null 2>&1 || { if [ "$$(id -u)" = 0 ] && command -v apt-get >/dev/null 2>&1; then apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium >/dev/null || echo "make test: chromium could not be installed; the browser test skips (and fails under CI)"; else echo "make test: chromium missing and apt-get not usable here; the browser test skips (and fails under CI)"; fi; }
+
 test: $(STAMP)
+	@$(CHROMIUM_SETUP)
 	# inside a network namespace with only loopback up (tools/isolated)
 	tools/isolated $(BIN)/python -m pytest $(PYTEST_ARGS)
 

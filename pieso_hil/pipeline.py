@@ -77,6 +77,7 @@ class Identification:
         self.samples = 0
         self.t: float | None = None
         self.last_velocity = 0.0
+        self.pe_rate = 0.0  # 1/s, the excitation measure as last computed
 
     def update(self, t: float, position: float, velocity: float, dt: float, u_held: float) -> None:
         """Take the sample at drive time ``t`` (s) that ends an interval of ``dt`` s held at ``u_held``."""
@@ -86,8 +87,9 @@ class Identification:
         self.samples += 1
         self.t = t
         self.last_velocity = velocity
-        rate = self.excitation_monitor.rate if self.samples % 10 == 0 else self.excitation_monitor._rate or 0.0
-        self.convergence.update(observer.t, observer._theta, rate)
+        if self.samples % 10 == 0:  # an eigenvalue problem: at a tenth of the sample rate
+            self.pe_rate = self.excitation_monitor.rate
+        self.convergence.update(observer.t, observer._theta, self.pe_rate)
         self._window.append((t, u_held, position, velocity, *observer._z[: observer.settings.order]))
 
     def start(self, t: float, position: float, velocity: float) -> None:
@@ -124,7 +126,7 @@ class Identification:
             total_disturbance=observer.total_disturbance,
             theta_hat=tuple(float(v) for v in observer._theta),
             command=command,
-            pe_rate=self.excitation_monitor._rate or 0.0,
+            pe_rate=self.pe_rate,
             verdict=self.convergence.verdict,
             adapting=observer.adapting,
         )

@@ -1,9 +1,77 @@
-"""Rerun clients of the CLI (``view``): filled in by the Rerun issue."""
+"""``pieso-hil view RUN``: open a saved recording (native viewer on a desktop, the web viewer otherwise).
+
+Both viewers are the rerun CLI bound to ``--bind`` (127.0.0.1 by default): the native viewer's
+gRPC server, or the web viewer's HTTP page and its gRPC server.
+"""
 
 from __future__ import annotations
 
 import argparse
+import sys
+from pathlib import Path
+
+__all__ = ["add_commands", "recording_path"]
+
+EXIT_OK, EXIT_FAILURE = 0, 1
+
+
+def recording_path(run: str) -> Path:
+    """The .rrd of ``run`` (a run folder or an .rrd file); FileNotFoundError says what is missing."""
+    path = Path(run)
+    candidate = path / "run.rrd" if path.is_dir() else path
+    if candidate.is_file():
+        return candidate
+    if path.is_dir():
+        raise FileNotFoundError(f"{path} has no run.rrd (record a run with `pieso-hil run CONFIG --rerun save`)")
+    raise FileNotFoundError(f"{path}: no such run folder or .rrd file")
+
+
+def _view(args: argparse.Namespace) -> int:
+    from .rerun_viewer import RerunViewerError, free_port, has_display, start_viewer, stop_viewer, wait_for_port, web_viewer_url
+
+    try:
+        path = recording_path(args.run)
+    except FileNotFoundError as error:
+        print(f"pieso-hil: view: {error}", file=sys.stderr)
+        return EXIT_FAILURE
+    web = args.web or not has_display()
+    bind = args.bind
+    grpc_port = args.grpc_port or free_port(bind)
+    memory = ["--memory-limit", args.memory_limit, "--server-memory-limit", args.memory_limit]
+    if web:
+        web_port = args.port or free_port(bind)
+        arguments = ["--serve-web", "--bind", bind, "--port", str(grpc_port), "--web-viewer-port", str(web_port), *memory, str(path)]
+    else:
+        arguments = ["--bind", bind, "--port", str(grpc_port), *memory, str(path)]
+    try:
+        process = start_viewer(arguments, quiet=web)
+    except RerunViewerError as error:
+        print(f"pieso-hil: view: {error}", file=sys.stderr)
+        return EXIT_FAILURE
+    try:
+        if web:
+            wait_for_port(bind, web_port, 30.0, process)
+            wait_for_port(bind, grpc_port, 30.0, process)
+            url = web_viewer_url(bind, web_port, f"rerun+http://{'127.0.0.1' if bind in ('0.0.0.0', '::') else bind}:{grpc_port}/proxy")
+            print(f"{path}: web viewer at {url} (Ctrl-C ends it)", flush=True)
+        return_code = process.wait()
+    except RerunViewerError as error:
+        print(f"pieso-hil: view: {error}", file=sys.stderr)
+        return EXIT_FAILURE
+    except KeyboardInterrupt:
+        return_code = 0
+    finally:
+        stop_viewer(process)
+    return EXIT_OK if return_code in (0, -15) else EXIT_FAILURE
 
 
 def add_commands(commands: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
-    """Register this module's subcommands."""
+    """Register ``view``."""
+    view = commands.add_parser("view", help="open a run's Rerun recording (runs/<id>/run.rrd)")
+    view.add_argument("run", metavar="RUN", help="a run folder (with run.rrd) or an .rrd file")
+    view.add_argument("--web", action="store_true", help="serve the web viewer even where a display is (default without one)")
+    view.add_argument("--bind", default="127.0.0.1", help="address the viewer listens on (default 127.0.0.1)")
+    view.add_argument("--port", type=int, default=0, help="web viewer's HTTP port (default: a free one)")
+    view.add_argument("--grpc-port", type=int, default=0, help="the viewer's gRPC port (default: a free one)")
+    view.add_argument("--memory-limit", default="2GiB", help="the viewer drops the oldest data beyond this (default 2GiB)")
+    view.set_defaults(handler=_view)

@@ -324,7 +324,7 @@ class Service:
                 fault = safety.report(t, "drive_fault", str(error))
             except Exception as error:  # python-can raises its own errors; the count decides
                 fault = safety.sent(False, t, f"{type(error).__name__}: {error}")
-            snapshot = pipeline.identification.snapshot(command)
+            snapshot = pipeline.identification.snapshot(pipeline.command)  # as the wire carries it
             self._latest = snapshot
             if self._tick_sinks:
                 record = TickRecord(clock.stats.ticks, t, lateness, snapshot)

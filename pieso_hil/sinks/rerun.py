@@ -1,0 +1,277 @@
+"""The Rerun sink: the live dashboard and the run's recording (``<run>/run.rrd``).
+
+The loop's cost is :meth:`RerunSink.offer`: a few attribute reads and one append to the bounded
+hand-off of :class:`~pieso_hil.sinks.base.QueuedSink` (drop-oldest, counted). Its worker wakes
+every ``flush_interval_s``, takes what arrived and sends each entity's batch with one
+``send_columns`` call per stream. The file and the live
+viewers get separate streams of the same recording id, so the file's blueprint shows the whole
+run while the live one follows the last ``live_window_s``.
+"""
+
+from __future__ import annotations
+
+import subprocess
+import time
+import uuid
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+from ..rerun_layout import TICK, TIME, Layout, blueprint, layout_for
+from ..rerun_viewer import RerunViewerError, free_port, has_display, start_viewer, stop_viewer, wait_for_port, web_viewer_url
+from .base import QueuedSink
+from .rerun_config import RerunSinkConfig
+
+if TYPE_CHECKING:
+    import rerun as rr
+
+    from ..service import TickRecord
+
+__all__ = ["RerunSink", "VERDICT_COLORS", "APPLICATION_ID"]
+
+
+APPLICATION_ID = "pieso-hil"
+#: The verdicts of :mod:`pieso_hil.identification`, coloured by how far they are from done.
+VERDICT_COLORS = {
+    "warming up": (160, 160, 160),
+    "no adaptation": (120, 120, 120),
+    "insufficient excitation": (214, 39, 40),
+    "settling": (255, 127, 14),
+    "converged": (44, 160, 44),
+}
+
+# (record, compute time of the previous tick in s or None, (tick, loop time) of that tick or None)
+Item = tuple["TickRecord", "float | None", "tuple[int, float] | None"]
+
+
+class RerunSink(QueuedSink[Item]):
+    """Logs every tick's snapshot to Rerun in batches, from its own worker thread."""
+
+    name = "rerun"
+
+    def __init__(self, config: RerunSinkConfig, service: Any) -> None:
+        # one poll hands the worker everything that arrived since the last
+        super().__init__(capacity=config.queue_capacity, batch=config.queue_capacity, poll_s=config.flush_interval_s)
+        self.config = config
+        self.service = service
+        self._loop_stats = service.clock.stats
+        self._previous: tuple[int, float] | None = None
+        self._file: rr.RecordingStream | None = None
+        self._live: list[rr.RecordingStream] = []
+        self._file_pending: list[Item] = []
+        self._file_state: dict[str, Any] = {}
+        self._live_state: dict[str, Any] = {}
+        self._file_batch = max(1, int(round(config.file_batch_s * service.config.loop.rate_hz)))
+        self._web: subprocess.Popen[bytes] | None = None
+        self._true: np.ndarray | None = None
+        self.layout: Layout | None = None
+        self.path: Path | None = None
+        self.url: str | None = None  # serve: what to open in a browser
+        self.grpc_url: str | None = None
+        self.batches = 0
+        self.rows = 0  # rows of every per-tick entity
+        self.compute_rows = 0
+        self.verdict_rows = 0
+        self.file_rows = 0
+
+    # -- set-up (before the loop) ------------------------------------------------------------
+    def open(self) -> None:
+        import rerun as rr
+
+        service, config = self.service, self.config
+        settings = service.pipeline.identification.observer.settings
+        names = list(settings.parameter_names)
+        true = service.true_parameters
+        if true is not None:
+            self._true = np.asarray(true[: len(names)], dtype=float)
+        self.layout = layout_for(
+            service.config.drive.name, names, list(service.config.parameter_units), service.config.input_unit, settings.order, true is not None
+        )
+        run_dir = service.run_dir
+        recording_id = run_dir.name if run_dir is not None else str(uuid.uuid4())
+        if config.save:
+            if run_dir is None:
+                raise RerunViewerError("rerun save: the run has no results folder")
+            self.path = run_dir / "run.rrd"
+            stream = rr.RecordingStream(APPLICATION_ID, recording_id=recording_id)
+            stream.set_sinks(rr.FileSink(self.path), default_blueprint=blueprint(self.layout, None))
+            self._file = stream
+        if config.live:
+            stream = rr.RecordingStream(APPLICATION_ID, recording_id=recording_id)
+            live = blueprint(self.layout, config.live_window_s)
+            stream.set_sinks(*self._live_sinks(rr), default_blueprint=live)
+            # A viewer that remembers an older layout for this application gets ours at once.
+            stream.send_blueprint(live, make_active=True, make_default=True)
+            self._live.append(stream)
+        for stream in self._streams:
+            self._log_static(rr, stream, recording_id)
+        if self.url is not None:
+            print(f"rerun: web viewer at {self.url}", flush=True)
+        super().open()
+
+    def _live_sinks(self, rr: Any) -> list[Any]:
+        config, sinks = self.config, []
+        if config.serve:
+            grpc_port = config.grpc_port or free_port(config.bind)
+            server = rr.GrpcServerSink(config.bind, grpc_port, server_memory_limit=config.server_memory_limit)
+            sinks.append(server)
+            self.grpc_url = server.uri
+            web_port = config.web_port or free_port(config.bind)
+            # The web viewer only serves the page; given a URL it hosts no gRPC server of its own.
+            self._web = start_viewer(["--serve-web", "--bind", config.bind, "--web-viewer-port", str(web_port), self.grpc_url])
+            wait_for_port(config.bind, web_port, config.viewer_start_timeout_s, self._web)
+            self.url = web_viewer_url(config.bind, web_port, self.grpc_url)
+        if config.spawn:
+            if not has_display():
+                raise RerunViewerError("rerun spawn: no display here (DISPLAY/WAYLAND_DISPLAY unset); use --rerun serve and open the URL")
+            port = config.spawn_port or free_port(config.bind)
+            viewer = start_viewer(
+                ["--bind", config.bind, "--port", str(port), "--memory-limit", config.viewer_memory_limit,
+                 "--server-memory-limit", config.server_memory_limit, "--expect-data-soon"]
+            )  # left running after the run: the user closes the window
+            wait_for_port(config.bind, port, config.viewer_start_timeout_s, viewer)
+            sinks.append(rr.GrpcSink(f"rerun+http://{'127.0.0.1' if config.bind in ('0.0.0.0', '::') else config.bind}:{port}/proxy"))
+        if config.connect is not None:
+            sinks.append(rr.GrpcSink(config.connect))
+        return sinks
+
+    def _log_static(self, rr: Any, stream: Any, recording_id: str) -> None:
+        assert self.layout is not None
+        stream.send_recording_name(recording_id)
+        for series in self.layout.scalar_series():
+            # the estimate is drawn over the measurement: thinner, so both stay visible
+            widths = [2.5, 1.25][: len(series.names)] if len(series.names) > 1 else [1.25 if "/theta_true/" in series.path else 2.0]
+            stream.log(series.path, rr.SeriesLines(names=list(series.names), colors=list(series.colors), widths=widths), static=True)
+        stream.log(self.layout.verdict, rr.StateConfiguration(values=list(VERDICT_COLORS), colors=list(VERDICT_COLORS.values())), static=True)
+
+    # -- the loop's side -----------------------------------------------------------------------
+    def offer(self, item: "TickRecord") -> None:  # type: ignore[override]
+        """Queue one tick, with the compute time of the tick before (known only once that tick ended)."""
+        stats = self._loop_stats
+        run, values = stats.ticks_run, stats.compute_s
+        # LoopStats appends until full, then overwrites index ticks_run % capacity.
+        compute = None if run == 0 or not values else (values[run - 1] if run <= len(values) else values[run % len(values)])
+        super().offer((item, compute, self._previous))
+        self._previous = (item.tick, item.loop_time_s)
+
+    # -- the worker ----------------------------------------------------------------------------
+    def handle(self, items: list[Item]) -> None:
+        """Send a batch to the live viewers now; the file gets it in batches of ``file_batch_s``."""
+        if self._live:
+            self._send(items, self._live, self._live_state)
+        if self._file is not None:
+            self._file_pending.extend(items)
+            if len(self._file_pending) >= self._file_batch:
+                self._flush_file()
+
+    def _flush_file(self) -> None:
+        items, self._file_pending = self._file_pending, []
+        if items and self._file is not None:
+            self._send(items, [self._file], self._file_state)
+            self.file_rows += len(items)
+
+    def _send(self, items: list[Item], streams: list[Any], state: dict[str, Any]) -> None:
+        """One ``send_columns`` per entity and stream; ``state`` remembers the last verdict sent."""
+        import rerun as rr
+
+        layout = self.layout
+        assert layout is not None
+        n = len(items)
+        records = [item[0] for item in items]
+        snaps = [r.snapshot for r in records]
+        order = len(snaps[0].x_hat)
+        values: dict[str, np.ndarray] = {
+            layout.position.path: np.array([(s.position, s.x_hat[0]) for s in snaps]),
+            layout.velocity.path: np.array([(s.velocity, s.x_hat[1]) if order >= 2 else (s.velocity,) for s in snaps]),
+            layout.disturbance.path: np.fromiter((s.total_disturbance for s in snaps), float, n),
+            layout.command.path: np.fromiter((s.command for s in snaps), float, n),
+            layout.pe.path: np.fromiter((s.pe_rate for s in snaps), float, n),
+            layout.lateness.path: np.fromiter((r.lateness_s for r in records), float, n) * 1e6,
+        }
+        theta = np.array([s.theta_hat for s in snaps], dtype=float).reshape(n, -1)
+        for i, series in enumerate(layout.theta):
+            values[series.path] = theta[:, i]
+        if self._true is not None:
+            for i, series in enumerate(layout.theta_true):
+                values[series.path] = np.full(n, self._true[i])
+        indexes = _indexes(rr, [r.tick for r in records], [r.loop_time_s for r in records])
+        batches = [(path, indexes, rr.Scalars.columns(scalars=column)) for path, column in values.items()]
+
+        # the compute time of a tick arrives with the next one
+        earlier = [(prev, c) for _, c, prev in items if c is not None and prev is not None]
+        if earlier:
+            compute_index = _indexes(rr, [p[0] for p, _ in earlier], [p[1] for p, _ in earlier])
+            batches.append((layout.compute.path, compute_index, rr.Scalars.columns(scalars=np.array([c for _, c in earlier]) * 1e6)))
+        changes = []
+        for record, snap in zip(records, snaps):
+            if snap.verdict != state.get("verdict"):
+                changes.append((record.tick, record.loop_time_s, snap.verdict))
+                state["verdict"] = snap.verdict
+        if changes:
+            verdict_index = _indexes(rr, [c[0] for c in changes], [c[1] for c in changes])
+            batches.append((layout.verdict, verdict_index, rr.StateChange.columns(state=[c[2] for c in changes])))
+        for stream in streams:
+            for path, index, column in batches:
+                stream.send_columns(path, index, column)
+                # Hand the GIL to the loop thread between calls instead of after the 5 ms switch interval.
+                time.sleep(0)
+        self.batches += 1
+        if state is self._file_state or self._file is None:
+            self.rows += n
+            self.compute_rows += len(earlier)
+            self.verdict_rows += len(changes)
+
+    # -- after the loop ------------------------------------------------------------------------
+    def finish(self) -> None:
+        """Send the file's last batch and the last tick's compute time; flush and close every stream."""
+        import rerun as rr
+
+        try:
+            self._flush_file()
+        except Exception as error:  # as in the worker: count it, never raise into the service
+            self.errors += 1
+            self.last_error = f"{type(error).__name__}: {error}"
+
+        stats = self._loop_stats
+        # Every run tick was offered (a tick that ends the loop early is not): the last compute is ours.
+        if self._previous is not None and self.layout is not None and stats.ticks_run == self.offered:
+            run, values = stats.ticks_run, stats.compute_s
+            last = values[run - 1] if run <= len(values) else values[run % len(values)]
+            tick, time_s = self._previous
+            for stream in self._streams:
+                stream.send_columns(self.layout.compute.path, _indexes(rr, [tick], [time_s]), rr.Scalars.columns(scalars=[last * 1e6]))
+            self.compute_rows += 1
+        for stream in self._streams:
+            try:
+                stream.flush(timeout_sec=10.0)
+            except Exception as error:  # a viewer that went away must not keep the results from being written
+                self.last_error = f"flush: {type(error).__name__}: {error}"
+        for stream in self._streams:
+            stream.disconnect()
+        if self._web is not None:
+            stop_viewer(self._web)
+
+    @property
+    def _streams(self) -> list[Any]:
+        return ([self._file] if self._file is not None else []) + self._live
+
+    def stats(self) -> dict[str, Any]:
+        return super().stats() | {
+            "modes": self.config.modes,
+            "rows_per_entity": self.rows,
+            "compute_rows": self.compute_rows,
+            "verdict_rows": self.verdict_rows,
+            "file_rows": self.file_rows,
+            "batches": self.batches,
+            "file": None if self.path is None else str(self.path),
+            "url": self.url,
+            "grpc_url": self.grpc_url,
+        }
+
+
+def _indexes(rr: Any, ticks: list[int], times: list[float]) -> list[Any]:
+    # integer nanoseconds: float seconds * 1e9 would truncate 0.07 s to 69999999 ns
+    nanoseconds = np.round(np.asarray(times, dtype=float) * 1e9).astype("timedelta64[ns]")
+    return [rr.TimeColumn(TICK, sequence=np.asarray(ticks, dtype=np.int64)), rr.TimeColumn(TIME, duration=nanoseconds)]
+

@@ -1,0 +1,243 @@
+"""The Rerun sink: modes from the command line, and real .rrd files read back with ``rerun.chunk.RrdReader``."""
+
+from __future__ import annotations
+
+import json
+import threading
+from collections import defaultdict
+from pathlib import Path
+from types import SimpleNamespace
+from typing import Any
+
+import numpy as np
+import pytest
+import yaml
+
+from pieso_hil.sinks.rerun_config import DEFAULT_CONNECT_URL, RerunSinkConfig
+
+from .conftest import CONFIGS, run_cli
+
+rr = pytest.importorskip("rerun", reason="rerun-sdk is not installed (pip install 'rerun-sdk>=0.41')")
+from rerun.chunk import RrdReader  # noqa: E402
+
+from pieso_hil.loop import LoopStats  # noqa: E402
+from pieso_hil.pipeline import Snapshot  # noqa: E402
+from pieso_hil.rerun_layout import layout_for  # noqa: E402
+from pieso_hil.service import TickRecord  # noqa: E402
+from pieso_hil.sinks.rerun import RerunSink  # noqa: E402
+
+
+def write_config(directory: Path, channel: str, rerun: dict[str, Any] | None = None, slow_machine: bool = False) -> Path:
+    """The demo config with its own bus channel and ``sinks.rerun``, written into ``directory``.
+
+    ``slow_machine`` widens the feedback timeout and the emulated drive's watchdog: a
+    software-rendered browser can hold both cores of this machine for tens of ms.
+    """
+    config = yaml.safe_load((CONFIGS / "pme1r_demo.yaml").read_text())
+    config["bus"]["channel"] = channel
+    emulator = CONFIGS / "emulator" / "pme1r.yaml"
+    if slow_machine:
+        config["safety"]["feedback_timeout_ticks"] = 200
+        emulator_config = yaml.safe_load(emulator.read_text())
+        emulator_config["timing"]["watchdog_timeout"] = 2.0
+        emulator = directory / "emulator.yaml"
+        emulator.write_text(yaml.safe_dump(emulator_config))
+    config["emulator"]["config"] = str(emulator)
+    config["sinks"] = {"status_line": "off", **({"rerun": rerun} if rerun is not None else {})}
+    path = directory / "run.yaml"
+    path.write_text(yaml.safe_dump(config))
+    return path
+
+
+def read_recording(path: Path) -> tuple[dict[str, dict[str, list[Any]]], Any]:
+    """Per entity path, the temporal columns (tick, values) in tick order; and the reader."""
+    reader = RrdReader(path)
+    columns: dict[str, dict[str, list[Any]]] = defaultdict(lambda: defaultdict(list))
+    for chunk in reader.stream():
+        if chunk.is_static:
+            continue
+        table = chunk.to_record_batch().to_pydict()
+        entity = chunk.entity_path.lstrip("/")
+        for name, values in table.items():
+            if name in ("tick", "Scalars:scalars", "StateChange:state"):
+                columns[entity][name].extend(values)
+    ordered: dict[str, dict[str, list[Any]]] = {}
+    for entity, table in columns.items():
+        order = np.argsort(table["tick"], kind="stable")
+        ordered[entity] = {name: [values[i] for i in order] for name, values in table.items()}
+    return ordered, reader
+
+
+def blueprint_queries(reader: Any) -> set[str]:
+    """Every entity path the file's blueprint views include (their ViewContents queries)."""
+    paths: set[str] = set()
+    (store,) = reader.blueprints()
+    for chunk in reader.stream(store=store):
+        batch = chunk.to_record_batch()
+        for name in batch.schema.names:
+            if "ViewContents:query" in name:
+                for rows in batch.column(name).to_pylist():
+                    for query in rows or []:
+                        paths.add(query.removeprefix("+ ").lstrip("/"))
+    return paths
+
+
+# -- modes ------------------------------------------------------------------------------------
+
+
+def test_modes_from_the_command_line_replace_the_configs_and_keep_its_other_fields() -> None:
+    base = RerunSinkConfig(save=True, grpc_port=4321, live_window_s=12)
+    config = RerunSinkConfig.from_cli(["serve", "save", "connect"], base)
+    assert config.modes == ["save", "serve", f"connect={DEFAULT_CONNECT_URL}"]
+    assert (config.grpc_port, config.live_window_s, config.live) == (4321, 12, True)
+    assert RerunSinkConfig.from_cli(["connect=rerun+http://127.0.0.1:1234/proxy"], None).modes == ["connect=rerun+http://127.0.0.1:1234/proxy"]
+    assert RerunSinkConfig.from_cli(["spawn"], None).save is False
+
+
+@pytest.mark.parametrize(
+    "values, message",
+    [
+        (["bogus"], "unknown mode 'bogus' (allowed: save, serve, connect=URL, spawn)"),
+        (["save=yes"], "unknown mode 'save=yes'"),
+        (["connect=http://127.0.0.1:9876"], "is not a Rerun gRPC URL"),
+        ([], "no mode enabled"),
+    ],
+)
+def test_a_bad_mode_is_one_clear_error(values: list[str], message: str) -> None:
+    with pytest.raises(ValueError, match=message.replace("(", r"\(").replace(")", r"\)")) as error:
+        RerunSinkConfig.from_cli(values, None)
+    assert "\n" not in str(error.value)
+
+
+def test_the_cli_reports_a_bad_mode_in_one_line(tmp_path: Path) -> None:
+    config = write_config(tmp_path, "rr-test-badmode")
+    result = run_cli("run", str(config), "--rerun", "sideways", "--out", str(tmp_path / "runs"), timeout=60)
+    assert result.returncode == 3, result.stderr
+    assert result.stderr.strip() == "pieso-hil: config error: --rerun: unknown mode 'sideways' (allowed: save, serve, connect=URL, spawn)"
+
+
+def test_view_says_when_the_recording_is_missing(tmp_path: Path) -> None:
+    result = run_cli("view", str(tmp_path), timeout=60)
+    assert result.returncode == 1
+    assert result.stderr.strip() == f"pieso-hil: view: {tmp_path} has no run.rrd (record a run with `pieso-hil run CONFIG --rerun save`)"
+    result = run_cli("view", str(tmp_path / "nothing.rrd"), timeout=60)
+    assert (result.returncode, result.stderr.strip()) == (1, f"pieso-hil: view: {tmp_path / 'nothing.rrd'}: no such run folder or .rrd file")
+
+
+# -- a real run, read back --------------------------------------------------------------------
+
+
+def test_the_recording_of_an_emulator_run_matches_its_results(tmp_path: Path) -> None:
+    config = write_config(tmp_path, "rr-test-save")
+    result = run_cli("run", str(config), "--duration", "6", "--out", str(tmp_path / "runs"), "--rerun", "save", timeout=120)
+    assert result.returncode == 0, result.stderr
+    (run_dir,) = (tmp_path / "runs").iterdir()
+    run = json.loads((run_dir / "run.json").read_text())
+    identified = yaml.safe_load((run_dir / "identified.yaml").read_text())
+    sink = run["sinks"]["rerun"]
+    ticks = run["loop"]["ticks_run"]
+    assert ticks > 0 and sink["offered"] == ticks and sink["errors"] == 0
+    logged = ticks - sink["dropped"]
+    assert sink["rows_per_entity"] == logged
+
+    columns, reader = read_recording(run_dir / "run.rrd")
+    (recording,) = reader.recordings()
+    assert (recording.application_id, recording.recording_id) == ("pieso-hil", run_dir.name)
+
+    names = identified["parameter_names"]
+    layout = layout_for("pme1r-demo", names, [identified["parameters"][n]["unit"] for n in names], "V", 2, True)
+    expected = set(layout.entity_paths())
+    assert blueprint_queries(reader) == expected, "the blueprint is in the file and shows every entity"
+    assert expected <= set(columns), f"missing in the recording: {sorted(expected - set(columns))}"
+
+    root = "drive/pme1r-demo"
+    for series in layout.scalar_series():
+        assert len(columns[series.path]["Scalars:scalars"]) == logged, series.path
+        assert np.all(np.diff(columns[series.path]["tick"]) > 0), f"{series.path}: one row per tick"
+    verdicts = columns[f"{root}/verdict"]["StateChange:state"]
+    assert len(verdicts) == sink["verdict_rows"] >= 1
+    assert verdicts[-1] == [identified["convergence"]["verdict"]]
+
+    for name in names:
+        theta = columns[f"{root}/theta/{name}"]["Scalars:scalars"]
+        true = columns[f"{root}/theta_true/{name}"]["Scalars:scalars"]
+        assert theta[-1] == [identified["parameters"][name]["value"]]
+        assert {v[0] for v in true} == {identified["parameters"][name]["emulator_true"]}
+    # run.json has the command as the drive's frame carries it (float32)
+    assert np.float32(columns[f"{root}/command"]["Scalars:scalars"][-1][0]) == np.float32(run["commands"]["last"])
+    position = columns[f"{root}/position"]["Scalars:scalars"]
+    assert all(len(row) == 2 for row in position), "measured and estimated position"
+
+    loop = run["loop"]
+    lateness = np.array(columns["loop/lateness"]["Scalars:scalars"]).ravel()
+    compute = np.array(columns["loop/compute"]["Scalars:scalars"]).ravel()
+    if sink["dropped"] == 0:  # every tick is in the file: its figures are run.json's
+        assert lateness.max() == pytest.approx(loop["lateness_max_us"], rel=1e-12)
+        assert compute.max() == pytest.approx(loop["compute_max_us"], rel=1e-12)
+        assert np.percentile(compute, 50) == pytest.approx(loop["compute_p50_us"], rel=1e-9)
+        assert np.percentile(lateness, 99) == pytest.approx(loop["lateness_p99_us"], rel=1e-9)
+        assert columns["loop/compute"]["tick"] == columns["loop/lateness"]["tick"]
+
+
+# -- drops ------------------------------------------------------------------------------------
+
+
+def _fake_service(run_dir: Path, rate_hz: float = 100.0) -> SimpleNamespace:
+    config = SimpleNamespace(
+        drive=SimpleNamespace(name="fake"), input_unit="V", parameter_units=["rad/s^2/V", "1/s", "rad/s^2"], loop=SimpleNamespace(rate_hz=rate_hz)
+    )
+    settings = SimpleNamespace(parameter_names=("b", "d", "q"), order=2)
+    return SimpleNamespace(
+        config=config,
+        pipeline=SimpleNamespace(identification=SimpleNamespace(observer=SimpleNamespace(settings=settings))),
+        true_parameters=None,
+        clock=SimpleNamespace(stats=LoopStats(period_s=1.0 / rate_hz)),
+        run_dir=run_dir,
+    )
+
+
+def _snapshot(k: int) -> Snapshot:
+    return Snapshot(t=k * 0.01, position=0.1 * k, velocity=-0.2 * k, x_hat=(0.1 * k + 1, 7.0), total_disturbance=0.5, theta_hat=(k, -k, 2.0 * k), command=0.25, pe_rate=1.0, verdict="settling" if k >= 20 else "warming up", adapting=True)
+
+
+def test_a_worker_that_falls_behind_drops_the_oldest_and_counts_it(tmp_path: Path) -> None:
+    service = _fake_service(tmp_path)
+    sink = RerunSink(RerunSinkConfig(save=True, queue_capacity=8, file_batch_s=0.01), service)
+    sink.open()
+    entered, release = threading.Event(), threading.Event()
+    send = sink._send
+
+    def blocked_send(*args: Any) -> None:  # holds the worker inside its first batch
+        entered.set()
+        release.wait(30)
+        send(*args)
+
+    sink._send = blocked_send  # type: ignore[method-assign]
+    stats = service.clock.stats
+
+    def tick(k: int) -> None:  # what the loop does: offer, then account the tick
+        sink.offer(TickRecord(k, k * 0.01, 1e-5 * k, _snapshot(k)))
+        stats.ticks += 1
+        stats.ticks_run += 1
+        stats.record(1e-5 * k, 1e-4 + 1e-6 * k)
+
+    tick(0)
+    assert entered.wait(30), "the worker took the first tick"
+    for k in range(1, 61):
+        tick(k)
+    release.set()
+    sink.close()
+    result = sink.stats()
+    assert (result["offered"], result["dropped"], result["errors"]) == (61, 60 - 8, 0)
+    assert result["rows_per_entity"] == 61 - result["dropped"]
+
+    columns, _ = read_recording(tmp_path / "run.rrd")
+    kept = [0, *range(61 - 8, 61)]  # the first (in the worker) and the newest 8
+    assert columns["drive/fake/position"]["tick"] == kept
+    assert columns["drive/fake/theta/d"]["Scalars:scalars"] == [[-float(k)] for k in kept]
+    assert columns["drive/fake/position"]["Scalars:scalars"][-1] == [6.0, 7.0]
+    # each tick's compute time arrives with the next tick; the last one at close
+    compute = dict(zip(columns["loop/compute"]["tick"], np.array(columns["loop/compute"]["Scalars:scalars"]).ravel()))
+    assert sorted(compute) == sorted({k - 1 for k in kept if k > 0} | {60})
+    assert all(compute[k] == pytest.approx((1e-4 + 1e-6 * k) * 1e6, rel=1e-12) for k in compute)
+    assert columns["drive/fake/verdict"]["StateChange:state"] == [["warming up"], ["settling"]]

@@ -1,0 +1,301 @@
+"""The live dashboard in a real browser: ``pieso-hil run --rerun serve`` and ``pieso-hil view --web``.
+
+Debian's headless ``chromium`` is driven over its DevTools port on 127.0.0.1 (a small stdlib
+WebSocket client below). A plot counts as drawn when the screenshot holds enough pixels of the
+dashboard's series colours; the loading screen has none of them. Screenshots are kept under
+``test-artifacts/``. Without chromium the tests skip, except under CI, where they fail.
+"""
+
+from __future__ import annotations
+
+import base64
+import io
+import json
+import os
+import select
+import shutil
+import signal
+import socket
+import struct
+import subprocess
+import sys
+import tempfile
+import urllib.request
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+from .conftest import REPO
+from .emulator_helpers import wait_until
+from .test_rerun import write_config
+
+pytest.importorskip("rerun", reason="rerun-sdk is not installed (pip install 'rerun-sdk>=0.41')")
+Image = pytest.importorskip("PIL.Image", reason="pillow (a rerun-sdk dependency) is not installed")
+
+from pieso_hil.rerun_layout import COLORS  # noqa: E402
+from pieso_hil.rerun_viewer import free_port  # noqa: E402
+
+ARTIFACTS = REPO / "test-artifacts"
+CHROMIUM_FLAGS = [
+    "--headless",
+    "--no-sandbox",
+    "--disable-gpu",
+    "--enable-unsafe-swiftshader",  # WebGL on the software rasterizer, without a GPU
+    "--disable-quic",
+    "--no-first-run",
+    "--disable-background-networking",
+    "--disable-component-update",
+    "--disable-sync",
+    "--remote-debugging-address=127.0.0.1",
+    "--remote-debugging-port=0",
+    "--window-size=1600,1000",
+]
+# Colours that only a drawn plot puts on screen (the UI's own greys are left out).
+PLOT_COLORS = ["measured", "estimated", "disturbance", "command", "pe_rate", "lateness", "compute"]
+
+
+def _in_ci() -> bool:
+    return os.environ.get("CI", "").lower() not in ("", "0", "false")
+
+
+@pytest.fixture(scope="module")
+def chromium() -> str:
+    path = shutil.which("chromium")
+    if path is None:
+        reason = "chromium is not installed (apt-get install -y chromium; `make test` does it where it may)"
+        if _in_ci():
+            pytest.fail(f"{reason}: CI must run the browser test")
+        pytest.skip(reason)
+    return path
+
+
+# -- a minimal DevTools client ------------------------------------------------------------------
+
+
+class DevTools:
+    """Calls DevTools methods over one WebSocket (RFC 6455 text frames, client-masked)."""
+
+    def __init__(self, ws_url: str, timeout_s: float = 60.0) -> None:
+        host_port, _, path = ws_url.removeprefix("ws://").partition("/")
+        host, _, port = host_port.partition(":")
+        self._sock = socket.create_connection((host, int(port)), timeout=timeout_s)
+        key = base64.b64encode(os.urandom(16)).decode()
+        request = f"GET /{path} HTTP/1.1\r\nHost: {host_port}\r\nUpgrade: websocket\r\nConnection: Upgrade\r\nSec-WebSocket-Key: {key}\r\nSec-WebSocket-Version: 13\r\n\r\n"
+        self._sock.sendall(request.encode())
+        self._buffer = b""
+        while b"\r\n\r\n" not in self._buffer:
+            self._buffer += self._receive()
+        head, _, self._buffer = self._buffer.partition(b"\r\n\r\n")
+        if b" 101 " not in head.split(b"\r\n", 1)[0]:
+            raise ConnectionError(f"DevTools refused the WebSocket: {head[:200]!r}")
+        self._next_id = 0
+        self.console: list[str] = []  # the page's console and log entries, for the artefacts
+
+    def _receive(self) -> bytes:
+        data = self._sock.recv(1 << 20)
+        if not data:
+            raise ConnectionError("DevTools closed the WebSocket")
+        return data
+
+    def _read(self, count: int) -> bytes:
+        while len(self._buffer) < count:
+            self._buffer += self._receive()
+        data, self._buffer = self._buffer[:count], self._buffer[count:]
+        return data
+
+    def _send(self, text: str) -> None:
+        data, mask = text.encode(), os.urandom(4)
+        size = len(data)
+        header = bytes([0x81]) + (bytes([0x80 | size]) if size < 126 else bytes([0x80 | 126]) + struct.pack(">H", size) if size < 1 << 16 else bytes([0x80 | 127]) + struct.pack(">Q", size))
+        masked = (np.frombuffer(data, np.uint8) ^ np.resize(np.frombuffer(mask, np.uint8), size)).tobytes()
+        self._sock.sendall(header + mask + masked)
+
+    def _message(self) -> dict[str, Any]:
+        payload = b""
+        while True:
+            first, second = self._read(2)
+            size = second & 0x7F
+            if size == 126:
+                size = struct.unpack(">H", self._read(2))[0]
+            elif size == 127:
+                size = struct.unpack(">Q", self._read(8))[0]
+            payload += self._read(size)
+            if first & 0x80:  # final fragment
+                return json.loads(payload)
+
+    def call(self, method: str, **params: Any) -> dict[str, Any]:
+        self._next_id += 1
+        self._send(json.dumps({"id": self._next_id, "method": method, "params": params}))
+        while True:  # events arrive in between; only our reply counts
+            message = self._message()
+            if message.get("method") == "Runtime.consoleAPICalled":
+                self.console.append(" ".join(str(a.get("value", a.get("description", ""))) for a in message["params"]["args"]))
+            elif message.get("method") == "Log.entryAdded":
+                self.console.append(f"{message['params']['entry']['level']}: {message['params']['entry']['text']}")
+            if message.get("id") == self._next_id:
+                if "error" in message:
+                    raise RuntimeError(f"{method}: {message['error']}")
+                return message["result"]
+
+    def close(self) -> None:
+        self._sock.close()
+
+
+@pytest.fixture(scope="module")
+def browser(chromium: str) -> Iterator[DevTools]:
+    """One headless chromium with a fresh profile; its first page over DevTools."""
+    profile = tempfile.mkdtemp(prefix="pieso-chromium-")
+    log = open(Path(profile) / "chromium.log", "wb")
+    process = subprocess.Popen([chromium, *CHROMIUM_FLAGS, f"--user-data-dir={profile}", "about:blank"], stdout=log, stderr=log, stdin=subprocess.DEVNULL, start_new_session=True)
+    try:
+        port_file = Path(profile) / "DevToolsActivePort"
+        text = wait_until(lambda: port_file.exists() and port_file.read_text().strip(), 60, 0.05, what="chromium's DevTools port")
+        port = int(text.split()[0])
+        targets = json.load(urllib.request.urlopen(f"http://127.0.0.1:{port}/json/list", timeout=10))
+        page = next(t for t in targets if t["type"] == "page")
+        tools = DevTools(page["webSocketDebuggerUrl"])
+        for domain in ("Page", "Runtime", "Log"):
+            tools.call(f"{domain}.enable")
+        yield tools
+        tools.close()
+    finally:
+        os.killpg(process.pid, signal.SIGTERM)
+        process.wait(20)
+        log.close()
+        shutil.rmtree(profile, ignore_errors=True)
+
+
+def _colour_counts(png: bytes, tolerance: int = 12) -> dict[str, int]:
+    pixels = np.asarray(Image.open(io.BytesIO(png)).convert("RGB")).reshape(-1, 3).astype(int)
+    return {name: int(np.sum(np.all(np.abs(pixels - COLORS[name]) <= tolerance, axis=1))) for name in PLOT_COLORS}
+
+
+def screenshot_of_plots(tools: DevTools, url: str, artifact: Path, server: subprocess.Popen[bytes], timeout_s: float = 60.0) -> dict[str, int]:
+    """Open ``url``, wait for the viewer's canvas and then for the plots while ``server`` runs; keep the screenshot."""
+    tools.call("Page.navigate", url=url)
+    ready = "document.readyState === 'complete' && document.querySelector('canvas') !== null"
+    wait_until(lambda: tools.call("Runtime.evaluate", expression=ready, returnByValue=True)["result"].get("value"), timeout_s, 0.1, what="the viewer's page")
+    shot: dict[str, Any] = {}
+
+    def plotted() -> bool:
+        assert server.poll() is None, f"the process serving the data exited with {server.returncode}"
+        shot["png"] = base64.b64decode(tools.call("Page.captureScreenshot", format="png")["data"])
+        shot["counts"] = _colour_counts(shot["png"])
+        return sum(count >= 200 for count in shot["counts"].values()) >= 6
+
+    try:
+        wait_until(plotted, timeout_s, 0.5, what="the plots to be drawn")
+    finally:
+        if "png" in shot:
+            ARTIFACTS.mkdir(exist_ok=True)
+            artifact.write_bytes(shot["png"])
+            artifact.with_suffix(".console.txt").write_text("\n".join(tools.console) + "\n")
+            tools.console.clear()
+    return shot["counts"]
+
+
+# -- the tests ----------------------------------------------------------------------------------
+
+
+def _listening(port: int) -> list[str]:
+    """Local addresses (hex, as /proc/net/tcp{,6} spells them) listening on ``port``."""
+    found = []
+    for table in ("/proc/net/tcp", "/proc/net/tcp6"):
+        for line in Path(table).read_text().splitlines()[1:]:
+            local, state = line.split()[1], line.split()[3]
+            address, _, hex_port = local.partition(":")
+            if state == "0A" and int(hex_port, 16) == port:
+                found.append(address)
+    return found
+
+
+class _Lines:
+    """Lines of a child's stdout, read without blocking past a deadline."""
+
+    def __init__(self, process: subprocess.Popen[bytes]) -> None:
+        self.process, self.text = process, b""
+
+    def wait_for(self, needle: bytes, timeout_s: float) -> bytes:
+        def found() -> bytes | None:
+            assert self.process.stdout is not None
+            while select.select([self.process.stdout], [], [], 0)[0]:
+                chunk = os.read(self.process.stdout.fileno(), 65536)
+                if not chunk:
+                    break
+                self.text += chunk
+            for line in self.text.splitlines():
+                if needle in line:
+                    return line
+            assert self.process.poll() is None, f"exited with {self.process.returncode}: {self.text.decode()[-2000:]}"
+            return None
+
+        return wait_until(found, timeout_s, 0.05, what=needle.decode())
+
+    def rest(self) -> str:
+        """Everything the child wrote, once it has exited."""
+        assert self.process.stdout is not None
+        self.text += self.process.stdout.read()
+        return self.text.decode(errors="replace")
+
+
+def _child_env() -> dict[str, str]:
+    # CI=1 keeps the rerun CLI's analytics off in the children only (this test reads CI itself)
+    return {**os.environ, "PYTHONUNBUFFERED": "1", "CI": "1"}
+
+
+@pytest.fixture(scope="module")
+def served_run(tmp_path_factory: pytest.TempPathFactory, browser: DevTools) -> Iterator[dict[str, Any]]:
+    """A live run with ``--rerun serve --rerun save``, stopped with SIGINT once the browser has seen it."""
+    directory = tmp_path_factory.mktemp("served")
+    grpc_port, web_port = free_port(), free_port()
+    config = write_config(directory, "rr-test-serve", {"grpc_port": grpc_port, "web_port": web_port}, slow_machine=True)
+    command = [sys.executable, "-m", "pieso_hil", "run", str(config), "--duration", "300", "--out", str(directory / "runs"), "--rerun", "serve", "--rerun", "save"]
+    process = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, cwd=REPO, env=_child_env(), start_new_session=True)
+    lines = _Lines(process)
+    try:
+        line = lines.wait_for(b"rerun: web viewer at ", 60)
+        yield {"process": process, "lines": lines, "url": line.decode().split(" at ", 1)[1].strip(), "ports": (grpc_port, web_port), "directory": directory}
+    finally:
+        if process.poll() is None:
+            os.killpg(process.pid, signal.SIGINT)
+            process.wait(60)
+
+
+def test_the_served_dashboard_draws_its_plots_in_chromium(served_run: dict[str, Any], browser: DevTools) -> None:
+    grpc_port, web_port = served_run["ports"]
+    assert served_run["url"] == f"http://127.0.0.1:{web_port}/?url=rerun%2Bhttp%3A%2F%2F127.0.0.1%3A{grpc_port}%2Fproxy"
+    # both servers listen on loopback only
+    assert _listening(grpc_port) == ["0100007F"] and _listening(web_port) == ["0100007F"]
+    counts = screenshot_of_plots(browser, served_run["url"], ARTIFACTS / "rerun-serve.png", served_run["process"])
+    assert counts["measured"] >= 200 and counts["estimated"] >= 200, counts
+
+    process = served_run["process"]
+    os.killpg(process.pid, signal.SIGINT)  # the service stops cleanly on SIGINT and writes its results
+    code = process.wait(60)
+    assert code == 130, served_run["lines"].rest()[-3000:]
+    (run_dir,) = (served_run["directory"] / "runs").iterdir()
+    sink = json.loads((run_dir / "run.json").read_text())["sinks"]["rerun"]
+    assert sink["modes"] == ["save", "serve"] and sink["errors"] == 0 and sink["url"] == served_run["url"]
+    assert (run_dir / "run.rrd").stat().st_size > 0
+    served_run["run_dir"] = run_dir
+
+
+def test_view_serves_a_saved_run_to_chromium(served_run: dict[str, Any], browser: DevTools) -> None:
+    run_dir = served_run.get("run_dir")
+    if run_dir is None:
+        pytest.fail("the served run did not finish (see the test before)")
+    web_port, grpc_port = free_port(), free_port()
+    command = [sys.executable, "-m", "pieso_hil", "view", str(run_dir), "--web", "--port", str(web_port), "--grpc-port", str(grpc_port)]
+    process = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, cwd=REPO, env=_child_env(), start_new_session=True)
+    try:
+        line = _Lines(process).wait_for(b"web viewer at ", 60).decode()
+        url = line.split(" at ", 1)[1].split(" (", 1)[0]
+        assert _listening(web_port) == ["0100007F"] and _listening(grpc_port) == ["0100007F"]
+        counts = screenshot_of_plots(browser, url, ARTIFACTS / "rerun-view.png", process)
+        assert counts["measured"] >= 200, counts
+    finally:
+        os.killpg(process.pid, signal.SIGINT)
+        process.wait(30)

@@ -10,13 +10,22 @@ from pieso_hil.config import RunConfig, load_config
 from pieso_hil.service import Service
 
 
-def run_service(duration_s: float, rate_hz: float = 100.0, channel: str = "bench-tick") -> dict[str, Any]:
+def run_service(duration_s: float, rate_hz: float = 100.0, channel: str = "bench-tick", sinks: tuple[str, ...] = ()) -> dict[str, Any]:
+    """A demo run with the given sinks on (``rerun``: save; ``zenoh``: the loopback peer)."""
+    from pieso_hil.sinks.rerun_config import RerunSinkConfig
+    from pieso_hil.sinks.zenoh_config import ZenohSinkConfig
+
     config = load_config("configs/pme1r_demo.yaml", RunConfig)
+    sink_update: dict[str, Any] = {"status_line": "off"}
+    if "rerun" in sinks:
+        sink_update["rerun"] = RerunSinkConfig.from_cli(["save"], None)
+    if "zenoh" in sinks:
+        sink_update["zenoh"] = ZenohSinkConfig()
     config = config.model_copy(
         update={
             "bus": {**config.bus, "channel": channel},
             "loop": config.loop.model_copy(update={"rate_hz": rate_hz}),
-            "sinks": config.sinks.model_copy(update={"status_line": "off"}),
+            "sinks": config.sinks.model_copy(update=sink_update),
         }
     )
     with tempfile.TemporaryDirectory() as out:
@@ -25,9 +34,15 @@ def run_service(duration_s: float, rate_hz: float = 100.0, channel: str = "bench
 
 
 def main(duration_s: float = 60.0) -> dict[str, Any]:
-    loop = run_service(duration_s)
-    print(f"Service tick at 100 Hz for {duration_s:g} s (drain, decode, observer, excitation, encode, send; emulator in-process)")
-    print(f"  tick compute   p50 {loop['compute_p50_us']:7.0f} us   p99 {loop['compute_p99_us']:7.0f} us   (target: p50 <= 200 us)")
-    print(f"  wake lateness  p50 {loop['lateness_p50_us']:7.0f} us   p99 {loop['lateness_p99_us']:7.0f} us")
-    print(f"  ticks {loop['ticks']}, overruns {loop['overruns']}, missed deadlines {loop['missed_deadlines']} ({loop['reason']})")
-    return loop
+    print(f"Service tick at 100 Hz, {duration_s:g} s each (drain, decode, observer, excitation, encode, send,")
+    print("  sink hand-off; CAN log and trajectory recording always on; emulator in-process)")
+    results: dict[str, Any] = {}
+    for name, sinks in (("no live sinks", ()), ("rerun save", ("rerun",)), ("every sink (rerun save, zenoh)", ("rerun", "zenoh"))):
+        loop = run_service(duration_s, sinks=sinks)
+        results[name] = loop
+        print(f"  {name:<31} tick CPU p50 {loop['tick_cpu_p50_us']:4.0f} us  p99 {loop['tick_cpu_p99_us']:5.0f} us | wall p50 {loop['compute_p50_us']:4.0f} us  p99 {loop['compute_p99_us']:6.0f} us | lateness p50 {loop['lateness_p50_us']:4.0f} us"
+              f"  p99 {loop['lateness_p99_us']:6.0f} us | ticks {loop['ticks']} overruns {loop['overruns']} missed {loop['missed_deadlines']} ({loop['reason']})")
+    print("  (target: tick p50 <= 200 us; the Rerun sink adds <= 50 us at the median. Wall time includes")
+    print("   waiting for the GIL, held meanwhile by the emulator's physics thread in the same process)")
+    results["ticks"] = results["no live sinks"]["ticks"]
+    return results

@@ -40,19 +40,27 @@ class ExcitationMonitor:
         k = len(gamma)
         self._information = np.zeros((k, k))
         self._weighted = np.empty(k)
+        self._outer = np.empty((k, k))
+        self._decay, self._decay_dt = 1.0, -1.0
         self._elapsed = 0.0
         self._rate: float | None = 0.0
 
     def update(self, psi: np.ndarray, dt: float) -> None:
-        if not (math.isfinite(float(psi @ psi)) and dt > 0):
+        weighted = self._weighted
+        np.multiply(self._sqrt_gamma, psi, out=weighted)
+        norm = float(weighted @ weighted)  # psi Gamma psi^T
+        if not (math.isfinite(norm) and dt > 0):
             return  # a diverging estimate is the observer's to report, not a measure of excitation
-        np.multiply(self._sqrt_gamma, psi, out=self._weighted)
         weight = dt
         if self._normalization is not None:
             max_rate, floor = self._normalization
-            weight *= max_rate / (floor + float(psi @ (self._gamma * psi)))
-        self._information *= math.exp(-dt / self.window_s)
-        self._information += weight * np.outer(self._weighted, self._weighted)
+            weight *= max_rate / (floor + norm)
+        if dt != self._decay_dt:
+            self._decay, self._decay_dt = math.exp(-dt / self.window_s), dt
+        self._information *= self._decay
+        np.outer(weighted, weighted, out=self._outer)
+        self._outer *= weight
+        self._information += self._outer
         self._elapsed += dt
         self._rate = None
 

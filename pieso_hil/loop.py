@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import gc
 import logging
+import math
 import os
 import time
 from collections.abc import Callable
@@ -33,17 +34,20 @@ class LoopStats:
     missed_deadlines: int = 0  # skipped because the loop was too far behind
     overruns: int = 0  # work ended after the next deadline
     lateness_s: list[float] = field(default_factory=list)  # bounded reservoir, see record()
-    compute_s: list[float] = field(default_factory=list)
+    compute_s: list[float] = field(default_factory=list)  # wall time from wake-up to done
+    cpu_s: list[float] = field(default_factory=list)  # the loop thread's own CPU time in the tick
     _capacity: int = 100_000
 
-    def record(self, lateness: float, compute: float) -> None:
+    def record(self, lateness: float, compute: float, cpu: float = math.nan) -> None:
         if len(self.lateness_s) < self._capacity:
             self.lateness_s.append(lateness)
             self.compute_s.append(compute)
-        else:  # keep a uniform sample of a long run without growing
+            self.cpu_s.append(cpu)
+        else:  # the most recent _capacity ticks, without growing
             index = self.ticks_run % self._capacity
             self.lateness_s[index] = lateness
             self.compute_s[index] = compute
+            self.cpu_s[index] = cpu
 
     def summary(self) -> dict[str, float | int]:
         def quantiles(values: list[float]) -> tuple[float, float, float]:
@@ -54,6 +58,7 @@ class LoopStats:
 
         late50, late99, late_max = quantiles(self.lateness_s)
         comp50, comp99, comp_max = quantiles(self.compute_s)
+        cpu50, cpu99, _ = quantiles([v for v in self.cpu_s if v == v])
         return {
             "period_s": self.period_s,
             "ticks": self.ticks,
@@ -66,6 +71,9 @@ class LoopStats:
             "compute_p50_us": comp50 * 1e6,
             "compute_p99_us": comp99 * 1e6,
             "compute_max_us": comp_max * 1e6,
+            # wall time includes waiting for other threads (GIL) and the OS; CPU time is the tick's own work
+            "tick_cpu_p50_us": cpu50 * 1e6,
+            "tick_cpu_p99_us": cpu99 * 1e6,
         }
 
 
@@ -89,6 +97,7 @@ class DeadlineClock:
         self._start = 0.0
         self._index = 0
         self._tick_started = 0.0
+        self._tick_cpu_started = 0.0
 
     def start(self) -> float:
         self._start = self._now()
@@ -111,6 +120,7 @@ class DeadlineClock:
             self.stats.ticks += behind
             self._index += behind
         self._tick_started = now
+        self._tick_cpu_started = time.thread_time()
         return now - self.deadline
 
     def done(self, lateness: float) -> None:
@@ -119,7 +129,7 @@ class DeadlineClock:
         stats = self.stats
         stats.ticks += 1
         stats.ticks_run += 1
-        stats.record(lateness, now - self._tick_started)
+        stats.record(lateness, now - self._tick_started, time.thread_time() - self._tick_cpu_started)
         self._index += 1
         if now > self.deadline:
             stats.overruns += 1

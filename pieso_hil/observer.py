@@ -175,10 +175,8 @@ class PIESO:
 
     @property
     def regressor_row(self) -> np.ndarray:
-        """``psi(t, x_hat, u)`` at the last corrected estimate (a read-only view)."""
-        view = self._psi.view()
-        view.flags.writeable = False
-        return view
+        """``psi(t, x_hat, u)`` at the last corrected estimate: the observer's own buffer, do not write."""
+        return self._psi
 
     @property
     def adapting(self) -> bool:

@@ -347,6 +347,13 @@ class RunConfig(StrictModel):
             raise ValueError(f"excitation.position_window {list(guard)} must lie inside safety.position_window {list(window)} rad")
         if self.emulator is not None and self.bus.get("interface") != "virtual":
             raise ValueError("emulator: the in-process emulator needs bus.interface 'virtual' (run pieso-sim for other buses)")
+        if self.emulator is not None and self.emulator.config is not None:
+            from sim.config import load_emulator_config  # the emulator's own validation, before any bus opens
+
+            try:
+                load_emulator_config(self.emulator.config)
+            except ConfigError as error:
+                raise ValueError(f"emulator.config: {error}") from None
         return self
 
     @property

@@ -18,6 +18,7 @@ import signal
 import sys
 import threading
 import time
+import traceback
 from dataclasses import dataclass, field
 from pathlib import Path
 from types import FrameType
@@ -156,6 +157,7 @@ class Service:
         self._commands_sent = 0
         self._last_counter = 0
         self._warnings: list[str] = []
+        self._traceback: str | None = None
         self.true_parameters: tuple[float, ...] | None = None
         self.sinks: list[Any] = []
         self._tick_sinks: list[Any] = []
@@ -205,7 +207,7 @@ class Service:
         except ObserverDiverged as error:
             self.safety.report(self._t(), "observer_diverged", str(error))
         except Exception as error:  # the motor is stopped below whatever happened
-            log.exception("run failed")
+            self._traceback = traceback.format_exc()  # for run.json: the user sees one line
             self.safety.report(self._t(), "exception", f"{type(error).__name__}: {error}")
         finally:
             self._shutdown()
@@ -475,6 +477,7 @@ class Service:
             "emulator": self.emulator.stats_dict() if self.emulator is not None else None,
             "sinks": {getattr(sink, "name", str(i)): sink.stats() for i, sink in enumerate(self.sinks)},
             "warnings": self._warnings,
+            "traceback": self._traceback,
             "versions": dict(versions()),
         }
 

@@ -1,8 +1,9 @@
 """The drive interface every protocol module implements, and its ros2_control-like lifecycle.
 
 ``UNCONFIGURED --configure--> INACTIVE --activate--> ACTIVE --deactivate--> INACTIVE --close--> CLOSED``.
-A drive that reports a fault, or a bus that fails while ACTIVE, moves the drive to ``FAULT``: commands
-are refused there and ``deactivate()`` brings it back to ``INACTIVE``. Units: rad, rad/s, s, and the
+A drive that reports a fault (or a receive that fails) while ACTIVE moves it to ``FAULT``: commands
+are refused there and ``deactivate()`` brings it back to ``INACTIVE``. A failed send raises
+:class:`BusError` and leaves the drive ACTIVE: the caller counts and decides. Units: rad, rad/s, s, and the
 protocol's input unit (``V`` or ``Nm``).
 """
 
@@ -147,6 +148,7 @@ class Drive(ABC):
         self.last_error: str | None = None
         self.last_command: float | None = None
         self.frames_sent = 0  # every frame this drive put on the bus
+        self.send_failures = 0
 
     # --- properties ---------------------------------------------------------------------------
     @property
@@ -336,9 +338,10 @@ class Drive(ABC):
         try:
             self._bus.send(frame)
         except Exception as error:  # noqa: BLE001 - backends raise CanError, OSError, or their own
+            # the drive stays ACTIVE: the caller counts failed sends and decides (safety.max_send_failures);
+            # meanwhile the drive holds its last input and its own watchdog bounds how long
             self.last_error = f"send 0x{frame.arbitration_id:x}: {type(error).__name__}: {error}"
-            if self._state is Lifecycle.ACTIVE:
-                self._state = Lifecycle.FAULT
+            self.send_failures += 1
             raise BusError(self.last_error) from error
         self.frames_sent += 1
         if self.frame_tap is not None:
@@ -377,6 +380,7 @@ class Drive(ABC):
         if message is None:
             return False
         if self.frame_tap is not None:
+            message.is_rx = True  # socketcan marks frames of other local processes as sent (MSG_DONTROUTE)
             self.frame_tap(message)
         self._handle(message, host_time(message, time.monotonic(), time.time()))
         return True

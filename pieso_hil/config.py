@@ -197,6 +197,7 @@ class DriveConfig(StrictModel):
     node_id: Annotated[int, Field(ge=0, le=63)] = 1
     input_limit: Positive = Field(10.0, description="largest |command| the drive accepts, V (pme1r) or Nm (odrive)")
     sample_period_s: Annotated[float, Field(gt=0, le=1.0, allow_inf_nan=False)] = Field(0.01, description="the drive's feedback period")
+    activate_timeout_s: Annotated[float, Field(gt=0, le=60.0, allow_inf_nan=False)] = Field(1.0, description="wait this long for the drive to report enabled")
 
 
 class RunObserverConfig(ObserverConfig):

@@ -49,31 +49,34 @@ class LoopStats:
             self.compute_s[index] = compute
             self.cpu_s[index] = cpu
 
-    def summary(self) -> dict[str, float | int]:
-        def quantiles(values: list[float]) -> tuple[float, float, float]:
+    def summary(self) -> dict[str, float | int | None]:
+        """Counts and p50/p99/max in us (None before the first tick: JSON has no NaN)."""
+
+        def quantiles(values: list[float]) -> tuple[float | None, float | None, float | None]:
+            values = [v for v in values if v == v]
             if not values:
-                return (float("nan"),) * 3
+                return None, None, None
             p50, p99 = np.percentile(values, [50, 99])
-            return float(p50), float(p99), float(np.max(values))
+            return float(p50) * 1e6, float(p99) * 1e6, float(np.max(values)) * 1e6
 
         late50, late99, late_max = quantiles(self.lateness_s)
         comp50, comp99, comp_max = quantiles(self.compute_s)
-        cpu50, cpu99, _ = quantiles([v for v in self.cpu_s if v == v])
+        cpu50, cpu99, _ = quantiles(self.cpu_s)
         return {
             "period_s": self.period_s,
             "ticks": self.ticks,
             "ticks_run": self.ticks_run,
             "missed_deadlines": self.missed_deadlines,
             "overruns": self.overruns,
-            "lateness_p50_us": late50 * 1e6,
-            "lateness_p99_us": late99 * 1e6,
-            "lateness_max_us": late_max * 1e6,
-            "compute_p50_us": comp50 * 1e6,
-            "compute_p99_us": comp99 * 1e6,
-            "compute_max_us": comp_max * 1e6,
+            "lateness_p50_us": late50,
+            "lateness_p99_us": late99,
+            "lateness_max_us": late_max,
+            "compute_p50_us": comp50,
+            "compute_p99_us": comp99,
+            "compute_max_us": comp_max,
             # wall time includes waiting for other threads (GIL) and the OS; CPU time is the tick's own work
-            "tick_cpu_p50_us": cpu50 * 1e6,
-            "tick_cpu_p99_us": cpu99 * 1e6,
+            "tick_cpu_p50_us": cpu50,
+            "tick_cpu_p99_us": cpu99,
         }
 
 

@@ -26,7 +26,7 @@ from typing import Any
 
 import numpy as np
 
-from drivers.base import CommandRefused, Lifecycle
+from drivers.base import BusError, CommandRefused, Lifecycle
 
 from .config import RunConfig
 from .excitation import Excitation, ExcitationSettings
@@ -118,9 +118,10 @@ def drive_for(config: RunConfig, bus: Any = None) -> Any:
 
     drive = config.drive
     bus_config = dict(config.bus) if bus is None else None
+    common = {"bus": bus, "node_id": drive.node_id, "sample_period": drive.sample_period_s, "activate_timeout": drive.activate_timeout_s}
     if drive.protocol == "pme1r":
-        return PME1RDrive(bus_config, bus=bus, node_id=drive.node_id, input_limit=drive.input_limit, sample_period=drive.sample_period_s)
-    return ODriveDrive(bus_config, bus=bus, node_id=drive.node_id, torque_limit=drive.input_limit, sample_period=drive.sample_period_s)
+        return PME1RDrive(bus_config, input_limit=drive.input_limit, **common)
+    return ODriveDrive(bus_config, torque_limit=drive.input_limit, **common)
 
 
 class Service:
@@ -279,7 +280,12 @@ class Service:
             if self._stop_reason is not None:
                 break
             t = self._t()
-            result = drive.read()
+            try:
+                result = drive.read()
+            except BusError as error:  # the interface went down, the adapter vanished
+                safety.report(t, "bus_error", str(error))
+                clock.done(lateness)
+                break
             self._count(result)
             now = time.monotonic()
             fault = safety.check_drive(t, result.drive_fault)

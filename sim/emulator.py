@@ -174,10 +174,15 @@ class Emulator:
 
     def _receive_all(self, timeout: float) -> list[can.Message]:
         frames: list[can.Message] = []
-        frame = self.bus.recv(timeout)
-        while frame is not None and len(frames) < 1000:
-            frames.append(frame)
-            frame = self.bus.recv(0.0)
+        try:
+            frame = self.bus.recv(timeout)
+            while frame is not None and len(frames) < 1000:
+                frames.append(frame)
+                frame = self.bus.recv(0.0)
+        except (can.CanError, OSError):
+            # an interface that went down: a drive keeps running (its watchdog acts), so does this
+            if not frames and timeout > 0:
+                self._stop.wait(min(timeout, 0.01))
         return frames
 
     def _next_event(self) -> float:

@@ -186,7 +186,7 @@ def test_deactivate_on_a_dead_bus_reports_and_does_not_raise() -> None:
         bus.shutdown()
         with pytest.raises(BusError):
             drive.command(1.0)
-        assert drive.state is Lifecycle.FAULT
+        assert drive.state is Lifecycle.ACTIVE and drive.send_failures == 1  # the caller counts
         assert drive.deactivate() is False and drive.last_error
         drive.close()
         assert drive.state is Lifecycle.CLOSED

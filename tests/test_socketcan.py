@@ -1,0 +1,446 @@
+"""Over a real kernel vcan0 with python-can's socketcan interface: ``pieso-sim`` as its own process,
+the PME1R and ODrive drivers, the kernel's receive filters, receive timestamps, error frames, a
+full transmit queue and a downed interface, ``pieso-hil run`` and ``replay``.
+
+Marked ``socketcan``; each skips itself where vcan0 is absent (``make test`` here). Natively:
+``sudo ip link add dev vcan0 type vcan && sudo ip link set up vcan0``, then
+``.venv/bin/python -m pytest -m socketcan tests``; without kernel CAN, ``tools/vcan-lane`` runs them
+in a QEMU guest (README, "Real SocketCAN"). Tests that change the interface (qdisc, link state) need root.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import subprocess
+import time
+from collections.abc import Callable, Iterator
+from pathlib import Path
+from typing import Any
+
+import can
+import pytest
+import yaml
+
+from drivers.base import BusError, CommandRefused, Lifecycle, ReadResult, host_time
+from drivers.bus import open_bus
+from drivers.odrive import AxisState, ODriveDrive, ODriveError
+from drivers.pme1r import PME1RDrive, PME1RFault, PME1RState
+from sim.emulator import ControlCodec
+from tests.conftest import CONFIGS, REPO
+from tests.emulator_helpers import wait_until
+from tests.socketcan_helpers import (
+    BIN,
+    CHANNEL,
+    START_TIMEOUT,
+    SimProcess,
+    emulator_config,
+    guest_run_configs,
+    have_vcan,
+    ip_link,
+    pieso_hil,
+    readable,
+    run_folder,
+    sim_process,
+    transmit_queue_full,
+    vcan_bus,
+)
+
+#: tools/vcan-lane sets PIESO_REQUIRE_VCAN=1: there a missing vcan0 fails these tests, never skips them
+needs_vcan = pytest.mark.skipif(not have_vcan() and not os.environ.get("PIESO_REQUIRE_VCAN"), reason=f"no SocketCAN {CHANNEL} (kernel without CAN or interface absent)")
+socketcan = [pytest.mark.socketcan, needs_vcan]
+
+DOC = REPO / "README.md"
+SIM_CONFIG = CONFIGS / "emulator" / "pme1r_vcan.yaml"
+RUN_CONFIG = CONFIGS / "pme1r_vcan.yaml"
+FEEDBACK, HEARTBEAT = 0x181, 0x701  # node 1
+TICK = 0.01  # s, the host's command period in the driver tests (the drive's 100 Hz)
+#: once pieso-sim printed "started", its frames flow within a second, even in the guest
+FEEDBACK_TIMEOUT = 20.0
+MAX_SEND_FAILURES = 3  # the default of safety.max_send_failures
+
+
+def shipped_bus() -> dict[str, Any]:
+    """The ``bus`` section of configs/pme1r_vcan.yaml (socketcan, vcan0, the drive's kernel filters)."""
+    return dict(yaml.safe_load(RUN_CONFIG.read_text())["bus"])
+
+
+def feed(drive: Any, u: float | None, until: Callable[[ReadResult], Any], timeout: float, what: str) -> Any:
+    """Every ``TICK``: read, then command ``u`` (None: read only), until ``until(result)`` is truthy.
+
+    The time-out's message names ``what`` and the drive's state and newest heartbeat.
+    """
+    deadline = time.monotonic() + timeout
+    next_tick = time.monotonic()
+    while True:
+        result = drive.read()
+        found = until(result)
+        if found:
+            return found
+        if time.monotonic() > deadline:
+            raise AssertionError(f"timed out after {timeout} s waiting for {what} (drive {drive.state.name}, heartbeat {drive.heartbeat})")
+        if u is not None:
+            drive.command(u)
+        next_tick += TICK
+        time.sleep(max(0.0, next_tick - time.monotonic()))  # the host's tick period, not synchronisation
+
+
+def activate(drive: Any) -> None:
+    """Configure (if needed), wait for feedback, clear faults a previous test latched, activate."""
+    if drive.state is Lifecycle.UNCONFIGURED:
+        drive.configure()
+    feed(drive, None, lambda r: r.feedback is not None and drive.heartbeat is not None, FEEDBACK_TIMEOUT, "feedback and a heartbeat")
+    if drive.heartbeat["Faults"] if "Faults" in drive.heartbeat else drive.heartbeat["Axis_Error"]:
+        drive.clear_faults()
+        feed(drive, None, lambda r: drive.heartbeat is not None and r.drive_fault == 0, 10.0, "faults cleared")
+    drive.activate()
+    assert drive.state is Lifecycle.ACTIVE
+
+
+# --- the PME1R driver against pieso-sim --config configs/emulator/pme1r_vcan.yaml ------------
+
+
+@pytest.fixture(scope="class")
+def pme1r_sim(tmp_path_factory: pytest.TempPathFactory) -> Iterator[SimProcess]:
+    """The shipped emulator config, unchanged, as its own process for the whole class."""
+    with sim_process(SIM_CONFIG, tmp_path_factory.mktemp("sim") / "pieso-sim.log") as sim:
+        yield sim
+    assert sim.returncode == 0 and sim.stats["commands_flagged"] == 0, sim.stats
+
+
+@pytest.fixture
+def drive(pme1r_sim: SimProcess) -> Iterator[PME1RDrive]:
+    """A PME1R driver on node 1 with the shipped bus config (kernel filters 0x181, 0x701)."""
+    drive = PME1RDrive(shipped_bus(), node_id=1, activate_timeout=5.0)
+    frames: list[can.Message] = []
+    drive.frame_tap = frames.append
+    drive.tapped = frames  # type: ignore[attr-defined]
+    yield drive
+    drive.close()
+
+
+@pytest.fixture
+def wire() -> Iterator[can.BusABC]:
+    """An unfiltered socketcan bus on vcan0 (sees every frame, sends the test's own)."""
+    bus = can.Bus(interface="socketcan", channel=CHANNEL)
+    yield bus
+    bus.shutdown()
+
+
+@pytest.mark.socketcan
+@needs_vcan
+class TestPME1ROverVcan:
+    def test_lifecycle_feedback_and_commands(self, drive: PME1RDrive) -> None:
+        with pytest.raises(CommandRefused):
+            drive.command(0.5)  # UNCONFIGURED
+        drive.configure()
+        assert drive.state is Lifecycle.INACTIVE
+        with pytest.raises(CommandRefused):
+            drive.command(0.5)  # INACTIVE: feedback readable, no motion
+        first = feed(drive, None, lambda r: r.feedback, FEEDBACK_TIMEOUT, "feedback")
+        activate(drive)
+        totals = {"new": 0, "lost": 0, "repeated": 0, "rejected": 0}
+
+        def moving(result: ReadResult) -> bool:
+            for key in totals:
+                totals[key] += getattr(result, f"{key}_samples" if key != "rejected" else "rejected_frames")
+            hb = drive.heartbeat
+            return bool(result.feedback and result.feedback.velocity > 5.0 and hb and hb["AppliedVoltage"] == pytest.approx(1.0))
+
+        feed(drive, 1.0, moving, 20.0, "velocity > 5 rad/s at 1 V applied")
+        assert drive.last_command == 1.0
+        newest = drive.read().feedback or first
+        assert newest.counter > first.counter and newest.position > first.position
+        assert totals["new"] > 0 and totals["repeated"] == 0 and totals["rejected"] == 0 and totals["lost"] == 0
+        assert drive.deactivate() is True and drive.state is Lifecycle.INACTIVE
+        feed(drive, None, lambda r: drive.heartbeat["State"] == PME1RState.DISABLED and drive.heartbeat["AppliedVoltage"] == 0.0
+             and drive.heartbeat["Faults"] == 0, 10.0, "the heartbeat reporting DISABLED at 0 V")
+        drive.close()
+        assert drive.state is Lifecycle.CLOSED
+
+    def test_kernel_filters_deliver_only_the_drives_ids(self, drive: PME1RDrive, wire: can.BusABC) -> None:
+        # a bus filtered for node 5, which nobody serves: node 1's traffic and 300 frames of near
+        # ids never make its socket readable, so python-can never sees them
+        node5 = open_bus(vcan_bus(can_filters=[{"can_id": 0x185, "can_mask": 0x7FF, "extended": False},
+                                               {"can_id": 0x705, "can_mask": 0x7FF, "extended": False}]))
+        try:
+            others = [0x184, 0x186, 0x105, 0x385, 0x705 | 0x800]  # the last is 0x705 with an 11-bit overflow
+            for i in range(300):
+                arbitration_id = others[i % len(others)]
+                wire.send(can.Message(arbitration_id=arbitration_id, is_extended_id=arbitration_id > 0x7FF, data=bytes(8)))
+            assert wait_until(lambda: wire.recv(0.5), START_TIMEOUT, what="node 1's frames on the wire").arbitration_id != 0x185
+            assert not readable(node5.fileno(), 1.0), "a frame of another id reached the filtered socket"
+            wire.send(can.Message(arbitration_id=0x185, is_extended_id=False, data=bytes(8)))
+            assert readable(node5.fileno(), 10.0)
+            received = node5.recv(0.0)
+            assert received is not None and received.arbitration_id == 0x185 and node5.recv(0.5) is None
+        finally:
+            node5.shutdown()
+        # the driver's own filters: while others flood, it receives only 0x181 and 0x701
+        drive.configure()
+        seen_on_wire: set[int] = set()
+        flood = [0x182, 0x201, 0x061, 0x700]
+
+        def enough(result: ReadResult) -> bool:
+            wire.send(can.Message(arbitration_id=flood[len(drive.tapped) % 4], is_extended_id=False, data=bytes(8)))
+            while (frame := wire.recv(0.0)) is not None:
+                seen_on_wire.add(frame.arbitration_id)
+            ids = {f.arbitration_id for f in drive.tapped}
+            return {FEEDBACK, HEARTBEAT} <= ids and 0x1F5E1001 in seen_on_wire
+
+        feed(drive, None, enough, FEEDBACK_TIMEOUT, "feedback, heartbeat and the emulator's SimStatus")
+        assert drive.frames_sent == 0  # configured only: every tapped frame was received
+        assert {f.arbitration_id for f in drive.tapped} == {FEEDBACK, HEARTBEAT}
+        assert not any(f.is_extended_id for f in drive.tapped)
+
+    def test_kernel_receive_timestamps_are_the_sample_times_reception(self, drive: PME1RDrive) -> None:
+        drive.configure()
+        feed(drive, None, lambda r: r.feedback, FEEDBACK_TIMEOUT, "feedback")
+        drive.tapped.clear()
+        held = time.monotonic()
+        time.sleep(0.5)  # the stimulus: frames wait in the socket for 0.5 s before one drain
+        drained_at = time.monotonic()
+        result = drive.read()
+        samples = list(result.samples)
+        assert len(samples) >= 20 and result.lost_samples == 0
+        received = [s.received_at for s in samples]
+        # a drain-time stamp would give every sample the same time; the kernel's spreads them
+        assert received == sorted(received) and held - 0.5 < received[0] < drained_at - 0.25
+        assert received[-1] - received[0] > 0.25
+        stamps = [f.timestamp for f in drive.tapped if f.arbitration_id == FEEDBACK]
+        assert len(stamps) == len(samples)
+        for sample, stamp in zip(samples, stamps):  # host_time maps the kernel stamp, 1 ms of slack
+            assert sample.received_at - received[0] == pytest.approx(stamp - stamps[0], abs=1e-3)
+        assert host_time(drive.tapped[0], 100.0, drive.tapped[0].timestamp + 1.0) == pytest.approx(99.0)
+
+    def test_error_frames_pass_the_filters_and_are_never_samples(self, drive: PME1RDrive, wire: can.BusABC) -> None:
+        activate(drive)
+        feed(drive, 0.0, lambda r: r.new_samples, 10.0, "a sample")
+        rejected = {"n": 0}
+        for arbitration_id in (0x40, 0x181, 0x004):  # CAN_ERR_BUSOFF; an error class equal to the feedback id; CAN_ERR_CRTL
+            wire.send(can.Message(arbitration_id=arbitration_id, is_error_frame=True, is_extended_id=False, dlc=8, data=bytes(8)))
+
+        def three_error_frames(result: ReadResult) -> bool:
+            rejected["n"] += result.rejected_frames
+            return sum(f.is_error_frame for f in drive.tapped) == 3
+
+        feed(drive, 0.0, three_error_frames, 10.0, "three error frames through the kernel filters")
+        # the one whose class bits equal 0x181 is this drive's id: rejected, never decoded as a sample
+        assert rejected["n"] == 1
+        assert drive.state is Lifecycle.ACTIVE
+        assert drive.deactivate() is True
+
+    def test_full_transmit_queue_raises_bus_error_and_counts(self, drive: PME1RDrive) -> None:
+        activate(drive)
+        with transmit_queue_full():
+            with pytest.raises(BusError, match="No buffer space available"):
+                drive.command(0.2)
+            # the drive stays ACTIVE: the caller counts failed sends (safety.max_send_failures)
+            assert drive.state is Lifecycle.ACTIVE and drive.send_failures == 1
+            assert drive.deactivate() is False  # never raises; the frames could not go out
+        assert drive.state is Lifecycle.INACTIVE
+
+    def test_drive_watchdog_trips_without_commands(self, drive: PME1RDrive, wire: can.BusABC) -> None:
+        activate(drive)
+        feed(drive, 0.3, lambda r: drive.heartbeat["AppliedVoltage"] == pytest.approx(0.3), 10.0, "0.3 V applied")
+        codec = ControlCodec()
+        trips_before = wait_until(lambda: _sim_status(wire, codec), START_TIMEOUT, what="SimStatus")["WatchdogTrips"]
+        # no more commands: the drive zeroes its input after 100 ms and latches WATCHDOG_EXPIRED
+        feed(drive, None, lambda r: drive.state is Lifecycle.FAULT, 10.0, "the drive's watchdog")
+        feed(drive, None, lambda r: drive.heartbeat["Faults"] & PME1RFault.WATCHDOG_EXPIRED and drive.heartbeat["AppliedVoltage"] == 0.0,
+             10.0, "WATCHDOG_EXPIRED at 0 V")
+        with pytest.raises(CommandRefused):
+            drive.command(0.3)
+        status = wait_until(lambda: (s := _sim_status(wire, codec)) and s["WatchdogTrips"] > trips_before and s, 10.0, what="a watchdog trip")
+        assert status["WatchdogTrips"] == trips_before + 1 and status["FlaggedCommands"] == 0
+        drive.deactivate()
+        activate(drive)  # clears the latched fault: the operator's deliberate act
+        assert drive.deactivate() is True
+
+
+def codec_name(drive: Any, frame: can.Message) -> str | None:
+    """The DBC name of ``frame`` in ``drive``'s protocol, None if not one of its node's."""
+    return drive.codec.name_of(frame)
+
+
+def _sim_status(wire: can.BusABC, codec: ControlCodec) -> dict[str, Any] | None:
+    """The newest SimStatus frame queued on ``wire``, decoded; None if none."""
+    newest = None
+    while (frame := wire.recv(0.0)) is not None:
+        if frame.is_extended_id and codec.name_of(frame) == "SimStatus":
+            newest = frame
+    return None if newest is None else codec.decode(newest)[1]
+
+
+@pytest.mark.socketcan
+@needs_vcan
+def test_interface_down_faults_the_drive_with_bus_error(tmp_path: Path) -> None:
+    """``ip link set vcan0 down`` under an active drive: the next read raises BusError, FAULT."""
+    with sim_process(SIM_CONFIG, tmp_path / "pieso-sim.log"):
+        drive = PME1RDrive(shipped_bus(), node_id=1, activate_timeout=5.0)
+        try:
+            activate(drive)
+            feed(drive, 0.1, lambda r: r.new_samples, 10.0, "a sample")
+            ip_link("down")
+            try:
+                with pytest.raises(BusError, match="Network is down"):
+                    feed(drive, 0.1, lambda r: False, 10.0, "a bus error")
+                assert drive.state is Lifecycle.FAULT
+                with pytest.raises(CommandRefused):
+                    drive.command(0.0)
+                assert drive.deactivate() is False and drive.state is Lifecycle.INACTIVE
+                assert "Network is down" in (drive.last_error or "")
+            finally:
+                ip_link("up")
+        finally:
+            drive.close()
+
+
+# --- the ODrive personality and driver --------------------------------------------------------
+
+
+@pytest.mark.socketcan
+@needs_vcan
+def test_odrive_lifecycle_kernel_timestamps_and_watchdog(tmp_path: Path) -> None:
+    config = emulator_config(tmp_path, "odrive.yaml")
+    node = yaml.safe_load(config.read_text())["node_id"]
+    with sim_process(config, tmp_path / "pieso-sim.log") as sim:
+        assert sim.started["protocol"] == "odrive"
+        drive = ODriveDrive(vcan_bus(can_filters=[{"can_id": node << 5, "can_mask": 0x7E0, "extended": False}]),
+                            node_id=node, torque_limit=0.5, activate_timeout=5.0)
+        frames: list[can.Message] = []
+        drive.frame_tap = frames.append
+        try:
+            drive.configure()
+            feed(drive, None, lambda r: r.feedback, FEEDBACK_TIMEOUT, "encoder estimates")
+            # no counter on ODrive: the sample time is the kernel's receive stamp
+            time.sleep(0.3)  # the stimulus: frames wait in the socket before one drain
+            result = drive.read()
+            times = [s.sample_time for s in result.samples]
+            stamps = [f.timestamp for f in frames if codec_name(drive, f) == "Get_Encoder_Estimates"][-len(times):]
+            # a drain-time stamp would give every sample one time (then "repeated"); the kernel's spreads
+            # them. Lost samples are estimated from reception gaps: the guest's emulator sends late
+            # samples in bursts, so they are not asserted here.
+            assert len(times) >= 10 and result.repeated_samples == 0
+            assert times == sorted(times) and times[-1] - times[0] > 0.15
+            for sample_time, stamp in zip(times, stamps):
+                assert sample_time - times[0] == pytest.approx(stamp - stamps[0], abs=1e-3)
+            activate(drive)
+            assert drive.heartbeat["Axis_State"] == AxisState.CLOSED_LOOP_CONTROL
+            feed(drive, 0.05, lambda r: r.feedback and r.feedback.velocity > 2.0, 20.0, "velocity > 2 rad/s at 0.05 Nm")
+            assert all(f.arbitration_id >> 5 == node for f in frames)  # the kernel filter, sent and received
+            feed(drive, None, lambda r: drive.state is Lifecycle.FAULT, 10.0, "ODrive's watchdog")
+            assert drive.heartbeat["Axis_Error"] & ODriveError.WATCHDOG_TIMER_EXPIRED
+            assert drive.heartbeat["Axis_State"] == AxisState.IDLE
+            drive.deactivate()
+        finally:
+            drive.close()
+    assert sim.returncode == 0
+    assert sim.stats["watchdog_trips"] == 1 and sim.stats["commands_flagged"] == 0
+    assert sim.stats["last_command"] == 0.0 and sim.stats["enabled"] is False
+
+
+# --- pieso-hil run against pieso-sim, then replay ----------------------------------------------
+
+
+@pytest.mark.socketcan
+@needs_vcan
+def test_run_against_the_emulator_process_then_replay_its_log(tmp_path: Path) -> None:
+    """The two-terminal recipe of the README at the guest's rate, then ``replay`` of can.log."""
+    sim_config, run_config = guest_run_configs(tmp_path)
+    duration = 10.0
+    with sim_process(sim_config, tmp_path / "pieso-sim.log") as sim:
+        done = pieso_hil("run", str(run_config), "--duration", str(duration), "--out", str(tmp_path / "runs"))
+    assert done.returncode == 0, done.stdout + done.stderr
+    folder = run_folder(tmp_path / "runs")
+    run = json.loads((folder / "run.json").read_text())
+    identified = yaml.safe_load((folder / "identified.yaml").read_text())
+    ticks = int(duration * run["loop"]["rate_hz"])
+    assert run["reason"] == "completed" and run["fault"] is None
+    assert run["loop"]["ticks"] == ticks and run["loop"]["ticks_run"] + run["loop"]["missed_deadlines"] == ticks
+    samples = run["samples"]
+    assert samples["lost"] == 0 and samples["repeated"] == 0 and samples["rejected"] == 0 and samples["non_positive_dt"] == 0
+    assert samples["processed"] >= 0.9 * ticks
+    assert run["commands"]["send_failures"] == 0 and run["commands"]["non_finite"] == 0
+    assert set(identified["parameters"]) == {"b", "d", "q"}
+    # the emulator process: every command arrived, in order, none flagged; left disabled at zero
+    stats = sim.stats
+    assert sim.returncode == 0
+    assert stats["last_command"] == 0.0 and stats["enabled"] is False and stats["applied_input"] == 0.0
+    assert stats["commands_flagged"] == 0 and stats["watchdog_trips"] == 0 and stats["command_sequence_gaps"] == 0
+    log = (folder / "can.log").read_text().splitlines()
+    commands_logged = sum(1 for line in log if f" {CHANNEL} 201#" in line)
+    assert commands_logged == stats["commands_received"] >= run["commands"]["sent"]
+    assert {m.group(1) for line in log if (m := re.search(rf" {CHANNEL} ([0-9A-F]+)#", line))} == {"181", "701", "201", "061"}
+    assert run["sinks"]["can_log"]["dropped"] == 0
+
+    replayed = pieso_hil("replay", str(folder / "can.log"), "--out", str(tmp_path / "replay"))
+    assert replayed.returncode == 0, replayed.stdout + replayed.stderr
+    replay_folder = run_folder(tmp_path / "replay")
+    assert replay_folder.name.endswith("-replay")
+    again = yaml.safe_load((replay_folder / "identified.yaml").read_text())
+    for name, entry in identified["parameters"].items():  # the log reproduces the run's estimates
+        assert again["parameters"][name]["value"] == pytest.approx(entry["value"], rel=1e-9, abs=1e-12)
+
+
+@pytest.mark.socketcan
+@needs_vcan
+def test_run_stops_after_max_send_failures_on_a_full_transmit_queue(tmp_path: Path) -> None:
+    """Every send fails (ENOBUFS) mid-run: counted, stopped after ``safety.max_send_failures``, exit 1,
+    results written; the drive's own watchdog zeroes the motor (the host's zero cannot go out)."""
+    sim_config, run_config = guest_run_configs(tmp_path, max_send_failures=MAX_SEND_FAILURES)
+    with sim_process(sim_config, tmp_path / "pieso-sim.log") as sim:
+        process = subprocess.Popen([str(BIN / "pieso-hil"), "run", str(run_config), "--duration", "120", "--out", str(tmp_path / "runs")],
+                                   cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        try:
+            def running_ticks() -> int:
+                folders = list((tmp_path / "runs").glob("*/run.json")) if (tmp_path / "runs").exists() else []
+                try:
+                    return folders and json.loads(folders[0].read_text())["loop"]["ticks"] >= 25
+                except (OSError, ValueError):  # written atomically; absent until the first write
+                    return False
+
+            wait_until(lambda: running_ticks() or process.poll() is not None, 3 * START_TIMEOUT, what="25 ticks of the run")
+            assert process.poll() is None, process.communicate()
+            with transmit_queue_full():
+                out, err = process.communicate(timeout=3 * START_TIMEOUT)
+            with can.Bus(interface="socketcan", channel=CHANNEL, can_filters=[{"can_id": HEARTBEAT, "can_mask": 0x7FF}]) as heartbeats:
+                codec = PME1RDrive(bus=heartbeats).codec  # the host is gone: wait for the drive's own watchdog
+                wait_until(lambda: (f := heartbeats.recv(0.2)) and codec.decode(f)[1]["State"] == PME1RState.FAULT, 10.0, what="the drive's watchdog")
+        finally:
+            if process.poll() is None:
+                process.kill()
+                process.wait()
+    assert process.returncode == 1, out + err
+    folder = run_folder(tmp_path / "runs")
+    run = json.loads((folder / "run.json").read_text())
+    assert (folder / "identified.yaml").is_file()
+    # counted, and stopped when the count reaches safety.max_send_failures
+    assert run["reason"] == "fault" and run["fault"]["code"] == "send_failed", run["fault"]
+    assert "No buffer space available" in run["fault"]["message"], run["fault"]
+    assert run["commands"]["send_failures"] == MAX_SEND_FAILURES
+    assert run["fault"]["code"] in err
+    stats = sim.stats
+    assert stats["enabled"] is False and stats["applied_input"] == 0.0
+    assert stats["watchdog_trips"] == 1 and stats["faults"] & PME1RFault.WATCHDOG_EXPIRED
+    assert stats["commands_flagged"] == 0
+
+
+# --- the README recipe ("Real SocketCAN") ------------------------------------------------------
+
+
+def test_the_documented_recipe_is_what_these_tests_run() -> None:
+    """The README: the vcan0 commands, the native pytest line and the two-terminal recipe."""
+    text = DOC.read_text()
+    for line in (
+        "sudo ip link add dev vcan0 type vcan && sudo ip link set up vcan0",
+        ".venv/bin/python -m pytest -m socketcan tests",
+        ".venv/bin/pieso-sim --config configs/emulator/pme1r_vcan.yaml",
+        ".venv/bin/pieso-hil run configs/pme1r_vcan.yaml",
+        "tools/vcan-lane",
+    ):
+        assert line in text, line
+    assert (REPO / "configs/emulator/pme1r_vcan.yaml").resolve() == SIM_CONFIG.resolve() and RUN_CONFIG.is_file()
+    assert shipped_bus()["interface"] == "socketcan" and shipped_bus()["channel"] == CHANNEL
+    assert yaml.safe_load(SIM_CONFIG.read_text())["bus"] == {"interface": "socketcan", "channel": CHANNEL}

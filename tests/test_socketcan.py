@@ -141,16 +141,19 @@ class TestPME1ROverVcan:
         first = feed(drive, None, lambda r: r.feedback, FEEDBACK_TIMEOUT, "feedback")
         activate(drive)
         totals = {"new": 0, "lost": 0, "repeated": 0, "rejected": 0}
+        seen = {"newest": first}
 
         def moving(result: ReadResult) -> bool:
             for key in totals:
                 totals[key] += getattr(result, f"{key}_samples" if key != "rejected" else "rejected_frames")
+            if result.feedback is not None:
+                seen["newest"] = result.feedback
             hb = drive.heartbeat
             return bool(result.feedback and result.feedback.velocity > 5.0 and hb and hb["AppliedVoltage"] == pytest.approx(1.0))
 
         feed(drive, 1.0, moving, 20.0, "velocity > 5 rad/s at 1 V applied")
         assert drive.last_command == 1.0
-        newest = drive.read().feedback or first
+        newest = seen["newest"]  # the next read may well find nothing new yet
         assert newest.counter > first.counter and newest.position > first.position
         assert totals["new"] > 0 and totals["repeated"] == 0 and totals["rejected"] == 0 and totals["lost"] == 0
         assert drive.deactivate() is True and drive.state is Lifecycle.INACTIVE

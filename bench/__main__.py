@@ -7,16 +7,44 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import platform
+import subprocess
+import sys
+import tempfile
 import time
 from pathlib import Path
 from typing import Any
 
 from pieso_hil.results import versions, write_json
 
-from . import memory, observer_cost, paper, peers, replay_throughput, service_tick, timing
+from . import observer_cost, paper, peers, replay_throughput, timing
 
 RESULTS = Path(__file__).with_name("results.json")
+
+
+def _finite(value: Any) -> Any:
+    """JSON has no inf or NaN: a diverged figure is written as null."""
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    if isinstance(value, dict):
+        return {k: _finite(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_finite(v) for v in value]
+    return value
+
+
+def _isolated(module: str, **kwargs: Any) -> Any:
+    """Run ``bench.<module>.main(**kwargs)`` in a fresh interpreter: the service's timing and memory
+    are measured without the heap and threads the other parts leave behind."""
+    with tempfile.TemporaryDirectory() as folder:
+        out = Path(folder) / "figures.json"
+        code = (
+            "import json, sys; from bench import " + module + " as part; "
+            f"json.dump(part.main(**{kwargs!r}), open({str(out)!r}, 'w'), default=str)"
+        )
+        subprocess.run([sys.executable, "-c", code], check=True, cwd=Path(__file__).resolve().parents[1])
+        return json.loads(out.read_text())
 
 
 def machine() -> dict[str, Any]:
@@ -42,12 +70,12 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     results["observer_step"] = observer_cost.main(batches=5 if quick else 200)
     results["paper"] = paper.main(quick=quick)
     results["peers"] = peers.main(seeds=1 if quick else 8, seconds=5.0 if quick else 120.0)
-    results["service_tick"] = service_tick.main(duration_s=2.0 if quick else 60.0)
+    results["service_tick"] = _isolated("service_tick", duration_s=2.0 if quick else 60.0)
     results["replay"] = replay_throughput.main(seconds=5.0 if quick else 600.0)
     results["timing"] = timing.main(seconds=0.5 if quick else 60.0)
-    results["memory"] = memory.main(seconds=10.0 if quick else 600.0)
+    results["memory"] = _isolated("memory", seconds=10.0 if quick else 600.0)
     args.out.parent.mkdir(parents=True, exist_ok=True)
-    write_json(args.out, results)
+    write_json(args.out, _finite(results))
     print(f"figures: {args.out}")
     return results
 

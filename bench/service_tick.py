@@ -30,7 +30,7 @@ def run_service(duration_s: float, rate_hz: float = 100.0, channel: str = "bench
     )
     with tempfile.TemporaryDirectory() as out:
         outcome = Service(config, duration_s=duration_s, out_dir=Path(out)).run()
-    return outcome.run["loop"] | {"reason": outcome.reason}
+    return outcome.run["loop"] | {"reason": outcome.reason, "fault": outcome.run["fault"]}
 
 
 def main(duration_s: float = 60.0) -> dict[str, Any]:

@@ -26,35 +26,53 @@ log = logging.getLogger(__name__)
 
 @dataclass
 class LoopStats:
-    """Counts and timing of the loop (s unless named otherwise)."""
+    """Counts and timing of the loop (s unless named otherwise); the per-tick figures of the most
+    recent ``capacity`` ticks are kept in arrays allocated once, so a long run does not grow."""
 
     period_s: float
     ticks: int = 0  # deadlines served (run or skipped)
     ticks_run: int = 0
     missed_deadlines: int = 0  # skipped because the loop was too far behind
     overruns: int = 0  # work ended after the next deadline
-    lateness_s: list[float] = field(default_factory=list)  # bounded reservoir, see record()
-    compute_s: list[float] = field(default_factory=list)  # wall time from wake-up to done
-    cpu_s: list[float] = field(default_factory=list)  # the loop thread's own CPU time in the tick
-    _capacity: int = 100_000
+    capacity: int = 100_000
+    _figures: np.ndarray = field(init=False, repr=False)  # (capacity, 3): lateness, wall, CPU
+
+    def __post_init__(self) -> None:
+        self._figures = np.full((self.capacity, 3), np.nan)
 
     def record(self, lateness: float, compute: float, cpu: float = math.nan) -> None:
-        if len(self.lateness_s) < self._capacity:
-            self.lateness_s.append(lateness)
-            self.compute_s.append(compute)
-            self.cpu_s.append(cpu)
-        else:  # the most recent _capacity ticks, without growing
-            index = self.ticks_run % self._capacity
-            self.lateness_s[index] = lateness
-            self.compute_s[index] = compute
-            self.cpu_s[index] = cpu
+        row = self._figures[self.ticks_run % self.capacity]
+        row[0], row[1], row[2] = lateness, compute, cpu
+
+    def _column(self, index: int) -> np.ndarray:
+        return self._figures[: min(self.ticks_run, self.capacity), index]
+
+    def last_compute_s(self) -> float | None:
+        """Wall time of the most recent tick that ended, s (None before the first)."""
+        if self.ticks_run == 0:
+            return None
+        return float(self._figures[(self.ticks_run - 1) % self.capacity, 1])
+
+    @property
+    def lateness_s(self) -> np.ndarray:
+        return self._column(0)
+
+    @property
+    def compute_s(self) -> np.ndarray:
+        """Wall time from wake-up to done."""
+        return self._column(1)
+
+    @property
+    def cpu_s(self) -> np.ndarray:
+        """The loop thread's own CPU time in the tick."""
+        return self._column(2)
 
     def summary(self) -> dict[str, float | int | None]:
         """Counts and p50/p99/max in us (None before the first tick: JSON has no NaN)."""
 
-        def quantiles(values: list[float]) -> tuple[float | None, float | None, float | None]:
-            values = [v for v in values if v == v]
-            if not values:
+        def quantiles(values: np.ndarray) -> tuple[float | None, float | None, float | None]:
+            values = values[np.isfinite(values)]
+            if not values.size:
                 return None, None, None
             p50, p99 = np.percentile(values, [50, 99])
             return float(p50) * 1e6, float(p99) * 1e6, float(np.max(values)) * 1e6
@@ -130,9 +148,9 @@ class DeadlineClock:
         """The tick's work is over: count it and move to the next deadline."""
         now = self._now()
         stats = self.stats
+        stats.record(lateness, now - self._tick_started, time.thread_time() - self._tick_cpu_started)  # row ticks_run
         stats.ticks += 1
         stats.ticks_run += 1
-        stats.record(lateness, now - self._tick_started, time.thread_time() - self._tick_cpu_started)
         self._index += 1
         if now > self.deadline:
             stats.overruns += 1

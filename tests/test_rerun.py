@@ -217,9 +217,9 @@ def test_a_worker_that_falls_behind_drops_the_oldest_and_counts_it(tmp_path: Pat
 
     def tick(k: int) -> None:  # what the loop does: offer, then account the tick
         sink.offer(TickRecord(k, k * 0.01, 1e-5 * k, _snapshot(k)))
+        stats.record(1e-5 * k, 1e-4 + 1e-6 * k)  # as DeadlineClock.done: the row, then the count
         stats.ticks += 1
         stats.ticks_run += 1
-        stats.record(1e-5 * k, 1e-4 + 1e-6 * k)
 
     tick(0)
     assert entered.wait(30), "the worker took the first tick"

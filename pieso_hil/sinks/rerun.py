@@ -148,10 +148,7 @@ class RerunSink(QueuedSink[Item]):
     # -- the loop's side -----------------------------------------------------------------------
     def offer(self, item: "TickRecord") -> None:  # type: ignore[override]
         """Queue one tick, with the compute time of the tick before (known only once that tick ended)."""
-        stats = self._loop_stats
-        run, values = stats.ticks_run, stats.compute_s
-        # LoopStats appends until full, then overwrites index ticks_run % capacity.
-        compute = None if run == 0 or not values else (values[run - 1] if run <= len(values) else values[run % len(values)])
+        compute = self._loop_stats.last_compute_s()
         super().offer((item, compute, self._previous))
         self._previous = (item.tick, item.loop_time_s)
 
@@ -236,8 +233,7 @@ class RerunSink(QueuedSink[Item]):
         stats = self._loop_stats
         # Every run tick was offered (a tick that ends the loop early is not): the last compute is ours.
         if self._previous is not None and self.layout is not None and stats.ticks_run == self.offered:
-            run, values = stats.ticks_run, stats.compute_s
-            last = values[run - 1] if run <= len(values) else values[run % len(values)]
+            last = stats.last_compute_s() or 0.0
             tick, time_s = self._previous
             for stream in self._streams:
                 stream.send_columns(self.layout.compute.path, _indexes(rr, [tick], [time_s]), rr.Scalars.columns(scalars=[last * 1e6]))

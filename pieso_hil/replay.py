@@ -27,7 +27,6 @@ import can
 import numpy as np
 
 from .config import RunConfig
-from .formula import compile_vector
 from .results import new_run_dir, versions, write_json, write_yaml
 from .service import build_pipeline, drive_for, identified_document
 
@@ -303,7 +302,7 @@ def write_replay_results(result: ReplayResult, out_root: Path, true_parameters: 
     """``identified.yaml``, ``run.json`` and ``trajectory.csv`` of a replay into a new run folder."""
     config = result.config
     run_dir = new_run_dir(out_root, f"{config.drive.name}-replay")
-    regressor = compile_vector(config.observer.regressor or [], config.observer.order, "observer.regressor")
+    regressor = result.pipeline.identification.observer.regressor
     identified = identified_document(config, result.pipeline.identification, regressor, true_parameters)
     write_yaml(run_dir / "identified.yaml", identified)
     counts = result.counts

@@ -132,7 +132,7 @@ class Service:
         self.duration_s = duration_s if duration_s is not None else config.duration_s
         self.results_root = out_dir if out_dir is not None else Path(config.results.dir)
         self.pipeline = build_pipeline(config)
-        self.regressor = compile_vector(config.observer.regressor or [], config.observer.order, "observer.regressor")
+        self.regressor = self.pipeline.identification.observer.regressor  # compiled once, by build_pipeline
         period = 1.0 / config.loop.rate_hz
         self.clock = DeadlineClock(period, config.loop.max_catch_up)
         self.safety = SafetyMonitor(

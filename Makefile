@@ -29,7 +29,7 @@ test: $(STAMP)
 	tools/isolated $(BIN)/python -m pytest $(PYTEST_ARGS)
 
 bench: $(STAMP)
-	$(BIN)/python -m bench
+	tools/isolated $(BIN)/python -m bench
 
 clean:
 	rm -rf $(VENV) build *.egg-info .pytest_cache .hypothesis

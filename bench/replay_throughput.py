@@ -7,6 +7,7 @@ from pathlib import Path
 from typing import Any
 
 import can
+import numpy as np
 
 from drivers.pme1r import POSITION_SPAN, PME1RCodec, PME1RStatus
 from pieso_hil.config import RunConfig, load_config
@@ -37,13 +38,22 @@ def write_log(path: Path, seconds: float, seed: int = 1) -> int:
     return samples
 
 
-def main(seconds: float = 600.0) -> dict[str, Any]:
+def main(seconds: float = 600.0, repeats: int = 3) -> dict[str, Any]:
     config = load_config("configs/pme1r_demo.yaml", RunConfig)
+    rates: list[float] = []
     with tempfile.TemporaryDirectory() as folder:
         path = Path(folder) / "can.log"
         write_log(path, seconds)
-        result = replay_log(path, config)
-    figures = {"samples": result.counts.processed, "wall_s": result.wall_s, "samples_per_s": result.samples_per_s}
-    print(f"Replay of a {seconds / 60:g}-minute 100 Hz candump log (python-can reader, cantools decode, PIESO)")
-    print(f"  {figures['samples_per_s']:8.0f} samples/s ({figures['samples']} samples in {figures['wall_s']:.2f} s; target 100,000)")
+        for _ in range(repeats):
+            result = replay_log(path, config)
+            rates.append(result.samples_per_s)
+    figures = {
+        "samples": result.counts.processed,
+        "repeats": repeats,
+        "samples_per_s": float(np.median(rates)),
+        "samples_per_s_min": min(rates),
+        "samples_per_s_max": max(rates),
+    }
+    print(f"Replay of a {seconds / 60:g}-minute 100 Hz candump log (python-can reader, cantools decode, PIESO), {repeats} repeats")
+    print(f"  {figures['samples_per_s']:8.0f} samples/s median [{figures['samples_per_s_min']:.0f}, {figures['samples_per_s_max']:.0f}] ({figures['samples']} samples; target 100,000)")
     return figures

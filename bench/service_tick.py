@@ -6,6 +6,8 @@ import tempfile
 from pathlib import Path
 from typing import Any
 
+import yaml
+
 from pieso_hil.config import RunConfig, load_config
 from pieso_hil.service import Service
 
@@ -21,14 +23,22 @@ def run_service(duration_s: float, rate_hz: float = 100.0, channel: str = "bench
         sink_update["rerun"] = RerunSinkConfig.from_cli(["save"], None)
     if "zenoh" in sinks:
         sink_update["zenoh"] = ZenohSinkConfig()
-    config = config.model_copy(
-        update={
-            "bus": {**config.bus, "channel": channel},
-            "loop": config.loop.model_copy(update={"rate_hz": rate_hz}),
-            "sinks": config.sinks.model_copy(update=sink_update),
-        }
-    )
     with tempfile.TemporaryDirectory() as out:
+        # a stall of this shared machine must show as missed deadlines, not end the measurement by
+        # the demo's watchdogs (10 ticks here, 0.3 s in the drive): both widened to 1 s
+        emulator = yaml.safe_load(Path(config.emulator.config).read_text())
+        emulator["timing"]["watchdog_timeout"] = 1.0
+        emulator_path = Path(out) / "emulator.yaml"
+        emulator_path.write_text(yaml.safe_dump(emulator))
+        config = config.model_copy(
+            update={
+                "bus": {**config.bus, "channel": channel},
+                "loop": config.loop.model_copy(update={"rate_hz": rate_hz}),
+                "sinks": config.sinks.model_copy(update=sink_update),
+                "safety": config.safety.model_copy(update={"feedback_timeout_ticks": int(rate_hz)}),
+                "emulator": config.emulator.model_copy(update={"config": str(emulator_path)}),
+            }
+        )
         outcome = Service(config, duration_s=duration_s, out_dir=Path(out)).run()
     return outcome.run["loop"] | {"reason": outcome.reason, "fault": outcome.run["fault"]}
 

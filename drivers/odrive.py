@@ -7,8 +7,10 @@ Activation: ``Set_Controller_Mode(TORQUE_CONTROL, PASSTHROUGH)``, ``Set_Input_To
 feeds ODrive's watchdog. Rev and rev/s are converted to rad and rad/s here and nowhere else.
 
 ODrive's encoder estimates carry no sample counter: ``Feedback.sample_time`` is the reception time,
-lost samples are estimated from gaps between reception times, and a frame stamped no later than the
-previous one counts as repeated.
+lost samples are estimated from the samples due at the drive's period since the first against those
+received (the counter advances over them), and a frame stamped no later than the previous one counts
+as repeated. The estimate assumes the drive's clock and the host's agree (100 ppm apart: one phantom
+loss per 10,000 samples).
 """
 
 from __future__ import annotations
@@ -109,6 +111,9 @@ class ODriveDrive(Drive):
         self.codec = ODriveCodec(node_id)
         self._counter = 0
         self._last_received_at: float | None = None
+        self._first_received_at = 0.0
+        self._accepted = 0  # estimates frames since the first
+        self._deficit = 0  # most samples ever missing against the drive's period: the lost so far
 
     @property
     def input_unit(self) -> str:
@@ -163,13 +168,24 @@ class ODriveDrive(Drive):
             self._heartbeat = signals
 
     def _on_estimates(self, signals: Signals, received_at: float) -> None:
-        if self._last_received_at is not None:
+        lost = 0
+        if self._last_received_at is None:
+            self._first_received_at = received_at
+        else:
             if received_at <= self._last_received_at:
                 self._counts["repeated"] += 1
                 return
-            self._counts["lost"] += max(0, round((received_at - self._last_received_at) / self.sample_period) - 1)
+            # Samples due since the first against samples seen: reception jitter beyond half a period
+            # then costs one phantom loss in all (not one per late frame, as gap by gap would), and a
+            # real loss advances the counter, so the observer's dt spans it
+            due = round((received_at - self._first_received_at) / self.sample_period) + 1
+            deficit = due - (self._accepted + 1)
+            if deficit > self._deficit:
+                lost, self._deficit = deficit - self._deficit, deficit
+        self._counts["lost"] += lost
+        self._accepted += 1
         self._last_received_at = received_at
-        self._counter += 1
+        self._counter += 1 + lost
         self._newest = Feedback(
             sample_time=received_at,
             position=float(signals["Pos_Estimate"]) * TWO_PI,

@@ -35,6 +35,12 @@ COUNTER_MODULO = 256
 #: The wrap span of the feedback position, rad (2^32 raw counts of 1e-5 rad).
 POSITION_SPAN = 2**32 * 1e-5
 VOLTAGE_LIMIT = 10.0  # V, the amplifier's input range
+#: Samples the counter may run ahead of the reception times (stamp jitter, a sender catching up)
+#: before a frame is taken for a corrupted one: a random counter would otherwise be locked onto.
+MAX_COUNTER_LEAD = 8
+#: rad/s: 10x the Velocity signal's range. A position step beyond it over the counter's advance is
+#: a corrupted frame, not motion.
+MAX_PLAUSIBLE_SPEED = 3276.7
 
 
 class PME1RRequest(enum.IntEnum):
@@ -96,16 +102,25 @@ class SampleTracker:
         self.last_raw = 0
         self.last_received_at = 0.0
 
-    def accept(self, raw: int, received_at: float) -> tuple[bool, int]:
-        """``(is_new, lost_before_it)`` for counter value ``raw`` received at host time ``received_at``."""
+    def advance(self, raw: int, received_at: float) -> tuple[int, float]:
+        """``(advance, lead)`` of counter value ``raw`` received at ``received_at``, without accepting it:
+        the counter's advance since the last new sample (<= 0: repeated) and how many samples it runs
+        ahead of the time elapsed between the receptions."""
         if self.extended is None:
-            self.extended, self.last_raw, self.last_received_at = raw, raw, received_at
-            return True, 0
+            return 1, 0.0
         half = self.modulo // 2
         signed = (raw - self.last_raw + half) % self.modulo - half  # in [-half, half)
         expected = (received_at - self.last_received_at) / self.period
         wraps = round((expected - signed) / self.modulo) if expected > half else 0
         advance = signed + wraps * self.modulo
+        return advance, advance - expected
+
+    def accept(self, raw: int, received_at: float) -> tuple[bool, int]:
+        """``(is_new, lost_before_it)`` for counter value ``raw`` received at host time ``received_at``."""
+        if self.extended is None:
+            self.extended, self.last_raw, self.last_received_at = raw, raw, received_at
+            return True, 0
+        advance, _ = self.advance(raw, received_at)
         if advance <= 0:
             return False, 0
         self.extended += advance
@@ -193,13 +208,28 @@ class PME1RDrive(Drive):
         except DecodeError:
             self._counts["rejected"] += 1
 
+    def _plausible(self, counter: int, position_raw: float, received_at: float) -> bool:
+        """False for a frame that decodes but cannot be the next sample: its counter runs ahead of
+        the reception times or its position jumps further than any motion could (a corrupted payload
+        that fits the DBC; accepting it would move the counter or the position to a random value)."""
+        advance, lead = self._tracker.advance(counter, received_at)
+        if self._position_unwrapped is None or advance <= 0:
+            return True  # the first sample, or a repeated one (counted as such)
+        if lead > MAX_COUNTER_LEAD:
+            return False
+        step = (position_raw - self._last_position_raw + POSITION_SPAN / 2) % POSITION_SPAN - POSITION_SPAN / 2
+        return abs(step) <= MAX_PLAUSIBLE_SPEED * advance * self.sample_period
+
     def _on_feedback(self, signals: Signals, received_at: float) -> None:
         status = int(signals["Status"])
+        position_raw = float(signals["Position"])
+        if not self._plausible(int(signals["Counter"]), position_raw, received_at):
+            self._counts["rejected"] += 1
+            return
         is_new, lost = self._tracker.accept(int(signals["Counter"]), received_at)
         if not is_new:
             self._counts["repeated"] += 1
             return
-        position_raw = float(signals["Position"])
         if self._position_unwrapped is None:
             self._position_unwrapped = position_raw
         else:

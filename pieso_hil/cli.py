@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import logging
 import sys
 from collections.abc import Sequence
 from pathlib import Path
@@ -102,6 +103,19 @@ def _run(args: argparse.Namespace) -> int:
         print(f"pieso-hil: fault: {outcome.fault.code}: {outcome.fault.message}", file=sys.stderr)
     for warning in outcome.warnings:
         print(f"pieso-hil: warning: {warning}", file=sys.stderr)
+    if outcome.unsaved:
+        # the folder could not take them (full, read-only): what would have been written, in full,
+        # on stdout; the files there are the last complete ones
+        import json
+
+        from .results import yaml_text
+
+        print(f"  results: not written to {outcome.run_dir}; they follow")
+        for name, document in outcome.unsaved.items():
+            print(f"# {name}")
+            # default=str and NaN allowed: a document the writer refused must still print
+            print(yaml_text(document).rstrip("\n") if name.endswith(".yaml") else json.dumps(document, indent=1, default=str))
+        return outcome.exit_code
     print(f"  results: {outcome.run_dir}")
     return outcome.exit_code
 
@@ -224,10 +238,14 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
+    # warnings of workers (sinks, results writer) as one prefixed line each, like our own messages
+    logging.basicConfig(level=logging.WARNING, format="pieso-hil: %(name)s: %(message)s")
     try:
         return int(args.handler(args))
     except ConfigError as error:
-        print(f"pieso-hil: config error: {error}", file=sys.stderr)
+        # one line whatever the config's text held (a value's newline would start a second)
+        message = str(error).replace("\r", "\\r").replace("\n", "\\n")
+        print(f"pieso-hil: config error: {message}", file=sys.stderr)
         return EXIT_CONFIG
     except KeyboardInterrupt:
         print("pieso-hil: interrupted", file=sys.stderr)

@@ -21,7 +21,10 @@ def _location(loc: tuple[Any, ...]) -> str:
         if isinstance(part, int):
             text += f"[{part}]"
         else:
-            text += f".{part}" if text else str(part)
+            part = str(part)
+            if not part or not part.isprintable() or any(c.isspace() for c in part):
+                part = repr(part)  # a key with a newline or control character must stay on one line, visibly
+            text += f".{part}" if text else part
     return text
 
 

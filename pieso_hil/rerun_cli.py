@@ -7,8 +7,10 @@ gRPC server, or the web viewer's HTTP page and its gRPC server.
 from __future__ import annotations
 
 import argparse
+import signal
 import sys
 from pathlib import Path
+from types import FrameType
 
 __all__ = ["add_commands", "recording_path"]
 
@@ -26,8 +28,12 @@ def recording_path(run: str) -> Path:
     raise FileNotFoundError(f"{path}: no such run folder or .rrd file")
 
 
+def _interrupt(signum: int, frame: FrameType | None) -> None:
+    raise KeyboardInterrupt
+
+
 def _view(args: argparse.Namespace) -> int:
-    from .rerun_viewer import RerunViewerError, free_port, has_display, start_viewer, stop_viewer, wait_for_port, web_viewer_url
+    from .rerun_viewer import free_port, has_display
 
     try:
         path = recording_path(args.run)
@@ -38,18 +44,32 @@ def _view(args: argparse.Namespace) -> int:
     bind = args.bind
     grpc_port = args.grpc_port or free_port(bind)
     memory = ["--memory-limit", args.memory_limit, "--server-memory-limit", args.memory_limit]
+    web_port = (args.port or free_port(bind)) if web else 0
     if web:
-        web_port = args.port or free_port(bind)
         arguments = ["--serve-web", "--bind", bind, "--port", str(grpc_port), "--web-viewer-port", str(web_port), *memory, str(path)]
     else:
         arguments = ["--bind", bind, "--port", str(grpc_port), *memory, str(path)]
+    # Ctrl-C and SIGTERM end the viewer too, also where SIGINT came ignored from the parent
+    # (a shell's background job): the viewer runs in a session of its own and would outlive us
+    previous = {sig: signal.signal(sig, _interrupt) for sig in (signal.SIGINT, signal.SIGTERM)}
     try:
-        process = start_viewer(arguments, quiet=web)
+        return _serve(arguments, path, bind, web_port, grpc_port)
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+
+
+def _serve(arguments: list[str], path: Path, bind: str, web_port: int, grpc_port: int) -> int:
+    """Run the viewer until it ends or we are interrupted; the exit code of ``view``."""
+    from .rerun_viewer import RerunViewerError, start_viewer, stop_viewer, wait_for_port, web_viewer_url
+
+    try:
+        process = start_viewer(arguments, quiet=bool(web_port))
     except RerunViewerError as error:
         print(f"pieso-hil: view: {error}", file=sys.stderr)
         return EXIT_FAILURE
     try:
-        if web:
+        if web_port:
             wait_for_port(bind, web_port, 30.0, process)
             wait_for_port(bind, grpc_port, 30.0, process)
             url = web_viewer_url(bind, web_port, f"rerun+http://{'127.0.0.1' if bind in ('0.0.0.0', '::') else bind}:{grpc_port}/proxy")

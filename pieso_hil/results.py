@@ -7,6 +7,7 @@ during a run, so even a killed service leaves complete files behind.
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import json
 import os
@@ -20,7 +21,7 @@ from typing import Any
 
 import yaml
 
-__all__ = ["write_atomic", "write_json", "write_yaml", "new_run_dir", "versions", "ResultsError"]
+__all__ = ["write_atomic", "write_json", "write_yaml", "yaml_text", "new_run_dir", "versions", "ResultsError"]
 
 
 class ResultsError(OSError):
@@ -49,8 +50,13 @@ def write_json(path: Path, document: Any) -> None:
 _Dumper = getattr(yaml, "CSafeDumper", yaml.SafeDumper)  # libyaml: ~10x faster, less time holding the GIL
 
 
+def yaml_text(document: Any) -> str:
+    """``document`` as identified.yaml holds it."""
+    return yaml.dump(_plain_tree(document), Dumper=_Dumper, sort_keys=False, allow_unicode=True)
+
+
 def write_yaml(path: Path, document: Any) -> None:
-    write_atomic(path, yaml.dump(_plain_tree(document), Dumper=_Dumper, sort_keys=False, allow_unicode=True))
+    write_atomic(path, yaml_text(document))
 
 
 def _plain(value: Any) -> Any:
@@ -86,8 +92,15 @@ def new_run_dir(root: Path, drive: str) -> Path:
             except FileExistsError:
                 continue
             probe = candidate / ".write-probe"
-            probe.write_text("ok")
-            probe.unlink()
+            try:
+                probe.write_text("ok")
+                probe.unlink()
+            except OSError:
+                # a full disk creates the file and then refuses its bytes: leave no empty run behind
+                with contextlib.suppress(OSError):
+                    probe.unlink(missing_ok=True)
+                    candidate.rmdir()
+                raise
             return candidate
     except OSError as error:
         raise ResultsError(f"results.dir {root}: cannot create a run folder ({error.strerror or error})") from None

@@ -32,7 +32,7 @@ class Fault:
 @dataclass(frozen=True)
 class SafetySettings:
     max_command: float  # hard bound on |u|, the drive's input unit
-    feedback_timeout_s: float  # no new sample for this long: fault
+    feedback_timeout_ticks: int  # this many ticks in a row without a new sample: fault
     position_window: tuple[float, float] | None = None  # rad
     max_velocity: float | None = None  # rad/s
     max_send_failures: int = 3  # consecutive failed sends: fault
@@ -54,13 +54,20 @@ class SafetyMonitor:
         self.history.append(fault)
         return self.fault
 
-    def check_feedback(self, t: float, now: float, newest_received_at: float | None, ticks_since_new_sample: int = 0) -> Fault | None:
-        """Stale feedback: nothing new for longer than the timeout (``now`` and stamps: host s)."""
+    def check_feedback(self, t: float, now: float, newest_received_at: float | None, ticks_since_new_sample: int) -> Fault | None:
+        """Stale feedback: ``feedback_timeout_ticks`` ticks in a row without a new sample.
+
+        Ticks, not an age: N ticks tolerate N - 1 samples lost in a row whatever the phase between
+        the drive's clock and the loop's (an age threshold trips after N - 1 ticks when the
+        sample's arrival falls late in a period). Deadlines the loop missed count as ticks, so a
+        stalled loop trips it too. ``now`` and ``newest_received_at``: host s, for the message.
+        """
         if newest_received_at is None:
             return None
-        age = now - newest_received_at
-        if age > self.settings.feedback_timeout_s:
-            message = f"no new feedback for {age * 1e3:.0f} ms (timeout {self.settings.feedback_timeout_s * 1e3:.0f} ms)"
+        limit = self.settings.feedback_timeout_ticks
+        if ticks_since_new_sample >= limit:
+            age = now - newest_received_at
+            message = f"no new feedback for {ticks_since_new_sample} ticks ({age * 1e3:.0f} ms; timeout {limit} ticks)"
             return self._raise(Fault("stale_feedback", message, t, ticks_since_new_sample=ticks_since_new_sample))
         return None
 

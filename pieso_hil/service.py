@@ -19,7 +19,7 @@ import sys
 import threading
 import time
 import traceback
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from types import FrameType
 from typing import Any
@@ -41,6 +41,9 @@ from .safety import Fault, SafetyMonitor, SafetySettings
 __all__ = ["RunOutcome", "build_pipeline", "drive_for", "identified_document", "Service", "EXIT_CODES"]
 
 log = logging.getLogger(__name__)
+
+#: s to wait after a stop for the heartbeat that names a drive fault (PME1R, ODrive: 10 Hz)
+HEARTBEAT_WAIT_S = 0.25
 
 #: Exit codes of ``pieso-hil run`` (README, "Exit codes").
 EXIT_CODES = {"completed": 0, "converged": 0, "remote stop": 0, "fault": 1, "config": 3, "results": 4, "SIGINT": 130, "SIGTERM": 143}
@@ -109,6 +112,9 @@ class RunOutcome:
     run: dict[str, Any]
     exit_code: int = 0
     warnings: list[str] = field(default_factory=list)
+    #: the result documents by file name when they could not be written (a full or read-only
+    #: disk mid-run): the CLI prints them, so the identified parameters are not lost
+    unsaved: dict[str, dict[str, Any]] | None = None
 
 
 def drive_for(config: RunConfig, bus: Any = None) -> Any:
@@ -138,9 +144,7 @@ class Service:
         self.safety = SafetyMonitor(
             SafetySettings(
                 max_command=config.safety.max_command,
-                # N ticks without a new sample: at the N-th tick after it, the newest sample is at
-                # least N - 1/2 periods old whatever the phase between the drive's clock and ours
-                feedback_timeout_s=(config.safety.feedback_timeout_ticks - 0.5) * period,
+                feedback_timeout_ticks=config.safety.feedback_timeout_ticks,
                 position_window=tuple(config.safety.position_window) if config.safety.position_window else None,
                 max_velocity=config.safety.max_velocity,
                 max_send_failures=config.safety.max_send_failures,
@@ -156,6 +160,7 @@ class Service:
         self._latest: Snapshot | None = None
         self._started_wall = time.time()
         self._commands_sent = 0
+        self._zero_sent_at_stop: bool | None = None
         self._last_counter = 0
         self._warnings: list[str] = []
         self._traceback: str | None = None
@@ -374,11 +379,22 @@ class Service:
             self.sinks.append(trajectory)
 
     def _close_sinks(self) -> None:
+        from .sinks.recording import CanRecorder, TrajectoryRecorder
+
         for sink in self.sinks:
+            name = getattr(sink, "name", sink)
+            problems = []
             try:
                 sink.close()
             except Exception as error:  # a sink that fails to close must not lose the results
-                self._warnings.append(f"sink {getattr(sink, 'name', sink)}: close failed: {error}")
+                problems.append(f"close failed: {error}")
+            if isinstance(sink, (CanRecorder, TrajectoryRecorder)) and sink.errors:  # counted until its worker ended
+                problems.insert(0, f"{sink.errors} batch(es) not written, the last: {sink.last_error}")
+            if problems and isinstance(sink, (CanRecorder, TrajectoryRecorder)):
+                # a recording whose writes failed (a full disk) is cut short: say which file, once
+                self._warnings.append(f"sink {name}: {sink.path.name} is incomplete: " + "; ".join(problems))
+            elif problems:
+                self._warnings.append(f"sink {name}: " + "; ".join(problems))
 
     def handle_control(self, command: str, payload: dict[str, Any] | None) -> dict[str, Any]:
         """Validate a remote-control request (any thread) and queue it for the loop.
@@ -388,7 +404,7 @@ class Service:
         """
         payload = {} if payload is None else payload
         if command not in CONTROL_COMMANDS:
-            return {"accepted": False, "reason": f"unknown command {command!r} (allowed: {', '.join(CONTROL_COMMANDS)})"}
+            return {"accepted": False, "reason": f"unknown command {_shown(command)} (allowed: {', '.join(CONTROL_COMMANDS)})"}
         if not isinstance(payload, dict):
             return {"accepted": False, "reason": "arguments must be a JSON object"}
         if command == "excitation":
@@ -396,7 +412,7 @@ class Service:
             if reason:
                 return {"accepted": False, "reason": reason}
         elif payload and command != "stop":
-            return {"accepted": False, "reason": f"{command} takes no arguments, got {sorted(payload)}"}
+            return {"accepted": False, "reason": f"{command} takes no arguments, got {_shown(sorted(payload, key=str))}"}
         entry = {"command": command, "arguments": payload, "t_s": round(self._t(), 6), "wall_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
         self.control_log.append(entry)
         if command == "stop":
@@ -407,18 +423,20 @@ class Service:
 
     def _check_excitation(self, payload: dict[str, Any]) -> str:
         allowed = {"amplitude", "kind"}
-        unknown = sorted(set(payload) - allowed)
+        unknown = sorted(set(payload) - allowed, key=str)  # keys of any type (the Python API)
         if unknown:
-            return f"excitation: unknown argument(s) {unknown} (allowed: {sorted(allowed)})"
+            return f"excitation: unknown argument(s) {_shown(unknown)} (allowed: {sorted(allowed)})"
         if "kind" in payload and payload["kind"] not in ("steps", "prbs", "multisine", "none"):
-            return f"excitation.kind: {payload['kind']!r} is not one of steps, prbs, multisine, none"
+            return f"excitation.kind: {_shown(payload['kind'])} is not one of steps, prbs, multisine, none"
         if "amplitude" in payload:
             amplitude = payload["amplitude"]
             limit = self.config.safety.max_command
-            if isinstance(amplitude, bool) or not isinstance(amplitude, (int, float)) or not math.isfinite(amplitude) or amplitude < 0:
-                return f"excitation.amplitude: must be a finite number >= 0 {self.config.input_unit}, got {amplitude!r}"
+            # JSON integers have any length: math.isfinite(10**400) raises OverflowError, so only
+            # floats are asked; an int is finite and compares exactly at any size
+            if isinstance(amplitude, bool) or not isinstance(amplitude, (int, float)) or (isinstance(amplitude, float) and not math.isfinite(amplitude)) or amplitude < 0:
+                return f"excitation.amplitude: must be a finite number >= 0 {self.config.input_unit}, got {_shown(amplitude)}"
             if amplitude > limit:
-                return f"excitation.amplitude: {amplitude:g} {self.config.input_unit} exceeds safety.max_command {limit:g} {self.config.input_unit}"
+                return f"excitation.amplitude: {_shown(amplitude) if isinstance(amplitude, int) else format(amplitude, 'g')} {self.config.input_unit} exceeds safety.max_command {limit:g} {self.config.input_unit}"
         return ""
 
     def _apply_actions(self) -> None:
@@ -439,19 +457,60 @@ class Service:
                 excitation.settings = replace(excitation.settings, **payload)
 
     def _shutdown(self) -> None:
+        deactivated = True
         if self.drive is not None:
             try:
-                self.drive.deactivate()
+                deactivated = self.drive.deactivate()
+                if not deactivated:  # a full transmit queue drains within a few ms: one more try
+                    time.sleep(self.config.drive.sample_period_s)
+                    deactivated = self.drive.deactivate()
             except Exception as error:  # deactivate is documented not to raise; belt and braces
+                deactivated = False
                 self._warnings.append(f"deactivate: {error}")
+            self._zero_sent_at_stop = deactivated
+            if not deactivated:
+                self._warnings.append(f"deactivate: the zero command or the disable could not be sent ({self.drive.last_error}); the drive's own watchdog stops the motor")
+            self._complete_drive_fault()
             try:
                 self.drive.close()
             except Exception as error:
                 self._warnings.append(f"close: {error}")
         if self.emulator is not None:
+            if not deactivated:
+                self._await_emulator_watchdog()
             self.emulator.stop()
             self.emulator.join(2.0)
             self.emulator.bus.shutdown()
+
+    def _complete_drive_fault(self) -> None:
+        """Add the heartbeat's fault bits to a drive fault seen first in a feedback status.
+
+        A drive's status bits say "faulted" up to a heartbeat period before its heartbeat names the
+        fault; the bits are latched, so the next heartbeat (after deactivate) still carries them.
+        """
+        fault = self.safety.fault
+        if fault is None or fault.code != "drive_fault" or fault.bits is not None:
+            return
+        deadline = time.monotonic() + HEARTBEAT_WAIT_S
+        while time.monotonic() < deadline:
+            try:
+                bits = self.drive.read().drive_fault
+            except Exception:  # the bus is gone: report what is known
+                return
+            if bits:
+                named = replace(fault, bits=bits, message=f"the drive reports fault bits 0x{bits:x} (seen first as: {fault.message})")
+                self.safety.fault = named
+                self.safety.history = [named if f is fault else f for f in self.safety.history]
+                return
+            time.sleep(self.config.drive.sample_period_s / 2)  # the poll interval of a bounded wait
+
+    def _await_emulator_watchdog(self) -> None:
+        """The zero could not be sent: let the in-process emulator's watchdog act before stopping it,
+        as the real drive's would (its stats in run.json then show the motor stopped by it)."""
+        timeout = self.emulator.config.timing.watchdog_timeout + 0.2
+        deadline = time.monotonic() + timeout
+        while self.emulator.running and self.emulator.stats.enabled and time.monotonic() < deadline:
+            time.sleep(0.005)  # the poll interval of a bounded wait
 
     # -- results -----------------------------------------------------------------------------
     def identified_document(self, validation: bool = True) -> dict[str, Any]:
@@ -475,7 +534,8 @@ class Service:
                 "clamped": self.safety.clamped,
                 "non_finite": self.safety.non_finite_commands,
                 "send_failures": self.safety.send_failures_total,
-                "last": self.pipeline.command,
+                "last_decided": self.pipeline.command,  # the loop's last; the stop then sends zero
+                "zero_sent_at_stop": self._zero_sent_at_stop,  # None while running; False: left to the drive's watchdog
             },
             "excitation": self.config.excitation.model_dump(mode="json") | {"guard_activations": self.pipeline.excitation.guard_activations},
             "observer": self.config.observer.model_dump(mode="json"),
@@ -509,7 +569,20 @@ class Service:
         outcome = RunOutcome(reason, self.run_dir, fault, identified, self.run_document(reason), EXIT_CODES.get(reason, 1), self._warnings + errors)
         if errors:
             outcome.exit_code = EXIT_CODES["results"] if outcome.exit_code == 0 else outcome.exit_code
+            # kept in memory: the files on disk stay the last complete ones (atomic writes)
+            outcome.unsaved = {"identified.yaml": self.identified_document(), "run.json": outcome.run}
         return outcome
+
+
+def _shown(value: Any, limit: int = 80) -> str:
+    """A request's value in a one-line refusal: its repr, cut short, whatever its size or type."""
+    if isinstance(value, int) and not isinstance(value, bool) and value.bit_length() > 64:
+        return f"an integer of {value.bit_length()} bits"  # repr of a huge int is slow, or refused
+    try:
+        text = repr(value)
+    except Exception:  # a huge int nested inside, a recursive structure
+        text = f"a {type(value).__name__}"
+    return text if len(text) <= limit else text[: limit - 3] + "..."
 
 
 def identified_document(

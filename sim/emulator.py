@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import logging
 import math
+import struct
 import threading
 import time
 from collections.abc import Callable
@@ -62,6 +63,8 @@ class EmulatorStats:
     command_sequence_gaps: int = 0  # PME1R: commands lost on the way, from the Sequence signal
     last_command: float | None = None
     last_command_at: float | None = None
+    max_abs_command: float = 0.0  # largest finite |command| received, V or Nm (applied or not)
+    max_command_gap: float = 0.0  # longest interval between commands while enabled, s (emulator clock)
     enabled: bool = False
     faults: int = 0  # PME1RFault bits (the generic set for both personalities)
     applied_input: float = 0.0  # V or Nm actually applied to the plant
@@ -102,6 +105,7 @@ class Emulator:
         self._next_heartbeat = 0.0
         self._command = 0.0  # the input the host asked for (applied only while enabled)
         self._frozen_measurement: tuple[float, float] | None = None
+        self._last_feedback: list[can.Message] = []  # what frozen_counter repeats
         self._dead = False
 
     # --- public API ---------------------------------------------------------------------------
@@ -150,6 +154,25 @@ class Emulator:
             raise RuntimeError("advance_to: not while the real-time thread runs")
         frames = [(self._now, frame) for frame in self._receive_all(0.0)]
         self._run_until(t, frames)
+
+    def next_event_time(self) -> float:
+        """When this drive next acts on its own (sample, heartbeat, watchdog, delayed frame), s."""
+        with self._lock:
+            return self._next_event()
+
+    def step(self, t: float, frames: list[tuple[float, can.Message]]) -> None:
+        """Handle ``frames`` (each with its reception time, s) and run every event up to ``t`` s: the
+        entry point of a :class:`sim.rig.EmulatorRig` that reads the bus for several drives."""
+        self._run_until(t, [(min(max(at, self._now), t), frame) for at, frame in frames])
+
+    def start_clock(self, now: float) -> None:
+        """Start this drive's clock at ``now`` s (the rig's; :meth:`start` does this for its thread)."""
+        self._reset_clock(now)
+
+    @property
+    def dead(self) -> bool:
+        """True after a crash (the ``exit`` knob): the drive sends nothing more."""
+        return self._dead
 
     # --- the loop -----------------------------------------------------------------------------
     def _reset_clock(self, now: float) -> None:
@@ -234,7 +257,7 @@ class Emulator:
         if code is not None:
             self._crash(code)
             return
-        if self.faults.drive_fault:
+        if self.faults.active("drive_fault", now):
             self._latch(PME1RFault.AMPLIFIER_FAULT)
         if self._stats.enabled and now >= self._watchdog_deadline():
             self._stats.watchdog_trips += 1
@@ -253,14 +276,24 @@ class Emulator:
 
     def _sample(self) -> None:
         measured = self.physics.measure()  # always drawn, so the noise sequence does not depend on faults
-        if self.faults.frozen:
+        if self.faults.active("frozen_counter", self._now) and self._last_feedback:
+            # hung firmware whose CAN mailbox still sends: the same frame, counter included; no new sample
+            self._emit([_copy_frame(frame) for frame in self._last_feedback])
+            return
+        if self.faults.active("frozen", self._now):
             if self._frozen_measurement is None:
                 self._frozen_measurement = measured
             measured = self._frozen_measurement
         else:
             self._frozen_measurement = None
         self._stats.samples += 1
-        self._emit(self._personality.feedback_frames(self._sample_index, *measured))
+        variant = self.faults.invalid_sample()
+        if variant is None:
+            frames = self._personality.feedback_frames(self._sample_index, *measured)
+        else:
+            frames = self._personality.invalid_feedback_frames(self._sample_index, *measured, variant)
+        self._last_feedback = frames
+        self._emit(frames)
 
     def _crash(self, code: int) -> None:
         self._dead = True
@@ -276,7 +309,7 @@ class Emulator:
         self._stats.applied_input = 0.0
 
     def _enable(self) -> None:
-        if self._stats.faults or self.faults.drive_fault:
+        if self._stats.faults or self.faults.active("drive_fault", self._now):
             return  # a drive with latched faults refuses to enable
         self._stats.enabled = True
         self._stats.last_command_at = self._now  # the watchdog's grace starts at enable
@@ -288,12 +321,16 @@ class Emulator:
         self._stats.applied_input = 0.0
 
     def _clear_faults(self) -> None:
-        self._stats.faults = PME1RFault.AMPLIFIER_FAULT if self.faults.drive_fault else 0
+        self._stats.faults = PME1RFault.AMPLIFIER_FAULT if self.faults.active("drive_fault", self._now) else 0
 
     def _on_command(self, value: float, input_allowed: bool = True) -> None:
         stats = self._stats
         stats.commands_received += 1
         stats.last_command = value
+        if math.isfinite(value):
+            stats.max_abs_command = max(stats.max_abs_command, abs(value))
+        if stats.enabled and stats.last_command_at is not None:
+            stats.max_command_gap = max(stats.max_command_gap, self._now - stats.last_command_at)
         limit = self.config.plant.voltage_limit if self._personality.input_unit == "V" else self.config.plant.torque_limit
         if not math.isfinite(value) or abs(value) > limit:
             stats.commands_flagged += 1
@@ -369,6 +406,10 @@ class _Personality:
     def feedback_frames(self, index: int, position: float, velocity: float) -> list[can.Message]:
         raise NotImplementedError
 
+    def invalid_feedback_frames(self, index: int, position: float, velocity: float, variant: int) -> list[can.Message]:
+        """A feedback sample with a value outside the protocol's ranges (``variant`` 0..3)."""
+        raise NotImplementedError
+
     def heartbeat_frames(self) -> list[can.Message]:
         raise NotImplementedError
 
@@ -424,6 +465,20 @@ class _PME1RPersonality(_Personality):
         wrapped = (position + POSITION_SPAN / 2) % POSITION_SPAN - POSITION_SPAN / 2
         signals = {"Position": wrapped, "Velocity": velocity, "Counter": index % 256, "Status": int(status)}
         return [self.codec.encode("PME1R_Feedback", signals, strict=False)]
+
+    def invalid_feedback_frames(self, index: int, position: float, velocity: float, variant: int) -> list[can.Message]:
+        # the position spans all of int32, so only these are outside the DBC: velocity raw -32768
+        # (never sent), status bits 6-7 (always zero)
+        (frame,) = self.feedback_frames(index, position, velocity)
+        data = bytearray(frame.data)
+        if variant in (0, 3):
+            data[4:6] = (-32768).to_bytes(2, "little", signed=True)
+        if variant in (1, 3):
+            data[7] |= 0x40
+        if variant == 2:
+            data[7] |= 0x80
+        frame.data = data
+        return [frame]
 
     def heartbeat_frames(self) -> list[can.Message]:
         stats = self.emulator._stats
@@ -496,6 +551,15 @@ class _ODrivePersonality(_Personality):
         self._last_measurement = (position, velocity)
         return [self._estimates(position, velocity)]
 
+    def invalid_feedback_frames(self, index: int, position: float, velocity: float, variant: int) -> list[can.Message]:
+        # float32 estimates can carry what a scaled integer cannot: NaN, infinities, 2e5 rev/s
+        (frame,) = self.feedback_frames(index, position, velocity)
+        data = bytearray(frame.data)
+        offset, value = ((0, math.nan), (4, math.inf), (0, -math.inf), (4, 2e5))[variant]
+        data[offset : offset + 4] = struct.pack("<f", value)
+        frame.data = data
+        return [frame]
+
     def heartbeat_frames(self) -> list[can.Message]:
         stats = self.emulator._stats
         error = 0
@@ -505,3 +569,7 @@ class _ODrivePersonality(_Personality):
         state = AxisState.CLOSED_LOOP_CONTROL if stats.enabled else AxisState.IDLE
         signals = {"Axis_Error": error, "Axis_State": int(state), "Procedure_Result": 0, "Trajectory_Done_Flag": 1}
         return [self.codec.encode("Heartbeat", signals)]
+
+
+def _copy_frame(frame: can.Message) -> can.Message:
+    return can.Message(arbitration_id=frame.arbitration_id, is_extended_id=frame.is_extended_id, data=bytes(frame.data), dlc=frame.dlc)

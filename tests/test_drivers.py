@@ -236,3 +236,28 @@ def test_odrive_watchdog_error_in_heartbeat_faults_the_drive() -> None:
         assert result & ODriveError.WATCHDOG_TIMER_EXPIRED and drive.state is Lifecycle.FAULT
         assert emulator.stats.watchdog_trips == 1 and emulator.stats.applied_input == 0.0
         drive.close()
+
+
+def test_odrive_lost_samples_are_estimated_from_the_period_not_gap_by_gap() -> None:
+    """ODrive's estimates carry no counter: jitter beyond half a period costs one phantom loss in
+    all, and a real gap advances the counter over the samples it lost (the observer's dt spans it)."""
+    import numpy as np
+
+    codec = ODriveCodec(3)
+    bus = can.Bus(interface="virtual", channel=unique_channel("odrive-lost"))
+    drive = ODriveDrive(bus=bus, node_id=3, torque_limit=0.5, sample_period=0.01)
+    frame = codec.encode("Get_Encoder_Estimates", {"Pos_Estimate": 0.0, "Vel_Estimate": 0.0})
+    jitter = np.random.default_rng(7).uniform(0.0, 0.008, size=400)  # up to 0.8 periods late
+    due = np.arange(400) * 0.01
+    lost_at = {100, 101, 102, 250}  # four samples never arrive
+    for k in range(400):
+        if k not in lost_at:
+            drive.ingest(frame, 1000.0 + due[k] + jitter[k])
+    samples = drive.take_samples()
+    counters = [s.counter for s in samples]
+    assert all(b > a for a, b in zip(counters, counters[1:]))
+    lost = drive._take_result().lost_samples
+    assert 4 <= lost <= 5  # the four, and at most one phantom from the jitter
+    gap = counters[100] - counters[99]
+    assert gap == 4  # sample 103 follows sample 99: three lost between
+    bus.shutdown()

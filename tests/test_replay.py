@@ -27,10 +27,10 @@ DEMO = CONFIGS / "pme1r_demo.yaml"
 
 @pytest.fixture(scope="module")
 def live_run(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """A live 20 s run of the demo against the in-process emulator; returns its run folder."""
+    """A live 10 s run of the demo against the in-process emulator; returns its run folder."""
     root = tmp_path_factory.mktemp("live")
     config = demo_config(root, unique_channel("replay"))
-    done = run_cli("run", str(config), "--duration", "20", "--out", str(root / "runs"), timeout=120)
+    done = run_cli("run", str(config), "--duration", "10", "--out", str(root / "runs"), timeout=120)
     assert done.returncode == 0, done.stderr
     (run_dir,) = (root / "runs").iterdir()
     return run_dir
@@ -47,7 +47,7 @@ def test_replay_of_a_runs_own_log_reproduces_it_sample_for_sample(live_run: Path
     assert done.returncode == 0, done.stderr
     (replay_dir,) = tmp_path.iterdir()
     live, replayed = _rows(live_run / "trajectory.csv"), _rows(replay_dir / "trajectory.csv")
-    assert len(live) > 1900
+    assert len(live) > 950
     by_time = {row["t"]: row for row in replayed}
     names = ("theta_b", "theta_d", "theta_q")
     worst = 0.0

@@ -164,7 +164,7 @@ def test_the_recording_of_an_emulator_run_matches_its_results(tmp_path: Path) ->
         assert theta[-1] == [identified["parameters"][name]["value"]]
         assert {v[0] for v in true} == {identified["parameters"][name]["emulator_true"]}
     # run.json has the command as the drive's frame carries it (float32)
-    assert np.float32(columns[f"{root}/command"]["Scalars:scalars"][-1][0]) == np.float32(run["commands"]["last"])
+    assert np.float32(columns[f"{root}/command"]["Scalars:scalars"][-1][0]) == np.float32(run["commands"]["last_decided"])
     position = columns[f"{root}/position"]["Scalars:scalars"]
     assert all(len(row) == 2 for row in position), "measured and estimated position"
 

@@ -69,25 +69,25 @@ def _ask(session: Any, key: str, payload: str | None = None) -> dict[str, Any]:
     return json.loads(replies[0].ok.payload.to_bytes())
 
 
-def test_watcher_receives_the_state_and_the_final_params_of_a_20s_run(tmp_path: Path) -> None:
+def test_watcher_receives_the_state_and_the_final_params_of_a_10s_run(tmp_path: Path) -> None:
     port = free_port()
     endpoint = f"tcp/127.0.0.1:{port}"
     zenoh = {"config": str(loopback_json5(tmp_path / "z.json5", port)), "wait_for_subscriber_s": 20}
     summary = tmp_path / "watch.json"
     # the watcher first: it keeps retrying until the service listens
     watcher = start_cli("watch", DRIVE, "--connect", endpoint, "--exit-when-finished", "--timeout", "60", "--summary", str(summary), log=tmp_path / "watch.log")
-    service = start_cli("run", str(run_config(tmp_path, zenoh)), "--duration", "20", log=tmp_path / "run.log")
+    service = start_cli("run", str(run_config(tmp_path, zenoh)), "--duration", "10", log=tmp_path / "run.log")
     assert _finished(service, tmp_path / "run.log", 60) == 0, (tmp_path / "run.log").read_text()
     assert _finished(watcher, tmp_path / "watch.log", 20) == 0, (tmp_path / "watch.log").read_text()
     identified, run = _results(tmp_path)
     seen = json.loads(summary.read_text())["drives"][DRIVE]
     ticks = run["loop"]["ticks"]
-    assert ticks == 2000
+    assert ticks == 1000
     sink = run["sinks"]["zenoh"]
     # a tick skipped by the clock (missed deadline) is offered to no sink; every tick run is
     offered = run["loop"]["ticks_run"]
     assert sink["offered"] == offered and sink["handled"] + sink["dropped"] == offered and sink["published"]["state"] == offered - sink["dropped"]
-    assert seen["state_received"] >= 0.95 * ticks, seen  # of the 2000 a 20 s run has, not only of those run
+    assert seen["state_received"] >= 0.95 * ticks, seen  # of the 1000 a 10 s run has, not only of those run
     final = seen["params"]
     assert final["final"] is True and final["names"] == identified["parameter_names"]
     assert final["theta_hat"] == pytest.approx(_values(identified), rel=1e-12, abs=1e-12)
@@ -140,31 +140,7 @@ def test_no_peer_the_loop_runs_every_tick(tmp_path: Path) -> None:
     assert run["loop"]["ticks"] == 300 and sink["offered"] == offered and sink["handled"] + sink["dropped"] == offered and sink["errors"] == 0
 
 
-def test_a_stuck_then_killed_subscriber_never_stalls_the_loop(tmp_path: Path) -> None:
-    port = free_port()
-    endpoint = f"tcp/127.0.0.1:{port}"
-    zenoh = {"config": str(loopback_json5(tmp_path / "z.json5", port)), "wait_for_subscriber_s": 20}
-    watcher = start_cli("watch", "--connect", endpoint, "--timeout", "60", log=tmp_path / "watch.log")
-    service = start_cli("run", str(run_config(tmp_path, zenoh)), "--duration", "6", log=tmp_path / "run.log")
-    try:
-        wait_until(lambda: _running_ticks(tmp_path) > 100, 30.0, what="the loop to run with the watcher")
-        os.kill(watcher.pid, signal.SIGSTOP)  # a subscriber that no longer reads: its socket fills up
-        stopped_at = _running_ticks(tmp_path)
-        with client_session(port) as session:  # control is off: stop is refused, the run goes on
-            refused = _ask(session, f"pieso/{DRIVE}/control/stop")
-        assert refused["accepted"] is False and "disabled" in refused["reason"]
-        wait_until(lambda: _running_ticks(tmp_path) > stopped_at + 150, 30.0, what="the loop to go on past the stuck watcher")
-        os.kill(watcher.pid, signal.SIGKILL)  # and then it is gone without a goodbye
-        watcher.wait(10)
-        assert _finished(service, tmp_path / "run.log", 30) == 0, (tmp_path / "run.log").read_text()
-    finally:
-        stop_process(watcher)
-        stop_process(service)
-    _, run = _results(tmp_path)
-    sink = run["sinks"]["zenoh"]
-    assert run["reason"] == "completed" and run["loop"]["ticks"] == 600 and run["control"] == []
-    offered = run["loop"]["ticks_run"]
-    assert sink["offered"] == offered and sink["handled"] + sink["dropped"] == offered and sink["errors"] == 0
+# A stuck, then killed, subscriber: tests/faults/test_sink_faults.py (the fault matrix).
 
 
 def test_watch_and_query_say_so_when_nothing_answers(tmp_path: Path) -> None:

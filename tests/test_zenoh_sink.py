@@ -75,7 +75,7 @@ def test_a_stalled_worker_never_makes_offer_wait_and_drops_are_counted(tmp_path:
         wait_until(entered.is_set, 10.0, what="the worker to take the first tick")
         for tick in range(1, 101):  # 100 offers while the worker is stuck: none may wait
             sink.offer(_record(service, tick))
-        assert (sink.offered, sink.dropped, len(sink._ticks)) == (101, 92, 8)
+        assert (sink.offered, sink.dropped, len(sink._items)) == (101, 92, 8)
     finally:
         release.set()
         sink.close()

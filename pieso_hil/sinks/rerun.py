@@ -242,6 +242,7 @@ class RerunSink(QueuedSink[Item]):
             try:
                 stream.flush(timeout_sec=10.0)
             except Exception as error:  # a viewer that went away must not keep the results from being written
+                self.errors += 1  # counted: what was meant for that viewer is lost
                 self.last_error = f"flush: {type(error).__name__}: {error}"
         for stream in self._streams:
             stream.disconnect()

@@ -8,16 +8,15 @@ Key expressions (the README, "Zenoh", has the payloads):
     pieso/<drive>/result             queryable: the identified model (identified.yaml's content)
     pieso/<drive>/control/<command>  queryables: start, stop, freeze, resume, excitation
 
-The loop only appends a :class:`~pieso_hil.service.TickRecord` to a bounded deque (drop-oldest,
-counted); a worker thread wakes every ``WORKER_PERIOD_S``, builds the JSON and puts it with
-congestion control DROP, so a slow, stuck or vanished peer costs the loop nothing. The deque needs
+The loop only appends a :class:`~pieso_hil.service.TickRecord` to the bounded hand-off of a
+:class:`~pieso_hil.sinks.base.QueuedSink` (drop-oldest, counted); its worker wakes every
+``WORKER_PERIOD_S``, builds the JSON and puts it with congestion control DROP, so a slow, stuck or vanished peer costs the loop nothing. The deque needs
 no lock and wakes no thread: measured 1.3 us per offer, where ``queue.Queue``'s notify cost 20 us
 (GIL hand-over to the woken worker). Queries are answered on zenoh's own threads.
 """
 
 from __future__ import annotations
 
-import collections
 import json
 import logging
 import threading
@@ -27,7 +26,7 @@ from typing import Any
 import zenoh
 
 from ..zenoh_common import CONTROL_COMMANDS, SCHEMA, control_key, key, load_config, matching, to_json
-from .base import Sink
+from .base import QueuedSink
 from .zenoh_config import ZenohSinkConfig
 
 __all__ = ["ZenohSink"]
@@ -40,21 +39,15 @@ MAX_CONTROL_PAYLOAD = 4096
 WORKER_PERIOD_S = 0.02
 
 
-class ZenohSink(Sink[Any]):
+class ZenohSink(QueuedSink[Any]):
     """Publishes a service's ticks over Zenoh and serves its result and remote control."""
 
     name = "zenoh"
 
     def __init__(self, config: ZenohSinkConfig, service: Any) -> None:
+        # the worker takes everything that arrived in one batch: state goes out in bursts of a poll
+        super().__init__(capacity=config.queue_capacity, batch=config.queue_capacity, poll_s=WORKER_PERIOD_S)
         self.config = config
-        self._ticks: collections.deque[Any] = collections.deque(maxlen=config.queue_capacity)
-        self._closing = threading.Event()
-        self._thread: threading.Thread | None = None
-        self.offered = 0
-        self.dropped = 0
-        self.handled = 0
-        self.errors = 0
-        self.last_error: str | None = None
         self.service = service
         run = service.config
         self.drive = run.drive.name
@@ -73,6 +66,9 @@ class ZenohSink(Sink[Any]):
         self._seq = {"state": 0, "params": 0, "status": 0}
         self._counts_lock = threading.Lock()
         self.published = {"state": 0, "params": 0, "status": 0}
+        # puts that no subscriber matched (a killed peer or router): zenoh drops them without a
+        # word, so they are counted here; the check costs ~1 us, in the worker
+        self.unmatched = {"state": 0, "params": 0, "status": 0}
         self.put_failures = 0
         self.put_max_us = 0.0
         self.offer_ns = 0
@@ -104,8 +100,7 @@ class ZenohSink(Sink[Any]):
         self._put("status", self._status_document(lifecycle="starting"))
         self._put("params", self._params_document(self.service.pipeline.identification.snapshot(0.0)))
         self._wait_for_subscriber(cfg.wait_for_subscriber_s)
-        self._thread = threading.Thread(target=self._work, name="sink-zenoh", daemon=True)
-        self._thread.start()
+        super().open()  # the worker
 
     def _wait_for_subscriber(self, timeout_s: float) -> None:
         if timeout_s <= 0:
@@ -119,37 +114,13 @@ class ZenohSink(Sink[Any]):
             log.warning("zenoh: no subscriber of %s within %g s; starting anyway", key(self.drive, "state"), timeout_s)
 
     def offer(self, item: Any) -> None:
-        """Hand one tick to the worker (never blocks: a full deque drops its oldest, counted)."""
+        """Hand one tick to the worker (never blocks: a full hand-off drops its oldest, counted)."""
         start = time.perf_counter_ns()
-        self.offered += 1
-        if len(self._ticks) == self._ticks.maxlen:  # only the worker shrinks it meanwhile
-            self.dropped += 1
-        self._ticks.append(item)
+        super().offer(item)
         self.offer_ns += time.perf_counter_ns() - start
 
-    def _work(self) -> None:
-        while True:
-            closing = self._closing.wait(WORKER_PERIOD_S)
-            items = []
-            while self._ticks:
-                items.append(self._ticks.popleft())
-            if items:
-                try:
-                    self.handle(items)
-                    self.handled += len(items)
-                except Exception as error:  # a sink's failure must never reach the loop
-                    self.errors += 1
-                    self.last_error = f"{type(error).__name__}: {error}"
-                    if self.errors <= 3:
-                        log.warning("sink zenoh: %s", self.last_error)
-            if closing:
-                return
-
-    def close(self, timeout: float = 5.0) -> None:
-        """Publish what is left, then the final params and status; undeclare and close the session."""
-        self._closing.set()
-        if self._thread is not None:
-            self._thread.join(timeout)
+    def finish(self) -> None:
+        """After the worker published what was left: the final params and status; undeclare and close."""
         if self.session is None:
             return
         try:
@@ -166,13 +137,9 @@ class ZenohSink(Sink[Any]):
 
     def stats(self) -> dict[str, Any]:
         """Counts for run.json: hand-off (offered, dropped), puts, queries."""
-        return dict(
-            offered=self.offered,
-            dropped=self.dropped,
-            handled=self.handled,
-            errors=self.errors,
-            last_error=self.last_error,
+        return super().stats() | dict(
             published=dict(self.published),
+            unmatched=dict(self.unmatched),
             put_failures=self.put_failures,
             put_max_us=round(self.put_max_us, 1),
             offer_mean_us=round(self.offer_ns / self.offered / 1e3, 3) if self.offered else None,
@@ -210,6 +177,8 @@ class ZenohSink(Sink[Any]):
         elapsed_us = (time.perf_counter() - start) * 1e6
         self.put_max_us = max(self.put_max_us, elapsed_us)
         self.published[leaf] += 1
+        if not matching(self._publishers[leaf]):
+            self.unmatched[leaf] += 1
 
     def _next_seq(self, leaf: str) -> int:
         self._seq[leaf] += 1
@@ -328,6 +297,8 @@ class ZenohSink(Sink[Any]):
                 arguments = json.loads(raw.decode("utf-8"))
             except (UnicodeDecodeError, ValueError) as error:
                 return {"accepted": False, "reason": f"arguments are not valid JSON: {error}"}
+            except RecursionError:  # 4 kB of "[" nest deeper than the parser's recursion limit
+                return {"accepted": False, "reason": "arguments nest too deeply"}
         if not isinstance(arguments, dict):
             return {"accepted": False, "reason": f"arguments must be a JSON object, got {type(arguments).__name__}"}
         result = self.service.handle_control(command, arguments)

@@ -1,0 +1,91 @@
+"""Several emulated drives on one bus, served by one thread (a multi-axis rig on one CAN cable).
+
+One :class:`~sim.emulator.Emulator` per node id; the rig receives every frame once and hands it to
+each drive (a drive ignores ids that are not its own), then runs each drive's events up to now. One
+thread and one bus connection however many drives: N emulators with a thread and a python-can-remote
+connection each would cost the remote server N-fold fan-out of every frame.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import threading
+import time
+
+import can
+
+from drivers.base import host_time
+from sim.config import EmulatorConfig
+from sim.emulator import MAX_WAIT, Emulator
+
+__all__ = ["EmulatorRig", "rig_configs"]
+
+logger = logging.getLogger(__name__)
+
+
+def rig_configs(config: EmulatorConfig, drives: int) -> list[EmulatorConfig]:
+    """``drives`` copies of ``config`` with node ids ``node_id, node_id + 1, ...`` and seeds ``seed + i``."""
+    highest = 15 if config.protocol == "pme1r" else 63
+    if not 1 <= drives <= highest + 1 - config.node_id:
+        raise ValueError(
+            f"drives: {config.protocol} node ids run {config.node_id}..{highest} on one bus: 1..{highest + 1 - config.node_id} drives, got {drives}"
+        )
+    return [config.model_copy(update={"node_id": config.node_id + i, "seed": config.seed + i}) for i in range(drives)]
+
+
+class EmulatorRig:
+    """Emulators for ``configs`` sharing ``bus``; ``start()`` runs them in real time on one thread."""
+
+    def __init__(self, configs: list[EmulatorConfig], bus: can.BusABC) -> None:
+        self.bus = bus
+        self.emulators = [Emulator(config, bus) for config in configs]
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self.failed = False
+
+    def start(self) -> None:
+        now = time.monotonic()
+        for emulator in self.emulators:
+            emulator.start_clock(now)
+        self._thread = threading.Thread(target=self._run, name="emulator-rig", daemon=True)
+        self._thread.start()
+
+    def stop(self) -> None:
+        self._stop.set()
+
+    def join(self, timeout: float | None = None) -> None:
+        if self._thread is not None:
+            self._thread.join(timeout)
+
+    @property
+    def running(self) -> bool:
+        return self._thread is not None and self._thread.is_alive()
+
+    def _run(self) -> None:
+        try:
+            while not self._stop.is_set():
+                alive = [e for e in self.emulators if not e.dead]
+                if not alive:
+                    return
+                due = min((e.next_event_time() for e in alive), default=math.inf)
+                frames = self._receive_all(max(0.0, min(due, time.monotonic() + MAX_WAIT) - time.monotonic()))
+                now, wall = time.monotonic(), time.time()
+                stamped = [(host_time(f, now, wall), f) for f in frames]
+                for emulator in alive:
+                    emulator.step(now, stamped)
+        except Exception:  # noqa: BLE001 - the rig reports and ends rather than dying silently
+            logger.exception("emulator rig failed")
+            self.failed = True
+
+    def _receive_all(self, timeout: float) -> list[can.Message]:
+        frames: list[can.Message] = []
+        try:
+            frame = self.bus.recv(timeout)
+            while frame is not None and len(frames) < 10000:
+                frames.append(frame)
+                frame = self.bus.recv(0.0)
+        except (can.CanError, OSError):
+            if not frames and timeout > 0:
+                self._stop.wait(min(timeout, 0.01))  # an interface that went down: the drives run on
+        return frames

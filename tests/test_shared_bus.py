@@ -1,0 +1,123 @@
+"""Several drives on one bus: SharedBus routing by id, and the emulator rig serving several drives."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import can
+import pytest
+import yaml
+
+from drivers.odrive import ODriveCodec, ODriveDrive
+from drivers.pme1r import PME1RCodec, PME1RDrive
+from drivers.shared_bus import SharedBus
+from sim.config import EmulatorConfig
+from sim.rig import EmulatorRig, rig_configs
+
+from .conftest import CONFIGS, REPO
+from .emulator_helpers import stop_process, unique_channel, wait_until
+from .test_remote import remote_server
+
+
+def test_frames_go_to_the_port_that_owns_their_id_and_the_rest_are_counted() -> None:
+    channel = unique_channel("shared")
+    with can.Bus(interface="virtual", channel=channel) as sender, can.Bus(interface="virtual", channel=channel) as real:
+        shared = SharedBus(real)
+        one, two = shared.port(PME1RCodec(1).owns, "one"), shared.port(PME1RCodec(2).owns, "two")
+        feedback_1 = PME1RCodec(1).encode("PME1R_Feedback", {"Position": 0.5, "Velocity": 1.0, "Counter": 7, "Status": 1})
+        feedback_2 = PME1RCodec(2).encode("PME1R_Feedback", {"Position": -0.5, "Velocity": 2.0, "Counter": 9, "Status": 1})
+        stranger = can.Message(arbitration_id=0x7FF, data=b"\x00")
+        for frame in (feedback_2, stranger, feedback_1, feedback_2):
+            sender.send(frame)
+        assert shared.pump(0.0) == 3  # the virtual bus delivers on send: all four are queued
+        assert one.recv(0.0).data == feedback_1.data
+        assert [two.recv(0.0).data for _ in range(2)] == [feedback_2.data] * 2
+        assert one.recv(0.0) is None and two.recv(0.0) is None
+        assert shared.unrouted == 1 and shared.received == 4
+        two.send(PME1RCodec(2).command(1.0, 0))  # sends go straight to the real bus
+        assert sender.recv(1.0).arbitration_id == PME1RCodec(2).frame_id("PME1R_Command")
+        shared.shutdown()
+        with pytest.raises(can.CanOperationError, match="shut down"):
+            one.recv(0.0)
+
+
+def test_three_drives_on_one_bus_each_see_only_their_own_samples() -> None:
+    channel = unique_channel("rig")
+    config = EmulatorConfig.model_validate({"protocol": "pme1r", "node_id": 1, "bus": {"interface": "virtual", "channel": channel}, "timing": {"watchdog_timeout": 1.0}})
+    with can.Bus(interface="virtual", channel=channel) as rig_bus, can.Bus(interface="virtual", channel=channel) as loop_bus:
+        rig = EmulatorRig(rig_configs(config, 3), rig_bus)
+        rig.start()
+        shared = SharedBus(loop_bus)
+        drives = [PME1RDrive(bus=shared.port(PME1RCodec(n).owns), node_id=n) for n in (1, 2, 3)]
+        try:
+            for drive in drives:
+                drive.configure()
+            for drive in drives:
+                drive.activate()
+            for level, drive in zip((1.0, -1.0, 0.0), drives):
+                drive.command(level)
+            totals = [0, 0, 0]
+
+            def read_all() -> bool:
+                for i, drive in enumerate(drives):
+                    totals[i] += drive.read().new_samples
+                    drive.command(drive.last_command or 0.0)
+                return min(totals) >= 30
+
+            wait_until(read_all, 10.0, poll=0.01, what="30 samples on every drive")
+            velocities = [drive.read().feedback or drive._newest for drive in drives]
+            assert velocities[0].velocity > 1.0 and velocities[1].velocity < -1.0  # each moved its own way
+        finally:
+            for drive in drives:
+                drive.close()
+            shared.shutdown()
+            rig.stop()
+            rig.join(2.0)
+        stats = [emulator.stats for emulator in rig.emulators]
+        assert [s.last_command for s in stats] == [0.0, 0.0, 0.0] and not any(s.enabled for s in stats)
+        assert all(s.commands_flagged == 0 and s.watchdog_trips == 0 for s in stats)
+        assert not rig.failed
+
+
+def test_rig_configs_refuse_more_drives_than_node_ids() -> None:
+    config = EmulatorConfig(protocol="pme1r", node_id=1)
+    assert [c.node_id for c in rig_configs(config, 15)] == list(range(1, 16))
+    with pytest.raises(ValueError, match=r"drives: pme1r node ids run 1\.\.15 on one bus: 1\.\.15 drives, got 16"):
+        rig_configs(config, 16)
+
+
+@pytest.mark.slow
+def test_pieso_sim_serves_several_odrive_axes_over_python_can_remote(tmp_path: Path) -> None:
+    with remote_server(tmp_path) as address:
+        emulator = yaml.safe_load((CONFIGS / "emulator" / "odrive.yaml").read_text())
+        emulator |= {"node_id": 0, "bus": {"interface": "remote", "channel": address}}
+        path = tmp_path / "rig.yaml"
+        path.write_text(yaml.safe_dump(emulator))
+        process = subprocess.Popen([sys.executable, "-m", "sim", "--config", str(path), "--drives", "4"], cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        try:
+            started = json.loads(process.stdout.readline())
+            assert started["node_ids"] == [0, 1, 2, 3] and len(started["true_parameters"]) == 4
+            with can.Bus(interface="remote", channel=address) as bus:
+                shared = SharedBus(bus)
+                ports = [shared.port(ODriveCodec(n).owns) for n in range(4)]
+                drives = [ODriveDrive(bus=port, node_id=n, torque_limit=0.5) for n, port in enumerate(ports)]
+                seen = [0] * 4
+
+                def every_axis_reports() -> bool:
+                    for n, drive in enumerate(drives):
+                        if drive.state.name == "UNCONFIGURED":
+                            drive.configure()
+                        seen[n] += drive.read().new_samples
+                    return min(seen) >= 20
+
+                wait_until(every_axis_reports, 15.0, poll=0.01, what="20 estimates from every axis")
+                for drive in drives:
+                    drive.close()
+                shared.shutdown()
+        finally:
+            assert stop_process(process) == 0
+        stopped = json.loads(process.stdout.read().strip().splitlines()[-1])
+        assert len(stopped["drives"]) == 4 and all(d["samples"] > 20 for d in stopped["drives"])

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import contextlib
 import json
+import math
 import os
 import socket
 import subprocess
@@ -29,9 +30,13 @@ from typing import Any
 import numpy as np
 import yaml
 
+from pieso_hil.observer import ObserverDiverged
+
 REPO = Path(__file__).resolve().parents[1]
 #: frames a 1 Mbit/s classic CAN bus carries per second with 8-byte standard frames (~125 bits each)
 BUS_FRAMES_PER_S_1MBIT = 8000
+#: the axes' feedback watchdog, ticks (the service's default is 3; the tests' tolerant value here)
+FEEDBACK_TIMEOUT_TICKS = 20
 
 
 def _free_port() -> int:
@@ -147,6 +152,7 @@ class _Axis:
 
     def __init__(self, shared: Any, node_id: int, address: str) -> None:
         from drivers.odrive import ODriveCodec, ODriveDrive
+        from pieso_hil.safety import SafetyMonitor, SafetySettings
         from pieso_hil.service import build_pipeline
 
         self.config = _run_config(address, node_id)
@@ -154,44 +160,61 @@ class _Axis:
         port = shared.port(ODriveCodec(node_id).owns, name=f"axis-{node_id}")
         self.drive = ODriveDrive(bus=port, node_id=node_id, torque_limit=drive.input_limit, sample_period=drive.sample_period_s, activate_timeout=2.0)
         self.pipeline = build_pipeline(self.config)
-        self.max_command = self.config.safety.max_command
+        # the service's watchdog and bound; 20 ticks as in the tests (the rig shares 2 cores with the loop)
+        self.safety = SafetyMonitor(SafetySettings(max_command=self.config.safety.max_command, feedback_timeout_ticks=FEEDBACK_TIMEOUT_TICKS))
         self.last_counter = 0
         self.lost = self.repeated = self.rejected = self.samples = 0
-        self.stale_ticks = 0
+        self.last_sample_tick = 0
+        self.newest_received: float | None = None
         self.max_stale_ticks = 0
         self.fault: str | None = None
 
-    def tick(self) -> None:
+    def tick(self, ticks: int) -> None:
+        """One read-observe-decide-write at loop tick ``ticks`` (missed deadlines included)."""
         if self.fault is not None:
             return
         result = self.drive.read()
         if self.drive.state.name != "ACTIVE":
-            self.fault = self.drive.last_error or self.drive.state.name
+            self._stop(self.drive.last_error or self.drive.state.name)
             return
         self.lost += result.lost_samples
         self.repeated += result.repeated_samples
         self.rejected += result.rejected_frames
         pipeline, drive = self.pipeline, self.drive
         newest = None
-        for sample in result.samples:
-            if not pipeline.started:
-                pipeline.observe(sample.sample_time, sample.position, sample.velocity, None)
-            else:
-                dt = (sample.counter - self.last_counter) * drive.sample_period
-                if dt <= 0:
-                    continue
-                pipeline.observe(sample.sample_time, sample.position, sample.velocity, dt)
-            self.last_counter = sample.counter
-            newest = sample
-            self.samples += 1
-        self.stale_ticks = 0 if newest is not None else self.stale_ticks + 1
-        self.max_stale_ticks = max(self.max_stale_ticks, self.stale_ticks)
+        try:
+            for sample in result.samples:
+                if not pipeline.started:
+                    pipeline.observe(sample.sample_time, sample.position, sample.velocity, None)
+                else:
+                    dt = (sample.counter - self.last_counter) * drive.sample_period
+                    if dt <= 0:
+                        continue
+                    pipeline.observe(sample.sample_time, sample.position, sample.velocity, dt)
+                self.last_counter = sample.counter
+                newest = sample
+                self.samples += 1
+        except ObserverDiverged as error:
+            self._stop(f"observer_diverged: {error}")
+            return
+        if newest is not None:
+            self.last_sample_tick, self.newest_received = ticks, newest.received_at
+        self.max_stale_ticks = max(self.max_stale_ticks, ticks - self.last_sample_tick)
+        fault = self.safety.check_feedback(0.0, time.monotonic(), self.newest_received, ticks - self.last_sample_tick)
+        if fault is not None:
+            self._stop(f"{fault.code}: {fault.message}")
+            return
         command = pipeline.command
         if newest is not None:
             command = pipeline.decide(newest.sample_time, newest.position, newest.velocity)
-        command = min(max(command, -self.max_command), self.max_command)
+        command = self.safety.clamp(command)
         drive.command(command)
         pipeline.sent(drive.wire_value(command))
+
+    def _stop(self, reason: str) -> None:
+        """The service's safe stop for this axis alone: zero, disable; the others run on."""
+        self.fault = reason
+        self.drive.deactivate()
 
     def relative_error(self, true: list[float]) -> float:
         theta = self.pipeline.identification.observer.theta_hat
@@ -231,7 +254,7 @@ def measure(drives: int, seconds: float, rate_hz: float = 100.0) -> dict[str, An
                 lateness = clock.wait()
                 started, io_before = time.perf_counter(), io.seconds
                 for axis in axes:
-                    axis.tick()
+                    axis.tick(clock.stats.ticks)
                 own[clock.stats.ticks] = time.perf_counter() - started - (io.seconds - io_before)
                 clock.done(lateness)
             wall = time.monotonic() - wall_before
@@ -244,7 +267,7 @@ def measure(drives: int, seconds: float, rate_hz: float = 100.0) -> dict[str, An
                 axis.drive.close()
             shared.shutdown()
     loop = clock.stats.summary()
-    errors = [axis.relative_error(t) for axis, t in zip(axes, true)]
+    errors = [axis.relative_error(t) for axis, t in zip(axes, true) if axis.fault is None] or [math.nan]
     return {
         "drives": drives,
         "seconds": seconds,
@@ -267,7 +290,7 @@ def measure(drives: int, seconds: float, rate_hz: float = 100.0) -> dict[str, An
         "relative_error_median": float(np.median(errors)),
         "relative_error_max": float(np.max(errors)),
         "unrouted_frames": shared.unrouted,
-        "drive_faults": [axis.fault for axis in axes if axis.fault is not None],
+        "axes_stopped": [axis.fault for axis in axes if axis.fault is not None],  # by the watchdog, a drive fault, divergence
     }
 
 
@@ -282,7 +305,7 @@ def main(drive_counts: tuple[int, ...] = (1, 4, 16, 32), seconds: float = 30.0) 
         print(
             f"  {drives:>2} drives | tick wall p50 {figures['compute_p50_us']:5.0f} us p99 {figures['compute_p99_us']:6.0f} us | CPU p50 {figures['tick_cpu_p50_us']:5.0f} us"
             f" | without bus I/O p50 {figures['work_without_bus_io_p50_us']:5.0f} us p99 {figures['work_without_bus_io_p99_us']:6.0f} us"
-            f" | overruns {figures['overruns']} missed {figures['missed_deadlines']} of {figures['ticks']}"
+            f" | overruns {figures['overruns']} missed {figures['missed_deadlines']} of {figures['ticks']} | axes stopped {len(figures['axes_stopped'])}"
         )
         print(
             f"           | bus {figures['bus_frames_per_s']:5.0f} frames/s ({figures['bus_load_1mbit_percent']:.0f} % of 1 Mbit/s), bus I/O {figures['bus_io_us_per_sent_frame']:.0f} us per frame sent (receives included)"

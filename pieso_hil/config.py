@@ -66,6 +66,9 @@ class ObserverConfig(StrictModel):
     adaptation: Literal["gradient", "normalized"] = "gradient"
     max_adaptation_rate: Positive = Field(1.0, description="normalized law: the adaptation's rate along the regressor, 1/s")
     normalization_floor: Positive = Field(0.1, description="normalized law: floor of the normaliser psi Gamma psi^T, 1/s")
+    max_interval_s: Positive | None = Field(
+        None, description="s: longer sample intervals are predicted in sub-steps, adaptation waits 5/bandwidth after them; none = one step"
+    )
 
     def settings(self, order: int, default_regressor: list[Formula], default_input_gain: float, field: str = "observer") -> ObserverSettings:
         """The observer's settings for a plant of ``order``; raises ``ValueError`` naming the field."""
@@ -95,6 +98,7 @@ class ObserverConfig(StrictModel):
             max_rate=self.max_adaptation_rate,
             normalization_floor=self.normalization_floor,
             names=names,
+            max_interval_s=math.inf if self.max_interval_s is None else self.max_interval_s,
         )
 
     def check_initial(self, settings: ObserverSettings, field: str = "observer") -> None:
@@ -218,6 +222,7 @@ class RunObserverConfig(ObserverConfig):
     adaptation: Literal["gradient", "normalized"] = "normalized"
     max_adaptation_rate: Positive = 2.0
     normalization_floor: Positive = 0.1
+    max_interval_s: Positive | None = 0.05  # 5 samples at 100 Hz: longer only after lost samples or in a log's gap
 
     @model_validator(mode="after")
     def _shapes(self) -> "RunObserverConfig":

@@ -58,6 +58,9 @@ class ObserverSettings:
     max_rate: float = 1.0  # 1/s, normalized law only
     normalization_floor: float = 0.1  # 1/s, normalized law only
     names: tuple[str, ...] = field(default=())
+    #: s: a longer interval (lost samples, a gap in a log) is predicted in sub-steps no longer than
+    #: this, without measurement, then corrected by its sample; adaptation waits 5 / bandwidth after it
+    max_interval_s: float = math.inf
 
     def __post_init__(self) -> None:
         k = len(self.gamma)
@@ -79,6 +82,8 @@ class ObserverSettings:
             raise ValueError(f"max_rate must be > 0 1/s, got {self.max_rate}")
         if not self.normalization_floor > 0:
             raise ValueError(f"normalization_floor must be > 0 1/s, got {self.normalization_floor}")
+        if not self.max_interval_s > 0:
+            raise ValueError(f"max_interval_s must be > 0 s, got {self.max_interval_s}")
         if self.names and len(self.names) != k:
             raise ValueError(f"names must have {k} entries, got {len(self.names)}")
 
@@ -133,6 +138,8 @@ class PIESO:
         self.frozen = False
         self.midpoint = True
         self.steps = 0
+        self.gaps = 0  # intervals longer than settings.max_interval_s
+        self._adapt_from = -math.inf  # s: adaptation waits after a gap until the estimate settled
         self.reset(z0, theta0, t0)
 
     # -- state -------------------------------------------------------------------------------
@@ -151,6 +158,7 @@ class PIESO:
         self._theta[:] = theta0_arr
         self.t = float(t0)
         self._t_start = float(t0)
+        self._adapt_from = -math.inf
         self.steps = 0
 
     @property
@@ -181,7 +189,7 @@ class PIESO:
     @property
     def adapting(self) -> bool:
         """Whether the last step updated ``theta_hat`` (past the hold-off, not frozen, Gamma != 0)."""
-        return not self.frozen and self.t - self._t_start >= self.settings.hold_off_s
+        return not self.frozen and self.t - self._t_start >= self.settings.hold_off_s and self.t >= self._adapt_from
 
     def freeze(self) -> None:
         """Hold ``theta_hat``; the state estimate goes on."""
@@ -208,6 +216,8 @@ class PIESO:
         """
         if not (dt > 0.0 and y - y == 0.0 and u - u == 0.0 and dt - dt == 0.0):
             raise ValueError(f"observer step needs finite y, u and dt > 0, got y={y}, u={u}, dt={dt}")
+        if dt > self.settings.max_interval_s:
+            dt = self._predict_gap(u, dt)
         if dt != self._model_dt:
             self._model = self.model(dt)
             self._model_dt = dt
@@ -237,7 +247,7 @@ class PIESO:
         self.steps += 1
 
         psi[:] = self.regressor(self.t, z[:n], u)
-        if self.frozen or self.t - self._t_start < self.settings.hold_off_s:
+        if self.frozen or self.t - self._t_start < self.settings.hold_off_s or self.t < self._adapt_from:
             return
         tau = self._tau
         np.multiply(self._gamma, psi, out=tau)
@@ -248,6 +258,39 @@ class PIESO:
         tau *= scale
         theta += tau
         project_step(theta, self._lower, self._upper)
+
+
+    def _predict_gap(self, u: float, dt: float) -> float:
+        """Predict over all but the last sub-step of a long interval (no measurement, no adaptation);
+        returns the last sub-step's length, which the caller corrects with the sample.
+
+        One step over a long interval holds ``psi theta_hat`` at its midpoint value: with a
+        state-dependent regressor (``d x2``) that is explicit in the state and unstable once
+        ``|d| dt`` nears 2, and the adaptation's Euler step once ``rate dt`` does (seen: a 5 s gap
+        took b from 25 to 68). Sub-steps keep both small; the innovation that ends the gap is large
+        and ``delta_hat`` unreliable until the error decays, so adaptation waits 5 / bandwidth.
+        """
+        count = math.ceil(dt / self.settings.max_interval_s)
+        h = dt / count
+        model = self.model(h)
+        n, m = self._n, self._m
+        w, z, psi = self._w, self._z, self._psi
+        z_before, t_before = z.copy(), self.t
+        b_u = self._b * u
+        for _ in range(count - 1):
+            psi[:] = self.regressor(self.t, z[:n], u)
+            w[m] = b_u + float(psi @ self._theta)
+            np.dot(model.half, w[: m + 1], out=self._z_next)
+            psi[:] = self.regressor(self.t + 0.5 * h, self._z_next[:n], u)
+            w[m] = b_u + float(psi @ self._theta)
+            z[:] = model.phi @ z + model.gamma_d * w[m]
+            self.t += h
+        if not np.all(np.isfinite(z)):
+            z[:], self.t = z_before, t_before  # as a failed step does: the state as it was
+            raise ObserverDiverged(f"observer state is no longer finite at t = {self.t:.6g} s (predicting over a {dt:g} s gap)")
+        self.gaps += 1
+        self._adapt_from = self.t + h + 5.0 / self.settings.bandwidth
+        return h
 
 
 class ContinuousPIESO:

@@ -169,6 +169,10 @@ class Emulator:
         """Start this drive's clock at ``now`` s (the rig's; :meth:`start` does this for its thread)."""
         self._reset_clock(now)
 
+    def owns(self, frame: can.Message) -> bool:
+        """Whether ``frame`` is for this drive: one of its node's ids, or a sim-only control frame."""
+        return bool(frame.is_extended_id) or self._personality.codec.owns(frame)
+
     @property
     def dead(self) -> bool:
         """True after a crash (the ``exit`` knob): the drive sends nothing more."""

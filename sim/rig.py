@@ -1,7 +1,8 @@
 """Several emulated drives on one bus, served by one thread (a multi-axis rig on one CAN cable).
 
 One :class:`~sim.emulator.Emulator` per node id; the rig receives every frame once and hands it to
-each drive (a drive ignores ids that are not its own), then runs each drive's events up to now. One
+the drive whose id it carries (sim-only control frames to all: they name their target), then runs
+each drive's events up to now. One
 thread and one bus connection however many drives: N emulators with a thread and a python-can-remote
 connection each would cost the remote server N-fold fan-out of every frame.
 """
@@ -42,6 +43,7 @@ class EmulatorRig:
         self.emulators = [Emulator(config, bus) for config in configs]
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
+        self._routes: dict[tuple[int, bool], list[Emulator]] = {}
         self.failed = False
 
     def start(self) -> None:
@@ -71,12 +73,25 @@ class EmulatorRig:
                 due = min((e.next_event_time() for e in alive), default=math.inf)
                 frames = self._receive_all(max(0.0, min(due, time.monotonic() + MAX_WAIT) - time.monotonic()))
                 now, wall = time.monotonic(), time.time()
-                stamped = [(host_time(f, now, wall), f) for f in frames]
+                mine: dict[int, list[tuple[float, can.Message]]] = {id(e): [] for e in alive}
+                for frame in frames:
+                    stamped = (host_time(frame, now, wall), frame)
+                    for emulator in self._route(frame):
+                        if id(emulator) in mine:
+                            mine[id(emulator)].append(stamped)
                 for emulator in alive:
-                    emulator.step(now, stamped)
+                    emulator.step(now, mine[id(emulator)])
         except Exception:  # noqa: BLE001 - the rig reports and ends rather than dying silently
             logger.exception("emulator rig failed")
             self.failed = True
+
+    def _route(self, frame: can.Message) -> list[Emulator]:
+        """The drives a frame is for (asked once per distinct id: N drives cost one lookup, not N)."""
+        key = (frame.arbitration_id, bool(frame.is_extended_id))
+        route = self._routes.get(key)
+        if route is None:
+            route = self._routes[key] = [e for e in self.emulators if e.owns(frame)]
+        return route
 
     def _receive_all(self, timeout: float) -> list[can.Message]:
         frames: list[can.Message] = []

@@ -111,3 +111,47 @@ def test_initial_state_shapes() -> None:
         PIESO(_settings(), REGRESSOR, z0=[0.0, 0.0])
     with pytest.raises(ValueError, match="theta0"):
         PIESO(_settings(), REGRESSOR, theta0=[0.0])
+
+
+def _identified_then_gap(gap_s: float, max_interval_s: float | None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The demo's pipeline on the PME1R physics for 60 s, then no sample for ``gap_s`` s (the drive
+    holds its input), then 2 s more: theta_hat before, right after and 2 s after the gap."""
+    from pieso_hil.config import RunConfig, load_config
+    from pieso_hil.service import build_pipeline
+    from sim.pme1r import PME1RPhysics
+
+    config = load_config("configs/pme1r_demo.yaml", RunConfig)
+    config = config.model_copy(update={"observer": config.observer.model_copy(update={"max_interval_s": max_interval_s})})
+    pipeline = build_pipeline(config)
+    observer = pipeline.identification.observer
+    physics, t, dt = PME1RPhysics(seed=1), 0.0, 0.01
+
+    def sample(interval: float | None) -> None:
+        position, velocity = physics.measure()
+        pipeline.observe(t, position, velocity, interval)
+        pipeline.sent(pipeline.decide(t, position, velocity))
+
+    sample(None)
+    for _ in range(6000):
+        physics.advance(pipeline.command, dt)
+        t += dt
+        sample(dt)
+    before = observer.theta_hat
+    physics.advance(pipeline.command, gap_s)
+    t += gap_s
+    sample(gap_s)
+    right_after = observer.theta_hat
+    for _ in range(200):
+        physics.advance(pipeline.command, dt)
+        t += dt
+        sample(dt)
+    return before, right_after, observer.theta_hat
+
+
+def test_a_long_gap_between_samples_is_predicted_in_sub_steps_and_leaves_theta_hat_alone() -> None:
+    before, right_after, later = _identified_then_gap(5.0, 0.05)
+    assert np.array_equal(right_after, before)  # the sample that ends a gap adapts nothing
+    assert np.linalg.norm(later - before) / np.linalg.norm(before) < 0.02
+    # one step over the 5 s: psi theta_hat held at its midpoint value and one Euler step of adaptation
+    before, right_after, _ = _identified_then_gap(5.0, None)
+    assert np.linalg.norm(right_after - before) / np.linalg.norm(before) > 0.5

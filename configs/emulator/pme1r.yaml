@@ -34,6 +34,11 @@ faults:                  # all off; changeable at run time (SimControl frame, si
   duplicate_probability: 0.0
   reorder_probability: 0.0
   corrupt_probability: 0.0
-  frozen: false
+  frozen: false            # position and velocity stop changing (the counter goes on)
+  frozen_counter: false    # the last feedback frame repeats, counter included (hung firmware)
+  invalid_probability: 0.0 # samples with values outside the protocol's ranges
   drive_fault: false
+  # silence_start: 3.0     # s after start: all output stops for silence_duration s,
+  # silence_duration: 0.2  #   again every silence_period s if set
+  # onset: 3.0             # s after start: frozen, frozen_counter and drive_fault act from then
   seed: 1

@@ -45,13 +45,15 @@ class ExcitationMonitor:
         self._elapsed = 0.0
         self._rate: float | None = 0.0
 
-    def update(self, psi: np.ndarray, dt: float) -> None:
+    def update(self, psi: np.ndarray, dt: float, adapted_s: float | None = None) -> None:
+        """Age the window by ``dt`` s and add ``psi`` for the ``adapted_s`` s (default ``dt``) the
+        adaptation used it: 0 for a sample that ends a gap, which adapts nothing."""
         weighted = self._weighted
         np.multiply(self._sqrt_gamma, psi, out=weighted)
         norm = float(weighted @ weighted)  # psi Gamma psi^T
         if not (math.isfinite(norm) and dt > 0):
             return  # a diverging estimate is the observer's to report, not a measure of excitation
-        weight = dt
+        weight = dt if adapted_s is None else adapted_s
         if self._normalization is not None:
             max_rate, floor = self._normalization
             weight *= max_rate / (floor + norm)

@@ -82,8 +82,10 @@ class Identification:
     def update(self, t: float, position: float, velocity: float, dt: float, u_held: float) -> None:
         """Take the sample at drive time ``t`` (s) that ends an interval of ``dt`` s held at ``u_held``."""
         observer = self.observer
+        gaps = observer.gaps
         observer.step(position, u_held, dt)
-        self.excitation_monitor.update(observer.regressor_row, dt)
+        # a gap (an interval the observer predicted in sub-steps) adapted nothing: it adds no excitation
+        self.excitation_monitor.update(observer.regressor_row, dt, 0.0 if observer.gaps != gaps else None)
         self.samples += 1
         self.t = t
         self.last_velocity = velocity

@@ -155,3 +155,18 @@ def test_a_long_gap_between_samples_is_predicted_in_sub_steps_and_leaves_theta_h
     # one step over the 5 s: psi theta_hat held at its midpoint value and one Euler step of adaptation
     before, right_after, _ = _identified_then_gap(5.0, None)
     assert np.linalg.norm(right_after - before) / np.linalg.norm(before) > 0.5
+
+
+def test_the_excitation_measure_ages_over_a_gap_and_adds_nothing_for_it() -> None:
+    from pieso_hil.identification import ExcitationMonitor
+
+    psi = np.array([1.0, 2.0, 1.0])
+    steady, gap = ExcitationMonitor((1.0, 1.0, 1.0), 10.0), ExcitationMonitor((1.0, 1.0, 1.0), 10.0)
+    for monitor in (steady, gap):
+        for _ in range(100):
+            monitor.update(psi, 0.01)
+    before = gap._information.copy()
+    gap.update(psi, 5.0, adapted_s=0.0)
+    assert np.allclose(gap._information, before * math.exp(-5.0 / 10.0))
+    steady.update(psi, 5.0)
+    assert np.trace(steady._information) > np.trace(gap._information)

@@ -162,7 +162,6 @@ class _Axis:
         self.pipeline = build_pipeline(self.config)
         # the service's watchdog and bound; 20 ticks as in the tests (the rig shares 2 cores with the loop)
         self.safety = SafetyMonitor(SafetySettings(max_command=self.config.safety.max_command, feedback_timeout_ticks=FEEDBACK_TIMEOUT_TICKS))
-        self.last_counter = 0
         self.lost = self.repeated = self.rejected = self.samples = 0
         self.last_sample_tick = 0
         self.newest_received: float | None = None
@@ -184,16 +183,9 @@ class _Axis:
         newest = None
         try:
             for sample in result.samples:
-                if not pipeline.started:
-                    pipeline.observe(sample.sample_time, sample.position, sample.velocity, None)
-                else:
-                    dt = (sample.counter - self.last_counter) * drive.sample_period
-                    if dt <= 0:
-                        continue
-                    pipeline.observe(sample.sample_time, sample.position, sample.velocity, dt)
-                self.last_counter = sample.counter
-                newest = sample
-                self.samples += 1
+                if pipeline.take_sample(sample.sample_time, sample.position, sample.velocity, sample.counter, drive.sample_period) in ("started", "observed"):
+                    newest = sample
+                    self.samples += 1
         except ObserverDiverged as error:
             self._stop(f"observer_diverged: {error}")
             return

@@ -11,7 +11,7 @@ from __future__ import annotations
 import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 
@@ -19,6 +19,9 @@ from .excitation import Excitation
 from .identification import ConvergenceMonitor, ExcitationMonitor, Verdict
 from .observer import PIESO
 from .validation import validate_model
+
+#: What :meth:`Pipeline.take_sample` did with a sample.
+SampleUse = Literal["started", "observed", "waiting", "not advanced"]
 
 __all__ = ["Snapshot", "Identification", "Pipeline"]
 
@@ -151,6 +154,7 @@ class Pipeline:
         self.command = 0.0  # the command on the wire: what the drive holds
         self.paused = False  # excitation held at zero (remote control's start)
         self._t0: float | None = None
+        self._last_counter = 0
 
     @property
     def started(self) -> bool:
@@ -163,6 +167,26 @@ class Pipeline:
             self.identification.start(t, position, velocity)
         else:
             self.identification.update(t, position, velocity, dt, self.command)
+
+    def take_sample(self, t: float, position: float, velocity: float, counter: int, sample_period_s: float, enabled: bool = True) -> SampleUse:
+        """Observe a drive's sample numbered ``counter`` (its extended sample counter) at drive time ``t``.
+
+        The run starts at the first ``enabled`` sample; after it the interval is the counter's
+        advance times ``sample_period_s`` (exact: the drive samples on its own clock, and each
+        distinct advance is one cached observer model). Returns what became of the sample.
+        """
+        if self._t0 is None:
+            if not enabled:
+                return "waiting"
+            self.observe(t, position, velocity, None)
+            self._last_counter = counter
+            return "started"
+        dt = (counter - self._last_counter) * sample_period_s
+        if dt <= 0:
+            return "not advanced"
+        self.observe(t, position, velocity, dt)
+        self._last_counter = counter
+        return "observed"
 
     def decide(self, t: float, position: float, velocity: float) -> float:
         """The next command (bounded, finite) for the newest sample; not yet sent."""

@@ -169,7 +169,6 @@ def replay_log(
     period = drive.sample_period
     begin, end = window
     first_stamp: float | None = None
-    last_counter = 0
     times: list[float] = []
     thetas: list[np.ndarray] = []
     observer = pipeline.identification.observer
@@ -209,20 +208,11 @@ def replay_log(
             counts.feedback_samples += 1
             if begin is not None and elapsed < begin:
                 continue
-            if not pipeline.started:
-                if drive.enabled_sample(sample):
-                    pipeline.observe(sample.sample_time, sample.position, sample.velocity, None)
-                    last_counter = sample.counter
-                    counts.processed += 1
-                    times.append(sample.sample_time)
-                    thetas.append(observer.theta_hat)
-                continue
-            dt = (sample.counter - last_counter) * period
-            if dt <= 0:
+            use = pipeline.take_sample(sample.sample_time, sample.position, sample.velocity, sample.counter, period, drive.enabled_sample(sample))
+            if use == "not advanced":
                 counts.non_positive_dt += 1
+            if use not in ("started", "observed"):
                 continue
-            pipeline.observe(sample.sample_time, sample.position, sample.velocity, dt)
-            last_counter = sample.counter
             counts.processed += 1
             times.append(sample.sample_time)
             thetas.append(observer.theta_hat)

@@ -161,7 +161,6 @@ class Service:
         self._started_wall = time.time()
         self._commands_sent = 0
         self._zero_sent_at_stop: bool | None = None
-        self._last_counter = 0
         self._warnings: list[str] = []
         self._traceback: str | None = None
         self.true_parameters: tuple[float, ...] | None = None
@@ -305,21 +304,11 @@ class Service:
                 fault = safety.check_state(t, sample.position, sample.velocity)
                 if fault is not None:
                     break
-                if not pipeline.started:
-                    if drive.enabled_sample(sample):  # the run starts at the first enabled sample
-                        pipeline.observe(sample.sample_time, sample.position, sample.velocity, None)
-                        self._last_counter = sample.counter
-                        newest = sample
-                    continue
-                # the drive samples on its own clock: the interval is the counter's advance times
-                # the sample period, exactly (one cached observer model per distinct advance)
-                dt = (sample.counter - self._last_counter) * drive.sample_period
-                if dt <= 0:
+                use = pipeline.take_sample(sample.sample_time, sample.position, sample.velocity, sample.counter, drive.sample_period, drive.enabled_sample(sample))
+                if use == "not advanced":
                     self.counts.non_positive_dt += 1
-                    continue
-                pipeline.observe(sample.sample_time, sample.position, sample.velocity, dt)
-                self._last_counter = sample.counter
-                newest = sample
+                elif use != "waiting":
+                    newest = sample
             if fault is None:
                 fault = safety.check_feedback(t, now, newest_received, clock.stats.ticks - last_sample_tick)
             if fault is not None:
@@ -450,7 +439,6 @@ class Service:
             elif command == "resume":
                 observer.resume()
             elif command == "start":
-                self.pipeline.paused = False
                 self.pipeline.paused = False
             elif command == "excitation":
                 excitation = self.pipeline.excitation

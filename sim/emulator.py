@@ -42,6 +42,24 @@ VELOCITY_FRAME_LIMIT = 327.67  # rad/s, the PME1R Velocity signal's range
 MAX_WAIT = 0.05  # s: the thread wakes at least this often to notice stop()
 
 
+def receive_all(bus: can.BusABC, timeout: float, stop: threading.Event, limit: int) -> list[can.Message]:
+    """Every frame queued on ``bus`` (waiting up to ``timeout`` s for the first; at most ``limit``).
+
+    An interface that went down raises nothing here: a drive keeps running (its watchdog acts), so
+    does the emulator; it waits a little (or until ``stop``) instead of spinning.
+    """
+    frames: list[can.Message] = []
+    try:
+        frame = bus.recv(timeout)
+        while frame is not None and len(frames) < limit:
+            frames.append(frame)
+            frame = bus.recv(0.0)
+    except (can.CanError, OSError):
+        if not frames and timeout > 0:
+            stop.wait(min(timeout, 0.01))
+    return frames
+
+
 class ControlCodec(DbcCodec):
     """The sim-only control/status frames (29-bit ids, not node-shifted)."""
 
@@ -200,17 +218,7 @@ class Emulator:
                 self._stats.crashed = True
 
     def _receive_all(self, timeout: float) -> list[can.Message]:
-        frames: list[can.Message] = []
-        try:
-            frame = self.bus.recv(timeout)
-            while frame is not None and len(frames) < 1000:
-                frames.append(frame)
-                frame = self.bus.recv(0.0)
-        except (can.CanError, OSError):
-            # an interface that went down: a drive keeps running (its watchdog acts), so does this
-            if not frames and timeout > 0:
-                self._stop.wait(min(timeout, 0.01))
-        return frames
+        return receive_all(self.bus, timeout, self._stop, 1000)
 
     def _next_event(self) -> float:
         candidates = [self._next_sample, self._next_heartbeat]

@@ -18,7 +18,7 @@ import can
 
 from drivers.base import host_time
 from sim.config import EmulatorConfig
-from sim.emulator import MAX_WAIT, Emulator
+from sim.emulator import MAX_WAIT, Emulator, receive_all
 
 __all__ = ["EmulatorRig", "rig_configs"]
 
@@ -71,7 +71,7 @@ class EmulatorRig:
                 if not alive:
                     return
                 due = min((e.next_event_time() for e in alive), default=math.inf)
-                frames = self._receive_all(max(0.0, min(due, time.monotonic() + MAX_WAIT) - time.monotonic()))
+                frames = receive_all(self.bus, max(0.0, min(due, time.monotonic() + MAX_WAIT) - time.monotonic()), self._stop, 10000)
                 now, wall = time.monotonic(), time.time()
                 mine: dict[int, list[tuple[float, can.Message]]] = {id(e): [] for e in alive}
                 for frame in frames:
@@ -92,15 +92,3 @@ class EmulatorRig:
         if route is None:
             route = self._routes[key] = [e for e in self.emulators if e.owns(frame)]
         return route
-
-    def _receive_all(self, timeout: float) -> list[can.Message]:
-        frames: list[can.Message] = []
-        try:
-            frame = self.bus.recv(timeout)
-            while frame is not None and len(frames) < 10000:
-                frames.append(frame)
-                frame = self.bus.recv(0.0)
-        except (can.CanError, OSError):
-            if not frames and timeout > 0:
-                self._stop.wait(min(timeout, 0.01))  # an interface that went down: the drives run on
-        return frames

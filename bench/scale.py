@@ -161,7 +161,8 @@ class _Axis:
         self.drive = ODriveDrive(bus=port, node_id=node_id, torque_limit=drive.input_limit, sample_period=drive.sample_period_s, activate_timeout=2.0)
         self.pipeline = build_pipeline(self.config)
         # the service's watchdog and bound; 20 ticks as in the tests (the rig shares 2 cores with the loop)
-        self.safety = SafetyMonitor(SafetySettings(max_command=self.config.safety.max_command, feedback_timeout_ticks=FEEDBACK_TIMEOUT_TICKS))
+        self.safety = SafetyMonitor(SafetySettings(max_command=self.config.safety.max_command, feedback_timeout_ticks=FEEDBACK_TIMEOUT_TICKS,
+                                                    loop_period_s=1.0 / self.config.loop.rate_hz))
         self.lost = self.repeated = self.rejected = self.samples = 0
         self.last_sample_tick = 0
         self.newest_received: float | None = None
@@ -169,7 +170,7 @@ class _Axis:
         self.fault: str | None = None
 
     def tick(self, ticks: int) -> None:
-        """One read-observe-decide-write at loop tick ``ticks`` (missed deadlines included)."""
+        """One read-observe-decide-write at the loop's ``ticks``-th tick run (skipped deadlines not counted)."""
         if self.fault is not None:
             return
         result = self.drive.read()
@@ -246,7 +247,7 @@ def measure(drives: int, seconds: float, rate_hz: float = 100.0) -> dict[str, An
                 lateness = clock.wait()
                 started, io_before = time.perf_counter(), io.seconds
                 for axis in axes:
-                    axis.tick(clock.stats.ticks)
+                    axis.tick(clock.stats.ticks_run)
                 own[clock.stats.ticks] = time.perf_counter() - started - (io.seconds - io_before)
                 clock.done(lateness)
             wall = time.monotonic() - wall_before

@@ -33,6 +33,7 @@ class Fault:
 class SafetySettings:
     max_command: float  # hard bound on |u|, the drive's input unit
     feedback_timeout_ticks: int  # this many ticks in a row without a new sample: fault
+    loop_period_s: float  # s, the loop's tick period
     position_window: tuple[float, float] | None = None  # rad
     max_velocity: float | None = None  # rad/s
     max_send_failures: int = 3  # consecutive failed sends: fault
@@ -55,18 +56,23 @@ class SafetyMonitor:
         return self.fault
 
     def check_feedback(self, t: float, now: float, newest_received_at: float | None, ticks_since_new_sample: int) -> Fault | None:
-        """Stale feedback: ``feedback_timeout_ticks`` ticks in a row without a new sample.
+        """Stale feedback: ``feedback_timeout_ticks`` (N) ticks in a row looked and found no new
+        sample, and the newest sample is at least N - 1 tick periods old.
 
-        Ticks, not an age: N ticks tolerate N - 1 samples lost in a row whatever the phase between
-        the drive's clock and the loop's (an age threshold trips after N - 1 ticks when the
-        sample's arrival falls late in a period). Deadlines the loop missed count as ticks, so a
-        stalled loop trips it too. ``now`` and ``newest_received_at``: host s, for the message.
+        Ticks, not an age alone: N ticks tolerate N - 1 samples lost in a row whatever the phase
+        between the drive's clock and the loop's (an age threshold trips after N - 1 ticks when the
+        sample's arrival falls late in a period). Only ticks the loop ran count, and the age must
+        agree: deadlines skipped in a stall, or catch-up ticks run back to back after one, looked
+        at the bus within one moment, which is no evidence that the drive went quiet (its frames
+        wait in the bus queue, or, for an emulator sharing the host, it stalled too). A stall that
+        outlasts the drive's own command watchdog is a drive fault, seen in its heartbeat.
+        ``now`` and ``newest_received_at``: host monotonic s.
         """
         if newest_received_at is None:
             return None
         limit = self.settings.feedback_timeout_ticks
-        if ticks_since_new_sample >= limit:
-            age = now - newest_received_at
+        age = now - newest_received_at
+        if ticks_since_new_sample >= limit and age >= (limit - 1) * self.settings.loop_period_s:
             message = f"no new feedback for {ticks_since_new_sample} ticks ({age * 1e3:.0f} ms; timeout {limit} ticks)"
             return self._raise(Fault("stale_feedback", message, t, ticks_since_new_sample=ticks_since_new_sample))
         return None

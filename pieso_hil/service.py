@@ -145,6 +145,7 @@ class Service:
             SafetySettings(
                 max_command=config.safety.max_command,
                 feedback_timeout_ticks=config.safety.feedback_timeout_ticks,
+                loop_period_s=period,
                 position_window=tuple(config.safety.position_window) if config.safety.position_window else None,
                 max_velocity=config.safety.max_velocity,
                 max_send_failures=config.safety.max_send_failures,
@@ -300,7 +301,7 @@ class Service:
             # interval; the next command is decided once, from the newest
             for sample in result.samples if fault is None else ():
                 newest_received = sample.received_at
-                last_sample_tick = clock.stats.ticks
+                last_sample_tick = clock.stats.ticks_run
                 fault = safety.check_state(t, sample.position, sample.velocity)
                 if fault is not None:
                     break
@@ -310,7 +311,7 @@ class Service:
                 elif use != "waiting":
                     newest = sample
             if fault is None:
-                fault = safety.check_feedback(t, now, newest_received, clock.stats.ticks - last_sample_tick)
+                fault = safety.check_feedback(t, now, newest_received, clock.stats.ticks_run - last_sample_tick)
             if fault is not None:
                 clock.done(lateness)
                 break

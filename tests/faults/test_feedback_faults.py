@@ -153,8 +153,9 @@ def test_a_200_ms_silence_stops_a_narrower_watchdog_with_the_motor_zeroed(tmp_pa
     assert done.returncode == 1, done.stderr
     fault = run["fault"]
     assert run["reason"] == "fault" and fault["code"] == "stale_feedback", fault
-    # the rule: exactly N ticks without a sample (more only if a stall made the loop skip deadlines)
-    assert fault["ticks_since_new_sample"] == timeout_ticks or run["loop"]["missed_deadlines"] > 0, fault
+    # the rule: exactly N ticks without a sample (more only if the tick that had the last sample ran
+    # a period late, so N looks spanned less than N - 1 periods; such a tick is an overrun)
+    assert fault["ticks_since_new_sample"] == timeout_ticks or run["loop"]["overruns"] > 0, fault
     assert fault["t_s"] <= 2.2  # loop time runs behind the emulator's: its t = 0 is after first feedback
     assert f"timeout {timeout_ticks} ticks" in fault["message"]
     if timeout_ticks == 10:  # 100 ms: the machine's jitter does not reach it, only the burst does
@@ -171,7 +172,7 @@ def test_half_loss_stops_the_default_3_tick_watchdog_by_the_rule(tmp_path: Path)
     assert done.returncode == 1, done.stderr
     fault = run["fault"]
     assert fault["code"] == "stale_feedback", fault
-    assert fault["ticks_since_new_sample"] == 3 or run["loop"]["missed_deadlines"] > 0, fault
+    assert fault["ticks_since_new_sample"] == 3 or run["loop"]["overruns"] > 0, fault
     assert "timeout 3 ticks" in fault["message"]
     assert run["loop"]["ticks"] < 300
     assert_motor_safe(run["emulator"], MAX_COMMAND)
@@ -188,7 +189,7 @@ def test_silence_mid_run_zeroes_within_3_ticks_and_reports(tmp_path: Path) -> No
     assert done.returncode == 1
     assert "stale_feedback" in done.stderr and "Traceback" not in done.stderr
     assert run["reason"] == "fault" and run["fault"]["code"] == "stale_feedback"
-    assert run["fault"]["ticks_since_new_sample"] == 3 or run["loop"]["missed_deadlines"] > 0, run["fault"]
+    assert run["fault"]["ticks_since_new_sample"] == 3 or run["loop"]["overruns"] > 0, run["fault"]
     assert run["loop"]["ticks"] < 1000
     assert (run_dir / "identified.yaml").is_file() and identified["parameters"]["b"]["value"] != 0.0
     assert_motor_safe(run["emulator"], MAX_COMMAND)

@@ -112,6 +112,37 @@ def test_sigint_and_sigterm_mid_run_stop_the_motor_and_write_results(tmp_path: P
     print(f"{sig.name}: exit {process.returncode} after {run['loop']['ticks']} ticks; emulator {run['emulator']['commands_received']} commands, last {run['emulator']['last_command']}")
 
 
+@pytest.mark.timeout(90)
+def test_a_stalled_service_process_goes_on_when_fresh_feedback_follows(tmp_path: Path) -> None:
+    """Row "the host stalls": SIGSTOP the service (its emulator inside, as in the demo) for 300 ms,
+    three times: the loop skips and counts the missed deadlines, and the run goes on, because on
+    waking the drive's feedback comes again. A 300 ms stall is 30 ticks, wider than the 20-tick
+    watchdog: only ticks the loop ran, over the time they span, count as ticks without feedback
+    (the drive's own 0.5 s watchdog covers the motor while the host is stopped)."""
+    config = demo_config(tmp_path, unique_channel("stall"), results={"periodic_s": 0.2}, sinks={"status_line": "off"})
+    out = tmp_path / "runs"
+    process = _start_service(config, out, 6, tmp_path / "run.log")
+    try:
+        for ticks in (100, 200, 300):
+            wait_until(lambda: _running_ticks(out) >= ticks or process.poll() is not None, 30.0, poll=0.02, what=f"tick {ticks}")
+            assert process.poll() is None, (tmp_path / "run.log").read_text()
+            process.send_signal(signal.SIGSTOP)
+            time.sleep(0.3)  # the stall under test, not a synchronisation
+            process.send_signal(signal.SIGCONT)
+        process.wait(60)
+    finally:
+        stop_process(process)
+    log = (tmp_path / "run.log").read_text()
+    assert process.returncode == 0, log
+    _, run = _results(out)
+    assert run["reason"] == "completed" and run["fault"] is None, run["fault"]
+    assert run["loop"]["missed_deadlines"] >= 3 * 20, run["loop"]  # three stalls of ~30 periods, skipped past 5
+    assert run["loop"]["ticks"] == 600 and run["emulator"]["watchdog_trips"] == 0
+    assert_motor_safe(run["emulator"], MAX_COMMAND)
+    print(f"3 stalls of 300 ms: {run['loop']['missed_deadlines']} deadlines skipped, {run['loop']['ticks_run']} ticks run, "
+          f"{run['samples']}")
+
+
 @pytest.mark.timeout(120)
 def test_emulator_killed_stops_the_run_and_a_new_run_reconnects(tmp_path: Path) -> None:
     """Row "emulator process killed, then restarted": the run stops with a fault (zero command and

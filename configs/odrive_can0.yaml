@@ -22,6 +22,7 @@ observer:
   parameter_units: ["rad/s^2/Nm", "1/s", "rad/s^2"]
   adaptation: normalized
   max_adaptation_rate: 2.0
+  input_delay_ticks: 0       # feedback that reaches the host L ticks late (a known transport delay): L
 excitation:
   kind: steps
   amplitude: 0.02            # Nm: start small

@@ -21,6 +21,7 @@ observer:
   bandwidth: 10              # rad/s; stay well below the first resonance of the joint
   adaptation: normalized
   max_adaptation_rate: 2.0
+  input_delay_ticks: 0       # feedback that reaches the host L ticks late (a known transport delay): L
 excitation:
   kind: steps
   amplitude: 0.3             # V: start small; 0.3 V moves the paper's joint at ~5 rad/s

@@ -223,6 +223,9 @@ class RunObserverConfig(ObserverConfig):
     max_adaptation_rate: Positive = 2.0
     normalization_floor: Positive = 0.1
     max_interval_s: Positive | None = 0.05  # 5 samples at 100 Hz: longer only after lost samples or in a log's gap
+    input_delay_ticks: Annotated[int, Field(ge=0, le=50)] = Field(
+        0, description="ticks a sample reaches the host late beyond its own (transport delay): it is paired with the command sent that many ticks earlier"
+    )
 
     @model_validator(mode="after")
     def _shapes(self) -> "RunObserverConfig":

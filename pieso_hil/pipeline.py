@@ -9,6 +9,7 @@ the plant. Neither knows of CAN, clocks or files: the caller passes sample times
 from __future__ import annotations
 
 import math
+from collections import deque
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any, Literal
@@ -141,17 +142,23 @@ class Pipeline:
     """Identification plus the excitation that drives the plant, with a hard bound on the command.
 
     ``observe`` takes each new sample with the input the drive held over its interval (the last
-    command sent); ``decide`` computes the next command; ``sent`` records what went on the wire.
+    command sent, or with an input delay of L ticks the one sent L before it); ``decide`` computes
+    the next command; ``sent`` records what went on the wire.
     The live loop observes every sample a tick drains and decides once per tick.
     """
 
-    def __init__(self, identification: Identification, excitation: Excitation, command_limit: float) -> None:
+    def __init__(self, identification: Identification, excitation: Excitation, command_limit: float, input_delay_ticks: int = 0) -> None:
         if not command_limit >= 0 or not math.isfinite(command_limit):
             raise ValueError(f"command limit must be a finite number >= 0, got {command_limit}")
+        if input_delay_ticks < 0:
+            raise ValueError(f"input delay must be >= 0 ticks, got {input_delay_ticks}")
         self.identification = identification
         self.excitation = excitation
         self.command_limit = float(command_limit)
-        self.command = 0.0  # the command on the wire: what the drive holds
+        self.command = 0.0  # the command on the wire: the newest sent
+        # the commands sent, newest last: a sample that reaches the host input_delay_ticks ticks late
+        # ends an interval over which the drive held the command sent that many ticks before the newest
+        self._sent: deque[float] = deque([0.0], maxlen=input_delay_ticks + 1)
         self.paused = False  # excitation held at zero (remote control's start)
         self._t0: float | None = None
         self._last_counter = 0
@@ -166,7 +173,7 @@ class Pipeline:
             self._t0 = t
             self.identification.start(t, position, velocity)
         else:
-            self.identification.update(t, position, velocity, dt, self.command)
+            self.identification.update(t, position, velocity, dt, self.held)
 
     def take_sample(self, t: float, position: float, velocity: float, counter: int, sample_period_s: float, enabled: bool = True) -> SampleUse:
         """Observe a drive's sample numbered ``counter`` (its extended sample counter) at drive time ``t``.
@@ -196,9 +203,19 @@ class Pipeline:
             u = 0.0
         return min(self.command_limit, max(-self.command_limit, u))
 
+    @property
+    def held(self) -> float:
+        """The input the drive held over the interval the next sample ends (the drive's unit).
+
+        The newest command sent, or with an input delay of L ticks the command sent L ticks before
+        it (zero, what activation left, until L + 1 have been sent)."""
+        sent = self._sent
+        return sent[0] if len(sent) == sent.maxlen else 0.0
+
     def sent(self, u_wire: float) -> None:
-        """The command the drive now holds, as the wire carries it."""
+        """A command went on the wire (as the wire carries it); the drive holds it from now."""
         self.command = u_wire
+        self._sent.append(u_wire)
 
     def on_sample(self, t: float, position: float, velocity: float, dt: float | None) -> float:
         """Observe, decide and (as in simulated time) send at once; returns the command."""

@@ -78,7 +78,7 @@ def build_pipeline(config: RunConfig) -> Pipeline:
             guard_level_fraction=exc.guard_level_fraction,
         )
     )
-    return Pipeline(identification, excitation, config.safety.max_command)
+    return Pipeline(identification, excitation, config.safety.max_command, obs_cfg.input_delay_ticks)
 
 
 @dataclass(frozen=True)
@@ -601,7 +601,7 @@ def identified_document(
         "drive": config.drive.name,
         "model": f"x{settings.order}' = {terms}",
         "state": {"x1": "position, rad (motor shaft)", "x2": "velocity, rad/s"},
-        "input": {"name": "u", "unit": config.input_unit},
+        "input": {"name": "u", "unit": config.input_unit, "delay_ticks": config.observer.input_delay_ticks},  # as paired with the samples
         "parameter_names": names,
         "parameters": parameters,
         "convergence": {

@@ -36,8 +36,9 @@ def cli():
     return run_cli
 
 
-def demo_config(folder: Path, channel: str, tolerant: bool = True, **sections: dict) -> Path:
-    """configs/pme1r_demo.yaml with its own virtual channel, written into ``folder``.
+def demo_config(folder: Path, channel: str, tolerant: bool = True, protocol: str = "pme1r", **sections: dict) -> Path:
+    """configs/pme1r_demo.yaml (``protocol`` "odrive": configs/odrive_can0.yaml, run to the end)
+    with an in-process emulator on its own virtual channel, written into ``folder``.
 
     ``tolerant`` widens the two watchdogs (the service's feedback timeout to 20 ticks, the emulated
     drive's command timeout to 0.5 s): these tests share a 2-core machine with other processes and
@@ -46,9 +47,13 @@ def demo_config(folder: Path, channel: str, tolerant: bool = True, **sections: d
     """
     import yaml
 
-    document = yaml.safe_load((CONFIGS / "pme1r_demo.yaml").read_text())
-    document["bus"]["channel"] = channel
-    emulator = yaml.safe_load((CONFIGS / "emulator" / "pme1r.yaml").read_text())
+    if protocol == "odrive":
+        document = yaml.safe_load((CONFIGS / "odrive_can0.yaml").read_text())
+        document["identification"]["stop_when_converged"] = False
+    else:
+        document = yaml.safe_load((CONFIGS / "pme1r_demo.yaml").read_text())
+    document["bus"] = {"interface": "virtual", "channel": channel}
+    emulator = yaml.safe_load((CONFIGS / "emulator" / f"{protocol}.yaml").read_text())
     if tolerant:
         document["safety"]["feedback_timeout_ticks"] = 20
         emulator["timing"]["watchdog_timeout"] = 0.5

@@ -63,7 +63,9 @@ def emulator_process(tmp_path: Path, address: str, **config: object) -> Iterator
 
 
 def test_driver_and_emulator_across_processes(tmp_path: Path) -> None:
-    with remote_server(tmp_path) as address, emulator_process(tmp_path, address, node_id=2) as emulator:
+    # the drive's watchdog tolerant (0.5 s) as in every test that is not about it: a stall of this
+    # shared machine must not read as a host that stopped commanding
+    with remote_server(tmp_path) as address, emulator_process(tmp_path, address, node_id=2, timing={"watchdog_timeout": 0.5}) as emulator:
         started = json.loads(emulator.stdout.readline())
         assert started["event"] == "started" and started["true_parameters"] == pytest.approx([25.3, -1.54, -0.50])
         b, d, q = started["true_parameters"]

@@ -30,18 +30,17 @@ from pieso_hil.sinks.rerun import RerunSink  # noqa: E402
 def write_config(directory: Path, channel: str, rerun: dict[str, Any] | None = None, slow_machine: bool = False) -> Path:
     """The demo config with its own bus channel and ``sinks.rerun``, written into ``directory``.
 
-    ``slow_machine`` widens the feedback timeout and the emulated drive's watchdog: a
-    software-rendered browser can hold both cores of this machine for tens of ms.
+    The watchdogs are tolerant as in ``tests.conftest.demo_config`` (20 ticks, the emulated drive's
+    0.5 s); ``slow_machine`` widens them further: a software-rendered browser can hold both cores of
+    this machine for tens of ms.
     """
     config = yaml.safe_load((CONFIGS / "pme1r_demo.yaml").read_text())
     config["bus"]["channel"] = channel
-    emulator = CONFIGS / "emulator" / "pme1r.yaml"
-    if slow_machine:
-        config["safety"]["feedback_timeout_ticks"] = 200
-        emulator_config = yaml.safe_load(emulator.read_text())
-        emulator_config["timing"]["watchdog_timeout"] = 2.0
-        emulator = directory / "emulator.yaml"
-        emulator.write_text(yaml.safe_dump(emulator_config))
+    emulator_config = yaml.safe_load((CONFIGS / "emulator" / "pme1r.yaml").read_text())
+    config["safety"]["feedback_timeout_ticks"] = 200 if slow_machine else 20
+    emulator_config["timing"]["watchdog_timeout"] = 2.0 if slow_machine else 0.5
+    emulator = directory / "emulator.yaml"
+    emulator.write_text(yaml.safe_dump(emulator_config))
     config["emulator"]["config"] = str(emulator)
     config["sinks"] = {"status_line": "off", **({"rerun": rerun} if rerun is not None else {})}
     path = directory / "run.yaml"

@@ -131,13 +131,7 @@ def test_limits_beyond_the_drive_are_refused_before_the_bus_opens(tmp_path: Path
 
 def test_odrive_run_against_the_emulators_odrive_personality(tmp_path: Path) -> None:
     """CANSimple end to end: torque input in Nm, rev converted at the edge, IDLE on exit."""
-    document = yaml.safe_load((CONFIGS / "odrive_can0.yaml").read_text())
-    document["bus"] = {"interface": "virtual", "channel": unique_channel("odrive")}
-    document["emulator"] = {"config": str(CONFIGS / "emulator" / "odrive.yaml")}
-    document["safety"]["feedback_timeout_ticks"] = 20  # see conftest.demo_config
-    document["identification"]["stop_when_converged"] = False
-    path = tmp_path / "odrive.yaml"
-    path.write_text(yaml.safe_dump(document))
+    path = demo_config(tmp_path, unique_channel("odrive"), protocol="odrive")  # tolerant watchdogs, as every such test
     done = run_cli("run", str(path), "--duration", "30", "--out", str(tmp_path / "runs"), timeout=90)
     assert done.returncode == 0, done.stderr
     identified, run = _results(tmp_path / "runs")

@@ -20,7 +20,7 @@ from drivers.base import DecodeError
 from drivers.pme1r import PME1RCodec, PME1RDrive
 from sim.emulator import ControlCodec
 from sim.faults import KNOBS
-from tests.conftest import CONFIGS, demo_config, run_cli
+from tests.conftest import demo_config, run_cli
 from tests.emulator_helpers import drain, emulator_on, sniffer, unique_channel
 from tests.faults.conftest import assert_motor_safe
 
@@ -216,6 +216,18 @@ def test_duplicated_reordered_and_delayed_frames_are_detected_by_the_counter(tmp
     assert _relative_error(identified) <= 0.25  # 10 s of steps: 10 to 20 % with or without these faults
 
 
+def test_a_known_feedback_delay_configured_as_input_delay_ticks_is_compensated(tmp_path: Path) -> None:
+    """Every frame 20 ms late (two ticks): the counter cannot see it, and paired with the newest
+    command the estimates are biased (10.4 % at 20 s, measured; 3.6 % without the delay). With
+    ``observer.input_delay_ticks: 2`` each sample gets the command sent two ticks earlier, the one
+    the drive held: within 6 % at 20 s (4.1 % measured)."""
+    done, identified, run, _ = _run(tmp_path, 20, emulator_yaml={"faults": {"delay": 0.02}}, observer={"input_delay_ticks": 2})
+    assert done.returncode == 0, done.stderr
+    assert run["observer"]["input_delay_ticks"] == 2 and identified["input"]["delay_ticks"] == 2 and run["emulator"]["fault_counts"]["delayed"] > 1900
+    assert _relative_error(identified) <= 0.06, identified["parameters"]
+    assert_motor_safe(run["emulator"], MAX_COMMAND)
+
+
 # --- frozen values: a stale counter ---------------------------------------------------------------
 def test_a_frozen_counter_is_lost_feedback(tmp_path: Path) -> None:
     """From 3 s the drive repeats its last feedback frame, counter included: every repeat is counted
@@ -258,17 +270,7 @@ def test_non_finite_estimates_from_an_odrive_are_rejected_and_counted(tmp_path: 
     """The ODrive personality's float32 estimates can carry NaN, infinities and 2e5 rev/s: 10 % of
     samples do. Each is rejected and counted; nothing non-finite reaches the observer (trajectory.csv
     all finite) or the motor."""
-    document = yaml.safe_load((CONFIGS / "odrive_can0.yaml").read_text())
-    emulator = yaml.safe_load((CONFIGS / "emulator" / "odrive.yaml").read_text())
-    emulator["timing"]["watchdog_timeout"] = TOLERANT_DRIVE_WATCHDOG  # see tests/conftest.demo_config
-    emulator["faults"] = {"invalid_probability": 0.1, "seed": 4}
-    (tmp_path / "emulator.yaml").write_text(yaml.safe_dump(emulator))
-    document["bus"] = {"interface": "virtual", "channel": unique_channel("flt-odrive")}
-    document["emulator"] = {"config": str(tmp_path / "emulator.yaml")}
-    document["safety"]["feedback_timeout_ticks"] = 20
-    document["identification"]["stop_when_converged"] = False
-    config = tmp_path / "odrive.yaml"
-    config.write_text(yaml.safe_dump(document))
+    config = demo_config(tmp_path, unique_channel("flt-odrive"), protocol="odrive", emulator_yaml={"faults": {"invalid_probability": 0.1, "seed": 4}})
     done = run_cli("run", str(config), "--duration", "6", "--out", str(tmp_path / "runs"), timeout=60)
     assert done.returncode == 0, done.stderr
     (run_dir,) = [p for p in (tmp_path / "runs").iterdir() if p.is_dir()]
@@ -277,4 +279,4 @@ def test_non_finite_estimates_from_an_odrive_are_rejected_and_counted(tmp_path: 
     invalid = run["emulator"]["fault_counts"]["invalid"]
     assert invalid > 30 and 0.9 * invalid <= run["samples"]["rejected"] <= invalid  # those before configure are missed
     assert all(np.all(np.isfinite(column)) for column in _trajectory(run_dir).values())
-    assert_motor_safe(run["emulator"], document["safety"]["max_command"])
+    assert_motor_safe(run["emulator"], yaml.safe_load(config.read_text())["safety"]["max_command"])

@@ -18,9 +18,12 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import can
 import yaml
 
+from sim.emulator import ControlCodec
 from tests.conftest import CONFIGS, REPO
+from tests.emulator_helpers import wait_until
 
 CHANNEL = os.environ.get("VCAN", "vcan0")
 BIN = REPO / ".venv" / "bin"
@@ -46,6 +49,25 @@ def vcan_bus(**extra: Any) -> dict[str, Any]:
 def ip_link(state: str) -> None:
     """``ip link set CHANNEL up|down`` (root, as in the guest)."""
     subprocess.run(["ip", "link", "set", CHANNEL, state], check=True, capture_output=True, text=True)
+
+
+def wait_for_commands_received(count: int, timeout: float = START_TIMEOUT) -> dict[str, Any]:
+    """Wait until the emulator's SimStatus says it has taken ``count`` input frames; its signals.
+
+    A stopped ``pieso-sim`` goes quiet at once (power-off): frames still queued in its socket are
+    never handled, so a test that checks its final stats first waits for the host's last command.
+    """
+    codec = ControlCodec()
+    # extended frames only: the sim-only control and status frames, not the drives' traffic
+    with can.Bus(interface="socketcan", channel=CHANNEL, can_filters=[{"can_id": 0, "can_mask": 0, "extended": True}]) as wire:
+        def taken() -> dict[str, Any] | None:
+            frame = wire.recv(0.05)
+            if frame is None or codec.name_of(frame) != "SimStatus":
+                return None
+            status = codec.decode(frame)[1]
+            return status if status["CommandsReceived"] >= count else None
+
+        return wait_until(taken, timeout, poll=0.0, what=f"the emulator to take {count} commands")
 
 
 @contextlib.contextmanager

@@ -43,6 +43,7 @@ from tests.socketcan_helpers import (
     readable,
     run_folder,
     sim_process,
+    wait_for_commands_received,
     transmit_queue_full,
     vcan_bus,
 )
@@ -337,6 +338,8 @@ def test_odrive_lifecycle_kernel_timestamps_and_watchdog(tmp_path: Path) -> None
             assert drive.heartbeat["Axis_Error"] & ODriveError.WATCHDOG_TIMER_EXPIRED
             assert drive.heartbeat["Axis_State"] == AxisState.IDLE
             drive.deactivate()
+            sent = sum(1 for f in frames if not f.is_rx and codec_name(drive, f) == "Set_Input_Torque")
+            wait_for_commands_received(sent)
         finally:
             drive.close()
     assert sim.returncode == 0
@@ -355,8 +358,10 @@ def test_run_against_the_emulator_process_then_replay_its_log(tmp_path: Path) ->
     duration = 10.0
     with sim_process(sim_config, tmp_path / "pieso-sim.log") as sim:
         done = pieso_hil("run", str(run_config), "--duration", str(duration), "--out", str(tmp_path / "runs"))
-    assert done.returncode == 0, done.stdout + done.stderr
-    folder = run_folder(tmp_path / "runs")
+        assert done.returncode == 0, done.stdout + done.stderr
+        folder = run_folder(tmp_path / "runs")
+        commands_logged = sum(1 for line in (folder / "can.log").read_text().splitlines() if f" {CHANNEL} 201#" in line)
+        wait_for_commands_received(commands_logged)
     run = json.loads((folder / "run.json").read_text())
     identified = yaml.safe_load((folder / "identified.yaml").read_text())
     ticks = int(duration * run["loop"]["rate_hz"])
@@ -373,7 +378,6 @@ def test_run_against_the_emulator_process_then_replay_its_log(tmp_path: Path) ->
     assert stats["last_command"] == 0.0 and stats["enabled"] is False and stats["applied_input"] == 0.0
     assert stats["commands_flagged"] == 0 and stats["watchdog_trips"] == 0 and stats["command_sequence_gaps"] == 0
     log = (folder / "can.log").read_text().splitlines()
-    commands_logged = sum(1 for line in log if f" {CHANNEL} 201#" in line)
     assert commands_logged == stats["commands_received"] >= run["commands"]["sent"]
     assert {m.group(1) for line in log if (m := re.search(rf" {CHANNEL} ([0-9A-F]+)#", line))} == {"181", "701", "201", "061"}
     assert run["sinks"]["can_log"]["dropped"] == 0

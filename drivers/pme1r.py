@@ -66,6 +66,11 @@ class PME1RStatus(enum.IntFlag):
     VELOCITY_SATURATED = 0x20
 
 
+# plain ints for the test every sample takes (IntFlag arithmetic costs about 1 us a sample)
+_ENABLED = PME1RStatus.ENABLED.value
+_ENABLED_OR_FAULT = (PME1RStatus.ENABLED | PME1RStatus.FAULT).value
+
+
 class PME1RFault(enum.IntFlag):
     """Heartbeat ``Faults`` bits, latched until ``CLEAR_FAULTS``."""
 
@@ -189,7 +194,7 @@ class PME1RDrive(Drive):
         return self._status_enabled(self._status)
 
     def _status_enabled(self, status: int) -> bool:
-        return bool(status & PME1RStatus.ENABLED) and not status & PME1RStatus.FAULT
+        return status & _ENABLED_OR_FAULT == _ENABLED
 
     def _drive_fault_bits(self) -> int | None:
         # The heartbeat names the faults; a FAULT status bit in the feedback (seen up to 90 ms earlier)

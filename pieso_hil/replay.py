@@ -208,7 +208,7 @@ def replay_log(
             counts.feedback_samples += 1
             if begin is not None and elapsed < begin:
                 continue
-            use = pipeline.take_sample(sample.sample_time, sample.position, sample.velocity, sample.counter, period, pipeline.started or drive.enabled_sample(sample))
+            use = pipeline.take_sample(sample.sample_time, sample.position, sample.velocity, sample.counter, period, drive.enabled_sample(sample))
             if use == "not advanced":
                 counts.non_positive_dt += 1
             if use not in ("started", "observed"):

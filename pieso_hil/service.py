@@ -305,7 +305,7 @@ class Service:
                 fault = safety.check_state(t, sample.position, sample.velocity)
                 if fault is not None:
                     break
-                use = pipeline.take_sample(sample.sample_time, sample.position, sample.velocity, sample.counter, drive.sample_period, pipeline.started or drive.enabled_sample(sample))
+                use = pipeline.take_sample(sample.sample_time, sample.position, sample.velocity, sample.counter, drive.sample_period, drive.enabled_sample(sample))
                 if use == "not advanced":
                     self.counts.non_positive_dt += 1
                 elif use != "waiting":

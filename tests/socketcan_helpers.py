@@ -51,6 +51,15 @@ def ip_link(state: str) -> None:
     subprocess.run(["ip", "link", "set", CHANNEL, state], check=True, capture_output=True, text=True)
 
 
+def sim_status(wire: can.BusABC, codec: ControlCodec) -> dict[str, Any] | None:
+    """The newest SimStatus frame queued on ``wire``, decoded; None if none."""
+    newest = None
+    while (frame := wire.recv(0.0)) is not None:
+        if frame.is_extended_id and codec.name_of(frame) == "SimStatus":
+            newest = frame
+    return None if newest is None else codec.decode(newest)[1]
+
+
 def wait_for_commands_received(count: int, timeout: float = START_TIMEOUT) -> dict[str, Any]:
     """Wait until the emulator's SimStatus says it has taken ``count`` input frames; its signals.
 
@@ -60,14 +69,8 @@ def wait_for_commands_received(count: int, timeout: float = START_TIMEOUT) -> di
     codec = ControlCodec()
     # extended frames only: the sim-only control and status frames, not the drives' traffic
     with can.Bus(interface="socketcan", channel=CHANNEL, can_filters=[{"can_id": 0, "can_mask": 0, "extended": True}]) as wire:
-        def taken() -> dict[str, Any] | None:
-            frame = wire.recv(0.05)
-            if frame is None or codec.name_of(frame) != "SimStatus":
-                return None
-            status = codec.decode(frame)[1]
-            return status if status["CommandsReceived"] >= count else None
-
-        return wait_until(taken, timeout, poll=0.0, what=f"the emulator to take {count} commands")
+        return wait_until(lambda: (s := sim_status(wire, codec)) and s["CommandsReceived"] >= count and s,
+                          timeout, what=f"the emulator to take {count} commands")
 
 
 @contextlib.contextmanager

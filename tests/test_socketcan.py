@@ -43,9 +43,10 @@ from tests.socketcan_helpers import (
     readable,
     run_folder,
     sim_process,
-    wait_for_commands_received,
+    sim_status,
     transmit_queue_full,
     vcan_bus,
+    wait_for_commands_received,
 )
 
 #: tools/vcan-lane sets PIESO_REQUIRE_VCAN=1: there a missing vcan0 fails these tests, never skips them
@@ -249,14 +250,14 @@ class TestPME1ROverVcan:
         activate(drive)
         feed(drive, 0.3, lambda r: drive.heartbeat["AppliedVoltage"] == pytest.approx(0.3), 10.0, "0.3 V applied")
         codec = ControlCodec()
-        trips_before = wait_until(lambda: _sim_status(wire, codec), START_TIMEOUT, what="SimStatus")["WatchdogTrips"]
+        trips_before = wait_until(lambda: sim_status(wire, codec), START_TIMEOUT, what="SimStatus")["WatchdogTrips"]
         # no more commands: the drive zeroes its input after 100 ms and latches WATCHDOG_EXPIRED
         feed(drive, None, lambda r: drive.state is Lifecycle.FAULT, 10.0, "the drive's watchdog")
         feed(drive, None, lambda r: drive.heartbeat["Faults"] & PME1RFault.WATCHDOG_EXPIRED and drive.heartbeat["AppliedVoltage"] == 0.0,
              10.0, "WATCHDOG_EXPIRED at 0 V")
         with pytest.raises(CommandRefused):
             drive.command(0.3)
-        status = wait_until(lambda: (s := _sim_status(wire, codec)) and s["WatchdogTrips"] > trips_before and s, 10.0, what="a watchdog trip")
+        status = wait_until(lambda: (s := sim_status(wire, codec)) and s["WatchdogTrips"] > trips_before and s, 10.0, what="a watchdog trip")
         assert status["WatchdogTrips"] == trips_before + 1 and status["FlaggedCommands"] == 0
         drive.deactivate()
         activate(drive)  # clears the latched fault: the operator's deliberate act
@@ -266,15 +267,6 @@ class TestPME1ROverVcan:
 def codec_name(drive: Any, frame: can.Message) -> str | None:
     """The DBC name of ``frame`` in ``drive``'s protocol, None if not one of its node's."""
     return drive.codec.name_of(frame)
-
-
-def _sim_status(wire: can.BusABC, codec: ControlCodec) -> dict[str, Any] | None:
-    """The newest SimStatus frame queued on ``wire``, decoded; None if none."""
-    newest = None
-    while (frame := wire.recv(0.0)) is not None:
-        if frame.is_extended_id and codec.name_of(frame) == "SimStatus":
-            newest = frame
-    return None if newest is None else codec.decode(newest)[1]
 
 
 @pytest.mark.socketcan
@@ -360,7 +352,8 @@ def test_run_against_the_emulator_process_then_replay_its_log(tmp_path: Path) ->
         done = pieso_hil("run", str(run_config), "--duration", str(duration), "--out", str(tmp_path / "runs"))
         assert done.returncode == 0, done.stdout + done.stderr
         folder = run_folder(tmp_path / "runs")
-        commands_logged = sum(1 for line in (folder / "can.log").read_text().splitlines() if f" {CHANNEL} 201#" in line)
+        log = (folder / "can.log").read_text().splitlines()
+        commands_logged = sum(1 for line in log if f" {CHANNEL} 201#" in line)
         wait_for_commands_received(commands_logged)
     run = json.loads((folder / "run.json").read_text())
     identified = yaml.safe_load((folder / "identified.yaml").read_text())
@@ -377,7 +370,6 @@ def test_run_against_the_emulator_process_then_replay_its_log(tmp_path: Path) ->
     assert sim.returncode == 0
     assert stats["last_command"] == 0.0 and stats["enabled"] is False and stats["applied_input"] == 0.0
     assert stats["commands_flagged"] == 0 and stats["watchdog_trips"] == 0 and stats["command_sequence_gaps"] == 0
-    log = (folder / "can.log").read_text().splitlines()
     assert commands_logged == stats["commands_received"] >= run["commands"]["sent"]
     assert {m.group(1) for line in log if (m := re.search(rf" {CHANNEL} ([0-9A-F]+)#", line))} == {"181", "701", "201", "061"}
     assert run["sinks"]["can_log"]["dropped"] == 0

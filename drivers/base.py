@@ -30,6 +30,7 @@ __all__ = [
     "Feedback",
     "Lifecycle",
     "ReadResult",
+    "clock_pair",
     "host_time",
 ]
 
@@ -92,6 +93,26 @@ class ReadResult:
     rejected_frames: int = 0  # undecodable, non-finite or out-of-range frames for this drive
     drive_fault: int | None = None  # fault bits of the newest heartbeat so far; None before the first
     samples: tuple[Feedback, ...] = ()  # every new sample since the previous read, oldest first
+
+
+def clock_pair() -> tuple[float, float]:
+    """(monotonic, wall-clock) s of one instant, for :func:`host_time`.
+
+    The wall clock is read between two monotonic reads: a preemption between separate reads would
+    shift every stamp mapped with the pair by its length (ms under load). The tightest of at most
+    three tries is kept, with the midpoint of its bracket.
+    """
+    best: tuple[float, float, float] | None = None
+    for _ in range(3):
+        before = time.monotonic()
+        wall = time.time()
+        after = time.monotonic()
+        if best is None or after - before < best[0]:
+            best = (after - before, (before + after) / 2, wall)
+        if after - before < 1e-4:
+            break
+    assert best is not None
+    return best[1], best[2]
 
 
 def host_time(message: can.Message, now_monotonic: float, now_wall: float) -> float:
@@ -382,7 +403,7 @@ class Drive(ABC):
         if self.frame_tap is not None:
             message.is_rx = True  # socketcan marks frames of other local processes as sent (MSG_DONTROUTE)
             self.frame_tap(message)
-        self._handle(message, host_time(message, time.monotonic(), time.time()))
+        self._handle(message, host_time(message, *clock_pair()))
         return True
 
     def ingest(self, message: can.Message, received_at: float) -> None:

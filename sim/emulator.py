@@ -25,7 +25,7 @@ from pathlib import Path
 
 import can
 
-from drivers.base import DecodeError, host_time
+from drivers.base import DecodeError, clock_pair, host_time
 from drivers.dbc import DbcCodec
 from drivers.odrive import AxisState, ControlMode, InputMode, ODriveCodec, ODriveError
 from drivers.pme1r import POSITION_SPAN, PME1RCodec, PME1RFault, PME1RRequest, PME1RState, PME1RStatus
@@ -208,8 +208,7 @@ class Emulator:
             while not self._stop.is_set() and not self._dead:
                 wait = min(self._next_event(), time.monotonic() + MAX_WAIT) - time.monotonic()
                 frames = self._receive_all(max(0.0, wait))
-                now = time.monotonic()
-                wall = time.time()
+                now, wall = clock_pair()
                 stamped = [(min(max(host_time(f, now, wall), self._now), now), f) for f in frames]
                 self._run_until(now, stamped)
         except Exception:  # noqa: BLE001 - the emulator thread reports and ends rather than dying silently

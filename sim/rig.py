@@ -16,7 +16,7 @@ import time
 
 import can
 
-from drivers.base import host_time
+from drivers.base import clock_pair, host_time
 from sim.config import EmulatorConfig
 from sim.emulator import MAX_WAIT, Emulator, receive_all
 
@@ -72,7 +72,7 @@ class EmulatorRig:
                     return
                 due = min((e.next_event_time() for e in alive), default=math.inf)
                 frames = receive_all(self.bus, max(0.0, min(due, time.monotonic() + MAX_WAIT) - time.monotonic()), self._stop, 10000)
-                now, wall = time.monotonic(), time.time()
+                now, wall = clock_pair()
                 mine: dict[int, list[tuple[float, can.Message]]] = {id(e): [] for e in alive}
                 for frame in frames:
                     stamped = (host_time(frame, now, wall), frame)

@@ -10,7 +10,7 @@ import time
 import can
 import pytest
 
-from drivers.base import BusError, CommandRefused, DriveError, Lifecycle
+from drivers.base import BusError, CommandRefused, DriveError, Lifecycle, clock_pair, host_time
 from drivers.bus import open_bus
 from drivers.odrive import AxisState, ODriveCodec, ODriveDrive, ODriveError
 from drivers.pme1r import PME1RCodec, PME1RDrive, PME1RFault, PME1RRequest, SampleTracker
@@ -261,3 +261,17 @@ def test_odrive_lost_samples_are_estimated_from_the_period_not_gap_by_gap() -> N
     gap = counters[100] - counters[99]
     assert gap == 4  # sample 103 follows sample 99: three lost between
     bus.shutdown()
+
+
+def test_clock_pair_reads_both_clocks_at_one_instant_and_host_time_maps_stamps_with_it() -> None:
+    before = time.monotonic()
+    monotonic, wall = clock_pair()
+    after = time.monotonic()
+    assert before <= monotonic <= after
+    # the clocks' offset, read again the same way: equal to well within a tick
+    again_monotonic, again_wall = clock_pair()
+    assert (wall - monotonic) == pytest.approx(again_wall - again_monotonic, abs=1e-3)
+    frame = can.Message(timestamp=wall - 0.25, arbitration_id=0x181, is_extended_id=False, data=bytes(8))
+    assert host_time(frame, monotonic, wall) == pytest.approx(monotonic - 0.25, abs=1e-9)
+    frame.timestamp = wall - 10.0  # implausible (older than 5 s): the time of draining
+    assert host_time(frame, monotonic, wall) == monotonic

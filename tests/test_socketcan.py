@@ -105,8 +105,12 @@ def activate(drive: Any) -> None:
 
 @pytest.fixture(scope="class")
 def pme1r_sim(tmp_path_factory: pytest.TempPathFactory) -> Iterator[SimProcess]:
-    """The shipped emulator config, unchanged, as its own process for the whole class."""
-    with sim_process(SIM_CONFIG, tmp_path_factory.mktemp("sim") / "pieso-sim.log") as sim:
+    """The shipped emulator config as its own process for the whole class, its watchdog 1 s: a
+    stall of the guest (Python runs 20 times slower there) outlasted the shipped 100 ms between two
+    commands of a test that is not about the watchdog."""
+    folder = tmp_path_factory.mktemp("sim")
+    config = emulator_config(folder, "pme1r_vcan.yaml", timing={"watchdog_timeout": 1.0})
+    with sim_process(config, folder / "pieso-sim.log") as sim:
         yield sim
     assert sim.returncode == 0 and sim.stats["commands_flagged"] == 0, sim.stats
 
@@ -251,7 +255,7 @@ class TestPME1ROverVcan:
         feed(drive, 0.3, lambda r: drive.heartbeat["AppliedVoltage"] == pytest.approx(0.3), 10.0, "0.3 V applied")
         codec = ControlCodec()
         trips_before = wait_until(lambda: sim_status(wire, codec), START_TIMEOUT, what="SimStatus")["WatchdogTrips"]
-        # no more commands: the drive zeroes its input after 100 ms and latches WATCHDOG_EXPIRED
+        # no more commands: the drive zeroes its input after its timeout (1 s here) and latches WATCHDOG_EXPIRED
         feed(drive, None, lambda r: drive.state is Lifecycle.FAULT, 10.0, "the drive's watchdog")
         feed(drive, None, lambda r: drive.heartbeat["Faults"] & PME1RFault.WATCHDOG_EXPIRED and drive.heartbeat["AppliedVoltage"] == 0.0,
              10.0, "WATCHDOG_EXPIRED at 0 V")

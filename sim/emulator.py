@@ -155,7 +155,12 @@ class Emulator:
         self._thread.start()
 
     def stop(self) -> None:
-        """Ask the thread to end (the drive goes quiet: like power-off, no goodbye frames)."""
+        """Ask the thread to end (the drive goes quiet: like power-off, no goodbye frames).
+
+        Frames already queued on its bus when it notices (the host's last zero and disable) are
+        handled first, as by a drive that loses power after they arrived: the stats count every
+        command sent before the stop.
+        """
         self._stop.set()
 
     def join(self, timeout: float | None = None) -> None:
@@ -207,14 +212,18 @@ class Emulator:
         try:
             while not self._stop.is_set() and not self._dead:
                 wait = min(self._next_event(), time.monotonic() + MAX_WAIT) - time.monotonic()
-                frames = self._receive_all(max(0.0, wait))
-                now, wall = clock_pair()
-                stamped = [(min(max(host_time(f, now, wall), self._now), now), f) for f in frames]
-                self._run_until(now, stamped)
+                self._serve(self._receive_all(max(0.0, wait)))
+            if not self._dead:
+                self._serve(self._receive_all(0.0))  # what arrived before the stop (see stop())
         except Exception:  # noqa: BLE001 - the emulator thread reports and ends rather than dying silently
             logger.exception("emulator thread failed")
             with self._lock:
                 self._stats.crashed = True
+
+    def _serve(self, frames: list[can.Message]) -> None:
+        """Handle ``frames`` at their reception times and run every event up to now."""
+        now, wall = clock_pair()
+        self._run_until(now, [(min(max(host_time(f, now, wall), self._now), now), f) for f in frames])
 
     def _receive_all(self, timeout: float) -> list[can.Message]:
         return receive_all(self.bus, timeout, self._stop, 1000)

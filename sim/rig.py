@@ -71,19 +71,24 @@ class EmulatorRig:
                 if not alive:
                     return
                 due = min((e.next_event_time() for e in alive), default=math.inf)
-                frames = receive_all(self.bus, max(0.0, min(due, time.monotonic() + MAX_WAIT) - time.monotonic()), self._stop, 10000)
-                now, wall = clock_pair()
-                mine: dict[int, list[tuple[float, can.Message]]] = {id(e): [] for e in alive}
-                for frame in frames:
-                    stamped = (host_time(frame, now, wall), frame)
-                    for emulator in self._route(frame):
-                        if id(emulator) in mine:
-                            mine[id(emulator)].append(stamped)
-                for emulator in alive:
-                    emulator.step(now, mine[id(emulator)])
+                self._serve(alive, receive_all(self.bus, max(0.0, min(due, time.monotonic() + MAX_WAIT) - time.monotonic()), self._stop, 10000))
+            # what arrived before the stop is handled, as Emulator.stop() does for one drive
+            self._serve([e for e in self.emulators if not e.dead], receive_all(self.bus, 0.0, self._stop, 10000))
         except Exception:  # noqa: BLE001 - the rig reports and ends rather than dying silently
             logger.exception("emulator rig failed")
             self.failed = True
+
+    def _serve(self, alive: list[Emulator], frames: list[can.Message]) -> None:
+        """Route ``frames`` to the drives still alive and run each up to now."""
+        now, wall = clock_pair()
+        mine: dict[int, list[tuple[float, can.Message]]] = {id(e): [] for e in alive}
+        for frame in frames:
+            stamped = (host_time(frame, now, wall), frame)
+            for emulator in self._route(frame):
+                if id(emulator) in mine:
+                    mine[id(emulator)].append(stamped)
+        for emulator in alive:
+            emulator.step(now, mine[id(emulator)])
 
     def _route(self, frame: can.Message) -> list[Emulator]:
         """The drives a frame is for (asked once per distinct id: N drives cost one lookup, not N)."""

@@ -1,11 +1,16 @@
-"""Shared fixtures: the repository's paths and a runner for the real CLI as a subprocess."""
+"""Shared fixtures: the repository's paths, a runner for the real CLI as a subprocess, and the lane
+that runs the long real-time runs beside the rest of the suite."""
 
 from __future__ import annotations
 
 import os
 import subprocess
 import sys
+import threading
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import pytest
 from hypothesis import settings
@@ -70,3 +75,88 @@ def demo_config(folder: Path, channel: str, tolerant: bool = True, protocol: str
     path = folder / "run.yaml"
     path.write_text(yaml.safe_dump(document))
     return path
+
+
+# --- the long-run lane --------------------------------------------------------------------------
+# A few end-to-end runs take 20-60 s of wall time each, asleep most of it (about a tenth of a core:
+# the loop's work is a few hundred us every 10 ms). Run in turn they were half the suite. A test
+# marked ``@long_run(job)`` has its ``job(folder)`` run on one background thread from the session's
+# start, one job after another, while the rest of the suite runs; the marked tests themselves run
+# last and assert on what their job returned (``long_run_result``). One job at a time, so the lane
+# adds at most one run's load to the tests beside it.
+
+LongRunJob = Callable[[Path], Any]  # job(folder) -> what the test checks; may raise
+
+
+def long_run(job: LongRunJob) -> pytest.MarkDecorator:
+    """Mark a test whose long run ``job`` starts in the lane when the session does."""
+    return pytest.mark.long_run.with_args(job)  # with_args: a lone callable would be taken as the test
+
+
+def pytest_configure(config: pytest.Config) -> None:
+    config.addinivalue_line("markers", "long_run(job): the test's long run starts in the background lane with the session (tests/conftest.py)")
+
+
+def pytest_collection_modifyitems(session: pytest.Session, config: pytest.Config, items: list[pytest.Item]) -> None:
+    items.sort(key=lambda item: item.get_closest_marker("long_run") is not None)  # stable: marked ones last, in order
+
+
+@dataclass
+class _LaneJob:
+    job: LongRunJob
+    folder: Path
+    done: threading.Event = field(default_factory=threading.Event)
+    value: Any = None
+    error: BaseException | None = None
+
+
+class _LongRunLane:
+    """The selected tests' jobs, run in collection order on one daemon thread."""
+
+    def __init__(self, jobs: dict[str, _LaneJob]) -> None:
+        self.jobs = jobs
+        self._cancelled = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="long-run-lane", daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        for lane_job in self.jobs.values():
+            if not self._cancelled.is_set():
+                try:
+                    lane_job.value = lane_job.job(lane_job.folder)
+                except BaseException as error:  # noqa: BLE001 - handed to the test that owns the job
+                    lane_job.error = error
+            lane_job.done.set()
+
+    def result(self, nodeid: str, timeout: float) -> Any:
+        lane_job = self.jobs[nodeid]
+        if not lane_job.done.wait(timeout):
+            raise AssertionError(f"the long run of {nodeid} did not end within {timeout:g} s of this test's start")
+        if lane_job.error is not None:
+            raise lane_job.error
+        return lane_job.value
+
+    def close(self) -> None:
+        """Start no further job and wait for the current one (its own timeout bounds it)."""
+        self._cancelled.set()
+        self._thread.join()
+
+
+@pytest.fixture(scope="session", autouse=True)
+def _long_run_lane(request: pytest.FixtureRequest, tmp_path_factory: pytest.TempPathFactory) -> Iterator[_LongRunLane]:
+    jobs = {}
+    for item in request.session.items:
+        marker = item.get_closest_marker("long_run")
+        if marker is not None:
+            jobs[item.nodeid] = _LaneJob(marker.args[0], tmp_path_factory.mktemp(item.name[:40]))
+    lane = _LongRunLane(jobs)
+    yield lane
+    lane.close()
+
+
+@pytest.fixture
+def long_run_result(request: pytest.FixtureRequest, _long_run_lane: _LongRunLane) -> Any:
+    """What this test's ``@long_run`` job returned (its exception, if it raised)."""
+    if request.node.get_closest_marker("long_run") is None:
+        raise pytest.UsageError(f"{request.node.nodeid} uses long_run_result without @long_run(job)")
+    return _long_run_lane.result(request.node.nodeid, timeout=280)  # within pytest-timeout's 300 s, to say which

@@ -204,6 +204,21 @@ def test_real_time_emulator_sends_100_hz_feedback_and_10_hz_heartbeats() -> None
         assert emulator.stats.samples >= len(times)
 
 
+def test_a_stopped_emulator_first_handles_the_frames_already_queued() -> None:
+    """The host's last zero and disable are on the bus when it stops the emulator: they are counted
+    (the stop is set before the thread starts here, so the thread's one pass is that final drain)."""
+    channel = unique_channel()
+    codec = PME1RCodec(1)
+    with sniffer(channel) as host, emulator_on(channel, realtime=False) as emulator:
+        _send(host, [codec.request(PME1RRequest.ENABLE), codec.command(1.5, 0), codec.command(0.0, 1), codec.request(PME1RRequest.DISABLE)])
+        emulator.stop()
+        emulator.start()
+        emulator.join(2.0)
+        assert not emulator.running
+        stats = emulator.stats
+        assert (stats.commands_received, stats.last_command, stats.enabled) == (2, 0.0, False)
+
+
 def test_real_time_watchdog_zeroes_the_input_when_commands_stop() -> None:
     channel = unique_channel()
     codec = PME1RCodec(1)

@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import os
 import signal
+import subprocess
 from pathlib import Path
 
 import numpy as np
@@ -15,7 +16,7 @@ from pieso_hil.config import RunConfig, load_config
 from pieso_hil.offline import identify_offline
 from sim.config import load_emulator_config
 
-from .conftest import CONFIGS, demo_config, run_cli
+from .conftest import CONFIGS, demo_config, long_run, run_cli
 from .emulator_helpers import unique_channel
 from .test_remote import emulator_process, remote_server
 
@@ -43,11 +44,16 @@ def _assert_motor_left_safe(run: dict) -> None:
     assert emulator["commands_flagged"] == 0
 
 
+def _demo_run(folder: Path) -> tuple[subprocess.CompletedProcess[str], Path]:
+    return run_cli("run", str(_config(folder)), "--duration", "60", "--out", str(folder / "runs"), timeout=180), folder
+
+
 @pytest.mark.slow
-def test_demo_run_identifies_b_d_q_within_5_percent_in_60_s(tmp_path: Path) -> None:
-    done = run_cli("run", str(_config(tmp_path)), "--duration", "60", "--out", str(tmp_path / "runs"), timeout=180)
+@long_run(_demo_run)
+def test_demo_run_identifies_b_d_q_within_5_percent_in_60_s(long_run_result: tuple[subprocess.CompletedProcess[str], Path]) -> None:
+    done, folder = long_run_result
     assert done.returncode == 0, done.stderr
-    identified, run = _results(tmp_path / "runs")
+    identified, run = _results(folder / "runs")
     assert _relative_error(identified) <= 0.05
     assert run["loop"]["ticks"] == 6000  # absolute deadlines: no drift
     assert run["loop"]["ticks_run"] + run["loop"]["missed_deadlines"] == 6000
@@ -58,22 +64,29 @@ def test_demo_run_identifies_b_d_q_within_5_percent_in_60_s(tmp_path: Path) -> N
     assert identified["validation"]["velocity_fit_percent"] > 50.0
 
 
-@pytest.mark.slow
-def test_the_same_against_the_emulator_process_over_python_can_remote(tmp_path: Path) -> None:
-    """The emulator in a process of its own, the bus across processes: 30 s (the 60 s figure is the
-    in-process demo's above; here the transport is under test, the estimate only for sanity)."""
-    with remote_server(tmp_path) as address, emulator_process(tmp_path, address, timing={"watchdog_timeout": 0.5}) as emulator:
+def _remote_run(folder: Path) -> tuple[subprocess.CompletedProcess[str], dict, dict, Path]:
+    """30 s against pieso-sim over python-can-remote: the run, pieso-sim's started and final lines."""
+    with remote_server(folder) as address, emulator_process(folder, address, timing={"watchdog_timeout": 0.5}) as emulator:
         started = json.loads(emulator.stdout.readline())
-        config = _config(tmp_path, bus={"interface": "remote", "channel": address})
+        config = _config(folder, bus={"interface": "remote", "channel": address})
         document = yaml.safe_load(config.read_text())
         del document["emulator"], document["bus"]["channel"]
         document["bus"] = {"interface": "remote", "channel": address}
         config.write_text(yaml.safe_dump(document))
-        done = run_cli("run", str(config), "--duration", "30", "--out", str(tmp_path / "runs"), timeout=120)
+        done = run_cli("run", str(config), "--duration", "30", "--out", str(folder / "runs"), timeout=120)
         assert done.returncode == 0, done.stderr
         os.kill(emulator.pid, signal.SIGTERM)
         final = json.loads(emulator.communicate(timeout=20)[0].strip().splitlines()[-1])
-    identified, run = _results(tmp_path / "runs")
+    return done, started, final, folder
+
+
+@pytest.mark.slow
+@long_run(_remote_run)
+def test_the_same_against_the_emulator_process_over_python_can_remote(long_run_result: tuple[subprocess.CompletedProcess[str], dict, dict, Path]) -> None:
+    """The emulator in a process of its own, the bus across processes: 30 s (the 60 s figure is the
+    in-process demo's above; here the transport is under test, the estimate only for sanity)."""
+    done, started, final, folder = long_run_result
+    identified, run = _results(folder / "runs")
     true = np.array(started["true_parameters"])
     values = np.array([identified["parameters"][n]["value"] for n in identified["parameter_names"]])
     assert np.linalg.norm(values - true) / np.linalg.norm(true) <= 0.08
@@ -129,12 +142,17 @@ def test_limits_beyond_the_drive_are_refused_before_the_bus_opens(tmp_path: Path
     assert not (tmp_path / "runs").exists()
 
 
-def test_odrive_run_against_the_emulators_odrive_personality(tmp_path: Path) -> None:
+def _odrive_run(folder: Path) -> tuple[subprocess.CompletedProcess[str], Path]:
+    path = demo_config(folder, unique_channel("odrive"), protocol="odrive")  # tolerant watchdogs, as every such test
+    return run_cli("run", str(path), "--duration", "30", "--out", str(folder / "runs"), timeout=90), folder
+
+
+@long_run(_odrive_run)
+def test_odrive_run_against_the_emulators_odrive_personality(long_run_result: tuple[subprocess.CompletedProcess[str], Path]) -> None:
     """CANSimple end to end: torque input in Nm, rev converted at the edge, IDLE on exit."""
-    path = demo_config(tmp_path, unique_channel("odrive"), protocol="odrive")  # tolerant watchdogs, as every such test
-    done = run_cli("run", str(path), "--duration", "30", "--out", str(tmp_path / "runs"), timeout=90)
+    done, folder = long_run_result
     assert done.returncode == 0, done.stderr
-    identified, run = _results(tmp_path / "runs")
+    identified, run = _results(folder / "runs")
     assert identified["input"]["unit"] == "Nm"
     assert identified["parameters"]["b"]["unit"] == "rad/s^2/Nm"
     assert identified["parameters"]["b"]["emulator_true"] == pytest.approx(1000.0)

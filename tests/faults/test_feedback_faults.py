@@ -20,7 +20,7 @@ from drivers.base import DecodeError
 from drivers.pme1r import PME1RCodec, PME1RDrive
 from sim.emulator import ControlCodec
 from sim.faults import KNOBS
-from tests.conftest import demo_config, run_cli
+from tests.conftest import demo_config, long_run, run_cli
 from tests.emulator_helpers import drain, emulator_on, sniffer, unique_channel
 from tests.faults.conftest import assert_motor_safe
 
@@ -109,10 +109,15 @@ def test_a_frame_that_decodes_but_cannot_be_the_next_sample_is_rejected() -> Non
 
 # --- 10 % random frame loss ----------------------------------------------------------------------
 @pytest.mark.slow
-def test_10_percent_loss_goes_on_counts_lost_samples_and_identifies_within_5_percent_at_60_s(tmp_path: Path) -> None:
+def _ten_percent_loss_run(folder: Path) -> tuple[subprocess.CompletedProcess[str], dict, dict, Path]:
+    return _run(folder, 60, timeout=180, emulator_yaml={"faults": {"loss_probability": 0.1, "seed": 11}})
+
+
+@long_run(_ten_percent_loss_run)
+def test_10_percent_loss_goes_on_counts_lost_samples_and_identifies_within_5_percent_at_60_s(long_run_result: tuple[subprocess.CompletedProcess[str], dict, dict, Path]) -> None:
     """Every frame is lost with probability 0.1: the run completes its 6000 ticks, the counter gaps
     are counted as lost samples (about 10 % of the samples), and b, d, q end within 5 %."""
-    done, identified, run, _ = _run(tmp_path, 60, timeout=180, emulator_yaml={"faults": {"loss_probability": 0.1, "seed": 11}})
+    done, identified, run, _ = long_run_result
     assert done.returncode == 0, done.stderr
     assert run["reason"] == "completed" and run["fault"] is None
     assert run["loop"]["ticks"] == 6000
@@ -216,12 +221,17 @@ def test_duplicated_reordered_and_delayed_frames_are_detected_by_the_counter(tmp
     assert _relative_error(identified) <= 0.25  # 10 s of steps: 10 to 20 % with or without these faults
 
 
-def test_a_known_feedback_delay_configured_as_input_delay_ticks_is_compensated(tmp_path: Path) -> None:
+def _delayed_feedback_run(folder: Path) -> tuple[subprocess.CompletedProcess[str], dict, dict, Path]:
+    return _run(folder, 20, emulator_yaml={"faults": {"delay": 0.02}}, observer={"input_delay_ticks": 2})
+
+
+@long_run(_delayed_feedback_run)
+def test_a_known_feedback_delay_configured_as_input_delay_ticks_is_compensated(long_run_result: tuple[subprocess.CompletedProcess[str], dict, dict, Path]) -> None:
     """Every frame 20 ms late (two ticks): the counter cannot see it, and paired with the newest
     command the estimates are biased (10.4 % at 20 s, measured; 3.6 % without the delay). With
     ``observer.input_delay_ticks: 2`` each sample gets the command sent two ticks earlier, the one
     the drive held: within 6 % at 20 s (4.1 % measured)."""
-    done, identified, run, _ = _run(tmp_path, 20, emulator_yaml={"faults": {"delay": 0.02}}, observer={"input_delay_ticks": 2})
+    done, identified, run, _ = long_run_result
     assert done.returncode == 0, done.stderr
     assert run["observer"]["input_delay_ticks"] == 2 and identified["input"]["delay_ticks"] == 2 and run["emulator"]["fault_counts"]["delayed"] > 1900
     assert _relative_error(identified) <= 0.06, identified["parameters"]

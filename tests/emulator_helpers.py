@@ -51,9 +51,20 @@ def emulator_config(channel: str, **overrides: Any) -> EmulatorConfig:
     return EmulatorConfig.model_validate(data)
 
 
+#: s, the emulated drive's command watchdog in real-time tests not about it: this shared 2-core
+#: machine stalls a thread beyond the shipped 100 ms at times (CI saw a drive fault 0x1 mid-test)
+TOLERANT_WATCHDOG_S = 0.5
+
+
 @contextlib.contextmanager
-def emulator_on(channel: str, *, realtime: bool = True, **overrides: Any) -> Iterator[Emulator]:
-    """An emulator on its own virtual bus instance on ``channel``; real-time thread if ``realtime``."""
+def emulator_on(channel: str, *, realtime: bool = True, tolerant: bool = True, **overrides: Any) -> Iterator[Emulator]:
+    """An emulator on its own virtual bus instance on ``channel``; real-time thread if ``realtime``.
+
+    In real time its command watchdog is :data:`TOLERANT_WATCHDOG_S` unless ``tolerant`` is False
+    (the watchdog's own tests) or ``overrides`` set ``timing``; simulated time keeps the defaults.
+    """
+    if realtime and tolerant and "timing" not in overrides:
+        overrides["timing"] = {"watchdog_timeout": TOLERANT_WATCHDOG_S}
     bus = can.Bus(interface="virtual", channel=channel)
     emulator = Emulator(emulator_config(channel, **overrides), bus)
     if realtime:

@@ -227,7 +227,7 @@ def test_odrive_end_to_end_on_the_emulator() -> None:
 
 def test_odrive_watchdog_error_in_heartbeat_faults_the_drive() -> None:
     channel = unique_channel()
-    with emulator_on(channel, protocol="odrive", node_id=5) as emulator:
+    with emulator_on(channel, protocol="odrive", node_id=5, tolerant=False) as emulator:
         drive = ODriveDrive(_bus(channel), node_id=5, torque_limit=0.2)
         drive.configure()
         drive.activate()

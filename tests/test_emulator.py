@@ -222,7 +222,7 @@ def test_a_stopped_emulator_first_handles_the_frames_already_queued() -> None:
 def test_real_time_watchdog_zeroes_the_input_when_commands_stop() -> None:
     channel = unique_channel()
     codec = PME1RCodec(1)
-    with sniffer(channel) as host, emulator_on(channel) as emulator:
+    with sniffer(channel) as host, emulator_on(channel, tolerant=False) as emulator:
         host.send(codec.request(PME1RRequest.ENABLE))
         for sequence in range(20):  # 200 ms of commands at 100 Hz, then silence
             host.send(codec.command(5.0, sequence))

@@ -9,6 +9,7 @@ ignored, so the YAML alone decides which bus a drive is on.
 
 from __future__ import annotations
 
+import logging
 from collections.abc import Mapping
 from typing import Any
 
@@ -17,6 +18,8 @@ import can
 from drivers.base import BusError
 
 __all__ = ["open_bus"]
+
+logger = logging.getLogger(__name__)
 
 
 def open_bus(config: Mapping[str, Any]) -> can.BusABC:
@@ -32,9 +35,32 @@ def open_bus(config: Mapping[str, Any]) -> can.BusABC:
         raise BusError(f"bus.interface: unknown interface {interface!r} (known: {known})")
     kwargs.setdefault("ignore_config", True)
     try:
-        return can.Bus(interface=interface, **kwargs)
+        bus = can.Bus(interface=interface, **kwargs)
     except Exception as error:  # noqa: BLE001 - backends raise CanError, OSError, TypeError, AssertionError...
         channel = kwargs.get("channel")
         raise BusError(
             f"bus: cannot open interface {interface!r} on channel {channel!r}: {type(error).__name__}: {error}"
         ) from error
+    if kwargs.get("can_filters"):
+        _drop_backlog(bus)
+    return bus
+
+
+#: frames at most dropped at open (a 1 Mbit/s bus carries about 8,000 a second)
+_BACKLOG_LIMIT = 10_000
+
+
+def _drop_backlog(bus: can.BusABC) -> None:
+    """Empty the receive queue of a bus just opened with ``can_filters``.
+
+    python-can's socketcan binds the socket before it sets the kernel filters, and a kernel-filtered
+    bus filters no more in software: frames of any id that arrived in between would reach ``recv``
+    (the vcan guest caught a feedback frame on a heartbeat-only bus). Frames from before the open
+    have no claim on it, so the bus starts empty and every frame it returns matches its filters.
+    """
+    try:
+        for _ in range(_BACKLOG_LIMIT):
+            if bus.recv(0.0) is None:
+                return
+    except (can.CanError, OSError) as error:  # a bus that fails now fails again at the first read
+        logger.debug("dropping the backlog of a filtered bus: %s", error)

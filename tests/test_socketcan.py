@@ -136,6 +136,29 @@ def wire() -> Iterator[can.BusABC]:
 
 @pytest.mark.socketcan
 @needs_vcan
+def test_a_filtered_bus_never_returns_a_frame_from_before_its_filters(wire: can.BusABC, monkeypatch: pytest.MonkeyPatch) -> None:
+    """python-can binds the socket, then sets the kernel filters: a frame of another id that arrives
+    in between is queued unfiltered. Here one is sent, deterministically, in that gap; open_bus
+    drops it, so the bus's first frame is one its filters pass."""
+    from can.interfaces.socketcan.socketcan import SocketcanBus
+
+    set_kernel_filters = SocketcanBus._apply_filters
+
+    def a_frame_in_the_gap(bus: SocketcanBus, filters: Any) -> None:
+        wire.send(can.Message(arbitration_id=0x123, is_extended_id=False, data=b"gap"))
+        assert readable(bus.fileno(), START_TIMEOUT), "the frame sent before the filters never arrived"
+        set_kernel_filters(bus, filters)
+
+    monkeypatch.setattr(SocketcanBus, "_apply_filters", a_frame_in_the_gap)
+    with open_bus(vcan_bus(can_filters=[{"can_id": 0x456, "can_mask": 0x7FF, "extended": False}])) as filtered:
+        monkeypatch.undo()
+        wire.send(can.Message(arbitration_id=0x456, is_extended_id=False, data=b"after"))
+        first = wait_until(lambda: filtered.recv(0.2), START_TIMEOUT, what="the frame its filters pass")
+        assert first.arbitration_id == 0x456 and bytes(first.data) == b"after"
+
+
+@pytest.mark.socketcan
+@needs_vcan
 class TestPME1ROverVcan:
     def test_lifecycle_feedback_and_commands(self, drive: PME1RDrive) -> None:
         with pytest.raises(CommandRefused):
@@ -408,9 +431,14 @@ def test_run_stops_after_max_send_failures_on_a_full_transmit_queue(tmp_path: Pa
             assert process.poll() is None, process.communicate()
             with transmit_queue_full():
                 out, err = process.communicate(timeout=3 * START_TIMEOUT)
-            with can.Bus(interface="socketcan", channel=CHANNEL, can_filters=[{"can_id": HEARTBEAT, "can_mask": 0x7FF}]) as heartbeats:
+            with open_bus(vcan_bus(can_filters=[{"can_id": HEARTBEAT, "can_mask": 0x7FF, "extended": False}])) as heartbeats:
                 codec = PME1RDrive(bus=heartbeats).codec  # the host is gone: wait for the drive's own watchdog
-                wait_until(lambda: (f := heartbeats.recv(0.2)) and codec.decode(f)[1]["State"] == PME1RState.FAULT, 10.0, what="the drive's watchdog")
+
+                def faulted() -> bool:  # error frames pass every filter: only the heartbeat is read
+                    frame = heartbeats.recv(0.2)
+                    return frame is not None and codec.name_of(frame) == "PME1R_Heartbeat" and codec.decode(frame)[1]["State"] == PME1RState.FAULT
+
+                wait_until(faulted, 10.0, what="the drive's watchdog")
         finally:
             if process.poll() is None:
                 process.kill()

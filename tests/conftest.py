@@ -6,9 +6,9 @@ from __future__ import annotations
 import os
 import subprocess
 import sys
-import threading
 from collections.abc import Callable, Iterator
-from dataclasses import dataclass, field
+from concurrent.futures import Future, ThreadPoolExecutor
+from concurrent.futures import TimeoutError as FutureTimeout
 from pathlib import Path
 from typing import Any
 
@@ -101,62 +101,25 @@ def pytest_collection_modifyitems(session: pytest.Session, config: pytest.Config
     items.sort(key=lambda item: item.get_closest_marker("long_run") is not None)  # stable: marked ones last, in order
 
 
-@dataclass
-class _LaneJob:
-    job: LongRunJob
-    folder: Path
-    done: threading.Event = field(default_factory=threading.Event)
-    value: Any = None
-    error: BaseException | None = None
-
-
-class _LongRunLane:
-    """The selected tests' jobs, run in collection order on one daemon thread."""
-
-    def __init__(self, jobs: dict[str, _LaneJob]) -> None:
-        self.jobs = jobs
-        self._cancelled = threading.Event()
-        self._thread = threading.Thread(target=self._run, name="long-run-lane", daemon=True)
-        self._thread.start()
-
-    def _run(self) -> None:
-        for lane_job in self.jobs.values():
-            if not self._cancelled.is_set():
-                try:
-                    lane_job.value = lane_job.job(lane_job.folder)
-                except BaseException as error:  # noqa: BLE001 - handed to the test that owns the job
-                    lane_job.error = error
-            lane_job.done.set()
-
-    def result(self, nodeid: str, timeout: float) -> Any:
-        lane_job = self.jobs[nodeid]
-        if not lane_job.done.wait(timeout):
-            raise AssertionError(f"the long run of {nodeid} did not end within {timeout:g} s of this test's start")
-        if lane_job.error is not None:
-            raise lane_job.error
-        return lane_job.value
-
-    def close(self) -> None:
-        """Start no further job and wait for the current one (its own timeout bounds it)."""
-        self._cancelled.set()
-        self._thread.join()
-
-
 @pytest.fixture(scope="session", autouse=True)
-def _long_run_lane(request: pytest.FixtureRequest, tmp_path_factory: pytest.TempPathFactory) -> Iterator[_LongRunLane]:
-    jobs = {}
-    for item in request.session.items:
-        marker = item.get_closest_marker("long_run")
-        if marker is not None:
-            jobs[item.nodeid] = _LaneJob(marker.args[0], tmp_path_factory.mktemp(item.name[:40]))
-    lane = _LongRunLane(jobs)
-    yield lane
-    lane.close()
+def _long_run_lane(request: pytest.FixtureRequest, tmp_path_factory: pytest.TempPathFactory) -> Iterator[dict[str, Future[Any]]]:
+    """The selected ``@long_run`` tests' jobs, submitted in collection order to one worker thread."""
+    with ThreadPoolExecutor(max_workers=1, thread_name_prefix="long-run-lane") as lane:
+        yield {
+            item.nodeid: lane.submit(marker.args[0], tmp_path_factory.mktemp(item.name[:40]))
+            for item in request.session.items
+            if (marker := item.get_closest_marker("long_run")) is not None
+        }
+        lane.shutdown(cancel_futures=True)  # a session that ends early starts no further job
 
 
 @pytest.fixture
-def long_run_result(request: pytest.FixtureRequest, _long_run_lane: _LongRunLane) -> Any:
+def long_run_result(request: pytest.FixtureRequest, _long_run_lane: dict[str, Future[Any]]) -> Any:
     """What this test's ``@long_run`` job returned (its exception, if it raised)."""
     if request.node.get_closest_marker("long_run") is None:
         raise pytest.UsageError(f"{request.node.nodeid} uses long_run_result without @long_run(job)")
-    return _long_run_lane.result(request.node.nodeid, timeout=280)  # within pytest-timeout's 300 s, to say which
+    timeout = 280  # s, within pytest-timeout's 300 s, to say which run
+    try:
+        return _long_run_lane[request.node.nodeid].result(timeout)  # the job's exception, re-raised
+    except FutureTimeout:
+        raise AssertionError(f"the long run of {request.node.nodeid} did not end within {timeout} s of this test's start") from None

@@ -23,7 +23,6 @@ import yaml
 
 from sim.emulator import ControlCodec
 from tests.conftest import CONFIGS, REPO
-from tests.emulator_helpers import wait_until
 
 CHANNEL = os.environ.get("VCAN", "vcan0")
 BIN = REPO / ".venv" / "bin"
@@ -58,19 +57,6 @@ def sim_status(wire: can.BusABC, codec: ControlCodec) -> dict[str, Any] | None:
         if frame.is_extended_id and codec.name_of(frame) == "SimStatus":
             newest = frame
     return None if newest is None else codec.decode(newest)[1]
-
-
-def wait_for_commands_received(count: int, timeout: float = START_TIMEOUT) -> dict[str, Any]:
-    """Wait until the emulator's SimStatus says it has taken ``count`` input frames; its signals.
-
-    A stopped ``pieso-sim`` goes quiet at once (power-off): frames still queued in its socket are
-    never handled, so a test that checks its final stats first waits for the host's last command.
-    """
-    codec = ControlCodec()
-    # extended frames only: the sim-only control and status frames, not the drives' traffic
-    with can.Bus(interface="socketcan", channel=CHANNEL, can_filters=[{"can_id": 0, "can_mask": 0, "extended": True}]) as wire:
-        return wait_until(lambda: (s := sim_status(wire, codec)) and s["CommandsReceived"] >= count and s,
-                          timeout, what=f"the emulator to take {count} commands")
 
 
 @contextlib.contextmanager

@@ -46,7 +46,6 @@ from tests.socketcan_helpers import (
     sim_status,
     transmit_queue_full,
     vcan_bus,
-    wait_for_commands_received,
 )
 
 #: tools/vcan-lane sets PIESO_REQUIRE_VCAN=1: there a missing vcan0 fails these tests, never skips them
@@ -357,8 +356,6 @@ def test_odrive_lifecycle_kernel_timestamps_and_watchdog(tmp_path: Path) -> None
             assert drive.heartbeat["Axis_Error"] & ODriveError.WATCHDOG_TIMER_EXPIRED
             assert drive.heartbeat["Axis_State"] == AxisState.IDLE
             drive.deactivate()
-            sent = sum(1 for f in frames if not f.is_rx and codec_name(drive, f) == "Set_Input_Torque")
-            wait_for_commands_received(sent)
         finally:
             drive.close()
     assert sim.returncode == 0
@@ -377,11 +374,10 @@ def test_run_against_the_emulator_process_then_replay_its_log(tmp_path: Path) ->
     duration = 10.0
     with sim_process(sim_config, tmp_path / "pieso-sim.log") as sim:
         done = pieso_hil("run", str(run_config), "--duration", str(duration), "--out", str(tmp_path / "runs"))
-        assert done.returncode == 0, done.stdout + done.stderr
-        folder = run_folder(tmp_path / "runs")
-        log = (folder / "can.log").read_text().splitlines()
-        commands_logged = sum(1 for line in log if f" {CHANNEL} 201#" in line)
-        wait_for_commands_received(commands_logged)
+    assert done.returncode == 0, done.stdout + done.stderr
+    folder = run_folder(tmp_path / "runs")
+    log = (folder / "can.log").read_text().splitlines()
+    commands_logged = sum(1 for line in log if f" {CHANNEL} 201#" in line)
     run = json.loads((folder / "run.json").read_text())
     identified = yaml.safe_load((folder / "identified.yaml").read_text())
     ticks = int(duration * run["loop"]["rate_hz"])

@@ -16,7 +16,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from pieso_hil.results import versions, write_json
+from pieso_hil.runtime.results import versions, write_json
 
 from . import observer_cost, paper, peers, replay_throughput, timing
 

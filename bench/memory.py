@@ -8,7 +8,7 @@ from pathlib import Path
 from typing import Any
 
 from pieso_hil.config import RunConfig, load_config
-from pieso_hil.service import Service
+from pieso_hil.runtime.service import Service
 
 
 def _rss_kib() -> int:

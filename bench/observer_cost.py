@@ -9,9 +9,9 @@ from typing import Any
 import numpy as np
 
 from pieso_hil.config import ScenarioConfig, load_config
-from pieso_hil.formula import compile_scalar, compile_vector
-from pieso_hil.observer import PIESO
-from pieso_hil.simulate import run_scenario
+from pieso_hil.core.formula import compile_scalar, compile_vector
+from pieso_hil.core.observer import PIESO
+from pieso_hil.offline.simulate import run_scenario
 from sim.plant import RegressorPlant
 
 PAPER = "configs/paper"

@@ -6,7 +6,7 @@ from pathlib import Path
 from typing import Any
 
 from pieso_hil.config import ScenarioConfig, load_config
-from pieso_hil.simulate import run_scenario, summarise
+from pieso_hil.offline.simulate import run_scenario, summarise
 
 PAPER = Path("configs/paper")
 

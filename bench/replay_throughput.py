@@ -11,8 +11,8 @@ import numpy as np
 
 from drivers.pme1r import POSITION_SPAN, PME1RCodec, PME1RStatus
 from pieso_hil.config import RunConfig, load_config
-from pieso_hil.excitation import Excitation, ExcitationSettings
-from pieso_hil.replay import replay_log
+from pieso_hil.core.excitation import Excitation, ExcitationSettings
+from pieso_hil.offline.replay import replay_log
 from sim.pme1r import PME1RPhysics
 
 

@@ -30,7 +30,7 @@ from typing import Any
 import numpy as np
 import yaml
 
-from pieso_hil.observer import ObserverDiverged
+from pieso_hil.core.observer import ObserverDiverged
 
 REPO = Path(__file__).resolve().parents[1]
 #: frames a 1 Mbit/s classic CAN bus carries per second with 8-byte standard frames (~125 bits each)
@@ -152,8 +152,8 @@ class _Axis:
 
     def __init__(self, shared: Any, node_id: int, address: str) -> None:
         from drivers.odrive import ODriveCodec, ODriveDrive
-        from pieso_hil.safety import SafetyMonitor, SafetySettings
-        from pieso_hil.service import build_pipeline
+        from pieso_hil.runtime.safety import SafetyMonitor, SafetySettings
+        from pieso_hil.runtime.service import build_pipeline
 
         self.config = _run_config(address, node_id)
         drive = self.config.drive
@@ -220,7 +220,7 @@ def measure(drives: int, seconds: float, rate_hz: float = 100.0) -> dict[str, An
     import can
 
     from drivers.shared_bus import SharedBus
-    from pieso_hil.loop import DeadlineClock
+    from pieso_hil.runtime.clock import DeadlineClock
 
     final: dict[str, Any] = {}
     with tempfile.TemporaryDirectory() as folder, rig(drives, Path(folder), final) as (address, emulators, server, true):

@@ -9,13 +9,13 @@ from typing import Any
 import yaml
 
 from pieso_hil.config import RunConfig, load_config
-from pieso_hil.service import Service
+from pieso_hil.runtime.service import Service
 
 
 def run_service(duration_s: float, rate_hz: float = 100.0, channel: str = "bench-tick", sinks: tuple[str, ...] = ()) -> dict[str, Any]:
     """A demo run with the given sinks on (``rerun``: save; ``zenoh``: the loopback peer)."""
-    from pieso_hil.sinks.rerun_config import RerunSinkConfig
-    from pieso_hil.sinks.zenoh_config import ZenohSinkConfig
+    from pieso_hil.sinks.rerun.config import RerunSinkConfig
+    from pieso_hil.sinks.zenoh.config import ZenohSinkConfig
 
     config = load_config("configs/pme1r_demo.yaml", RunConfig)
     sink_update: dict[str, Any] = {"status_line": "off"}

@@ -8,9 +8,9 @@ from typing import Any
 
 import numpy as np
 
-from pieso_hil.formula import compile_vector
-from pieso_hil.loop import DeadlineClock, RealtimeSettings, apply_realtime
-from pieso_hil.observer import PIESO, ObserverSettings
+from pieso_hil.core.formula import compile_vector
+from pieso_hil.runtime.clock import DeadlineClock, RealtimeSettings, apply_realtime
+from pieso_hil.core.observer import PIESO, ObserverSettings
 
 
 def bare_sleep(rate_hz: float, seconds: float) -> dict[str, float]:

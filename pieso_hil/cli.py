@@ -9,7 +9,7 @@ import sys
 from collections.abc import Sequence
 from pathlib import Path
 
-from .errors import ConfigError
+from pieso_hil.errors import ConfigError
 
 __all__ = ["main", "EXIT_OK", "EXIT_USAGE", "EXIT_CONFIG"]
 
@@ -20,7 +20,7 @@ EXIT_CONFIG = 3  # bad config file
 EXIT_INTERRUPTED = 130
 
 #: Modules that add their own subcommands (``add_commands(subparsers)``).
-EXTENSIONS = ("pieso_hil.zenoh_cli", "pieso_hil.rerun_cli")
+EXTENSIONS = ("pieso_hil.sinks.zenoh.clients", "pieso_hil.sinks.rerun.clients")
 
 
 def _format_vector(values: Sequence[float]) -> str:
@@ -28,8 +28,8 @@ def _format_vector(values: Sequence[float]) -> str:
 
 
 def _simulate(args: argparse.Namespace) -> int:
-    from .config import ScenarioConfig, load_config
-    from .simulate import run_continuous_reference, run_scenario, summarise
+    from pieso_hil.config import ScenarioConfig, load_config
+    from pieso_hil.offline.simulate import run_continuous_reference, run_scenario, summarise
 
     config = load_config(args.config, ScenarioConfig)
     run = run_scenario(config)
@@ -55,7 +55,7 @@ def _simulate(args: argparse.Namespace) -> int:
         print(f"  continuous-time observer: {_format_vector(result['continuous_reference']['theta_hat_final'])} "
               f"(discrete differs by {result['continuous_reference']['relative_difference_final']:.2e})")
     if args.out:
-        from .results import write_json
+        from pieso_hil.runtime.results import write_json
 
         out = Path(args.out)
         out.parent.mkdir(parents=True, exist_ok=True)
@@ -65,14 +65,14 @@ def _simulate(args: argparse.Namespace) -> int:
 
 
 def _run(args: argparse.Namespace) -> int:
-    from .config import RunConfig, load_config
-    from .results import ResultsError
-    from .service import Service
-    from .status import StatusLine
+    from pieso_hil.config import RunConfig, load_config
+    from pieso_hil.runtime.results import ResultsError
+    from pieso_hil.runtime.service import Service
+    from pieso_hil.runtime.status import StatusLine
 
     config = load_config(args.config, RunConfig)
     if args.rerun:
-        from .sinks.rerun_config import RerunSinkConfig
+        from pieso_hil.sinks.rerun.config import RerunSinkConfig
 
         try:
             rerun = RerunSinkConfig.from_cli(args.rerun, config.sinks.rerun)
@@ -108,7 +108,7 @@ def _run(args: argparse.Namespace) -> int:
         # on stdout; the files there are the last complete ones
         import json
 
-        from .results import yaml_text
+        from pieso_hil.runtime.results import yaml_text
 
         print(f"  results: not written to {outcome.run_dir}; they follow")
         for name, document in outcome.unsaved.items():
@@ -146,10 +146,10 @@ def _apply_overrides(document: dict, overrides: list[str]) -> dict:
 def _replay(args: argparse.Namespace) -> int:
     from pydantic import ValidationError
 
-    from .config import RunConfig
-    from .errors import format_validation_error, load_yaml_mapping
-    from .replay import ReplayError, replay_csv, replay_log, write_replay_results
-    from .results import ResultsError
+    from pieso_hil.config import RunConfig
+    from pieso_hil.errors import format_validation_error, load_yaml_mapping
+    from pieso_hil.offline.replay import ReplayError, replay_csv, replay_log, write_replay_results
+    from pieso_hil.runtime.results import ResultsError
 
     source = Path(args.log)
     config_path = Path(args.config) if args.config else source.parent / "config.yaml"

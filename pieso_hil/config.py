@@ -8,11 +8,11 @@ from typing import Annotated, Any, Literal, TypeVar, Union
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
-from .errors import ConfigError, format_validation_error, load_yaml_mapping
-from .formula import FormulaError, compile_scalar, compile_vector
-from .observer import ObserverSettings
-from .sinks.rerun_config import RerunSinkConfig
-from .sinks.zenoh_config import ZenohSinkConfig
+from pieso_hil.errors import ConfigError, format_validation_error, load_yaml_mapping
+from pieso_hil.core.formula import FormulaError, compile_scalar, compile_vector
+from pieso_hil.core.observer import ObserverSettings
+from pieso_hil.sinks.rerun.config import RerunSinkConfig
+from pieso_hil.sinks.zenoh.config import ZenohSinkConfig
 
 __all__ = [
     "ObserverConfig",

@@ -7,7 +7,7 @@ from math import comb, factorial
 import numpy as np
 import pytest
 
-from pieso_hil.discretisation import chain_matrices, continuous_gains, discretise
+from pieso_hil.core.discretisation import chain_matrices, continuous_gains, discretise
 
 
 @pytest.mark.parametrize("m", [2, 3, 4, 6, 8])
@@ -51,7 +51,7 @@ def test_sampled_chain_is_exact() -> None:
 @pytest.mark.parametrize("m", [3, 4])
 def test_parabola_with_constant_disturbance_is_tracked_without_bias_at_any_dt(m: int) -> None:
     """y = a t^2 / 2 (+ a t^3 / 6 for m = 4) with delta = a: the exact sampled model has no bias."""
-    from pieso_hil.observer import PIESO, ObserverSettings
+    from pieso_hil.core.observer import PIESO, ObserverSettings
 
     rng = np.random.default_rng(7)
     n, a = m - 1, 0.8

@@ -8,7 +8,7 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from pieso_hil.formula import FormulaError, compile_scalar, compile_vector, used_names
+from pieso_hil.core.formula import FormulaError, compile_scalar, compile_vector, used_names
 
 
 def test_paper_regressors_and_inputs_evaluate() -> None:

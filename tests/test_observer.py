@@ -7,8 +7,8 @@ import math
 import numpy as np
 import pytest
 
-from pieso_hil.formula import compile_vector
-from pieso_hil.observer import PIESO, ObserverSettings
+from pieso_hil.core.formula import compile_vector
+from pieso_hil.core.observer import PIESO, ObserverSettings
 from sim.plant import RegressorPlant
 
 
@@ -117,7 +117,7 @@ def _identified_then_gap(gap_s: float, max_interval_s: float | None) -> tuple[np
     """The demo's pipeline on the PME1R physics for 60 s, then no sample for ``gap_s`` s (the drive
     holds its input), then 2 s more: theta_hat before, right after and 2 s after the gap."""
     from pieso_hil.config import RunConfig, load_config
-    from pieso_hil.service import build_pipeline
+    from pieso_hil.runtime.service import build_pipeline
     from sim.pme1r import PME1RPhysics
 
     config = load_config("configs/pme1r_demo.yaml", RunConfig)
@@ -158,7 +158,7 @@ def test_a_long_gap_between_samples_is_predicted_in_sub_steps_and_leaves_theta_h
 
 
 def test_the_excitation_measure_ages_over_a_gap_and_adds_nothing_for_it() -> None:
-    from pieso_hil.identification import ExcitationMonitor
+    from pieso_hil.core.identification import ExcitationMonitor
 
     psi = np.array([1.0, 2.0, 1.0])
     steady, gap = ExcitationMonitor((1.0, 1.0, 1.0), 10.0), ExcitationMonitor((1.0, 1.0, 1.0), 10.0)

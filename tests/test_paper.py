@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 
 from pieso_hil.config import ScenarioConfig, load_config
-from pieso_hil.metrics import relative_error
-from pieso_hil.simulate import ScenarioRun, run_continuous_reference, run_scenario, summarise
+from pieso_hil.core.metrics import relative_error
+from pieso_hil.offline.simulate import ScenarioRun, run_continuous_reference, run_scenario, summarise
 
 from .conftest import CONFIGS
 

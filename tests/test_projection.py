@@ -6,7 +6,7 @@ import numpy as np
 from hypothesis import given
 from hypothesis import strategies as st
 
-from pieso_hil.projection import project_rate, project_step
+from pieso_hil.core.projection import project_rate, project_step
 
 finite = st.floats(-1e3, 1e3, allow_nan=False)
 

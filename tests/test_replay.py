@@ -14,8 +14,8 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from pieso_hil.config import RunConfig, load_config
-from pieso_hil.excitation import Excitation, ExcitationSettings
-from pieso_hil.replay import ReplayError, replay_csv, replay_log
+from pieso_hil.core.excitation import Excitation, ExcitationSettings
+from pieso_hil.offline.replay import ReplayError, replay_csv, replay_log
 from sim.config import load_emulator_config
 from sim.pme1r import PME1RPhysics
 

@@ -13,18 +13,18 @@ import numpy as np
 import pytest
 import yaml
 
-from pieso_hil.sinks.rerun_config import DEFAULT_CONNECT_URL, RerunSinkConfig
+from pieso_hil.sinks.rerun.config import DEFAULT_CONNECT_URL, RerunSinkConfig
 
 from .conftest import CONFIGS, run_cli
 
 rr = pytest.importorskip("rerun", reason="rerun-sdk is not installed (pip install 'rerun-sdk>=0.41')")
 from rerun.chunk import RrdReader  # noqa: E402
 
-from pieso_hil.loop import LoopStats  # noqa: E402
-from pieso_hil.pipeline import Snapshot  # noqa: E402
-from pieso_hil.rerun_layout import layout_for  # noqa: E402
-from pieso_hil.service import TickRecord  # noqa: E402
-from pieso_hil.sinks.rerun import RerunSink  # noqa: E402
+from pieso_hil.runtime.clock import LoopStats  # noqa: E402
+from pieso_hil.core.pipeline import Snapshot  # noqa: E402
+from pieso_hil.sinks.rerun.layout import layout_for  # noqa: E402
+from pieso_hil.runtime.service import TickRecord  # noqa: E402
+from pieso_hil.sinks.rerun.sink import RerunSink  # noqa: E402
 
 
 def write_config(directory: Path, channel: str, rerun: dict[str, Any] | None = None, slow_machine: bool = False) -> Path:

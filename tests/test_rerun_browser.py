@@ -35,8 +35,8 @@ from .test_rerun import write_config
 pytest.importorskip("rerun", reason="rerun-sdk is not installed (pip install 'rerun-sdk>=0.41')")
 Image = pytest.importorskip("PIL.Image", reason="pillow (a rerun-sdk dependency) is not installed")
 
-from pieso_hil.rerun_layout import COLORS  # noqa: E402
-from pieso_hil.rerun_viewer import free_port  # noqa: E402
+from pieso_hil.sinks.rerun.layout import COLORS  # noqa: E402
+from pieso_hil.sinks.rerun.viewer import free_port  # noqa: E402
 
 ARTIFACTS = REPO / "test-artifacts"
 CHROMIUM_FLAGS = [

@@ -6,7 +6,7 @@ import math
 
 import pytest
 
-from pieso_hil.safety import SafetyMonitor, SafetySettings
+from pieso_hil.runtime.safety import SafetyMonitor, SafetySettings
 
 PERIOD = 0.01  # s
 

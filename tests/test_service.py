@@ -13,7 +13,7 @@ import pytest
 import yaml
 
 from pieso_hil.config import RunConfig, load_config
-from pieso_hil.offline import identify_offline
+from pieso_hil.offline.emulated import identify_offline
 from sim.config import load_emulator_config
 
 from .conftest import CONFIGS, demo_config, long_run, run_cli

@@ -10,9 +10,9 @@ import zenoh
 
 from pieso_hil.config import RunConfig, load_config
 from pieso_hil.errors import ConfigError
-from pieso_hil.sinks.zenoh_config import ZenohSinkConfig
-from pieso_hil.zenoh_common import ZenohConfigError, client_config, listen_endpoints
-from pieso_hil.zenoh_common import load_config as load_zenoh_config
+from pieso_hil.sinks.zenoh.config import ZenohSinkConfig
+from pieso_hil.sinks.zenoh.keys import ZenohConfigError, client_config, listen_endpoints
+from pieso_hil.sinks.zenoh.keys import load_config as load_zenoh_config
 from tests.test_zenoh_helpers import REPO, loopback_json5, run_config
 
 SHIPPED = sorted((REPO / "configs" / "zenoh").glob("*.json5"))

@@ -13,7 +13,7 @@ from typing import Any
 import pytest
 import yaml
 
-from pieso_hil.zenoh_common import matching
+from pieso_hil.sinks.zenoh.keys import matching
 from tests.test_zenoh_helpers import (
     PYTHON,
     REPO,

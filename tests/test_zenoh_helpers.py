@@ -97,7 +97,7 @@ def read_json(path: Path) -> dict[str, Any] | None:
 
 
 def test_generated_configs_listen_on_loopback_only(tmp_path: Path) -> None:
-    from pieso_hil.zenoh_common import listen_endpoints, load_config
+    from pieso_hil.sinks.zenoh.keys import listen_endpoints, load_config
 
     port = free_port()
     config = load_config(loopback_json5(tmp_path / "z.json5", port))

@@ -15,9 +15,9 @@ from typing import Any
 import pytest
 
 from pieso_hil.config import RunConfig, load_config
-from pieso_hil.service import Service, TickRecord
-from pieso_hil.sinks.zenoh import ZenohSink
-from pieso_hil.zenoh_common import matching
+from pieso_hil.runtime.service import Service, TickRecord
+from pieso_hil.sinks.zenoh.sink import ZenohSink
+from pieso_hil.sinks.zenoh.keys import matching
 from tests.test_zenoh_helpers import client_session, free_port, loopback_json5, run_config, wait_until
 
 DRIVE = "pme1r-demo"

@@ -12,11 +12,11 @@ def build_sinks(service: Any) -> list[Any]:
     sinks: list[Any] = []
     config = service.config.sinks
     if getattr(config, "zenoh", None) is not None:
-        from .zenoh import ZenohSink
+        from pieso_hil.sinks.zenoh.sink import ZenohSink
 
         sinks.append(ZenohSink(config.zenoh, service))
     if getattr(config, "rerun", None) is not None:
-        from .rerun import RerunSink
+        from pieso_hil.sinks.rerun.sink import RerunSink
 
         sinks.append(RerunSink(config.rerun, service))
     return sinks

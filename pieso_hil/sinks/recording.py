@@ -12,7 +12,7 @@ from typing import Any
 
 import can
 
-from .base import QueuedSink
+from pieso_hil.sinks.base import QueuedSink
 
 __all__ = ["CanRecorder", "TrajectoryRecorder", "TRAJECTORY_COLUMNS"]
 

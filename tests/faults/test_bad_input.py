@@ -24,10 +24,10 @@ from pydantic import ValidationError
 
 from pieso_hil.cli import main
 from pieso_hil.config import RunConfig
-from pieso_hil.service import CONTROL_COMMANDS, Service
-from pieso_hil.sinks.rerun_config import RerunSinkConfig
-from pieso_hil.sinks.zenoh import MAX_CONTROL_PAYLOAD, ZenohSink
-from pieso_hil.sinks.zenoh_config import ZenohSinkConfig
+from pieso_hil.runtime.service import CONTROL_COMMANDS, Service
+from pieso_hil.sinks.rerun.config import RerunSinkConfig
+from pieso_hil.sinks.zenoh.sink import MAX_CONTROL_PAYLOAD, ZenohSink
+from pieso_hil.sinks.zenoh.config import ZenohSinkConfig
 from tests.conftest import CONFIGS
 from tests.emulator_helpers import drain, sniffer, unique_channel
 from tests.faults.conftest import assert_motor_safe

@@ -19,7 +19,7 @@ from can.interfaces.virtual import VirtualBus
 import drivers.bus
 from drivers.pme1r import PME1RFault
 from pieso_hil.config import RunConfig, load_config
-from pieso_hil.service import RunOutcome, Service
+from pieso_hil.runtime.service import RunOutcome, Service
 from tests.conftest import demo_config, run_cli
 from tests.emulator_helpers import unique_channel
 from tests.faults.conftest import assert_motor_safe

@@ -12,7 +12,7 @@ from typing import Any
 
 import pytest
 
-from pieso_hil.rerun_viewer import (
+from pieso_hil.sinks.rerun.viewer import (
     rerun_executable,
     start_viewer,
     stop_viewer,

@@ -28,15 +28,15 @@ import numpy as np
 
 from drivers.base import BusError, CommandRefused, Lifecycle
 
-from .config import RunConfig
-from .excitation import Excitation, ExcitationSettings
-from .formula import compile_vector
-from .identification import ConvergenceMonitor, ConvergenceSettings, ExcitationMonitor
-from .loop import DeadlineClock, RealtimeSettings, apply_realtime
-from .observer import PIESO, ObserverDiverged
-from .pipeline import Identification, Pipeline, Snapshot
-from .results import new_run_dir, versions, write_json, write_yaml
-from .safety import Fault, SafetyMonitor, SafetySettings
+from pieso_hil.config import RunConfig
+from pieso_hil.core.excitation import Excitation, ExcitationSettings
+from pieso_hil.core.formula import compile_vector
+from pieso_hil.core.identification import ConvergenceMonitor, ConvergenceSettings, ExcitationMonitor
+from pieso_hil.runtime.clock import DeadlineClock, RealtimeSettings, apply_realtime
+from pieso_hil.core.observer import PIESO, ObserverDiverged
+from pieso_hil.core.pipeline import Identification, Pipeline, Snapshot
+from pieso_hil.runtime.results import new_run_dir, versions, write_json, write_yaml
+from pieso_hil.runtime.safety import Fault, SafetyMonitor, SafetySettings
 
 __all__ = ["RunOutcome", "build_pipeline", "drive_for", "identified_document", "Service", "EXIT_CODES"]
 
@@ -343,7 +343,7 @@ class Service:
 
     # -- sinks and remote control --------------------------------------------------------------
     def _open_sinks(self) -> None:
-        from .sinks.factory import build_sinks
+        from pieso_hil.sinks.factory import build_sinks
 
         self.sinks = build_sinks(self)
         for sink in self.sinks:
@@ -351,8 +351,8 @@ class Service:
 
     def _open_recordings(self) -> None:
         """The run's config copy, its CAN traffic and its per-tick estimates (README, 'Replay')."""
-        from .results import write_yaml
-        from .sinks.recording import CanRecorder, TrajectoryRecorder
+        from pieso_hil.runtime.results import write_yaml
+        from pieso_hil.sinks.recording import CanRecorder, TrajectoryRecorder
 
         assert self.run_dir is not None
         write_yaml(self.run_dir / "config.yaml", self.config.model_dump(mode="json"))
@@ -369,7 +369,7 @@ class Service:
             self.sinks.append(trajectory)
 
     def _close_sinks(self) -> None:
-        from .sinks.recording import CanRecorder, TrajectoryRecorder
+        from pieso_hil.sinks.recording import CanRecorder, TrajectoryRecorder
 
         for sink in self.sinks:
             name = getattr(sink, "name", sink)

@@ -16,10 +16,10 @@ from typing import Any, Literal
 
 import numpy as np
 
-from .excitation import Excitation
-from .identification import ConvergenceMonitor, ExcitationMonitor, Verdict
-from .observer import PIESO
-from .validation import validate_model
+from pieso_hil.core.excitation import Excitation
+from pieso_hil.core.identification import ConvergenceMonitor, ExcitationMonitor, Verdict
+from pieso_hil.core.observer import PIESO
+from pieso_hil.core.validation import validate_model
 
 #: What :meth:`Pipeline.take_sample` did with a sample.
 SampleUse = Literal["started", "observed", "waiting", "not advanced"]

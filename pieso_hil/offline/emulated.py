@@ -1,6 +1,6 @@
 """The service's identification pipeline on the emulator's physics in simulated time (no CAN, no clock).
 
-Every sample goes through exactly what the live loop runs (:func:`pieso_hil.service.build_pipeline`
+Every sample goes through exactly what the live loop runs (:func:`pieso_hil.runtime.service.build_pipeline`
 and the safety bound), so the defaults can be checked over many seeds and amplitudes in seconds.
 """
 
@@ -12,9 +12,9 @@ import numpy as np
 
 from sim.pme1r import PME1RParams, PME1RPhysics
 
-from .config import RunConfig
-from .observer import ObserverDiverged
-from .service import build_pipeline
+from pieso_hil.config import RunConfig
+from pieso_hil.core.observer import ObserverDiverged
+from pieso_hil.runtime.service import build_pipeline
 
 __all__ = ["OfflineResult", "identify_offline"]
 

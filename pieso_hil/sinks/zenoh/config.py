@@ -10,7 +10,7 @@ from typing import Annotated, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
-from ..zenoh_common import DEFAULT_CONFIG, ZenohConfigError, check_config_file, check_endpoint
+from pieso_hil.sinks.zenoh.keys import DEFAULT_CONFIG, ZenohConfigError, check_config_file, check_endpoint
 
 __all__ = ["ZenohSinkConfig"]
 

@@ -18,21 +18,21 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from ..rerun_layout import TICK, TIME, Layout, blueprint, layout_for
-from ..rerun_viewer import RerunViewerError, free_port, has_display, start_viewer, stop_viewer, wait_for_port, web_viewer_url
-from .base import QueuedSink
-from .rerun_config import RerunSinkConfig
+from pieso_hil.sinks.rerun.layout import TICK, TIME, Layout, blueprint, layout_for
+from pieso_hil.sinks.rerun.viewer import RerunViewerError, free_port, has_display, start_viewer, stop_viewer, wait_for_port, web_viewer_url
+from pieso_hil.sinks.base import QueuedSink
+from pieso_hil.sinks.rerun.config import RerunSinkConfig
 
 if TYPE_CHECKING:
     import rerun as rr
 
-    from ..service import TickRecord
+    from pieso_hil.runtime.service import TickRecord
 
 __all__ = ["RerunSink", "VERDICT_COLORS", "APPLICATION_ID"]
 
 
 APPLICATION_ID = "pieso-hil"
-#: The verdicts of :mod:`pieso_hil.identification`, coloured by how far they are from done.
+#: The verdicts of :mod:`pieso_hil.core.identification`, coloured by how far they are from done.
 VERDICT_COLORS = {
     "warming up": (160, 160, 160),
     "no adaptation": (120, 120, 120),

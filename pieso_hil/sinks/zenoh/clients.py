@@ -18,8 +18,8 @@ from pathlib import Path
 from types import FrameType
 from typing import Any
 
-from .errors import ConfigError
-from .zenoh_common import CONTROL_COMMANDS, DEFAULT_CONFIG, SCHEMA, ZenohConfigError, check_endpoint, control_key, key, matching
+from pieso_hil.errors import ConfigError
+from pieso_hil.sinks.zenoh.keys import CONTROL_COMMANDS, DEFAULT_CONFIG, SCHEMA, ZenohConfigError, check_endpoint, control_key, key, matching
 
 __all__ = ["add_commands"]
 
@@ -102,7 +102,7 @@ def _check_positive(value: float | None, option: str) -> None:
 def _open_client(args: argparse.Namespace) -> tuple[Any, list[str]]:
     import zenoh
 
-    from .zenoh_common import client_config
+    from pieso_hil.sinks.zenoh.keys import client_config
 
     try:
         for endpoint in args.connect or []:
@@ -318,7 +318,7 @@ def _query(args: argparse.Namespace) -> int:
 def _router(args: argparse.Namespace) -> int:
     import zenoh
 
-    from .zenoh_common import listen_endpoints, load_config
+    from pieso_hil.sinks.zenoh.keys import listen_endpoints, load_config
 
     try:
         for endpoint in args.listen or []:

@@ -14,10 +14,10 @@ from typing import Any
 import numpy as np
 from sim.plant import RegressorPlant, rk4_interval
 
-from .config import ScenarioConfig
-from .formula import compile_scalar, compile_vector
-from .metrics import relative_error, rms_last, settling_time
-from .observer import PIESO, ContinuousPIESO, ObserverDiverged, ObserverSettings
+from pieso_hil.config import ScenarioConfig
+from pieso_hil.core.formula import compile_scalar, compile_vector
+from pieso_hil.core.metrics import relative_error, rms_last, settling_time
+from pieso_hil.core.observer import PIESO, ContinuousPIESO, ObserverDiverged, ObserverSettings
 
 __all__ = ["ScenarioRun", "run_scenario", "run_continuous_reference", "summarise"]
 

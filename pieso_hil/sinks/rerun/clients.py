@@ -33,7 +33,7 @@ def _interrupt(signum: int, frame: FrameType | None) -> None:
 
 
 def _view(args: argparse.Namespace) -> int:
-    from .rerun_viewer import free_port, has_display
+    from pieso_hil.sinks.rerun.viewer import free_port, has_display
 
     try:
         path = recording_path(args.run)
@@ -61,7 +61,7 @@ def _view(args: argparse.Namespace) -> int:
 
 def _serve(arguments: list[str], path: Path, bind: str, web_port: int, grpc_port: int) -> int:
     """Run the viewer until it ends or we are interrupted; the exit code of ``view``."""
-    from .rerun_viewer import RerunViewerError, start_viewer, stop_viewer, wait_for_port, web_viewer_url
+    from pieso_hil.sinks.rerun.viewer import RerunViewerError, start_viewer, stop_viewer, wait_for_port, web_viewer_url
 
     try:
         process = start_viewer(arguments, quiet=bool(web_port))

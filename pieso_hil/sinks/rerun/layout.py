@@ -1,6 +1,6 @@
 """The dashboard's names: entity paths, series names, units, colours, and the blueprint that lays them out.
 
-Series names are the field names of :class:`pieso_hil.pipeline.Snapshot`, which the Zenoh payloads
+Series names are the field names of :class:`pieso_hil.core.pipeline.Snapshot`, which the Zenoh payloads
 use too; units are the run config's. Everything but :func:`blueprint` works without rerun.
 """
 

@@ -15,7 +15,7 @@ import numpy as np
 
 from sim.plant import RegressorPlant
 
-from .metrics import fit_percent
+from pieso_hil.core.metrics import fit_percent
 
 __all__ = ["validate_model"]
 

@@ -8,7 +8,7 @@ Key expressions (the README, "Zenoh", has the payloads):
     pieso/<drive>/result             queryable: the identified model (identified.yaml's content)
     pieso/<drive>/control/<command>  queryables: start, stop, freeze, resume, excitation
 
-The loop only appends a :class:`~pieso_hil.service.TickRecord` to the bounded hand-off of a
+The loop only appends a :class:`~pieso_hil.runtime.service.TickRecord` to the bounded hand-off of a
 :class:`~pieso_hil.sinks.base.QueuedSink` (drop-oldest, counted); its worker wakes every
 ``WORKER_PERIOD_S``, builds the JSON and puts it with congestion control DROP, so a slow, stuck or vanished peer costs the loop nothing. The deque needs
 no lock and wakes no thread: measured 1.3 us per offer, where ``queue.Queue``'s notify cost 20 us
@@ -25,9 +25,9 @@ from typing import Any
 
 import zenoh
 
-from ..zenoh_common import CONTROL_COMMANDS, SCHEMA, control_key, key, load_config, matching, to_json
-from .base import QueuedSink
-from .zenoh_config import ZenohSinkConfig
+from pieso_hil.sinks.zenoh.keys import CONTROL_COMMANDS, SCHEMA, control_key, key, load_config, matching, to_json
+from pieso_hil.sinks.base import QueuedSink
+from pieso_hil.sinks.zenoh.config import ZenohSinkConfig
 
 __all__ = ["ZenohSink"]
 

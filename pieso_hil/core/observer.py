@@ -5,7 +5,7 @@ Observer (39): ``z_hat' = A_m z_hat + d_m (b u + psi(t, x_hat, u) theta_hat) + l
 Adaptation (40): ``theta_hat' = Proj(Gamma psi^T z_hat_m)``; ``Gamma = 0`` is the plain ESO.
 
 :class:`PIESO` runs in discrete time with the measured interval of every sample (see
-:mod:`pieso_hil.discretisation`); :class:`ContinuousPIESO` is the continuous-time observer of the
+:mod:`pieso_hil.core.discretisation`); :class:`ContinuousPIESO` is the continuous-time observer of the
 paper, kept as the reference the discrete one is tested against. Neither knows of CAN, clocks or
 files.
 """
@@ -20,8 +20,8 @@ from typing import Literal
 
 import numpy as np
 
-from .discretisation import DiscreteObserverModel, chain_matrices, continuous_gains, discretise
-from .projection import project_rate, project_step
+from pieso_hil.core.discretisation import DiscreteObserverModel, chain_matrices, continuous_gains, discretise
+from pieso_hil.core.projection import project_rate, project_step
 
 __all__ = ["Regressor", "ObserverSettings", "PIESO", "ContinuousPIESO", "AdaptationLaw", "ObserverDiverged"]
 

@@ -26,9 +26,9 @@ from typing import Any, Literal
 import can
 import numpy as np
 
-from .config import RunConfig
-from .results import new_run_dir, versions, write_json, write_yaml
-from .service import build_pipeline, drive_for, identified_document
+from pieso_hil.config import RunConfig
+from pieso_hil.runtime.results import new_run_dir, versions, write_json, write_yaml
+from pieso_hil.runtime.service import build_pipeline, drive_for, identified_document
 
 __all__ = ["ReplayError", "ReplayResult", "replay_log", "replay_csv", "write_replay_results", "LINE_FORMATS"]
 

@@ -158,7 +158,7 @@ class _Axis:
         self.config = _run_config(address, node_id)
         drive = self.config.drive
         port = shared.port(ODriveCodec(node_id).owns, name=f"axis-{node_id}")
-        self.drive = ODriveDrive(bus=port, node_id=node_id, torque_limit=drive.input_limit, sample_period=drive.sample_period_s, activate_timeout=2.0)
+        self.drive = ODriveDrive(bus=port, node_id=node_id, input_limit=drive.input_limit, sample_period=drive.sample_period_s, activate_timeout=2.0)
         self.pipeline = build_pipeline(self.config)
         # the service's watchdog and bound; 20 ticks as in the tests (the rig shares 2 cores with the loop)
         self.safety = SafetyMonitor(SafetySettings(max_command=self.config.safety.max_command, feedback_timeout_ticks=FEEDBACK_TIMEOUT_TICKS,

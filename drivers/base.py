@@ -17,16 +17,16 @@ import time
 from abc import ABC, abstractmethod
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
-from typing import Any
+from pathlib import Path
+from typing import Any, ClassVar
 
 import can
 
+from drivers.bus import open_bus
+from drivers.errors import BusError, CommandRefused, DecodeError, DriveError
+
 __all__ = [
-    "BusError",
-    "CommandRefused",
-    "DecodeError",
     "Drive",
-    "DriveError",
     "Feedback",
     "Lifecycle",
     "ReadResult",
@@ -38,22 +38,6 @@ logger = logging.getLogger(__name__)
 
 #: Upper bound on frames one ``read()`` drains, so a flooding bus cannot stall the caller's tick.
 MAX_FRAMES_PER_READ = 2000
-
-
-class DriveError(Exception):
-    """Base of every error the drivers raise."""
-
-
-class DecodeError(DriveError, ValueError):
-    """A frame that cannot be decoded: unknown id, wrong length, non-finite or out-of-range value."""
-
-
-class CommandRefused(DriveError, ValueError):
-    """A command that was not sent: drive not ACTIVE, non-finite value, or beyond the input limit."""
-
-
-class BusError(DriveError):
-    """The bus failed to open, send or receive."""
 
 
 class Lifecycle(enum.Enum):
@@ -136,7 +120,21 @@ class Drive(ABC):
     provide the protocol hooks (``_enable_frames``, ``_disable_frames``, ``_input_frame``, ``_handle``,
     ``_drive_enabled``, ``_drive_fault_bits``); this class owns the state machine, the refusal rules,
     the never-raising ``deactivate`` and the read accounting.
+
+    Each protocol class states its facts once, as class attributes; :mod:`drivers.protocols` lists
+    the classes, and the config, the emulator, the rig and the service look the facts up there.
     """
+
+    #: the protocol's name in configs (``drive.protocol``)
+    PROTOCOL: ClassVar[str]
+    #: the unit of the input ``u``: ``"V"`` or ``"Nm"``
+    INPUT_UNIT: ClassVar[str]
+    #: the largest |u| the drive's protocol accepts, in :attr:`INPUT_UNIT`
+    INPUT_RANGE: ClassVar[float]
+    #: node ids run ``0..HIGHEST_NODE_ID``
+    HIGHEST_NODE_ID: ClassVar[int]
+    #: the frame layouts (cantools DBC)
+    DBC_PATH: ClassVar[Path]
 
     def __init__(
         self,
@@ -149,8 +147,11 @@ class Drive(ABC):
     ) -> None:
         if (bus_config is None) == (bus is None):
             raise DriveError("bus: give exactly one of bus_config (the drive opens and closes it) or an open bus")
-        if not (math.isfinite(input_limit) and input_limit > 0):
-            raise DriveError(f"input_limit: must be finite and > 0, got {input_limit!r}")
+        if not (math.isfinite(input_limit) and 0 < input_limit <= self.INPUT_RANGE):
+            raise DriveError(
+                f"input_limit: must be in (0, {self.INPUT_RANGE:g}] {self.INPUT_UNIT} (the {self.PROTOCOL} "
+                f"drive's range), got {input_limit!r}"
+            )
         if not (math.isfinite(sample_period) and sample_period > 0):
             raise DriveError(f"sample_period: must be > 0 s, got {sample_period!r}")
         self._input_limit = float(input_limit)
@@ -173,9 +174,9 @@ class Drive(ABC):
 
     # --- properties ---------------------------------------------------------------------------
     @property
-    @abstractmethod
     def input_unit(self) -> str:
         """``"V"`` or ``"Nm"``."""
+        return self.INPUT_UNIT
 
     @property
     def input_limit(self) -> float:
@@ -209,8 +210,6 @@ class Drive(ABC):
 
     # --- protocol hooks -----------------------------------------------------------------------
     def _open(self) -> can.BusABC:
-        from drivers.bus import open_bus  # drivers.bus imports this module's errors
-
         return self._shared_bus if self._shared_bus is not None else open_bus(self._bus_config or {})
 
     def _release(self, bus: can.BusABC) -> None:
@@ -303,6 +302,12 @@ class Drive(ABC):
         self._state = Lifecycle.INACTIVE
         self.last_command = None
         return ok
+
+    def __enter__(self) -> Drive:
+        return self
+
+    def __exit__(self, *exc_info: object) -> None:
+        self.close()
 
     def close(self) -> None:
         """Deactivate if needed and release the bus. Idempotent; never raises."""

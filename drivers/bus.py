@@ -15,7 +15,7 @@ from typing import Any
 
 import can
 
-from drivers.base import BusError
+from drivers.errors import BusError
 
 __all__ = ["open_bus"]
 

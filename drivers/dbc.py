@@ -16,7 +16,7 @@ import cantools
 from cantools.database.can import Message as DbcMessage
 from cantools.database.errors import Error as CantoolsError
 
-from drivers.base import DecodeError, DriveError
+from drivers.errors import DecodeError, DriveError
 
 __all__ = ["DbcCodec", "Signals"]
 

@@ -23,13 +23,13 @@ from typing import Any
 
 import can
 
-from drivers.base import DecodeError, Drive, Feedback, require_node_id
+from drivers.base import Drive, Feedback, require_node_id
+from drivers.errors import DecodeError
 from drivers.dbc import DbcCodec, Signals
 
 __all__ = ["DBC_PATH", "AxisState", "ControlMode", "InputMode", "ODriveCodec", "ODriveDrive", "ODriveError"]
 
 DBC_PATH = Path(__file__).with_name("odrive_cansimple.dbc")
-HIGHEST_NODE_ID = 63
 TWO_PI = 2.0 * math.pi
 
 
@@ -74,7 +74,7 @@ class ODriveCodec(DbcCodec):
     """The CANSimple DBC for one node (ids ``node_id << 5 | cmd_id``)."""
 
     def __init__(self, node_id: int) -> None:
-        super().__init__(DBC_PATH, node_offset=require_node_id(node_id, HIGHEST_NODE_ID) << 5)
+        super().__init__(DBC_PATH, node_offset=require_node_id(node_id, ODriveDrive.HIGHEST_NODE_ID) << 5)
         self.node_id = node_id
 
     def set_input_torque(self, torque_nm: float) -> can.Message:
@@ -93,6 +93,11 @@ class ODriveCodec(DbcCodec):
 class ODriveDrive(Drive):
     """One ODrive axis on CAN in torque control: input torque, Nm; feedback in rad and rad/s."""
 
+    PROTOCOL = "odrive"
+    INPUT_UNIT = "Nm"
+    INPUT_RANGE = 100.0  # Nm, what the project allows an ODrive axis to be commanded
+    HIGHEST_NODE_ID = 63
+    DBC_PATH = DBC_PATH
     INPUT_SIGNAL = ("Set_Input_Torque", "Input_Torque")
 
     def __init__(
@@ -101,12 +106,12 @@ class ODriveDrive(Drive):
         *,
         bus: can.BusABC | None = None,
         node_id: int = 0,
-        torque_limit: float,
+        input_limit: float,
         sample_period: float = 0.01,
         activate_timeout: float = 1.0,
     ) -> None:
         super().__init__(
-            bus_config, bus, input_limit=torque_limit, sample_period=sample_period, activate_timeout=activate_timeout
+            bus_config, bus, input_limit=input_limit, sample_period=sample_period, activate_timeout=activate_timeout
         )
         self.codec = ODriveCodec(node_id)
         self._counter = 0
@@ -114,10 +119,6 @@ class ODriveDrive(Drive):
         self._first_received_at = 0.0
         self._accepted = 0  # estimates frames since the first
         self._deficit = 0  # most samples ever missing against the drive's period: the lost so far
-
-    @property
-    def input_unit(self) -> str:
-        return "Nm"
 
     @property
     def node_id(self) -> int:

@@ -14,7 +14,8 @@ from typing import Any
 
 import can
 
-from drivers.base import DecodeError, Drive, DriveError, Feedback, require_node_id
+from drivers.base import Drive, Feedback, require_node_id
+from drivers.errors import DecodeError, DriveError
 from drivers.dbc import DbcCodec, Signals
 
 __all__ = [
@@ -30,11 +31,9 @@ __all__ = [
 ]
 
 DBC_PATH = Path(__file__).with_name("pme1r.dbc")
-HIGHEST_NODE_ID = 15
 COUNTER_MODULO = 256
 #: The wrap span of the feedback position, rad (2^32 raw counts of 1e-5 rad).
 POSITION_SPAN = 2**32 * 1e-5
-VOLTAGE_LIMIT = 10.0  # V, the amplifier's input range
 #: Samples the counter may run ahead of the reception times (stamp jitter, a sender catching up)
 #: before a frame is taken for a corrupted one: a random counter would otherwise be locked onto.
 MAX_COUNTER_LEAD = 8
@@ -83,7 +82,7 @@ class PME1RCodec(DbcCodec):
     """The PME1R DBC for one node (ids + node_id)."""
 
     def __init__(self, node_id: int) -> None:
-        super().__init__(DBC_PATH, node_offset=require_node_id(node_id, HIGHEST_NODE_ID))
+        super().__init__(DBC_PATH, node_offset=require_node_id(node_id, PME1RDrive.HIGHEST_NODE_ID))
         self.node_id = node_id
 
     def command(self, voltage: float, sequence: int) -> can.Message:
@@ -140,6 +139,11 @@ class PME1RDrive(Drive):
     closes that bus); alternatively pass an open ``bus`` (shared, not closed by the drive).
     """
 
+    PROTOCOL = "pme1r"
+    INPUT_UNIT = "V"
+    INPUT_RANGE = 10.0  # V, the amplifier's input range
+    HIGHEST_NODE_ID = 15
+    DBC_PATH = DBC_PATH
     INPUT_SIGNAL = ("PME1R_Command", "Voltage")
 
     def __init__(
@@ -148,25 +152,19 @@ class PME1RDrive(Drive):
         *,
         bus: can.BusABC | None = None,
         node_id: int = 1,
-        input_limit: float = VOLTAGE_LIMIT,
+        input_limit: float = 10.0,
         sample_period: float = 0.01,
         activate_timeout: float = 0.5,
     ) -> None:
         super().__init__(
             bus_config, bus, input_limit=input_limit, sample_period=sample_period, activate_timeout=activate_timeout
         )
-        if input_limit > VOLTAGE_LIMIT:
-            raise DriveError(f"input_limit: at most {VOLTAGE_LIMIT} V (the amplifier's range), got {input_limit!r}")
         self.codec = PME1RCodec(node_id)
         self._sequence = 0
         self._tracker = SampleTracker(COUNTER_MODULO, sample_period)
         self._position_unwrapped: float | None = None
         self._last_position_raw = 0.0
         self._status = 0
-
-    @property
-    def input_unit(self) -> str:
-        return "V"
 
     @property
     def node_id(self) -> int:

@@ -6,7 +6,9 @@ import math
 from pathlib import Path
 from typing import Annotated, Any, Literal, TypeVar, Union
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+from pydantic import AfterValidator, BaseModel, ConfigDict, Field, ValidationError, model_validator
+
+from drivers.protocols import PROTOCOLS, protocol
 
 from pieso_hil.errors import ConfigError, format_validation_error, load_yaml_mapping
 from pieso_hil.core.formula import FormulaError, compile_scalar, compile_vector
@@ -190,15 +192,20 @@ def load_config(path: str | Path, model: type[Model]) -> Model:
 
 # --- the service: pieso-hil run -------------------------------------------------------------
 
-#: The input range each protocol's drive accepts, in its input unit (refused beyond it).
-PROTOCOL_RANGE = {"pme1r": (10.0, "V"), "odrive": (100.0, "Nm")}
-PME1R_UNITS = {"V": ("rad/s^2/V", "1/s", "rad/s^2"), "Nm": ("rad/s^2/Nm", "1/s", "rad/s^2")}
+def _known_protocol(name: str) -> str:
+    if name not in PROTOCOLS:
+        raise ValueError(f"unknown protocol {name!r} (known: {', '.join(PROTOCOLS)})")
+    return name
+
+
+#: a protocol of :data:`drivers.protocols.PROTOCOLS`
+ProtocolName = Annotated[str, AfterValidator(_known_protocol)]
 
 
 class DriveConfig(StrictModel):
     name: Annotated[str, Field(pattern=r"^[A-Za-z0-9_-]{1,64}$")] = Field("pme1r-1", description="names results and key expressions")
-    protocol: Literal["pme1r", "odrive"] = "pme1r"
-    node_id: Annotated[int, Field(ge=0, le=63)] = 1
+    protocol: ProtocolName = "pme1r"
+    node_id: Annotated[int, Field(ge=0)] = Field(1, description="0 up to the protocol's highest node id")
     input_limit: Positive = Field(10.0, description="largest |command| the drive accepts, V (pme1r) or Nm (odrive)")
     sample_period_s: Annotated[float, Field(gt=0, le=1.0, allow_inf_nan=False)] = Field(0.01, description="the drive's feedback period")
     activate_timeout_s: Annotated[float, Field(gt=0, le=60.0, allow_inf_nan=False)] = Field(1.0, description="wait this long for the drive to report enabled")
@@ -344,7 +351,13 @@ class RunConfig(StrictModel):
     def _limits(self) -> "RunConfig":
         if not isinstance(self.bus.get("interface"), str) or not self.bus["interface"]:
             raise ValueError("bus.interface: required, the python-can interface name (socketcan, virtual, remote, ...)")
-        limit, unit = PROTOCOL_RANGE[self.drive.protocol]
+        drive_class = protocol(self.drive.protocol)
+        limit, unit = drive_class.INPUT_RANGE, drive_class.INPUT_UNIT
+        if self.drive.node_id > drive_class.HIGHEST_NODE_ID:
+            raise ValueError(
+                f"drive.node_id: {self.drive.protocol} node ids are 0..{drive_class.HIGHEST_NODE_ID}, "
+                f"got {self.drive.node_id}"
+            )
         if self.drive.input_limit > limit:
             raise ValueError(f"drive.input_limit: {self.drive.input_limit:g} {unit} exceeds the {self.drive.protocol} drive's range of {limit:g} {unit}")
         if self.safety.max_command > self.drive.input_limit:
@@ -367,12 +380,12 @@ class RunConfig(StrictModel):
 
     @property
     def input_unit(self) -> str:
-        return PROTOCOL_RANGE[self.drive.protocol][1]
+        return protocol(self.drive.protocol).INPUT_UNIT
 
     @property
     def parameter_units(self) -> list[str]:
         if self.observer.parameter_units is not None:
             return list(self.observer.parameter_units)
         if self.observer.regressor == ["u", "x2", "1"]:
-            return list(PME1R_UNITS[self.input_unit])
+            return [f"rad/s^2/{self.input_unit}", "1/s", "rad/s^2"]  # b, d, q of x2' = b u + d x2 + q
         return [""] * len(self.observer.regressor or [])

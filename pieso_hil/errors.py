@@ -8,10 +8,17 @@ from typing import Any
 import yaml
 from pydantic import ValidationError
 
-__all__ = ["ConfigError", "format_validation_error", "load_yaml_mapping"]
+__all__ = ["PiesoError", "ConfigError", "format_validation_error", "load_yaml_mapping"]
 
 
-class ConfigError(Exception):
+class PiesoError(Exception):
+    """Base of the project's own errors; ``str()`` is the one line shown to the user.
+
+    Subclasses keep the stdlib base that says what kind of failure it is (``OSError``, ``ValueError``).
+    """
+
+
+class ConfigError(PiesoError):
     """A config that cannot be used; ``str()`` is the one line shown to the user."""
 
 

@@ -18,7 +18,7 @@ import threading
 from collections.abc import Sequence
 from typing import Any
 
-from drivers.base import DriveError
+from drivers.errors import DriveError
 from drivers.bus import open_bus
 from pieso_hil.errors import ConfigError
 from sim.config import load_emulator_config

@@ -7,6 +7,7 @@ from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
+from drivers.protocols import check_node_id
 from pieso_hil.errors import ConfigError, format_validation_error, load_yaml_mapping
 from sim.faults import FaultConfig
 from sim.pme1r import PME1RParams
@@ -29,8 +30,8 @@ class EmulatorConfig(BaseModel):
 
     model_config = ConfigDict(extra="forbid")
 
-    protocol: Literal["pme1r", "odrive"] = "pme1r"
-    node_id: int = Field(1, ge=0, le=63, description="PME1R: 0..15, ODrive: 0..63")
+    protocol: Literal["pme1r", "odrive"] = "pme1r"  # the personalities of sim.emulator
+    node_id: int = Field(1, ge=0, description="0 up to the protocol's highest node id")
     bus: dict[str, Any] = Field(default_factory=lambda: {"interface": "virtual", "channel": "pieso-pme1r"})
     timing: TimingConfig = Field(default_factory=TimingConfig)
     plant: PME1RParams = Field(default_factory=PME1RParams)
@@ -46,8 +47,7 @@ class EmulatorConfig(BaseModel):
 
     @model_validator(mode="after")
     def _node_id_fits_protocol(self) -> EmulatorConfig:
-        if self.protocol == "pme1r" and self.node_id > 15:
-            raise ValueError(f"node_id: PME1R node ids are 0..15, got {self.node_id}")
+        check_node_id(self.protocol, self.node_id)
         return self
 
 

@@ -25,10 +25,11 @@ from pathlib import Path
 
 import can
 
-from drivers.base import DecodeError, clock_pair, host_time
+from drivers.base import clock_pair, host_time
+from drivers.errors import DecodeError
 from drivers.dbc import DbcCodec
-from drivers.odrive import AxisState, ControlMode, InputMode, ODriveCodec, ODriveError
-from drivers.pme1r import POSITION_SPAN, PME1RCodec, PME1RFault, PME1RRequest, PME1RState, PME1RStatus
+from drivers.odrive import AxisState, ControlMode, InputMode, ODriveCodec, ODriveDrive, ODriveError
+from drivers.pme1r import POSITION_SPAN, PME1RCodec, PME1RDrive, PME1RFault, PME1RRequest, PME1RState, PME1RStatus
 from sim.config import EmulatorConfig
 from sim.faults import KNOBS, FaultCounts, FaultInjector
 from sim.pme1r import PME1RPhysics
@@ -109,9 +110,7 @@ class Emulator:
         self.physics = PME1RPhysics(config.plant, seed=config.seed)
         self.faults = FaultInjector(config.faults)
         self.control_codec = ControlCodec()
-        self._personality: _Personality = (
-            _PME1RPersonality(self, config.node_id) if config.protocol == "pme1r" else _ODrivePersonality(self, config.node_id)
-        )
+        self._personality: _Personality = PERSONALITIES[config.protocol](self, config.node_id)
         self._on_crash = on_crash
         self._lock = threading.RLock()
         self._stats = EmulatorStats()
@@ -435,7 +434,7 @@ class _Personality:
 
 
 class _PME1RPersonality(_Personality):
-    input_unit = "V"
+    input_unit = PME1RDrive.INPUT_UNIT
 
     def __init__(self, emulator: Emulator, node_id: int) -> None:
         self.emulator = emulator
@@ -524,7 +523,7 @@ _ODRIVE_ERROR_OF_FAULT = {
 class _ODrivePersonality(_Personality):
     """ODrive CANSimple: torque passthrough, encoder estimates every sample, heartbeat, watchdog."""
 
-    input_unit = "Nm"
+    input_unit = ODriveDrive.INPUT_UNIT
 
     def __init__(self, emulator: Emulator, node_id: int) -> None:
         self.emulator = emulator
@@ -593,3 +592,7 @@ class _ODrivePersonality(_Personality):
 
 def _copy_frame(frame: can.Message) -> can.Message:
     return can.Message(arbitration_id=frame.arbitration_id, is_extended_id=frame.is_extended_id, data=bytes(frame.data), dlc=frame.dlc)
+
+
+#: the emulator's protocol personalities, by ``drive.protocol`` (:data:`drivers.protocols.PROTOCOLS`)
+PERSONALITIES: dict[str, type[_Personality]] = {"pme1r": _PME1RPersonality, "odrive": _ODrivePersonality}

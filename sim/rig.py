@@ -17,6 +17,7 @@ import time
 import can
 
 from drivers.base import clock_pair, host_time
+from drivers.protocols import protocol
 from sim.config import EmulatorConfig
 from sim.emulator import MAX_WAIT, Emulator, receive_all
 
@@ -27,7 +28,7 @@ logger = logging.getLogger(__name__)
 
 def rig_configs(config: EmulatorConfig, drives: int) -> list[EmulatorConfig]:
     """``drives`` copies of ``config`` with node ids ``node_id, node_id + 1, ...`` and seeds ``seed + i``."""
-    highest = 15 if config.protocol == "pme1r" else 63
+    highest = protocol(config.protocol).HIGHEST_NODE_ID
     if not 1 <= drives <= highest + 1 - config.node_id:
         raise ValueError(
             f"drives: {config.protocol} node ids run {config.node_id}..{highest} on one bus: 1..{highest + 1 - config.node_id} drives, got {drives}"

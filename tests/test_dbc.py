@@ -10,7 +10,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from drivers.base import DecodeError
+from drivers.errors import DecodeError
 from drivers.odrive import AxisState, ControlMode, InputMode, ODriveCodec
 from drivers.pme1r import PME1RCodec, PME1RRequest
 from sim.emulator import ControlCodec

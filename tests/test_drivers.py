@@ -10,7 +10,8 @@ import time
 import can
 import pytest
 
-from drivers.base import BusError, CommandRefused, DriveError, Lifecycle, clock_pair, host_time
+from drivers.base import Lifecycle, clock_pair, host_time
+from drivers.errors import BusError, CommandRefused, DriveError
 from drivers.bus import open_bus
 from drivers.odrive import AxisState, ODriveCodec, ODriveDrive, ODriveError
 from drivers.pme1r import PME1RCodec, PME1RDrive, PME1RFault, PME1RRequest, SampleTracker
@@ -196,7 +197,7 @@ def test_odrive_end_to_end_on_the_emulator() -> None:
     channel = unique_channel()
     codec = ODriveCodec(3)
     with emulator_on(channel, protocol="odrive", node_id=3, plant={"velocity_noise": 0.0}) as emulator, sniffer(channel) as wire:
-        drive = ODriveDrive(_bus(channel), node_id=3, torque_limit=0.2)
+        drive = ODriveDrive(_bus(channel), node_id=3, input_limit=0.2)
         drive.configure()
         drive.activate()
         names = [codec.name_of(f) for f in drain(wire)]
@@ -228,7 +229,7 @@ def test_odrive_end_to_end_on_the_emulator() -> None:
 def test_odrive_watchdog_error_in_heartbeat_faults_the_drive() -> None:
     channel = unique_channel()
     with emulator_on(channel, protocol="odrive", node_id=5, tolerant=False) as emulator:
-        drive = ODriveDrive(_bus(channel), node_id=5, torque_limit=0.2)
+        drive = ODriveDrive(_bus(channel), node_id=5, input_limit=0.2)
         drive.configure()
         drive.activate()
         drive.command(0.01)  # then no more torque: ODrive's watchdog expires
@@ -245,7 +246,7 @@ def test_odrive_lost_samples_are_estimated_from_the_period_not_gap_by_gap() -> N
 
     codec = ODriveCodec(3)
     bus = can.Bus(interface="virtual", channel=unique_channel("odrive-lost"))
-    drive = ODriveDrive(bus=bus, node_id=3, torque_limit=0.5, sample_period=0.01)
+    drive = ODriveDrive(bus=bus, node_id=3, input_limit=0.5, sample_period=0.01)
     frame = codec.encode("Get_Encoder_Estimates", {"Pos_Estimate": 0.0, "Vel_Estimate": 0.0})
     jitter = np.random.default_rng(7).uniform(0.0, 0.008, size=400)  # up to 0.8 periods late
     due = np.arange(400) * 0.01

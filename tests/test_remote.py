@@ -17,7 +17,8 @@ from pathlib import Path
 import pytest
 import yaml
 
-from drivers.base import CommandRefused, Lifecycle
+from drivers.base import Lifecycle
+from drivers.errors import CommandRefused
 from drivers.bus import open_bus
 from drivers.pme1r import PME1RDrive
 from sim.emulator import ControlCodec

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import csv
+import json
 import shutil
 from pathlib import Path
 
@@ -47,7 +48,11 @@ def test_replay_of_a_runs_own_log_reproduces_it_sample_for_sample(live_run: Path
     assert done.returncode == 0, done.stderr
     (replay_dir,) = tmp_path.iterdir()
     live, replayed = _rows(live_run / "trajectory.csv"), _rows(replay_dir / "trajectory.csv")
-    assert len(live) > 950
+    run = json.loads((live_run / "run.json").read_text())
+    # one row per tick the loop ran (a loaded machine skips deadlines: counted, not recorded)
+    assert len(live) == run["loop"]["ticks_run"] == run["sinks"]["trajectory"]["handled"]
+    assert run["loop"]["ticks_run"] + run["loop"]["missed_deadlines"] == 1000
+    assert len(live) > 500
     by_time = {row["t"]: row for row in replayed}
     names = ("theta_b", "theta_d", "theta_q")
     worst = 0.0

@@ -103,7 +103,7 @@ def test_pieso_sim_serves_several_odrive_axes_over_python_can_remote(tmp_path: P
             with can.Bus(interface="remote", channel=address) as bus:
                 shared = SharedBus(bus)
                 ports = [shared.port(ODriveCodec(n).owns) for n in range(4)]
-                drives = [ODriveDrive(bus=port, node_id=n, torque_limit=0.5) for n, port in enumerate(ports)]
+                drives = [ODriveDrive(bus=port, node_id=n, input_limit=0.5) for n, port in enumerate(ports)]
                 seen = [0] * 4
 
                 def every_axis_reports() -> bool:

@@ -23,7 +23,8 @@ import can
 import pytest
 import yaml
 
-from drivers.base import BusError, CommandRefused, Lifecycle, ReadResult, host_time
+from drivers.base import Lifecycle, ReadResult, host_time
+from drivers.errors import BusError, CommandRefused
 from drivers.bus import open_bus
 from drivers.odrive import AxisState, ODriveDrive, ODriveError
 from drivers.pme1r import PME1RDrive, PME1RFault, PME1RState
@@ -330,7 +331,7 @@ def test_odrive_lifecycle_kernel_timestamps_and_watchdog(tmp_path: Path) -> None
     with sim_process(config, tmp_path / "pieso-sim.log") as sim:
         assert sim.started["protocol"] == "odrive"
         drive = ODriveDrive(vcan_bus(can_filters=[{"can_id": node << 5, "can_mask": 0x7E0, "extended": False}]),
-                            node_id=node, torque_limit=0.5, activate_timeout=5.0)
+                            node_id=node, input_limit=0.5, activate_timeout=5.0)
         frames: list[can.Message] = []
         drive.frame_tap = frames.append
         try:

@@ -13,6 +13,7 @@ from __future__ import annotations
 import ast
 import math
 from collections.abc import Callable, Sequence
+from pieso_hil.errors import PiesoError
 
 __all__ = ["FormulaError", "FUNCTIONS", "CONSTANTS", "compile_vector", "compile_scalar", "used_names"]
 
@@ -59,7 +60,7 @@ _BINARY = (ast.Add, ast.Sub, ast.Mult, ast.Div, ast.Pow, ast.Mod)
 _UNARY = (ast.UAdd, ast.USub)
 
 
-class FormulaError(ValueError):
+class FormulaError(PiesoError, ValueError):
     """A formula that cannot be compiled; the message names the config field."""
 
     def __init__(self, field: str, reason: str) -> None:

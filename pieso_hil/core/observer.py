@@ -22,6 +22,7 @@ import numpy as np
 
 from pieso_hil.core.discretisation import DiscreteObserverModel, chain_matrices, continuous_gains, discretise
 from pieso_hil.core.projection import project_rate, project_step
+from pieso_hil.errors import PiesoError
 
 __all__ = ["Regressor", "ObserverSettings", "PIESO", "ContinuousPIESO", "AdaptationLaw", "ObserverDiverged"]
 
@@ -33,7 +34,7 @@ AdaptationLaw = Literal["gradient", "normalized"]
 _MODEL_CACHE_SIZE = 64
 
 
-class ObserverDiverged(FloatingPointError):
+class ObserverDiverged(PiesoError, FloatingPointError):
     """The estimate left the finite numbers: gains, bounds or the regressor do not suit the plant."""
 
 

@@ -29,6 +29,7 @@ import numpy as np
 from pieso_hil.config import RunConfig
 from pieso_hil.runtime.results import new_run_dir, versions, write_json, write_yaml
 from pieso_hil.runtime.service import build_pipeline, drive_for, identified_document
+from pieso_hil.errors import PiesoError
 
 __all__ = ["ReplayError", "ReplayResult", "replay_log", "replay_csv", "write_replay_results", "LINE_FORMATS"]
 
@@ -40,7 +41,7 @@ MAX_DAMAGED = 10_000
 LINE_FORMATS = {".log": can.CanutilsLogReader, ".asc": can.ASCReader, ".csv": can.CSVReader}
 
 
-class ReplayError(Exception):
+class ReplayError(PiesoError):
     """A replay stopped by damaged input; ``str()`` names the file, the line and the reason."""
 
 

@@ -20,11 +20,12 @@ from pathlib import Path
 from typing import Any
 
 import yaml
+from pieso_hil.errors import PiesoError
 
 __all__ = ["write_atomic", "write_json", "write_yaml", "yaml_text", "new_run_dir", "versions", "ResultsError"]
 
 
-class ResultsError(OSError):
+class ResultsError(PiesoError, OSError):
     """The results folder cannot be written; the message names the path and the reason."""
 
 

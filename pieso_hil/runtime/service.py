@@ -26,7 +26,9 @@ from typing import Any
 
 import numpy as np
 
-from drivers.base import BusError, CommandRefused, Lifecycle
+from drivers.protocols import protocol
+from drivers.base import Lifecycle
+from drivers.errors import BusError, CommandRefused
 
 from pieso_hil.config import RunConfig
 from pieso_hil.core.excitation import Excitation, ExcitationSettings
@@ -119,15 +121,15 @@ class RunOutcome:
 
 def drive_for(config: RunConfig, bus: Any = None) -> Any:
     """The config's drive on its own bus (``bus`` None: opened from ``config.bus``) or on ``bus``."""
-    from drivers.odrive import ODriveDrive
-    from drivers.pme1r import PME1RDrive
-
     drive = config.drive
-    bus_config = dict(config.bus) if bus is None else None
-    common = {"bus": bus, "node_id": drive.node_id, "sample_period": drive.sample_period_s, "activate_timeout": drive.activate_timeout_s}
-    if drive.protocol == "pme1r":
-        return PME1RDrive(bus_config, input_limit=drive.input_limit, **common)
-    return ODriveDrive(bus_config, torque_limit=drive.input_limit, **common)
+    return protocol(drive.protocol)(
+        dict(config.bus) if bus is None else None,
+        bus=bus,
+        node_id=drive.node_id,
+        input_limit=drive.input_limit,
+        sample_period=drive.sample_period_s,
+        activate_timeout=drive.activate_timeout_s,
+    )
 
 
 class Service:

@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 import yaml
 
-from drivers.base import DecodeError
+from drivers.errors import DecodeError
 from drivers.pme1r import PME1RCodec, PME1RDrive
 from sim.emulator import ControlCodec
 from sim.faults import KNOBS

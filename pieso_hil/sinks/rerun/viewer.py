@@ -13,11 +13,12 @@ import subprocess
 import time
 import urllib.parse
 from pathlib import Path
+from pieso_hil.errors import PiesoError
 
 __all__ = ["RerunViewerError", "rerun_executable", "free_port", "wait_for_port", "web_viewer_url", "has_display", "start_viewer", "stop_viewer"]
 
 
-class RerunViewerError(RuntimeError):
+class RerunViewerError(PiesoError, RuntimeError):
     """A viewer could not be started (no rerun CLI, no display, port never opened)."""
 
 

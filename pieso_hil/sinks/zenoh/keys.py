@@ -13,6 +13,7 @@ import re
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
+from pieso_hil.errors import PiesoError
 
 __all__ = [
     "SCHEMA",
@@ -52,7 +53,7 @@ _PATH_KEYS = (
 )
 
 
-class ZenohConfigError(ValueError):
+class ZenohConfigError(PiesoError, ValueError):
     """A Zenoh config that cannot be used; ``str()`` is one line naming the file or endpoint."""
 
 

@@ -60,16 +60,20 @@ def test_three_drives_on_one_bus_each_see_only_their_own_samples() -> None:
             for level, drive in zip((1.0, -1.0, 0.0), drives):
                 drive.command(level)
             totals = [0, 0, 0]
+            newest: list[float] = [0.0, 0.0, 0.0]
 
-            def read_all() -> bool:
+            def moved_each_its_own_way() -> bool:
+                # samples queued from before the command count too, however many a loaded
+                # machine piles up: wait for the motion itself, not for a number of samples
                 for i, drive in enumerate(drives):
-                    totals[i] += drive.read().new_samples
+                    result = drive.read()
+                    totals[i] += result.new_samples
+                    if result.feedback is not None:
+                        newest[i] = result.feedback.velocity
                     drive.command(drive.last_command or 0.0)
-                return min(totals) >= 30
+                return min(totals) >= 30 and newest[0] > 1.0 and newest[1] < -1.0
 
-            wait_until(read_all, 10.0, poll=0.01, what="30 samples on every drive")
-            velocities = [drive.read().feedback or drive._newest for drive in drives]
-            assert velocities[0].velocity > 1.0 and velocities[1].velocity < -1.0  # each moved its own way
+            wait_until(moved_each_its_own_way, 30.0, poll=0.01, what="drives 1 and 2 moving at > 1 rad/s, in opposite directions")
         finally:
             for drive in drives:
                 drive.close()

@@ -26,7 +26,7 @@ from pieso_hil.config import RunConfig, load_config
 from pieso_hil.core.excitation import Excitation, ExcitationSettings
 from pieso_hil.core.formula import compile_vector
 from pieso_hil.core.observer import PIESO, ObserverDiverged
-from pieso_hil.runtime.service import build_pipeline
+from pieso_hil.runtime.wiring import build_pipeline
 from pieso_hil.core.validation import validate_model
 from sim.config import load_emulator_config
 from sim.pme1r import PME1RPhysics

@@ -153,7 +153,7 @@ class _Axis:
     def __init__(self, shared: Any, node_id: int, address: str) -> None:
         from drivers.odrive import ODriveCodec, ODriveDrive
         from pieso_hil.runtime.safety import SafetyMonitor, SafetySettings
-        from pieso_hil.runtime.service import build_pipeline
+        from pieso_hil.runtime.wiring import build_pipeline
 
         self.config = _run_config(address, node_id)
         drive = self.config.drive

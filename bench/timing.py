@@ -9,7 +9,8 @@ from typing import Any
 import numpy as np
 
 from pieso_hil.core.formula import compile_vector
-from pieso_hil.runtime.clock import DeadlineClock, RealtimeSettings, apply_realtime
+from pieso_hil.runtime.clock import DeadlineClock, RealtimeSettings
+from pieso_hil.runtime.clock import realtime as realtime_knobs
 from pieso_hil.core.observer import PIESO, ObserverSettings
 
 
@@ -30,29 +31,18 @@ def bare_sleep(rate_hz: float, seconds: float) -> dict[str, float]:
 
 def loop(rate_hz: float, seconds: float, realtime: bool) -> dict[str, Any]:
     """The service's clock with a tick of the observer's work (one PIESO step, n = 2, k = 3)."""
-    warnings = apply_realtime(RealtimeSettings(fifo_priority=50, lock_memory=True, freeze_gc=True)) if realtime else []
+    knobs = RealtimeSettings(fifo_priority=50, lock_memory=True, freeze_gc=True) if realtime else RealtimeSettings()
     settings = ObserverSettings(order=2, input_gain=0.0, bandwidth=10.0, gamma=(15.0, 1.0, 0.5), lower=(-1e3,) * 3, upper=(1e3,) * 3, law="normalized", max_rate=2.0)
     observer = PIESO(settings, compile_vector(["u", "x2", "1"], 2, "psi"))
     clock = DeadlineClock(1.0 / rate_hz)
-    clock.start()
     ticks = int(seconds * rate_hz)
-    try:
+    with realtime_knobs(knobs) as warnings:  # the process restored after it, as the service's run is
+        clock.start()
         while clock.stats.ticks < ticks:
             lateness = clock.wait()
             k = clock.stats.ticks
             observer.step(0.01 * np.sin(0.01 * k), 0.1 if (k // 150) % 2 else -0.1, 1.0 / rate_hz)
             clock.done(lateness)
-    finally:
-        if realtime:
-            import gc
-            import os
-
-            gc.enable()
-            gc.unfreeze()
-            try:
-                os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
-            except (OSError, AttributeError):
-                pass
     summary = clock.stats.summary()
     return {k: summary[k] for k in ("lateness_p50_us", "lateness_p99_us", "overruns", "missed_deadlines", "compute_p50_us")} | {"warnings": warnings}
 

@@ -10,14 +10,9 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from pieso_hil.errors import ConfigError
+from pieso_hil.exit_codes import ExitCode
 
-__all__ = ["main", "EXIT_OK", "EXIT_USAGE", "EXIT_CONFIG"]
-
-EXIT_OK = 0
-EXIT_FAILURE = 1  # the job ran and failed (diverged, faulted)
-EXIT_USAGE = 2  # bad command line (argparse's own code)
-EXIT_CONFIG = 3  # bad config file
-EXIT_INTERRUPTED = 130
+__all__ = ["main"]
 
 #: Modules that add their own subcommands (``add_commands(subparsers)``).
 EXTENSIONS = ("pieso_hil.sinks.zenoh.clients", "pieso_hil.sinks.rerun.clients")
@@ -61,7 +56,7 @@ def _simulate(args: argparse.Namespace) -> int:
         out.parent.mkdir(parents=True, exist_ok=True)
         write_json(out, result)
         print(f"  result: {args.out}")
-    return EXIT_FAILURE if result["diverged"] else EXIT_OK
+    return ExitCode.FAILURE if result["diverged"] else ExitCode.OK
 
 
 def _run(args: argparse.Namespace) -> int:
@@ -86,7 +81,7 @@ def _run(args: argparse.Namespace) -> int:
         outcome = service.run()
     except ResultsError as error:
         print(f"pieso-hil: {error}", file=sys.stderr)
-        return 4
+        return ExitCode.RESULTS
     identified = outcome.identified
     names = identified["parameter_names"]
     width = max(len(n) for n in names)
@@ -169,16 +164,16 @@ def _replay(args: argparse.Namespace) -> int:
             result = replay_log(source, config, window=window, on_error=args.on_error)
     except ReplayError as error:
         print(f"pieso-hil: replay stopped: {error}", file=sys.stderr)
-        return EXIT_FAILURE
+        return ExitCode.FAILURE
     counts = result.counts
     if counts.processed == 0:
         print(f"pieso-hil: replay: {source} holds no sample of drive {config.drive.name} ({config.drive.protocol}, node {config.drive.node_id})", file=sys.stderr)
-        return EXIT_FAILURE
+        return ExitCode.FAILURE
     try:
         run_dir = write_replay_results(result, Path(args.out or config.results.dir))
     except (ResultsError, OSError) as error:
         print(f"pieso-hil: {error}", file=sys.stderr)
-        return 4
+        return ExitCode.RESULTS
     theta = result.pipeline.identification.observer.theta_hat
     names = result.pipeline.identification.observer.settings.parameter_names
     print(f"{source}: {counts.processed} samples in {result.wall_s:.2f} s ({result.samples_per_s:,.0f} samples/s)")
@@ -186,7 +181,7 @@ def _replay(args: argparse.Namespace) -> int:
     if counts.damaged:
         print(f"  skipped {counts.damaged} damaged lines or frames; the first: {counts.errors[0] if counts.errors else ''}")
     print(f"  results: {run_dir}")
-    return EXIT_OK
+    return ExitCode.OK
 
 
 def _is_sample_csv(path: Path) -> bool:
@@ -246,12 +241,12 @@ def main(argv: Sequence[str] | None = None) -> int:
         # one line whatever the config's text held (a value's newline would start a second)
         message = str(error).replace("\r", "\\r").replace("\n", "\\n")
         print(f"pieso-hil: config error: {message}", file=sys.stderr)
-        return EXIT_CONFIG
+        return ExitCode.CONFIG
     except KeyboardInterrupt:
         print("pieso-hil: interrupted", file=sys.stderr)
-        return EXIT_INTERRUPTED
+        return ExitCode.SIGINT
     except BrokenPipeError:
-        return EXIT_OK
+        return ExitCode.OK
 
 
 if __name__ == "__main__":

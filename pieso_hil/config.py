@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from pathlib import Path
 from typing import Annotated, Any, Literal, TypeVar, Union
@@ -12,7 +13,11 @@ from drivers.protocols import PROTOCOLS, protocol
 
 from pieso_hil.errors import ConfigError, format_validation_error, load_yaml_mapping
 from pieso_hil.core.formula import FormulaError, compile_scalar, compile_vector
+from pieso_hil.core.excitation import ExcitationSettings
+from pieso_hil.core.identification import ConvergenceSettings
 from pieso_hil.core.observer import ObserverSettings
+from pieso_hil.runtime.clock import RealtimeSettings
+from pieso_hil.runtime.safety import SafetySettings
 from pieso_hil.sinks.rerun.config import RerunSinkConfig
 from pieso_hil.sinks.zenoh.config import ZenohSinkConfig
 
@@ -181,6 +186,25 @@ class ScenarioConfig(StrictModel):
 Model = TypeVar("Model", bound=BaseModel)
 
 
+Settings = TypeVar("Settings")
+
+
+def settings_of(model: BaseModel, settings: type[Settings], **extra: Any) -> Settings:
+    """``settings`` (a dataclass of the runtime) from the validated fields of the same names.
+
+    Lists become tuples (the runtime's settings are frozen); ``extra`` adds what the config does
+    not hold. One copy by name, so a field added to both is carried without another line.
+    """
+    values = {}
+    for item in dataclasses.fields(settings):  # type: ignore[arg-type]
+        if item.name in extra:
+            values[item.name] = extra[item.name]
+        elif item.name in type(model).model_fields:
+            value = getattr(model, item.name)
+            values[item.name] = tuple(value) if isinstance(value, list) else value
+    return settings(**values)
+
+
 def load_config(path: str | Path, model: type[Model]) -> Model:
     """Read and validate a YAML config; every failure is one :class:`ConfigError` line."""
     data = load_yaml_mapping(path)
@@ -270,12 +294,18 @@ class ExcitationConfig(StrictModel):
             raise ValueError(f"excitation.position_window must be [low, high] with low < high, got {list(self.position_window)}")
         return self
 
+    def settings(self) -> ExcitationSettings:
+        return settings_of(self, ExcitationSettings)
+
 
 class RealtimeConfig(StrictModel):
     fifo_priority: Annotated[int, Field(ge=1, le=99)] | None = None
     cpu_affinity: list[Annotated[int, Field(ge=0)]] | None = None
     lock_memory: bool = False
     freeze_gc: bool = False
+
+    def settings(self) -> RealtimeSettings:
+        return settings_of(self, RealtimeSettings)
 
 
 class LoopConfig(StrictModel):
@@ -292,6 +322,9 @@ class SafetyConfig(StrictModel):
     max_send_failures: Annotated[int, Field(ge=1, le=1000)] = 3
     first_feedback_timeout_s: Annotated[float, Field(gt=0, le=60)] = 2.0
 
+    def settings(self, loop_period_s: float) -> SafetySettings:
+        return settings_of(self, SafetySettings, loop_period_s=loop_period_s)
+
 
 class IdentificationConfig(StrictModel):
     pe_window_s: Positive = Field(10.0, description="window of the excitation measure, s")
@@ -300,6 +333,9 @@ class IdentificationConfig(StrictModel):
     min_time_constants: Positive = Field(2.0, description="excitation: the window must span this many slowest time constants")
     stop_when_converged: bool = False
     validation_window_s: Positive = 20.0
+
+    def convergence_settings(self) -> ConvergenceSettings:
+        return settings_of(self, ConvergenceSettings)
 
 
 class ResultsConfig(StrictModel):

@@ -117,7 +117,7 @@ def _identified_then_gap(gap_s: float, max_interval_s: float | None) -> tuple[np
     """The demo's pipeline on the PME1R physics for 60 s, then no sample for ``gap_s`` s (the drive
     holds its input), then 2 s more: theta_hat before, right after and 2 s after the gap."""
     from pieso_hil.config import RunConfig, load_config
-    from pieso_hil.runtime.service import build_pipeline
+    from pieso_hil.runtime.wiring import build_pipeline
     from sim.pme1r import PME1RPhysics
 
     config = load_config("configs/pme1r_demo.yaml", RunConfig)

@@ -5,7 +5,7 @@ from __future__ import annotations
 import pytest
 
 from pieso_hil.config import RunConfig, load_config
-from pieso_hil.runtime.service import build_pipeline
+from pieso_hil.runtime.wiring import build_pipeline
 from tests.conftest import CONFIGS
 
 PERIOD = 0.01  # s

@@ -23,7 +23,7 @@ from rerun.chunk import RrdReader  # noqa: E402
 from pieso_hil.runtime.clock import LoopStats  # noqa: E402
 from pieso_hil.core.pipeline import Snapshot  # noqa: E402
 from pieso_hil.sinks.rerun.layout import layout_for  # noqa: E402
-from pieso_hil.runtime.service import TickRecord  # noqa: E402
+from pieso_hil.core.pipeline import TickRecord  # noqa: E402
 from pieso_hil.sinks.rerun.sink import RerunSink  # noqa: E402
 
 

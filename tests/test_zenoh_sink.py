@@ -15,7 +15,8 @@ from typing import Any
 import pytest
 
 from pieso_hil.config import RunConfig, load_config
-from pieso_hil.runtime.service import Service, TickRecord
+from pieso_hil.core.pipeline import TickRecord
+from pieso_hil.runtime.service import Service
 from pieso_hil.sinks.zenoh.sink import ZenohSink
 from pieso_hil.sinks.zenoh.keys import matching
 from tests.test_zenoh_helpers import client_session, free_port, loopback_json5, run_config, wait_until
@@ -122,7 +123,7 @@ def test_control_is_refused_when_disabled(opened: tuple[ZenohSink, int]) -> None
     with client_session(port) as session:
         reply = _ask(session, f"pieso/{DRIVE}/control/stop")
     assert reply == {"schema": 1, "drive": DRIVE, "command": "stop", "accepted": False, "reason": "remote control is disabled for this run (control.enabled: false)"}
-    assert sink.service.control_log == [] and sink.service._stop_reason is None
+    assert sink.service.control.log == [] and sink.service._stop_reason is None
 
 
 @pytest.mark.parametrize(
@@ -142,7 +143,7 @@ def test_malformed_or_out_of_limit_control_is_refused_with_a_reason(opened: tupl
     with client_session(port) as session:
         reply = _ask(session, f"pieso/{DRIVE}/control/{command}", payload)
     assert reply["accepted"] is False and reason in reply["reason"]
-    assert sink.service.control_log == []
+    assert sink.service.control.log == []
     assert sink.queries["errors"] == 0
 
 
@@ -152,7 +153,7 @@ def test_control_within_limits_is_accepted_and_recorded(opened: tuple[ZenohSink,
         freeze = _ask(session, f"pieso/{DRIVE}/control/freeze")
         excitation = _ask(session, f"pieso/{DRIVE}/control/excitation", '{"amplitude": 1.5, "kind": "prbs"}')
     assert freeze["accepted"] and excitation["accepted"]
-    assert [(e["command"], e["arguments"]) for e in sink.service.control_log] == [("freeze", {}), ("excitation", {"amplitude": 1.5, "kind": "prbs"})]
+    assert [(e["command"], e["arguments"]) for e in sink.service.control.log] == [("freeze", {}), ("excitation", {"amplitude": 1.5, "kind": "prbs"})]
 
 
 def test_a_wildcard_query_reaches_no_command(opened: tuple[ZenohSink, int]) -> None:
@@ -165,4 +166,4 @@ def test_a_wildcard_query_reaches_no_command(opened: tuple[ZenohSink, int]) -> N
         replies = [json.loads(r.ok.payload.to_bytes()) for r in session.get(f"pieso/{DRIVE}/control/*", target=zenoh.QueryTarget.ALL, timeout=5.0) if r.ok is not None]
     assert sorted(r["command"] for r in replies) == ["excitation", "freeze", "resume", "start", "stop"]
     assert all(not r["accepted"] and "needs the exact key" in r["reason"] for r in replies)
-    assert sink.service.control_log == [] and sink.service._stop_reason is None
+    assert sink.service.control.log == [] and sink.service._stop_reason is None

@@ -24,7 +24,7 @@ from pieso_hil.core.validation import validate_model
 #: What :meth:`Pipeline.take_sample` did with a sample.
 SampleUse = Literal["started", "observed", "waiting", "not advanced"]
 
-__all__ = ["Snapshot", "Identification", "Pipeline"]
+__all__ = ["Snapshot", "TickRecord", "Identification", "Pipeline"]
 
 
 @dataclass(frozen=True)
@@ -41,6 +41,16 @@ class Snapshot:
     pe_rate: float
     verdict: Verdict
     adapting: bool
+
+
+@dataclass(frozen=True)
+class TickRecord:
+    """What every sink is offered once per tick of the live loop (after the command went out)."""
+
+    tick: int
+    loop_time_s: float  # tick * period, s since the loop started
+    lateness_s: float  # of this tick's wake-up, s
+    snapshot: Snapshot
 
 
 class _Window:

@@ -14,7 +14,7 @@ from sim.pme1r import PME1RParams, PME1RPhysics
 
 from pieso_hil.config import RunConfig
 from pieso_hil.core.observer import ObserverDiverged
-from pieso_hil.runtime.service import build_pipeline
+from pieso_hil.runtime.wiring import build_pipeline
 
 __all__ = ["OfflineResult", "identify_offline"]
 

@@ -28,7 +28,8 @@ import numpy as np
 
 from pieso_hil.config import RunConfig
 from pieso_hil.runtime.results import new_run_dir, versions, write_json, write_yaml
-from pieso_hil.runtime.service import build_pipeline, drive_for, identified_document
+from pieso_hil.runtime.documents import identified_document
+from pieso_hil.runtime.wiring import build_pipeline, drive_for
 from pieso_hil.errors import PiesoError
 
 __all__ = ["ReplayError", "ReplayResult", "replay_log", "replay_csv", "write_replay_results", "LINE_FORMATS"]

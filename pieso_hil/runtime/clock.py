@@ -9,17 +9,18 @@ deadline. The optional real-time knobs each warn and carry on where the OS refus
 
 from __future__ import annotations
 
+import contextlib
 import gc
 import logging
 import math
 import os
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 
 import numpy as np
 
-__all__ = ["LoopStats", "DeadlineClock", "apply_realtime", "RealtimeSettings"]
+__all__ = ["LoopStats", "DeadlineClock", "RealtimeSettings", "realtime"]
 
 log = logging.getLogger(__name__)
 
@@ -166,17 +167,27 @@ class RealtimeSettings:
     freeze_gc: bool = False  # gc.freeze() after start-up, gc disabled in the loop
 
 
-def apply_realtime(settings: RealtimeSettings) -> list[str]:
-    """Apply what the OS allows; return one warning per knob it refused (and log them)."""
+@contextlib.contextmanager
+def realtime(settings: RealtimeSettings) -> Iterator[list[str]]:
+    """Apply what the OS allows for the ``with`` block and restore the process after it.
+
+    Yields one warning per knob the OS refused (also logged). The collector, the CPU affinity and
+    the scheduling policy are put back as they were, so a run leaves its process as it found it.
+    """
     warnings: list[str] = []
+    undo: list[Callable[[], None]] = []
     if settings.cpu_affinity is not None:
         try:
+            previous_affinity = os.sched_getaffinity(0)
             os.sched_setaffinity(0, set(settings.cpu_affinity))
+            undo.append(lambda: os.sched_setaffinity(0, previous_affinity))
         except (OSError, AttributeError, ValueError) as error:
             warnings.append(f"loop.realtime.cpu_affinity {list(settings.cpu_affinity)} refused: {error}")
     if settings.fifo_priority is not None:
         try:
+            policy, param = os.sched_getscheduler(0), os.sched_getparam(0)
             os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(settings.fifo_priority))
+            undo.append(lambda: os.sched_setscheduler(0, policy, param))
         except (OSError, AttributeError) as error:
             warnings.append(f"loop.realtime.fifo_priority {settings.fifo_priority} refused: {error}")
     if settings.lock_memory:
@@ -186,12 +197,22 @@ def apply_realtime(settings: RealtimeSettings) -> list[str]:
             libc = ctypes.CDLL(None, use_errno=True)
             if libc.mlockall(3) != 0:  # MCL_CURRENT | MCL_FUTURE
                 raise OSError(ctypes.get_errno(), os.strerror(ctypes.get_errno()))
+            undo.append(libc.munlockall)
         except (OSError, AttributeError) as error:
             warnings.append(f"loop.realtime.lock_memory refused: {error}")
     if settings.freeze_gc:
+        was_enabled = gc.isenabled()
         gc.collect()
         gc.freeze()
         gc.disable()
+        undo.append(lambda: (gc.unfreeze(), gc.enable() if was_enabled else None))
     for warning in warnings:
         log.warning(warning)
-    return warnings
+    try:
+        yield warnings
+    finally:
+        for step in reversed(undo):
+            try:
+                step()
+            except OSError as error:  # the process goes on as it is; say so once
+                log.warning("loop.realtime: could not restore the process: %s", error)

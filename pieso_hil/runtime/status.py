@@ -25,7 +25,7 @@ class StatusLine:
         self._thread.start()
 
     def _line(self, service: Any) -> str:
-        snapshot = service._latest
+        snapshot = service.latest
         stats = service.clock.stats
         if snapshot is None:
             return "waiting for feedback"

@@ -24,7 +24,8 @@ from pydantic import ValidationError
 
 from pieso_hil.cli import main
 from pieso_hil.config import RunConfig
-from pieso_hil.runtime.service import CONTROL_COMMANDS, Service
+from pieso_hil.runtime.service import Service
+from pieso_hil.sinks.zenoh.keys import CONTROL_COMMANDS
 from pieso_hil.sinks.rerun.config import RerunSinkConfig
 from pieso_hil.sinks.zenoh.sink import MAX_CONTROL_PAYLOAD, ZenohSink
 from pieso_hil.sinks.zenoh.config import ZenohSinkConfig
@@ -222,7 +223,7 @@ def test_a_malformed_control_request_is_refused_in_one_line(command: Any, payloa
     assert set(verdict) == {"accepted", "reason"} and isinstance(verdict["accepted"], bool)
     assert isinstance(verdict["reason"], str) and "\n" not in verdict["reason"] and len(verdict["reason"]) < 300
     assert verdict["accepted"] is _acceptable(command, payload), verdict
-    service._apply_actions()  # what the loop does at its next tick
+    service.control.apply(service.pipeline)  # what the loop does at its next tick
     assert 0 <= service.pipeline.excitation.settings.amplitude <= MAX_COMMAND
     assert service.drive is None  # nothing was opened, nothing sent
 
@@ -254,7 +255,7 @@ def test_malformed_control_bytes_get_a_refusal_never_an_internal_error(command: 
     assert sink.queries["errors"] == 0
     if reply["accepted"]:
         assert exact_key and len(raw) <= MAX_CONTROL_PAYLOAD
-    service._apply_actions()
+    service.control.apply(service.pipeline)
     assert 0 <= service.pipeline.excitation.settings.amplitude <= MAX_COMMAND
 
 

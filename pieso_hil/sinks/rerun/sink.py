@@ -26,7 +26,7 @@ from pieso_hil.sinks.rerun.config import RerunSinkConfig
 if TYPE_CHECKING:
     import rerun as rr
 
-    from pieso_hil.runtime.service import TickRecord
+    from pieso_hil.core.pipeline import TickRecord
 
 __all__ = ["RerunSink", "VERDICT_COLORS", "APPLICATION_ID"]
 

@@ -1,0 +1,127 @@
+"""Remote control of a running service: requests validated in any thread, applied by the loop.
+
+A request is ``(command, arguments)``; the answer is ``{"accepted": bool, "reason": str}``, one
+line. Nothing reaches the motor before the loop applies an accepted request at its next tick, and
+then only through the same clamps as every command (docs/zenoh.md, "Remote control").
+"""
+
+from __future__ import annotations
+
+import math
+import queue
+import time
+import typing
+from collections.abc import Callable
+from dataclasses import replace
+from typing import Any
+
+from pydantic import ValidationError
+
+from pieso_hil.config import ExcitationConfig, RunConfig
+from pieso_hil.core.pipeline import Pipeline
+from pieso_hil.errors import format_validation_error
+from pieso_hil.sinks.zenoh.keys import CONTROL_COMMANDS
+
+__all__ = ["REMOTE_EXCITATION_FIELDS", "RemoteControl", "shown"]
+
+#: the excitation fields a remote request may change (the rest stay as the run config set them)
+REMOTE_EXCITATION_FIELDS = ("amplitude", "kind")
+_KINDS: tuple[str, ...] = typing.get_args(ExcitationConfig.model_fields["kind"].annotation)
+
+
+def shown(value: Any, limit: int = 80) -> str:
+    """A request's value in a one-line refusal: its repr, cut short, whatever its size or type."""
+    if isinstance(value, int) and not isinstance(value, bool) and value.bit_length() > 64:
+        return f"an integer of {value.bit_length()} bits"  # repr of a huge int is slow, or refused
+    try:
+        text = repr(value)
+    except Exception:  # a huge int nested inside, a recursive structure
+        text = f"a {type(value).__name__}"
+    return text if len(text) <= limit else text[: limit - 3] + "..."
+
+
+class RemoteControl:
+    """Validates requests (any thread), logs the accepted ones, and hands them to the loop."""
+
+    def __init__(self, config: RunConfig, clock_s: Callable[[], float], request_stop: Callable[[str], None]) -> None:
+        self.config = config
+        self._clock_s = clock_s
+        self._request_stop = request_stop
+        self.log: list[dict[str, Any]] = []
+        self._actions: queue.SimpleQueue[tuple[str, dict[str, Any]]] = queue.SimpleQueue()
+
+    def handle(self, command: str, payload: dict[str, Any] | None) -> dict[str, Any]:
+        """Validate one request and queue it for the loop; never raises."""
+        payload = {} if payload is None else payload
+        if command not in CONTROL_COMMANDS:
+            return _refused(f"unknown command {shown(command)} (allowed: {', '.join(CONTROL_COMMANDS)})")
+        if not isinstance(payload, dict):
+            return _refused("arguments must be a JSON object")
+        if command == "excitation":
+            reason = self._check_excitation(payload)
+            if reason:
+                return _refused(reason)
+        elif payload and command != "stop":
+            return _refused(f"{command} takes no arguments, got {shown(sorted(payload, key=str))}")
+        entry = {
+            "command": command,
+            "arguments": payload,
+            "t_s": round(self._clock_s(), 6),
+            "wall_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+        }
+        self.log.append(entry)
+        if command == "stop":
+            self._request_stop("remote stop")
+            return {"accepted": True, "reason": "stopping"}
+        self._actions.put((command, payload))
+        return {"accepted": True, "reason": "queued for the next tick"}
+
+    def _check_excitation(self, payload: dict[str, Any]) -> str:
+        unknown = sorted(set(payload) - set(REMOTE_EXCITATION_FIELDS), key=str)  # keys of any type
+        if unknown:
+            return f"excitation: unknown argument(s) {shown(unknown)} (allowed: {sorted(REMOTE_EXCITATION_FIELDS)})"
+        unit, limit = self.config.input_unit, self.config.safety.max_command
+        if "kind" in payload and payload["kind"] not in _KINDS:
+            return f"excitation.kind: {shown(payload['kind'])} is not one of {', '.join(_KINDS)}"
+        if "amplitude" in payload:
+            amplitude = payload["amplitude"]
+            # JSON integers have any length: math.isfinite(10**400) raises OverflowError, so only
+            # floats are asked; an int is finite and compares exactly at any size
+            if (
+                isinstance(amplitude, bool)
+                or not isinstance(amplitude, (int, float))
+                or (isinstance(amplitude, float) and not math.isfinite(amplitude))
+                or amplitude < 0
+            ):
+                return f"excitation.amplitude: must be a finite number >= 0 {unit}, got {shown(amplitude)}"
+            if amplitude > limit:
+                value = shown(amplitude) if isinstance(amplitude, int) else format(amplitude, "g")
+                return f"excitation.amplitude: {value} {unit} exceeds safety.max_command {limit:g} {unit}"
+        # the file's own model has the last word: every rule of a config file holds remotely too
+        try:
+            ExcitationConfig.model_validate(self.config.excitation.model_dump() | payload)
+        except ValidationError as error:
+            return format_validation_error(error, ExcitationConfig, "excitation")
+        return ""
+
+    def pending(self) -> bool:
+        return not self._actions.empty()
+
+    def apply(self, pipeline: Pipeline) -> None:
+        """Apply the queued requests (the loop's thread, between ticks)."""
+        while not self._actions.empty():
+            command, payload = self._actions.get()
+            observer = pipeline.identification.observer
+            if command == "freeze":
+                observer.freeze()
+            elif command == "resume":
+                observer.resume()
+            elif command == "start":
+                pipeline.paused = False
+            elif command == "excitation":
+                excitation = pipeline.excitation
+                excitation.settings = replace(excitation.settings, **payload)
+
+
+def _refused(reason: str) -> dict[str, Any]:
+    return {"accepted": False, "reason": reason}

@@ -1,0 +1,153 @@
+"""The result documents of a run: ``identified.yaml`` (the model) and ``run.json`` (how it ran).
+
+Written atomically by :mod:`pieso_hil.runtime.results`: at the end of a run, and by a worker while
+it runs (never by the loop). ``identified_document`` serves replay and offline runs too.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+from pieso_hil.config import RunConfig
+from pieso_hil.core.pipeline import Identification
+from pieso_hil.runtime.results import versions
+from pieso_hil.runtime.safety import Fault
+
+if TYPE_CHECKING:
+    from pieso_hil.runtime.service import Service
+
+__all__ = ["PeriodicWriter", "RunOutcome", "identified_document", "run_document"]
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class RunOutcome:
+    """How a run ended, with its result documents and exit code."""
+
+    reason: str  # completed, converged, remote stop, fault, SIGINT, SIGTERM
+    run_dir: Path | None
+    fault: Fault | None
+    identified: dict[str, Any]
+    run: dict[str, Any]
+    exit_code: int = 0
+    warnings: list[str] = field(default_factory=list)
+    #: the result documents by file name when they could not be written (a full or read-only
+    #: disk mid-run): the CLI prints them, so the identified parameters are not lost
+    unsaved: dict[str, dict[str, Any]] | None = None
+
+
+def identified_document(
+    config: RunConfig,
+    ident: Identification,
+    regressor: Any,
+    true_parameters: tuple[float, ...] | None = None,
+    validation: bool = True,
+) -> dict[str, Any]:
+    """``identified.yaml``: model form, parameters with units, convergence data, validation."""
+    settings = ident.observer.settings
+    names, units = list(settings.parameter_names), config.parameter_units
+    theta = ident.observer.theta_hat
+    convergence = ident.convergence
+    parameters: dict[str, Any] = {}
+    for i, name in enumerate(names):
+        entry: dict[str, Any] = {"value": float(theta[i]), "unit": units[i]}
+        if convergence.window_mean is not None and convergence.spread is not None:
+            entry["window_mean"] = float(convergence.window_mean[i])
+            entry["window_spread"] = float(convergence.spread[i])
+        if true_parameters is not None and i < len(true_parameters):
+            entry["emulator_true"] = true_parameters[i]
+        parameters[name] = entry
+    terms = " + ".join(f"{name} {term}" if term != "1" else name for name, term in zip(names, config.observer.regressor or []))
+    document: dict[str, Any] = {
+        "schema": 1,
+        "drive": config.drive.name,
+        "model": f"x{settings.order}' = {terms}",
+        "state": {"x1": "position, rad (motor shaft)", "x2": "velocity, rad/s"},
+        "input": {"name": "u", "unit": config.input_unit, "delay_ticks": config.observer.input_delay_ticks},  # as paired with the samples
+        "parameter_names": names,
+        "parameters": parameters,
+        "convergence": {
+            "verdict": convergence.verdict,
+            "converged_since_s": convergence.converged_since,
+            "excitation_rate_per_s": ident.excitation_monitor.rate,
+            "settle_window_s": config.identification.settle_window_s,
+            "tolerance": config.identification.tolerance,
+            "samples": ident.samples,
+        },
+    }
+    if true_parameters is not None:
+        true = np.asarray(true_parameters[: len(theta)])
+        document["convergence"]["relative_error_vs_emulator"] = float(np.linalg.norm(theta - true) / np.linalg.norm(true))
+    if validation:
+        document["validation"] = ident.validation(regressor)
+    return document
+
+
+def run_document(service: Service, reason: str | None) -> dict[str, Any]:
+    """``run.json``: how the run went (loop timing, samples, commands, faults, sinks, versions)."""
+    config = service.config
+    emulator = service.emulator
+    return {
+        "schema": 1,
+        "drive": config.drive.name,
+        "protocol": config.drive.protocol,
+        "started_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime(service.started_wall)),
+        "reason": reason,
+        "fault": None if service.safety.fault is None else service.safety.fault.as_dict(),
+        "faults": [f.as_dict() for f in service.safety.history],
+        "loop": {**service.clock.stats.summary(), "rate_hz": config.loop.rate_hz},
+        "samples": vars(service.counts) | {"processed": service.pipeline.identification.samples},
+        "commands": {
+            "sent": service.commands_sent,
+            "clamped": service.safety.clamped,
+            "non_finite": service.safety.non_finite_commands,
+            "send_failures": service.safety.send_failures_total,
+            "last_decided": service.pipeline.command,  # the loop's last; the stop then sends zero
+            "zero_sent_at_stop": service.zero_sent_at_stop,  # None while running; False: left to the drive's watchdog
+        },
+        "excitation": config.excitation.model_dump(mode="json") | {"guard_activations": service.pipeline.excitation.guard_activations},
+        "observer": config.observer.model_dump(mode="json"),
+        "control": list(service.control.log),
+        "emulator": emulator.stats_dict() if emulator is not None else None,
+        "sinks": {getattr(sink, "name", str(i)): sink.stats() for i, sink in enumerate(service.sinks)},
+        "warnings": service.warnings,
+        "traceback": service.traceback,
+        "versions": dict(versions()),
+    }
+
+
+class PeriodicWriter:
+    """Calls ``write`` every ``period_s`` from a worker thread (never from the loop)."""
+
+    def __init__(self, write: Callable[[], None], period_s: float) -> None:
+        self._write = write
+        self.period_s = period_s
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._work, name="results-writer", daemon=True)
+        self.failures = 0
+
+    def start(self) -> None:
+        self._thread.start()
+
+    def _work(self) -> None:
+        while not self._stop.wait(self.period_s):
+            try:
+                self._write()
+            except (OSError, ValueError) as error:
+                self.failures += 1
+                if self.failures == 1:
+                    log.warning("periodic results: %s", error)
+
+    def stop(self) -> None:
+        self._stop.set()
+        if self._thread.is_alive():
+            self._thread.join(5.0)

@@ -1,0 +1,79 @@
+"""What a run config builds: the identification pipeline, the drive, the in-process emulator.
+
+Shared by the live service, replay and offline runs, so each builds the same pipeline from the
+same config (the core stays free of config and I/O).
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import can
+
+from drivers.base import Drive
+from drivers.protocols import protocol
+from pieso_hil.config import RunConfig
+from pieso_hil.core.formula import compile_vector
+from pieso_hil.core.identification import ConvergenceMonitor, ExcitationMonitor
+from pieso_hil.core.observer import PIESO
+from pieso_hil.core.pipeline import Identification, Pipeline
+from pieso_hil.core.excitation import Excitation
+
+__all__ = ["build_pipeline", "drive_for", "start_emulator"]
+
+
+def build_pipeline(config: RunConfig) -> Pipeline:
+    """The identification pipeline of a run config: observer, excitation, monitors, command bound."""
+    obs_cfg = config.observer
+    settings = obs_cfg.run_settings()
+    regressor = compile_vector(obs_cfg.regressor or [], obs_cfg.order, "observer.regressor")
+    observer = PIESO(settings, regressor, obs_cfg.z0, obs_cfg.theta0)
+    normalization = (
+        (settings.max_rate, settings.normalization_floor) if settings.law == "normalized" else None
+    )
+    ident_cfg = config.identification
+    monitor = ExcitationMonitor(settings.gamma, ident_cfg.pe_window_s, normalization)
+    convergence = ConvergenceMonitor(
+        ident_cfg.convergence_settings(), adapting=any(g > 0 for g in settings.gamma)
+    )
+    identification = Identification(
+        observer, monitor, convergence, config.drive.sample_period_s, ident_cfg.validation_window_s
+    )
+    excitation = Excitation(config.excitation.settings())
+    return Pipeline(identification, excitation, config.safety.max_command, obs_cfg.input_delay_ticks)
+
+
+def drive_for(config: RunConfig, bus: can.BusABC | None = None) -> Drive:
+    """The config's drive on its own bus (``bus`` None: opened from ``config.bus``) or on ``bus``."""
+    drive = config.drive
+    return protocol(drive.protocol)(
+        dict(config.bus) if bus is None else None,
+        bus=bus,
+        node_id=drive.node_id,
+        input_limit=drive.input_limit,
+        sample_period=drive.sample_period_s,
+        activate_timeout=drive.activate_timeout_s,
+    )
+
+
+def start_emulator(config: RunConfig) -> Any:
+    """The in-process emulator of ``config.emulator`` on the run's virtual bus, started; None if none."""
+    if config.emulator is None:
+        return None
+    from sim.config import EmulatorConfig, load_emulator_config  # the emulator only where a run asks
+    from sim.emulator import Emulator
+
+    ref = config.emulator
+    emulator_config = (
+        load_emulator_config(ref.config)
+        if ref.config
+        else EmulatorConfig.model_validate({"bus": dict(config.bus)})
+    )
+    update: dict[str, Any] = {"protocol": config.drive.protocol, "node_id": config.drive.node_id}
+    if ref.seed is not None:
+        update["seed"] = ref.seed
+    emulator_config = emulator_config.model_copy(update=update)
+    bus = can.Bus(**{**config.bus, "receive_own_messages": False})
+    emulator = Emulator(emulator_config, bus)
+    emulator.start()
+    return emulator

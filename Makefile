@@ -1,10 +1,10 @@
-# make demo | make test | make bench: each sets up .venv (with the project and its extras) first.
+# make demo | make test | make lint | make bench: each sets up .venv (with the project and its extras) first.
 PYTHON ?= python3
 VENV   ?= .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed-stamp
 
-.PHONY: setup demo test bench clean
+.PHONY: setup demo test lint bench clean
 
 setup: $(STAMP)
 
@@ -27,6 +27,12 @@ test: $(STAMP)
 	@$(CHROMIUM_SETUP)
 	# inside a network namespace with only loopback up (tools/isolated)
 	tools/isolated $(BIN)/python -m pytest $(PYTEST_ARGS)
+
+# ruff (lint and format check, 100 columns) and mypy, as configured in pyproject.toml
+lint: $(STAMP)
+	$(BIN)/ruff check .
+	$(BIN)/ruff format --check .
+	$(BIN)/mypy
 
 bench: $(STAMP)
 	tools/isolated $(BIN)/python -m bench

@@ -420,6 +420,11 @@ class Drive(ABC):
         samples, self._new_samples = self._new_samples, []
         return samples
 
+    def owns(self, message: can.Message) -> bool:
+        """Whether ``message`` is a frame of this drive's node (either direction)."""
+        codec = getattr(self, "codec", None)
+        return codec is not None and bool(codec.owns(message))
+
     #: (message, signal) of the host's input command in the protocol's DBC
     INPUT_SIGNAL: tuple[str, str] = ("", "")
 

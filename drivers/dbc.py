@@ -27,7 +27,10 @@ class DbcCodec:
     """cantools encode/decode of one DBC's messages, shifted to one node's ids."""
 
     def __init__(self, path: str | Path, node_offset: int = 0) -> None:
-        self.database = cantools.database.load_file(str(path), strict=True)
+        database = cantools.database.load_file(str(path), strict=True)
+        if not isinstance(database, cantools.database.can.Database):
+            raise DriveError(f"{path}: not a CAN database")
+        self.database = database
         self.node_offset = int(node_offset)
         self._by_name: dict[str, DbcMessage] = {m.name: m for m in self.database.messages}
         self._by_id: dict[tuple[int, bool], DbcMessage] = {
@@ -79,13 +82,15 @@ class DbcCodec:
         if len(data) != message.length:
             raise DecodeError(f"{message.name}: {len(data)} data bytes, expected {message.length}")
         try:
-            signals = message.decode(data, decode_choices=False, scaling=True, allow_truncated=False, allow_excess=False)
+            decoded = message.decode(data, decode_choices=False, scaling=True, allow_truncated=False, allow_excess=False)
         except CantoolsError as error:
             raise DecodeError(f"{message.name}: {error}") from None
+        # numbers only: decode_choices=False, and no DBC here has multiplexed or container frames
+        signals: Signals = {str(name): float(value) for name, value in dict(decoded).items()}  # type: ignore[arg-type]
         if check_ranges:
             for signal in message.signals:
-                check_value(message.name, signal.name, float(signals[signal.name]), signal.minimum, signal.maximum)
-        return message.name, dict(signals)  # type: ignore[arg-type]
+                check_value(message.name, signal.name, signals[signal.name], signal.minimum, signal.maximum)
+        return message.name, signals
 
 
 def check_value(message: str, signal: str, value: float, minimum: float | None, maximum: float | None) -> None:

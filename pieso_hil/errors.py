@@ -72,7 +72,7 @@ def _fields_by_location(model: type, prefix: str = "", out: dict[str, list[str]]
 def format_validation_error(error: ValidationError, model: type, source: str) -> str:
     """One line for all of a pydantic error's parts: ``SOURCE: field: reason; field: reason``."""
     fields = _fields_by_location(model)
-    parts = [_describe(item, fields) for item in error.errors(include_url=False)]
+    parts = [_describe(dict(item), fields) for item in error.errors(include_url=False)]
     return f"{source}: " + "; ".join(parts)
 
 

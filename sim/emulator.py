@@ -417,7 +417,13 @@ class Emulator:
 
 
 class _Personality:
+    """A protocol as the emulated drive speaks it (frames in, frames out)."""
+
     input_unit: str
+    codec: DbcCodec
+
+    def __init__(self, emulator: Emulator, node_id: int) -> None:
+        raise NotImplementedError
 
     def on_frame(self, frame: can.Message) -> None:
         raise NotImplementedError

@@ -9,6 +9,7 @@ interval with ``u`` constant, by classical Runge-Kutta on substeps no longer tha
 from __future__ import annotations
 
 import math
+from numpy.typing import ArrayLike
 from collections.abc import Callable, Sequence
 
 import numpy as np
@@ -39,8 +40,8 @@ class RegressorPlant:
         self,
         order: int,
         input_gain: float,
-        theta: Sequence[float],
-        regressor: Callable[[float, Sequence[float], float], Sequence[float]],
+        theta: ArrayLike,
+        regressor: Callable[[float, ArrayLike, float], Sequence[float]],
         max_step: float = 1e-3,
     ) -> None:
         if order < 1:
@@ -53,7 +54,7 @@ class RegressorPlant:
         self.regressor = regressor
         self.max_step = float(max_step)
 
-    def disturbance(self, t: float, x: Sequence[float], u: float) -> float:
+    def disturbance(self, t: float, x: ArrayLike, u: float) -> float:
         """``Delta = psi(t, x, u) theta``: the part of ``x_n'`` the model leaves to identification."""
         return float(np.dot(self.regressor(t, x, u), self.theta))
 

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import ast
 import math
+from numpy.typing import ArrayLike
 from collections.abc import Callable, Sequence
 from pieso_hil.errors import PiesoError
 
@@ -174,7 +175,7 @@ def _compile(body: ast.expr, field: str) -> Callable[..., object]:
 
 def compile_vector(
     texts: Sequence[object], order: int, field: str, *, with_input: bool = True
-) -> Callable[[float, Sequence[float], float], tuple[float, ...]]:
+) -> Callable[[float, ArrayLike, float], tuple[float, ...]]:
     """Compile formulas into ``f(t, x, u) -> tuple`` (one float per formula).
 
     ``x`` is indexable with ``order`` entries (``x1`` is ``x[0]``). Errors name ``field[i]``.
@@ -189,7 +190,7 @@ def compile_vector(
 
 def compile_scalar(
     text: object, order: int, field: str, *, with_input: bool = False
-) -> Callable[[float, Sequence[float], float], float]:
+) -> Callable[[float, ArrayLike, float], float]:
     """Compile one formula into ``f(t, x, u=0) -> float``; errors name ``field``."""
     variables = _variable_nodes(order, with_input)
     body = _Rebuilder(field, variables).build(_parse(text, field))

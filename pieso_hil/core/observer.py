@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import math
 from collections import OrderedDict
+from numpy.typing import ArrayLike
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Literal
@@ -26,7 +27,7 @@ from pieso_hil.errors import PiesoError
 
 __all__ = ["Regressor", "ObserverSettings", "PIESO", "ContinuousPIESO", "AdaptationLaw", "ObserverDiverged"]
 
-Regressor = Callable[[float, Sequence[float], float], Sequence[float]]
+Regressor = Callable[[float, ArrayLike, float], Sequence[float]]
 """``psi(t, x, u) -> k floats``: the regressor row, evaluated at the state estimate."""
 
 AdaptationLaw = Literal["gradient", "normalized"]

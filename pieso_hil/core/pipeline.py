@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import math
 from collections import deque
+from numpy.typing import ArrayLike
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any, Literal
@@ -114,7 +115,7 @@ class Identification:
         self.last_velocity = velocity
         self._window.append((t, 0.0, position, velocity, *self.observer._z[: self.observer.settings.order]))
 
-    def validation(self, regressor: Callable[[float, Sequence[float], float], Sequence[float]]) -> dict[str, Any]:
+    def validation(self, regressor: Callable[[float, ArrayLike, float], Sequence[float]]) -> dict[str, Any]:
         """Fit of the identified model over the recent window (paper, Fig. 12)."""
         rows = self._window.read()
         order = self.observer.settings.order

@@ -8,28 +8,28 @@ the mean, negative is worse).
 
 from __future__ import annotations
 
+from numpy.typing import ArrayLike
 from collections.abc import Callable, Sequence
 from typing import Any
 
 import numpy as np
 
-from sim.plant import RegressorPlant
-
+from pieso_hil.core.identified_model import IdentifiedModel
 from pieso_hil.core.metrics import fit_percent
 
 __all__ = ["validate_model"]
 
 
 def validate_model(
-    regressor: Callable[[float, Sequence[float], float], Sequence[float]],
+    regressor: Callable[[float, ArrayLike, float], Sequence[float]],
     order: int,
     input_gain: float,
-    theta_hat: Sequence[float],
+    theta_hat: ArrayLike,
     t: np.ndarray,
     u_held: np.ndarray,
     position: np.ndarray,
     velocity: np.ndarray | None,
-    x0: Sequence[float],
+    x0: ArrayLike,
 ) -> dict[str, Any]:
     """Simulate the identified model over the samples ``t`` and compare with the measurements.
 
@@ -38,7 +38,7 @@ def validate_model(
     """
     if len(t) < 3:
         return {"samples": int(len(t)), "velocity_fit_percent": None, "position_fit_percent": None}
-    model = RegressorPlant(order, input_gain, theta_hat, regressor, max_step=1e-3)
+    model = IdentifiedModel(regressor, order, input_gain, theta_hat)
     x = np.asarray(x0, dtype=float)
     simulated = np.empty((len(t), order))
     simulated[0] = x

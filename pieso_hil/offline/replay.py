@@ -83,10 +83,10 @@ class _Lines(io.StringIO):
         super().__init__(text)
         self.line = first_line - 1
 
-    def __iter__(self) -> _Lines:
+    def __iter__(self) -> _Lines:  # type: ignore[override]  # a text stream yields str lines
         return self
 
-    def __next__(self) -> str:
+    def __next__(self) -> str:  # type: ignore[override]
         line = super().__next__()
         self.line += 1
         return line
@@ -166,7 +166,7 @@ def replay_log(
     if not path.is_file():
         raise ReplayError(f"{path}: no such file")
     counts = ReplayCounts()
-    drive = drive_for(config, bus=_NoBus())
+    drive = drive_for(config, bus=_NoBus())  # type: ignore[arg-type]  # decodes only, never sends
     pipeline = build_pipeline(config)
     period = drive.sample_period
     begin, end = window
@@ -198,7 +198,7 @@ def replay_log(
                 continue
             pipeline.sent(drive.wire_value(command))
             continue
-        if not drive.codec.owns(message):
+        if not drive.owns(message):
             counts.foreign_frames += 1
             continue
         rejected = drive._counts["rejected"]

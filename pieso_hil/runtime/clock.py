@@ -205,7 +205,13 @@ def realtime(settings: RealtimeSettings) -> Iterator[list[str]]:
         gc.collect()
         gc.freeze()
         gc.disable()
-        undo.append(lambda: (gc.unfreeze(), gc.enable() if was_enabled else None))
+
+        def restore_collector() -> None:
+            gc.unfreeze()
+            if was_enabled:
+                gc.enable()
+
+        undo.append(restore_collector)
     for warning in warnings:
         log.warning(warning)
     try:

@@ -6,6 +6,7 @@ same config (the core stays free of config and I/O).
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from typing import Any
 
 import can
@@ -46,7 +47,8 @@ def build_pipeline(config: RunConfig) -> Pipeline:
 def drive_for(config: RunConfig, bus: can.BusABC | None = None) -> Drive:
     """The config's drive on its own bus (``bus`` None: opened from ``config.bus``) or on ``bus``."""
     drive = config.drive
-    return protocol(drive.protocol)(
+    driver: Callable[..., Drive] = protocol(drive.protocol)  # each class takes these keywords
+    return driver(
         dict(config.bus) if bus is None else None,
         bus=bus,
         node_id=drive.node_id,

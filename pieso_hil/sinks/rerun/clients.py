@@ -85,7 +85,7 @@ def _serve(arguments: list[str], path: Path, bind: str, web_port: int, grpc_port
     return EXIT_OK if return_code in (0, -15) else EXIT_FAILURE
 
 
-def add_commands(commands: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
+def add_commands(commands: argparse._SubParsersAction) -> None:
     """Register ``view``."""
     view = commands.add_parser("view", help="open a run's Rerun recording (runs/<id>/run.rrd)")
     view.add_argument("run", metavar="RUN", help="a run folder (with run.rrd) or an .rrd file")

@@ -7,7 +7,7 @@ use too; units are the run config's. Everything but :func:`blueprint` works with
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, Literal
 
 if TYPE_CHECKING:
     import rerun.blueprint as rrb
@@ -131,7 +131,7 @@ def blueprint(layout: Layout, live_window_s: float | None) -> "rrb.Blueprint":
     )
     timing = rrb.Vertical(view(layout.lateness.view, layout.lateness.path), view(layout.compute.view, layout.compute.path), name="loop")
     main = rrb.Horizontal(signals, evidence, timing, column_shares=[3, 3, 2], name=f"pieso-hil {layout.drive}")
-    collapsed = "collapsed"
+    collapsed: Literal["collapsed"] = "collapsed"
     # The timeline is named: a viewer that meets the static data first would otherwise settle on
     # `log_time`, which our columns do not have, and show empty plots. A live dashboard follows
     # the newest data and needs no time panel to read; a saved run keeps the panel for scrubbing.

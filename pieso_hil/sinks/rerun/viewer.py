@@ -28,7 +28,7 @@ def rerun_executable() -> Path:
     if override:
         return Path(override)
     try:
-        import rerun_cli
+        import rerun_cli  # type: ignore[import-untyped]
 
         bundled = Path(rerun_cli.__file__).parent / "rerun"
         if bundled.exists():

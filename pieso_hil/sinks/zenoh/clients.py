@@ -34,7 +34,7 @@ def _connection_options(parser: argparse.ArgumentParser, mode_help: str) -> None
     parser.add_argument("--connect", action="append", metavar="ENDPOINT", help="connect here instead (repeatable), e.g. tcp/127.0.0.1:7447")
 
 
-def add_commands(commands: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
+def add_commands(commands: argparse._SubParsersAction) -> None:
     """Register ``watch``, ``query`` and ``router``."""
     client_help = "used as a non-listening client of the endpoints it names"
 

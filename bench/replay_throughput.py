@@ -9,7 +9,7 @@ from typing import Any
 import can
 import numpy as np
 
-from drivers.pme1r import POSITION_SPAN, PME1RCodec, PME1RStatus
+from drivers.pme1r import wrapped, PME1RCodec, PME1RStatus
 from pieso_hil.config import RunConfig, load_config
 from pieso_hil.core.excitation import Excitation, ExcitationSettings
 from pieso_hil.offline.replay import replay_log
@@ -25,9 +25,9 @@ def write_log(path: Path, seconds: float, seed: int = 1) -> int:
     with can.Logger(str(path)) as writer:
         for j in range(samples):
             position, velocity = physics.measure()
-            wrapped = (position + POSITION_SPAN / 2) % POSITION_SPAN - POSITION_SPAN / 2
+            position_wrapped = wrapped(position)
             status = int(PME1RStatus.ENABLED)
-            feedback = codec.encode("PME1R_Feedback", {"Position": wrapped, "Velocity": max(-327.0, min(327.0, velocity)), "Counter": j % 256, "Status": status}, strict=False)
+            feedback = codec.encode("PME1R_Feedback", {"Position": position_wrapped, "Velocity": max(-327.0, min(327.0, velocity)), "Counter": j % 256, "Status": status}, strict=False)
             feedback.timestamp = j * 0.01
             writer.on_message_received(feedback)
             u = excitation.next(j * 0.01, position, velocity)

@@ -19,6 +19,7 @@ from drivers.errors import DecodeError, DriveError
 from drivers.dbc import DbcCodec, Signals
 
 __all__ = [
+    "wrapped",
     "DBC_PATH",
     "POSITION_SPAN",
     "PME1RCodec",
@@ -34,6 +35,11 @@ DBC_PATH = Path(__file__).with_name("pme1r.dbc")
 COUNTER_MODULO = 256
 #: The wrap span of the feedback position, rad (2^32 raw counts of 1e-5 rad).
 POSITION_SPAN = 2**32 * 1e-5
+
+
+def wrapped(position: float) -> float:
+    """``position`` (rad) as the feedback carries it: in [-POSITION_SPAN/2, POSITION_SPAN/2)."""
+    return (position + POSITION_SPAN / 2) % POSITION_SPAN - POSITION_SPAN / 2
 #: Samples the counter may run ahead of the reception times (stamp jitter, a sender catching up)
 #: before a frame is taken for a corrupted one: a random counter would otherwise be locked onto.
 MAX_COUNTER_LEAD = 8
@@ -220,7 +226,7 @@ class PME1RDrive(Drive):
             return True  # the first sample, or a repeated one (counted as such)
         if lead > MAX_COUNTER_LEAD:
             return False
-        step = (position_raw - self._last_position_raw + POSITION_SPAN / 2) % POSITION_SPAN - POSITION_SPAN / 2
+        step = wrapped(position_raw - self._last_position_raw)
         return abs(step) <= MAX_PLAUSIBLE_SPEED * advance * self.sample_period
 
     def _on_feedback(self, signals: Signals, received_at: float) -> None:
@@ -236,7 +242,7 @@ class PME1RDrive(Drive):
         if self._position_unwrapped is None:
             self._position_unwrapped = position_raw
         else:
-            step = (position_raw - self._last_position_raw + POSITION_SPAN / 2) % POSITION_SPAN - POSITION_SPAN / 2
+            step = wrapped(position_raw - self._last_position_raw)
             self._position_unwrapped += step
         self._last_position_raw = position_raw
         self._status = status

@@ -29,7 +29,7 @@ from drivers.base import clock_pair, host_time
 from drivers.errors import DecodeError
 from drivers.dbc import DbcCodec
 from drivers.odrive import AxisState, ControlMode, InputMode, ODriveCodec, ODriveDrive, ODriveError
-from drivers.pme1r import POSITION_SPAN, PME1RCodec, PME1RDrive, PME1RFault, PME1RRequest, PME1RState, PME1RStatus
+from drivers.pme1r import wrapped, PME1RCodec, PME1RDrive, PME1RFault, PME1RRequest, PME1RState, PME1RStatus
 from sim.config import EmulatorConfig
 from sim.faults import KNOBS, FaultCounts, FaultInjector
 from sim.pme1r import PME1RPhysics
@@ -487,8 +487,8 @@ class _PME1RPersonality(_Personality):
         if abs(velocity) > VELOCITY_FRAME_LIMIT:
             status |= PME1RStatus.VELOCITY_SATURATED
             velocity = math.copysign(VELOCITY_FRAME_LIMIT, velocity)
-        wrapped = (position + POSITION_SPAN / 2) % POSITION_SPAN - POSITION_SPAN / 2
-        signals = {"Position": wrapped, "Velocity": velocity, "Counter": index % 256, "Status": int(status)}
+        position_wrapped = wrapped(position)
+        signals = {"Position": position_wrapped, "Velocity": velocity, "Counter": index % 256, "Status": int(status)}
         return [self.codec.encode("PME1R_Feedback", signals, strict=False)]
 
     def invalid_feedback_frames(self, index: int, position: float, velocity: float, variant: int) -> list[can.Message]:

@@ -35,7 +35,6 @@ class ExcitationMonitor:
             raise ValueError(f"excitation window must be > 0 s, got {window_s}")
         self.window_s = float(window_s)
         self._sqrt_gamma = np.sqrt(np.asarray(gamma, dtype=float))
-        self._gamma = np.asarray(gamma, dtype=float)
         self._normalization = normalization  # (max_rate, floor) of the normalized law; None: the paper's
         k = len(gamma)
         self._information = np.zeros((k, k))

@@ -138,7 +138,6 @@ class PIESO:
         self._model: DiscreteObserverModel | None = None
         self._model_dt = -1.0
         self.frozen = False
-        self.midpoint = True
         self.steps = 0
         self.gaps = 0  # intervals longer than settings.max_interval_s
         self._adapt_from = -math.inf  # s: adaptation waits after a gap until the estimate settled
@@ -231,13 +230,12 @@ class PIESO:
         b_u = self._b * u
         psi[:] = self.regressor(self.t, z[:n], u)
         w[m] = b_u + float(psi @ theta)
-        if self.midpoint:
-            # psi theta_hat varies over the interval with t and x_hat: holding its start value would
-            # bias theta_hat by O(dt) (e.g. d dt / 2 relative for psi = [u, x2, 1]); the midpoint
-            # value makes the prediction second order in dt.
-            np.dot(model.half, w[: m + 1], out=self._z_next)
-            psi[:] = self.regressor(self.t + 0.5 * dt, self._z_next[:n], u)
-            w[m] = b_u + float(psi @ theta)
+        # psi theta_hat varies over the interval with t and x_hat: holding its start value would
+        # bias theta_hat by O(dt) (e.g. d dt / 2 relative for psi = [u, x2, 1]); the midpoint
+        # value makes the prediction second order in dt.
+        np.dot(model.half, w[: m + 1], out=self._z_next)
+        psi[:] = self.regressor(self.t + 0.5 * dt, self._z_next[:n], u)
+        w[m] = b_u + float(psi @ theta)
         w[m + 1] = y
         np.dot(model.stacked, w, out=self._z_next)
         if not math.isfinite(self._z_next[m - 1]):

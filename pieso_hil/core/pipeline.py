@@ -174,10 +174,6 @@ class Pipeline:
         self._t0: float | None = None
         self._last_counter = 0
 
-    @property
-    def started(self) -> bool:
-        return self._t0 is not None
-
     def observe(self, t: float, position: float, velocity: float, dt: float | None) -> None:
         """Take a new sample at drive time ``t`` (s); ``dt`` None (or the first call) starts the run."""
         if self._t0 is None or dt is None:

@@ -21,6 +21,7 @@ from typing import Any
 
 import yaml
 from pieso_hil.errors import PiesoError
+from pieso_hil.jsonsafe import plain
 
 __all__ = ["write_atomic", "write_json", "write_yaml", "yaml_text", "new_run_dir", "versions", "ResultsError"]
 
@@ -45,7 +46,7 @@ def write_atomic(path: Path, text: str) -> None:
 
 
 def write_json(path: Path, document: Any) -> None:
-    write_atomic(path, json.dumps(document, indent=1, allow_nan=False, default=_plain) + "\n")
+    write_atomic(path, json.dumps(plain(document), indent=1, allow_nan=False) + "\n")
 
 
 _Dumper = getattr(yaml, "CSafeDumper", yaml.SafeDumper)  # libyaml: ~10x faster, less time holding the GIL
@@ -53,31 +54,11 @@ _Dumper = getattr(yaml, "CSafeDumper", yaml.SafeDumper)  # libyaml: ~10x faster,
 
 def yaml_text(document: Any) -> str:
     """``document`` as identified.yaml holds it."""
-    return yaml.dump(_plain_tree(document), Dumper=_Dumper, sort_keys=False, allow_unicode=True)
+    return yaml.dump(plain(document), Dumper=_Dumper, sort_keys=False, allow_unicode=True)
 
 
 def write_yaml(path: Path, document: Any) -> None:
     write_atomic(path, yaml_text(document))
-
-
-def _plain(value: Any) -> Any:
-    if hasattr(value, "tolist"):
-        return value.tolist()
-    if hasattr(value, "item"):
-        return value.item()
-    raise TypeError(f"cannot serialise {type(value).__name__}")
-
-
-def _plain_tree(value: Any) -> Any:
-    if isinstance(value, dict):
-        return {str(k): _plain_tree(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [_plain_tree(v) for v in value]
-    if isinstance(value, float) and value != value:
-        return None
-    if hasattr(value, "tolist"):
-        return _plain_tree(value.tolist())
-    return value
 
 
 def new_run_dir(root: Path, drive: str) -> Path:

@@ -14,6 +14,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 from pieso_hil.errors import PiesoError
+from pieso_hil.jsonsafe import plain
 
 __all__ = [
     "SCHEMA",
@@ -67,24 +68,9 @@ def control_key(drive: str, command: str) -> str:
     return f"pieso/{drive}/control/{command}"
 
 
-def _plain(value: Any) -> Any:
-    """JSON-safe data: numpy scalars and arrays to Python, non-finite floats to None."""
-    if isinstance(value, float):
-        return value if math.isfinite(value) else None
-    if isinstance(value, (str, int, bool)) or value is None:
-        return value
-    if isinstance(value, dict):
-        return {str(k): _plain(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [_plain(v) for v in value]
-    if hasattr(value, "tolist"):  # numpy arrays and scalars
-        return _plain(value.tolist())
-    return str(value)
-
-
 def to_json(document: dict[str, Any]) -> str:
     """Compact, standard JSON (no NaN: non-finite numbers become null)."""
-    return json.dumps(_plain(document), separators=(",", ":"), allow_nan=False)
+    return json.dumps(plain(document), separators=(",", ":"), allow_nan=False)
 
 
 def check_endpoint(endpoint: str, listen: bool) -> str:

@@ -7,7 +7,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import platform
 import subprocess
 import sys
@@ -21,17 +20,6 @@ from pieso_hil.runtime.results import versions, write_json
 from . import observer_cost, paper, peers, replay_throughput, timing
 
 RESULTS = Path(__file__).with_name("results.json")
-
-
-def _finite(value: Any) -> Any:
-    """JSON has no inf or NaN: a diverged figure is written as null."""
-    if isinstance(value, float) and not math.isfinite(value):
-        return None
-    if isinstance(value, dict):
-        return {k: _finite(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [_finite(v) for v in value]
-    return value
 
 
 def _isolated(module: str, **kwargs: Any) -> Any:
@@ -76,7 +64,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     results["memory"] = _isolated("memory", seconds=10.0 if quick else 600.0)
     results["scale"] = _isolated("scale", drive_counts=(1, 2) if quick else (1, 4, 16, 32), seconds=1.0 if quick else 30.0)
     args.out.parent.mkdir(parents=True, exist_ok=True)
-    write_json(args.out, _finite(results))
+    write_json(args.out, results)  # non-finite figures (a diverged run) as null
     print(f"figures: {args.out}")
     return results
 

@@ -204,14 +204,14 @@ def test_a_worker_that_falls_behind_drops_the_oldest_and_counts_it(tmp_path: Pat
     sink = RerunSink(RerunSinkConfig(save=True, queue_capacity=8, file_batch_s=0.01), service)
     sink.open()
     entered, release = threading.Event(), threading.Event()
-    send = sink._send
+    send = sink._columns
 
-    def blocked_send(*args: Any) -> None:  # holds the worker inside its first batch
+    def blocked_send(*args: Any) -> Any:  # holds the worker inside its first batch
         entered.set()
         release.wait(30)
-        send(*args)
+        return send(*args)
 
-    sink._send = blocked_send  # type: ignore[method-assign]
+    sink._columns = blocked_send  # type: ignore[method-assign]
     stats = service.clock.stats
 
     def tick(k: int) -> None:  # what the loop does: offer, then account the tick
@@ -240,3 +240,80 @@ def test_a_worker_that_falls_behind_drops_the_oldest_and_counts_it(tmp_path: Pat
     assert sorted(compute) == sorted({k - 1 for k in kept if k > 0} | {60})
     assert all(compute[k] == pytest.approx((1e-4 + 1e-6 * k) * 1e6, rel=1e-12) for k in compute)
     assert columns["drive/fake/verdict"]["StateChange:state"] == [["warming up"], ["settling"]]
+
+
+# -- a stop never waits on a viewer -----------------------------------------------------------
+
+
+def _ticks_run(run_dir_root: Path) -> int:
+    """The loop's ticks in the run.json the service rewrites every second (0 before the first)."""
+    try:
+        (run_dir,) = run_dir_root.iterdir()
+        return int(json.loads((run_dir / "run.json").read_text())["loop"]["ticks_run"])
+    except (ValueError, OSError, KeyError):  # not there yet, or caught between two writes
+        return 0
+
+
+@pytest.mark.parametrize("viewer", ["stalled", "killed", "never connected"])
+def test_a_stop_never_waits_on_a_viewer_and_the_file_is_complete(tmp_path: Path, viewer: str) -> None:
+    """SIGINT with a live viewer that is stopped (SIGSTOP), gone, or was never there: the run ends
+    with its results, run.rrd holds every tick, and what the viewer missed is counted, not an error."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    from pieso_hil.sinks.rerun.viewer import free_port, start_viewer, stop_viewer, wait_for_port
+
+    from .conftest import REPO
+    from .emulator_helpers import wait_until
+
+    port = free_port()
+    receiver = None
+    if viewer != "never connected":  # a web viewer's gRPC server: what `connect` streams to
+        receiver = start_viewer(["--serve-web", "--bind", "127.0.0.1", "--port", str(port), "--web-viewer-port", str(free_port())])
+        wait_for_port("127.0.0.1", port, 60, receiver)
+    config = write_config(tmp_path, f"rr-test-stop-{viewer.split()[0]}", {"stop_timeout_s": 0.5}, slow_machine=True)
+    runs = tmp_path / "runs"
+    url = f"rerun+http://127.0.0.1:{port}/proxy"
+    command = [sys.executable, "-m", "pieso_hil", "run", str(config), "--duration", "300", "--out", str(runs), "--rerun", "save", "--rerun", f"connect={url}"]
+    env = {**os.environ, "PYTHONUNBUFFERED": "1", "CI": "1"}
+    process = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, cwd=REPO, env=env, start_new_session=True)
+    try:
+        wait_until(lambda: _ticks_run(runs) >= 100, 120, 0.1, what="the loop's first second")
+        if receiver is not None and viewer == "stalled":
+            os.kill(receiver.pid, signal.SIGSTOP)
+        elif receiver is not None:
+            receiver.kill()
+            receiver.wait(30)
+        stalled_at = _ticks_run(runs)
+        wait_until(lambda: _ticks_run(runs) >= stalled_at + 300, 120, 0.1, what="3 s more of the loop")
+        signalled = time.monotonic()
+        os.killpg(process.pid, signal.SIGINT)
+        code = process.wait(60)
+        exited_s = time.monotonic() - signalled
+    finally:
+        if process.poll() is None:
+            os.killpg(process.pid, signal.SIGKILL)
+            process.wait(30)
+        if receiver is not None:
+            if viewer == "stalled":
+                os.kill(receiver.pid, signal.SIGCONT)
+            stop_viewer(receiver)
+    output = process.stdout.read().decode(errors="replace") if process.stdout else ""
+    assert code == 130, output[-3000:]
+    (run_dir,) = runs.iterdir()
+    run = json.loads((run_dir / "run.json").read_text())
+    assert run["commands"]["zero_sent_at_stop"] is True, "the motor was zeroed and disabled"
+    sink = run["sinks"]["rerun"]
+    assert (sink["errors"], sink["dropped"]) == (0, 0), sink
+    live = sink["live"]
+    print(f"{viewer}: exited {exited_s:.2f} s after SIGINT, the sink's stop {sink['stop_s']:.2f} s, live {live}")
+    # the viewer's losses are counted: the last flush was not confirmed
+    assert live["flushed"] is not True, live
+    assert live["rows_sent"] + live["rows_dropped"] == sink["live_rows"], live
+    columns, _ = read_recording(run_dir / "run.rrd")
+    ticks = run["loop"]["ticks_run"]
+    assert sink["offered"] == ticks and len(columns["drive/pme1r-demo/position"]["tick"]) == ticks
+    assert columns["loop/compute"]["tick"] == columns["loop/lateness"]["tick"], "the last compute row is in the file"

@@ -45,8 +45,21 @@ class RerunSinkConfig(BaseModel):
     server_memory_limit: str = Field("512MiB", description="serve/spawn: data a gRPC server buffers for late viewers")
     viewer_memory_limit: str = Field("1GiB", description="spawn and `pieso-hil view`: the viewer drops the oldest data beyond this")
     live_window_s: Annotated[float, Field(gt=0, le=86400)] = Field(30.0, description="live views follow the last this many s")
-    flush_interval_s: Annotated[float, Field(gt=0, le=5)] = Field(0.1, description="the worker sends a batch to live viewers this often")
-    file_batch_s: Annotated[float, Field(gt=0, le=60)] = Field(1.0, description="ticks go to run.rrd in batches this long (fewer, larger chunks)")
+    batch_period_s: Annotated[float, Field(gt=0, le=5)] = Field(
+        0.25, description="live viewers get one chunk per entity this often (a viewer pays per chunk)"
+    )
+    live_rate_hz: Annotated[float, Field(gt=0, le=10_000)] | None = Field(
+        None, description="thin what live viewers get to about this rate (every k-th tick); run.rrd keeps every tick"
+    )
+    file_batch_s: Annotated[float, Field(gt=0, le=60)] = Field(
+        5.0, description="ticks go to run.rrd in chunks this long (fewer, larger chunks)"
+    )
+    stop_timeout_s: Annotated[float, Field(gt=0, le=10)] = Field(
+        0.5, description="at stop, live viewers get this long to take the rest; then it is counted as not delivered"
+    )
+    live_queue_batches: Annotated[int, Field(ge=1, le=100_000)] = Field(
+        240, description="batches held for a lagging viewer (60 s at 0.25 s); beyond, the oldest are dropped and counted"
+    )
     queue_capacity: Annotated[int, Field(ge=2, le=1_000_000)] = Field(4096, description="ticks held for the worker (41 s at 100 Hz); beyond, the oldest are dropped and counted")
     viewer_start_timeout_s: Annotated[float, Field(gt=0, le=120)] = Field(20.0, description="wait this long for a started viewer's port")
 

@@ -2,10 +2,12 @@
 
 The loop's cost is :meth:`RerunSink.offer`: a few attribute reads and one append to the bounded
 hand-off of :class:`~pieso_hil.sinks.base.QueuedSink` (drop-oldest, counted). Its worker wakes
-every ``flush_interval_s``, takes what arrived and sends each entity's batch with one
-``send_columns`` call per stream. The file and the live
-viewers get separate streams of the same recording id, so the file's blueprint shows the whole
-run while the live one follows the last ``live_window_s``.
+every ``batch_period_s`` and takes what arrived: one ``send_columns`` chunk per entity goes to
+the live viewers (thinned to ``live_rate_hz`` if set) through :class:`~.live.LiveFeed`, whose
+own thread is the only one that can block on a viewer; run.rrd gets every tick in chunks of
+``file_batch_s``. The file and the live viewers get separate streams of the same recording id,
+so the file never waits on a viewer, and its blueprint shows the whole run while the live one
+follows the last ``live_window_s``.
 """
 
 from __future__ import annotations
@@ -13,6 +15,7 @@ from __future__ import annotations
 import subprocess
 import time
 import uuid
+from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -22,6 +25,7 @@ from pieso_hil.sinks.rerun.layout import TICK, TIME, Layout, blueprint, layout_f
 from pieso_hil.sinks.rerun.viewer import RerunViewerError, free_port, has_display, start_viewer, stop_viewer, wait_for_port, web_viewer_url
 from pieso_hil.sinks.base import QueuedSink
 from pieso_hil.sinks.rerun.config import RerunSinkConfig
+from pieso_hil.sinks.rerun.live import LiveBatch, LiveFeed
 
 if TYPE_CHECKING:
     import rerun as rr
@@ -52,17 +56,21 @@ class RerunSink(QueuedSink[Item]):
 
     def __init__(self, config: RerunSinkConfig, service: Any) -> None:
         # one poll hands the worker everything that arrived since the last
-        super().__init__(capacity=config.queue_capacity, batch=config.queue_capacity, poll_s=config.flush_interval_s)
+        super().__init__(capacity=config.queue_capacity, batch=config.queue_capacity, poll_s=config.batch_period_s)
         self.config = config
         self.service = service
         self._loop_stats = service.clock.stats
         self._previous: tuple[int, float] | None = None
         self._file: rr.RecordingStream | None = None
-        self._live: list[rr.RecordingStream] = []
+        self._feed: LiveFeed | None = None
         self._file_pending: list[Item] = []
         self._file_state: dict[str, Any] = {}
         self._live_state: dict[str, Any] = {}
-        self._file_batch = max(1, int(round(config.file_batch_s * service.config.loop.rate_hz)))
+        rate_hz = service.config.loop.rate_hz
+        self._file_batch = max(1, int(round(config.file_batch_s * rate_hz)))
+        # live viewers get every k-th tick (by tick number, so the thinning does not drift)
+        self._live_every = 1 if config.live_rate_hz is None else max(1, int(round(rate_hz / config.live_rate_hz)))
+        self.loop_started_unix_s: float | None = None  # wall clock of tick 0, for lag figures
         self._web: subprocess.Popen[bytes] | None = None
         self._true: np.ndarray | None = None
         self.layout: Layout | None = None
@@ -74,6 +82,9 @@ class RerunSink(QueuedSink[Item]):
         self.compute_rows = 0
         self.verdict_rows = 0
         self.file_rows = 0
+        self.file_chunks = 0
+        self.live_rows = 0
+        self.stop_s: float | None = None  # how long the final flush took
 
     # -- set-up (before the loop) ------------------------------------------------------------
     def open(self) -> None:
@@ -103,9 +114,11 @@ class RerunSink(QueuedSink[Item]):
             stream.set_sinks(*self._live_sinks(rr), default_blueprint=live)
             # A viewer that remembers an older layout for this application gets ours at once.
             stream.send_blueprint(live, make_active=True, make_default=True)
-            self._live.append(stream)
-        for stream in self._streams:
             self._log_static(rr, stream, recording_id)
+            self._feed = LiveFeed(stream, config.live_queue_batches)
+            self._feed.start()
+        if self._file is not None:
+            self._log_static(rr, self._file, recording_id)
         if self.url is not None:
             print(f"rerun: web viewer at {self.url}", flush=True)
         super().open()
@@ -149,14 +162,21 @@ class RerunSink(QueuedSink[Item]):
     def offer(self, item: "TickRecord") -> None:  # type: ignore[override]
         """Queue one tick, with the compute time of the tick before (known only once that tick ended)."""
         compute = self._loop_stats.last_compute_s()
+        if self._previous is None:
+            self.loop_started_unix_s = time.time() - item.loop_time_s
         super().offer((item, compute, self._previous))
         self._previous = (item.tick, item.loop_time_s)
 
     # -- the worker ----------------------------------------------------------------------------
     def handle(self, items: list[Item]) -> None:
-        """Send a batch to the live viewers now; the file gets it in batches of ``file_batch_s``."""
-        if self._live:
-            self._send(items, self._live, self._live_state)
+        """One batch to the live viewers now (thinned); the file gets every tick per ``file_batch_s``."""
+        if self._feed is not None:
+            every = self._live_every
+            live = items if every == 1 else [i for i in items if i[0].tick % every == 0]
+            if live:
+                columns = self._columns(live, self._live_state, verdicts=items)
+                self._feed.put(LiveBatch(columns.sends, len(live)))
+                self.live_rows += len(live)
         if self._file is not None:
             self._file_pending.extend(items)
             if len(self._file_pending) >= self._file_batch:
@@ -165,11 +185,20 @@ class RerunSink(QueuedSink[Item]):
     def _flush_file(self) -> None:
         items, self._file_pending = self._file_pending, []
         if items and self._file is not None:
-            self._send(items, [self._file], self._file_state)
+            columns = self._columns(items, self._file_state, items)
+            for path, index, column in columns.sends:
+                self._file.send_columns(path, index, column)
+                time.sleep(0)  # hand the GIL to the loop thread between calls
+            self.batches += 1
+            self.file_chunks += len(columns.sends)
             self.file_rows += len(items)
+            self.rows += len(items)
+            self.compute_rows += columns.compute_rows
+            self.verdict_rows += columns.verdict_rows
 
-    def _send(self, items: list[Item], streams: list[Any], state: dict[str, Any]) -> None:
-        """One ``send_columns`` per entity and stream; ``state`` remembers the last verdict sent."""
+    def _columns(self, items: list[Item], state: dict[str, Any], verdicts: list[Item]) -> "_Columns":
+        """One ``send_columns`` per entity for ``items``; verdict changes from ``verdicts`` (every
+        tick, so a thinned stream misses none); ``state`` remembers the last verdict sent."""
         import rerun as rr
 
         layout = self.layout
@@ -193,37 +222,34 @@ class RerunSink(QueuedSink[Item]):
             for i, series in enumerate(layout.theta_true):
                 values[series.path] = np.full(n, self._true[i])
         indexes = _indexes(rr, [r.tick for r in records], [r.loop_time_s for r in records])
-        batches = [(path, indexes, rr.Scalars.columns(scalars=column)) for path, column in values.items()]
+        sends = [(path, indexes, rr.Scalars.columns(scalars=column)) for path, column in values.items()]
 
         # the compute time of a tick arrives with the next one
         earlier = [(prev, c) for _, c, prev in items if c is not None and prev is not None]
         if earlier:
             compute_index = _indexes(rr, [p[0] for p, _ in earlier], [p[1] for p, _ in earlier])
-            batches.append((layout.compute.path, compute_index, rr.Scalars.columns(scalars=np.array([c for _, c in earlier]) * 1e6)))
+            compute = rr.Scalars.columns(scalars=np.array([c for _, c in earlier]) * 1e6)
+            sends.append((layout.compute.path, compute_index, compute))
         changes = []
-        for record, snap in zip(records, snaps):
-            if snap.verdict != state.get("verdict"):
-                changes.append((record.tick, record.loop_time_s, snap.verdict))
-                state["verdict"] = snap.verdict
+        for record in (item[0] for item in verdicts):
+            if record.snapshot.verdict != state.get("verdict"):
+                changes.append((record.tick, record.loop_time_s, record.snapshot.verdict))
+                state["verdict"] = record.snapshot.verdict
         if changes:
             verdict_index = _indexes(rr, [c[0] for c in changes], [c[1] for c in changes])
-            batches.append((layout.verdict, verdict_index, rr.StateChange.columns(state=[c[2] for c in changes])))
-        for stream in streams:
-            for path, index, column in batches:
-                stream.send_columns(path, index, column)
-                # Hand the GIL to the loop thread between calls instead of after the 5 ms switch interval.
-                time.sleep(0)
-        self.batches += 1
-        if state is self._file_state or self._file is None:
-            self.rows += n
-            self.compute_rows += len(earlier)
-            self.verdict_rows += len(changes)
+            sends.append((layout.verdict, verdict_index, rr.StateChange.columns(state=[c[2] for c in changes])))
+        return _Columns(sends, len(earlier), len(changes))
 
     # -- after the loop ------------------------------------------------------------------------
     def finish(self) -> None:
-        """Send the file's last batch and the last tick's compute time; flush and close every stream."""
+        """Write the file's last chunks and close it; give live viewers ``stop_timeout_s`` for the rest.
+
+        The file is complete whatever a viewer does; what a viewer did not get is counted in
+        :meth:`stats` (``live``), not as an error of the run.
+        """
         import rerun as rr
 
+        started = time.monotonic()
         try:
             self._flush_file()
         except Exception as error:  # as in the worker: count it, never raise into the service
@@ -235,36 +261,53 @@ class RerunSink(QueuedSink[Item]):
         if self._previous is not None and self.layout is not None and stats.ticks_run == self.offered:
             last = stats.last_compute_s() or 0.0
             tick, time_s = self._previous
-            for stream in self._streams:
-                stream.send_columns(self.layout.compute.path, _indexes(rr, [tick], [time_s]), rr.Scalars.columns(scalars=[last * 1e6]))
+            index, column = _indexes(rr, [tick], [time_s]), rr.Scalars.columns(scalars=[last * 1e6])
+            if self._file is not None:
+                self._file.send_columns(self.layout.compute.path, index, column)
+            if self._feed is not None:
+                self._feed.put(LiveBatch([(self.layout.compute.path, index, column)], 0))
             self.compute_rows += 1
-        for stream in self._streams:
+        if self._file is not None:
             try:
-                stream.flush(timeout_sec=10.0)
-            except Exception as error:  # a viewer that went away must not keep the results from being written
-                self.errors += 1  # counted: what was meant for that viewer is lost
+                self._file.flush(timeout_sec=10.0)  # a local file: only a stuck disk takes long
+            except Exception as error:
+                self.errors += 1
                 self.last_error = f"flush: {type(error).__name__}: {error}"
-        for stream in self._streams:
-            stream.disconnect()
+            self._file.disconnect()
+        if self._feed is not None and not self._feed.close(self.config.stop_timeout_s):
+            # rerun's exit hook would wait on the blocked stream again (~20 s); the file is closed
+            rr.unregister_shutdown()
         if self._web is not None:
-            stop_viewer(self._web)
-
-    @property
-    def _streams(self) -> list[Any]:
-        return ([self._file] if self._file is not None else []) + self._live
+            stop_viewer(self._web, timeout_s=1.0)
+        self.stop_s = time.monotonic() - started
 
     def stats(self) -> dict[str, Any]:
         return super().stats() | {
             "modes": self.config.modes,
-            "rows_per_entity": self.rows,
+            "rows_per_entity": self.rows if self._file is not None else self.live_rows,
             "compute_rows": self.compute_rows,
             "verdict_rows": self.verdict_rows,
             "file_rows": self.file_rows,
+            "file_chunks": self.file_chunks,
             "batches": self.batches,
+            "live_rows": self.live_rows,
+            "live_every": self._live_every,
+            "live": None if self._feed is None else self._feed.stats(),
+            "stop_s": self.stop_s,
+            "loop_started_unix_s": self.loop_started_unix_s,
             "file": None if self.path is None else str(self.path),
             "url": self.url,
             "grpc_url": self.grpc_url,
         }
+
+
+@dataclass(frozen=True)
+class _Columns:
+    """What :meth:`RerunSink._columns` built: the sends, and the compute and verdict rows among them."""
+
+    sends: list[tuple[str, list[Any], Any]]
+    compute_rows: int
+    verdict_rows: int
 
 
 def _indexes(rr: Any, ticks: list[int], times: list[float]) -> list[Any]:

@@ -64,10 +64,13 @@ class RerunSink(QueuedSink[Item]):
         self._file: rr.RecordingStream | None = None
         self._feed: LiveFeed | None = None
         self._file_pending: list[Item] = []
+        self._live_pending: list[Item] = []  # every tick of the batch being gathered
         self._file_state: dict[str, Any] = {}
         self._live_state: dict[str, Any] = {}
         rate_hz = service.config.loop.rate_hz
         self._file_batch = max(1, int(round(config.file_batch_s * rate_hz)))
+        # by the ticks' count, not by what one wake-up found (a late worker found ~3 ticks)
+        self._live_batch = max(1, int(round(config.batch_period_s * rate_hz)))
         # live viewers get every k-th tick (by tick number, so the thinning does not drift)
         self._live_every = 1 if config.live_rate_hz is None else max(1, int(round(rate_hz / config.live_rate_hz)))
         self.loop_started_unix_s: float | None = None  # wall clock of tick 0, for lag figures
@@ -171,16 +174,22 @@ class RerunSink(QueuedSink[Item]):
     def handle(self, items: list[Item]) -> None:
         """One batch to the live viewers now (thinned); the file gets every tick per ``file_batch_s``."""
         if self._feed is not None:
-            every = self._live_every
-            live = items if every == 1 else [i for i in items if i[0].tick % every == 0]
-            if live:
-                columns = self._columns(live, self._live_state, verdicts=items)
-                self._feed.put(LiveBatch(columns.sends, len(live)))
-                self.live_rows += len(live)
+            self._live_pending.extend(items)
+            if len(self._live_pending) >= self._live_batch:
+                self._flush_live()
         if self._file is not None:
             self._file_pending.extend(items)
             if len(self._file_pending) >= self._file_batch:
                 self._flush_file()
+
+    def _flush_live(self) -> None:
+        items, self._live_pending = self._live_pending, []
+        every = self._live_every
+        live = items if every == 1 else [i for i in items if i[0].tick % every == 0]
+        if live and self._feed is not None:
+            columns = self._columns(live, self._live_state, verdicts=items)
+            self._feed.put(LiveBatch(columns.sends, len(live)))
+            self.live_rows += len(live)
 
     def _flush_file(self) -> None:
         items, self._file_pending = self._file_pending, []
@@ -251,6 +260,7 @@ class RerunSink(QueuedSink[Item]):
 
         started = time.monotonic()
         try:
+            self._flush_live()
             self._flush_file()
         except Exception as error:  # as in the worker: count it, never raise into the service
             self.errors += 1

@@ -8,6 +8,7 @@ import logging
 import sys
 from collections.abc import Sequence
 from pathlib import Path
+from typing import Any
 
 from pieso_hil.errors import ConfigError
 from pieso_hil.exit_codes import ExitCode
@@ -157,20 +158,33 @@ def _replay(args: argparse.Namespace) -> int:
     except ValidationError as error:
         raise ConfigError(format_validation_error(error, RunConfig, str(config_path))) from None
     window = (args.start, args.stop)
+    out_root = Path(args.out or config.results.dir)
+    try:
+        dashboard, run_dir = _replay_dashboard(args.rerun, config, out_root)
+    except (ResultsError, OSError) as error:
+        print(f"pieso-hil: {error}", file=sys.stderr)
+        return ExitCode.RESULTS
+    from pieso_hil.sinks.rerun.viewer import RerunViewerError
+    on_sample = dashboard.sample if dashboard is not None else None
     try:
         if source.suffix.lower() == ".csv" and _is_sample_csv(source):
-            result = replay_csv(source, config, window=window, on_error=args.on_error)
+            result = replay_csv(source, config, window=window, on_error=args.on_error, on_sample=on_sample)
         else:
-            result = replay_log(source, config, window=window, on_error=args.on_error)
+            result = replay_log(source, config, window=window, on_error=args.on_error, on_sample=on_sample)
     except ReplayError as error:
         print(f"pieso-hil: replay stopped: {error}", file=sys.stderr)
         return ExitCode.FAILURE
+    except RerunViewerError as error:  # the dashboard's viewer did not start
+        print(f"pieso-hil: replay: rerun: {error}", file=sys.stderr)
+        return ExitCode.FAILURE
+    finally:
+        sinks = {"rerun": dashboard.close()} if dashboard is not None else None
     counts = result.counts
     if counts.processed == 0:
         print(f"pieso-hil: replay: {source} holds no sample of drive {config.drive.name} ({config.drive.protocol}, node {config.drive.node_id})", file=sys.stderr)
         return ExitCode.FAILURE
     try:
-        run_dir = write_replay_results(result, Path(args.out or config.results.dir))
+        run_dir = write_replay_results(result, out_root, run_dir=run_dir, sinks=sinks)
     except (ResultsError, OSError) as error:
         print(f"pieso-hil: {error}", file=sys.stderr)
         return ExitCode.RESULTS
@@ -182,6 +196,22 @@ def _replay(args: argparse.Namespace) -> int:
         print(f"  skipped {counts.damaged} damaged lines or frames; the first: {counts.errors[0] if counts.errors else ''}")
     print(f"  results: {run_dir}")
     return ExitCode.OK
+
+
+def _replay_dashboard(modes: list[str] | None, config: Any, out_root: Path) -> tuple[Any, Path | None]:
+    """The replay's Rerun dashboard for ``--rerun MODE`` and the run folder its run.rrd goes in."""
+    if not modes:
+        return None, None
+    from pieso_hil.offline.dashboard import ReplayDashboard
+    from pieso_hil.runtime.results import new_run_dir
+    from pieso_hil.sinks.rerun.config import RerunSinkConfig
+
+    try:
+        rerun = RerunSinkConfig.from_cli(modes, config.sinks.rerun)
+    except ValueError as error:
+        raise ConfigError(f"--rerun: {error}") from None
+    run_dir = new_run_dir(out_root, f"{config.drive.name}-replay")
+    return ReplayDashboard(rerun, config, run_dir), run_dir
 
 
 def _is_sample_csv(path: Path) -> bool:
@@ -224,6 +254,9 @@ def build_parser() -> argparse.ArgumentParser:
     replay.add_argument("--to", dest="stop", type=float, help="stop at this many seconds after the first frame")
     replay.add_argument("--set", action="append", metavar="KEY=VALUE", help="override a config value, e.g. observer.bandwidth=20 (repeatable)")
     replay.add_argument("--on-error", choices=("skip", "stop"), default="skip", help="damaged lines: skip and count them, or stop (default skip)")
+    replay.add_argument(
+        "--rerun", action="append", metavar="MODE", help="the run's Rerun dashboard for the replay: save | serve | connect=URL | spawn (repeatable)"
+    )
     replay.set_defaults(handler=_replay)
     for module in EXTENSIONS:
         importlib.import_module(module).add_commands(commands)

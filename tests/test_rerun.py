@@ -177,6 +177,23 @@ def test_the_recording_of_an_emulator_run_matches_its_results(tmp_path: Path) ->
         assert np.percentile(lateness, 99) == pytest.approx(loop["lateness_p99_us"], rel=1e-9)
         assert columns["loop/compute"]["tick"] == columns["loop/lateness"]["tick"]
 
+    # its replay draws the same dashboard: the same entities (no emulator, so no true values),
+    # one row per processed sample, the replay's final estimates
+    replayed = run_cli("replay", str(run_dir / "can.log"), "--out", str(tmp_path / "replays"), "--rerun", "save", timeout=300)
+    assert replayed.returncode == 0, replayed.stderr
+    (replay_dir,) = (tmp_path / "replays").iterdir()
+    replay_run = json.loads((replay_dir / "run.json").read_text())
+    replay_sink, processed = replay_run["sinks"]["rerun"], replay_run["samples"]["processed"]
+    assert (replay_sink["errors"], replay_sink["dropped"], replay_sink["rows_per_entity"]) == (0, 0, processed)
+    replay_columns, replay_reader = read_recording(replay_dir / "run.rrd")
+    replay_layout = layout_for("pme1r-demo", names, [identified["parameters"][n]["unit"] for n in names], "V", 2, False)
+    assert blueprint_queries(replay_reader) == set(replay_layout.entity_paths())
+    for series in replay_layout.scalar_series():
+        assert len(replay_columns[series.path]["Scalars:scalars"]) == processed, series.path
+    replay_identified = yaml.safe_load((replay_dir / "identified.yaml").read_text())
+    for name in names:
+        assert replay_columns[f"{root}/theta/{name}"]["Scalars:scalars"][-1] == [replay_identified["parameters"][name]["value"]]
+
 
 # -- drops ------------------------------------------------------------------------------------
 

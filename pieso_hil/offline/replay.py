@@ -18,7 +18,7 @@ import csv
 import io
 import math
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
@@ -35,6 +35,8 @@ from pieso_hil.errors import PiesoError
 __all__ = ["ReplayError", "ReplayResult", "replay_log", "replay_csv", "write_replay_results", "LINE_FORMATS"]
 
 OnError = Literal["skip", "stop"]
+#: called after each processed sample with the pipeline and what the sample took (s)
+OnSample = Callable[[Any, float], None]
 MAX_REPORTED_ERRORS = 20
 MAX_DAMAGED = 10_000
 
@@ -160,6 +162,7 @@ def replay_log(
     *,
     window: tuple[float | None, float | None] = (None, None),
     on_error: OnError = "skip",
+    on_sample: OnSample | None = None,
 ) -> ReplayResult:
     """Identify from a CAN log with the run config's drive and pipeline (``window``: s from the first frame)."""
     path = Path(path)
@@ -210,6 +213,7 @@ def replay_log(
             counts.feedback_samples += 1
             if begin is not None and elapsed < begin:
                 continue
+            before = time.perf_counter()
             use = pipeline.take_sample(sample.sample_time, sample.position, sample.velocity, sample.counter, period, drive.enabled_sample(sample))
             if use == "not advanced":
                 counts.non_positive_dt += 1
@@ -218,6 +222,8 @@ def replay_log(
             counts.processed += 1
             times.append(sample.sample_time)
             thetas.append(observer.theta_hat)
+            if on_sample is not None:
+                on_sample(pipeline, time.perf_counter() - before)
     counts.lost_samples, counts.repeated_samples = drive._counts["lost"], drive._counts["repeated"]
     wall = time.perf_counter() - started
     k = observer.settings.parameter_count
@@ -233,6 +239,7 @@ def replay_csv(
     *,
     window: tuple[float | None, float | None] = (None, None),
     on_error: OnError = "skip",
+    on_sample: OnSample | None = None,
 ) -> ReplayResult:
     """Identify from a CSV of samples: ``t`` (s), ``u`` (held from this sample to the next, the
     drive's input unit), ``position`` (rad) and optionally ``velocity`` (rad/s), with a header row."""
@@ -278,6 +285,7 @@ def replay_csv(
                 _damaged(counts, on_error, f"{path}:{line}", f"t = {t} does not increase (previous {last_t})")
                 continue
             counts.feedback_samples += 1
+            before = time.perf_counter()
             pipeline.sent(held)
             pipeline.observe(t, position, velocity, None if last_t is None else t - last_t)
             held = values["u"]
@@ -285,15 +293,24 @@ def replay_csv(
             counts.processed += 1
             times.append(t)
             thetas.append(observer.theta_hat)
+            if on_sample is not None:
+                on_sample(pipeline, time.perf_counter() - before)
     wall = time.perf_counter() - started
     k = observer.settings.parameter_count
     return ReplayResult(path, config, pipeline, counts, np.asarray(times), np.asarray(thetas).reshape(-1, k), wall)
 
 
-def write_replay_results(result: ReplayResult, out_root: Path, true_parameters: tuple[float, ...] | None = None) -> Path:
-    """``identified.yaml``, ``run.json`` and ``trajectory.csv`` of a replay into a new run folder."""
+def write_replay_results(
+    result: ReplayResult,
+    out_root: Path,
+    true_parameters: tuple[float, ...] | None = None,
+    run_dir: Path | None = None,
+    sinks: dict[str, Any] | None = None,
+) -> Path:
+    """``identified.yaml``, ``run.json`` and ``trajectory.csv`` of a replay into ``run_dir`` (default
+    a new run folder); ``sinks``: the figures of its dashboard, for run.json."""
     config = result.config
-    run_dir = new_run_dir(out_root, f"{config.drive.name}-replay")
+    run_dir = run_dir or new_run_dir(out_root, f"{config.drive.name}-replay")
     regressor = result.pipeline.identification.observer.regressor
     identified = identified_document(config, result.pipeline.identification, regressor, true_parameters)
     write_yaml(run_dir / "identified.yaml", identified)
@@ -310,6 +327,7 @@ def write_replay_results(result: ReplayResult, out_root: Path, true_parameters: 
             "wall_s": result.wall_s,
             "samples_per_s": result.samples_per_s,
             "observer": config.observer.model_dump(mode="json"),
+            "sinks": sinks or {},
             "versions": dict(versions()),
         },
     )

@@ -67,6 +67,16 @@ class QueuedSink(Sink[Item]):
             self.dropped += 1  # the append below pushes the oldest out
         self._items.append(item)
 
+    @property
+    def capacity(self) -> int:
+        """Items the hand-off holds before the oldest is dropped."""
+        return self._capacity
+
+    @property
+    def backlog(self) -> int:
+        """Items waiting for the worker."""
+        return len(self._items)
+
     def _take(self) -> list[Item]:
         items: list[Item] = []
         while len(items) < self._batch:

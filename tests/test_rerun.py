@@ -327,8 +327,9 @@ def test_a_stop_never_waits_on_a_viewer_and_the_file_is_complete(tmp_path: Path,
     assert (sink["errors"], sink["dropped"]) == (0, 0), sink
     live = sink["live"]
     print(f"{viewer}: exited {exited_s:.2f} s after SIGINT, the sink's stop {sink['stop_s']:.2f} s, live {live}")
-    # the viewer's losses are counted: the last flush was not confirmed
-    assert live["flushed"] is not True, live
+    # the sink claims no delivery it did not see: the final flush failed or the feed was abandoned
+    # (a stopped viewer's socket buffers can take the last batches; its disconnect then blocks)
+    assert live["flushed"] is False or live["abandoned"] is True, live
     assert live["rows_sent"] + live["rows_dropped"] == sink["live_rows"], live
     columns, _ = read_recording(run_dir / "run.rrd")
     ticks = run["loop"]["ticks_run"]

@@ -46,6 +46,7 @@ class LiveFeed:
         self.abandoned = False
         self.last_error: str | None = None
         self._flush_timeout_s = 0.0
+        self._final: dict[str, Any] | None = None  # the figures when the feed was abandoned
 
     def start(self) -> None:
         self._thread.start()
@@ -106,9 +107,16 @@ class LiveFeed:
                 self.abandoned = True
                 self.rows_dropped += sum(b.rows for b in self._batches) + self._in_flight
                 self._batches.clear()
+                # what the thread does after the deadline reached no one in time: not counted
+                self._final = self._figures()
         return finished
 
     def stats(self) -> dict[str, Any]:
+        """Batches and rows handed to rerun-sdk, rows never handed over, whether the final flush
+        was confirmed (None: not within ``stop_timeout_s``), whether the feed was abandoned."""
+        return self._final if self._final is not None else self._figures()
+
+    def _figures(self) -> dict[str, Any]:
         return {
             "batches_sent": self.batches_sent,
             "rows_sent": self.rows_sent,

@@ -146,6 +146,7 @@ def _replay(args: argparse.Namespace) -> int:
     from pieso_hil.errors import format_validation_error, load_yaml_mapping
     from pieso_hil.offline.replay import ReplayError, replay_csv, replay_log, write_replay_results
     from pieso_hil.runtime.results import ResultsError
+    from pieso_hil.sinks.rerun.viewer import RerunViewerError
 
     source = Path(args.log)
     config_path = Path(args.config) if args.config else source.parent / "config.yaml"
@@ -164,13 +165,13 @@ def _replay(args: argparse.Namespace) -> int:
     except (ResultsError, OSError) as error:
         print(f"pieso-hil: {error}", file=sys.stderr)
         return ExitCode.RESULTS
-    from pieso_hil.sinks.rerun.viewer import RerunViewerError
     on_sample = dashboard.sample if dashboard is not None else None
     try:
         if source.suffix.lower() == ".csv" and _is_sample_csv(source):
-            result = replay_csv(source, config, window=window, on_error=args.on_error, on_sample=on_sample)
+            replay = replay_csv
         else:
-            result = replay_log(source, config, window=window, on_error=args.on_error, on_sample=on_sample)
+            replay = replay_log
+        result = replay(source, config, window=window, on_error=args.on_error, on_sample=on_sample)
     except ReplayError as error:
         print(f"pieso-hil: replay stopped: {error}", file=sys.stderr)
         return ExitCode.FAILURE
@@ -198,7 +199,9 @@ def _replay(args: argparse.Namespace) -> int:
     return ExitCode.OK
 
 
-def _replay_dashboard(modes: list[str] | None, config: Any, out_root: Path) -> tuple[Any, Path | None]:
+def _replay_dashboard(
+    modes: list[str] | None, config: Any, out_root: Path
+) -> tuple[Any, Path | None]:
     """The replay's Rerun dashboard for ``--rerun MODE`` and the run folder its run.rrd goes in."""
     if not modes:
         return None, None
@@ -255,7 +258,10 @@ def build_parser() -> argparse.ArgumentParser:
     replay.add_argument("--set", action="append", metavar="KEY=VALUE", help="override a config value, e.g. observer.bandwidth=20 (repeatable)")
     replay.add_argument("--on-error", choices=("skip", "stop"), default="skip", help="damaged lines: skip and count them, or stop (default skip)")
     replay.add_argument(
-        "--rerun", action="append", metavar="MODE", help="the run's Rerun dashboard for the replay: save | serve | connect=URL | spawn (repeatable)"
+        "--rerun",
+        action="append",
+        metavar="MODE",
+        help="Rerun dashboard of the replay: save | serve | connect=URL | spawn (repeatable)",
     )
     replay.set_defaults(handler=_replay)
     for module in EXTENSIONS:

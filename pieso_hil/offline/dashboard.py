@@ -23,7 +23,7 @@ __all__ = ["ReplayDashboard"]
 
 
 class ReplayDashboard:
-    """What :class:`RerunSink` reads of a run, for a replay; ``sample`` after each processed sample."""
+    """What :class:`RerunSink` reads of a run, for a replay; ``sample`` after each sample."""
 
     def __init__(self, rerun: RerunSinkConfig, config: RunConfig, run_dir: Path) -> None:
         self.rerun = rerun

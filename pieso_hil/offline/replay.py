@@ -307,8 +307,8 @@ def write_replay_results(
     run_dir: Path | None = None,
     sinks: dict[str, Any] | None = None,
 ) -> Path:
-    """``identified.yaml``, ``run.json`` and ``trajectory.csv`` of a replay into ``run_dir`` (default
-    a new run folder); ``sinks``: the figures of its dashboard, for run.json."""
+    """``identified.yaml``, ``run.json`` and ``trajectory.csv`` of a replay into ``run_dir``
+    (default a new run folder); ``sinks``: the figures of its dashboard, for run.json."""
     config = result.config
     run_dir = run_dir or new_run_dir(out_root, f"{config.drive.name}-replay")
     regressor = result.pipeline.identification.observer.regressor

@@ -49,16 +49,17 @@ class RerunSinkConfig(BaseModel):
         0.25, description="live viewers get one chunk per entity this often (a viewer pays per chunk)"
     )
     live_rate_hz: Annotated[float, Field(gt=0, le=10_000)] | None = Field(
-        None, description="thin what live viewers get to about this rate (every k-th tick); run.rrd keeps every tick"
+        None,
+        description="thin what live viewers get to about this rate (every k-th tick); run.rrd keeps every tick",
     )
     file_batch_s: Annotated[float, Field(gt=0, le=60)] = Field(
         5.0, description="ticks go to run.rrd in chunks this long (fewer, larger chunks)"
     )
     stop_timeout_s: Annotated[float, Field(gt=0, le=10)] = Field(
-        0.5, description="at stop, live viewers get this long to take the rest; then it is counted as not delivered"
+        0.5, description="at stop, live viewers get this long for the rest; what they miss is counted"
     )
     live_queue_batches: Annotated[int, Field(ge=1, le=100_000)] = Field(
-        240, description="batches held for a lagging viewer (60 s at 0.25 s); beyond, the oldest are dropped and counted"
+        240, description="batches held for a lagging viewer (60 s at 0.25 s); then the oldest are dropped"
     )
     queue_capacity: Annotated[int, Field(ge=2, le=1_000_000)] = Field(4096, description="ticks held for the worker (41 s at 100 Hz); beyond, the oldest are dropped and counted")
     viewer_start_timeout_s: Annotated[float, Field(gt=0, le=120)] = Field(20.0, description="wait this long for a started viewer's port")

@@ -52,7 +52,7 @@ class LiveFeed:
         self._thread.start()
 
     def put(self, batch: LiveBatch) -> None:
-        """Queue ``batch``; when ``capacity`` batches wait already, the oldest is dropped and counted."""
+        """Queue ``batch``; with ``capacity`` batches waiting, the oldest is dropped and counted."""
         with self._wake:
             if self._closing:
                 self.rows_dropped += batch.rows
@@ -93,7 +93,7 @@ class LiveFeed:
             self._done.set()
 
     def close(self, timeout_s: float) -> bool:
-        """Deliver what is queued and flush within ``timeout_s``; False if the feed was abandoned."""
+        """Deliver what is queued and flush within ``timeout_s``; False: the feed was abandoned."""
         deadline = time.monotonic() + timeout_s
         self._flush_timeout_s = max(0.0, timeout_s / 2)
         with self._wake:

@@ -56,7 +56,8 @@ class RerunSink(QueuedSink[Item]):
 
     def __init__(self, config: RerunSinkConfig, service: Any) -> None:
         # one poll hands the worker everything that arrived since the last
-        super().__init__(capacity=config.queue_capacity, batch=config.queue_capacity, poll_s=config.batch_period_s)
+        capacity = config.queue_capacity
+        super().__init__(capacity=capacity, batch=capacity, poll_s=config.batch_period_s)
         self.config = config
         self.service = service
         self._loop_stats = service.clock.stats
@@ -72,7 +73,8 @@ class RerunSink(QueuedSink[Item]):
         # by the ticks' count, not by what one wake-up found (a late worker found ~3 ticks)
         self._live_batch = max(1, int(round(config.batch_period_s * rate_hz)))
         # live viewers get every k-th tick (by tick number, so the thinning does not drift)
-        self._live_every = 1 if config.live_rate_hz is None else max(1, int(round(rate_hz / config.live_rate_hz)))
+        live_rate = config.live_rate_hz
+        self._live_every = 1 if live_rate is None else max(1, int(round(rate_hz / live_rate)))
         self.loop_started_unix_s: float | None = None  # wall clock of tick 0, for lag figures
         self._web: subprocess.Popen[bytes] | None = None
         self._true: np.ndarray | None = None
@@ -172,7 +174,7 @@ class RerunSink(QueuedSink[Item]):
 
     # -- the worker ----------------------------------------------------------------------------
     def handle(self, items: list[Item]) -> None:
-        """One batch to the live viewers now (thinned); the file gets every tick per ``file_batch_s``."""
+        """Live viewers get ``batch_period_s`` of ticks (thinned), the file ``file_batch_s``."""
         if self._feed is not None:
             self._live_pending.extend(items)
             if len(self._live_pending) >= self._live_batch:
@@ -205,7 +207,9 @@ class RerunSink(QueuedSink[Item]):
             self.compute_rows += columns.compute_rows
             self.verdict_rows += columns.verdict_rows
 
-    def _columns(self, items: list[Item], state: dict[str, Any], verdicts: list[Item]) -> "_Columns":
+    def _columns(
+        self, items: list[Item], state: dict[str, Any], verdicts: list[Item]
+    ) -> "_Columns":
         """One ``send_columns`` per entity for ``items``; verdict changes from ``verdicts`` (every
         tick, so a thinned stream misses none); ``state`` remembers the last verdict sent."""
         import rerun as rr
@@ -251,7 +255,7 @@ class RerunSink(QueuedSink[Item]):
 
     # -- after the loop ------------------------------------------------------------------------
     def finish(self) -> None:
-        """Write the file's last chunks and close it; give live viewers ``stop_timeout_s`` for the rest.
+        """Write the file's last chunks and close it; live viewers get ``stop_timeout_s`` more.
 
         The file is complete whatever a viewer does; what a viewer did not get is counted in
         :meth:`stats` (``live``), not as an error of the run.
@@ -313,7 +317,7 @@ class RerunSink(QueuedSink[Item]):
 
 @dataclass(frozen=True)
 class _Columns:
-    """What :meth:`RerunSink._columns` built: the sends, and the compute and verdict rows among them."""
+    """What :meth:`RerunSink._columns` built: the sends, and their compute and verdict rows."""
 
     sends: list[tuple[str, list[Any], Any]]
     compute_rows: int

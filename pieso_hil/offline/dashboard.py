@@ -15,8 +15,8 @@ from types import SimpleNamespace
 from typing import Any
 
 from pieso_hil.config import RunConfig
-from pieso_hil.runtime.clock import LoopStats
 from pieso_hil.core.pipeline import TickRecord
+from pieso_hil.runtime.clock import LoopStats
 from pieso_hil.sinks.rerun.config import RerunSinkConfig
 
 __all__ = ["ReplayDashboard"]

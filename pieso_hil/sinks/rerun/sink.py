@@ -21,18 +21,26 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from pieso_hil.sinks.rerun.layout import TICK, TIME, Layout, blueprint, layout_for
-from pieso_hil.sinks.rerun.viewer import RerunViewerError, free_port, has_display, start_viewer, stop_viewer, wait_for_port, web_viewer_url
 from pieso_hil.sinks.base import QueuedSink
 from pieso_hil.sinks.rerun.config import RerunSinkConfig
+from pieso_hil.sinks.rerun.layout import TICK, TIME, Layout, blueprint, layout_for
 from pieso_hil.sinks.rerun.live import LiveBatch, LiveFeed
+from pieso_hil.sinks.rerun.viewer import (
+    RerunViewerError,
+    free_port,
+    has_display,
+    start_viewer,
+    stop_viewer,
+    wait_for_port,
+    web_viewer_url,
+)
 
 if TYPE_CHECKING:
     import rerun as rr
 
     from pieso_hil.core.pipeline import TickRecord
 
-__all__ = ["RerunSink", "VERDICT_COLORS", "APPLICATION_ID"]
+__all__ = ["APPLICATION_ID", "VERDICT_COLORS", "RerunSink"]
 
 
 APPLICATION_ID = "pieso-hil"
@@ -69,12 +77,12 @@ class RerunSink(QueuedSink[Item]):
         self._file_state: dict[str, Any] = {}
         self._live_state: dict[str, Any] = {}
         rate_hz = service.config.loop.rate_hz
-        self._file_batch = max(1, int(round(config.file_batch_s * rate_hz)))
+        self._file_batch = max(1, round(config.file_batch_s * rate_hz))
         # by the ticks' count, not by what one wake-up found (a late worker found ~3 ticks)
-        self._live_batch = max(1, int(round(config.batch_period_s * rate_hz)))
+        self._live_batch = max(1, round(config.batch_period_s * rate_hz))
         # live viewers get every k-th tick (by tick number, so the thinning does not drift)
         live_rate = config.live_rate_hz
-        self._live_every = 1 if live_rate is None else max(1, int(round(rate_hz / live_rate)))
+        self._live_every = 1 if live_rate is None else max(1, round(rate_hz / live_rate))
         self.loop_started_unix_s: float | None = None  # wall clock of tick 0, for lag figures
         self._web: subprocess.Popen[bytes] | None = None
         self._true: np.ndarray | None = None
@@ -164,7 +172,7 @@ class RerunSink(QueuedSink[Item]):
         stream.log(self.layout.verdict, rr.StateConfiguration(values=list(VERDICT_COLORS), colors=list(VERDICT_COLORS.values())), static=True)
 
     # -- the loop's side -----------------------------------------------------------------------
-    def offer(self, item: "TickRecord") -> None:  # type: ignore[override]
+    def offer(self, item: TickRecord) -> None:  # type: ignore[override]
         """Queue one tick, with the compute time of the tick before (known only once that tick ended)."""
         compute = self._loop_stats.last_compute_s()
         if self._previous is None:
@@ -209,7 +217,7 @@ class RerunSink(QueuedSink[Item]):
 
     def _columns(
         self, items: list[Item], state: dict[str, Any], verdicts: list[Item]
-    ) -> "_Columns":
+    ) -> _Columns:
         """One ``send_columns`` per entity for ``items``; verdict changes from ``verdicts`` (every
         tick, so a thinned stream misses none); ``state`` remembers the last verdict sent."""
         import rerun as rr

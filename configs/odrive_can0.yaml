@@ -1,16 +1,35 @@
-# TEMPLATE for an ODrive (firmware 0.6, CANSimple) on can0, torque control. Read every line first.
+# TEMPLATE for an ODrive (CANSimple, firmware 0.6 or 0.5) on can0, torque control. Read every line first.
 #   sudo ip link set can0 up type can bitrate 250000      # ODrive's default CAN bitrate
 #   .venv/bin/pieso-hil run configs/odrive_can0.yaml --duration 30
 # Configure the ODrive first (odrivetool or the GUI): motor and encoder calibrated, CAN node id set,
 # encoder estimates cyclic at 10 ms, heartbeat on, and the axis watchdog enabled (e.g. 0.1 s). The
 # service puts the axis in CLOSED_LOOP_CONTROL with torque control, feeds a torque every tick and
 # returns it to IDLE on every exit. The model input is torque: b comes out in rad/s^2/Nm (1 / inertia).
+#
+# What bounds the torque the motor gets (docs/odrive.md):
+# - Torque constant: ODrive turns Nm into current with motor.config.torque_constant (8.27 / KV);
+#   drive.torque_constant below must be the same number. At configure the driver sets the current
+#   limit to drive.input_limit / torque_constant (Set_Limits) and the run refuses to start without it.
+# - vel_limit and the torque-mode limiter: ODrive ships torque mode with enable_torque_mode_vel_limit
+#   on: torque is clamped to (+-vel_limit - vel) * vel_gain (turn/s, Nm/(turn/s); defaults 2 turn/s
+#   and 1/6), so with the defaults a 0.05 Nm command is clipped above 10.7 rad/s, and 0.5 errors
+#   (overspeed) at vel_limit_tolerance (1.2) x vel_limit. The driver sets vel_limit to
+#   safety.max_velocity + safety.max_command / vel_gain (Set_Limits): no command is clipped below
+#   max_velocity, where the service stops first. drive.vel_gain must be the drive's vel_gain.
+#   On 0.6 enable Get_Torques (torques_msg_rate_ms = 10): the observer then takes the torque the
+#   drive reports it commanded after limiting, so a clipped command does not bias b.
+# - Watchdog: axis.config.enable_watchdog = True, watchdog_timeout 0.1 s: if the host stops (crash,
+#   cable), the drive stops within 0.1 s. The service feeds it every tick (10 ms).
+# Latched errors (watchdog, overspeed) stay until cleared: pieso-hil clear-faults configs/odrive_can0.yaml
 duration_s: 60
 drive:
   name: odrive-lab
   protocol: odrive
   node_id: 0
   input_limit: 0.5           # Nm: the torque the driver will ever accept; set it for your motor
+  firmware: auto             # auto (asked at configure: 0.6 answers Get_Version) | "0.6" | "0.5"
+  torque_constant: 0.05      # Nm/A: your motor's 8.27 / KV, as in motor.config.torque_constant
+  vel_gain: 0.1666667        # Nm/(turn/s): controller.config.vel_gain (ODrive's default 1/6)
 bus:
   interface: socketcan
   channel: can0

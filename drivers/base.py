@@ -64,6 +64,9 @@ class Feedback:
     counter: int  # extended (unwrapped) sample counter
     status: int  # protocol status bits
     received_at: float  # s, host monotonic
+    #: the input the drive reports it applied over the interval this sample ends, after its own
+    #: limiting (ODrive 0.6's Get_Torques); None where the protocol reports none
+    applied_input: float | None = None
 
 
 @dataclass(frozen=True)
@@ -197,6 +200,10 @@ class Drive(ABC):
         """The newest decoded heartbeat signals (protocol names), None before the first."""
         return self._heartbeat
 
+    def describe_fault(self, bits: int) -> str:
+        """Fault ``bits`` as the protocol names them (hex here; protocols name their bits)."""
+        return f"0x{bits:x}"
+
     def clear_faults(self) -> None:
         """Ask the drive to clear its latched faults (only while INACTIVE: a deliberate operator act)."""
         if self._state is not Lifecycle.INACTIVE:
@@ -272,7 +279,8 @@ class Drive(ABC):
         self._drain()
         fault = self._drive_fault_bits()
         if fault:
-            raise DriveError(f"activate: drive reports faults 0x{fault:x}; clear them first")
+            described = self.describe_fault(fault)
+            raise DriveError(f"activate: drive reports faults {described}; clear them first")
         for frame in self._enable_frames():
             self._send(frame)
         deadline = time.monotonic() + self._activate_timeout
@@ -291,7 +299,11 @@ class Drive(ABC):
                 next_feed += self._sample_period
             self._wait_for_frame(min(next_feed, deadline) - time.monotonic())
         self._send_all(self._disable_frames())
-        reason = f"drive reports faults 0x{fault:x}" if fault else f"no confirmation within {self._activate_timeout} s"
+        reason = (
+            f"drive reports faults {self.describe_fault(fault)}"
+            if fault
+            else f"no confirmation within {self._activate_timeout} s"
+        )
         raise DriveError(f"activate: drive did not enable: {reason}")
 
     def deactivate(self) -> bool:
@@ -355,7 +367,7 @@ class Drive(ABC):
     def _check_drive_health(self) -> None:
         if self._state is Lifecycle.ACTIVE and (self._drive_fault_bits() or not self._drive_enabled()):
             fault = self._drive_fault_bits() or 0
-            self.last_error = f"drive left enabled state (faults 0x{fault:x})"
+            self.last_error = f"drive left enabled state (faults {self.describe_fault(fault)})"
             logger.warning("%s", self.last_error)
             self._state = Lifecycle.FAULT
 
@@ -427,6 +439,11 @@ class Drive(ABC):
 
     #: (message, signal) of the host's input command in the protocol's DBC
     INPUT_SIGNAL: tuple[str, str] = ("", "")
+
+    @classmethod
+    def options_for(cls, config: Any) -> dict[str, Any]:
+        """Protocol-specific constructor arguments from a run config (none by default)."""
+        return {}
 
     def input_value(self, message: can.Message) -> float | None:
         """The input this drive was commanded by ``message`` (a recorded host frame), else None."""

@@ -26,12 +26,21 @@ Signals = dict[str, float | int]
 class DbcCodec:
     """cantools encode/decode of one DBC's messages, shifted to one node's ids."""
 
+    #: accept data shorter than the DBC's length, down to the bytes its signals span (zero-padded):
+    #: protocols whose hosts send 4-byte frames where the DBC says 8 (ODrive); exact otherwise
+    ACCEPT_SHORT = False
+
     def __init__(self, path: str | Path, node_offset: int = 0) -> None:
         database = cantools.database.load_file(str(path), strict=True)
         if not isinstance(database, cantools.database.can.Database):
             raise DriveError(f"{path}: not a CAN database")
         self.database = database
         self.node_offset = int(node_offset)
+        #: accepted data lengths, bytes: (shortest, longest)
+        self.lengths: dict[str, tuple[int, int]] = {
+            m.name: (signal_bytes(m) if self.ACCEPT_SHORT else m.length, m.length)
+            for m in self.database.messages
+        }
         self._by_name: dict[str, DbcMessage] = {m.name: m for m in self.database.messages}
         self._by_id: dict[tuple[int, bool], DbcMessage] = {
             (self._node_id_of(m), m.is_extended_frame): m for m in self.database.messages
@@ -70,8 +79,9 @@ class DbcCodec:
     def decode(self, frame: can.Message, *, check_ranges: bool = True) -> tuple[str, Signals]:
         """``(message name, signals)`` of a frame of this node, or :class:`DecodeError`.
 
-        Checked: known id, data frame, exact length, cantools decode, and with ``check_ranges`` every
-        value finite and inside its DBC range (the emulator decodes unchecked to flag bad commands).
+        Checked: known id, data frame, a length in :attr:`lengths`, cantools decode, and with
+        ``check_ranges`` every value finite and inside its DBC range (the emulator decodes unchecked
+        to flag bad commands).
         """
         message = self._by_id.get((frame.arbitration_id, bool(frame.is_extended_id)))
         if message is None:
@@ -79,8 +89,11 @@ class DbcCodec:
         if frame.is_error_frame or frame.is_remote_frame:
             raise DecodeError(f"{message.name}: not a data frame")
         data = bytes(frame.data)
-        if len(data) != message.length:
-            raise DecodeError(f"{message.name}: {len(data)} data bytes, expected {message.length}")
+        shortest, longest = self.lengths[message.name]
+        if not shortest <= len(data) <= longest:
+            expected = f"{longest}" if shortest == longest else f"{shortest}..{longest}"
+            raise DecodeError(f"{message.name}: {len(data)} data bytes, expected {expected}")
+        data = data.ljust(message.length, b"\x00")  # bytes beyond every signal: zero
         try:
             decoded = message.decode(data, decode_choices=False, scaling=True, allow_truncated=False, allow_excess=False)
         except CantoolsError as error:
@@ -91,6 +104,11 @@ class DbcCodec:
             for signal in message.signals:
                 check_value(message.name, signal.name, signals[signal.name], signal.minimum, signal.maximum)
         return message.name, signals
+
+
+def signal_bytes(message: DbcMessage) -> int:
+    """The data bytes ``message``'s signals span (little-endian signals; 0 for none)."""
+    return max((math.ceil((s.start + s.length) / 8) for s in message.signals), default=0)
 
 
 def check_value(message: str, signal: str, value: float, minimum: float | None, maximum: float | None) -> None:

@@ -1,35 +1,63 @@
-"""Driver for ODrive CANSimple (firmware 0.6; ODrive S1/Pro/Micro), torque input in Nm.
+"""Driver for ODrive CANSimple (firmware 0.6: S1/Pro/Micro; 0.5: ODrive v3), torque in Nm.
 
-Classic CAN, 11-bit ids ``node_id << 5 | cmd_id``, little-endian, float32 (``drivers/odrive_cansimple.dbc``).
-Activation: ``Set_Controller_Mode(TORQUE_CONTROL, PASSTHROUGH)``, ``Set_Input_Torque(0)``,
-``Set_Axis_State(CLOSED_LOOP_CONTROL)``, then wait for the heartbeat to confirm. Deactivation:
-``Set_Input_Torque(0)``, ``Set_Axis_State(IDLE)``. The service calls :meth:`command` every tick: that
-feeds ODrive's watchdog. Rev and rev/s are converted to rad and rad/s here and nowhere else.
+Classic CAN, 11-bit ids ``node_id << 5 | cmd_id``, little-endian, float32:
+``drivers/odrive_cansimple.dbc`` (0.6) and ``drivers/odrive_cansimple_fw05.dbc`` (0.5), ids, bit
+positions and DLCs as ODrive's own DBCs. Commands go out with ODrive's DLC (8; Clear_Errors 1 on 0.6, 0 on 0.5); received frames may be
+as short as the bytes their signals span (ODrive's own examples send a 4-byte Set_Axis_State).
+Configure: the firmware (``firmware="auto"``: 0.6 answers Get_Version, 0.5 only sends heartbeats),
+then Set_Limits when limits are given. Activation: ``Set_Controller_Mode(TORQUE_CONTROL,
+PASSTHROUGH)``, ``Set_Input_Torque(0)``, ``Set_Axis_State(CLOSED_LOOP_CONTROL)``, then wait for the
+heartbeat to confirm. Deactivation: ``Set_Input_Torque(0)``, ``Set_Axis_State(IDLE)``. The service
+calls :meth:`command` every tick: that feeds ODrive's watchdog. Rev and rev/s are converted to rad
+and rad/s here and nowhere else.
 
 ODrive's encoder estimates carry no sample counter: ``Feedback.sample_time`` is the reception time,
 lost samples are estimated from the samples due at the drive's period since the first against those
 received (the counter advances over them), and a frame stamped no later than the previous one counts
 as repeated. The estimate assumes the drive's clock and the host's agree (100 ppm apart: one phantom
 loss per 10,000 samples).
+
+Get_Torques (0.6, cyclic with ``torques_msg_rate_ms``): its ``Torque_Target`` is the torque the
+controller commanded after its own limiting (the torque-mode velocity limiter). A sample whose cycle
+carries one (within half a period of the estimates, either order) has it as ``applied_input``: the
+observer's input for its interval, so a clipped command does not bias b.
 """
 
 from __future__ import annotations
 
 import enum
 import math
+import time
 from collections.abc import Mapping
+from dataclasses import replace
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import can
 
 from drivers.base import Drive, Feedback, require_node_id
-from drivers.errors import DecodeError
 from drivers.dbc import DbcCodec, Signals
+from drivers.errors import DecodeError, DriveError
 
-__all__ = ["DBC_PATH", "AxisState", "ControlMode", "InputMode", "ODriveCodec", "ODriveDrive", "ODriveError"]
+__all__ = [
+    "DBC_PATHS",
+    "FIRMWARES",
+    "AxisState",
+    "ControlMode",
+    "InputMode",
+    "ODriveAxisError05",
+    "ODriveCodec",
+    "ODriveDrive",
+    "ODriveError",
+]
 
-DBC_PATH = Path(__file__).with_name("odrive_cansimple.dbc")
+Firmware = Literal["0.6", "0.5"]
+FIRMWARES: tuple[Firmware, ...] = ("0.6", "0.5")
+DBC_PATHS: dict[str, Path] = {
+    "0.6": Path(__file__).with_name("odrive_cansimple.dbc"),
+    "0.5": Path(__file__).with_name("odrive_cansimple_fw05.dbc"),
+}
+DBC_PATH = DBC_PATHS["0.6"]
 TWO_PI = 2.0 * math.pi
 
 
@@ -52,7 +80,7 @@ class InputMode(enum.IntEnum):
 
 
 class ODriveError(enum.IntFlag):
-    """The ``Axis_Error`` bits (ODriveError, firmware 0.6) this project names."""
+    """The heartbeat's ``Axis_Error`` bits on firmware 0.6 (ODrive's ``ODriveError``)."""
 
     INITIALIZING = 0x1
     SYSTEM_LEVEL = 0x2
@@ -64,18 +92,99 @@ class ODriveError(enum.IntFlag):
     DC_BUS_OVER_VOLTAGE = 0x100
     DC_BUS_UNDER_VOLTAGE = 0x200
     DC_BUS_OVER_CURRENT = 0x400
+    DC_BUS_OVER_REGEN_CURRENT = 0x800
     CURRENT_LIMIT_VIOLATION = 0x1000
+    MOTOR_OVER_TEMP = 0x2000
+    INVERTER_OVER_TEMP = 0x4000
     VELOCITY_LIMIT_VIOLATION = 0x8000
+    POSITION_LIMIT_VIOLATION = 0x10000
     WATCHDOG_TIMER_EXPIRED = 0x01000000
     ESTOP_REQUESTED = 0x02000000
+    SPINOUT_DETECTED = 0x04000000
+    BRAKE_RESISTOR_DISARMED = 0x08000000
+    THERMISTOR_DISCONNECTED = 0x10000000
+    CALIBRATION_ERROR = 0x40000000
+
+
+class ODriveAxisError05(enum.IntFlag):
+    """The heartbeat's ``Axis_Error`` bits on firmware 0.5 (``AxisError``; the motor, encoder and
+    controller have their own error words, flagged in the heartbeat's bytes 5-7)."""
+
+    INVALID_STATE = 0x1
+    MOTOR_FAILED = 0x40
+    SENSORLESS_ESTIMATOR_FAILED = 0x80
+    ENCODER_FAILED = 0x100
+    CONTROLLER_FAILED = 0x200
+    WATCHDOG_TIMER_EXPIRED = 0x800
+    MIN_ENDSTOP_PRESSED = 0x1000
+    MAX_ENDSTOP_PRESSED = 0x2000
+    ESTOP_REQUESTED = 0x4000
+    HOMING_WITHOUT_ENDSTOP = 0x20000
+    OVER_TEMP = 0x40000
+    UNKNOWN_POSITION = 0x80000
+
+
+#: the Axis_Error flags of each firmware
+AXIS_ERRORS: dict[str, type[enum.IntFlag]] = {"0.6": ODriveError, "0.5": ODriveAxisError05}
+
+
+def name_errors(bits: int, firmware: str) -> str:
+    """``bits`` of a heartbeat's Axis_Error as ``0x... (NAME|NAME)`` in ``firmware``'s names."""
+    flags = AXIS_ERRORS[firmware]
+    names = [member.name for member in flags if bits & member.value and member.name]
+    unknown = bits & ~sum(member.value for member in flags)
+    if unknown:
+        names.append(f"0x{unknown:x}")
+    return f"0x{bits:x}" + (f" ({'|'.join(names)})" if names else "")
+
+
+def limits_problem(torque_constant: float | None, max_velocity: float | None) -> str | None:
+    """Why a run's config cannot set an ODrive's limits (one line), or None."""
+    if torque_constant is None:
+        return ("drive.torque_constant: required with protocol odrive (Nm/A, 8.27 / KV): "
+                "the driver sets the drive's current limit to drive.input_limit / torque_constant "
+                "(Set_Limits)")
+    if max_velocity is None:
+        return ("safety.max_velocity: required with protocol odrive: the driver sets "
+                "the drive's vel_limit above it (Set_Limits), so its torque-mode limiter "
+                "cannot clip a command below it")
+    return None
+
+
+def limits_for(max_velocity: float, max_command: float, input_limit: float, torque_constant: float,
+               vel_gain: float) -> tuple[float, float]:
+    """``(vel_limit rad/s, current limit A)`` for Set_Limits from a run's safety bounds.
+
+    ODrive's torque mode clamps the torque to ``(+-vel_limit - vel) * vel_gain`` (turn/s,
+    Nm/(turn/s)); with ``vel_limit = max_velocity + max_command / vel_gain`` no command up to
+    ``max_command`` (Nm) is clipped below ``max_velocity`` (rad/s, where the service's own monitor
+    stops), and the overspeed error (beyond vel_limit_tolerance, 1.2 by default, x vel_limit) lies
+    beyond it. The current
+    limit is the driver's own bound, ``input_limit / torque_constant``.
+    """
+    vel_limit = max_velocity + max_command / vel_gain * TWO_PI
+    return vel_limit, input_limit / torque_constant
 
 
 class ODriveCodec(DbcCodec):
-    """The CANSimple DBC for one node (ids ``node_id << 5 | cmd_id``)."""
+    """The CANSimple DBC of one firmware for one node (ids ``node_id << 5 | cmd_id``)."""
 
-    def __init__(self, node_id: int) -> None:
-        super().__init__(DBC_PATH, node_offset=require_node_id(node_id, ODriveDrive.HIGHEST_NODE_ID) << 5)
+    ACCEPT_SHORT = True
+
+    def __init__(self, node_id: int, firmware: str = "0.6") -> None:
+        if firmware not in DBC_PATHS:
+            raise DriveError(f"firmware: one of {', '.join(FIRMWARES)}, got {firmware!r}")
+        offset = require_node_id(node_id, ODriveDrive.HIGHEST_NODE_ID) << 5
+        super().__init__(DBC_PATHS[firmware], node_offset=offset)
         self.node_id = node_id
+        self.firmware = firmware
+        self.axis_errors = AXIS_ERRORS[firmware]
+        # Identify is optional: 0.5's Clear_Errors has no data, and hosts written for it send none
+        self.lengths["Clear_Errors"] = (0, self.lengths["Clear_Errors"][1])
+
+    def has(self, name: str) -> bool:
+        """Whether this firmware's protocol has message ``name``."""
+        return name in self._by_name
 
     def set_input_torque(self, torque_nm: float) -> can.Message:
         return self.encode("Set_Input_Torque", {"Input_Torque": torque_nm})
@@ -86,12 +195,31 @@ class ODriveCodec(DbcCodec):
     def set_controller_mode(self, control: ControlMode, input_mode: InputMode) -> can.Message:
         return self.encode("Set_Controller_Mode", {"Control_Mode": int(control), "Input_Mode": int(input_mode)})
 
+    def set_limits(self, velocity_limit: float, current_limit: float) -> can.Message:
+        """``Set_Limits``: the controller's ``vel_limit`` (rev/s), the motor's current limit (A)."""
+        signals = {"Velocity_Limit": velocity_limit, "Current_Limit": current_limit}
+        return self.encode("Set_Limits", signals)
+
     def clear_errors(self) -> can.Message:
-        return self.encode("Clear_Errors", {"Identify": 0})
+        return self.encode("Clear_Errors", {"Identify": 0} if self.firmware == "0.6" else {})
+
+    def request(self, name: str) -> can.Message:
+        """A remote request (RTR) for message ``name`` (Get_Version, Get_Torques, ...)."""
+        return can.Message(
+            arbitration_id=self.frame_id(name),
+            is_extended_id=False,
+            is_remote_frame=True,
+            dlc=self.lengths[name][1],
+        )
 
 
 class ODriveDrive(Drive):
-    """One ODrive axis on CAN in torque control: input torque, Nm; feedback in rad and rad/s."""
+    """One ODrive axis on CAN in torque control: input torque, Nm; feedback in rad and rad/s.
+
+    ``firmware``: ``"0.6"``, ``"0.5"`` or ``"auto"`` (found at :meth:`configure`; until then, and
+    in a replay, 0.6's layout, whose Axis_Error and Axis_State bytes 0.5 shares). With
+    ``velocity_limit`` (rad/s) and ``current_limit`` (A), :meth:`configure` sends Set_Limits.
+    """
 
     PROTOCOL = "odrive"
     INPUT_UNIT = "Nm"
@@ -109,20 +237,108 @@ class ODriveDrive(Drive):
         input_limit: float,
         sample_period: float = 0.01,
         activate_timeout: float = 1.0,
+        firmware: str = "0.6",
+        velocity_limit: float | None = None,
+        current_limit: float | None = None,
     ) -> None:
         super().__init__(
             bus_config, bus, input_limit=input_limit, sample_period=sample_period, activate_timeout=activate_timeout
         )
-        self.codec = ODriveCodec(node_id)
+        if firmware != "auto" and firmware not in FIRMWARES:
+            raise DriveError(f"firmware: one of auto, {', '.join(FIRMWARES)}, got {firmware!r}")
+        if (velocity_limit is None) != (current_limit is None):
+            raise DriveError("limits: both velocity_limit (rad/s) and current_limit (A), or none")
+        for name, value in (("velocity_limit", velocity_limit), ("current_limit", current_limit)):
+            if value is not None and not (math.isfinite(value) and value > 0):
+                raise DriveError(f"{name}: must be finite and > 0, got {value!r}")
+        self.requested_firmware = firmware
+        self.codec = ODriveCodec(node_id, "0.6" if firmware == "auto" else firmware)
+        self.velocity_limit = velocity_limit
+        self.current_limit = current_limit
+        self.version: Signals | None = None  # Get_Version's answer (0.6), once seen
+        self._heartbeats = 0
         self._counter = 0
         self._last_received_at: float | None = None
         self._first_received_at = 0.0
         self._accepted = 0  # estimates frames since the first
         self._deficit = 0  # most samples ever missing against the drive's period: the lost so far
+        self._torques_seen = False
+        #: (received at s, Torque_Target Nm) of a Get_Torques not yet paired with a sample
+        self._torque_report: tuple[float, float] | None = None
+        self._pending: Feedback | None = None  # a sample waiting for its cycle's Get_Torques
+
+    @classmethod
+    def options_for(cls, config: Any) -> dict[str, Any]:
+        """``firmware`` and the Set_Limits values from a run config (its drive and safety sections;
+        the config refuses one without drive.torque_constant or safety.max_velocity)."""
+        drive, safety = config.drive, config.safety
+        velocity_limit, current_limit = limits_for(
+            safety.max_velocity, safety.max_command, drive.input_limit, drive.torque_constant,
+            drive.vel_gain,
+        )
+        return {
+            "firmware": drive.firmware,
+            "velocity_limit": velocity_limit,
+            "current_limit": current_limit,
+        }
 
     @property
     def node_id(self) -> int:
         return self.codec.node_id
+
+    @property
+    def firmware(self) -> str:
+        """The firmware whose layout decodes this drive's frames."""
+        return self.codec.firmware
+
+    def describe_fault(self, bits: int) -> str:
+        """Axis_Error ``bits`` with this firmware's names."""
+        return name_errors(bits, self.firmware)
+
+    # --- configure ----------------------------------------------------------------------------
+    def configure(self) -> None:
+        """Open the bus; with ``firmware="auto"`` find the firmware; with limits send Set_Limits.
+
+        Raises :class:`DriveError` (bus released) if no ODrive answers within ``activate_timeout``.
+        """
+        super().configure()
+        try:
+            if self.requested_firmware == "auto":
+                self._detect_firmware()
+            if self.velocity_limit is not None and self.current_limit is not None:
+                self._send(self.codec.set_limits(self.velocity_limit / TWO_PI, self.current_limit))
+        except DriveError:
+            self.close()
+            raise
+
+    def _detect_firmware(self) -> None:
+        # 0.6 answers a Get_Version request at once; 0.5 (cmd 0 is CANopen NMT there) never does,
+        # but sends heartbeats: two of them after the request and no answer mean 0.5
+        self._drain()
+        self.version, heartbeats = None, self._heartbeats
+        self._send(self.codec.request("Get_Version"))
+        deadline = time.monotonic() + self._activate_timeout
+
+        def waiting() -> bool:
+            return self.version is None and self._heartbeats - heartbeats < 2
+
+        while time.monotonic() < deadline and waiting():
+            self._receive_one(min(0.05, max(0.0, deadline - time.monotonic())))
+        if self.version is not None:
+            major = int(self.version["Fw_Version_Major"])
+            minor = int(self.version["Fw_Version_Minor"])
+            detected = "0.5" if (major, minor) == (0, 5) else "0.6"
+        elif self._heartbeats - heartbeats >= 2:
+            detected = "0.5"
+        else:
+            raise DriveError(
+                f"configure: no ODrive on node {self.node_id} answered within "
+                f"{self._activate_timeout} s (no Get_Version answer, no heartbeat): "
+                "check the bus, its bitrate and drive.node_id"
+            )
+        if detected != self.codec.firmware:
+            self.codec = ODriveCodec(self.node_id, detected)
+            self._heartbeat = None  # decoded with the other layout
 
     # --- Drive hooks --------------------------------------------------------------------------
     def _clear_faults_frame(self) -> can.Message:
@@ -167,6 +383,25 @@ class ODriveDrive(Drive):
             self._on_estimates(signals, received_at)
         elif name == "Heartbeat":
             self._heartbeat = signals
+            self._heartbeats += 1
+        elif name == "Get_Torques":
+            self._on_torques(float(signals["Torque_Target"]), received_at)
+        elif name == "Get_Version":
+            self.version = signals
+
+    def _on_torques(self, torque_target: float, received_at: float) -> None:
+        self._torques_seen = True
+        pending = self._pending
+        if pending is not None and abs(received_at - pending.received_at) <= self.sample_period / 2:
+            self._pending = None
+            self._emit_sample(replace(pending, applied_input=torque_target))
+        else:
+            self._torque_report = (received_at, torque_target)
+
+    def _emit_sample(self, sample: Feedback) -> None:
+        self._newest = sample
+        self._new_samples.append(sample)
+        self._counts["new"] += 1
 
     def _on_estimates(self, signals: Signals, received_at: float) -> None:
         lost = 0
@@ -187,7 +422,7 @@ class ODriveDrive(Drive):
         self._accepted += 1
         self._last_received_at = received_at
         self._counter += 1 + lost
-        self._newest = Feedback(
+        sample = Feedback(
             sample_time=received_at,
             position=float(signals["Pos_Estimate"]) * TWO_PI,
             velocity=float(signals["Vel_Estimate"]) * TWO_PI,
@@ -195,6 +430,19 @@ class ODriveDrive(Drive):
             status=0 if self._heartbeat is None else int(self._heartbeat["Axis_State"]),
             received_at=received_at,
         )
-        self._new_samples.append(self._newest)
-        self._counts["new"] += 1
+        if self._pending is not None:  # its cycle's torques never came
+            self._emit_sample(self._pending)
+            self._pending = None
+        report, self._torque_report = self._torque_report, None
+        if report is not None and 0 <= received_at - report[0] <= self.sample_period / 2:
+            self._emit_sample(replace(sample, applied_input=report[1]))  # the torques came first
+        elif self._torques_seen:
+            self._pending = sample  # released with its cycle's Get_Torques or the next estimates
+        else:
+            self._emit_sample(sample)
 
+    def flush(self) -> None:
+        """Release a sample still waiting for its cycle's Get_Torques (a replayed log's end)."""
+        if self._pending is not None:
+            self._emit_sample(self._pending)
+            self._pending = None

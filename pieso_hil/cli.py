@@ -15,7 +15,11 @@ from pieso_hil.exit_codes import ExitCode
 __all__ = ["main"]
 
 #: Modules that add their own subcommands (``add_commands(subparsers)``).
-EXTENSIONS = ("pieso_hil.sinks.zenoh.clients", "pieso_hil.sinks.rerun.clients")
+EXTENSIONS = (
+    "pieso_hil.sinks.zenoh.clients",
+    "pieso_hil.sinks.rerun.clients",
+    "pieso_hil.runtime.clear_faults",
+)
 
 
 def _format_vector(values: Sequence[float]) -> str:
@@ -178,6 +182,12 @@ def _replay(args: argparse.Namespace) -> int:
     names = result.pipeline.identification.observer.settings.parameter_names
     print(f"{source}: {counts.processed} samples in {result.wall_s:.2f} s ({result.samples_per_s:,.0f} samples/s)")
     print("  " + "  ".join(f"{n} {v:.6g}" for n, v in zip(names, theta)) + f"  ({result.pipeline.identification.convergence.verdict})")
+    for number, segment in enumerate(result.segments[1:], start=2):
+        values = "  ".join(f"{n} {v:.6g}" for n, v in zip(names, segment.theta_hat))
+        span = f"{segment.start_s:.3f}..{segment.end_s:.3f} s, {segment.processed} samples"
+        print(f"  segment {number} (re-entry, {span}): {values}  ({segment.verdict})")
+    if counts.requests:
+        print(f"  {counts.requests} remote requests (RTR) counted, not decoded")
     if counts.damaged:
         print(f"  skipped {counts.damaged} damaged lines or frames; the first: {counts.errors[0] if counts.errors else ''}")
     print(f"  results: {run_dir}")

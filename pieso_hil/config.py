@@ -233,6 +233,16 @@ class DriveConfig(StrictModel):
     input_limit: Positive = Field(10.0, description="largest |command| the drive accepts, V (pme1r) or Nm (odrive)")
     sample_period_s: Annotated[float, Field(gt=0, le=1.0, allow_inf_nan=False)] = Field(0.01, description="the drive's feedback period")
     activate_timeout_s: Annotated[float, Field(gt=0, le=60.0, allow_inf_nan=False)] = Field(1.0, description="wait this long for the drive to report enabled")
+    # ODrive only (drivers/odrive.py): the frame layout, and what Set_Limits is computed from
+    firmware: Literal["auto", "0.6", "0.5"] = Field(
+        "auto", description="ODrive firmware; auto: asked at configure"
+    )
+    torque_constant: Positive | None = Field(
+        None, description="ODrive: motor Nm/A (8.27 / KV); sets its current limit"
+    )
+    vel_gain: Positive = Field(
+        1.0 / 6.0, description="ODrive: controller.config.vel_gain, Nm/(turn/s)"
+    )
 
 
 class RunObserverConfig(ObserverConfig):
@@ -403,6 +413,12 @@ class RunConfig(StrictModel):
         guard, window = self.excitation.position_window, self.safety.position_window
         if guard is not None and window is not None and not (window[0] < guard[0] and guard[1] < window[1]):
             raise ValueError(f"excitation.position_window {list(guard)} must lie inside safety.position_window {list(window)} rad")
+        if self.drive.protocol == "odrive":
+            from drivers.odrive import limits_problem  # the drive's limits come from this config
+
+            problem = limits_problem(self.drive.torque_constant, self.safety.max_velocity)
+            if problem:
+                raise ValueError(problem)
         if self.emulator is not None and self.bus.get("interface") != "virtual":
             raise ValueError("emulator: the in-process emulator needs bus.interface 'virtual' (run pieso-sim for other buses)")
         if self.emulator is not None and self.emulator.config is not None:

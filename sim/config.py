@@ -12,7 +12,7 @@ from pieso_hil.errors import ConfigError, format_validation_error, load_yaml_map
 from sim.faults import FaultConfig
 from sim.pme1r import PME1RParams
 
-__all__ = ["EmulatorConfig", "TimingConfig", "load_emulator_config"]
+__all__ = ["EmulatorConfig", "ODriveEmulation", "TimingConfig", "load_emulator_config"]
 
 
 class TimingConfig(BaseModel):
@@ -23,6 +23,24 @@ class TimingConfig(BaseModel):
     sample_period: float = Field(0.01, ge=0.001, le=1.0, description="feedback period, s")
     heartbeat_period: float = Field(0.1, ge=0.01, le=10.0, description="heartbeat period, s")
     watchdog_timeout: float = Field(0.1, ge=0.005, le=10.0, description="no command for this long: input zeroed, fault")
+
+
+class ODriveEmulation(BaseModel):
+    """What an ODrive personality runs as: its firmware and the controller settings that bound
+    torque mode (ODrive's names and defaults; vel_limit turn/s, vel_gain Nm/(turn/s))."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    firmware: Literal["0.6", "0.5"] = "0.6"
+    version: tuple[int, int, int] = Field((0, 6, 10), description="Get_Version's firmware (0.6)")
+    vel_limit: float = Field(2.0, gt=0, le=1000, description="controller.config.vel_limit, turn/s")
+    vel_gain: float = Field(1.0 / 6.0, gt=0, le=1000, description="vel_gain, Nm/(turn/s)")
+    enable_torque_mode_vel_limit: bool = True
+    enable_overspeed_error: bool = True
+    vel_limit_tolerance: float = Field(1.2, ge=1.0, le=100, description="overspeed: x vel_limit")
+    current_lim: float = Field(10.0, gt=0, le=1000, description="motor current limit, A")
+    torque_constant: float = Field(0.05, gt=0, le=100, description="motor torque constant, Nm/A")
+    torques_msg: bool = Field(True, description="Get_Torques cyclic with the estimates (0.6 only)")
 
 
 class EmulatorConfig(BaseModel):
@@ -37,6 +55,7 @@ class EmulatorConfig(BaseModel):
     plant: PME1RParams = Field(default_factory=PME1RParams)
     seed: int = Field(0, ge=0, description="seed of the measurement noise")
     faults: FaultConfig = Field(default_factory=FaultConfig)
+    odrive: ODriveEmulation = Field(default_factory=ODriveEmulation)
 
     @field_validator("bus")
     @classmethod

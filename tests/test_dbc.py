@@ -43,13 +43,13 @@ def test_every_frame_round_trips(codec) -> None:
 def test_odrive_set_input_torque_is_byte_exact() -> None:
     frame = ODriveCodec(3).set_input_torque(1.5)
     assert frame.arbitration_id == 0x06E and not frame.is_extended_id
-    assert bytes(frame.data) == bytes.fromhex("0000c03f")
+    assert bytes(frame.data) == bytes.fromhex("0000c03f00000000")  # DLC 8, as ODrive's DBC
 
 
 def test_odrive_frames_follow_the_public_layout() -> None:
     codec = ODriveCodec(3)
     state = codec.set_axis_state(AxisState.CLOSED_LOOP_CONTROL)
-    assert (state.arbitration_id, bytes(state.data)) == (3 << 5 | 0x07, struct.pack("<I", 8))
+    assert (state.arbitration_id, bytes(state.data)) == (3 << 5 | 0x07, struct.pack("<II", 8, 0))
     mode = codec.set_controller_mode(ControlMode.TORQUE_CONTROL, InputMode.PASSTHROUGH)
     assert (mode.arbitration_id, bytes(mode.data)) == (3 << 5 | 0x0B, struct.pack("<II", 1, 1))
     assert codec.clear_errors().arbitration_id == 3 << 5 | 0x18

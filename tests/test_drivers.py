@@ -197,12 +197,16 @@ def test_odrive_end_to_end_on_the_emulator() -> None:
     channel = unique_channel()
     codec = ODriveCodec(3)
     with emulator_on(channel, protocol="odrive", node_id=3, plant={"velocity_noise": 0.0}) as emulator, sniffer(channel) as wire:
-        drive = ODriveDrive(_bus(channel), node_id=3, input_limit=0.2)
+        # limits as the service sets them: ODrive's default vel_limit (2 turn/s) would clip 0.05 Nm
+        # above 10.7 rad/s (its torque-mode limiter), and 0.2 Nm at 0.05 Nm/A is 4 A
+        drive = ODriveDrive(_bus(channel), node_id=3, input_limit=0.2, velocity_limit=60.0, current_limit=4.0)
         drive.configure()
         drive.activate()
         names = [codec.name_of(f) for f in drain(wire)]
-        enable = [n for n in names if n in ("Set_Controller_Mode", "Set_Input_Torque", "Set_Axis_State")]
-        assert enable[:3] == ["Set_Controller_Mode", "Set_Input_Torque", "Set_Axis_State"]
+        enable = [n for n in names if n in ("Set_Limits", "Set_Controller_Mode", "Set_Input_Torque", "Set_Axis_State")]
+        assert enable[:4] == ["Set_Limits", "Set_Controller_Mode", "Set_Input_Torque", "Set_Axis_State"]
+        personality = emulator._personality
+        assert (personality.vel_limit, personality.current_lim) == (pytest.approx(60.0 / (2 * math.pi)), 4.0)
         assert drive.state is Lifecycle.ACTIVE and drive.input_unit == "Nm"
         results = _run_ticks(drive, 0.8, 0.05)
         samples = [r.feedback for r in results if r.feedback]

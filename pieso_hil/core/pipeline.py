@@ -174,20 +174,35 @@ class Pipeline:
         self._t0: float | None = None
         self._last_counter = 0
 
-    def observe(self, t: float, position: float, velocity: float, dt: float | None) -> None:
-        """Take a new sample at drive time ``t`` (s); ``dt`` None (or the first call) starts the run."""
+    @property
+    def started(self) -> bool:
+        return self._t0 is not None
+
+    def observe(
+        self, t: float, position: float, velocity: float, dt: float | None,
+        applied: float | None = None,
+    ) -> None:
+        """Take a new sample at drive time ``t`` (s); ``dt`` None (or the first call) starts it.
+
+        ``applied``: the input the drive reports it applied over the interval (after its own
+        limiting); the observer's input then, instead of the command held."""
         if self._t0 is None or dt is None:
             self._t0 = t
             self.identification.start(t, position, velocity)
         else:
-            self.identification.update(t, position, velocity, dt, self.held)
+            u = self.held if applied is None else applied
+            self.identification.update(t, position, velocity, dt, u)
 
-    def take_sample(self, t: float, position: float, velocity: float, counter: int, sample_period_s: float, enabled: bool = True) -> SampleUse:
+    def take_sample(
+        self, t: float, position: float, velocity: float, counter: int, sample_period_s: float,
+        enabled: bool = True, applied: float | None = None,
+    ) -> SampleUse:
         """Observe a drive's sample numbered ``counter`` (its extended sample counter) at drive time ``t``.
 
         The run starts at the first ``enabled`` sample; after it the interval is the counter's
         advance times ``sample_period_s`` (exact: the drive samples on its own clock, and each
-        distinct advance is one cached observer model). Returns what became of the sample.
+        distinct advance is one cached observer model). ``applied``: see :meth:`observe`. Returns
+        what became of the sample.
         """
         if self._t0 is None:
             if not enabled:
@@ -198,7 +213,7 @@ class Pipeline:
         dt = (counter - self._last_counter) * sample_period_s
         if dt <= 0:
             return "not advanced"
-        self.observe(t, position, velocity, dt)
+        self.observe(t, position, velocity, dt, applied)
         self._last_counter = counter
         return "observed"
 

@@ -5,6 +5,10 @@ by frame in the log's order, to the same pipeline as the live loop: every feedba
 observed with the command the drive held over its interval (the last host command frame before
 it), the run starts at the first sample the drive reports enabled, and intervals come from the
 drive's sample counter. Replaying a run's own ``can.log`` therefore reproduces its estimates.
+The run's samples end where the drive reports itself no longer enabled (ODrive: left closed loop
+or an error); a later re-entry is a second segment, identified afresh and reported as such.
+Remote requests (RTR) are counted as requests. A log from which no command or no feedback of the
+configured drive can be used is a :class:`ReplayError`, never a silent result.
 
 Damaged input is never a traceback: a line that does not parse, or a frame with this drive's id
 that does not decode, is skipped and counted (``on_error="skip"``) or stops the replay with the
@@ -53,12 +57,24 @@ class ReplayCounts:
     feedback_samples: int = 0
     processed: int = 0
     foreign_frames: int = 0  # other ids: other nodes' traffic
+    requests: int = 0  # remote requests (RTR), any host's
     error_frames: int = 0  # CAN error frames in the log
     damaged: int = 0  # unparsable lines, undecodable frames of this drive
     lost_samples: int = 0
     repeated_samples: int = 0
     non_positive_dt: int = 0
     errors: list[str] = field(default_factory=list)  # the first few, with file, line and reason
+
+
+@dataclass
+class ReplaySegment:
+    """One stretch of samples the drive reported enabled: its times (s, drive clock) and result."""
+
+    start_s: float
+    end_s: float
+    processed: int
+    theta_hat: list[float]
+    verdict: str
 
 
 @dataclass
@@ -70,6 +86,8 @@ class ReplayResult:
     t: np.ndarray  # sample times (s, drive clock) of the processed samples
     theta_hat: np.ndarray  # (processed, k) after each processed sample
     wall_s: float
+    #: every enabled stretch of the log, the first (``pipeline``, ``t``, ``theta_hat``) included
+    segments: list[ReplaySegment] = field(default_factory=list)
 
     @property
     def samples_per_s(self) -> float:
@@ -133,6 +151,11 @@ def read_frames(path: Path, counts: ReplayCounts, on_error: OnError) -> Iterator
 def _read_binary(path: Path, counts: ReplayCounts, on_error: OnError) -> Iterator[tuple[str, can.Message]]:
     try:
         reader = can.LogReader(str(path))
+    except NotImplementedError as error:  # python-can's .mf4 reader without asammdf installed
+        if path.suffix.lower() == ".mf4":
+            needs = "reading .mf4 needs the asammdf package (pip install asammdf)"
+            raise ReplayError(f"{path}: {needs}") from None
+        raise ReplayError(f"{path}: {error}") from None
     except ValueError as error:
         raise ReplayError(f"{path}: {error}") from None
     except OSError as error:
@@ -167,18 +190,19 @@ def replay_log(
         raise ReplayError(f"{path}: no such file")
     counts = ReplayCounts()
     drive = drive_for(config, bus=_NoBus())  # type: ignore[arg-type]  # decodes only, never sends
-    pipeline = build_pipeline(config)
     period = drive.sample_period
     begin, end = window
     first_stamp: float | None = None
-    times: list[float] = []
-    thetas: list[np.ndarray] = []
-    observer = pipeline.identification.observer
+    segments = _Segments(config)
     started = time.perf_counter()
+    elapsed = 0.0
     for where, message in read_frames(path, counts, on_error):
         counts.frames += 1
         if message.is_error_frame:
             counts.error_frames += 1
+            continue
+        if message.is_remote_frame:
+            counts.requests += 1
             continue
         stamp = float(message.timestamp)
         if first_stamp is None:
@@ -196,7 +220,7 @@ def replay_log(
             if not math.isfinite(command):
                 _damaged(counts, on_error, where, f"non-finite command {command}")
                 continue
-            pipeline.sent(drive.wire_value(command))
+            segments.sent(drive.wire_value(command))
             continue
         if not drive.owns(message):
             counts.foreign_frames += 1
@@ -207,21 +231,90 @@ def replay_log(
             _damaged(counts, on_error, where, f"frame 0x{message.arbitration_id:X} ({message.data.hex()}) does not decode for this drive")
             continue
         for sample in drive.take_samples():
-            counts.feedback_samples += 1
-            if begin is not None and elapsed < begin:
-                continue
-            use = pipeline.take_sample(sample.sample_time, sample.position, sample.velocity, sample.counter, period, drive.enabled_sample(sample))
-            if use == "not advanced":
-                counts.non_positive_dt += 1
-            if use not in ("started", "observed"):
-                continue
-            counts.processed += 1
-            times.append(sample.sample_time)
-            thetas.append(observer.theta_hat)
+            if begin is None or elapsed >= begin:
+                segments.take(sample, drive.enabled_sample(sample), period, counts)
+    flush = getattr(drive, "flush", None)  # a sample still waiting for its cycle's report
+    if flush is not None:
+        flush()
+        for sample in drive.take_samples():
+            if begin is None or elapsed >= begin:
+                segments.take(sample, drive.enabled_sample(sample), period, counts)
+    segments.close()
     counts.lost_samples, counts.repeated_samples = drive._counts["lost"], drive._counts["repeated"]
+    unusable = _unusable(path, config, counts)
+    if unusable:
+        raise ReplayError(unusable)
     wall = time.perf_counter() - started
-    k = observer.settings.parameter_count
-    return ReplayResult(path, config, pipeline, counts, np.asarray(times), np.asarray(thetas).reshape(-1, k), wall)
+    first = segments.first
+    k = first.identification.observer.settings.parameter_count
+    thetas = np.asarray(segments.thetas).reshape(-1, k)
+    times = np.asarray(segments.times)
+    return ReplayResult(path, config, first, counts, times, thetas, wall, segments.done)
+
+
+class _Segments:
+    """The enabled stretches of a log: the first feeds the result's pipeline, each later one a fresh
+    pipeline of its own (a re-entry after the drive left its enabled state)."""
+
+    def __init__(self, config: RunConfig) -> None:
+        self.config = config
+        self.first = build_pipeline(config)
+        self.current: Any = self.first  # None between segments
+        self.done: list[ReplaySegment] = []
+        self.times: list[float] = []  # the first segment's processed samples
+        self.thetas: list[np.ndarray] = []
+        self._segment_times: list[float] = []
+
+    def sent(self, u_wire: float) -> None:
+        if self.current is not None:
+            self.current.sent(u_wire)
+
+    def take(self, sample: Any, enabled: bool, period: float, counts: ReplayCounts) -> None:
+        counts.feedback_samples += 1
+        if self.current is not None and self.current.started and not enabled:
+            self.close()  # the drive left its enabled state: the run's samples end here
+            return
+        if self.current is None:
+            if not enabled:
+                return
+            self.current = build_pipeline(self.config)
+        use = self.current.take_sample(
+            sample.sample_time, sample.position, sample.velocity, sample.counter, period, enabled,
+            sample.applied_input,
+        )
+        if use == "not advanced":
+            counts.non_positive_dt += 1
+        if use not in ("started", "observed"):
+            return
+        self._segment_times.append(sample.sample_time)
+        if self.current is self.first:
+            counts.processed += 1
+            self.times.append(sample.sample_time)
+            self.thetas.append(self.first.identification.observer.theta_hat)
+
+    def close(self) -> None:
+        """End the current segment (if it took samples)."""
+        if self.current is not None and self._segment_times:
+            ident = self.current.identification
+            self.done.append(ReplaySegment(
+                float(self._segment_times[0]), float(self._segment_times[-1]),
+                len(self._segment_times),
+                [float(v) for v in ident.observer.theta_hat], str(ident.convergence.verdict),
+            ))
+        self.current, self._segment_times = None, []
+
+
+def _unusable(path: Path, config: RunConfig, counts: ReplayCounts) -> str | None:
+    """Why nothing can be identified from a log (one line), or None."""
+    drive = config.drive
+    who = f"drive {drive.name} ({drive.protocol}, node {drive.node_id})"
+    if counts.command_frames == 0:
+        return f"{path}: no command frame of {who}: the samples cannot be paired with an input"
+    if counts.feedback_samples == 0:
+        return f"{path}: no feedback sample of {who}"
+    if counts.processed == 0:
+        return f"{path}: no sample of {who} while it reported itself enabled"
+    return None
 
 
 CSV_COLUMNS = ("t", "u", "position")
@@ -306,6 +399,7 @@ def write_replay_results(result: ReplayResult, out_root: Path, true_parameters: 
             "replay_of": str(result.source),
             "reason": "replayed",
             "samples": {k: v for k, v in vars(counts).items() if k != "errors"},
+            "segments": [vars(segment) for segment in result.segments],
             "errors": counts.errors,
             "wall_s": result.wall_s,
             "samples_per_s": result.samples_per_s,

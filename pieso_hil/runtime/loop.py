@@ -92,7 +92,7 @@ class ControlLoop:
                 break
             use = pipeline.take_sample(
                 sample.sample_time, sample.position, sample.velocity, sample.counter,
-                drive.sample_period, drive.enabled_sample(sample),
+                drive.sample_period, drive.enabled_sample(sample), sample.applied_input,
             )
             if use == "not advanced":
                 service.counts.non_positive_dt += 1

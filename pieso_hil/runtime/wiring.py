@@ -47,7 +47,8 @@ def build_pipeline(config: RunConfig) -> Pipeline:
 def drive_for(config: RunConfig, bus: can.BusABC | None = None) -> Drive:
     """The config's drive on its own bus (``bus`` None: opened from ``config.bus``) or on ``bus``."""
     drive = config.drive
-    driver: Callable[..., Drive] = protocol(drive.protocol)  # each class takes these keywords
+    cls = protocol(drive.protocol)
+    driver: Callable[..., Drive] = cls  # each class takes these keywords
     return driver(
         dict(config.bus) if bus is None else None,
         bus=bus,
@@ -55,6 +56,7 @@ def drive_for(config: RunConfig, bus: can.BusABC | None = None) -> Drive:
         input_limit=drive.input_limit,
         sample_period=drive.sample_period_s,
         activate_timeout=drive.activate_timeout_s,
+        **cls.options_for(config),  # the protocol's own: ODrive's firmware and Set_Limits values
     )
 
 

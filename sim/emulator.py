@@ -531,7 +531,7 @@ ODRIVE_OVERSPEED = 0x100
 
 #: the emulator's latched faults as each firmware's heartbeat Axis_Error bits; on 0.5 the axis
 #: error names the failed part, whose flag (heartbeat bit 40 motor, 56 controller) is set too
-_ODRIVE_ERROR_OF_FAULT = {
+_ODRIVE_ERROR_OF_FAULT: dict[str, dict[int, int]] = {
     "0.6": {
         PME1RFault.WATCHDOG_EXPIRED: ODriveError.WATCHDOG_TIMER_EXPIRED,
         # the emulator's choice for a NaN or oversized setpoint

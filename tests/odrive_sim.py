@@ -100,7 +100,7 @@ def simulated_run(
     def drive(start: float, stop: float) -> None:
         nonlocal t
         level, until = 0.0, start + 0.5
-        k = int(round(start / PERIOD))
+        k = round(start / PERIOD)
         while (k + 1) * PERIOD <= stop + 1e-9:
             t_sample = (k + 1) * PERIOD
             if constant:

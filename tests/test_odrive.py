@@ -94,7 +94,7 @@ def test_the_torque_mode_velocity_limiter_clips_as_odrive_does() -> None:
     pairs = []
     for frame in run.frames:
         name = codec.name_of(frame)
-        if name == "Get_Encoder_Estimates" and not frame.is_rx is False:
+        if name == "Get_Encoder_Estimates" and frame.is_rx:
             velocity = codec.decode(frame)[1]["Vel_Estimate"]  # rev/s
         elif name == "Get_Torques" and velocity is not None:
             pairs.append((velocity, codec.decode(frame)[1]["Torque_Target"]))
@@ -153,7 +153,7 @@ def test_get_torques_keeps_a_clipped_command_from_biasing_the_estimates(tmp_path
     without = [f for f in run.frames if codec.name_of(f) != "Get_Torques"]
     commands_only = replay_log(write_log(without, tmp_path / "without.log"), config)
     b1, d1, _ = with_torques.pipeline.identification.observer.theta_hat
-    b0, d0, _ = commands_only.pipeline.identification.observer.theta_hat
+    d0 = commands_only.pipeline.identification.observer.theta_hat[1]
     assert abs(d1 - d) / abs(d) < 0.05 and abs(b1 - b) / b < 0.07
     assert abs(d0 - d) / abs(d) > 0.5
 

@@ -77,7 +77,7 @@ def test_logs_of_other_odrive_hosts_give_the_same_parameters(run: SimulatedRun, 
     config = _config(tmp_path)
     original = replay_log(write_log(run.frames, tmp_path / "ours.log"), config)
     theta = original.pipeline.identification.observer.theta_hat
-    b, d, _ = run.true_parameters
+    b = run.true_parameters[0]
     assert abs(theta[0] - b) / b < 0.10 and original.counts.damaged == 0
     other = _as_odrive_dbc_host(run.frames)
     for name, frames in (("odrive_dbc", other), ("four_byte", _as_4_byte_host(run.frames))):

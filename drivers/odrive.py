@@ -59,6 +59,8 @@ DBC_PATHS: dict[str, Path] = {
 }
 DBC_PATH = DBC_PATHS["0.6"]
 TWO_PI = 2.0 * math.pi
+#: s between Get_Version requests while the firmware is detected
+REQUEST_EVERY_S = 0.25
 
 
 class AxisState(enum.IntEnum):
@@ -313,22 +315,25 @@ class ODriveDrive(Drive):
 
     def _detect_firmware(self) -> None:
         # 0.6 answers a Get_Version request at once; 0.5 (cmd 0 is CANopen NMT there) never does,
-        # but sends heartbeats: two of them after the request and no answer mean 0.5
+        # but sends heartbeats. So: 0.5 only when heartbeats came and no answer did within the
+        # whole timeout (a drive that was starved sends its overdue heartbeats before it answers),
+        # the request repeated every REQUEST_EVERY_S in case one was lost
         self._drain()
         self.version, heartbeats = None, self._heartbeats
-        self._send(self.codec.request("Get_Version"))
-        deadline = time.monotonic() + self._activate_timeout
-
-        def waiting() -> bool:
-            return self.version is None and self._heartbeats - heartbeats < 2
-
-        while time.monotonic() < deadline and waiting():
-            self._receive_one(min(0.05, max(0.0, deadline - time.monotonic())))
+        start = time.monotonic()
+        deadline = start + self._activate_timeout
+        next_request = start
+        while time.monotonic() < deadline and self.version is None:
+            if time.monotonic() >= next_request:
+                self._send(self.codec.request("Get_Version"))
+                next_request += REQUEST_EVERY_S
+            wait = min(next_request, deadline) - time.monotonic()
+            self._receive_one(min(0.05, max(0.0, wait)))
         if self.version is not None:
             major = int(self.version["Fw_Version_Major"])
             minor = int(self.version["Fw_Version_Minor"])
             detected = "0.5" if (major, minor) == (0, 5) else "0.6"
-        elif self._heartbeats - heartbeats >= 2:
+        elif self._heartbeats - heartbeats >= 2:  # alive, and never answered
             detected = "0.5"
         else:
             raise DriveError(

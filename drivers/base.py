@@ -291,7 +291,10 @@ class Drive(ABC):
                 next_feed += self._sample_period
             self._wait_for_frame(min(next_feed, deadline) - time.monotonic())
         self._send_all(self._disable_frames())
-        reason = f"drive reports faults 0x{fault:x}" if fault else f"no confirmation within {self._activate_timeout} s"
+        # the time-out is the run config's drive.activate_timeout_s: name it, so a slow drive (or a
+        # slow machine) is one edit away from enabling
+        reason = (f"drive reports faults 0x{fault:x}" if fault else f"no confirmation within "
+                  f"{self._activate_timeout:g} s (activate_timeout; drive.activate_timeout_s in a run config)")
         raise DriveError(f"activate: drive did not enable: {reason}")
 
     def deactivate(self) -> bool:

@@ -121,6 +121,7 @@ class Emulator:
         self._next_sample = 0.0
         self._next_heartbeat = 0.0
         self._command = 0.0  # the input the host asked for (applied only while enabled)
+        self._enable_at: float | None = None  # an enable request pending (timing.enable_delay), s
         self._frozen_measurement: tuple[float, float] | None = None
         self._last_feedback: list[can.Message] = []  # what frozen_counter repeats
         self._dead = False
@@ -231,6 +232,8 @@ class Emulator:
         candidates = [self._next_sample, self._next_heartbeat]
         if self._stats.enabled:
             candidates.append(self._watchdog_deadline())
+        if self._enable_at is not None:
+            candidates.append(self._enable_at)
         due = self.faults.next_due()
         if due is not None:
             candidates.append(due)
@@ -282,6 +285,9 @@ class Emulator:
             self._stats.watchdog_trips += 1
             self._stats.watchdog_tripped_at = now
             self._latch(PME1RFault.WATCHDOG_EXPIRED)
+        if self._enable_at is not None and now >= self._enable_at:
+            self._enable_at = None
+            self._enable_now()
         if now >= self._next_sample:
             self._sample()
             self._sample_index += 1
@@ -325,9 +331,19 @@ class Emulator:
     def _latch(self, fault: int) -> None:
         self._stats.faults |= int(fault)
         self._stats.enabled = False
+        self._enable_at = None
         self._stats.applied_input = 0.0
 
     def _enable(self) -> None:
+        """An enable request: takes effect ``timing.enable_delay`` s later (a drive's own start-up)."""
+        delay = self.config.timing.enable_delay
+        if delay > 0 and not self._stats.enabled:
+            if self._enable_at is None:  # a repeated request does not restart the drive's start-up
+                self._enable_at = self._now + delay
+            return
+        self._enable_now()
+
+    def _enable_now(self) -> None:
         if self._stats.faults or self.faults.active("drive_fault", self._now):
             return  # a drive with latched faults refuses to enable
         self._stats.enabled = True
@@ -337,6 +353,7 @@ class Emulator:
 
     def _disable(self) -> None:
         self._stats.enabled = False
+        self._enable_at = None
         self._stats.applied_input = 0.0
 
     def _clear_faults(self) -> None:

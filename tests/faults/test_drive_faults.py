@@ -8,6 +8,7 @@ CAN; tests/test_socketcan.py fills a real transmit queue on vcan0)."""
 from __future__ import annotations
 
 import json
+import time
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -17,12 +18,14 @@ import pytest
 from can.interfaces.virtual import VirtualBus
 
 import drivers.base
-from drivers.pme1r import PME1RFault
+from drivers.base import Lifecycle
+from drivers.errors import DriveError
+from drivers.pme1r import PME1RDrive, PME1RFault
 from pieso_hil.config import RunConfig, load_config
 from pieso_hil.runtime.documents import RunOutcome
 from pieso_hil.runtime.service import Service
 from tests.conftest import demo_config, run_cli
-from tests.emulator_helpers import unique_channel
+from tests.emulator_helpers import TOLERANT_WATCHDOG_S, emulator_on, unique_channel, wait_until
 from tests.faults.conftest import assert_motor_safe
 
 MAX_COMMAND = 2.0  # V, safety.max_command of configs/pme1r_demo.yaml
@@ -48,6 +51,56 @@ def test_a_drive_fault_zeroes_deactivates_and_reports_its_bits(tmp_path: Path) -
     assert 0.5 <= fault["t_s"] <= 2.5 and "0x4" in fault["message"]
     assert "drive_fault" in done.stderr and (run_dir / "identified.yaml").is_file()
     assert run["emulator"]["faults"] & PME1RFault.AMPLIFIER_FAULT
+    assert_motor_safe(run["emulator"], MAX_COMMAND)
+
+
+# --- the drive is slow to confirm an enable -----------------------------------------------------------
+ENABLE_DELAY_S = 1.5  # the emulated drive's start-up (timing.enable_delay): beyond the 1 s default
+WIDE_S = 30.0  # s, a time-out that is not the subject of its test
+
+
+@pytest.mark.parametrize("activate_timeout_s", [0.3, ENABLE_DELAY_S + WIDE_S])
+def test_activate_waits_for_the_confirmation_up_to_its_timeout(activate_timeout_s: float) -> None:
+    """The drive confirms ``enable_delay`` s after the request: never earlier; a time-out wider than
+    that activates, a shorter one fails no earlier than it, naming the run config's field, and
+    leaves the drive disabled (the disable cancels the pending enable)."""
+    channel = unique_channel("act")
+    with emulator_on(channel, timing={"watchdog_timeout": TOLERANT_WATCHDOG_S, "enable_delay": ENABLE_DELAY_S}) as emulator:
+        drive = PME1RDrive({"interface": "virtual", "channel": channel}, activate_timeout=activate_timeout_s)
+        drive.configure()
+        try:
+            wait_until(lambda: drive.read().feedback, WIDE_S, what="feedback")
+            requested = time.monotonic()
+            if activate_timeout_s > ENABLE_DELAY_S:
+                drive.activate()
+                assert drive.state is Lifecycle.ACTIVE and time.monotonic() - requested >= ENABLE_DELAY_S
+                return
+            with pytest.raises(DriveError, match=r"no confirmation within 0\.3 s .*drive\.activate_timeout_s"):
+                drive.activate()
+            assert time.monotonic() - requested >= activate_timeout_s and drive.state is Lifecycle.INACTIVE
+            samples = emulator.stats.samples  # then more than the delay's worth of samples: never enabled
+            wait_until(lambda: emulator.stats.samples > samples + 2 * ENABLE_DELAY_S / drive.sample_period, WIDE_S,
+                       what="samples beyond the enable delay")
+            assert emulator.stats.enabled is False and emulator.stats.faults == 0
+        finally:
+            drive.close()
+
+
+@pytest.mark.parametrize("activate_timeout_s", [0.3, ENABLE_DELAY_S + WIDE_S])
+def test_the_run_configs_activate_timeout_reaches_the_driver(tmp_path: Path, activate_timeout_s: float) -> None:
+    """``drive.activate_timeout_s`` end to end: a drive that confirms after 1.5 s (beyond the
+    1 s default) runs with a wider one; a shorter one stops the run with the field named, exit 1."""
+    config = demo_config(tmp_path, unique_channel("act"), drive={"activate_timeout_s": activate_timeout_s},
+                         emulator_yaml={"timing": {"enable_delay": ENABLE_DELAY_S}})
+    done = run_cli("run", str(config), "--duration", "2", "--out", str(tmp_path / "runs"), timeout=120)
+    (run_dir,) = [p for p in (tmp_path / "runs").iterdir() if p.is_dir()]
+    run = json.loads((run_dir / "run.json").read_text())
+    if activate_timeout_s > ENABLE_DELAY_S:
+        assert done.returncode == 0 and run["reason"] == "completed", done.stderr
+    else:
+        assert done.returncode == 1 and run["reason"] == "fault", done.stderr
+        assert "no confirmation within 0.3 s" in run["fault"]["message"] and "drive.activate_timeout_s" in done.stderr
+        assert run["loop"]["ticks"] == 0 and run["emulator"]["enabled"] is False
     assert_motor_safe(run["emulator"], MAX_COMMAND)
 
 

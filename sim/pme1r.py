@@ -65,7 +65,9 @@ class PME1RParams(BaseModel):
     amplifier_offset: float = Field(_Q / _B, ge=-1, le=1, description="u_0, V added by the amplifier")
     voltage_limit: float = Field(10.0, gt=0, le=100, description="amplifier clamp, +-V")
     torque_limit: float = Field(0.5, gt=0, le=1e3, description="torque-input clamp, +-Nm (ODrive personality)")
-    max_step: float = Field(5e-4, gt=0, le=1e-3, description="longest integration substep, s (>= 1 kHz)")
+    # up to 10 ms: the substep is also kept below 1 / the fastest mode's rate (25 1/s here), so RK4
+    # stays accurate; a slow machine (the vcan guest) runs 5 ms, 10 times less CPU than 0.5 ms
+    max_step: float = Field(5e-4, gt=0, le=1e-2, description="longest integration substep, s")
     encoder_lines: int = Field(4096, ge=1, le=1 << 20, description="encoder lines per motor revolution")
     encoder_quadrature: int = Field(4, ge=1, le=4, description="counts per line (4: quadrature decoding)")
     velocity_noise: float = Field(0.5, ge=0, le=100, description="white velocity noise standard deviation, rad/s")

@@ -1,7 +1,9 @@
 """Helpers for the tests on a kernel vcan0: the emulator process, guest-rate configs, the interface.
 
-In the QEMU guest (``../shared/vcan-vm``) Python runs about 20 times slower than natively, so the
-run configs written here lower the loop rate and widen the time-outs (see ``guest_run_configs``).
+In the QEMU guest (``../shared/vcan-vm``) Python runs 20 to 60 times slower than natively
+(``tools/vcan-lane`` slows it on purpose, docs/reliability-on-slow-machines.md), so the configs
+written here lower the feedback and loop rates, coarsen the emulator's physics and widen every
+time-out (see ``guest_emulator_config`` and ``guest_run_configs``).
 """
 
 from __future__ import annotations
@@ -26,8 +28,27 @@ from tests.conftest import CONFIGS, REPO
 
 CHANNEL = os.environ.get("VCAN", "vcan0")
 BIN = REPO / ".venv" / "bin"
-#: Python processes start in 2 to 8 s in the guest; every wait on one gets this much.
+#: Python processes start in 2 to 8 s in the guest (up to 25 s slowed); every wait on one, and
+#: every wait for an event that is not the subject of its test, gets this much.
 START_TIMEOUT = 60.0
+
+#: The guest's rate: 25 Hz (40 ms), for the emulator's feedback, the drivers' period and the
+#: service's loop. At 100 Hz a tick computes for 5.8 ms (p50) and up to 150 ms in the guest, the
+#: drive's 100 ms watchdog trips within the first second; at 25 Hz 250 ticks of 10 s completed
+#: with none lost (compute p50 9 ms, max 0.4 s, lateness p99 90 ms).
+GUEST_RATE_HZ = 25.0
+GUEST_PERIOD_S = 1.0 / GUEST_RATE_HZ
+#: s, the emulated drive's command watchdog in the guest (shipped: 0.1 s). A slowed guest stalls
+#: its processes for up to ~1 s (a results write, a second process starting); the tests about the
+#: watchdog assert it relative to this value.
+GUEST_WATCHDOG_S = 2.0
+#: s the drivers and ``pieso-hil run`` wait for the emulated drive to confirm an enable
+#: (``drive.activate_timeout_s``; shipped 1 s): the guest's emulator answers within a period
+#: when it keeps up, seconds late when it does not.
+GUEST_ACTIVATE_TIMEOUT_S = 20.0
+#: s, the emulator's physics substep in the guest (shipped 0.5 ms): 5 ms costs a tenth of the CPU
+#: and stays below 1/25 s, the plant's fastest mode (sim/pme1r.py).
+GUEST_MAX_STEP_S = 5.0e-3
 
 
 def have_vcan(channel: str = CHANNEL) -> bool:
@@ -116,6 +137,13 @@ def sim_process(config: Path, log: Path) -> Iterator[SimProcess]:
         sim.stats = lines[-1] if lines and lines[-1].get("event") == "stopped" else {}
 
 
+def guest_emulator_config(tmp_path: Path, base: str, **changes: dict[str, Any]) -> Path:
+    """``configs/emulator/BASE`` on vcan0 at the guest's rate, watchdog and physics substep."""
+    timing = {"sample_period": GUEST_PERIOD_S, "watchdog_timeout": GUEST_WATCHDOG_S, **changes.pop("timing", {})}
+    plant = {"max_step": GUEST_MAX_STEP_S, **changes.pop("plant", {})}
+    return emulator_config(tmp_path, base, timing=timing, plant=plant, **changes)
+
+
 def emulator_config(tmp_path: Path, base: str, **changes: dict[str, Any]) -> Path:
     """``configs/emulator/BASE`` on vcan0 with the given sections updated, written into ``tmp_path``."""
     document = yaml.safe_load((CONFIGS / "emulator" / base).read_text())
@@ -127,29 +155,19 @@ def emulator_config(tmp_path: Path, base: str, **changes: dict[str, Any]) -> Pat
     return path
 
 
-#: The guest's rate: 25 Hz (40 ms). At 100 Hz a tick computes for 5.8 ms (p50) and up to 150 ms in
-#: the guest, the drive's 100 ms watchdog trips within the first second; at 25 Hz 250 ticks of 10 s
-#: completed with none lost (compute p50 9 ms, max 0.4 s, lateness p99 90 ms).
-GUEST_RATE_HZ = 25.0
-GUEST_PERIOD_S = 1.0 / GUEST_RATE_HZ
-
-
 def guest_run_configs(tmp_path: Path, *, max_send_failures: int = 3) -> tuple[Path, Path]:
     """(emulator YAML, run YAML): the shipped vcan pair at :data:`GUEST_RATE_HZ`, generous time-outs.
 
-    Emulator: feedback every 40 ms, watchdog 1 s, physics substep 1 ms (half the CPU of 0.5 ms).
-    Run: the same sample period and loop rate, 25 ticks (1 s) of stale feedback allowed, 20 s for
-    the first feedback, results rewritten every 2 s.
+    Emulator: :func:`guest_emulator_config`. Run: the same sample period and loop rate, stale
+    feedback allowed as long as the drive's watchdog (:data:`GUEST_WATCHDOG_S`), 20 s for the first
+    feedback and for the enable, results rewritten every 2 s.
     """
-    emulator = emulator_config(
-        tmp_path, "pme1r_vcan.yaml",
-        timing={"sample_period": GUEST_PERIOD_S, "watchdog_timeout": 1.0},
-        plant={"max_step": 1.0e-3},
-    )
+    emulator = guest_emulator_config(tmp_path, "pme1r_vcan.yaml")
     document = yaml.safe_load((CONFIGS / "pme1r_vcan.yaml").read_text())
-    document["drive"]["sample_period_s"] = GUEST_PERIOD_S
+    document["drive"].update(sample_period_s=GUEST_PERIOD_S, activate_timeout_s=GUEST_ACTIVATE_TIMEOUT_S)
     document["loop"] = {"rate_hz": GUEST_RATE_HZ}
-    document["safety"].update(feedback_timeout_ticks=25, first_feedback_timeout_s=20.0, max_send_failures=max_send_failures)
+    stale_ticks = round(GUEST_WATCHDOG_S * GUEST_RATE_HZ)
+    document["safety"].update(feedback_timeout_ticks=stale_ticks, first_feedback_timeout_s=20.0, max_send_failures=max_send_failures)
     document["identification"] = {"validation_window_s": 5.0}
     document["results"] = {"dir": str(tmp_path / "runs"), "periodic_s": 2.0}
     run = tmp_path / "run.yaml"

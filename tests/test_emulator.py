@@ -241,3 +241,20 @@ def test_real_time_watchdog_zeroes_the_input_when_commands_stop() -> None:
             what="a heartbeat after the trip",
         )
         assert heartbeat["AppliedVoltage"] == 0.0 and heartbeat["Faults"] == PME1RFault.WATCHDOG_EXPIRED
+
+
+def test_a_5_ms_physics_substep_tracks_the_shipped_0_5_ms() -> None:
+    """The vcan guest runs the emulator's physics at 5 ms (a tenth of the CPU): every 10 ms sample
+    of a 2 s run of 1 V steps (the link's resonance excited) agrees with the shipped 0.5 ms run to
+    1e-4 of the velocity's range."""
+    runs = []
+    for max_step in (5e-4, 5e-3):
+        physics = PME1RPhysics(PME1RParams(max_step=max_step, velocity_noise=0.0))
+        trace = []
+        for k in range(200):
+            physics.advance(1.0 if (k // 25) % 2 == 0 else -1.0, 0.01)
+            trace.append(physics.state.motor_velocity)
+        runs.append(np.array(trace))
+    fine, coarse = runs
+    assert np.ptp(fine) > 5.0  # rad/s: the steps moved the motor
+    assert np.max(np.abs(coarse - fine)) < 1e-4 * np.ptp(fine)

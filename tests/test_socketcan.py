@@ -27,16 +27,19 @@ from drivers.base import Lifecycle, ReadResult, host_time
 from drivers.errors import BusError, CommandRefused
 from drivers.bus import open_bus
 from drivers.odrive import AxisState, ODriveDrive, ODriveError
-from drivers.pme1r import PME1RDrive, PME1RFault, PME1RState
+from drivers.pme1r import PME1RDrive, PME1RFault, PME1RState, PME1RStatus
 from sim.emulator import ControlCodec
 from tests.conftest import CONFIGS, REPO
 from tests.emulator_helpers import wait_until
 from tests.socketcan_helpers import (
     BIN,
     CHANNEL,
+    GUEST_ACTIVATE_TIMEOUT_S,
+    GUEST_PERIOD_S,
+    GUEST_WATCHDOG_S,
     START_TIMEOUT,
     SimProcess,
-    emulator_config,
+    guest_emulator_config,
     guest_run_configs,
     have_vcan,
     ip_link,
@@ -57,9 +60,12 @@ DOC = REPO / "README.md"
 SIM_CONFIG = CONFIGS / "emulator" / "pme1r_vcan.yaml"
 RUN_CONFIG = CONFIGS / "pme1r_vcan.yaml"
 FEEDBACK, HEARTBEAT = 0x181, 0x701  # node 1
-TICK = 0.01  # s, the host's command period in the driver tests (the drive's 100 Hz)
-#: once pieso-sim printed "started", its frames flow within a second, even in the guest
-FEEDBACK_TIMEOUT = 20.0
+TICK = GUEST_PERIOD_S  # s, the host's command period in the driver tests (the drive's period)
+#: once pieso-sim printed "started", its frames flow within seconds, even in a slowed guest; every
+#: wait for an event that is not the subject of its test gets this much
+FEEDBACK_TIMEOUT = WAIT = START_TIMEOUT
+#: s, how long the timestamp tests let feedback queue in the socket before one drain: 20 periods
+HOLD = 20 * GUEST_PERIOD_S
 MAX_SEND_FAILURES = 3  # the default of safety.max_send_failures
 
 
@@ -95,7 +101,7 @@ def activate(drive: Any) -> None:
     feed(drive, None, lambda r: r.feedback is not None and drive.heartbeat is not None, FEEDBACK_TIMEOUT, "feedback and a heartbeat")
     if drive.heartbeat["Faults"] if "Faults" in drive.heartbeat else drive.heartbeat["Axis_Error"]:
         drive.clear_faults()
-        feed(drive, None, lambda r: drive.heartbeat is not None and r.drive_fault == 0, 10.0, "faults cleared")
+        feed(drive, None, lambda r: drive.heartbeat is not None and r.drive_fault == 0, WAIT, "faults cleared")
     drive.activate()
     assert drive.state is Lifecycle.ACTIVE
 
@@ -105,11 +111,11 @@ def activate(drive: Any) -> None:
 
 @pytest.fixture(scope="class")
 def pme1r_sim(tmp_path_factory: pytest.TempPathFactory) -> Iterator[SimProcess]:
-    """The shipped emulator config as its own process for the whole class, its watchdog 1 s: a
-    stall of the guest (Python runs 20 times slower there) outlasted the shipped 100 ms between two
-    commands of a test that is not about the watchdog."""
+    """The shipped emulator config as its own process for the whole class, at the guest's rate,
+    watchdog and physics substep: a stall of the guest (Python runs 20 to 60 times slower there)
+    outlasted the shipped 100 ms, then 1 s, between two commands of a test not about the watchdog."""
     folder = tmp_path_factory.mktemp("sim")
-    config = emulator_config(folder, "pme1r_vcan.yaml", timing={"watchdog_timeout": 1.0})
+    config = guest_emulator_config(folder, "pme1r_vcan.yaml")
     with sim_process(config, folder / "pieso-sim.log") as sim:
         yield sim
     assert sim.returncode == 0 and sim.stats["commands_flagged"] == 0, sim.stats
@@ -118,7 +124,7 @@ def pme1r_sim(tmp_path_factory: pytest.TempPathFactory) -> Iterator[SimProcess]:
 @pytest.fixture
 def drive(pme1r_sim: SimProcess) -> Iterator[PME1RDrive]:
     """A PME1R driver on node 1 with the shipped bus config (kernel filters 0x181, 0x701)."""
-    drive = PME1RDrive(shipped_bus(), node_id=1, activate_timeout=5.0)
+    drive = PME1RDrive(shipped_bus(), node_id=1, sample_period=GUEST_PERIOD_S, activate_timeout=GUEST_ACTIVATE_TIMEOUT_S)
     frames: list[can.Message] = []
     drive.frame_tap = frames.append
     drive.tapped = frames  # type: ignore[attr-defined]
@@ -180,14 +186,14 @@ class TestPME1ROverVcan:
             hb = drive.heartbeat
             return bool(result.feedback and result.feedback.velocity > 5.0 and hb and hb["AppliedVoltage"] == pytest.approx(1.0))
 
-        feed(drive, 1.0, moving, 20.0, "velocity > 5 rad/s at 1 V applied")
+        feed(drive, 1.0, moving, WAIT, "velocity > 5 rad/s at 1 V applied")
         assert drive.last_command == 1.0
         newest = seen["newest"]  # the next read may well find nothing new yet
         assert newest.counter > first.counter and newest.position > first.position
         assert totals["new"] > 0 and totals["repeated"] == 0 and totals["rejected"] == 0 and totals["lost"] == 0
         assert drive.deactivate() is True and drive.state is Lifecycle.INACTIVE
         feed(drive, None, lambda r: drive.heartbeat["State"] == PME1RState.DISABLED and drive.heartbeat["AppliedVoltage"] == 0.0
-             and drive.heartbeat["Faults"] == 0, 10.0, "the heartbeat reporting DISABLED at 0 V")
+             and drive.heartbeat["Faults"] == 0, WAIT, "the heartbeat reporting DISABLED at 0 V")
         drive.close()
         assert drive.state is Lifecycle.CLOSED
 
@@ -204,7 +210,7 @@ class TestPME1ROverVcan:
             assert wait_until(lambda: wire.recv(0.5), START_TIMEOUT, what="node 1's frames on the wire").arbitration_id != 0x185
             assert not readable(node5.fileno(), 1.0), "a frame of another id reached the filtered socket"
             wire.send(can.Message(arbitration_id=0x185, is_extended_id=False, data=bytes(8)))
-            assert readable(node5.fileno(), 10.0)
+            assert readable(node5.fileno(), WAIT)
             received = node5.recv(0.0)
             assert received is not None and received.arbitration_id == 0x185 and node5.recv(0.5) is None
         finally:
@@ -231,15 +237,15 @@ class TestPME1ROverVcan:
         feed(drive, None, lambda r: r.feedback, FEEDBACK_TIMEOUT, "feedback")
         drive.tapped.clear()
         held = time.monotonic()
-        time.sleep(0.5)  # the stimulus: frames wait in the socket for 0.5 s before one drain
+        time.sleep(HOLD)  # the stimulus: frames wait in the socket for 20 periods before one drain
         drained_at = time.monotonic()
         result = drive.read()
         samples = list(result.samples)
-        assert len(samples) >= 20 and result.lost_samples == 0
+        assert len(samples) >= 10 and result.lost_samples == 0  # at least half of the 20 sent
         received = [s.received_at for s in samples]
         # a drain-time stamp would give every sample the same time; the kernel's spreads them
-        assert received == sorted(received) and held - 0.5 < received[0] < drained_at - 0.25
-        assert received[-1] - received[0] > 0.25
+        assert received == sorted(received) and held - HOLD < received[0] < drained_at - HOLD / 2
+        assert received[-1] - received[0] > HOLD / 2
         stamps = [f.timestamp for f in drive.tapped if f.arbitration_id == FEEDBACK]
         assert len(stamps) == len(samples)
         for sample, stamp in zip(samples, stamps):  # host_time maps the kernel stamp, 1 ms of slack
@@ -248,7 +254,7 @@ class TestPME1ROverVcan:
 
     def test_error_frames_pass_the_filters_and_are_never_samples(self, drive: PME1RDrive, wire: can.BusABC) -> None:
         activate(drive)
-        feed(drive, 0.0, lambda r: r.new_samples, 10.0, "a sample")
+        feed(drive, 0.0, lambda r: r.new_samples, WAIT, "a sample")
         rejected = {"n": 0}
         for arbitration_id in (0x40, 0x181, 0x004):  # CAN_ERR_BUSOFF; an error class equal to the feedback id; CAN_ERR_CRTL
             wire.send(can.Message(arbitration_id=arbitration_id, is_error_frame=True, is_extended_id=False, dlc=8, data=bytes(8)))
@@ -257,7 +263,7 @@ class TestPME1ROverVcan:
             rejected["n"] += result.rejected_frames
             return sum(f.is_error_frame for f in drive.tapped) == 3
 
-        feed(drive, 0.0, three_error_frames, 10.0, "three error frames through the kernel filters")
+        feed(drive, 0.0, three_error_frames, WAIT, "three error frames through the kernel filters")
         # the one whose class bits equal 0x181 is this drive's id: rejected, never decoded as a sample
         assert rejected["n"] == 1
         assert drive.state is Lifecycle.ACTIVE
@@ -275,16 +281,26 @@ class TestPME1ROverVcan:
 
     def test_drive_watchdog_trips_without_commands(self, drive: PME1RDrive, wire: can.BusABC) -> None:
         activate(drive)
-        feed(drive, 0.3, lambda r: drive.heartbeat["AppliedVoltage"] == pytest.approx(0.3), 10.0, "0.3 V applied")
+        feed(drive, 0.3, lambda r: drive.heartbeat["AppliedVoltage"] == pytest.approx(0.3), WAIT, "0.3 V applied")
         codec = ControlCodec()
         trips_before = wait_until(lambda: sim_status(wire, codec), START_TIMEOUT, what="SimStatus")["WatchdogTrips"]
-        # no more commands: the drive zeroes its input after its timeout (1 s here) and latches WATCHDOG_EXPIRED
-        feed(drive, None, lambda r: drive.state is Lifecycle.FAULT, 10.0, "the drive's watchdog")
+        last_command_before = time.monotonic()
+        drive.command(0.3)  # the last: the drive zeroes its input after its timeout and latches WATCHDOG_EXPIRED
+
+        def tripped(result: ReadResult) -> Any:
+            return next((s for s in result.samples if s.status & PME1RStatus.WATCHDOG_TRIPPED), None)
+
+        first_tripped = feed(drive, None, tripped, GUEST_WATCHDOG_S + WAIT, "a sample reporting the drive's watchdog")
+        # never earlier than the configured timeout after the last command (the emulator times the
+        # command by its kernel receive stamp, the host the sample by its own; 1 ms of clock mapping)
+        assert first_tripped.received_at - last_command_before >= GUEST_WATCHDOG_S - 1e-3
+        assert first_tripped.status & PME1RStatus.FAULT and not first_tripped.status & PME1RStatus.ENABLED
+        feed(drive, None, lambda r: drive.state is Lifecycle.FAULT, WAIT, "the drive's watchdog")
         feed(drive, None, lambda r: drive.heartbeat["Faults"] & PME1RFault.WATCHDOG_EXPIRED and drive.heartbeat["AppliedVoltage"] == 0.0,
-             10.0, "WATCHDOG_EXPIRED at 0 V")
+             WAIT, "WATCHDOG_EXPIRED at 0 V")
         with pytest.raises(CommandRefused):
             drive.command(0.3)
-        status = wait_until(lambda: (s := sim_status(wire, codec)) and s["WatchdogTrips"] > trips_before and s, 10.0, what="a watchdog trip")
+        status = wait_until(lambda: (s := sim_status(wire, codec)) and s["WatchdogTrips"] > trips_before and s, WAIT, what="a watchdog trip")
         assert status["WatchdogTrips"] == trips_before + 1 and status["FlaggedCommands"] == 0
         drive.deactivate()
         activate(drive)  # clears the latched fault: the operator's deliberate act
@@ -300,15 +316,15 @@ def codec_name(drive: Any, frame: can.Message) -> str | None:
 @needs_vcan
 def test_interface_down_faults_the_drive_with_bus_error(tmp_path: Path) -> None:
     """``ip link set vcan0 down`` under an active drive: the next read raises BusError, FAULT."""
-    with sim_process(SIM_CONFIG, tmp_path / "pieso-sim.log"):
-        drive = PME1RDrive(shipped_bus(), node_id=1, activate_timeout=5.0)
+    with sim_process(guest_emulator_config(tmp_path, "pme1r_vcan.yaml"), tmp_path / "pieso-sim.log"):
+        drive = PME1RDrive(shipped_bus(), node_id=1, sample_period=GUEST_PERIOD_S, activate_timeout=GUEST_ACTIVATE_TIMEOUT_S)
         try:
             activate(drive)
-            feed(drive, 0.1, lambda r: r.new_samples, 10.0, "a sample")
+            feed(drive, 0.1, lambda r: r.new_samples, WAIT, "a sample")
             ip_link("down")
             try:
                 with pytest.raises(BusError, match="Network is down"):
-                    feed(drive, 0.1, lambda r: False, 10.0, "a bus error")
+                    feed(drive, 0.1, lambda r: False, WAIT, "a bus error")
                 assert drive.state is Lifecycle.FAULT
                 with pytest.raises(CommandRefused):
                     drive.command(0.0)
@@ -326,19 +342,20 @@ def test_interface_down_faults_the_drive_with_bus_error(tmp_path: Path) -> None:
 @pytest.mark.socketcan
 @needs_vcan
 def test_odrive_lifecycle_kernel_timestamps_and_watchdog(tmp_path: Path) -> None:
-    config = emulator_config(tmp_path, "odrive.yaml")
+    config = guest_emulator_config(tmp_path, "odrive.yaml")
     node = yaml.safe_load(config.read_text())["node_id"]
     with sim_process(config, tmp_path / "pieso-sim.log") as sim:
         assert sim.started["protocol"] == "odrive"
         drive = ODriveDrive(vcan_bus(can_filters=[{"can_id": node << 5, "can_mask": 0x7E0, "extended": False}]),
-                            node_id=node, input_limit=0.5, activate_timeout=5.0)
+                            node_id=node, input_limit=0.5, sample_period=GUEST_PERIOD_S,
+                            activate_timeout=GUEST_ACTIVATE_TIMEOUT_S)
         frames: list[can.Message] = []
         drive.frame_tap = frames.append
         try:
             drive.configure()
             feed(drive, None, lambda r: r.feedback, FEEDBACK_TIMEOUT, "encoder estimates")
             # no counter on ODrive: the sample time is the kernel's receive stamp
-            time.sleep(0.3)  # the stimulus: frames wait in the socket before one drain
+            time.sleep(HOLD)  # the stimulus: frames wait in the socket for 20 periods before one drain
             result = drive.read()
             times = [s.sample_time for s in result.samples]
             stamps = [f.timestamp for f in frames if codec_name(drive, f) == "Get_Encoder_Estimates"][-len(times):]
@@ -346,15 +363,21 @@ def test_odrive_lifecycle_kernel_timestamps_and_watchdog(tmp_path: Path) -> None
             # them. Lost samples are estimated from reception gaps: the guest's emulator sends late
             # samples in bursts, so they are not asserted here.
             assert len(times) >= 10 and result.repeated_samples == 0
-            assert times == sorted(times) and times[-1] - times[0] > 0.15
+            assert times == sorted(times) and times[-1] - times[0] > HOLD / 2
             for sample_time, stamp in zip(times, stamps):
                 assert sample_time - times[0] == pytest.approx(stamp - stamps[0], abs=1e-3)
             activate(drive)
             assert drive.heartbeat["Axis_State"] == AxisState.CLOSED_LOOP_CONTROL
-            feed(drive, 0.05, lambda r: r.feedback and r.feedback.velocity > 2.0, 20.0, "velocity > 2 rad/s at 0.05 Nm")
+            feed(drive, 0.05, lambda r: r.feedback and r.feedback.velocity > 2.0, WAIT, "velocity > 2 rad/s at 0.05 Nm")
             assert all(f.arbitration_id >> 5 == node for f in frames)  # the kernel filter, sent and received
-            feed(drive, None, lambda r: drive.state is Lifecycle.FAULT, 10.0, "ODrive's watchdog")
+            last_command_before = time.time()  # the kernel stamps frames on the wall clock
+            drive.command(0.05)  # the last
+            feed(drive, None, lambda r: drive.state is Lifecycle.FAULT, GUEST_WATCHDOG_S + WAIT, "ODrive's watchdog")
             assert drive.heartbeat["Axis_Error"] & ODriveError.WATCHDOG_TIMER_EXPIRED
+            tripped = [f for f in frames if codec_name(drive, f) == "Heartbeat"
+                       and drive.codec.decode(f)[1]["Axis_Error"] & ODriveError.WATCHDOG_TIMER_EXPIRED]
+            # never earlier than the configured timeout after the last command
+            assert tripped and tripped[0].timestamp - last_command_before >= GUEST_WATCHDOG_S - 1e-3
             assert drive.heartbeat["Axis_State"] == AxisState.IDLE
             drive.deactivate()
         finally:
@@ -435,7 +458,7 @@ def test_run_stops_after_max_send_failures_on_a_full_transmit_queue(tmp_path: Pa
                     frame = heartbeats.recv(0.2)
                     return frame is not None and codec.name_of(frame) == "PME1R_Heartbeat" and codec.decode(frame)[1]["State"] == PME1RState.FAULT
 
-                wait_until(faulted, 10.0, what="the drive's watchdog")
+                wait_until(faulted, GUEST_WATCHDOG_S + START_TIMEOUT, what="the drive's watchdog")
         finally:
             if process.poll() is None:
                 process.kill()

@@ -26,6 +26,7 @@ from drivers.bus import open_bus
 from drivers.errors import BusError, CommandRefused, DecodeError, DriveError
 
 __all__ = [
+    "ACTIVATE_TIMEOUT_S",
     "Drive",
     "Feedback",
     "Lifecycle",
@@ -38,6 +39,8 @@ logger = logging.getLogger(__name__)
 
 #: Upper bound on frames one ``read()`` drains, so a flooding bus cannot stall the caller's tick.
 MAX_FRAMES_PER_READ = 2000
+#: s a drive gets to confirm an enable by default (a run config's ``drive.activate_timeout_s``)
+ACTIVATE_TIMEOUT_S = 1.0
 
 
 class Lifecycle(enum.Enum):
@@ -154,6 +157,8 @@ class Drive(ABC):
             )
         if not (math.isfinite(sample_period) and sample_period > 0):
             raise DriveError(f"sample_period: must be > 0 s, got {sample_period!r}")
+        if not (math.isfinite(activate_timeout) and activate_timeout > 0):
+            raise DriveError(f"activate_timeout: must be finite and > 0 s, got {activate_timeout!r}")
         self._input_limit = float(input_limit)
         self._sample_period = float(sample_period)
         self._activate_timeout = float(activate_timeout)

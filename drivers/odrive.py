@@ -23,7 +23,7 @@ from typing import Any
 
 import can
 
-from drivers.base import Drive, Feedback, require_node_id
+from drivers.base import ACTIVATE_TIMEOUT_S, Drive, Feedback, require_node_id
 from drivers.errors import DecodeError
 from drivers.dbc import DbcCodec, Signals
 
@@ -108,7 +108,7 @@ class ODriveDrive(Drive):
         node_id: int = 0,
         input_limit: float,
         sample_period: float = 0.01,
-        activate_timeout: float = 1.0,
+        activate_timeout: float = ACTIVATE_TIMEOUT_S,
     ) -> None:
         super().__init__(
             bus_config, bus, input_limit=input_limit, sample_period=sample_period, activate_timeout=activate_timeout

@@ -14,7 +14,7 @@ from typing import Any
 
 import can
 
-from drivers.base import Drive, Feedback, require_node_id
+from drivers.base import ACTIVATE_TIMEOUT_S, Drive, Feedback, require_node_id
 from drivers.errors import DecodeError, DriveError
 from drivers.dbc import DbcCodec, Signals
 
@@ -160,7 +160,7 @@ class PME1RDrive(Drive):
         node_id: int = 1,
         input_limit: float = 10.0,
         sample_period: float = 0.01,
-        activate_timeout: float = 0.5,
+        activate_timeout: float = ACTIVATE_TIMEOUT_S,
     ) -> None:
         super().__init__(
             bus_config, bus, input_limit=input_limit, sample_period=sample_period, activate_timeout=activate_timeout

@@ -9,6 +9,7 @@ from typing import Annotated, Any, Literal, TypeVar, Union
 
 from pydantic import AfterValidator, BaseModel, ConfigDict, Field, ValidationError, model_validator
 
+from drivers.base import ACTIVATE_TIMEOUT_S
 from drivers.protocols import PROTOCOLS, protocol
 
 from pieso_hil.errors import ConfigError, format_validation_error, load_yaml_mapping
@@ -232,7 +233,7 @@ class DriveConfig(StrictModel):
     node_id: Annotated[int, Field(ge=0)] = Field(1, description="0 up to the protocol's highest node id")
     input_limit: Positive = Field(10.0, description="largest |command| the drive accepts, V (pme1r) or Nm (odrive)")
     sample_period_s: Annotated[float, Field(gt=0, le=1.0, allow_inf_nan=False)] = Field(0.01, description="the drive's feedback period")
-    activate_timeout_s: Annotated[float, Field(gt=0, le=60.0, allow_inf_nan=False)] = Field(1.0, description="wait this long for the drive to report enabled")
+    activate_timeout_s: Annotated[float, Field(gt=0, le=60.0, allow_inf_nan=False)] = Field(ACTIVATE_TIMEOUT_S, description="wait this long for the drive to report enabled")
 
 
 class RunObserverConfig(ObserverConfig):

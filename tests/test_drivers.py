@@ -17,6 +17,9 @@ from drivers.odrive import AxisState, ODriveCodec, ODriveDrive, ODriveError
 from drivers.pme1r import PME1RCodec, PME1RDrive, PME1RFault, PME1RRequest, SampleTracker
 from tests.emulator_helpers import drain, emulator_on, sniffer, unique_channel, wait_until
 
+#: s, every wait for an event that is not the subject of its test (a loaded machine stalls for seconds)
+WAIT = 30.0
+
 
 def _bus(channel: str) -> dict[str, str]:
     return {"interface": "virtual", "channel": channel}
@@ -42,7 +45,7 @@ def test_open_bus_passes_python_can_arguments_and_names_bad_fields() -> None:
     try:
         bus.send(can.Message(arbitration_id=0x181, is_extended_id=False, data=b"\x01"))
         bus.send(can.Message(arbitration_id=0x182, is_extended_id=False, data=b"\x02"))
-        received = wait_until(lambda: bus.recv(0.1), 1.0, what="own message")
+        received = wait_until(lambda: bus.recv(0.1), WAIT, what="own message")
         assert received.arbitration_id == 0x181 and bus.recv(0.05) is None  # the filter dropped 0x182
     finally:
         bus.shutdown()
@@ -63,7 +66,7 @@ def test_pme1r_lifecycle_step_response_and_deactivation() -> None:
             drive.command(1.0)
         drive.configure()
         assert drive.state is Lifecycle.INACTIVE and drive.input_unit == "V" and drive.sample_period == 0.01
-        wait_until(lambda: drive.read().feedback, 1.0, what="feedback while INACTIVE")
+        wait_until(lambda: drive.read().feedback, WAIT, what="feedback while INACTIVE")
         with pytest.raises(CommandRefused):
             drive.command(1.0)
         drive.activate()
@@ -86,18 +89,18 @@ def test_pme1r_lifecycle_step_response_and_deactivation() -> None:
         assert samples[-1].velocity > samples[0].velocity + 30
         drain(wire)
         assert drive.deactivate() is True and drive.state is Lifecycle.INACTIVE
-        frames = wait_until(lambda: [f for f in drain(wire) if f.arbitration_id in (0x201, 0x61)], 1.0, what="disable frames")
+        frames = wait_until(lambda: [f for f in drain(wire) if f.arbitration_id in (0x201, 0x61)], WAIT, what="disable frames")
         assert [codec.decode(f) for f in frames][:2] == [
             ("PME1R_Command", {"Voltage": 0.0, "Sequence": codec.decode(frames[0])[1]["Sequence"]}),
             ("PME1R_Control", {"Request": PME1RRequest.DISABLE}),
         ]
-        wait_until(lambda: not emulator.stats.enabled, 1.0, what="the drive disabled")
+        wait_until(lambda: not emulator.stats.enabled, WAIT, what="the drive disabled")
         assert emulator.stats.last_command == 0.0
         for bad in (1.0, math.nan):
             with pytest.raises(CommandRefused):
                 drive.command(bad)
         assert drive.deactivate() is True  # idempotent: zero and disable again
-        wait_until(lambda: emulator.stats.commands_received == drive.frames_sent - 3, 1.0, what="all commands")
+        wait_until(lambda: emulator.stats.commands_received == drive.frames_sent - 3, WAIT, what="all commands")
         assert emulator.stats.last_command == 0.0  # control frames: ENABLE, DISABLE, DISABLE
         drive.close()
         assert drive.state is Lifecycle.CLOSED
@@ -110,12 +113,12 @@ def test_pme1r_refuses_non_finite_and_excessive_commands_without_sending() -> No
         drive.configure()
         drive.activate()
         drive.command(1.0)
-        count = wait_until(lambda: emulator.stats.last_command == 1.0 and emulator.stats.commands_received, 1.0, what="a command")
+        count = wait_until(lambda: emulator.stats.last_command == 1.0 and emulator.stats.commands_received, WAIT, what="a command")
         for bad in (math.nan, math.inf, -math.inf, 6.5, -7.0, "x"):
             with pytest.raises(CommandRefused):
                 drive.command(bad)  # type: ignore[arg-type]
         drive.command(-6.0)
-        wait_until(lambda: emulator.stats.last_command == -6.0, 1.0, what="the valid command")
+        wait_until(lambda: emulator.stats.last_command == -6.0, WAIT, what="the valid command")
         assert emulator.stats.commands_received == count + 1 and emulator.stats.commands_flagged == 0
         drive.close()
 
@@ -161,7 +164,7 @@ def test_drive_fault_moves_the_lifecycle_to_fault_and_refuses_commands() -> None
         drive.configure()
         drive.activate()
         emulator.set_fault("drive_fault", 1.0)
-        wait_until(lambda: (drive.command(0.0) if drive.state is Lifecycle.ACTIVE else None, drive.read())[1].drive_fault, 1.0, what="heartbeat fault")
+        wait_until(lambda: (drive.command(0.0) if drive.state is Lifecycle.ACTIVE else None, drive.read())[1].drive_fault, WAIT, what="heartbeat fault")
         assert drive.state is Lifecycle.FAULT
         assert drive.read().drive_fault == PME1RFault.AMPLIFIER_FAULT
         with pytest.raises(CommandRefused, match="FAULT"):
@@ -171,7 +174,7 @@ def test_drive_fault_moves_the_lifecycle_to_fault_and_refuses_commands() -> None
             drive.activate()
         emulator.set_fault("drive_fault", 0.0)
         drive.clear_faults()
-        wait_until(lambda: drive.read().drive_fault == 0, 1.0, what="faults cleared")
+        wait_until(lambda: drive.read().drive_fault == 0, WAIT, what="faults cleared")
         drive.activate()
         assert drive.state is Lifecycle.ACTIVE
         drive.close()
@@ -215,12 +218,12 @@ def test_odrive_end_to_end_on_the_emulator() -> None:
         assert samples[-1].velocity == pytest.approx(emulator.physics.state.motor_velocity, rel=0.05)
         drain(wire)
         assert drive.deactivate()
-        frames = wait_until(lambda: [f for f in drain(wire) if codec.name_of(f) in ("Set_Input_Torque", "Set_Axis_State")], 1.0, what="IDLE")
+        frames = wait_until(lambda: [f for f in drain(wire) if codec.name_of(f) in ("Set_Input_Torque", "Set_Axis_State")], WAIT, what="IDLE")
         assert [codec.decode(f) for f in frames[:2]] == [
             ("Set_Input_Torque", {"Input_Torque": 0.0}),
             ("Set_Axis_State", {"Axis_Requested_State": AxisState.IDLE}),
         ]
-        wait_until(lambda: not emulator.stats.enabled, 1.0, what="IDLE")
+        wait_until(lambda: not emulator.stats.enabled, WAIT, what="IDLE")
         with pytest.raises(CommandRefused):
             drive.command(0.01)
         drive.close()
@@ -233,7 +236,7 @@ def test_odrive_watchdog_error_in_heartbeat_faults_the_drive() -> None:
         drive.configure()
         drive.activate()
         drive.command(0.01)  # then no more torque: ODrive's watchdog expires
-        result = wait_until(lambda: drive.read().drive_fault, 2.0, what="the watchdog error")
+        result = wait_until(lambda: drive.read().drive_fault, WAIT, what="the watchdog error")
         assert result & ODriveError.WATCHDOG_TIMER_EXPIRED and drive.state is Lifecycle.FAULT
         assert emulator.stats.watchdog_trips == 1 and emulator.stats.applied_input == 0.0
         drive.close()

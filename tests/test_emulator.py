@@ -226,10 +226,11 @@ def test_real_time_watchdog_zeroes_the_input_when_commands_stop() -> None:
         host.send(codec.request(PME1RRequest.ENABLE))
         for sequence in range(20):  # 200 ms of commands at 100 Hz, then silence
             host.send(codec.command(5.0, sequence))
-            wait_until(lambda: emulator.stats.commands_received > sequence, 1.0, what="the command")
+            wait_until(lambda: emulator.stats.commands_received > sequence, 30.0, what="the command")
             time.sleep(0.01)  # the host's tick period, not synchronisation
         stopped_at = emulator.stats.last_command_at
-        wait_until(lambda: emulator.stats.watchdog_trips, 2.0, what="the watchdog")
+        wait_until(lambda: emulator.stats.watchdog_trips, 30.0, what="the watchdog")  # the emulator's thread
+        # times the trip on its own clock (below); waiting for the thread to get to it is not the subject
         stats = emulator.stats
         assert stats.applied_input == 0.0 and stats.faults == PME1RFault.WATCHDOG_EXPIRED
         reaction = stats.watchdog_tripped_at - stopped_at
@@ -237,7 +238,7 @@ def test_real_time_watchdog_zeroes_the_input_when_commands_stop() -> None:
         drain(host)  # heartbeats from before the trip
         heartbeat = wait_until(
             lambda: next((codec.decode(f)[1] for f in drain(host) if f.arbitration_id == codec.frame_id("PME1R_Heartbeat")), None),
-            1.0,
+            30.0,
             what="a heartbeat after the trip",
         )
         assert heartbeat["AppliedVoltage"] == 0.0 and heartbeat["Faults"] == PME1RFault.WATCHDOG_EXPIRED

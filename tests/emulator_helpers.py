@@ -52,8 +52,9 @@ def emulator_config(channel: str, **overrides: Any) -> EmulatorConfig:
 
 
 #: s, the emulated drive's command watchdog in real-time tests not about it: this shared 2-core
-#: machine stalls a thread beyond the shipped 100 ms at times (CI saw a drive fault 0x1 mid-test)
-TOLERANT_WATCHDOG_S = 0.5
+#: machine stalls a thread beyond the shipped 100 ms at times (CI saw a drive fault 0x1 mid-test),
+#: and beyond 0.5 s under the load of other agents' suites and guests (issue 22)
+TOLERANT_WATCHDOG_S = 2.0
 
 
 @contextlib.contextmanager

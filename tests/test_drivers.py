@@ -17,7 +17,8 @@ from drivers.odrive import AxisState, ODriveCodec, ODriveDrive, ODriveError
 from drivers.pme1r import PME1RCodec, PME1RDrive, PME1RFault, PME1RRequest, SampleTracker
 from tests.emulator_helpers import drain, emulator_on, sniffer, unique_channel, wait_until
 
-#: s, every wait for an event that is not the subject of its test (a loaded machine stalls for seconds)
+#: s, every wait for an event (and every activation) that is not the subject of its test: a loaded
+#: machine stalls for seconds
 WAIT = 30.0
 
 
@@ -61,7 +62,7 @@ def test_pme1r_lifecycle_step_response_and_deactivation() -> None:
     channel = unique_channel()
     codec = PME1RCodec(1)
     with emulator_on(channel, plant={"velocity_noise": 0.2}) as emulator, sniffer(channel) as wire:
-        drive = PME1RDrive(_bus(channel), node_id=1)
+        drive = PME1RDrive(_bus(channel), node_id=1, activate_timeout=WAIT)
         with pytest.raises(CommandRefused):
             drive.command(1.0)
         drive.configure()
@@ -72,9 +73,14 @@ def test_pme1r_lifecycle_step_response_and_deactivation() -> None:
         drive.activate()
         assert drive.state is Lifecycle.ACTIVE and emulator.stats.enabled
         start = drive.read()
+        sent_before = emulator.stats.samples  # after the drain: what the read below can see is newer
         results = _run_ticks(drive, 1.5, 4.0)
+        sent = emulator.stats.samples - sent_before  # then a read finds every one of them queued
+        results.append(drive.read())
         samples = [r.feedback for r in results if r.feedback is not None]
-        assert sum(r.new_samples for r in results) >= 140 and sum(r.lost_samples for r in results) == 0
+        # every sample the emulator sent meanwhile (a loaded machine sends fewer than 150 in 1.5 s,
+        # late ones in bursts)
+        assert sent > 0 and sum(r.new_samples for r in results) >= sent and sum(r.lost_samples for r in results) == 0
         assert all(r.rejected_frames == 0 and r.repeated_samples == 0 for r in results)
         # The model says x2(t) = (b u + q) / -d (1 - e^(d t)) from rest; compare the samples past 0.3 s.
         b, d, q = emulator.true_parameters
@@ -109,7 +115,7 @@ def test_pme1r_lifecycle_step_response_and_deactivation() -> None:
 def test_pme1r_refuses_non_finite_and_excessive_commands_without_sending() -> None:
     channel = unique_channel()
     with emulator_on(channel) as emulator:
-        drive = PME1RDrive(_bus(channel), node_id=1, input_limit=6.0)
+        drive = PME1RDrive(_bus(channel), node_id=1, input_limit=6.0, activate_timeout=WAIT)
         drive.configure()
         drive.activate()
         drive.command(1.0)
@@ -127,7 +133,7 @@ def test_pme1r_counts_lost_repeated_and_rejected_samples() -> None:
     channel = unique_channel()
     faults = {"loss_probability": 0.1, "loss_burst": 2, "duplicate_probability": 0.1, "corrupt_probability": 0.05, "seed": 3}
     with emulator_on(channel, realtime=False, faults=faults) as emulator:
-        drive = PME1RDrive(_bus(channel), node_id=1)
+        drive = PME1RDrive(_bus(channel), node_id=1, activate_timeout=WAIT)
         drive.configure()
         totals = {"new": 0, "lost": 0, "repeated": 0, "rejected": 0}
         for step in range(1, 301):
@@ -160,7 +166,7 @@ def test_sample_tracker_spans_silences_longer_than_the_counter_range() -> None:
 def test_drive_fault_moves_the_lifecycle_to_fault_and_refuses_commands() -> None:
     channel = unique_channel()
     with emulator_on(channel) as emulator:
-        drive = PME1RDrive(_bus(channel), node_id=1)
+        drive = PME1RDrive(_bus(channel), node_id=1, activate_timeout=WAIT)
         drive.configure()
         drive.activate()
         emulator.set_fault("drive_fault", 1.0)
@@ -200,7 +206,7 @@ def test_odrive_end_to_end_on_the_emulator() -> None:
     channel = unique_channel()
     codec = ODriveCodec(3)
     with emulator_on(channel, protocol="odrive", node_id=3, plant={"velocity_noise": 0.0}) as emulator, sniffer(channel) as wire:
-        drive = ODriveDrive(_bus(channel), node_id=3, input_limit=0.2)
+        drive = ODriveDrive(_bus(channel), node_id=3, input_limit=0.2, activate_timeout=WAIT)
         drive.configure()
         drive.activate()
         names = [codec.name_of(f) for f in drain(wire)]
@@ -232,7 +238,7 @@ def test_odrive_end_to_end_on_the_emulator() -> None:
 def test_odrive_watchdog_error_in_heartbeat_faults_the_drive() -> None:
     channel = unique_channel()
     with emulator_on(channel, protocol="odrive", node_id=5, tolerant=False) as emulator:
-        drive = ODriveDrive(_bus(channel), node_id=5, input_limit=0.2)
+        drive = ODriveDrive(_bus(channel), node_id=5, input_limit=0.2, activate_timeout=WAIT)
         drive.configure()
         drive.activate()
         drive.command(0.01)  # then no more torque: ODrive's watchdog expires

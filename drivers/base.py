@@ -158,7 +158,9 @@ class Drive(ABC):
         if not (math.isfinite(sample_period) and sample_period > 0):
             raise DriveError(f"sample_period: must be > 0 s, got {sample_period!r}")
         if not (math.isfinite(activate_timeout) and activate_timeout > 0):
-            raise DriveError(f"activate_timeout: must be finite and > 0 s, got {activate_timeout!r}")
+            raise DriveError(
+                f"activate_timeout: must be finite and > 0 s, got {activate_timeout!r}"
+            )
         self._input_limit = float(input_limit)
         self._sample_period = float(sample_period)
         self._activate_timeout = float(activate_timeout)
@@ -298,8 +300,12 @@ class Drive(ABC):
         self._send_all(self._disable_frames())
         # the time-out is the run config's drive.activate_timeout_s: name it, so a slow drive (or a
         # slow machine) is one edit away from enabling
-        reason = (f"drive reports faults 0x{fault:x}" if fault else f"no confirmation within "
-                  f"{self._activate_timeout:g} s (activate_timeout; drive.activate_timeout_s in a run config)")
+        reason = (
+            f"drive reports faults 0x{fault:x}"
+            if fault
+            else f"no confirmation within {self._activate_timeout:g} s "
+            "(activate_timeout; drive.activate_timeout_s in a run config)"
+        )
         raise DriveError(f"activate: drive did not enable: {reason}")
 
     def deactivate(self) -> bool:

@@ -23,7 +23,9 @@ class TimingConfig(BaseModel):
     sample_period: float = Field(0.01, ge=0.001, le=1.0, description="feedback period, s")
     heartbeat_period: float = Field(0.1, ge=0.01, le=10.0, description="heartbeat period, s")
     watchdog_timeout: float = Field(0.1, ge=0.005, le=10.0, description="no command for this long: input zeroed, fault")
-    enable_delay: float = Field(0.0, ge=0.0, le=10.0, description="an enable request takes effect this much later, s")
+    enable_delay: float = Field(
+        0.0, ge=0.0, le=10.0, description="an enable request takes effect this much later, s"
+    )
 
 
 class EmulatorConfig(BaseModel):

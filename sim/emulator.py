@@ -335,7 +335,7 @@ class Emulator:
         self._stats.applied_input = 0.0
 
     def _enable(self) -> None:
-        """An enable request: takes effect ``timing.enable_delay`` s later (a drive's own start-up)."""
+        """An enable request: in effect ``timing.enable_delay`` s later (a drive's start-up)."""
         delay = self.config.timing.enable_delay
         if delay > 0 and not self._stats.enabled:
             if self._enable_at is None:  # a repeated request does not restart the drive's start-up

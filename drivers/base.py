@@ -26,6 +26,7 @@ from drivers.bus import open_bus
 from drivers.errors import BusError, CommandRefused, DecodeError, DriveError
 
 __all__ = [
+    "ACTIVATE_TIMEOUT_S",
     "Drive",
     "Feedback",
     "Lifecycle",
@@ -38,6 +39,8 @@ logger = logging.getLogger(__name__)
 
 #: Upper bound on frames one ``read()`` drains, so a flooding bus cannot stall the caller's tick.
 MAX_FRAMES_PER_READ = 2000
+#: s a drive gets to confirm an enable by default (a run config's ``drive.activate_timeout_s``)
+ACTIVATE_TIMEOUT_S = 1.0
 
 
 class Lifecycle(enum.Enum):
@@ -157,6 +160,10 @@ class Drive(ABC):
             )
         if not (math.isfinite(sample_period) and sample_period > 0):
             raise DriveError(f"sample_period: must be > 0 s, got {sample_period!r}")
+        if not (math.isfinite(activate_timeout) and activate_timeout > 0):
+            raise DriveError(
+                f"activate_timeout: must be finite and > 0 s, got {activate_timeout!r}"
+            )
         self._input_limit = float(input_limit)
         self._sample_period = float(sample_period)
         self._activate_timeout = float(activate_timeout)
@@ -299,10 +306,13 @@ class Drive(ABC):
                 next_feed += self._sample_period
             self._wait_for_frame(min(next_feed, deadline) - time.monotonic())
         self._send_all(self._disable_frames())
+        # the time-out is the run config's drive.activate_timeout_s: name it, so a slow drive (or a
+        # slow machine) is one edit away from enabling
         reason = (
             f"drive reports faults {self.describe_fault(fault)}"
             if fault
-            else f"no confirmation within {self._activate_timeout} s"
+            else f"no confirmation within {self._activate_timeout:g} s "
+            "(activate_timeout; drive.activate_timeout_s in a run config)"
         )
         raise DriveError(f"activate: drive did not enable: {reason}")
 

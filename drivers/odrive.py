@@ -35,7 +35,7 @@ from typing import Any, Literal
 
 import can
 
-from drivers.base import Drive, Feedback, require_node_id
+from drivers.base import ACTIVATE_TIMEOUT_S, Drive, Feedback, require_node_id
 from drivers.dbc import DbcCodec, Signals
 from drivers.errors import DecodeError, DriveError
 
@@ -238,7 +238,7 @@ class ODriveDrive(Drive):
         node_id: int = 0,
         input_limit: float,
         sample_period: float = 0.01,
-        activate_timeout: float = 1.0,
+        activate_timeout: float = ACTIVATE_TIMEOUT_S,
         firmware: str = "0.6",
         velocity_limit: float | None = None,
         current_limit: float | None = None,

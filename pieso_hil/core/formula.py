@@ -14,9 +14,22 @@ import ast
 import math
 from numpy.typing import ArrayLike
 from collections.abc import Callable, Sequence
+from functools import reduce
+
+import numpy as np
+
 from pieso_hil.errors import PiesoError
 
-__all__ = ["FormulaError", "FUNCTIONS", "CONSTANTS", "compile_vector", "compile_scalar", "used_names"]
+__all__ = [
+    "FormulaError",
+    "FUNCTIONS",
+    "ARRAY_FUNCTIONS",
+    "CONSTANTS",
+    "compile_vector",
+    "compile_array_vector",
+    "compile_scalar",
+    "used_names",
+]
 
 MAX_FORMULA_LENGTH = 400
 MAX_NODES = 200
@@ -56,6 +69,47 @@ FUNCTIONS: dict[str, tuple[Callable[..., float], int | None]] = {
     "clip": (_clip, 3),
 }
 CONSTANTS: dict[str, float] = {"pi": math.pi, "e": math.e}
+
+
+def _array_clip(value: np.ndarray, low: np.ndarray, high: np.ndarray) -> np.ndarray:
+    return np.where(value < low, low, np.where(value > high, high, value))
+
+
+def _array_min(*values: np.ndarray) -> np.ndarray:
+    return reduce(np.minimum, values)
+
+
+def _array_max(*values: np.ndarray) -> np.ndarray:
+    return reduce(np.maximum, values)
+
+
+#: the same functions, elementwise on arrays (for many observers at once): where the scalar one
+#: raises (``sqrt(-1)``, ``log(0)``), these give NaN or inf
+ARRAY_FUNCTIONS: dict[str, Callable[..., np.ndarray]] = {
+    "sin": np.sin,
+    "cos": np.cos,
+    "tan": np.tan,
+    "asin": np.arcsin,
+    "acos": np.arccos,
+    "atan": np.arctan,
+    "atan2": np.arctan2,
+    "sinh": np.sinh,
+    "cosh": np.cosh,
+    "tanh": np.tanh,
+    "exp": np.exp,
+    "log": np.log,
+    "log10": np.log10,
+    "sqrt": np.sqrt,
+    "abs": np.abs,
+    "sign": np.sign,
+    "floor": np.floor,
+    "ceil": np.ceil,
+    "hypot": np.hypot,
+    "min": _array_min,
+    "max": _array_max,
+    "clip": _array_clip,
+}
+assert ARRAY_FUNCTIONS.keys() == FUNCTIONS.keys()
 
 _BINARY = (ast.Add, ast.Sub, ast.Mult, ast.Div, ast.Pow, ast.Mod)
 _UNARY = (ast.UAdd, ast.USub)
@@ -157,7 +211,9 @@ def _parse(text: object, field: str) -> ast.expr:
     return tree.body
 
 
-def _compile(body: ast.expr, field: str) -> Callable[..., object]:
+def _compile(
+    body: ast.expr, field: str, functions: dict[str, Callable[..., object]] | None = None
+) -> Callable[..., object]:
     args = ast.arguments(
         posonlyargs=[],
         args=[ast.arg("t"), ast.arg("x"), ast.arg("u")],
@@ -168,7 +224,9 @@ def _compile(body: ast.expr, field: str) -> Callable[..., object]:
     tree = ast.Expression(ast.Lambda(args, body))
     ast.fix_missing_locations(tree)
     namespace: dict[str, object] = {"__builtins__": {}}
-    namespace.update({f"_f_{name}": function for name, (function, _) in FUNCTIONS.items()})
+    if functions is None:
+        functions = {name: function for name, (function, _) in FUNCTIONS.items()}
+    namespace.update({f"_f_{name}": function for name, function in functions.items()})
     code = compile(tree, f"<{field}>", "eval")
     return eval(code, namespace)  # noqa: S307 - a code object rebuilt from whitelisted nodes
 
@@ -186,6 +244,38 @@ def compile_vector(
     elements = [_Rebuilder(f"{field}[{i}]", variables).build(_parse(text, f"{field}[{i}]")) for i, text in enumerate(texts)]
     body = ast.Tuple(elements, ast.Load())
     return _compile(body, field)  # type: ignore[return-value]
+
+
+ArrayVector = Callable[[np.ndarray, np.ndarray, np.ndarray], np.ndarray]
+"""``f(t, x, u) -> (N, k)``: ``t`` (N,) s, ``x`` (N, n), ``u`` (N,); row i is axis i's terms."""
+
+
+def compile_array_vector(
+    texts: Sequence[object], order: int, field: str, *, with_input: bool = True
+) -> ArrayVector:
+    """Compile formulas as :func:`compile_vector` does, for N evaluation points at once.
+
+    The same checked tree is compiled with numpy's elementwise functions, so one call per operation
+    serves every point; a constant term is broadcast to its column. Errors name ``field[i]``.
+    """
+    if not texts:
+        raise FormulaError(field, "needs at least one formula")
+    variables = _variable_nodes(order, with_input)
+    elements = [
+        _Rebuilder(f"{field}[{i}]", variables).build(_parse(text, f"{field}[{i}]"))
+        for i, text in enumerate(texts)
+    ]
+    terms = _compile(ast.Tuple(elements, ast.Load()), field, dict(ARRAY_FUNCTIONS))
+    count = len(elements)
+
+    def evaluate(t: np.ndarray, x: np.ndarray, u: np.ndarray) -> np.ndarray:
+        out = np.empty((np.shape(t)[0], count))
+        # x.T: the formula's x[0] (x1) is then the column of every point's x1
+        for column, value in enumerate(terms(t, x.T, u)):  # type: ignore[operator]
+            out[:, column] = value
+        return out
+
+    return evaluate
 
 
 def compile_scalar(

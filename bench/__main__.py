@@ -17,7 +17,7 @@ from typing import Any
 
 from pieso_hil.runtime.results import versions, write_json
 
-from . import observer_cost, paper, peers, replay_throughput, timing
+from . import bank, observer_cost, paper, peers, replay_throughput, timing
 
 RESULTS = Path(__file__).with_name("results.json")
 
@@ -56,6 +56,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     print(f"machine: {info['node']} · {info['machine']} · {info['cpu']} · {info['cores']} cores · CPython {info['python']}")
     results: dict[str, Any] = {"machine": info, "versions": dict(versions()), "date_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), "quick": quick}
     results["observer_step"] = observer_cost.main(batches=5 if quick else 200)
+    results["bank"] = bank.main(axis_counts=(1, 4) if quick else (1, 4, 16, 32), ticks=200 if quick else 6000)
     results["paper"] = paper.main(quick=quick)
     results["peers"] = peers.main(seeds=1 if quick else 8, seconds=5.0 if quick else 120.0)
     results["service_tick"] = _isolated("service_tick", duration_s=2.0 if quick else 60.0)

@@ -18,8 +18,13 @@ DT = 0.01  # s: 100 Hz
 
 def _settings(axis: int) -> ObserverSettings:
     return ObserverSettings(
-        order=2, input_gain=0.0, bandwidth=30.0 + axis, gamma=(5.0, 5.0, 5.0),
-        lower=(1.0, -100.0, -100.0), upper=(100.0, 0.0, 100.0), law="normalized",
+        order=2,
+        input_gain=0.0,
+        bandwidth=30.0 + axis,
+        gamma=(5.0, 5.0, 5.0),
+        lower=(1.0, -100.0, -100.0),
+        upper=(100.0, 0.0, 100.0),
+        law="normalized",
     )
 
 
@@ -73,15 +78,19 @@ def tick_cpu_us(axes: int, ticks: int, batch: int = 100) -> dict[str, Any]:
 
 
 def main(axis_counts: tuple[int, ...] = (1, 4, 16, 32), ticks: int = 6000) -> dict[str, Any]:
-    print(f"Observer bank: tick CPU (thread time, median of batches of 100 ticks; n=2, k=3, {ticks} ticks)")
+    print(
+        f"Observer bank: tick CPU (thread time, median of batches of 100 ticks; n=2, k=3, {ticks} ticks)"
+    )
     print("  axes   bank tick   N singles   singles/bank   bank per axis   single per axis")
     runs = []
     for axes in axis_counts:
         figures = tick_cpu_us(axes, ticks)
         runs.append(figures)
-        print(f"  {axes:4d}  {figures['bank_tick_us']:8.1f} us  {figures['singles_tick_us']:8.1f} us"
-              f"  {figures['singles_over_bank']:11.1f}x  {figures['bank_per_axis_us']:11.2f} us"
-              f"  {figures['singles_per_axis_us']:13.2f} us")
+        print(
+            f"  {axes:4d}  {figures['bank_tick_us']:8.1f} us  {figures['singles_tick_us']:8.1f} us"
+            f"  {figures['singles_over_bank']:11.1f}x  {figures['bank_per_axis_us']:11.2f} us"
+            f"  {figures['singles_per_axis_us']:13.2f} us"
+        )
     one = runs[0]["bank_tick_us"] if runs[0]["axes"] == 1 else None
     largest = runs[-1]
     ratio = largest["bank_tick_us"] / one if one else None

@@ -70,15 +70,22 @@ def test_every_axis_equals_its_single_observer_over_60_s(law: str) -> None:
             single.step(float(y[i]), float(u[i]), float(dt[i]))
         z_single = np.array([s.z_hat for s in singles])
         theta_single = np.array([s.theta_hat for s in singles])
-        worst["z"] = max(worst["z"], float(np.max(np.abs(bank.z_hat - z_single) / (1.0 + np.abs(z_single)))))
-        worst["theta"] = max(worst["theta"], float(np.max(np.abs(bank.theta_hat - theta_single) / (1.0 + np.abs(theta_single)))))
+        worst["z"] = max(
+            worst["z"], float(np.max(np.abs(bank.z_hat - z_single) / (1.0 + np.abs(z_single))))
+        )
+        worst["theta"] = max(
+            worst["theta"],
+            float(np.max(np.abs(bank.theta_hat - theta_single) / (1.0 + np.abs(theta_single)))),
+        )
         assert np.array_equal(bank.adapting, [s.adapting for s in singles]), f"step {j}"
         adapted |= bank.adapting
     assert worst["z"] <= 1e-12 and worst["theta"] <= 1e-12, worst
     assert np.array_equal(bank.t, [s.t for s in singles])
     assert list(bank.steps) == [s.steps for s in singles] == [steps] * AXES
     assert list(bank.gaps) == [s.gaps for s in singles] == [0, 0, 0, 1, 0, 1, 0, 0]
-    np.testing.assert_allclose(bank.regressor_row, [s.regressor_row for s in singles], rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(
+        bank.regressor_row, [s.regressor_row for s in singles], rtol=1e-12, atol=1e-12
+    )
     # the run exercised what it compares: adaptation on every axis, theta_hat moved off theta0
     assert adapted.all()
     assert np.all(np.abs(bank.theta_hat - theta0).max(axis=1) > 1e-3)
@@ -115,9 +122,13 @@ def test_shapes_that_differ_are_refused() -> None:
     base = dict(order=2, input_gain=1.0, bandwidth=20.0, gamma=(1.0,), lower=(-1.0,), upper=(1.0,))
     regressor = compile_array_vector(["1"], 2, "psi")
     with pytest.raises(ValueError, match="axis 1: every observer of a bank needs order 2"):
-        ObserverBank([ObserverSettings(**base), ObserverSettings(**{**base, "order": 3})], regressor)  # type: ignore[arg-type]
+        ObserverBank(
+            [ObserverSettings(**base), ObserverSettings(**{**base, "order": 3})], regressor
+        )  # type: ignore[arg-type]
     with pytest.raises(ValueError, match="law 'gradient'"):
-        ObserverBank([ObserverSettings(**base), ObserverSettings(**{**base, "law": "normalized"})], regressor)  # type: ignore[arg-type]
+        ObserverBank(
+            [ObserverSettings(**base), ObserverSettings(**{**base, "law": "normalized"})], regressor
+        )  # type: ignore[arg-type]
     bank = ObserverBank([ObserverSettings(**base)] * 2, regressor)  # type: ignore[arg-type]
     with pytest.raises(ValueError, match="dt > 0"):
         bank.step(np.zeros(2), np.zeros(2), np.array([0.01, 0.0]))

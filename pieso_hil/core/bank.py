@@ -21,7 +21,7 @@ import numpy as np
 from pieso_hil.core.discretisation import DiscreteObserverModel, discretise
 from pieso_hil.core.observer import _MODEL_CACHE_SIZE, ObserverDiverged, ObserverSettings
 
-__all__ = ["ArrayRegressor", "ObserverBank", "BankDiverged"]
+__all__ = ["ArrayRegressor", "BankDiverged", "ObserverBank"]
 
 ArrayRegressor = Callable[[np.ndarray, np.ndarray, np.ndarray], np.ndarray]
 """``psi(t, x, u) -> (N, k)`` with ``t`` (N,) s, ``x`` (N, n), ``u`` (N,): axis i's row is i's psi
@@ -37,8 +37,14 @@ class BankDiverged(ObserverDiverged):
         self.axes = axes
 
 
-def _column(values: Sequence[float] | float | None, count: int, default: float, name: str) -> np.ndarray:
-    array = np.full(count, default, dtype=float) if values is None else np.array(np.broadcast_to(np.asarray(values, dtype=float), (count,)))
+def _column(
+    values: Sequence[float] | float | None, count: int, default: float, name: str
+) -> np.ndarray:
+    array = (
+        np.full(count, default, dtype=float)
+        if values is None
+        else np.array(np.broadcast_to(np.asarray(values, dtype=float), (count,)))
+    )
     if not np.all(np.isfinite(array)):
         raise ValueError(f"{name} must be finite")
     return array
@@ -63,7 +69,11 @@ class ObserverBank:
             raise ValueError("an observer bank needs at least one axis")
         first = settings[0]
         for axis, other in enumerate(settings):
-            if (other.order, other.parameter_count, other.law) != (first.order, first.parameter_count, first.law):
+            if (other.order, other.parameter_count, other.law) != (
+                first.order,
+                first.parameter_count,
+                first.law,
+            ):
                 raise ValueError(
                     f"axis {axis}: every observer of a bank needs order {first.order}, "
                     f"{first.parameter_count} parameters and law {first.law!r}, got order {other.order}, "
@@ -95,7 +105,9 @@ class ObserverBank:
         self._stacked = np.zeros((count, m, m + 2))
         self._half = np.zeros((count, m, m + 1))
         self._model_dt = np.full(count, -1.0)
-        self._models: list[OrderedDict[float, DiscreteObserverModel]] = [OrderedDict() for _ in range(count)]
+        self._models: list[OrderedDict[float, DiscreteObserverModel]] = [
+            OrderedDict() for _ in range(count)
+        ]
         self.frozen = np.zeros(count, dtype=bool)
         self.steps = np.zeros(count, dtype=np.int64)
         self.gaps = np.zeros(count, dtype=np.int64)  # intervals longer than max_interval_s
@@ -156,7 +168,9 @@ class ObserverBank:
     @property
     def adapting(self) -> np.ndarray:
         """(N,) whether each axis's last step updated ``theta_hat``."""
-        return ~self.frozen & (self.t - self._t_start >= self._hold_off) & (self.t >= self._adapt_from)
+        return (
+            ~self.frozen & (self.t - self._t_start >= self._hold_off) & (self.t >= self._adapt_from)
+        )
 
     def freeze(self, axis: int | None = None) -> None:
         """Hold ``theta_hat`` of one axis (all without ``axis``); the state estimates go on."""
@@ -188,9 +202,18 @@ class ObserverBank:
         dt = np.asarray(dt, dtype=float)
         count, n, m = self.count, self._n, self._m
         if y.shape != (count,) or u.shape != (count,) or dt.shape != (count,):
-            raise ValueError(f"y, u and dt must each have N = {count} entries, got {y.shape}, {u.shape}, {dt.shape}")
-        if not (np.all(dt > 0.0) and np.all(np.isfinite(y)) and np.all(np.isfinite(u)) and np.all(np.isfinite(dt))):
-            raise ValueError(f"observer bank step needs finite y, u and dt > 0, got y={y}, u={u}, dt={dt}")
+            raise ValueError(
+                f"y, u and dt must each have N = {count} entries, got {y.shape}, {u.shape}, {dt.shape}"
+            )
+        if not (
+            (dt > 0.0).all()
+            and np.isfinite(y).all()
+            and np.isfinite(u).all()
+            and np.isfinite(dt).all()
+        ):
+            raise ValueError(
+                f"observer bank step needs finite y, u and dt > 0, got y={y}, u={u}, dt={dt}"
+            )
         diverged: list[int] = []
         long = dt > self._max_interval
         if long.any():
@@ -205,7 +228,8 @@ class ObserverBank:
                     dt[axis] = h
         else:
             skip = None
-        for axis in np.flatnonzero(dt != self._model_dt):
+        changed = dt != self._model_dt
+        for axis in np.flatnonzero(changed) if changed.any() else ():
             model = self.model(int(axis), float(dt[axis]))
             self._stacked[axis] = model.stacked
             self._half[axis] = model.half
@@ -229,14 +253,21 @@ class ObserverBank:
             self.t += dt
             self.steps += 1
         else:
-            diverged.extend(int(a) for a in np.flatnonzero(~ok) if not (skip is not None and skip[a]))
+            diverged.extend(
+                int(a) for a in np.flatnonzero(~ok) if not (skip is not None and skip[a])
+            )
             z[ok] = z_next[ok]
             self.t[ok] += dt[ok]
             self.steps[ok] += 1
 
         psi = self.regressor(self.t, z[:, :n], u)
         self._psi[ok] = psi[ok]
-        adapt = ok & ~self.frozen & (self.t - self._t_start >= self._hold_off) & (self.t >= self._adapt_from)
+        adapt = (
+            ok
+            & ~self.frozen
+            & (self.t - self._t_start >= self._hold_off)
+            & (self.t >= self._adapt_from)
+        )
         if adapt.any():
             tau = self._gamma * psi
             scale = z[:, m - 1] * dt
@@ -247,7 +278,10 @@ class ObserverBank:
             np.copyto(theta, updated, where=adapt[:, None])
         if diverged:
             axes = tuple(sorted(diverged))
-            raise BankDiverged(f"observer state of axes {list(axes)} is no longer finite at t = {self.t[list(axes)]} s", axes)
+            raise BankDiverged(
+                f"observer state of axes {list(axes)} is no longer finite at t = {self.t[list(axes)]} s",
+                axes,
+            )
 
     def _predict_gap(self, axis: int, u: float, dt: float) -> float | None:
         """As ``PIESO._predict_gap`` for one axis: predict all but the last sub-step of a long

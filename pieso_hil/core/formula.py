@@ -15,6 +15,7 @@ import math
 from numpy.typing import ArrayLike
 from collections.abc import Callable, Sequence
 from functools import reduce
+from typing import Any
 
 import numpy as np
 
@@ -265,13 +266,15 @@ def compile_array_vector(
         _Rebuilder(f"{field}[{i}]", variables).build(_parse(text, f"{field}[{i}]"))
         for i, text in enumerate(texts)
     ]
-    terms = _compile(ast.Tuple(elements, ast.Load()), field, dict(ARRAY_FUNCTIONS))
+    terms: Callable[..., tuple[Any, ...]] = _compile(  # type: ignore[assignment]
+        ast.Tuple(elements, ast.Load()), field, dict(ARRAY_FUNCTIONS)
+    )
     count = len(elements)
 
     def evaluate(t: np.ndarray, x: np.ndarray, u: np.ndarray) -> np.ndarray:
         out = np.empty((np.shape(t)[0], count))
         # x.T: the formula's x[0] (x1) is then the column of every point's x1
-        for column, value in enumerate(terms(t, x.T, u)):  # type: ignore[operator]
+        for column, value in enumerate(terms(t, x.T, u)):
             out[:, column] = value
         return out
 

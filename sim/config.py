@@ -10,6 +10,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_valida
 from drivers.protocols import check_node_id
 from pieso_hil.errors import ConfigError, format_validation_error, load_yaml_mapping
 from sim.faults import FaultConfig
+from sim.nonideal import NonIdealConfig
 from sim.pme1r import PME1RParams
 
 __all__ = ["EmulatorConfig", "TimingConfig", "load_emulator_config"]
@@ -37,6 +38,7 @@ class EmulatorConfig(BaseModel):
     plant: PME1RParams = Field(default_factory=PME1RParams)
     seed: int = Field(0, ge=0, description="seed of the measurement noise")
     faults: FaultConfig = Field(default_factory=FaultConfig)
+    nonideal: NonIdealConfig = Field(default_factory=NonIdealConfig, description="a real drive's effects (sim/nonideal.py)")
 
     @field_validator("bus")
     @classmethod

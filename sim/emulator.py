@@ -32,7 +32,7 @@ from drivers.odrive import AxisState, ControlMode, InputMode, ODriveCodec, ODriv
 from drivers.pme1r import wrapped, PME1RCodec, PME1RDrive, PME1RFault, PME1RRequest, PME1RState, PME1RStatus
 from sim.config import EmulatorConfig
 from sim.faults import KNOBS, FaultCounts, FaultInjector
-from sim.pme1r import PME1RPhysics
+from sim.nonideal import TransportDelay, make_physics
 
 __all__ = ["CONTROL_DBC_PATH", "ControlCodec", "Emulator", "EmulatorStats"]
 
@@ -107,7 +107,8 @@ class Emulator:
     ) -> None:
         self.config = config
         self.bus = bus
-        self.physics = PME1RPhysics(config.plant, seed=config.seed)
+        self.physics = make_physics(config.plant, config.nonideal, seed=config.seed)
+        self._delay = TransportDelay(config.nonideal.delay_ticks)  # of the feedback, whole samples
         self.faults = FaultInjector(config.faults)
         self.control_codec = ControlCodec()
         self._personality: _Personality = PERSONALITIES[config.protocol](self, config.node_id)
@@ -295,6 +296,7 @@ class Emulator:
 
     def _sample(self) -> None:
         measured = self.physics.measure()  # always drawn, so the noise sequence does not depend on faults
+        measured = self._delay.push(measured)
         if self.faults.active("frozen_counter", self._now) and self._last_feedback:
             # hung firmware whose CAN mailbox still sends: the same frame, counter included; no new sample
             self._emit([_copy_frame(frame) for frame in self._last_feedback])

@@ -7,10 +7,12 @@ and the safety bound), so the defaults can be checked over many seeds and amplit
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
-from sim.pme1r import PME1RParams, PME1RPhysics
+from sim.nonideal import NonIdealConfig, TransportDelay, make_physics
+from sim.pme1r import PME1RParams
 
 from pieso_hil.config import RunConfig
 from pieso_hil.core.observer import ObserverDiverged
@@ -26,27 +28,33 @@ class OfflineResult:
     t: np.ndarray  # s
     diverged_at: float | None
     verdict: str
+    pipeline: Any = None  # the run's Pipeline, for its evidence (model check, validation)
 
     def relative_error(self, at_s: float | None = None) -> float:
         index = -1 if at_s is None else int(np.searchsorted(self.t, at_s - 1e-9))
         return float(np.linalg.norm(self.theta_hat[index] - self.theta_true) / np.linalg.norm(self.theta_true))
 
 
-def identify_offline(config: RunConfig, params: PME1RParams, duration_s: float, seed: int = 0) -> OfflineResult:
-    """Run the pipeline of ``config`` against :class:`PME1RPhysics` for ``duration_s`` s."""
-    physics = PME1RPhysics(params, seed=seed)
+def identify_offline(
+    config: RunConfig, params: PME1RParams, duration_s: float, seed: int = 0, nonideal: NonIdealConfig | None = None
+) -> OfflineResult:
+    """Run the pipeline of ``config`` against :class:`PME1RPhysics` (with ``nonideal``'s effects and
+    feedback delay, :mod:`sim.nonideal`) for ``duration_s`` s."""
+    nonideal = nonideal if nonideal is not None else NonIdealConfig()
+    physics = make_physics(params, nonideal, seed=seed)
+    delay = TransportDelay(nonideal.delay_ticks)
     pipeline = build_pipeline(config)
     dt = config.drive.sample_period_s
     steps = int(round(duration_s / dt))
     thetas = np.empty((steps + 1, pipeline.identification.observer.settings.parameter_count))
-    position, velocity = physics.measure()
+    position, velocity = delay.push(physics.measure())
     command = pipeline.on_sample(0.0, position, velocity, None)
     thetas[0] = pipeline.identification.observer.theta_hat
     diverged_at = None
     with np.errstate(over="ignore", invalid="ignore"):
         for j in range(steps):
             physics.advance(command, dt)
-            position, velocity = physics.measure()
+            position, velocity = delay.push(physics.measure())
             try:
                 command = pipeline.on_sample((j + 1) * dt, position, velocity, dt)
             except ObserverDiverged:
@@ -55,4 +63,4 @@ def identify_offline(config: RunConfig, params: PME1RParams, duration_s: float, 
                 break
             thetas[j + 1] = pipeline.identification.observer._theta
     t = np.arange(len(thetas)) * dt
-    return OfflineResult(np.asarray(physics.rigid_parameters()), thetas, t, diverged_at, pipeline.identification.convergence.verdict)
+    return OfflineResult(np.asarray(physics.rigid_parameters()), thetas, t, diverged_at, pipeline.identification.convergence.verdict, pipeline)

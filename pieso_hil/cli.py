@@ -94,6 +94,10 @@ def _run(args: argparse.Namespace) -> int:
         print(f"  {name:<{width}}  identified {entry['value']:>10.5g} {entry['unit']:<10}{beside}")
     if "relative_error_vs_emulator" in identified["convergence"]:
         print(f"  ||theta_tilde|| / ||theta|| = {identified['convergence']['relative_error_vs_emulator']:.2%}")
+    from pieso_hil.runtime.model_report import summary_lines
+
+    for line in summary_lines(identified):
+        print(line)
     if outcome.fault is not None:
         print(f"pieso-hil: fault: {outcome.fault.code}: {outcome.fault.message}", file=sys.stderr)
     for warning in outcome.warnings:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from dataclasses import replace
 from pathlib import Path
 from typing import Annotated, Any, Literal, TypeVar, Union
 
@@ -14,6 +15,7 @@ from drivers.protocols import PROTOCOLS, protocol
 from pieso_hil.errors import ConfigError, format_validation_error, load_yaml_mapping
 from pieso_hil.core.formula import FormulaError, compile_scalar, compile_vector
 from pieso_hil.core.excitation import ExcitationSettings
+from pieso_hil.core.friction import FrictionTerms, friction_terms
 from pieso_hil.core.identification import ConvergenceSettings
 from pieso_hil.core.observer import ObserverSettings
 from pieso_hil.runtime.clock import RealtimeSettings
@@ -183,6 +185,20 @@ class ScenarioConfig(StrictModel):
         return settings
 
 
+def with_friction(settings: ObserverSettings, friction: FrictionConfig) -> ObserverSettings:
+    """``settings`` with the friction parameters appended (gain, bounds [0, bound], names)."""
+    terms = friction.terms()
+    count = len(terms.names)
+    names = (*settings.parameter_names, *terms.names) if settings.names else ()
+    return replace(
+        settings,
+        gamma=(*settings.gamma, *[friction.gamma] * count),
+        lower=(*settings.lower, *[0.0] * count),
+        upper=(*settings.upper, *[friction.bound] * count),
+        names=names,
+    )
+
+
 Model = TypeVar("Model", bound=BaseModel)
 
 
@@ -235,6 +251,21 @@ class DriveConfig(StrictModel):
     activate_timeout_s: Annotated[float, Field(gt=0, le=60.0, allow_inf_nan=False)] = Field(1.0, description="wait this long for the drive to report enabled")
 
 
+class FrictionConfig(StrictModel):
+    """Coulomb friction in the drive model (pieso_hil/core/friction.py): positive levels, rad/s^2."""
+
+    kind: Literal["coulomb", "coulomb_per_direction"] = Field("coulomb", description="one level, or one per direction")
+    width: Annotated[float, Field(gt=0, le=100, allow_inf_nan=False)] = Field(0.05, description="rad/s: tanh(x2/width)")
+    deadband: Annotated[float, Field(ge=0, le=100, allow_inf_nan=False)] = Field(
+        0.1, description="rad/s: friction adaptation held while |x_hat2| is below it"
+    )
+    gamma: NonNegative = Field(1.0, description="adaptation gain of each friction level")
+    bound: Positive = Field(1000.0, description="rad/s^2: 0 <= level <= bound")
+
+    def terms(self) -> FrictionTerms:
+        return friction_terms(self.kind, self.width)
+
+
 class RunObserverConfig(ObserverConfig):
     """The PIESO for a drive (paper, Section 5): ``x2' = b u + d x2 + q``, Table 5's gains by default.
 
@@ -254,9 +285,14 @@ class RunObserverConfig(ObserverConfig):
     max_adaptation_rate: Positive = 2.0
     normalization_floor: Positive = 0.1
     max_interval_s: Positive | None = 0.05  # 5 samples at 100 Hz: longer only after lost samples or in a log's gap
-    input_delay_ticks: Annotated[int, Field(ge=0, le=50)] = Field(
+    input_delay_ticks: Union[Annotated[int, Field(ge=0, le=50)], Literal["auto"]] = Field(
         0, description="ticks a sample reaches the host late beyond its own (transport delay): it is paired with the command sent that many ticks earlier"
     )
+    input_delay_max_ticks: Annotated[int, Field(ge=1, le=20)] = Field(5, description="auto: delays 0..this are searched")
+    input_delay_decide_s: Annotated[float, Field(gt=1, le=600, allow_inf_nan=False)] = Field(
+        20.0, description="auto: s of samples after which the delay with the smallest residual is kept"
+    )
+    friction: FrictionConfig | None = Field(None, description="add Coulomb friction terms to the regressor (docs/real-drives.md)")
 
     @model_validator(mode="after")
     def _shapes(self) -> "RunObserverConfig":
@@ -271,7 +307,13 @@ class RunObserverConfig(ObserverConfig):
         return self
 
     def run_settings(self) -> ObserverSettings:
-        return self.settings(self.order, self.regressor or [], 0.0 if self.input_gain is None else self.input_gain)
+        settings = self.settings(self.order, self.regressor or [], 0.0 if self.input_gain is None else self.input_gain)
+        return settings if self.friction is None else with_friction(settings, self.friction)
+
+    def model_regressor(self) -> list[Formula]:
+        """The regressor the observer runs: ``regressor`` and the friction terms."""
+        extra = list(self.friction.terms().formulas) if self.friction is not None else []
+        return [*(self.regressor or []), *extra]
 
 
 class ExcitationConfig(StrictModel):
@@ -326,6 +368,24 @@ class SafetyConfig(StrictModel):
         return settings_of(self, SafetySettings, loop_period_s=loop_period_s)
 
 
+class ModelCheckConfig(StrictModel):
+    """The model check (pieso_hil/core/model_check.py): the residual tested for missing terms."""
+
+    enabled: bool = True
+    window_s: Annotated[float, Field(ge=5, le=600, allow_inf_nan=False)] = Field(60.0, description="s of recent samples tested")
+    min_share: Annotated[float, Field(gt=0, lt=1)] = Field(0.01, description="share of the residual a term must explain")
+    min_effect: Annotated[float, Field(gt=0, lt=1)] = Field(
+        0.015, description="a term's RMS as a fraction of the model's acceleration RMS"
+    )
+    alpha: Annotated[float, Field(gt=0, lt=0.5)] = Field(1e-3, description="significance of the F test")
+    resonance_min_share: Annotated[float, Field(gt=0, lt=1)] = Field(
+        0.2, description="share of the residual's power in one spectral peak"
+    )
+    resonance_min_effect: Annotated[float, Field(gt=0, lt=1)] = Field(
+        0.1, description="the peak's RMS as a fraction of the model's acceleration RMS"
+    )
+
+
 class IdentificationConfig(StrictModel):
     pe_window_s: Positive = Field(10.0, description="window of the excitation measure, s")
     settle_window_s: Positive = Field(20.0, description="estimates must stay within tolerance over this window, s")
@@ -333,6 +393,7 @@ class IdentificationConfig(StrictModel):
     min_time_constants: Positive = Field(2.0, description="excitation: the window must span this many slowest time constants")
     stop_when_converged: bool = False
     validation_window_s: Positive = 20.0
+    model_check: ModelCheckConfig = ModelCheckConfig()
 
     def convergence_settings(self) -> ConvergenceSettings:
         return settings_of(self, ConvergenceSettings)
@@ -422,6 +483,7 @@ class RunConfig(StrictModel):
     def parameter_units(self) -> list[str]:
         if self.observer.parameter_units is not None:
             return list(self.observer.parameter_units)
+        friction = list(self.observer.friction.terms().units) if self.observer.friction is not None else []
         if self.observer.regressor == ["u", "x2", "1"]:
-            return [f"rad/s^2/{self.input_unit}", "1/s", "rad/s^2"]  # b, d, q of x2' = b u + d x2 + q
-        return [""] * len(self.observer.regressor or [])
+            return [f"rad/s^2/{self.input_unit}", "1/s", "rad/s^2", *friction]  # b, d, q of x2' = b u + d x2 + q
+        return [""] * len(self.observer.regressor or []) + friction

@@ -132,3 +132,12 @@ def test_shipped_realistic_emulator_has_friction_delay_and_cogging() -> None:
     n = config.nonideal
     assert n.coulomb_nm > 0 and 1 <= n.delay_ticks <= 2 and n.cogging_nm > 0
     assert config.plant.rigid_parameters() == pytest.approx((25.3, -1.54, -0.50))
+
+
+def test_shipped_realistic_run_config_models_friction_and_the_delay() -> None:
+    from pieso_hil.config import RunConfig, load_config
+
+    config = load_config(ROOT / "configs" / "pme1r_realistic.yaml", RunConfig)
+    emulator = load_emulator_config(ROOT / config.emulator.config)
+    assert config.observer.friction is not None and config.observer.friction.kind == "coulomb"
+    assert config.observer.input_delay_ticks == emulator.nonideal.delay_ticks

@@ -138,6 +138,9 @@ class PIESO:
         self._model: DiscreteObserverModel | None = None
         self._model_dt = -1.0
         self.frozen = False
+        #: ``gate(z_hat, tau)`` may zero entries of the adaptation step in place (directions held
+        #: in a state region, e.g. friction near zero velocity: pieso_hil.core.friction)
+        self.adaptation_gate: Callable[[np.ndarray, np.ndarray], None] | None = None
         self.steps = 0
         self.gaps = 0  # intervals longer than settings.max_interval_s
         self._adapt_from = -math.inf  # s: adaptation waits after a gap until the estimate settled
@@ -256,6 +259,8 @@ class PIESO:
             settings = self.settings
             scale *= settings.max_rate / (settings.normalization_floor + float(psi @ tau))
         tau *= scale
+        if self.adaptation_gate is not None:
+            self.adaptation_gate(z, tau)
         theta += tau
         project_step(theta, self._lower, self._upper)
 

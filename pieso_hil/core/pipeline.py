@@ -17,6 +17,7 @@ from typing import Any, Literal
 
 import numpy as np
 
+from pieso_hil.core.delay import DelaySearch
 from pieso_hil.core.excitation import Excitation
 from pieso_hil.core.identification import ConvergenceMonitor, ExcitationMonitor, Verdict
 from pieso_hil.core.observer import PIESO
@@ -83,16 +84,22 @@ class Identification:
         convergence: ConvergenceMonitor,
         sample_period_s: float,
         validation_window_s: float = 20.0,
+        history_s: float = 0.0,
     ) -> None:
         self.observer = observer
         self.excitation_monitor = excitation_monitor
         self.convergence = convergence
         order = observer.settings.order
-        self._window = _Window(max(3, int(math.ceil(validation_window_s / sample_period_s)) + 1), 4 + order)
+        # rows: t, u_held, position, velocity, x_hat (order), delta_hat, theta_hat (the model check's)
+        # validation reads the last validation_window_s of it; the model check all of history_s
+        self._validation_rows = max(3, int(math.ceil(validation_window_s / sample_period_s)) + 1)
+        capacity = max(self._validation_rows, int(math.ceil(history_s / sample_period_s)) + 1)
+        self._window = _Window(capacity, 5 + order + observer.settings.parameter_count)
         self.samples = 0
         self.t: float | None = None
         self.last_velocity = 0.0
         self.pe_rate = 0.0  # 1/s, the excitation measure as last computed
+        self.delay_search: DelaySearch | None = None  # the Pipeline's, when its input delay is auto
 
     def update(self, t: float, position: float, velocity: float, dt: float, u_held: float) -> None:
         """Take the sample at drive time ``t`` (s) that ends an interval of ``dt`` s held at ``u_held``."""
@@ -107,17 +114,21 @@ class Identification:
         if self.samples % 10 == 0:  # an eigenvalue problem: at a tenth of the sample rate
             self.pe_rate = self.excitation_monitor.rate
         self.convergence.update(observer.t, observer._theta, self.pe_rate)
-        self._window.append((t, u_held, position, velocity, *observer._z[: observer.settings.order]))
+        self._window.append((t, u_held, position, velocity, *observer._z, *observer._theta))
 
     def start(self, t: float, position: float, velocity: float) -> None:
         """The first sample: it sets the clock and the state estimate, the observer takes no step."""
         self.t = t
         self.last_velocity = velocity
-        self._window.append((t, 0.0, position, velocity, *self.observer._z[: self.observer.settings.order]))
+        self._window.append((t, 0.0, position, velocity, *self.observer._z, *self.observer._theta))
+
+    def window_rows(self) -> np.ndarray:
+        """The recent samples, oldest first: t, u_held, position, velocity, x_hat..., delta_hat, theta_hat..."""
+        return self._window.read()
 
     def validation(self, regressor: Callable[[float, ArrayLike, float], Sequence[float]]) -> dict[str, Any]:
         """Fit of the identified model over the recent window (paper, Fig. 12)."""
-        rows = self._window.read()
+        rows = self._window.read()[-self._validation_rows :]
         order = self.observer.settings.order
         if len(rows) < 3:
             return {"samples": int(len(rows)), "velocity_fit_percent": None, "position_fit_percent": None}
@@ -158,7 +169,14 @@ class Pipeline:
     The live loop observes every sample a tick drains and decides once per tick.
     """
 
-    def __init__(self, identification: Identification, excitation: Excitation, command_limit: float, input_delay_ticks: int = 0) -> None:
+    def __init__(
+        self,
+        identification: Identification,
+        excitation: Excitation,
+        command_limit: float,
+        input_delay_ticks: int = 0,
+        delay_search: DelaySearch | None = None,
+    ) -> None:
         if not command_limit >= 0 or not math.isfinite(command_limit):
             raise ValueError(f"command limit must be a finite number >= 0, got {command_limit}")
         if input_delay_ticks < 0:
@@ -170,6 +188,10 @@ class Pipeline:
         # the commands sent, newest last: a sample that reaches the host input_delay_ticks ticks late
         # ends an interval over which the drive held the command sent that many ticks before the newest
         self._sent: deque[float] = deque([0.0], maxlen=input_delay_ticks + 1)
+        self.input_delay_ticks = input_delay_ticks
+        # input_delay_ticks: auto (pieso_hil.core.delay): every candidate's commands, then the winner's
+        self.delay_search = identification.delay_search = delay_search
+        self._sent_all: deque[float] = deque([0.0], maxlen=(delay_search.max_ticks if delay_search else 0) + 1)
         self.paused = False  # excitation held at zero (remote control's start)
         self._t0: float | None = None
         self._last_counter = 0
@@ -181,6 +203,16 @@ class Pipeline:
             self.identification.start(t, position, velocity)
         else:
             self.identification.update(t, position, velocity, dt, self.held)
+            search = self.delay_search
+            if search is not None and search.found is None and search.update(position, self._sent_all, dt) is not None:
+                self._adopt_delay(search.found)
+
+    def _adopt_delay(self, ticks: int) -> None:
+        """The search decided: go on with its observer for ``ticks`` (it saw every sample so far)."""
+        assert self.delay_search is not None
+        self.identification.observer = self.delay_search.observers[ticks]
+        self._sent = deque(list(self._sent_all)[-(ticks + 1) :], maxlen=ticks + 1)
+        self.input_delay_ticks = ticks
 
     def take_sample(self, t: float, position: float, velocity: float, counter: int, sample_period_s: float, enabled: bool = True) -> SampleUse:
         """Observe a drive's sample numbered ``counter`` (its extended sample counter) at drive time ``t``.
@@ -223,6 +255,7 @@ class Pipeline:
         """A command went on the wire (as the wire carries it); the drive holds it from now."""
         self.command = u_wire
         self._sent.append(u_wire)
+        self._sent_all.append(u_wire)
 
     def on_sample(self, t: float, position: float, velocity: float, dt: float | None) -> float:
         """Observe, decide and (as in simulated time) send at once; returns the command."""

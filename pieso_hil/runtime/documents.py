@@ -18,6 +18,12 @@ import numpy as np
 
 from pieso_hil.config import RunConfig
 from pieso_hil.core.pipeline import Identification
+from pieso_hil.runtime.model_report import (
+    combined_verdict,
+    delay_ticks,
+    friction_section,
+    model_check_section,
+)
 from pieso_hil.runtime.results import versions
 from pieso_hil.runtime.safety import Fault
 
@@ -66,13 +72,14 @@ def identified_document(
         if true_parameters is not None and i < len(true_parameters):
             entry["emulator_true"] = true_parameters[i]
         parameters[name] = entry
-    terms = " + ".join(f"{name} {term}" if term != "1" else name for name, term in zip(names, config.observer.regressor or []))
+    formulas = config.observer.model_regressor()
+    terms = " + ".join(f"{name} {term}" if term != "1" else name for name, term in zip(names, formulas))
     document: dict[str, Any] = {
         "schema": 1,
         "drive": config.drive.name,
         "model": f"x{settings.order}' = {terms}",
         "state": {"x1": "position, rad (motor shaft)", "x2": "velocity, rad/s"},
-        "input": {"name": "u", "unit": config.input_unit, "delay_ticks": config.observer.input_delay_ticks},  # as paired with the samples
+        "input": {"name": "u", "unit": config.input_unit, "delay_ticks": delay_ticks(config, ident)},  # as paired with the samples
         "parameter_names": names,
         "parameters": parameters,
         "convergence": {
@@ -87,6 +94,15 @@ def identified_document(
     if true_parameters is not None:
         true = np.asarray(true_parameters[: len(theta)])
         document["convergence"]["relative_error_vs_emulator"] = float(np.linalg.norm(theta - true) / np.linalg.norm(true))
+    if ident.delay_search is not None:
+        document["input"]["delay_search"] = ident.delay_search.as_dict()
+    friction = friction_section(config, theta)
+    if friction is not None:
+        document["friction"] = friction
+    model_check = model_check_section(config, ident, regressor)
+    if model_check is not None:
+        document["model_check"] = model_check
+    document["verdict"] = combined_verdict(convergence.verdict, model_check)  # the two, combined
     if validation:
         document["validation"] = ident.validation(regressor)
     return document

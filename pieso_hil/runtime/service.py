@@ -32,6 +32,7 @@ from pieso_hil.runtime.clock import DeadlineClock, realtime
 from pieso_hil.runtime.control import RemoteControl
 from pieso_hil.runtime.documents import PeriodicWriter, RunOutcome, identified_document, run_document
 from pieso_hil.runtime.loop import ControlLoop
+from pieso_hil.runtime.model_report import friction_truth
 from pieso_hil.runtime.results import new_run_dir, versions, write_json, write_yaml
 from pieso_hil.runtime.safety import SafetyMonitor
 from pieso_hil.runtime.wiring import build_pipeline, drive_for, start_emulator
@@ -119,6 +120,7 @@ class Service:
                 self.emulator = start_emulator(self.config)
                 if self.emulator is not None:
                     self.true_parameters = tuple(float(v) for v in self.emulator.true_parameters)
+                    self.true_parameters += friction_truth(self.config, self.emulator.config)
                 self.drive = drive_for(self.config)
                 self.warnings += unwind.enter_context(realtime(self.config.loop.realtime.settings()))
                 versions()  # slow the first time: look it up before the loop, not in a worker during it

@@ -14,7 +14,9 @@ import can
 from drivers.base import Drive
 from drivers.protocols import protocol
 from pieso_hil.config import RunConfig
+from pieso_hil.core.delay import DelaySearch
 from pieso_hil.core.formula import compile_vector
+from pieso_hil.core.friction import FrictionGate
 from pieso_hil.core.identification import ConvergenceMonitor, ExcitationMonitor
 from pieso_hil.core.observer import PIESO
 from pieso_hil.core.pipeline import Identification, Pipeline
@@ -27,8 +29,17 @@ def build_pipeline(config: RunConfig) -> Pipeline:
     """The identification pipeline of a run config: observer, excitation, monitors, command bound."""
     obs_cfg = config.observer
     settings = obs_cfg.run_settings()
-    regressor = compile_vector(obs_cfg.regressor or [], obs_cfg.order, "observer.regressor")
-    observer = PIESO(settings, regressor, obs_cfg.z0, obs_cfg.theta0)
+    regressor = compile_vector(obs_cfg.model_regressor(), obs_cfg.order, "observer.regressor")
+
+    def make_observer() -> PIESO:
+        observer = PIESO(settings, regressor, obs_cfg.z0, obs_cfg.theta0)
+        if obs_cfg.friction is not None:  # the friction directions: the last ones
+            first = settings.parameter_count - len(obs_cfg.friction.terms().names)
+            friction = tuple(range(first, settings.parameter_count))
+            observer.adaptation_gate = FrictionGate(friction, obs_cfg.friction.deadband)
+        return observer
+
+    observer = make_observer()
     normalization = (
         (settings.max_rate, settings.normalization_floor) if settings.law == "normalized" else None
     )
@@ -37,10 +48,18 @@ def build_pipeline(config: RunConfig) -> Pipeline:
     convergence = ConvergenceMonitor(
         ident_cfg.convergence_settings(), adapting=any(g > 0 for g in settings.gamma)
     )
+    history_s = ident_cfg.model_check.window_s if ident_cfg.model_check.enabled else 0.0
     identification = Identification(
-        observer, monitor, convergence, config.drive.sample_period_s, ident_cfg.validation_window_s
+        observer, monitor, convergence, config.drive.sample_period_s, ident_cfg.validation_window_s,
+        history_s,
     )
     excitation = Excitation(config.excitation.settings())
+    if obs_cfg.input_delay_ticks == "auto":
+        search = DelaySearch(
+            make_observer, obs_cfg.input_delay_max_ticks, obs_cfg.input_delay_decide_s,
+            0.25 * obs_cfg.input_delay_decide_s,
+        )
+        return Pipeline(identification, excitation, config.safety.max_command, 0, search)
     return Pipeline(identification, excitation, config.safety.max_command, obs_cfg.input_delay_ticks)
 
 

@@ -1,0 +1,120 @@
+"""The model check (pieso_hil/core/model_check.py) and friction in the model (core/friction.py)."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from pydantic import ValidationError
+
+from pieso_hil.config import RunConfig, load_config
+from pieso_hil.core.friction import FrictionGate, breakaway_input, friction_terms
+from pieso_hil.core.model_check import ModelCheckSettings, check_model, excluded_terms
+from pieso_hil.runtime.model_report import combined_verdict, summary_lines
+from pieso_hil.runtime.documents import identified_document
+from pieso_hil.runtime.wiring import build_pipeline
+from tests.conftest import CONFIGS
+
+DT = 0.01
+B, D, Q = 25.3, -1.54, -0.50
+
+
+def _rigid_run(seconds: float, friction: float = 0.0, seed: int = 0) -> tuple[np.ndarray, ...]:
+    """Steps of 0.15..0.5 V through x2' = b u + d x2 + q - friction sign(x2): (u, x1, x2, x2')."""
+    rng = np.random.default_rng(seed)
+    n = int(seconds / DT)
+    u = np.repeat(rng.choice([-1, 1], n // 100 + 1) * rng.uniform(0.15, 0.5, n // 100 + 1), 100)[:n]
+    x1, x2, a = np.zeros(n), np.zeros(n), np.zeros(n)
+    for k in range(1, n):
+        a[k - 1] = B * u[k - 1] + D * x2[k - 1] + Q - friction * math.tanh(x2[k - 1] / 0.02)
+        x2[k] = x2[k - 1] + DT * a[k - 1]
+        x1[k] = x1[k - 1] + DT * x2[k - 1]
+    a[-1] = a[-2]
+    return u, x1, x2, a + rng.normal(0.0, 1.0, n)  # the observer's estimate is noisy
+
+
+def _check(u: np.ndarray, x1: np.ndarray, x2: np.ndarray, a: np.ndarray, exclude: tuple[str, ...] = ()):
+    psi = np.column_stack([u, x2, np.ones_like(u)])
+    explained = psi @ np.array([B, D, Q])
+    return check_model(psi, x1, x2, a, DT, float(np.sqrt(np.mean(explained**2))), ModelCheckSettings(), exclude)
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_a_model_that_is_the_plant_fits(seed: int) -> None:
+    check = _check(*_rigid_run(60.0, seed=seed))
+    assert check.verdict == "fits" and check.findings == ()
+
+
+def test_missing_coulomb_friction_is_reported_with_its_share_and_config_line() -> None:
+    check = _check(*_rigid_run(60.0, friction=0.05 * B * 0.5))  # 5 % of the acceleration range
+    assert check.verdict == "model mismatch"
+    finding = check.findings[0]
+    assert finding.term == "sign(x2)" and finding.share > 0.05 and finding.p_value < 1e-3
+    assert finding.coefficient[0] == pytest.approx(-0.05 * B * 0.5, rel=0.2)  # the level, rad/s^2
+    assert "friction" in finding.config_line and finding.as_dict()["share_percent"] == pytest.approx(100 * finding.share, abs=0.01)
+
+
+def test_a_resonance_is_reported_with_its_frequency() -> None:
+    u, x1, x2, a = _rigid_run(60.0)
+    t = np.arange(len(a)) * DT
+    check = _check(u, x1, x2, a + 4.0 * np.sin(2 * math.pi * 6.0 * t))
+    (finding,) = [f for f in check.findings if f.term == "resonance"]
+    assert finding.frequency_hz == pytest.approx(6.0, abs=0.3) and check.verdict == "model mismatch"
+
+
+def test_terms_the_model_has_are_not_tested_and_short_windows_are_not_judged() -> None:
+    assert excluded_terms(["u", "x2", "1", "-tanh(x2/0.05)", "sin(x1)"]) == ("sign(x2)", "sin/cos(x1)")
+    run = _rigid_run(60.0, friction=1.0)
+    assert "sign(x2)" not in _check(*run, exclude=("sign(x2)",)).tested
+    assert _check(*(values[:100] for values in run)).verdict == "not enough data"
+    assert combined_verdict("settling", {"verdict": "model mismatch"}) == "model mismatch"
+    assert combined_verdict("converged", {"verdict": "fits"}) == "converged"
+
+
+def test_friction_terms_gate_and_breakaway() -> None:
+    terms = friction_terms("coulomb_per_direction", 0.05)
+    assert terms.names == ("f_pos", "f_neg") and terms.units == ("rad/s^2", "rad/s^2")
+    gate = FrictionGate((3,), deadband=0.1)
+    tau = np.ones(4)
+    gate(np.array([0.0, 0.05, 0.0]), tau)
+    assert list(tau) == [1, 1, 1, 0] and gate.held_steps == 1
+    gate(np.array([0.0, -0.5, 0.0]), tau := np.ones(4))
+    assert list(tau) == [1, 1, 1, 1]
+    assert breakaway_input((2.0,), 25.0) == (0.08,)
+
+
+def _friction_config(**friction: object) -> RunConfig:
+    config = load_config(CONFIGS / "pme1r_demo.yaml", RunConfig)
+    document = config.model_dump(mode="json")
+    document["observer"]["friction"] = friction
+    return RunConfig.model_validate(document)
+
+
+def test_friction_option_names_its_parameters_and_holds_them_near_zero_velocity() -> None:
+    config = _friction_config(kind="coulomb", width=0.05, deadband=0.2, gamma=3.0)
+    settings = config.observer.run_settings()
+    assert settings.parameter_names == ("b", "d", "q", "f_c") and settings.gamma[-1] == 3.0
+    assert settings.lower[-1] == 0.0 and config.parameter_units[-1] == "rad/s^2"
+    assert config.observer.model_regressor()[-1] == "-tanh(x2/0.05)"
+    pipeline = build_pipeline(config)
+    observer = pipeline.identification.observer
+    assert observer.adaptation_gate is not None
+    pipeline.on_sample(0.0, 0.0, 0.0, None)
+    for k in range(1, 200):  # at rest: |x_hat2| inside the deadband, f_c must not move
+        pipeline.on_sample(k * DT, 0.0, 0.0, DT)
+    assert observer.theta_hat[-1] == 0.0 and observer.adaptation_gate.held_steps > 0
+    document = identified_document(config, pipeline.identification, observer.regressor, validation=False)
+    assert document["model"].endswith("f_c -tanh(x2/0.05)")
+    assert document["friction"]["levels_rad_s2"] == {"f_c": 0.0} and "breakaway_input" in document["friction"]
+    assert document["model_check"]["verdict"] == "not enough data" and document["verdict"] == document["convergence"]["verdict"]
+    assert summary_lines(document)[0].startswith("  breakaway input: f_c")
+
+
+def test_friction_option_errors_name_the_field() -> None:
+    with pytest.raises(ValidationError, match="observer.friction.width"):
+        _friction_config(width=0)
+    with pytest.raises(ValidationError, match="observer.friction.kind"):
+        _friction_config(kind="viscous")
+    with pytest.raises(ValidationError, match="extra|unknown|Extra"):
+        _friction_config(levels=1)

@@ -18,7 +18,7 @@ from typing import Any
 
 from pieso_hil.runtime.results import versions, write_json
 
-from . import observer_cost, paper, peers, replay_throughput, timing
+from . import observer_cost, paper, peers, real_drives, replay_throughput, timing
 
 RESULTS = Path(__file__).with_name("results.json")
 
@@ -70,6 +70,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     results["observer_step"] = observer_cost.main(batches=5 if quick else 200)
     results["paper"] = paper.main(quick=quick)
     results["peers"] = peers.main(seeds=1 if quick else 8, seconds=5.0 if quick else 120.0)
+    results["real_drives"] = real_drives.main(seeds=1 if quick else 8, rate_seeds=1 if quick else 20, seconds=10.0 if quick else 60.0)
     results["service_tick"] = _isolated("service_tick", duration_s=2.0 if quick else 60.0)
     results["replay"] = replay_throughput.main(seconds=5.0 if quick else 600.0, repeats=1 if quick else 3)
     results["timing"] = timing.main(seconds=0.5 if quick else 60.0)

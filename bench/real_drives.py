@@ -1,0 +1,127 @@
+"""Real drives (docs/real-drives.md): the friction model, the model check and its error rates.
+
+Offline and seeded: the service's pipeline (:func:`pieso_hil.offline.emulated.identify_offline`)
+on the emulator's physics with :mod:`sim.nonideal`'s effects, in simulated time.
+
+- the realistic emulator (configs/emulator/pme1r_realistic.yaml) identified with the friction model
+  (configs/pme1r_realistic.yaml): b, d, q and f_c against the truth at 60 s, per seed;
+- the same plant with the plain model: is the friction flagged?
+- the model check's false-alarm rate on the exact emulator (the demo) and its detection rate for
+  Coulomb friction of 5 % of the acceleration range (b * excitation amplitude).
+"""
+
+from __future__ import annotations
+
+from concurrent.futures import ProcessPoolExecutor
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from sim.config import load_emulator_config
+from sim.nonideal import NonIdealConfig
+
+from pieso_hil.config import RunConfig, load_config
+from pieso_hil.core.model_check import ModelCheckSettings, check_identification
+from pieso_hil.offline.emulated import identify_offline
+
+ROOT = Path(__file__).resolve().parents[1]
+REALISTIC = ROOT / "configs" / "pme1r_realistic.yaml"
+DEMO = ROOT / "configs" / "pme1r_demo.yaml"
+
+
+def _config(path: Path, seed: int, plain: bool = False) -> RunConfig:
+    config = load_config(path, RunConfig)
+    update: dict[str, Any] = {"excitation": config.excitation.model_copy(update={"seed": seed})}
+    if plain:
+        update["observer"] = config.observer.model_copy(update={"friction": None})
+    return config.model_copy(update=update)
+
+
+def _settings(config: RunConfig) -> ModelCheckSettings:
+    cfg = config.identification.model_check
+    return ModelCheckSettings(
+        min_share=cfg.min_share,
+        alpha=cfg.alpha,
+        min_effect=cfg.min_effect,
+        resonance_min_share=cfg.resonance_min_share,
+        resonance_min_effect=cfg.resonance_min_effect,
+    )
+
+
+def one_run(case: str, seed: int, seconds: float) -> dict[str, Any]:
+    """One seeded offline run of ``case``: realistic, realistic_plain, exact or friction_5pct."""
+    if case.startswith("realistic"):
+        emulator = load_emulator_config(ROOT / "configs" / "emulator" / "pme1r_realistic.yaml")
+        config = _config(REALISTIC, seed, plain=case == "realistic_plain")
+        params, nonideal = emulator.plant, emulator.nonideal
+    else:
+        emulator = load_emulator_config(ROOT / "configs" / "emulator" / "pme1r_demo.yaml")
+        config = _config(DEMO, seed)
+        params, nonideal = emulator.plant, NonIdealConfig()
+        if case == "friction_5pct":
+            b = params.rigid_parameters()[0]
+            level = 0.05 * b * config.excitation.amplitude  # rad/s^2
+            nonideal = NonIdealConfig(coulomb_nm=level * params.total_inertia)
+    result = identify_offline(config, params, seconds, seed=seed, nonideal=nonideal)
+    ident = result.pipeline.identification
+    check = check_identification(
+        ident, ident.observer.regressor, config.observer.model_regressor(), config.drive.sample_period_s, _settings(config)
+    )
+    truth = list(result.theta_true)
+    if config.observer.friction is not None:
+        truth.append(nonideal.friction_level(params.total_inertia)[0])
+    theta = result.theta_hat[-1]
+    errors = [abs(float(v) - t) / abs(t) for v, t in zip(theta, truth)]
+    return {
+        "case": case,
+        "seed": seed,
+        "theta": [float(v) for v in theta],
+        "truth": truth,
+        "relative_errors": errors,
+        "verdict": check.verdict,
+        "findings": [f.term for f in check.findings],
+        "sign_share": check.tested.get("sign(x2)"),
+        "diverged": result.diverged_at is not None,
+    }
+
+
+def main(seeds: int = 8, rate_seeds: int = 20, seconds: float = 60.0, workers: int = 2) -> dict[str, Any]:
+    jobs = [("realistic", s) for s in range(1, seeds + 1)] + [("realistic_plain", s) for s in range(1, seeds + 1)]
+    jobs += [("exact", s) for s in range(1, rate_seeds + 1)] + [("friction_5pct", s) for s in range(1, rate_seeds + 1)]
+    with ProcessPoolExecutor(workers) as pool:
+        runs = list(pool.map(one_run, [c for c, _ in jobs], [s for _, s in jobs], [seconds] * len(jobs)))
+    by_case: dict[str, list[dict[str, Any]]] = {}
+    for run in runs:
+        by_case.setdefault(run["case"], []).append(run)
+    realistic = by_case["realistic"]
+    names = ["b", "d", "q", "f_c"]
+    errors = np.array([run["relative_errors"] for run in realistic])
+    figures: dict[str, Any] = {
+        "seconds": seconds,
+        "friction_model": {
+            name: {"median_percent": float(100 * np.median(errors[:, i])), "worst_percent": float(100 * errors[:, i].max())}
+            for i, name in enumerate(names)
+        },
+        "friction_model_mismatch_flags": sum(run["verdict"] == "model mismatch" for run in realistic),
+        "plain_model_friction_flagged": sum("sign(x2)" in run["findings"] for run in by_case["realistic_plain"]),
+        "seeds": seeds,
+        "false_alarms_exact": sum(run["verdict"] == "model mismatch" for run in by_case["exact"]),
+        "detected_friction_5pct": sum("sign(x2)" in run["findings"] for run in by_case["friction_5pct"]),
+        "rate_seeds": rate_seeds,
+        "runs": runs,
+    }
+    print(f"real drives ({seconds:g} s, offline, seeded):")
+    print("  realistic emulator, friction model, delay 2 ticks: relative error, median / worst of", seeds)
+    for name in names:
+        entry = figures["friction_model"][name]
+        print(f"    {name:<4} {entry['median_percent']:6.2f} % / {entry['worst_percent']:6.2f} %")
+    print(f"  friction model: model mismatch in {figures['friction_model_mismatch_flags']} of {seeds}")
+    print(f"  plain model on the realistic emulator: friction flagged in {figures['plain_model_friction_flagged']} of {seeds}")
+    print(f"  model check, exact emulator: false alarms in {figures['false_alarms_exact']} of {rate_seeds}")
+    print(f"  model check, Coulomb friction 5 % of the acceleration range: detected in {figures['detected_friction_5pct']} of {rate_seeds}")
+    return figures
+
+
+if __name__ == "__main__":
+    main()

@@ -118,3 +118,34 @@ def test_friction_option_errors_name_the_field() -> None:
         _friction_config(kind="viscous")
     with pytest.raises(ValidationError, match="extra|unknown|Extra"):
         _friction_config(levels=1)
+
+
+def test_auto_input_delay_runs_parallel_observers_and_keeps_the_best_within_a_tick() -> None:
+    """A double integrator with steps, its feedback 3 ticks late: the search lands within a tick,
+    and the pipeline then pairs samples with the command sent that many ticks before the newest."""
+    config = load_config(CONFIGS / "pme1r_demo.yaml", RunConfig)
+    document = config.model_dump(mode="json")
+    document["observer"] |= {"input_delay_ticks": "auto", "input_delay_max_ticks": 5, "input_delay_decide_s": 12.0}
+    auto = RunConfig.model_validate(document)
+    pipeline = build_pipeline(auto)
+    search = pipeline.delay_search
+    assert search is not None and len(search.observers) == 6 and search.found is None
+    rng = np.random.default_rng(3)
+    positions, velocity, position, u = [0.0] * 4, 0.0, 0.0, 0.0
+    pipeline.on_sample(0.0, 0.0, 0.0, None)
+    for k in range(1, 1400):
+        if k % 60 == 0:
+            u = float(rng.choice([-1.0, 1.0]) * rng.uniform(0.2, 0.5))
+        command = pipeline.decide(k * DT, positions[-4], velocity)
+        command = u if k > 1 else command
+        pipeline.sent(command)
+        acceleration = B * command + D * velocity + Q
+        position += DT * velocity + 0.5 * DT**2 * acceleration
+        velocity += DT * acceleration
+        positions.append(position)
+        pipeline.observe((k + 1) * DT, positions[-4], velocity, DT)  # 3 ticks late
+    assert search.found is not None and abs(search.found - 3) <= 1
+    assert pipeline.input_delay_ticks == search.found and pipeline.identification.observer is search.observers[search.found]
+    assert set(search.residuals) == set(range(6))
+    document = identified_document(auto, pipeline.identification, pipeline.identification.observer.regressor, validation=False)
+    assert document["input"]["delay_ticks"] == search.found and document["input"]["delay_search"]["found_ticks"] == search.found

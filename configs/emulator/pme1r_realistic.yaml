@@ -11,7 +11,7 @@ bus:                     # python-can keyword arguments, passed through
 timing:
   sample_period: 0.01    # s, feedback frames (100 Hz)
   heartbeat_period: 0.1  # s
-  watchdog_timeout: 0.3  # s without a command while enabled. The demo: the emulator runs inside the
+  watchdog_timeout: 0.5  # s without a command while enabled. The emulator runs inside the
                          # service's process, which a loaded machine can stall for 100 ms (real drives: 0.1)
 plant:
   motor_inertia: 4.0e-4      # kg m^2

@@ -24,7 +24,7 @@ from dataclasses import dataclass, field
 from typing import Any, Literal
 
 import numpy as np
-from scipy import signal, stats
+from scipy.special import fdtrc  # the F distribution's survival function (scipy.stats is slow to import)
 
 __all__ = ["Candidate", "CANDIDATES", "ModelCheckSettings", "ModelCheck", "Finding", "check_model"]
 
@@ -64,7 +64,7 @@ CANDIDATES: tuple[Candidate, ...] = (
 class ModelCheckSettings:
     min_share: float = 0.01  # of the residual's sum of squares a term must explain
     alpha: float = 1e-3  # significance of the F test
-    min_samples: int = 200
+    min_samples: int = 1000  # 10 s at 100 Hz: a judgement on less is noise
     min_velocity_spread: float = 0.5  # rad/s: below it, sign and drag terms are not identifiable
     min_effect: float = 0.015  # a term's RMS, as a fraction of the model's acceleration RMS
     block_s: float = 0.2  # s: the terms are fitted on block means this long
@@ -110,7 +110,11 @@ class ModelCheck:
             "verdict": self.verdict,
             "samples": self.samples,
             "findings": [f.as_dict() for f in self.findings],
-            "tested_share_percent": {name: round(100.0 * share, 2) for name, share in self.tested.items()},
+            "tested_share_percent": {n: round(100.0 * v, 2) for n, v in self.tested.items() if not n.endswith(" effect")},
+            # each term's RMS as a percentage of the model's acceleration RMS
+            "size_percent_of_acceleration": {
+                n.removesuffix(" effect"): round(100.0 * v, 2) for n, v in self.tested.items() if n.endswith(" effect")
+            },
         }
 
 
@@ -173,7 +177,7 @@ def check_model(
         if dof <= 1:
             continue
         f_stat = (share / p) / max((1.0 - share) / dof, 1e-300)
-        p_value = float(stats.f.sf(f_stat, p, dof))
+        p_value = float(fdtrc(p, dof, f_stat))
         coefficient = beta1[base.shape[1] :]
         effect = float(np.sqrt(np.mean((extra @ coefficient) ** 2)))  # rad/s^2, RMS of the term
         tested[candidate.name + " effect"] = effect / acceleration_scale if acceleration_scale > 0 else math.inf
@@ -205,6 +209,8 @@ def _spectral_peak(
     residual: np.ndarray, sample_period_s: float, settings: ModelCheckSettings
 ) -> tuple[float, float, float] | None:
     """``(frequency_hz, share of the power within +-2 bins, RMS there)`` of the residual's largest peak."""
+    from scipy import signal  # here: a slow import the CLI's start need not pay
+
     segment = min(len(residual), 512)
     if segment < 64:
         return None

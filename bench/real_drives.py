@@ -123,5 +123,25 @@ def main(seeds: int = 8, rate_seeds: int = 20, seconds: float = 60.0, workers: i
     return figures
 
 
+def report(seed: int = 8, seconds: float = 60.0) -> str:
+    """The model check of a plain-model run on the realistic emulator: identified.yaml's section
+    (YAML) and the lines the CLI prints for it (docs/real-drives.md)."""
+    import yaml
+
+    from pieso_hil.runtime.documents import identified_document
+    from pieso_hil.runtime.model_report import summary_lines
+
+    emulator = load_emulator_config(ROOT / "configs" / "emulator" / "pme1r_realistic.yaml")
+    config = _config(REALISTIC, seed, plain=True)
+    result = identify_offline(config, emulator.plant, seconds, seed=seed, nonideal=emulator.nonideal)
+    ident = result.pipeline.identification
+    truth = tuple(float(v) for v in result.theta_true)
+    document = identified_document(config, ident, ident.observer.regressor, truth, validation=False)
+    shown = {"model": document["model"], "verdict": document["verdict"], "model_check": document["model_check"]}
+    return yaml.safe_dump(shown, sort_keys=False) + "\n" + "\n".join(summary_lines(document))
+
+
 if __name__ == "__main__":
-    main()
+    import sys
+
+    print(report()) if sys.argv[1:] == ["--report"] else main()

@@ -18,12 +18,11 @@ from typing import Any
 
 import numpy as np
 
-from sim.config import load_emulator_config
-from sim.nonideal import NonIdealConfig
-
 from pieso_hil.config import RunConfig, load_config
 from pieso_hil.core.model_check import ModelCheckSettings, check_identification
 from pieso_hil.offline.emulated import identify_offline
+from sim.config import load_emulator_config
+from sim.nonideal import NonIdealConfig
 
 ROOT = Path(__file__).resolve().parents[1]
 REALISTIC = ROOT / "configs" / "pme1r_realistic.yaml"

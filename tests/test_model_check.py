@@ -11,8 +11,8 @@ from pydantic import ValidationError
 from pieso_hil.config import RunConfig, load_config
 from pieso_hil.core.friction import FrictionGate, breakaway_input, friction_terms
 from pieso_hil.core.model_check import ModelCheckSettings, check_model, excluded_terms
-from pieso_hil.runtime.model_report import combined_verdict, summary_lines
 from pieso_hil.runtime.documents import identified_document
+from pieso_hil.runtime.model_report import combined_verdict, summary_lines
 from pieso_hil.runtime.wiring import build_pipeline
 from tests.conftest import CONFIGS
 
@@ -112,11 +112,11 @@ def test_friction_option_names_its_parameters_and_holds_them_near_zero_velocity(
 
 
 def test_friction_option_errors_name_the_field() -> None:
-    with pytest.raises(ValidationError, match="observer.friction.width"):
+    with pytest.raises(ValidationError, match=r"observer\.friction\.width"):
         _friction_config(width=0)
-    with pytest.raises(ValidationError, match="observer.friction.kind"):
+    with pytest.raises(ValidationError, match=r"observer\.friction\.kind"):
         _friction_config(kind="viscous")
-    with pytest.raises(ValidationError, match="extra|unknown|Extra"):
+    with pytest.raises(ValidationError, match=r"extra|unknown|Extra"):
         _friction_config(levels=1)
 
 

@@ -19,7 +19,7 @@ from typing import Literal
 
 import numpy as np
 
-__all__ = ["FrictionKind", "FrictionTerms", "FrictionGate", "friction_terms", "breakaway_input"]
+__all__ = ["FrictionGate", "FrictionKind", "FrictionTerms", "breakaway_input", "friction_terms"]
 
 FrictionKind = Literal["coulomb", "coulomb_per_direction"]
 

@@ -24,9 +24,10 @@ from dataclasses import dataclass, field
 from typing import Any, Literal
 
 import numpy as np
-from scipy.special import fdtrc  # the F distribution's survival function (scipy.stats is slow to import)
+# the F distribution's survival function: scipy.stats is slow to import
+from scipy.special import fdtrc
 
-__all__ = ["Candidate", "CANDIDATES", "ModelCheckSettings", "ModelCheck", "Finding", "check_model"]
+__all__ = ["CANDIDATES", "Candidate", "Finding", "ModelCheck", "ModelCheckSettings", "check_model"]
 
 ModelCheckVerdict = Literal["fits", "model mismatch", "not enough data"]
 
@@ -151,7 +152,7 @@ def check_model(
     finite = np.isfinite(acceleration) & np.all(np.isfinite(psi), axis=1) & np.isfinite(x1) & np.isfinite(x2)
     psi, x1, x2, y = psi[finite], x1[finite], x2[finite], acceleration[finite]
     n = len(y)
-    length = max(1, int(round(settings.block_s / sample_period_s)))
+    length = max(1, round(settings.block_s / sample_period_s))
     if n < settings.min_samples or n // length < 10:
         return ModelCheck("not enough data", n)
     base = psi[:, np.any(psi != 0.0, axis=0)] if psi.size else np.zeros((n, 0))
@@ -251,7 +252,7 @@ def check_identification(
     observer = identification.observer
     order = observer.settings.order
     if len(rows) < 2 or order < 2:
-        return ModelCheck("not enough data", int(len(rows)))
+        return ModelCheck("not enough data", len(rows))
     rows = rows[1:]  # the first row may be the run's start, before any step
     offset = observer.t - float(rows[-1, 0])  # the observer's clock starts at 0 where the drive's does not
     x = rows[:, 4 : 4 + order]

@@ -15,7 +15,7 @@ from pieso_hil.core.friction import breakaway_input
 from pieso_hil.core.model_check import ModelCheckSettings, check_identification
 from pieso_hil.core.pipeline import Identification
 
-__all__ = ["delay_ticks", "friction_section", "friction_truth", "model_check_section", "combined_verdict", "summary_lines"]
+__all__ = ["combined_verdict", "delay_ticks", "friction_section", "friction_truth", "model_check_section", "summary_lines"]
 
 
 def friction_section(config: RunConfig, theta: np.ndarray) -> dict[str, Any] | None:

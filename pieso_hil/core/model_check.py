@@ -24,6 +24,7 @@ from dataclasses import dataclass, field
 from typing import Any, Literal
 
 import numpy as np
+
 # the F distribution's survival function: scipy.stats is slow to import
 from scipy.special import fdtrc
 

@@ -17,7 +17,7 @@ from typing import Any
 
 from pieso_hil.runtime.results import versions, write_json
 
-from . import bank, observer_cost, paper, peers, replay_throughput, timing
+from . import bank, observer_cost, paper, peers, real_drives, replay_throughput, timing
 
 RESULTS = Path(__file__).with_name("results.json")
 
@@ -59,6 +59,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     results["bank"] = bank.main(axis_counts=(1, 4) if quick else (1, 4, 16, 32), ticks=200 if quick else 6000)
     results["paper"] = paper.main(quick=quick)
     results["peers"] = peers.main(seeds=1 if quick else 8, seconds=5.0 if quick else 120.0)
+    results["real_drives"] = real_drives.main(seeds=1 if quick else 8, rate_seeds=1 if quick else 20, seconds=10.0 if quick else 60.0)
     results["service_tick"] = _isolated("service_tick", duration_s=2.0 if quick else 60.0)
     results["replay"] = replay_throughput.main(seconds=5.0 if quick else 600.0, repeats=1 if quick else 3)
     results["timing"] = timing.main(seconds=0.5 if quick else 60.0)

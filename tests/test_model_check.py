@@ -88,6 +88,7 @@ def _friction_config(**friction: object) -> RunConfig:
     config = load_config(CONFIGS / "pme1r_demo.yaml", RunConfig)
     document = config.model_dump(mode="json")
     document["observer"]["friction"] = friction
+    document["identification"]["model_check"] = {"enabled": True}  # off by default: tested here
     return RunConfig.model_validate(document)
 
 

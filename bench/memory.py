@@ -20,7 +20,12 @@ def _rss_kib() -> int:
 
 def main(seconds: float = 600.0) -> dict[str, Any]:
     config = load_config("configs/pme1r_demo.yaml", RunConfig)
-    config = config.model_copy(update={"bus": {**config.bus, "channel": "bench-memory"}, "sinks": config.sinks.model_copy(update={"status_line": "off"})})
+    config = config.model_copy(
+        update={
+            "bus": {**config.bus, "channel": "bench-memory"},
+            "sinks": config.sinks.model_copy(update={"status_line": "off"}),
+        }
+    )
     samples: list[tuple[float, int]] = []
     stop = threading.Event()
 
@@ -39,9 +44,16 @@ def main(seconds: float = 600.0) -> dict[str, Any]:
     # growth after the first minute (imports, caches and the recordings' buffers are warm by then)
     warm = [rss for t, rss in samples if t >= min(60.0, seconds / 2)]
     growth = (warm[-1] - warm[0]) if len(warm) >= 2 else 0
-    figures = {"seconds": seconds, "rss_start_kib": samples[0][1] if samples else None, "rss_end_kib": samples[-1][1] if samples else None,
-               "growth_after_warm_up_kib": growth, "reason": outcome.reason,
-               "fault": None if outcome.fault is None else outcome.fault.as_dict()}
-    print(f"Memory over a {seconds:g} s run (RSS every 5 s): {figures['rss_start_kib']} KiB -> {figures['rss_end_kib']} KiB; "
-          f"growth after warm-up {growth} KiB ({outcome.reason}{': ' + outcome.fault.message if outcome.fault else ''})")
+    figures = {
+        "seconds": seconds,
+        "rss_start_kib": samples[0][1] if samples else None,
+        "rss_end_kib": samples[-1][1] if samples else None,
+        "growth_after_warm_up_kib": growth,
+        "reason": outcome.reason,
+        "fault": None if outcome.fault is None else outcome.fault.as_dict(),
+    }
+    print(
+        f"Memory over a {seconds:g} s run (RSS every 5 s): {figures['rss_start_kib']} KiB -> {figures['rss_end_kib']} KiB; "
+        f"growth after warm-up {growth} KiB ({outcome.reason}{': ' + outcome.fault.message if outcome.fault else ''})"
+    )
     return figures

@@ -19,7 +19,7 @@ def main(quick: bool = False) -> dict[str, Any]:
     results: dict[str, Any] = {}
     print("Paper scenarios, discrete PIESO at 100 Hz (pieso-hil simulate configs/paper/NAME.yaml)")
     print(f"  {'scenario':<20} {'T':>7} {'t5':>9} {'t1':>9} {'error at T':>11}  theta_hat(T)")
-    for path in sorted(PAPER.glob("*.yaml"))[:1 if quick else None]:
+    for path in sorted(PAPER.glob("*.yaml"))[: 1 if quick else None]:
         config = load_config(path, ScenarioConfig)
         result = summarise(run_scenario(config))
         del result["trajectory"]

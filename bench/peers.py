@@ -26,8 +26,8 @@ from pieso_hil.config import RunConfig, load_config
 from pieso_hil.core.excitation import Excitation, ExcitationSettings
 from pieso_hil.core.formula import compile_vector
 from pieso_hil.core.observer import PIESO, ObserverDiverged
-from pieso_hil.runtime.wiring import build_pipeline
 from pieso_hil.core.validation import validate_model
+from pieso_hil.runtime.wiring import build_pipeline
 from sim.config import load_emulator_config
 from sim.pme1r import PME1RPhysics
 
@@ -52,7 +52,14 @@ def record(link: str, seed: int, seconds: float) -> Recording:
     physics = PME1RPhysics(params, seed=seed)
     config = load_config("configs/pme1r_demo.yaml", RunConfig)
     exc = config.excitation
-    excitation = Excitation(ExcitationSettings(amplitude=exc.amplitude, dwell_s=tuple(exc.dwell_s), seed=seed, position_window=tuple(exc.position_window)))
+    excitation = Excitation(
+        ExcitationSettings(
+            amplitude=exc.amplitude,
+            dwell_s=tuple(exc.dwell_s),
+            seed=seed,
+            position_window=tuple(exc.position_window),
+        )
+    )
     steps = int(round(seconds / DT))
     t = np.arange(steps + 1) * DT
     u_held, position, velocity, true_velocity = (np.zeros(steps + 1) for _ in range(4))
@@ -64,27 +71,48 @@ def record(link: str, seed: int, seconds: float) -> Recording:
         position[j], velocity[j] = physics.measure()
         true_velocity[j] = physics.state.motor_velocity
         u = excitation.next(t[j], position[j], velocity[j])
-    return Recording(t, u_held, position, velocity, true_velocity, np.asarray(physics.rigid_parameters()))
+    return Recording(
+        t, u_held, position, velocity, true_velocity, np.asarray(physics.rigid_parameters())
+    )
 
 
 def _errors(theta_hat: np.ndarray, rec: Recording) -> dict[str, Any]:
     error = np.linalg.norm(theta_hat - rec.theta_true, axis=1) / np.linalg.norm(rec.theta_true)
     error = np.where(np.isfinite(error), error, np.inf)  # a diverged estimate is never "within 5 %"
-    at = {f"error_at_{int(s)}s": float(error[min(len(error) - 1, int(round(s / DT)))]) for s in CHECKPOINTS_S if s <= rec.t[-1] + 1e-9}
+    at = {
+        f"error_at_{int(s)}s": float(error[min(len(error) - 1, int(round(s / DT)))])
+        for s in CHECKPOINTS_S
+        if s <= rec.t[-1] + 1e-9
+    }
     above = np.flatnonzero(error >= 0.05)
-    t5 = 0.0 if above.size == 0 else (None if above[-1] == len(error) - 1 else float(rec.t[above[-1] + 1]))
+    t5 = (
+        0.0
+        if above.size == 0
+        else (None if above[-1] == len(error) - 1 else float(rec.t[above[-1] + 1]))
+    )
     return at | {"t5_s": t5, "final": theta_hat[-1].tolist()}
 
 
 def _fit(rec: Recording, theta: np.ndarray, window_s: float = 20.0) -> float | None:
     start = max(0, len(rec.t) - int(window_s / DT) - 1)
     regressor = compile_vector(["u", "x2", "1"], 2, "psi")
-    result = validate_model(regressor, 2, 0.0, theta, rec.t[start:] - rec.t[start], rec.u_held[start:], rec.position[start:],
-                            rec.velocity[start:], [rec.position[start], rec.velocity[start]])
+    result = validate_model(
+        regressor,
+        2,
+        0.0,
+        theta,
+        rec.t[start:] - rec.t[start],
+        rec.u_held[start:],
+        rec.position[start:],
+        rec.velocity[start:],
+        [rec.position[start], rec.velocity[start]],
+    )
     return result["velocity_fit_percent"]
 
 
-def pieso(rec: Recording, law: str, bandwidth: float | None = None, gamma_zero: bool = False) -> dict[str, Any]:
+def pieso(
+    rec: Recording, law: str, bandwidth: float | None = None, gamma_zero: bool = False
+) -> dict[str, Any]:
     config = load_config("configs/pme1r_demo.yaml", RunConfig)
     update: dict[str, Any] = {}
     if law == "gradient":
@@ -112,7 +140,9 @@ def pieso(rec: Recording, law: str, bandwidth: float | None = None, gamma_zero: 
             x2_hat[j] = observer._z[1]
     result = _errors(thetas, rec) | {"diverged": diverged}
     last = rec.t >= rec.t[-1] - 60.0
-    result["velocity_rms_error"] = None if diverged else float(np.sqrt(np.mean((x2_hat[last] - rec.true_velocity[last]) ** 2)))
+    result["velocity_rms_error"] = (
+        None if diverged else float(np.sqrt(np.mean((x2_hat[last] - rec.true_velocity[last]) ** 2)))
+    )
     result["fit_percent"] = None if diverged else _fit(rec, thetas[-1])
     return result
 
@@ -125,7 +155,9 @@ def rls(rec: Recording, forgetting: float = 0.999, cutoff_hz: float = 5.0) -> di
     filtered = np.zeros(4)  # u, v, 1, a
     thetas = np.zeros((len(rec.t), 3))
     for j in range(1, len(rec.t)):
-        raw = np.array([rec.u_held[j], rec.velocity[j], 1.0, (rec.velocity[j] - rec.velocity[j - 1]) / DT])
+        raw = np.array(
+            [rec.u_held[j], rec.velocity[j], 1.0, (rec.velocity[j] - rec.velocity[j - 1]) / DT]
+        )
         filtered += alpha * (raw - filtered)
         phi, target = filtered[:3], filtered[3]
         gain = covariance @ phi / (forgetting + phi @ covariance @ phi)
@@ -153,13 +185,26 @@ def _summary(values: list[float | None]) -> dict[str, float | None]:
     clean = [v for v in values if v is not None and not math.isnan(v)]
     if not clean:
         return {"median": None, "min": None, "max": None, "count": 0}
-    return {"median": statistics.median(clean), "min": min(clean), "max": max(clean), "count": len(clean)}
+    return {
+        "median": statistics.median(clean),
+        "min": min(clean),
+        "max": max(clean),
+        "count": len(clean),
+    }
 
 
-def run(seeds: int = 8, seconds: float = 120.0, links: tuple[str, ...] = ("flexible", "stiff")) -> dict[str, Any]:
+def run(
+    seeds: int = 8, seconds: float = 120.0, links: tuple[str, ...] = ("flexible", "stiff")
+) -> dict[str, Any]:
     results: dict[str, Any] = {}
     for link in links:
-        per_method: dict[str, list[dict[str, Any]]] = {"pieso_paper": [], "pieso_default": [], "rls": [], "oracle": [], "eso": []}
+        per_method: dict[str, list[dict[str, Any]]] = {
+            "pieso_paper": [],
+            "pieso_default": [],
+            "rls": [],
+            "oracle": [],
+            "eso": [],
+        }
         for seed in range(seeds):
             rec = record(link, seed, seconds)
             per_method["pieso_paper"].append(pieso(rec, "gradient"))
@@ -169,7 +214,15 @@ def run(seeds: int = 8, seconds: float = 120.0, links: tuple[str, ...] = ("flexi
             per_method["eso"].append(pieso(rec, "normalized", gamma_zero=True))
         table: dict[str, Any] = {}
         for method, runs in per_method.items():
-            keys = sorted({k for r in runs for k, v in r.items() if isinstance(v, (int, float)) and not isinstance(v, bool) or v is None} - {"final"})
+            keys = sorted(
+                {
+                    k
+                    for r in runs
+                    for k, v in r.items()
+                    if (isinstance(v, (int, float)) and not isinstance(v, bool)) or v is None
+                }
+                - {"final"}
+            )
             table[method] = {key: _summary([r.get(key) for r in runs]) for key in keys}
             table[method]["divergences"] = sum(bool(r.get("diverged")) for r in runs)
         results[link] = table
@@ -187,21 +240,33 @@ def _cell(summary: dict[str, Any] | None, percent: bool = True) -> str:
 
 def main(seeds: int = 8, seconds: float = 120.0) -> dict[str, Any]:
     results = run(seeds, seconds)
-    print(f"Accuracy against the peers: emulator physics offline, {seeds} step sequences, {seconds:g} s; median [min, max]")
+    print(
+        f"Accuracy against the peers: emulator physics offline, {seeds} step sequences, {seconds:g} s; median [min, max]"
+    )
     for link, table in results.items():
         print(f"  {link} link: ||theta_tilde|| / ||theta||")
         header = "".join(f"{f'at {int(s)} s':>26}" for s in CHECKPOINTS_S if s <= seconds)
         print(f"    {'method':<14}{header}{'t5 (s)':>24}{'div':>5}{'fit %':>10}")
         for method in ("pieso_paper", "pieso_default", "rls"):
             row = table[method]
-            cells = "".join(f"{_cell(row.get(f'error_at_{int(s)}s')):>26}" for s in CHECKPOINTS_S if s <= seconds)
+            cells = "".join(
+                f"{_cell(row.get(f'error_at_{int(s)}s')):>26}"
+                for s in CHECKPOINTS_S
+                if s <= seconds
+            )
             t5 = row.get("t5_s", {})
             fit = row.get("fit_percent", {})
-            print(f"    {method:<14}{cells}{_cell(t5, False):>24}{row['divergences']:>5}{(fit.get('median') or float('nan')):>10.1f}")
+            print(
+                f"    {method:<14}{cells}{_cell(t5, False):>24}{row['divergences']:>5}{(fit.get('median') or float('nan')):>10.1f}"
+            )
         oracle_row = table["oracle"]
-        print(f"    {'oracle':<14}{'final ' + _cell(oracle_row['final_error']):>26}{'':>{26 * (len(CHECKPOINTS_S) - 1)}}{'':>24}{'':>5}{(oracle_row['fit_percent'].get('median') or float('nan')):>10.1f}")
+        print(
+            f"    {'oracle':<14}{'final ' + _cell(oracle_row['final_error']):>26}{'':>{26 * (len(CHECKPOINTS_S) - 1)}}{'':>24}{'':>5}{(oracle_row['fit_percent'].get('median') or float('nan')):>10.1f}"
+        )
         for method in ("eso", "pieso_default", "pieso_paper"):
             v = table[method].get("velocity_rms_error", {})
             if v.get("median") is not None:
-                print(f"    velocity estimate RMS error, last 60 s, {method:<14} {v['median']:.4f} rad/s [{v['min']:.4f}, {v['max']:.4f}]")
+                print(
+                    f"    velocity estimate RMS error, last 60 s, {method:<14} {v['median']:.4f} rad/s [{v['min']:.4f}, {v['max']:.4f}]"
+                )
     return results

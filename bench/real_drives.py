@@ -65,7 +65,11 @@ def one_run(case: str, seed: int, seconds: float) -> dict[str, Any]:
     result = identify_offline(config, params, seconds, seed=seed, nonideal=nonideal)
     ident = result.pipeline.identification
     check = check_identification(
-        ident, ident.observer.regressor, config.observer.model_regressor(), config.drive.sample_period_s, _settings(config)
+        ident,
+        ident.observer.regressor,
+        config.observer.model_regressor(),
+        config.drive.sample_period_s,
+        _settings(config),
     )
     truth = list(result.theta_true)
     if config.observer.friction is not None:
@@ -85,11 +89,19 @@ def one_run(case: str, seed: int, seconds: float) -> dict[str, Any]:
     }
 
 
-def main(seeds: int = 8, rate_seeds: int = 20, seconds: float = 60.0, workers: int = 2) -> dict[str, Any]:
-    jobs = [("realistic", s) for s in range(1, seeds + 1)] + [("realistic_plain", s) for s in range(1, seeds + 1)]
-    jobs += [("exact", s) for s in range(1, rate_seeds + 1)] + [("friction_5pct", s) for s in range(1, rate_seeds + 1)]
+def main(
+    seeds: int = 8, rate_seeds: int = 20, seconds: float = 60.0, workers: int = 2
+) -> dict[str, Any]:
+    jobs = [("realistic", s) for s in range(1, seeds + 1)] + [
+        ("realistic_plain", s) for s in range(1, seeds + 1)
+    ]
+    jobs += [("exact", s) for s in range(1, rate_seeds + 1)] + [
+        ("friction_5pct", s) for s in range(1, rate_seeds + 1)
+    ]
     with ProcessPoolExecutor(workers) as pool:
-        runs = list(pool.map(one_run, [c for c, _ in jobs], [s for _, s in jobs], [seconds] * len(jobs)))
+        runs = list(
+            pool.map(one_run, [c for c, _ in jobs], [s for _, s in jobs], [seconds] * len(jobs))
+        )
     by_case: dict[str, list[dict[str, Any]]] = {}
     for run in runs:
         by_case.setdefault(run["case"], []).append(run)
@@ -99,26 +111,46 @@ def main(seeds: int = 8, rate_seeds: int = 20, seconds: float = 60.0, workers: i
     figures: dict[str, Any] = {
         "seconds": seconds,
         "friction_model": {
-            name: {"median_percent": float(100 * np.median(errors[:, i])), "worst_percent": float(100 * errors[:, i].max())}
+            name: {
+                "median_percent": float(100 * np.median(errors[:, i])),
+                "worst_percent": float(100 * errors[:, i].max()),
+            }
             for i, name in enumerate(names)
         },
-        "friction_model_mismatch_flags": sum(run["verdict"] == "model mismatch" for run in realistic),
-        "plain_model_friction_flagged": sum("sign(x2)" in run["findings"] for run in by_case["realistic_plain"]),
+        "friction_model_mismatch_flags": sum(
+            run["verdict"] == "model mismatch" for run in realistic
+        ),
+        "plain_model_friction_flagged": sum(
+            "sign(x2)" in run["findings"] for run in by_case["realistic_plain"]
+        ),
         "seeds": seeds,
         "false_alarms_exact": sum(run["verdict"] == "model mismatch" for run in by_case["exact"]),
-        "detected_friction_5pct": sum("sign(x2)" in run["findings"] for run in by_case["friction_5pct"]),
+        "detected_friction_5pct": sum(
+            "sign(x2)" in run["findings"] for run in by_case["friction_5pct"]
+        ),
         "rate_seeds": rate_seeds,
         "runs": runs,
     }
     print(f"real drives ({seconds:g} s, offline, seeded):")
-    print("  realistic emulator, friction model, delay 2 ticks: relative error, median / worst of", seeds)
+    print(
+        "  realistic emulator, friction model, delay 2 ticks: relative error, median / worst of",
+        seeds,
+    )
     for name in names:
         entry = figures["friction_model"][name]
         print(f"    {name:<4} {entry['median_percent']:6.2f} % / {entry['worst_percent']:6.2f} %")
-    print(f"  friction model: model mismatch in {figures['friction_model_mismatch_flags']} of {seeds}")
-    print(f"  plain model on the realistic emulator: friction flagged in {figures['plain_model_friction_flagged']} of {seeds}")
-    print(f"  model check, exact emulator: false alarms in {figures['false_alarms_exact']} of {rate_seeds}")
-    print(f"  model check, Coulomb friction 5 % of the acceleration range: detected in {figures['detected_friction_5pct']} of {rate_seeds}")
+    print(
+        f"  friction model: model mismatch in {figures['friction_model_mismatch_flags']} of {seeds}"
+    )
+    print(
+        f"  plain model on the realistic emulator: friction flagged in {figures['plain_model_friction_flagged']} of {seeds}"
+    )
+    print(
+        f"  model check, exact emulator: false alarms in {figures['false_alarms_exact']} of {rate_seeds}"
+    )
+    print(
+        f"  model check, Coulomb friction 5 % of the acceleration range: detected in {figures['detected_friction_5pct']} of {rate_seeds}"
+    )
     return figures
 
 
@@ -132,11 +164,17 @@ def report(seed: int = 8, seconds: float = 60.0) -> str:
 
     emulator = load_emulator_config(ROOT / "configs" / "emulator" / "pme1r_realistic.yaml")
     config = _config(REALISTIC, seed, plain=True)
-    result = identify_offline(config, emulator.plant, seconds, seed=seed, nonideal=emulator.nonideal)
+    result = identify_offline(
+        config, emulator.plant, seconds, seed=seed, nonideal=emulator.nonideal
+    )
     ident = result.pipeline.identification
     truth = tuple(float(v) for v in result.theta_true)
     document = identified_document(config, ident, ident.observer.regressor, truth, validation=False)
-    shown = {"model": document["model"], "verdict": document["verdict"], "model_check": document["model_check"]}
+    shown = {
+        "model": document["model"],
+        "verdict": document["verdict"],
+        "model_check": document["model_check"],
+    }
     return yaml.safe_dump(shown, sort_keys=False) + "\n" + "\n".join(summary_lines(document))
 
 

@@ -74,14 +74,28 @@ def _stop(process: subprocess.Popen[Any]) -> None:
 
 
 @contextlib.contextmanager
-def rig(drives: int, folder: Path, final: dict[str, Any]) -> Iterator[tuple[str, subprocess.Popen[str], subprocess.Popen[bytes], list[list[float]]]]:
+def rig(
+    drives: int, folder: Path, final: dict[str, Any]
+) -> Iterator[tuple[str, subprocess.Popen[str], subprocess.Popen[bytes], list[list[float]]]]:
     """The bus server and ``pieso-sim --drives N`` on it; yields (address, emulators, server, true
     parameters); at the end ``final["drives"]`` holds each emulated drive's stats."""
     port = _free_port()
     server = subprocess.Popen(
-        [sys.executable, "-m", "can_remote", "--interface", "virtual", "--channel", f"scale-{os.getpid()}-{drives}",
-         "--host", "127.0.0.1", "--port", str(port)],
-        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+        [
+            sys.executable,
+            "-m",
+            "can_remote",
+            "--interface",
+            "virtual",
+            "--channel",
+            f"scale-{os.getpid()}-{drives}",
+            "--host",
+            "127.0.0.1",
+            "--port",
+            str(port),
+        ],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
     )
     emulators: subprocess.Popen[str] | None = None
     try:
@@ -96,7 +110,10 @@ def rig(drives: int, folder: Path, final: dict[str, Any]) -> Iterator[tuple[str,
         path.write_text(yaml.safe_dump(emulator))
         emulators = subprocess.Popen(
             [sys.executable, "-m", "sim", "--config", str(path), "--drives", str(drives)],
-            stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True, cwd=REPO,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.DEVNULL,
+            text=True,
+            cwd=REPO,
         )
         assert emulators.stdout is not None
         started = json.loads(emulators.stdout.readline())
@@ -158,11 +175,22 @@ class _Axis:
         self.config = _run_config(address, node_id)
         drive = self.config.drive
         port = shared.port(ODriveCodec(node_id).owns, name=f"axis-{node_id}")
-        self.drive = ODriveDrive(bus=port, node_id=node_id, input_limit=drive.input_limit, sample_period=drive.sample_period_s, activate_timeout=2.0)
+        self.drive = ODriveDrive(
+            bus=port,
+            node_id=node_id,
+            input_limit=drive.input_limit,
+            sample_period=drive.sample_period_s,
+            activate_timeout=2.0,
+        )
         self.pipeline = build_pipeline(self.config)
         # the service's watchdog and bound; 20 ticks as in the tests (the rig shares 2 cores with the loop)
-        self.safety = SafetyMonitor(SafetySettings(max_command=self.config.safety.max_command, feedback_timeout_ticks=FEEDBACK_TIMEOUT_TICKS,
-                                                    loop_period_s=1.0 / self.config.loop.rate_hz))
+        self.safety = SafetyMonitor(
+            SafetySettings(
+                max_command=self.config.safety.max_command,
+                feedback_timeout_ticks=FEEDBACK_TIMEOUT_TICKS,
+                loop_period_s=1.0 / self.config.loop.rate_hz,
+            )
+        )
         self.lost = self.repeated = self.rejected = self.samples = 0
         self.last_sample_tick = 0
         self.newest_received: float | None = None
@@ -184,7 +212,13 @@ class _Axis:
         newest = None
         try:
             for sample in result.samples:
-                if pipeline.take_sample(sample.sample_time, sample.position, sample.velocity, sample.counter, drive.sample_period) in ("started", "observed"):
+                if pipeline.take_sample(
+                    sample.sample_time,
+                    sample.position,
+                    sample.velocity,
+                    sample.counter,
+                    drive.sample_period,
+                ) in ("started", "observed"):
                     newest = sample
                     self.samples += 1
         except ObserverDiverged as error:
@@ -193,7 +227,9 @@ class _Axis:
         if newest is not None:
             self.last_sample_tick, self.newest_received = ticks, newest.received_at
         self.max_stale_ticks = max(self.max_stale_ticks, ticks - self.last_sample_tick)
-        fault = self.safety.check_feedback(0.0, time.monotonic(), self.newest_received, ticks - self.last_sample_tick)
+        fault = self.safety.check_feedback(
+            0.0, time.monotonic(), self.newest_received, ticks - self.last_sample_tick
+        )
         if fault is not None:
             self._stop(f"{fault.code}: {fault.message}")
             return
@@ -223,7 +259,10 @@ def measure(drives: int, seconds: float, rate_hz: float = 100.0) -> dict[str, An
     from pieso_hil.runtime.clock import DeadlineClock
 
     final: dict[str, Any] = {}
-    with tempfile.TemporaryDirectory() as folder, rig(drives, Path(folder), final) as (address, emulators, server, true):
+    with (
+        tempfile.TemporaryDirectory() as folder,
+        rig(drives, Path(folder), final) as (address, emulators, server, true),
+    ):
         bus = can.Bus(interface="remote", channel=address)
         io = _TimedIO(bus)
         shared = SharedBus(bus)
@@ -237,7 +276,11 @@ def measure(drives: int, seconds: float, rate_hz: float = 100.0) -> dict[str, An
                 axis.drive.read()  # what queued while the others activated is not this run's
             clock = DeadlineClock(1.0 / rate_hz)
             ticks = int(round(seconds * rate_hz))
-            cpu_before = {"loop": time.process_time(), "emulators": _cpu_s(emulators.pid), "server": _cpu_s(server.pid)}
+            cpu_before = {
+                "loop": time.process_time(),
+                "emulators": _cpu_s(emulators.pid),
+                "server": _cpu_s(server.pid),
+            }
             wall_before = time.monotonic()
             received_before, sent_before = shared.received, sum(a.drive.frames_sent for a in axes)
             own = np.full(ticks, np.nan)  # per tick: wall time less the time in bus I/O, s
@@ -251,21 +294,41 @@ def measure(drives: int, seconds: float, rate_hz: float = 100.0) -> dict[str, An
                 own[clock.stats.ticks] = time.perf_counter() - started - (io.seconds - io_before)
                 clock.done(lateness)
             wall = time.monotonic() - wall_before
-            cpu = {"loop": time.process_time() - cpu_before["loop"], "emulators": _cpu_s(emulators.pid) - cpu_before["emulators"],
-                   "server": _cpu_s(server.pid) - cpu_before["server"]}
+            cpu = {
+                "loop": time.process_time() - cpu_before["loop"],
+                "emulators": _cpu_s(emulators.pid) - cpu_before["emulators"],
+                "server": _cpu_s(server.pid) - cpu_before["server"],
+            }
             io_per_send = (io.seconds - io_before_loop) / max(1, io.calls - sends_before_loop)
-            frames = (shared.received - received_before) + (sum(a.drive.frames_sent for a in axes) - sent_before)
+            frames = (shared.received - received_before) + (
+                sum(a.drive.frames_sent for a in axes) - sent_before
+            )
         finally:
             for axis in axes:
                 axis.drive.close()
             shared.shutdown()
     loop = clock.stats.summary()
-    errors = [axis.relative_error(t) for axis, t in zip(axes, true) if axis.fault is None] or [math.nan]
+    errors = [axis.relative_error(t) for axis, t in zip(axes, true) if axis.fault is None] or [
+        math.nan
+    ]
     return {
         "drives": drives,
         "seconds": seconds,
-        **{k: loop[k] for k in ("ticks", "ticks_run", "overruns", "missed_deadlines", "compute_p50_us", "compute_p99_us",
-                                 "tick_cpu_p50_us", "tick_cpu_p99_us", "lateness_p50_us", "lateness_p99_us")},
+        **{
+            k: loop[k]
+            for k in (
+                "ticks",
+                "ticks_run",
+                "overruns",
+                "missed_deadlines",
+                "compute_p50_us",
+                "compute_p99_us",
+                "tick_cpu_p50_us",
+                "tick_cpu_p99_us",
+                "lateness_p50_us",
+                "lateness_p99_us",
+            )
+        },
         # the bus's own cost is the transport's (python-can-remote here: a websocket per frame); the
         # loop's work without it is what a SocketCAN interface would leave
         "work_without_bus_io_p50_us": float(np.nanpercentile(own, 50)) * 1e6,
@@ -276,20 +339,28 @@ def measure(drives: int, seconds: float, rate_hz: float = 100.0) -> dict[str, An
         # ODrive frames carry no counter: the driver estimates losses from the period (jitter beyond
         # half a period costs one phantom loss); the received rate per axis tells what arrived
         "samples_lost_estimated": sum(a.lost for a in axes),
-        "emulator_watchdog_trips": sum(int(d.get("watchdog_trips", 0)) for d in final.get("drives", [])),
+        "emulator_watchdog_trips": sum(
+            int(d.get("watchdog_trips", 0)) for d in final.get("drives", [])
+        ),
         "samples_per_axis_per_s": sum(a.samples for a in axes) / drives / wall,
         "max_ticks_without_a_sample": max(a.max_stale_ticks for a in axes),
         "cpu_percent": {name: 100.0 * value / wall for name, value in cpu.items()},
         "relative_error_median": float(np.median(errors)),
         "relative_error_max": float(np.max(errors)),
         "unrouted_frames": shared.unrouted,
-        "axes_stopped": [axis.fault for axis in axes if axis.fault is not None],  # by the watchdog, a drive fault, divergence
+        "axes_stopped": [
+            axis.fault for axis in axes if axis.fault is not None
+        ],  # by the watchdog, a drive fault, divergence
     }
 
 
 def main(drive_counts: tuple[int, ...] = (1, 4, 16, 32), seconds: float = 30.0) -> dict[str, Any]:
-    print(f"Scale: N ODrive axes on one bus (python-can-remote on 127.0.0.1), one loop at 100 Hz, {seconds:g} s each;")
-    print("  emulators in one process of their own (pieso-sim --drives N); CPU % of one core per process")
+    print(
+        f"Scale: N ODrive axes on one bus (python-can-remote on 127.0.0.1), one loop at 100 Hz, {seconds:g} s each;"
+    )
+    print(
+        "  emulators in one process of their own (pieso-sim --drives N); CPU % of one core per process"
+    )
     results: dict[str, Any] = {"runs": []}
     for drives in drive_counts:
         figures = measure(drives, seconds)
@@ -308,12 +379,20 @@ def main(drive_counts: tuple[int, ...] = (1, 4, 16, 32), seconds: float = 30.0) 
     runs = [r for r in results["runs"] if r["tick_cpu_p50_us"] is not None]
     if len(runs) >= 2:
         # tick CPU = fixed + per_drive * N: the slope is what one more drive costs
-        per_drive, fixed = np.polyfit([r["drives"] for r in runs], [r["tick_cpu_p50_us"] for r in runs], 1)
+        per_drive, fixed = np.polyfit(
+            [r["drives"] for r in runs], [r["tick_cpu_p50_us"] for r in runs], 1
+        )
         results["cpu_per_drive_us"], results["cpu_fixed_us"] = float(per_drive), float(fixed)
-        results["cpu_limit_drives_at_100hz"] = int((1e4 - fixed) / per_drive) if per_drive > 0 else None
-        results["bus_limit_drives_at_100hz_1mbit"] = BUS_FRAMES_PER_S_1MBIT // 210  # 100 estimates + 100 commands + 10 heartbeats
-        print(f"  tick CPU = {fixed:.0f} us + {per_drive:.0f} us per drive: the loop's CPU limit at 100 Hz is about {results['cpu_limit_drives_at_100hz']} drives;"
-              f" a 1 Mbit/s bus carries about {results['bus_limit_drives_at_100hz_1mbit']} such axes (210 frames/s each)")
+        results["cpu_limit_drives_at_100hz"] = (
+            int((1e4 - fixed) / per_drive) if per_drive > 0 else None
+        )
+        results["bus_limit_drives_at_100hz_1mbit"] = (
+            BUS_FRAMES_PER_S_1MBIT // 210
+        )  # 100 estimates + 100 commands + 10 heartbeats
+        print(
+            f"  tick CPU = {fixed:.0f} us + {per_drive:.0f} us per drive: the loop's CPU limit at 100 Hz is about {results['cpu_limit_drives_at_100hz']} drives;"
+            f" a 1 Mbit/s bus carries about {results['bus_limit_drives_at_100hz_1mbit']} such axes (210 frames/s each)"
+        )
     return results
 
 

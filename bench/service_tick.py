@@ -12,7 +12,12 @@ from pieso_hil.config import RunConfig, load_config
 from pieso_hil.runtime.service import Service
 
 
-def run_service(duration_s: float, rate_hz: float = 100.0, channel: str = "bench-tick", sinks: tuple[str, ...] = ()) -> dict[str, Any]:
+def run_service(
+    duration_s: float,
+    rate_hz: float = 100.0,
+    channel: str = "bench-tick",
+    sinks: tuple[str, ...] = (),
+) -> dict[str, Any]:
     """A demo run with the given sinks on (``rerun``: save; ``zenoh``: the loopback peer)."""
     from pieso_hil.sinks.rerun.config import RerunSinkConfig
     from pieso_hil.sinks.zenoh.config import ZenohSinkConfig
@@ -44,15 +49,27 @@ def run_service(duration_s: float, rate_hz: float = 100.0, channel: str = "bench
 
 
 def main(duration_s: float = 60.0) -> dict[str, Any]:
-    print(f"Service tick at 100 Hz, {duration_s:g} s each (drain, decode, observer, excitation, encode, send,")
+    print(
+        f"Service tick at 100 Hz, {duration_s:g} s each (drain, decode, observer, excitation, encode, send,"
+    )
     print("  sink hand-off; CAN log and trajectory recording always on; emulator in-process)")
     results: dict[str, Any] = {}
-    for name, sinks in (("no live sinks", ()), ("rerun save", ("rerun",)), ("every sink (rerun save, zenoh)", ("rerun", "zenoh"))):
+    for name, sinks in (
+        ("no live sinks", ()),
+        ("rerun save", ("rerun",)),
+        ("every sink (rerun save, zenoh)", ("rerun", "zenoh")),
+    ):
         loop = run_service(duration_s, sinks=sinks)
         results[name] = loop
-        print(f"  {name:<31} tick CPU p50 {loop['tick_cpu_p50_us']:4.0f} us  p99 {loop['tick_cpu_p99_us']:5.0f} us | wall p50 {loop['compute_p50_us']:4.0f} us  p99 {loop['compute_p99_us']:6.0f} us | lateness p50 {loop['lateness_p50_us']:4.0f} us"
-              f"  p99 {loop['lateness_p99_us']:6.0f} us | ticks {loop['ticks']} overruns {loop['overruns']} missed {loop['missed_deadlines']} ({loop['reason']})")
-    print("  (target: tick p50 <= 200 us; the Rerun sink adds <= 50 us at the median. Wall time includes")
-    print("   waiting for the GIL, held meanwhile by the emulator's physics thread in the same process)")
+        print(
+            f"  {name:<31} tick CPU p50 {loop['tick_cpu_p50_us']:4.0f} us  p99 {loop['tick_cpu_p99_us']:5.0f} us | wall p50 {loop['compute_p50_us']:4.0f} us  p99 {loop['compute_p99_us']:6.0f} us | lateness p50 {loop['lateness_p50_us']:4.0f} us"
+            f"  p99 {loop['lateness_p99_us']:6.0f} us | ticks {loop['ticks']} overruns {loop['overruns']} missed {loop['missed_deadlines']} ({loop['reason']})"
+        )
+    print(
+        "  (target: tick p50 <= 200 us; the Rerun sink adds <= 50 us at the median. Wall time includes"
+    )
+    print(
+        "   waiting for the GIL, held meanwhile by the emulator's physics thread in the same process)"
+    )
     results["ticks"] = results["no live sinks"]["ticks"]
     return results

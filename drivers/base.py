@@ -23,7 +23,7 @@ from typing import Any, ClassVar
 import can
 
 from drivers.bus import open_bus
-from drivers.errors import BusError, CommandRefused, DecodeError, DriveError
+from drivers.errors import BusError, CommandRefused, DriveError
 
 __all__ = [
     "ACTIVATE_TIMEOUT_S",
@@ -81,7 +81,9 @@ class ReadResult:
     lost_samples: int = 0  # counter gaps
     repeated_samples: int = 0  # stale, duplicate or out-of-order counters
     rejected_frames: int = 0  # undecodable, non-finite or out-of-range frames for this drive
-    drive_fault: int | None = None  # fault bits of the newest heartbeat so far; None before the first
+    drive_fault: int | None = (
+        None  # fault bits of the newest heartbeat so far; None before the first
+    )
     samples: tuple[Feedback, ...] = ()  # every new sample since the previous read, oldest first
 
 
@@ -152,7 +154,9 @@ class Drive(ABC):
         activate_timeout: float,
     ) -> None:
         if (bus_config is None) == (bus is None):
-            raise DriveError("bus: give exactly one of bus_config (the drive opens and closes it) or an open bus")
+            raise DriveError(
+                "bus: give exactly one of bus_config (the drive opens and closes it) or an open bus"
+            )
         if not (math.isfinite(input_limit) and 0 < input_limit <= self.INPUT_RANGE):
             raise DriveError(
                 f"input_limit: must be in (0, {self.INPUT_RANGE:g}] {self.INPUT_UNIT} (the {self.PROTOCOL} "
@@ -224,7 +228,9 @@ class Drive(ABC):
 
     # --- protocol hooks -----------------------------------------------------------------------
     def _open(self) -> can.BusABC:
-        return self._shared_bus if self._shared_bus is not None else open_bus(self._bus_config or {})
+        return (
+            self._shared_bus if self._shared_bus is not None else open_bus(self._bus_config or {})
+        )
 
     def _release(self, bus: can.BusABC) -> None:
         if self._shared_bus is None:
@@ -340,7 +346,7 @@ class Drive(ABC):
         if self._bus is not None:
             try:
                 self._release(self._bus)
-            except Exception as error:  # noqa: BLE001 - a dying backend may raise anything; close must not
+            except Exception as error:
                 self.last_error = f"close: {type(error).__name__}: {error}"
                 logger.warning("%s", self.last_error)
         self._bus = None
@@ -375,7 +381,9 @@ class Drive(ABC):
 
     # --- helpers ------------------------------------------------------------------------------
     def _check_drive_health(self) -> None:
-        if self._state is Lifecycle.ACTIVE and (self._drive_fault_bits() or not self._drive_enabled()):
+        if self._state is Lifecycle.ACTIVE and (
+            self._drive_fault_bits() or not self._drive_enabled()
+        ):
             fault = self._drive_fault_bits() or 0
             self.last_error = f"drive left enabled state (faults {self.describe_fault(fault)})"
             logger.warning("%s", self.last_error)
@@ -385,7 +393,7 @@ class Drive(ABC):
         assert self._bus is not None
         try:
             self._bus.send(frame)
-        except Exception as error:  # noqa: BLE001 - backends raise CanError, OSError, or their own
+        except Exception as error:
             # the drive stays ACTIVE: the caller counts failed sends and decides (safety.max_send_failures);
             # meanwhile the drive holds its last input and its own watchdog bounds how long
             self.last_error = f"send 0x{frame.arbitration_id:x}: {type(error).__name__}: {error}"
@@ -393,11 +401,19 @@ class Drive(ABC):
             raise BusError(self.last_error) from error
         self.frames_sent += 1
         if self.frame_tap is not None:
-            self.frame_tap(can.Message(
-                timestamp=time.time(), arbitration_id=frame.arbitration_id, is_extended_id=frame.is_extended_id,
-                is_rx=False, dlc=frame.dlc, data=frame.data,
-                channel=frame.channel if frame.channel is not None else (self._bus_config or {}).get("channel"),
-            ))
+            self.frame_tap(
+                can.Message(
+                    timestamp=time.time(),
+                    arbitration_id=frame.arbitration_id,
+                    is_extended_id=frame.is_extended_id,
+                    is_rx=False,
+                    dlc=frame.dlc,
+                    data=frame.data,
+                    channel=frame.channel
+                    if frame.channel is not None
+                    else (self._bus_config or {}).get("channel"),
+                )
+            )
 
     def _send_all(self, frames: list[can.Message]) -> bool:
         ok = True
@@ -420,7 +436,7 @@ class Drive(ABC):
         assert self._bus is not None
         try:
             message = self._bus.recv(timeout)
-        except Exception as error:  # noqa: BLE001 - see _send
+        except Exception as error:
             self.last_error = f"receive: {type(error).__name__}: {error}"
             if self._state is Lifecycle.ACTIVE:
                 self._state = Lifecycle.FAULT
@@ -428,7 +444,9 @@ class Drive(ABC):
         if message is None:
             return False
         if self.frame_tap is not None:
-            message.is_rx = True  # socketcan marks frames of other local processes as sent (MSG_DONTROUTE)
+            message.is_rx = (
+                True  # socketcan marks frames of other local processes as sent (MSG_DONTROUTE)
+            )
             self.frame_tap(message)
         self._handle(message, host_time(message, *clock_pair()))
         return True
@@ -492,4 +510,3 @@ def require_node_id(node_id: int, highest: int) -> int:
     if not isinstance(node_id, int) or isinstance(node_id, bool) or not 0 <= node_id <= highest:
         raise DriveError(f"node_id: must be an integer in 0..{highest}, got {node_id!r}")
     return node_id
-

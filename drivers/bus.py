@@ -25,7 +25,9 @@ logger = logging.getLogger(__name__)
 def open_bus(config: Mapping[str, Any]) -> can.BusABC:
     """A python-can bus for ``config``; :class:`BusError` (a ``DriveError``) names the failing field."""
     if not isinstance(config, Mapping):
-        raise BusError(f"bus: must be a mapping of python-can arguments, got {type(config).__name__}")
+        raise BusError(
+            f"bus: must be a mapping of python-can arguments, got {type(config).__name__}"
+        )
     kwargs = dict(config)
     interface = kwargs.pop("interface", None)
     if interface is None:
@@ -36,7 +38,7 @@ def open_bus(config: Mapping[str, Any]) -> can.BusABC:
     kwargs.setdefault("ignore_config", True)
     try:
         bus = can.Bus(interface=interface, **kwargs)
-    except Exception as error:  # noqa: BLE001 - backends raise CanError, OSError, TypeError, AssertionError...
+    except Exception as error:
         channel = kwargs.get("channel")
         raise BusError(
             f"bus: cannot open interface {interface!r} on channel {channel!r}: {type(error).__name__}: {error}"

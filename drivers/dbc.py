@@ -48,7 +48,9 @@ class DbcCodec:
 
     def _node_id_of(self, message: DbcMessage) -> int:
         # Sim-only frames on extended ids are not node-shifted: one id per bus, addressed by a signal.
-        return message.frame_id if message.is_extended_frame else message.frame_id + self.node_offset
+        return (
+            message.frame_id if message.is_extended_frame else message.frame_id + self.node_offset
+        )
 
     def frame_id(self, name: str) -> int:
         """This node's arbitration id of message ``name``."""
@@ -62,7 +64,9 @@ class DbcCodec:
         found = self._by_id.get((message.arbitration_id, bool(message.is_extended_id)))
         return None if found is None else found.name
 
-    def encode(self, name: str, signals: Mapping[str, float | int], *, strict: bool = True) -> can.Message:
+    def encode(
+        self, name: str, signals: Mapping[str, float | int], *, strict: bool = True
+    ) -> can.Message:
         """A frame of message ``name``; ``strict`` rejects values outside the DBC ranges (DriveError)."""
         message = self._by_name[name]
         try:
@@ -95,14 +99,18 @@ class DbcCodec:
             raise DecodeError(f"{message.name}: {len(data)} data bytes, expected {expected}")
         data = data.ljust(message.length, b"\x00")  # bytes beyond every signal: zero
         try:
-            decoded = message.decode(data, decode_choices=False, scaling=True, allow_truncated=False, allow_excess=False)
+            decoded = message.decode(
+                data, decode_choices=False, scaling=True, allow_truncated=False, allow_excess=False
+            )
         except CantoolsError as error:
             raise DecodeError(f"{message.name}: {error}") from None
         # numbers only: decode_choices=False, and no DBC here has multiplexed or container frames
         signals: Signals = {str(name): float(value) for name, value in dict(decoded).items()}  # type: ignore[arg-type]
         if check_ranges:
             for signal in message.signals:
-                check_value(message.name, signal.name, signals[signal.name], signal.minimum, signal.maximum)
+                check_value(
+                    message.name, signal.name, signals[signal.name], signal.minimum, signal.maximum
+                )
         return message.name, signals
 
 
@@ -111,11 +119,15 @@ def signal_bytes(message: DbcMessage) -> int:
     return max((math.ceil((s.start + s.length) / 8) for s in message.signals), default=0)
 
 
-def check_value(message: str, signal: str, value: float, minimum: float | None, maximum: float | None) -> None:
+def check_value(
+    message: str, signal: str, value: float, minimum: float | None, maximum: float | None
+) -> None:
     """Raise :class:`DecodeError` unless ``value`` is finite and within [minimum, maximum]."""
     if not math.isfinite(value):
         raise DecodeError(f"{message}.{signal}: non-finite value {value!r}")
     # Scaled integers decode with float rounding (raw * 0.01): allow a part in 1e9 of slack.
     slack = 1e-9 * max(1.0, abs(value))
-    if (minimum is not None and value < minimum - slack) or (maximum is not None and value > maximum + slack):
+    if (minimum is not None and value < minimum - slack) or (
+        maximum is not None and value > maximum + slack
+    ):
         raise DecodeError(f"{message}.{signal}: {value!r} outside [{minimum}, {maximum}]")

@@ -143,18 +143,27 @@ def name_errors(bits: int, firmware: str) -> str:
 def limits_problem(torque_constant: float | None, max_velocity: float | None) -> str | None:
     """Why a run's config cannot set an ODrive's limits (one line), or None."""
     if torque_constant is None:
-        return ("drive.torque_constant: required with protocol odrive (Nm/A, 8.27 / KV): "
-                "the driver sets the drive's current limit to drive.input_limit / torque_constant "
-                "(Set_Limits)")
+        return (
+            "drive.torque_constant: required with protocol odrive (Nm/A, 8.27 / KV): "
+            "the driver sets the drive's current limit to drive.input_limit / torque_constant "
+            "(Set_Limits)"
+        )
     if max_velocity is None:
-        return ("safety.max_velocity: required with protocol odrive: the driver sets "
-                "the drive's vel_limit above it (Set_Limits), so its torque-mode limiter "
-                "cannot clip a command below it")
+        return (
+            "safety.max_velocity: required with protocol odrive: the driver sets "
+            "the drive's vel_limit above it (Set_Limits), so its torque-mode limiter "
+            "cannot clip a command below it"
+        )
     return None
 
 
-def limits_for(max_velocity: float, max_command: float, input_limit: float, torque_constant: float,
-               vel_gain: float) -> tuple[float, float]:
+def limits_for(
+    max_velocity: float,
+    max_command: float,
+    input_limit: float,
+    torque_constant: float,
+    vel_gain: float,
+) -> tuple[float, float]:
     """``(vel_limit rad/s, current limit A)`` for Set_Limits from a run's safety bounds.
 
     ODrive's torque mode clamps the torque to ``(+-vel_limit - vel) * vel_gain`` (turn/s,
@@ -195,7 +204,9 @@ class ODriveCodec(DbcCodec):
         return self.encode("Set_Axis_State", {"Axis_Requested_State": int(state)})
 
     def set_controller_mode(self, control: ControlMode, input_mode: InputMode) -> can.Message:
-        return self.encode("Set_Controller_Mode", {"Control_Mode": int(control), "Input_Mode": int(input_mode)})
+        return self.encode(
+            "Set_Controller_Mode", {"Control_Mode": int(control), "Input_Mode": int(input_mode)}
+        )
 
     def set_limits(self, velocity_limit: float, current_limit: float) -> can.Message:
         """``Set_Limits``: the controller's ``vel_limit`` (rev/s), the motor's current limit (A)."""
@@ -244,7 +255,11 @@ class ODriveDrive(Drive):
         current_limit: float | None = None,
     ) -> None:
         super().__init__(
-            bus_config, bus, input_limit=input_limit, sample_period=sample_period, activate_timeout=activate_timeout
+            bus_config,
+            bus,
+            input_limit=input_limit,
+            sample_period=sample_period,
+            activate_timeout=activate_timeout,
         )
         if firmware != "auto" and firmware not in FIRMWARES:
             raise DriveError(f"firmware: one of auto, {', '.join(FIRMWARES)}, got {firmware!r}")
@@ -275,7 +290,10 @@ class ODriveDrive(Drive):
         the config refuses one without drive.torque_constant or safety.max_velocity)."""
         drive, safety = config.drive, config.safety
         velocity_limit, current_limit = limits_for(
-            safety.max_velocity, safety.max_command, drive.input_limit, drive.torque_constant,
+            safety.max_velocity,
+            safety.max_command,
+            drive.input_limit,
+            drive.torque_constant,
             drive.vel_gain,
         )
         return {

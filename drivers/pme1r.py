@@ -15,11 +15,10 @@ from typing import Any
 import can
 
 from drivers.base import ACTIVATE_TIMEOUT_S, Drive, Feedback, require_node_id
-from drivers.errors import DecodeError, DriveError
 from drivers.dbc import DbcCodec, Signals
+from drivers.errors import DecodeError
 
 __all__ = [
-    "wrapped",
     "DBC_PATH",
     "POSITION_SPAN",
     "PME1RCodec",
@@ -29,6 +28,7 @@ __all__ = [
     "PME1RState",
     "PME1RStatus",
     "SampleTracker",
+    "wrapped",
 ]
 
 DBC_PATH = Path(__file__).with_name("pme1r.dbc")
@@ -40,6 +40,8 @@ POSITION_SPAN = 2**32 * 1e-5
 def wrapped(position: float) -> float:
     """``position`` (rad) as the feedback carries it: in [-POSITION_SPAN/2, POSITION_SPAN/2)."""
     return (position + POSITION_SPAN / 2) % POSITION_SPAN - POSITION_SPAN / 2
+
+
 #: Samples the counter may run ahead of the reception times (stamp jitter, a sender catching up)
 #: before a frame is taken for a corrupted one: a random counter would otherwise be locked onto.
 MAX_COUNTER_LEAD = 8
@@ -92,7 +94,9 @@ class PME1RCodec(DbcCodec):
         self.node_id = node_id
 
     def command(self, voltage: float, sequence: int) -> can.Message:
-        return self.encode("PME1R_Command", {"Voltage": voltage, "Sequence": sequence % COUNTER_MODULO})
+        return self.encode(
+            "PME1R_Command", {"Voltage": voltage, "Sequence": sequence % COUNTER_MODULO}
+        )
 
     def request(self, request: PME1RRequest) -> can.Message:
         return self.encode("PME1R_Control", {"Request": int(request)})
@@ -163,7 +167,11 @@ class PME1RDrive(Drive):
         activate_timeout: float = ACTIVATE_TIMEOUT_S,
     ) -> None:
         super().__init__(
-            bus_config, bus, input_limit=input_limit, sample_period=sample_period, activate_timeout=activate_timeout
+            bus_config,
+            bus,
+            input_limit=input_limit,
+            sample_period=sample_period,
+            activate_timeout=activate_timeout,
         )
         self.codec = PME1RCodec(node_id)
         self._sequence = 0
@@ -181,7 +189,11 @@ class PME1RDrive(Drive):
         return self.codec.request(PME1RRequest.CLEAR_FAULTS)
 
     def _enable_frames(self) -> list[can.Message]:
-        return [self._next_command(0.0), self.codec.request(PME1RRequest.ENABLE), self._next_command(0.0)]
+        return [
+            self._next_command(0.0),
+            self.codec.request(PME1RRequest.ENABLE),
+            self._next_command(0.0),
+        ]
 
     def _disable_frames(self) -> list[can.Message]:
         return [self._next_command(0.0), self.codec.request(PME1RRequest.DISABLE)]

@@ -24,7 +24,9 @@ def protocol(name: str) -> type[Drive]:
     try:
         return PROTOCOLS[name]
     except (KeyError, TypeError):
-        raise DriveError(f"protocol: unknown protocol {name!r} (known: {', '.join(PROTOCOLS)})") from None
+        raise DriveError(
+            f"protocol: unknown protocol {name!r} (known: {', '.join(PROTOCOLS)})"
+        ) from None
 
 
 def check_node_id(name: str, node_id: int) -> None:

@@ -57,7 +57,9 @@ class SharedBus:
             try:
                 port = self._routes[key]
             except KeyError:
-                port = self._routes[key] = next((p for p in self._ports if not p.closed and p.owns(message)), None)
+                port = self._routes[key] = next(
+                    (p for p in self._ports if not p.closed and p.owns(message)), None
+                )
             if port is None:
                 self.unrouted += 1
             else:

@@ -37,9 +37,14 @@ def _simulate(args: argparse.Namespace) -> int:
     result = summarise(run, reference)
     names = result["parameter_names"]
     if result["diverged"]:
-        print(f"{config.name}: the observer diverged at t = {result['diverged_at']:.3f} s (see README, 'Choosing bounds')", file=sys.stderr)
+        print(
+            f"{config.name}: the observer diverged at t = {result['diverged_at']:.3f} s (see README, 'Choosing bounds')",
+            file=sys.stderr,
+        )
     width = max(len(name) for name in names)
-    print(f"{config.name}: {result['samples']} samples at {result['observer_rate_hz']:g} Hz in {result['wall_s']:.2f} s")
+    print(
+        f"{config.name}: {result['samples']} samples at {result['observer_rate_hz']:g} Hz in {result['wall_s']:.2f} s"
+    )
     for name, true, final in zip(names, result["theta_true"], result["theta_hat_final"]):
         print(f"  {name:<{width}}  true {true:>10.6g}  identified {final:>10.6g}")
     t5, t1 = result["t5"], result["t1"]
@@ -47,13 +52,17 @@ def _simulate(args: argparse.Namespace) -> int:
         f"  ||theta_tilde||/||theta|| = {result['relative_error_final']:.3%} at {run.t[-1]:g} s; "
         f"t5 = {'never' if t5 is None else f'{t5:.2f} s'}, t1 = {'never' if t1 is None else f'{t1:.2f} s'}"
     )
-    print(f"  rms state error (last 10 s) {_format_vector(result['rms_state_error_last10s'])}, disturbance {result['rms_disturbance_error_last10s']:.3g}")
+    print(
+        f"  rms state error (last 10 s) {_format_vector(result['rms_state_error_last10s'])}, disturbance {result['rms_disturbance_error_last10s']:.3g}"
+    )
     if any(result["hit_bounds"]):
         hit = [name for name, flag in zip(names, result["hit_bounds"]) if flag]
         print(f"  theta_hat reached its projection bounds: {', '.join(hit)}")
     if reference is not None:
-        print(f"  continuous-time observer: {_format_vector(result['continuous_reference']['theta_hat_final'])} "
-              f"(discrete differs by {result['continuous_reference']['relative_difference_final']:.2e})")
+        print(
+            f"  continuous-time observer: {_format_vector(result['continuous_reference']['theta_hat_final'])} "
+            f"(discrete differs by {result['continuous_reference']['relative_difference_final']:.2e})"
+        )
     if args.out:
         from pieso_hil.runtime.results import write_json
 
@@ -78,11 +87,18 @@ def _run(args: argparse.Namespace) -> int:
             rerun = RerunSinkConfig.from_cli(args.rerun, config.sinks.rerun)
         except ValueError as error:
             raise ConfigError(f"--rerun: {error}") from None
-        config = config.model_copy(update={"sinks": config.sinks.model_copy(update={"rerun": rerun})})
+        config = config.model_copy(
+            update={"sinks": config.sinks.model_copy(update={"rerun": rerun})}
+        )
     if args.duration is not None and not (args.duration > 0 and args.duration == args.duration):
         raise ConfigError(f"--duration: must be a number of seconds > 0, got {args.duration}")
     try:
-        service = Service(config, duration_s=args.duration, out_dir=Path(args.out) if args.out else None, status=StatusLine(config.sinks.status_line))
+        service = Service(
+            config,
+            duration_s=args.duration,
+            out_dir=Path(args.out) if args.out else None,
+            status=StatusLine(config.sinks.status_line),
+        )
         outcome = service.run()
     except ResultsError as error:
         print(f"pieso-hil: {error}", file=sys.stderr)
@@ -91,14 +107,18 @@ def _run(args: argparse.Namespace) -> int:
     names = identified["parameter_names"]
     width = max(len(n) for n in names)
     verdict = identified["convergence"]["verdict"]
-    print(f"{config.drive.name}: {outcome.reason} after {outcome.run['loop']['ticks']} ticks ({verdict})")
+    print(
+        f"{config.drive.name}: {outcome.reason} after {outcome.run['loop']['ticks']} ticks ({verdict})"
+    )
     for name in names:
         entry = identified["parameters"][name]
         true = entry.get("emulator_true")
         beside = f"   emulator true {true:>10.5g}" if true is not None else ""
         print(f"  {name:<{width}}  identified {entry['value']:>10.5g} {entry['unit']:<10}{beside}")
     if "relative_error_vs_emulator" in identified["convergence"]:
-        print(f"  ||theta_tilde|| / ||theta|| = {identified['convergence']['relative_error_vs_emulator']:.2%}")
+        print(
+            f"  ||theta_tilde|| / ||theta|| = {identified['convergence']['relative_error_vs_emulator']:.2%}"
+        )
     from pieso_hil.runtime.model_report import summary_lines
 
     for line in summary_lines(identified):
@@ -118,7 +138,11 @@ def _run(args: argparse.Namespace) -> int:
         for name, document in outcome.unsaved.items():
             print(f"# {name}")
             # default=str and NaN allowed: a document the writer refused must still print
-            print(yaml_text(document).rstrip("\n") if name.endswith(".yaml") else json.dumps(document, indent=1, default=str))
+            print(
+                yaml_text(document).rstrip("\n")
+                if name.endswith(".yaml")
+                else json.dumps(document, indent=1, default=str)
+            )
         return outcome.exit_code
     print(f"  results: {outcome.run_dir}")
     return outcome.exit_code
@@ -131,7 +155,9 @@ def _apply_overrides(document: dict, overrides: list[str]) -> dict:
     for override in overrides:
         key, sep, text = override.partition("=")
         if not sep or not key.strip():
-            raise ConfigError(f"--set {override!r}: expected section.key=VALUE (e.g. observer.bandwidth=20)")
+            raise ConfigError(
+                f"--set {override!r}: expected section.key=VALUE (e.g. observer.bandwidth=20)"
+            )
         try:
             value = yaml.safe_load(text)
         except yaml.YAMLError:
@@ -159,7 +185,9 @@ def _replay(args: argparse.Namespace) -> int:
     source = Path(args.log)
     config_path = Path(args.config) if args.config else source.parent / "config.yaml"
     if not args.config and not config_path.is_file():
-        raise ConfigError(f"--config: none given and no {config_path} beside the log (a run folder has one)")
+        raise ConfigError(
+            f"--config: none given and no {config_path} beside the log (a run folder has one)"
+        )
     document = _apply_overrides(load_yaml_mapping(config_path), args.set or [])
     document.pop("emulator", None)  # a replay talks to no bus
     try:
@@ -190,7 +218,10 @@ def _replay(args: argparse.Namespace) -> int:
         sinks = {"rerun": dashboard.close()} if dashboard is not None else None
     counts = result.counts
     if counts.processed == 0:
-        print(f"pieso-hil: replay: {source} holds no sample of drive {config.drive.name} ({config.drive.protocol}, node {config.drive.node_id})", file=sys.stderr)
+        print(
+            f"pieso-hil: replay: {source} holds no sample of drive {config.drive.name} ({config.drive.protocol}, node {config.drive.node_id})",
+            file=sys.stderr,
+        )
         return ExitCode.FAILURE
     try:
         run_dir = write_replay_results(result, out_root, run_dir=run_dir, sinks=sinks)
@@ -199,8 +230,14 @@ def _replay(args: argparse.Namespace) -> int:
         return ExitCode.RESULTS
     theta = result.pipeline.identification.observer.theta_hat
     names = result.pipeline.identification.observer.settings.parameter_names
-    print(f"{source}: {counts.processed} samples in {result.wall_s:.2f} s ({result.samples_per_s:,.0f} samples/s)")
-    print("  " + "  ".join(f"{n} {v:.6g}" for n, v in zip(names, theta)) + f"  ({result.pipeline.identification.convergence.verdict})")
+    print(
+        f"{source}: {counts.processed} samples in {result.wall_s:.2f} s ({result.samples_per_s:,.0f} samples/s)"
+    )
+    print(
+        "  "
+        + "  ".join(f"{n} {v:.6g}" for n, v in zip(names, theta))
+        + f"  ({result.pipeline.identification.convergence.verdict})"
+    )
     for number, segment in enumerate(result.segments[1:], start=2):
         values = "  ".join(f"{n} {v:.6g}" for n, v in zip(names, segment.theta_hat))
         span = f"{segment.start_s:.3f}..{segment.end_s:.3f} s, {segment.processed} samples"
@@ -208,7 +245,9 @@ def _replay(args: argparse.Namespace) -> int:
     if counts.requests:
         print(f"  {counts.requests} remote requests (RTR) counted, not decoded")
     if counts.damaged:
-        print(f"  skipped {counts.damaged} damaged lines or frames; the first: {counts.errors[0] if counts.errors else ''}")
+        print(
+            f"  skipped {counts.damaged} damaged lines or frames; the first: {counts.errors[0] if counts.errors else ''}"
+        )
     print(f"  results: {run_dir}")
     return ExitCode.OK
 
@@ -242,18 +281,30 @@ def _is_sample_csv(path: Path) -> bool:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="pieso-hil", description="Identify motor-drive dynamics with the PIESO observer.")
+    parser = argparse.ArgumentParser(
+        prog="pieso-hil", description="Identify motor-drive dynamics with the PIESO observer."
+    )
     commands = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
-    simulate = commands.add_parser("simulate", help="run a simulated scenario (the paper's tables in configs/paper/)")
+    simulate = commands.add_parser(
+        "simulate", help="run a simulated scenario (the paper's tables in configs/paper/)"
+    )
     simulate.add_argument("config", help="scenario YAML")
     simulate.add_argument("--out", help="write the result JSON here")
-    simulate.add_argument("--continuous-reference", action="store_true", help="also run the continuous-time observer and compare")
+    simulate.add_argument(
+        "--continuous-reference",
+        action="store_true",
+        help="also run the continuous-time observer and compare",
+    )
     simulate.set_defaults(handler=_simulate)
 
-    run = commands.add_parser("run", help="identify a drive live over CAN (or the in-process emulator)")
+    run = commands.add_parser(
+        "run", help="identify a drive live over CAN (or the in-process emulator)"
+    )
     run.add_argument("config", help="run YAML (configs/pme1r_demo.yaml runs against the emulator)")
-    run.add_argument("--duration", type=float, help="seconds to run (default: the config's duration_s)")
+    run.add_argument(
+        "--duration", type=float, help="seconds to run (default: the config's duration_s)"
+    )
     run.add_argument("--out", help="results root folder (default: the config's results.dir)")
     run.add_argument(
         "--rerun",
@@ -263,14 +314,35 @@ def build_parser() -> argparse.ArgumentParser:
     )
     run.set_defaults(handler=_run)
 
-    replay = commands.add_parser("replay", help="identify offline from a CAN log (any python-can format) or a CSV of samples")
-    replay.add_argument("log", help="can.log / .asc / .blf / .csv of frames, or a CSV with columns t, u, position[, velocity]")
-    replay.add_argument("--config", help="run YAML (default: config.yaml beside the log, as in a run folder)")
+    replay = commands.add_parser(
+        "replay", help="identify offline from a CAN log (any python-can format) or a CSV of samples"
+    )
+    replay.add_argument(
+        "log",
+        help="can.log / .asc / .blf / .csv of frames, or a CSV with columns t, u, position[, velocity]",
+    )
+    replay.add_argument(
+        "--config", help="run YAML (default: config.yaml beside the log, as in a run folder)"
+    )
     replay.add_argument("--out", help="results root folder (default: the config's results.dir)")
-    replay.add_argument("--from", dest="start", type=float, help="start at this many seconds after the first frame")
-    replay.add_argument("--to", dest="stop", type=float, help="stop at this many seconds after the first frame")
-    replay.add_argument("--set", action="append", metavar="KEY=VALUE", help="override a config value, e.g. observer.bandwidth=20 (repeatable)")
-    replay.add_argument("--on-error", choices=("skip", "stop"), default="skip", help="damaged lines: skip and count them, or stop (default skip)")
+    replay.add_argument(
+        "--from", dest="start", type=float, help="start at this many seconds after the first frame"
+    )
+    replay.add_argument(
+        "--to", dest="stop", type=float, help="stop at this many seconds after the first frame"
+    )
+    replay.add_argument(
+        "--set",
+        action="append",
+        metavar="KEY=VALUE",
+        help="override a config value, e.g. observer.bandwidth=20 (repeatable)",
+    )
+    replay.add_argument(
+        "--on-error",
+        choices=("skip", "stop"),
+        default="skip",
+        help="damaged lines: skip and count them, or stop (default skip)",
+    )
     replay.add_argument(
         "--rerun",
         action="append",

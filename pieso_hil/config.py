@@ -6,19 +6,18 @@ import dataclasses
 import math
 from dataclasses import replace
 from pathlib import Path
-from typing import Annotated, Any, Literal, TypeVar, Union
+from typing import Annotated, Any, Literal, TypeVar
 
 from pydantic import AfterValidator, BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 from drivers.base import ACTIVATE_TIMEOUT_S
 from drivers.protocols import PROTOCOLS, protocol
-
-from pieso_hil.errors import ConfigError, format_validation_error, load_yaml_mapping
-from pieso_hil.core.formula import FormulaError, compile_scalar, compile_vector
 from pieso_hil.core.excitation import ExcitationSettings
+from pieso_hil.core.formula import FormulaError, compile_scalar, compile_vector
 from pieso_hil.core.friction import FrictionTerms, friction_terms
 from pieso_hil.core.identification import ConvergenceSettings
 from pieso_hil.core.observer import ObserverSettings
+from pieso_hil.errors import ConfigError, format_validation_error, load_yaml_mapping
 from pieso_hil.runtime.clock import RealtimeSettings
 from pieso_hil.runtime.safety import SafetySettings
 from pieso_hil.sinks.rerun.config import RerunSinkConfig
@@ -27,12 +26,12 @@ from pieso_hil.sinks.zenoh.config import ZenohSinkConfig
 __all__ = [
     "ObserverConfig",
     "PlantConfig",
-    "SimulationConfig",
     "ScenarioConfig",
+    "SimulationConfig",
     "load_config",
 ]
 
-Formula = Union[str, float]
+Formula = str | float
 Finite = Annotated[float, Field(allow_inf_nan=False)]
 Positive = Annotated[float, Field(gt=0, allow_inf_nan=False)]
 NonNegative = Annotated[float, Field(ge=0, allow_inf_nan=False)]
@@ -44,14 +43,18 @@ class StrictModel(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
 
 
-def _expand(value: float | list[float] | None, count: int, field: str, default: float) -> list[float]:
+def _expand(
+    value: float | list[float] | None, count: int, field: str, default: float
+) -> list[float]:
     """A scalar means 'the same for every parameter'; a list must have one entry per parameter."""
     if value is None:
         return [default] * count
     if isinstance(value, (int, float)):
         return [float(value)] * count
     if len(value) != count:
-        raise ValueError(f"{field} has {len(value)} entries but the regressor has {count} parameters: give one per parameter or a single number")
+        raise ValueError(
+            f"{field} has {len(value)} entries but the regressor has {count} parameters: give one per parameter or a single number"
+        )
     return [float(v) for v in value]
 
 
@@ -61,26 +64,48 @@ class ObserverConfig(StrictModel):
     bandwidth: Annotated[float, Field(gt=0, le=1e5, allow_inf_nan=False)] = Field(
         description="observer bandwidth omega_o, rad/s: every pole at -bandwidth"
     )
-    gamma: Union[NonNegative, list[NonNegative]] = Field(0.0, description="adaptation gains, diag(Gamma); 0 = plain ESO")
-    regressor: list[Formula] | None = Field(None, description="psi(t, x_hat, u); default: the plant's")
+    gamma: NonNegative | list[NonNegative] = Field(
+        0.0, description="adaptation gains, diag(Gamma); 0 = plain ESO"
+    )
+    regressor: list[Formula] | None = Field(
+        None, description="psi(t, x_hat, u); default: the plant's"
+    )
     parameter_names: list[str] | None = None
     input_gain: Finite | None = Field(None, description="known input gain b; default: the plant's")
-    theta_bound: Union[Positive, list[Positive], None] = Field(
-        None, description="projection bound theta_M (Remark 2): -theta_M <= theta_hat <= theta_M; none = unbounded"
+    theta_bound: Positive | list[Positive] | None = Field(
+        None,
+        description="projection bound theta_M (Remark 2): -theta_M <= theta_hat <= theta_M; none = unbounded",
     )
-    theta_lower: list[Finite] | None = Field(None, description="per-parameter lower bounds (instead of theta_bound)")
-    theta_upper: list[Finite] | None = Field(None, description="per-parameter upper bounds (instead of theta_bound)")
+    theta_lower: list[Finite] | None = Field(
+        None, description="per-parameter lower bounds (instead of theta_bound)"
+    )
+    theta_upper: list[Finite] | None = Field(
+        None, description="per-parameter upper bounds (instead of theta_bound)"
+    )
     theta0: list[Finite] | None = None
     z0: list[Finite] | None = None
-    hold_off_s: NonNegative = Field(0.0, description="adaptation held off for this long after start (peaking)")
+    hold_off_s: NonNegative = Field(
+        0.0, description="adaptation held off for this long after start (peaking)"
+    )
     adaptation: Literal["gradient", "normalized"] = "gradient"
-    max_adaptation_rate: Positive = Field(1.0, description="normalized law: the adaptation's rate along the regressor, 1/s")
-    normalization_floor: Positive = Field(0.1, description="normalized law: floor of the normaliser psi Gamma psi^T, 1/s")
+    max_adaptation_rate: Positive = Field(
+        1.0, description="normalized law: the adaptation's rate along the regressor, 1/s"
+    )
+    normalization_floor: Positive = Field(
+        0.1, description="normalized law: floor of the normaliser psi Gamma psi^T, 1/s"
+    )
     max_interval_s: Positive | None = Field(
-        None, description="s: longer sample intervals are predicted in sub-steps, adaptation waits 5/bandwidth after them; none = one step"
+        None,
+        description="s: longer sample intervals are predicted in sub-steps, adaptation waits 5/bandwidth after them; none = one step",
     )
 
-    def settings(self, order: int, default_regressor: list[Formula], default_input_gain: float, field: str = "observer") -> ObserverSettings:
+    def settings(
+        self,
+        order: int,
+        default_regressor: list[Formula],
+        default_input_gain: float,
+        field: str = "observer",
+    ) -> ObserverSettings:
         """The observer's settings for a plant of ``order``; raises ``ValueError`` naming the field."""
         k = len(self.regressor or default_regressor)
         gamma = _expand(self.gamma, k, f"{field}.gamma", 0.0)
@@ -89,13 +114,19 @@ class ObserverConfig(StrictModel):
         upper = self.theta_upper if self.theta_upper is not None else bound
         for name, values in ((f"{field}.theta_lower", lower), (f"{field}.theta_upper", upper)):
             if len(values) != k:
-                raise ValueError(f"{name} has {len(values)} entries, the regressor has {k} parameters")
+                raise ValueError(
+                    f"{name} has {len(values)} entries, the regressor has {k} parameters"
+                )
         for i, (lo, hi) in enumerate(zip(lower, upper)):
             if not lo < hi:
-                raise ValueError(f"{field}: bounds of parameter {i + 1} are empty (lower {lo} must be below upper {hi})")
+                raise ValueError(
+                    f"{field}: bounds of parameter {i + 1} are empty (lower {lo} must be below upper {hi})"
+                )
         names = tuple(self.parameter_names or ())
         if names and len(names) != k:
-            raise ValueError(f"{field}.parameter_names has {len(names)} entries, the regressor has {k} parameters")
+            raise ValueError(
+                f"{field}.parameter_names has {len(names)} entries, the regressor has {k} parameters"
+            )
         return ObserverSettings(
             order=order,
             input_gain=default_input_gain if self.input_gain is None else self.input_gain,
@@ -115,12 +146,18 @@ class ObserverConfig(StrictModel):
         k, m = settings.parameter_count, settings.extended_order
         if self.theta0 is not None:
             if len(self.theta0) != k:
-                raise ValueError(f"{field}.theta0 has {len(self.theta0)} entries, the regressor has {k} parameters")
+                raise ValueError(
+                    f"{field}.theta0 has {len(self.theta0)} entries, the regressor has {k} parameters"
+                )
             for i, (value, lo, hi) in enumerate(zip(self.theta0, settings.lower, settings.upper)):
                 if not lo <= value <= hi:
-                    raise ValueError(f"{field}.theta0[{i}] = {value} lies outside its bounds [{lo}, {hi}]")
+                    raise ValueError(
+                        f"{field}.theta0[{i}] = {value} lies outside its bounds [{lo}, {hi}]"
+                    )
         if self.z0 is not None and len(self.z0) != m:
-            raise ValueError(f"{field}.z0 has {len(self.z0)} entries, the extended state has m = n + 1 = {m}")
+            raise ValueError(
+                f"{field}.z0 has {len(self.z0)} entries, the extended state has m = n + 1 = {m}"
+            )
 
 
 class PlantConfig(StrictModel):
@@ -128,7 +165,9 @@ class PlantConfig(StrictModel):
 
     order: Annotated[int, Field(ge=1, le=12)] = Field(description="n, the plant's order")
     input_gain: Finite = Field(1.0, description="b, the known input gain")
-    input: Formula = Field(0.0, description="u(t), held over each sample interval (zero-order hold)")
+    input: Formula = Field(
+        0.0, description="u(t), held over each sample interval (zero-order hold)"
+    )
     regressor: list[Formula] = Field(min_length=1, description="psi(t, x, u) of the true plant")
     theta: list[Finite] = Field(min_length=1, description="the true parameters")
     parameter_names: list[str] | None = None
@@ -137,11 +176,15 @@ class PlantConfig(StrictModel):
 
 class SimulationConfig(StrictModel):
     duration_s: Annotated[float, Field(gt=0, le=1e5, allow_inf_nan=False)]
-    rate_hz: Annotated[float, Field(gt=0, le=1e5, allow_inf_nan=False)] = Field(100.0, description="observer rate")
+    rate_hz: Annotated[float, Field(gt=0, le=1e5, allow_inf_nan=False)] = Field(
+        100.0, description="observer rate"
+    )
     plant_step_s: Annotated[float, Field(gt=0, le=0.1, allow_inf_nan=False)] = Field(
         0.002, description="longest integration substep of the plant between samples"
     )
-    record_hz: Annotated[float, Field(gt=0, allow_inf_nan=False)] = Field(10.0, description="rate of the trajectory in the result")
+    record_hz: Annotated[float, Field(gt=0, allow_inf_nan=False)] = Field(
+        10.0, description="rate of the trajectory in the result"
+    )
 
 
 class ScenarioConfig(StrictModel):
@@ -154,15 +197,19 @@ class ScenarioConfig(StrictModel):
     simulation: SimulationConfig
 
     @model_validator(mode="after")
-    def _consistent(self) -> "ScenarioConfig":
+    def _consistent(self) -> ScenarioConfig:
         plant, observer = self.plant, self.observer
         n = plant.order
         if len(plant.theta) != len(plant.regressor):
-            raise ValueError(f"plant.theta has {len(plant.theta)} entries but plant.regressor has {len(plant.regressor)}: one parameter per regressor entry")
+            raise ValueError(
+                f"plant.theta has {len(plant.theta)} entries but plant.regressor has {len(plant.regressor)}: one parameter per regressor entry"
+            )
         if plant.x0 is not None and len(plant.x0) != n:
             raise ValueError(f"plant.x0 has {len(plant.x0)} entries, plant.order is {n}")
         if plant.parameter_names is not None and len(plant.parameter_names) != len(plant.theta):
-            raise ValueError(f"plant.parameter_names has {len(plant.parameter_names)} entries, plant.theta has {len(plant.theta)}")
+            raise ValueError(
+                f"plant.parameter_names has {len(plant.parameter_names)} entries, plant.theta has {len(plant.theta)}"
+            )
         if observer.regressor is not None and len(observer.regressor) != len(plant.theta):
             raise ValueError(
                 f"observer.regressor has {len(observer.regressor)} entries but plant.theta has {len(plant.theta)}: "
@@ -180,7 +227,9 @@ class ScenarioConfig(StrictModel):
 
     def observer_settings(self) -> ObserverSettings:
         names = self.observer.parameter_names or self.plant.parameter_names
-        settings = self.observer.settings(self.plant.order, self.plant.regressor, self.plant.input_gain)
+        settings = self.observer.settings(
+            self.plant.order, self.plant.regressor, self.plant.input_gain
+        )
         if names and not settings.names:
             settings = ObserverSettings(**{**settings.__dict__, "names": tuple(names)})
         return settings
@@ -233,6 +282,7 @@ def load_config(path: str | Path, model: type[Model]) -> Model:
 
 # --- the service: pieso-hil run -------------------------------------------------------------
 
+
 def _known_protocol(name: str) -> str:
     if name not in PROTOCOLS:
         raise ValueError(f"unknown protocol {name!r} (known: {', '.join(PROTOCOLS)})")
@@ -244,12 +294,22 @@ ProtocolName = Annotated[str, AfterValidator(_known_protocol)]
 
 
 class DriveConfig(StrictModel):
-    name: Annotated[str, Field(pattern=r"^[A-Za-z0-9_-]{1,64}$")] = Field("pme1r-1", description="names results and key expressions")
+    name: Annotated[str, Field(pattern=r"^[A-Za-z0-9_-]{1,64}$")] = Field(
+        "pme1r-1", description="names results and key expressions"
+    )
     protocol: ProtocolName = "pme1r"
-    node_id: Annotated[int, Field(ge=0)] = Field(1, description="0 up to the protocol's highest node id")
-    input_limit: Positive = Field(10.0, description="largest |command| the drive accepts, V (pme1r) or Nm (odrive)")
-    sample_period_s: Annotated[float, Field(gt=0, le=1.0, allow_inf_nan=False)] = Field(0.01, description="the drive's feedback period")
-    activate_timeout_s: Annotated[float, Field(gt=0, le=60.0, allow_inf_nan=False)] = Field(ACTIVATE_TIMEOUT_S, description="wait this long for the drive to report enabled")
+    node_id: Annotated[int, Field(ge=0)] = Field(
+        1, description="0 up to the protocol's highest node id"
+    )
+    input_limit: Positive = Field(
+        10.0, description="largest |command| the drive accepts, V (pme1r) or Nm (odrive)"
+    )
+    sample_period_s: Annotated[float, Field(gt=0, le=1.0, allow_inf_nan=False)] = Field(
+        0.01, description="the drive's feedback period"
+    )
+    activate_timeout_s: Annotated[float, Field(gt=0, le=60.0, allow_inf_nan=False)] = Field(
+        ACTIVATE_TIMEOUT_S, description="wait this long for the drive to report enabled"
+    )
     # ODrive only (drivers/odrive.py): the frame layout, and what Set_Limits is computed from
     firmware: Literal["auto", "0.6", "0.5"] = Field(
         "auto", description="ODrive firmware; auto: asked at configure"
@@ -265,8 +325,12 @@ class DriveConfig(StrictModel):
 class FrictionConfig(StrictModel):
     """Coulomb friction in the drive model (pieso_hil/core/friction.py): positive levels, rad/s^2."""
 
-    kind: Literal["coulomb", "coulomb_per_direction"] = Field("coulomb", description="one level, or one per direction")
-    width: Annotated[float, Field(gt=0, le=100, allow_inf_nan=False)] = Field(0.05, description="rad/s: tanh(x2/width)")
+    kind: Literal["coulomb", "coulomb_per_direction"] = Field(
+        "coulomb", description="one level, or one per direction"
+    )
+    width: Annotated[float, Field(gt=0, le=100, allow_inf_nan=False)] = Field(
+        0.05, description="rad/s: tanh(x2/width)"
+    )
     deadband: Annotated[float, Field(ge=0, le=100, allow_inf_nan=False)] = Field(
         0.1, description="rad/s: friction adaptation held while |x_hat2| is below it"
     )
@@ -286,39 +350,54 @@ class RunObserverConfig(ObserverConfig):
 
     order: Annotated[int, Field(ge=1, le=6)] = 2
     bandwidth: Annotated[float, Field(gt=0, le=1e5, allow_inf_nan=False)] = 5.0
-    gamma: Union[NonNegative, list[NonNegative]] = [15.0, 1.0, 0.5]
+    gamma: NonNegative | list[NonNegative] = [15.0, 1.0, 0.5]
     regressor: list[Formula] | None = ["u", "x2", "1"]
     parameter_names: list[str] | None = ["b", "d", "q"]
     parameter_units: list[str] | None = None
     input_gain: Finite | None = 0.0
-    theta_bound: Union[Positive, list[Positive], None] = 1000.0
+    theta_bound: Positive | list[Positive] | None = 1000.0
     adaptation: Literal["gradient", "normalized"] = "normalized"
     max_adaptation_rate: Positive = 2.0
     normalization_floor: Positive = 0.1
-    max_interval_s: Positive | None = 0.05  # 5 samples at 100 Hz: longer only after lost samples or in a log's gap
-    input_delay_ticks: Union[Annotated[int, Field(ge=0, le=50)], Literal["auto"]] = Field(
-        0, description="ticks a sample reaches the host late beyond its own (transport delay): it is paired with the command sent that many ticks earlier"
+    max_interval_s: Positive | None = (
+        0.05  # 5 samples at 100 Hz: longer only after lost samples or in a log's gap
     )
-    input_delay_max_ticks: Annotated[int, Field(ge=1, le=20)] = Field(5, description="auto: delays 0..this are searched")
+    input_delay_ticks: Annotated[int, Field(ge=0, le=50)] | Literal["auto"] = Field(
+        0,
+        description="ticks a sample reaches the host late beyond its own (transport delay): it is paired with the command sent that many ticks earlier",
+    )
+    input_delay_max_ticks: Annotated[int, Field(ge=1, le=20)] = Field(
+        5, description="auto: delays 0..this are searched"
+    )
     input_delay_decide_s: Annotated[float, Field(gt=1, le=600, allow_inf_nan=False)] = Field(
-        20.0, description="auto: s of samples after which the delay with the smallest residual is kept"
+        20.0,
+        description="auto: s of samples after which the delay with the smallest residual is kept",
     )
-    friction: FrictionConfig | None = Field(None, description="add Coulomb friction terms to the regressor (docs/real-drives.md)")
+    friction: FrictionConfig | None = Field(
+        None, description="add Coulomb friction terms to the regressor (docs/real-drives.md)"
+    )
 
     @model_validator(mode="after")
-    def _shapes(self) -> "RunObserverConfig":
+    def _shapes(self) -> RunObserverConfig:
         try:
             compile_vector(self.regressor or [], self.order, "observer.regressor")
             settings = self.run_settings()
             self.check_initial(settings)
         except FormulaError as error:
             raise ValueError(str(error)) from None
-        if self.parameter_units is not None and len(self.parameter_units) != settings.parameter_count:
-            raise ValueError(f"observer.parameter_units has {len(self.parameter_units)} entries, the regressor has {settings.parameter_count} parameters")
+        if (
+            self.parameter_units is not None
+            and len(self.parameter_units) != settings.parameter_count
+        ):
+            raise ValueError(
+                f"observer.parameter_units has {len(self.parameter_units)} entries, the regressor has {settings.parameter_count} parameters"
+            )
         return self
 
     def run_settings(self) -> ObserverSettings:
-        settings = self.settings(self.order, self.regressor or [], 0.0 if self.input_gain is None else self.input_gain)
+        settings = self.settings(
+            self.order, self.regressor or [], 0.0 if self.input_gain is None else self.input_gain
+        )
         return settings if self.friction is None else with_friction(settings, self.friction)
 
     def model_regressor(self) -> list[Formula]:
@@ -329,22 +408,33 @@ class RunObserverConfig(ObserverConfig):
 
 class ExcitationConfig(StrictModel):
     kind: Literal["steps", "prbs", "multisine", "none"] = "steps"
-    amplitude: Annotated[float, Field(ge=0, allow_inf_nan=False)] = Field(0.5, description="|u| <= amplitude, the drive's input unit")
+    amplitude: Annotated[float, Field(ge=0, allow_inf_nan=False)] = Field(
+        0.5, description="|u| <= amplitude, the drive's input unit"
+    )
     min_level_fraction: Annotated[float, Field(ge=0, le=1)] = 0.3
     dwell_s: tuple[Positive, Positive] = (0.5, 2.0)
     frequencies_hz: list[Positive] = [0.1, 0.23, 0.47, 0.9, 1.7]
     ramp_in_s: NonNegative = 1.0
     seed: int = 1
-    position_window: tuple[Finite, Finite] | None = Field((-50.0, 50.0), description="rad: the guard turns the signal back before it")
+    position_window: tuple[Finite, Finite] | None = Field(
+        (-50.0, 50.0), description="rad: the guard turns the signal back before it"
+    )
     guard_lookahead_s: NonNegative = 0.5
     guard_level_fraction: Annotated[float, Field(gt=0, le=1)] = 0.6
 
     @model_validator(mode="after")
-    def _ranges(self) -> "ExcitationConfig":
+    def _ranges(self) -> ExcitationConfig:
         if self.dwell_s[0] > self.dwell_s[1]:
-            raise ValueError(f"excitation.dwell_s must be [low, high] with low <= high, got {list(self.dwell_s)}")
-        if self.position_window is not None and not self.position_window[0] < self.position_window[1]:
-            raise ValueError(f"excitation.position_window must be [low, high] with low < high, got {list(self.position_window)}")
+            raise ValueError(
+                f"excitation.dwell_s must be [low, high] with low <= high, got {list(self.dwell_s)}"
+            )
+        if (
+            self.position_window is not None
+            and not self.position_window[0] < self.position_window[1]
+        ):
+            raise ValueError(
+                f"excitation.position_window must be [low, high] with low < high, got {list(self.position_window)}"
+            )
         return self
 
     def settings(self) -> ExcitationSettings:
@@ -363,14 +453,22 @@ class RealtimeConfig(StrictModel):
 
 class LoopConfig(StrictModel):
     rate_hz: Annotated[float, Field(ge=1, le=1000, allow_inf_nan=False)] = 100.0
-    max_catch_up: Annotated[int, Field(ge=0, le=100)] = Field(5, description="periods behind after which missed ticks are skipped")
+    max_catch_up: Annotated[int, Field(ge=0, le=100)] = Field(
+        5, description="periods behind after which missed ticks are skipped"
+    )
     realtime: RealtimeConfig = RealtimeConfig()
 
 
 class SafetyConfig(StrictModel):
-    max_command: Positive = Field(2.0, description="hard bound on |command|, the drive's input unit")
-    feedback_timeout_ticks: Annotated[int, Field(ge=1, le=1000)] = Field(3, description="ticks without new feedback: zero, deactivate, fault")
-    position_window: tuple[Finite, Finite] | None = Field((-80.0, 80.0), description="rad at the motor shaft: leaving it is a fault")
+    max_command: Positive = Field(
+        2.0, description="hard bound on |command|, the drive's input unit"
+    )
+    feedback_timeout_ticks: Annotated[int, Field(ge=1, le=1000)] = Field(
+        3, description="ticks without new feedback: zero, deactivate, fault"
+    )
+    position_window: tuple[Finite, Finite] | None = Field(
+        (-80.0, 80.0), description="rad at the motor shaft: leaving it is a fault"
+    )
     max_velocity: Positive | None = Field(100.0, description="rad/s: above it is a fault")
     max_send_failures: Annotated[int, Field(ge=1, le=1000)] = 3
     first_feedback_timeout_s: Annotated[float, Field(gt=0, le=60)] = 2.0
@@ -388,12 +486,18 @@ class ModelCheckConfig(StrictModel):
     """
 
     enabled: bool = False
-    window_s: Annotated[float, Field(ge=5, le=600, allow_inf_nan=False)] = Field(60.0, description="s of recent samples tested")
-    min_share: Annotated[float, Field(gt=0, lt=1)] = Field(0.01, description="share of the residual a term must explain")
+    window_s: Annotated[float, Field(ge=5, le=600, allow_inf_nan=False)] = Field(
+        60.0, description="s of recent samples tested"
+    )
+    min_share: Annotated[float, Field(gt=0, lt=1)] = Field(
+        0.01, description="share of the residual a term must explain"
+    )
     min_effect: Annotated[float, Field(gt=0, lt=1)] = Field(
         0.015, description="a term's RMS as a fraction of the model's acceleration RMS"
     )
-    alpha: Annotated[float, Field(gt=0, lt=0.5)] = Field(1e-3, description="significance of the F test")
+    alpha: Annotated[float, Field(gt=0, lt=0.5)] = Field(
+        1e-3, description="significance of the F test"
+    )
     resonance_min_share: Annotated[float, Field(gt=0, lt=1)] = Field(
         0.2, description="share of the residual's power in one spectral peak"
     )
@@ -404,9 +508,15 @@ class ModelCheckConfig(StrictModel):
 
 class IdentificationConfig(StrictModel):
     pe_window_s: Positive = Field(10.0, description="window of the excitation measure, s")
-    settle_window_s: Positive = Field(20.0, description="estimates must stay within tolerance over this window, s")
-    tolerance: Annotated[float, Field(gt=0, le=1)] = Field(0.05, description="relative band (max - min) / |mean| of every estimate")
-    min_time_constants: Positive = Field(2.0, description="excitation: the window must span this many slowest time constants")
+    settle_window_s: Positive = Field(
+        20.0, description="estimates must stay within tolerance over this window, s"
+    )
+    tolerance: Annotated[float, Field(gt=0, le=1)] = Field(
+        0.05, description="relative band (max - min) / |mean| of every estimate"
+    )
+    min_time_constants: Positive = Field(
+        2.0, description="excitation: the window must span this many slowest time constants"
+    )
     stop_when_converged: bool = False
     validation_window_s: Positive = 20.0
     model_check: ModelCheckConfig = ModelCheckConfig()
@@ -417,24 +527,35 @@ class IdentificationConfig(StrictModel):
 
 class ResultsConfig(StrictModel):
     dir: str = "runs"
-    periodic_s: Annotated[float, Field(gt=0, le=3600)] = Field(1.0, description="results rewritten this often during a run")
-    record_can: Annotated[str, Field(pattern=r"^[A-Za-z0-9_.-]+\.(log|asc|blf|csv)$")] | None = Field(
-        "can.log", description="the run's CAN traffic, by python-can's logger: .log (candump), .asc, .blf or .csv; null: off"
+    periodic_s: Annotated[float, Field(gt=0, le=3600)] = Field(
+        1.0, description="results rewritten this often during a run"
     )
-    record_trajectory: bool = Field(True, description="trajectory.csv: the estimates after every tick, at full precision")
+    record_can: Annotated[str, Field(pattern=r"^[A-Za-z0-9_.-]+\.(log|asc|blf|csv)$")] | None = (
+        Field(
+            "can.log",
+            description="the run's CAN traffic, by python-can's logger: .log (candump), .asc, .blf or .csv; null: off",
+        )
+    )
+    record_trajectory: bool = Field(
+        True, description="trajectory.csv: the estimates after every tick, at full precision"
+    )
 
 
 class SinksConfig(StrictModel):
     status_line: Literal["auto", "on", "off"] = "auto"
     zenoh: ZenohSinkConfig | None = Field(None, description="publish over Zenoh (README, 'Zenoh')")
-    rerun: RerunSinkConfig | None = Field(None, description="the live Rerun dashboard (README, 'Rerun')")
+    rerun: RerunSinkConfig | None = Field(
+        None, description="the live Rerun dashboard (README, 'Rerun')"
+    )
 
 
 class ControlConfig(StrictModel):
     """Remote control over Zenoh queryables: off unless enabled."""
 
     enabled: bool = False
-    start_paused: bool = Field(False, description="hold the excitation at zero until a remote 'start'")
+    start_paused: bool = Field(
+        False, description="hold the excitation at zero until a remote 'start'"
+    )
 
 
 class EmulatorRef(StrictModel):
@@ -449,7 +570,9 @@ class RunConfig(StrictModel):
 
     duration_s: Annotated[float, Field(gt=0, le=1e6)] | None = 60.0
     drive: DriveConfig = DriveConfig()
-    bus: dict[str, Any] = Field(description="python-can arguments: interface, channel, bitrate, ...")
+    bus: dict[str, Any] = Field(
+        description="python-can arguments: interface, channel, bitrate, ..."
+    )
     observer: RunObserverConfig = RunObserverConfig()
     excitation: ExcitationConfig = ExcitationConfig()
     loop: LoopConfig = LoopConfig()
@@ -461,9 +584,11 @@ class RunConfig(StrictModel):
     emulator: EmulatorRef | None = None
 
     @model_validator(mode="after")
-    def _limits(self) -> "RunConfig":
+    def _limits(self) -> RunConfig:
         if not isinstance(self.bus.get("interface"), str) or not self.bus["interface"]:
-            raise ValueError("bus.interface: required, the python-can interface name (socketcan, virtual, remote, ...)")
+            raise ValueError(
+                "bus.interface: required, the python-can interface name (socketcan, virtual, remote, ...)"
+            )
         drive_class = protocol(self.drive.protocol)
         limit, unit = drive_class.INPUT_RANGE, drive_class.INPUT_UNIT
         if self.drive.node_id > drive_class.HIGHEST_NODE_ID:
@@ -472,14 +597,26 @@ class RunConfig(StrictModel):
                 f"got {self.drive.node_id}"
             )
         if self.drive.input_limit > limit:
-            raise ValueError(f"drive.input_limit: {self.drive.input_limit:g} {unit} exceeds the {self.drive.protocol} drive's range of {limit:g} {unit}")
+            raise ValueError(
+                f"drive.input_limit: {self.drive.input_limit:g} {unit} exceeds the {self.drive.protocol} drive's range of {limit:g} {unit}"
+            )
         if self.safety.max_command > self.drive.input_limit:
-            raise ValueError(f"safety.max_command: {self.safety.max_command:g} {unit} exceeds drive.input_limit {self.drive.input_limit:g} {unit}")
+            raise ValueError(
+                f"safety.max_command: {self.safety.max_command:g} {unit} exceeds drive.input_limit {self.drive.input_limit:g} {unit}"
+            )
         if self.excitation.amplitude > self.safety.max_command:
-            raise ValueError(f"excitation.amplitude: {self.excitation.amplitude:g} {unit} exceeds safety.max_command {self.safety.max_command:g} {unit}")
+            raise ValueError(
+                f"excitation.amplitude: {self.excitation.amplitude:g} {unit} exceeds safety.max_command {self.safety.max_command:g} {unit}"
+            )
         guard, window = self.excitation.position_window, self.safety.position_window
-        if guard is not None and window is not None and not (window[0] < guard[0] and guard[1] < window[1]):
-            raise ValueError(f"excitation.position_window {list(guard)} must lie inside safety.position_window {list(window)} rad")
+        if (
+            guard is not None
+            and window is not None
+            and not (window[0] < guard[0] and guard[1] < window[1])
+        ):
+            raise ValueError(
+                f"excitation.position_window {list(guard)} must lie inside safety.position_window {list(window)} rad"
+            )
         if self.drive.protocol == "odrive":
             from drivers.odrive import limits_problem  # the drive's limits come from this config
 
@@ -487,9 +624,13 @@ class RunConfig(StrictModel):
             if problem:
                 raise ValueError(problem)
         if self.emulator is not None and self.bus.get("interface") != "virtual":
-            raise ValueError("emulator: the in-process emulator needs bus.interface 'virtual' (run pieso-sim for other buses)")
+            raise ValueError(
+                "emulator: the in-process emulator needs bus.interface 'virtual' (run pieso-sim for other buses)"
+            )
         if self.emulator is not None and self.emulator.config is not None:
-            from sim.config import load_emulator_config  # the emulator's own validation, before any bus opens
+            from sim.config import (
+                load_emulator_config,  # the emulator's own validation, before any bus opens
+            )
 
             try:
                 load_emulator_config(self.emulator.config)
@@ -505,7 +646,14 @@ class RunConfig(StrictModel):
     def parameter_units(self) -> list[str]:
         if self.observer.parameter_units is not None:
             return list(self.observer.parameter_units)
-        friction = list(self.observer.friction.terms().units) if self.observer.friction is not None else []
+        friction = (
+            list(self.observer.friction.terms().units) if self.observer.friction is not None else []
+        )
         if self.observer.regressor == ["u", "x2", "1"]:
-            return [f"rad/s^2/{self.input_unit}", "1/s", "rad/s^2", *friction]  # b, d, q of x2' = b u + d x2 + q
+            return [
+                f"rad/s^2/{self.input_unit}",
+                "1/s",
+                "rad/s^2",
+                *friction,
+            ]  # b, d, q of x2' = b u + d x2 + q
         return [""] * len(self.observer.regressor or []) + friction

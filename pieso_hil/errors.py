@@ -8,7 +8,7 @@ from typing import Any
 import yaml
 from pydantic import ValidationError
 
-__all__ = ["PiesoError", "ConfigError", "format_validation_error", "load_yaml_mapping"]
+__all__ = ["ConfigError", "PiesoError", "format_validation_error", "load_yaml_mapping"]
 
 
 class PiesoError(Exception):
@@ -30,7 +30,9 @@ def _location(loc: tuple[Any, ...]) -> str:
         else:
             part = str(part)
             if not part or not part.isprintable() or any(c.isspace() for c in part):
-                part = repr(part)  # a key with a newline or control character must stay on one line, visibly
+                part = repr(
+                    part
+                )  # a key with a newline or control character must stay on one line, visibly
             text += f".{part}" if text else part
     return text
 
@@ -50,11 +52,17 @@ def _describe(error: dict[str, Any], model_fields: dict[str, list[str]]) -> str:
     if kind == "missing":
         return f"{where}: required, missing"
     got = error.get("input")
-    shown = repr(got) if not isinstance(got, (dict, list)) or len(repr(got)) < 60 else type(got).__name__
+    shown = (
+        repr(got)
+        if not isinstance(got, (dict, list)) or len(repr(got)) < 60
+        else type(got).__name__
+    )
     return f"{where}: {error.get('msg', 'invalid')} (got {shown})"
 
 
-def _fields_by_location(model: type, prefix: str = "", out: dict[str, list[str]] | None = None) -> dict[str, list[str]]:
+def _fields_by_location(
+    model: type, prefix: str = "", out: dict[str, list[str]] | None = None
+) -> dict[str, list[str]]:
     """Map each nested model's location to its field names, for 'unknown key' hints."""
     out = {} if out is None else out
     fields = getattr(model, "model_fields", None)
@@ -93,5 +101,7 @@ def load_yaml_mapping(path: str | Path) -> dict[str, Any]:
         problem = getattr(error, "problem", None) or "not valid YAML"
         raise ConfigError(f"{path}: YAML error{where}: {problem}") from None
     if not isinstance(data, dict):
-        raise ConfigError(f"{path}: the top level must be a mapping of sections, got {type(data).__name__}")
+        raise ConfigError(
+            f"{path}: the top level must be a mapping of sections, got {type(data).__name__}"
+        )
     return data

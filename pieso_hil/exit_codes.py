@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import enum
 
-__all__ = ["ExitCode", "RUN_EXIT"]
+__all__ = ["RUN_EXIT", "ExitCode"]
 
 
 class ExitCode(enum.IntEnum):

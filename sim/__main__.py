@@ -18,8 +18,8 @@ import threading
 from collections.abc import Sequence
 from typing import Any
 
-from drivers.errors import DriveError
 from drivers.bus import open_bus
+from drivers.errors import DriveError
 from pieso_hil.errors import ConfigError
 from sim.config import load_emulator_config
 from sim.emulator import Emulator
@@ -32,13 +32,26 @@ def _crash(code: int) -> None:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="pieso-sim", description="PME1R drive emulator on a CAN bus")
-    parser.add_argument("--config", required=True, help="emulator YAML (see configs/emulator/pme1r.yaml)")
-    parser.add_argument("--drives", type=int, default=1, metavar="N",
-                        help="emulate N drives on the bus (node ids node_id..node_id+N-1, seeds seed+i), one thread")
-    parser.add_argument("--log-level", default="WARNING", choices=["DEBUG", "INFO", "WARNING", "ERROR"])
+    parser = argparse.ArgumentParser(
+        prog="pieso-sim", description="PME1R drive emulator on a CAN bus"
+    )
+    parser.add_argument(
+        "--config", required=True, help="emulator YAML (see configs/emulator/pme1r.yaml)"
+    )
+    parser.add_argument(
+        "--drives",
+        type=int,
+        default=1,
+        metavar="N",
+        help="emulate N drives on the bus (node ids node_id..node_id+N-1, seeds seed+i), one thread",
+    )
+    parser.add_argument(
+        "--log-level", default="WARNING", choices=["DEBUG", "INFO", "WARNING", "ERROR"]
+    )
     args = parser.parse_args(argv)
-    logging.basicConfig(level=args.log_level, format="pieso-sim %(levelname)s %(name)s: %(message)s")
+    logging.basicConfig(
+        level=args.log_level, format="pieso-sim %(levelname)s %(name)s: %(message)s"
+    )
     try:
         config = load_emulator_config(args.config)
         configs = rig_configs(config, args.drives) if args.drives != 1 else [config]
@@ -52,7 +65,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         started = {"node_id": config.node_id, "true_parameters": list(runner.true_parameters)}
     else:  # one thread for every drive; a drive's crash knob silences it, not the process
         runner = EmulatorRig(configs, bus)
-        started = {"node_ids": [c.node_id for c in configs], "true_parameters": [list(e.true_parameters) for e in runner.emulators]}
+        started = {
+            "node_ids": [c.node_id for c in configs],
+            "true_parameters": [list(e.true_parameters) for e in runner.emulators],
+        }
     done = threading.Event()
 
     def _on_signal(signum: int, frame: Any) -> None:
@@ -68,7 +84,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     runner.join(2.0)
     try:
         bus.shutdown()
-    except Exception as error:  # noqa: BLE001 - a gone remote server must not hide the stats
+    except Exception as error:
         logging.getLogger(__name__).warning("bus shutdown: %s", error)
     if isinstance(runner, Emulator):
         stopped, failed = runner.stats_dict(), runner.stats.crashed
@@ -76,6 +92,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         stopped, failed = {"drives": [e.stats_dict() for e in runner.emulators]}, runner.failed
     print(json.dumps({"event": "stopped", **stopped}, default=str), flush=True)
     return 1 if failed else 0
+
 
 if __name__ == "__main__":
     sys.exit(main())

@@ -23,7 +23,9 @@ class TimingConfig(BaseModel):
 
     sample_period: float = Field(0.01, ge=0.001, le=1.0, description="feedback period, s")
     heartbeat_period: float = Field(0.1, ge=0.01, le=10.0, description="heartbeat period, s")
-    watchdog_timeout: float = Field(0.1, ge=0.005, le=10.0, description="no command for this long: input zeroed, fault")
+    watchdog_timeout: float = Field(
+        0.1, ge=0.005, le=10.0, description="no command for this long: input zeroed, fault"
+    )
     enable_delay: float = Field(
         0.0, ge=0.0, le=10.0, description="an enable request takes effect this much later, s"
     )
@@ -54,19 +56,25 @@ class EmulatorConfig(BaseModel):
 
     protocol: Literal["pme1r", "odrive"] = "pme1r"  # the personalities of sim.emulator
     node_id: int = Field(1, ge=0, description="0 up to the protocol's highest node id")
-    bus: dict[str, Any] = Field(default_factory=lambda: {"interface": "virtual", "channel": "pieso-pme1r"})
+    bus: dict[str, Any] = Field(
+        default_factory=lambda: {"interface": "virtual", "channel": "pieso-pme1r"}
+    )
     timing: TimingConfig = Field(default_factory=TimingConfig)
     plant: PME1RParams = Field(default_factory=PME1RParams)
     seed: int = Field(0, ge=0, description="seed of the measurement noise")
     faults: FaultConfig = Field(default_factory=FaultConfig)
     odrive: ODriveEmulation = Field(default_factory=ODriveEmulation)
-    nonideal: NonIdealConfig = Field(default_factory=NonIdealConfig, description="a real drive's effects (sim/nonideal.py)")
+    nonideal: NonIdealConfig = Field(
+        default_factory=NonIdealConfig, description="a real drive's effects (sim/nonideal.py)"
+    )
 
     @field_validator("bus")
     @classmethod
     def _bus_has_interface(cls, bus: dict[str, Any]) -> dict[str, Any]:
         if not isinstance(bus.get("interface"), str):
-            raise ValueError("interface: required, a python-can interface name (socketcan, virtual, remote, ...)")
+            raise ValueError(
+                "interface: required, a python-can interface name (socketcan, virtual, remote, ...)"
+            )
         return bus
 
     @model_validator(mode="after")

@@ -26,12 +26,26 @@ from pathlib import Path
 import can
 
 from drivers.base import clock_pair, host_time
-from drivers.errors import DecodeError
 from drivers.dbc import DbcCodec
+from drivers.errors import DecodeError
 from drivers.odrive import (
-    AxisState, ControlMode, InputMode, ODriveAxisError05, ODriveCodec, ODriveDrive, ODriveError,
+    AxisState,
+    ControlMode,
+    InputMode,
+    ODriveAxisError05,
+    ODriveCodec,
+    ODriveDrive,
+    ODriveError,
 )
-from drivers.pme1r import wrapped, PME1RCodec, PME1RDrive, PME1RFault, PME1RRequest, PME1RState, PME1RStatus
+from drivers.pme1r import (
+    PME1RCodec,
+    PME1RDrive,
+    PME1RFault,
+    PME1RRequest,
+    PME1RState,
+    PME1RStatus,
+    wrapped,
+)
 from sim.config import EmulatorConfig
 from sim.faults import KNOBS, FaultCounts, FaultInjector
 from sim.nonideal import TransportDelay, make_physics
@@ -45,7 +59,9 @@ VELOCITY_FRAME_LIMIT = 327.67  # rad/s, the PME1R Velocity signal's range
 MAX_WAIT = 0.05  # s: the thread wakes at least this often to notice stop()
 
 
-def receive_all(bus: can.BusABC, timeout: float, stop: threading.Event, limit: int) -> list[can.Message]:
+def receive_all(
+    bus: can.BusABC, timeout: float, stop: threading.Event, limit: int
+) -> list[can.Message]:
     """Every frame queued on ``bus`` (waiting up to ``timeout`` s for the first; at most ``limit``).
 
     An interface that went down raises nothing here: a drive keeps running (its watchdog acts), so
@@ -71,7 +87,9 @@ class ControlCodec(DbcCodec):
 
     def control(self, knob: str, value: float, target: int) -> can.Message:
         """A SimControl frame setting ``knob`` (one of :data:`sim.faults.KNOBS`) on node ``target``."""
-        return self.encode("SimControl", {"Knob": KNOBS.index(knob), "Target": target, "Value": value})
+        return self.encode(
+            "SimControl", {"Knob": KNOBS.index(knob), "Target": target, "Value": value}
+        )
 
 
 @dataclass
@@ -85,7 +103,9 @@ class EmulatorStats:
     last_command: float | None = None
     last_command_at: float | None = None
     max_abs_command: float = 0.0  # largest finite |command| received, V or Nm (applied or not)
-    max_command_gap: float = 0.0  # longest interval between commands while enabled, s (emulator clock)
+    max_command_gap: float = (
+        0.0  # longest interval between commands while enabled, s (emulator clock)
+    )
     enabled: bool = False
     faults: int = 0  # PME1RFault bits (the generic set for both personalities)
     applied_input: float = 0.0  # V or Nm actually applied to the plant
@@ -154,7 +174,9 @@ class Emulator:
         if self._thread is not None:
             raise RuntimeError("emulator already started")
         self._reset_clock(time.monotonic())
-        self._thread = threading.Thread(target=self._run, name=f"pme1r-emulator-{self.config.node_id}", daemon=True)
+        self._thread = threading.Thread(
+            target=self._run, name=f"pme1r-emulator-{self.config.node_id}", daemon=True
+        )
         self._thread.start()
 
     def stop(self) -> None:
@@ -218,7 +240,7 @@ class Emulator:
                 self._serve(self._receive_all(max(0.0, wait)))
             if not self._dead:
                 self._serve(self._receive_all(0.0))  # what arrived before the stop (see stop())
-        except Exception:  # noqa: BLE001 - the emulator thread reports and ends rather than dying silently
+        except Exception:
             logger.exception("emulator thread failed")
             with self._lock:
                 self._stats.crashed = True
@@ -226,7 +248,9 @@ class Emulator:
     def _serve(self, frames: list[can.Message]) -> None:
         """Handle ``frames`` at their reception times and run every event up to now."""
         now, wall = clock_pair()
-        self._run_until(now, [(min(max(host_time(f, now, wall), self._now), now), f) for f in frames])
+        self._run_until(
+            now, [(min(max(host_time(f, now, wall), self._now), now), f) for f in frames]
+        )
 
     def _receive_all(self, timeout: float) -> list[can.Message]:
         return receive_all(self.bus, timeout, self._stop, 1000)
@@ -303,7 +327,9 @@ class Emulator:
             self._send_raw(frame)
 
     def _sample(self) -> None:
-        measured = self.physics.measure()  # always drawn, so the noise sequence does not depend on faults
+        measured = (
+            self.physics.measure()
+        )  # always drawn, so the noise sequence does not depend on faults
         measured = self._delay.push(measured)
         if self.faults.active("frozen_counter", self._now) and self._last_feedback:
             # hung firmware whose CAN mailbox still sends: the same frame, counter included; no new sample
@@ -320,7 +346,9 @@ class Emulator:
         if variant is None:
             frames = self._personality.feedback_frames(self._sample_index, *measured)
         else:
-            frames = self._personality.invalid_feedback_frames(self._sample_index, *measured, variant)
+            frames = self._personality.invalid_feedback_frames(
+                self._sample_index, *measured, variant
+            )
         self._last_feedback = frames
         self._emit(frames)
 
@@ -361,7 +389,9 @@ class Emulator:
         self._stats.applied_input = 0.0
 
     def _clear_faults(self) -> None:
-        self._stats.faults = PME1RFault.AMPLIFIER_FAULT if self.faults.active("drive_fault", self._now) else 0
+        self._stats.faults = (
+            PME1RFault.AMPLIFIER_FAULT if self.faults.active("drive_fault", self._now) else 0
+        )
 
     def _on_command(self, value: float, input_allowed: bool = True) -> None:
         stats = self._stats
@@ -371,10 +401,16 @@ class Emulator:
             stats.max_abs_command = max(stats.max_abs_command, abs(value))
         if stats.enabled and stats.last_command_at is not None:
             stats.max_command_gap = max(stats.max_command_gap, self._now - stats.last_command_at)
-        limit = self.config.plant.voltage_limit if self._personality.input_unit == "V" else self.config.plant.torque_limit
+        limit = (
+            self.config.plant.voltage_limit
+            if self._personality.input_unit == "V"
+            else self.config.plant.torque_limit
+        )
         if not math.isfinite(value) or abs(value) > limit:
             stats.commands_flagged += 1
-            logger.warning("flagged command %r (limit +-%g %s)", value, limit, self._personality.input_unit)
+            logger.warning(
+                "flagged command %r (limit +-%g %s)", value, limit, self._personality.input_unit
+            )
             if stats.enabled:
                 self._latch(PME1RFault.COMMAND_INVALID)
             return
@@ -452,7 +488,9 @@ class _Personality:
     def feedback_frames(self, index: int, position: float, velocity: float) -> list[can.Message]:
         raise NotImplementedError
 
-    def invalid_feedback_frames(self, index: int, position: float, velocity: float, variant: int) -> list[can.Message]:
+    def invalid_feedback_frames(
+        self, index: int, position: float, velocity: float, variant: int
+    ) -> list[can.Message]:
         """A feedback sample with a value outside the protocol's ranges (``variant`` 0..3)."""
         raise NotImplementedError
 
@@ -513,10 +551,17 @@ class _PME1RPersonality(_Personality):
             status |= PME1RStatus.VELOCITY_SATURATED
             velocity = math.copysign(VELOCITY_FRAME_LIMIT, velocity)
         position_wrapped = wrapped(position)
-        signals = {"Position": position_wrapped, "Velocity": velocity, "Counter": index % 256, "Status": int(status)}
+        signals = {
+            "Position": position_wrapped,
+            "Velocity": velocity,
+            "Counter": index % 256,
+            "Status": int(status),
+        }
         return [self.codec.encode("PME1R_Feedback", signals, strict=False)]
 
-    def invalid_feedback_frames(self, index: int, position: float, velocity: float, variant: int) -> list[can.Message]:
+    def invalid_feedback_frames(
+        self, index: int, position: float, velocity: float, variant: int
+    ) -> list[can.Message]:
         # the position spans all of int32, so only these are outside the DBC: velocity raw -32768
         # (never sent), status bits 6-7 (always zero)
         (frame,) = self.feedback_frames(index, position, velocity)
@@ -532,7 +577,13 @@ class _PME1RPersonality(_Personality):
 
     def heartbeat_frames(self) -> list[can.Message]:
         stats = self.emulator._stats
-        state = PME1RState.FAULT if stats.faults else PME1RState.ENABLED if stats.enabled else PME1RState.DISABLED
+        state = (
+            PME1RState.FAULT
+            if stats.faults
+            else PME1RState.ENABLED
+            if stats.enabled
+            else PME1RState.DISABLED
+        )
         self._heartbeats += 1
         signals = {
             "State": int(state),
@@ -587,7 +638,10 @@ class _ODrivePersonality(_Personality):
         self._last_measurement = (0.0, 0.0)
 
     def _torque_mode(self) -> bool:
-        return self.control_mode == ControlMode.TORQUE_CONTROL and self.input_mode == InputMode.PASSTHROUGH
+        return (
+            self.control_mode == ControlMode.TORQUE_CONTROL
+            and self.input_mode == InputMode.PASSTHROUGH
+        )
 
     def limited_torque(self, torque: float, velocity: float) -> float:
         """What ODrive's torque mode applies for setpoint ``torque`` (Nm) at ``velocity`` (rad/s):
@@ -628,9 +682,14 @@ class _ODrivePersonality(_Personality):
             elif name == "Get_Version":
                 major, minor, revision = self.settings.version
                 version = {
-                    "Protocol_Version": 2, "Hw_Version_Major": 4, "Hw_Version_Minor": 4,
-                    "Hw_Version_Variant": 0, "Fw_Version_Major": major, "Fw_Version_Minor": minor,
-                    "Fw_Version_Revision": revision, "Fw_Version_Unreleased": 0,
+                    "Protocol_Version": 2,
+                    "Hw_Version_Major": 4,
+                    "Hw_Version_Minor": 4,
+                    "Hw_Version_Variant": 0,
+                    "Fw_Version_Major": major,
+                    "Fw_Version_Minor": minor,
+                    "Fw_Version_Revision": revision,
+                    "Fw_Version_Unreleased": 0,
                 }
                 emulator._send_raw(self.codec.encode("Get_Version", version))
             return
@@ -642,8 +701,16 @@ class _ODrivePersonality(_Personality):
             elif state == AxisState.IDLE:
                 emulator._disable()
         elif name == "Set_Controller_Mode":
-            self.control_mode = ControlMode(int(signals["Control_Mode"])) if int(signals["Control_Mode"]) in ControlMode._value2member_map_ else ControlMode.VOLTAGE_CONTROL
-            self.input_mode = InputMode.PASSTHROUGH if int(signals["Input_Mode"]) == InputMode.PASSTHROUGH else InputMode.INACTIVE
+            self.control_mode = (
+                ControlMode(int(signals["Control_Mode"]))
+                if int(signals["Control_Mode"]) in ControlMode._value2member_map_
+                else ControlMode.VOLTAGE_CONTROL
+            )
+            self.input_mode = (
+                InputMode.PASSTHROUGH
+                if int(signals["Input_Mode"]) == InputMode.PASSTHROUGH
+                else InputMode.INACTIVE
+            )
         elif name == "Set_Input_Torque":
             emulator._on_command(float(signals["Input_Torque"]), input_allowed=self._torque_mode())
         elif name == "Set_Limits":
@@ -655,7 +722,11 @@ class _ODrivePersonality(_Personality):
 
     def _estimates(self, position: float, velocity: float) -> can.Message:
         two_pi = 2.0 * math.pi
-        return self.codec.encode("Get_Encoder_Estimates", {"Pos_Estimate": position / two_pi, "Vel_Estimate": velocity / two_pi}, strict=False)
+        return self.codec.encode(
+            "Get_Encoder_Estimates",
+            {"Pos_Estimate": position / two_pi, "Vel_Estimate": velocity / two_pi},
+            strict=False,
+        )
 
     def _torques(self) -> can.Message:
         # Torque_Target: the controller's torque after its limiting, what the motor is asked for now
@@ -673,7 +744,9 @@ class _ODrivePersonality(_Personality):
             frames.append(self._torques())  # after the estimates: ODrive's cyclic messages go by id
         return frames
 
-    def invalid_feedback_frames(self, index: int, position: float, velocity: float, variant: int) -> list[can.Message]:
+    def invalid_feedback_frames(
+        self, index: int, position: float, velocity: float, variant: int
+    ) -> list[can.Message]:
         # float32 estimates can carry what a scaled integer cannot: NaN, infinities, 2e5 rev/s
         frames = self.feedback_frames(index, position, velocity)
         data = bytearray(frames[0].data)
@@ -693,21 +766,34 @@ class _ODrivePersonality(_Personality):
             motor = bool(stats.faults & PME1RFault.AMPLIFIER_FAULT)
             controller = bool(stats.faults & (PME1RFault.COMMAND_INVALID | ODRIVE_OVERSPEED))
             signals = {
-                "Axis_Error": error, "Axis_State": int(state), "Motor_Error_Flag": int(motor),
-                "Encoder_Error_Flag": 0, "Controller_Error_Flag": int(controller),
+                "Axis_Error": error,
+                "Axis_State": int(state),
+                "Motor_Error_Flag": int(motor),
+                "Encoder_Error_Flag": 0,
+                "Controller_Error_Flag": int(controller),
                 "Trajectory_Done_Flag": 1,
             }
         else:
             signals = {
-                "Axis_Error": error, "Axis_State": int(state), "Procedure_Result": 0,
+                "Axis_Error": error,
+                "Axis_State": int(state),
+                "Procedure_Result": 0,
                 "Trajectory_Done_Flag": 1,
             }
         return [self.codec.encode("Heartbeat", signals)]
 
 
 def _copy_frame(frame: can.Message) -> can.Message:
-    return can.Message(arbitration_id=frame.arbitration_id, is_extended_id=frame.is_extended_id, data=bytes(frame.data), dlc=frame.dlc)
+    return can.Message(
+        arbitration_id=frame.arbitration_id,
+        is_extended_id=frame.is_extended_id,
+        data=bytes(frame.data),
+        dlc=frame.dlc,
+    )
 
 
 #: the emulator's protocol personalities, by ``drive.protocol`` (:data:`drivers.protocols.PROTOCOLS`)
-PERSONALITIES: dict[str, type[_Personality]] = {"pme1r": _PME1RPersonality, "odrive": _ODrivePersonality}
+PERSONALITIES: dict[str, type[_Personality]] = {
+    "pme1r": _PME1RPersonality,
+    "odrive": _ODrivePersonality,
+}

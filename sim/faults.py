@@ -16,7 +16,7 @@ import can
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
-__all__ = ["FaultConfig", "FaultInjector", "FaultCounts", "KNOBS", "STATE_KNOBS"]
+__all__ = ["KNOBS", "STATE_KNOBS", "FaultConfig", "FaultCounts", "FaultInjector"]
 
 
 class FaultConfig(BaseModel):
@@ -24,25 +24,47 @@ class FaultConfig(BaseModel):
 
     model_config = ConfigDict(extra="forbid")
 
-    loss_probability: float = Field(0.0, ge=0, le=1, description="probability a frame starts a loss burst")
+    loss_probability: float = Field(
+        0.0, ge=0, le=1, description="probability a frame starts a loss burst"
+    )
     loss_burst: int = Field(1, ge=1, le=1000, description="frames lost per loss event")
-    silence_start: float | None = Field(None, ge=0, le=1e6, description="s after start: all output stops")
+    silence_start: float | None = Field(
+        None, ge=0, le=1e6, description="s after start: all output stops"
+    )
     silence_duration: float = Field(0.0, ge=0, le=1e6, description="s of silence")
-    silence_period: float | None = Field(None, gt=0, le=1e6, description="s: the silence repeats with this period (None: once)")
+    silence_period: float | None = Field(
+        None, gt=0, le=1e6, description="s: the silence repeats with this period (None: once)"
+    )
     delay: float = Field(0.0, ge=0, le=10, description="s added to every outgoing frame")
     duplicate_probability: float = Field(0.0, ge=0, le=1)
-    reorder_probability: float = Field(0.0, ge=0, le=1, description="a frame is held and sent after the next one")
-    corrupt_probability: float = Field(0.0, ge=0, le=1, description="payload replaced by 0..8 random bytes")
+    reorder_probability: float = Field(
+        0.0, ge=0, le=1, description="a frame is held and sent after the next one"
+    )
+    corrupt_probability: float = Field(
+        0.0, ge=0, le=1, description="payload replaced by 0..8 random bytes"
+    )
     frozen: bool = Field(False, description="position and velocity stop changing (stuck sensor)")
-    frozen_counter: bool = Field(False, description="the drive repeats its last feedback frame, counter included (hung firmware)")
+    frozen_counter: bool = Field(
+        False,
+        description="the drive repeats its last feedback frame, counter included (hung firmware)",
+    )
     invalid_probability: float = Field(
-        0.0, ge=0, le=1,
+        0.0,
+        ge=0,
+        le=1,
         description="a feedback sample carries values outside the protocol's ranges (PME1R: velocity raw -32768, "
         "status bits 6-7; ODrive: NaN, infinite or out-of-range estimates)",
     )
     drive_fault: bool = Field(False, description="the amplifier reports a fault while this is on")
-    onset: float | None = Field(None, ge=0, le=1e6, description="s after start: frozen, frozen_counter and drive_fault act from then (None: at once)")
-    exit_after: float | None = Field(None, ge=0, le=1e6, description="s after start: crash (no goodbye frames)")
+    onset: float | None = Field(
+        None,
+        ge=0,
+        le=1e6,
+        description="s after start: frozen, frozen_counter and drive_fault act from then (None: at once)",
+    )
+    exit_after: float | None = Field(
+        None, ge=0, le=1e6, description="s after start: crash (no goodbye frames)"
+    )
     exit_code: int = Field(3, ge=1, le=255, description="process exit status of the crash")
     seed: int = Field(0, ge=0, description="seed of every random fault decision")
 
@@ -113,7 +135,9 @@ class FaultInjector:
             if self.config.silence_start is not None:
                 self._silent_from = start_time + self.config.silence_start
                 self._silent_until = self._silent_from + self.config.silence_duration
-            self._onset_at = -math.inf if self.config.onset is None else start_time + self.config.onset
+            self._onset_at = (
+                -math.inf if self.config.onset is None else start_time + self.config.onset
+            )
 
     # --- knobs --------------------------------------------------------------------------------
     def set(self, knob: str, value: float, now: float) -> None:
@@ -131,11 +155,17 @@ class FaultInjector:
                 self._burst_left = 0
             elif knob in STATE_KNOBS:
                 self.config = self.config.model_copy(update={knob: bool(value)})
-                self._onset_at = -math.inf  # a change at run time acts at once (the config's onset with it)
+                self._onset_at = (
+                    -math.inf
+                )  # a change at run time acts at once (the config's onset with it)
             elif knob == "loss_burst":
-                self.config = FaultConfig.model_validate(self.config.model_dump() | {knob: int(value)})
+                self.config = FaultConfig.model_validate(
+                    self.config.model_dump() | {knob: int(value)}
+                )
             elif knob in KNOBS:
-                self.config = FaultConfig.model_validate(self.config.model_dump() | {knob: float(value)})
+                self.config = FaultConfig.model_validate(
+                    self.config.model_dump() | {knob: float(value)}
+                )
             else:
                 raise ValueError(f"knob: one of {', '.join(KNOBS)}, got {knob!r}")
 
@@ -203,14 +233,18 @@ class FaultInjector:
             if config.delay > 0:
                 for item in out:
                     self.counts.delayed += 1
-                    heapq.heappush(self._pending, _Pending(now + config.delay, next(self._order), item))
+                    heapq.heappush(
+                        self._pending, _Pending(now + config.delay, next(self._order), item)
+                    )
                 return []
             return out
 
     def _silent(self, now: float) -> bool:
         if self._silence_period is None or now < self._silent_from:
             return self._silent_from <= now < self._silent_until
-        return (now - self._silent_from) % self._silence_period < self._silent_until - self._silent_from
+        return (
+            now - self._silent_from
+        ) % self._silence_period < self._silent_until - self._silent_from
 
     def release(self, now: float) -> list[can.Message]:
         """Delayed frames due at or before ``now``, in due order."""
@@ -229,10 +263,18 @@ class FaultInjector:
         self.counts.corrupted += 1
         length = int(self._rng.integers(0, 9))
         data = bytes(self._rng.integers(0, 256, size=length, dtype=np.uint8))
-        return can.Message(arbitration_id=frame.arbitration_id, is_extended_id=frame.is_extended_id, data=data, dlc=length)
+        return can.Message(
+            arbitration_id=frame.arbitration_id,
+            is_extended_id=frame.is_extended_id,
+            data=data,
+            dlc=length,
+        )
 
 
 def _copy(frame: can.Message) -> can.Message:
     return can.Message(
-        arbitration_id=frame.arbitration_id, is_extended_id=frame.is_extended_id, data=bytes(frame.data), dlc=frame.dlc
+        arbitration_id=frame.arbitration_id,
+        is_extended_id=frame.is_extended_id,
+        data=bytes(frame.data),
+        dlc=frame.dlc,
     )

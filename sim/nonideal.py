@@ -33,28 +33,54 @@ class NonIdealConfig(BaseModel):
 
     model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
 
-    coulomb_nm: float = Field(0.0, ge=0, le=100, description="F_c, Nm at the motor: Coulomb level (omega > 0)")
+    coulomb_nm: float = Field(
+        0.0, ge=0, le=100, description="F_c, Nm at the motor: Coulomb level (omega > 0)"
+    )
     coulomb_negative_nm: float | None = Field(
         None, ge=0, le=100, description="F_c for omega < 0, Nm; none: the same as coulomb_nm"
     )
     breakaway_nm: float | None = Field(
-        None, ge=0, le=100, description="F_s, Nm: Stribeck static level near rest (>= coulomb_nm); none: no Stribeck"
+        None,
+        ge=0,
+        le=100,
+        description="F_s, Nm: Stribeck static level near rest (>= coulomb_nm); none: no Stribeck",
     )
-    stribeck_velocity: float = Field(0.5, gt=0, le=100, description="omega_s, rad/s: the Stribeck decay")
-    coulomb_velocity: float = Field(0.02, gt=0, le=10, description="omega_c, rad/s: sign regularisation")
-    backlash_rad: float = Field(0.0, ge=0, le=0.5, description="g, rad at the load side: total gear backlash")
-    cogging_nm: float = Field(0.0, ge=0, le=100, description="A, Nm: cogging ripple amplitude at the motor")
-    cogging_periods: int = Field(12, ge=1, le=1000, description="p, cogging periods per motor revolution (poles, slots)")
-    delay_ticks: int = Field(0, ge=0, le=20, description="feedback transport delay, whole sample periods")
+    stribeck_velocity: float = Field(
+        0.5, gt=0, le=100, description="omega_s, rad/s: the Stribeck decay"
+    )
+    coulomb_velocity: float = Field(
+        0.02, gt=0, le=10, description="omega_c, rad/s: sign regularisation"
+    )
+    backlash_rad: float = Field(
+        0.0, ge=0, le=0.5, description="g, rad at the load side: total gear backlash"
+    )
+    cogging_nm: float = Field(
+        0.0, ge=0, le=100, description="A, Nm: cogging ripple amplitude at the motor"
+    )
+    cogging_periods: int = Field(
+        12, ge=1, le=1000, description="p, cogging periods per motor revolution (poles, slots)"
+    )
+    delay_ticks: int = Field(
+        0, ge=0, le=20, description="feedback transport delay, whole sample periods"
+    )
     voltage_saturation: float | None = Field(
-        None, gt=0, le=100, description="V: the amplifier's output clips here (commands up to the range are accepted)"
+        None,
+        gt=0,
+        le=100,
+        description="V: the amplifier's output clips here (commands up to the range are accepted)",
     )
-    torque_saturation: float | None = Field(None, gt=0, le=1e3, description="Nm: the current limit clips the motor torque")
+    torque_saturation: float | None = Field(
+        None, gt=0, le=1e3, description="Nm: the current limit clips the motor torque"
+    )
 
     @model_validator(mode="after")
     def _breakaway_above_coulomb(self) -> NonIdealConfig:
-        if self.breakaway_nm is not None and self.breakaway_nm < max(self.coulomb_nm, self.coulomb_negative_nm or 0.0):
-            raise ValueError(f"breakaway_nm: {self.breakaway_nm:g} Nm must be >= the Coulomb level (a Stribeck peak)")
+        if self.breakaway_nm is not None and self.breakaway_nm < max(
+            self.coulomb_nm, self.coulomb_negative_nm or 0.0
+        ):
+            raise ValueError(
+                f"breakaway_nm: {self.breakaway_nm:g} Nm must be >= the Coulomb level (a Stribeck peak)"
+            )
         return self
 
     @property
@@ -92,7 +118,9 @@ class NonIdealPhysics(PME1RPhysics):
         return self._saturate(super().motor_torque_from_voltage(u_volts))
 
     def advance_torque(self, torque_nm: float, dt: float) -> None:
-        super().advance_torque(self._saturate(torque_nm) if math.isfinite(torque_nm) else torque_nm, dt)
+        super().advance_torque(
+            self._saturate(torque_nm) if math.isfinite(torque_nm) else torque_nm, dt
+        )
 
     def _saturate(self, torque_nm: float) -> float:
         limit = self.nonideal.torque_saturation
@@ -124,9 +152,17 @@ class NonIdealPhysics(PME1RPhysics):
             else:
                 engaged = twist - math.copysign(half, twist)
                 tau_link = p.link_stiffness * engaged + p.link_damping * (omega_m / ratio - omega_l)
-            friction_m = p.motor_coulomb * math.tanh(omega_m / p.coulomb_velocity) if p.motor_coulomb else 0.0
-            friction_l = p.load_coulomb * math.tanh(omega_l / p.coulomb_velocity) if p.load_coulomb else 0.0
-            accel_m = (self._torque - p.motor_damping * omega_m - friction_m - tau_link / ratio) / p.motor_inertia
+            friction_m = (
+                p.motor_coulomb * math.tanh(omega_m / p.coulomb_velocity)
+                if p.motor_coulomb
+                else 0.0
+            )
+            friction_l = (
+                p.load_coulomb * math.tanh(omega_l / p.coulomb_velocity) if p.load_coulomb else 0.0
+            )
+            accel_m = (
+                self._torque - p.motor_damping * omega_m - friction_m - tau_link / ratio
+            ) / p.motor_inertia
             accel_l = (tau_link - p.load_damping * omega_l - friction_l) / p.load_inertia
             omega_m_, omega_l_ = omega_m, omega_l
         extra = -self.friction_torque(omega_m)

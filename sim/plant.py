@@ -9,17 +9,19 @@ interval with ``u`` constant, by classical Runge-Kutta on substeps no longer tha
 from __future__ import annotations
 
 import math
-from numpy.typing import ArrayLike
 from collections.abc import Callable, Sequence
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 __all__ = ["RegressorPlant", "rk4_interval"]
 
 Derivative = Callable[[float, np.ndarray], np.ndarray]
 
 
-def rk4_interval(derivative: Derivative, t: float, x: np.ndarray, dt: float, max_step: float) -> np.ndarray:
+def rk4_interval(
+    derivative: Derivative, t: float, x: np.ndarray, dt: float, max_step: float
+) -> np.ndarray:
     """Integrate ``x' = derivative(t, x)`` from ``t`` over ``dt`` with RK4 on equal substeps <= max_step."""
     steps = max(1, math.ceil(dt / max_step - 1e-9))
     h = dt / steps
@@ -66,4 +68,10 @@ class RegressorPlant:
 
     def advance(self, t: float, x: np.ndarray, u: float, dt: float) -> np.ndarray:
         """The state at ``t + dt`` from ``x`` at ``t`` with ``u`` held over the interval."""
-        return rk4_interval(lambda ti, xi: self.derivative(ti, xi, u), t, np.asarray(x, dtype=float), dt, self.max_step)
+        return rk4_interval(
+            lambda ti, xi: self.derivative(ti, xi, u),
+            t,
+            np.asarray(x, dtype=float),
+            dt,
+            self.max_step,
+        )

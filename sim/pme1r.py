@@ -51,26 +51,46 @@ class PME1RParams(BaseModel):
 
     model_config = ConfigDict(extra="forbid", frozen=True)
 
-    motor_inertia: float = Field(_J_MOTOR, gt=0, le=10, description="J_m, kg m^2 (rotor and gear input)")
-    load_inertia: float = Field(_J_LOAD, gt=0, le=1e3, description="J_l, kg m^2 (arm, about the joint)")
+    motor_inertia: float = Field(
+        _J_MOTOR, gt=0, le=10, description="J_m, kg m^2 (rotor and gear input)"
+    )
+    load_inertia: float = Field(
+        _J_LOAD, gt=0, le=1e3, description="J_l, kg m^2 (arm, about the joint)"
+    )
     gear_ratio: float = Field(_GEAR, ge=1, le=1e4, description="N, motor turns per load turn")
     link_stiffness: float = Field(15.0, gt=0, le=1e7, description="k, Nm/rad at the load side")
     link_damping: float = Field(0.06, ge=0, le=1e4, description="c, Nm s/rad at the load side")
-    torque_per_volt: float = Field(_B * _J_TOTAL, gt=0, le=1e3, description="K, motor Nm per amplifier V")
-    motor_damping: float = Field(_C_MOTOR, ge=0, le=1e3, description="c_m, Nm s/rad: viscous + back-EMF")
+    torque_per_volt: float = Field(
+        _B * _J_TOTAL, gt=0, le=1e3, description="K, motor Nm per amplifier V"
+    )
+    motor_damping: float = Field(
+        _C_MOTOR, ge=0, le=1e3, description="c_m, Nm s/rad: viscous + back-EMF"
+    )
     load_damping: float = Field(_C_LOAD, ge=0, le=1e4, description="c_l, Nm s/rad")
     motor_coulomb: float = Field(0.0, ge=0, le=1e3, description="f_c,m, Nm")
     load_coulomb: float = Field(0.0, ge=0, le=1e4, description="f_c,l, Nm")
-    coulomb_velocity: float = Field(0.05, gt=0, le=100, description="omega_c, rad/s: Coulomb regularisation")
-    amplifier_offset: float = Field(_Q / _B, ge=-1, le=1, description="u_0, V added by the amplifier")
+    coulomb_velocity: float = Field(
+        0.05, gt=0, le=100, description="omega_c, rad/s: Coulomb regularisation"
+    )
+    amplifier_offset: float = Field(
+        _Q / _B, ge=-1, le=1, description="u_0, V added by the amplifier"
+    )
     voltage_limit: float = Field(10.0, gt=0, le=100, description="amplifier clamp, +-V")
-    torque_limit: float = Field(0.5, gt=0, le=1e3, description="torque-input clamp, +-Nm (ODrive personality)")
+    torque_limit: float = Field(
+        0.5, gt=0, le=1e3, description="torque-input clamp, +-Nm (ODrive personality)"
+    )
     # up to 10 ms: the substep is also kept below 1 / the fastest mode's rate (25 1/s here), so RK4
     # stays accurate; a slow machine (the vcan guest) runs 5 ms, 10 times less CPU than 0.5 ms
     max_step: float = Field(5e-4, gt=0, le=1e-2, description="longest integration substep, s")
-    encoder_lines: int = Field(4096, ge=1, le=1 << 20, description="encoder lines per motor revolution")
-    encoder_quadrature: int = Field(4, ge=1, le=4, description="counts per line (4: quadrature decoding)")
-    velocity_noise: float = Field(0.5, ge=0, le=100, description="white velocity noise standard deviation, rad/s")
+    encoder_lines: int = Field(
+        4096, ge=1, le=1 << 20, description="encoder lines per motor revolution"
+    )
+    encoder_quadrature: int = Field(
+        4, ge=1, le=4, description="counts per line (4: quadrature decoding)"
+    )
+    velocity_noise: float = Field(
+        0.5, ge=0, le=100, description="white velocity noise standard deviation, rad/s"
+    )
 
     @property
     def total_inertia(self) -> float:
@@ -87,7 +107,9 @@ class PME1RParams(BaseModel):
         """Undamped natural frequency of the free two-mass link, Hz."""
         k_motor = self.link_stiffness / self.gear_ratio**2
         j_load_motor = self.load_inertia / self.gear_ratio**2
-        return math.sqrt(k_motor * (1.0 / self.motor_inertia + 1.0 / j_load_motor)) / (2.0 * math.pi)
+        return math.sqrt(k_motor * (1.0 / self.motor_inertia + 1.0 / j_load_motor)) / (
+            2.0 * math.pi
+        )
 
     def rigid_parameters(self, input_unit: str = "V") -> tuple[float, float, float]:
         """``(b, d, q)`` of the rigid approximation x2' = b u + d x2 + q, for input in V or Nm.
@@ -112,7 +134,10 @@ class PME1RParams(BaseModel):
         scale = (-d * j) / damping if damping > 0 else 0.0
         update = {"torque_per_volt": b * j, "amplifier_offset": q / b}
         if damping > 0:
-            update |= {"motor_damping": self.motor_damping * scale, "load_damping": self.load_damping * scale}
+            update |= {
+                "motor_damping": self.motor_damping * scale,
+                "load_damping": self.load_damping * scale,
+            }
         else:
             update["motor_damping"] = -d * j
         return self.model_copy(update=update)
@@ -154,7 +179,12 @@ class PME1RPhysics:
         a = np.array(
             [
                 [0.0, 1.0, 0.0, 0.0],
-                [-k / (n * n * jm), -(p.motor_damping + c / (n * n)) / jm, k / (n * jm), c / (n * jm)],
+                [
+                    -k / (n * n * jm),
+                    -(p.motor_damping + c / (n * n)) / jm,
+                    k / (n * jm),
+                    c / (n * jm),
+                ],
                 [0.0, 0.0, 0.0, 1.0],
                 [k / (n * jl), c / (n * jl), -k / jl, -(c + p.load_damping) / jl],
             ]
@@ -208,22 +238,35 @@ class PME1RPhysics:
         self._x = x
         self._time += dt
 
-    def _rk4(self, x: tuple[float, float, float, float], h: float) -> tuple[float, float, float, float]:
+    def _rk4(
+        self, x: tuple[float, float, float, float], h: float
+    ) -> tuple[float, float, float, float]:
         f = self._derivative
         k1 = f(x)
         k2 = f(tuple(xi + 0.5 * h * ki for xi, ki in zip(x, k1)))
         k3 = f(tuple(xi + 0.5 * h * ki for xi, ki in zip(x, k2)))
         k4 = f(tuple(xi + h * ki for xi, ki in zip(x, k3)))
-        return tuple(xi + (h / 6.0) * (a + 2.0 * b + 2.0 * c + d) for xi, a, b, c, d in zip(x, k1, k2, k3, k4))  # type: ignore[return-value]
+        return tuple(
+            xi + (h / 6.0) * (a + 2.0 * b + 2.0 * c + d)
+            for xi, a, b, c, d in zip(x, k1, k2, k3, k4)
+        )  # type: ignore[return-value]
 
     def _derivative(self, x: tuple[float, ...]) -> tuple[float, float, float, float]:
         p = self.params
         theta_m, omega_m, theta_l, omega_l = x
         n = p.gear_ratio
-        tau_link = p.link_stiffness * (theta_m / n - theta_l) + p.link_damping * (omega_m / n - omega_l)
-        friction_m = p.motor_coulomb * math.tanh(omega_m / p.coulomb_velocity) if p.motor_coulomb else 0.0
-        friction_l = p.load_coulomb * math.tanh(omega_l / p.coulomb_velocity) if p.load_coulomb else 0.0
-        accel_m = (self._torque - p.motor_damping * omega_m - friction_m - tau_link / n) / p.motor_inertia
+        tau_link = p.link_stiffness * (theta_m / n - theta_l) + p.link_damping * (
+            omega_m / n - omega_l
+        )
+        friction_m = (
+            p.motor_coulomb * math.tanh(omega_m / p.coulomb_velocity) if p.motor_coulomb else 0.0
+        )
+        friction_l = (
+            p.load_coulomb * math.tanh(omega_l / p.coulomb_velocity) if p.load_coulomb else 0.0
+        )
+        accel_m = (
+            self._torque - p.motor_damping * omega_m - friction_m - tau_link / n
+        ) / p.motor_inertia
         accel_l = (tau_link - p.load_damping * omega_l - friction_l) / p.load_inertia
         return omega_m, accel_m, omega_l, accel_l
 

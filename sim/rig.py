@@ -33,7 +33,10 @@ def rig_configs(config: EmulatorConfig, drives: int) -> list[EmulatorConfig]:
         raise ValueError(
             f"drives: {config.protocol} node ids run {config.node_id}..{highest} on one bus: 1..{highest + 1 - config.node_id} drives, got {drives}"
         )
-    return [config.model_copy(update={"node_id": config.node_id + i, "seed": config.seed + i}) for i in range(drives)]
+    return [
+        config.model_copy(update={"node_id": config.node_id + i, "seed": config.seed + i})
+        for i in range(drives)
+    ]
 
 
 class EmulatorRig:
@@ -72,10 +75,21 @@ class EmulatorRig:
                 if not alive:
                     return
                 due = min((e.next_event_time() for e in alive), default=math.inf)
-                self._serve(alive, receive_all(self.bus, max(0.0, min(due, time.monotonic() + MAX_WAIT) - time.monotonic()), self._stop, 10000))
+                self._serve(
+                    alive,
+                    receive_all(
+                        self.bus,
+                        max(0.0, min(due, time.monotonic() + MAX_WAIT) - time.monotonic()),
+                        self._stop,
+                        10000,
+                    ),
+                )
             # what arrived before the stop is handled, as Emulator.stop() does for one drive
-            self._serve([e for e in self.emulators if not e.dead], receive_all(self.bus, 0.0, self._stop, 10000))
-        except Exception:  # noqa: BLE001 - the rig reports and ends rather than dying silently
+            self._serve(
+                [e for e in self.emulators if not e.dead],
+                receive_all(self.bus, 0.0, self._stop, 10000),
+            )
+        except Exception:
             logger.exception("emulator rig failed")
             self.failed = True
 

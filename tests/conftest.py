@@ -23,7 +23,9 @@ settings.register_profile("pieso", derandomize=True, deadline=None, max_examples
 settings.load_profile("pieso")
 
 
-def run_cli(*args: str, timeout: float = 300, cwd: Path | None = None) -> subprocess.CompletedProcess[str]:
+def run_cli(
+    *args: str, timeout: float = 300, cwd: Path | None = None
+) -> subprocess.CompletedProcess[str]:
     """Run ``python -m pieso_hil ARGS`` and capture its output."""
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}
     return subprocess.run(
@@ -41,7 +43,9 @@ def cli():
     return run_cli
 
 
-def demo_config(folder: Path, channel: str, tolerant: bool = True, protocol: str = "pme1r", **sections: dict) -> Path:
+def demo_config(
+    folder: Path, channel: str, tolerant: bool = True, protocol: str = "pme1r", **sections: dict
+) -> Path:
     """configs/pme1r_demo.yaml (``protocol`` "odrive": configs/odrive_can0.yaml, run to the end)
     with an in-process emulator on its own virtual channel, written into ``folder``.
 
@@ -65,7 +69,9 @@ def demo_config(folder: Path, channel: str, tolerant: bool = True, protocol: str
     for name, values in sections.items():
         if name == "emulator_yaml":
             for key, value in values.items():
-                emulator.setdefault(key, {}).update(value) if isinstance(value, dict) else emulator.__setitem__(key, value)
+                emulator.setdefault(key, {}).update(value) if isinstance(
+                    value, dict
+                ) else emulator.__setitem__(key, value)
         elif isinstance(values, dict) and isinstance(document.get(name), dict):
             document[name].update(values)
         else:
@@ -90,19 +96,30 @@ LongRunJob = Callable[[Path], Any]  # job(folder) -> what the test checks; may r
 
 def long_run(job: LongRunJob) -> pytest.MarkDecorator:
     """Mark a test whose long run ``job`` starts in the lane when the session does."""
-    return pytest.mark.long_run.with_args(job)  # with_args: a lone callable would be taken as the test
+    return pytest.mark.long_run.with_args(
+        job
+    )  # with_args: a lone callable would be taken as the test
 
 
 def pytest_configure(config: pytest.Config) -> None:
-    config.addinivalue_line("markers", "long_run(job): the test's long run starts in the background lane with the session (tests/conftest.py)")
+    config.addinivalue_line(
+        "markers",
+        "long_run(job): the test's long run starts in the background lane with the session (tests/conftest.py)",
+    )
 
 
-def pytest_collection_modifyitems(session: pytest.Session, config: pytest.Config, items: list[pytest.Item]) -> None:
-    items.sort(key=lambda item: item.get_closest_marker("long_run") is not None)  # stable: marked ones last, in order
+def pytest_collection_modifyitems(
+    session: pytest.Session, config: pytest.Config, items: list[pytest.Item]
+) -> None:
+    items.sort(
+        key=lambda item: item.get_closest_marker("long_run") is not None
+    )  # stable: marked ones last, in order
 
 
 @pytest.fixture(scope="session", autouse=True)
-def _long_run_lane(request: pytest.FixtureRequest, tmp_path_factory: pytest.TempPathFactory) -> Iterator[dict[str, Future[Any]]]:
+def _long_run_lane(
+    request: pytest.FixtureRequest, tmp_path_factory: pytest.TempPathFactory
+) -> Iterator[dict[str, Future[Any]]]:
     """The selected ``@long_run`` tests' jobs, submitted in collection order to one worker thread."""
     with ThreadPoolExecutor(max_workers=1, thread_name_prefix="long-run-lane") as lane:
         yield {
@@ -117,9 +134,13 @@ def _long_run_lane(request: pytest.FixtureRequest, tmp_path_factory: pytest.Temp
 def long_run_result(request: pytest.FixtureRequest, _long_run_lane: dict[str, Future[Any]]) -> Any:
     """What this test's ``@long_run`` job returned (its exception, if it raised)."""
     if request.node.get_closest_marker("long_run") is None:
-        raise pytest.UsageError(f"{request.node.nodeid} uses long_run_result without @long_run(job)")
+        raise pytest.UsageError(
+            f"{request.node.nodeid} uses long_run_result without @long_run(job)"
+        )
     timeout = 280  # s, within pytest-timeout's 300 s, to say which run
     try:
         return _long_run_lane[request.node.nodeid].result(timeout)  # the job's exception, re-raised
     except FutureTimeout:
-        raise AssertionError(f"the long run of {request.node.nodeid} did not end within {timeout} s of this test's start") from None
+        raise AssertionError(
+            f"the long run of {request.node.nodeid} did not end within {timeout} s of this test's start"
+        ) from None

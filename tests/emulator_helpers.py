@@ -26,7 +26,9 @@ def unique_channel(prefix: str = "t") -> str:
     return f"{prefix}-{os.getpid()}-{next(_channels)}"
 
 
-def wait_until(predicate: Callable[[], T], timeout: float, poll: float = 0.005, what: str = "condition") -> T:
+def wait_until(
+    predicate: Callable[[], T], timeout: float, poll: float = 0.005, what: str = "condition"
+) -> T:
     """Poll ``predicate`` until it returns something truthy; AssertionError after ``timeout`` s."""
     deadline = time.monotonic() + timeout
     while True:
@@ -58,7 +60,9 @@ TOLERANT_WATCHDOG_S = 2.0
 
 
 @contextlib.contextmanager
-def emulator_on(channel: str, *, realtime: bool = True, tolerant: bool = True, **overrides: Any) -> Iterator[Emulator]:
+def emulator_on(
+    channel: str, *, realtime: bool = True, tolerant: bool = True, **overrides: Any
+) -> Iterator[Emulator]:
     """An emulator on its own virtual bus instance on ``channel``; real-time thread if ``realtime``.
 
     In real time its command watchdog is :data:`TOLERANT_WATCHDOG_S` unless ``tolerant`` is False

@@ -38,18 +38,27 @@ def replays(folder: Path) -> None:
     print("| log | frames | commands | RTR requests | foreign | damaged | b | d | q |")
     print("|---|---|---|---|---|---|---|---|---|")
     reference = None
-    for name, frames in (("this driver", run.frames), ("ODrive's DBC + mix + RTR", _as_odrive_dbc_host(run.frames)),
-                         ("ODrive's 4-byte example", _as_4_byte_host(run.frames))):
+    for name, frames in (
+        ("this driver", run.frames),
+        ("ODrive's DBC + mix + RTR", _as_odrive_dbc_host(run.frames)),
+        ("ODrive's 4-byte example", _as_4_byte_host(run.frames)),
+    ):
         result = replay_log(write_log(frames, folder / "log.log"), config)
         theta = result.pipeline.identification.observer.theta_hat
         c = result.counts
-        print(f"| {name} | {c.frames} | {c.command_frames} | {c.requests} | {c.foreign_frames} | {c.damaged} | "
-              f"{theta[0]:.12g} | {theta[1]:.12g} | {theta[2]:.12g} |")
+        print(
+            f"| {name} | {c.frames} | {c.command_frames} | {c.requests} | {c.foreign_frames} | {c.damaged} | "
+            f"{theta[0]:.12g} | {theta[1]:.12g} | {theta[2]:.12g} |"
+        )
         if reference is None:
             reference = theta
         else:
-            print(f"|   max abs difference to the first | | | | | | {max(abs(a - b) for a, b in zip(theta, reference)):.3g} | | |")
-    print(f"true (rigid approximation): b {run.true_parameters[0]:g}, d {run.true_parameters[1]:g}, q {run.true_parameters[2]:g}")
+            print(
+                f"|   max abs difference to the first | | | | | | {max(abs(a - b) for a, b in zip(theta, reference)):.3g} | | |"
+            )
+    print(
+        f"true (rigid approximation): b {run.true_parameters[0]:g}, d {run.true_parameters[1]:g}, q {run.true_parameters[2]:g}"
+    )
 
 
 def limiter(folder: Path) -> None:
@@ -65,31 +74,58 @@ def limiter(folder: Path) -> None:
             pairs.append((velocity * TWO_PI, codec.decode(frame)[1]["Torque_Target"]))
     clipped = [v for v, t in pairs if 0 < t < 0.05 - 1e-6]
     worst = max(abs(t - min(0.05, (2.0 - v / TWO_PI) / 6.0)) for v, t in pairs if t)
-    print(f"0.05 Nm held 3 s: clipped from {min(clipped):.3f} rad/s (predicted (2 - 0.05*6) turn/s = "
-          f"{1.7 * TWO_PI:.3f} rad/s); top speed {max(v for v, _ in pairs):.3f} rad/s (vel_limit {2 * TWO_PI:.3f}); "
-          f"reported torque vs min(0.05, (2 - v)/6): max |error| {worst:.2e} Nm; torque at top speed "
-          f"{max((p for p in pairs if p[1]), key=lambda p: p[0])[1]:.4f} Nm")
+    print(
+        f"0.05 Nm held 3 s: clipped from {min(clipped):.3f} rad/s (predicted (2 - 0.05*6) turn/s = "
+        f"{1.7 * TWO_PI:.3f} rad/s); top speed {max(v for v, _ in pairs):.3f} rad/s (vel_limit {2 * TWO_PI:.3f}); "
+        f"reported torque vs min(0.05, (2 - v)/6): max |error| {worst:.2e} Nm; torque at top speed "
+        f"{max((p for p in pairs if p[1]), key=lambda p: p[0])[1]:.4f} Nm"
+    )
     run = simulated_run(30.0, amplitude=0.05)
     b, d, _ = run.true_parameters
     config = _config()
     with_torques = replay_log(write_log(run.frames, folder / "with.log"), config)
-    without = replay_log(write_log([f for f in run.frames if codec.name_of(f) != "Get_Torques"], folder / "no.log"), config)
-    unclipped = simulated_run(30.0, amplitude=0.05, enable_torque_mode_vel_limit=False, vel_limit=20.0)
+    without = replay_log(
+        write_log([f for f in run.frames if codec.name_of(f) != "Get_Torques"], folder / "no.log"),
+        config,
+    )
+    unclipped = simulated_run(
+        30.0, amplitude=0.05, enable_torque_mode_vel_limit=False, vel_limit=20.0
+    )
     free = replay_log(write_log(unclipped.frames, folder / "free.log"), config)
     print("| 30 s, steps up to 0.05 Nm | b | d | q | b error | d error |")
     print("|---|---|---|---|---|---|")
-    for name, result in (("limiter on, observer input = Get_Torques", with_torques),
-                         ("limiter on, observer input = host command", without),
-                         ("limiter off (vel_limit 20 turn/s)", free)):
+    for name, result in (
+        ("limiter on, observer input = Get_Torques", with_torques),
+        ("limiter on, observer input = host command", without),
+        ("limiter off (vel_limit 20 turn/s)", free),
+    ):
         tb, td, tq = result.pipeline.identification.observer.theta_hat
-        print(f"| {name} | {tb:.1f} | {td:.3f} | {tq:.3f} | {(tb - b) / b:+.1%} | {(td - d) / abs(d):+.1%} |")
+        print(
+            f"| {name} | {tb:.1f} | {td:.3f} | {tq:.3f} | {(tb - b) / b:+.1%} | {(td - d) / abs(d):+.1%} |"
+        )
     print(f"true: b {b:g}, d {d:g}")
-    over = simulated_run(3.0, firmware="0.5", constant=True, amplitude=0.05, enable_torque_mode_vel_limit=False,
-                         plant={"velocity_noise": 0.0})
+    over = simulated_run(
+        3.0,
+        firmware="0.5",
+        constant=True,
+        amplitude=0.05,
+        enable_torque_mode_vel_limit=False,
+        plant={"velocity_noise": 0.0},
+    )
     codec5 = ODriveCodec(NODE_ID, "0.5")
-    speeds = [codec5.decode(f)[1]["Vel_Estimate"] * TWO_PI for f in over.frames if codec5.name_of(f) == "Get_Encoder_Estimates"]
-    fault = next(codec5.decode(f)[1] for f in over.frames if codec5.name_of(f) == "Heartbeat" and codec5.decode(f)[1]["Axis_Error"])
-    print(f"0.5, limiter off: overspeed at {max(speeds):.3f} rad/s (1.2 x vel_limit = {1.2 * 2 * TWO_PI:.3f}); heartbeat {fault}")
+    speeds = [
+        codec5.decode(f)[1]["Vel_Estimate"] * TWO_PI
+        for f in over.frames
+        if codec5.name_of(f) == "Get_Encoder_Estimates"
+    ]
+    fault = next(
+        codec5.decode(f)[1]
+        for f in over.frames
+        if codec5.name_of(f) == "Heartbeat" and codec5.decode(f)[1]["Axis_Error"]
+    )
+    print(
+        f"0.5, limiter off: overspeed at {max(speeds):.3f} rad/s (1.2 x vel_limit = {1.2 * 2 * TWO_PI:.3f}); heartbeat {fault}"
+    )
 
 
 def heartbeat_05() -> None:

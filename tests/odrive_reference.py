@@ -30,7 +30,9 @@ def reference(firmware: str) -> cantools.database.can.Database:
     """ODrive's DBC of ``firmware`` (messages ``Axis<n>_<name>``, n = 0..7)."""
     if firmware not in _databases:
         # strict=False: ODrive's file has signals whose ranges are [0|0] (no range given)
-        _databases[firmware] = cantools.database.load_file(str(REFERENCE_DBCS[firmware]), strict=False)
+        _databases[firmware] = cantools.database.load_file(
+            str(REFERENCE_DBCS[firmware]), strict=False
+        )
     return _databases[firmware]
 
 
@@ -40,13 +42,20 @@ def reference_message(firmware: str, node_id: int, name: str):
     return message
 
 
-def reference_encode(firmware: str, node_id: int, name: str, signals: dict[str, float | int]) -> can.Message:
+def reference_encode(
+    firmware: str, node_id: int, name: str, signals: dict[str, float | int]
+) -> can.Message:
     """The frame a host that uses ODrive's DBC sends (cantools, as odrive-can and ros_odrive's
     generated header do): ODrive's id and DLC, every signal of the message given or zero."""
     message = reference_message(firmware, node_id, name)
     values = {signal.name: signals.get(signal.name, 0) for signal in message.signals}
     data = message.encode(values, scaling=True, strict=False) if message.signals else b""
-    return can.Message(arbitration_id=node_id << 5 | (message.frame_id & 0x1F), is_extended_id=False, data=data, dlc=len(data))
+    return can.Message(
+        arbitration_id=node_id << 5 | (message.frame_id & 0x1F),
+        is_extended_id=False,
+        data=data,
+        dlc=len(data),
+    )
 
 
 def reference_decode(firmware: str, frame: can.Message) -> tuple[str, dict[str, float | int]]:
@@ -65,7 +74,11 @@ def f32(value: float) -> float:
 def driver_commands(firmware: str) -> list[tuple[str, can.Message, dict[str, float | int]]]:
     codec = ODriveCodec(3, firmware)
     rows = [
-        ("Set_Axis_State", codec.set_axis_state(AxisState.CLOSED_LOOP_CONTROL), {"Axis_Requested_State": 8}),
+        (
+            "Set_Axis_State",
+            codec.set_axis_state(AxisState.CLOSED_LOOP_CONTROL),
+            {"Axis_Requested_State": 8},
+        ),
         ("Set_Axis_State", codec.set_axis_state(AxisState.IDLE), {"Axis_Requested_State": 1}),
         (
             "Set_Controller_Mode",
@@ -73,7 +86,11 @@ def driver_commands(firmware: str) -> list[tuple[str, can.Message, dict[str, flo
             {"Control_Mode": 1, "Input_Mode": 1},
         ),
         ("Set_Input_Torque", codec.set_input_torque(-0.0371), {"Input_Torque": f32(-0.0371)}),
-        ("Set_Limits", codec.set_limits(9.8, 10.0), {"Velocity_Limit": f32(9.8), "Current_Limit": 10.0}),
+        (
+            "Set_Limits",
+            codec.set_limits(9.8, 10.0),
+            {"Velocity_Limit": f32(9.8), "Current_Limit": 10.0},
+        ),
         ("Clear_Errors", codec.clear_errors(), {"Identify": 0} if firmware == "0.6" else {}),
     ]
     return rows
@@ -123,10 +140,16 @@ def emulator_table() -> str:
             seen.setdefault(str(name), frame)
         for name, frame in sorted(seen.items()):
             their_name, values = reference_decode(firmware, frame)
-            again = reference_message(firmware, 3, their_name).encode(values, scaling=True, strict=False)
-            shown = ", ".join(f"{k}={v:.6g}" if isinstance(v, float) else f"{k}={v}" for k, v in values.items())
-            lines.append(f"| {firmware} | {name} | `{bytes(frame.data).hex()}` | {shown} | "
-                         f"{'yes' if again == bytes(frame.data) else 'NO'} |")
+            again = reference_message(firmware, 3, their_name).encode(
+                values, scaling=True, strict=False
+            )
+            shown = ", ".join(
+                f"{k}={v:.6g}" if isinstance(v, float) else f"{k}={v}" for k, v in values.items()
+            )
+            lines.append(
+                f"| {firmware} | {name} | `{bytes(frame.data).hex()}` | {shown} | "
+                f"{'yes' if again == bytes(frame.data) else 'NO'} |"
+            )
     return "\n".join(lines)
 
 

@@ -47,8 +47,14 @@ class RecordingBus:
 
 def _stamped(frame: can.Message, t: float, is_rx: bool) -> can.Message:
     return can.Message(
-        timestamp=t, arbitration_id=frame.arbitration_id, is_extended_id=frame.is_extended_id,
-        is_remote_frame=frame.is_remote_frame, dlc=frame.dlc, data=bytes(frame.data), channel="can0", is_rx=is_rx,
+        timestamp=t,
+        arbitration_id=frame.arbitration_id,
+        is_extended_id=frame.is_extended_id,
+        is_remote_frame=frame.is_remote_frame,
+        dlc=frame.dlc,
+        data=bytes(frame.data),
+        channel="can0",
+        is_rx=is_rx,
     )
 
 
@@ -67,7 +73,9 @@ def odrive_emulator(
     base = load_emulator_config(EMULATOR_YAML)
     settings = base.odrive.model_copy(update={"firmware": firmware, **odrive})
     plant_params = base.plant.model_copy(update=plant or {})
-    config: EmulatorConfig = base.model_copy(update={"odrive": settings, "plant": plant_params, "node_id": NODE_ID})
+    config: EmulatorConfig = base.model_copy(
+        update={"odrive": settings, "plant": plant_params, "node_id": NODE_ID}
+    )
     bus = RecordingBus()
     emulator = Emulator(config, bus)  # type: ignore[arg-type]
     bus.emulator = emulator
@@ -76,8 +84,16 @@ def odrive_emulator(
 
 
 def simulated_run(
-    seconds: float = 20.0, *, firmware: str = "0.6", amplitude: float = 0.05, seed: int = 1, tail_s: float = 1.0,
-    reentry_s: float = 0.0, constant: bool = False, plant: dict[str, Any] | None = None, **odrive: Any,
+    seconds: float = 20.0,
+    *,
+    firmware: str = "0.6",
+    amplitude: float = 0.05,
+    seed: int = 1,
+    tail_s: float = 1.0,
+    reentry_s: float = 0.0,
+    constant: bool = False,
+    plant: dict[str, Any] | None = None,
+    **odrive: Any,
 ) -> SimulatedRun:
     """``seconds`` of torque steps (|u| = amplitude Nm x 0.3..1, dwell 0.5-2 s; ``constant``: +amplitude
     throughout) on the emulated ODrive."""

@@ -68,7 +68,9 @@ def vcan_bus(**extra: Any) -> dict[str, Any]:
 
 def ip_link(state: str) -> None:
     """``ip link set CHANNEL up|down`` (root, as in the guest)."""
-    subprocess.run(["ip", "link", "set", CHANNEL, state], check=True, capture_output=True, text=True)
+    subprocess.run(
+        ["ip", "link", "set", CHANNEL, state], check=True, capture_output=True, text=True
+    )
 
 
 def sim_status(wire: can.BusABC, codec: ControlCodec) -> dict[str, Any] | None:
@@ -83,11 +85,21 @@ def sim_status(wire: can.BusABC, codec: ControlCodec) -> dict[str, Any] | None:
 @contextlib.contextmanager
 def transmit_queue_full() -> Iterator[None]:
     """Every send on the interface fails with ENOBUFS (a root pfifo qdisc of limit 0) until exit."""
-    subprocess.run(["tc", "qdisc", "add", "dev", CHANNEL, "root", "pfifo", "limit", "0"], check=True, capture_output=True, text=True)
+    subprocess.run(
+        ["tc", "qdisc", "add", "dev", CHANNEL, "root", "pfifo", "limit", "0"],
+        check=True,
+        capture_output=True,
+        text=True,
+    )
     try:
         yield
     finally:
-        subprocess.run(["tc", "qdisc", "del", "dev", CHANNEL, "root"], check=True, capture_output=True, text=True)
+        subprocess.run(
+            ["tc", "qdisc", "del", "dev", CHANNEL, "root"],
+            check=True,
+            capture_output=True,
+            text=True,
+        )
 
 
 def readable(fd: int, timeout: float) -> bool:
@@ -116,7 +128,13 @@ def _read_line(process: subprocess.Popen[str], timeout: float) -> str:
 def sim_process(config: Path, log: Path) -> Iterator[SimProcess]:
     """``pieso-sim --config CONFIG`` until the block ends; then SIGTERM and its final stats line."""
     with open(log, "w") as stderr:
-        process = subprocess.Popen([str(BIN / "pieso-sim"), "--config", str(config)], cwd=REPO, stdout=subprocess.PIPE, stderr=stderr, text=True)
+        process = subprocess.Popen(
+            [str(BIN / "pieso-sim"), "--config", str(config)],
+            cwd=REPO,
+            stdout=subprocess.PIPE,
+            stderr=stderr,
+            text=True,
+        )
     sim = SimProcess(process, {})
     try:
         line = _read_line(process, START_TIMEOUT)
@@ -139,7 +157,11 @@ def sim_process(config: Path, log: Path) -> Iterator[SimProcess]:
 
 def guest_emulator_config(tmp_path: Path, base: str, **changes: dict[str, Any]) -> Path:
     """``configs/emulator/BASE`` on vcan0 at the guest's rate, watchdog and physics substep."""
-    timing = {"sample_period": GUEST_PERIOD_S, "watchdog_timeout": GUEST_WATCHDOG_S, **changes.pop("timing", {})}
+    timing = {
+        "sample_period": GUEST_PERIOD_S,
+        "watchdog_timeout": GUEST_WATCHDOG_S,
+        **changes.pop("timing", {}),
+    }
     plant = {"max_step": GUEST_MAX_STEP_S, **changes.pop("plant", {})}
     return emulator_config(tmp_path, base, timing=timing, plant=plant, **changes)
 
@@ -164,10 +186,16 @@ def guest_run_configs(tmp_path: Path, *, max_send_failures: int = 3) -> tuple[Pa
     """
     emulator = guest_emulator_config(tmp_path, "pme1r_vcan.yaml")
     document = yaml.safe_load((CONFIGS / "pme1r_vcan.yaml").read_text())
-    document["drive"].update(sample_period_s=GUEST_PERIOD_S, activate_timeout_s=GUEST_ACTIVATE_TIMEOUT_S)
+    document["drive"].update(
+        sample_period_s=GUEST_PERIOD_S, activate_timeout_s=GUEST_ACTIVATE_TIMEOUT_S
+    )
     document["loop"] = {"rate_hz": GUEST_RATE_HZ}
     stale_ticks = round(GUEST_WATCHDOG_S * GUEST_RATE_HZ)
-    document["safety"].update(feedback_timeout_ticks=stale_ticks, first_feedback_timeout_s=20.0, max_send_failures=max_send_failures)
+    document["safety"].update(
+        feedback_timeout_ticks=stale_ticks,
+        first_feedback_timeout_s=20.0,
+        max_send_failures=max_send_failures,
+    )
     document["identification"] = {"validation_window_s": 5.0}
     document["results"] = {"dir": str(tmp_path / "runs"), "periodic_s": 2.0}
     run = tmp_path / "run.yaml"
@@ -183,4 +211,11 @@ def run_folder(root: Path) -> Path:
 
 def pieso_hil(*args: str, timeout: float = 240.0) -> subprocess.CompletedProcess[str]:
     """``pieso-hil ARGS`` to completion, output captured."""
-    return subprocess.run([str(BIN / "pieso-hil"), *args], check=False, cwd=REPO, capture_output=True, text=True, timeout=timeout)
+    return subprocess.run(
+        [str(BIN / "pieso-hil"), *args],
+        check=False,
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+    )

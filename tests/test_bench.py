@@ -15,13 +15,34 @@ from .conftest import REPO
 @pytest.mark.slow
 def test_bench_quick_writes_every_part(tmp_path: Path) -> None:
     out = tmp_path / "results.json"
-    done = subprocess.run([sys.executable, "-m", "bench", "--quick", "--out", str(out)], cwd=REPO, capture_output=True, text=True, timeout=300)
+    done = subprocess.run(
+        [sys.executable, "-m", "bench", "--quick", "--out", str(out)],
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert done.returncode == 0, done.stderr[-2000:]
     results = json.loads(out.read_text())
-    assert {"machine", "versions", "observer_step", "paper", "peers", "service_tick", "replay", "timing", "memory", "scale", "bank"} <= set(results)
+    assert {
+        "machine",
+        "versions",
+        "observer_step",
+        "paper",
+        "peers",
+        "service_tick",
+        "replay",
+        "timing",
+        "memory",
+        "scale",
+        "bank",
+    } <= set(results)
     assert results["service_tick"]["ticks"] > 0 and results["replay"]["samples"] > 0
     assert results["peers"]["flexible"]["pieso_default"]["divergences"] == 0
     assert [run["drives"] for run in results["scale"]["runs"]] == [1, 2]
     assert [run["axes"] for run in results["bank"]["runs"]] == [1, 4]
     assert all(run["batches"] == 2 and run["bank_tick_us"] > 0 for run in results["bank"]["runs"])
-    assert all(run["ticks"] == 100 and run["samples_per_axis_per_s"] > 0 for run in results["scale"]["runs"])
+    assert all(
+        run["ticks"] == 100 and run["samples_per_axis_per_s"] > 0
+        for run in results["scale"]["runs"]
+    )

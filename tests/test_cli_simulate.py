@@ -11,8 +11,17 @@ import yaml
 from .conftest import CONFIGS
 
 KEYS = {
-    "theta_true", "theta_hat_final", "trajectory", "t5", "t1", "rms_state_error_last10s",
-    "rms_disturbance_error_last10s", "max_abs_theta_hat", "hit_bounds", "observer_rate_hz", "wall_s",
+    "theta_true",
+    "theta_hat_final",
+    "trajectory",
+    "t5",
+    "t1",
+    "rms_state_error_last10s",
+    "rms_disturbance_error_last10s",
+    "max_abs_theta_hat",
+    "hit_bounds",
+    "observer_rate_hz",
+    "wall_s",
 }
 
 
@@ -22,12 +31,14 @@ def test_simulate_writes_the_result(cli, tmp_path: Path) -> None:
     assert done.returncode == 0, done.stderr
     assert "identified" in done.stdout and str(out) in done.stdout
     result = json.loads(out.read_text())
-    assert KEYS <= set(result)
+    assert set(result) >= KEYS
     assert result["theta_true"] == [-1, -3, -3]
     assert result["observer_rate_hz"] == 100
     trajectory = result["trajectory"]
     assert {"t", "theta_hat", "z_hat", "z"} <= set(trajectory)
-    assert len(trajectory["t"]) == len(trajectory["theta_hat"]) == len(trajectory["z_hat"]) == 1001  # 10 Hz
+    assert (
+        len(trajectory["t"]) == len(trajectory["theta_hat"]) == len(trajectory["z_hat"]) == 1001
+    )  # 10 Hz
     assert len(trajectory["z"][0]) == len(trajectory["z_hat"][0]) == 4
     assert result["theta_hat_final"] == pytest.approx(trajectory["theta_hat"][-1], abs=1e-8)
 
@@ -40,15 +51,36 @@ def _scenario(**changes: dict) -> dict:
 
 
 BAD = {
-    "unknown key": (_scenario(observer={"bandwith": 5}), "observer.bandwith: unknown key (allowed: bandwidth"),
-    "negative bandwidth": (_scenario(observer={"bandwidth": -5}), "observer.bandwidth: Input should be greater than 0"),
-    "shapes disagree": (_scenario(plant={"theta": [1, 2]}), "plant.theta has 2 entries but plant.regressor has 3"),
+    "unknown key": (
+        _scenario(observer={"bandwith": 5}),
+        "observer.bandwith: unknown key (allowed: bandwidth",
+    ),
+    "negative bandwidth": (
+        _scenario(observer={"bandwidth": -5}),
+        "observer.bandwidth: Input should be greater than 0",
+    ),
+    "shapes disagree": (
+        _scenario(plant={"theta": [1, 2]}),
+        "plant.theta has 2 entries but plant.regressor has 3",
+    ),
     "gamma shape": (_scenario(observer={"gamma": [1, 2]}), "observer.gamma has 2 entries"),
-    "z0 shape": (_scenario(observer={"z0": [0, 0]}), "observer.z0 has 2 entries, the extended state has m = n + 1 = 3"),
-    "unknown regressor name": (_scenario(plant={"regressor": ["sin(t)**2", "cos(3*w)", "1"]}), "plant.regressor[1]: unknown name 'w'"),
-    "import in a formula": (_scenario(observer={"regressor": ["__import__('os')", "1", "1"]}), "observer.regressor[0]: unknown function '__import__'"),
+    "z0 shape": (
+        _scenario(observer={"z0": [0, 0]}),
+        "observer.z0 has 2 entries, the extended state has m = n + 1 = 3",
+    ),
+    "unknown regressor name": (
+        _scenario(plant={"regressor": ["sin(t)**2", "cos(3*w)", "1"]}),
+        "plant.regressor[1]: unknown name 'w'",
+    ),
+    "import in a formula": (
+        _scenario(observer={"regressor": ["__import__('os')", "1", "1"]}),
+        "observer.regressor[0]: unknown function '__import__'",
+    ),
     "nan": (_scenario(plant={"theta": [1, ".nan", 3]}), "plant.theta[1]"),
-    "missing section": ({"plant": _scenario()["plant"], "simulation": {"duration_s": 1}}, "observer: required, missing"),
+    "missing section": (
+        {"plant": _scenario()["plant"], "simulation": {"duration_s": 1}},
+        "observer: required, missing",
+    ),
 }
 
 
@@ -69,7 +101,11 @@ def test_bad_config_is_one_clear_line(cli, tmp_path: Path, case: str) -> None:
 
 @pytest.mark.parametrize(
     ("text", "expected"),
-    [("plant: [1, 2\n", "YAML error at line 2"), ("- 1\n- 2\n", "top level must be a mapping"), (None, "no such file")],
+    [
+        ("plant: [1, 2\n", "YAML error at line 2"),
+        ("- 1\n- 2\n", "top level must be a mapping"),
+        (None, "no such file"),
+    ],
 )
 def test_unreadable_config(cli, tmp_path: Path, text: str | None, expected: str) -> None:
     path = tmp_path / "config.yaml"

@@ -28,7 +28,9 @@ def _typical(signal) -> float | int:
     return raw * signal.scale + signal.offset if signal.scale != 1 else int(raw)
 
 
-@pytest.mark.parametrize("codec", CODECS, ids=lambda c: f"{c.database.messages[0].name}+{c.node_offset}")
+@pytest.mark.parametrize(
+    "codec", CODECS, ids=lambda c: f"{c.database.messages[0].name}+{c.node_offset}"
+)
 def test_every_frame_round_trips(codec) -> None:
     for message in codec.database.messages:
         values = {signal.name: _typical(signal) for signal in message.signals}
@@ -53,12 +55,27 @@ def test_odrive_frames_follow_the_public_layout() -> None:
     mode = codec.set_controller_mode(ControlMode.TORQUE_CONTROL, InputMode.PASSTHROUGH)
     assert (mode.arbitration_id, bytes(mode.data)) == (3 << 5 | 0x0B, struct.pack("<II", 1, 1))
     assert codec.clear_errors().arbitration_id == 3 << 5 | 0x18
-    estimates = can.Message(arbitration_id=3 << 5 | 0x09, is_extended_id=False, data=struct.pack("<ff", 1.25, -0.5))
-    assert codec.decode(estimates) == ("Get_Encoder_Estimates", {"Pos_Estimate": 1.25, "Vel_Estimate": -0.5})
-    heartbeat = can.Message(arbitration_id=3 << 5 | 0x01, is_extended_id=False, data=struct.pack("<IBBBx", 0x01000000, 8, 0, 1))
+    estimates = can.Message(
+        arbitration_id=3 << 5 | 0x09, is_extended_id=False, data=struct.pack("<ff", 1.25, -0.5)
+    )
+    assert codec.decode(estimates) == (
+        "Get_Encoder_Estimates",
+        {"Pos_Estimate": 1.25, "Vel_Estimate": -0.5},
+    )
+    heartbeat = can.Message(
+        arbitration_id=3 << 5 | 0x01,
+        is_extended_id=False,
+        data=struct.pack("<IBBBx", 0x01000000, 8, 0, 1),
+    )
     name, signals = codec.decode(heartbeat)
-    assert (signals["Axis_Error"], signals["Axis_State"], signals["Procedure_Result"]) == (0x01000000, 8, 0)
-    torques = can.Message(arbitration_id=3 << 5 | 0x1C, is_extended_id=False, data=struct.pack("<ff", 0.25, 0.125))
+    assert (signals["Axis_Error"], signals["Axis_State"], signals["Procedure_Result"]) == (
+        0x01000000,
+        8,
+        0,
+    )
+    torques = can.Message(
+        arbitration_id=3 << 5 | 0x1C, is_extended_id=False, data=struct.pack("<ff", 0.25, 0.125)
+    )
     assert codec.decode(torques)[1] == {"Torque_Target": 0.25, "Torque_Estimate": 0.125}
 
 
@@ -67,7 +84,9 @@ def test_pme1r_frames_have_the_documented_layout() -> None:
     command = codec.command(-2.5, 7)
     assert (command.arbitration_id, bytes(command.data)) == (0x202, struct.pack("<fB", -2.5, 7))
     assert bytes(codec.request(PME1RRequest.ENABLE).data) == b"\x01"
-    feedback = codec.encode("PME1R_Feedback", {"Position": -1.5, "Velocity": 12.34, "Counter": 200, "Status": 1})
+    feedback = codec.encode(
+        "PME1R_Feedback", {"Position": -1.5, "Velocity": 12.34, "Counter": 200, "Status": 1}
+    )
     assert feedback.arbitration_id == 0x182
     assert bytes(feedback.data) == struct.pack("<ihBB", -150000, 1234, 200, 1)
     assert codec.frame_id("PME1R_Heartbeat") == 0x702 and codec.frame_id("PME1R_Control") == 0x062
@@ -75,10 +94,14 @@ def test_pme1r_frames_have_the_documented_layout() -> None:
 
 def test_out_of_range_and_non_finite_values_are_decode_errors() -> None:
     codec = PME1RCodec(1)
-    nan_command = can.Message(arbitration_id=0x201, is_extended_id=False, data=struct.pack("<fB", math.nan, 0))
+    nan_command = can.Message(
+        arbitration_id=0x201, is_extended_id=False, data=struct.pack("<fB", math.nan, 0)
+    )
     with pytest.raises(DecodeError, match="non-finite"):
         codec.decode(nan_command)
-    assert math.isnan(codec.decode(nan_command, check_ranges=False)[1]["Voltage"])  # what the emulator flags
+    assert math.isnan(
+        codec.decode(nan_command, check_ranges=False)[1]["Voltage"]
+    )  # what the emulator flags
     big = can.Message(arbitration_id=0x201, is_extended_id=False, data=struct.pack("<fB", 11.0, 0))
     with pytest.raises(DecodeError, match="outside"):
         codec.decode(big)
@@ -97,16 +120,28 @@ def test_sim_control_ids_cannot_collide_with_drive_ids() -> None:
 @settings(max_examples=400, deadline=None)
 @given(
     codec_index=st.integers(0, len(CODECS) - 1),
-    arbitration_id=st.one_of(st.integers(0, 0x7FF), st.sampled_from([0x181, 0x201, 0x701, 0x61, 0x61, 0x69, 0x6E, 0x61])),
+    arbitration_id=st.one_of(
+        st.integers(0, 0x7FF), st.sampled_from([0x181, 0x201, 0x701, 0x61, 0x61, 0x69, 0x6E, 0x61])
+    ),
     extended=st.booleans(),
     remote=st.booleans(),
     data=st.binary(min_size=0, max_size=8),
 )
-def test_fuzz_every_decoder_decodes_or_raises_decode_error(codec_index, arbitration_id, extended, remote, data) -> None:
+def test_fuzz_every_decoder_decodes_or_raises_decode_error(
+    codec_index, arbitration_id, extended, remote, data
+) -> None:
     codec = CODECS[codec_index]
     if extended:
-        arbitration_id = 0x1F5E1000 | (arbitration_id & 1) if arbitration_id % 3 == 0 else arbitration_id << 18
-    frame = can.Message(arbitration_id=arbitration_id, is_extended_id=extended, is_remote_frame=remote, data=b"" if remote else data, dlc=len(data))
+        arbitration_id = (
+            0x1F5E1000 | (arbitration_id & 1) if arbitration_id % 3 == 0 else arbitration_id << 18
+        )
+    frame = can.Message(
+        arbitration_id=arbitration_id,
+        is_extended_id=extended,
+        is_remote_frame=remote,
+        data=b"" if remote else data,
+        dlc=len(data),
+    )
     try:
         name, signals = codec.decode(frame)
     except DecodeError:

@@ -55,7 +55,9 @@ def test_parabola_with_constant_disturbance_is_tracked_without_bias_at_any_dt(m:
 
     rng = np.random.default_rng(7)
     n, a = m - 1, 0.8
-    settings = ObserverSettings(order=n, input_gain=0.0, bandwidth=40.0, gamma=(0.0,), lower=(-1.0,), upper=(1.0,))
+    settings = ObserverSettings(
+        order=n, input_gain=0.0, bandwidth=40.0, gamma=(0.0,), lower=(-1.0,), upper=(1.0,)
+    )
     observer = PIESO(settings, lambda t, x, u: (0.0,))
     t = 0.0
     for _ in range(400):

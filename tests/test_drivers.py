@@ -11,8 +11,8 @@ import can
 import pytest
 
 from drivers.base import Lifecycle, clock_pair, host_time
-from drivers.errors import BusError, CommandRefused, DriveError
 from drivers.bus import open_bus
+from drivers.errors import BusError, CommandRefused, DriveError
 from drivers.odrive import AxisState, ODriveCodec, ODriveDrive, ODriveError
 from drivers.pme1r import PME1RCodec, PME1RDrive, PME1RFault, PME1RRequest, SampleTracker
 from tests.emulator_helpers import drain, emulator_on, sniffer, unique_channel, wait_until
@@ -36,18 +36,29 @@ def _run_ticks(drive, seconds: float, u: float | None) -> list:
         if u is not None:
             drive.command(u)
         next_tick += 0.01
-        time.sleep(max(0.0, next_tick - time.monotonic()))  # the host's tick period, not synchronisation
+        time.sleep(
+            max(0.0, next_tick - time.monotonic())
+        )  # the host's tick period, not synchronisation
     return results
 
 
 def test_open_bus_passes_python_can_arguments_and_names_bad_fields() -> None:
     channel = unique_channel()
-    bus = open_bus({"interface": "virtual", "channel": channel, "receive_own_messages": True, "can_filters": [{"can_id": 0x181, "can_mask": 0x7FF}]})
+    bus = open_bus(
+        {
+            "interface": "virtual",
+            "channel": channel,
+            "receive_own_messages": True,
+            "can_filters": [{"can_id": 0x181, "can_mask": 0x7FF}],
+        }
+    )
     try:
         bus.send(can.Message(arbitration_id=0x181, is_extended_id=False, data=b"\x01"))
         bus.send(can.Message(arbitration_id=0x182, is_extended_id=False, data=b"\x02"))
         received = wait_until(lambda: bus.recv(0.1), WAIT, what="own message")
-        assert received.arbitration_id == 0x181 and bus.recv(0.05) is None  # the filter dropped 0x182
+        assert (
+            received.arbitration_id == 0x181 and bus.recv(0.05) is None
+        )  # the filter dropped 0x182
     finally:
         bus.shutdown()
     with pytest.raises(BusError, match="bus.interface: required"):
@@ -66,21 +77,31 @@ def test_pme1r_lifecycle_step_response_and_deactivation() -> None:
         with pytest.raises(CommandRefused):
             drive.command(1.0)
         drive.configure()
-        assert drive.state is Lifecycle.INACTIVE and drive.input_unit == "V" and drive.sample_period == 0.01
+        assert (
+            drive.state is Lifecycle.INACTIVE
+            and drive.input_unit == "V"
+            and drive.sample_period == 0.01
+        )
         wait_until(lambda: drive.read().feedback, WAIT, what="feedback while INACTIVE")
         with pytest.raises(CommandRefused):
             drive.command(1.0)
         drive.activate()
         assert drive.state is Lifecycle.ACTIVE and emulator.stats.enabled
         start = drive.read()
-        sent_before = emulator.stats.samples  # after the drain: what the read below can see is newer
+        sent_before = (
+            emulator.stats.samples
+        )  # after the drain: what the read below can see is newer
         results = _run_ticks(drive, 1.5, 4.0)
         sent = emulator.stats.samples - sent_before  # then a read finds every one of them queued
         results.append(drive.read())
         samples = [r.feedback for r in results if r.feedback is not None]
         # every sample the emulator sent meanwhile (a loaded machine sends fewer than 150 in 1.5 s,
         # late ones in bursts)
-        assert sent > 0 and sum(r.new_samples for r in results) >= sent and sum(r.lost_samples for r in results) == 0
+        assert (
+            sent > 0
+            and sum(r.new_samples for r in results) >= sent
+            and sum(r.lost_samples for r in results) == 0
+        )
         assert all(r.rejected_frames == 0 and r.repeated_samples == 0 for r in results)
         # The model says x2(t) = (b u + q) / -d (1 - e^(d t)) from rest; compare the samples past 0.3 s.
         b, d, q = emulator.true_parameters
@@ -91,11 +112,17 @@ def test_pme1r_lifecycle_step_response_and_deactivation() -> None:
             if f.sample_time - t0 > 0.3
         ]
         final = (b * 4.0 + q) / -d * (1 - math.exp(d * 1.2))
-        assert abs(statistics.median(errors)) < 0.05 * final  # start-time offset of one tick and the link
+        assert (
+            abs(statistics.median(errors)) < 0.05 * final
+        )  # start-time offset of one tick and the link
         assert samples[-1].velocity > samples[0].velocity + 30
         drain(wire)
         assert drive.deactivate() is True and drive.state is Lifecycle.INACTIVE
-        frames = wait_until(lambda: [f for f in drain(wire) if f.arbitration_id in (0x201, 0x61)], WAIT, what="disable frames")
+        frames = wait_until(
+            lambda: [f for f in drain(wire) if f.arbitration_id in (0x201, 0x61)],
+            WAIT,
+            what="disable frames",
+        )
         assert [codec.decode(f) for f in frames][:2] == [
             ("PME1R_Command", {"Voltage": 0.0, "Sequence": codec.decode(frames[0])[1]["Sequence"]}),
             ("PME1R_Control", {"Request": PME1RRequest.DISABLE}),
@@ -106,7 +133,11 @@ def test_pme1r_lifecycle_step_response_and_deactivation() -> None:
             with pytest.raises(CommandRefused):
                 drive.command(bad)
         assert drive.deactivate() is True  # idempotent: zero and disable again
-        wait_until(lambda: emulator.stats.commands_received == drive.frames_sent - 3, WAIT, what="all commands")
+        wait_until(
+            lambda: emulator.stats.commands_received == drive.frames_sent - 3,
+            WAIT,
+            what="all commands",
+        )
         assert emulator.stats.last_command == 0.0  # control frames: ENABLE, DISABLE, DISABLE
         drive.close()
         assert drive.state is Lifecycle.CLOSED
@@ -119,19 +150,31 @@ def test_pme1r_refuses_non_finite_and_excessive_commands_without_sending() -> No
         drive.configure()
         drive.activate()
         drive.command(1.0)
-        count = wait_until(lambda: emulator.stats.last_command == 1.0 and emulator.stats.commands_received, WAIT, what="a command")
+        count = wait_until(
+            lambda: emulator.stats.last_command == 1.0 and emulator.stats.commands_received,
+            WAIT,
+            what="a command",
+        )
         for bad in (math.nan, math.inf, -math.inf, 6.5, -7.0, "x"):
             with pytest.raises(CommandRefused):
                 drive.command(bad)  # type: ignore[arg-type]
         drive.command(-6.0)
         wait_until(lambda: emulator.stats.last_command == -6.0, WAIT, what="the valid command")
-        assert emulator.stats.commands_received == count + 1 and emulator.stats.commands_flagged == 0
+        assert (
+            emulator.stats.commands_received == count + 1 and emulator.stats.commands_flagged == 0
+        )
         drive.close()
 
 
 def test_pme1r_counts_lost_repeated_and_rejected_samples() -> None:
     channel = unique_channel()
-    faults = {"loss_probability": 0.1, "loss_burst": 2, "duplicate_probability": 0.1, "corrupt_probability": 0.05, "seed": 3}
+    faults = {
+        "loss_probability": 0.1,
+        "loss_burst": 2,
+        "duplicate_probability": 0.1,
+        "corrupt_probability": 0.05,
+        "seed": 3,
+    }
     with emulator_on(channel, realtime=False, faults=faults) as emulator:
         drive = PME1RDrive(_bus(channel), node_id=1, activate_timeout=WAIT)
         drive.configure()
@@ -147,7 +190,9 @@ def test_pme1r_counts_lost_repeated_and_rejected_samples() -> None:
         # Feedback and heartbeats share the fault decisions; count feedback-side effects via totals.
         assert totals["new"] + totals["lost"] == pytest.approx(emulator.stats.samples, abs=2)
         assert totals["lost"] > 10 and totals["repeated"] > 5 and totals["rejected"] > 0
-        assert counts.dropped + counts.corrupted >= totals["lost"] - counts.corrupted  # every gap has a cause
+        assert (
+            counts.dropped + counts.corrupted >= totals["lost"] - counts.corrupted
+        )  # every gap has a cause
         drive.close()
 
 
@@ -170,7 +215,15 @@ def test_drive_fault_moves_the_lifecycle_to_fault_and_refuses_commands() -> None
         drive.configure()
         drive.activate()
         emulator.set_fault("drive_fault", 1.0)
-        wait_until(lambda: (drive.command(0.0) if drive.state is Lifecycle.ACTIVE else None, drive.read())[1].drive_fault, WAIT, what="heartbeat fault")
+        wait_until(
+            lambda: (
+                (drive.command(0.0) if drive.state is Lifecycle.ACTIVE else None, drive.read())[
+                    1
+                ].drive_fault
+            ),
+            WAIT,
+            what="heartbeat fault",
+        )
         assert drive.state is Lifecycle.FAULT
         assert drive.read().drive_fault == PME1RFault.AMPLIFIER_FAULT
         with pytest.raises(CommandRefused, match="FAULT"):
@@ -205,30 +258,67 @@ def test_deactivate_on_a_dead_bus_reports_and_does_not_raise() -> None:
 def test_odrive_end_to_end_on_the_emulator() -> None:
     channel = unique_channel()
     codec = ODriveCodec(3)
-    with emulator_on(channel, protocol="odrive", node_id=3, plant={"velocity_noise": 0.0}) as emulator, sniffer(channel) as wire:
+    with (
+        emulator_on(
+            channel, protocol="odrive", node_id=3, plant={"velocity_noise": 0.0}
+        ) as emulator,
+        sniffer(channel) as wire,
+    ):
         # limits as the service sets them: ODrive's default vel_limit (2 turn/s) would clip 0.05 Nm
         # above 10.7 rad/s (its torque-mode limiter), and 0.2 Nm at 0.05 Nm/A is 4 A
-        drive = ODriveDrive(_bus(channel), node_id=3, input_limit=0.2, velocity_limit=60.0, current_limit=4.0, activate_timeout=WAIT)
+        drive = ODriveDrive(
+            _bus(channel),
+            node_id=3,
+            input_limit=0.2,
+            velocity_limit=60.0,
+            current_limit=4.0,
+            activate_timeout=WAIT,
+        )
         drive.configure()
         drive.activate()
         names = [codec.name_of(f) for f in drain(wire)]
-        enable = [n for n in names if n in ("Set_Limits", "Set_Controller_Mode", "Set_Input_Torque", "Set_Axis_State")]
-        assert enable[:4] == ["Set_Limits", "Set_Controller_Mode", "Set_Input_Torque", "Set_Axis_State"]
+        enable = [
+            n
+            for n in names
+            if n in ("Set_Limits", "Set_Controller_Mode", "Set_Input_Torque", "Set_Axis_State")
+        ]
+        assert enable[:4] == [
+            "Set_Limits",
+            "Set_Controller_Mode",
+            "Set_Input_Torque",
+            "Set_Axis_State",
+        ]
         personality = emulator._personality
-        assert (personality.vel_limit, personality.current_lim) == (pytest.approx(60.0 / (2 * math.pi)), 4.0)
+        assert (personality.vel_limit, personality.current_lim) == (
+            pytest.approx(60.0 / (2 * math.pi)),
+            4.0,
+        )
         assert drive.state is Lifecycle.ACTIVE and drive.input_unit == "Nm"
         results = _run_ticks(drive, 0.8, 0.05)
         samples = [r.feedback for r in results if r.feedback]
         b, d, q = emulator.true_parameters
         assert b == pytest.approx(1000.0)  # 1 / J, J = 1e-3 kg m^2
         t0 = samples[0].sample_time
-        errors = [f.velocity - samples[0].velocity - (b * 0.05) / -d * (1 - math.exp(d * (f.sample_time - t0))) for f in samples[20:]]
+        errors = [
+            f.velocity
+            - samples[0].velocity
+            - (b * 0.05) / -d * (1 - math.exp(d * (f.sample_time - t0)))
+            for f in samples[20:]
+        ]
         assert abs(statistics.median(errors)) < 0.1 * b * 0.05 * 0.8
         # the estimates arrive in rev/s: the emulator's true velocity in rad/s must match
-        assert samples[-1].velocity == pytest.approx(emulator.physics.state.motor_velocity, rel=0.05)
+        assert samples[-1].velocity == pytest.approx(
+            emulator.physics.state.motor_velocity, rel=0.05
+        )
         drain(wire)
         assert drive.deactivate()
-        frames = wait_until(lambda: [f for f in drain(wire) if codec.name_of(f) in ("Set_Input_Torque", "Set_Axis_State")], WAIT, what="IDLE")
+        frames = wait_until(
+            lambda: [
+                f for f in drain(wire) if codec.name_of(f) in ("Set_Input_Torque", "Set_Axis_State")
+            ],
+            WAIT,
+            what="IDLE",
+        )
         assert [codec.decode(f) for f in frames[:2]] == [
             ("Set_Input_Torque", {"Input_Torque": 0.0}),
             ("Set_Axis_State", {"Axis_Requested_State": AxisState.IDLE}),
@@ -285,7 +375,9 @@ def test_clock_pair_reads_both_clocks_at_one_instant_and_host_time_maps_stamps_w
     # the clocks' offset, read again the same way: equal to well within a tick
     again_monotonic, again_wall = clock_pair()
     assert (wall - monotonic) == pytest.approx(again_wall - again_monotonic, abs=1e-3)
-    frame = can.Message(timestamp=wall - 0.25, arbitration_id=0x181, is_extended_id=False, data=bytes(8))
+    frame = can.Message(
+        timestamp=wall - 0.25, arbitration_id=0x181, is_extended_id=False, data=bytes(8)
+    )
     assert host_time(frame, monotonic, wall) == pytest.approx(monotonic - 0.25, abs=1e-9)
     frame.timestamp = wall - 10.0  # implausible (older than 5 s): the time of draining
     assert host_time(frame, monotonic, wall) == monotonic

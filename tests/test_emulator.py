@@ -39,8 +39,12 @@ def _step_response(params: PME1RParams, u: float, seconds: float) -> tuple[np.nd
 
 def test_default_rigid_approximation_is_the_papers_plant() -> None:
     assert PME1RParams().rigid_parameters() == pytest.approx(PAPER_RIGID, rel=1e-12)
-    assert load_emulator_config(ROOT / "configs/emulator/pme1r.yaml").plant.rigid_parameters() == pytest.approx(PAPER_RIGID, rel=1e-12)
-    assert PME1RParams().with_rigid(30.0, -2.0, 0.3).rigid_parameters() == pytest.approx((30.0, -2.0, 0.3), rel=1e-12)
+    assert load_emulator_config(
+        ROOT / "configs/emulator/pme1r.yaml"
+    ).plant.rigid_parameters() == pytest.approx(PAPER_RIGID, rel=1e-12)
+    assert PME1RParams().with_rigid(30.0, -2.0, 0.3).rigid_parameters() == pytest.approx(
+        (30.0, -2.0, 0.3), rel=1e-12
+    )
     assert 3.5 < PME1RParams().resonance_hz < 4.5
 
 
@@ -59,8 +63,12 @@ def test_compliant_link_shows_its_resonance() -> None:
     frequencies = np.fft.rfftfreq(len(residual), DT)
     peak = frequencies[1 + np.argmax(spectrum[1:])]
     assert peak == pytest.approx(params.resonance_hz, rel=0.15)
-    stiff_t, stiff_v = _step_response(PME1RParams(link_stiffness=5000.0, link_damping=2.0), 4.0, 4.0)
-    assert np.ptp(residual[10:]) > 10 * np.ptp((stiff_v - _rigid_velocity(*params.rigid_parameters(), 4.0, stiff_t))[10:])
+    stiff_t, stiff_v = _step_response(
+        PME1RParams(link_stiffness=5000.0, link_damping=2.0), 4.0, 4.0
+    )
+    assert np.ptp(residual[10:]) > 10 * np.ptp(
+        (stiff_v - _rigid_velocity(*params.rigid_parameters(), 4.0, stiff_t))[10:]
+    )
 
 
 def test_amplifier_clamps_the_voltage() -> None:
@@ -83,7 +91,9 @@ def test_encoder_quantisation_and_velocity_noise_have_the_configured_size() -> N
         position_errors.append(position - physics.state.motor_position)
         velocity_errors.append(velocity - physics.state.motor_velocity)
     assert max(abs(e) for e in position_errors) <= resolution / 2 + 1e-12
-    assert np.std(position_errors) == pytest.approx(resolution / math.sqrt(12), rel=0.1)  # uniform quantisation
+    assert np.std(position_errors) == pytest.approx(
+        resolution / math.sqrt(12), rel=0.1
+    )  # uniform quantisation
     assert np.std(velocity_errors) == pytest.approx(0.8, rel=0.1)
     again = PME1RPhysics(params, seed=7)
     again.advance(1.5, DT)
@@ -100,15 +110,26 @@ def test_config_errors_name_the_field_and_range() -> None:
     with pytest.raises(ValidationError) as info:
         EmulatorConfig.model_validate({"timing": {"watchdog_timeout": 0}, "plant": {"bogus": 1}})
     line = format_validation_error(info.value, EmulatorConfig, "x.yaml")
-    assert "timing.watchdog_timeout" in line and "0.005" in line and "plant.bogus: unknown key" in line
+    assert (
+        "timing.watchdog_timeout" in line and "0.005" in line and "plant.bogus: unknown key" in line
+    )
 
 
 def test_pieso_sim_with_a_bad_config_prints_one_line_and_fails(tmp_path: Path) -> None:
     bad = tmp_path / "bad.yaml"
     bad.write_text("plant:\n  gear_ratio: 0.5\n")
-    result = subprocess.run([sys.executable, "-m", "sim", "--config", str(bad)], capture_output=True, text=True, timeout=60)
+    result = subprocess.run(
+        [sys.executable, "-m", "sim", "--config", str(bad)],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
     assert result.returncode == 2
-    assert result.stderr.count("\n") == 1 and "plant.gear_ratio" in result.stderr and "Traceback" not in result.stderr
+    assert (
+        result.stderr.count("\n") == 1
+        and "plant.gear_ratio" in result.stderr
+        and "Traceback" not in result.stderr
+    )
 
 
 # --- the emulator without real time (deterministic) ------------------------------------------------
@@ -129,24 +150,47 @@ def test_watchdog_zeroes_the_input_exactly_at_its_timeout_in_simulated_time() ->
         assert stats.watchdog_trips == 1 and stats.faults == PME1RFault.WATCHDOG_EXPIRED
         assert stats.watchdog_tripped_at - stats.last_command_at == pytest.approx(0.1, abs=1e-9)
         assert stats.applied_input == 0.0 and not stats.enabled
-        heartbeats = [codec.decode(f)[1] for f in drain(host) if f.arbitration_id == codec.frame_id("PME1R_Heartbeat")]
-        assert heartbeats[-1]["Faults"] == PME1RFault.WATCHDOG_EXPIRED and heartbeats[-1]["AppliedVoltage"] == 0.0
+        heartbeats = [
+            codec.decode(f)[1]
+            for f in drain(host)
+            if f.arbitration_id == codec.frame_id("PME1R_Heartbeat")
+        ]
+        assert (
+            heartbeats[-1]["Faults"] == PME1RFault.WATCHDOG_EXPIRED
+            and heartbeats[-1]["AppliedVoltage"] == 0.0
+        )
 
 
 def test_invalid_commands_are_counted_flagged_and_never_reach_the_motor() -> None:
     channel = unique_channel()
     codec = PME1RCodec(1)
-    raw = lambda voltage: can.Message(arbitration_id=0x201, is_extended_id=False, data=struct.pack("<fB", voltage, 1))  # noqa: E731
+    raw = lambda voltage: can.Message(
+        arbitration_id=0x201, is_extended_id=False, data=struct.pack("<fB", voltage, 1)
+    )  # noqa: E731
     with emulator_on(channel, realtime=False) as emulator, sniffer(channel) as host:
         _send(host, [codec.request(PME1RRequest.ENABLE), raw(math.nan)])
         emulator.advance_to(0.05)
-        assert emulator.stats.faults & PME1RFault.COMMAND_INVALID and emulator.stats.applied_input == 0.0
+        assert (
+            emulator.stats.faults & PME1RFault.COMMAND_INVALID
+            and emulator.stats.applied_input == 0.0
+        )
         _send(host, [raw(math.inf), raw(-12.0), raw(3.0)])  # 3 V ignored: the drive is faulted
         emulator.advance_to(0.2)
         stats = emulator.stats
-        assert (stats.commands_received, stats.commands_flagged, stats.commands_ignored) == (4, 3, 1)
+        assert (stats.commands_received, stats.commands_flagged, stats.commands_ignored) == (
+            4,
+            3,
+            1,
+        )
         assert emulator.physics.state.motor_torque == pytest.approx(0.0)
-        _send(host, [codec.request(PME1RRequest.CLEAR_FAULTS), codec.request(PME1RRequest.ENABLE), raw(3.0)])
+        _send(
+            host,
+            [
+                codec.request(PME1RRequest.CLEAR_FAULTS),
+                codec.request(PME1RRequest.ENABLE),
+                raw(3.0),
+            ],
+        )
         emulator.advance_to(0.25)
         assert emulator.stats.enabled and emulator.stats.applied_input == 3.0
 
@@ -155,14 +199,28 @@ def test_fault_knobs_drop_duplicate_and_corrupt_frames_reproducibly() -> None:
     counts = []
     for _ in range(2):
         channel = unique_channel()
-        faults = {"loss_probability": 0.2, "loss_burst": 3, "duplicate_probability": 0.1, "corrupt_probability": 0.05, "seed": 4}
-        with emulator_on(channel, realtime=False, faults=faults) as emulator, sniffer(channel) as host:
+        faults = {
+            "loss_probability": 0.2,
+            "loss_burst": 3,
+            "duplicate_probability": 0.1,
+            "corrupt_probability": 0.05,
+            "seed": 4,
+        }
+        with (
+            emulator_on(channel, realtime=False, faults=faults) as emulator,
+            sniffer(channel) as host,
+        ):
             emulator.advance_to(5.0)
             frames = drain(host)
             counts.append((len(frames), emulator.stats.fault_counts))
     assert counts[0] == counts[1]
     fault_counts = counts[0][1]
-    assert fault_counts.dropped > 0 and fault_counts.dropped % 1 == 0 and fault_counts.duplicated > 0 and fault_counts.corrupted > 0
+    assert (
+        fault_counts.dropped > 0
+        and fault_counts.dropped % 1 == 0
+        and fault_counts.duplicated > 0
+        and fault_counts.corrupted > 0
+    )
 
 
 def test_control_frame_changes_knobs_at_run_time() -> None:
@@ -174,7 +232,9 @@ def test_control_frame_changes_knobs_at_run_time() -> None:
         emulator.advance_to(0.45)
         assert not [f for f in drain(host) if not f.is_extended_id]
         emulator.advance_to(1.0)
-        assert len([f for f in drain(host) if f.arbitration_id == 0x181]) == pytest.approx(50, abs=2)
+        assert len([f for f in drain(host) if f.arbitration_id == 0x181]) == pytest.approx(
+            50, abs=2
+        )
         host.send(control.control("drive_fault", 1.0, target=1))
         emulator.advance_to(1.2)
         assert emulator.stats.faults & PME1RFault.AMPLIFIER_FAULT
@@ -210,7 +270,15 @@ def test_a_stopped_emulator_first_handles_the_frames_already_queued() -> None:
     channel = unique_channel()
     codec = PME1RCodec(1)
     with sniffer(channel) as host, emulator_on(channel, realtime=False) as emulator:
-        _send(host, [codec.request(PME1RRequest.ENABLE), codec.command(1.5, 0), codec.command(0.0, 1), codec.request(PME1RRequest.DISABLE)])
+        _send(
+            host,
+            [
+                codec.request(PME1RRequest.ENABLE),
+                codec.command(1.5, 0),
+                codec.command(0.0, 1),
+                codec.request(PME1RRequest.DISABLE),
+            ],
+        )
         emulator.stop()
         emulator.start()
         emulator.join(2.0)
@@ -226,22 +294,38 @@ def test_real_time_watchdog_zeroes_the_input_when_commands_stop() -> None:
         host.send(codec.request(PME1RRequest.ENABLE))
         for sequence in range(20):  # 200 ms of commands at 100 Hz, then silence
             host.send(codec.command(5.0, sequence))
-            wait_until(lambda: emulator.stats.commands_received > sequence, 30.0, what="the command")
+            wait_until(
+                lambda: emulator.stats.commands_received > sequence, 30.0, what="the command"
+            )
             time.sleep(0.01)  # the host's tick period, not synchronisation
         stopped_at = emulator.stats.last_command_at
-        wait_until(lambda: emulator.stats.watchdog_trips, 30.0, what="the watchdog")  # the emulator's thread
+        wait_until(
+            lambda: emulator.stats.watchdog_trips, 30.0, what="the watchdog"
+        )  # the emulator's thread
         # times the trip on its own clock (below); waiting for the thread to get to it is not the subject
         stats = emulator.stats
         assert stats.applied_input == 0.0 and stats.faults == PME1RFault.WATCHDOG_EXPIRED
         reaction = stats.watchdog_tripped_at - stopped_at
-        assert 0.1 - 1e-6 <= reaction < 0.1 + 0.1  # documented timeout 0.1 s, plus this machine's wake-up latency
+        assert (
+            0.1 - 1e-6 <= reaction < 0.1 + 0.1
+        )  # documented timeout 0.1 s, plus this machine's wake-up latency
         drain(host)  # heartbeats from before the trip
         heartbeat = wait_until(
-            lambda: next((codec.decode(f)[1] for f in drain(host) if f.arbitration_id == codec.frame_id("PME1R_Heartbeat")), None),
+            lambda: next(
+                (
+                    codec.decode(f)[1]
+                    for f in drain(host)
+                    if f.arbitration_id == codec.frame_id("PME1R_Heartbeat")
+                ),
+                None,
+            ),
             30.0,
             what="a heartbeat after the trip",
         )
-        assert heartbeat["AppliedVoltage"] == 0.0 and heartbeat["Faults"] == PME1RFault.WATCHDOG_EXPIRED
+        assert (
+            heartbeat["AppliedVoltage"] == 0.0
+            and heartbeat["Faults"] == PME1RFault.WATCHDOG_EXPIRED
+        )
 
 
 def test_a_5_ms_physics_substep_tracks_the_shipped_0_5_ms() -> None:

@@ -12,7 +12,9 @@ from pieso_hil.core.formula import FormulaError, compile_scalar, compile_vector,
 
 
 def test_paper_regressors_and_inputs_evaluate() -> None:
-    psi = compile_vector(["sin(t)**2", "cos(3*t)", "1", "x2", "u", "2*sin(t) + 2*sin(3*t)"], 2, "psi")
+    psi = compile_vector(
+        ["sin(t)**2", "cos(3*t)", "1", "x2", "u", "2*sin(t) + 2*sin(3*t)"], 2, "psi"
+    )
     t, x, u = 0.7, (0.1, -2.5), 1.5
     assert psi(t, x, u) == pytest.approx(
         (math.sin(t) ** 2, math.cos(3 * t), 1.0, -2.5, 1.5, 2 * math.sin(t) + 2 * math.sin(3 * t))

@@ -32,8 +32,11 @@ def _imports() -> dict[str, set[str]]:
         found: set[str] = set()
         tree = ast.parse(path.read_text(encoding="utf-8"))
         typing_only = {  # ``if TYPE_CHECKING:`` imports are for annotations, never run
-            id(inner) for node in ast.walk(tree)
-            if isinstance(node, ast.If) and isinstance(node.test, ast.Name) and node.test.id == "TYPE_CHECKING"
+            id(inner)
+            for node in ast.walk(tree)
+            if isinstance(node, ast.If)
+            and isinstance(node.test, ast.Name)
+            and node.test.id == "TYPE_CHECKING"
             for inner in ast.walk(node)
         }
         for node in ast.walk(tree):
@@ -51,15 +54,21 @@ def _imports() -> dict[str, set[str]]:
 
 def test_no_module_imports_another_in_a_circle() -> None:
     graph = _imports()
-    package_inits = {name for name in graph if (REPO / name.replace(".", "/") / "__init__.py").exists()}
+    package_inits = {
+        name for name in graph if (REPO / name.replace(".", "/") / "__init__.py").exists()
+    }
     state: dict[str, int] = {}
     cycles: list[list[str]] = []
 
     def visit(name: str, stack: list[str]) -> None:
         state[name] = 1
-        for child in sorted(graph[name] - package_inits):  # a package's __init__ is not a module's job
+        for child in sorted(
+            graph[name] - package_inits
+        ):  # a package's __init__ is not a module's job
             if state.get(child) == 1:
-                cycles.append(stack[stack.index(child) :] + [child] if child in stack else [name, child])
+                cycles.append(
+                    stack[stack.index(child) :] + [child] if child in stack else [name, child]
+                )
             elif child not in state:
                 visit(child, [*stack, child])
         state[name] = 2
@@ -74,10 +83,21 @@ def test_the_core_imports_no_io_and_nothing_of_the_emulator() -> None:
     graph = _imports()
     core = {name for name in graph if name.startswith("pieso_hil.core")}
     reached = {target for name in core for target in graph[name]}
-    assert not {t for t in reached if t.startswith(("sim", "drivers", "pieso_hil.runtime", "pieso_hil.sinks"))}
+    assert not {
+        t
+        for t in reached
+        if t.startswith(("sim", "drivers", "pieso_hil.runtime", "pieso_hil.sinks"))
+    }
     loaded = subprocess.run(
-        [sys.executable, "-c", "import sys, pieso_hil.core.pipeline; print(sorted(m for m in sys.modules if m.split('.')[0] in ('sim', 'drivers', 'can', 'zenoh', 'rerun')))"],
-        capture_output=True, text=True, check=True, cwd=REPO,
+        [
+            sys.executable,
+            "-c",
+            "import sys, pieso_hil.core.pipeline; print(sorted(m for m in sys.modules if m.split('.')[0] in ('sim', 'drivers', 'can', 'zenoh', 'rerun')))",
+        ],
+        capture_output=True,
+        text=True,
+        check=True,
+        cwd=REPO,
     )
     assert loaded.stdout.strip() == "[]"
 
@@ -86,15 +106,25 @@ def test_the_core_imports_no_io_and_nothing_of_the_emulator() -> None:
     ("terms", "theta", "linear", "rtol"),
     [
         (["u", "x2", "1"], [100.0, -1.8, -5.0], True, 1e-8),
-        (["u", "x2", "1", "tanh(x2/0.02)"], [100.0, -1.8, -5.0, -3.0], False, 1e-3),  # sharp near v = 0
+        (
+            ["u", "x2", "1", "tanh(x2/0.02)"],
+            [100.0, -1.8, -5.0, -3.0],
+            False,
+            1e-3,
+        ),  # sharp near v = 0
         (["u", "sin(t)"], [2.0, 1.0], False, 1e-7),
     ],
 )
-def test_the_cores_identified_model_matches_a_fine_runge_kutta_reference(terms: list[str], theta: list[float], linear: bool, rtol: float) -> None:
+def test_the_cores_identified_model_matches_a_fine_runge_kutta_reference(
+    terms: list[str], theta: list[float], linear: bool, rtol: float
+) -> None:
     """Exact (matrix exponential) where psi is affine, RK4 on 1 ms substeps otherwise; the
     reference is the emulator's own RK4 plant on 0.1 ms substeps."""
     psi = compile_vector(terms, 2, "observer.regressor")
-    model, reference = IdentifiedModel(psi, 2, 0.0, theta), RegressorPlant(2, 0.0, theta, psi, max_step=1e-4)
+    model, reference = (
+        IdentifiedModel(psi, 2, 0.0, theta),
+        RegressorPlant(2, 0.0, theta, psi, max_step=1e-4),
+    )
     assert model.linear is linear
     inputs = np.random.default_rng(7).uniform(-1.0, 1.0, 300)
     x = y = np.array([0.1, -0.2])

@@ -34,10 +34,14 @@ def _rigid_run(seconds: float, friction: float = 0.0, seed: int = 0) -> tuple[np
     return u, x1, x2, a + rng.normal(0.0, 1.0, n)  # the observer's estimate is noisy
 
 
-def _check(u: np.ndarray, x1: np.ndarray, x2: np.ndarray, a: np.ndarray, exclude: tuple[str, ...] = ()):
+def _check(
+    u: np.ndarray, x1: np.ndarray, x2: np.ndarray, a: np.ndarray, exclude: tuple[str, ...] = ()
+):
     psi = np.column_stack([u, x2, np.ones_like(u)])
     explained = psi @ np.array([B, D, Q])
-    return check_model(psi, x1, x2, a, DT, float(np.sqrt(np.mean(explained**2))), ModelCheckSettings(), exclude)
+    return check_model(
+        psi, x1, x2, a, DT, float(np.sqrt(np.mean(explained**2))), ModelCheckSettings(), exclude
+    )
 
 
 @pytest.mark.parametrize("seed", [0, 1, 2])
@@ -52,7 +56,9 @@ def test_missing_coulomb_friction_is_reported_with_its_share_and_config_line() -
     finding = check.findings[0]
     assert finding.term == "sign(x2)" and finding.share > 0.05 and finding.p_value < 1e-3
     assert finding.coefficient[0] == pytest.approx(-0.05 * B * 0.5, rel=0.2)  # the level, rad/s^2
-    assert "friction" in finding.config_line and finding.as_dict()["share_percent"] == pytest.approx(100 * finding.share, abs=0.01)
+    assert "friction" in finding.config_line and finding.as_dict()[
+        "share_percent"
+    ] == pytest.approx(100 * finding.share, abs=0.01)
 
 
 def test_a_resonance_is_reported_with_its_frequency() -> None:
@@ -64,7 +70,10 @@ def test_a_resonance_is_reported_with_its_frequency() -> None:
 
 
 def test_terms_the_model_has_are_not_tested_and_short_windows_are_not_judged() -> None:
-    assert excluded_terms(["u", "x2", "1", "-tanh(x2/0.05)", "sin(x1)"]) == ("sign(x2)", "sin/cos(x1)")
+    assert excluded_terms(["u", "x2", "1", "-tanh(x2/0.05)", "sin(x1)"]) == (
+        "sign(x2)",
+        "sin/cos(x1)",
+    )
     run = _rigid_run(60.0, friction=1.0)
     assert "sign(x2)" not in _check(*run, exclude=("sign(x2)",)).tested
     assert _check(*(values[:100] for values in run)).verdict == "not enough data"
@@ -105,10 +114,18 @@ def test_friction_option_names_its_parameters_and_holds_them_near_zero_velocity(
     for k in range(1, 200):  # at rest: |x_hat2| inside the deadband, f_c must not move
         pipeline.on_sample(k * DT, 0.0, 0.0, DT)
     assert observer.theta_hat[-1] == 0.0 and observer.adaptation_gate.held_steps > 0
-    document = identified_document(config, pipeline.identification, observer.regressor, validation=False)
+    document = identified_document(
+        config, pipeline.identification, observer.regressor, validation=False
+    )
     assert document["model"].endswith("f_c -tanh(x2/0.05)")
-    assert document["friction"]["levels_rad_s2"] == {"f_c": 0.0} and "breakaway_input" in document["friction"]
-    assert document["model_check"]["verdict"] == "not enough data" and document["verdict"] == document["convergence"]["verdict"]
+    assert (
+        document["friction"]["levels_rad_s2"] == {"f_c": 0.0}
+        and "breakaway_input" in document["friction"]
+    )
+    assert (
+        document["model_check"]["verdict"] == "not enough data"
+        and document["verdict"] == document["convergence"]["verdict"]
+    )
     assert summary_lines(document)[0].startswith("  breakaway input: f_c")
 
 
@@ -126,7 +143,11 @@ def test_auto_input_delay_runs_parallel_observers_and_keeps_the_best_within_a_ti
     and the pipeline then pairs samples with the command sent that many ticks before the newest."""
     config = load_config(CONFIGS / "pme1r_demo.yaml", RunConfig)
     document = config.model_dump(mode="json")
-    document["observer"] |= {"input_delay_ticks": "auto", "input_delay_max_ticks": 5, "input_delay_decide_s": 12.0}
+    document["observer"] |= {
+        "input_delay_ticks": "auto",
+        "input_delay_max_ticks": 5,
+        "input_delay_decide_s": 12.0,
+    }
     auto = RunConfig.model_validate(document)
     pipeline = build_pipeline(auto)
     search = pipeline.delay_search
@@ -146,7 +167,15 @@ def test_auto_input_delay_runs_parallel_observers_and_keeps_the_best_within_a_ti
         positions.append(position)
         pipeline.observe((k + 1) * DT, positions[-4], velocity, DT)  # 3 ticks late
     assert search.found is not None and abs(search.found - 3) <= 1
-    assert pipeline.input_delay_ticks == search.found and pipeline.identification.observer is search.observers[search.found]
+    assert (
+        pipeline.input_delay_ticks == search.found
+        and pipeline.identification.observer is search.observers[search.found]
+    )
     assert set(search.residuals) == set(range(6))
-    document = identified_document(auto, pipeline.identification, pipeline.identification.observer.regressor, validation=False)
-    assert document["input"]["delay_ticks"] == search.found and document["input"]["delay_search"]["found_ticks"] == search.found
+    document = identified_document(
+        auto, pipeline.identification, pipeline.identification.observer.regressor, validation=False
+    )
+    assert (
+        document["input"]["delay_ticks"] == search.found
+        and document["input"]["delay_search"]["found_ticks"] == search.found
+    )

@@ -30,8 +30,13 @@ def _velocities(physics: PME1RPhysics, u: float, seconds: float) -> np.ndarray:
 
 
 def test_defaults_are_the_exact_plant() -> None:
-    assert NonIdealConfig().exact and type(make_physics(PME1RParams(), NonIdealConfig())) is PME1RPhysics
-    assert type(make_physics(PME1RParams(), NonIdealConfig(delay_ticks=2))) is PME1RPhysics  # a delay is not physics
+    assert (
+        NonIdealConfig().exact
+        and type(make_physics(PME1RParams(), NonIdealConfig())) is PME1RPhysics
+    )
+    assert (
+        type(make_physics(PME1RParams(), NonIdealConfig(delay_ticks=2))) is PME1RPhysics
+    )  # a delay is not physics
     assert EmulatorConfig().nonideal.exact
 
 
@@ -45,11 +50,15 @@ def test_coulomb_friction_lowers_the_steady_velocity_by_its_level() -> None:
 
 
 def test_asymmetric_friction_and_stribeck_breakaway() -> None:
-    nonideal = NonIdealConfig(coulomb_nm=1e-3, coulomb_negative_nm=2e-3, breakaway_nm=3e-3, stribeck_velocity=0.5)
+    nonideal = NonIdealConfig(
+        coulomb_nm=1e-3, coulomb_negative_nm=2e-3, breakaway_nm=3e-3, stribeck_velocity=0.5
+    )
     physics = NonIdealPhysics(STIFF, nonideal)
     assert physics.friction_torque(10.0) == pytest.approx(1e-3, rel=1e-6)
     assert physics.friction_torque(-10.0) == pytest.approx(-2e-3, rel=1e-6)
-    assert physics.friction_torque(0.1) == pytest.approx(3e-3 - 2e-3 * (1 - math.exp(-0.04)), rel=1e-3)
+    assert physics.friction_torque(0.1) == pytest.approx(
+        3e-3 - 2e-3 * (1 - math.exp(-0.04)), rel=1e-3
+    )
     assert nonideal.friction_level(1e-3) == pytest.approx((1.0, 2.0))
     # a voltage below the breakaway holds the motor at rest; above it, it moves
     threshold = 3e-3 / STIFF.torque_per_volt - STIFF.amplifier_offset  # V
@@ -83,7 +92,9 @@ def test_backlash_decouples_the_load_inside_the_gap() -> None:
 
 def test_saturation_clips_voltage_and_torque() -> None:
     volts = NonIdealPhysics(STIFF, NonIdealConfig(voltage_saturation=2.0))
-    assert volts.motor_torque_from_voltage(5.0) == pytest.approx(STIFF.torque_per_volt * (2.0 + STIFF.amplifier_offset))
+    assert volts.motor_torque_from_voltage(5.0) == pytest.approx(
+        STIFF.torque_per_volt * (2.0 + STIFF.amplifier_offset)
+    )
     torque = NonIdealPhysics(STIFF, NonIdealConfig(torque_saturation=0.01))
     assert torque.motor_torque_from_voltage(5.0) == pytest.approx(0.01)
     torque.advance_torque(0.2, DT)
@@ -102,16 +113,21 @@ def test_emulator_feedback_arrives_delay_ticks_late() -> None:
     def positions(delay_ticks: int) -> list[float]:
         channel = unique_channel()
         plant = {"velocity_noise": 0.0}
-        with emulator_on(channel, realtime=False, plant=plant, nonideal={"delay_ticks": delay_ticks}) as emulator, sniffer(
-            channel
-        ) as host:
+        with (
+            emulator_on(
+                channel, realtime=False, plant=plant, nonideal={"delay_ticks": delay_ticks}
+            ) as emulator,
+            sniffer(channel) as host,
+        ):
             host.send(codec.request(PME1RRequest.ENABLE))
             host.send(codec.command(2.0, 0))
             for k in range(1, 30):
                 emulator.advance_to(k * 0.01)
                 host.send(codec.command(2.0, k % 256))
             feedback = codec.frame_id("PME1R_Feedback")
-            return [codec.decode(f)[1]["Position"] for f in drain(host) if f.arbitration_id == feedback]
+            return [
+                codec.decode(f)[1]["Position"] for f in drain(host) if f.arbitration_id == feedback
+            ]
 
     direct, late = positions(0), positions(2)
     assert len(direct) == len(late) >= 25
@@ -122,7 +138,11 @@ def test_nonideal_config_errors_name_the_field_and_range(tmp_path: Path) -> None
     with pytest.raises(ValidationError) as info:
         EmulatorConfig.model_validate({"nonideal": {"delay_ticks": 50, "coggin_nm": 1}})
     line = format_validation_error(info.value, EmulatorConfig, "x.yaml")
-    assert "nonideal.delay_ticks" in line and "20" in line and "nonideal.coggin_nm: unknown key" in line
+    assert (
+        "nonideal.delay_ticks" in line
+        and "20" in line
+        and "nonideal.coggin_nm: unknown key" in line
+    )
     with pytest.raises(ValidationError, match="breakaway_nm"):
         NonIdealConfig(coulomb_nm=2e-3, breakaway_nm=1e-3)
 

@@ -14,7 +14,12 @@ from sim.plant import RegressorPlant
 
 def _settings(**overrides: object) -> ObserverSettings:
     values: dict[str, object] = dict(
-        order=2, input_gain=1.0, bandwidth=50.0, gamma=(0.5, 0.5, 0.5), lower=(-100.0,) * 3, upper=(100.0,) * 3
+        order=2,
+        input_gain=1.0,
+        bandwidth=50.0,
+        gamma=(0.5, 0.5, 0.5),
+        lower=(-100.0,) * 3,
+        upper=(100.0,) * 3,
     )
     values.update(overrides)
     return ObserverSettings(**values)  # type: ignore[arg-type]
@@ -24,7 +29,9 @@ REGRESSOR = compile_vector(["sin(t)**2", "cos(3*t)", "1"], 2, "psi")
 THETA = (2.0, 3.0, 4.0)
 
 
-def _run(observer: PIESO, seconds: float, dt: float = 0.01, jitter: float = 0.0, seed: int = 1) -> None:
+def _run(
+    observer: PIESO, seconds: float, dt: float = 0.01, jitter: float = 0.0, seed: int = 1
+) -> None:
     plant = RegressorPlant(2, 1.0, THETA, REGRESSOR)
     rng = np.random.default_rng(seed)
     x, t = np.array([1.0, 1.0]), 0.0
@@ -62,7 +69,16 @@ def test_freeze_and_resume() -> None:
     assert not np.array_equal(observer.theta_hat, held)
 
 
-@pytest.mark.parametrize(("y", "u", "dt"), [(0.0, 0.0, 0.0), (0.0, 0.0, -0.01), (math.nan, 0.0, 0.01), (0.0, math.inf, 0.01), (0.0, 0.0, math.nan)])
+@pytest.mark.parametrize(
+    ("y", "u", "dt"),
+    [
+        (0.0, 0.0, 0.0),
+        (0.0, 0.0, -0.01),
+        (math.nan, 0.0, 0.01),
+        (0.0, math.inf, 0.01),
+        (0.0, 0.0, math.nan),
+    ],
+)
 def test_bad_samples_are_refused_and_change_nothing(y: float, u: float, dt: float) -> None:
     observer = PIESO(_settings(), REGRESSOR)
     _run(observer, 0.3)
@@ -76,7 +92,10 @@ def test_bad_samples_are_refused_and_change_nothing(y: float, u: float, dt: floa
 def test_jittered_sampling_identifies_as_well_as_regular() -> None:
     """Each sample brings its own dt: late and early ticks are modelled, not assumed away."""
     # the hold-off keeps the start's peaking out of theta_hat, so both runs converge alike
-    regular, jittered = PIESO(_settings(hold_off_s=0.2), REGRESSOR), PIESO(_settings(hold_off_s=0.2), REGRESSOR)
+    regular, jittered = (
+        PIESO(_settings(hold_off_s=0.2), REGRESSOR),
+        PIESO(_settings(hold_off_s=0.2), REGRESSOR),
+    )
     _run(regular, 40.0)
     _run(jittered, 40.0, jitter=0.6)
     for observer in (regular, jittered):
@@ -86,7 +105,9 @@ def test_jittered_sampling_identifies_as_well_as_regular() -> None:
 
 
 def test_projection_bounds_hold_in_the_observer() -> None:
-    observer = PIESO(_settings(lower=(0.0, 0.0, 0.0), upper=(1.0, 1.0, 1.0), gamma=(50.0, 50.0, 50.0)), REGRESSOR)
+    observer = PIESO(
+        _settings(lower=(0.0, 0.0, 0.0), upper=(1.0, 1.0, 1.0), gamma=(50.0, 50.0, 50.0)), REGRESSOR
+    )
     _run(observer, 3.0)
     assert np.all(observer.theta_hat >= 0.0) and np.all(observer.theta_hat <= 1.0)
 
@@ -113,7 +134,9 @@ def test_initial_state_shapes() -> None:
         PIESO(_settings(), REGRESSOR, theta0=[0.0])
 
 
-def _identified_then_gap(gap_s: float, max_interval_s: float | None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def _identified_then_gap(
+    gap_s: float, max_interval_s: float | None
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The demo's pipeline on the PME1R physics for 60 s, then no sample for ``gap_s`` s (the drive
     holds its input), then 2 s more: theta_hat before, right after and 2 s after the gap."""
     from pieso_hil.config import RunConfig, load_config
@@ -121,7 +144,9 @@ def _identified_then_gap(gap_s: float, max_interval_s: float | None) -> tuple[np
     from sim.pme1r import PME1RPhysics
 
     config = load_config("configs/pme1r_demo.yaml", RunConfig)
-    config = config.model_copy(update={"observer": config.observer.model_copy(update={"max_interval_s": max_interval_s})})
+    config = config.model_copy(
+        update={"observer": config.observer.model_copy(update={"max_interval_s": max_interval_s})}
+    )
     pipeline = build_pipeline(config)
     observer = pipeline.identification.observer
     physics, t, dt = PME1RPhysics(seed=1), 0.0, 0.01

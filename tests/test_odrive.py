@@ -38,7 +38,11 @@ def _run_config(channel: str = "unused", **drive: object) -> RunConfig:
 # --- frames and firmware -----------------------------------------------------------------------
 def test_a_heartbeat_with_other_bits_in_byte_6_decodes_on_0_6() -> None:
     """Trajectory_Done_Flag is bit 48 alone: the rest of byte 6 (and byte 7) is not ours to refuse."""
-    frame = can.Message(arbitration_id=NODE_ID << 5 | 1, is_extended_id=False, data=struct.pack("<IBBBB", 0, 8, 0, 0xFF, 0xA5))
+    frame = can.Message(
+        arbitration_id=NODE_ID << 5 | 1,
+        is_extended_id=False,
+        data=struct.pack("<IBBBB", 0, 8, 0, 0xFF, 0xA5),
+    )
     name, signals = ODriveCodec(NODE_ID).decode(frame)
     assert (name, signals["Axis_State"], signals["Trajectory_Done_Flag"]) == ("Heartbeat", 8, 1)
 
@@ -50,15 +54,23 @@ def test_what_a_0_5_heartbeat_decodes_to() -> None:
     frame = can.Message(arbitration_id=NODE_ID << 5 | 1, is_extended_id=False, data=data)
     _, on_05 = ODriveCodec(NODE_ID, "0.5").decode(frame)
     assert on_05 == {
-        "Axis_Error": 0x200, "Axis_State": 1, "Motor_Error_Flag": 0, "Encoder_Error_Flag": 0,
-        "Controller_Error_Flag": 1, "Trajectory_Done_Flag": 1,
+        "Axis_Error": 0x200,
+        "Axis_State": 1,
+        "Motor_Error_Flag": 0,
+        "Encoder_Error_Flag": 0,
+        "Controller_Error_Flag": 1,
+        "Trajectory_Done_Flag": 1,
     }
     _, on_06 = ODriveCodec(NODE_ID, "0.6").decode(frame)
-    assert on_06["Procedure_Result"] == 0 and on_06["Trajectory_Done_Flag"] == 0  # 0.6's reading: wrong names
+    assert (
+        on_06["Procedure_Result"] == 0 and on_06["Trajectory_Done_Flag"] == 0
+    )  # 0.6's reading: wrong names
 
 
 @pytest.mark.parametrize(("firmware", "version"), [("0.6", (0, 6, 10)), ("0.5", None)])
-def test_the_firmware_is_detected_at_configure(firmware: str, version: tuple[int, int, int] | None) -> None:
+def test_the_firmware_is_detected_at_configure(
+    firmware: str, version: tuple[int, int, int] | None
+) -> None:
     channel = unique_channel("fw")
     with emulator_on(channel, protocol="odrive", node_id=NODE_ID, odrive={"firmware": firmware}):
         drive = ODriveDrive(_bus(channel), node_id=NODE_ID, input_limit=0.2, firmware="auto")
@@ -69,7 +81,13 @@ def test_the_firmware_is_detected_at_configure(firmware: str, version: tuple[int
                 assert drive.version is None
             else:
                 assert drive.version is not None
-                assert tuple(int(drive.version[f"Fw_Version_{k}"]) for k in ("Major", "Minor", "Revision")) == version
+                assert (
+                    tuple(
+                        int(drive.version[f"Fw_Version_{k}"])
+                        for k in ("Major", "Minor", "Revision")
+                    )
+                    == version
+                )
             drive.activate()  # enables with that firmware's frames (0.5: a 0-byte Clear_Errors, its heartbeat)
             assert drive.state is Lifecycle.ACTIVE
         finally:
@@ -77,8 +95,16 @@ def test_the_firmware_is_detected_at_configure(firmware: str, version: tuple[int
 
 
 def test_configure_with_no_odrive_on_the_bus_is_one_line() -> None:
-    drive = ODriveDrive(_bus(unique_channel("none")), node_id=NODE_ID, input_limit=0.2, firmware="auto", activate_timeout=0.3)
-    with pytest.raises(DriveError, match=r"^configure: no ODrive on node 3 answered within 0.3 s") as error:
+    drive = ODriveDrive(
+        _bus(unique_channel("none")),
+        node_id=NODE_ID,
+        input_limit=0.2,
+        firmware="auto",
+        activate_timeout=0.3,
+    )
+    with pytest.raises(
+        DriveError, match=r"^configure: no ODrive on node 3 answered within 0.3 s"
+    ) as error:
         drive.configure()
     assert "\n" not in str(error.value) and drive.state is Lifecycle.CLOSED
 
@@ -110,27 +136,43 @@ def test_the_torque_mode_velocity_limiter_clips_as_odrive_does() -> None:
 def test_the_overspeed_error_on_0_5_at_1_2_vel_limit() -> None:
     """Limiter off, overspeed error on (0.5): beyond 1.2 x 2 turn/s (15.08 rad/s) the drive latches
     CONTROLLER_FAILED (controller error OVERSPEED), flags the controller and goes IDLE."""
-    run = simulated_run(3.0, firmware="0.5", constant=True, amplitude=0.05, enable_torque_mode_vel_limit=False,
-                        plant={"velocity_noise": 0.0})
+    run = simulated_run(
+        3.0,
+        firmware="0.5",
+        constant=True,
+        amplitude=0.05,
+        enable_torque_mode_vel_limit=False,
+        plant={"velocity_noise": 0.0},
+    )
     codec = ODriveCodec(NODE_ID, "0.5")
     heartbeats = [codec.decode(f)[1] for f in run.frames if codec.name_of(f) == "Heartbeat"]
     faulted = [h for h in heartbeats if h["Axis_Error"]]
     assert faulted and faulted[0]["Axis_Error"] == ODriveAxisError05.CONTROLLER_FAILED
     assert faulted[0]["Controller_Error_Flag"] == 1 and faulted[0]["Axis_State"] == 1
-    estimates = [codec.decode(f)[1]["Vel_Estimate"] * TWO_PI for f in run.frames if codec.name_of(f) == "Get_Encoder_Estimates"]
+    estimates = [
+        codec.decode(f)[1]["Vel_Estimate"] * TWO_PI
+        for f in run.frames
+        if codec.name_of(f) == "Get_Encoder_Estimates"
+    ]
     assert max(estimates) == pytest.approx(1.2 * 2.0 * TWO_PI, abs=0.3)  # it stops there
 
 
 def test_the_run_config_sets_the_limits_or_refuses(cli, tmp_path: Path) -> None:
-    drive = ODriveDrive(bus=None, bus_config=_bus("x"), input_limit=0.5)  # no limits: Set_Limits not sent
+    drive = ODriveDrive(
+        bus=None, bus_config=_bus("x"), input_limit=0.5
+    )  # no limits: Set_Limits not sent
     assert drive.velocity_limit is None
     from pieso_hil.runtime.service import drive_for
 
     configured = drive_for(_run_config())
     config = _run_config()
-    expected_vel = config.safety.max_velocity + config.safety.max_command / config.drive.vel_gain * TWO_PI
+    expected_vel = (
+        config.safety.max_velocity + config.safety.max_command / config.drive.vel_gain * TWO_PI
+    )
     assert configured.velocity_limit == pytest.approx(expected_vel)
-    assert configured.current_limit == pytest.approx(config.drive.input_limit / config.drive.torque_constant)
+    assert configured.current_limit == pytest.approx(
+        config.drive.input_limit / config.drive.torque_constant
+    )
     document = yaml.safe_load((CONFIGS / "odrive_can0.yaml").read_text())
     del document["drive"]["torque_constant"]
     (tmp_path / "run.yaml").write_text(yaml.safe_dump(document))
@@ -171,10 +213,16 @@ def test_clear_faults_clears_a_latched_watchdog_error() -> None:
         assert emulator.stats.faults
         bus = can.Bus(interface="virtual", channel=channel)
         try:
-            result = clear_drive_faults(_run_config(channel, firmware="auto"), timeout_s=2.0, bus=bus)
+            result = clear_drive_faults(
+                _run_config(channel, firmware="auto"), timeout_s=2.0, bus=bus
+            )
         finally:
             bus.shutdown()
-        assert result.before == ODriveError.WATCHDOG_TIMER_EXPIRED and result.after == 0 and result.cleared
+        assert (
+            result.before == ODriveError.WATCHDOG_TIMER_EXPIRED
+            and result.after == 0
+            and result.cleared
+        )
         assert result.described_before == "0x1000000 (WATCHDOG_TIMER_EXPIRED)"
         assert emulator.stats.faults == 0 and not emulator.stats.enabled
 

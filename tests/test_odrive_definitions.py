@@ -41,15 +41,40 @@ def test_every_message_has_odrives_id_length_and_signal_layout(firmware: str) ->
         codec = ODriveCodec(node_id, firmware)
         for message in codec.database.messages:
             theirs = reference_message(firmware, node_id, message.name)
-            assert codec.frame_id(message.name) == theirs.frame_id, (firmware, message.name, node_id)
+            assert codec.frame_id(message.name) == theirs.frame_id, (
+                firmware,
+                message.name,
+                node_id,
+            )
             assert message.length == theirs.length, (firmware, message.name)
-            assert {s.name for s in message.signals} == {s.name for s in theirs.signals}, (firmware, message.name)
+            assert {s.name for s in message.signals} == {s.name for s in theirs.signals}, (
+                firmware,
+                message.name,
+            )
             for signal in message.signals:
                 other = theirs.get_signal_by_name(signal.name)
-                layout = (signal.start, signal.length, signal.byte_order, signal.is_float, signal.scale, signal.offset)
-                assert layout == (other.start, other.length, other.byte_order, other.is_float, other.scale, other.offset)
+                layout = (
+                    signal.start,
+                    signal.length,
+                    signal.byte_order,
+                    signal.is_float,
+                    signal.scale,
+                    signal.offset,
+                )
+                assert layout == (
+                    other.start,
+                    other.length,
+                    other.byte_order,
+                    other.is_float,
+                    other.scale,
+                    other.offset,
+                )
                 if not signal.is_float:
-                    assert signal.is_signed == other.is_signed, (firmware, message.name, signal.name)
+                    assert signal.is_signed == other.is_signed, (
+                        firmware,
+                        message.name,
+                        signal.name,
+                    )
 
 
 def test_the_heartbeats_differ_by_firmware_as_odrives_dbcs_say() -> None:
@@ -70,7 +95,9 @@ def test_every_command_the_driver_sends_is_byte_equal_to_odrives_encoding(firmwa
     for name, frame, signals in rows:
         theirs = reference_encode(firmware, NODE_ID, name, signals)
         assert (frame.arbitration_id, frame.dlc, bytes(frame.data)) == (
-            theirs.arbitration_id, theirs.dlc, bytes(theirs.data)
+            theirs.arbitration_id,
+            theirs.dlc,
+            bytes(theirs.data),
         ), name
     assert "| NO |" not in comparison_table()
 
@@ -81,9 +108,13 @@ def _emulator_frames(firmware: str) -> list[can.Message]:
     emulator, bus = run.emulator, run.emulator.bus
     emulator.set_fault("drive_fault", 1.0)
     now = emulator._now
-    requests = [(now, ODriveCodec(NODE_ID, firmware).request(name)) for name in ("Get_Encoder_Estimates",)]
+    requests = [
+        (now, ODriveCodec(NODE_ID, firmware).request(name)) for name in ("Get_Encoder_Estimates",)
+    ]
     if firmware == "0.6":
-        requests += [(now, ODriveCodec(NODE_ID).request(name)) for name in ("Get_Version", "Get_Torques")]
+        requests += [
+            (now, ODriveCodec(NODE_ID).request(name)) for name in ("Get_Version", "Get_Torques")
+        ]
     emulator.step(now + 0.3, requests)
     return [frame for frame in bus.sent if not frame.is_extended_id]  # type: ignore[attr-defined]
 
@@ -105,27 +136,45 @@ def test_every_frame_the_emulator_sends_is_odrives_frame(firmware: str) -> None:
         names.add(name)
         if name == "Heartbeat":
             faults.add(int(ours["Axis_Error"]))
-    expected = {"Heartbeat", "Get_Encoder_Estimates"} | ({"Get_Torques", "Get_Version"} if firmware == "0.6" else set())
+    expected = {"Heartbeat", "Get_Encoder_Estimates"} | (
+        {"Get_Torques", "Get_Version"} if firmware == "0.6" else set()
+    )
     assert names == expected
     drv_fault = ODriveError.DRV_FAULT if firmware == "0.6" else ODriveAxisError05.MOTOR_FAILED
     assert faults == {0, int(drv_fault)}
 
 
 @pytest.mark.parametrize("firmware", FIRMWARES)
-def test_frames_of_hosts_using_odrives_dbc_or_its_4_byte_example_are_accepted(firmware: str) -> None:
+def test_frames_of_hosts_using_odrives_dbc_or_its_4_byte_example_are_accepted(
+    firmware: str,
+) -> None:
     codec = ODriveCodec(NODE_ID, firmware)
     host = [
-        reference_encode(firmware, NODE_ID, "Set_Controller_Mode", {"Control_Mode": 1, "Input_Mode": 1}),
+        reference_encode(
+            firmware, NODE_ID, "Set_Controller_Mode", {"Control_Mode": 1, "Input_Mode": 1}
+        ),
         reference_encode(firmware, NODE_ID, "Set_Axis_State", {"Axis_Requested_State": 8}),
         reference_encode(firmware, NODE_ID, "Set_Input_Torque", {"Input_Torque": 0.03125}),
         # ODrive's own can_simple example: struct.pack('<I', 8), 4 bytes
-        can.Message(arbitration_id=NODE_ID << 5 | 0x07, is_extended_id=False, data=struct.pack("<I", 8)),
-        can.Message(arbitration_id=NODE_ID << 5 | 0x0E, is_extended_id=False, data=struct.pack("<f", 0.0625)),
-        reference_encode(firmware, NODE_ID, "Set_Limits", {"Velocity_Limit": 5.0, "Current_Limit": 8.0}),
-        can.Message(arbitration_id=NODE_ID << 5 | 0x18, is_extended_id=False, data=b""),  # 0.5's Clear_Errors
+        can.Message(
+            arbitration_id=NODE_ID << 5 | 0x07, is_extended_id=False, data=struct.pack("<I", 8)
+        ),
+        can.Message(
+            arbitration_id=NODE_ID << 5 | 0x0E, is_extended_id=False, data=struct.pack("<f", 0.0625)
+        ),
+        reference_encode(
+            firmware, NODE_ID, "Set_Limits", {"Velocity_Limit": 5.0, "Current_Limit": 8.0}
+        ),
+        can.Message(
+            arbitration_id=NODE_ID << 5 | 0x18, is_extended_id=False, data=b""
+        ),  # 0.5's Clear_Errors
     ]
     for frame in host:
-        assert codec.decode(frame)[0] == reference_decode(firmware, frame)[0] if frame.dlc == 8 else codec.decode(frame)
+        assert (
+            codec.decode(frame)[0] == reference_decode(firmware, frame)[0]
+            if frame.dlc == 8
+            else codec.decode(frame)
+        )
     emulator, _ = odrive_emulator(firmware)
     emulator.step(0.05, [(0.01 * (i + 1) / len(host), frame) for i, frame in enumerate(host)])
     stats = emulator.stats
@@ -153,6 +202,10 @@ def test_axis_error_bits_are_odrives_for_each_firmware() -> None:
 
 
 def test_states_and_modes_are_odrives() -> None:
-    for ours, theirs in ((AxisState, ENUMS.AxisState), (ControlMode, ENUMS.ControlMode), (InputMode, ENUMS.InputMode)):
+    for ours, theirs in (
+        (AxisState, ENUMS.AxisState),
+        (ControlMode, ENUMS.ControlMode),
+        (InputMode, ENUMS.InputMode),
+    ):
         for member in ours:
             assert theirs[member.name].value == member.value, (ours.__name__, member.name)

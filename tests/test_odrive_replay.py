@@ -51,12 +51,24 @@ def _as_odrive_dbc_host(frames: list[can.Message]) -> list[can.Message]:
         again = reference_encode("0.6", NODE_ID, name, signals)
         again.timestamp, again.channel, again.is_rx = frame.timestamp, frame.channel, False
         out.append(again)
-        if name == "Set_Input_Torque":  # a ros_odrive-like mix: requests and node 4's velocity setpoint
+        if (
+            name == "Set_Input_Torque"
+        ):  # a ros_odrive-like mix: requests and node 4's velocity setpoint
             for request in ("Get_Encoder_Estimates", "Get_Iq"):
                 cmd = 0x09 if request == "Get_Encoder_Estimates" else 0x14
-                out.append(can.Message(timestamp=frame.timestamp, arbitration_id=NODE_ID << 5 | cmd, is_extended_id=False,
-                                       is_remote_frame=True, dlc=8, channel=frame.channel))
-            vel = reference_encode("0.6", 4, "Set_Input_Vel", {"Input_Vel": 1.0, "Input_Torque_FF": 0.0})
+                out.append(
+                    can.Message(
+                        timestamp=frame.timestamp,
+                        arbitration_id=NODE_ID << 5 | cmd,
+                        is_extended_id=False,
+                        is_remote_frame=True,
+                        dlc=8,
+                        channel=frame.channel,
+                    )
+                )
+            vel = reference_encode(
+                "0.6", 4, "Set_Input_Vel", {"Input_Vel": 1.0, "Input_Torque_FF": 0.0}
+            )
             vel.timestamp, vel.channel = frame.timestamp, frame.channel
             out.append(vel)
     return out
@@ -67,13 +79,21 @@ def _as_4_byte_host(frames: list[can.Message]) -> list[can.Message]:
     out = []
     for frame in frames:
         if not frame.is_rx and CODEC.name_of(frame) in ("Set_Axis_State", "Set_Input_Torque"):
-            frame = can.Message(timestamp=frame.timestamp, arbitration_id=frame.arbitration_id, is_extended_id=False,
-                                data=bytes(frame.data[:4]), dlc=4, channel=frame.channel)
+            frame = can.Message(
+                timestamp=frame.timestamp,
+                arbitration_id=frame.arbitration_id,
+                is_extended_id=False,
+                data=bytes(frame.data[:4]),
+                dlc=4,
+                channel=frame.channel,
+            )
         out.append(frame)
     return out
 
 
-def test_logs_of_other_odrive_hosts_give_the_same_parameters(run: SimulatedRun, tmp_path: Path) -> None:
+def test_logs_of_other_odrive_hosts_give_the_same_parameters(
+    run: SimulatedRun, tmp_path: Path
+) -> None:
     config = _config(tmp_path)
     original = replay_log(write_log(run.frames, tmp_path / "ours.log"), config)
     theta = original.pipeline.identification.observer.theta_hat
@@ -84,13 +104,17 @@ def test_logs_of_other_odrive_hosts_give_the_same_parameters(run: SimulatedRun, 
         result = replay_log(write_log(frames, tmp_path / f"{name}.log"), config)
         assert result.counts.damaged == 0, result.counts.errors
         assert result.counts.command_frames == original.counts.command_frames
-        assert list(result.pipeline.identification.observer.theta_hat) == pytest.approx(list(theta), abs=1e-9)
+        assert list(result.pipeline.identification.observer.theta_hat) == pytest.approx(
+            list(theta), abs=1e-9
+        )
     rtr = sum(1 for f in other if f.is_remote_frame)
     result = replay_log(tmp_path / "odrive_dbc.log", config)
     assert result.counts.requests == rtr > 0
 
 
-def test_a_log_without_commands_or_feedback_is_one_line_and_a_non_zero_exit(run: SimulatedRun, tmp_path: Path, cli) -> None:
+def test_a_log_without_commands_or_feedback_is_one_line_and_a_non_zero_exit(
+    run: SimulatedRun, tmp_path: Path, cli
+) -> None:
     config = _config_document(tmp_path)
     no_commands = [f for f in run.frames if f.is_rx]
     no_feedback = [f for f in run.frames if CODEC.name_of(f) != "Get_Encoder_Estimates"]
@@ -99,45 +123,89 @@ def test_a_log_without_commands_or_feedback_is_one_line_and_a_non_zero_exit(run:
         ("no_feedback", no_feedback, "no feedback sample of drive odrive-lab (odrive, node 3)"),
     ):
         path = write_log(frames, tmp_path / f"{name}.log")
-        done = cli("replay", str(path), "--config", str(config), "--out", str(tmp_path / "out"), timeout=120)
+        done = cli(
+            "replay",
+            str(path),
+            "--config",
+            str(config),
+            "--out",
+            str(tmp_path / "out"),
+            timeout=120,
+        )
         assert done.returncode == 1 and "Traceback" not in done.stderr
-        assert done.stderr.strip().splitlines() == [f"pieso-hil: replay stopped: {path}: {reason}" + (
-            ": the samples cannot be paired with an input" if name == "no_commands" else "")]
+        assert done.stderr.strip().splitlines() == [
+            f"pieso-hil: replay stopped: {path}: {reason}"
+            + (": the samples cannot be paired with an input" if name == "no_commands" else "")
+        ]
 
 
-def test_the_runs_samples_end_when_the_drive_leaves_closed_loop_and_a_reentry_is_a_segment(tmp_path: Path, cli) -> None:
+def test_the_runs_samples_end_when_the_drive_leaves_closed_loop_and_a_reentry_is_a_segment(
+    tmp_path: Path, cli
+) -> None:
     """A sniffer's log that outlasts the run (the drive IDLE, still sending estimates) gives the
     run's estimates exactly; a second enable later is reported as segment 2."""
     config = _config(tmp_path)
     first = simulated_run(10.0, amplitude=0.02, tail_s=2.0)
-    idle_at = max(f.timestamp for f in first.frames if not f.is_rx and CODEC.name_of(f) == "Set_Axis_State")
-    idle_reported = min(
-        f.timestamp for f in first.frames
-        if CODEC.name_of(f) == "Heartbeat" and f.timestamp > idle_at and CODEC.decode(f)[1]["Axis_State"] == 1
+    idle_at = max(
+        f.timestamp for f in first.frames if not f.is_rx and CODEC.name_of(f) == "Set_Axis_State"
     )
-    cut = [f for f in first.frames if f.timestamp <= idle_reported]  # the log stopped when the drive said IDLE
+    idle_reported = min(
+        f.timestamp
+        for f in first.frames
+        if CODEC.name_of(f) == "Heartbeat"
+        and f.timestamp > idle_at
+        and CODEC.decode(f)[1]["Axis_State"] == 1
+    )
+    cut = [
+        f for f in first.frames if f.timestamp <= idle_reported
+    ]  # the log stopped when the drive said IDLE
     long = replay_log(write_log(first.frames, tmp_path / "long.log"), config)
     short = replay_log(write_log(cut, tmp_path / "short.log"), config)
-    assert list(long.pipeline.identification.observer.theta_hat) == list(short.pipeline.identification.observer.theta_hat)
-    assert len(long.segments) == 1 and long.segments[0].end_s <= idle_reported + 1e-6 <= idle_at + 0.1 + 1e-6
-    assert long.counts.feedback_samples >= short.counts.feedback_samples + 150  # the 2 s tail: not observed
+    assert list(long.pipeline.identification.observer.theta_hat) == list(
+        short.pipeline.identification.observer.theta_hat
+    )
+    assert (
+        len(long.segments) == 1
+        and long.segments[0].end_s <= idle_reported + 1e-6 <= idle_at + 0.1 + 1e-6
+    )
+    assert (
+        long.counts.feedback_samples >= short.counts.feedback_samples + 150
+    )  # the 2 s tail: not observed
     twice = simulated_run(10.0, amplitude=0.02, tail_s=1.0, reentry_s=5.0)
     result = replay_log(write_log(twice.frames, tmp_path / "twice.log"), config)
     assert [s.processed > 400 for s in result.segments] == [True, True]
     assert result.segments[0].end_s < result.segments[1].start_s
     assert result.counts.processed == result.segments[0].processed
-    done = cli("replay", str(tmp_path / "twice.log"), "--config", str(_config_document(tmp_path)), "--out", str(tmp_path / "out"), timeout=120)
+    done = cli(
+        "replay",
+        str(tmp_path / "twice.log"),
+        "--config",
+        str(_config_document(tmp_path)),
+        "--out",
+        str(tmp_path / "out"),
+        timeout=120,
+    )
     assert done.returncode == 0, done.stderr
     assert "segment 2 (re-entry, " in done.stdout
 
 
-@pytest.mark.skipif(importlib.util.find_spec("asammdf") is not None, reason="asammdf installed: .mf4 is readable")
+@pytest.mark.skipif(
+    importlib.util.find_spec("asammdf") is not None, reason="asammdf installed: .mf4 is readable"
+)
 def test_mf4_without_its_reader_is_one_line_naming_the_package(tmp_path: Path, cli) -> None:
     path = tmp_path / "capture.mf4"
     path.write_bytes(b"MDF     4.10    " + bytes(48))
     with pytest.raises(ReplayError, match=r"reading \.mf4 needs the asammdf package"):
         replay_log(path, _config(tmp_path))
-    done = cli("replay", str(path), "--config", str(_config_document(tmp_path)), "--out", str(tmp_path / "out"), timeout=60)
+    done = cli(
+        "replay",
+        str(path),
+        "--config",
+        str(_config_document(tmp_path)),
+        "--out",
+        str(tmp_path / "out"),
+        timeout=60,
+    )
     assert done.returncode == 1 and done.stderr.strip().splitlines() == [
         f"pieso-hil: replay stopped: {path}: reading .mf4 needs the asammdf package (pip install asammdf)"
     ]
@@ -145,8 +213,14 @@ def test_mf4_without_its_reader_is_one_line_naming_the_package(tmp_path: Path, c
 
 def test_rtr_frames_are_requests_not_damage(run: SimulatedRun, tmp_path: Path) -> None:
     requests = [
-        can.Message(timestamp=f.timestamp, arbitration_id=NODE_ID << 5 | 0x0E, is_extended_id=False,
-                    is_remote_frame=True, dlc=8, channel=f.channel)
+        can.Message(
+            timestamp=f.timestamp,
+            arbitration_id=NODE_ID << 5 | 0x0E,
+            is_extended_id=False,
+            is_remote_frame=True,
+            dlc=8,
+            channel=f.channel,
+        )
         for f in run.frames[::50]
     ]
     frames = sorted(run.frames + requests, key=lambda f: f.timestamp)

@@ -7,7 +7,12 @@ import pytest
 
 from pieso_hil.config import ScenarioConfig, load_config
 from pieso_hil.core.metrics import relative_error
-from pieso_hil.offline.simulate import ScenarioRun, run_continuous_reference, run_scenario, summarise
+from pieso_hil.offline.simulate import (
+    ScenarioRun,
+    run_continuous_reference,
+    run_scenario,
+    summarise,
+)
 
 from .conftest import CONFIGS
 
@@ -54,7 +59,9 @@ def test_table3_gamma_5_state_dependent_regressor_at_bandwidth_250() -> None:
 def test_table3_without_hold_off_diverges_at_100_hz() -> None:
     """The reason for the hold-off: peaking drives theta_hat to +-100 and the observer unstable."""
     config = load_config(PAPER / "table3_gamma5.yaml", ScenarioConfig)
-    config = config.model_copy(update={"observer": config.observer.model_copy(update={"hold_off_s": 0.0})})
+    config = config.model_copy(
+        update={"observer": config.observer.model_copy(update={"hold_off_s": 0.0})}
+    )
     run = run_scenario(config)
     at_bound = np.flatnonzero(np.any(np.abs(run.theta_hat) >= 100.0, axis=1))
     assert at_bound.size and run.t[at_bound[0]] < 1.0
@@ -78,7 +85,10 @@ def test_table1_plain_eso_errors_bounded_not_vanishing_and_delta_tracked() -> No
     assert state_error.max() < 0.05  # bounded
     assert np.sqrt(np.mean(state_error[:, 1] ** 2)) > 1e-3  # but not vanishing (Section 2.3)
     delta, delta_hat = run.delta[last], run.z_hat[last, -1]
-    assert np.allclose(delta, [np.dot(run.config.plant.theta, [np.sin(t) ** 2, np.cos(3 * t), 1.0]) for t in run.t[last]])
+    assert np.allclose(
+        delta,
+        [np.dot(run.config.plant.theta, [np.sin(t) ** 2, np.cos(3 * t), 1.0]) for t in run.t[last]],
+    )
     assert np.sqrt(np.mean((delta_hat - delta) ** 2)) < 0.1 * np.sqrt(np.mean(delta**2))
     assert np.corrcoef(delta, delta_hat)[0, 1] > 0.98
 
@@ -92,14 +102,19 @@ def test_discrete_observer_ends_within_1_percent_of_the_continuous_one(name: str
     difference = relative_error(run.theta_hat[-1], theta_continuous[-1])[0]
     assert difference < 0.01
     # and all along the way, once the start's transient has passed
-    along = relative_error(run.theta_hat[len(t) // 10 :] - theta_continuous[len(t) // 10 :] + theta_continuous[-1], theta_continuous[-1])
+    along = relative_error(
+        run.theta_hat[len(t) // 10 :] - theta_continuous[len(t) // 10 :] + theta_continuous[-1],
+        theta_continuous[-1],
+    )
     assert along.max() < 0.01
 
 
 def test_continuous_reference_integration_is_converged() -> None:
     """RK4 at dt/4 agrees with RK4 at dt/16 on a short horizon: the reference is not the error."""
     config = load_config(PAPER / "table2_gamma0.5.yaml", ScenarioConfig)
-    config = config.model_copy(update={"simulation": config.simulation.model_copy(update={"duration_s": 5.0})})
+    config = config.model_copy(
+        update={"simulation": config.simulation.model_copy(update={"duration_s": 5.0})}
+    )
     _, coarse = run_continuous_reference(config, substeps=4)
     _, fine = run_continuous_reference(config, substeps=16)
     assert np.max(np.abs(coarse - fine)) < 1e-3  # in the first samples' peaking

@@ -13,11 +13,21 @@ PERIOD = 0.01  # s
 
 def _pipeline(input_delay_ticks: int):
     config = load_config(CONFIGS / "pme1r_demo.yaml", RunConfig)
-    return build_pipeline(config.model_copy(update={"observer": config.observer.model_copy(update={"input_delay_ticks": input_delay_ticks})}))
+    return build_pipeline(
+        config.model_copy(
+            update={
+                "observer": config.observer.model_copy(
+                    update={"input_delay_ticks": input_delay_ticks}
+                )
+            }
+        )
+    )
 
 
 @pytest.mark.parametrize("delay", [0, 1, 3])
-def test_each_sample_is_observed_with_the_command_sent_delay_ticks_before_the_newest(delay: int) -> None:
+def test_each_sample_is_observed_with_the_command_sent_delay_ticks_before_the_newest(
+    delay: int,
+) -> None:
     pipeline = _pipeline(delay)
     pipeline.sent(0.0)  # what activation left
     assert pipeline.take_sample(0.0, 0.0, 0.0, 0, PERIOD) == "started"
@@ -27,7 +37,9 @@ def test_each_sample_is_observed_with_the_command_sent_delay_ticks_before_the_ne
         expected = commands[k - 1 - delay] if k - 1 - delay >= 0 else 0.0
         assert pipeline.held == pytest.approx(expected) and pipeline.command == u
         assert pipeline.take_sample(k * PERIOD, 0.0, 0.0, k, PERIOD) == "observed"
-        assert pipeline.identification._window.read()[-1, 1] == pytest.approx(expected)  # u_held, as validation replays it
+        assert pipeline.identification._window.read()[-1, 1] == pytest.approx(
+            expected
+        )  # u_held, as validation replays it
 
 
 def test_a_negative_input_delay_is_refused_by_the_config_with_its_range() -> None:

@@ -16,20 +16,27 @@ def boxes(draw: st.DrawFn) -> tuple[np.ndarray, ...]:
     k = draw(st.integers(1, 5))
     lower = np.array([draw(st.floats(-100, 10)) for _ in range(k)])
     upper = lower + np.array([draw(st.floats(0.01, 100)) for _ in range(k)])
-    inside = [lower + (upper - lower) * np.array([draw(st.floats(0, 1)) for _ in range(k)]) for _ in range(2)]
+    inside = [
+        lower + (upper - lower) * np.array([draw(st.floats(0, 1)) for _ in range(k)])
+        for _ in range(2)
+    ]
     tau = np.array([draw(finite) for _ in range(k)])
     gamma = np.array([draw(st.floats(0.001, 100)) for _ in range(k)])
     return lower, upper, inside[0], inside[1], tau, gamma
 
 
 @given(boxes(), st.floats(1e-4, 1.0))
-def test_discrete_projection_stays_in_bounds_and_satisfies_41(box: tuple[np.ndarray, ...], dt: float) -> None:
+def test_discrete_projection_stays_in_bounds_and_satisfies_41(
+    box: tuple[np.ndarray, ...], dt: float
+) -> None:
     lower, upper, theta, theta_hat, tau, gamma = box
     updated = project_step(theta_hat + dt * gamma * tau, lower, upper)
     assert np.all(updated >= lower) and np.all(updated <= upper)
     rate = (updated - theta_hat) / dt
     # (41) with theta_tilde after the update: theta_tilde^T Gamma^-1 (Proj(tau) - tau) >= 0
-    assert float((theta - updated) @ ((rate - gamma * tau) / gamma)) >= -1e-9 * (1 + np.abs(tau).sum())
+    assert float((theta - updated) @ ((rate - gamma * tau) / gamma)) >= -1e-9 * (
+        1 + np.abs(tau).sum()
+    )
 
 
 @given(boxes())

@@ -19,9 +19,17 @@ from .conftest import CONFIGS, run_cli
 
 
 def test_the_table_lists_each_driver_class_by_its_config_name() -> None:
-    assert PROTOCOLS == {"pme1r": PME1RDrive, "odrive": ODriveDrive}
-    assert (PME1RDrive.INPUT_UNIT, PME1RDrive.INPUT_RANGE, PME1RDrive.HIGHEST_NODE_ID) == ("V", 10.0, 15)
-    assert (ODriveDrive.INPUT_UNIT, ODriveDrive.INPUT_RANGE, ODriveDrive.HIGHEST_NODE_ID) == ("Nm", 100.0, 63)
+    assert {"pme1r": PME1RDrive, "odrive": ODriveDrive} == PROTOCOLS
+    assert (PME1RDrive.INPUT_UNIT, PME1RDrive.INPUT_RANGE, PME1RDrive.HIGHEST_NODE_ID) == (
+        "V",
+        10.0,
+        15,
+    )
+    assert (ODriveDrive.INPUT_UNIT, ODriveDrive.INPUT_RANGE, ODriveDrive.HIGHEST_NODE_ID) == (
+        "Nm",
+        100.0,
+        63,
+    )
     for cls in PROTOCOLS.values():
         assert cls.DBC_PATH.is_file()
     with pytest.raises(DriveError, match=r"unknown protocol 'canopen' \(known: pme1r, odrive\)"):
@@ -31,7 +39,9 @@ def test_the_table_lists_each_driver_class_by_its_config_name() -> None:
 @pytest.mark.parametrize(("name", "highest"), [("pme1r", 15), ("odrive", 63)])
 def test_node_ids_are_checked_against_the_protocols_own_limit(name: str, highest: int) -> None:
     check_node_id(name, highest)
-    with pytest.raises(ValueError, match=rf"node_id: {name} node ids are 0..{highest}, got {highest + 1}"):
+    with pytest.raises(
+        ValueError, match=rf"node_id: {name} node ids are 0..{highest}, got {highest + 1}"
+    ):
         check_node_id(name, highest + 1)
     with pytest.raises(ValidationError, match=rf"{name} node ids are 0..{highest}"):
         EmulatorConfig.model_validate({"protocol": name, "node_id": highest + 1})
@@ -48,16 +58,22 @@ def test_the_run_config_reads_the_unit_and_the_range_from_the_table() -> None:
     assert RunConfig.model_validate(_run_config()).input_unit == "V"
     with pytest.raises(ValidationError, match=r"drive.node_id: pme1r node ids are 0..15, got 20"):
         RunConfig.model_validate(_run_config(node_id=20))
-    with pytest.raises(ValidationError, match=r"unknown protocol 'cia401' \(known: pme1r, odrive\)"):
+    with pytest.raises(
+        ValidationError, match=r"unknown protocol 'cia401' \(known: pme1r, odrive\)"
+    ):
         RunConfig.model_validate(_run_config(protocol="cia401"))
-    with pytest.raises(ValidationError, match=r"drive.input_limit: 12 V exceeds the pme1r drive's range of 10 V"):
+    with pytest.raises(
+        ValidationError, match=r"drive.input_limit: 12 V exceeds the pme1r drive's range of 10 V"
+    ):
         RunConfig.model_validate(_run_config(input_limit=12.0))
 
 
 def test_a_node_id_beyond_the_protocol_is_a_config_error_exit_3_in_one_line(tmp_path: Path) -> None:
     path = tmp_path / "run.yaml"
     path.write_text(yaml.safe_dump(_run_config(node_id=20)))
-    done = run_cli("run", str(path), "--duration", "1", "--out", str(tmp_path / "runs"), timeout=120)
+    done = run_cli(
+        "run", str(path), "--duration", "1", "--out", str(tmp_path / "runs"), timeout=120
+    )
     assert done.returncode == 3, done.stderr
     assert done.stderr.strip().count("\n") == 0
     assert "drive.node_id: pme1r node ids are 0..15, got 20" in done.stderr

@@ -18,8 +18,8 @@ import pytest
 import yaml
 
 from drivers.base import Lifecycle
-from drivers.errors import CommandRefused
 from drivers.bus import open_bus
+from drivers.errors import CommandRefused
 from drivers.pme1r import PME1RDrive
 from sim.emulator import ControlCodec
 from tests.emulator_helpers import free_port, stop_process, unique_channel, wait_until
@@ -37,12 +37,27 @@ def remote_server(tmp_path: Path) -> Iterator[str]:
     port = free_port()
     log = open(tmp_path / "server.log", "wb")
     server = subprocess.Popen(
-        [sys.executable, "-m", "can_remote", "--interface", "virtual", "--channel", unique_channel("remote"),
-         "--host", "127.0.0.1", "--port", str(port), "-v"],
-        stdout=log, stderr=subprocess.STDOUT,
+        [
+            sys.executable,
+            "-m",
+            "can_remote",
+            "--interface",
+            "virtual",
+            "--channel",
+            unique_channel("remote"),
+            "--host",
+            "127.0.0.1",
+            "--port",
+            str(port),
+            "-v",
+        ],
+        stdout=log,
+        stderr=subprocess.STDOUT,
     )
     try:
-        wait_until(lambda: _port_open(port) or server.poll() is not None, 20.0, what="the remote server")
+        wait_until(
+            lambda: _port_open(port) or server.poll() is not None, 20.0, what="the remote server"
+        )
         assert server.poll() is None, (tmp_path / "server.log").read_text()
         yield f"127.0.0.1:{port}"
     finally:
@@ -55,7 +70,10 @@ def emulator_process(tmp_path: Path, address: str, **config: object) -> Iterator
     path = tmp_path / "emulator.yaml"
     path.write_text(yaml.safe_dump({"bus": {"interface": "remote", "channel": address}, **config}))
     process = subprocess.Popen(
-        [sys.executable, "-m", "sim", "--config", str(path)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
+        [sys.executable, "-m", "sim", "--config", str(path)],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
     )
     try:
         yield process
@@ -66,9 +84,16 @@ def emulator_process(tmp_path: Path, address: str, **config: object) -> Iterator
 def test_driver_and_emulator_across_processes(tmp_path: Path) -> None:
     # the drive's watchdog tolerant (0.5 s) as in every test that is not about it: a stall of this
     # shared machine must not read as a host that stopped commanding
-    with remote_server(tmp_path) as address, emulator_process(tmp_path, address, node_id=2, timing={"watchdog_timeout": 0.5}) as emulator:
+    with (
+        remote_server(tmp_path) as address,
+        emulator_process(
+            tmp_path, address, node_id=2, timing={"watchdog_timeout": 0.5}
+        ) as emulator,
+    ):
         started = json.loads(emulator.stdout.readline())
-        assert started["event"] == "started" and started["true_parameters"] == pytest.approx([25.3, -1.54, -0.50])
+        assert started["event"] == "started" and started["true_parameters"] == pytest.approx(
+            [25.3, -1.54, -0.50]
+        )
         b, d, q = started["true_parameters"]
         drive = PME1RDrive({"interface": "remote", "channel": address}, node_id=2)
         drive.configure()
@@ -90,7 +115,11 @@ def test_driver_and_emulator_across_processes(tmp_path: Path) -> None:
             next_tick += 0.01
             time.sleep(max(0.0, next_tick - time.monotonic()))  # the host's tick period
         t0 = times[0] if start is None else start.sample_time
-        errors = [v - (b * 3.0 + q) / -d * (1 - math.exp(d * (s - t0))) for v, s in zip(velocities, times) if s - t0 > 0.3]
+        errors = [
+            v - (b * 3.0 + q) / -d * (1 - math.exp(d * (s - t0)))
+            for v, s in zip(velocities, times)
+            if s - t0 > 0.3
+        ]
         assert len(velocities) > 100 and abs(statistics.median(errors)) < 0.05 * (b * 3.0 + q) / -d
         assert drive.deactivate() is True
         with pytest.raises(CommandRefused):
@@ -100,10 +129,15 @@ def test_driver_and_emulator_across_processes(tmp_path: Path) -> None:
         control = ControlCodec()
         status_bus = open_bus({"interface": "remote", "channel": address})
         try:
+
             def counted() -> bool:
                 frame = status_bus.recv(0.2)
-                return bool(frame is not None and control.name_of(frame) == "SimStatus"
-                            and control.decode(frame)[1]["CommandsReceived"] == sent_commands)
+                return bool(
+                    frame is not None
+                    and control.name_of(frame) == "SimStatus"
+                    and control.decode(frame)[1]["CommandsReceived"] == sent_commands
+                )
+
             wait_until(counted, 10.0, what="the emulator to count every command")
         finally:
             status_bus.shutdown()
@@ -116,7 +150,10 @@ def test_driver_and_emulator_across_processes(tmp_path: Path) -> None:
 
 
 def test_exit_knob_crashes_the_emulator_process(tmp_path: Path) -> None:
-    with remote_server(tmp_path) as address, emulator_process(tmp_path, address, node_id=1, faults={"exit_code": 7}) as emulator:
+    with (
+        remote_server(tmp_path) as address,
+        emulator_process(tmp_path, address, node_id=1, faults={"exit_code": 7}) as emulator,
+    ):
         assert json.loads(emulator.stdout.readline())["event"] == "started"
         bus = open_bus({"interface": "remote", "channel": address})
         try:

@@ -42,8 +42,12 @@ def _rows(path: Path) -> list[dict[str, str]]:
         return list(csv.DictReader(stream))
 
 
-def test_replay_of_a_runs_own_log_reproduces_it_sample_for_sample(live_run: Path, tmp_path: Path) -> None:
-    assert {"can.log", "config.yaml", "trajectory.csv", "identified.yaml", "run.json"} <= {p.name for p in live_run.iterdir()}
+def test_replay_of_a_runs_own_log_reproduces_it_sample_for_sample(
+    live_run: Path, tmp_path: Path
+) -> None:
+    assert {"can.log", "config.yaml", "trajectory.csv", "identified.yaml", "run.json"} <= {
+        p.name for p in live_run.iterdir()
+    }
     done = run_cli("replay", str(live_run / "can.log"), "--out", str(tmp_path), timeout=120)
     assert done.returncode == 0, done.stderr
     (replay_dir,) = tmp_path.iterdir()
@@ -57,13 +61,17 @@ def test_replay_of_a_runs_own_log_reproduces_it_sample_for_sample(live_run: Path
     names = ("theta_b", "theta_d", "theta_q")
     worst = 0.0
     for row in live:
-        twin = by_time[row["t"]]  # every sample the live loop reported is in the replay, at the same time
+        twin = by_time[
+            row["t"]
+        ]  # every sample the live loop reported is in the replay, at the same time
         worst = max(worst, max(abs(float(row[n]) - float(twin[n])) for n in names))
     assert worst <= 1e-9
     live_identified = yaml.safe_load((live_run / "identified.yaml").read_text())
     replay_identified = yaml.safe_load((replay_dir / "identified.yaml").read_text())
     for name in ("b", "d", "q"):
-        assert replay_identified["parameters"][name]["value"] == pytest.approx(live_identified["parameters"][name]["value"], abs=1e-9)
+        assert replay_identified["parameters"][name]["value"] == pytest.approx(
+            live_identified["parameters"][name]["value"], abs=1e-9
+        )
 
 
 def test_other_formats_and_a_plain_candump_replay_the_same(live_run: Path, tmp_path: Path) -> None:
@@ -75,17 +83,28 @@ def test_other_formats_and_a_plain_candump_replay_the_same(live_run: Path, tmp_p
             writer.on_message_received(message)
     # can-utils' `candump -l` writes no R/T direction: the driver tells commands from feedback by id
     plain = tmp_path / "candump.log"
-    plain.write_text("".join(line.rsplit(" ", 1)[0] + "\n" for line in (live_run / "can.log").read_text().splitlines()))
+    plain.write_text(
+        "".join(
+            line.rsplit(" ", 1)[0] + "\n"
+            for line in (live_run / "can.log").read_text().splitlines()
+        )
+    )
     for path in (blf, plain):
         result = replay_log(path, config)
         assert result.counts.processed == reference.counts.processed
-        assert np.allclose(result.theta_hat[-1], reference.theta_hat[-1], rtol=0, atol=1e-6)  # BLF stores ns-rounded stamps
+        assert np.allclose(
+            result.theta_hat[-1], reference.theta_hat[-1], rtol=0, atol=1e-6
+        )  # BLF stores ns-rounded stamps
 
 
 def _emulator_csv(path: Path, seconds: float, seed: int = 3) -> tuple[float, float, float]:
     """Samples of the emulator's physics under the demo's excitation, as a lab DAQ would log them."""
-    physics = PME1RPhysics(load_emulator_config(CONFIGS / "emulator" / "pme1r.yaml").plant, seed=seed)
-    excitation = Excitation(ExcitationSettings(amplitude=0.5, seed=seed, position_window=(-50.0, 50.0)))
+    physics = PME1RPhysics(
+        load_emulator_config(CONFIGS / "emulator" / "pme1r.yaml").plant, seed=seed
+    )
+    excitation = Excitation(
+        ExcitationSettings(amplitude=0.5, seed=seed, position_window=(-50.0, 50.0))
+    )
     with path.open("w", newline="") as stream:
         writer = csv.writer(stream)
         writer.writerow(["t", "u", "position", "velocity"])
@@ -99,7 +118,15 @@ def _emulator_csv(path: Path, seconds: float, seed: int = 3) -> tuple[float, flo
 
 def test_csv_from_the_emulators_physics_identifies_within_3_percent(tmp_path: Path) -> None:
     true = np.array(_emulator_csv(tmp_path / "daq.csv", 120.0))
-    done = run_cli("replay", str(tmp_path / "daq.csv"), "--config", str(DEMO), "--out", str(tmp_path / "out"), timeout=120)
+    done = run_cli(
+        "replay",
+        str(tmp_path / "daq.csv"),
+        "--config",
+        str(DEMO),
+        "--out",
+        str(tmp_path / "out"),
+        timeout=120,
+    )
     assert done.returncode == 0, done.stderr
     (run_dir,) = (tmp_path / "out").iterdir()
     identified = yaml.safe_load((run_dir / "identified.yaml").read_text())
@@ -108,6 +135,7 @@ def test_csv_from_the_emulators_physics_identifies_within_3_percent(tmp_path: Pa
 
 
 # -- damaged input ----------------------------------------------------------------------------
+
 
 @pytest.fixture(scope="module")
 def small_log(live_run: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
@@ -128,10 +156,15 @@ def _truncate_last_feedback(lines: list[str]) -> list[str]:
     [
         (_truncate_last_feedback, "does not decode"),
         (lambda lines: lines[:100] + ["this is not a frame\n"] + lines[100:], "unparsable line"),
-        (lambda lines: lines[:100] + ["(1797063485.952483) vcan0 181#00\n"] + lines[100:], "does not decode"),
+        (
+            lambda lines: lines[:100] + ["(1797063485.952483) vcan0 181#00\n"] + lines[100:],
+            "does not decode",
+        ),
     ],
 )
-def test_damaged_logs_are_skipped_and_counted_or_stop_with_file_line_and_reason(small_log: Path, tmp_path: Path, damage, reason: str) -> None:
+def test_damaged_logs_are_skipped_and_counted_or_stop_with_file_line_and_reason(
+    small_log: Path, tmp_path: Path, damage, reason: str
+) -> None:
     lines = small_log.read_text().splitlines(keepends=True)
     damaged = tmp_path / "can.log"
     damaged.write_text("".join(damage(lines)))
@@ -139,14 +172,32 @@ def test_damaged_logs_are_skipped_and_counted_or_stop_with_file_line_and_reason(
     skipped = run_cli("replay", str(damaged), "--out", str(tmp_path / "out"), timeout=60)
     assert skipped.returncode == 0, skipped.stderr
     assert "skipped 1 damaged" in skipped.stdout and reason in skipped.stdout
-    stopped = run_cli("replay", str(damaged), "--on-error", "stop", "--out", str(tmp_path / "out"), timeout=60)
+    stopped = run_cli(
+        "replay", str(damaged), "--on-error", "stop", "--out", str(tmp_path / "out"), timeout=60
+    )
     assert stopped.returncode == 1 and "Traceback" not in stopped.stderr
-    assert f"{damaged}:" in stopped.stderr and reason in stopped.stderr and len(stopped.stderr.strip().splitlines()) == 1
+    assert (
+        f"{damaged}:" in stopped.stderr
+        and reason in stopped.stderr
+        and len(stopped.stderr.strip().splitlines()) == 1
+    )
 
 
 @settings(max_examples=60, suppress_health_check=[HealthCheck.function_scoped_fixture])
-@given(st.lists(st.tuples(st.integers(0, 399), st.sampled_from(["drop", "garble", "truncate", "insert"]), st.text(max_size=30)), min_size=1, max_size=6))
-def test_mutated_logs_never_raise_anything_but_the_documented_error(small_log: Path, mutations: list) -> None:
+@given(
+    st.lists(
+        st.tuples(
+            st.integers(0, 399),
+            st.sampled_from(["drop", "garble", "truncate", "insert"]),
+            st.text(max_size=30),
+        ),
+        min_size=1,
+        max_size=6,
+    )
+)
+def test_mutated_logs_never_raise_anything_but_the_documented_error(
+    small_log: Path, mutations: list
+) -> None:
     lines = small_log.read_text().splitlines(keepends=True)
     for index, kind, text in mutations:
         index %= len(lines)
@@ -183,5 +234,7 @@ def test_damaged_csv_rows(tmp_path: Path) -> None:
     with pytest.raises(ReplayError, match=r"bad.csv:11: unparsable row"):
         replay_csv(tmp_path / "bad.csv", config, on_error="stop")
     (tmp_path / "noheader.csv").write_text("1,2,3\n")
-    with pytest.raises(ReplayError, match=r"noheader.csv:1: header must name the columns t, u, position"):
+    with pytest.raises(
+        ReplayError, match=r"noheader.csv:1: header must name the columns t, u, position"
+    ):
         replay_csv(tmp_path / "noheader.csv", config)

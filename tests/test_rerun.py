@@ -17,17 +17,23 @@ from pieso_hil.sinks.rerun.config import DEFAULT_CONNECT_URL, RerunSinkConfig
 
 from .conftest import CONFIGS, run_cli
 
-rr = pytest.importorskip("rerun", reason="rerun-sdk is not installed (pip install 'rerun-sdk>=0.41')")
+rr = pytest.importorskip(
+    "rerun", reason="rerun-sdk is not installed (pip install 'rerun-sdk>=0.41')"
+)
 from rerun.chunk import RrdReader  # noqa: E402
 
+from pieso_hil.core.pipeline import (
+    Snapshot,  # noqa: E402
+    TickRecord,  # noqa: E402
+)
 from pieso_hil.runtime.clock import LoopStats  # noqa: E402
-from pieso_hil.core.pipeline import Snapshot  # noqa: E402
 from pieso_hil.sinks.rerun.layout import layout_for  # noqa: E402
-from pieso_hil.core.pipeline import TickRecord  # noqa: E402
 from pieso_hil.sinks.rerun.sink import RerunSink  # noqa: E402
 
 
-def write_config(directory: Path, channel: str, rerun: dict[str, Any] | None = None, slow_machine: bool = False) -> Path:
+def write_config(
+    directory: Path, channel: str, rerun: dict[str, Any] | None = None, slow_machine: bool = False
+) -> Path:
     """The demo config with its own bus channel and ``sinks.rerun``, written into ``directory``.
 
     The watchdogs are tolerant as in ``tests.conftest.demo_config`` (20 ticks, the emulated drive's
@@ -89,7 +95,9 @@ def test_modes_from_the_command_line_replace_the_configs_and_keep_its_other_fiel
     config = RerunSinkConfig.from_cli(["serve", "save", "connect"], base)
     assert config.modes == ["save", "serve", f"connect={DEFAULT_CONNECT_URL}"]
     assert (config.grpc_port, config.live_window_s, config.live) == (4321, 12, True)
-    assert RerunSinkConfig.from_cli(["connect=rerun+http://127.0.0.1:1234/proxy"], None).modes == ["connect=rerun+http://127.0.0.1:1234/proxy"]
+    assert RerunSinkConfig.from_cli(["connect=rerun+http://127.0.0.1:1234/proxy"], None).modes == [
+        "connect=rerun+http://127.0.0.1:1234/proxy"
+    ]
     assert RerunSinkConfig.from_cli(["spawn"], None).save is False
 
 
@@ -110,17 +118,28 @@ def test_a_bad_mode_is_one_clear_error(values: list[str], message: str) -> None:
 
 def test_the_cli_reports_a_bad_mode_in_one_line(tmp_path: Path) -> None:
     config = write_config(tmp_path, "rr-test-badmode")
-    result = run_cli("run", str(config), "--rerun", "sideways", "--out", str(tmp_path / "runs"), timeout=60)
+    result = run_cli(
+        "run", str(config), "--rerun", "sideways", "--out", str(tmp_path / "runs"), timeout=60
+    )
     assert result.returncode == 3, result.stderr
-    assert result.stderr.strip() == "pieso-hil: config error: --rerun: unknown mode 'sideways' (allowed: save, serve, connect=URL, spawn)"
+    assert (
+        result.stderr.strip()
+        == "pieso-hil: config error: --rerun: unknown mode 'sideways' (allowed: save, serve, connect=URL, spawn)"
+    )
 
 
 def test_view_says_when_the_recording_is_missing(tmp_path: Path) -> None:
     result = run_cli("view", str(tmp_path), timeout=60)
     assert result.returncode == 1
-    assert result.stderr.strip() == f"pieso-hil: view: {tmp_path} has no run.rrd (record a run with `pieso-hil run CONFIG --rerun save`)"
+    assert (
+        result.stderr.strip()
+        == f"pieso-hil: view: {tmp_path} has no run.rrd (record a run with `pieso-hil run CONFIG --rerun save`)"
+    )
     result = run_cli("view", str(tmp_path / "nothing.rrd"), timeout=60)
-    assert (result.returncode, result.stderr.strip()) == (1, f"pieso-hil: view: {tmp_path / 'nothing.rrd'}: no such run folder or .rrd file")
+    assert (result.returncode, result.stderr.strip()) == (
+        1,
+        f"pieso-hil: view: {tmp_path / 'nothing.rrd'}: no such run folder or .rrd file",
+    )
 
 
 # -- a real run, read back --------------------------------------------------------------------
@@ -128,7 +147,17 @@ def test_view_says_when_the_recording_is_missing(tmp_path: Path) -> None:
 
 def test_the_recording_of_an_emulator_run_matches_its_results(tmp_path: Path) -> None:
     config = write_config(tmp_path, "rr-test-save")
-    result = run_cli("run", str(config), "--duration", "6", "--out", str(tmp_path / "runs"), "--rerun", "save", timeout=120)
+    result = run_cli(
+        "run",
+        str(config),
+        "--duration",
+        "6",
+        "--out",
+        str(tmp_path / "runs"),
+        "--rerun",
+        "save",
+        timeout=120,
+    )
     assert result.returncode == 0, result.stderr
     (run_dir,) = (tmp_path / "runs").iterdir()
     run = json.loads((run_dir / "run.json").read_text())
@@ -144,9 +173,13 @@ def test_the_recording_of_an_emulator_run_matches_its_results(tmp_path: Path) ->
     assert (recording.application_id, recording.recording_id) == ("pieso-hil", run_dir.name)
 
     names = identified["parameter_names"]
-    layout = layout_for("pme1r-demo", names, [identified["parameters"][n]["unit"] for n in names], "V", 2, True)
+    layout = layout_for(
+        "pme1r-demo", names, [identified["parameters"][n]["unit"] for n in names], "V", 2, True
+    )
     expected = set(layout.entity_paths())
-    assert blueprint_queries(reader) == expected, "the blueprint is in the file and shows every entity"
+    assert blueprint_queries(reader) == expected, (
+        "the blueprint is in the file and shows every entity"
+    )
     assert expected <= set(columns), f"missing in the recording: {sorted(expected - set(columns))}"
 
     root = "drive/pme1r-demo"
@@ -163,7 +196,9 @@ def test_the_recording_of_an_emulator_run_matches_its_results(tmp_path: Path) ->
         assert theta[-1] == [identified["parameters"][name]["value"]]
         assert {v[0] for v in true} == {identified["parameters"][name]["emulator_true"]}
     # run.json has the command as the drive's frame carries it (float32)
-    assert np.float32(columns[f"{root}/command"]["Scalars:scalars"][-1][0]) == np.float32(run["commands"]["last_decided"])
+    assert np.float32(columns[f"{root}/command"]["Scalars:scalars"][-1][0]) == np.float32(
+        run["commands"]["last_decided"]
+    )
     position = columns[f"{root}/position"]["Scalars:scalars"]
     assert all(len(row) == 2 for row in position), "measured and estimated position"
 
@@ -179,20 +214,36 @@ def test_the_recording_of_an_emulator_run_matches_its_results(tmp_path: Path) ->
 
     # its replay draws the same dashboard: the same entities (no emulator, so no true values),
     # one row per processed sample, the replay's final estimates
-    replayed = run_cli("replay", str(run_dir / "can.log"), "--out", str(tmp_path / "replays"), "--rerun", "save", timeout=300)
+    replayed = run_cli(
+        "replay",
+        str(run_dir / "can.log"),
+        "--out",
+        str(tmp_path / "replays"),
+        "--rerun",
+        "save",
+        timeout=300,
+    )
     assert replayed.returncode == 0, replayed.stderr
     (replay_dir,) = (tmp_path / "replays").iterdir()
     replay_run = json.loads((replay_dir / "run.json").read_text())
     replay_sink, processed = replay_run["sinks"]["rerun"], replay_run["samples"]["processed"]
-    assert (replay_sink["errors"], replay_sink["dropped"], replay_sink["rows_per_entity"]) == (0, 0, processed)
+    assert (replay_sink["errors"], replay_sink["dropped"], replay_sink["rows_per_entity"]) == (
+        0,
+        0,
+        processed,
+    )
     replay_columns, replay_reader = read_recording(replay_dir / "run.rrd")
-    replay_layout = layout_for("pme1r-demo", names, [identified["parameters"][n]["unit"] for n in names], "V", 2, False)
+    replay_layout = layout_for(
+        "pme1r-demo", names, [identified["parameters"][n]["unit"] for n in names], "V", 2, False
+    )
     assert blueprint_queries(replay_reader) == set(replay_layout.entity_paths())
     for series in replay_layout.scalar_series():
         assert len(replay_columns[series.path]["Scalars:scalars"]) == processed, series.path
     replay_identified = yaml.safe_load((replay_dir / "identified.yaml").read_text())
     for name in names:
-        assert replay_columns[f"{root}/theta/{name}"]["Scalars:scalars"][-1] == [replay_identified["parameters"][name]["value"]]
+        assert replay_columns[f"{root}/theta/{name}"]["Scalars:scalars"][-1] == [
+            replay_identified["parameters"][name]["value"]
+        ]
 
 
 # -- drops ------------------------------------------------------------------------------------
@@ -200,12 +251,17 @@ def test_the_recording_of_an_emulator_run_matches_its_results(tmp_path: Path) ->
 
 def _fake_service(run_dir: Path, rate_hz: float = 100.0) -> SimpleNamespace:
     config = SimpleNamespace(
-        drive=SimpleNamespace(name="fake"), input_unit="V", parameter_units=["rad/s^2/V", "1/s", "rad/s^2"], loop=SimpleNamespace(rate_hz=rate_hz)
+        drive=SimpleNamespace(name="fake"),
+        input_unit="V",
+        parameter_units=["rad/s^2/V", "1/s", "rad/s^2"],
+        loop=SimpleNamespace(rate_hz=rate_hz),
     )
     settings = SimpleNamespace(parameter_names=("b", "d", "q"), order=2)
     return SimpleNamespace(
         config=config,
-        pipeline=SimpleNamespace(identification=SimpleNamespace(observer=SimpleNamespace(settings=settings))),
+        pipeline=SimpleNamespace(
+            identification=SimpleNamespace(observer=SimpleNamespace(settings=settings))
+        ),
         true_parameters=None,
         clock=SimpleNamespace(stats=LoopStats(period_s=1.0 / rate_hz)),
         run_dir=run_dir,
@@ -213,7 +269,18 @@ def _fake_service(run_dir: Path, rate_hz: float = 100.0) -> SimpleNamespace:
 
 
 def _snapshot(k: int) -> Snapshot:
-    return Snapshot(t=k * 0.01, position=0.1 * k, velocity=-0.2 * k, x_hat=(0.1 * k + 1, 7.0), total_disturbance=0.5, theta_hat=(k, -k, 2.0 * k), command=0.25, pe_rate=1.0, verdict="settling" if k >= 20 else "warming up", adapting=True)
+    return Snapshot(
+        t=k * 0.01,
+        position=0.1 * k,
+        velocity=-0.2 * k,
+        x_hat=(0.1 * k + 1, 7.0),
+        total_disturbance=0.5,
+        theta_hat=(k, -k, 2.0 * k),
+        command=0.25,
+        pe_rate=1.0,
+        verdict="settling" if k >= 20 else "warming up",
+        adapting=True,
+    )
 
 
 def test_a_worker_that_falls_behind_drops_the_oldest_and_counts_it(tmp_path: Path) -> None:
@@ -253,7 +320,12 @@ def test_a_worker_that_falls_behind_drops_the_oldest_and_counts_it(tmp_path: Pat
     assert columns["drive/fake/theta/d"]["Scalars:scalars"] == [[-float(k)] for k in kept]
     assert columns["drive/fake/position"]["Scalars:scalars"][-1] == [6.0, 7.0]
     # each tick's compute time arrives with the next tick; the last one at close
-    compute = dict(zip(columns["loop/compute"]["tick"], np.array(columns["loop/compute"]["Scalars:scalars"]).ravel()))
+    compute = dict(
+        zip(
+            columns["loop/compute"]["tick"],
+            np.array(columns["loop/compute"]["Scalars:scalars"]).ravel(),
+        )
+    )
     assert sorted(compute) == sorted({k - 1 for k in kept if k > 0} | {60})
     assert all(compute[k] == pytest.approx((1e-4 + 1e-6 * k) * 1e6, rel=1e-12) for k in compute)
     assert columns["drive/fake/verdict"]["StateChange:state"] == [["warming up"], ["settling"]]
@@ -272,7 +344,9 @@ def _ticks_run(run_dir_root: Path) -> int:
 
 
 @pytest.mark.parametrize("viewer", ["stalled", "killed", "never connected"])
-def test_a_stop_never_waits_on_a_viewer_and_the_file_is_complete(tmp_path: Path, viewer: str) -> None:
+def test_a_stop_never_waits_on_a_viewer_and_the_file_is_complete(
+    tmp_path: Path, viewer: str
+) -> None:
     """SIGINT with a live viewer that is stopped (SIGSTOP), gone, or was never there: the run ends
     with its results, run.rrd holds every tick, and what the viewer missed is counted, not an error."""
     import os
@@ -289,14 +363,47 @@ def test_a_stop_never_waits_on_a_viewer_and_the_file_is_complete(tmp_path: Path,
     port = free_port()
     receiver = None
     if viewer != "never connected":  # a web viewer's gRPC server: what `connect` streams to
-        receiver = start_viewer(["--serve-web", "--bind", "127.0.0.1", "--port", str(port), "--web-viewer-port", str(free_port())])
+        receiver = start_viewer(
+            [
+                "--serve-web",
+                "--bind",
+                "127.0.0.1",
+                "--port",
+                str(port),
+                "--web-viewer-port",
+                str(free_port()),
+            ]
+        )
         wait_for_port("127.0.0.1", port, 60, receiver)
-    config = write_config(tmp_path, f"rr-test-stop-{viewer.split()[0]}", {"stop_timeout_s": 0.5}, slow_machine=True)
+    config = write_config(
+        tmp_path, f"rr-test-stop-{viewer.split()[0]}", {"stop_timeout_s": 0.5}, slow_machine=True
+    )
     runs = tmp_path / "runs"
     url = f"rerun+http://127.0.0.1:{port}/proxy"
-    command = [sys.executable, "-m", "pieso_hil", "run", str(config), "--duration", "300", "--out", str(runs), "--rerun", "save", "--rerun", f"connect={url}"]
+    command = [
+        sys.executable,
+        "-m",
+        "pieso_hil",
+        "run",
+        str(config),
+        "--duration",
+        "300",
+        "--out",
+        str(runs),
+        "--rerun",
+        "save",
+        "--rerun",
+        f"connect={url}",
+    ]
     env = {**os.environ, "PYTHONUNBUFFERED": "1", "CI": "1"}
-    process = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, cwd=REPO, env=env, start_new_session=True)
+    process = subprocess.Popen(
+        command,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        cwd=REPO,
+        env=env,
+        start_new_session=True,
+    )
     try:
         wait_until(lambda: _ticks_run(runs) >= 100, 120, 0.1, what="the loop's first second")
         if receiver is not None and viewer == "stalled":
@@ -305,7 +412,9 @@ def test_a_stop_never_waits_on_a_viewer_and_the_file_is_complete(tmp_path: Path,
             receiver.kill()
             receiver.wait(30)
         stalled_at = _ticks_run(runs)
-        wait_until(lambda: _ticks_run(runs) >= stalled_at + 300, 120, 0.1, what="3 s more of the loop")
+        wait_until(
+            lambda: _ticks_run(runs) >= stalled_at + 300, 120, 0.1, what="3 s more of the loop"
+        )
         signalled = time.monotonic()
         os.killpg(process.pid, signal.SIGINT)
         code = process.wait(60)
@@ -326,7 +435,9 @@ def test_a_stop_never_waits_on_a_viewer_and_the_file_is_complete(tmp_path: Path,
     sink = run["sinks"]["rerun"]
     assert (sink["errors"], sink["dropped"]) == (0, 0), sink
     live = sink["live"]
-    print(f"{viewer}: exited {exited_s:.2f} s after SIGINT, the sink's stop {sink['stop_s']:.2f} s, live {live}")
+    print(
+        f"{viewer}: exited {exited_s:.2f} s after SIGINT, the sink's stop {sink['stop_s']:.2f} s, live {live}"
+    )
     # the sink claims no delivery it did not see: the final flush failed or the feed was abandoned
     # (a stopped viewer's socket buffers can take the last batches; its disconnect then blocks)
     assert live["flushed"] is False or live["abandoned"] is True, live
@@ -334,4 +445,6 @@ def test_a_stop_never_waits_on_a_viewer_and_the_file_is_complete(tmp_path: Path,
     columns, _ = read_recording(run_dir / "run.rrd")
     ticks = run["loop"]["ticks_run"]
     assert sink["offered"] == ticks and len(columns["drive/pme1r-demo/position"]["tick"]) == ticks
-    assert columns["loop/compute"]["tick"] == columns["loop/lateness"]["tick"], "the last compute row is in the file"
+    assert columns["loop/compute"]["tick"] == columns["loop/lateness"]["tick"], (
+        "the last compute row is in the file"
+    )

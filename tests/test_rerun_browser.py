@@ -109,8 +109,16 @@ class DevTools:
     def _send(self, text: str) -> None:
         data, mask = text.encode(), os.urandom(4)
         size = len(data)
-        header = bytes([0x81]) + (bytes([0x80 | size]) if size < 126 else bytes([0x80 | 126]) + struct.pack(">H", size) if size < 1 << 16 else bytes([0x80 | 127]) + struct.pack(">Q", size))
-        masked = (np.frombuffer(data, np.uint8) ^ np.resize(np.frombuffer(mask, np.uint8), size)).tobytes()
+        header = bytes([0x81]) + (
+            bytes([0x80 | size])
+            if size < 126
+            else bytes([0x80 | 126]) + struct.pack(">H", size)
+            if size < 1 << 16
+            else bytes([0x80 | 127]) + struct.pack(">Q", size)
+        )
+        masked = (
+            np.frombuffer(data, np.uint8) ^ np.resize(np.frombuffer(mask, np.uint8), size)
+        ).tobytes()
         self._sock.sendall(header + mask + masked)
 
     def _message(self) -> dict[str, Any]:
@@ -132,9 +140,16 @@ class DevTools:
         while True:  # events arrive in between; only our reply counts
             message = self._message()
             if message.get("method") == "Runtime.consoleAPICalled":
-                self.console.append(" ".join(str(a.get("value", a.get("description", ""))) for a in message["params"]["args"]))
+                self.console.append(
+                    " ".join(
+                        str(a.get("value", a.get("description", "")))
+                        for a in message["params"]["args"]
+                    )
+                )
             elif message.get("method") == "Log.entryAdded":
-                self.console.append(f"{message['params']['entry']['level']}: {message['params']['entry']['text']}")
+                self.console.append(
+                    f"{message['params']['entry']['level']}: {message['params']['entry']['text']}"
+                )
             if message.get("id") == self._next_id:
                 if "error" in message:
                     raise RuntimeError(f"{method}: {message['error']}")
@@ -149,12 +164,25 @@ def browser(chromium: str) -> Iterator[DevTools]:
     """One headless chromium with a fresh profile; its first page over DevTools."""
     profile = tempfile.mkdtemp(prefix="pieso-chromium-")
     log = open(Path(profile) / "chromium.log", "wb")
-    process = subprocess.Popen([chromium, *CHROMIUM_FLAGS, f"--user-data-dir={profile}", "about:blank"], stdout=log, stderr=log, stdin=subprocess.DEVNULL, start_new_session=True)
+    process = subprocess.Popen(
+        [chromium, *CHROMIUM_FLAGS, f"--user-data-dir={profile}", "about:blank"],
+        stdout=log,
+        stderr=log,
+        stdin=subprocess.DEVNULL,
+        start_new_session=True,
+    )
     try:
         port_file = Path(profile) / "DevToolsActivePort"
-        text = wait_until(lambda: port_file.exists() and port_file.read_text().strip(), 60, 0.05, what="chromium's DevTools port")
+        text = wait_until(
+            lambda: port_file.exists() and port_file.read_text().strip(),
+            60,
+            0.05,
+            what="chromium's DevTools port",
+        )
         port = int(text.split()[0])
-        targets = json.load(urllib.request.urlopen(f"http://127.0.0.1:{port}/json/list", timeout=10))
+        targets = json.load(
+            urllib.request.urlopen(f"http://127.0.0.1:{port}/json/list", timeout=10)
+        )
         page = next(t for t in targets if t["type"] == "page")
         tools = DevTools(page["webSocketDebuggerUrl"])
         for domain in ("Page", "Runtime", "Log"):
@@ -170,18 +198,36 @@ def browser(chromium: str) -> Iterator[DevTools]:
 
 def _colour_counts(png: bytes, tolerance: int = 12) -> dict[str, int]:
     pixels = np.asarray(Image.open(io.BytesIO(png)).convert("RGB")).reshape(-1, 3).astype(int)
-    return {name: int(np.sum(np.all(np.abs(pixels - COLORS[name]) <= tolerance, axis=1))) for name in PLOT_COLORS}
+    return {
+        name: int(np.sum(np.all(np.abs(pixels - COLORS[name]) <= tolerance, axis=1)))
+        for name in PLOT_COLORS
+    }
 
 
-def screenshot_of_plots(tools: DevTools, url: str, artifact: Path, server: subprocess.Popen[bytes], timeout_s: float = 60.0) -> dict[str, int]:
+def screenshot_of_plots(
+    tools: DevTools,
+    url: str,
+    artifact: Path,
+    server: subprocess.Popen[bytes],
+    timeout_s: float = 60.0,
+) -> dict[str, int]:
     """Open ``url``, wait for the viewer's canvas and then for the plots while ``server`` runs; keep the screenshot."""
     tools.call("Page.navigate", url=url)
     ready = "document.readyState === 'complete' && document.querySelector('canvas') !== null"
-    wait_until(lambda: tools.call("Runtime.evaluate", expression=ready, returnByValue=True)["result"].get("value"), timeout_s, 0.1, what="the viewer's page")
+    wait_until(
+        lambda: tools.call("Runtime.evaluate", expression=ready, returnByValue=True)["result"].get(
+            "value"
+        ),
+        timeout_s,
+        0.1,
+        what="the viewer's page",
+    )
     shot: dict[str, Any] = {}
 
     def plotted() -> bool:
-        assert server.poll() is None, f"the process serving the data exited with {server.returncode}"
+        assert server.poll() is None, (
+            f"the process serving the data exited with {server.returncode}"
+        )
         shot["png"] = base64.b64decode(tools.call("Page.captureScreenshot", format="png")["data"])
         shot["counts"] = _colour_counts(shot["png"])
         return sum(count >= 200 for count in shot["counts"].values()) >= 6
@@ -229,7 +275,9 @@ class _Lines:
             for line in self.text.splitlines():
                 if needle in line:
                     return line
-            assert self.process.poll() is None, f"exited with {self.process.returncode}: {self.text.decode()[-2000:]}"
+            assert self.process.poll() is None, (
+                f"exited with {self.process.returncode}: {self.text.decode()[-2000:]}"
+            )
             return None
 
         return wait_until(found, timeout_s, 0.05, what=needle.decode())
@@ -247,38 +295,85 @@ def _child_env() -> dict[str, str]:
 
 
 @pytest.fixture(scope="module")
-def served_run(tmp_path_factory: pytest.TempPathFactory, browser: DevTools) -> Iterator[dict[str, Any]]:
+def served_run(
+    tmp_path_factory: pytest.TempPathFactory, browser: DevTools
+) -> Iterator[dict[str, Any]]:
     """A live run with ``--rerun serve --rerun save``, stopped with SIGINT once the browser has seen it."""
     directory = tmp_path_factory.mktemp("served")
     grpc_port, web_port = free_port(), free_port()
-    config = write_config(directory, "rr-test-serve", {"grpc_port": grpc_port, "web_port": web_port}, slow_machine=True)
-    command = [sys.executable, "-m", "pieso_hil", "run", str(config), "--duration", "300", "--out", str(directory / "runs"), "--rerun", "serve", "--rerun", "save"]
-    process = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, cwd=REPO, env=_child_env(), start_new_session=True)
+    config = write_config(
+        directory,
+        "rr-test-serve",
+        {"grpc_port": grpc_port, "web_port": web_port},
+        slow_machine=True,
+    )
+    command = [
+        sys.executable,
+        "-m",
+        "pieso_hil",
+        "run",
+        str(config),
+        "--duration",
+        "300",
+        "--out",
+        str(directory / "runs"),
+        "--rerun",
+        "serve",
+        "--rerun",
+        "save",
+    ]
+    process = subprocess.Popen(
+        command,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        cwd=REPO,
+        env=_child_env(),
+        start_new_session=True,
+    )
     lines = _Lines(process)
     try:
         line = lines.wait_for(b"rerun: web viewer at ", 60)
-        yield {"process": process, "lines": lines, "url": line.decode().split(" at ", 1)[1].strip(), "ports": (grpc_port, web_port), "directory": directory}
+        yield {
+            "process": process,
+            "lines": lines,
+            "url": line.decode().split(" at ", 1)[1].strip(),
+            "ports": (grpc_port, web_port),
+            "directory": directory,
+        }
     finally:
         if process.poll() is None:
             os.killpg(process.pid, signal.SIGINT)
             process.wait(60)
 
 
-def test_the_served_dashboard_draws_its_plots_in_chromium(served_run: dict[str, Any], browser: DevTools) -> None:
+def test_the_served_dashboard_draws_its_plots_in_chromium(
+    served_run: dict[str, Any], browser: DevTools
+) -> None:
     grpc_port, web_port = served_run["ports"]
-    assert served_run["url"] == f"http://127.0.0.1:{web_port}/?url=rerun%2Bhttp%3A%2F%2F127.0.0.1%3A{grpc_port}%2Fproxy"
+    assert (
+        served_run["url"]
+        == f"http://127.0.0.1:{web_port}/?url=rerun%2Bhttp%3A%2F%2F127.0.0.1%3A{grpc_port}%2Fproxy"
+    )
     # both servers listen on loopback only
     assert _listening(grpc_port) == ["0100007F"] and _listening(web_port) == ["0100007F"]
-    counts = screenshot_of_plots(browser, served_run["url"], ARTIFACTS / "rerun-serve.png", served_run["process"])
+    counts = screenshot_of_plots(
+        browser, served_run["url"], ARTIFACTS / "rerun-serve.png", served_run["process"]
+    )
     assert counts["measured"] >= 200 and counts["estimated"] >= 200, counts
 
     process = served_run["process"]
-    os.killpg(process.pid, signal.SIGINT)  # the service stops cleanly on SIGINT and writes its results
+    os.killpg(
+        process.pid, signal.SIGINT
+    )  # the service stops cleanly on SIGINT and writes its results
     code = process.wait(60)
     assert code == 130, served_run["lines"].rest()[-3000:]
     (run_dir,) = (served_run["directory"] / "runs").iterdir()
     sink = json.loads((run_dir / "run.json").read_text())["sinks"]["rerun"]
-    assert sink["modes"] == ["save", "serve"] and sink["errors"] == 0 and sink["url"] == served_run["url"]
+    assert (
+        sink["modes"] == ["save", "serve"]
+        and sink["errors"] == 0
+        and sink["url"] == served_run["url"]
+    )
     assert (run_dir / "run.rrd").stat().st_size > 0
     served_run["run_dir"] = run_dir
 
@@ -288,8 +383,26 @@ def test_view_serves_a_saved_run_to_chromium(served_run: dict[str, Any], browser
     if run_dir is None:
         pytest.fail("the served run did not finish (see the test before)")
     web_port, grpc_port = free_port(), free_port()
-    command = [sys.executable, "-m", "pieso_hil", "view", str(run_dir), "--web", "--port", str(web_port), "--grpc-port", str(grpc_port)]
-    process = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, cwd=REPO, env=_child_env(), start_new_session=True)
+    command = [
+        sys.executable,
+        "-m",
+        "pieso_hil",
+        "view",
+        str(run_dir),
+        "--web",
+        "--port",
+        str(web_port),
+        "--grpc-port",
+        str(grpc_port),
+    ]
+    process = subprocess.Popen(
+        command,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        cwd=REPO,
+        env=_child_env(),
+        start_new_session=True,
+    )
     try:
         line = _Lines(process).wait_for(b"web viewer at ", 60).decode()
         url = line.split(" at ", 1)[1].split(" (", 1)[0]

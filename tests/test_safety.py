@@ -12,12 +12,16 @@ PERIOD = 0.01  # s
 
 
 def _monitor(timeout_ticks: int = 3) -> SafetyMonitor:
-    return SafetyMonitor(SafetySettings(max_command=2.0, feedback_timeout_ticks=timeout_ticks, loop_period_s=PERIOD))
+    return SafetyMonitor(
+        SafetySettings(max_command=2.0, feedback_timeout_ticks=timeout_ticks, loop_period_s=PERIOD)
+    )
 
 
 @pytest.mark.parametrize("timeout_ticks", [1, 3, 20])
 @pytest.mark.parametrize("phase", [0.0, 0.5, 0.99])
-def test_n_ticks_a_period_apart_without_a_sample_trip_at_exactly_n(timeout_ticks: int, phase: float) -> None:
+def test_n_ticks_a_period_apart_without_a_sample_trip_at_exactly_n(
+    timeout_ticks: int, phase: float
+) -> None:
     """Whatever the phase of the sample's arrival within its tick's period, the Nth tick without a
     new sample trips and the (N - 1)th does not."""
     monitor = _monitor(timeout_ticks)
@@ -25,7 +29,11 @@ def test_n_ticks_a_period_apart_without_a_sample_trip_at_exactly_n(timeout_ticks
     for looks in range(1, timeout_ticks):
         assert monitor.check_feedback(0.0, looks * PERIOD, received, looks) is None
     fault = monitor.check_feedback(0.0, timeout_ticks * PERIOD, received, timeout_ticks)
-    assert fault is not None and fault.code == "stale_feedback" and fault.ticks_since_new_sample == timeout_ticks
+    assert (
+        fault is not None
+        and fault.code == "stale_feedback"
+        and fault.ticks_since_new_sample == timeout_ticks
+    )
 
 
 def test_ticks_run_back_to_back_after_a_stall_are_not_n_periods_without_feedback() -> None:
@@ -35,7 +43,9 @@ def test_ticks_run_back_to_back_after_a_stall_are_not_n_periods_without_feedback
     assert monitor.check_feedback(0.0, 0.013, 0.0, 20) is None
     assert monitor.check_feedback(0.0, 0.013, 0.0, 25) is None
     assert monitor.fault is None
-    fault = monitor.check_feedback(0.0, 0.19, 0.0, 25)  # the same looks, 19 periods after the sample
+    fault = monitor.check_feedback(
+        0.0, 0.19, 0.0, 25
+    )  # the same looks, 19 periods after the sample
     assert fault is not None and fault.code == "stale_feedback"
 
 

@@ -29,12 +29,16 @@ def _config(tmp_path: Path, tolerant: bool = True, **sections: dict) -> Path:
 
 def _results(root: Path) -> tuple[dict, dict]:
     (run_dir,) = [p for p in root.iterdir() if p.is_dir()]
-    return yaml.safe_load((run_dir / "identified.yaml").read_text()), json.loads((run_dir / "run.json").read_text())
+    return yaml.safe_load((run_dir / "identified.yaml").read_text()), json.loads(
+        (run_dir / "run.json").read_text()
+    )
 
 
 def _relative_error(identified: dict) -> float:
     values = np.array([identified["parameters"][n]["value"] for n in identified["parameter_names"]])
-    true = np.array([identified["parameters"][n]["emulator_true"] for n in identified["parameter_names"]])
+    true = np.array(
+        [identified["parameters"][n]["emulator_true"] for n in identified["parameter_names"]]
+    )
     return float(np.linalg.norm(values - true) / np.linalg.norm(true))
 
 
@@ -45,12 +49,16 @@ def _assert_motor_left_safe(run: dict) -> None:
 
 
 def _demo_run(folder: Path) -> tuple[subprocess.CompletedProcess[str], Path]:
-    return run_cli("run", str(_config(folder)), "--duration", "60", "--out", str(folder / "runs"), timeout=180), folder
+    return run_cli(
+        "run", str(_config(folder)), "--duration", "60", "--out", str(folder / "runs"), timeout=180
+    ), folder
 
 
 @pytest.mark.slow
 @long_run(_demo_run)
-def test_demo_run_identifies_b_d_q_within_5_percent_in_60_s(long_run_result: tuple[subprocess.CompletedProcess[str], Path]) -> None:
+def test_demo_run_identifies_b_d_q_within_5_percent_in_60_s(
+    long_run_result: tuple[subprocess.CompletedProcess[str], Path],
+) -> None:
     done, folder = long_run_result
     assert done.returncode == 0, done.stderr
     identified, run = _results(folder / "runs")
@@ -66,14 +74,19 @@ def test_demo_run_identifies_b_d_q_within_5_percent_in_60_s(long_run_result: tup
 
 def _remote_run(folder: Path) -> tuple[subprocess.CompletedProcess[str], dict, dict, Path]:
     """30 s against pieso-sim over python-can-remote: the run, pieso-sim's started and final lines."""
-    with remote_server(folder) as address, emulator_process(folder, address, timing={"watchdog_timeout": 0.5}) as emulator:
+    with (
+        remote_server(folder) as address,
+        emulator_process(folder, address, timing={"watchdog_timeout": 0.5}) as emulator,
+    ):
         started = json.loads(emulator.stdout.readline())
         config = _config(folder, bus={"interface": "remote", "channel": address})
         document = yaml.safe_load(config.read_text())
         del document["emulator"], document["bus"]["channel"]
         document["bus"] = {"interface": "remote", "channel": address}
         config.write_text(yaml.safe_dump(document))
-        done = run_cli("run", str(config), "--duration", "30", "--out", str(folder / "runs"), timeout=120)
+        done = run_cli(
+            "run", str(config), "--duration", "30", "--out", str(folder / "runs"), timeout=120
+        )
         assert done.returncode == 0, done.stderr
         os.kill(emulator.pid, signal.SIGTERM)
         final = json.loads(emulator.communicate(timeout=20)[0].strip().splitlines()[-1])
@@ -82,7 +95,9 @@ def _remote_run(folder: Path) -> tuple[subprocess.CompletedProcess[str], dict, d
 
 @pytest.mark.slow
 @long_run(_remote_run)
-def test_the_same_against_the_emulator_process_over_python_can_remote(long_run_result: tuple[subprocess.CompletedProcess[str], dict, dict, Path]) -> None:
+def test_the_same_against_the_emulator_process_over_python_can_remote(
+    long_run_result: tuple[subprocess.CompletedProcess[str], dict, dict, Path],
+) -> None:
     """The emulator in a process of its own, the bus across processes: 30 s (the 60 s figure is the
     in-process demo's above; here the transport is under test, the estimate only for sanity)."""
     done, started, final, folder = long_run_result
@@ -104,7 +119,9 @@ def test_default_adaptation_never_diverges_and_ends_within_3_percent() -> None:
     for amplitude in (0.1, 0.4, 1.0):
         for seed in range(8):
             excitation = config.excitation.model_copy(update={"amplitude": amplitude, "seed": seed})
-            result = identify_offline(config.model_copy(update={"excitation": excitation}), params, 120.0, seed=seed)
+            result = identify_offline(
+                config.model_copy(update={"excitation": excitation}), params, 120.0, seed=seed
+            )
             assert result.diverged_at is None, (amplitude, seed)
             worst = max(worst, result.relative_error())
             assert result.relative_error() <= 0.03, (amplitude, seed, result.theta_hat[-1])
@@ -118,23 +135,42 @@ def test_the_papers_law_with_table_5_gains_diverges_at_1_volt() -> None:
     observer = config.observer.model_copy(update={"adaptation": "gradient", "bandwidth": 5.0})
     excitation = config.excitation.model_copy(update={"amplitude": 1.0})
     params = load_emulator_config(CONFIGS / "emulator" / "pme1r.yaml").plant
-    result = identify_offline(config.model_copy(update={"observer": observer, "excitation": excitation}), params, 60.0)
+    result = identify_offline(
+        config.model_copy(update={"observer": observer, "excitation": excitation}), params, 60.0
+    )
     assert result.diverged_at is not None
 
 
 @pytest.mark.parametrize(
     ("section", "values", "message"),
     [
-        ("drive", {"input_limit": 24.0}, "drive.input_limit: 24 V exceeds the pme1r drive's range of 10 V"),
-        ("safety", {"max_command": 12.0}, "safety.max_command: 12 V exceeds drive.input_limit 10 V"),
-        ("excitation", {"amplitude": 3.0}, "excitation.amplitude: 3 V exceeds safety.max_command 2 V"),
+        (
+            "drive",
+            {"input_limit": 24.0},
+            "drive.input_limit: 24 V exceeds the pme1r drive's range of 10 V",
+        ),
+        (
+            "safety",
+            {"max_command": 12.0},
+            "safety.max_command: 12 V exceeds drive.input_limit 10 V",
+        ),
+        (
+            "excitation",
+            {"amplitude": 3.0},
+            "excitation.amplitude: 3 V exceeds safety.max_command 2 V",
+        ),
     ],
 )
-def test_limits_beyond_the_drive_are_refused_before_the_bus_opens(tmp_path: Path, section: str, values: dict, message: str) -> None:
+def test_limits_beyond_the_drive_are_refused_before_the_bus_opens(
+    tmp_path: Path, section: str, values: dict, message: str
+) -> None:
     config = _config(tmp_path, **{section: values})
     document = yaml.safe_load(config.read_text())
     del document["emulator"]
-    document["bus"] = {"interface": "socketcan", "channel": "can-that-does-not-exist"}  # opening it would fail
+    document["bus"] = {
+        "interface": "socketcan",
+        "channel": "can-that-does-not-exist",
+    }  # opening it would fail
     config.write_text(yaml.safe_dump(document))
     done = run_cli("run", str(config), "--out", str(tmp_path / "runs"), timeout=30)
     assert done.returncode == 3 and "Traceback" not in done.stderr
@@ -143,12 +179,18 @@ def test_limits_beyond_the_drive_are_refused_before_the_bus_opens(tmp_path: Path
 
 
 def _odrive_run(folder: Path) -> tuple[subprocess.CompletedProcess[str], Path]:
-    path = demo_config(folder, unique_channel("odrive"), protocol="odrive")  # tolerant watchdogs, as every such test
-    return run_cli("run", str(path), "--duration", "30", "--out", str(folder / "runs"), timeout=90), folder
+    path = demo_config(
+        folder, unique_channel("odrive"), protocol="odrive"
+    )  # tolerant watchdogs, as every such test
+    return run_cli(
+        "run", str(path), "--duration", "30", "--out", str(folder / "runs"), timeout=90
+    ), folder
 
 
 @long_run(_odrive_run)
-def test_odrive_run_against_the_emulators_odrive_personality(long_run_result: tuple[subprocess.CompletedProcess[str], Path]) -> None:
+def test_odrive_run_against_the_emulators_odrive_personality(
+    long_run_result: tuple[subprocess.CompletedProcess[str], Path],
+) -> None:
     """CANSimple end to end: torque input in Nm, rev converted at the edge, IDLE on exit."""
     done, folder = long_run_result
     assert done.returncode == 0, done.stderr

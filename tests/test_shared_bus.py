@@ -24,11 +24,18 @@ from .test_remote import remote_server
 
 def test_frames_go_to_the_port_that_owns_their_id_and_the_rest_are_counted() -> None:
     channel = unique_channel("shared")
-    with can.Bus(interface="virtual", channel=channel) as sender, can.Bus(interface="virtual", channel=channel) as real:
+    with (
+        can.Bus(interface="virtual", channel=channel) as sender,
+        can.Bus(interface="virtual", channel=channel) as real,
+    ):
         shared = SharedBus(real)
         one, two = shared.port(PME1RCodec(1).owns, "one"), shared.port(PME1RCodec(2).owns, "two")
-        feedback_1 = PME1RCodec(1).encode("PME1R_Feedback", {"Position": 0.5, "Velocity": 1.0, "Counter": 7, "Status": 1})
-        feedback_2 = PME1RCodec(2).encode("PME1R_Feedback", {"Position": -0.5, "Velocity": 2.0, "Counter": 9, "Status": 1})
+        feedback_1 = PME1RCodec(1).encode(
+            "PME1R_Feedback", {"Position": 0.5, "Velocity": 1.0, "Counter": 7, "Status": 1}
+        )
+        feedback_2 = PME1RCodec(2).encode(
+            "PME1R_Feedback", {"Position": -0.5, "Velocity": 2.0, "Counter": 9, "Status": 1}
+        )
         stranger = can.Message(arbitration_id=0x7FF, data=b"\x00")
         for frame in (feedback_2, stranger, feedback_1, feedback_2):
             sender.send(frame)
@@ -46,8 +53,18 @@ def test_frames_go_to_the_port_that_owns_their_id_and_the_rest_are_counted() -> 
 
 def test_three_drives_on_one_bus_each_see_only_their_own_samples() -> None:
     channel = unique_channel("rig")
-    config = EmulatorConfig.model_validate({"protocol": "pme1r", "node_id": 1, "bus": {"interface": "virtual", "channel": channel}, "timing": {"watchdog_timeout": 1.0}})
-    with can.Bus(interface="virtual", channel=channel) as rig_bus, can.Bus(interface="virtual", channel=channel) as loop_bus:
+    config = EmulatorConfig.model_validate(
+        {
+            "protocol": "pme1r",
+            "node_id": 1,
+            "bus": {"interface": "virtual", "channel": channel},
+            "timing": {"watchdog_timeout": 1.0},
+        }
+    )
+    with (
+        can.Bus(interface="virtual", channel=channel) as rig_bus,
+        can.Bus(interface="virtual", channel=channel) as loop_bus,
+    ):
         rig = EmulatorRig(rig_configs(config, 3), rig_bus)
         rig.start()
         shared = SharedBus(loop_bus)
@@ -73,7 +90,12 @@ def test_three_drives_on_one_bus_each_see_only_their_own_samples() -> None:
                     drive.command(drive.last_command or 0.0)
                 return min(totals) >= 30 and newest[0] > 1.0 and newest[1] < -1.0
 
-            wait_until(moved_each_its_own_way, 30.0, poll=0.01, what="drives 1 and 2 moving at > 1 rad/s, in opposite directions")
+            wait_until(
+                moved_each_its_own_way,
+                30.0,
+                poll=0.01,
+                what="drives 1 and 2 moving at > 1 rad/s, in opposite directions",
+            )
         finally:
             for drive in drives:
                 drive.close()
@@ -81,7 +103,9 @@ def test_three_drives_on_one_bus_each_see_only_their_own_samples() -> None:
             rig.stop()
             rig.join(2.0)
         stats = [emulator.stats for emulator in rig.emulators]
-        assert [s.last_command for s in stats] == [0.0, 0.0, 0.0] and not any(s.enabled for s in stats)
+        assert [s.last_command for s in stats] == [0.0, 0.0, 0.0] and not any(
+            s.enabled for s in stats
+        )
         assert all(s.commands_flagged == 0 and s.watchdog_trips == 0 for s in stats)
         assert not rig.failed
 
@@ -89,7 +113,9 @@ def test_three_drives_on_one_bus_each_see_only_their_own_samples() -> None:
 def test_rig_configs_refuse_more_drives_than_node_ids() -> None:
     config = EmulatorConfig(protocol="pme1r", node_id=1)
     assert [c.node_id for c in rig_configs(config, 15)] == list(range(1, 16))
-    with pytest.raises(ValueError, match=r"drives: pme1r node ids run 1\.\.15 on one bus: 1\.\.15 drives, got 16"):
+    with pytest.raises(
+        ValueError, match=r"drives: pme1r node ids run 1\.\.15 on one bus: 1\.\.15 drives, got 16"
+    ):
         rig_configs(config, 16)
 
 
@@ -100,14 +126,23 @@ def test_pieso_sim_serves_several_odrive_axes_over_python_can_remote(tmp_path: P
         emulator |= {"node_id": 0, "bus": {"interface": "remote", "channel": address}}
         path = tmp_path / "rig.yaml"
         path.write_text(yaml.safe_dump(emulator))
-        process = subprocess.Popen([sys.executable, "-m", "sim", "--config", str(path), "--drives", "4"], cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        process = subprocess.Popen(
+            [sys.executable, "-m", "sim", "--config", str(path), "--drives", "4"],
+            cwd=REPO,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+        )
         try:
             started = json.loads(process.stdout.readline())
             assert started["node_ids"] == [0, 1, 2, 3] and len(started["true_parameters"]) == 4
             with can.Bus(interface="remote", channel=address) as bus:
                 shared = SharedBus(bus)
                 ports = [shared.port(ODriveCodec(n).owns) for n in range(4)]
-                drives = [ODriveDrive(bus=port, node_id=n, input_limit=0.5) for n, port in enumerate(ports)]
+                drives = [
+                    ODriveDrive(bus=port, node_id=n, input_limit=0.5)
+                    for n, port in enumerate(ports)
+                ]
                 seen = [0] * 4
 
                 def every_axis_reports() -> bool:

@@ -24,8 +24,8 @@ import pytest
 import yaml
 
 from drivers.base import Lifecycle, ReadResult, host_time
-from drivers.errors import BusError, CommandRefused
 from drivers.bus import open_bus
+from drivers.errors import BusError, CommandRefused
 from drivers.odrive import AxisState, ODriveDrive, ODriveError
 from drivers.pme1r import PME1RDrive, PME1RFault, PME1RState, PME1RStatus
 from sim.emulator import ControlCodec
@@ -53,7 +53,10 @@ from tests.socketcan_helpers import (
 )
 
 #: tools/vcan-lane sets PIESO_REQUIRE_VCAN=1: there a missing vcan0 fails these tests, never skips them
-needs_vcan = pytest.mark.skipif(not have_vcan() and not os.environ.get("PIESO_REQUIRE_VCAN"), reason=f"no SocketCAN {CHANNEL} (kernel without CAN or interface absent)")
+needs_vcan = pytest.mark.skipif(
+    not have_vcan() and not os.environ.get("PIESO_REQUIRE_VCAN"),
+    reason=f"no SocketCAN {CHANNEL} (kernel without CAN or interface absent)",
+)
 socketcan = [pytest.mark.socketcan, needs_vcan]
 
 DOC = REPO / "README.md"
@@ -74,7 +77,9 @@ def shipped_bus() -> dict[str, Any]:
     return dict(yaml.safe_load(RUN_CONFIG.read_text())["bus"])
 
 
-def feed(drive: Any, u: float | None, until: Callable[[ReadResult], Any], timeout: float, what: str) -> Any:
+def feed(
+    drive: Any, u: float | None, until: Callable[[ReadResult], Any], timeout: float, what: str
+) -> Any:
     """Every ``TICK``: read, then command ``u`` (None: read only), until ``until(result)`` is truthy.
 
     The time-out's message names ``what`` and the drive's state and newest heartbeat.
@@ -87,21 +92,37 @@ def feed(drive: Any, u: float | None, until: Callable[[ReadResult], Any], timeou
         if found:
             return found
         if time.monotonic() > deadline:
-            raise AssertionError(f"timed out after {timeout} s waiting for {what} (drive {drive.state.name}, heartbeat {drive.heartbeat})")
+            raise AssertionError(
+                f"timed out after {timeout} s waiting for {what} (drive {drive.state.name}, heartbeat {drive.heartbeat})"
+            )
         if u is not None:
             drive.command(u)
         next_tick += TICK
-        time.sleep(max(0.0, next_tick - time.monotonic()))  # the host's tick period, not synchronisation
+        time.sleep(
+            max(0.0, next_tick - time.monotonic())
+        )  # the host's tick period, not synchronisation
 
 
 def activate(drive: Any) -> None:
     """Configure (if needed), wait for feedback, clear faults a previous test latched, activate."""
     if drive.state is Lifecycle.UNCONFIGURED:
         drive.configure()
-    feed(drive, None, lambda r: r.feedback is not None and drive.heartbeat is not None, FEEDBACK_TIMEOUT, "feedback and a heartbeat")
+    feed(
+        drive,
+        None,
+        lambda r: r.feedback is not None and drive.heartbeat is not None,
+        FEEDBACK_TIMEOUT,
+        "feedback and a heartbeat",
+    )
     if drive.heartbeat["Faults"] if "Faults" in drive.heartbeat else drive.heartbeat["Axis_Error"]:
         drive.clear_faults()
-        feed(drive, None, lambda r: drive.heartbeat is not None and r.drive_fault == 0, WAIT, "faults cleared")
+        feed(
+            drive,
+            None,
+            lambda r: drive.heartbeat is not None and r.drive_fault == 0,
+            WAIT,
+            "faults cleared",
+        )
     drive.activate()
     assert drive.state is Lifecycle.ACTIVE
 
@@ -124,7 +145,12 @@ def pme1r_sim(tmp_path_factory: pytest.TempPathFactory) -> Iterator[SimProcess]:
 @pytest.fixture
 def drive(pme1r_sim: SimProcess) -> Iterator[PME1RDrive]:
     """A PME1R driver on node 1 with the shipped bus config (kernel filters 0x181, 0x701)."""
-    drive = PME1RDrive(shipped_bus(), node_id=1, sample_period=GUEST_PERIOD_S, activate_timeout=GUEST_ACTIVATE_TIMEOUT_S)
+    drive = PME1RDrive(
+        shipped_bus(),
+        node_id=1,
+        sample_period=GUEST_PERIOD_S,
+        activate_timeout=GUEST_ACTIVATE_TIMEOUT_S,
+    )
     frames: list[can.Message] = []
     drive.frame_tap = frames.append
     drive.tapped = frames  # type: ignore[attr-defined]
@@ -142,7 +168,9 @@ def wire() -> Iterator[can.BusABC]:
 
 @pytest.mark.socketcan
 @needs_vcan
-def test_a_filtered_bus_never_returns_a_frame_from_before_its_filters(wire: can.BusABC, monkeypatch: pytest.MonkeyPatch) -> None:
+def test_a_filtered_bus_never_returns_a_frame_from_before_its_filters(
+    wire: can.BusABC, monkeypatch: pytest.MonkeyPatch
+) -> None:
     """python-can binds the socket, then sets the kernel filters: a frame of another id that arrives
     in between is queued unfiltered. Here one is sent, deterministically, in that gap; open_bus
     drops it, so the bus's first frame is one its filters pass."""
@@ -152,14 +180,20 @@ def test_a_filtered_bus_never_returns_a_frame_from_before_its_filters(wire: can.
 
     def a_frame_in_the_gap(bus: SocketcanBus, filters: Any) -> None:
         wire.send(can.Message(arbitration_id=0x123, is_extended_id=False, data=b"gap"))
-        assert readable(bus.fileno(), START_TIMEOUT), "the frame sent before the filters never arrived"
+        assert readable(bus.fileno(), START_TIMEOUT), (
+            "the frame sent before the filters never arrived"
+        )
         set_kernel_filters(bus, filters)
 
     monkeypatch.setattr(SocketcanBus, "_apply_filters", a_frame_in_the_gap)
-    with open_bus(vcan_bus(can_filters=[{"can_id": 0x456, "can_mask": 0x7FF, "extended": False}])) as filtered:
+    with open_bus(
+        vcan_bus(can_filters=[{"can_id": 0x456, "can_mask": 0x7FF, "extended": False}])
+    ) as filtered:
         monkeypatch.undo()
         wire.send(can.Message(arbitration_id=0x456, is_extended_id=False, data=b"after"))
-        first = wait_until(lambda: filtered.recv(0.2), START_TIMEOUT, what="the frame its filters pass")
+        first = wait_until(
+            lambda: filtered.recv(0.2), START_TIMEOUT, what="the frame its filters pass"
+        )
         assert first.arbitration_id == 0x456 and bytes(first.data) == b"after"
 
 
@@ -180,39 +214,91 @@ class TestPME1ROverVcan:
 
         def moving(result: ReadResult) -> bool:
             for key in totals:
-                totals[key] += getattr(result, f"{key}_samples" if key != "rejected" else "rejected_frames")
+                totals[key] += getattr(
+                    result, f"{key}_samples" if key != "rejected" else "rejected_frames"
+                )
             if result.feedback is not None:
                 seen["newest"] = result.feedback
             hb = drive.heartbeat
-            return bool(result.feedback and result.feedback.velocity > 5.0 and hb and hb["AppliedVoltage"] == pytest.approx(1.0))
+            return bool(
+                result.feedback
+                and result.feedback.velocity > 5.0
+                and hb
+                and hb["AppliedVoltage"] == pytest.approx(1.0)
+            )
 
         feed(drive, 1.0, moving, WAIT, "velocity > 5 rad/s at 1 V applied")
         assert drive.last_command == 1.0
         newest = seen["newest"]  # the next read may well find nothing new yet
         assert newest.counter > first.counter and newest.position > first.position
-        assert totals["new"] > 0 and totals["repeated"] == 0 and totals["rejected"] == 0 and totals["lost"] == 0
+        assert (
+            totals["new"] > 0
+            and totals["repeated"] == 0
+            and totals["rejected"] == 0
+            and totals["lost"] == 0
+        )
         assert drive.deactivate() is True and drive.state is Lifecycle.INACTIVE
-        feed(drive, None, lambda r: drive.heartbeat["State"] == PME1RState.DISABLED and drive.heartbeat["AppliedVoltage"] == 0.0
-             and drive.heartbeat["Faults"] == 0, WAIT, "the heartbeat reporting DISABLED at 0 V")
+        feed(
+            drive,
+            None,
+            lambda r: (
+                drive.heartbeat["State"] == PME1RState.DISABLED
+                and drive.heartbeat["AppliedVoltage"] == 0.0
+                and drive.heartbeat["Faults"] == 0
+            ),
+            WAIT,
+            "the heartbeat reporting DISABLED at 0 V",
+        )
         drive.close()
         assert drive.state is Lifecycle.CLOSED
 
-    def test_kernel_filters_deliver_only_the_drives_ids(self, drive: PME1RDrive, wire: can.BusABC) -> None:
+    def test_kernel_filters_deliver_only_the_drives_ids(
+        self, drive: PME1RDrive, wire: can.BusABC
+    ) -> None:
         # a bus filtered for node 5, which nobody serves: node 1's traffic and 300 frames of near
         # ids never make its socket readable, so python-can never sees them
-        node5 = open_bus(vcan_bus(can_filters=[{"can_id": 0x185, "can_mask": 0x7FF, "extended": False},
-                                               {"can_id": 0x705, "can_mask": 0x7FF, "extended": False}]))
+        node5 = open_bus(
+            vcan_bus(
+                can_filters=[
+                    {"can_id": 0x185, "can_mask": 0x7FF, "extended": False},
+                    {"can_id": 0x705, "can_mask": 0x7FF, "extended": False},
+                ]
+            )
+        )
         try:
-            others = [0x184, 0x186, 0x105, 0x385, 0x705 | 0x800]  # the last is 0x705 with an 11-bit overflow
+            others = [
+                0x184,
+                0x186,
+                0x105,
+                0x385,
+                0x705 | 0x800,
+            ]  # the last is 0x705 with an 11-bit overflow
             for i in range(300):
                 arbitration_id = others[i % len(others)]
-                wire.send(can.Message(arbitration_id=arbitration_id, is_extended_id=arbitration_id > 0x7FF, data=bytes(8)))
-            assert wait_until(lambda: wire.recv(0.5), START_TIMEOUT, what="node 1's frames on the wire").arbitration_id != 0x185
-            assert not readable(node5.fileno(), 1.0), "a frame of another id reached the filtered socket"
+                wire.send(
+                    can.Message(
+                        arbitration_id=arbitration_id,
+                        is_extended_id=arbitration_id > 0x7FF,
+                        data=bytes(8),
+                    )
+                )
+            assert (
+                wait_until(
+                    lambda: wire.recv(0.5), START_TIMEOUT, what="node 1's frames on the wire"
+                ).arbitration_id
+                != 0x185
+            )
+            assert not readable(node5.fileno(), 1.0), (
+                "a frame of another id reached the filtered socket"
+            )
             wire.send(can.Message(arbitration_id=0x185, is_extended_id=False, data=bytes(8)))
             assert readable(node5.fileno(), WAIT)
             received = node5.recv(0.0)
-            assert received is not None and received.arbitration_id == 0x185 and node5.recv(0.5) is None
+            assert (
+                received is not None
+                and received.arbitration_id == 0x185
+                and node5.recv(0.5) is None
+            )
         finally:
             node5.shutdown()
         # the driver's own filters: while others flood, it receives only 0x181 and 0x701
@@ -221,18 +307,30 @@ class TestPME1ROverVcan:
         flood = [0x182, 0x201, 0x061, 0x700]
 
         def enough(result: ReadResult) -> bool:
-            wire.send(can.Message(arbitration_id=flood[len(drive.tapped) % 4], is_extended_id=False, data=bytes(8)))
+            wire.send(
+                can.Message(
+                    arbitration_id=flood[len(drive.tapped) % 4], is_extended_id=False, data=bytes(8)
+                )
+            )
             while (frame := wire.recv(0.0)) is not None:
                 seen_on_wire.add(frame.arbitration_id)
             ids = {f.arbitration_id for f in drive.tapped}
             return {FEEDBACK, HEARTBEAT} <= ids and 0x1F5E1001 in seen_on_wire
 
-        feed(drive, None, enough, FEEDBACK_TIMEOUT, "feedback, heartbeat and the emulator's SimStatus")
+        feed(
+            drive,
+            None,
+            enough,
+            FEEDBACK_TIMEOUT,
+            "feedback, heartbeat and the emulator's SimStatus",
+        )
         assert drive.frames_sent == 0  # configured only: every tapped frame was received
         assert {f.arbitration_id for f in drive.tapped} == {FEEDBACK, HEARTBEAT}
         assert not any(f.is_extended_id for f in drive.tapped)
 
-    def test_kernel_receive_timestamps_are_the_sample_times_reception(self, drive: PME1RDrive) -> None:
+    def test_kernel_receive_timestamps_are_the_sample_times_reception(
+        self, drive: PME1RDrive
+    ) -> None:
         drive.configure()
         feed(drive, None, lambda r: r.feedback, FEEDBACK_TIMEOUT, "feedback")
         drive.tapped.clear()
@@ -250,14 +348,30 @@ class TestPME1ROverVcan:
         assert len(stamps) == len(samples)
         for sample, stamp in zip(samples, stamps):  # host_time maps the kernel stamp, 1 ms of slack
             assert sample.received_at - received[0] == pytest.approx(stamp - stamps[0], abs=1e-3)
-        assert host_time(drive.tapped[0], 100.0, drive.tapped[0].timestamp + 1.0) == pytest.approx(99.0)
+        assert host_time(drive.tapped[0], 100.0, drive.tapped[0].timestamp + 1.0) == pytest.approx(
+            99.0
+        )
 
-    def test_error_frames_pass_the_filters_and_are_never_samples(self, drive: PME1RDrive, wire: can.BusABC) -> None:
+    def test_error_frames_pass_the_filters_and_are_never_samples(
+        self, drive: PME1RDrive, wire: can.BusABC
+    ) -> None:
         activate(drive)
         feed(drive, 0.0, lambda r: r.new_samples, WAIT, "a sample")
         rejected = {"n": 0}
-        for arbitration_id in (0x40, 0x181, 0x004):  # CAN_ERR_BUSOFF; an error class equal to the feedback id; CAN_ERR_CRTL
-            wire.send(can.Message(arbitration_id=arbitration_id, is_error_frame=True, is_extended_id=False, dlc=8, data=bytes(8)))
+        for arbitration_id in (
+            0x40,
+            0x181,
+            0x004,
+        ):  # CAN_ERR_BUSOFF; an error class equal to the feedback id; CAN_ERR_CRTL
+            wire.send(
+                can.Message(
+                    arbitration_id=arbitration_id,
+                    is_error_frame=True,
+                    is_extended_id=False,
+                    dlc=8,
+                    data=bytes(8),
+                )
+            )
 
         def three_error_frames(result: ReadResult) -> bool:
             rejected["n"] += result.rejected_frames
@@ -279,28 +393,59 @@ class TestPME1ROverVcan:
             assert drive.deactivate() is False  # never raises; the frames could not go out
         assert drive.state is Lifecycle.INACTIVE
 
-    def test_drive_watchdog_trips_without_commands(self, drive: PME1RDrive, wire: can.BusABC) -> None:
+    def test_drive_watchdog_trips_without_commands(
+        self, drive: PME1RDrive, wire: can.BusABC
+    ) -> None:
         activate(drive)
-        feed(drive, 0.3, lambda r: drive.heartbeat["AppliedVoltage"] == pytest.approx(0.3), WAIT, "0.3 V applied")
+        feed(
+            drive,
+            0.3,
+            lambda r: drive.heartbeat["AppliedVoltage"] == pytest.approx(0.3),
+            WAIT,
+            "0.3 V applied",
+        )
         codec = ControlCodec()
-        trips_before = wait_until(lambda: sim_status(wire, codec), START_TIMEOUT, what="SimStatus")["WatchdogTrips"]
+        trips_before = wait_until(lambda: sim_status(wire, codec), START_TIMEOUT, what="SimStatus")[
+            "WatchdogTrips"
+        ]
         last_command_before = time.monotonic()
-        drive.command(0.3)  # the last: the drive zeroes its input after its timeout and latches WATCHDOG_EXPIRED
+        drive.command(
+            0.3
+        )  # the last: the drive zeroes its input after its timeout and latches WATCHDOG_EXPIRED
 
         def tripped(result: ReadResult) -> Any:
-            return next((s for s in result.samples if s.status & PME1RStatus.WATCHDOG_TRIPPED), None)
+            return next(
+                (s for s in result.samples if s.status & PME1RStatus.WATCHDOG_TRIPPED), None
+            )
 
-        first_tripped = feed(drive, None, tripped, GUEST_WATCHDOG_S + WAIT, "a sample reporting the drive's watchdog")
+        first_tripped = feed(
+            drive, None, tripped, GUEST_WATCHDOG_S + WAIT, "a sample reporting the drive's watchdog"
+        )
         # never earlier than the configured timeout after the last command (the emulator times the
         # command by its kernel receive stamp, the host the sample by its own; 1 ms of clock mapping)
         assert first_tripped.received_at - last_command_before >= GUEST_WATCHDOG_S - 1e-3
-        assert first_tripped.status & PME1RStatus.FAULT and not first_tripped.status & PME1RStatus.ENABLED
+        assert (
+            first_tripped.status & PME1RStatus.FAULT
+            and not first_tripped.status & PME1RStatus.ENABLED
+        )
         feed(drive, None, lambda r: drive.state is Lifecycle.FAULT, WAIT, "the drive's watchdog")
-        feed(drive, None, lambda r: drive.heartbeat["Faults"] & PME1RFault.WATCHDOG_EXPIRED and drive.heartbeat["AppliedVoltage"] == 0.0,
-             WAIT, "WATCHDOG_EXPIRED at 0 V")
+        feed(
+            drive,
+            None,
+            lambda r: (
+                drive.heartbeat["Faults"] & PME1RFault.WATCHDOG_EXPIRED
+                and drive.heartbeat["AppliedVoltage"] == 0.0
+            ),
+            WAIT,
+            "WATCHDOG_EXPIRED at 0 V",
+        )
         with pytest.raises(CommandRefused):
             drive.command(0.3)
-        status = wait_until(lambda: (s := sim_status(wire, codec)) and s["WatchdogTrips"] > trips_before and s, WAIT, what="a watchdog trip")
+        status = wait_until(
+            lambda: (s := sim_status(wire, codec)) and s["WatchdogTrips"] > trips_before and s,
+            WAIT,
+            what="a watchdog trip",
+        )
         assert status["WatchdogTrips"] == trips_before + 1 and status["FlaggedCommands"] == 0
         drive.deactivate()
         activate(drive)  # clears the latched fault: the operator's deliberate act
@@ -316,8 +461,15 @@ def codec_name(drive: Any, frame: can.Message) -> str | None:
 @needs_vcan
 def test_interface_down_faults_the_drive_with_bus_error(tmp_path: Path) -> None:
     """``ip link set vcan0 down`` under an active drive: the next read raises BusError, FAULT."""
-    with sim_process(guest_emulator_config(tmp_path, "pme1r_vcan.yaml"), tmp_path / "pieso-sim.log"):
-        drive = PME1RDrive(shipped_bus(), node_id=1, sample_period=GUEST_PERIOD_S, activate_timeout=GUEST_ACTIVATE_TIMEOUT_S)
+    with sim_process(
+        guest_emulator_config(tmp_path, "pme1r_vcan.yaml"), tmp_path / "pieso-sim.log"
+    ):
+        drive = PME1RDrive(
+            shipped_bus(),
+            node_id=1,
+            sample_period=GUEST_PERIOD_S,
+            activate_timeout=GUEST_ACTIVATE_TIMEOUT_S,
+        )
         try:
             activate(drive)
             feed(drive, 0.1, lambda r: r.new_samples, WAIT, "a sample")
@@ -346,19 +498,27 @@ def test_odrive_lifecycle_kernel_timestamps_and_watchdog(tmp_path: Path) -> None
     node = yaml.safe_load(config.read_text())["node_id"]
     with sim_process(config, tmp_path / "pieso-sim.log") as sim:
         assert sim.started["protocol"] == "odrive"
-        drive = ODriveDrive(vcan_bus(can_filters=[{"can_id": node << 5, "can_mask": 0x7E0, "extended": False}]),
-                            node_id=node, input_limit=0.5, sample_period=GUEST_PERIOD_S,
-                            activate_timeout=GUEST_ACTIVATE_TIMEOUT_S)
+        drive = ODriveDrive(
+            vcan_bus(can_filters=[{"can_id": node << 5, "can_mask": 0x7E0, "extended": False}]),
+            node_id=node,
+            input_limit=0.5,
+            sample_period=GUEST_PERIOD_S,
+            activate_timeout=GUEST_ACTIVATE_TIMEOUT_S,
+        )
         frames: list[can.Message] = []
         drive.frame_tap = frames.append
         try:
             drive.configure()
             feed(drive, None, lambda r: r.feedback, FEEDBACK_TIMEOUT, "encoder estimates")
             # no counter on ODrive: the sample time is the kernel's receive stamp
-            time.sleep(HOLD)  # the stimulus: frames wait in the socket for 20 periods before one drain
+            time.sleep(
+                HOLD
+            )  # the stimulus: frames wait in the socket for 20 periods before one drain
             result = drive.read()
             times = [s.sample_time for s in result.samples]
-            stamps = [f.timestamp for f in frames if codec_name(drive, f) == "Get_Encoder_Estimates"][-len(times):]
+            stamps = [
+                f.timestamp for f in frames if codec_name(drive, f) == "Get_Encoder_Estimates"
+            ][-len(times) :]
             # a drain-time stamp would give every sample one time (then "repeated"); the kernel's spreads
             # them. Lost samples are estimated from reception gaps: the guest's emulator sends late
             # samples in bursts, so they are not asserted here.
@@ -368,14 +528,32 @@ def test_odrive_lifecycle_kernel_timestamps_and_watchdog(tmp_path: Path) -> None
                 assert sample_time - times[0] == pytest.approx(stamp - stamps[0], abs=1e-3)
             activate(drive)
             assert drive.heartbeat["Axis_State"] == AxisState.CLOSED_LOOP_CONTROL
-            feed(drive, 0.05, lambda r: r.feedback and r.feedback.velocity > 2.0, WAIT, "velocity > 2 rad/s at 0.05 Nm")
-            assert all(f.arbitration_id >> 5 == node for f in frames)  # the kernel filter, sent and received
+            feed(
+                drive,
+                0.05,
+                lambda r: r.feedback and r.feedback.velocity > 2.0,
+                WAIT,
+                "velocity > 2 rad/s at 0.05 Nm",
+            )
+            assert all(
+                f.arbitration_id >> 5 == node for f in frames
+            )  # the kernel filter, sent and received
             last_command_before = time.time()  # the kernel stamps frames on the wall clock
             drive.command(0.05)  # the last
-            feed(drive, None, lambda r: drive.state is Lifecycle.FAULT, GUEST_WATCHDOG_S + WAIT, "ODrive's watchdog")
+            feed(
+                drive,
+                None,
+                lambda r: drive.state is Lifecycle.FAULT,
+                GUEST_WATCHDOG_S + WAIT,
+                "ODrive's watchdog",
+            )
             assert drive.heartbeat["Axis_Error"] & ODriveError.WATCHDOG_TIMER_EXPIRED
-            tripped = [f for f in frames if codec_name(drive, f) == "Heartbeat"
-                       and drive.codec.decode(f)[1]["Axis_Error"] & ODriveError.WATCHDOG_TIMER_EXPIRED]
+            tripped = [
+                f
+                for f in frames
+                if codec_name(drive, f) == "Heartbeat"
+                and drive.codec.decode(f)[1]["Axis_Error"] & ODriveError.WATCHDOG_TIMER_EXPIRED
+            ]
             # never earlier than the configured timeout after the last command
             assert tripped and tripped[0].timestamp - last_command_before >= GUEST_WATCHDOG_S - 1e-3
             assert drive.heartbeat["Axis_State"] == AxisState.IDLE
@@ -397,7 +575,9 @@ def test_run_against_the_emulator_process_then_replay_its_log(tmp_path: Path) ->
     sim_config, run_config = guest_run_configs(tmp_path)
     duration = 10.0
     with sim_process(sim_config, tmp_path / "pieso-sim.log") as sim:
-        done = pieso_hil("run", str(run_config), "--duration", str(duration), "--out", str(tmp_path / "runs"))
+        done = pieso_hil(
+            "run", str(run_config), "--duration", str(duration), "--out", str(tmp_path / "runs")
+        )
     assert done.returncode == 0, done.stdout + done.stderr
     folder = run_folder(tmp_path / "runs")
     log = (folder / "can.log").read_text().splitlines()
@@ -406,19 +586,38 @@ def test_run_against_the_emulator_process_then_replay_its_log(tmp_path: Path) ->
     identified = yaml.safe_load((folder / "identified.yaml").read_text())
     ticks = int(duration * run["loop"]["rate_hz"])
     assert run["reason"] == "completed" and run["fault"] is None
-    assert run["loop"]["ticks"] == ticks and run["loop"]["ticks_run"] + run["loop"]["missed_deadlines"] == ticks
+    assert (
+        run["loop"]["ticks"] == ticks
+        and run["loop"]["ticks_run"] + run["loop"]["missed_deadlines"] == ticks
+    )
     samples = run["samples"]
-    assert samples["lost"] == 0 and samples["repeated"] == 0 and samples["rejected"] == 0 and samples["non_positive_dt"] == 0
+    assert (
+        samples["lost"] == 0
+        and samples["repeated"] == 0
+        and samples["rejected"] == 0
+        and samples["non_positive_dt"] == 0
+    )
     assert samples["processed"] >= 0.9 * ticks
     assert run["commands"]["send_failures"] == 0 and run["commands"]["non_finite"] == 0
     assert set(identified["parameters"]) == {"b", "d", "q"}
     # the emulator process: every command arrived, in order, none flagged; left disabled at zero
     stats = sim.stats
     assert sim.returncode == 0
-    assert stats["last_command"] == 0.0 and stats["enabled"] is False and stats["applied_input"] == 0.0
-    assert stats["commands_flagged"] == 0 and stats["watchdog_trips"] == 0 and stats["command_sequence_gaps"] == 0
+    assert (
+        stats["last_command"] == 0.0 and stats["enabled"] is False and stats["applied_input"] == 0.0
+    )
+    assert (
+        stats["commands_flagged"] == 0
+        and stats["watchdog_trips"] == 0
+        and stats["command_sequence_gaps"] == 0
+    )
     assert commands_logged == stats["commands_received"] >= run["commands"]["sent"]
-    assert {m.group(1) for line in log if (m := re.search(rf" {CHANNEL} ([0-9A-F]+)#", line))} == {"181", "701", "201", "061"}
+    assert {m.group(1) for line in log if (m := re.search(rf" {CHANNEL} ([0-9A-F]+)#", line))} == {
+        "181",
+        "701",
+        "201",
+        "061",
+    }
     assert run["sinks"]["can_log"]["dropped"] == 0
 
     replayed = pieso_hil("replay", str(folder / "can.log"), "--out", str(tmp_path / "replay"))
@@ -427,7 +626,9 @@ def test_run_against_the_emulator_process_then_replay_its_log(tmp_path: Path) ->
     assert replay_folder.name.endswith("-replay")
     again = yaml.safe_load((replay_folder / "identified.yaml").read_text())
     for name, entry in identified["parameters"].items():  # the log reproduces the run's estimates
-        assert again["parameters"][name]["value"] == pytest.approx(entry["value"], rel=1e-9, abs=1e-12)
+        assert again["parameters"][name]["value"] == pytest.approx(
+            entry["value"], rel=1e-9, abs=1e-12
+        )
 
 
 @pytest.mark.socketcan
@@ -437,26 +638,56 @@ def test_run_stops_after_max_send_failures_on_a_full_transmit_queue(tmp_path: Pa
     results written; the drive's own watchdog zeroes the motor (the host's zero cannot go out)."""
     sim_config, run_config = guest_run_configs(tmp_path, max_send_failures=MAX_SEND_FAILURES)
     with sim_process(sim_config, tmp_path / "pieso-sim.log") as sim:
-        process = subprocess.Popen([str(BIN / "pieso-hil"), "run", str(run_config), "--duration", "120", "--out", str(tmp_path / "runs")],
-                                   cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        process = subprocess.Popen(
+            [
+                str(BIN / "pieso-hil"),
+                "run",
+                str(run_config),
+                "--duration",
+                "120",
+                "--out",
+                str(tmp_path / "runs"),
+            ],
+            cwd=REPO,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+        )
         try:
+
             def running_ticks() -> int:
-                folders = list((tmp_path / "runs").glob("*/run.json")) if (tmp_path / "runs").exists() else []
+                folders = (
+                    list((tmp_path / "runs").glob("*/run.json"))
+                    if (tmp_path / "runs").exists()
+                    else []
+                )
                 try:
                     return folders and json.loads(folders[0].read_text())["loop"]["ticks"] >= 25
                 except (OSError, ValueError):  # written atomically; absent until the first write
                     return False
 
-            wait_until(lambda: running_ticks() or process.poll() is not None, 3 * START_TIMEOUT, what="25 ticks of the run")
+            wait_until(
+                lambda: running_ticks() or process.poll() is not None,
+                3 * START_TIMEOUT,
+                what="25 ticks of the run",
+            )
             assert process.poll() is None, process.communicate()
             with transmit_queue_full():
                 out, err = process.communicate(timeout=3 * START_TIMEOUT)
-            with open_bus(vcan_bus(can_filters=[{"can_id": HEARTBEAT, "can_mask": 0x7FF, "extended": False}])) as heartbeats:
-                codec = PME1RDrive(bus=heartbeats).codec  # the host is gone: wait for the drive's own watchdog
+            with open_bus(
+                vcan_bus(can_filters=[{"can_id": HEARTBEAT, "can_mask": 0x7FF, "extended": False}])
+            ) as heartbeats:
+                codec = PME1RDrive(
+                    bus=heartbeats
+                ).codec  # the host is gone: wait for the drive's own watchdog
 
                 def faulted() -> bool:  # error frames pass every filter: only the heartbeat is read
                     frame = heartbeats.recv(0.2)
-                    return frame is not None and codec.name_of(frame) == "PME1R_Heartbeat" and codec.decode(frame)[1]["State"] == PME1RState.FAULT
+                    return (
+                        frame is not None
+                        and codec.name_of(frame) == "PME1R_Heartbeat"
+                        and codec.decode(frame)[1]["State"] == PME1RState.FAULT
+                    )
 
                 wait_until(faulted, GUEST_WATCHDOG_S + START_TIMEOUT, what="the drive's watchdog")
         finally:
@@ -492,6 +723,11 @@ def test_the_documented_recipe_is_what_these_tests_run() -> None:
         "tools/vcan-lane",
     ):
         assert line in text, line
-    assert (REPO / "configs/emulator/pme1r_vcan.yaml").resolve() == SIM_CONFIG.resolve() and RUN_CONFIG.is_file()
+    assert (
+        REPO / "configs/emulator/pme1r_vcan.yaml"
+    ).resolve() == SIM_CONFIG.resolve() and RUN_CONFIG.is_file()
     assert shipped_bus()["interface"] == "socketcan" and shipped_bus()["channel"] == CHANNEL
-    assert yaml.safe_load(SIM_CONFIG.read_text())["bus"] == {"interface": "socketcan", "channel": CHANNEL}
+    assert yaml.safe_load(SIM_CONFIG.read_text())["bus"] == {
+        "interface": "socketcan",
+        "channel": CHANNEL,
+    }

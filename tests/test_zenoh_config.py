@@ -30,7 +30,12 @@ def _config_error(tmp_path: Path, zenoh_section: dict) -> str:
 def test_defaults_load_the_shipped_loopback_config(tmp_path: Path) -> None:
     config = load_config(run_config(tmp_path, {}), RunConfig).sinks.zenoh
     assert config == ZenohSinkConfig()
-    assert (config.config, config.params_hz, config.status_hz, config.state_decimation) == ("configs/zenoh/loopback.json5", 10.0, 1.0, 1)
+    assert (config.config, config.params_hz, config.status_hz, config.state_decimation) == (
+        "configs/zenoh/loopback.json5",
+        10.0,
+        1.0,
+        1,
+    )
 
 
 def test_missing_zenoh_config_is_one_line_naming_the_field(tmp_path: Path) -> None:
@@ -48,8 +53,14 @@ def test_unparsable_zenoh_config_is_one_line(tmp_path: Path) -> None:
 @pytest.mark.parametrize(
     ("section", "expected"),
     [
-        ({"listen": ["tcp/0.0.0.0:7447"]}, "sinks.zenoh.listen: endpoint 'tcp/0.0.0.0:7447': listening on every interface is not allowed"),
-        ({"connect": ["127.0.0.1:7447"]}, "sinks.zenoh.connect: endpoint '127.0.0.1:7447': expected PROTOCOL/HOST:PORT"),
+        (
+            {"listen": ["tcp/0.0.0.0:7447"]},
+            "sinks.zenoh.listen: endpoint 'tcp/0.0.0.0:7447': listening on every interface is not allowed",
+        ),
+        (
+            {"connect": ["127.0.0.1:7447"]},
+            "sinks.zenoh.connect: endpoint '127.0.0.1:7447': expected PROTOCOL/HOST:PORT",
+        ),
         ({"params_hz": 0}, "sinks.zenoh.params_hz"),
         ({"queue_capacity": 0}, "sinks.zenoh.queue_capacity"),
         ({"mode": "router"}, "sinks.zenoh.mode"),

@@ -19,18 +19,39 @@ from tests.emulator_helpers import free_port, stop_process, unique_channel, wait
 REPO = Path(__file__).resolve().parents[1]
 PYTHON = sys.executable
 
-__all__ = ["REPO", "free_port", "loopback_json5", "run_config", "start_cli", "stop_process", "client_session", "run_dir_of", "wait_until", "read_json"]
+__all__ = [
+    "REPO",
+    "client_session",
+    "free_port",
+    "loopback_json5",
+    "read_json",
+    "run_config",
+    "run_dir_of",
+    "start_cli",
+    "stop_process",
+    "wait_until",
+]
 
 
 def loopback_json5(path: Path, port: int, mode: str = "peer") -> Path:
     """A Zenoh config that listens (peer) or connects (client) on 127.0.0.1:PORT only."""
-    endpoints = {"listen": {"endpoints": [f"tcp/127.0.0.1:{port}"]}} if mode == "peer" else {"connect": {"endpoints": [f"tcp/127.0.0.1:{port}"]}, "listen": {"endpoints": []}}
-    document = {"mode": mode, **endpoints, "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}}}
+    endpoints = (
+        {"listen": {"endpoints": [f"tcp/127.0.0.1:{port}"]}}
+        if mode == "peer"
+        else {"connect": {"endpoints": [f"tcp/127.0.0.1:{port}"]}, "listen": {"endpoints": []}}
+    )
+    document = {
+        "mode": mode,
+        **endpoints,
+        "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}},
+    }
     path.write_text(json.dumps(document, indent=1), encoding="utf-8")
     return path
 
 
-def run_config(tmp_path: Path, zenoh: dict[str, Any] | None, name: str = "run.yaml", **sections: Any) -> Path:
+def run_config(
+    tmp_path: Path, zenoh: dict[str, Any] | None, name: str = "run.yaml", **sections: Any
+) -> Path:
     """configs/pme1r_demo.yaml with its own virtual channel, results under tmp_path and these sections."""
     data = yaml.safe_load((REPO / "configs" / "pme1r_demo.yaml").read_text())
     data["bus"]["channel"] = unique_channel("zenoh")
@@ -55,7 +76,13 @@ def start_cli(*args: str, log: Path) -> subprocess.Popen:
     """``python -m pieso_hil ARGS`` in the background, stdout and stderr to ``log``."""
     out = open(log, "wb")
     try:
-        return subprocess.Popen([PYTHON, "-m", "pieso_hil", *args], cwd=REPO, stdout=out, stderr=subprocess.STDOUT, env={**os.environ, "PYTHONUNBUFFERED": "1"})
+        return subprocess.Popen(
+            [PYTHON, "-m", "pieso_hil", *args],
+            cwd=REPO,
+            stdout=out,
+            stderr=subprocess.STDOUT,
+            env={**os.environ, "PYTHONUNBUFFERED": "1"},
+        )
     finally:
         out.close()  # the child holds its own descriptor
 
@@ -72,7 +99,10 @@ def client_session(port: int, mode: str = "peer") -> Iterator[Any]:
         ("connect/endpoints", [f"tcp/127.0.0.1:{port}"]),
         ("scouting/multicast/enabled", False),
         ("scouting/gossip/enabled", False),
-        ("connect/retry", {"period_init_ms": 50, "period_max_ms": 200, "period_increase_factor": 2}),
+        (
+            "connect/retry",
+            {"period_init_ms": 50, "period_max_ms": 200, "period_increase_factor": 2},
+        ),
     ):
         config.insert_json5(name, json.dumps(value))
     session = zenoh.open(config)
@@ -105,4 +135,3 @@ def test_generated_configs_listen_on_loopback_only(tmp_path: Path) -> None:
     assert json.loads(config.get_json("scouting/multicast/enabled")) is False
     client = load_config(loopback_json5(tmp_path / "c.json5", port, mode="client"))
     assert listen_endpoints(client) == []
-

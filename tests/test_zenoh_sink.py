@@ -17,16 +17,24 @@ import pytest
 from pieso_hil.config import RunConfig, load_config
 from pieso_hil.core.pipeline import TickRecord
 from pieso_hil.runtime.service import Service
-from pieso_hil.sinks.zenoh.sink import ZenohSink
 from pieso_hil.sinks.zenoh.keys import matching
-from tests.test_zenoh_helpers import client_session, free_port, loopback_json5, run_config, wait_until
+from pieso_hil.sinks.zenoh.sink import ZenohSink
+from tests.test_zenoh_helpers import (
+    client_session,
+    free_port,
+    loopback_json5,
+    run_config,
+    wait_until,
+)
 
 DRIVE = "pme1r-demo"
 
 
 def _service(tmp_path: Path, port: int, control: bool = True, **zenoh: Any) -> Service:
     section = {"config": str(loopback_json5(tmp_path / "z.json5", port)), **zenoh}
-    return Service(load_config(run_config(tmp_path, section, control={"enabled": control}), RunConfig))
+    return Service(
+        load_config(run_config(tmp_path, section, control={"enabled": control}), RunConfig)
+    )
 
 
 @pytest.fixture
@@ -89,22 +97,58 @@ def test_payloads_carry_schema_units_and_rates(opened: tuple[ZenohSink, int]) ->
     sink, port = opened
     received: dict[str, list[dict[str, Any]]] = {"state": [], "params": [], "status": []}
     with client_session(port) as session:
+
         def on_sample(sample: Any) -> None:
-            received[str(sample.key_expr).rsplit("/", 1)[1]].append(json.loads(sample.payload.to_bytes()))
+            received[str(sample.key_expr).rsplit("/", 1)[1]].append(
+                json.loads(sample.payload.to_bytes())
+            )
 
         session.declare_subscriber(f"pieso/{DRIVE}/*", on_sample)
         wait_until(lambda: matching(sink._publishers["state"]), 10.0, what="the subscriber")
         for tick in range(0, 200):
             sink.offer(_record(sink.service, tick))
-        wait_until(lambda: len(received["state"]) == 200 and len(received["params"]) >= 20 and len(received["status"]) >= 2, 10.0, what="200 ticks' samples")
+        wait_until(
+            lambda: (
+                len(received["state"]) == 200
+                and len(received["params"]) >= 20
+                and len(received["status"]) >= 2
+            ),
+            10.0,
+            what="200 ticks' samples",
+        )
     state, params, status = received["state"][-1], received["params"][-1], received["status"][-1]
     assert [s["tick"] for s in received["state"]] == list(range(200))
     assert state["schema"] == params["schema"] == status["schema"] == 1
-    assert set(state) == {"schema", "drive", "tick", "t_s", "loop_time_s", "position_rad", "velocity_rad_s", "position_est_rad", "velocity_est_rad_s", "disturbance_est", "command", "units"}
-    assert state["units"] == {"command": "V", "disturbance_est": "rad/s^2"} and state["command"] == 0.25
+    assert set(state) == {
+        "schema",
+        "drive",
+        "tick",
+        "t_s",
+        "loop_time_s",
+        "position_rad",
+        "velocity_rad_s",
+        "position_est_rad",
+        "velocity_est_rad_s",
+        "disturbance_est",
+        "command",
+        "units",
+    }
+    assert (
+        state["units"] == {"command": "V", "disturbance_est": "rad/s^2"}
+        and state["command"] == 0.25
+    )
     assert params["names"] == ["b", "d", "q"] and params["units"] == ["rad/s^2/V", "1/s", "rad/s^2"]
     assert {"theta_hat", "pe_rate_per_s", "verdict", "adapting", "final"} <= set(params)
-    assert {"lifecycle", "fault", "loop", "samples", "sink", "control_enabled", "final", "reason"} <= set(status)
+    assert {
+        "lifecycle",
+        "fault",
+        "loop",
+        "samples",
+        "sink",
+        "control_enabled",
+        "final",
+        "reason",
+    } <= set(status)
     # 200 ticks at 100 Hz: params every 10th tick (20), status every 100th (2), plus the warm-up ones
     assert sink.published == {"state": 200, "params": 21, "status": 3}
 
@@ -122,14 +166,24 @@ def test_control_is_refused_when_disabled(opened: tuple[ZenohSink, int]) -> None
     sink, port = opened
     with client_session(port) as session:
         reply = _ask(session, f"pieso/{DRIVE}/control/stop")
-    assert reply == {"schema": 1, "drive": DRIVE, "command": "stop", "accepted": False, "reason": "remote control is disabled for this run (control.enabled: false)"}
+    assert reply == {
+        "schema": 1,
+        "drive": DRIVE,
+        "command": "stop",
+        "accepted": False,
+        "reason": "remote control is disabled for this run (control.enabled: false)",
+    }
     assert sink.service.control.log == [] and sink.service._stop_reason is None
 
 
 @pytest.mark.parametrize(
     ("command", "payload", "reason"),
     [
-        ("excitation", '{"amplitude": 5}', "excitation.amplitude: 5 V exceeds safety.max_command 2 V"),
+        (
+            "excitation",
+            '{"amplitude": 5}',
+            "excitation.amplitude: 5 V exceeds safety.max_command 2 V",
+        ),
         ("excitation", '{"amplitude": "big"}', "excitation.amplitude: must be a finite number"),
         ("excitation", '{"amplitude": 1', "arguments are not valid JSON"),
         ("excitation", "[1, 2]", "arguments must be a JSON object, got list"),
@@ -138,7 +192,9 @@ def test_control_is_refused_when_disabled(opened: tuple[ZenohSink, int]) -> None
         ("freeze", '{"now": true}', "freeze takes no arguments"),
     ],
 )
-def test_malformed_or_out_of_limit_control_is_refused_with_a_reason(opened: tuple[ZenohSink, int], command: str, payload: str | bytes, reason: str) -> None:
+def test_malformed_or_out_of_limit_control_is_refused_with_a_reason(
+    opened: tuple[ZenohSink, int], command: str, payload: str | bytes, reason: str
+) -> None:
     sink, port = opened
     with client_session(port) as session:
         reply = _ask(session, f"pieso/{DRIVE}/control/{command}", payload)
@@ -151,9 +207,14 @@ def test_control_within_limits_is_accepted_and_recorded(opened: tuple[ZenohSink,
     sink, port = opened
     with client_session(port) as session:
         freeze = _ask(session, f"pieso/{DRIVE}/control/freeze")
-        excitation = _ask(session, f"pieso/{DRIVE}/control/excitation", '{"amplitude": 1.5, "kind": "prbs"}')
+        excitation = _ask(
+            session, f"pieso/{DRIVE}/control/excitation", '{"amplitude": 1.5, "kind": "prbs"}'
+        )
     assert freeze["accepted"] and excitation["accepted"]
-    assert [(e["command"], e["arguments"]) for e in sink.service.control.log] == [("freeze", {}), ("excitation", {"amplitude": 1.5, "kind": "prbs"})]
+    assert [(e["command"], e["arguments"]) for e in sink.service.control.log] == [
+        ("freeze", {}),
+        ("excitation", {"amplitude": 1.5, "kind": "prbs"}),
+    ]
 
 
 def test_a_wildcard_query_reaches_no_command(opened: tuple[ZenohSink, int]) -> None:
@@ -163,7 +224,19 @@ def test_a_wildcard_query_reaches_no_command(opened: tuple[ZenohSink, int]) -> N
     with client_session(port) as session:
         # a querier on control/* never reported matching here (zenoh 1.10.2): wait on an exact key instead
         _ask(session, f"pieso/{DRIVE}/control/start", '{"bad": 1}')
-        replies = [json.loads(r.ok.payload.to_bytes()) for r in session.get(f"pieso/{DRIVE}/control/*", target=zenoh.QueryTarget.ALL, timeout=5.0) if r.ok is not None]
-    assert sorted(r["command"] for r in replies) == ["excitation", "freeze", "resume", "start", "stop"]
+        replies = [
+            json.loads(r.ok.payload.to_bytes())
+            for r in session.get(
+                f"pieso/{DRIVE}/control/*", target=zenoh.QueryTarget.ALL, timeout=5.0
+            )
+            if r.ok is not None
+        ]
+    assert sorted(r["command"] for r in replies) == [
+        "excitation",
+        "freeze",
+        "resume",
+        "start",
+        "stop",
+    ]
     assert all(not r["accepted"] and "needs the exact key" in r["reason"] for r in replies)
     assert sink.service.control.log == [] and sink.service._stop_reason is None

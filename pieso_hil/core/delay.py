@@ -26,17 +26,27 @@ __all__ = ["DelaySearch"]
 class DelaySearch:
     """Observers for every input delay ``0..max_ticks``; :attr:`found` once ``decide_after_s`` passed."""
 
-    def __init__(self, make_observer: Callable[[], PIESO], max_ticks: int, decide_after_s: float, warmup_s: float) -> None:
+    def __init__(
+        self,
+        make_observer: Callable[[], PIESO],
+        max_ticks: int,
+        decide_after_s: float,
+        warmup_s: float,
+    ) -> None:
         if max_ticks < 1:
             raise ValueError(f"delay search needs max_ticks >= 1, got {max_ticks}")
         if not 0 <= warmup_s < decide_after_s:
-            raise ValueError(f"delay search: need 0 <= warmup_s < decide_after_s, got {warmup_s}, {decide_after_s}")
+            raise ValueError(
+                f"delay search: need 0 <= warmup_s < decide_after_s, got {warmup_s}, {decide_after_s}"
+            )
         self.observers = [make_observer() for _ in range(max_ticks + 1)]
         self.max_ticks = max_ticks
         self.decide_after_s = float(decide_after_s)
         self.warmup_s = float(warmup_s)
         self._positions: list[float] = []
-        self._commands: list[float] = []  # the newest command sent before each sample (L = 0's input)
+        self._commands: list[
+            float
+        ] = []  # the newest command sent before each sample (L = 0's input)
         self._time = 0.0
         self._dt = 0.0
         self._residuals: dict[int, float] = {}

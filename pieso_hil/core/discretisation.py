@@ -19,7 +19,7 @@ from math import comb
 import numpy as np
 from scipy.linalg import expm
 
-__all__ = ["chain_matrices", "continuous_gains", "DiscreteObserverModel", "discretise"]
+__all__ = ["DiscreteObserverModel", "chain_matrices", "continuous_gains", "discretise"]
 
 
 def chain_matrices(m: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
@@ -109,4 +109,6 @@ def discretise(m: int, bandwidth: float, dt: float) -> DiscreteObserverModel:
     stacked[:, m + 1] = gain
     half_phi, half_gamma_d = _zoh(a, d, 0.5 * dt)
     half = np.column_stack([half_phi, half_gamma_d])
-    return DiscreteObserverModel(dt=float(dt), phi=phi, gamma_d=gamma_d, gain=gain, pole=pole, stacked=stacked, half=half)
+    return DiscreteObserverModel(
+        dt=float(dt), phi=phi, gamma_d=gamma_d, gain=gain, pole=pole, stacked=stacked, half=half
+    )

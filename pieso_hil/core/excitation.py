@@ -12,7 +12,7 @@ from typing import Literal
 
 import numpy as np
 
-__all__ = ["ExcitationSettings", "Excitation"]
+__all__ = ["Excitation", "ExcitationSettings"]
 
 Kind = Literal["steps", "prbs", "multisine", "none"]
 
@@ -38,9 +38,16 @@ class ExcitationSettings:
             raise ValueError(f"amplitude must be a finite number >= 0, got {self.amplitude}")
         low, high = self.dwell_s
         if not 0 < low <= high:
-            raise ValueError(f"dwell_s must be (low, high) with 0 < low <= high, got {self.dwell_s}")
-        if self.position_window is not None and not self.position_window[0] < self.position_window[1]:
-            raise ValueError(f"position_window must be (low, high) with low < high, got {self.position_window}")
+            raise ValueError(
+                f"dwell_s must be (low, high) with 0 < low <= high, got {self.dwell_s}"
+            )
+        if (
+            self.position_window is not None
+            and not self.position_window[0] < self.position_window[1]
+        ):
+            raise ValueError(
+                f"position_window must be (low, high) with low < high, got {self.position_window}"
+            )
 
 
 class Excitation:
@@ -90,7 +97,9 @@ class Excitation:
             return 0.0
         if s.kind == "multisine":
             count = len(s.frequencies_hz)
-            total = sum(math.sin(2 * math.pi * f * t + p) for f, p in zip(s.frequencies_hz, self._phases))
+            total = sum(
+                math.sin(2 * math.pi * f * t + p) for f, p in zip(s.frequencies_hz, self._phases)
+            )
             return s.amplitude * total / count
         if t >= self._switch_at:
             if s.kind == "prbs":

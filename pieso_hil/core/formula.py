@@ -12,23 +12,23 @@ from __future__ import annotations
 
 import ast
 import math
-from numpy.typing import ArrayLike
 from collections.abc import Callable, Sequence
 from functools import reduce
 from typing import Any
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 from pieso_hil.errors import PiesoError
 
 __all__ = [
-    "FormulaError",
-    "FUNCTIONS",
     "ARRAY_FUNCTIONS",
     "CONSTANTS",
-    "compile_vector",
+    "FUNCTIONS",
+    "FormulaError",
     "compile_array_vector",
     "compile_scalar",
+    "compile_vector",
     "used_names",
 ]
 
@@ -166,7 +166,9 @@ class _Rebuilder:
             return ast.UnaryOp(type(node.op)(), self.build(node.operand))
         if isinstance(node, ast.Call):
             return self._call(node)
-        raise self.fail(f"'{type(node).__name__}' is not allowed (only numbers, {self._allowed()}, + - * / ** %)")
+        raise self.fail(
+            f"'{type(node).__name__}' is not allowed (only numbers, {self._allowed()}, + - * / ** %)"
+        )
 
     def _call(self, node: ast.Call) -> ast.expr:
         if not isinstance(node.func, ast.Name) or node.func.id not in FUNCTIONS:
@@ -208,7 +210,9 @@ def _parse(text: object, field: str) -> ast.expr:
     try:
         tree = ast.parse(source, mode="eval")
     except SyntaxError as error:
-        raise FormulaError(field, f"bad syntax in '{source}' (column {error.offset or 0})") from None
+        raise FormulaError(
+            field, f"bad syntax in '{source}' (column {error.offset or 0})"
+        ) from None
     return tree.body
 
 
@@ -229,7 +233,7 @@ def _compile(
         functions = {name: function for name, (function, _) in FUNCTIONS.items()}
     namespace.update({f"_f_{name}": function for name, function in functions.items()})
     code = compile(tree, f"<{field}>", "eval")
-    return eval(code, namespace)  # noqa: S307 - a code object rebuilt from whitelisted nodes
+    return eval(code, namespace)
 
 
 def compile_vector(
@@ -242,7 +246,10 @@ def compile_vector(
     if not texts:
         raise FormulaError(field, "needs at least one formula")
     variables = _variable_nodes(order, with_input)
-    elements = [_Rebuilder(f"{field}[{i}]", variables).build(_parse(text, f"{field}[{i}]")) for i, text in enumerate(texts)]
+    elements = [
+        _Rebuilder(f"{field}[{i}]", variables).build(_parse(text, f"{field}[{i}]"))
+        for i, text in enumerate(texts)
+    ]
     body = ast.Tuple(elements, ast.Load())
     return _compile(body, field)  # type: ignore[return-value]
 

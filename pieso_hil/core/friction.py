@@ -41,7 +41,9 @@ def friction_terms(kind: FrictionKind, width: float) -> FrictionTerms:
     if kind == "coulomb":
         return FrictionTerms((f"-{sign}",), ("f_c",), ("rad/s^2",))
     if kind == "coulomb_per_direction":
-        return FrictionTerms((f"-max({sign}, 0)", f"-min({sign}, 0)"), ("f_pos", "f_neg"), ("rad/s^2", "rad/s^2"))
+        return FrictionTerms(
+            (f"-max({sign}, 0)", f"-min({sign}, 0)"), ("f_pos", "f_neg"), ("rad/s^2", "rad/s^2")
+        )
     raise ValueError(f"friction kind: 'coulomb' or 'coulomb_per_direction', got {kind!r}")
 
 

@@ -22,7 +22,7 @@ from typing import Literal
 
 import numpy as np
 
-__all__ = ["ExcitationMonitor", "ConvergenceMonitor", "ConvergenceSettings", "Verdict"]
+__all__ = ["ConvergenceMonitor", "ConvergenceSettings", "ExcitationMonitor", "Verdict"]
 
 Verdict = Literal["warming up", "no adaptation", "insufficient excitation", "settling", "converged"]
 
@@ -30,12 +30,19 @@ Verdict = Literal["warming up", "no adaptation", "insufficient excitation", "set
 class ExcitationMonitor:
     """Windowed information matrix of the regressor, as the adaptation law weights it."""
 
-    def __init__(self, gamma: tuple[float, ...], window_s: float, normalization: tuple[float, float] | None = None) -> None:
+    def __init__(
+        self,
+        gamma: tuple[float, ...],
+        window_s: float,
+        normalization: tuple[float, float] | None = None,
+    ) -> None:
         if not window_s > 0:
             raise ValueError(f"excitation window must be > 0 s, got {window_s}")
         self.window_s = float(window_s)
         self._sqrt_gamma = np.sqrt(np.asarray(gamma, dtype=float))
-        self._normalization = normalization  # (max_rate, floor) of the normalized law; None: the paper's
+        self._normalization = (
+            normalization  # (max_rate, floor) of the normalized law; None: the paper's
+        )
         k = len(gamma)
         self._information = np.zeros((k, k))
         self._weighted = np.empty(k)
@@ -87,11 +94,15 @@ class ConvergenceSettings:
 class ConvergenceMonitor:
     """Verdict on the estimates, fed at a fixed rate (``record_every_s``) from the loop."""
 
-    def __init__(self, settings: ConvergenceSettings, adapting: bool, record_every_s: float = 0.1) -> None:
+    def __init__(
+        self, settings: ConvergenceSettings, adapting: bool, record_every_s: float = 0.1
+    ) -> None:
         self.settings = settings
         self.adapting = adapting
         self.record_every_s = record_every_s
-        self._history: deque[tuple[float, np.ndarray]] = deque(maxlen=max(2, int(settings.settle_window_s / record_every_s) + 1))
+        self._history: deque[tuple[float, np.ndarray]] = deque(
+            maxlen=max(2, int(settings.settle_window_s / record_every_s) + 1)
+        )
         self._next_record = -math.inf
         self.verdict: Verdict = "warming up" if adapting else "no adaptation"
         self.spread: np.ndarray | None = None

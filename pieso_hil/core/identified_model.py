@@ -62,10 +62,19 @@ class IdentifiedModel:
             coefficients = np.array([*a, b, c])
             rng = np.random.default_rng(0)  # fixed probes: the same answer every time
             for _ in range(4):
-                x, u, t = rng.normal(0.0, 3.0, n), float(rng.normal(0.0, 3.0)), float(rng.uniform(0.0, 100.0))
+                x, u, t = (
+                    rng.normal(0.0, 3.0, n),
+                    float(rng.normal(0.0, 3.0)),
+                    float(rng.uniform(0.0, 100.0)),
+                )
                 expected = float(np.dot(coefficients[:n], x)) + coefficients[n] * u + c
                 got = self._last_row(t, x, u)
-                if not math.isclose(got, expected, rel_tol=_AFFINE_TOLERANCE, abs_tol=_AFFINE_TOLERANCE * (1 + abs(expected))):
+                if not math.isclose(
+                    got,
+                    expected,
+                    rel_tol=_AFFINE_TOLERANCE,
+                    abs_tol=_AFFINE_TOLERANCE * (1 + abs(expected)),
+                ):
                     return None
         except (ArithmeticError, ValueError):
             return None

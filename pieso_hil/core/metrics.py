@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["relative_error", "settling_time", "rms_last", "fit_percent"]
+__all__ = ["fit_percent", "relative_error", "rms_last", "settling_time"]
 
 
 def relative_error(theta_hat: np.ndarray, theta: np.ndarray) -> np.ndarray:

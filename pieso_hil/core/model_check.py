@@ -49,16 +49,29 @@ def _stack(*columns: np.ndarray) -> np.ndarray:
 
 CANDIDATES: tuple[Candidate, ...] = (
     Candidate(
-        "sign(x2)", "Coulomb friction", lambda x1, x2: _stack(np.tanh(x2 / 0.05)), "observer: {friction: {kind: coulomb}}"
+        "sign(x2)",
+        "Coulomb friction",
+        lambda x1, x2: _stack(np.tanh(x2 / 0.05)),
+        "observer: {friction: {kind: coulomb}}",
     ),
-    Candidate("x1", "a spring or position-dependent load", lambda x1, x2: _stack(x1), 'observer.regressor: append "x1"'),
+    Candidate(
+        "x1",
+        "a spring or position-dependent load",
+        lambda x1, x2: _stack(x1),
+        'observer.regressor: append "x1"',
+    ),
     Candidate(
         "sin/cos(x1)",
         "gravity or cogging (one period per motor revolution)",
         lambda x1, x2: _stack(np.sin(x1), np.cos(x1)),
         'observer.regressor: append "sin(x1)", "cos(x1)"',
     ),
-    Candidate("|x2| x2", "quadratic drag", lambda x1, x2: _stack(np.abs(x2) * x2), 'observer.regressor: append "abs(x2)*x2"'),
+    Candidate(
+        "|x2| x2",
+        "quadratic drag",
+        lambda x1, x2: _stack(np.abs(x2) * x2),
+        'observer.regressor: append "abs(x2)*x2"',
+    ),
 )
 
 
@@ -71,8 +84,12 @@ class ModelCheckSettings:
     min_effect: float = 0.015  # a term's RMS, as a fraction of the model's acceleration RMS
     block_s: float = 0.2  # s: the terms are fitted on block means this long
     resonance_min_share: float = 0.2  # of the residual's power within +-2 bins of the peak
-    resonance_min_effect: float = 0.1  # the peak's RMS, as a fraction of the model's acceleration RMS
-    resonance_min_hz: float = 2.0  # below it, a peak is the excitation's own rhythm (steps, the guard)
+    resonance_min_effect: float = (
+        0.1  # the peak's RMS, as a fraction of the model's acceleration RMS
+    )
+    resonance_min_hz: float = (
+        2.0  # below it, a peak is the excitation's own rhythm (steps, the guard)
+    )
 
 
 @dataclass(frozen=True)
@@ -112,10 +129,14 @@ class ModelCheck:
             "verdict": self.verdict,
             "samples": self.samples,
             "findings": [f.as_dict() for f in self.findings],
-            "tested_share_percent": {n: round(100.0 * v, 2) for n, v in self.tested.items() if not n.endswith(" effect")},
+            "tested_share_percent": {
+                n: round(100.0 * v, 2) for n, v in self.tested.items() if not n.endswith(" effect")
+            },
             # each term's RMS as a percentage of the model's acceleration RMS
             "size_percent_of_acceleration": {
-                n.removesuffix(" effect"): round(100.0 * v, 2) for n, v in self.tested.items() if n.endswith(" effect")
+                n.removesuffix(" effect"): round(100.0 * v, 2)
+                for n, v in self.tested.items()
+                if n.endswith(" effect")
             },
         }
 
@@ -150,7 +171,12 @@ def check_model(
     means of ``block_s``: a missing term is slow where the residual's noise and any resonance are
     fast, and block means are close to independent, so the F test's degrees of freedom are honest.
     """
-    finite = np.isfinite(acceleration) & np.all(np.isfinite(psi), axis=1) & np.isfinite(x1) & np.isfinite(x2)
+    finite = (
+        np.isfinite(acceleration)
+        & np.all(np.isfinite(psi), axis=1)
+        & np.isfinite(x1)
+        & np.isfinite(x2)
+    )
     psi, x1, x2, y = psi[finite], x1[finite], x2[finite], acceleration[finite]
     n = len(y)
     length = max(1, round(settings.block_s / sample_period_s))
@@ -182,17 +208,35 @@ def check_model(
         p_value = float(fdtrc(p, dof, f_stat))
         coefficient = beta1[base.shape[1] :]
         effect = float(np.sqrt(np.mean((extra @ coefficient) ** 2)))  # rad/s^2, RMS of the term
-        tested[candidate.name + " effect"] = effect / acceleration_scale if acceleration_scale > 0 else math.inf
-        if share >= settings.min_share and p_value < settings.alpha and effect >= settings.min_effect * acceleration_scale:
+        tested[candidate.name + " effect"] = (
+            effect / acceleration_scale if acceleration_scale > 0 else math.inf
+        )
+        if (
+            share >= settings.min_share
+            and p_value < settings.alpha
+            and effect >= settings.min_effect * acceleration_scale
+        ):
             findings.append(
-                Finding(candidate.name, candidate.meaning, share, p_value, candidate.config_line, tuple(float(c) for c in coefficient))
+                Finding(
+                    candidate.name,
+                    candidate.meaning,
+                    share,
+                    p_value,
+                    candidate.config_line,
+                    tuple(float(c) for c in coefficient),
+                )
             )
     resonance = _spectral_peak(y - base @ beta0, sample_period_s, settings)
     if resonance is not None:
         frequency, share, rms = resonance
         tested["resonance"] = share
-        tested["resonance effect"] = rms / acceleration_scale if acceleration_scale > 0 else math.inf
-        if share >= settings.resonance_min_share and rms >= settings.resonance_min_effect * acceleration_scale:
+        tested["resonance effect"] = (
+            rms / acceleration_scale if acceleration_scale > 0 else math.inf
+        )
+        if (
+            share >= settings.resonance_min_share
+            and rms >= settings.resonance_min_effect * acceleration_scale
+        ):
             findings.append(
                 Finding(
                     "resonance",
@@ -216,7 +260,9 @@ def _spectral_peak(
     segment = min(len(residual), 512)
     if segment < 64:
         return None
-    frequency, power = signal.welch(residual, fs=1.0 / sample_period_s, nperseg=segment, detrend="constant")
+    frequency, power = signal.welch(
+        residual, fs=1.0 / sample_period_s, nperseg=segment, detrend="constant"
+    )
     usable = frequency >= settings.resonance_min_hz
     if not np.any(usable) or not power.sum() > 0:
         return None
@@ -255,9 +301,13 @@ def check_identification(
     if len(rows) < 2 or order < 2:
         return ModelCheck("not enough data", len(rows))
     rows = rows[1:]  # the first row may be the run's start, before any step
-    offset = observer.t - float(rows[-1, 0])  # the observer's clock starts at 0 where the drive's does not
+    offset = observer.t - float(
+        rows[-1, 0]
+    )  # the observer's clock starts at 0 where the drive's does not
     x = rows[:, 4 : 4 + order]
-    psi = np.array([regressor(t + offset, xi, u) for t, xi, u in zip(rows[:, 0], x, rows[:, 1])], dtype=float)
+    psi = np.array(
+        [regressor(t + offset, xi, u) for t, xi, u in zip(rows[:, 0], x, rows[:, 1])], dtype=float
+    )
     theta = rows[:, 5 + order :]
     # the observer's acceleration estimate: what the model explained at each sample plus delta_hat;
     # refitted below with parameters fixed over the window (theta_hat itself moves to absorb a
@@ -265,4 +315,13 @@ def check_identification(
     explained = observer.settings.input_gain * rows[:, 1] + np.einsum("ij,ij->i", psi, theta)
     acceleration = explained + rows[:, 4 + order]
     scale = float(np.sqrt(np.mean(explained**2)))
-    return check_model(psi, x[:, 0], x[:, 1], acceleration, sample_period_s, scale, settings, excluded_terms(formulas))
+    return check_model(
+        psi,
+        x[:, 0],
+        x[:, 1],
+        acceleration,
+        sample_period_s,
+        scale,
+        settings,
+        excluded_terms(formulas),
+    )

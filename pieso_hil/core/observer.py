@@ -14,18 +14,30 @@ from __future__ import annotations
 
 import math
 from collections import OrderedDict
-from numpy.typing import ArrayLike
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Literal
 
 import numpy as np
+from numpy.typing import ArrayLike
 
-from pieso_hil.core.discretisation import DiscreteObserverModel, chain_matrices, continuous_gains, discretise
+from pieso_hil.core.discretisation import (
+    DiscreteObserverModel,
+    chain_matrices,
+    continuous_gains,
+    discretise,
+)
 from pieso_hil.core.projection import project_rate, project_step
 from pieso_hil.errors import PiesoError
 
-__all__ = ["Regressor", "ObserverSettings", "PIESO", "ContinuousPIESO", "AdaptationLaw", "ObserverDiverged"]
+__all__ = [
+    "PIESO",
+    "AdaptationLaw",
+    "ContinuousPIESO",
+    "ObserverDiverged",
+    "ObserverSettings",
+    "Regressor",
+]
 
 Regressor = Callable[[float, ArrayLike, float], Sequence[float]]
 """``psi(t, x, u) -> k floats``: the regressor row, evaluated at the state estimate."""
@@ -71,11 +83,15 @@ class ObserverSettings:
         if not self.bandwidth > 0 or not np.isfinite(self.bandwidth):
             raise ValueError(f"bandwidth must be a finite number > 0 rad/s, got {self.bandwidth}")
         if k < 1 or len(self.lower) != k or len(self.upper) != k:
-            raise ValueError(f"gamma, lower and upper must have the same length >= 1, got {k}, {len(self.lower)}, {len(self.upper)}")
+            raise ValueError(
+                f"gamma, lower and upper must have the same length >= 1, got {k}, {len(self.lower)}, {len(self.upper)}"
+            )
         if any(g < 0 for g in self.gamma):
             raise ValueError(f"gamma must be >= 0, got {self.gamma}")
         if any(lo >= hi for lo, hi in zip(self.lower, self.upper)):
-            raise ValueError(f"every lower bound must be below its upper bound, got {self.lower} and {self.upper}")
+            raise ValueError(
+                f"every lower bound must be below its upper bound, got {self.lower} and {self.upper}"
+            )
         if self.hold_off_s < 0:
             raise ValueError(f"hold_off_s must be >= 0, got {self.hold_off_s}")
         if self.law not in ("gradient", "normalized"):
@@ -147,7 +163,12 @@ class PIESO:
         self.reset(z0, theta0, t0)
 
     # -- state -------------------------------------------------------------------------------
-    def reset(self, z0: Sequence[float] | None = None, theta0: Sequence[float] | None = None, t0: float = 0.0) -> None:
+    def reset(
+        self,
+        z0: Sequence[float] | None = None,
+        theta0: Sequence[float] | None = None,
+        t0: float = 0.0,
+    ) -> None:
         """Set the initial extended state ``z_hat(t0)`` and parameters ``theta_hat(t0)``."""
         m, k = self._m, self.settings.parameter_count
         z0_arr = np.zeros(m) if z0 is None else np.asarray(z0, dtype=float)
@@ -193,7 +214,11 @@ class PIESO:
     @property
     def adapting(self) -> bool:
         """Whether the last step updated ``theta_hat`` (past the hold-off, not frozen, Gamma != 0)."""
-        return not self.frozen and self.t - self._t_start >= self.settings.hold_off_s and self.t >= self._adapt_from
+        return (
+            not self.frozen
+            and self.t - self._t_start >= self.settings.hold_off_s
+            and self.t >= self._adapt_from
+        )
 
     def freeze(self) -> None:
         """Hold ``theta_hat``; the state estimate goes on."""
@@ -219,7 +244,9 @@ class PIESO:
         Raises ``ValueError`` for ``dt <= 0`` or non-finite inputs; the state is then unchanged.
         """
         if not (dt > 0.0 and y - y == 0.0 and u - u == 0.0 and dt - dt == 0.0):
-            raise ValueError(f"observer step needs finite y, u and dt > 0, got y={y}, u={u}, dt={dt}")
+            raise ValueError(
+                f"observer step needs finite y, u and dt > 0, got y={y}, u={u}, dt={dt}"
+            )
         if dt > self.settings.max_interval_s:
             dt = self._predict_gap(u, dt)
         if dt != self._model_dt:
@@ -250,7 +277,11 @@ class PIESO:
         self.steps += 1
 
         psi[:] = self.regressor(self.t, z[:n], u)
-        if self.frozen or self.t - self._t_start < self.settings.hold_off_s or self.t < self._adapt_from:
+        if (
+            self.frozen
+            or self.t - self._t_start < self.settings.hold_off_s
+            or self.t < self._adapt_from
+        ):
             return
         tau = self._tau
         np.multiply(self._gamma, psi, out=tau)
@@ -263,7 +294,6 @@ class PIESO:
             self.adaptation_gate(z, tau)
         theta += tau
         project_step(theta, self._lower, self._upper)
-
 
     def _predict_gap(self, u: float, dt: float) -> float:
         """Predict over all but the last sub-step of a long interval (no measurement, no adaptation);
@@ -292,7 +322,9 @@ class PIESO:
             self.t += h
         if not np.all(np.isfinite(z)):
             z[:], self.t = z_before, t_before  # as a failed step does: the state as it was
-            raise ObserverDiverged(f"observer state is no longer finite at t = {self.t:.6g} s (predicting over a {dt:g} s gap)")
+            raise ObserverDiverged(
+                f"observer state is no longer finite at t = {self.t:.6g} s (predicting over a {dt:g} s gap)"
+            )
         self.gaps += 1
         self._adapt_from = self.t + h + 5.0 / self.settings.bandwidth
         return h
@@ -311,7 +343,9 @@ class ContinuousPIESO:
         self._lower = np.asarray(settings.lower, dtype=float)
         self._upper = np.asarray(settings.upper, dtype=float)
 
-    def derivative(self, t: float, z_hat: np.ndarray, theta_hat: np.ndarray, y: float, u: float) -> tuple[np.ndarray, np.ndarray]:
+    def derivative(
+        self, t: float, z_hat: np.ndarray, theta_hat: np.ndarray, y: float, u: float
+    ) -> tuple[np.ndarray, np.ndarray]:
         """``(z_hat', theta_hat')`` at time ``t`` (s since the observer started)."""
         n = self.settings.order
         psi = np.asarray(self.regressor(t, z_hat[:n], u), dtype=float)
@@ -321,5 +355,9 @@ class ContinuousPIESO:
             return dz, np.zeros_like(theta_hat)
         tau = self._gamma * psi * z_hat[-1]
         if self.settings.law == "normalized":
-            tau = tau * self.settings.max_rate / (self.settings.normalization_floor + float(psi @ (self._gamma * psi)))
+            tau = (
+                tau
+                * self.settings.max_rate
+                / (self.settings.normalization_floor + float(psi @ (self._gamma * psi)))
+            )
         return dz, project_rate(tau, theta_hat, self._lower, self._upper)

@@ -10,12 +10,12 @@ from __future__ import annotations
 
 import math
 from collections import deque
-from numpy.typing import ArrayLike
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any, Literal
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 from pieso_hil.core.delay import DelaySearch
 from pieso_hil.core.excitation import Excitation
@@ -26,7 +26,7 @@ from pieso_hil.core.validation import validate_model
 #: What :meth:`Pipeline.take_sample` did with a sample.
 SampleUse = Literal["started", "observed", "waiting", "not advanced"]
 
-__all__ = ["Snapshot", "TickRecord", "Identification", "Pipeline"]
+__all__ = ["Identification", "Pipeline", "Snapshot", "TickRecord"]
 
 
 @dataclass(frozen=True)
@@ -107,7 +107,9 @@ class Identification:
         gaps = observer.gaps
         observer.step(position, u_held, dt)
         # a gap (an interval the observer predicted in sub-steps) adapted nothing: it adds no excitation
-        self.excitation_monitor.update(observer.regressor_row, dt, 0.0 if observer.gaps != gaps else None)
+        self.excitation_monitor.update(
+            observer.regressor_row, dt, 0.0 if observer.gaps != gaps else None
+        )
         self.samples += 1
         self.t = t
         self.last_velocity = velocity
@@ -126,12 +128,18 @@ class Identification:
         """The recent samples, oldest first: t, u_held, position, velocity, x_hat..., delta_hat, theta_hat..."""
         return self._window.read()
 
-    def validation(self, regressor: Callable[[float, ArrayLike, float], Sequence[float]]) -> dict[str, Any]:
+    def validation(
+        self, regressor: Callable[[float, ArrayLike, float], Sequence[float]]
+    ) -> dict[str, Any]:
         """Fit of the identified model over the recent window (paper, Fig. 12)."""
         rows = self._window.read()[-self._validation_rows :]
         order = self.observer.settings.order
         if len(rows) < 3:
-            return {"samples": int(len(rows)), "velocity_fit_percent": None, "position_fit_percent": None}
+            return {
+                "samples": int(len(rows)),
+                "velocity_fit_percent": None,
+                "position_fit_percent": None,
+            }
         t, u_held, position, velocity = rows[:, 0], rows[:, 1], rows[:, 2], rows[:, 3]
         x0 = rows[0, 4 : 4 + order].copy()
         x0[0] = position[0]
@@ -140,7 +148,15 @@ class Identification:
         # the observer's clock starts at 0 where the drive's does not
         offset = self.observer.t - float(t[-1])
         result = validate_model(
-            regressor, order, self.observer.settings.input_gain, self.observer.theta_hat, t + offset, u_held, position, velocity, x0
+            regressor,
+            order,
+            self.observer.settings.input_gain,
+            self.observer.theta_hat,
+            t + offset,
+            u_held,
+            position,
+            velocity,
+            x0,
         )
         return result
 
@@ -148,7 +164,9 @@ class Identification:
         observer = self.observer
         return Snapshot(
             t=float(self.t or 0.0),
-            position=float(self._window._rows[(self._window._next - 1) % len(self._window._rows), 2]),
+            position=float(
+                self._window._rows[(self._window._next - 1) % len(self._window._rows), 2]
+            ),
             velocity=self.last_velocity,
             x_hat=tuple(float(v) for v in observer._z[: observer.settings.order]),
             total_disturbance=observer.total_disturbance,
@@ -191,7 +209,9 @@ class Pipeline:
         self.input_delay_ticks = input_delay_ticks
         # input_delay_ticks: auto (pieso_hil.core.delay): every candidate's commands, then the winner's
         self.delay_search = identification.delay_search = delay_search
-        self._sent_all: deque[float] = deque([0.0], maxlen=(delay_search.max_ticks if delay_search else 0) + 1)
+        self._sent_all: deque[float] = deque(
+            [0.0], maxlen=(delay_search.max_ticks if delay_search else 0) + 1
+        )
         self.paused = False  # excitation held at zero (remote control's start)
         self._t0: float | None = None
         self._last_counter = 0
@@ -201,7 +221,11 @@ class Pipeline:
         return self._t0 is not None
 
     def observe(
-        self, t: float, position: float, velocity: float, dt: float | None,
+        self,
+        t: float,
+        position: float,
+        velocity: float,
+        dt: float | None,
         applied: float | None = None,
     ) -> None:
         """Take a new sample at drive time ``t`` (s); ``dt`` None (or the first call) starts it.
@@ -215,8 +239,10 @@ class Pipeline:
             u = self.held if applied is None else applied
             self.identification.update(t, position, velocity, dt, u)
             search = self.delay_search
-            if search is not None and search.found is None and search.update(position, self._sent_all, dt) is not None:
-                self._adopt_delay(search.found)
+            if search is not None and search.found is None:
+                found = search.update(position, self._sent_all, dt)
+                if found is not None:
+                    self._adopt_delay(found)
 
     def _adopt_delay(self, ticks: int) -> None:
         """The search decided: go on with its observer for ``ticks`` (it saw every sample so far)."""
@@ -226,8 +252,14 @@ class Pipeline:
         self.input_delay_ticks = ticks
 
     def take_sample(
-        self, t: float, position: float, velocity: float, counter: int, sample_period_s: float,
-        enabled: bool = True, applied: float | None = None,
+        self,
+        t: float,
+        position: float,
+        velocity: float,
+        counter: int,
+        sample_period_s: float,
+        enabled: bool = True,
+        applied: float | None = None,
     ) -> SampleUse:
         """Observe a drive's sample numbered ``counter`` (its extended sample counter) at drive time ``t``.
 

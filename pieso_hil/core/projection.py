@@ -12,7 +12,9 @@ import numpy as np
 __all__ = ["project_rate", "project_step"]
 
 
-def project_rate(tau: np.ndarray, theta_hat: np.ndarray, lower: np.ndarray, upper: np.ndarray) -> np.ndarray:
+def project_rate(
+    tau: np.ndarray, theta_hat: np.ndarray, lower: np.ndarray, upper: np.ndarray
+) -> np.ndarray:
     """Continuous-time elementwise projection (42): stop a component at its bound pushing outward."""
     blocked = ((tau > 0) & (theta_hat >= upper)) | ((tau < 0) & (theta_hat <= lower))
     return np.where(blocked, 0.0, tau)

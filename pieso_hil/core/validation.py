@@ -8,11 +8,11 @@ the mean, negative is worse).
 
 from __future__ import annotations
 
-from numpy.typing import ArrayLike
 from collections.abc import Callable, Sequence
 from typing import Any
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 from pieso_hil.core.identified_model import IdentifiedModel
 from pieso_hil.core.metrics import fit_percent

@@ -11,12 +11,11 @@ from typing import Any
 
 import numpy as np
 
-from sim.nonideal import NonIdealConfig, TransportDelay, make_physics
-from sim.pme1r import PME1RParams
-
 from pieso_hil.config import RunConfig
 from pieso_hil.core.observer import ObserverDiverged
 from pieso_hil.runtime.wiring import build_pipeline
+from sim.nonideal import NonIdealConfig, TransportDelay, make_physics
+from sim.pme1r import PME1RParams
 
 __all__ = ["OfflineResult", "identify_offline"]
 
@@ -32,11 +31,18 @@ class OfflineResult:
 
     def relative_error(self, at_s: float | None = None) -> float:
         index = -1 if at_s is None else int(np.searchsorted(self.t, at_s - 1e-9))
-        return float(np.linalg.norm(self.theta_hat[index] - self.theta_true) / np.linalg.norm(self.theta_true))
+        return float(
+            np.linalg.norm(self.theta_hat[index] - self.theta_true)
+            / np.linalg.norm(self.theta_true)
+        )
 
 
 def identify_offline(
-    config: RunConfig, params: PME1RParams, duration_s: float, seed: int = 0, nonideal: NonIdealConfig | None = None
+    config: RunConfig,
+    params: PME1RParams,
+    duration_s: float,
+    seed: int = 0,
+    nonideal: NonIdealConfig | None = None,
 ) -> OfflineResult:
     """Run the pipeline of ``config`` against :class:`PME1RPhysics` (with ``nonideal``'s effects and
     feedback delay, :mod:`sim.nonideal`) for ``duration_s`` s."""
@@ -63,4 +69,11 @@ def identify_offline(
                 break
             thetas[j + 1] = pipeline.identification.observer._theta
     t = np.arange(len(thetas)) * dt
-    return OfflineResult(np.asarray(physics.rigid_parameters()), thetas, t, diverged_at, pipeline.identification.convergence.verdict, pipeline)
+    return OfflineResult(
+        np.asarray(physics.rigid_parameters()),
+        thetas,
+        t,
+        diverged_at,
+        pipeline.identification.convergence.verdict,
+        pipeline,
+    )

@@ -31,12 +31,19 @@ import can
 import numpy as np
 
 from pieso_hil.config import RunConfig
-from pieso_hil.runtime.results import new_run_dir, versions, write_json, write_yaml
-from pieso_hil.runtime.documents import identified_document
-from pieso_hil.runtime.wiring import build_pipeline, drive_for
 from pieso_hil.errors import PiesoError
+from pieso_hil.runtime.documents import identified_document
+from pieso_hil.runtime.results import new_run_dir, versions, write_json, write_yaml
+from pieso_hil.runtime.wiring import build_pipeline, drive_for
 
-__all__ = ["ReplayError", "ReplayResult", "replay_log", "replay_csv", "write_replay_results", "LINE_FORMATS"]
+__all__ = [
+    "LINE_FORMATS",
+    "ReplayError",
+    "ReplayResult",
+    "replay_csv",
+    "replay_log",
+    "write_replay_results",
+]
 
 OnError = Literal["skip", "stop"]
 #: called after each processed sample with the pipeline and what the sample took (s)
@@ -120,10 +127,14 @@ def _damaged(counts: ReplayCounts, on_error: OnError, where: str, reason: str) -
     if len(counts.errors) < MAX_REPORTED_ERRORS:
         counts.errors.append(message)
     if counts.damaged > MAX_DAMAGED:
-        raise ReplayError(f"{where}: more than {MAX_DAMAGED} damaged lines or frames: not a usable log")
+        raise ReplayError(
+            f"{where}: more than {MAX_DAMAGED} damaged lines or frames: not a usable log"
+        )
 
 
-def read_frames(path: Path, counts: ReplayCounts, on_error: OnError) -> Iterator[tuple[str, can.Message]]:
+def read_frames(
+    path: Path, counts: ReplayCounts, on_error: OnError
+) -> Iterator[tuple[str, can.Message]]:
     """``(where, frame)`` for every frame of the log; ``where`` is ``file:line`` or ``file:#frame``."""
     suffix = path.suffix.lower()
     reader_class = LINE_FORMATS.get(suffix)
@@ -137,7 +148,9 @@ def read_frames(path: Path, counts: ReplayCounts, on_error: OnError) -> Iterator
     header = lines[:1] if suffix == ".csv" else []  # python-can's CSV reader skips its header line
     start = 0
     while start < len(lines):
-        prefix = header if start > 0 else []  # the header is read first and numbered as line `start`
+        prefix = (
+            header if start > 0 else []
+        )  # the header is read first and numbered as line `start`
         first = start + 1 - len(prefix)
         source = _Lines("".join(prefix + lines[start:]), first)
         try:
@@ -146,11 +159,20 @@ def read_frames(path: Path, counts: ReplayCounts, on_error: OnError) -> Iterator
             return
         except Exception as error:  # python-can's parsers raise ValueError, IndexError, ...
             bad = max(source.line, first)
-            _damaged(counts, on_error, f"{path}:{bad}", f"unparsable line ({type(error).__name__}: {error})")
-            start = max(bad, start + 1)  # resume on the line after the damaged one (lines is 0-based)
+            _damaged(
+                counts,
+                on_error,
+                f"{path}:{bad}",
+                f"unparsable line ({type(error).__name__}: {error})",
+            )
+            start = max(
+                bad, start + 1
+            )  # resume on the line after the damaged one (lines is 0-based)
 
 
-def _read_binary(path: Path, counts: ReplayCounts, on_error: OnError) -> Iterator[tuple[str, can.Message]]:
+def _read_binary(
+    path: Path, counts: ReplayCounts, on_error: OnError
+) -> Iterator[tuple[str, can.Message]]:
     try:
         reader = can.LogReader(str(path))
     except NotImplementedError as error:  # python-can's .mf4 reader without asammdf installed
@@ -168,7 +190,12 @@ def _read_binary(path: Path, counts: ReplayCounts, on_error: OnError) -> Iterato
             index += 1
             yield f"{path}:#{index}", message
     except Exception as error:  # a truncated or corrupt binary log ends here
-        _damaged(counts, on_error, f"{path}:#{index + 1}", f"cannot read on ({type(error).__name__}: {error}); the rest is skipped")
+        _damaged(
+            counts,
+            on_error,
+            f"{path}:#{index + 1}",
+            f"cannot read on ({type(error).__name__}: {error}); the rest is skipped",
+        )
     finally:
         reader.stop()
 
@@ -216,7 +243,12 @@ def replay_log(
         try:
             command = drive.input_value(message)
         except Exception as error:  # the driver's DecodeError, or cantools' own
-            _damaged(counts, on_error, where, f"command frame 0x{message.arbitration_id:X} does not decode ({error})")
+            _damaged(
+                counts,
+                on_error,
+                where,
+                f"command frame 0x{message.arbitration_id:X} does not decode ({error})",
+            )
             continue
         if command is not None:
             counts.command_frames += 1
@@ -231,7 +263,12 @@ def replay_log(
         rejected = drive._counts["rejected"]
         drive.ingest(message, stamp)
         if drive._counts["rejected"] != rejected:
-            _damaged(counts, on_error, where, f"frame 0x{message.arbitration_id:X} ({message.data.hex()}) does not decode for this drive")
+            _damaged(
+                counts,
+                on_error,
+                where,
+                f"frame 0x{message.arbitration_id:X} ({message.data.hex()}) does not decode for this drive",
+            )
             continue
         for sample in drive.take_samples():
             if begin is None or elapsed >= begin:
@@ -272,7 +309,14 @@ class _Segments:
         if self.current is not None:
             self.current.sent(u_wire)
 
-    def take(self, sample: Any, enabled: bool, period: float, counts: ReplayCounts, on_sample: OnSample | None = None) -> None:
+    def take(
+        self,
+        sample: Any,
+        enabled: bool,
+        period: float,
+        counts: ReplayCounts,
+        on_sample: OnSample | None = None,
+    ) -> None:
         counts.feedback_samples += 1
         before = time.perf_counter()
         if self.current is not None and self.current.started and not enabled:
@@ -283,7 +327,12 @@ class _Segments:
                 return
             self.current = build_pipeline(self.config)
         use = self.current.take_sample(
-            sample.sample_time, sample.position, sample.velocity, sample.counter, period, enabled,
+            sample.sample_time,
+            sample.position,
+            sample.velocity,
+            sample.counter,
+            period,
+            enabled,
             sample.applied_input,
         )
         if use == "not advanced":
@@ -302,11 +351,15 @@ class _Segments:
         """End the current segment (if it took samples)."""
         if self.current is not None and self._segment_times:
             ident = self.current.identification
-            self.done.append(ReplaySegment(
-                float(self._segment_times[0]), float(self._segment_times[-1]),
-                len(self._segment_times),
-                [float(v) for v in ident.observer.theta_hat], str(ident.convergence.verdict),
-            ))
+            self.done.append(
+                ReplaySegment(
+                    float(self._segment_times[0]),
+                    float(self._segment_times[-1]),
+                    len(self._segment_times),
+                    [float(v) for v in ident.observer.theta_hat],
+                    str(ident.convergence.verdict),
+                )
+            )
         self.current, self._segment_times = None, []
 
 
@@ -354,8 +407,12 @@ def replay_csv(
         columns = [c.strip().lower() for c in header] if header else []
         missing = [c for c in CSV_COLUMNS if c not in columns]
         if missing:
-            raise ReplayError(f"{path}:1: header must name the columns t, u, position (and optionally velocity); missing {', '.join(missing)}")
-        index = {name: columns.index(name) for name in (*CSV_COLUMNS, "velocity") if name in columns}
+            raise ReplayError(
+                f"{path}:1: header must name the columns t, u, position (and optionally velocity); missing {', '.join(missing)}"
+            )
+        index = {
+            name: columns.index(name) for name in (*CSV_COLUMNS, "velocity") if name in columns
+        }
         last_t: float | None = None
         held = 0.0
         for line, row in enumerate(reader, start=2):
@@ -369,13 +426,22 @@ def replay_csv(
             if bad:
                 _damaged(counts, on_error, f"{path}:{line}", f"non-finite {', '.join(bad)}")
                 continue
-            t, position, velocity = values["t"], values["position"], values.get("velocity", math.nan)
+            t, position, velocity = (
+                values["t"],
+                values["position"],
+                values.get("velocity", math.nan),
+            )
             if begin is not None and t < begin:
                 continue
             if end is not None and t > end:
                 break
             if last_t is not None and t <= last_t:
-                _damaged(counts, on_error, f"{path}:{line}", f"t = {t} does not increase (previous {last_t})")
+                _damaged(
+                    counts,
+                    on_error,
+                    f"{path}:{line}",
+                    f"t = {t} does not increase (previous {last_t})",
+                )
                 continue
             counts.feedback_samples += 1
             before = time.perf_counter()
@@ -390,7 +456,9 @@ def replay_csv(
                 on_sample(pipeline, time.perf_counter() - before)
     wall = time.perf_counter() - started
     k = observer.settings.parameter_count
-    return ReplayResult(path, config, pipeline, counts, np.asarray(times), np.asarray(thetas).reshape(-1, k), wall)
+    return ReplayResult(
+        path, config, pipeline, counts, np.asarray(times), np.asarray(thetas).reshape(-1, k), wall
+    )
 
 
 def write_replay_results(
@@ -405,7 +473,9 @@ def write_replay_results(
     config = result.config
     run_dir = run_dir or new_run_dir(out_root, f"{config.drive.name}-replay")
     regressor = result.pipeline.identification.observer.regressor
-    identified = identified_document(config, result.pipeline.identification, regressor, true_parameters)
+    identified = identified_document(
+        config, result.pipeline.identification, regressor, true_parameters
+    )
     write_yaml(run_dir / "identified.yaml", identified)
     counts = result.counts
     write_json(
@@ -429,5 +499,8 @@ def write_replay_results(
     with (run_dir / "trajectory.csv").open("w", newline="", encoding="utf-8") as stream:
         writer = csv.writer(stream)
         writer.writerow(["t", *(f"theta_{n}" for n in names)])
-        writer.writerows([repr(float(t)), *map(repr, map(float, row))] for t, row in zip(result.t, result.theta_hat))
+        writer.writerows(
+            [repr(float(t)), *map(repr, map(float, row))]
+            for t, row in zip(result.t, result.theta_hat)
+        )
     return run_dir

@@ -12,14 +12,14 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
-from sim.plant import RegressorPlant, rk4_interval
 
 from pieso_hil.config import ScenarioConfig
 from pieso_hil.core.formula import compile_scalar, compile_vector
 from pieso_hil.core.metrics import relative_error, rms_last, settling_time
 from pieso_hil.core.observer import PIESO, ContinuousPIESO, ObserverDiverged, ObserverSettings
+from sim.plant import RegressorPlant, rk4_interval
 
-__all__ = ["ScenarioRun", "run_scenario", "run_continuous_reference", "summarise"]
+__all__ = ["ScenarioRun", "run_continuous_reference", "run_scenario", "summarise"]
 
 RESULT_SCHEMA = 1
 
@@ -57,7 +57,9 @@ def _build(config: ScenarioConfig) -> tuple[RegressorPlant, Any, ObserverSetting
     )
     input_fn = compile_scalar(plant_cfg.input, 0, "plant.input")
     settings = config.observer_settings()
-    regressor = compile_vector(observer_cfg.regressor or plant_cfg.regressor, n, "observer.regressor")
+    regressor = compile_vector(
+        observer_cfg.regressor or plant_cfg.regressor, n, "observer.regressor"
+    )
     x0 = np.zeros(n) if plant_cfg.x0 is None else np.asarray(plant_cfg.x0, dtype=float)
     return plant, input_fn, settings, regressor, x0
 
@@ -102,11 +104,22 @@ def run_scenario(config: ScenarioConfig) -> ScenarioRun:
     wall = time.perf_counter() - started
     if diverged_at is not None:
         done = j + 1
-        t, xs, deltas, us, zs, thetas = t[:done], xs[:done], deltas[:done], us[:done], zs[:done], thetas[:done]
-    return ScenarioRun(config, settings, t, xs, deltas, us, zs, thetas, np.asarray(theta), wall, diverged_at)
+        t, xs, deltas, us, zs, thetas = (
+            t[:done],
+            xs[:done],
+            deltas[:done],
+            us[:done],
+            zs[:done],
+            thetas[:done],
+        )
+    return ScenarioRun(
+        config, settings, t, xs, deltas, us, zs, thetas, np.asarray(theta), wall, diverged_at
+    )
 
 
-def run_continuous_reference(config: ScenarioConfig, substeps: int = 4) -> tuple[np.ndarray, np.ndarray]:
+def run_continuous_reference(
+    config: ScenarioConfig, substeps: int = 4
+) -> tuple[np.ndarray, np.ndarray]:
     """Plant and the continuous-time PIESO (39)-(40) integrated together, with the same held input.
 
     The joint ODE is integrated by RK4 on ``substeps`` equal steps per sample interval, aligned with
@@ -118,7 +131,11 @@ def run_continuous_reference(config: ScenarioConfig, substeps: int = 4) -> tuple
     steps, dt = _samples(config)
     n, m = settings.order, settings.extended_order
     z0 = np.zeros(m) if config.observer.z0 is None else np.asarray(config.observer.z0, dtype=float)
-    theta0 = np.zeros(settings.parameter_count) if config.observer.theta0 is None else np.asarray(config.observer.theta0, dtype=float)
+    theta0 = (
+        np.zeros(settings.parameter_count)
+        if config.observer.theta0 is None
+        else np.asarray(config.observer.theta0, dtype=float)
+    )
     state = np.concatenate([x, z0, theta0])
     t = np.arange(steps + 1) * dt
     thetas = np.empty((steps + 1, settings.parameter_count))
@@ -144,7 +161,9 @@ def _rounded(values: np.ndarray, digits: int = 9) -> list[Any]:
     return np.round(values, digits).tolist()
 
 
-def summarise(run: ScenarioRun, reference: tuple[np.ndarray, np.ndarray] | None = None) -> dict[str, Any]:
+def summarise(
+    run: ScenarioRun, reference: tuple[np.ndarray, np.ndarray] | None = None
+) -> dict[str, Any]:
     """The result document of ``pieso-hil simulate`` (JSON-ready)."""
     settings = run.settings
     error = relative_error(run.theta_hat, run.theta)
@@ -188,6 +207,8 @@ def summarise(run: ScenarioRun, reference: tuple[np.ndarray, np.ndarray] | None 
         final = theta_ref[-1]
         result["continuous_reference"] = {
             "theta_hat_final": final.tolist(),
-            "relative_difference_final": float(np.linalg.norm(run.theta_hat[-1] - final) / (np.linalg.norm(final) or 1.0)),
+            "relative_difference_final": float(
+                np.linalg.norm(run.theta_hat[-1] - final) / (np.linalg.norm(final) or 1.0)
+            ),
         }
     return result

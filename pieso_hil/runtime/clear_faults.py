@@ -74,8 +74,10 @@ def _clear_faults(args: argparse.Namespace) -> int:
     except DriveError as error:
         print(f"pieso-hil: clear-faults: {error}", file=sys.stderr)
         return ExitCode.FAILURE
-    print(f"{drive.name} ({drive.protocol}, node {drive.node_id}): faults {result.described_before}"
-          f" -> {result.described_after}")
+    print(
+        f"{drive.name} ({drive.protocol}, node {drive.node_id}): faults {result.described_before}"
+        f" -> {result.described_after}"
+    )
     if not result.cleared:
         still = result.described_after
         print(f"pieso-hil: clear-faults: the drive still reports {still}", file=sys.stderr)

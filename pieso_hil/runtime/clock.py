@@ -20,7 +20,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-__all__ = ["LoopStats", "DeadlineClock", "RealtimeSettings", "realtime"]
+__all__ = ["DeadlineClock", "LoopStats", "RealtimeSettings", "realtime"]
 
 log = logging.getLogger(__name__)
 
@@ -149,7 +149,9 @@ class DeadlineClock:
         """The tick's work is over: count it and move to the next deadline."""
         now = self._now()
         stats = self.stats
-        stats.record(lateness, now - self._tick_started, time.thread_time() - self._tick_cpu_started)  # row ticks_run
+        stats.record(
+            lateness, now - self._tick_started, time.thread_time() - self._tick_cpu_started
+        )  # row ticks_run
         stats.ticks += 1
         stats.ticks_run += 1
         self._index += 1
@@ -182,14 +184,18 @@ def realtime(settings: RealtimeSettings) -> Iterator[list[str]]:
             os.sched_setaffinity(0, set(settings.cpu_affinity))
             undo.append(lambda: os.sched_setaffinity(0, previous_affinity))
         except (OSError, AttributeError, ValueError) as error:
-            warnings.append(f"loop.realtime.cpu_affinity {list(settings.cpu_affinity)} refused: {error}")
+            warnings.append(
+                f"loop.realtime.cpu_affinity {list(settings.cpu_affinity)} refused: {error}"
+            )
     if settings.fifo_priority is not None:
         try:
             policy, param = os.sched_getscheduler(0), os.sched_getparam(0)
             os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(settings.fifo_priority))
             undo.append(lambda: os.sched_setscheduler(0, policy, param))
         except (OSError, AttributeError) as error:
-            warnings.append(f"loop.realtime.fifo_priority {settings.fifo_priority} refused: {error}")
+            warnings.append(
+                f"loop.realtime.fifo_priority {settings.fifo_priority} refused: {error}"
+            )
     if settings.lock_memory:
         try:
             import ctypes

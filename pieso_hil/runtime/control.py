@@ -43,7 +43,9 @@ def shown(value: Any, limit: int = 80) -> str:
 class RemoteControl:
     """Validates requests (any thread), logs the accepted ones, and hands them to the loop."""
 
-    def __init__(self, config: RunConfig, clock_s: Callable[[], float], request_stop: Callable[[str], None]) -> None:
+    def __init__(
+        self, config: RunConfig, clock_s: Callable[[], float], request_stop: Callable[[str], None]
+    ) -> None:
         self.config = config
         self._clock_s = clock_s
         self._request_stop = request_stop
@@ -54,7 +56,9 @@ class RemoteControl:
         """Validate one request and queue it for the loop; never raises."""
         payload = {} if payload is None else payload
         if command not in CONTROL_COMMANDS:
-            return _refused(f"unknown command {shown(command)} (allowed: {', '.join(CONTROL_COMMANDS)})")
+            return _refused(
+                f"unknown command {shown(command)} (allowed: {', '.join(CONTROL_COMMANDS)})"
+            )
         if not isinstance(payload, dict):
             return _refused("arguments must be a JSON object")
         if command == "excitation":

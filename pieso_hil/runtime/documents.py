@@ -73,13 +73,19 @@ def identified_document(
             entry["emulator_true"] = true_parameters[i]
         parameters[name] = entry
     formulas = config.observer.model_regressor()
-    terms = " + ".join(f"{name} {term}" if term != "1" else name for name, term in zip(names, formulas))
+    terms = " + ".join(
+        f"{name} {term}" if term != "1" else name for name, term in zip(names, formulas)
+    )
     document: dict[str, Any] = {
         "schema": 1,
         "drive": config.drive.name,
         "model": f"x{settings.order}' = {terms}",
         "state": {"x1": "position, rad (motor shaft)", "x2": "velocity, rad/s"},
-        "input": {"name": "u", "unit": config.input_unit, "delay_ticks": delay_ticks(config, ident)},  # as paired with the samples
+        "input": {
+            "name": "u",
+            "unit": config.input_unit,
+            "delay_ticks": delay_ticks(config, ident),
+        },  # as paired with the samples
         "parameter_names": names,
         "parameters": parameters,
         "convergence": {
@@ -93,7 +99,9 @@ def identified_document(
     }
     if true_parameters is not None:
         true = np.asarray(true_parameters[: len(theta)])
-        document["convergence"]["relative_error_vs_emulator"] = float(np.linalg.norm(theta - true) / np.linalg.norm(true))
+        document["convergence"]["relative_error_vs_emulator"] = float(
+            np.linalg.norm(theta - true) / np.linalg.norm(true)
+        )
     if ident.delay_search is not None:
         document["input"]["delay_search"] = ident.delay_search.as_dict()
     friction = friction_section(config, theta)
@@ -130,11 +138,14 @@ def run_document(service: Service, reason: str | None) -> dict[str, Any]:
             "last_decided": service.pipeline.command,  # the loop's last; the stop then sends zero
             "zero_sent_at_stop": service.zero_sent_at_stop,  # None while running; False: left to the drive's watchdog
         },
-        "excitation": config.excitation.model_dump(mode="json") | {"guard_activations": service.pipeline.excitation.guard_activations},
+        "excitation": config.excitation.model_dump(mode="json")
+        | {"guard_activations": service.pipeline.excitation.guard_activations},
         "observer": config.observer.model_dump(mode="json"),
         "control": list(service.control.log),
         "emulator": emulator.stats_dict() if emulator is not None else None,
-        "sinks": {getattr(sink, "name", str(i)): sink.stats() for i, sink in enumerate(service.sinks)},
+        "sinks": {
+            getattr(sink, "name", str(i)): sink.stats() for i, sink in enumerate(service.sinks)
+        },
         "warnings": service.warnings,
         "traceback": service.traceback,
         "versions": dict(versions()),

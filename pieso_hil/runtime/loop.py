@@ -71,7 +71,12 @@ class ControlLoop:
         """Drain the bus and observe every new sample; the fault that ends the run, if any, and
         the newest sample the pipeline used."""
         service = self.service
-        drive, safety, pipeline, clock = service.drive, service.safety, service.pipeline, service.clock
+        drive, safety, pipeline, clock = (
+            service.drive,
+            service.safety,
+            service.pipeline,
+            service.clock,
+        )
         try:
             result = drive.read()
         except BusError as error:  # the interface went down, the adapter vanished
@@ -80,7 +85,9 @@ class ControlLoop:
         now = time.monotonic()
         fault = safety.check_drive(t, result.drive_fault)
         if fault is None and drive.state is Lifecycle.FAULT:  # e.g. its status left "enabled"
-            fault = safety.report(t, "drive_fault", drive.last_error or "the drive left its enabled state")
+            fault = safety.report(
+                t, "drive_fault", drive.last_error or "the drive left its enabled state"
+            )
         newest = None
         # every new sample is observed, in order, with the command the drive held over its
         # interval; the next command is decided once, from the newest
@@ -91,21 +98,30 @@ class ControlLoop:
             if fault is not None:
                 break
             use = pipeline.take_sample(
-                sample.sample_time, sample.position, sample.velocity, sample.counter,
-                drive.sample_period, drive.enabled_sample(sample), sample.applied_input,
+                sample.sample_time,
+                sample.position,
+                sample.velocity,
+                sample.counter,
+                drive.sample_period,
+                drive.enabled_sample(sample),
+                sample.applied_input,
             )
             if use == "not advanced":
                 service.counts.non_positive_dt += 1
             elif use != "waiting":
                 newest = sample
         if fault is None:
-            fault = safety.check_feedback(t, now, self.newest_received, clock.stats.ticks_run - self.last_sample_tick)
+            fault = safety.check_feedback(
+                t, now, self.newest_received, clock.stats.ticks_run - self.last_sample_tick
+            )
         return fault, newest
 
     def update(self, newest: Feedback | None) -> float:
         """The command to send: decided from the newest sample (else the last one held), clamped."""
         if newest is not None:
-            self.command = self.service.pipeline.decide(newest.sample_time, newest.position, newest.velocity)
+            self.command = self.service.pipeline.decide(
+                newest.sample_time, newest.position, newest.velocity
+            )
         self.command = self.service.safety.clamp(self.command)
         return self.command
 

@@ -15,7 +15,14 @@ from pieso_hil.core.friction import breakaway_input
 from pieso_hil.core.model_check import ModelCheckSettings, check_identification
 from pieso_hil.core.pipeline import Identification
 
-__all__ = ["combined_verdict", "delay_ticks", "friction_section", "friction_truth", "model_check_section", "summary_lines"]
+__all__ = [
+    "combined_verdict",
+    "delay_ticks",
+    "friction_section",
+    "friction_truth",
+    "model_check_section",
+    "summary_lines",
+]
 
 
 def friction_section(config: RunConfig, theta: np.ndarray) -> dict[str, Any] | None:
@@ -32,11 +39,16 @@ def friction_section(config: RunConfig, theta: np.ndarray) -> dict[str, Any] | N
     derived_name = "breakaway_torque" if unit == "Nm" else "breakaway_input"
     return {
         "kind": friction.kind,
-        "model": " ".join(f"- {name} {formula.lstrip('-')}" for name, formula in zip(terms.names, terms.formulas)),
+        "model": " ".join(
+            f"- {name} {formula.lstrip('-')}" for name, formula in zip(terms.names, terms.formulas)
+        ),
         "width_rad_s": friction.width,
         "deadband_rad_s": friction.deadband,
         "levels_rad_s2": dict(zip(terms.names, levels)),
-        derived_name: {"unit": unit, **{name: value for name, value in zip(terms.names, breakaway)}},
+        derived_name: {
+            "unit": unit,
+            **{name: value for name, value in zip(terms.names, breakaway)},
+        },
     }
 
 
@@ -44,7 +56,7 @@ def delay_ticks(config: RunConfig, ident: Identification) -> int | None:
     """The input delay the samples are paired with: configured, or found (None while searching)."""
     if ident.delay_search is not None:
         return ident.delay_search.found
-    return int(config.observer.input_delay_ticks)  # type: ignore[arg-type]
+    return int(config.observer.input_delay_ticks)
 
 
 def friction_truth(config: RunConfig, emulator_config: Any) -> tuple[float, ...]:
@@ -52,7 +64,9 @@ def friction_truth(config: RunConfig, emulator_config: Any) -> tuple[float, ...]
     friction = config.observer.friction
     if friction is None:
         return ()
-    positive, negative = emulator_config.nonideal.friction_level(emulator_config.plant.total_inertia)
+    positive, negative = emulator_config.nonideal.friction_level(
+        emulator_config.plant.total_inertia
+    )
     return (positive,) if friction.kind == "coulomb" else (positive, negative)
 
 
@@ -63,7 +77,9 @@ def summary_lines(identified: dict[str, Any]) -> list[str]:
     if friction is not None:
         key = "breakaway_torque" if "breakaway_torque" in friction else "breakaway_input"
         entry = friction[key]
-        values = ", ".join(f"{name} {value:.4g} {entry['unit']}" for name, value in entry.items() if name != "unit")
+        values = ", ".join(
+            f"{name} {value:.4g} {entry['unit']}" for name, value in entry.items() if name != "unit"
+        )
         lines.append(f"  {key.replace('_', ' ')}: {values}")
     check = identified.get("model_check")
     if check is not None and check["verdict"] == "model mismatch":
@@ -77,7 +93,9 @@ def summary_lines(identified: dict[str, Any]) -> list[str]:
     return lines
 
 
-def model_check_section(config: RunConfig, ident: Identification, regressor: Any) -> dict[str, Any] | None:
+def model_check_section(
+    config: RunConfig, ident: Identification, regressor: Any
+) -> dict[str, Any] | None:
     """The model check over the recent window (``None`` when ``identification.model_check`` is off)."""
     cfg = config.identification.model_check
     if not cfg.enabled:
@@ -89,7 +107,9 @@ def model_check_section(config: RunConfig, ident: Identification, regressor: Any
         resonance_min_share=cfg.resonance_min_share,
         resonance_min_effect=cfg.resonance_min_effect,
     )
-    check = check_identification(ident, regressor, config.observer.model_regressor(), config.drive.sample_period_s, settings)
+    check = check_identification(
+        ident, regressor, config.observer.model_regressor(), config.drive.sample_period_s, settings
+    )
     return check.as_dict() | {"window_s": cfg.window_s}
 
 

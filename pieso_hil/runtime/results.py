@@ -20,10 +20,19 @@ from pathlib import Path
 from typing import Any
 
 import yaml
+
 from pieso_hil.errors import PiesoError
 from pieso_hil.jsonsafe import plain
 
-__all__ = ["write_atomic", "write_json", "write_yaml", "yaml_text", "new_run_dir", "versions", "ResultsError"]
+__all__ = [
+    "ResultsError",
+    "new_run_dir",
+    "versions",
+    "write_atomic",
+    "write_json",
+    "write_yaml",
+    "yaml_text",
+]
 
 
 class ResultsError(PiesoError, OSError):
@@ -49,7 +58,9 @@ def write_json(path: Path, document: Any) -> None:
     write_atomic(path, json.dumps(plain(document), indent=1, allow_nan=False) + "\n")
 
 
-_Dumper = getattr(yaml, "CSafeDumper", yaml.SafeDumper)  # libyaml: ~10x faster, less time holding the GIL
+_Dumper = getattr(
+    yaml, "CSafeDumper", yaml.SafeDumper
+)  # libyaml: ~10x faster, less time holding the GIL
 
 
 def yaml_text(document: Any) -> str:
@@ -85,7 +96,9 @@ def new_run_dir(root: Path, drive: str) -> Path:
                 raise
             return candidate
     except OSError as error:
-        raise ResultsError(f"results.dir {root}: cannot create a run folder ({error.strerror or error})") from None
+        raise ResultsError(
+            f"results.dir {root}: cannot create a run folder ({error.strerror or error})"
+        ) from None
     raise ResultsError(f"results.dir {root}: too many runs named {stamp}-{safe}")
 
 
@@ -93,7 +106,16 @@ def new_run_dir(root: Path, drive: str) -> Path:
 def versions() -> dict[str, str]:
     """Versions of Python and the packages a run depends on (looked up once: the lookup is slow)."""
     found = {"python": platform.python_version()}
-    for package in ("pieso-hil", "numpy", "scipy", "python-can", "cantools", "pydantic", "eclipse-zenoh", "rerun-sdk"):
+    for package in (
+        "pieso-hil",
+        "numpy",
+        "scipy",
+        "python-can",
+        "cantools",
+        "pydantic",
+        "eclipse-zenoh",
+        "rerun-sdk",
+    ):
         try:
             found[package] = metadata.version(package)
         except metadata.PackageNotFoundError:

@@ -9,7 +9,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 
-__all__ = ["Fault", "SafetySettings", "SafetyMonitor"]
+__all__ = ["Fault", "SafetyMonitor", "SafetySettings"]
 
 
 @dataclass(frozen=True)
@@ -23,7 +23,12 @@ class Fault:
     ticks_since_new_sample: int | None = None  # for stale_feedback
 
     def as_dict(self) -> dict[str, object]:
-        document: dict[str, object] = {"code": self.code, "message": self.message, "t_s": round(self.t, 6), "bits": self.bits}
+        document: dict[str, object] = {
+            "code": self.code,
+            "message": self.message,
+            "t_s": round(self.t, 6),
+            "bits": self.bits,
+        }
         if self.ticks_since_new_sample is not None:
             document["ticks_since_new_sample"] = self.ticks_since_new_sample
         return document
@@ -55,7 +60,9 @@ class SafetyMonitor:
         self.history.append(fault)
         return self.fault
 
-    def check_feedback(self, t: float, now: float, newest_received_at: float | None, ticks_since_new_sample: int) -> Fault | None:
+    def check_feedback(
+        self, t: float, now: float, newest_received_at: float | None, ticks_since_new_sample: int
+    ) -> Fault | None:
         """Stale feedback: ``feedback_timeout_ticks`` (N) ticks in a row looked and found no new
         sample, and the newest sample is at least N - 1 tick periods old.
 
@@ -74,23 +81,53 @@ class SafetyMonitor:
         age = now - newest_received_at
         if ticks_since_new_sample >= limit and age >= (limit - 1) * self.settings.loop_period_s:
             message = f"no new feedback for {ticks_since_new_sample} ticks ({age * 1e3:.0f} ms; timeout {limit} ticks)"
-            return self._raise(Fault("stale_feedback", message, t, ticks_since_new_sample=ticks_since_new_sample))
+            return self._raise(
+                Fault("stale_feedback", message, t, ticks_since_new_sample=ticks_since_new_sample)
+            )
         return None
 
     def check_state(self, t: float, position: float, velocity: float) -> Fault | None:
         s = self.settings
         if not (math.isfinite(position) and math.isfinite(velocity)):
-            return self._raise(Fault("non_finite", f"non-finite feedback (position {position}, velocity {velocity})", t))
-        if s.position_window is not None and not s.position_window[0] <= position <= s.position_window[1]:
+            return self._raise(
+                Fault(
+                    "non_finite",
+                    f"non-finite feedback (position {position}, velocity {velocity})",
+                    t,
+                )
+            )
+        if (
+            s.position_window is not None
+            and not s.position_window[0] <= position <= s.position_window[1]
+        ):
             low, high = s.position_window
-            return self._raise(Fault("position_window", f"position {position:.4g} rad left the window [{low:g}, {high:g}] rad", t))
+            return self._raise(
+                Fault(
+                    "position_window",
+                    f"position {position:.4g} rad left the window [{low:g}, {high:g}] rad",
+                    t,
+                )
+            )
         if s.max_velocity is not None and abs(velocity) > s.max_velocity:
-            return self._raise(Fault("velocity_limit", f"|velocity| {abs(velocity):.4g} rad/s above {s.max_velocity:g} rad/s", t))
+            return self._raise(
+                Fault(
+                    "velocity_limit",
+                    f"|velocity| {abs(velocity):.4g} rad/s above {s.max_velocity:g} rad/s",
+                    t,
+                )
+            )
         return None
 
     def check_drive(self, t: float, fault_bits: int | None) -> Fault | None:
         if fault_bits:
-            return self._raise(Fault("drive_fault", f"the drive reports fault bits 0x{fault_bits:x}", t, bits=fault_bits))
+            return self._raise(
+                Fault(
+                    "drive_fault",
+                    f"the drive reports fault bits 0x{fault_bits:x}",
+                    t,
+                    bits=fault_bits,
+                )
+            )
         return None
 
     def clamp(self, u: float) -> float:
@@ -111,7 +148,9 @@ class SafetyMonitor:
         self.send_failures += 1
         self.send_failures_total += 1
         if self.send_failures >= self.settings.max_send_failures:
-            return self._raise(Fault("send_failed", f"{self.send_failures} sends in a row failed ({reason})", t))
+            return self._raise(
+                Fault("send_failed", f"{self.send_failures} sends in a row failed ({reason})", t)
+            )
         return None
 
     def report(self, t: float, code: str, message: str) -> Fault:

@@ -30,7 +30,12 @@ from pieso_hil.core.pipeline import Snapshot
 from pieso_hil.exit_codes import RUN_EXIT, ExitCode
 from pieso_hil.runtime.clock import DeadlineClock, realtime
 from pieso_hil.runtime.control import RemoteControl
-from pieso_hil.runtime.documents import PeriodicWriter, RunOutcome, identified_document, run_document
+from pieso_hil.runtime.documents import (
+    PeriodicWriter,
+    RunOutcome,
+    identified_document,
+    run_document,
+)
 from pieso_hil.runtime.loop import ControlLoop
 from pieso_hil.runtime.model_report import friction_truth
 from pieso_hil.runtime.results import new_run_dir, versions, write_json, write_yaml
@@ -57,12 +62,20 @@ class SampleCounts:
 class Service:
     """One run of the service. ``run()`` returns a :class:`RunOutcome`; it never leaves the drive active."""
 
-    def __init__(self, config: RunConfig, duration_s: float | None = None, out_dir: Path | None = None, status: Any = None) -> None:
+    def __init__(
+        self,
+        config: RunConfig,
+        duration_s: float | None = None,
+        out_dir: Path | None = None,
+        status: Any = None,
+    ) -> None:
         self.config = config
         self.duration_s = duration_s if duration_s is not None else config.duration_s
         self.results_root = out_dir if out_dir is not None else Path(config.results.dir)
         self.pipeline = build_pipeline(config)
-        self.regressor = self.pipeline.identification.observer.regressor  # compiled once, by build_pipeline
+        self.regressor = (
+            self.pipeline.identification.observer.regressor
+        )  # compiled once, by build_pipeline
         period = 1.0 / config.loop.rate_hz
         self.clock = DeadlineClock(period, config.loop.max_catch_up)
         self.safety = SafetyMonitor(config.safety.settings(loop_period_s=period))
@@ -74,7 +87,9 @@ class Service:
         self.control = RemoteControl(config, self.loop_time, self.request_stop)
         self.started_wall = time.time()
         self.commands_sent = 0
-        self.zero_sent_at_stop: bool | None = None  # None while running; False: left to the drive's watchdog
+        self.zero_sent_at_stop: bool | None = (
+            None  # None while running; False: left to the drive's watchdog
+        )
         self.warnings: list[str] = []
         self.traceback: str | None = None  # for run.json: the user sees one line
         self.true_parameters: tuple[float, ...] | None = None
@@ -113,7 +128,9 @@ class Service:
 
     # -- the run -----------------------------------------------------------------------------
     def run(self) -> RunOutcome:
-        self.run_dir = new_run_dir(self.results_root, self.config.drive.name)  # fails before any bus opens
+        self.run_dir = new_run_dir(
+            self.results_root, self.config.drive.name
+        )  # fails before any bus opens
         with contextlib.ExitStack() as unwind:
             self._install_process_hooks(unwind)
             try:
@@ -122,7 +139,9 @@ class Service:
                     self.true_parameters = tuple(float(v) for v in self.emulator.true_parameters)
                     self.true_parameters += friction_truth(self.config, self.emulator.config)
                 self.drive = drive_for(self.config)
-                self.warnings += unwind.enter_context(realtime(self.config.loop.realtime.settings()))
+                self.warnings += unwind.enter_context(
+                    realtime(self.config.loop.realtime.settings())
+                )
                 versions()  # slow the first time: look it up before the loop, not in a worker during it
                 unwind.callback(self._close_sinks)
                 self._open_sinks()
@@ -131,7 +150,10 @@ class Service:
                 first = self._wait_first_feedback()
                 if first is not None and self._stop_reason is None:
                     self.drive.activate()
-                    writer = PeriodicWriter(lambda: self.write_results("running", validation=False), self.config.results.periodic_s)
+                    writer = PeriodicWriter(
+                        lambda: self.write_results("running", validation=False),
+                        self.config.results.periodic_s,
+                    )
                     writer.start()
                     unwind.callback(writer.stop)
                     if self.status is not None:
@@ -142,7 +164,9 @@ class Service:
                 self.safety.report(self.loop_time(), "observer_diverged", str(error))
             except Exception as error:  # the motor is stopped below whatever happened
                 self.traceback = traceback.format_exc()
-                self.safety.report(self.loop_time(), "exception", f"{type(error).__name__}: {error}")
+                self.safety.report(
+                    self.loop_time(), "exception", f"{type(error).__name__}: {error}"
+                )
             finally:
                 self._shutdown()  # the motor first: zero and disable, before anything else unwinds
         return self._finish()
@@ -171,7 +195,11 @@ class Service:
                 return result.feedback
             time.sleep(self.config.drive.sample_period_s / 4)  # the poll interval of a bounded wait
         if self._stop_reason is None:
-            self.safety.report(0.0, "no_feedback", f"no feedback from the drive within {self.config.safety.first_feedback_timeout_s:g} s of configure")
+            self.safety.report(
+                0.0,
+                "no_feedback",
+                f"no feedback from the drive within {self.config.safety.first_feedback_timeout_s:g} s of configure",
+            )
         return None
 
     # -- sinks ---------------------------------------------------------------------------------
@@ -196,7 +224,9 @@ class Service:
             self.sinks.append(self.can_recorder)  # closed with the sinks, after deactivate
         if results.record_trajectory:
             settings = self.pipeline.identification.observer.settings
-            trajectory = TrajectoryRecorder(self.run_dir / "trajectory.csv", list(settings.parameter_names), settings.order)
+            trajectory = TrajectoryRecorder(
+                self.run_dir / "trajectory.csv", list(settings.parameter_names), settings.order
+            )
             trajectory.open()
             self.sinks.append(trajectory)
 
@@ -210,11 +240,17 @@ class Service:
                 sink.close()
             except Exception as error:  # a sink that fails to close must not lose the results
                 problems.append(f"close failed: {error}")
-            if isinstance(sink, (CanRecorder, TrajectoryRecorder)) and sink.errors:  # counted until its worker ended
-                problems.insert(0, f"{sink.errors} batch(es) not written, the last: {sink.last_error}")
+            if (
+                isinstance(sink, (CanRecorder, TrajectoryRecorder)) and sink.errors
+            ):  # counted until its worker ended
+                problems.insert(
+                    0, f"{sink.errors} batch(es) not written, the last: {sink.last_error}"
+                )
             if problems and isinstance(sink, (CanRecorder, TrajectoryRecorder)):
                 # a recording whose writes failed (a full disk) is cut short: say which file, once
-                self.warnings.append(f"sink {name}: {sink.path.name} is incomplete: " + "; ".join(problems))
+                self.warnings.append(
+                    f"sink {name}: {sink.path.name} is incomplete: " + "; ".join(problems)
+                )
             elif problems:
                 self.warnings.append(f"sink {name}: " + "; ".join(problems))
 
@@ -232,7 +268,9 @@ class Service:
                 self.warnings.append(f"deactivate: {error}")
             self.zero_sent_at_stop = deactivated
             if not deactivated:
-                self.warnings.append(f"deactivate: the zero command or the disable could not be sent ({self.drive.last_error}); the drive's own watchdog stops the motor")
+                self.warnings.append(
+                    f"deactivate: the zero command or the disable could not be sent ({self.drive.last_error}); the drive's own watchdog stops the motor"
+                )
             self._complete_drive_fault()
             try:
                 self.drive.close()
@@ -261,7 +299,11 @@ class Service:
             except Exception:  # the bus is gone: report what is known
                 return
             if bits:
-                named = replace(fault, bits=bits, message=f"the drive reports fault bits 0x{bits:x} (seen first as: {fault.message})")
+                named = replace(
+                    fault,
+                    bits=bits,
+                    message=f"the drive reports fault bits 0x{bits:x} (seen first as: {fault.message})",
+                )
                 self.safety.fault = named
                 self.safety.history = [named if f is fault else f for f in self.safety.history]
                 return
@@ -278,7 +320,13 @@ class Service:
     # -- results -------------------------------------------------------------------------------
     def identified_document(self, validation: bool = True) -> dict[str, Any]:
         """The identified model as in ``identified.yaml`` (``validation`` adds the fit: slower)."""
-        return identified_document(self.config, self.pipeline.identification, self.regressor, self.true_parameters, validation)
+        return identified_document(
+            self.config,
+            self.pipeline.identification,
+            self.regressor,
+            self.true_parameters,
+            validation,
+        )
 
     def run_document(self, reason: str | None) -> dict[str, Any]:
         return run_document(self, reason)
@@ -299,9 +347,22 @@ class Service:
             errors.append(f"results not written to {self.run_dir}: {error}")
         identified = self.identified_document(validation=False)
         exit_code = RUN_EXIT.get(reason, ExitCode.FAILURE)
-        outcome = RunOutcome(reason, self.run_dir, self.safety.fault, identified, self.run_document(reason), int(exit_code), self.warnings + errors)
+        outcome = RunOutcome(
+            reason,
+            self.run_dir,
+            self.safety.fault,
+            identified,
+            self.run_document(reason),
+            int(exit_code),
+            self.warnings + errors,
+        )
         if errors:
-            outcome.exit_code = int(ExitCode.RESULTS) if exit_code == ExitCode.OK else outcome.exit_code
+            outcome.exit_code = (
+                int(ExitCode.RESULTS) if exit_code == ExitCode.OK else outcome.exit_code
+            )
             # kept in memory: the files on disk stay the last complete ones (atomic writes)
-            outcome.unsaved = {"identified.yaml": self.identified_document(), "run.json": outcome.run}
+            outcome.unsaved = {
+                "identified.yaml": self.identified_document(),
+                "run.json": outcome.run,
+            }
         return outcome

@@ -21,7 +21,9 @@ class StatusLine:
     def start(self, service: Any) -> None:
         if not self.enabled:
             return
-        self._thread = threading.Thread(target=self._work, args=(service,), name="status-line", daemon=True)
+        self._thread = threading.Thread(
+            target=self._work, args=(service,), name="status-line", daemon=True
+        )
         self._thread.start()
 
     def _line(self, service: Any) -> str:
@@ -42,7 +44,9 @@ class StatusLine:
         from rich.live import Live
 
         console = Console()
-        with Live("", console=console, refresh_per_second=1.0 / self.period, transient=False) as live:
+        with Live(
+            "", console=console, refresh_per_second=1.0 / self.period, transient=False
+        ) as live:
             while not self._stop.wait(self.period):
                 live.update(self._line(service))
             live.update(self._line(service))

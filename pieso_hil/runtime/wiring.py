@@ -15,12 +15,12 @@ from drivers.base import Drive
 from drivers.protocols import protocol
 from pieso_hil.config import RunConfig
 from pieso_hil.core.delay import DelaySearch
+from pieso_hil.core.excitation import Excitation
 from pieso_hil.core.formula import compile_vector
 from pieso_hil.core.friction import FrictionGate
 from pieso_hil.core.identification import ConvergenceMonitor, ExcitationMonitor
 from pieso_hil.core.observer import PIESO
 from pieso_hil.core.pipeline import Identification, Pipeline
-from pieso_hil.core.excitation import Excitation
 
 __all__ = ["build_pipeline", "drive_for", "start_emulator"]
 
@@ -50,17 +50,25 @@ def build_pipeline(config: RunConfig) -> Pipeline:
     )
     history_s = ident_cfg.model_check.window_s if ident_cfg.model_check.enabled else 0.0
     identification = Identification(
-        observer, monitor, convergence, config.drive.sample_period_s, ident_cfg.validation_window_s,
+        observer,
+        monitor,
+        convergence,
+        config.drive.sample_period_s,
+        ident_cfg.validation_window_s,
         history_s,
     )
     excitation = Excitation(config.excitation.settings())
     if obs_cfg.input_delay_ticks == "auto":
         search = DelaySearch(
-            make_observer, obs_cfg.input_delay_max_ticks, obs_cfg.input_delay_decide_s,
+            make_observer,
+            obs_cfg.input_delay_max_ticks,
+            obs_cfg.input_delay_decide_s,
             0.25 * obs_cfg.input_delay_decide_s,
         )
         return Pipeline(identification, excitation, config.safety.max_command, 0, search)
-    return Pipeline(identification, excitation, config.safety.max_command, obs_cfg.input_delay_ticks)
+    return Pipeline(
+        identification, excitation, config.safety.max_command, obs_cfg.input_delay_ticks
+    )
 
 
 def drive_for(config: RunConfig, bus: can.BusABC | None = None) -> Drive:
@@ -83,7 +91,10 @@ def start_emulator(config: RunConfig) -> Any:
     """The in-process emulator of ``config.emulator`` on the run's virtual bus, started; None if none."""
     if config.emulator is None:
         return None
-    from sim.config import EmulatorConfig, load_emulator_config  # the emulator only where a run asks
+    from sim.config import (  # the emulator only where a run asks
+        EmulatorConfig,
+        load_emulator_config,
+    )
     from sim.emulator import Emulator
 
     ref = config.emulator

@@ -9,11 +9,11 @@ from __future__ import annotations
 
 import logging
 import threading
-from collections import deque
 from abc import ABC, abstractmethod
+from collections import deque
 from typing import Any, Generic, TypeVar
 
-__all__ = ["Sink", "QueuedSink"]
+__all__ = ["QueuedSink", "Sink"]
 
 log = logging.getLogger(__name__)
 Item = TypeVar("Item")
@@ -118,4 +118,10 @@ class QueuedSink(Sink[Item]):
         """Called once after the worker has stopped (flush files, close sessions)."""
 
     def stats(self) -> dict[str, Any]:
-        return {"offered": self.offered, "dropped": self.dropped, "handled": self.handled, "errors": self.errors, "last_error": self.last_error}
+        return {
+            "offered": self.offered,
+            "dropped": self.dropped,
+            "handled": self.handled,
+            "errors": self.errors,
+            "last_error": self.last_error,
+        }

@@ -14,7 +14,7 @@ import can
 
 from pieso_hil.sinks.base import QueuedSink
 
-__all__ = ["CanRecorder", "TrajectoryRecorder", "TRAJECTORY_COLUMNS"]
+__all__ = ["TRAJECTORY_COLUMNS", "CanRecorder", "TrajectoryRecorder"]
 
 
 class CanRecorder(QueuedSink[can.Message]):
@@ -58,10 +58,16 @@ class TrajectoryRecorder(QueuedSink[Any]):
 
     name = "trajectory"
 
-    def __init__(self, path: Path, parameter_names: list[str], order: int, capacity: int = 100_000) -> None:
+    def __init__(
+        self, path: Path, parameter_names: list[str], order: int, capacity: int = 100_000
+    ) -> None:
         super().__init__(capacity=capacity, batch=4096)
         self.path = path
-        self.header = [*TRAJECTORY_COLUMNS, *(f"x{i}_hat" for i in range(1, order + 1)), *(f"theta_{name}" for name in parameter_names)]
+        self.header = [
+            *TRAJECTORY_COLUMNS,
+            *(f"x{i}_hat" for i in range(1, order + 1)),
+            *(f"theta_{name}" for name in parameter_names),
+        ]
         self._stream: Any = None
         self._writer: Any = None
 
@@ -75,8 +81,18 @@ class TrajectoryRecorder(QueuedSink[Any]):
         rows = []
         for record in items:
             s = record.snapshot
-            rows.append([record.tick, repr(s.t), repr(s.position), repr(s.velocity), repr(s.command), repr(s.total_disturbance),
-                         *map(repr, s.x_hat), *map(repr, s.theta_hat)])
+            rows.append(
+                [
+                    record.tick,
+                    repr(s.t),
+                    repr(s.position),
+                    repr(s.velocity),
+                    repr(s.command),
+                    repr(s.total_disturbance),
+                    *map(repr, s.x_hat),
+                    *map(repr, s.theta_hat),
+                ]
+            )
         self._writer.writerows(rows)
 
     def finish(self) -> None:

@@ -18,12 +18,16 @@ def assert_motor_safe(emulator_stats: dict[str, Any], max_command: float) -> Non
     ``emulator_stats`` is ``Emulator.stats_dict()``: from run.json's ``emulator`` (in-process) or
     the ``stopped`` line pieso-sim prints (out of process).
     """
-    assert emulator_stats["commands_flagged"] == 0, f"the drive flagged {emulator_stats['commands_flagged']} command(s)"
+    assert emulator_stats["commands_flagged"] == 0, (
+        f"the drive flagged {emulator_stats['commands_flagged']} command(s)"
+    )
     assert math.isfinite(emulator_stats["max_abs_command"])
     assert emulator_stats["max_abs_command"] <= max_command + _FLOAT32_SLACK, (
         f"a command of {emulator_stats['max_abs_command']} exceeded the configured {max_command}"
     )
     if emulator_stats["commands_received"]:
-        assert emulator_stats["last_command"] == 0.0, f"last command {emulator_stats['last_command']!r}, not zero"
+        assert emulator_stats["last_command"] == 0.0, (
+            f"last command {emulator_stats['last_command']!r}, not zero"
+        )
     assert emulator_stats["applied_input"] == 0.0
     assert emulator_stats["enabled"] is False

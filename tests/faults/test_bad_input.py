@@ -25,10 +25,10 @@ from pydantic import ValidationError
 from pieso_hil.cli import main
 from pieso_hil.config import RunConfig
 from pieso_hil.runtime.service import Service
-from pieso_hil.sinks.zenoh.keys import CONTROL_COMMANDS
 from pieso_hil.sinks.rerun.config import RerunSinkConfig
-from pieso_hil.sinks.zenoh.sink import MAX_CONTROL_PAYLOAD, ZenohSink
 from pieso_hil.sinks.zenoh.config import ZenohSinkConfig
+from pieso_hil.sinks.zenoh.keys import CONTROL_COMMANDS
+from pieso_hil.sinks.zenoh.sink import MAX_CONTROL_PAYLOAD, ZenohSink
 from tests.conftest import CONFIGS
 from tests.emulator_helpers import drain, sniffer, unique_channel
 from tests.faults.conftest import assert_motor_safe
@@ -44,7 +44,9 @@ from tests.test_zenoh_helpers import (
 )
 
 MAX_COMMAND = 2.0  # V, safety.max_command of configs/pme1r_demo.yaml
-CHANNEL = unique_channel("bad")  # every generated config names this virtual channel; a sniffer listens on it
+CHANNEL = unique_channel(
+    "bad"
+)  # every generated config names this virtual channel; a sniffer listens on it
 
 
 def _base_document() -> dict[str, Any]:
@@ -61,7 +63,9 @@ BASE = _base_document()
 
 def _leaf_paths(node: Any, prefix: tuple[str, ...] = ()) -> list[tuple[str, ...]]:
     if isinstance(node, dict):
-        return [prefix] * bool(prefix) + [p for key, value in node.items() for p in _leaf_paths(value, (*prefix, key))]
+        return [prefix] * bool(prefix) + [
+            p for key, value in node.items() for p in _leaf_paths(value, (*prefix, key))
+        ]
     return [prefix]
 
 
@@ -70,8 +74,15 @@ PATHS = _leaf_paths(BASE)
 # values of any shape: numbers at and beyond every range (NaN, infinity, 400-digit integers),
 # strings, lists and mappings
 json_values = st.recursive(
-    st.none() | st.booleans() | st.integers() | st.sampled_from([10**400, -(10**400)]) | st.floats() | st.text(max_size=20),
-    lambda inner: st.lists(inner, max_size=3) | st.dictionaries(st.text(max_size=8), inner, max_size=3),
+    st.none()
+    | st.booleans()
+    | st.integers()
+    | st.sampled_from([10**400, -(10**400)])
+    | st.floats()
+    | st.text(max_size=20),
+    lambda inner: (
+        st.lists(inner, max_size=3) | st.dictionaries(st.text(max_size=8), inner, max_size=3)
+    ),
     max_leaves=6,
 )
 
@@ -80,16 +91,22 @@ json_values = st.recursive(
 def malformed_config_text(draw: st.DrawFn) -> str:
     """A run config's file text: the valid base with one field, key or section made wrong, or no
     mapping at all, or text that is not YAML."""
-    kind = draw(st.sampled_from(["value", "value", "unknown key", "missing bus", "not a mapping", "text"]))
+    kind = draw(
+        st.sampled_from(["value", "value", "unknown key", "missing bus", "not a mapping", "text"])
+    )
     if kind == "text":
         return draw(st.text(max_size=200))
     if kind == "not a mapping":
-        return yaml.safe_dump(draw(st.lists(json_values, max_size=3) | st.text(max_size=20) | st.integers()))
+        return yaml.safe_dump(
+            draw(st.lists(json_values, max_size=3) | st.text(max_size=20) | st.integers())
+        )
     document = copy.deepcopy(BASE)
     if kind == "missing bus":
         del document["bus"]
     elif kind == "unknown key":
-        path = draw(st.sampled_from([p for p in PATHS if isinstance(_get(document, p), dict)] + [()]))
+        path = draw(
+            st.sampled_from([p for p in PATHS if isinstance(_get(document, p), dict)] + [()])
+        )
         key = draw(st.text(min_size=1, max_size=12))
         section = _get(document, path)
         assume(key not in section)
@@ -127,7 +144,9 @@ def _main(argv: list[str]) -> tuple[int, str, str]:
     return code, out.getvalue(), err.getvalue()
 
 
-@settings(max_examples=300, suppress_health_check=[HealthCheck.too_slow, HealthCheck.filter_too_much])
+@settings(
+    max_examples=300, suppress_health_check=[HealthCheck.too_slow, HealthCheck.filter_too_much]
+)
 @given(text=malformed_config_text())
 def test_a_malformed_run_config_is_one_line_exit_3_and_nothing_on_the_bus(text: str) -> None:
     """Row "malformed configs": ``pieso-hil run BAD.yaml`` (the CLI's ``main``, in this process, so
@@ -149,7 +168,9 @@ def test_a_malformed_run_config_is_one_line_exit_3_and_nothing_on_the_bus(text: 
 
 @settings(max_examples=100)
 @given(option=st.sampled_from(["--duration", "--rerun"]), value=st.text(max_size=30))
-def test_a_malformed_command_line_is_one_message_and_nothing_on_the_bus(option: str, value: str) -> None:
+def test_a_malformed_command_line_is_one_message_and_nothing_on_the_bus(
+    option: str, value: str
+) -> None:
     """Bad ``--duration`` and ``--rerun`` values on a valid config: exit 2 (argparse: usage and one
     error line) or 3 (one line); no traceback, no frame sent."""
     if option == "--rerun":
@@ -162,7 +183,9 @@ def test_a_malformed_command_line_is_one_message_and_nothing_on_the_bus(option: 
     with tempfile.TemporaryDirectory() as folder, sniffer(CHANNEL) as bus:
         path = Path(folder) / "run.yaml"
         path.write_text(yaml.safe_dump(BASE))
-        code, stdout, stderr = _main(["run", str(path), option, value, "--out", str(Path(folder) / "runs")])
+        code, stdout, stderr = _main(
+            ["run", str(path), option, value, "--out", str(Path(folder) / "runs")]
+        )
         frames = drain(bus)
     assert code in (2, 3), stderr
     lines = stderr.splitlines()
@@ -194,20 +217,31 @@ def _acceptable(command: Any, payload: Any) -> bool:
         return not payload
     if not set(payload) <= {"amplitude", "kind"}:
         return False
-    if "kind" in payload and not (isinstance(payload["kind"], str) and payload["kind"] in ("steps", "prbs", "multisine", "none")):
+    if "kind" in payload and not (
+        isinstance(payload["kind"], str)
+        and payload["kind"] in ("steps", "prbs", "multisine", "none")
+    ):
         return False
     if "amplitude" in payload:
         amplitude = payload["amplitude"]
         if isinstance(amplitude, bool) or not isinstance(amplitude, (int, float)):
             return False
-        return (isinstance(amplitude, int) or math.isfinite(amplitude)) and 0 <= amplitude <= MAX_COMMAND
+        return (
+            isinstance(amplitude, int) or math.isfinite(amplitude)
+        ) and 0 <= amplitude <= MAX_COMMAND
     return True
 
 
 commands = st.sampled_from(CONTROL_COMMANDS) | st.text(max_size=12) | st.none() | st.integers()
 payloads = (
     json_values
-    | st.fixed_dictionaries({}, optional={"amplitude": json_values | st.floats(-1, 3), "kind": json_values | st.sampled_from(["steps", "prbs", "multisine", "none"])})
+    | st.fixed_dictionaries(
+        {},
+        optional={
+            "amplitude": json_values | st.floats(-1, 3),
+            "kind": json_values | st.sampled_from(["steps", "prbs", "multisine", "none"]),
+        },
+    )
     | st.dictionaries(st.integers() | st.text(max_size=6), json_values, max_size=3)
 )
 
@@ -221,7 +255,11 @@ def test_a_malformed_control_request_is_refused_in_one_line(command: Any, payloa
     service = _control_service()
     verdict = service.handle_control(command, payload)
     assert set(verdict) == {"accepted", "reason"} and isinstance(verdict["accepted"], bool)
-    assert isinstance(verdict["reason"], str) and "\n" not in verdict["reason"] and len(verdict["reason"]) < 300
+    assert (
+        isinstance(verdict["reason"], str)
+        and "\n" not in verdict["reason"]
+        and len(verdict["reason"]) < 300
+    )
     assert verdict["accepted"] is _acceptable(command, payload), verdict
     service.control.apply(service.pipeline)  # what the loop does at its next tick
     assert 0 <= service.pipeline.excitation.settings.amplitude <= MAX_COMMAND
@@ -232,22 +270,39 @@ payload_bytes = (
     st.binary(max_size=64)
     | st.text(max_size=64).map(str.encode)
     | json_values.map(lambda value: json.dumps(value).encode())
-    | st.sampled_from([b"[" * MAX_CONTROL_PAYLOAD, b" " * (MAX_CONTROL_PAYLOAD + 1), b'{"amplitude": ' + b"9" * 400 + b"}", b'{"amplitude": NaN}', b'{"amplitude": 1e999}'])
+    | st.sampled_from(
+        [
+            b"[" * MAX_CONTROL_PAYLOAD,
+            b" " * (MAX_CONTROL_PAYLOAD + 1),
+            b'{"amplitude": ' + b"9" * 400 + b"}",
+            b'{"amplitude": NaN}',
+            b'{"amplitude": 1e999}',
+        ]
+    )
 )
 
 
 @settings(max_examples=300)
 @given(command=st.sampled_from(CONTROL_COMMANDS), raw=payload_bytes, exact_key=st.booleans())
-def test_malformed_control_bytes_get_a_refusal_never_an_internal_error(command: str, raw: bytes, exact_key: bool) -> None:
+def test_malformed_control_bytes_get_a_refusal_never_an_internal_error(
+    command: str, raw: bytes, exact_key: bool
+) -> None:
     """The Zenoh sink's side of remote control, in process: the query's raw bytes (not UTF-8, not
     JSON, nested 4096 deep, over 4 kB, 400-digit numbers) and its key expression; every query
     gets one reply with a one-line reason, none an "internal error"."""
     service = _control_service()
     sink = ZenohSink(ZenohSinkConfig(), service)
     replies: list[dict[str, Any]] = []
-    key = f"pieso/{service.config.drive.name}/control/{command}" if exact_key else f"pieso/{service.config.drive.name}/control/*"
-    query = SimpleNamespace(key_expr=key, payload=SimpleNamespace(to_bytes=lambda: raw),
-                            reply=lambda _key, payload, encoding=None: replies.append(json.loads(payload)))
+    key = (
+        f"pieso/{service.config.drive.name}/control/{command}"
+        if exact_key
+        else f"pieso/{service.config.drive.name}/control/*"
+    )
+    query = SimpleNamespace(
+        key_expr=key,
+        payload=SimpleNamespace(to_bytes=lambda: raw),
+        reply=lambda _key, payload, encoding=None: replies.append(json.loads(payload)),
+    )
     sink._on_control(command, query)
     (reply,) = replies
     assert reply["command"] == command and isinstance(reply["accepted"], bool)
@@ -261,18 +316,30 @@ def test_malformed_control_bytes_get_a_refusal_never_an_internal_error(command: 
 
 def _ask_all(session: Any, key: str, payload: bytes | None) -> list[dict[str, Any]]:
     """Every reply to one query (a wildcard reaches several queryables)."""
-    replies = session.get(key, payload=payload, timeout=5.0) if payload is not None else session.get(key, timeout=5.0)
+    replies = (
+        session.get(key, payload=payload, timeout=5.0)
+        if payload is not None
+        else session.get(key, timeout=5.0)
+    )
     return [json.loads(reply.ok.payload.to_bytes()) for reply in replies if reply.ok is not None]
 
 
 @pytest.mark.timeout(90)
-def test_malformed_control_queries_over_zenoh_leave_the_run_and_the_motor_untouched(tmp_path: Path) -> None:
+def test_malformed_control_queries_over_zenoh_leave_the_run_and_the_motor_untouched(
+    tmp_path: Path,
+) -> None:
     """A handful of the same requests over real Zenoh queries to a running service with control
     enabled: each refused in one line, the run goes on, the excitation and the motor unchanged;
     then a stop ends it (exit 0) and the drive saw nothing beyond safety.max_command."""
     port = free_port()
     zenoh = {"config": str(loopback_json5(tmp_path / "z.json5", port))}
-    service = start_cli("run", str(run_config(tmp_path, zenoh, control={"enabled": True})), "--duration", "60", log=tmp_path / "run.log")
+    service = start_cli(
+        "run",
+        str(run_config(tmp_path, zenoh, control={"enabled": True})),
+        "--duration",
+        "60",
+        log=tmp_path / "run.log",
+    )
     bad = [
         ("excitation", b"\xff\xfe\x00"),  # not UTF-8
         ("excitation", b"[" * MAX_CONTROL_PAYLOAD),  # nested deeper than the JSON parser recurses
@@ -287,15 +354,31 @@ def test_malformed_control_queries_over_zenoh_leave_the_run_and_the_motor_untouc
         ("resume", b"[1, 2]"),
     ]
     try:
-        wait_until(lambda: _running_ticks(tmp_path) > 50 or service.poll() is not None, 30.0, what="the run")
+        wait_until(
+            lambda: _running_ticks(tmp_path) > 50 or service.poll() is not None,
+            30.0,
+            what="the run",
+        )
         assert service.poll() is None, (tmp_path / "run.log").read_text()
         with client_session(port) as session:
-            wait_until(lambda: _ask_all(session, f"pieso/{DRIVE}/result", None), 15.0, what="the service's queryables")
+            wait_until(
+                lambda: _ask_all(session, f"pieso/{DRIVE}/result", None),
+                15.0,
+                what="the service's queryables",
+            )
             for command, raw in bad:
                 (reply,) = _ask_all(session, f"pieso/{DRIVE}/control/{command}", raw)
-                assert reply["accepted"] is False and "\n" not in reply["reason"] and not reply["reason"].startswith("internal error"), (command, raw[:40], reply)
-            wildcard = _ask_all(session, f"pieso/{DRIVE}/control/*", b"{}")  # would reach every command at once
-            assert len(wildcard) == len(CONTROL_COMMANDS) and not any(reply["accepted"] for reply in wildcard)
+                assert (
+                    reply["accepted"] is False
+                    and "\n" not in reply["reason"]
+                    and not reply["reason"].startswith("internal error")
+                ), (command, raw[:40], reply)
+            wildcard = _ask_all(
+                session, f"pieso/{DRIVE}/control/*", b"{}"
+            )  # would reach every command at once
+            assert len(wildcard) == len(CONTROL_COMMANDS) and not any(
+                reply["accepted"] for reply in wildcard
+            )
             assert service.poll() is None
             (stop,) = _ask_all(session, f"pieso/{DRIVE}/control/stop", None)
             assert stop["accepted"] is True
@@ -304,9 +387,13 @@ def test_malformed_control_queries_over_zenoh_leave_the_run_and_the_motor_untouc
         stop_process(service)
     assert "Traceback" not in (tmp_path / "run.log").read_text()
     _, run = _results(tmp_path)
-    assert run["reason"] == "remote stop" and [entry["command"] for entry in run["control"]] == ["stop"]
+    assert run["reason"] == "remote stop" and [entry["command"] for entry in run["control"]] == [
+        "stop"
+    ]
     queries = run["sinks"]["zenoh"]["queries"]
     assert queries["control_refused"] == len(bad) + len(CONTROL_COMMANDS) and queries["errors"] == 0
     assert run["excitation"]["amplitude"] == 0.5
     assert_motor_safe(run["emulator"], MAX_COMMAND)
-    print(f"{len(bad)} malformed queries and a wildcard refused ({queries['control_refused']} refusals), stop accepted after {run['loop']['ticks']} ticks")
+    print(
+        f"{len(bad)} malformed queries and a wildcard refused ({queries['control_refused']} refusals), stop accepted after {run['loop']['ticks']} ticks"
+    )

@@ -38,8 +38,14 @@ def test_a_drive_fault_zeroes_deactivates_and_reports_its_bits(tmp_path: Path) -
     """The amplifier faults at 2 s: the run stops with drive_fault, the command zero and the drive
     disabled, and the report carries the heartbeat's bits (AMPLIFIER_FAULT), even though the
     feedback's status says "faulted" before the heartbeat names why; exit 1."""
-    config = demo_config(tmp_path, unique_channel("flt"), emulator_yaml={"faults": {"drive_fault": True, "onset": 2.05}})
-    done = run_cli("run", str(config), "--duration", "6", "--out", str(tmp_path / "runs"), timeout=60)
+    config = demo_config(
+        tmp_path,
+        unique_channel("flt"),
+        emulator_yaml={"faults": {"drive_fault": True, "onset": 2.05}},
+    )
+    done = run_cli(
+        "run", str(config), "--duration", "6", "--out", str(tmp_path / "runs"), timeout=60
+    )
     assert done.returncode == 1, done.stderr
     (run_dir,) = [p for p in (tmp_path / "runs").iterdir() if p.is_dir()]
     run = json.loads((run_dir / "run.json").read_text())
@@ -65,41 +71,69 @@ def test_activate_waits_for_the_confirmation_up_to_its_timeout(activate_timeout_
     that activates, a shorter one fails no earlier than it, naming the run config's field, and
     leaves the drive disabled (the disable cancels the pending enable)."""
     channel = unique_channel("act")
-    with emulator_on(channel, timing={"watchdog_timeout": TOLERANT_WATCHDOG_S, "enable_delay": ENABLE_DELAY_S}) as emulator:
-        drive = PME1RDrive({"interface": "virtual", "channel": channel}, activate_timeout=activate_timeout_s)
+    with emulator_on(
+        channel, timing={"watchdog_timeout": TOLERANT_WATCHDOG_S, "enable_delay": ENABLE_DELAY_S}
+    ) as emulator:
+        drive = PME1RDrive(
+            {"interface": "virtual", "channel": channel}, activate_timeout=activate_timeout_s
+        )
         drive.configure()
         try:
             wait_until(lambda: drive.read().feedback, WIDE_S, what="feedback")
             requested = time.monotonic()
             if activate_timeout_s > ENABLE_DELAY_S:
                 drive.activate()
-                assert drive.state is Lifecycle.ACTIVE and time.monotonic() - requested >= ENABLE_DELAY_S
+                assert (
+                    drive.state is Lifecycle.ACTIVE
+                    and time.monotonic() - requested >= ENABLE_DELAY_S
+                )
                 return
-            with pytest.raises(DriveError, match=r"no confirmation within 0\.3 s .*drive\.activate_timeout_s"):
+            with pytest.raises(
+                DriveError, match=r"no confirmation within 0\.3 s .*drive\.activate_timeout_s"
+            ):
                 drive.activate()
-            assert time.monotonic() - requested >= activate_timeout_s and drive.state is Lifecycle.INACTIVE
-            samples = emulator.stats.samples  # then more than the delay's worth of samples: never enabled
-            wait_until(lambda: emulator.stats.samples > samples + 2 * ENABLE_DELAY_S / drive.sample_period, WIDE_S,
-                       what="samples beyond the enable delay")
+            assert (
+                time.monotonic() - requested >= activate_timeout_s
+                and drive.state is Lifecycle.INACTIVE
+            )
+            samples = (
+                emulator.stats.samples
+            )  # then more than the delay's worth of samples: never enabled
+            wait_until(
+                lambda: emulator.stats.samples > samples + 2 * ENABLE_DELAY_S / drive.sample_period,
+                WIDE_S,
+                what="samples beyond the enable delay",
+            )
             assert emulator.stats.enabled is False and emulator.stats.faults == 0
         finally:
             drive.close()
 
 
 @pytest.mark.parametrize("activate_timeout_s", [0.3, ENABLE_DELAY_S + WIDE_S])
-def test_the_run_configs_activate_timeout_reaches_the_driver(tmp_path: Path, activate_timeout_s: float) -> None:
+def test_the_run_configs_activate_timeout_reaches_the_driver(
+    tmp_path: Path, activate_timeout_s: float
+) -> None:
     """``drive.activate_timeout_s`` end to end: a drive that confirms after 1.5 s (beyond the
     1 s default) runs with a wider one; a shorter one stops the run with the field named, exit 1."""
-    config = demo_config(tmp_path, unique_channel("act"), drive={"activate_timeout_s": activate_timeout_s},
-                         emulator_yaml={"timing": {"enable_delay": ENABLE_DELAY_S}})
-    done = run_cli("run", str(config), "--duration", "2", "--out", str(tmp_path / "runs"), timeout=120)
+    config = demo_config(
+        tmp_path,
+        unique_channel("act"),
+        drive={"activate_timeout_s": activate_timeout_s},
+        emulator_yaml={"timing": {"enable_delay": ENABLE_DELAY_S}},
+    )
+    done = run_cli(
+        "run", str(config), "--duration", "2", "--out", str(tmp_path / "runs"), timeout=120
+    )
     (run_dir,) = [p for p in (tmp_path / "runs").iterdir() if p.is_dir()]
     run = json.loads((run_dir / "run.json").read_text())
     if activate_timeout_s > ENABLE_DELAY_S:
         assert done.returncode == 0 and run["reason"] == "completed", done.stderr
     else:
         assert done.returncode == 1 and run["reason"] == "fault", done.stderr
-        assert "no confirmation within 0.3 s" in run["fault"]["message"] and "drive.activate_timeout_s" in done.stderr
+        assert (
+            "no confirmation within 0.3 s" in run["fault"]["message"]
+            and "drive.activate_timeout_s" in done.stderr
+        )
         assert run["loop"]["ticks"] == 0 and run["emulator"]["enabled"] is False
     assert_motor_safe(run["emulator"], MAX_COMMAND)
 
@@ -151,7 +185,9 @@ def _service_run(tmp_path: Path, duration: float) -> tuple[RunOutcome, dict[str,
     return outcome, json.loads((outcome.run_dir / "run.json").read_text())
 
 
-def test_isolated_send_failures_are_counted_and_the_run_goes_on(tmp_path: Path, failing_bus: Any) -> None:
+def test_isolated_send_failures_are_counted_and_the_run_goes_on(
+    tmp_path: Path, failing_bus: Any
+) -> None:
     """Five failed command sends, at most 2 in a row (below safety.max_send_failures = 3): each is
     counted, the run completes, the drive never noticed (its watchdog is 0.5 s)."""
     schedule, opened = failing_bus
@@ -165,7 +201,9 @@ def test_isolated_send_failures_are_counted_and_the_run_goes_on(tmp_path: Path, 
     assert_motor_safe(run["emulator"], MAX_COMMAND)
 
 
-def test_max_send_failures_in_a_row_stop_the_run_and_the_zero_still_goes_out(tmp_path: Path, failing_bus: Any) -> None:
+def test_max_send_failures_in_a_row_stop_the_run_and_the_zero_still_goes_out(
+    tmp_path: Path, failing_bus: Any
+) -> None:
     """Three command sends in a row fail (a transmit queue full for 30 ms): the third stops the run
     with send_failed, exit 1; the queue has drained by the stop, so deactivate's zero and disable
     reach the drive."""
@@ -181,7 +219,9 @@ def test_max_send_failures_in_a_row_stop_the_run_and_the_zero_still_goes_out(tmp
     assert_motor_safe(run["emulator"], MAX_COMMAND)
 
 
-def test_a_bus_that_stays_down_leaves_the_motor_to_the_drives_watchdog(tmp_path: Path, failing_bus: Any) -> None:
+def test_a_bus_that_stays_down_leaves_the_motor_to_the_drives_watchdog(
+    tmp_path: Path, failing_bus: Any
+) -> None:
     """From command frame 200 every send fails, deactivate's too (twice: it retries once): the run
     stops after 3 failures with send_failed and a warning that the zero could not go out; the
     drive's own watchdog zeroes and disables the motor (WATCHDOG_EXPIRED). The last command the

@@ -21,7 +21,9 @@ from tests.conftest import REPO, demo_config, run_cli
 from tests.emulator_helpers import unique_channel
 from tests.faults.conftest import assert_motor_safe
 
-pytestmark = pytest.mark.skipif(shutil.which("unshare") is None, reason="needs unshare(1) for a mount namespace")
+pytestmark = pytest.mark.skipif(
+    shutil.which("unshare") is None, reason="needs unshare(1) for a mount namespace"
+)
 
 MAX_COMMAND = 2.0  # V, safety.max_command of configs/pme1r_demo.yaml
 
@@ -37,14 +39,44 @@ exit $rc
 """
 
 
-def _run_on_tmpfs(tmp_path: Path, config: Path, options: str, fill: bool = False, duration: float = 6) -> tuple[subprocess.CompletedProcess[str], Path]:
+def _run_on_tmpfs(
+    tmp_path: Path, config: Path, options: str, fill: bool = False, duration: float = 6
+) -> tuple[subprocess.CompletedProcess[str], Path]:
     """``pieso-hil run CONFIG --out OUT`` with OUT a tmpfs of ``options``; the output and a copy of OUT."""
     out, copy = tmp_path / "runs", tmp_path / "copy"
     out.mkdir()
     copy.mkdir()
-    command = [sys.executable, "-m", "pieso_hil", "run", str(config), "--duration", str(duration), "--out", str(out)]
-    done = subprocess.run(["unshare", "-m", "sh", "-c", _SCRIPT, "sh", str(out), str(copy), options, "fill" if fill else "", *command],
-                          cwd=REPO, capture_output=True, text=True, timeout=60, check=False)
+    command = [
+        sys.executable,
+        "-m",
+        "pieso_hil",
+        "run",
+        str(config),
+        "--duration",
+        str(duration),
+        "--out",
+        str(out),
+    ]
+    done = subprocess.run(
+        [
+            "unshare",
+            "-m",
+            "sh",
+            "-c",
+            _SCRIPT,
+            "sh",
+            str(out),
+            str(copy),
+            options,
+            "fill" if fill else "",
+            *command,
+        ],
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+        timeout=60,
+        check=False,
+    )
     assert done.returncode != 99, done.stderr
     return done, copy
 
@@ -60,16 +92,29 @@ def _no_bus_config(tmp_path: Path) -> Path:
 
 
 @pytest.mark.timeout(60)
-@pytest.mark.parametrize(("options", "fill", "reason"), [("ro,size=64k", False, "Read-only file system"), ("size=64k", True, "No space left on device")])
-def test_an_unwritable_results_folder_is_one_line_and_exit_4_before_any_bus_opens(tmp_path: Path, options: str, fill: bool, reason: str) -> None:
+@pytest.mark.parametrize(
+    ("options", "fill", "reason"),
+    [
+        ("ro,size=64k", False, "Read-only file system"),
+        ("size=64k", True, "No space left on device"),
+    ],
+)
+def test_an_unwritable_results_folder_is_one_line_and_exit_4_before_any_bus_opens(
+    tmp_path: Path, options: str, fill: bool, reason: str
+) -> None:
     """Rows "results folder read-only or full" where it can be known at start: the run folder's
     write probe fails, before the bus opens (the config's bus does not exist: opening it would
     be a different error)."""
     done, copy = _run_on_tmpfs(tmp_path, _no_bus_config(tmp_path), options, fill)
     assert done.returncode == 4, done.stderr
-    assert done.stderr.strip() == f"pieso-hil: results.dir {tmp_path / 'runs'}: cannot create a run folder ({reason})"
+    assert (
+        done.stderr.strip()
+        == f"pieso-hil: results.dir {tmp_path / 'runs'}: cannot create a run folder ({reason})"
+    )
     assert done.stdout == ""
-    assert not [p for p in copy.iterdir() if p.is_dir() and any(p.iterdir())]  # no run folder with anything in it
+    assert not [
+        p for p in copy.iterdir() if p.is_dir() and any(p.iterdir())
+    ]  # no run folder with anything in it
 
 
 def _split_unsaved(stdout: str) -> dict[str, Any]:
@@ -85,14 +130,22 @@ def test_a_results_folder_that_fills_mid_run(tmp_path: Path) -> None:
     results, then can.log and trajectory.csv fill it. The loop runs to its end, the drive is left
     safe, the failure is reported, the results are printed in full (exit 4), and every result
     file on disk is a complete, earlier one."""
-    config = demo_config(tmp_path, unique_channel("full"), results={"periodic_s": 0.5}, sinks={"status_line": "off"})
+    config = demo_config(
+        tmp_path, unique_channel("full"), results={"periodic_s": 0.5}, sinks={"status_line": "off"}
+    )
     done, copy = _run_on_tmpfs(tmp_path, config, "size=96k")
     assert done.returncode == 4, done.stdout + done.stderr
     assert "Traceback" not in done.stderr
     assert "pme1r-demo: completed after 600 ticks" in done.stdout
-    warnings = [line for line in done.stderr.splitlines() if line.startswith("pieso-hil: warning: ")]
-    assert any("results not written to" in line and "No space left on device" in line for line in warnings), done.stderr
-    assert any("can.log is incomplete" in line for line in warnings) or any("trajectory.csv is incomplete" in line for line in warnings), done.stderr
+    warnings = [
+        line for line in done.stderr.splitlines() if line.startswith("pieso-hil: warning: ")
+    ]
+    assert any(
+        "results not written to" in line and "No space left on device" in line for line in warnings
+    ), done.stderr
+    assert any("can.log is incomplete" in line for line in warnings) or any(
+        "trajectory.csv is incomplete" in line for line in warnings
+    ), done.stderr
     unsaved = _split_unsaved(done.stdout)
     run = unsaved["run.json"]
     assert run["reason"] == "completed" and run["loop"]["ticks"] == 600
@@ -104,10 +157,24 @@ def test_a_results_folder_that_fills_mid_run(tmp_path: Path) -> None:
     assert not list(run_dir.glob(".*.tmp"))
     on_disk = json.loads((run_dir / "run.json").read_text())
     assert on_disk["reason"] == "running" and 0 < on_disk["loop"]["ticks"] < 600
-    assert set(yaml.safe_load((run_dir / "identified.yaml").read_text())["parameters"]) == {"b", "d", "q"}
+    assert set(yaml.safe_load((run_dir / "identified.yaml").read_text())["parameters"]) == {
+        "b",
+        "d",
+        "q",
+    }
     yaml.safe_load((run_dir / "config.yaml").read_text())
     # the cut-short CAN log still replays: its torn last line is skipped and counted
-    replay = run_cli("replay", str(run_dir / "can.log"), "--config", str(run_dir / "config.yaml"), "--out", str(tmp_path / "replay"), timeout=60)
+    replay = run_cli(
+        "replay",
+        str(run_dir / "can.log"),
+        "--config",
+        str(run_dir / "config.yaml"),
+        "--out",
+        str(tmp_path / "replay"),
+        timeout=60,
+    )
     assert replay.returncode == 0, replay.stderr
-    print(f"full mid-run: exit {done.returncode}; on disk run.json at tick {on_disk['loop']['ticks']}, can.log {(run_dir / 'can.log').stat().st_size} B, "
-          f"trajectory.csv {(run_dir / 'trajectory.csv').stat().st_size} B; warnings: {warnings}; replay: {replay.stdout.strip().splitlines()[-2:]}")
+    print(
+        f"full mid-run: exit {done.returncode}; on disk run.json at tick {on_disk['loop']['ticks']}, can.log {(run_dir / 'can.log').stat().st_size} B, "
+        f"trajectory.csv {(run_dir / 'trajectory.csv').stat().st_size} B; warnings: {warnings}; replay: {replay.stdout.strip().splitlines()[-2:]}"
+    )

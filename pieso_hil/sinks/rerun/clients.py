@@ -24,7 +24,9 @@ def recording_path(run: str) -> Path:
     if candidate.is_file():
         return candidate
     if path.is_dir():
-        raise FileNotFoundError(f"{path} has no run.rrd (record a run with `pieso-hil run CONFIG --rerun save`)")
+        raise FileNotFoundError(
+            f"{path} has no run.rrd (record a run with `pieso-hil run CONFIG --rerun save`)"
+        )
     raise FileNotFoundError(f"{path}: no such run folder or .rrd file")
 
 
@@ -46,7 +48,17 @@ def _view(args: argparse.Namespace) -> int:
     memory = ["--memory-limit", args.memory_limit, "--server-memory-limit", args.memory_limit]
     web_port = (args.port or free_port(bind)) if web else 0
     if web:
-        arguments = ["--serve-web", "--bind", bind, "--port", str(grpc_port), "--web-viewer-port", str(web_port), *memory, str(path)]
+        arguments = [
+            "--serve-web",
+            "--bind",
+            bind,
+            "--port",
+            str(grpc_port),
+            "--web-viewer-port",
+            str(web_port),
+            *memory,
+            str(path),
+        ]
     else:
         arguments = ["--bind", bind, "--port", str(grpc_port), *memory, str(path)]
     # Ctrl-C and SIGTERM end the viewer too, also where SIGINT came ignored from the parent
@@ -61,7 +73,13 @@ def _view(args: argparse.Namespace) -> int:
 
 def _serve(arguments: list[str], path: Path, bind: str, web_port: int, grpc_port: int) -> int:
     """Run the viewer until it ends or we are interrupted; the exit code of ``view``."""
-    from pieso_hil.sinks.rerun.viewer import RerunViewerError, start_viewer, stop_viewer, wait_for_port, web_viewer_url
+    from pieso_hil.sinks.rerun.viewer import (
+        RerunViewerError,
+        start_viewer,
+        stop_viewer,
+        wait_for_port,
+        web_viewer_url,
+    )
 
     try:
         process = start_viewer(arguments, quiet=bool(web_port))
@@ -72,7 +90,11 @@ def _serve(arguments: list[str], path: Path, bind: str, web_port: int, grpc_port
         if web_port:
             wait_for_port(bind, web_port, 30.0, process)
             wait_for_port(bind, grpc_port, 30.0, process)
-            url = web_viewer_url(bind, web_port, f"rerun+http://{'127.0.0.1' if bind in ('0.0.0.0', '::') else bind}:{grpc_port}/proxy")
+            url = web_viewer_url(
+                bind,
+                web_port,
+                f"rerun+http://{'127.0.0.1' if bind in ('0.0.0.0', '::') else bind}:{grpc_port}/proxy",
+            )
             print(f"{path}: web viewer at {url} (Ctrl-C ends it)", flush=True)
         return_code = process.wait()
     except RerunViewerError as error:
@@ -89,9 +111,23 @@ def add_commands(commands: argparse._SubParsersAction) -> None:
     """Register ``view``."""
     view = commands.add_parser("view", help="open a run's Rerun recording (runs/<id>/run.rrd)")
     view.add_argument("run", metavar="RUN", help="a run folder (with run.rrd) or an .rrd file")
-    view.add_argument("--web", action="store_true", help="serve the web viewer even where a display is (default without one)")
-    view.add_argument("--bind", default="127.0.0.1", help="address the viewer listens on (default 127.0.0.1)")
-    view.add_argument("--port", type=int, default=0, help="web viewer's HTTP port (default: a free one)")
-    view.add_argument("--grpc-port", type=int, default=0, help="the viewer's gRPC port (default: a free one)")
-    view.add_argument("--memory-limit", default="2GiB", help="the viewer drops the oldest data beyond this (default 2GiB)")
+    view.add_argument(
+        "--web",
+        action="store_true",
+        help="serve the web viewer even where a display is (default without one)",
+    )
+    view.add_argument(
+        "--bind", default="127.0.0.1", help="address the viewer listens on (default 127.0.0.1)"
+    )
+    view.add_argument(
+        "--port", type=int, default=0, help="web viewer's HTTP port (default: a free one)"
+    )
+    view.add_argument(
+        "--grpc-port", type=int, default=0, help="the viewer's gRPC port (default: a free one)"
+    )
+    view.add_argument(
+        "--memory-limit",
+        default="2GiB",
+        help="the viewer drops the oldest data beyond this (default 2GiB)",
+    )
     view.set_defaults(handler=_view)

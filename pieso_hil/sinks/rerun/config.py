@@ -12,7 +12,7 @@ from typing import Annotated
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
-__all__ = ["RerunSinkConfig", "MODES", "DEFAULT_CONNECT_URL"]
+__all__ = ["DEFAULT_CONNECT_URL", "MODES", "RerunSinkConfig"]
 
 MODES = ("save", "serve", "connect=URL", "spawn")
 DEFAULT_CONNECT_URL = "rerun+http://127.0.0.1:9876/proxy"
@@ -35,18 +35,33 @@ class RerunSinkConfig(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
 
     save: bool = Field(True, description="write <run>/run.rrd (the whole run, with its blueprint)")
-    serve: bool = Field(False, description="host a gRPC server and a web viewer on `bind`, print the URL")
-    connect: str | None = Field(None, description="stream to a running viewer: rerun+http://HOST:PORT/proxy")
+    serve: bool = Field(
+        False, description="host a gRPC server and a web viewer on `bind`, print the URL"
+    )
+    connect: str | None = Field(
+        None, description="stream to a running viewer: rerun+http://HOST:PORT/proxy"
+    )
     spawn: bool = Field(False, description="start the native viewer (needs a display)")
-    bind: str = Field("127.0.0.1", description="address the served gRPC server, web viewer and spawned viewer listen on")
+    bind: str = Field(
+        "127.0.0.1",
+        description="address the served gRPC server, web viewer and spawned viewer listen on",
+    )
     grpc_port: Port = Field(9876, description="serve: the gRPC server's port")
     web_port: Port = Field(9090, description="serve: the web viewer's HTTP port")
     spawn_port: Port = Field(0, description="spawn: the native viewer's port")
-    server_memory_limit: str = Field("512MiB", description="serve/spawn: data a gRPC server buffers for late viewers")
-    viewer_memory_limit: str = Field("1GiB", description="spawn and `pieso-hil view`: the viewer drops the oldest data beyond this")
-    live_window_s: Annotated[float, Field(gt=0, le=86400)] = Field(30.0, description="live views follow the last this many s")
+    server_memory_limit: str = Field(
+        "512MiB", description="serve/spawn: data a gRPC server buffers for late viewers"
+    )
+    viewer_memory_limit: str = Field(
+        "1GiB",
+        description="spawn and `pieso-hil view`: the viewer drops the oldest data beyond this",
+    )
+    live_window_s: Annotated[float, Field(gt=0, le=86400)] = Field(
+        30.0, description="live views follow the last this many s"
+    )
     batch_period_s: Annotated[float, Field(gt=0, le=5)] = Field(
-        0.25, description="live viewers get one chunk per entity this often (a viewer pays per chunk)"
+        0.25,
+        description="live viewers get one chunk per entity this often (a viewer pays per chunk)",
     )
     live_rate_hz: Annotated[float, Field(gt=0, le=10_000)] | None = Field(
         None,
@@ -56,13 +71,20 @@ class RerunSinkConfig(BaseModel):
         5.0, description="ticks go to run.rrd in chunks this long (fewer, larger chunks)"
     )
     stop_timeout_s: Annotated[float, Field(gt=0, le=10)] = Field(
-        0.5, description="at stop, live viewers get this long for the rest; what they miss is counted"
+        0.5,
+        description="at stop, live viewers get this long for the rest; what they miss is counted",
     )
     live_queue_batches: Annotated[int, Field(ge=1, le=100_000)] = Field(
-        240, description="batches held for a lagging viewer (60 s at 0.25 s); then the oldest are dropped"
+        240,
+        description="batches held for a lagging viewer (60 s at 0.25 s); then the oldest are dropped",
     )
-    queue_capacity: Annotated[int, Field(ge=2, le=1_000_000)] = Field(4096, description="ticks held for the worker (41 s at 100 Hz); beyond, the oldest are dropped and counted")
-    viewer_start_timeout_s: Annotated[float, Field(gt=0, le=120)] = Field(20.0, description="wait this long for a started viewer's port")
+    queue_capacity: Annotated[int, Field(ge=2, le=1_000_000)] = Field(
+        4096,
+        description="ticks held for the worker (41 s at 100 Hz); beyond, the oldest are dropped and counted",
+    )
+    viewer_start_timeout_s: Annotated[float, Field(gt=0, le=120)] = Field(
+        20.0, description="wait this long for a started viewer's port"
+    )
 
     @field_validator("server_memory_limit", "viewer_memory_limit")
     @classmethod
@@ -77,7 +99,7 @@ class RerunSinkConfig(BaseModel):
         return value
 
     @model_validator(mode="after")
-    def _some_mode(self) -> "RerunSinkConfig":
+    def _some_mode(self) -> RerunSinkConfig:
         if not (self.save or self.serve or self.spawn or self.connect):
             raise ValueError("no mode enabled: set save, serve, connect or spawn")
         return self
@@ -94,7 +116,7 @@ class RerunSinkConfig(BaseModel):
         return modes + ([f"connect={self.connect}"] if self.connect else [])
 
     @classmethod
-    def from_cli(cls, values: list[str], base: "RerunSinkConfig | None") -> "RerunSinkConfig":
+    def from_cli(cls, values: list[str], base: RerunSinkConfig | None) -> RerunSinkConfig:
         """The config for ``--rerun MODE`` options: the modes given replace the config's, its other fields stay."""
         chosen: dict[str, object] = {"save": False, "serve": False, "spawn": False, "connect": None}
         for value in values:
@@ -104,7 +126,9 @@ class RerunSinkConfig(BaseModel):
             elif mode == "connect":
                 url = argument.strip() or DEFAULT_CONNECT_URL
                 if chosen["connect"] not in (None, url):
-                    raise ValueError(f"connect given twice ({chosen['connect']} and {url}); one viewer URL per run")
+                    raise ValueError(
+                        f"connect given twice ({chosen['connect']} and {url}); one viewer URL per run"
+                    )
                 chosen["connect"] = url
             else:
                 raise ValueError(f"unknown mode {value!r} (allowed: {', '.join(MODES)})")

@@ -12,7 +12,7 @@ from typing import TYPE_CHECKING, Any, Literal
 if TYPE_CHECKING:
     import rerun.blueprint as rrb
 
-__all__ = ["TIME", "TICK", "COLORS", "Series", "Layout", "layout_for", "blueprint"]
+__all__ = ["COLORS", "TICK", "TIME", "Layout", "Series", "blueprint", "layout_for"]
 
 TIME = "time"  # duration timeline: tick * period, s since the loop started
 TICK = "tick"  # sequence timeline: the loop's tick number
@@ -58,14 +58,31 @@ class Layout:
 
     def scalar_series(self) -> list[Series]:
         """The scalar entities, in the order the blueprint shows them."""
-        return [self.position, self.velocity, self.disturbance, *self.theta, *self.theta_true, self.command, self.pe, self.lateness, self.compute]
+        return [
+            self.position,
+            self.velocity,
+            self.disturbance,
+            *self.theta,
+            *self.theta_true,
+            self.command,
+            self.pe,
+            self.lateness,
+            self.compute,
+        ]
 
     def entity_paths(self) -> list[str]:
         """Every entity path the blueprint refers to."""
         return [s.path for s in self.scalar_series()] + [self.verdict]
 
 
-def layout_for(drive: str, parameter_names: list[str], parameter_units: list[str], input_unit: str, order: int, has_true: bool) -> Layout:
+def layout_for(
+    drive: str,
+    parameter_names: list[str],
+    parameter_units: list[str],
+    input_unit: str,
+    order: int,
+    has_true: bool,
+) -> Layout:
     """The entities of one drive (``order`` is the observer's; ``x_hat`` has that many entries)."""
     root = f"drive/{drive}"
     c = COLORS
@@ -75,21 +92,52 @@ def layout_for(drive: str, parameter_names: list[str], parameter_units: list[str
 
     velocity_names = ("velocity", "x_hat[1]") if order >= 2 else ("velocity",)
     theta = tuple(
-        Series(f"{root}/theta/{name}", (f"theta_hat.{name}",), (c["estimated"],), with_unit(f"parameter {name}", unit))
+        Series(
+            f"{root}/theta/{name}",
+            (f"theta_hat.{name}",),
+            (c["estimated"],),
+            with_unit(f"parameter {name}", unit),
+        )
         for name, unit in zip(parameter_names, parameter_units)
     )
-    theta_true = tuple(
-        Series(f"{root}/theta_true/{name}", (f"emulator_true.{name}",), (c["true"],), with_unit(f"parameter {name}", unit))
-        for name, unit in zip(parameter_names, parameter_units)
-    ) if has_true else ()
+    theta_true = (
+        tuple(
+            Series(
+                f"{root}/theta_true/{name}",
+                (f"emulator_true.{name}",),
+                (c["true"],),
+                with_unit(f"parameter {name}", unit),
+            )
+            for name, unit in zip(parameter_names, parameter_units)
+        )
+        if has_true
+        else ()
+    )
     return Layout(
         drive=drive,
-        position=Series(f"{root}/position", ("position", "x_hat[0]"), (c["measured"], c["estimated"]), "position [rad]"),
-        velocity=Series(f"{root}/velocity", velocity_names, (c["measured"], c["estimated"])[: len(velocity_names)], "velocity [rad/s]"),
-        disturbance=Series(f"{root}/disturbance", ("total_disturbance",), (c["disturbance"],), f"total disturbance [rad/s^{order}]"),
+        position=Series(
+            f"{root}/position",
+            ("position", "x_hat[0]"),
+            (c["measured"], c["estimated"]),
+            "position [rad]",
+        ),
+        velocity=Series(
+            f"{root}/velocity",
+            velocity_names,
+            (c["measured"], c["estimated"])[: len(velocity_names)],
+            "velocity [rad/s]",
+        ),
+        disturbance=Series(
+            f"{root}/disturbance",
+            ("total_disturbance",),
+            (c["disturbance"],),
+            f"total disturbance [rad/s^{order}]",
+        ),
         theta=theta,
         theta_true=theta_true,
-        command=Series(f"{root}/command", ("command",), (c["command"],), with_unit("command", input_unit)),
+        command=Series(
+            f"{root}/command", ("command",), (c["command"],), with_unit("command", input_unit)
+        ),
         pe=Series(f"{root}/pe", ("pe_rate",), (c["pe_rate"],), "excitation (PE) [1/s]"),
         verdict=f"{root}/verdict",
         lateness=Series("loop/lateness", ("lateness",), (c["lateness"],), "loop lateness [us]"),
@@ -97,22 +145,42 @@ def layout_for(drive: str, parameter_names: list[str], parameter_units: list[str
     )
 
 
-def blueprint(layout: Layout, live_window_s: float | None) -> "rrb.Blueprint":
+def blueprint(layout: Layout, live_window_s: float | None) -> rrb.Blueprint:
     """Time-series views of ``layout``; with ``live_window_s`` every view follows that many s behind the cursor."""
     import rerun.blueprint as rrb
 
     ranges: Any = None
     if live_window_s is not None:
         ranges = [
-            rrb.VisibleTimeRange(TIME, start=rrb.TimeRangeBoundary.cursor_relative(seconds=-live_window_s), end=rrb.TimeRangeBoundary.cursor_relative()),
+            rrb.VisibleTimeRange(
+                TIME,
+                start=rrb.TimeRangeBoundary.cursor_relative(seconds=-live_window_s),
+                end=rrb.TimeRangeBoundary.cursor_relative(),
+            ),
         ]
 
     def view(title: str, *paths: str) -> rrb.TimeSeriesView:
-        return rrb.TimeSeriesView(name=title, origin="/", contents=[f"+ /{p}" for p in paths], time_ranges=ranges, plot_legend=rrb.PlotLegend(visible=True))
+        return rrb.TimeSeriesView(
+            name=title,
+            origin="/",
+            contents=[f"+ /{p}" for p in paths],
+            time_ranges=ranges,
+            plot_legend=rrb.PlotLegend(visible=True),
+        )
 
-    states = rrb.StateTimelineView(name="verdict", origin="/", contents=[f"+ /{layout.verdict}"], time_ranges=ranges)
+    states = rrb.StateTimelineView(
+        name="verdict", origin="/", contents=[f"+ /{layout.verdict}"], time_ranges=ranges
+    )
     parameters = [
-        view(estimate.view, estimate.path, *(true.path for true in layout.theta_true if true.path.rsplit("/", 1)[1] == estimate.path.rsplit("/", 1)[1]))
+        view(
+            estimate.view,
+            estimate.path,
+            *(
+                true.path
+                for true in layout.theta_true
+                if true.path.rsplit("/", 1)[1] == estimate.path.rsplit("/", 1)[1]
+            ),
+        )
         for estimate in layout.theta
     ]
     signals = rrb.Vertical(
@@ -129,12 +197,24 @@ def blueprint(layout: Layout, live_window_s: float | None) -> "rrb.Blueprint":
         name="identification",
         row_shares=[3] * len(parameters) + [3, 2],
     )
-    timing = rrb.Vertical(view(layout.lateness.view, layout.lateness.path), view(layout.compute.view, layout.compute.path), name="loop")
-    main = rrb.Horizontal(signals, evidence, timing, column_shares=[3, 3, 2], name=f"pieso-hil {layout.drive}")
+    timing = rrb.Vertical(
+        view(layout.lateness.view, layout.lateness.path),
+        view(layout.compute.view, layout.compute.path),
+        name="loop",
+    )
+    main = rrb.Horizontal(
+        signals, evidence, timing, column_shares=[3, 3, 2], name=f"pieso-hil {layout.drive}"
+    )
     collapsed: Literal["collapsed"] = "collapsed"
     # The timeline is named: a viewer that meets the static data first would otherwise settle on
     # `log_time`, which our columns do not have, and show empty plots. A live dashboard follows
     # the newest data and needs no time panel to read; a saved run keeps the panel for scrubbing.
     live = live_window_s is not None
-    time_panel = rrb.TimePanel(state=collapsed, timeline=TIME, play_state="following") if live else rrb.TimePanel(state="expanded", timeline=TIME)
-    return rrb.Blueprint(main, rrb.BlueprintPanel(state=collapsed), rrb.SelectionPanel(state=collapsed), time_panel)
+    time_panel = (
+        rrb.TimePanel(state=collapsed, timeline=TIME, play_state="following")
+        if live
+        else rrb.TimePanel(state="expanded", timeline=TIME)
+    )
+    return rrb.Blueprint(
+        main, rrb.BlueprintPanel(state=collapsed), rrb.SelectionPanel(state=collapsed), time_panel
+    )

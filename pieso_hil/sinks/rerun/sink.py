@@ -110,7 +110,12 @@ class RerunSink(QueuedSink[Item]):
         if true is not None:
             self._true = np.asarray(true[: len(names)], dtype=float)
         self.layout = layout_for(
-            service.config.drive.name, names, list(service.config.parameter_units), service.config.input_unit, settings.order, true is not None
+            service.config.drive.name,
+            names,
+            list(service.config.parameter_units),
+            service.config.input_unit,
+            settings.order,
+            true is not None,
         )
         run_dir = service.run_dir
         recording_id = run_dir.name if run_dir is not None else str(uuid.uuid4())
@@ -140,24 +145,50 @@ class RerunSink(QueuedSink[Item]):
         config, sinks = self.config, []
         if config.serve:
             grpc_port = config.grpc_port or free_port(config.bind)
-            server = rr.GrpcServerSink(config.bind, grpc_port, server_memory_limit=config.server_memory_limit)
+            server = rr.GrpcServerSink(
+                config.bind, grpc_port, server_memory_limit=config.server_memory_limit
+            )
             sinks.append(server)
             self.grpc_url = server.uri
             web_port = config.web_port or free_port(config.bind)
             # The web viewer only serves the page; given a URL it hosts no gRPC server of its own.
-            self._web = start_viewer(["--serve-web", "--bind", config.bind, "--web-viewer-port", str(web_port), self.grpc_url])
+            self._web = start_viewer(
+                [
+                    "--serve-web",
+                    "--bind",
+                    config.bind,
+                    "--web-viewer-port",
+                    str(web_port),
+                    self.grpc_url,
+                ]
+            )
             wait_for_port(config.bind, web_port, config.viewer_start_timeout_s, self._web)
             self.url = web_viewer_url(config.bind, web_port, self.grpc_url)
         if config.spawn:
             if not has_display():
-                raise RerunViewerError("rerun spawn: no display here (DISPLAY/WAYLAND_DISPLAY unset); use --rerun serve and open the URL")
+                raise RerunViewerError(
+                    "rerun spawn: no display here (DISPLAY/WAYLAND_DISPLAY unset); use --rerun serve and open the URL"
+                )
             port = config.spawn_port or free_port(config.bind)
             viewer = start_viewer(
-                ["--bind", config.bind, "--port", str(port), "--memory-limit", config.viewer_memory_limit,
-                 "--server-memory-limit", config.server_memory_limit, "--expect-data-soon"]
+                [
+                    "--bind",
+                    config.bind,
+                    "--port",
+                    str(port),
+                    "--memory-limit",
+                    config.viewer_memory_limit,
+                    "--server-memory-limit",
+                    config.server_memory_limit,
+                    "--expect-data-soon",
+                ]
             )  # left running after the run: the user closes the window
             wait_for_port(config.bind, port, config.viewer_start_timeout_s, viewer)
-            sinks.append(rr.GrpcSink(f"rerun+http://{'127.0.0.1' if config.bind in ('0.0.0.0', '::') else config.bind}:{port}/proxy"))
+            sinks.append(
+                rr.GrpcSink(
+                    f"rerun+http://{'127.0.0.1' if config.bind in ('0.0.0.0', '::') else config.bind}:{port}/proxy"
+                )
+            )
         if config.connect is not None:
             sinks.append(rr.GrpcSink(config.connect))
         return sinks
@@ -167,9 +198,23 @@ class RerunSink(QueuedSink[Item]):
         stream.send_recording_name(recording_id)
         for series in self.layout.scalar_series():
             # the estimate is drawn over the measurement: thinner, so both stay visible
-            widths = [2.5, 1.25][: len(series.names)] if len(series.names) > 1 else [1.25 if "/theta_true/" in series.path else 2.0]
-            stream.log(series.path, rr.SeriesLines(names=list(series.names), colors=list(series.colors), widths=widths), static=True)
-        stream.log(self.layout.verdict, rr.StateConfiguration(values=list(VERDICT_COLORS), colors=list(VERDICT_COLORS.values())), static=True)
+            widths = (
+                [2.5, 1.25][: len(series.names)]
+                if len(series.names) > 1
+                else [1.25 if "/theta_true/" in series.path else 2.0]
+            )
+            stream.log(
+                series.path,
+                rr.SeriesLines(names=list(series.names), colors=list(series.colors), widths=widths),
+                static=True,
+            )
+        stream.log(
+            self.layout.verdict,
+            rr.StateConfiguration(
+                values=list(VERDICT_COLORS), colors=list(VERDICT_COLORS.values())
+            ),
+            static=True,
+        )
 
     # -- the loop's side -----------------------------------------------------------------------
     def offer(self, item: TickRecord) -> None:  # type: ignore[override]
@@ -215,9 +260,7 @@ class RerunSink(QueuedSink[Item]):
             self.compute_rows += columns.compute_rows
             self.verdict_rows += columns.verdict_rows
 
-    def _columns(
-        self, items: list[Item], state: dict[str, Any], verdicts: list[Item]
-    ) -> _Columns:
+    def _columns(self, items: list[Item], state: dict[str, Any], verdicts: list[Item]) -> _Columns:
         """One ``send_columns`` per entity for ``items``; verdict changes from ``verdicts`` (every
         tick, so a thinned stream misses none); ``state`` remembers the last verdict sent."""
         import rerun as rr
@@ -230,7 +273,9 @@ class RerunSink(QueuedSink[Item]):
         order = len(snaps[0].x_hat)
         values: dict[str, np.ndarray] = {
             layout.position.path: np.array([(s.position, s.x_hat[0]) for s in snaps]),
-            layout.velocity.path: np.array([(s.velocity, s.x_hat[1]) if order >= 2 else (s.velocity,) for s in snaps]),
+            layout.velocity.path: np.array(
+                [(s.velocity, s.x_hat[1]) if order >= 2 else (s.velocity,) for s in snaps]
+            ),
             layout.disturbance.path: np.fromiter((s.total_disturbance for s in snaps), float, n),
             layout.command.path: np.fromiter((s.command for s in snaps), float, n),
             layout.pe.path: np.fromiter((s.pe_rate for s in snaps), float, n),
@@ -243,7 +288,9 @@ class RerunSink(QueuedSink[Item]):
             for i, series in enumerate(layout.theta_true):
                 values[series.path] = np.full(n, self._true[i])
         indexes = _indexes(rr, [r.tick for r in records], [r.loop_time_s for r in records])
-        sends = [(path, indexes, rr.Scalars.columns(scalars=column)) for path, column in values.items()]
+        sends = [
+            (path, indexes, rr.Scalars.columns(scalars=column)) for path, column in values.items()
+        ]
 
         # the compute time of a tick arrives with the next one
         earlier = [(prev, c) for _, c, prev in items if c is not None and prev is not None]
@@ -258,7 +305,13 @@ class RerunSink(QueuedSink[Item]):
                 state["verdict"] = record.snapshot.verdict
         if changes:
             verdict_index = _indexes(rr, [c[0] for c in changes], [c[1] for c in changes])
-            sends.append((layout.verdict, verdict_index, rr.StateChange.columns(state=[c[2] for c in changes])))
+            sends.append(
+                (
+                    layout.verdict,
+                    verdict_index,
+                    rr.StateChange.columns(state=[c[2] for c in changes]),
+                )
+            )
         return _Columns(sends, len(earlier), len(changes))
 
     # -- after the loop ------------------------------------------------------------------------
@@ -280,7 +333,11 @@ class RerunSink(QueuedSink[Item]):
 
         stats = self._loop_stats
         # Every run tick was offered (a tick that ends the loop early is not): the last compute is ours.
-        if self._previous is not None and self.layout is not None and stats.ticks_run == self.offered:
+        if (
+            self._previous is not None
+            and self.layout is not None
+            and stats.ticks_run == self.offered
+        ):
             last = stats.last_compute_s() or 0.0
             tick, time_s = self._previous
             index, column = _indexes(rr, [tick], [time_s]), rr.Scalars.columns(scalars=[last * 1e6])
@@ -335,5 +392,7 @@ class _Columns:
 def _indexes(rr: Any, ticks: list[int], times: list[float]) -> list[Any]:
     # integer nanoseconds: float seconds * 1e9 would truncate 0.07 s to 69999999 ns
     nanoseconds = np.round(np.asarray(times, dtype=float) * 1e9).astype("timedelta64[ns]")
-    return [rr.TimeColumn(TICK, sequence=np.asarray(ticks, dtype=np.int64)), rr.TimeColumn(TIME, duration=nanoseconds)]
-
+    return [
+        rr.TimeColumn(TICK, sequence=np.asarray(ticks, dtype=np.int64)),
+        rr.TimeColumn(TIME, duration=nanoseconds),
+    ]

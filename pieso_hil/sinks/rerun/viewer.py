@@ -13,9 +13,19 @@ import subprocess
 import time
 import urllib.parse
 from pathlib import Path
+
 from pieso_hil.errors import PiesoError
 
-__all__ = ["RerunViewerError", "rerun_executable", "free_port", "wait_for_port", "web_viewer_url", "has_display", "start_viewer", "stop_viewer"]
+__all__ = [
+    "RerunViewerError",
+    "free_port",
+    "has_display",
+    "rerun_executable",
+    "start_viewer",
+    "stop_viewer",
+    "wait_for_port",
+    "web_viewer_url",
+]
 
 
 class RerunViewerError(PiesoError, RuntimeError):
@@ -53,7 +63,9 @@ def _connect_host(bind: str) -> str:
     return "127.0.0.1" if bind in ("0.0.0.0", "::", "") else bind
 
 
-def wait_for_port(host: str, port: int, timeout_s: float, process: subprocess.Popen[bytes] | None = None) -> None:
+def wait_for_port(
+    host: str, port: int, timeout_s: float, process: subprocess.Popen[bytes] | None = None
+) -> None:
     """Poll until ``host:port`` accepts a connection; fail early when ``process`` exits."""
     deadline = time.monotonic() + timeout_s
     while True:
@@ -63,7 +75,9 @@ def wait_for_port(host: str, port: int, timeout_s: float, process: subprocess.Po
         except OSError:
             pass
         if process is not None and process.poll() is not None:
-            raise RerunViewerError(f"the rerun viewer exited with code {process.returncode} before listening on {host}:{port}")
+            raise RerunViewerError(
+                f"the rerun viewer exited with code {process.returncode} before listening on {host}:{port}"
+            )
         if time.monotonic() > deadline:
             raise RerunViewerError(f"nothing listened on {host}:{port} within {timeout_s:g} s")
         time.sleep(0.05)
@@ -83,7 +97,14 @@ def start_viewer(arguments: list[str], quiet: bool = True) -> subprocess.Popen[b
     """Start the rerun CLI with ``arguments`` in its own process group (so it can be ended as a group)."""
     command = [str(rerun_executable()), *arguments]
     output = subprocess.DEVNULL if quiet else None
-    return subprocess.Popen(command, stdin=subprocess.DEVNULL, stdout=output, stderr=output, start_new_session=True, close_fds=True)
+    return subprocess.Popen(
+        command,
+        stdin=subprocess.DEVNULL,
+        stdout=output,
+        stderr=output,
+        start_new_session=True,
+        close_fds=True,
+    )
 
 
 def stop_viewer(process: subprocess.Popen[bytes], timeout_s: float = 5.0) -> None:

@@ -19,7 +19,16 @@ from types import FrameType
 from typing import Any
 
 from pieso_hil.errors import ConfigError
-from pieso_hil.sinks.zenoh.keys import CONTROL_COMMANDS, DEFAULT_CONFIG, SCHEMA, ZenohConfigError, check_endpoint, control_key, key, matching
+from pieso_hil.sinks.zenoh.keys import (
+    CONTROL_COMMANDS,
+    DEFAULT_CONFIG,
+    SCHEMA,
+    ZenohConfigError,
+    check_endpoint,
+    control_key,
+    key,
+    matching,
+)
 
 __all__ = ["add_commands"]
 
@@ -30,44 +39,107 @@ _DRIVE = re.compile(r"^[A-Za-z0-9_-]{1,64}$")
 
 
 def _connection_options(parser: argparse.ArgumentParser, mode_help: str) -> None:
-    parser.add_argument("--zenoh-config", default=DEFAULT_CONFIG, metavar="FILE", help=f"Zenoh JSON5 config (default {DEFAULT_CONFIG}); {mode_help}")
-    parser.add_argument("--connect", action="append", metavar="ENDPOINT", help="connect here instead (repeatable), e.g. tcp/127.0.0.1:7447")
+    parser.add_argument(
+        "--zenoh-config",
+        default=DEFAULT_CONFIG,
+        metavar="FILE",
+        help=f"Zenoh JSON5 config (default {DEFAULT_CONFIG}); {mode_help}",
+    )
+    parser.add_argument(
+        "--connect",
+        action="append",
+        metavar="ENDPOINT",
+        help="connect here instead (repeatable), e.g. tcp/127.0.0.1:7447",
+    )
 
 
 def add_commands(commands: argparse._SubParsersAction) -> None:
     """Register ``watch``, ``query`` and ``router``."""
     client_help = "used as a non-listening client of the endpoints it names"
 
-    watch = commands.add_parser("watch", help="live table of params and status of one or many drives over Zenoh")
+    watch = commands.add_parser(
+        "watch", help="live table of params and status of one or many drives over Zenoh"
+    )
     watch.add_argument("drive", nargs="?", help="drive name (default: every drive)")
-    watch.add_argument("--key", metavar="KEYEXPR", help="subscribe to this key expression instead, e.g. 'pieso/**'")
+    watch.add_argument(
+        "--key", metavar="KEYEXPR", help="subscribe to this key expression instead, e.g. 'pieso/**'"
+    )
     _connection_options(watch, client_help)
-    watch.add_argument("--timeout", type=float, default=10.0, help="give up when nothing arrives within this many seconds (default 10)")
+    watch.add_argument(
+        "--timeout",
+        type=float,
+        default=10.0,
+        help="give up when nothing arrives within this many seconds (default 10)",
+    )
     watch.add_argument("--duration", type=float, help="stop after this many seconds")
-    watch.add_argument("--exit-when-finished", action="store_true", help="stop once every drive seen has published its final status")
-    watch.add_argument("--summary", metavar="FILE", help="write what was received (counts, last params and status) as JSON at exit")
-    watch.add_argument("--client", action="store_true", help="open in client mode (through a router that is already up)")
+    watch.add_argument(
+        "--exit-when-finished",
+        action="store_true",
+        help="stop once every drive seen has published its final status",
+    )
+    watch.add_argument(
+        "--summary",
+        metavar="FILE",
+        help="write what was received (counts, last params and status) as JSON at exit",
+    )
+    watch.add_argument(
+        "--client",
+        action="store_true",
+        help="open in client mode (through a router that is already up)",
+    )
     watch.set_defaults(handler=_watch)
 
     query = commands.add_parser("query", help="ask a running service over Zenoh")
     what = query.add_subparsers(dest="what", required=True, metavar="WHAT")
-    result = what.add_parser("result", help="print the identified model of DRIVE (as in identified.yaml)")
+    result = what.add_parser(
+        "result", help="print the identified model of DRIVE (as in identified.yaml)"
+    )
     result.add_argument("drive")
     result.add_argument("--json", action="store_true", help="print JSON instead of YAML")
-    control = what.add_parser("control", help="send a remote-control command to DRIVE and print the verdict")
+    control = what.add_parser(
+        "control", help="send a remote-control command to DRIVE and print the verdict"
+    )
     control.add_argument("drive")
     control.add_argument("command", choices=CONTROL_COMMANDS)
-    control.add_argument("arguments", nargs="?", default="", help='JSON object, e.g. \'{"amplitude": 1.0}\' for excitation')
+    control.add_argument(
+        "arguments",
+        nargs="?",
+        default="",
+        help="JSON object, e.g. '{\"amplitude\": 1.0}' for excitation",
+    )
     for sub in (result, control):
         _connection_options(sub, client_help)
-        sub.add_argument("--timeout", type=float, default=5.0, help="seconds to wait for an answer (default 5)")
-        sub.add_argument("--client", action="store_true", help="open in client mode (through a router that is already up)")
+        sub.add_argument(
+            "--timeout", type=float, default=5.0, help="seconds to wait for an answer (default 5)"
+        )
+        sub.add_argument(
+            "--client",
+            action="store_true",
+            help="open in client mode (through a router that is already up)",
+        )
         sub.set_defaults(handler=_query)
 
-    router = commands.add_parser("router", help="run a Zenoh router (eclipse-zenoh's own) that services and watchers meet at")
-    router.add_argument("--listen", action="append", metavar="ENDPOINT", help="listen here (repeatable; default: the config's), e.g. tcp/127.0.0.1:7447")
-    router.add_argument("--zenoh-config", default="configs/zenoh/router.json5", metavar="FILE", help="Zenoh JSON5 config (default configs/zenoh/router.json5)")
-    router.add_argument("--connect", action="append", metavar="ENDPOINT", help="connect to another router (repeatable)")
+    router = commands.add_parser(
+        "router", help="run a Zenoh router (eclipse-zenoh's own) that services and watchers meet at"
+    )
+    router.add_argument(
+        "--listen",
+        action="append",
+        metavar="ENDPOINT",
+        help="listen here (repeatable; default: the config's), e.g. tcp/127.0.0.1:7447",
+    )
+    router.add_argument(
+        "--zenoh-config",
+        default="configs/zenoh/router.json5",
+        metavar="FILE",
+        help="Zenoh JSON5 config (default configs/zenoh/router.json5)",
+    )
+    router.add_argument(
+        "--connect",
+        action="append",
+        metavar="ENDPOINT",
+        help="connect to another router (repeatable)",
+    )
     router.set_defaults(handler=_router)
 
 
@@ -80,7 +152,7 @@ class _Stop:
         self.signal: str | None = None
         self._previous: dict[int, Any] = {}
 
-    def __enter__(self) -> "_Stop":
+    def __enter__(self) -> _Stop:
         for sig in (signal.SIGINT, signal.SIGTERM):
             self._previous[sig] = signal.signal(sig, self._on_signal)
         return self
@@ -107,13 +179,17 @@ def _open_client(args: argparse.Namespace) -> tuple[Any, list[str]]:
     try:
         for endpoint in args.connect or []:
             check_endpoint(endpoint, listen=False)
-        config, targets = client_config(args.zenoh_config, args.connect, mode="client" if args.client else "peer")
+        config, targets = client_config(
+            args.zenoh_config, args.connect, mode="client" if args.client else "peer"
+        )
     except ZenohConfigError as error:
         raise ConfigError(str(error)) from None
     try:
         return zenoh.open(config), targets
     except zenoh.ZError as error:
-        raise _NoAnswer(f"cannot connect to {', '.join(targets)}: {' '.join(str(error).split())}") from None
+        raise _NoAnswer(
+            f"cannot connect to {', '.join(targets)}: {' '.join(str(error).split())}"
+        ) from None
 
 
 class _NoAnswer(Exception):
@@ -127,7 +203,9 @@ def _fail(command: str, message: str) -> int:
 
 def _check_drive(drive: str) -> None:
     if not _DRIVE.match(drive):
-        raise ConfigError(f"drive {drive!r}: a drive name is 1 to 64 letters, digits, '_' or '-' (no wildcards)")
+        raise ConfigError(
+            f"drive {drive!r}: a drive name is 1 to 64 letters, digits, '_' or '-' (no wildcards)"
+        )
 
 
 # -- watch ---------------------------------------------------------------------------------------
@@ -156,7 +234,18 @@ class _Board:
         drive, leaf = parts[1], parts[2]
         with self.lock:
             self.received += 1
-            entry = self.drives.setdefault(drive, {"state_received": 0, "state_first_tick": None, "state_last_tick": None, "state_gaps": 0, "params": None, "status": None, "finished": False})
+            entry = self.drives.setdefault(
+                drive,
+                {
+                    "state_received": 0,
+                    "state_first_tick": None,
+                    "state_last_tick": None,
+                    "state_gaps": 0,
+                    "params": None,
+                    "status": None,
+                    "finished": False,
+                },
+            )
             if leaf == "state":
                 tick = document.get("tick")
                 if isinstance(tick, int):
@@ -189,18 +278,34 @@ def _table(drives: dict[str, dict[str, Any]]) -> Any:
     from rich.table import Table
 
     table = Table(title="pieso-hil watch", expand=False)
-    for column in ("drive", "state", "parameters (theta_hat)", "PE 1/s", "verdict", "status", "loop"):
+    for column in (
+        "drive",
+        "state",
+        "parameters (theta_hat)",
+        "PE 1/s",
+        "verdict",
+        "status",
+        "loop",
+    ):
         table.add_column(column)
     for name in sorted(drives):
         entry = drives[name]
         params = entry.get("params") or {}
         status = entry.get("status") or {}
         theta = ", ".join(
-            f"{n} {v:.5g} {u}" for n, v, u in zip(params.get("names", []), params.get("theta_hat", []), params.get("units", []) or [""] * 99) if isinstance(v, (int, float))
+            f"{n} {v:.5g} {u}"
+            for n, v, u in zip(
+                params.get("names", []),
+                params.get("theta_hat", []),
+                params.get("units", []) or [""] * 99,
+            )
+            if isinstance(v, (int, float))
         )
         loop = status.get("loop") or {}
         fault = status.get("fault")
-        lifecycle = str(status.get("lifecycle", "?")) + (f" ({status.get('reason')})" if status.get("final") else "")
+        lifecycle = str(status.get("lifecycle", "?")) + (
+            f" ({status.get('reason')})" if status.get("final") else ""
+        )
         if fault:
             lifecycle += f" fault {fault.get('code')}"
         pe = params.get("pe_rate_per_s")
@@ -211,7 +316,9 @@ def _table(drives: dict[str, dict[str, Any]]) -> Any:
             "-" if not isinstance(pe, (int, float)) else f"{pe:.3g}",
             str(params.get("verdict", "-")) + ("" if params.get("adapting", True) else " (frozen)"),
             lifecycle,
-            f"{loop.get('ticks', '-')} ticks, {loop.get('missed_deadlines', '-')} missed" if loop else "-",
+            f"{loop.get('ticks', '-')} ticks, {loop.get('missed_deadlines', '-')} missed"
+            if loop
+            else "-",
         )
     return table
 
@@ -238,8 +345,16 @@ def _watch(args: argparse.Namespace) -> int:
     started = time.monotonic()
     with _Stop() as stop, session:
         subscribers = [session.declare_subscriber(k, board.on_sample) for k in keys]
-        print(f"pieso-hil watch: {', '.join(keys)} via {', '.join(targets)} (Ctrl-C to stop)", file=sys.stderr, flush=True)
-        live = Live(_table({}), console=console, refresh_per_second=4, transient=False) if console.is_terminal else None
+        print(
+            f"pieso-hil watch: {', '.join(keys)} via {', '.join(targets)} (Ctrl-C to stop)",
+            file=sys.stderr,
+            flush=True,
+        )
+        live = (
+            Live(_table({}), console=console, refresh_per_second=4, transient=False)
+            if console.is_terminal
+            else None
+        )
         try:
             if live is not None:
                 live.start()
@@ -250,7 +365,10 @@ def _watch(args: argparse.Namespace) -> int:
                 if live is not None:
                     live.update(_table(board.snapshot()))
                 if board.received == 0 and now - started > args.timeout:
-                    code = _fail("watch", f"nothing published on {', '.join(keys)} within {args.timeout:g} s (is a service running and reachable at {', '.join(targets)}?)")
+                    code = _fail(
+                        "watch",
+                        f"nothing published on {', '.join(keys)} within {args.timeout:g} s (is a service running and reachable at {', '.join(targets)}?)",
+                    )
                     break
                 if args.exit_when_finished and board.all_finished():
                     break
@@ -265,41 +383,59 @@ def _watch(args: argparse.Namespace) -> int:
     if live is None and drives:
         console.print(_table(drives))
     if args.summary:
-        summary = {"schema": SCHEMA, "keys": keys, "received": board.received, "undecodable": board.undecodable, "signal": stop.signal, "drives": drives}
+        summary = {
+            "schema": SCHEMA,
+            "keys": keys,
+            "received": board.received,
+            "undecodable": board.undecodable,
+            "signal": stop.signal,
+            "drives": drives,
+        }
         Path(args.summary).write_text(json.dumps(summary, indent=1), encoding="utf-8")
     return code
 
 
 # -- query ---------------------------------------------------------------------------------------
 def _query(args: argparse.Namespace) -> int:
-    import zenoh
     import yaml
+    import zenoh
 
     _check_positive(args.timeout, "--timeout")
     _check_drive(args.drive)
     command_name = f"query {args.what}"
-    selector = key(args.drive, "result") if args.what == "result" else control_key(args.drive, args.command)
+    selector = (
+        key(args.drive, "result")
+        if args.what == "result"
+        else control_key(args.drive, args.command)
+    )
     try:
         session, targets = _open_client(args)
     except _NoAnswer as error:
         return _fail(command_name, str(error))
     deadline = time.monotonic() + args.timeout
     with _Stop() as stop, session:
-        querier = session.declare_querier(selector, target=zenoh.QueryTarget.ALL, timeout=args.timeout)
+        querier = session.declare_querier(
+            selector, target=zenoh.QueryTarget.ALL, timeout=args.timeout
+        )
         # wait until a queryable is known, so that a query sent before the link is up is not lost
         while not matching(querier) and time.monotonic() < deadline and not stop.event.is_set():
             stop.event.wait(0.02)
         if stop.event.is_set():
             return EXIT_OK
         if not matching(querier):
-            return _fail(command_name, f"no reply from {selector} within {args.timeout:g} s (is the service running, reachable at {', '.join(targets)} and are you allowed to ask?)")
+            return _fail(
+                command_name,
+                f"no reply from {selector} within {args.timeout:g} s (is the service running, reachable at {', '.join(targets)} and are you allowed to ask?)",
+            )
         payload = args.arguments if args.what == "control" else None
         replies = list(querier.get(payload=payload) if payload else querier.get())
         querier.undeclare()
     documents: list[Any] = []
     for reply in replies:
         if reply.ok is None:
-            return _fail(command_name, f"{selector} answered with an error: {reply.err.payload.to_string()}")
+            return _fail(
+                command_name, f"{selector} answered with an error: {reply.err.payload.to_string()}"
+            )
         try:
             documents.append(json.loads(reply.ok.payload.to_bytes()))
         except ValueError:
@@ -308,7 +444,11 @@ def _query(args: argparse.Namespace) -> int:
         return _fail(command_name, f"no reply from {selector} within {args.timeout:g} s")
     document = documents[0]
     if args.what == "result":
-        print(json.dumps(document, indent=1) if args.json else yaml.safe_dump(document, sort_keys=False).rstrip())
+        print(
+            json.dumps(document, indent=1)
+            if args.json
+            else yaml.safe_dump(document, sort_keys=False).rstrip()
+        )
         return EXIT_OK
     print(json.dumps(document))
     return EXIT_OK if isinstance(document, dict) and document.get("accepted") else EXIT_NO_ANSWER
@@ -325,19 +465,28 @@ def _router(args: argparse.Namespace) -> int:
             check_endpoint(endpoint, listen=True)
         for endpoint in args.connect or []:
             check_endpoint(endpoint, listen=False)
-        config = load_config(args.zenoh_config, mode="router", listen=args.listen, connect=args.connect)
+        config = load_config(
+            args.zenoh_config, mode="router", listen=args.listen, connect=args.connect
+        )
     except ZenohConfigError as error:
         raise ConfigError(str(error)) from None
     endpoints = listen_endpoints(config)
     if not endpoints:
-        raise ConfigError(f"router: {args.zenoh_config} listens nowhere; give --listen tcp/127.0.0.1:7447")
+        raise ConfigError(
+            f"router: {args.zenoh_config} listens nowhere; give --listen tcp/127.0.0.1:7447"
+        )
     with _Stop() as stop:
         try:
             session = zenoh.open(config)
         except zenoh.ZError as error:
-            return _fail("router", f"cannot listen on {', '.join(endpoints)}: {' '.join(str(error).split())}")
+            return _fail(
+                "router", f"cannot listen on {', '.join(endpoints)}: {' '.join(str(error).split())}"
+            )
         with session:
-            print(f"pieso-hil router {session.zid()} listening on {', '.join(endpoints)} (Ctrl-C to stop)", flush=True)
+            print(
+                f"pieso-hil router {session.zid()} listening on {', '.join(endpoints)} (Ctrl-C to stop)",
+                flush=True,
+            )
             stop.event.wait()
         print(f"pieso-hil router: stopped ({stop.signal})", flush=True)
     return EXIT_OK

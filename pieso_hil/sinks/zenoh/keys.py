@@ -8,29 +8,29 @@ configs load (and are checked) where zenoh is not installed.
 from __future__ import annotations
 
 import json
-import math
 import re
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
+
 from pieso_hil.errors import PiesoError
 from pieso_hil.jsonsafe import plain
 
 __all__ = [
-    "SCHEMA",
     "CONTROL_COMMANDS",
     "DEFAULT_CONFIG",
+    "SCHEMA",
     "ZenohConfigError",
-    "key",
-    "control_key",
-    "to_json",
-    "check_endpoint",
-    "resolve_config_path",
     "check_config_file",
-    "load_config",
+    "check_endpoint",
     "client_config",
+    "control_key",
+    "key",
     "listen_endpoints",
+    "load_config",
     "matching",
+    "resolve_config_path",
+    "to_json",
 ]
 
 #: Version of every JSON payload on the wire (``schema`` field); raised on incompatible changes.
@@ -77,11 +77,15 @@ def check_endpoint(endpoint: str, listen: bool) -> str:
     """Return ``endpoint`` if it is usable here; listening on every interface is refused."""
     match = _ENDPOINT.match(endpoint) if isinstance(endpoint, str) else None
     if match is None:
-        raise ZenohConfigError(f"endpoint {endpoint!r}: expected PROTOCOL/HOST:PORT with protocol tcp, tls, quic or unixsock-stream (e.g. tcp/127.0.0.1:7447)")
+        raise ZenohConfigError(
+            f"endpoint {endpoint!r}: expected PROTOCOL/HOST:PORT with protocol tcp, tls, quic or unixsock-stream (e.g. tcp/127.0.0.1:7447)"
+        )
     address = match.group("address")
     host = address.rsplit(":", 1)[0] if ":" in address else address
     if listen and host in _WILDCARD_HOSTS:
-        raise ZenohConfigError(f"endpoint {endpoint!r}: listening on every interface is not allowed; name the address (e.g. tcp/127.0.0.1:7447)")
+        raise ZenohConfigError(
+            f"endpoint {endpoint!r}: listening on every interface is not allowed; name the address (e.g. tcp/127.0.0.1:7447)"
+        )
     return endpoint
 
 
@@ -100,7 +104,9 @@ def check_config_file(path: str | Path) -> Path:
     try:
         resolved.read_text(encoding="utf-8")
     except FileNotFoundError:
-        raise ZenohConfigError(f"{path}: no such file (relative paths are read from the working directory, then the project root)") from None
+        raise ZenohConfigError(
+            f"{path}: no such file (relative paths are read from the working directory, then the project root)"
+        ) from None
     except (OSError, UnicodeDecodeError) as error:
         raise ZenohConfigError(f"{path}: cannot read ({error})") from None
     try:
@@ -152,7 +158,9 @@ def load_config(
         endpoints = _get(config, "listen/endpoints")
         if isinstance(endpoints, dict):  # per mode; zenoh's own defaults listen on every interface
             chosen = endpoints.get(_get(config, "mode") or "peer")
-            endpoints = [] if endpoints == _ZENOH_DEFAULT_LISTEN or not isinstance(chosen, list) else chosen
+            endpoints = (
+                [] if endpoints == _ZENOH_DEFAULT_LISTEN or not isinstance(chosen, list) else chosen
+            )
             _insert(config, "listen/endpoints", endpoints)
         for endpoint in endpoints:
             check_endpoint(endpoint, listen=True)
@@ -175,7 +183,9 @@ def listen_endpoints(config: Any) -> list[str]:
     return list(endpoints) if isinstance(endpoints, list) else []
 
 
-def client_config(path: str | Path, connect: Sequence[str] | None = None, mode: str = "peer") -> tuple[Any, list[str]]:
+def client_config(
+    path: str | Path, connect: Sequence[str] | None = None, mode: str = "peer"
+) -> tuple[Any, list[str]]:
     """A config for a CLI client (watch, query): no listener, connects to ``connect`` or, if none
     is given, to the endpoints the file listens or connects on; retries quickly until it is up.
 
@@ -186,14 +196,22 @@ def client_config(path: str | Path, connect: Sequence[str] | None = None, mode: 
     import zenoh
 
     base = load_config(path)
-    targets = list(connect) if connect else listen_endpoints(base) or list(_get(base, "connect/endpoints") or [])
+    targets = (
+        list(connect)
+        if connect
+        else listen_endpoints(base) or list(_get(base, "connect/endpoints") or [])
+    )
     if not targets:
         raise ZenohConfigError(f"{path}: no endpoint to connect to; give --connect tcp/HOST:PORT")
     config = load_config(path, mode=mode, listen=[], connect=targets)
     try:
         _insert(config, "connect/exit_on_failure", mode == "client")
         # retry briefly so that a client started before its service misses little of it
-        _insert(config, "connect/retry", {"period_init_ms": 100, "period_max_ms": 500, "period_increase_factor": 2})
+        _insert(
+            config,
+            "connect/retry",
+            {"period_init_ms": 100, "period_max_ms": 500, "period_increase_factor": 2},
+        )
     except zenoh.ZError as error:
         raise ZenohConfigError(f"{path}: {_one_line(error)}") from None
     return config, targets

@@ -25,9 +25,17 @@ from typing import Any
 
 import zenoh
 
-from pieso_hil.sinks.zenoh.keys import CONTROL_COMMANDS, SCHEMA, control_key, key, load_config, matching, to_json
 from pieso_hil.sinks.base import QueuedSink
 from pieso_hil.sinks.zenoh.config import ZenohSinkConfig
+from pieso_hil.sinks.zenoh.keys import (
+    CONTROL_COMMANDS,
+    SCHEMA,
+    control_key,
+    key,
+    load_config,
+    matching,
+    to_json,
+)
 
 __all__ = ["ZenohSink"]
 
@@ -46,7 +54,9 @@ class ZenohSink(QueuedSink[Any]):
 
     def __init__(self, config: ZenohSinkConfig, service: Any) -> None:
         # the worker takes everything that arrived in one batch: state goes out in bursts of a poll
-        super().__init__(capacity=config.queue_capacity, batch=config.queue_capacity, poll_s=WORKER_PERIOD_S)
+        super().__init__(
+            capacity=config.queue_capacity, batch=config.queue_capacity, poll_s=WORKER_PERIOD_S
+        )
         self.config = config
         self.service = service
         run = service.config
@@ -57,7 +67,10 @@ class ZenohSink(QueuedSink[Any]):
         settings = service.pipeline.identification.observer.settings
         self.names = list(settings.parameter_names)
         self.order = int(settings.order)
-        self.units = {"command": run.input_unit, "disturbance_est": f"rad/s^{self.order}" if self.order > 1 else "rad/s"}
+        self.units = {
+            "command": run.input_unit,
+            "disturbance_est": f"rad/s^{self.order}" if self.order > 1 else "rad/s",
+        }
         self.session: Any = None
         self._publishers: dict[str, Any] = {}
         self._queryables: list[Any] = []
@@ -84,7 +97,9 @@ class ZenohSink(QueuedSink[Any]):
         try:
             self.session = zenoh.open(zconfig)
         except zenoh.ZError as error:
-            raise RuntimeError(f"zenoh: cannot open a session with {cfg.config}: {' '.join(str(error).split())}") from None
+            raise RuntimeError(
+                f"zenoh: cannot open a session with {cfg.config}: {' '.join(str(error).split())}"
+            ) from None
         for leaf in ("state", "params", "status"):
             self._publishers[leaf] = self.session.declare_publisher(
                 key(self.drive, leaf),
@@ -92,13 +107,19 @@ class ZenohSink(QueuedSink[Any]):
                 congestion_control=zenoh.CongestionControl.DROP,  # a slow peer loses samples, the worker never waits long
                 priority=zenoh.Priority.DATA,
             )
-        self._queryables.append(self.session.declare_queryable(key(self.drive, "result"), self._on_result))
+        self._queryables.append(
+            self.session.declare_queryable(key(self.drive, "result"), self._on_result)
+        )
         for command in CONTROL_COMMANDS:
             handler = self._control_handler(command)
-            self._queryables.append(self.session.declare_queryable(control_key(self.drive, command), handler))
+            self._queryables.append(
+                self.session.declare_queryable(control_key(self.drive, command), handler)
+            )
         # warm up: the first put of each publisher pays for routing set-up here, not in the loop's time
         self._put("status", self._status_document(lifecycle="starting"))
-        self._put("params", self._params_document(self.service.pipeline.identification.snapshot(0.0)))
+        self._put(
+            "params", self._params_document(self.service.pipeline.identification.snapshot(0.0))
+        )
         self._wait_for_subscriber(cfg.wait_for_subscriber_s)
         super().open()  # the worker
 
@@ -109,9 +130,15 @@ class ZenohSink(QueuedSink[Any]):
         publisher = self._publishers["state"]
         while not matching(publisher) and time.monotonic() - start < timeout_s:
             time.sleep(0.01)  # polling interval of a bounded wait, before the loop exists
-        self.subscriber_waited_s = round(time.monotonic() - start, 3) if matching(publisher) else None
+        self.subscriber_waited_s = (
+            round(time.monotonic() - start, 3) if matching(publisher) else None
+        )
         if self.subscriber_waited_s is None:
-            log.warning("zenoh: no subscriber of %s within %g s; starting anyway", key(self.drive, "state"), timeout_s)
+            log.warning(
+                "zenoh: no subscriber of %s within %g s; starting anyway",
+                key(self.drive, "state"),
+                timeout_s,
+            )
 
     def offer(self, item: Any) -> None:
         """Hand one tick to the worker (never blocks: a full hand-off drops its oldest, counted)."""
@@ -125,7 +152,10 @@ class ZenohSink(QueuedSink[Any]):
             return
         try:
             ident = self.service.pipeline.identification
-            self._put("params", self._params_document(ident.snapshot(self.service.pipeline.command), final=True))
+            self._put(
+                "params",
+                self._params_document(ident.snapshot(self.service.pipeline.command), final=True),
+            )
             self._put("status", self._status_document(final=True))
         finally:
             for queryable in self._queryables:
@@ -201,7 +231,9 @@ class ZenohSink(QueuedSink[Any]):
             "units": self.units,
         }
 
-    def _params_document(self, snapshot: Any, loop_time_s: float | None = None, final: bool = False) -> dict[str, Any]:
+    def _params_document(
+        self, snapshot: Any, loop_time_s: float | None = None, final: bool = False
+    ) -> dict[str, Any]:
         return {
             "schema": SCHEMA,
             "drive": self.drive,
@@ -223,27 +255,40 @@ class ZenohSink(QueuedSink[Any]):
         fault = service.safety.fault
         reason = None
         if final:
-            reason = "fault" if fault is not None else getattr(service, "_stop_reason", None) or "completed"
+            reason = (
+                "fault"
+                if fault is not None
+                else getattr(service, "_stop_reason", None) or "completed"
+            )
         return {
             "schema": SCHEMA,
             "drive": self.drive,
             "seq": self._next_seq("status"),
             "wall_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
-            "lifecycle": lifecycle or (getattr(state, "value", None) or ("unconfigured" if state is None else str(state))),
+            "lifecycle": lifecycle
+            or (getattr(state, "value", None) or ("unconfigured" if state is None else str(state))),
             "final": final,
             "reason": reason,
             "fault": None if fault is None else fault.as_dict(),
             "control_enabled": bool(service.config.control.enabled),
             "loop": self._loop_document(),
             "samples": dict(vars(service.counts)),
-            "sink": {"offered": self.offered, "dropped": self.dropped, "published_state": self.published["state"], "put_failures": self.put_failures},
+            "sink": {
+                "offered": self.offered,
+                "dropped": self.dropped,
+                "published_state": self.published["state"],
+                "put_failures": self.put_failures,
+            },
             "units": {"loop": "period_s in s, *_us in microseconds"},
         }
 
     def _loop_document(self) -> dict[str, Any]:
         # the counters only: LoopStats.summary() sorts up to 100k samples, too much once a second
         stats = self.service.clock.stats
-        loop = {name: getattr(stats, name, None) for name in ("period_s", "ticks", "ticks_run", "missed_deadlines", "overruns")}
+        loop = {
+            name: getattr(stats, name, None)
+            for name in ("period_s", "ticks", "ticks_run", "missed_deadlines", "overruns")
+        }
         loop["lateness_max_us_since_last_status"] = round(self._lateness_max * 1e6, 1)
         return loop
 
@@ -252,7 +297,11 @@ class ZenohSink(QueuedSink[Any]):
         try:
             document = self.service.identified_document(validation=False)
             self.queries["result"] += 1
-            query.reply(key(self.drive, "result"), to_json(document), encoding=zenoh.Encoding.APPLICATION_JSON)
+            query.reply(
+                key(self.drive, "result"),
+                to_json(document),
+                encoding=zenoh.Encoding.APPLICATION_JSON,
+            )
         except Exception as error:  # a failed reply must not reach zenoh's thread as an exception
             self.queries["errors"] += 1
             log.warning("zenoh: result query failed: %s", error)
@@ -271,9 +320,18 @@ class ZenohSink(QueuedSink[Any]):
             verdict = self._control_verdict(command, reply_key, query)
         except Exception as error:  # malformed input of any kind is a refusal, never a crash
             self.queries["errors"] += 1
-            verdict = {"accepted": False, "reason": f"internal error: {type(error).__name__}: {error}"}
+            verdict = {
+                "accepted": False,
+                "reason": f"internal error: {type(error).__name__}: {error}",
+            }
         self.queries["control_accepted" if verdict.get("accepted") else "control_refused"] += 1
-        document = {"schema": SCHEMA, "drive": self.drive, "command": command, "accepted": bool(verdict.get("accepted")), "reason": str(verdict.get("reason", ""))}
+        document = {
+            "schema": SCHEMA,
+            "drive": self.drive,
+            "command": command,
+            "accepted": bool(verdict.get("accepted")),
+            "reason": str(verdict.get("reason", "")),
+        }
         try:
             query.reply(reply_key, to_json(document), encoding=zenoh.Encoding.APPLICATION_JSON)
         except Exception as error:
@@ -284,13 +342,22 @@ class ZenohSink(QueuedSink[Any]):
         asked = str(query.key_expr)
         if asked != reply_key:
             # a wildcard query (pieso/**) would otherwise reach every command at once
-            return {"accepted": False, "reason": f"control needs the exact key {reply_key}, got the key expression {asked}"}
+            return {
+                "accepted": False,
+                "reason": f"control needs the exact key {reply_key}, got the key expression {asked}",
+            }
         if not self.service.config.control.enabled:
-            return {"accepted": False, "reason": "remote control is disabled for this run (control.enabled: false)"}
+            return {
+                "accepted": False,
+                "reason": "remote control is disabled for this run (control.enabled: false)",
+            }
         payload = query.payload
         raw = b"" if payload is None else payload.to_bytes()
         if len(raw) > MAX_CONTROL_PAYLOAD:
-            return {"accepted": False, "reason": f"arguments too long ({len(raw)} bytes, at most {MAX_CONTROL_PAYLOAD})"}
+            return {
+                "accepted": False,
+                "reason": f"arguments too long ({len(raw)} bytes, at most {MAX_CONTROL_PAYLOAD})",
+            }
         arguments: Any = {}
         if raw.strip():
             try:
@@ -300,9 +367,16 @@ class ZenohSink(QueuedSink[Any]):
             except RecursionError:  # 4 kB of "[" nest deeper than the parser's recursion limit
                 return {"accepted": False, "reason": "arguments nest too deeply"}
         if not isinstance(arguments, dict):
-            return {"accepted": False, "reason": f"arguments must be a JSON object, got {type(arguments).__name__}"}
+            return {
+                "accepted": False,
+                "reason": f"arguments must be a JSON object, got {type(arguments).__name__}",
+            }
         result = self.service.handle_control(command, arguments)
-        return result if isinstance(result, dict) else {"accepted": False, "reason": "the service gave no verdict"}
+        return (
+            result
+            if isinstance(result, dict)
+            else {"accepted": False, "reason": "the service gave no verdict"}
+        )
 
 
 def _quietly(action: Any) -> None:

@@ -107,6 +107,9 @@ class EmulatorStats:
         0.0  # longest interval between commands while enabled, s (emulator clock)
     )
     enabled: bool = False
+    #: when the drive last enabled: the host's loop starts just after, so loop time + enabled_at
+    #: is the emulator's time (a loaded host's start-up does not shift it)
+    enabled_at: float | None = None
     faults: int = 0  # PME1RFault bits (the generic set for both personalities)
     applied_input: float = 0.0  # V or Nm actually applied to the plant
     watchdog_trips: int = 0
@@ -379,6 +382,7 @@ class Emulator:
         if self._stats.faults or self.faults.active("drive_fault", self._now):
             return  # a drive with latched faults refuses to enable
         self._stats.enabled = True
+        self._stats.enabled_at = self._now
         self._stats.last_command_at = self._now  # the watchdog's grace starts at enable
         self._command = 0.0
         self._stats.applied_input = 0.0

@@ -52,9 +52,9 @@ def test_a_drive_fault_zeroes_deactivates_and_reports_its_bits(tmp_path: Path) -
     fault = run["fault"]
     assert run["reason"] == "fault" and fault["code"] == "drive_fault", fault
     assert fault["bits"] is not None and fault["bits"] & PME1RFault.AMPLIFIER_FAULT, fault
-    # t_s is loop time, the onset the emulator's: the loop starts after configure and activation,
-    # hundreds of ms after the emulator on a loaded machine, so only the upper bound is tight
-    assert 0.5 <= fault["t_s"] <= 2.5 and "0x4" in fault["message"]
+    # t_s is loop time, the onset the emulator's: the loop starts when the drive enabled
+    emulator_t = run["emulator"]["enabled_at"] + fault["t_s"]
+    assert emulator_t >= 2.0 and fault["t_s"] <= 2.5 and "0x4" in fault["message"]
     assert "drive_fault" in done.stderr and (run_dir / "identified.yaml").is_file()
     assert run["emulator"]["faults"] & PME1RFault.AMPLIFIER_FAULT
     assert_motor_safe(run["emulator"], MAX_COMMAND)

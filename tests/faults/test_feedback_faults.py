@@ -224,7 +224,8 @@ def test_a_200_ms_silence_stops_a_narrower_watchdog_with_the_motor_zeroed(
     )  # loop time runs behind the emulator's: its t = 0 is after first feedback
     assert f"timeout {timeout_ticks} ticks" in fault["message"]
     if timeout_ticks == 10:  # 100 ms: the machine's jitter does not reach it, only the burst does
-        assert run["emulator"]["fault_counts"]["silenced"] > 0 and fault["t_s"] >= 1.9
+        emulator_t = run["emulator"]["enabled_at"] + fault["t_s"]  # the burst's clock
+        assert run["emulator"]["fault_counts"]["silenced"] > 0 and emulator_t >= 2.0
     assert run["emulator"]["watchdog_trips"] == 0
     assert_motor_safe(run["emulator"], MAX_COMMAND)
 
@@ -331,7 +332,9 @@ def test_a_frozen_counter_is_lost_feedback(tmp_path: Path) -> None:
     done, _, run, _ = _run(tmp_path, 10, emulator_yaml={"faults": faults})
     assert done.returncode == 1, done.stderr
     fault = run["fault"]
-    assert fault["code"] == "stale_feedback" and 2.8 <= fault["t_s"] <= 3.5, fault
+    # t_s is loop time; the onset is the emulator's, whose clock is ahead by when the drive enabled
+    emulator_t = run["emulator"]["enabled_at"] + fault["t_s"]
+    assert fault["code"] == "stale_feedback" and emulator_t >= 3.0 and fault["t_s"] <= 3.5, fault
     assert (
         run["samples"]["repeated"] >= 15
     )  # one repeat per 10 ms for the watchdog's 20 ticks, less jitter

@@ -78,7 +78,7 @@ def chromium() -> str:
 class DevTools:
     """Calls DevTools methods over one WebSocket (RFC 6455 text frames, client-masked)."""
 
-    def __init__(self, ws_url: str, timeout_s: float = 60.0) -> None:
+    def __init__(self, ws_url: str, timeout_s: float = 180.0) -> None:  # a loaded chromium is slow
         host_port, _, path = ws_url.removeprefix("ws://").partition("/")
         host, _, port = host_port.partition(":")
         self._sock = socket.create_connection((host, int(port)), timeout=timeout_s)
@@ -209,7 +209,7 @@ def screenshot_of_plots(
     url: str,
     artifact: Path,
     server: subprocess.Popen[bytes],
-    timeout_s: float = 60.0,
+    timeout_s: float = 180.0,  # a software-rendered viewer beside a loaded suite: not the subject
 ) -> dict[str, int]:
     """Open ``url``, wait for the viewer's canvas and then for the plots while ``server`` runs; keep the screenshot."""
     tools.call("Page.navigate", url=url)
@@ -230,7 +230,11 @@ def screenshot_of_plots(
         )
         shot["png"] = base64.b64decode(tools.call("Page.captureScreenshot", format="png")["data"])
         shot["counts"] = _colour_counts(shot["png"])
-        return sum(count >= 200 for count in shot["counts"].values()) >= 6
+        counts = shot["counts"]
+        # the signals' plots and five series in all: the loop's timing panels may hold a flat line
+        # on their axis while their first second is all start-up spike (seen under CI's load)
+        drawn = {name for name, count in counts.items() if count >= 200}
+        return {"measured", "estimated", "command"} <= drawn and len(drawn) >= 5
 
     try:
         wait_until(plotted, timeout_s, 0.5, what="the plots to be drawn")
@@ -301,10 +305,12 @@ def served_run(
     """A live run with ``--rerun serve --rerun save``, stopped with SIGINT once the browser has seen it."""
     directory = tmp_path_factory.mktemp("served")
     grpc_port, web_port = free_port(), free_port()
+    # a software-rendered viewer keeps up with 25 rows a second per series, not with 100: thinned
+    # as docs/rerun-dashboard.md advises for such viewers (run.rrd keeps every tick)
     config = write_config(
         directory,
         "rr-test-serve",
-        {"grpc_port": grpc_port, "web_port": web_port},
+        {"grpc_port": grpc_port, "web_port": web_port, "live_rate_hz": 25.0},
         slow_machine=True,
     )
     command = [

@@ -105,7 +105,8 @@ class DbcCodec:
         except CantoolsError as error:
             raise DecodeError(f"{message.name}: {error}") from None
         # numbers only: decode_choices=False, and no DBC here has multiplexed or container frames
-        signals: Signals = {str(name): float(value) for name, value in dict(decoded).items()}  # type: ignore[arg-type]
+        # the values as cantools scales them: ints stay ints (fault bits are masked with &)
+        signals: Signals = {str(name): value for name, value in dict(decoded).items()}  # type: ignore[misc]
         if check_ranges:
             for signal in message.signals:
                 check_value(

@@ -4,7 +4,7 @@ VENV   ?= .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed-stamp
 
-.PHONY: setup demo test lint bench clean
+.PHONY: setup demo test test-slow lint bench clean
 
 setup: $(STAMP)
 
@@ -23,10 +23,15 @@ demo: $(STAMP)
 # and fails under CI).
 CHROMIUM_SETUP = command -v chromium >/dev/null 2>&1 || { if [ "$$(id -u)" = 0 ] && command -v apt-get >/dev/null 2>&1; then apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium >/dev/null || echo "make test: chromium could not be installed; the browser test skips (and fails under CI)"; else echo "make test: chromium missing and apt-get not usable here; the browser test skips (and fails under CI)"; fi; }
 
+# `make test`: the suite but its long scenarios (under 10 minutes on 2 cores); `make test-slow`:
+# those (the paper's tables, the bench, the seed sweeps, the browser); CI runs both
 test: $(STAMP)
-	@$(CHROMIUM_SETUP)
 	# inside a network namespace with only loopback up (tools/isolated)
-	tools/isolated $(BIN)/python -m pytest $(PYTEST_ARGS)
+	tools/isolated $(BIN)/python -m pytest -m "not slow" $(PYTEST_ARGS)
+
+test-slow: $(STAMP)
+	@$(CHROMIUM_SETUP)
+	tools/isolated $(BIN)/python -m pytest -m slow $(PYTEST_ARGS)
 
 # ruff (lint and format check, 100 columns) and mypy, as configured in pyproject.toml
 lint: $(STAMP)

@@ -1,6 +1,7 @@
 """The PME1R joint as a drive on a CAN bus: physics + drive state machine + protocol personality.
 
-Personalities: ``pme1r`` (``drivers/pme1r.dbc``, input V) and ``odrive`` (CANSimple, input Nm).
+Personalities (``sim/personalities/``): ``pme1r`` (``drivers/pme1r.dbc``, input V) and ``odrive``
+(CANSimple, input Nm).
 The drive state machine is shared: DISABLED -> ENABLED on request; any latched fault (watchdog,
 invalid command, amplifier fault) zeroes the input and disables until cleared. Its own watchdog
 zeroes the input ``timing.watchdog_timeout`` s after the last command while enabled.
@@ -16,7 +17,6 @@ from __future__ import annotations
 
 import logging
 import math
-import struct
 import threading
 import time
 from collections.abc import Callable
@@ -28,34 +28,19 @@ import can
 from drivers.base import clock_pair, host_time
 from drivers.dbc import DbcCodec
 from drivers.errors import DecodeError
-from drivers.odrive import (
-    AxisState,
-    ControlMode,
-    InputMode,
-    ODriveAxisError05,
-    ODriveCodec,
-    ODriveDrive,
-    ODriveError,
-)
 from drivers.pme1r import (
-    PME1RCodec,
-    PME1RDrive,
     PME1RFault,
-    PME1RRequest,
-    PME1RState,
-    PME1RStatus,
-    wrapped,
 )
 from sim.config import EmulatorConfig
 from sim.faults import KNOBS, FaultCounts, FaultInjector
 from sim.nonideal import TransportDelay, make_physics
+from sim.personalities import PERSONALITIES, Personality
 
 __all__ = ["CONTROL_DBC_PATH", "ControlCodec", "Emulator", "EmulatorStats"]
 
 logger = logging.getLogger(__name__)
 
 CONTROL_DBC_PATH = Path(__file__).with_name("emulator_control.dbc")
-VELOCITY_FRAME_LIMIT = 327.67  # rad/s, the PME1R Velocity signal's range
 MAX_WAIT = 0.05  # s: the thread wakes at least this often to notice stop()
 
 
@@ -136,7 +121,7 @@ class Emulator:
         self._delay = TransportDelay(config.nonideal.delay_ticks)  # of the feedback, whole samples
         self.faults = FaultInjector(config.faults)
         self.control_codec = ControlCodec()
-        self._personality: _Personality = PERSONALITIES[config.protocol](self, config.node_id)
+        self._personality: Personality = PERSONALITIES[config.protocol](self, config.node_id)
         self._on_crash = on_crash
         self._lock = threading.RLock()
         self._stats = EmulatorStats()
@@ -477,316 +462,6 @@ class Emulator:
         return out
 
 
-class _Personality:
-    """A protocol as the emulated drive speaks it (frames in, frames out)."""
-
-    input_unit: str
-    codec: DbcCodec
-
-    def __init__(self, emulator: Emulator, node_id: int) -> None:
-        raise NotImplementedError
-
-    def on_frame(self, frame: can.Message) -> None:
-        raise NotImplementedError
-
-    def feedback_frames(self, index: int, position: float, velocity: float) -> list[can.Message]:
-        raise NotImplementedError
-
-    def invalid_feedback_frames(
-        self, index: int, position: float, velocity: float, variant: int
-    ) -> list[can.Message]:
-        """A feedback sample with a value outside the protocol's ranges (``variant`` 0..3)."""
-        raise NotImplementedError
-
-    def heartbeat_frames(self) -> list[can.Message]:
-        raise NotImplementedError
-
-    def advance_torque(self, dt: float) -> None:
-        """Advance the enabled plant ``dt`` s under the torque the drive applies (torque input)."""
-        raise NotImplementedError
-
-
-class _PME1RPersonality(_Personality):
-    input_unit = PME1RDrive.INPUT_UNIT
-
-    def __init__(self, emulator: Emulator, node_id: int) -> None:
-        self.emulator = emulator
-        self.codec = PME1RCodec(node_id)
-        self._last_sequence: int | None = None
-        self._heartbeats = 0
-        self._last_rejected = False
-
-    def on_frame(self, frame: can.Message) -> None:
-        if not self.codec.owns(frame):
-            return
-        name, signals = self.codec.decode(frame, check_ranges=False)
-        emulator = self.emulator
-        if name == "PME1R_Control":
-            request = int(signals["Request"])
-            if request == PME1RRequest.ENABLE:
-                emulator._enable()
-            elif request == PME1RRequest.DISABLE:
-                emulator._disable()
-            elif request == PME1RRequest.CLEAR_FAULTS:
-                emulator._clear_faults()
-        elif name == "PME1R_Command":
-            sequence = int(signals["Sequence"])
-            if self._last_sequence is not None:
-                emulator._stats.command_sequence_gaps += (sequence - self._last_sequence - 1) % 256
-            self._last_sequence = sequence
-            flagged_before = emulator._stats.commands_flagged
-            emulator._on_command(float(signals["Voltage"]))
-            self._last_rejected = emulator._stats.commands_flagged > flagged_before
-
-    def feedback_frames(self, index: int, position: float, velocity: float) -> list[can.Message]:
-        stats = self.emulator._stats
-        status = 0
-        if stats.enabled:
-            status |= PME1RStatus.ENABLED
-        if stats.faults:
-            status |= PME1RStatus.FAULT
-        if stats.faults & PME1RFault.WATCHDOG_EXPIRED:
-            status |= PME1RStatus.WATCHDOG_TRIPPED
-        if self._last_rejected:
-            status |= PME1RStatus.COMMAND_REJECTED
-        if abs(stats.applied_input) >= self.emulator.config.plant.voltage_limit:
-            status |= PME1RStatus.VOLTAGE_SATURATED
-        if abs(velocity) > VELOCITY_FRAME_LIMIT:
-            status |= PME1RStatus.VELOCITY_SATURATED
-            velocity = math.copysign(VELOCITY_FRAME_LIMIT, velocity)
-        position_wrapped = wrapped(position)
-        signals = {
-            "Position": position_wrapped,
-            "Velocity": velocity,
-            "Counter": index % 256,
-            "Status": int(status),
-        }
-        return [self.codec.encode("PME1R_Feedback", signals, strict=False)]
-
-    def invalid_feedback_frames(
-        self, index: int, position: float, velocity: float, variant: int
-    ) -> list[can.Message]:
-        # the position spans all of int32, so only these are outside the DBC: velocity raw -32768
-        # (never sent), status bits 6-7 (always zero)
-        (frame,) = self.feedback_frames(index, position, velocity)
-        data = bytearray(frame.data)
-        if variant in (0, 3):
-            data[4:6] = (-32768).to_bytes(2, "little", signed=True)
-        if variant in (1, 3):
-            data[7] |= 0x40
-        if variant == 2:
-            data[7] |= 0x80
-        frame.data = data
-        return [frame]
-
-    def heartbeat_frames(self) -> list[can.Message]:
-        stats = self.emulator._stats
-        state = (
-            PME1RState.FAULT
-            if stats.faults
-            else PME1RState.ENABLED
-            if stats.enabled
-            else PME1RState.DISABLED
-        )
-        self._heartbeats += 1
-        signals = {
-            "State": int(state),
-            "Faults": int(stats.faults),
-            "AppliedVoltage": max(-10.0, min(10.0, stats.applied_input)),
-            "CommandCount": stats.commands_received % 65536,
-            "HeartbeatCounter": self._heartbeats % 256,
-        }
-        return [self.codec.encode("PME1R_Heartbeat", signals)]
-
-
-#: a fault only the ODrive personality latches: |velocity| beyond vel_limit_tolerance x vel_limit
-#: (a bit above PME1RFault's, in the same latched word)
-ODRIVE_OVERSPEED = 0x100
-
-#: the emulator's latched faults as each firmware's heartbeat Axis_Error bits; on 0.5 the axis
-#: error names the failed part, whose flag (heartbeat bit 40 motor, 56 controller) is set too
-_ODRIVE_ERROR_OF_FAULT: dict[str, dict[int, int]] = {
-    "0.6": {
-        PME1RFault.WATCHDOG_EXPIRED: ODriveError.WATCHDOG_TIMER_EXPIRED,
-        # the emulator's choice for a NaN or oversized setpoint
-        PME1RFault.COMMAND_INVALID: ODriveError.MISSING_INPUT,
-        PME1RFault.AMPLIFIER_FAULT: ODriveError.DRV_FAULT,
-        ODRIVE_OVERSPEED: ODriveError.VELOCITY_LIMIT_VIOLATION,
-    },
-    "0.5": {
-        PME1RFault.WATCHDOG_EXPIRED: ODriveAxisError05.WATCHDOG_TIMER_EXPIRED,
-        PME1RFault.COMMAND_INVALID: ODriveAxisError05.CONTROLLER_FAILED,  # the emulator's choice
-        PME1RFault.AMPLIFIER_FAULT: ODriveAxisError05.MOTOR_FAILED,  # motor error DRV_FAULT
-        ODRIVE_OVERSPEED: ODriveAxisError05.CONTROLLER_FAILED,  # controller error OVERSPEED
-    },
-}
-#: ODrive's torque loop runs at 8 kHz; the limiter is re-evaluated this often, s
-LIMITER_STEP = 0.001
-
-
-class _ODrivePersonality(_Personality):
-    """ODrive CANSimple: torque passthrough, encoder estimates every sample, heartbeat, watchdog;
-    the torque-mode velocity limiter, the overspeed error and Set_Limits (``config.odrive``)."""
-
-    input_unit = ODriveDrive.INPUT_UNIT
-
-    def __init__(self, emulator: Emulator, node_id: int) -> None:
-        self.emulator = emulator
-        self.settings = emulator.config.odrive
-        self.firmware = self.settings.firmware
-        self.codec = ODriveCodec(node_id, self.firmware)
-        self.control_mode = ControlMode.POSITION_CONTROL  # ODrive's default after boot
-        self.input_mode = InputMode.PASSTHROUGH
-        self.vel_limit = self.settings.vel_limit  # turn/s (Set_Limits changes it)
-        self.current_lim = self.settings.current_lim  # A (Set_Limits changes it)
-        self._last_measurement = (0.0, 0.0)
-
-    def _torque_mode(self) -> bool:
-        return (
-            self.control_mode == ControlMode.TORQUE_CONTROL
-            and self.input_mode == InputMode.PASSTHROUGH
-        )
-
-    def limited_torque(self, torque: float, velocity: float) -> float:
-        """What ODrive's torque mode applies for setpoint ``torque`` (Nm) at ``velocity`` (rad/s):
-        the velocity limiter's band ``(+-vel_limit - vel) * vel_gain``, then the current limit."""
-        settings = self.settings
-        if settings.enable_torque_mode_vel_limit:
-            turns = velocity / (2.0 * math.pi)
-            high = (self.vel_limit - turns) * settings.vel_gain
-            low = (-self.vel_limit - turns) * settings.vel_gain
-            torque = min(max(torque, low), high)
-        limit = self.current_lim * settings.torque_constant
-        return min(max(torque, -limit), limit)
-
-    def advance_torque(self, dt: float) -> None:
-        emulator = self.emulator
-        physics, stats = emulator.physics, emulator._stats
-        overspeed = self.settings.vel_limit_tolerance * self.vel_limit * 2.0 * math.pi  # rad/s
-        while dt > 0:
-            h = min(LIMITER_STEP, dt)
-            velocity = physics.state.motor_velocity
-            if stats.enabled and self.settings.enable_overspeed_error and abs(velocity) > overspeed:
-                emulator._latch(ODRIVE_OVERSPEED)
-            torque = self.limited_torque(emulator._command, velocity) if stats.enabled else 0.0
-            stats.applied_input = torque
-            physics.advance_torque(torque, h)
-            dt -= h
-
-    def on_frame(self, frame: can.Message) -> None:
-        if not self.codec.owns(frame):
-            return
-        emulator = self.emulator
-        if frame.is_remote_frame:  # a request for a cyclic message: answer it now
-            name = self.codec.name_of(frame)
-            if name == "Get_Encoder_Estimates":
-                emulator._send_raw(self._estimates(*self._last_measurement))
-            elif name == "Get_Torques":
-                emulator._send_raw(self._torques())
-            elif name == "Get_Version":
-                major, minor, revision = self.settings.version
-                version = {
-                    "Protocol_Version": 2,
-                    "Hw_Version_Major": 4,
-                    "Hw_Version_Minor": 4,
-                    "Hw_Version_Variant": 0,
-                    "Fw_Version_Major": major,
-                    "Fw_Version_Minor": minor,
-                    "Fw_Version_Revision": revision,
-                    "Fw_Version_Unreleased": 0,
-                }
-                emulator._send_raw(self.codec.encode("Get_Version", version))
-            return
-        name, signals = self.codec.decode(frame, check_ranges=False)
-        if name == "Set_Axis_State":
-            state = int(signals["Axis_Requested_State"])
-            if state == AxisState.CLOSED_LOOP_CONTROL:
-                emulator._enable()
-            elif state == AxisState.IDLE:
-                emulator._disable()
-        elif name == "Set_Controller_Mode":
-            self.control_mode = (
-                ControlMode(int(signals["Control_Mode"]))
-                if int(signals["Control_Mode"]) in ControlMode._value2member_map_
-                else ControlMode.VOLTAGE_CONTROL
-            )
-            self.input_mode = (
-                InputMode.PASSTHROUGH
-                if int(signals["Input_Mode"]) == InputMode.PASSTHROUGH
-                else InputMode.INACTIVE
-            )
-        elif name == "Set_Input_Torque":
-            emulator._on_command(float(signals["Input_Torque"]), input_allowed=self._torque_mode())
-        elif name == "Set_Limits":
-            velocity, current = float(signals["Velocity_Limit"]), float(signals["Current_Limit"])
-            if math.isfinite(velocity) and velocity > 0 and math.isfinite(current) and current > 0:
-                self.vel_limit, self.current_lim = velocity, current
-        elif name == "Clear_Errors":
-            emulator._clear_faults()
-
-    def _estimates(self, position: float, velocity: float) -> can.Message:
-        two_pi = 2.0 * math.pi
-        return self.codec.encode(
-            "Get_Encoder_Estimates",
-            {"Pos_Estimate": position / two_pi, "Vel_Estimate": velocity / two_pi},
-            strict=False,
-        )
-
-    def _torques(self) -> can.Message:
-        # Torque_Target: the controller's torque after its limiting, what the motor is asked for now
-        emulator = self.emulator
-        velocity = emulator.physics.state.motor_velocity
-        enabled = emulator._stats.enabled
-        target = self.limited_torque(emulator._command, velocity) if enabled else 0.0
-        signals = {"Torque_Target": target, "Torque_Estimate": emulator.physics.state.motor_torque}
-        return self.codec.encode("Get_Torques", signals, strict=False)
-
-    def feedback_frames(self, index: int, position: float, velocity: float) -> list[can.Message]:
-        self._last_measurement = (position, velocity)
-        frames = [self._estimates(position, velocity)]
-        if self.firmware == "0.6" and self.settings.torques_msg:
-            frames.append(self._torques())  # after the estimates: ODrive's cyclic messages go by id
-        return frames
-
-    def invalid_feedback_frames(
-        self, index: int, position: float, velocity: float, variant: int
-    ) -> list[can.Message]:
-        # float32 estimates can carry what a scaled integer cannot: NaN, infinities, 2e5 rev/s
-        frames = self.feedback_frames(index, position, velocity)
-        data = bytearray(frames[0].data)
-        offset, value = ((0, math.nan), (4, math.inf), (0, -math.inf), (4, 2e5))[variant]
-        data[offset : offset + 4] = struct.pack("<f", value)
-        frames[0].data = data
-        return frames
-
-    def heartbeat_frames(self) -> list[can.Message]:
-        stats = self.emulator._stats
-        error = 0
-        for fault, bit in _ODRIVE_ERROR_OF_FAULT[self.firmware].items():
-            if stats.faults & fault:
-                error |= int(bit)
-        state = AxisState.CLOSED_LOOP_CONTROL if stats.enabled else AxisState.IDLE
-        if self.firmware == "0.5":
-            motor = bool(stats.faults & PME1RFault.AMPLIFIER_FAULT)
-            controller = bool(stats.faults & (PME1RFault.COMMAND_INVALID | ODRIVE_OVERSPEED))
-            signals = {
-                "Axis_Error": error,
-                "Axis_State": int(state),
-                "Motor_Error_Flag": int(motor),
-                "Encoder_Error_Flag": 0,
-                "Controller_Error_Flag": int(controller),
-                "Trajectory_Done_Flag": 1,
-            }
-        else:
-            signals = {
-                "Axis_Error": error,
-                "Axis_State": int(state),
-                "Procedure_Result": 0,
-                "Trajectory_Done_Flag": 1,
-            }
-        return [self.codec.encode("Heartbeat", signals)]
-
-
 def _copy_frame(frame: can.Message) -> can.Message:
     return can.Message(
         arbitration_id=frame.arbitration_id,
@@ -794,10 +469,3 @@ def _copy_frame(frame: can.Message) -> can.Message:
         data=bytes(frame.data),
         dlc=frame.dlc,
     )
-
-
-#: the emulator's protocol personalities, by ``drive.protocol`` (:data:`drivers.protocols.PROTOCOLS`)
-PERSONALITIES: dict[str, type[_Personality]] = {
-    "pme1r": _PME1RPersonality,
-    "odrive": _ODrivePersonality,
-}

@@ -39,9 +39,10 @@ START_TIMEOUT = 60.0
 GUEST_RATE_HZ = 25.0
 GUEST_PERIOD_S = 1.0 / GUEST_RATE_HZ
 #: s, the emulated drive's command watchdog in the guest (shipped: 0.1 s). A slowed guest stalls
-#: its processes for up to ~1 s (a results write, a second process starting); the tests about the
-#: watchdog assert it relative to this value.
-GUEST_WATCHDOG_S = 2.0
+#: its processes for up to ~1 s (a results write, a second process starting), and CI's guest once
+#: tripped a 2 s watchdog 1.5 s into a run; the tests about the watchdog assert it relative to this
+#: value.
+GUEST_WATCHDOG_S = 4.0
 #: s the drivers and ``pieso-hil run`` wait for the emulated drive to confirm an enable
 #: (``drive.activate_timeout_s``; shipped 1 s): the guest's emulator answers within a period
 #: when it keeps up, seconds late when it does not.

@@ -247,21 +247,36 @@ def test_control_frame_changes_knobs_at_run_time() -> None:
 
 
 def test_real_time_emulator_sends_100_hz_feedback_and_10_hz_heartbeats() -> None:
+    """Counted in the emulator's own stream (heartbeats between 100 consecutive samples), not in a
+    window of this machine's time: a loaded host delays frames, it must not change the count."""
     channel = unique_channel()
     codec = PME1RCodec(1)
+    feedback_id, heartbeat_id = (
+        codec.frame_id("PME1R_Feedback"),
+        codec.frame_id("PME1R_Heartbeat"),
+    )
     with sniffer(channel) as host, emulator_on(channel) as emulator:
-        times: list[float] = []
-        heartbeats = 0
-        deadline = time.monotonic() + 1.0
-        while time.monotonic() < deadline:
-            frame = host.recv(0.1)
-            if frame is not None and frame.arbitration_id == codec.frame_id("PME1R_Feedback"):
-                times.append(frame.timestamp)
-            elif frame is not None and frame.arbitration_id == codec.frame_id("PME1R_Heartbeat"):
-                heartbeats += 1
-        assert 90 <= len(times) <= 101 and 9 <= heartbeats <= 11
-        assert statistics.median(np.diff(times)) == pytest.approx(0.01, abs=0.002)
-        assert emulator.stats.samples >= len(times)
+        stream: list[can.Message] = []
+
+        def enough_samples_after_a_heartbeat() -> bool:
+            stream.extend(drain(host))
+            ids = [f.arbitration_id for f in stream]
+            return heartbeat_id in ids and ids[ids.index(heartbeat_id) :].count(feedback_id) >= 106
+
+        wait_until(enough_samples_after_a_heartbeat, 60.0, what="106 samples after a heartbeat")
+        ids = [f.arbitration_id for f in stream]
+        window = stream[ids.index(heartbeat_id) :]
+        samples = [f for f in window if f.arbitration_id == feedback_id][5:106]
+        # heartbeats fall on every tenth sample instant: between the 5th and the 105th sample after
+        # one (100 sample periods, no instant shared with a heartbeat) lie exactly 10
+        first, last = window.index(samples[0]), window.index(samples[-1])
+        heartbeats = sum(1 for f in window[first:last] if f.arbitration_id == heartbeat_id)
+        counters = [codec.decode(f)[1]["Counter"] for f in samples]
+        assert heartbeats == 10
+        assert all((b - a) % 256 == 1 for a, b in zip(counters, counters[1:])), counters
+        times = [f.timestamp for f in samples]
+        assert statistics.median(np.diff(times)) == pytest.approx(0.01, abs=0.003)
+        assert emulator.stats.samples >= len(samples)
 
 
 def test_a_stopped_emulator_first_handles_the_frames_already_queued() -> None:

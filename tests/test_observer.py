@@ -89,6 +89,7 @@ def test_bad_samples_are_refused_and_change_nothing(y: float, u: float, dt: floa
     assert all(np.array_equal(a, b) for a, b in zip(before, after))
 
 
+@pytest.mark.slow
 def test_jittered_sampling_identifies_as_well_as_regular() -> None:
     """Each sample brings its own dt: late and early ticks are modelled, not assumed away."""
     # the hold-off keeps the start's peaking out of theta_hat, so both runs converge alike

@@ -352,6 +352,7 @@ def served_run(
             process.wait(60)
 
 
+@pytest.mark.slow
 def test_the_served_dashboard_draws_its_plots_in_chromium(
     served_run: dict[str, Any], browser: DevTools
 ) -> None:
@@ -384,6 +385,7 @@ def test_the_served_dashboard_draws_its_plots_in_chromium(
     served_run["run_dir"] = run_dir
 
 
+@pytest.mark.slow
 def test_view_serves_a_saved_run_to_chromium(served_run: dict[str, Any], browser: DevTools) -> None:
     run_dir = served_run.get("run_dir")
     if run_dir is None:

@@ -699,8 +699,9 @@ def test_run_stops_after_max_send_failures_on_a_full_transmit_queue(tmp_path: Pa
     run = json.loads((folder / "run.json").read_text())
     assert (folder / "identified.yaml").is_file()
     # counted, and stopped when the count reaches safety.max_send_failures
-    assert run["reason"] == "fault" and run["fault"]["code"] == "send_failed", run["fault"]
-    assert "No buffer space available" in run["fault"]["message"], run["fault"]
+    seen = f"{run['fault']} {run['loop']} {run['commands']}\nsim {sim.stats}\n{err}"
+    assert run["reason"] == "fault" and run["fault"]["code"] == "send_failed", seen
+    assert "No buffer space available" in run["fault"]["message"], seen
     assert run["commands"]["send_failures"] == MAX_SEND_FAILURES
     assert run["fault"]["code"] in err
     stats = sim.stats

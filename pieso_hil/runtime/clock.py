@@ -130,13 +130,18 @@ class DeadlineClock:
     def deadline(self) -> float:
         return self._start + self._index * self.period_s
 
-    def wait(self) -> float:
-        """Block until the current deadline; return the lateness (s) of the wake-up."""
+    def wait(self, ticks_total: float = math.inf) -> float:
+        """Block until the current deadline; return the lateness (s) of the wake-up.
+
+        Deadlines slept through count as missed, but never past ``ticks_total``: a late last wake
+        runs the run's last tick rather than counting deadlines beyond its end.
+        """
         remaining = self.deadline - self._now()
         if remaining > 0:
             self._sleep(remaining)
         now = self._now()
         behind = int((now - self.deadline) / self.period_s)
+        behind = int(min(behind, ticks_total - 1 - self.stats.ticks))
         if behind > self.max_catch_up:
             self.stats.missed_deadlines += behind
             self.stats.ticks += behind

@@ -49,7 +49,7 @@ class ControlLoop:
         pipeline.sent(0.0)  # activate left the drive holding zero
         clock.start()
         while clock.stats.ticks < ticks_total:
-            lateness = clock.wait()
+            lateness = clock.wait(ticks_total)
             if service.stop_reason is not None:
                 break
             t = service.loop_time()

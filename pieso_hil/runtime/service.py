@@ -149,7 +149,9 @@ class Service:
                 self.drive.configure()
                 first = self._wait_first_feedback()
                 if first is not None and self._stop_reason is None:
-                    self.drive.activate()
+                    # everything slow to start comes before the enable: from the drive's enable to
+                    # the loop's first command its watchdog is counting
+                    loop = ControlLoop(self, first)
                     writer = PeriodicWriter(
                         lambda: self.write_results("running", validation=False),
                         self.config.results.periodic_s,
@@ -159,7 +161,8 @@ class Service:
                     if self.status is not None:
                         self.status.start(self)
                         unwind.callback(self.status.stop)
-                    ControlLoop(self, first).run(self.duration_s)
+                    self.drive.activate()
+                    loop.run(self.duration_s)
             except ObserverDiverged as error:
                 self.safety.report(self.loop_time(), "observer_diverged", str(error))
             except Exception as error:  # the motor is stopped below whatever happened

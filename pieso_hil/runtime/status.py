@@ -17,10 +17,16 @@ class StatusLine:
         self.period = 1.0 / rate_hz
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
+        self._rich: tuple[Any, Any] = (None, None)
 
     def start(self, service: Any) -> None:
         if not self.enabled:
             return
+        # imported here, before the drive is enabled, not in the thread during the loop's first ticks
+        from rich.console import Console
+        from rich.live import Live
+
+        self._rich = (Console, Live)
         self._thread = threading.Thread(
             target=self._work, args=(service,), name="status-line", daemon=True
         )
@@ -40,9 +46,7 @@ class StatusLine:
         )
 
     def _work(self, service: Any) -> None:
-        from rich.console import Console
-        from rich.live import Live
-
+        Console, Live = self._rich
         console = Console()
         with Live(
             "", console=console, refresh_per_second=1.0 / self.period, transient=False

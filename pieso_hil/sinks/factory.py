@@ -4,18 +4,20 @@ from __future__ import annotations
 
 from typing import Any
 
+from pieso_hil.sinks.context import RunContext
+
 __all__ = ["build_sinks"]
 
 
-def build_sinks(service: Any) -> list[Any]:
+def build_sinks(service: RunContext) -> list[Any]:
     """The sinks of ``service.config.sinks``, not yet opened."""
     sinks: list[Any] = []
     config = service.config.sinks
-    if getattr(config, "zenoh", None) is not None:
+    if config.zenoh is not None:
         from pieso_hil.sinks.zenoh.sink import ZenohSink
 
         sinks.append(ZenohSink(config.zenoh, service))
-    if getattr(config, "rerun", None) is not None:
+    if config.rerun is not None:
         from pieso_hil.sinks.rerun.sink import RerunSink
 
         sinks.append(RerunSink(config.rerun, service))

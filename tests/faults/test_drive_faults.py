@@ -214,7 +214,11 @@ def test_max_send_failures_in_a_row_stop_the_run_and_the_zero_still_goes_out(
     fault = run["fault"]
     assert fault["code"] == "send_failed" and "CanOperationError" in fault["message"], fault
     assert run["commands"]["send_failures"] == MAX_SEND_FAILURES == opened[0].failed
-    assert 1.5 <= fault["t_s"] <= 2.5  # command frame 200 goes out about 2 s into the loop
+    # command frame 200 goes out about 200 ticks into the loop (one command a tick run; deadlines a
+    # loaded machine slept through add loop time, not commands)
+    loop = run["loop"]
+    assert 190 <= loop["ticks_run"] <= 205, loop
+    assert fault["t_s"] == pytest.approx((loop["ticks"] - 1) * loop["period_s"], abs=1e-9), loop
     assert not any("deactivate" in warning for warning in run["warnings"])
     assert_motor_safe(run["emulator"], MAX_COMMAND)
 

@@ -22,6 +22,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from pieso_hil.sinks.base import QueuedSink
+from pieso_hil.sinks.context import RunView
 from pieso_hil.sinks.rerun.config import RerunSinkConfig
 from pieso_hil.sinks.rerun.layout import TICK, TIME, Layout, blueprint, layout_for
 from pieso_hil.sinks.rerun.live import LiveBatch, LiveFeed
@@ -62,7 +63,7 @@ class RerunSink(QueuedSink[Item]):
 
     name = "rerun"
 
-    def __init__(self, config: RerunSinkConfig, service: Any) -> None:
+    def __init__(self, config: RerunSinkConfig, service: RunView) -> None:
         # one poll hands the worker everything that arrived since the last
         capacity = config.queue_capacity
         super().__init__(capacity=capacity, batch=capacity, poll_s=config.batch_period_s)

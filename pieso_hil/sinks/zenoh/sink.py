@@ -26,6 +26,7 @@ from typing import Any
 import zenoh
 
 from pieso_hil.sinks.base import QueuedSink
+from pieso_hil.sinks.context import RunContext
 from pieso_hil.sinks.zenoh.config import ZenohSinkConfig
 from pieso_hil.sinks.zenoh.keys import (
     CONTROL_COMMANDS,
@@ -52,7 +53,7 @@ class ZenohSink(QueuedSink[Any]):
 
     name = "zenoh"
 
-    def __init__(self, config: ZenohSinkConfig, service: Any) -> None:
+    def __init__(self, config: ZenohSinkConfig, service: RunContext) -> None:
         # the worker takes everything that arrived in one batch: state goes out in bursts of a poll
         super().__init__(
             capacity=config.queue_capacity, batch=config.queue_capacity, poll_s=WORKER_PERIOD_S
@@ -250,16 +251,11 @@ class ZenohSink(QueuedSink[Any]):
 
     def _status_document(self, lifecycle: str | None = None, final: bool = False) -> dict[str, Any]:
         service = self.service
-        state = getattr(service, "drive", None)
-        state = getattr(state, "state", None)
+        state = getattr(service.drive, "state", None)
         fault = service.safety.fault
         reason = None
         if final:
-            reason = (
-                "fault"
-                if fault is not None
-                else getattr(service, "_stop_reason", None) or "completed"
-            )
+            reason = "fault" if fault is not None else service.stop_reason or "completed"
         return {
             "schema": SCHEMA,
             "drive": self.drive,

@@ -1,0 +1,43 @@
+"""A protocol as the emulated drive speaks it: the interface every personality implements."""
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING
+
+import can
+
+from drivers.dbc import DbcCodec
+
+if TYPE_CHECKING:
+    from sim.emulator import Emulator
+
+__all__ = ["Personality"]
+
+
+class Personality:
+    """A protocol as the emulated drive speaks it (frames in, frames out)."""
+
+    input_unit: str
+    codec: DbcCodec
+
+    def __init__(self, emulator: Emulator, node_id: int) -> None:
+        raise NotImplementedError
+
+    def on_frame(self, frame: can.Message) -> None:
+        raise NotImplementedError
+
+    def feedback_frames(self, index: int, position: float, velocity: float) -> list[can.Message]:
+        raise NotImplementedError
+
+    def invalid_feedback_frames(
+        self, index: int, position: float, velocity: float, variant: int
+    ) -> list[can.Message]:
+        """A feedback sample with a value outside the protocol's ranges (``variant`` 0..3)."""
+        raise NotImplementedError
+
+    def heartbeat_frames(self) -> list[can.Message]:
+        raise NotImplementedError
+
+    def advance_torque(self, dt: float) -> None:
+        """Advance the enabled plant ``dt`` s under the torque the drive applies (torque input)."""
+        raise NotImplementedError

@@ -27,7 +27,7 @@ from drivers.base import Lifecycle, ReadResult, host_time
 from drivers.bus import open_bus
 from drivers.errors import BusError, CommandRefused
 from drivers.odrive import AxisState, ODriveDrive, ODriveError
-from drivers.pme1r import PME1RDrive, PME1RFault, PME1RState, PME1RStatus
+from drivers.pme1r import PME1RCodec, PME1RDrive, PME1RFault, PME1RState, PME1RStatus
 from sim.emulator import ControlCodec
 from tests.conftest import CONFIGS, REPO
 from tests.emulator_helpers import wait_until
@@ -637,7 +637,13 @@ def test_run_stops_after_max_send_failures_on_a_full_transmit_queue(tmp_path: Pa
     """Every send fails (ENOBUFS) mid-run: counted, stopped after ``safety.max_send_failures``, exit 1,
     results written; the drive's own watchdog zeroes the motor (the host's zero cannot go out)."""
     sim_config, run_config = guest_run_configs(tmp_path, max_send_failures=MAX_SEND_FAILURES)
-    with sim_process(sim_config, tmp_path / "pieso-sim.log") as sim:
+    command_id = PME1RCodec(1).frame_id("PME1R_Command")
+    with (
+        sim_process(sim_config, tmp_path / "pieso-sim.log") as sim,
+        open_bus(
+            vcan_bus(can_filters=[{"can_id": command_id, "can_mask": 0x7FF, "extended": False}])
+        ) as commands,
+    ):
         process = subprocess.Popen(
             [
                 str(BIN / "pieso-hil"),
@@ -654,23 +660,21 @@ def test_run_stops_after_max_send_failures_on_a_full_transmit_queue(tmp_path: Pa
             text=True,
         )
         try:
+            # 25 of the run's commands on the wire: waited for on the bus (blocking receives), not
+            # by polling a file, which on the guest's one CPU starved the drive and the service
+            counted = {"commands": 0}
 
-            def running_ticks() -> int:
-                folders = (
-                    list((tmp_path / "runs").glob("*/run.json"))
-                    if (tmp_path / "runs").exists()
-                    else []
-                )
-                try:
-                    return folders and json.loads(folders[0].read_text())["loop"]["ticks"] >= 25
-                except (OSError, ValueError):  # written atomically; absent until the first write
-                    return False
+            def running() -> bool:
+                frame = commands.recv(0.5)
+                if (
+                    frame is not None
+                    and not frame.is_error_frame
+                    and frame.arbitration_id == command_id
+                ):
+                    counted["commands"] += 1
+                return counted["commands"] >= 25 or process.poll() is not None
 
-            wait_until(
-                lambda: running_ticks() or process.poll() is not None,
-                3 * START_TIMEOUT,
-                what="25 ticks of the run",
-            )
+            wait_until(running, 3 * START_TIMEOUT, poll=0.0, what="25 commands of the run")
             assert process.poll() is None, process.communicate()
             with transmit_queue_full():
                 out, err = process.communicate(timeout=3 * START_TIMEOUT)

@@ -9,6 +9,7 @@ dashboard's series colours; the loading screen has none of them. Screenshots are
 from __future__ import annotations
 
 import base64
+import contextlib
 import io
 import json
 import os
@@ -20,6 +21,7 @@ import struct
 import subprocess
 import sys
 import tempfile
+import time
 import urllib.request
 from collections.abc import Iterator
 from pathlib import Path
@@ -31,6 +33,7 @@ import pytest
 from .conftest import REPO
 from .emulator_helpers import wait_until
 from .test_rerun import write_config
+from .viewer_state import STATE_EXPRESSION, timeline_cursors
 
 pytest.importorskip("rerun", reason="rerun-sdk is not installed (pip install 'rerun-sdk>=0.41')")
 Image = pytest.importorskip("PIL.Image", reason="pillow (a rerun-sdk dependency) is not installed")
@@ -53,6 +56,8 @@ CHROMIUM_FLAGS = [
     "--remote-debugging-port=0",
     "--window-size=1600,1000",
 ]
+#: sinks.rerun for a viewer without a GPU (docs/rerun-dashboard.md, "The lag, measured")
+SOFTWARE_VIEWER = {"live_rate_hz": 10.0, "batch_period_s": 1.0, "live_window_s": 10.0}
 # Colours that only a drawn plot puts on screen (the UI's own greys are left out).
 PLOT_COLORS = ["measured", "estimated", "disturbance", "command", "pe_rate", "lateness", "compute"]
 
@@ -247,6 +252,34 @@ def screenshot_of_plots(
     return shot["counts"]
 
 
+def dashboard_lag(
+    tools: DevTools, runs: Path, seconds: float, every_s: float = 2.0
+) -> list[tuple[float, float]]:
+    """(loop time, the viewer's time cursor) in s, read every ``every_s`` for ``seconds``.
+
+    The loop's time is the wall clock since tick 0 (``sinks.rerun.loop_started_unix_s`` in the
+    run's periodic run.json); the cursor is the viewer's own, on the ``time`` timeline (it
+    follows the newest data it has ingested). Lag = loop time - cursor.
+    """
+    started: float | None = None
+    readings: list[tuple[float, float]] = []
+    end = time.monotonic() + seconds
+    while time.monotonic() < end:
+        if started is None:
+            for document in runs.glob("*/run.json"):
+                with contextlib.suppress(OSError, ValueError, KeyError):
+                    started = json.loads(document.read_text())["sinks"]["rerun"][
+                        "loop_started_unix_s"
+                    ]
+        value = tools.call("Runtime.evaluate", expression=STATE_EXPRESSION, returnByValue=True)
+        now = time.time()
+        cursors = timeline_cursors(bytes(value["result"].get("value") or []))
+        if started is not None and "time" in cursors:
+            readings.append((now - started, cursors["time"] / 1e9))
+        time.sleep(every_s)  # the interval between readings, not synchronisation
+    return readings
+
+
 # -- the tests ----------------------------------------------------------------------------------
 
 
@@ -305,12 +338,13 @@ def served_run(
     """A live run with ``--rerun serve --rerun save``, stopped with SIGINT once the browser has seen it."""
     directory = tmp_path_factory.mktemp("served")
     grpc_port, web_port = free_port(), free_port()
-    # a software-rendered viewer keeps up with 25 rows a second per series, not with 100: thinned
-    # as docs/rerun-dashboard.md advises for such viewers (run.rrd keeps every tick)
+    # a software-rendered viewer keeps up with about 20 chunks a second, not with the 0.25 s
+    # batches' 80: the settings docs/rerun-dashboard.md gives for such viewers (run.rrd keeps
+    # every tick)
     config = write_config(
         directory,
         "rr-test-serve",
-        {"grpc_port": grpc_port, "web_port": web_port, "live_rate_hz": 25.0},
+        {"grpc_port": grpc_port, "web_port": web_port, **SOFTWARE_VIEWER},
         slow_machine=True,
     )
     command = [
@@ -367,6 +401,16 @@ def test_the_served_dashboard_draws_its_plots_in_chromium(
         browser, served_run["url"], ARTIFACTS / "rerun-serve.png", served_run["process"]
     )
     assert counts["measured"] >= 200 and counts["estimated"] >= 200, counts
+    # the lag, read from the viewer's own cursor: reported, and the viewer must be following (its
+    # cursor moves on with the run); its size is this machine's speed, a figure for
+    # docs/rerun-dashboard.md (bench/dashboard_lag.py), not asserted
+    readings = dashboard_lag(browser, served_run["directory"] / "runs", 20.0)
+    (ARTIFACTS / "rerun-serve.lag.txt").write_text(
+        "".join(f"loop {t:.2f} s  viewer {c:.2f} s  lag {t - c:.2f} s\n" for t, c in readings)
+    )
+    assert len(readings) >= 3, readings
+    cursors = [cursor for _, cursor in readings]
+    assert cursors == sorted(cursors) and cursors[-1] > cursors[0], readings
 
     process = served_run["process"]
     os.killpg(

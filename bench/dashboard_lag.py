@@ -15,24 +15,19 @@ import json
 import os
 import signal
 import statistics
-import subprocess
-import sys
 from pathlib import Path
 
 import pytest
 
-from tests.test_rerun import write_config
 from tests.test_rerun_browser import (  # noqa: F401  (browser, chromium: the fixtures)
     ARTIFACTS,
-    REPO,
     SOFTWARE_VIEWER,
-    _child_env,
-    _Lines,
     browser,
     chromium,
     dashboard_lag,
     free_port,
     screenshot_of_plots,
+    start_served_run,
 )
 
 
@@ -40,30 +35,10 @@ from tests.test_rerun_browser import (  # noqa: F401  (browser, chromium: the fi
 def test_dashboard_lag(tmp_path: Path, browser) -> None:  # type: ignore[no-untyped-def]  # noqa: F811
     seconds = float(os.environ.get("PIESO_LAG_RUN_S", "300"))
     settings = json.loads(os.environ.get("PIESO_LAG_RERUN", "null")) or SOFTWARE_VIEWER
-    grpc_port, web_port = free_port(), free_port()
-    rerun = {"grpc_port": grpc_port, "web_port": web_port, **settings}
-    config = write_config(tmp_path, "rr-bench-lag", rerun, slow_machine=True)
-    command = [
-        sys.executable,
-        "-m",
-        "pieso_hil",
-        "run",
-        str(config),
-        "--duration",
-        str(seconds + 120),
-    ]
-    command += ["--out", str(tmp_path / "runs"), "--rerun", "serve"]
-    process = subprocess.Popen(
-        command,
-        stdout=subprocess.PIPE,
-        stderr=subprocess.STDOUT,
-        cwd=REPO,
-        env=_child_env(),
-        start_new_session=True,
+    process, _, url = start_served_run(
+        tmp_path, "rr-bench-lag", free_port(), free_port(), seconds + 120, rerun=settings
     )
     try:
-        line = _Lines(process).wait_for(b"rerun: web viewer at ", 60).decode()
-        url = line.split(" at ", 1)[1].strip()
         screenshot_of_plots(browser, url, ARTIFACTS / "bench-lag.png", process)
         readings = dashboard_lag(browser, tmp_path / "runs", seconds, every_s=5.0)
     finally:

@@ -331,37 +331,25 @@ def _child_env() -> dict[str, str]:
     return {**os.environ, "PYTHONUNBUFFERED": "1", "CI": "1"}
 
 
-@pytest.fixture(scope="module")
-def served_run(
-    tmp_path_factory: pytest.TempPathFactory, browser: DevTools
-) -> Iterator[dict[str, Any]]:
-    """A live run with ``--rerun serve --rerun save``, stopped with SIGINT once the browser has seen it."""
-    directory = tmp_path_factory.mktemp("served")
-    grpc_port, web_port = free_port(), free_port()
+def start_served_run(
+    directory: Path,
+    channel: str,
+    grpc_port: int,
+    web_port: int,
+    duration_s: float,
+    *extra: str,
+    rerun: dict[str, Any] | None = None,
+) -> tuple[subprocess.Popen[bytes], _Lines, str]:
+    """``pieso-hil run --rerun serve`` of the demo in its own session; (process, its output, the
+    viewer's URL) once it has printed the URL. ``rerun``: ``sinks.rerun`` (``SOFTWARE_VIEWER``)."""
     # a software-rendered viewer keeps up with about 20 chunks a second, not with the 0.25 s
     # batches' 80: the settings docs/rerun-dashboard.md gives for such viewers (run.rrd keeps
     # every tick)
-    config = write_config(
-        directory,
-        "rr-test-serve",
-        {"grpc_port": grpc_port, "web_port": web_port, **SOFTWARE_VIEWER},
-        slow_machine=True,
-    )
-    command = [
-        sys.executable,
-        "-m",
-        "pieso_hil",
-        "run",
-        str(config),
-        "--duration",
-        "300",
-        "--out",
-        str(directory / "runs"),
-        "--rerun",
-        "serve",
-        "--rerun",
-        "save",
-    ]
+    settings = {"grpc_port": grpc_port, "web_port": web_port, **(rerun or SOFTWARE_VIEWER)}
+    config = write_config(directory, channel, settings, slow_machine=True)
+    command = [sys.executable, "-m", "pieso_hil", "run", str(config)]
+    command += ["--duration", str(duration_s), "--out", str(directory / "runs")]
+    command += ["--rerun", "serve", *extra]
     process = subprocess.Popen(
         command,
         stdout=subprocess.PIPE,
@@ -373,10 +361,28 @@ def served_run(
     lines = _Lines(process)
     try:
         line = lines.wait_for(b"rerun: web viewer at ", 60)
+    except BaseException:
+        os.killpg(process.pid, signal.SIGINT)
+        process.wait(60)
+        raise
+    return process, lines, line.decode().split(" at ", 1)[1].strip()
+
+
+@pytest.fixture(scope="module")
+def served_run(
+    tmp_path_factory: pytest.TempPathFactory, browser: DevTools
+) -> Iterator[dict[str, Any]]:
+    """A live run with ``--rerun serve --rerun save``, stopped with SIGINT once the browser has seen it."""
+    directory = tmp_path_factory.mktemp("served")
+    grpc_port, web_port = free_port(), free_port()
+    process, lines, url = start_served_run(
+        directory, "rr-test-serve", grpc_port, web_port, 300.0, "--rerun", "save"
+    )
+    try:
         yield {
             "process": process,
             "lines": lines,
-            "url": line.decode().split(" at ", 1)[1].strip(),
+            "url": url,
             "ports": (grpc_port, web_port),
             "directory": directory,
         }

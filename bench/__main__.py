@@ -17,7 +17,7 @@ from typing import Any
 
 from pieso_hil.runtime.results import versions, write_json
 
-from . import bank, observer_cost, paper, peers, real_drives, replay_throughput, timing
+from . import bank, confidence, observer_cost, paper, peers, real_drives, replay_throughput, timing
 
 RESULTS = Path(__file__).with_name("results.json")
 
@@ -85,6 +85,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     results["real_drives"] = real_drives.main(
         seeds=1 if quick else 8, rate_seeds=1 if quick else 20, seconds=10.0 if quick else 60.0
     )
+    seeds, seconds = (1, 25.0) if quick else (50, 60.0)
+    results["confidence"] = confidence.main(seeds=seeds, seconds=seconds)
     results["service_tick"] = _isolated("service_tick", duration_s=2.0 if quick else 60.0)
     results["replay"] = replay_throughput.main(
         seconds=5.0 if quick else 600.0, repeats=1 if quick else 3

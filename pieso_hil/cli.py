@@ -45,8 +45,12 @@ def _simulate(args: argparse.Namespace) -> int:
     print(
         f"{config.name}: {result['samples']} samples at {result['observer_rate_hz']:g} Hz in {result['wall_s']:.2f} s"
     )
-    for name, true, final in zip(names, result["theta_true"], result["theta_hat_final"]):
-        print(f"  {name:<{width}}  true {true:>10.6g}  identified {final:>10.6g}")
+    half_widths = result.get("half_width_final") or [None] * len(names)
+    level = result.get("confidence", {}).get("level", 0.0)
+    rows = zip(names, result["theta_true"], result["theta_hat_final"], half_widths)
+    for name, true, final, half_width in rows:
+        interval = "" if half_width is None else f" ± {half_width:.3g} ({level:.0%})"
+        print(f"  {name:<{width}}  true {true:>10.6g}  identified {final:>10.6g}{interval}")
     t5, t1 = result["t5"], result["t1"]
     print(
         f"  ||theta_tilde||/||theta|| = {result['relative_error_final']:.3%} at {run.t[-1]:g} s; "
@@ -114,7 +118,16 @@ def _run(args: argparse.Namespace) -> int:
         entry = identified["parameters"][name]
         true = entry.get("emulator_true")
         beside = f"   emulator true {true:>10.5g}" if true is not None else ""
-        print(f"  {name:<{width}}  identified {entry['value']:>10.5g} {entry['unit']:<10}{beside}")
+        half_width = entry.get("half_width")
+        interval = f" ± {half_width:<9.3g}" if half_width is not None else " " * 12
+        value = f"{entry['value']:>10.5g}{interval}"
+        print(f"  {name:<{width}}  identified {value} {entry['unit']:<10}{beside}")
+    confidence = identified.get("confidence", {})
+    if confidence.get("fitted"):
+        print(
+            f"  intervals: {confidence['level']:.0%}, {confidence['method']}; weakest direction"
+            f" {confidence['weakest_direction']} ± {confidence['weakest_half_width']:.3g}"
+        )
     if "relative_error_vs_emulator" in identified["convergence"]:
         print(
             f"  ||theta_tilde|| / ||theta|| = {identified['convergence']['relative_error_vs_emulator']:.2%}"
@@ -233,11 +246,15 @@ def _replay(args: argparse.Namespace) -> int:
     print(
         f"{source}: {counts.processed} samples in {result.wall_s:.2f} s ({result.samples_per_s:,.0f} samples/s)"
     )
-    print(
-        "  "
-        + "  ".join(f"{n} {v:.6g}" for n, v in zip(names, theta))
-        + f"  ({result.pipeline.identification.convergence.verdict})"
+    ident = result.pipeline.identification
+    fit = None if ident.confidence is None else ident.confidence.intervals
+    half_widths = [None] * len(names) if fit is None else list(fit.half_width_at(theta))
+    shown = (
+        f"{n} {v:.6g}" + ("" if h is None else f" ± {h:.3g}")
+        for n, v, h in zip(names, theta, half_widths)
     )
+    level = "" if fit is None else f", {fit.level:.0%} intervals"
+    print("  " + "  ".join(shown) + f"  ({ident.verdict}{level})")
     for number, segment in enumerate(result.segments[1:], start=2):
         values = "  ".join(f"{n} {v:.6g}" for n, v in zip(names, segment.theta_hat))
         span = f"{segment.start_s:.3f}..{segment.end_s:.3f} s, {segment.processed} samples"

@@ -12,6 +12,7 @@ from pydantic import AfterValidator, BaseModel, ConfigDict, Field, ValidationErr
 
 from drivers.base import ACTIVATE_TIMEOUT_S
 from drivers.protocols import PROTOCOLS, protocol
+from pieso_hil.core.confidence import ConfidenceSettings
 from pieso_hil.core.excitation import ExcitationSettings
 from pieso_hil.core.formula import FormulaError, compile_scalar, compile_vector
 from pieso_hil.core.friction import FrictionTerms, friction_terms
@@ -520,9 +521,34 @@ class IdentificationConfig(StrictModel):
     stop_when_converged: bool = False
     validation_window_s: Positive = 20.0
     model_check: ModelCheckConfig = ModelCheckConfig()
+    # the intervals (pieso_hil.core.confidence): over settle_window_s, verdict at `tolerance`
+    confidence_level: Annotated[float, Field(ge=0.5, le=0.999)] = Field(
+        0.95, description="two-sided level of every interval"
+    )
+    confidence_block_s: Annotated[float, Field(ge=0.1, le=10)] = Field(
+        2.0, description="s, batch-means block: >> 1 / observer.bandwidth, <= settle_window_s / 4"
+    )
+
+    @model_validator(mode="after")
+    def _blocks(self) -> IdentificationConfig:
+        if self.settle_window_s < 4 * self.confidence_block_s:
+            raise ValueError(
+                "identification.confidence_block_s: at most settle_window_s / 4 ="
+                f" {self.settle_window_s / 4:g} s, got {self.confidence_block_s:g} s"
+            )
+        return self
 
     def convergence_settings(self) -> ConvergenceSettings:
         return settings_of(self, ConvergenceSettings)
+
+    def confidence_settings(self) -> ConfidenceSettings:
+        """The intervals' settings: the window and tolerance are the verdict's own."""
+        return ConfidenceSettings(
+            level=self.confidence_level,
+            window_s=self.settle_window_s,
+            block_s=self.confidence_block_s,
+            tolerance=self.tolerance,
+        )
 
 
 class ResultsConfig(StrictModel):

@@ -17,6 +17,7 @@ from typing import Any, Literal
 import numpy as np
 from numpy.typing import ArrayLike
 
+from pieso_hil.core.confidence import Confidence, Intervals
 from pieso_hil.core.delay import DelaySearch
 from pieso_hil.core.excitation import Excitation
 from pieso_hil.core.identification import ConvergenceMonitor, ExcitationMonitor, Verdict
@@ -43,6 +44,7 @@ class Snapshot:
     pe_rate: float
     verdict: Verdict
     adapting: bool
+    intervals: Intervals | None = None  # the last confidence fit (its verdict is ``verdict``)
 
 
 @dataclass(frozen=True)
@@ -85,10 +87,12 @@ class Identification:
         sample_period_s: float,
         validation_window_s: float = 20.0,
         history_s: float = 0.0,
+        confidence: Confidence | None = None,
     ) -> None:
         self.observer = observer
         self.excitation_monitor = excitation_monitor
         self.convergence = convergence
+        self.confidence = confidence
         order = observer.settings.order
         # rows: t, u_held, position, velocity, x_hat (order), delta_hat, theta_hat (the model check's)
         # validation reads the last validation_window_s of it; the model check all of history_s
@@ -107,9 +111,11 @@ class Identification:
         gaps = observer.gaps
         observer.step(position, u_held, dt)
         # a gap (an interval the observer predicted in sub-steps) adapted nothing: it adds no excitation
-        self.excitation_monitor.update(
-            observer.regressor_row, dt, 0.0 if observer.gaps != gaps else None
-        )
+        used = observer.gaps == gaps
+        self.excitation_monitor.update(observer.regressor_row, dt, None if used else 0.0)
+        if self.confidence is not None:
+            psi, delta_hat = observer.regressor_row, observer.total_disturbance
+            self.confidence.update(observer.t, psi, observer._theta, delta_hat, dt, used)
         self.samples += 1
         self.t = t
         self.last_velocity = velocity
@@ -117,6 +123,16 @@ class Identification:
             self.pe_rate = self.excitation_monitor.rate
         self.convergence.update(observer.t, observer._theta, self.pe_rate)
         self._window.append((t, u_held, position, velocity, *observer._z, *observer._theta))
+
+    @property
+    def verdict(self) -> str:
+        """The verdict: the confidence intervals', or without them the estimates' spread's."""
+        return self.confidence.verdict if self.confidence is not None else self.convergence.verdict
+
+    @property
+    def converged_since(self) -> float | None:
+        source = self.confidence if self.confidence is not None else self.convergence
+        return source.converged_since
 
     def start(self, t: float, position: float, velocity: float) -> None:
         """The first sample: it sets the clock and the state estimate, the observer takes no step."""
@@ -173,8 +189,9 @@ class Identification:
             theta_hat=tuple(float(v) for v in observer._theta),
             command=command,
             pe_rate=self.pe_rate,
-            verdict=self.convergence.verdict,
+            verdict=self.verdict,  # type: ignore[arg-type]
             adapting=observer.adapting,
+            intervals=None if self.confidence is None else self.confidence.intervals,
         )
 
 

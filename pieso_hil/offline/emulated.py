@@ -12,6 +12,7 @@ from typing import Any
 import numpy as np
 
 from pieso_hil.config import RunConfig
+from pieso_hil.core.confidence import Intervals
 from pieso_hil.core.observer import ObserverDiverged
 from pieso_hil.runtime.wiring import build_pipeline
 from sim.nonideal import NonIdealConfig, TransportDelay, make_physics
@@ -28,6 +29,7 @@ class OfflineResult:
     diverged_at: float | None
     verdict: str
     pipeline: Any = None  # the run's Pipeline, for its evidence (model check, validation)
+    intervals: Intervals | None = None  # the confidence fit at the end
 
     def relative_error(self, at_s: float | None = None) -> float:
         index = -1 if at_s is None else int(np.searchsorted(self.t, at_s - 1e-9))
@@ -69,11 +71,7 @@ def identify_offline(
                 break
             thetas[j + 1] = pipeline.identification.observer._theta
     t = np.arange(len(thetas)) * dt
-    return OfflineResult(
-        np.asarray(physics.rigid_parameters()),
-        thetas,
-        t,
-        diverged_at,
-        pipeline.identification.convergence.verdict,
-        pipeline,
-    )
+    ident = pipeline.identification
+    intervals = None if ident.confidence is None else ident.confidence.intervals
+    theta_true = np.asarray(physics.rigid_parameters())
+    return OfflineResult(theta_true, thetas, t, diverged_at, ident.verdict, pipeline, intervals)

@@ -357,7 +357,7 @@ class _Segments:
                     float(self._segment_times[-1]),
                     len(self._segment_times),
                     [float(v) for v in ident.observer.theta_hat],
-                    str(ident.convergence.verdict),
+                    str(ident.verdict),
                 )
             )
         self.current, self._segment_times = None, []

@@ -14,6 +14,7 @@ from typing import Any
 import numpy as np
 
 from pieso_hil.config import ScenarioConfig
+from pieso_hil.core.confidence import Confidence, ConfidenceSettings
 from pieso_hil.core.formula import compile_scalar, compile_vector
 from pieso_hil.core.metrics import relative_error, rms_last, settling_time
 from pieso_hil.core.observer import PIESO, ContinuousPIESO, ObserverDiverged, ObserverSettings
@@ -39,6 +40,13 @@ class ScenarioRun:
     theta: np.ndarray  # (k,)
     wall_s: float
     diverged_at: float | None = None  # s; the record ends at the last finite sample
+    confidence: Confidence | None = None  # the intervals at the end of the run
+
+    @property
+    def half_width(self) -> np.ndarray | None:
+        """Half-widths of the final intervals around theta_hat[-1] (None before a fit)."""
+        fit = None if self.confidence is None else self.confidence.intervals
+        return None if fit is None else fit.half_width_at(self.theta_hat[-1])
 
     @property
     def z(self) -> np.ndarray:
@@ -85,17 +93,27 @@ def run_scenario(config: ScenarioConfig) -> ScenarioRun:
     xs[0], zs[0], thetas[0] = x, observer.z_hat, observer.theta_hat
     us[0] = input_fn(0.0, ())
     deltas[0] = float(np.dot(plant.regressor(0.0, x, us[0]), theta - thetas[0]))
+    # the service's defaults; a short scenario: its second half, in at least 4 blocks
+    window_s = max(4.0, min(20.0, 0.5 * config.simulation.duration_s))
+    adapting = any(g > 0 for g in settings.gamma)
+    block_s = min(ConfidenceSettings.block_s, window_s / 4)
+    confidence_settings = ConfidenceSettings(window_s=window_s, block_s=block_s)
+    confidence = Confidence(confidence_settings, m, settings.bandwidth, k, adapting)
     started = time.perf_counter()
     diverged_at: float | None = None
     with np.errstate(over="ignore", invalid="ignore"):
         for j in range(steps):
             u = input_fn(t[j], ())
             x = plant.advance(t[j], x, u, dt)
+            gaps = observer.gaps
             try:
                 observer.step(x[0], u, dt)
             except ObserverDiverged:
                 diverged_at = float(t[j + 1])
                 break
+            psi, delta_hat = observer.regressor_row, observer.total_disturbance
+            adapted = observer.gaps == gaps
+            confidence.update(observer.t, psi, observer._theta, delta_hat, dt, adapted)
             xs[j + 1] = x
             us[j + 1] = u
             zs[j + 1] = observer.z_hat
@@ -113,7 +131,18 @@ def run_scenario(config: ScenarioConfig) -> ScenarioRun:
             thetas[:done],
         )
     return ScenarioRun(
-        config, settings, t, xs, deltas, us, zs, thetas, np.asarray(theta), wall, diverged_at
+        config,
+        settings,
+        t,
+        xs,
+        deltas,
+        us,
+        zs,
+        thetas,
+        np.asarray(theta),
+        wall,
+        diverged_at,
+        confidence,
     )
 
 
@@ -202,6 +231,10 @@ def summarise(
             "u": _rounded(run.u[keep]),
         },
     }
+    if run.confidence is not None:
+        half_width = run.half_width
+        result["half_width_final"] = None if half_width is None else half_width.tolist()
+        result["confidence"] = run.confidence.document(list(settings.parameter_names))
     if reference is not None:
         _, theta_ref = reference
         final = theta_ref[-1]

@@ -17,6 +17,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from pieso_hil.config import RunConfig
+from pieso_hil.core.confidence import interval_entry
 from pieso_hil.core.pipeline import Identification
 from pieso_hil.runtime.model_report import (
     combined_verdict,
@@ -71,6 +72,8 @@ def identified_document(
             entry["window_spread"] = float(convergence.spread[i])
         if true_parameters is not None and i < len(true_parameters):
             entry["emulator_true"] = true_parameters[i]
+        if ident.confidence is not None:
+            entry |= interval_entry(ident.confidence, theta, i)
         parameters[name] = entry
     formulas = config.observer.model_regressor()
     terms = " + ".join(
@@ -89,14 +92,16 @@ def identified_document(
         "parameter_names": names,
         "parameters": parameters,
         "convergence": {
-            "verdict": convergence.verdict,
-            "converged_since_s": convergence.converged_since,
+            "verdict": ident.verdict,
+            "converged_since_s": ident.converged_since,
             "excitation_rate_per_s": ident.excitation_monitor.rate,
             "settle_window_s": config.identification.settle_window_s,
             "tolerance": config.identification.tolerance,
             "samples": ident.samples,
         },
     }
+    if ident.confidence is not None:
+        document["confidence"] = ident.confidence.document(names)
     if true_parameters is not None:
         true = np.asarray(true_parameters[: len(theta)])
         document["convergence"]["relative_error_vs_emulator"] = float(
@@ -110,10 +115,17 @@ def identified_document(
     model_check = model_check_section(config, ident, regressor)
     if model_check is not None:
         document["model_check"] = model_check
-    document["verdict"] = combined_verdict(convergence.verdict, model_check)  # the two, combined
+    document["verdict"] = combined_verdict(ident.verdict, model_check)  # the two, combined
     if validation:
         document["validation"] = ident.validation(regressor)
     return document
+
+
+def _confidence_document(ident: Identification) -> dict[str, Any] | None:
+    """The last interval fit (pieso_hil.core.confidence), as identified.yaml has it."""
+    if ident.confidence is None:
+        return None
+    return ident.confidence.document(ident.observer.settings.parameter_names)
 
 
 def run_document(service: Service, reason: str | None) -> dict[str, Any]:
@@ -141,6 +153,7 @@ def run_document(service: Service, reason: str | None) -> dict[str, Any]:
         "excitation": config.excitation.model_dump(mode="json")
         | {"guard_activations": service.pipeline.excitation.guard_activations},
         "observer": config.observer.model_dump(mode="json"),
+        "confidence": _confidence_document(service.pipeline.identification),
         "control": list(service.control.log),
         "emulator": emulator.stats_dict() if emulator is not None else None,
         "sinks": {

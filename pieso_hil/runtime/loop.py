@@ -64,7 +64,7 @@ class ControlLoop:
                 service.control.apply(pipeline)
             if fault is not None:
                 break
-            if stop_converged and pipeline.identification.convergence.verdict == "converged":
+            if stop_converged and pipeline.identification.verdict == "converged":
                 service.request_stop("converged")
 
     def read(self, t: float) -> tuple[Fault | None, Feedback | None]:

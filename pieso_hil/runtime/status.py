@@ -38,7 +38,14 @@ class StatusLine:
         if snapshot is None:
             return "waiting for feedback"
         names = service.pipeline.identification.observer.settings.parameter_names
-        theta = "  ".join(f"{n} {v:+.4g}" for n, v in zip(names, snapshot.theta_hat))
+        fit = snapshot.intervals
+        if fit is None:
+            theta = "  ".join(f"{n} {v:+.4g}" for n, v in zip(names, snapshot.theta_hat))
+        else:  # theta_hat and the half-width of its interval at the configured level
+            half_widths = fit.half_width_at(snapshot.theta_hat)
+            shown = zip(names, snapshot.theta_hat, half_widths)
+            theta = "  ".join(f"{n} {v:+.4g}±{h:.2g}" for n, v, h in shown)
+            theta += f" ({fit.level:.0%})"
         return (
             f"t {stats.ticks * stats.period_s:7.2f} s | {theta} | u {snapshot.command:+.3f} {service.config.input_unit}"
             f" | PE {snapshot.pe_rate:.3f}/s | {snapshot.verdict} | ticks {stats.ticks} overruns {stats.overruns}"

@@ -14,6 +14,7 @@ import can
 from drivers.base import Drive
 from drivers.protocols import protocol
 from pieso_hil.config import RunConfig
+from pieso_hil.core.confidence import Confidence
 from pieso_hil.core.delay import DelaySearch
 from pieso_hil.core.excitation import Excitation
 from pieso_hil.core.formula import compile_vector
@@ -49,6 +50,13 @@ def build_pipeline(config: RunConfig) -> Pipeline:
         ident_cfg.convergence_settings(), adapting=any(g > 0 for g in settings.gamma)
     )
     history_s = ident_cfg.model_check.window_s if ident_cfg.model_check.enabled else 0.0
+    confidence = Confidence(
+        ident_cfg.confidence_settings(),
+        settings.extended_order,
+        settings.bandwidth,
+        settings.parameter_count,
+        adapting=any(g > 0 for g in settings.gamma),
+    )
     identification = Identification(
         observer,
         monitor,
@@ -56,6 +64,7 @@ def build_pipeline(config: RunConfig) -> Pipeline:
         config.drive.sample_period_s,
         ident_cfg.validation_window_s,
         history_s,
+        confidence,
     )
     excitation = Excitation(config.excitation.settings())
     if obs_cfg.input_delay_ticks == "auto":

@@ -12,7 +12,16 @@ from typing import TYPE_CHECKING, Any, Literal
 if TYPE_CHECKING:
     import rerun.blueprint as rrb
 
-__all__ = ["COLORS", "TICK", "TIME", "Layout", "Series", "blueprint", "layout_for"]
+__all__ = [
+    "COLORS",
+    "TICK",
+    "TIME",
+    "Layout",
+    "Series",
+    "blueprint",
+    "interval_columns",
+    "layout_for",
+]
 
 TIME = "time"  # duration timeline: tick * period, s since the loop started
 TICK = "tick"  # sequence timeline: the loop's tick number
@@ -21,6 +30,7 @@ TICK = "tick"  # sequence timeline: the loop's tick number
 COLORS: dict[str, tuple[int, int, int]] = {
     "measured": (31, 119, 180),
     "estimated": (255, 127, 14),
+    "interval": (255, 187, 120),  # the estimate's, lighter
     "true": (96, 96, 96),
     "disturbance": (44, 160, 44),
     "command": (148, 103, 189),
@@ -55,6 +65,8 @@ class Layout:
     verdict: str  # StateChange entity, logged when the verdict changes
     lateness: Series
     compute: Series
+    #: the confidence interval's bounds around each estimate (theta_hat -+ half-width)
+    theta_band: tuple[Series, ...] = ()
 
     def scalar_series(self) -> list[Series]:
         """The scalar entities, in the order the blueprint shows them."""
@@ -63,6 +75,7 @@ class Layout:
             self.velocity,
             self.disturbance,
             *self.theta,
+            *self.theta_band,
             *self.theta_true,
             self.command,
             self.pe,
@@ -113,6 +126,15 @@ def layout_for(
         if has_true
         else ()
     )
+    theta_band = tuple(
+        Series(
+            f"{root}/theta_band/{name}",
+            (f"lower.{name}", f"upper.{name}"),
+            (c["interval"], c["interval"]),
+            series.view,
+        )
+        for name, series in zip(parameter_names, theta)
+    )
     return Layout(
         drive=drive,
         position=Series(
@@ -142,7 +164,23 @@ def layout_for(
         verdict=f"{root}/verdict",
         lateness=Series("loop/lateness", ("lateness",), (c["lateness"],), "loop lateness [us]"),
         compute=Series("loop/compute", ("compute",), (c["compute"],), "loop compute [us]"),
+        theta_band=theta_band,
     )
+
+
+def interval_columns(layout: Layout, snapshots: list[Any]) -> dict[str, Any]:
+    """The band's columns for a batch of snapshots: (n, 2) lower and upper bounds per parameter,
+    NaN (a gap in the plot) before the first confidence fit."""
+    import numpy as np
+
+    n, k = len(snapshots), len(layout.theta_band)
+    bounds = np.full((n, k, 2), np.nan)
+    for row, snap in enumerate(snapshots):
+        if snap.intervals is not None:
+            half_width = snap.intervals.half_width_at(snap.theta_hat)
+            bounds[row, :, 0] = np.asarray(snap.theta_hat) - half_width
+            bounds[row, :, 1] = np.asarray(snap.theta_hat) + half_width
+    return {series.path: bounds[:, i, :] for i, series in enumerate(layout.theta_band)}
 
 
 def blueprint(layout: Layout, live_window_s: float | None) -> rrb.Blueprint:
@@ -171,15 +209,16 @@ def blueprint(layout: Layout, live_window_s: float | None) -> rrb.Blueprint:
     states = rrb.StateTimelineView(
         name="verdict", origin="/", contents=[f"+ /{layout.verdict}"], time_ranges=ranges
     )
+
+    def same(a: Series, b: Series) -> bool:
+        return a.path.rsplit("/", 1)[1] == b.path.rsplit("/", 1)[1]
+
     parameters = [
         view(
             estimate.view,
             estimate.path,
-            *(
-                true.path
-                for true in layout.theta_true
-                if true.path.rsplit("/", 1)[1] == estimate.path.rsplit("/", 1)[1]
-            ),
+            *(band.path for band in layout.theta_band if same(band, estimate)),
+            *(true.path for true in layout.theta_true if same(true, estimate)),
         )
         for estimate in layout.theta
     ]

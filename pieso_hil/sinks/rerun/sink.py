@@ -24,7 +24,7 @@ import numpy as np
 from pieso_hil.sinks.base import QueuedSink
 from pieso_hil.sinks.context import RunView
 from pieso_hil.sinks.rerun.config import RerunSinkConfig
-from pieso_hil.sinks.rerun.layout import TICK, TIME, Layout, blueprint, layout_for
+from pieso_hil.sinks.rerun.layout import TICK, TIME, Layout, blueprint, interval_columns, layout_for
 from pieso_hil.sinks.rerun.live import LiveBatch, LiveFeed
 from pieso_hil.sinks.rerun.viewer import (
     RerunViewerError,
@@ -285,6 +285,7 @@ class RerunSink(QueuedSink[Item]):
         theta = np.array([s.theta_hat for s in snaps], dtype=float).reshape(n, -1)
         for i, series in enumerate(layout.theta):
             values[series.path] = theta[:, i]
+        values.update(interval_columns(layout, snaps))
         if self._true is not None:
             for i, series in enumerate(layout.theta_true):
                 values[series.path] = np.full(n, self._true[i])

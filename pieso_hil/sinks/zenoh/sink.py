@@ -242,6 +242,13 @@ class ZenohSink(QueuedSink[Any]):
             "t_s": snapshot.t,
             "names": self.names,
             "theta_hat": list(snapshot.theta_hat),
+            # the interval theta_hat +- half_width at confidence_level (None before the first fit)
+            "half_width": (
+                None
+                if snapshot.intervals is None
+                else snapshot.intervals.half_width_at(snapshot.theta_hat).tolist()
+            ),
+            "confidence_level": self.service.config.identification.confidence_level,
             "units": self.service.config.parameter_units,
             "pe_rate_per_s": snapshot.pe_rate,
             "verdict": snapshot.verdict,

@@ -1,0 +1,297 @@
+"""Confidence intervals on ``theta_hat`` from the regression the ESO's disturbance estimate obeys.
+
+The ESO estimates the total disturbance ``delta = psi (theta - theta_hat)`` through its own linear
+filter: with every observer pole at ``-bandwidth`` (extended order m), ``delta_hat = F delta + e``
+where ``F(s) = bandwidth^m / (s + bandwidth)^m`` and ``e`` is what measurement noise and
+quantisation leave. Filtering ``psi`` and ``psi theta_hat`` by the same ``F`` gives a linear
+regression that holds whatever ``theta_hat`` did over the window::
+
+    r = delta_hat + F(psi theta_hat) = F(psi) theta + e
+
+Its least-squares fit over a sliding window of ``window_s`` s (``theta_ls``) has the sandwich
+covariance ``H^-1 Omega H^-1`` with ``H = sum F(psi)^T F(psi) dt``. ``e`` is coloured (the ESO
+filters it), so ``Omega`` is the batch-means estimate: the window is cut into blocks of
+``block_s`` s, much longer than the ESO's correlation time, whose score sums
+``G_j = b_j - H_j theta_ls`` are nearly independent; ``Omega = J / (J - k) sum G_j G_j^T`` and the
+quantile is Student's t with ``J - k`` degrees of freedom (docs/confidence.md derives it).
+
+The interval is centred on the reported ``theta_hat``: its half-width is the t quantile times the
+standard error plus ``|theta_hat - theta_ls|``, so it holds every value the window's data allow
+at the level, wherever the adaptation has got to. Per tick the cost is one filter step and one
+outer product, O(k^2); the fit runs once per block.
+
+Knows nothing of CAN, clocks or files.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any, Literal
+
+import numpy as np
+from scipy.linalg import expm
+from scipy.stats import t as student_t
+
+__all__ = [
+    "Confidence",
+    "ConfidenceSettings",
+    "ConfidenceVerdict",
+    "Intervals",
+    "describe_direction",
+    "interval_entry",
+]
+
+ConfidenceVerdict = Literal[
+    "no adaptation", "warming up", "insufficient excitation", "settling", "converged"
+]
+
+METHOD = "windowed LS on the ESO-filtered regressor, batch-means HAC, Student t"
+
+
+@dataclass(frozen=True)
+class ConfidenceSettings:
+    level: float = 0.95  # two-sided coverage of each interval
+    window_s: float = 20.0  # s, sliding window of the regression
+    # s, batch-means block: >> the ESO's correlation time (1 / bandwidth) and the excitation's
+    # dwell (the demo's steps: up to 2 s); 1 s blocks covered d in 7 of 10 in-class runs, 2 s in 9
+    block_s: float = 2.0
+    tolerance: float = 0.05  # converged: |half-widths| <= tolerance |theta_hat| (Euclidean norms)
+
+    def __post_init__(self) -> None:
+        if not 0.0 < self.level < 1.0:
+            raise ValueError(f"confidence level must be in (0, 1), got {self.level}")
+        if not (self.block_s > 0 and self.window_s >= 4 * self.block_s):
+            raise ValueError(
+                f"confidence window {self.window_s} s must span >= 4 blocks of {self.block_s} s"
+            )
+        if not self.tolerance > 0:
+            raise ValueError(f"tolerance must be > 0, got {self.tolerance}")
+
+
+@dataclass(frozen=True)
+class Intervals:
+    """One fit of the window; arrays have k entries (the parameters' units)."""
+
+    t: float  # s, observer time of the fit
+    level: float
+    value: np.ndarray  # theta_hat at the fit: the intervals' centre
+    half_width: np.ndarray  # t quantile * standard_error + |value - theta_ls|
+    theta_ls: np.ndarray  # the window's least-squares estimate
+    standard_error: np.ndarray  # of theta_ls
+    quantile: float  # Student t, dof degrees of freedom
+    dof: int
+    blocks: int
+    weakest: np.ndarray  # unit vector: the covariance's direction of largest variance
+    weakest_half_width: float  # quantile * its standard deviation
+    verdict: ConfidenceVerdict
+
+    def half_width_at(self, theta_hat: np.ndarray | tuple[float, ...]) -> np.ndarray:
+        """The half-width for a ``theta_hat`` moved since the fit (same data and quantile)."""
+        return self.quantile * self.standard_error + np.abs(
+            np.asarray(theta_hat, dtype=float) - self.theta_ls
+        )
+
+
+def describe_direction(direction: np.ndarray, names: tuple[str, ...] | list[str]) -> str:
+    """``"b - 0.06 d"``: a direction in parameter space, largest entry 1, under 0.05 left out."""
+    scaled = direction / direction[int(np.argmax(np.abs(direction)))]
+    terms = []
+    for coefficient, name in zip(scaled, names):
+        if abs(coefficient) < 0.05:
+            continue
+        size = "" if abs(abs(coefficient) - 1.0) < 5e-3 else f"{abs(coefficient):.2g} "
+        sign = "-" if coefficient < 0 else "+"
+        terms.append((sign, f"{size}{name}"))
+    text = " ".join(f"{s} {term}" for s, term in terms)
+    return text[2:] if text.startswith("+ ") else "-" + text[2:]
+
+
+class Confidence:
+    """Sufficient statistics per tick (:meth:`update`), a fit per block, the verdict from it."""
+
+    def __init__(
+        self,
+        settings: ConfidenceSettings,
+        extended_order: int,
+        bandwidth: float,
+        parameter_count: int,
+        adapting: bool = True,
+    ) -> None:
+        self.settings = settings
+        self.adapting = adapting
+        m, k = extended_order, parameter_count
+        self._m, self._k = m, k
+        self._bandwidth = float(bandwidth)
+        # F(s) = bandwidth^m / (s + bandwidth)^m as a chain of m first-order lags: input at 0
+        self._a = -self._bandwidth * np.eye(m) + self._bandwidth * np.eye(m, k=-1)
+        self._filters: dict[float, np.ndarray] = {}
+        # rows 0..m-1: the filter's state for [psi, psi theta_hat]; row m: that input, held over
+        # the coming interval. One product [Phi Gamma] @ it steps all k + 1 filters.
+        self._state = np.zeros((m + 1, k + 1))
+        self._next_state = np.zeros((m + 1, k + 1))
+        self._row = np.zeros(k + 1)  # [F psi, r]
+        self._outer = np.empty((k + 1, k + 1))
+        self._block = np.zeros((k + 1, k + 1))
+        self._block_time = 0.0
+        self._capacity = round(settings.window_s / settings.block_s)
+        self._blocks = np.zeros((self._capacity, k + 1, k + 1))
+        self._count = 0
+        self._next = 0
+        self._elapsed = 0.0
+        self._start_after = (
+            10.0 / self._bandwidth
+        )  # s: the filter's and the ESO's start-up transient
+        self.intervals: Intervals | None = None
+        self.verdict: ConfidenceVerdict = "warming up" if adapting else "no adaptation"
+        self.converged_since: float | None = None
+
+    def _filter(self, dt: float) -> np.ndarray:
+        """``[Phi Gamma]`` (m x m+1): the filter's exact zero-order-hold step over ``dt``."""
+        cached = self._filters.get(dt)
+        if cached is None:
+            m = self._m
+            augmented = np.zeros((m + 1, m + 1))
+            augmented[:m, :m] = self._a
+            augmented[0, m] = self._bandwidth
+            cached = np.ascontiguousarray(expm(augmented * dt)[:m])
+            if len(self._filters) < 64:
+                self._filters[dt] = cached
+        return cached
+
+    def update(
+        self,
+        t: float,
+        psi: np.ndarray,
+        theta_hat: np.ndarray,
+        delta_hat: float,
+        dt: float,
+        use: bool = True,
+    ) -> None:
+        """Take one observer step of ``dt`` s: ``psi`` and ``delta_hat`` after it, ``theta_hat`` as
+        adapted; ``use`` False (a gap the observer predicted over) filters without accumulating."""
+        m, k = self._m, self._k
+        state = self._next_state
+        np.dot(self._filter(dt), self._state, out=state[:m])
+        self._state, self._next_state = state, self._state
+        held = state[m]
+        held[:k] = psi
+        held[k] = psi @ theta_hat
+        self._elapsed += dt
+        row = self._row
+        row[:] = state[m - 1]
+        row[k] += delta_hat
+        if not (use and self._elapsed >= self._start_after and math.isfinite(row[k])):
+            return
+        np.outer(row, row, out=self._outer)
+        self._outer *= dt
+        self._block += self._outer
+        self._block_time += dt
+        if self._block_time >= self.settings.block_s - 1e-9:
+            self._blocks[self._next] = self._block
+            self._next = (self._next + 1) % self._capacity
+            self._count = min(self._count + 1, self._capacity)
+            self._block[:, :] = 0.0
+            self._block_time = 0.0
+            self._fit(t, theta_hat)
+
+    def _fit(self, t: float, theta_hat: np.ndarray) -> None:
+        k, count = self._k, self._count
+        if count < k + 2:
+            return
+        blocks = self._blocks[:count] if count < self._capacity else self._blocks
+        total = blocks.sum(axis=0)
+        information, moment = total[:k, :k], total[:k, k]
+        try:
+            inverse = np.linalg.inv(information)
+        except np.linalg.LinAlgError:
+            return
+        theta_ls = inverse @ moment
+        scores = blocks[:, :k, k] - blocks[:, :k, :k] @ theta_ls  # (J, k)
+        dof = count - k
+        omega = (scores.T @ scores) * (count / dof)
+        covariance = inverse @ omega @ inverse
+        covariance = 0.5 * (covariance + covariance.T)
+        quantile = float(student_t.ppf(0.5 + 0.5 * self.settings.level, dof))
+        standard_error = np.sqrt(np.maximum(np.diag(covariance), 0.0))
+        value = np.array(theta_hat, dtype=float)
+        half_width = quantile * standard_error + np.abs(value - theta_ls)
+        eigenvalues, eigenvectors = np.linalg.eigh(covariance)
+        weakest = eigenvectors[:, -1]
+        weakest_half_width = quantile * math.sqrt(max(float(eigenvalues[-1]), 0.0))
+        verdict = self._judge(count, value, half_width, weakest_half_width)
+        self.intervals = Intervals(
+            t,
+            self.settings.level,
+            value,
+            half_width,
+            theta_ls,
+            standard_error,
+            quantile,
+            dof,
+            count,
+            weakest,
+            weakest_half_width,
+            verdict,
+        )
+        if not self.adapting:
+            return
+        if verdict == "converged" and self.converged_since is None:
+            self.converged_since = t
+        elif verdict != "converged":
+            self.converged_since = None
+        self.verdict = verdict
+
+    def _judge(
+        self, count: int, value: np.ndarray, half_width: np.ndarray, weakest_half_width: float
+    ) -> ConfidenceVerdict:
+        if not self.adapting:
+            return "no adaptation"
+        if count < self._capacity:
+            return "warming up"
+        scale = self.settings.tolerance * max(float(np.linalg.norm(value)), 1e-12)
+        if float(np.linalg.norm(half_width)) <= scale:
+            return "converged"
+        # the data alone cannot pin some direction down to the tolerance: more excitation is needed
+        if weakest_half_width > scale:
+            return "insufficient excitation"
+        return "settling"  # the data can: theta_hat has not yet reached the window's fit
+
+    def document(self, names: tuple[str, ...] | list[str]) -> dict[str, Any]:
+        """The last fit, JSON-ready (empty intervals before the first)."""
+        fit = self.intervals
+        base: dict[str, Any] = {
+            "level": self.settings.level,
+            "method": METHOD,
+            "window_s": self.settings.window_s,
+            "block_s": self.settings.block_s,
+        }
+        if fit is None:
+            return base | {"fitted": False}
+        return base | {
+            "fitted": True,
+            "t_s": fit.t,
+            "blocks": fit.blocks,
+            "degrees_of_freedom": fit.dof,
+            "quantile": fit.quantile,
+            "half_width": {n: float(h) for n, h in zip(names, fit.half_width)},
+            "theta_ls": {n: float(v) for n, v in zip(names, fit.theta_ls)},
+            "standard_error": {n: float(v) for n, v in zip(names, fit.standard_error)},
+            "weakest_direction": describe_direction(fit.weakest, names),
+            "weakest_half_width": fit.weakest_half_width,
+            "verdict": fit.verdict,
+        }
+
+
+def interval_entry(confidence: Confidence, theta_hat: np.ndarray, index: int) -> dict[str, Any]:
+    """One parameter's interval around ``theta_hat[index]`` for a result document."""
+    fit = confidence.intervals
+    entry: dict[str, Any] = {"level": confidence.settings.level, "method": METHOD}
+    if fit is None:
+        return entry | {"half_width": None}
+    value, half_width = float(theta_hat[index]), float(fit.half_width_at(theta_hat)[index])
+    return entry | {
+        "half_width": half_width,
+        "interval": [value - half_width, value + half_width],
+        "fitted_at_s": fit.t,
+    }

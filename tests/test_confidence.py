@@ -1,0 +1,116 @@
+"""The confidence intervals: the regression they rest on, their calibration, their verdict."""
+
+from __future__ import annotations
+
+import re
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from bench.confidence import LINKS, BatchPhysics, coverage
+from pieso_hil.config import RunConfig, load_config
+from pieso_hil.core.confidence import Confidence, ConfidenceSettings, describe_direction
+from pieso_hil.errors import ConfigError
+from pieso_hil.offline.emulated import identify_offline
+from sim.config import load_emulator_config
+from sim.pme1r import PME1RPhysics
+
+DEMO = "configs/pme1r_demo.yaml"
+
+
+def _regression(
+    theta: np.ndarray, noise: float, seconds: float, seed: int, bandwidth: float = 10.0
+) -> Confidence:
+    """delta_hat as the ESO sees it for a fixed theta_hat = 0: F(psi theta) plus white noise."""
+    rng = np.random.default_rng(seed)
+    dt = 0.01
+    steps = int(seconds / dt)
+    confidence = Confidence(ConfidenceSettings(window_s=20.0), 3, bandwidth, len(theta))
+    # the same filter F(s) = bandwidth^3 / (s + bandwidth)^3, integrated on its own
+    probe = Confidence(ConfidenceSettings(window_s=20.0), 3, bandwidth, len(theta))
+    level = 0.0
+    for j in range(steps):
+        if j % 73 == 0:
+            level = rng.choice([-1.0, 1.0])
+        psi = np.array([level, np.sin(0.7 * j * dt), 1.0])[: len(theta)]
+        probe.update(j * dt, psi, theta, 0.0, dt)
+        filtered = float(probe._state[2, len(theta)])  # F(psi theta)
+        confidence.update(j * dt, psi, np.zeros(len(theta)), filtered + noise * rng.normal(), dt)
+    return confidence
+
+
+def test_a_noiseless_regression_fits_theta_exactly() -> None:
+    theta = np.array([25.3, -1.54, -0.5])
+    fit = _regression(theta, 0.0, 30.0, seed=1).intervals
+    assert fit is not None and fit.blocks == 10  # 20 s of 2 s blocks
+    assert fit.theta_ls == pytest.approx(theta, rel=1e-6, abs=1e-8)
+    assert np.all(fit.standard_error < 1e-6)
+
+
+def test_the_interval_of_white_noise_covers_at_its_level() -> None:
+    theta = np.array([2.0, -1.0, 0.5])
+    held = np.zeros(3)
+    runs = 24
+    for seed in range(runs):
+        fit = _regression(theta, 0.5, 22.0, seed=seed).intervals
+        assert fit is not None
+        held += np.abs(fit.theta_ls - theta) <= fit.quantile * fit.standard_error
+    assert np.all(held / runs >= 0.85), held / runs
+    assert np.any(held < runs)  # an interval that always holds would be too wide to mean anything
+
+
+def test_describe_direction_names_the_combination() -> None:
+    assert describe_direction(np.array([0.0, 1.0, 0.0]), ["b", "d", "q"]) == "d"
+    assert describe_direction(np.array([-0.9, 0.01, 0.45]), ["b", "d", "q"]) == "b - 0.5 q"
+
+
+def test_the_block_must_fit_four_times_in_the_window(tmp_path) -> None:
+    original = Path(DEMO).read_text()
+    text = original.replace(
+        "stop_when_converged: false", "stop_when_converged: false\n  confidence_block_s: 6"
+    )
+    path = tmp_path / "run.yaml"
+    path.write_text(text)
+    with pytest.raises(
+        ConfigError,
+        match=re.escape(
+            "identification.confidence_block_s: at most settle_window_s / 4 = 5 s, got 6 s"
+        ),
+    ):
+        load_config(path, RunConfig)
+
+
+def test_the_batch_physics_is_the_emulators() -> None:
+    params = load_emulator_config("configs/emulator/pme1r.yaml").plant.model_copy(
+        update={"velocity_noise": 0.0}
+    )
+    batch, single = BatchPhysics(params, 2, seed=0), PME1RPhysics(params)
+    commands = np.random.default_rng(3).uniform(-2.0, 2.0, 200)
+    for u in commands:
+        batch.advance(np.array([u, u]), 0.01)
+        single.advance(float(u), 0.01)
+        position, velocity = batch.measure()
+        assert (position[0], velocity[1]) == pytest.approx(single.measure(), rel=1e-12, abs=1e-12)
+
+
+def test_in_class_coverage_over_20_seeds() -> None:
+    """Stiff link (inside the model class), quantised encoder, the demo's excitation: >= 85 %."""
+    table = coverage("stiff", seeds=20, seconds=40.0, first_seed=100)
+    assert table["fitted"] == 20
+    assert all(share >= 0.85 for share in table["coverage"].values()), table
+
+
+def test_the_demo_ends_with_intervals_around_the_truth_and_converged() -> None:
+    """The demo's config on the in-class plant: converged in 60 s, the truth in every interval."""
+    config = load_config(DEMO, RunConfig)
+    params = load_emulator_config("configs/emulator/pme1r.yaml").plant.model_copy(
+        update=LINKS["stiff"]
+    )
+    result = identify_offline(config, params, 60.0, seed=1)
+    assert result.verdict == "converged"
+    fit = result.intervals
+    assert fit is not None
+    half_width = fit.half_width_at(result.theta_hat[-1])
+    assert np.all(np.abs(result.theta_hat[-1] - result.theta_true) <= half_width)
+    assert np.linalg.norm(half_width) <= 0.05 * np.linalg.norm(result.theta_hat[-1])

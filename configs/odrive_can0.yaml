@@ -55,3 +55,7 @@ safety:
   max_velocity: 60           # rad/s
 identification:
   stop_when_converged: true
+  derived:                   # x2' = b u + d x2 + q with u in Nm: the mechanics, each with its interval
+    J: {formula: 1/b, unit: kg m^2}          # rotor + load inertia at the motor
+    B: {formula: -d/b, unit: Nm s/rad}       # viscous friction
+    tau_load: {formula: q/b, unit: Nm}       # a constant load torque (gravity, an offset)

@@ -33,8 +33,11 @@ safety:
   position_window: [-80, 80] # rad: leaving it is a fault
   max_velocity: 100          # rad/s
 identification:
-  settle_window_s: 20        # converged: every estimate within 5 % over 20 s, and the excitation
-  tolerance: 0.05            # spans at least 2 time constants of its slowest direction there
+  settle_window_s: 20        # s: the window the intervals are fitted over (docs/confidence.md)
+  tolerance: 0.05            # converged: ||half-widths|| <= 5 % of ||theta_hat||
   stop_when_converged: false
+  derived:                   # named quantities of the parameters, each with its interval
+    time_constant: {formula: -1/d, unit: s}        # mechanical time constant
+    speed_per_volt: {formula: -b/d, unit: rad/s/V} # steady speed per volt
 results:
   dir: runs

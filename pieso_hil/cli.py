@@ -110,7 +110,9 @@ def _run(args: argparse.Namespace) -> int:
     identified = outcome.identified
     names = identified["parameter_names"]
     width = max(len(n) for n in names)
-    verdict = identified["convergence"]["verdict"]
+    verdict = identified.get(
+        "verdict", identified["convergence"]["verdict"]
+    )  # with the model check
     print(
         f"{config.drive.name}: {outcome.reason} after {outcome.run['loop']['ticks']} ticks ({verdict})"
     )
@@ -122,6 +124,13 @@ def _run(args: argparse.Namespace) -> int:
         interval = f" ± {half_width:<9.3g}" if half_width is not None else " " * 12
         value = f"{entry['value']:>10.5g}{interval}"
         print(f"  {name:<{width}}  identified {value} {entry['unit']:<10}{beside}")
+    for name, entry in identified.get("derived", {}).items():
+        value = "    (none)" if entry["value"] is None else f"{entry['value']:>10.5g}"
+        half_width = entry.get("half_width")
+        interval = f" ± {half_width:<9.3g}" if half_width is not None else " " * 12
+        print(
+            f"  {name:<{width}}  derived    {value}{interval} {entry['unit']:<10} = {entry['formula']}"
+        )
     confidence = identified.get("confidence", {})
     if confidence.get("fitted"):
         print(

@@ -13,8 +13,9 @@ from pydantic import AfterValidator, BaseModel, ConfigDict, Field, ValidationErr
 from drivers.base import ACTIVATE_TIMEOUT_S
 from drivers.protocols import PROTOCOLS, protocol
 from pieso_hil.core.confidence import ConfidenceSettings
+from pieso_hil.core.derived import DerivedQuantity
 from pieso_hil.core.excitation import ExcitationSettings
-from pieso_hil.core.formula import FormulaError, compile_scalar, compile_vector
+from pieso_hil.core.formula import FormulaError, compile_of_names, compile_scalar, compile_vector
 from pieso_hil.core.friction import FrictionTerms, friction_terms
 from pieso_hil.core.identification import ConvergenceSettings
 from pieso_hil.core.observer import ObserverSettings
@@ -507,13 +508,20 @@ class ModelCheckConfig(StrictModel):
     )
 
 
+class DerivedQuantityConfig(StrictModel):
+    """A physical quantity from the parameters: ``J: {formula: 1/b, unit: kg m^2}``."""
+
+    formula: str = Field(description="a formula of the parameter names (pieso_hil/core/formula.py)")
+    unit: str = ""
+
+
 class IdentificationConfig(StrictModel):
     pe_window_s: Positive = Field(10.0, description="window of the excitation measure, s")
     settle_window_s: Positive = Field(
-        20.0, description="estimates must stay within tolerance over this window, s"
+        20.0, description="s, the window the confidence intervals are fitted over"
     )
     tolerance: Annotated[float, Field(gt=0, le=1)] = Field(
-        0.05, description="relative band (max - min) / |mean| of every estimate"
+        0.05, description="converged: ||half-widths|| <= tolerance ||theta_hat||"
     )
     min_time_constants: Positive = Field(
         2.0, description="excitation: the window must span this many slowest time constants"
@@ -521,6 +529,12 @@ class IdentificationConfig(StrictModel):
     stop_when_converged: bool = False
     validation_window_s: Positive = 20.0
     model_check: ModelCheckConfig = ModelCheckConfig()
+    #: named quantities from the parameters, each with its interval (pieso_hil/core/derived.py)
+    derived: dict[str, DerivedQuantityConfig] = {}
+    confidence_low_band: Annotated[float, Field(ge=0, lt=1)] = Field(
+        0.25,
+        description="the model-error term's second fit, at this fraction of observer.bandwidth; 0: off",
+    )
     # the intervals (pieso_hil.core.confidence): over settle_window_s, verdict at `tolerance`
     confidence_level: Annotated[float, Field(ge=0.5, le=0.999)] = Field(
         0.95, description="two-sided level of every interval"
@@ -548,6 +562,7 @@ class IdentificationConfig(StrictModel):
             window_s=self.settle_window_s,
             block_s=self.confidence_block_s,
             tolerance=self.tolerance,
+            low_band=self.confidence_low_band,
         )
 
 
@@ -649,6 +664,10 @@ class RunConfig(StrictModel):
             problem = limits_problem(self.drive.torque_constant, self.safety.max_velocity)
             if problem:
                 raise ValueError(problem)
+        try:
+            self.derived_quantities()  # the formulas compile against the model's parameter names
+        except FormulaError as error:
+            raise ValueError(str(error)) from None
         if self.emulator is not None and self.bus.get("interface") != "virtual":
             raise ValueError(
                 "emulator: the in-process emulator needs bus.interface 'virtual' (run pieso-sim for other buses)"
@@ -667,6 +686,19 @@ class RunConfig(StrictModel):
     @property
     def input_unit(self) -> str:
         return protocol(self.drive.protocol).INPUT_UNIT
+
+    def derived_quantities(self) -> list[DerivedQuantity]:
+        """``identification.derived``, compiled against the model's parameter names."""
+        names = self.observer.run_settings().parameter_names
+        return [
+            DerivedQuantity(
+                name,
+                spec.unit,
+                spec.formula,
+                compile_of_names(spec.formula, names, f"identification.derived.{name}.formula"),
+            )
+            for name, spec in self.identification.derived.items()
+        ]
 
     @property
     def parameter_units(self) -> list[str]:

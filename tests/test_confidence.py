@@ -7,9 +7,10 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import yaml
 
 from bench.confidence import LINKS, BatchPhysics, coverage
-from pieso_hil.config import RunConfig, load_config
+from pieso_hil.config import DerivedQuantityConfig, RunConfig, load_config
 from pieso_hil.core.confidence import Confidence, ConfidenceSettings, describe_direction
 from pieso_hil.errors import ConfigError
 from pieso_hil.offline.emulated import identify_offline
@@ -114,3 +115,75 @@ def test_the_demo_ends_with_intervals_around_the_truth_and_converged() -> None:
     half_width = fit.half_width_at(result.theta_hat[-1])
     assert np.all(np.abs(result.theta_hat[-1] - result.theta_true) <= half_width)
     assert np.linalg.norm(half_width) <= 0.05 * np.linalg.norm(result.theta_hat[-1])
+
+
+def test_flexible_link_coverage_over_20_seeds_from_the_model_error_term() -> None:
+    """The demo's flexible link (outside the model class): the band term keeps coverage >= 85 %."""
+    table = coverage("flexible", seeds=20, seconds=40.0, first_seed=100)
+    assert table["fitted"] == 20
+    assert all(share >= 0.85 for share in table["coverage"].values()), table
+
+
+def test_the_demo_plant_ends_converged_with_the_truth_inside_because_of_the_model_error() -> None:
+    """The demo's own emulator (4 Hz link): every interval holds the rigid truth, converged; without
+    the model-error term the interval of b does not (the window's fit is 2 % low)."""
+    config = load_config(DEMO, RunConfig)
+    params = load_emulator_config("configs/emulator/pme1r_demo.yaml").plant
+    result = identify_offline(config, params, 60.0, seed=1)
+    fit = result.intervals
+    assert fit is not None and fit.model_error is not None
+    value = result.theta_hat[-1]
+    half_width = fit.half_width_at(value)
+    assert result.verdict == "converged"
+    assert np.all(np.abs(value - result.theta_true) <= half_width), (value, half_width)
+    without = half_width - fit.model_error
+    assert abs(value[0] - result.theta_true[0]) > without[0]  # the term is what covers b
+
+
+def test_the_model_error_term_is_about_zero_inside_the_model_class() -> None:
+    """Stiff link: the low band's fit agrees with the window's within noise."""
+    config = load_config(DEMO, RunConfig)
+    params = load_emulator_config("configs/emulator/pme1r.yaml").plant.model_copy(
+        update=LINKS["stiff"]
+    )
+    result = identify_offline(config, params, 40.0, seed=2)
+    fit = result.intervals
+    assert fit is not None and fit.model_error is not None
+    assert np.all(fit.model_error <= 0.25 * (fit.quantile * fit.standard_error) + 1e-12), fit
+
+
+def test_derived_quantities_carry_the_parameters_intervals_by_the_delta_method() -> None:
+    """J = 1/b: value 1/b, half-width h_b / b^2 to first order (b_ls differs from b by ~0.1 %)."""
+    from pieso_hil.core.derived import derived_entries
+
+    config = load_config(DEMO, RunConfig)
+    derived = {
+        "J": DerivedQuantityConfig(formula="1/b", unit="V s^2/rad"),
+        "tau": DerivedQuantityConfig(formula="-1/d", unit="s"),
+    }
+    identification = config.identification.model_copy(update={"derived": derived})
+    config = config.model_copy(update={"identification": identification})
+    params = load_emulator_config("configs/emulator/pme1r.yaml").plant.model_copy(
+        update=LINKS["stiff"]
+    )
+    result = identify_offline(config, params, 40.0, seed=3)
+    fit = result.intervals
+    assert fit is not None
+    theta = result.theta_hat[-1]
+    entries = derived_entries(config.derived_quantities(), theta, fit)
+    b, h_b = theta[0], fit.half_width_at(theta)[0]
+    assert entries["J"]["value"] == pytest.approx(1.0 / b)
+    assert entries["J"]["half_width"] == pytest.approx(h_b / b**2, rel=1e-2)
+    assert entries["tau"]["value"] == pytest.approx(-1.0 / theta[1])
+    assert entries["J"]["interval"][0] < 1.0 / result.theta_true[0] < entries["J"]["interval"][1]
+
+
+def test_a_derived_formula_with_an_unknown_name_is_one_line_naming_the_field(tmp_path) -> None:
+    document = yaml.safe_load(Path(DEMO).read_text())
+    document["identification"]["derived"] = {"J": {"formula": "1/bb", "unit": "kg m^2"}}
+    path = tmp_path / "bad.yaml"
+    path.write_text(yaml.safe_dump(document))
+    with pytest.raises(
+        ConfigError, match=r"identification\.derived\.J\.formula: unknown name 'bb'"
+    ):
+        load_config(path, RunConfig)

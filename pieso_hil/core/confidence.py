@@ -46,7 +46,7 @@ ConfidenceVerdict = Literal[
     "no adaptation", "warming up", "insufficient excitation", "settling", "converged"
 ]
 
-METHOD = "windowed LS on the ESO-filtered regressor, batch-means HAC, Student t"
+METHOD = "windowed LS on the ESO-filtered regressor, batch-means HAC, Student t, band model error"
 
 
 @dataclass(frozen=True)
@@ -57,6 +57,9 @@ class ConfidenceSettings:
     # dwell (the demo's steps: up to 2 s); 1 s blocks covered d in 7 of 10 in-class runs, 2 s in 9
     block_s: float = 2.0
     tolerance: float = 0.05  # converged: |half-widths| <= tolerance |theta_hat| (Euclidean norms)
+    # the second fit's band: G(s) = (w_l / (s + w_l))^2 on top of F, w_l = low_band * bandwidth;
+    # 0 turns the model-error term off
+    low_band: float = 0.25
 
     def __post_init__(self) -> None:
         if not 0.0 < self.level < 1.0:
@@ -67,6 +70,8 @@ class ConfidenceSettings:
             )
         if not self.tolerance > 0:
             raise ValueError(f"tolerance must be > 0, got {self.tolerance}")
+        if not 0.0 <= self.low_band < 1.0:
+            raise ValueError(f"low band must be in [0, 1) of the bandwidth, got {self.low_band}")
 
 
 @dataclass(frozen=True)
@@ -79,18 +84,24 @@ class Intervals:
     half_width: np.ndarray  # t quantile * standard_error + |value - theta_ls|
     theta_ls: np.ndarray  # the window's least-squares estimate
     standard_error: np.ndarray  # of theta_ls
+    covariance: np.ndarray  # k x k, of theta_ls (batch-means sandwich)
     quantile: float  # Student t, dof degrees of freedom
     dof: int
     blocks: int
     weakest: np.ndarray  # unit vector: the covariance's direction of largest variance
     weakest_half_width: float  # quantile * its standard deviation
     verdict: ConfidenceVerdict
+    #: how far the fit moves when its band is lowered, beyond what noise explains (0 in the model
+    #: class); part of half_width
+    model_error: np.ndarray | None = None
+    theta_low: np.ndarray | None = None  # the low band's fit
 
     def half_width_at(self, theta_hat: np.ndarray | tuple[float, ...]) -> np.ndarray:
         """The half-width for a ``theta_hat`` moved since the fit (same data and quantile)."""
-        return self.quantile * self.standard_error + np.abs(
+        spread = self.quantile * self.standard_error + np.abs(
             np.asarray(theta_hat, dtype=float) - self.theta_ls
         )
+        return spread if self.model_error is None else spread + self.model_error
 
 
 def describe_direction(direction: np.ndarray, names: tuple[str, ...] | list[str]) -> str:
@@ -139,25 +150,28 @@ class Confidence:
         self._count = 0
         self._next = 0
         self._elapsed = 0.0
-        self._start_after = (
-            10.0 / self._bandwidth
-        )  # s: the filter's and the ESO's start-up transient
+        # s: the filter's and the ESO's start-up transient
+        self._start_after = 10.0 / self._bandwidth
+        # the low band: G on [F psi, r] (exact for any stable G: G(r) = G(F psi) theta + G(e))
+        self._low_bandwidth = settings.low_band * self._bandwidth
+        if self._low_bandwidth > 0:
+            w = self._low_bandwidth
+            self._low_a = -w * np.eye(2) + w * np.eye(2, k=-1)
+            self._low_filters: dict[float, np.ndarray] = {}
+            self._low_state = np.zeros((3, k + 1))  # rows 0, 1: G's state; row 2: its held input
+            self._low_block = np.zeros((k + 1, k + 1))
+            self._low_blocks = np.zeros((self._capacity, k + 1, k + 1))
         self.intervals: Intervals | None = None
         self.verdict: ConfidenceVerdict = "warming up" if adapting else "no adaptation"
         self.converged_since: float | None = None
 
     def _filter(self, dt: float) -> np.ndarray:
-        """``[Phi Gamma]`` (m x m+1): the filter's exact zero-order-hold step over ``dt``."""
-        cached = self._filters.get(dt)
-        if cached is None:
-            m = self._m
-            augmented = np.zeros((m + 1, m + 1))
-            augmented[:m, :m] = self._a
-            augmented[0, m] = self._bandwidth
-            cached = np.ascontiguousarray(expm(augmented * dt)[:m])
-            if len(self._filters) < 64:
-                self._filters[dt] = cached
-        return cached
+        """``[Phi Gamma]`` (m x m+1): F's exact zero-order-hold step over ``dt``."""
+        return _lag_chain_step(self._filters, self._a, self._bandwidth, dt)
+
+    def _low_filter(self, dt: float) -> np.ndarray:
+        """``[Phi Gamma]`` (2 x 3): G's exact zero-order-hold step over ``dt``."""
+        return _lag_chain_step(self._low_filters, self._low_a, self._low_bandwidth, dt)
 
     def update(
         self,
@@ -181,17 +195,32 @@ class Confidence:
         row = self._row
         row[:] = state[m - 1]
         row[k] += delta_hat
-        if not (use and self._elapsed >= self._start_after and math.isfinite(row[k])):
+        if not (self._elapsed >= self._start_after and math.isfinite(row[k])):
+            return
+        low_row = None
+        if self._low_bandwidth > 0:
+            low = self._low_state
+            low[:2] = self._low_filter(dt) @ low
+            low[2] = row
+            low_row = low[1]
+        if not use:
             return
         np.outer(row, row, out=self._outer)
         self._outer *= dt
         self._block += self._outer
+        if low_row is not None:
+            np.outer(low_row, low_row, out=self._outer)
+            self._outer *= dt
+            self._low_block += self._outer
         self._block_time += dt
         if self._block_time >= self.settings.block_s - 1e-9:
             self._blocks[self._next] = self._block
+            self._block[:, :] = 0.0
+            if low_row is not None:
+                self._low_blocks[self._next] = self._low_block
+                self._low_block[:, :] = 0.0
             self._next = (self._next + 1) % self._capacity
             self._count = min(self._count + 1, self._capacity)
-            self._block[:, :] = 0.0
             self._block_time = 0.0
             self._fit(t, theta_hat)
 
@@ -199,15 +228,10 @@ class Confidence:
         k, count = self._k, self._count
         if count < k + 2:
             return
-        blocks = self._blocks[:count] if count < self._capacity else self._blocks
-        total = blocks.sum(axis=0)
-        information, moment = total[:k, :k], total[:k, k]
-        try:
-            inverse = np.linalg.inv(information)
-        except np.linalg.LinAlgError:
+        fit = _window_fit(self._blocks[:count], k)
+        if fit is None:
             return
-        theta_ls = inverse @ moment
-        scores = blocks[:, :k, k] - blocks[:, :k, :k] @ theta_ls  # (J, k)
+        inverse, theta_ls, scores = fit
         dof = count - k
         omega = (scores.T @ scores) * (count / dof)
         covariance = inverse @ omega @ inverse
@@ -216,6 +240,22 @@ class Confidence:
         standard_error = np.sqrt(np.maximum(np.diag(covariance), 0.0))
         value = np.array(theta_hat, dtype=float)
         half_width = quantile * standard_error + np.abs(value - theta_ls)
+        model_error, theta_low = None, None
+        low_fit = _window_fit(self._low_blocks[:count], k) if self._low_bandwidth > 0 else None
+        if low_fit is not None:
+            # both fits estimate theta in the model class: their difference is noise there, with
+            # the joint batch-means covariance of the two scores; what it does not explain is the
+            # model's error, by which the band moves the fit
+            low_inverse, theta_low, low_scores = low_fit
+            contrast = np.hstack([inverse, -low_inverse])  # d(theta_ls - theta_low) / d(scores)
+            joint = np.hstack([scores, low_scores])
+            difference_covariance = contrast @ ((joint.T @ joint) * (count / dof)) @ contrast.T
+            noise = quantile * np.sqrt(np.maximum(np.diag(difference_covariance), 0.0))
+            # the part of the difference beyond noise, extrapolated to the band's zero: the fit's
+            # bias measured to grow about linearly with the band (docs/confidence.md)
+            excess = np.sqrt(np.maximum((theta_ls - theta_low) ** 2 - noise**2, 0.0))
+            model_error = excess / (1.0 - self.settings.low_band)
+            half_width = half_width + model_error
         eigenvalues, eigenvectors = np.linalg.eigh(covariance)
         weakest = eigenvectors[:, -1]
         weakest_half_width = quantile * math.sqrt(max(float(eigenvalues[-1]), 0.0))
@@ -227,12 +267,15 @@ class Confidence:
             half_width,
             theta_ls,
             standard_error,
+            covariance,
             quantile,
             dof,
             count,
             weakest,
             weakest_half_width,
             verdict,
+            model_error,
+            theta_low,
         )
         if not self.adapting:
             return
@@ -268,19 +311,64 @@ class Confidence:
         }
         if fit is None:
             return base | {"fitted": False}
-        return base | {
-            "fitted": True,
-            "t_s": fit.t,
-            "blocks": fit.blocks,
-            "degrees_of_freedom": fit.dof,
-            "quantile": fit.quantile,
-            "half_width": {n: float(h) for n, h in zip(names, fit.half_width)},
-            "theta_ls": {n: float(v) for n, v in zip(names, fit.theta_ls)},
-            "standard_error": {n: float(v) for n, v in zip(names, fit.standard_error)},
-            "weakest_direction": describe_direction(fit.weakest, names),
-            "weakest_half_width": fit.weakest_half_width,
-            "verdict": fit.verdict,
-        }
+        return (
+            base
+            | {
+                "fitted": True,
+                "t_s": fit.t,
+                "blocks": fit.blocks,
+                "degrees_of_freedom": fit.dof,
+                "quantile": fit.quantile,
+                "half_width": {n: float(h) for n, h in zip(names, fit.half_width)},
+                "theta_ls": {n: float(v) for n, v in zip(names, fit.theta_ls)},
+                "standard_error": {n: float(v) for n, v in zip(names, fit.standard_error)},
+                "weakest_direction": describe_direction(fit.weakest, names),
+                "weakest_half_width": fit.weakest_half_width,
+                "verdict": fit.verdict,
+            }
+            | _model_error_document(self.settings, fit, names)
+        )
+
+
+def _model_error_document(
+    settings: ConfidenceSettings, fit: Intervals, names: tuple[str, ...] | list[str]
+) -> dict[str, Any]:
+    if fit.model_error is None or fit.theta_low is None:
+        return {"model_error": None}
+    return {
+        "low_band": settings.low_band,
+        "theta_low_band": {n: float(v) for n, v in zip(names, fit.theta_low)},
+        "model_error": {n: float(v) for n, v in zip(names, fit.model_error)},
+    }
+
+
+def _lag_chain_step(
+    cache: dict[float, np.ndarray], a: np.ndarray, bandwidth: float, dt: float
+) -> np.ndarray:
+    """``[Phi Gamma]``: the exact zero-order-hold step over ``dt`` of the lag chain ``a`` (input
+    ``bandwidth`` into its first state), cached per ``dt``."""
+    cached = cache.get(dt)
+    if cached is None:
+        n = len(a)
+        augmented = np.zeros((n + 1, n + 1))
+        augmented[:n, :n] = a
+        augmented[0, n] = bandwidth
+        cached = np.ascontiguousarray(expm(augmented * dt)[:n])
+        if len(cache) < 64:
+            cache[dt] = cached
+    return cached
+
+
+def _window_fit(blocks: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+    """Least squares over the blocks' summed moments: ``H^-1``, ``theta_ls`` and each block's score
+    ``g_j - H_j theta_ls`` (J x k); None for a singular ``H``."""
+    total = blocks.sum(axis=0)
+    try:
+        inverse = np.linalg.inv(total[:k, :k])
+    except np.linalg.LinAlgError:
+        return None
+    theta_ls = inverse @ total[:k, k]
+    return inverse, theta_ls, blocks[:, :k, k] - blocks[:, :k, :k] @ theta_ls
 
 
 def interval_entry(confidence: Confidence, theta_hat: np.ndarray, index: int) -> dict[str, Any]:

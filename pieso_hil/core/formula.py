@@ -27,6 +27,7 @@ __all__ = [
     "FUNCTIONS",
     "FormulaError",
     "compile_array_vector",
+    "compile_of_names",
     "compile_scalar",
     "compile_vector",
     "used_names",
@@ -295,6 +296,23 @@ def compile_scalar(
     variables = _variable_nodes(order, with_input)
     body = _Rebuilder(field, variables).build(_parse(text, field))
     return _compile(body, field)  # type: ignore[return-value]
+
+
+def compile_of_names(
+    text: object, names: Sequence[str], field: str
+) -> Callable[[Sequence[float]], float]:
+    """Compile one formula of the named values (``1/b``) into ``f(values) -> float``, ``values`` in
+    the order of ``names``; errors name ``field``."""
+    x = ast.Name("x", ast.Load())
+    variables: dict[str, ast.expr] = {
+        name: ast.Subscript(x, ast.Constant(index), ast.Load()) for index, name in enumerate(names)
+    }
+    function = _compile(_Rebuilder(field, variables).build(_parse(text, field)), field)
+
+    def evaluate(values: Sequence[float]) -> float:
+        return float(function(0.0, values))  # type: ignore[arg-type]
+
+    return evaluate
 
 
 def used_names(texts: Sequence[object], order: int, field: str) -> set[str]:

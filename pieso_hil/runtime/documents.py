@@ -18,6 +18,7 @@ import numpy as np
 
 from pieso_hil.config import RunConfig
 from pieso_hil.core.confidence import interval_entry
+from pieso_hil.core.derived import derived_entries
 from pieso_hil.core.pipeline import Identification
 from pieso_hil.runtime.model_report import (
     combined_verdict,
@@ -102,6 +103,10 @@ def identified_document(
     }
     if ident.confidence is not None:
         document["confidence"] = ident.confidence.document(names)
+    quantities = config.derived_quantities()
+    if quantities:
+        intervals = None if ident.confidence is None else ident.confidence.intervals
+        document["derived"] = derived_entries(quantities, theta, intervals)
     if true_parameters is not None:
         true = np.asarray(true_parameters[: len(theta)])
         document["convergence"]["relative_error_vs_emulator"] = float(

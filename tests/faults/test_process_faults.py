@@ -41,6 +41,7 @@ RUN_KEYS = {
     "commands",
     "excitation",
     "observer",
+    "confidence",
     "control",
     "emulator",
     "sinks",

@@ -109,7 +109,7 @@ def _run(args: argparse.Namespace) -> int:
         return ExitCode.RESULTS
     identified = outcome.identified
     names = identified["parameter_names"]
-    width = max(len(n) for n in names)
+    width = max(len(n) for n in [*names, *identified.get("derived", {})])
     verdict = identified.get(
         "verdict", identified["convergence"]["verdict"]
     )  # with the model check

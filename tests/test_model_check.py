@@ -152,6 +152,7 @@ def test_auto_input_delay_runs_parallel_observers_and_keeps_the_best_within_a_ti
     pipeline = build_pipeline(auto)
     search = pipeline.delay_search
     assert search is not None and len(search.observers) == 6 and search.found is None
+    first_confidence = pipeline.identification.confidence
     rng = np.random.default_rng(3)
     positions, velocity, position, u = [0.0] * 4, 0.0, 0.0, 0.0
     pipeline.on_sample(0.0, 0.0, 0.0, None)
@@ -172,6 +173,12 @@ def test_auto_input_delay_runs_parallel_observers_and_keeps_the_best_within_a_ti
         and pipeline.identification.observer is search.observers[search.found]
     )
     assert set(search.residuals) == set(range(6))
+    # the intervals restart with the winner's signals at the decision (12 s): no full fit by 14 s,
+    # where the first observer's statistics would have had five blocks
+    confidence = pipeline.identification.confidence
+    assert confidence is not first_confidence and confidence is not None
+    assert first_confidence is not None and first_confidence.intervals is not None
+    assert confidence.intervals is None
     document = identified_document(
         auto, pipeline.identification, pipeline.identification.observer.regressor, validation=False
     )

@@ -43,8 +43,15 @@ __all__ = [
 ]
 
 ConfidenceVerdict = Literal[
-    "no adaptation", "warming up", "insufficient excitation", "settling", "converged"
+    "no adaptation",
+    "warming up",
+    "insufficient excitation",
+    "model mismatch",
+    "settling",
+    "converged",
 ]
+
+_ROWS_BUFFERED = 256  # rows a block keeps before it sums them (2.56 s at 100 Hz)
 
 METHOD = "windowed LS on the ESO-filtered regressor, batch-means HAC, Student t, band model error"
 
@@ -88,8 +95,11 @@ class Intervals:
     quantile: float  # Student t, dof degrees of freedom
     dof: int
     blocks: int
-    weakest: np.ndarray  # unit vector: the covariance's direction of largest variance
-    weakest_half_width: float  # quantile * its standard deviation
+    #: unit vector: the direction the data pin down least, relative to the tolerance scales
+    weakest: np.ndarray
+    weakest_half_width: float  # quantile * the standard deviation along it
+    #: each parameter's tolerance: tolerance * max(|theta_hat_i|, its effect floor)
+    tolerance_scale: np.ndarray
     verdict: ConfidenceVerdict
     #: how far the fit moves when its band is lowered, beyond what noise explains (0 in the model
     #: class); part of half_width
@@ -142,8 +152,13 @@ class Confidence:
         self._state = np.zeros((m + 1, k + 1))
         self._next_state = np.zeros((m + 1, k + 1))
         self._row = np.zeros(k + 1)  # [F psi, r]
-        self._outer = np.empty((k + 1, k + 1))
+        # the block's rows [F psi, r, G F psi, G r] and their dt, until a product sums them: one
+        # matrix product per buffer instead of an outer product per tick
+        self._rows = np.zeros((_ROWS_BUFFERED, 2 * (k + 1)))
+        self._row_dt = np.zeros(_ROWS_BUFFERED)
+        self._buffered = 0
         self._block = np.zeros((k + 1, k + 1))
+        self._low_block = np.zeros((k + 1, k + 1))
         self._block_time = 0.0
         self._capacity = round(settings.window_s / settings.block_s)
         self._blocks = np.zeros((self._capacity, k + 1, k + 1))
@@ -159,11 +174,14 @@ class Confidence:
             self._low_a = -w * np.eye(2) + w * np.eye(2, k=-1)
             self._low_filters: dict[float, np.ndarray] = {}
             self._low_state = np.zeros((3, k + 1))  # rows 0, 1: G's state; row 2: its held input
-            self._low_block = np.zeros((k + 1, k + 1))
             self._low_blocks = np.zeros((self._capacity, k + 1, k + 1))
         self.intervals: Intervals | None = None
         self.verdict: ConfidenceVerdict = "warming up" if adapting else "no adaptation"
         self.converged_since: float | None = None
+
+    def fresh(self) -> Confidence:
+        """A new instance with these settings and no samples (for another observer's signals)."""
+        return Confidence(self.settings, self._m, self._bandwidth, self._k, self.adapting)
 
     def _filter(self, dt: float) -> np.ndarray:
         """``[Phi Gamma]`` (m x m+1): F's exact zero-order-hold step over ``dt``."""
@@ -197,32 +215,42 @@ class Confidence:
         row[k] += delta_hat
         if not (self._elapsed >= self._start_after and math.isfinite(row[k])):
             return
-        low_row = None
+        buffered = self._rows[self._buffered]
         if self._low_bandwidth > 0:
             low = self._low_state
             low[:2] = self._low_filter(dt) @ low
             low[2] = row
-            low_row = low[1]
+            buffered[k + 1 :] = low[1]
         if not use:
             return
-        np.outer(row, row, out=self._outer)
-        self._outer *= dt
-        self._block += self._outer
-        if low_row is not None:
-            np.outer(low_row, low_row, out=self._outer)
-            self._outer *= dt
-            self._low_block += self._outer
+        buffered[: k + 1] = row
+        self._row_dt[self._buffered] = dt
+        self._buffered += 1
+        if self._buffered == _ROWS_BUFFERED:
+            self._sum_rows()
         self._block_time += dt
         if self._block_time >= self.settings.block_s - 1e-9:
+            self._sum_rows()
             self._blocks[self._next] = self._block
             self._block[:, :] = 0.0
-            if low_row is not None:
+            if self._low_bandwidth > 0:
                 self._low_blocks[self._next] = self._low_block
                 self._low_block[:, :] = 0.0
             self._next = (self._next + 1) % self._capacity
             self._count = min(self._count + 1, self._capacity)
             self._block_time = 0.0
             self._fit(t, theta_hat)
+
+    def _sum_rows(self) -> None:
+        """Add the buffered rows' moments ``sum row^T row dt`` to the block's."""
+        n, j = self._buffered, self._k + 1
+        if n == 0:
+            return
+        rows = self._rows[:n]
+        moments = (rows * self._row_dt[:n, None]).T @ rows
+        self._block += moments[:j, :j]
+        self._low_block += moments[j:, j:]
+        self._buffered = 0
 
     def _fit(self, t: float, theta_hat: np.ndarray) -> None:
         k, count = self._k, self._count
@@ -231,7 +259,7 @@ class Confidence:
         fit = _window_fit(self._blocks[:count], k)
         if fit is None:
             return
-        inverse, theta_ls, scores = fit
+        inverse, theta_ls, scores, information = fit
         dof = count - k
         omega = (scores.T @ scores) * (count / dof)
         covariance = inverse @ omega @ inverse
@@ -246,7 +274,7 @@ class Confidence:
             # both fits estimate theta in the model class: their difference is noise there, with
             # the joint batch-means covariance of the two scores; what it does not explain is the
             # model's error, by which the band moves the fit
-            low_inverse, theta_low, low_scores = low_fit
+            low_inverse, theta_low, low_scores, _ = low_fit
             contrast = np.hstack([inverse, -low_inverse])  # d(theta_ls - theta_low) / d(scores)
             joint = np.hstack([scores, low_scores])
             difference_covariance = contrast @ ((joint.T @ joint) * (count / dof)) @ contrast.T
@@ -256,10 +284,23 @@ class Confidence:
             excess = np.sqrt(np.maximum((theta_ls - theta_low) ** 2 - noise**2, 0.0))
             model_error = excess / (1.0 - self.settings.low_band)
             half_width = half_width + model_error
-        eigenvalues, eigenvectors = np.linalg.eigh(covariance)
-        weakest = eigenvectors[:, -1]
-        weakest_half_width = quantile * math.sqrt(max(float(eigenvalues[-1]), 0.0))
-        verdict = self._judge(count, value, half_width, weakest_half_width)
+        # a parameter's tolerance: relative to its value, or, for one near zero, to the size at
+        # which its effect on x_n' is that share of the whole model's: |theta_i| rms(F psi_i) =
+        # rms(F psi theta), i.e. sqrt(theta^T H theta / H_ii) in theta_i's own unit
+        effect = math.sqrt(max(float(value @ information @ value), 0.0))
+        floor = effect / np.sqrt(np.maximum(np.diag(information), 1e-300))
+        tolerance_scale = self.settings.tolerance * np.maximum(np.abs(value), floor)
+        # the weakest direction in units of those tolerances: the one most in need of excitation
+        # (theta_hat = 0, no scale yet: in the parameters' own units, and no tolerance is met)
+        units = tolerance_scale if bool(np.all(tolerance_scale > 0)) else np.ones(k)
+        eigenvalues, eigenvectors = np.linalg.eigh(covariance / np.outer(units, units))
+        weakest = eigenvectors[:, -1] * units
+        weakest /= max(float(np.linalg.norm(weakest)), 1e-300)
+        weakest_half_width = quantile * math.sqrt(max(float(weakest @ covariance @ weakest), 0.0))
+        weakest_ratio = quantile * math.sqrt(max(float(eigenvalues[-1]), 0.0))
+        if units is not tolerance_scale:
+            weakest_ratio = math.inf
+        verdict = self._judge(count, half_width, tolerance_scale, weakest_ratio, model_error)
         self.intervals = Intervals(
             t,
             self.settings.level,
@@ -273,6 +314,7 @@ class Confidence:
             count,
             weakest,
             weakest_half_width,
+            tolerance_scale,
             verdict,
             model_error,
             theta_low,
@@ -286,17 +328,24 @@ class Confidence:
         self.verdict = verdict
 
     def _judge(
-        self, count: int, value: np.ndarray, half_width: np.ndarray, weakest_half_width: float
+        self,
+        count: int,
+        half_width: np.ndarray,
+        tolerance_scale: np.ndarray,
+        weakest_ratio: float,
+        model_error: np.ndarray | None,
     ) -> ConfidenceVerdict:
         if not self.adapting:
             return "no adaptation"
         if count < self._capacity:
             return "warming up"
-        scale = self.settings.tolerance * max(float(np.linalg.norm(value)), 1e-12)
-        if float(np.linalg.norm(half_width)) <= scale:
+        if bool(np.all(half_width <= tolerance_scale)):
             return "converged"
+        # the model's own error exceeds the tolerance: more data cannot help
+        if model_error is not None and bool(np.any(model_error > tolerance_scale)):
+            return "model mismatch"
         # the data alone cannot pin some direction down to the tolerance: more excitation is needed
-        if weakest_half_width > scale:
+        if weakest_ratio > 1.0:
             return "insufficient excitation"
         return "settling"  # the data can: theta_hat has not yet reached the window's fit
 
@@ -324,6 +373,7 @@ class Confidence:
                 "standard_error": {n: float(v) for n, v in zip(names, fit.standard_error)},
                 "weakest_direction": describe_direction(fit.weakest, names),
                 "weakest_half_width": fit.weakest_half_width,
+                "tolerance": {n: float(v) for n, v in zip(names, fit.tolerance_scale)},
                 "verdict": fit.verdict,
             }
             | _model_error_document(self.settings, fit, names)
@@ -359,16 +409,19 @@ def _lag_chain_step(
     return cached
 
 
-def _window_fit(blocks: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
-    """Least squares over the blocks' summed moments: ``H^-1``, ``theta_ls`` and each block's score
-    ``g_j - H_j theta_ls`` (J x k); None for a singular ``H``."""
+def _window_fit(
+    blocks: np.ndarray, k: int
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None:
+    """Least squares over the blocks' summed moments: ``H^-1``, ``theta_ls``, each block's score
+    ``g_j - H_j theta_ls`` (J x k) and ``H``; None for a singular ``H``."""
     total = blocks.sum(axis=0)
+    information = total[:k, :k]
     try:
-        inverse = np.linalg.inv(total[:k, :k])
+        inverse = np.linalg.inv(information)
     except np.linalg.LinAlgError:
         return None
     theta_ls = inverse @ total[:k, k]
-    return inverse, theta_ls, blocks[:, :k, k] - blocks[:, :k, :k] @ theta_ls
+    return inverse, theta_ls, blocks[:, :k, k] - blocks[:, :k, :k] @ theta_ls, information
 
 
 def interval_entry(confidence: Confidence, theta_hat: np.ndarray, index: int) -> dict[str, Any]:

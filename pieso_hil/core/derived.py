@@ -57,19 +57,25 @@ def derived_entries(
     entries: dict[str, dict[str, Any]] = {}
     for quantity in quantities:
         entry: dict[str, Any] = {"formula": quantity.formula, "unit": quantity.unit}
-        try:
-            value = quantity.evaluate(list(theta))
-        except (ArithmeticError, ValueError):  # 1/b at b = 0: no value, and no interval
+        with np.errstate(all="ignore"):
+            try:
+                value = quantity.evaluate(list(theta))
+            except (ArithmeticError, ValueError):
+                value = math.nan
+        if not math.isfinite(value):  # 1/b at b = 0: no value, and no interval
             entries[quantity.name] = entry | {"value": None, "half_width": None}
             continue
         entry["value"] = value
-        if intervals is None or not math.isfinite(value):
+        if intervals is None:
             entries[quantity.name] = entry | {"half_width": None}
             continue
         try:
-            gradient = _gradient(quantity.evaluate, theta)
-            at_fit = quantity.evaluate(list(intervals.theta_ls))
+            with np.errstate(all="ignore"):
+                gradient = _gradient(quantity.evaluate, theta)
+                at_fit = quantity.evaluate(list(intervals.theta_ls))
         except (ArithmeticError, ValueError):
+            gradient, at_fit = np.full(len(theta), math.nan), math.nan
+        if not (np.all(np.isfinite(gradient)) and math.isfinite(at_fit)):
             entries[quantity.name] = entry | {"half_width": None}
             continue
         spread = math.sqrt(max(float(gradient @ intervals.covariance @ gradient), 0.0))

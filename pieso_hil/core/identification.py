@@ -24,7 +24,14 @@ import numpy as np
 
 __all__ = ["ConvergenceMonitor", "ConvergenceSettings", "ExcitationMonitor", "Verdict"]
 
-Verdict = Literal["warming up", "no adaptation", "insufficient excitation", "settling", "converged"]
+Verdict = Literal[
+    "warming up",
+    "no adaptation",
+    "insufficient excitation",
+    "model mismatch",
+    "settling",
+    "converged",
+]
 
 
 class ExcitationMonitor:

@@ -265,6 +265,10 @@ class Pipeline:
         """The search decided: go on with its observer for ``ticks`` (it saw every sample so far)."""
         assert self.delay_search is not None
         self.identification.observer = self.delay_search.observers[ticks]
+        confidence = self.identification.confidence
+        if confidence is not None:
+            # its filters hold the losing observer's signals: the intervals start from the winner's
+            self.identification.confidence = confidence.fresh()
         self._sent = deque(list(self._sent_all)[-(ticks + 1) :], maxlen=ticks + 1)
         self.input_delay_ticks = ticks
 

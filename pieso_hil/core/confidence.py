@@ -51,6 +51,12 @@ ConfidenceVerdict = Literal[
     "converged",
 ]
 
+#: relative bias of the window's fit on a plant inside the model class, added to every half-width:
+#: the sampled-data and errors-in-variables effects (the regressor holds the observer's x2, and the
+#: ESO holds the disturbance over a sample). Measured on the stiff-link PME1R at 100 Hz after 120 s:
+#: 3e-5 (b), 7e-5 (d), where the sampling part had shrunk to 2e-5; the bound is three times that.
+RESOLUTION = 2e-4
+
 _ROWS_BUFFERED = 256  # rows a block keeps before it sums them (2.56 s at 100 Hz)
 
 METHOD = "windowed LS on the ESO-filtered regressor, batch-means HAC, Student t, band model error"
@@ -105,13 +111,17 @@ class Intervals:
     #: class); part of half_width
     model_error: np.ndarray | None = None
     theta_low: np.ndarray | None = None  # the low band's fit
+    #: RESOLUTION times each parameter's scale: the fit's own bias bound, part of half_width
+    resolution: np.ndarray | None = None
 
     def half_width_at(self, theta_hat: np.ndarray | tuple[float, ...]) -> np.ndarray:
         """The half-width for a ``theta_hat`` moved since the fit (same data and quantile)."""
         spread = self.quantile * self.standard_error + np.abs(
             np.asarray(theta_hat, dtype=float) - self.theta_ls
         )
-        return spread if self.model_error is None else spread + self.model_error
+        if self.model_error is not None:
+            spread = spread + self.model_error
+        return spread if self.resolution is None else spread + self.resolution
 
 
 def describe_direction(direction: np.ndarray, names: tuple[str, ...] | list[str]) -> str:
@@ -293,6 +303,9 @@ class Confidence:
         # the weakest direction in units of those tolerances: the one most in need of excitation
         # (theta_hat = 0, no scale yet: in the parameters' own units, and no tolerance is met)
         units = tolerance_scale if bool(np.all(tolerance_scale > 0)) else np.ones(k)
+        # what no window shrinks: the regression's own bias on an exact plant (see RESOLUTION)
+        resolution = RESOLUTION * np.maximum(np.abs(value), floor)
+        half_width = half_width + resolution
         eigenvalues, eigenvectors = np.linalg.eigh(covariance / np.outer(units, units))
         weakest = eigenvectors[:, -1] * units
         weakest /= max(float(np.linalg.norm(weakest)), 1e-300)
@@ -318,6 +331,7 @@ class Confidence:
             verdict,
             model_error,
             theta_low,
+            resolution,
         )
         if not self.adapting:
             return

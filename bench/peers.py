@@ -8,9 +8,19 @@ identifies from the same samples:
 - ``pieso_default``: the PIESO as the service runs it (configs/pme1r_demo.yaml);
 - ``rls``: recursive least squares with forgetting 0.999 on a low-pass filtered difference of the
   measured velocity, regressor [u, v, 1] filtered alike (MATLAB's recursiveLS, padasip's RLS);
-- ``oracle``: batch least squares on the true, noiseless motor velocity and acceleration (the best
-  any method can do with this model);
+- ``svf_rls``: recursive least squares (no forgetting) on state-variable-filtered input and measured
+  position, ``F = (2 / (s + 2))^3`` (LSSVF, online; ``bench.ct_methods.svf_rls``);
+- ``srivc``: the simplified refined instrumental variable method for continuous-time models (Young
+  and Garnier; CONTSID's standard) on the measured position, batch on the first 10, 30, 60 s and on
+  the whole record (``bench.ct_methods.srivc``);
+- ``oracle``: batch least squares on the true, noiseless motor velocity and its central-difference
+  acceleration (no measurement noise; what is left is the difference's error and, on the flexible
+  link, the model's: SRIVC and SVF-LS, which weight the band below the resonance, can end closer);
 - ``eso``: the plain ESO (Gamma = 0), for the state estimate only.
+
+Final 95 % intervals, where a method has them: the service's PIESO (``pieso_hil.core.confidence``,
+batch-means HAC plus the band model-error term), SVF-LS (``sigma^2 P``) and SRIVC
+(``sigma^2 [sum zeta zeta^T]^-1``); ``run`` counts the seeds whose interval holds each true value.
 """
 
 from __future__ import annotations
@@ -22,6 +32,7 @@ from typing import Any
 
 import numpy as np
 
+from bench.ct_methods import CtEstimate, covers, relative_half_width, srivc, svf_rls
 from pieso_hil.config import RunConfig, load_config
 from pieso_hil.core.excitation import Excitation, ExcitationSettings
 from pieso_hil.core.formula import compile_vector
@@ -33,6 +44,12 @@ from sim.pme1r import PME1RPhysics
 
 CHECKPOINTS_S = (10.0, 30.0, 60.0, 120.0)
 DT = 0.01
+# rad/s, the state-variable filter's corner for LSSVF and SRIVC's first iteration: the textbook
+# rule puts it at or just above the plant's band (|d| = 1.5 rad/s here); of 2, 3, 5 and 10 rad/s,
+# 2 was the most accurate on both links (10, the PIESO's bandwidth, let the 4 Hz resonance in:
+# 1.7-2.1 % at 120 s on the flexible link, seeds 0 and 1)
+SVF_BANDWIDTH = 2.0
+SVF_ORDER = 3  # filter order above the model's 2: p^2 F y has no direct term of the measurement
 
 
 @dataclass
@@ -45,10 +62,14 @@ class Recording:
     theta_true: np.ndarray
 
 
-def record(link: str, seed: int, seconds: float) -> Recording:
+def record(link: str, seed: int, seconds: float, noiseless: bool = False) -> Recording:
+    """The demo's excitation on the emulator's physics; ``noiseless``: no velocity noise and a
+    2^22-count encoder (1.5e-6 rad), for tests of the methods themselves."""
     params = load_emulator_config("configs/emulator/pme1r.yaml").plant
     if link == "stiff":
         params = params.model_copy(update={"link_stiffness": 1e4})
+    if noiseless:
+        params = params.model_copy(update={"velocity_noise": 0.0, "encoder_lines": 1 << 20})
     physics = PME1RPhysics(params, seed=seed)
     config = load_config("configs/pme1r_demo.yaml", RunConfig)
     exc = config.excitation
@@ -144,7 +165,61 @@ def pieso(
         None if diverged else float(np.sqrt(np.mean((x2_hat[last] - rec.true_velocity[last]) ** 2)))
     )
     result["fit_percent"] = None if diverged else _fit(rec, thetas[-1])
+    intervals = pipeline.identification.confidence
+    fit = None if intervals is None or diverged else intervals.intervals
+    if fit is not None:
+        half_width = fit.half_width_at(thetas[-1])
+        result |= _interval_figures(thetas[-1], half_width, rec.theta_true)
     return result
+
+
+def _interval_figures(
+    theta: np.ndarray, half_width: np.ndarray, theta_true: np.ndarray, suffix: str = ""
+) -> dict[str, Any]:
+    """Whether the final interval holds each true parameter, and its size ``||h|| / ||theta||``."""
+    estimate = CtEstimate(theta, half_width, 0.95, 0.0, np.zeros((3, 3)))
+    return {
+        "covers" + suffix: covers(estimate, theta_true).tolist(),
+        "relative_half_width" + suffix: relative_half_width(estimate, theta_true),
+    }
+
+
+def svf(rec: Recording) -> dict[str, Any]:
+    """Recursive LSSVF on the measured position (online), its ``sigma^2 P`` interval at the end."""
+    estimate = svf_rls(rec.u_held, rec.position, DT, SVF_BANDWIDTH, SVF_ORDER)
+    assert estimate.history is not None
+    result = _errors(estimate.history, rec) | {
+        "diverged": not bool(np.all(np.isfinite(estimate.theta)))
+    }
+    result["fit_percent"] = _fit(rec, estimate.theta)
+    assert estimate.hac_half_width is not None
+    result |= _interval_figures(estimate.theta, estimate.hac_half_width, rec.theta_true, "_hac")
+    return result | _interval_figures(estimate.theta, estimate.half_width, rec.theta_true)
+
+
+def refined_iv(rec: Recording) -> dict[str, Any]:
+    """SRIVC on the measured position: batch on the first ``s`` s for each checkpoint, and on all."""
+    result: dict[str, Any] = {}
+    for s in CHECKPOINTS_S:
+        if s < rec.t[-1] - 1e-9:
+            n = int(round(s / DT)) + 1
+            early = srivc(rec.u_held[:n], rec.position[:n], DT, SVF_BANDWIDTH)
+            result[f"error_at_{int(s)}s"] = _relative_error(early.theta, rec.theta_true)
+    estimate = srivc(rec.u_held, rec.position, DT, SVF_BANDWIDTH)
+    final = _relative_error(estimate.theta, rec.theta_true)
+    result[f"error_at_{int(round(rec.t[-1]))}s"] = final
+    result |= {
+        "final": estimate.theta.tolist(),
+        "final_error": final,
+        "iterations": estimate.iterations,
+        "fit_percent": _fit(rec, estimate.theta),
+    }
+    return result | _interval_figures(estimate.theta, estimate.half_width, rec.theta_true)
+
+
+def _relative_error(theta: np.ndarray, theta_true: np.ndarray) -> float:
+    error = float(np.linalg.norm(theta - theta_true) / np.linalg.norm(theta_true))
+    return error if math.isfinite(error) else math.inf
 
 
 def rls(rec: Recording, forgetting: float = 0.999, cutoff_hz: float = 5.0) -> dict[str, Any]:
@@ -202,6 +277,8 @@ def run(
             "pieso_paper": [],
             "pieso_default": [],
             "rls": [],
+            "svf_rls": [],
+            "srivc": [],
             "oracle": [],
             "eso": [],
         }
@@ -210,6 +287,8 @@ def run(
             per_method["pieso_paper"].append(pieso(rec, "gradient"))
             per_method["pieso_default"].append(pieso(rec, "normalized"))
             per_method["rls"].append(rls(rec))
+            per_method["svf_rls"].append(svf(rec))
+            per_method["srivc"].append(refined_iv(rec))
             per_method["oracle"].append(oracle(rec))
             per_method["eso"].append(pieso(rec, "normalized", gamma_zero=True))
         table: dict[str, Any] = {}
@@ -225,6 +304,12 @@ def run(
             )
             table[method] = {key: _summary([r.get(key) for r in runs]) for key in keys}
             table[method]["divergences"] = sum(bool(r.get("diverged")) for r in runs)
+            for suffix in ("", "_hac"):
+                with_interval = [r["covers" + suffix] for r in runs if "covers" + suffix in r]
+                if with_interval:
+                    # share of seeds whose final 95 % interval holds each true parameter (b, d, q)
+                    table[method]["coverage" + suffix] = np.mean(with_interval, axis=0).tolist()
+                    table[method]["intervals" + suffix] = len(with_interval)
         results[link] = table
     return results
 
@@ -235,34 +320,69 @@ def _cell(summary: dict[str, Any] | None, percent: bool = True) -> str:
     if not math.isfinite(summary["median"]):
         return "diverged"
     scale, unit = (100.0, "%") if percent else (1.0, "")
-    return f"{summary['median'] * scale:.2f}{unit} [{summary['min'] * scale:.2f}, {summary['max'] * scale:.2f}]"
+    median, low, high = (_number(summary[k] * scale) for k in ("median", "min", "max"))
+    return f"{median}{unit} [{low}, {high}]"
+
+
+def _number(value: float) -> str:
+    """Two decimals, or two significant digits below 0.1 (the in-class errors are 1e-4 %)."""
+    if not math.isfinite(value) or abs(value) >= 0.1 or value == 0.0:
+        return f"{value:.2f}"
+    return np.format_float_positional(value, precision=2, unique=False, fractional=False)
+
+
+LABELS = {
+    "pieso_paper": "PIESO, paper's law",
+    "pieso_default": "PIESO, service",
+    "rls": "RLS, filt. diff.",
+    "svf_rls": "SVF-LS (online)",
+    "srivc": "SRIVC (batch)",
+    "oracle": "oracle (batch)",
+}
 
 
 def main(seeds: int = 8, seconds: float = 120.0) -> dict[str, Any]:
+    """Run every method on ``seeds`` recordings of ``seconds`` s per link; print the tables."""
     results = run(seeds, seconds)
     print(
         f"Accuracy against the peers: emulator physics offline, {seeds} step sequences, {seconds:g} s; median [min, max]"
     )
+    checkpoints = [s for s in CHECKPOINTS_S if s <= seconds]
     for link, table in results.items():
-        print(f"  {link} link: ||theta_tilde|| / ||theta||")
-        header = "".join(f"{f'at {int(s)} s':>26}" for s in CHECKPOINTS_S if s <= seconds)
-        print(f"    {'method':<14}{header}{'t5 (s)':>24}{'div':>5}{'fit %':>10}")
-        for method in ("pieso_paper", "pieso_default", "rls"):
+        print(f"  {link} link: ||theta_tilde|| / ||theta|| (SRIVC: batch on the first T s)")
+        header = "".join(f"{f'at {int(s)} s':>24}" for s in checkpoints)
+        print(f"    {'method':<20}{header}{'t5 (s)':>22}{'div':>4}{'fit %':>7}")
+        for method in ("pieso_paper", "pieso_default", "rls", "svf_rls", "srivc"):
             row = table[method]
-            cells = "".join(
-                f"{_cell(row.get(f'error_at_{int(s)}s')):>26}"
-                for s in CHECKPOINTS_S
-                if s <= seconds
-            )
-            t5 = row.get("t5_s", {})
+            cells = "".join(f"{_cell(row.get(f'error_at_{int(s)}s')):>24}" for s in checkpoints)
+            t5 = "" if method == "srivc" else _cell(row.get("t5_s", {}), False)
             fit = row.get("fit_percent", {})
             print(
-                f"    {method:<14}{cells}{_cell(t5, False):>24}{row['divergences']:>5}{(fit.get('median') or float('nan')):>10.1f}"
+                f"    {LABELS[method]:<20}{cells}{t5:>22}{row['divergences']:>4}{(fit.get('median') or float('nan')):>7.1f}"
             )
         oracle_row = table["oracle"]
         print(
-            f"    {'oracle':<14}{'final ' + _cell(oracle_row['final_error']):>26}{'':>{26 * (len(CHECKPOINTS_S) - 1)}}{'':>24}{'':>5}{(oracle_row['fit_percent'].get('median') or float('nan')):>10.1f}"
+            f"    {LABELS['oracle']:<20}{'final ' + _cell(oracle_row['final_error']):>{24 * len(checkpoints)}}{'':>22}{'':>4}{(oracle_row['fit_percent'].get('median') or float('nan')):>7.1f}"
         )
+        print(
+            "    final 95 % intervals: share of seeds holding the true b, d, q; median ||h|| / ||theta||"
+        )
+        for method, suffix, label in (
+            ("pieso_default", "", "PIESO, HAC + model"),
+            ("svf_rls", "", "SVF-LS, sigma^2 P"),
+            ("svf_rls", "_hac", "SVF-LS, HAC"),
+            ("srivc", "", "SRIVC, sigma^2 Pz"),
+        ):
+            row = table[method]
+            if "coverage" + suffix not in row:
+                print(f"      {label:<20} no interval yet")
+                continue
+            coverage = row["coverage" + suffix]
+            share = "  ".join(f"{p} {c * 100:5.1f} %" for p, c in zip("bdq", coverage))
+            size = row["relative_half_width" + suffix]
+            print(
+                f"      {label:<20} {share}   of {row['intervals' + suffix]}   ||h||/||theta|| {_cell(size)}"
+            )
         for method in ("eso", "pieso_default", "pieso_paper"):
             v = table[method].get("velocity_rms_error", {})
             if v.get("median") is not None:

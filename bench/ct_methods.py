@@ -183,7 +183,10 @@ def svf_rls(
     residual = target[1:] - phi[1:] @ theta
     sigma2 = float(residual @ residual / (len(residual) - 3))
     cov = sigma2 * covariance
-    _, hac = batch_means_covariance(phi[1:], residual, int(round(block_s / dt)), level)
+    block = int(round(block_s / dt))
+    hac = None
+    if len(residual) // block > 3:  # a short record has too few blocks for Omega
+        _, hac = batch_means_covariance(phi[1:], residual, block, level)
     return CtEstimate(theta, _half_width(cov, level), level, sigma2, cov, history, 0, hac)
 
 
@@ -235,7 +238,7 @@ def srivc(
 
 
 def relative_half_width(estimate: CtEstimate, theta_true: np.ndarray) -> float:
-    """``||h|| / ||theta||``: the interval's size as the error's (dimensionless)."""
+    """``||h|| / ||theta||``: the interval's size on the error's scale (dimensionless)."""
     return float(np.linalg.norm(estimate.half_width) / np.linalg.norm(theta_true))
 
 

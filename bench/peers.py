@@ -192,8 +192,9 @@ def svf(rec: Recording) -> dict[str, Any]:
         "diverged": not bool(np.all(np.isfinite(estimate.theta)))
     }
     result["fit_percent"] = _fit(rec, estimate.theta)
-    assert estimate.hac_half_width is not None
-    result |= _interval_figures(estimate.theta, estimate.hac_half_width, rec.theta_true, "_hac")
+    if estimate.hac_half_width is not None:
+        hac = estimate.hac_half_width
+        result |= _interval_figures(estimate.theta, hac, rec.theta_true, "_hac")
     return result | _interval_figures(estimate.theta, estimate.half_width, rec.theta_true)
 
 
@@ -325,10 +326,28 @@ def _cell(summary: dict[str, Any] | None, percent: bool = True) -> str:
 
 
 def _number(value: float) -> str:
-    """Two decimals, or two significant digits below 0.1 (the in-class errors are 1e-4 %)."""
+    """Two decimals; two significant digits below 0.1 (the in-class errors reach 1e-5 %)."""
     if not math.isfinite(value) or abs(value) >= 0.1 or value == 0.0:
         return f"{value:.2f}"
-    return np.format_float_positional(value, precision=2, unique=False, fractional=False)
+    if abs(value) >= 1e-3:
+        return np.format_float_positional(value, precision=2, unique=False, fractional=False)
+    return f"{value:.1e}"
+
+
+def bandwidth_sweep(
+    seeds: int = 8,
+    seconds: float = 120.0,
+    bandwidths: tuple[float, ...] = (2.0, 5.0, 10.0),
+    link: str = "flexible",
+) -> dict[float, dict[str, float | None]]:
+    """SVF-LS's final error for each filter corner ``bandwidths`` (rad/s): median, min, max."""
+    errors: dict[float, list[float | None]] = {lam: [] for lam in bandwidths}
+    for seed in range(seeds):
+        rec = record(link, seed, seconds)
+        for lam in bandwidths:
+            theta = svf_rls(rec.u_held, rec.position, DT, lam, SVF_ORDER).theta
+            errors[lam].append(_relative_error(theta, rec.theta_true))
+    return {lam: _summary(values) for lam, values in errors.items()}
 
 
 LABELS = {
@@ -350,11 +369,11 @@ def main(seeds: int = 8, seconds: float = 120.0) -> dict[str, Any]:
     checkpoints = [s for s in CHECKPOINTS_S if s <= seconds]
     for link, table in results.items():
         print(f"  {link} link: ||theta_tilde|| / ||theta|| (SRIVC: batch on the first T s)")
-        header = "".join(f"{f'at {int(s)} s':>24}" for s in checkpoints)
+        header = "".join(f"{f'at {int(s)} s':>28}" for s in checkpoints)
         print(f"    {'method':<20}{header}{'t5 (s)':>22}{'div':>4}{'fit %':>7}")
         for method in ("pieso_paper", "pieso_default", "rls", "svf_rls", "srivc"):
             row = table[method]
-            cells = "".join(f"{_cell(row.get(f'error_at_{int(s)}s')):>24}" for s in checkpoints)
+            cells = "".join(f"{_cell(row.get(f'error_at_{int(s)}s')):>28}" for s in checkpoints)
             t5 = "" if method == "srivc" else _cell(row.get("t5_s", {}), False)
             fit = row.get("fit_percent", {})
             print(
@@ -362,7 +381,7 @@ def main(seeds: int = 8, seconds: float = 120.0) -> dict[str, Any]:
             )
         oracle_row = table["oracle"]
         print(
-            f"    {LABELS['oracle']:<20}{'final ' + _cell(oracle_row['final_error']):>{24 * len(checkpoints)}}{'':>22}{'':>4}{(oracle_row['fit_percent'].get('median') or float('nan')):>7.1f}"
+            f"    {LABELS['oracle']:<20}{'final ' + _cell(oracle_row['final_error']):>{28 * len(checkpoints)}}{'':>22}{'':>4}{(oracle_row['fit_percent'].get('median') or float('nan')):>7.1f}"
         )
         print(
             "    final 95 % intervals: share of seeds holding the true b, d, q; median ||h|| / ||theta||"

@@ -370,18 +370,18 @@ def main(seeds: int = 8, seconds: float = 120.0) -> dict[str, Any]:
     for link, table in results.items():
         print(f"  {link} link: ||theta_tilde|| / ||theta|| (SRIVC: batch on the first T s)")
         header = "".join(f"{f'at {int(s)} s':>28}" for s in checkpoints)
-        print(f"    {'method':<20}{header}{'t5 (s)':>22}{'div':>4}{'fit %':>7}")
+        print(f"    {'method':<20}{header}{'t5 (s)':>24}{'div':>4}{'fit %':>7}")
         for method in ("pieso_paper", "pieso_default", "rls", "svf_rls", "srivc"):
             row = table[method]
             cells = "".join(f"{_cell(row.get(f'error_at_{int(s)}s')):>28}" for s in checkpoints)
             t5 = "" if method == "srivc" else _cell(row.get("t5_s", {}), False)
             fit = row.get("fit_percent", {})
             print(
-                f"    {LABELS[method]:<20}{cells}{t5:>22}{row['divergences']:>4}{(fit.get('median') or float('nan')):>7.1f}"
+                f"    {LABELS[method]:<20}{cells}{t5:>24}{row['divergences']:>4}{(fit.get('median') or float('nan')):>7.1f}"
             )
         oracle_row = table["oracle"]
         print(
-            f"    {LABELS['oracle']:<20}{'final ' + _cell(oracle_row['final_error']):>{28 * len(checkpoints)}}{'':>22}{'':>4}{(oracle_row['fit_percent'].get('median') or float('nan')):>7.1f}"
+            f"    {LABELS['oracle']:<20}{'final ' + _cell(oracle_row['final_error']):>{28 * len(checkpoints)}}{'':>24}{'':>4}{(oracle_row['fit_percent'].get('median') or float('nan')):>7.1f}"
         )
         print(
             "    final 95 % intervals: share of seeds holding the true b, d, q; median ||h|| / ||theta||"

@@ -160,3 +160,26 @@ def write_log(frames: list[can.Message], path: Path) -> Path:
         for frame in frames:
             writer.on_message_received(frame)
     return path
+
+
+#: s, the wall-clock epoch a recorder's stamps start near (candump -l writes absolute time)
+CANDUMP_EPOCH = 1_766_000_000.0
+
+
+def write_candump_log(frames: list[can.Message], path: Path) -> Path:
+    """``frames`` as ``candump -l`` writes them (can-utils' log format), the recorder a host with
+    ODrive's DBC runs beside it: absolute stamps to the microsecond, no direction mark (every
+    frame reads back as received), RTR as ``R`` with its DLC, the host's frames with their own
+    DLC."""
+    lines = []
+    for frame in frames:
+        ident = (
+            f"{frame.arbitration_id:08X}" if frame.is_extended_id else f"{frame.arbitration_id:03X}"
+        )
+        if frame.is_remote_frame:
+            payload = "R" + (str(frame.dlc) if frame.dlc else "")
+        else:
+            payload = bytes(frame.data).hex().upper()
+        lines.append(f"({CANDUMP_EPOCH + frame.timestamp:.6f}) can0 {ident}#{payload}\n")
+    path.write_text("".join(lines))
+    return path

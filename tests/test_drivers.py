@@ -320,6 +320,12 @@ def test_odrive_end_to_end_on_the_emulator() -> None:
         assert samples[-1].velocity == pytest.approx(
             emulator.physics.state.motor_velocity, rel=0.05
         )
+        # 0.6's Get_Torques pairs with its cycle's estimates: the sample's input is the torque the
+        # drive reports it applied (here 0.05 Nm, unclipped with the limits set above)
+        reported = [f.applied_input for f in samples]
+        assert sum(r is not None for r in reported) >= 0.9 * len(reported)
+        late = [r for r in reported[len(reported) // 2 :] if r is not None]
+        assert late and all(r == pytest.approx(0.05, abs=1e-7) for r in late)
         drain(wire)
         assert drive.deactivate()
         frames = wait_until(

@@ -7,10 +7,16 @@ same values; every frame a host using ODrive's DBC sends is accepted by the emul
 
 from __future__ import annotations
 
+import asyncio
 import struct
+import time
+from collections.abc import Callable
+from pathlib import Path
 
 import can
 import pytest
+import yaml
+from odrive_can.odrive import ODriveCAN
 
 from drivers.odrive import (
     AxisState,
@@ -21,6 +27,9 @@ from drivers.odrive import (
     ODriveError,
     name_errors,
 )
+from pieso_hil.config import RunConfig
+from pieso_hil.offline.replay import replay_log
+from tests.emulator_helpers import emulator_on, unique_channel, wait_until
 from tests.odrive_reference import (
     ENUMS,
     comparison_table,
@@ -31,6 +40,8 @@ from tests.odrive_reference import (
     reference_message,
 )
 from tests.odrive_sim import NODE_ID, odrive_emulator, simulated_run
+
+CONFIGS = Path(__file__).resolve().parents[1] / "configs"
 
 FIRMWARES = ("0.6", "0.5")
 
@@ -209,3 +220,76 @@ def test_states_and_modes_are_odrives() -> None:
     ):
         for member in ours:
             assert theirs[member.name].value == member.value, (ours.__name__, member.name)
+
+
+async def _until(predicate: Callable[[], bool], timeout: float, what: str) -> None:
+    """Poll ``predicate`` on the host's event loop; AssertionError after ``timeout`` s."""
+    deadline = time.monotonic() + timeout
+    while not predicate():
+        if time.monotonic() > deadline:
+            raise AssertionError(f"timed out after {timeout} s waiting for {what}")
+        await asyncio.sleep(0.01)  # polling interval of a bounded wait
+
+
+def test_odrive_cans_own_client_drives_the_emulator_and_its_log_replays(tmp_path: Path) -> None:
+    """odrive-can's ODriveCAN (a host no one here wrote: ODrive's 0.6.10 DBC, RTR requests without
+    a DLC) enables the emulated ODrive on a virtual bus, sets its limits, reads the estimates and
+    the version, steps the torque and sets IDLE; a python-can Logger beside it records the bus as
+    a sniffer does, and that log replays: every command counted, its RTR requests as requests."""
+    channel = unique_channel("odrive-can")
+    steps = 150
+    with emulator_on(channel, protocol="odrive", node_id=NODE_ID) as emulator:
+        bus = can.Bus(interface="virtual", channel=channel)
+        sniffer = can.Bus(interface="virtual", channel=channel)
+        logger = can.Logger(str(tmp_path / "odrive_can.log"))
+        notifier = can.Notifier(sniffer, [logger])
+        answers: dict[str, dict] = {}
+
+        async def host() -> None:
+            client = ODriveCAN(axis_id=NODE_ID, can_bus=bus)
+            await asyncio.wait_for(client.start(), 10.0)  # its first heartbeat
+            try:
+                client.set_limits(5.0, 8.0)
+                client.set_controller_mode("TORQUE_CONTROL", "PASSTHROUGH")
+                client.set_input_torque(0.0)
+                client.set_axis_state_no_wait("CLOSED_LOOP_CONTROL")
+                await _until(
+                    lambda: client.axis_state == "CLOSED_LOOP_CONTROL", 10.0, "closed loop"
+                )
+                client.check_errors()  # Axis_Error decodes as NONE by ODrive's DBC
+                # Get_Version first: odrive-can takes any frame with the requested id as the
+                # answer, so a cyclic estimate arriving late would answer a request after it
+                answers["version"] = await asyncio.wait_for(client._request("Get_Version"), 5)
+                answers["estimates"] = await asyncio.wait_for(client.get_encoder_estimates(), 5)
+                for k in range(steps):
+                    client.set_input_torque(0.03 if (k // 50) % 2 == 0 else -0.03)
+                    await asyncio.sleep(0.01)  # the host's 100 Hz pacing
+            finally:
+                client.stop()  # IDLE, and joins its reader thread
+
+        try:
+            asyncio.run(host())
+            wait_until(lambda: not emulator.stats.enabled, 5.0, what="IDLE")
+        finally:
+            notifier.stop()
+            logger.stop()
+            sniffer.shutdown()
+            bus.shutdown()
+        stats = emulator.stats
+        personality = emulator._personality
+    assert stats.rejected_frames == 0 and stats.commands_flagged == 0
+    # every torque taken, the 0 before the enable counted and ignored (the axis was IDLE)
+    assert (stats.commands_received, stats.commands_ignored) == (steps + 1, 1)
+    assert stats.last_command == pytest.approx(0.03)
+    assert (personality.vel_limit, personality.current_lim) == (5.0, 8.0)
+    assert set(answers["estimates"]) == {"Pos_Estimate", "Vel_Estimate"}
+    version = answers["version"]
+    assert (version["Fw_Version_Major"], version["Fw_Version_Minor"]) == (0, 6)
+
+    document = yaml.safe_load((CONFIGS / "odrive_can0.yaml").read_text())
+    document["drive"]["node_id"] = NODE_ID
+    result = replay_log(tmp_path / "odrive_can.log", RunConfig.model_validate(document))
+    counts = result.counts
+    assert counts.damaged == 0 and counts.requests == 2, counts.errors
+    assert counts.command_frames == steps + 1
+    assert len(result.segments) == 1 and counts.processed > steps // 2

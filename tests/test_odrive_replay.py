@@ -5,7 +5,8 @@ its reader is one line."""
 
 from __future__ import annotations
 
-import importlib.util
+import subprocess
+import sys
 from pathlib import Path
 
 import can
@@ -16,9 +17,16 @@ from drivers.odrive import ODriveCodec
 from pieso_hil.config import RunConfig
 from pieso_hil.offline.replay import ReplayError, replay_log
 from tests.odrive_reference import reference_decode, reference_encode
-from tests.odrive_sim import NODE_ID, SimulatedRun, simulated_run, write_log
+from tests.odrive_sim import (
+    NODE_ID,
+    SimulatedRun,
+    simulated_run,
+    write_candump_log,
+    write_log,
+)
 
-CONFIGS = Path(__file__).resolve().parents[1] / "configs"
+REPO = Path(__file__).resolve().parents[1]
+CONFIGS = REPO / "configs"
 CODEC = ODriveCodec(NODE_ID)
 
 
@@ -30,8 +38,10 @@ def _config_document(tmp_path: Path) -> Path:
     return path
 
 
-def _config(tmp_path: Path) -> RunConfig:
-    return RunConfig.model_validate(yaml.safe_load(_config_document(tmp_path).read_text()))
+def _config(tmp_path: Path, **drive: object) -> RunConfig:
+    document = yaml.safe_load(_config_document(tmp_path).read_text())
+    document["drive"].update(drive)
+    return RunConfig.model_validate(document)
 
 
 @pytest.fixture(scope="module")
@@ -100,16 +110,79 @@ def test_logs_of_other_odrive_hosts_give_the_same_parameters(
     b = run.true_parameters[0]
     assert abs(theta[0] - b) / b < 0.10 and original.counts.damaged == 0
     other = _as_odrive_dbc_host(run.frames)
-    for name, frames in (("odrive_dbc", other), ("four_byte", _as_4_byte_host(run.frames))):
-        result = replay_log(write_log(frames, tmp_path / f"{name}.log"), config)
+    for path in (
+        write_log(other, tmp_path / "odrive_dbc.log"),
+        write_log(_as_4_byte_host(run.frames), tmp_path / "four_byte.log"),
+        # what candump -l beside such a host records: no direction, absolute stamps, RTR as R8
+        write_candump_log(other, tmp_path / "candump.log"),
+    ):
+        result = replay_log(path, config)
         assert result.counts.damaged == 0, result.counts.errors
         assert result.counts.command_frames == original.counts.command_frames
         assert list(result.pipeline.identification.observer.theta_hat) == pytest.approx(
             list(theta), abs=1e-9
         )
     rtr = sum(1 for f in other if f.is_remote_frame)
-    result = replay_log(tmp_path / "odrive_dbc.log", config)
-    assert result.counts.requests == rtr > 0
+    for name in ("odrive_dbc", "candump"):
+        result = replay_log(tmp_path / f"{name}.log", config)
+        assert result.counts.requests == rtr > 0
+    assert "#R8\n" in (tmp_path / "candump.log").read_text()
+
+
+def test_a_0_5_log_with_its_0_byte_clear_errors_replays(tmp_path: Path) -> None:
+    """A 0.5 host's log (0.5's heartbeat, a Clear_Errors with no data before the enable) replays
+    with drive.firmware 0.5, and with auto (0.6's layout: the same Axis_Error and Axis_State bytes)
+    to the same parameters."""
+    run = simulated_run(15.0, firmware="0.5", amplitude=0.02)
+    clear = can.Message(
+        timestamp=0.04, arbitration_id=NODE_ID << 5 | 0x18, is_extended_id=False, data=b""
+    )
+    clear.channel, clear.is_rx = "can0", False
+    frames = sorted([clear, *run.frames], key=lambda f: f.timestamp)
+    path = write_candump_log(frames, tmp_path / "fw05.log")
+    assert f"{NODE_ID << 5 | 0x18:03X}#\n" in path.read_text()
+    thetas = []
+    for firmware in ("0.5", "auto"):
+        result = replay_log(path, _config(tmp_path, firmware=firmware))
+        assert result.counts.damaged == 0, result.counts.errors
+        assert len(result.segments) == 1
+        thetas.append(list(result.pipeline.identification.observer.theta_hat))
+    b = run.true_parameters[0]
+    assert abs(thetas[0][0] - b) / b < 0.10
+    assert thetas[1] == pytest.approx(thetas[0], abs=1e-9)
+
+
+def test_the_runs_samples_end_when_the_drive_reports_an_error(
+    run: SimulatedRun, tmp_path: Path
+) -> None:
+    """Heartbeats that report an Axis_Error while the axis is still in closed loop end the samples
+    there: the log gives the estimates of the same log cut at the first of them."""
+    config = _config(tmp_path)
+    heartbeats = [f for f in run.frames if CODEC.name_of(f) == "Heartbeat"]
+    faulted_from = heartbeats[len(heartbeats) // 2].timestamp
+    frames = []
+    for frame in run.frames:
+        if CODEC.name_of(frame) == "Heartbeat" and frame.timestamp >= faulted_from:
+            _, signals = CODEC.decode(frame)
+            # in closed loop until the run's end (its IDLE tail stays): only the error tells
+            data = CODEC.encode("Heartbeat", {**signals, "Axis_Error": 0x20}).data  # DRV_FAULT
+            frame = can.Message(
+                timestamp=frame.timestamp,
+                arbitration_id=frame.arbitration_id,
+                is_extended_id=False,
+                data=data,
+                channel=frame.channel,
+            )
+        frames.append(frame)
+    assert CODEC.decode(heartbeats[len(heartbeats) // 2])[1]["Axis_State"] == 8
+    cut = [f for f in frames if f.timestamp <= faulted_from]
+    faulted = replay_log(write_log(frames, tmp_path / "faulted.log"), config)
+    short = replay_log(write_log(cut, tmp_path / "cut.log"), config)
+    assert list(faulted.pipeline.identification.observer.theta_hat) == list(
+        short.pipeline.identification.observer.theta_hat
+    )
+    assert len(faulted.segments) == 1 and faulted.segments[0].end_s <= faulted_from + 1e-6
+    assert faulted.counts.feedback_samples > short.counts.feedback_samples + 300
 
 
 def test_a_log_without_commands_or_feedback_is_one_line_and_a_non_zero_exit(
@@ -189,22 +262,31 @@ def test_the_runs_samples_end_when_the_drive_leaves_closed_loop_and_a_reentry_is
     assert "segment 2 (re-entry, " in done.stdout
 
 
-@pytest.mark.skipif(
-    importlib.util.find_spec("asammdf") is not None, reason="asammdf installed: .mf4 is readable"
+#: the CLI with asammdf hidden (an import of it fails), whether or not it is installed here
+_CLI_WITHOUT_ASAMMDF = (
+    "import sys; sys.modules['asammdf'] = None; "
+    "from pieso_hil.cli import main; sys.exit(main(sys.argv[1:]))"
 )
-def test_mf4_without_its_reader_is_one_line_naming_the_package(tmp_path: Path, cli) -> None:
+
+
+def test_mf4_without_its_reader_is_one_line_naming_the_package(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Runs whether asammdf is installed or not: it is hidden from python-can's MF4 reader."""
+    import can.io.mf4
+
+    monkeypatch.setattr(can.io.mf4, "asammdf", None)  # what python-can sets when it is missing
     path = tmp_path / "capture.mf4"
     path.write_bytes(b"MDF     4.10    " + bytes(48))
     with pytest.raises(ReplayError, match=r"reading \.mf4 needs the asammdf package"):
         replay_log(path, _config(tmp_path))
-    done = cli(
-        "replay",
-        str(path),
-        "--config",
-        str(_config_document(tmp_path)),
-        "--out",
-        str(tmp_path / "out"),
+    args = ["replay", str(path), "--config", str(_config_document(tmp_path))]
+    done = subprocess.run(
+        [sys.executable, "-c", _CLI_WITHOUT_ASAMMDF, *args, "--out", str(tmp_path / "out")],
+        capture_output=True,
+        text=True,
         timeout=60,
+        cwd=REPO,
     )
     assert done.returncode == 1 and done.stderr.strip().splitlines() == [
         f"pieso-hil: replay stopped: {path}: reading .mf4 needs the asammdf package (pip install asammdf)"

@@ -1,7 +1,7 @@
 """The figures of docs/odrive.md: ``python -m tests.odrive_figures`` (seeded, simulated time).
 
 1. A replay of the same run logged by three hosts (this driver; a host with ODrive's DBC and its
-   frame mix and RTR requests; ODrive's 4-byte example), 2. the torque-mode limiter and what
+   frame mix and RTR requests, in python-can's and in candump -l's format; ODrive's 4-byte example), 2. the torque-mode limiter and what
    Get_Torques does to the estimates, 3. what a 0.5 heartbeat decodes to.
 """
 
@@ -18,7 +18,7 @@ import yaml
 from drivers.odrive import ODriveAxisError05, ODriveCodec
 from pieso_hil.config import RunConfig
 from pieso_hil.offline.replay import replay_log
-from tests.odrive_sim import NODE_ID, simulated_run, write_log
+from tests.odrive_sim import NODE_ID, simulated_run, write_candump_log, write_log
 from tests.test_odrive_replay import _as_4_byte_host, _as_odrive_dbc_host
 
 CONFIGS = Path(__file__).resolve().parents[1] / "configs"
@@ -34,16 +34,18 @@ def _config() -> RunConfig:
 def replays(folder: Path) -> None:
     run = simulated_run(15.0, amplitude=0.02)
     config = _config()
-    print("## 1. the same run logged by three hosts (15 s, steps up to 0.02 Nm)")
+    print("## 1. the same run logged by three hosts, in four logs (15 s, steps up to 0.02 Nm)")
     print("| log | frames | commands | RTR requests | foreign | damaged | b | d | q |")
     print("|---|---|---|---|---|---|---|---|---|")
     reference = None
-    for name, frames in (
-        ("this driver", run.frames),
-        ("ODrive's DBC + mix + RTR", _as_odrive_dbc_host(run.frames)),
-        ("ODrive's 4-byte example", _as_4_byte_host(run.frames)),
+    other = _as_odrive_dbc_host(run.frames)
+    for name, path in (
+        ("this driver", write_log(run.frames, folder / "ours.log")),
+        ("ODrive's DBC + mix + RTR", write_log(other, folder / "odrive_dbc.log")),
+        ("the same, as candump -l records it", write_candump_log(other, folder / "candump.log")),
+        ("ODrive's 4-byte example", write_log(_as_4_byte_host(run.frames), folder / "four.log")),
     ):
-        result = replay_log(write_log(frames, folder / "log.log"), config)
+        result = replay_log(path, config)
         theta = result.pipeline.identification.observer.theta_hat
         c = result.counts
         print(

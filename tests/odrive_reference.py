@@ -96,6 +96,12 @@ def driver_commands(firmware: str) -> list[tuple[str, can.Message, dict[str, flo
     return rows
 
 
+def driver_requests() -> list[tuple[str, can.Message]]:
+    """Every remote request (RTR) the driver sends: Get_Version, at configure (0.6's protocol;
+    with ``firmware: auto`` it goes out before the firmware is known)."""
+    return [("Get_Version", ODriveCodec(3, "0.6").request("Get_Version"))]
+
+
 def comparison_table() -> str:
     """Markdown: every frame the driver sends, beside ODrive's DBC's encoding of the same values."""
     lines = [
@@ -111,6 +117,17 @@ def comparison_table() -> str:
                 f"| {firmware} | {name} | 0x{frame.arbitration_id:03X} | `{ours.hex() or '-'}` | "
                 f"`{bytes(theirs.data).hex() or '-'}` | {len(ours)} / {len(theirs.data)} | {'yes' if equal else 'NO'} |"
             )
+    for name, frame in driver_requests():
+        theirs = reference_message("0.6", 3, name)
+        equal = (
+            frame.is_remote_frame
+            and frame.arbitration_id == 3 << 5 | (theirs.frame_id & 0x1F)
+            and frame.dlc == theirs.length
+        )
+        lines.append(
+            f"| 0.6 | {name} (RTR) | 0x{frame.arbitration_id:03X} | `R` | `R` | "
+            f"{frame.dlc} / {theirs.length} | {'yes' if equal else 'NO'} |"
+        )
     return "\n".join(lines)
 
 

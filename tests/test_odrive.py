@@ -19,6 +19,7 @@ from pieso_hil.offline.replay import replay_log
 from pieso_hil.runtime.clear_faults import clear_drive_faults
 from tests.emulator_helpers import emulator_on, unique_channel, wait_until
 from tests.odrive_sim import NODE_ID, simulated_run, write_log
+from tests.test_remote import emulator_process, remote_server
 
 CONFIGS = Path(__file__).resolve().parents[1] / "configs"
 TWO_PI = 2.0 * math.pi
@@ -238,3 +239,40 @@ def test_clear_faults_cli_without_a_drive_is_one_line(cli, tmp_path: Path) -> No
         "pieso-hil: clear-faults: configure: no ODrive on node 0 answered within 0.3 s (no Get_Version answer, "
         "no heartbeat): check the bus, its bitrate and drive.node_id"
     ]
+
+
+@pytest.mark.parametrize(
+    ("firmware", "latched"),
+    [("0.6", "0x1000000 (WATCHDOG_TIMER_EXPIRED)"), ("0.5", "0x800 (WATCHDOG_TIMER_EXPIRED)")],
+)
+def test_clear_faults_cli_clears_a_drive_across_processes(
+    cli, tmp_path: Path, firmware: str, latched: str
+) -> None:
+    """pieso-sim's ODrive in its own process (python-can-remote): a host enables it and goes
+    silent, the watchdog latches; `pieso-hil clear-faults` (firmware auto) names the error in the
+    drive's firmware's names, clears it and exits 0; run again, it finds nothing to clear."""
+    with remote_server(tmp_path) as address:
+        bus = {"interface": "remote", "channel": address}
+        emulator = yaml.safe_load((CONFIGS / "emulator" / "odrive.yaml").read_text())
+        emulator |= {"node_id": NODE_ID, "odrive": {"firmware": firmware}}
+        emulator.pop("bus")
+        with emulator_process(tmp_path, address, **emulator) as process:
+            assert process.stdout is not None and '"started"' in process.stdout.readline()
+            drive = ODriveDrive(bus, node_id=NODE_ID, input_limit=0.2, firmware=firmware)
+            drive.configure()
+            drive.activate()
+            drive.command(0.0)  # then nothing: the drive's watchdog (0.1 s) latches
+            wait_until(lambda: drive.read().drive_fault, 10.0, what="the watchdog error")
+            drive.close()
+            document = yaml.safe_load((CONFIGS / "odrive_can0.yaml").read_text())
+            document["bus"] = bus
+            document["drive"].update({"node_id": NODE_ID, "activate_timeout_s": 1.0})
+            (tmp_path / "run.yaml").write_text(yaml.safe_dump(document))
+            done = cli("clear-faults", str(tmp_path / "run.yaml"), timeout=60)
+            assert done.returncode == 0 and done.stderr == "", done.stderr
+            assert done.stdout.strip().splitlines() == [
+                f"odrive-lab (odrive, node {NODE_ID}): faults {latched} -> 0x0"
+            ]
+            again = cli("clear-faults", str(tmp_path / "run.yaml"), timeout=60)
+            assert again.returncode == 0, again.stderr
+            assert again.stdout.strip().endswith("faults 0x0 -> 0x0")

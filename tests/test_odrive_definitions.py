@@ -34,6 +34,7 @@ from tests.odrive_reference import (
     ENUMS,
     comparison_table,
     driver_commands,
+    driver_requests,
     reference,
     reference_decode,
     reference_encode,
@@ -111,6 +112,13 @@ def test_every_command_the_driver_sends_is_byte_equal_to_odrives_encoding(firmwa
             bytes(theirs.data),
         ), name
     assert "| NO |" not in comparison_table()
+
+
+def test_every_request_the_driver_sends_has_odrives_id_and_dlc() -> None:
+    for name, frame in driver_requests():  # node 3
+        theirs = reference_message("0.6", 3, name)
+        assert frame.is_remote_frame and not frame.is_extended_id
+        assert (frame.arbitration_id, frame.dlc) == (theirs.frame_id, theirs.length), name
 
 
 def _emulator_frames(firmware: str) -> list[can.Message]:

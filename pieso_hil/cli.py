@@ -242,6 +242,11 @@ def _replay(args: argparse.Namespace) -> int:
         values = "  ".join(f"{n} {v:.6g}" for n, v in zip(names, segment.theta_hat))
         span = f"{segment.start_s:.3f}..{segment.end_s:.3f} s, {segment.processed} samples"
         print(f"  segment {number} (re-entry, {span}): {values}  ({segment.verdict})")
+    if counts.drive_reported_input:
+        print(
+            f"  {counts.drive_reported_input} samples observed with the torque the drive reported"
+            " applying (Get_Torques), not the host's command"
+        )
     if counts.requests:
         print(f"  {counts.requests} remote requests (RTR) counted, not decoded")
     if counts.damaged:

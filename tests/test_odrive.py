@@ -174,13 +174,16 @@ def test_the_run_config_sets_the_limits_or_refuses(cli, tmp_path: Path) -> None:
     assert configured.current_limit == pytest.approx(
         config.drive.input_limit / config.drive.torque_constant
     )
-    document = yaml.safe_load((CONFIGS / "odrive_can0.yaml").read_text())
-    del document["drive"]["torque_constant"]
-    (tmp_path / "run.yaml").write_text(yaml.safe_dump(document))
-    done = cli("run", str(tmp_path / "run.yaml"), "--out", str(tmp_path / "runs"), timeout=60)
-    assert done.returncode == 3 and "Traceback" not in done.stderr
-    assert "drive.torque_constant: required with protocol odrive" in done.stderr
-    assert len(done.stderr.strip().splitlines()) == 1
+    # torque_constant has no default; max_velocity has one (100 rad/s) but may be switched off
+    for section, field in (("drive", "torque_constant"), ("safety", "max_velocity")):
+        document = yaml.safe_load((CONFIGS / "odrive_can0.yaml").read_text())
+        document[section][field] = None
+        (tmp_path / "run.yaml").write_text(yaml.safe_dump(document))
+        done = cli("run", str(tmp_path / "run.yaml"), "--out", str(tmp_path / "runs"), timeout=60)
+        assert done.returncode == 3 and "Traceback" not in done.stderr
+        assert f"{section}.{field}: required with protocol odrive" in done.stderr
+        assert len(done.stderr.strip().splitlines()) == 1
+        assert not (tmp_path / "runs").exists()  # refused before any bus opened
 
 
 def test_get_torques_keeps_a_clipped_command_from_biasing_the_estimates(tmp_path: Path) -> None:
@@ -199,6 +202,10 @@ def test_get_torques_keeps_a_clipped_command_from_biasing_the_estimates(tmp_path
     d0 = commands_only.pipeline.identification.observer.theta_hat[1]
     assert abs(d1 - d) / abs(d) < 0.05 and abs(b1 - b) / b < 0.07
     assert abs(d0 - d) / abs(d) > 0.5
+    # said in run.json: how many samples the observer took with the drive's reported torque
+    processed = with_torques.counts.processed
+    assert processed - 2 <= with_torques.counts.drive_reported_input < processed
+    assert commands_only.counts.drive_reported_input == 0
 
 
 # --- latched faults ------------------------------------------------------------------------------

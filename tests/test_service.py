@@ -200,4 +200,7 @@ def test_odrive_run_against_the_emulators_odrive_personality(
     assert identified["parameters"]["b"]["emulator_true"] == pytest.approx(1000.0)
     assert _relative_error(identified) <= 0.10
     assert run["loop"]["ticks"] == 3000
+    # the emulated 0.6 drive sends Get_Torques: the observer took the torque it reported applying
+    samples = run["samples"]
+    assert samples["drive_reported_input"] >= 0.9 * samples["processed"], samples
     _assert_motor_left_safe(run)

@@ -72,6 +72,9 @@ class ReplayCounts:
     lost_samples: int = 0
     repeated_samples: int = 0
     non_positive_dt: int = 0
+    #: processed samples observed with the input the drive reported applying (ODrive's
+    #: Get_Torques), not the host's command
+    drive_reported_input: int = 0
     errors: list[str] = field(default_factory=list)  # the first few, with file, line and reason
 
 
@@ -342,6 +345,8 @@ class _Segments:
         self._segment_times.append(sample.sample_time)
         if self.current is self.first:
             counts.processed += 1
+            if use == "observed" and sample.applied_input is not None:
+                counts.drive_reported_input += 1
             self.times.append(sample.sample_time)
             self.thetas.append(self.first.identification.observer.theta_hat)
             if on_sample is not None:  # the dashboard draws the run's own (first) segment

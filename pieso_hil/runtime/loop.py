@@ -110,6 +110,8 @@ class ControlLoop:
                 service.counts.non_positive_dt += 1
             elif use != "waiting":
                 newest = sample
+                if use == "observed" and sample.applied_input is not None:
+                    service.counts.drive_reported_input += 1
         if fault is None:
             fault = safety.check_feedback(
                 t, now, self.newest_received, clock.stats.ticks_run - self.last_sample_tick

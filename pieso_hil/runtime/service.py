@@ -57,6 +57,8 @@ class SampleCounts:
     repeated: int = 0
     rejected: int = 0
     non_positive_dt: int = 0
+    #: observed with the input the drive reported applying (ODrive's Get_Torques), not the command
+    drive_reported_input: int = 0
 
 
 class Service:

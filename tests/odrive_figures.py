@@ -15,9 +15,10 @@ from pathlib import Path
 import can
 import yaml
 
-from drivers.odrive import ODriveAxisError05, ODriveCodec
+from drivers.odrive import ODriveAxisError05, ODriveCodec, name_errors
 from pieso_hil.config import RunConfig
 from pieso_hil.offline.replay import replay_log
+from tests.odrive_reference import reference_decode
 from tests.odrive_sim import NODE_ID, simulated_run, write_candump_log, write_log
 from tests.test_odrive_replay import _as_4_byte_host, _as_odrive_dbc_host
 
@@ -137,6 +138,29 @@ def heartbeat_05() -> None:
     print(f"data {data.hex()}:")
     print(f"  0.5 layout: {ODriveCodec(NODE_ID, '0.5').decode(frame)[1]}")
     print(f"  0.6 layout: {ODriveCodec(NODE_ID, '0.6').decode(frame)[1]}")
+    bits = int(ODriveAxisError05.CONTROLLER_FAILED)
+    print(
+        f"  the driver names it {name_errors(bits, '0.5')} (0.6's names: {name_errors(bits, '0.6')})"
+    )
+    # a heartbeat the emulated 0.5 drive sends after its overspeed error, and what it is to ODrive
+    over = simulated_run(
+        3.0,
+        firmware="0.5",
+        constant=True,
+        amplitude=0.05,
+        enable_torque_mode_vel_limit=False,
+        plant={"velocity_noise": 0.0},
+    )
+    sent = next(
+        f
+        for f in over.frames
+        if ODriveCodec(NODE_ID, "0.5").name_of(f) == "Heartbeat"
+        and ODriveCodec(NODE_ID, "0.5").decode(f)[1]["Axis_Error"]
+    )
+    print(
+        f"the emulated 0.5 drive's heartbeat after its overspeed error, data {bytes(sent.data).hex()}:"
+    )
+    print(f"  ODrive's 0.5.6 DBC: {reference_decode('0.5', sent)[1]}")
 
 
 if __name__ == "__main__":

@@ -141,7 +141,7 @@ def emulator_table() -> str:
         "|---|---|---|---|---|",
     ]
     for firmware in ("0.6", "0.5"):
-        run = simulated_run(0.5, firmware=firmware, tail_s=0.2)
+        run = simulated_run(1.5, firmware=firmware, tail_s=0.2)  # torque from 0.6 s on
         emulator = run.emulator
         emulator.set_fault("drive_fault", 1.0)
         codec = ODriveCodec(3, firmware)
@@ -152,8 +152,11 @@ def emulator_table() -> str:
             if frame.is_extended_id:
                 continue
             name = codec.name_of(frame)
-            if name == "Heartbeat" and not codec.decode(frame)[1]["Axis_Error"]:
+            values = codec.decode(frame)[1]
+            if name == "Heartbeat" and not values["Axis_Error"]:
                 continue  # the one with the fault
+            if name in ("Get_Encoder_Estimates", "Get_Torques") and not all(values.values()):
+                continue  # one from the run, every value non-zero
             seen.setdefault(str(name), frame)
         for name, frame in sorted(seen.items()):
             their_name, values = reference_decode(firmware, frame)

@@ -13,7 +13,13 @@ import pytest
 import yaml
 
 from drivers.base import DriveError, Lifecycle
-from drivers.odrive import ODriveAxisError05, ODriveCodec, ODriveDrive, ODriveError
+from drivers.odrive import (
+    ODriveAxisError05,
+    ODriveCodec,
+    ODriveDrive,
+    ODriveError,
+    name_errors,
+)
 from pieso_hil.config import RunConfig
 from pieso_hil.offline.replay import replay_log
 from pieso_hil.runtime.clear_faults import clear_drive_faults
@@ -156,6 +162,25 @@ def test_the_overspeed_error_on_0_5_at_1_2_vel_limit() -> None:
         if codec.name_of(f) == "Get_Encoder_Estimates"
     ]
     assert max(estimates) == pytest.approx(1.2 * 2.0 * TWO_PI, abs=0.3)  # it stops there
+
+
+def test_the_overspeed_error_on_0_6_is_velocity_limit_violation() -> None:
+    """The same on 0.6: Axis_Error VELOCITY_LIMIT_VIOLATION (named so by the driver), axis IDLE."""
+    run = simulated_run(
+        3.0,
+        constant=True,
+        amplitude=0.05,
+        enable_torque_mode_vel_limit=False,
+        plant={"velocity_noise": 0.0},
+    )
+    codec = ODriveCodec(NODE_ID)
+    heartbeats = [codec.decode(f)[1] for f in run.frames if codec.name_of(f) == "Heartbeat"]
+    faulted = [h for h in heartbeats if h["Axis_Error"]]
+    assert faulted and (faulted[0]["Axis_Error"], faulted[0]["Axis_State"]) == (
+        ODriveError.VELOCITY_LIMIT_VIOLATION,
+        1,
+    )
+    assert name_errors(int(faulted[0]["Axis_Error"]), "0.6") == "0x8000 (VELOCITY_LIMIT_VIOLATION)"
 
 
 def test_the_run_config_sets_the_limits_or_refuses(cli, tmp_path: Path) -> None:

@@ -19,7 +19,14 @@ from drivers.odrive import ODriveAxisError05, ODriveCodec, name_errors
 from pieso_hil.config import RunConfig
 from pieso_hil.offline.replay import replay_log
 from tests.odrive_reference import reference_decode
-from tests.odrive_sim import NODE_ID, simulated_run, write_candump_log, write_log
+from tests.odrive_sim import (
+    NODE_ID,
+    first_fault_heartbeat,
+    overspeed_run,
+    simulated_run,
+    write_candump_log,
+    write_log,
+)
 from tests.test_odrive_replay import _as_4_byte_host, _as_odrive_dbc_host
 
 CONFIGS = Path(__file__).resolve().parents[1] / "configs"
@@ -107,28 +114,19 @@ def limiter(folder: Path) -> None:
             f"| {name} | {tb:.1f} | {td:.3f} | {tq:.3f} | {(tb - b) / b:+.1%} | {(td - d) / abs(d):+.1%} |"
         )
     print(f"true: b {b:g}, d {d:g}")
-    over = simulated_run(
-        3.0,
-        firmware="0.5",
-        constant=True,
-        amplitude=0.05,
-        enable_torque_mode_vel_limit=False,
-        plant={"velocity_noise": 0.0},
-    )
+    over = overspeed_run("0.5")
     codec5 = ODriveCodec(NODE_ID, "0.5")
     speeds = [
         codec5.decode(f)[1]["Vel_Estimate"] * TWO_PI
         for f in over.frames
         if codec5.name_of(f) == "Get_Encoder_Estimates"
     ]
-    fault = next(
-        codec5.decode(f)[1]
-        for f in over.frames
-        if codec5.name_of(f) == "Heartbeat" and codec5.decode(f)[1]["Axis_Error"]
-    )
+    sent = first_fault_heartbeat(over, "0.5")
     print(
-        f"0.5, limiter off: overspeed at {max(speeds):.3f} rad/s (1.2 x vel_limit = {1.2 * 2 * TWO_PI:.3f}); heartbeat {fault}"
+        f"0.5, limiter off: overspeed at {max(speeds):.3f} rad/s (1.2 x vel_limit = {1.2 * 2 * TWO_PI:.3f}); "
+        f"heartbeat {bytes(sent.data).hex()}: {codec5.decode(sent)[1]}"
     )
+    print(f"  the same frame by ODrive's 0.5.6 DBC: {reference_decode('0.5', sent)[1]}")
 
 
 def heartbeat_05() -> None:
@@ -142,25 +140,6 @@ def heartbeat_05() -> None:
     print(
         f"  the driver names it {name_errors(bits, '0.5')} (0.6's names: {name_errors(bits, '0.6')})"
     )
-    # a heartbeat the emulated 0.5 drive sends after its overspeed error, and what it is to ODrive
-    over = simulated_run(
-        3.0,
-        firmware="0.5",
-        constant=True,
-        amplitude=0.05,
-        enable_torque_mode_vel_limit=False,
-        plant={"velocity_noise": 0.0},
-    )
-    sent = next(
-        f
-        for f in over.frames
-        if ODriveCodec(NODE_ID, "0.5").name_of(f) == "Heartbeat"
-        and ODriveCodec(NODE_ID, "0.5").decode(f)[1]["Axis_Error"]
-    )
-    print(
-        f"the emulated 0.5 drive's heartbeat after its overspeed error, data {bytes(sent.data).hex()}:"
-    )
-    print(f"  ODrive's 0.5.6 DBC: {reference_decode('0.5', sent)[1]}")
 
 
 if __name__ == "__main__":

@@ -154,6 +154,29 @@ def simulated_run(
     return SimulatedRun(frames, emulator.true_parameters, emulator, commands)
 
 
+def overspeed_run(firmware: str) -> SimulatedRun:
+    """3 s of +0.05 Nm with the limiter off and ODrive's overspeed error on: the drive errors beyond
+    1.2 x vel_limit (2 turn/s), noise-free."""
+    return simulated_run(
+        3.0,
+        firmware=firmware,
+        constant=True,
+        amplitude=0.05,
+        enable_torque_mode_vel_limit=False,
+        plant={"velocity_noise": 0.0},
+    )
+
+
+def first_fault_heartbeat(run: SimulatedRun, firmware: str) -> can.Message:
+    """The first heartbeat of ``run`` that reports an Axis_Error."""
+    codec = ODriveCodec(NODE_ID, firmware)
+    return next(
+        f
+        for f in run.frames
+        if codec.name_of(f) == "Heartbeat" and codec.decode(f)[1]["Axis_Error"]
+    )
+
+
 def write_log(frames: list[can.Message], path: Path) -> Path:
     """``frames`` as a candump-style can.log, as the recorder writes it."""
     with can.CanutilsLogWriter(str(path)) as writer:

@@ -24,7 +24,13 @@ from pieso_hil.config import RunConfig
 from pieso_hil.offline.replay import replay_log
 from pieso_hil.runtime.clear_faults import clear_drive_faults
 from tests.emulator_helpers import emulator_on, unique_channel, wait_until
-from tests.odrive_sim import NODE_ID, simulated_run, write_log
+from tests.odrive_sim import (
+    NODE_ID,
+    first_fault_heartbeat,
+    overspeed_run,
+    simulated_run,
+    write_log,
+)
 from tests.test_remote import emulator_process, remote_server
 
 CONFIGS = Path(__file__).resolve().parents[1] / "configs"
@@ -143,14 +149,7 @@ def test_the_torque_mode_velocity_limiter_clips_as_odrive_does() -> None:
 def test_the_overspeed_error_on_0_5_at_1_2_vel_limit() -> None:
     """Limiter off, overspeed error on (0.5): beyond 1.2 x 2 turn/s (15.08 rad/s) the drive latches
     CONTROLLER_FAILED (controller error OVERSPEED), flags the controller and goes IDLE."""
-    run = simulated_run(
-        3.0,
-        firmware="0.5",
-        constant=True,
-        amplitude=0.05,
-        enable_torque_mode_vel_limit=False,
-        plant={"velocity_noise": 0.0},
-    )
+    run = overspeed_run("0.5")
     codec = ODriveCodec(NODE_ID, "0.5")
     heartbeats = [codec.decode(f)[1] for f in run.frames if codec.name_of(f) == "Heartbeat"]
     faulted = [h for h in heartbeats if h["Axis_Error"]]
@@ -166,21 +165,9 @@ def test_the_overspeed_error_on_0_5_at_1_2_vel_limit() -> None:
 
 def test_the_overspeed_error_on_0_6_is_velocity_limit_violation() -> None:
     """The same on 0.6: Axis_Error VELOCITY_LIMIT_VIOLATION (named so by the driver), axis IDLE."""
-    run = simulated_run(
-        3.0,
-        constant=True,
-        amplitude=0.05,
-        enable_torque_mode_vel_limit=False,
-        plant={"velocity_noise": 0.0},
-    )
-    codec = ODriveCodec(NODE_ID)
-    heartbeats = [codec.decode(f)[1] for f in run.frames if codec.name_of(f) == "Heartbeat"]
-    faulted = [h for h in heartbeats if h["Axis_Error"]]
-    assert faulted and (faulted[0]["Axis_Error"], faulted[0]["Axis_State"]) == (
-        ODriveError.VELOCITY_LIMIT_VIOLATION,
-        1,
-    )
-    assert name_errors(int(faulted[0]["Axis_Error"]), "0.6") == "0x8000 (VELOCITY_LIMIT_VIOLATION)"
+    _, fault = ODriveCodec(NODE_ID).decode(first_fault_heartbeat(overspeed_run("0.6"), "0.6"))
+    assert (fault["Axis_Error"], fault["Axis_State"]) == (ODriveError.VELOCITY_LIMIT_VIOLATION, 1)
+    assert name_errors(int(fault["Axis_Error"]), "0.6") == "0x8000 (VELOCITY_LIMIT_VIOLATION)"
 
 
 def test_the_run_config_sets_the_limits_or_refuses(cli, tmp_path: Path) -> None:

@@ -14,8 +14,9 @@
 #   on: torque is clamped to (+-vel_limit - vel) * vel_gain (turn/s, Nm/(turn/s); defaults 2 turn/s
 #   and 1/6), so with the defaults a 0.05 Nm command is clipped above 10.7 rad/s, and 0.5 errors
 #   (overspeed) at vel_limit_tolerance (1.2) x vel_limit. The driver sets vel_limit to
-#   safety.max_velocity + safety.max_command / vel_gain (Set_Limits): no command is clipped below
-#   max_velocity, where the service stops first. drive.vel_gain must be the drive's vel_gain.
+#   safety.max_velocity + 2 pi safety.max_command / vel_gain (rad/s; here 61.9, Set_Limits): no
+#   command is clipped below max_velocity, where the service stops first. drive.vel_gain must be
+#   the drive's vel_gain.
 #   On 0.6 enable Get_Torques (torques_msg_rate_ms = 10): the observer then takes the torque the
 #   drive reports it commanded after limiting, so a clipped command does not bias b.
 # - Watchdog: axis.config.enable_watchdog = True, watchdog_timeout 0.1 s: if the host stops (crash,

@@ -167,11 +167,11 @@ def limits_for(
     """``(vel_limit rad/s, current limit A)`` for Set_Limits from a run's safety bounds.
 
     ODrive's torque mode clamps the torque to ``(+-vel_limit - vel) * vel_gain`` (turn/s,
-    Nm/(turn/s)); with ``vel_limit = max_velocity + max_command / vel_gain`` no command up to
-    ``max_command`` (Nm) is clipped below ``max_velocity`` (rad/s, where the service's own monitor
-    stops), and the overspeed error (beyond vel_limit_tolerance, 1.2 by default, x vel_limit) lies
-    beyond it. The current
-    limit is the driver's own bound, ``input_limit / torque_constant``.
+    Nm/(turn/s)); with ``vel_limit = max_velocity + 2 pi max_command / vel_gain`` (rad/s) no
+    command up to ``max_command`` (Nm) is clipped below ``max_velocity`` (rad/s, where the
+    service's own monitor stops), and the overspeed error (beyond vel_limit_tolerance, 1.2 by
+    default, x vel_limit) lies beyond it. The current limit is the driver's own bound,
+    ``input_limit / torque_constant``.
     """
     vel_limit = max_velocity + max_command / vel_gain * TWO_PI
     return vel_limit, input_limit / torque_constant

@@ -1,7 +1,7 @@
 """The figures of docs/odrive.md: ``python -m tests.odrive_figures`` (seeded, simulated time).
 
 1. A replay of the same run logged by three hosts (this driver; a host with ODrive's DBC and its
-   frame mix and RTR requests; ODrive's 4-byte example), 2. the torque-mode limiter and what
+   frame mix and RTR requests, in python-can's and in candump -l's format; ODrive's 4-byte example), 2. the torque-mode limiter and what
    Get_Torques does to the estimates, 3. what a 0.5 heartbeat decodes to.
 """
 
@@ -15,10 +15,18 @@ from pathlib import Path
 import can
 import yaml
 
-from drivers.odrive import ODriveAxisError05, ODriveCodec
+from drivers.odrive import ODriveAxisError05, ODriveCodec, name_errors
 from pieso_hil.config import RunConfig
 from pieso_hil.offline.replay import replay_log
-from tests.odrive_sim import NODE_ID, simulated_run, write_log
+from tests.odrive_reference import reference_decode
+from tests.odrive_sim import (
+    NODE_ID,
+    first_fault_heartbeat,
+    overspeed_run,
+    simulated_run,
+    write_candump_log,
+    write_log,
+)
 from tests.test_odrive_replay import _as_4_byte_host, _as_odrive_dbc_host
 
 CONFIGS = Path(__file__).resolve().parents[1] / "configs"
@@ -34,16 +42,18 @@ def _config() -> RunConfig:
 def replays(folder: Path) -> None:
     run = simulated_run(15.0, amplitude=0.02)
     config = _config()
-    print("## 1. the same run logged by three hosts (15 s, steps up to 0.02 Nm)")
+    print("## 1. the same run logged by three hosts, in four logs (15 s, steps up to 0.02 Nm)")
     print("| log | frames | commands | RTR requests | foreign | damaged | b | d | q |")
     print("|---|---|---|---|---|---|---|---|---|")
     reference = None
-    for name, frames in (
-        ("this driver", run.frames),
-        ("ODrive's DBC + mix + RTR", _as_odrive_dbc_host(run.frames)),
-        ("ODrive's 4-byte example", _as_4_byte_host(run.frames)),
+    other = _as_odrive_dbc_host(run.frames)
+    for name, path in (
+        ("this driver", write_log(run.frames, folder / "ours.log")),
+        ("ODrive's DBC + mix + RTR", write_log(other, folder / "odrive_dbc.log")),
+        ("the same, as candump -l records it", write_candump_log(other, folder / "candump.log")),
+        ("ODrive's 4-byte example", write_log(_as_4_byte_host(run.frames), folder / "four.log")),
     ):
-        result = replay_log(write_log(frames, folder / "log.log"), config)
+        result = replay_log(path, config)
         theta = result.pipeline.identification.observer.theta_hat
         c = result.counts
         print(
@@ -104,28 +114,19 @@ def limiter(folder: Path) -> None:
             f"| {name} | {tb:.1f} | {td:.3f} | {tq:.3f} | {(tb - b) / b:+.1%} | {(td - d) / abs(d):+.1%} |"
         )
     print(f"true: b {b:g}, d {d:g}")
-    over = simulated_run(
-        3.0,
-        firmware="0.5",
-        constant=True,
-        amplitude=0.05,
-        enable_torque_mode_vel_limit=False,
-        plant={"velocity_noise": 0.0},
-    )
+    over = overspeed_run("0.5")
     codec5 = ODriveCodec(NODE_ID, "0.5")
     speeds = [
         codec5.decode(f)[1]["Vel_Estimate"] * TWO_PI
         for f in over.frames
         if codec5.name_of(f) == "Get_Encoder_Estimates"
     ]
-    fault = next(
-        codec5.decode(f)[1]
-        for f in over.frames
-        if codec5.name_of(f) == "Heartbeat" and codec5.decode(f)[1]["Axis_Error"]
-    )
+    sent = first_fault_heartbeat(over, "0.5")
     print(
-        f"0.5, limiter off: overspeed at {max(speeds):.3f} rad/s (1.2 x vel_limit = {1.2 * 2 * TWO_PI:.3f}); heartbeat {fault}"
+        f"0.5, limiter off: overspeed at {max(speeds):.3f} rad/s (1.2 x vel_limit = {1.2 * 2 * TWO_PI:.3f}); "
+        f"heartbeat {bytes(sent.data).hex()}: {codec5.decode(sent)[1]}"
     )
+    print(f"  the same frame by ODrive's 0.5.6 DBC: {reference_decode('0.5', sent)[1]}")
 
 
 def heartbeat_05() -> None:
@@ -135,6 +136,10 @@ def heartbeat_05() -> None:
     print(f"data {data.hex()}:")
     print(f"  0.5 layout: {ODriveCodec(NODE_ID, '0.5').decode(frame)[1]}")
     print(f"  0.6 layout: {ODriveCodec(NODE_ID, '0.6').decode(frame)[1]}")
+    bits = int(ODriveAxisError05.CONTROLLER_FAILED)
+    print(
+        f"  the driver names it {name_errors(bits, '0.5')} (0.6's names: {name_errors(bits, '0.6')})"
+    )
 
 
 if __name__ == "__main__":

@@ -96,6 +96,12 @@ def driver_commands(firmware: str) -> list[tuple[str, can.Message, dict[str, flo
     return rows
 
 
+def driver_requests() -> list[tuple[str, can.Message]]:
+    """Every remote request (RTR) the driver sends: Get_Version, at configure (0.6's protocol;
+    with ``firmware: auto`` it goes out before the firmware is known)."""
+    return [("Get_Version", ODriveCodec(3, "0.6").request("Get_Version"))]
+
+
 def comparison_table() -> str:
     """Markdown: every frame the driver sends, beside ODrive's DBC's encoding of the same values."""
     lines = [
@@ -111,6 +117,17 @@ def comparison_table() -> str:
                 f"| {firmware} | {name} | 0x{frame.arbitration_id:03X} | `{ours.hex() or '-'}` | "
                 f"`{bytes(theirs.data).hex() or '-'}` | {len(ours)} / {len(theirs.data)} | {'yes' if equal else 'NO'} |"
             )
+    for name, frame in driver_requests():
+        theirs = reference_message("0.6", 3, name)
+        equal = (
+            frame.is_remote_frame
+            and frame.arbitration_id == 3 << 5 | (theirs.frame_id & 0x1F)
+            and frame.dlc == theirs.length
+        )
+        lines.append(
+            f"| 0.6 | {name} (RTR) | 0x{frame.arbitration_id:03X} | `R` | `R` | "
+            f"{frame.dlc} / {theirs.length} | {'yes' if equal else 'NO'} |"
+        )
     return "\n".join(lines)
 
 
@@ -124,7 +141,7 @@ def emulator_table() -> str:
         "|---|---|---|---|---|",
     ]
     for firmware in ("0.6", "0.5"):
-        run = simulated_run(0.5, firmware=firmware, tail_s=0.2)
+        run = simulated_run(1.5, firmware=firmware, tail_s=0.2)  # torque from 0.6 s on
         emulator = run.emulator
         emulator.set_fault("drive_fault", 1.0)
         codec = ODriveCodec(3, firmware)
@@ -135,8 +152,11 @@ def emulator_table() -> str:
             if frame.is_extended_id:
                 continue
             name = codec.name_of(frame)
-            if name == "Heartbeat" and not codec.decode(frame)[1]["Axis_Error"]:
+            values = codec.decode(frame)[1]
+            if name == "Heartbeat" and not values["Axis_Error"]:
                 continue  # the one with the fault
+            if name in ("Get_Encoder_Estimates", "Get_Torques") and not all(values.values()):
+                continue  # one from the run, every value non-zero
             seen.setdefault(str(name), frame)
         for name, frame in sorted(seen.items()):
             their_name, values = reference_decode(firmware, frame)

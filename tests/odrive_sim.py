@@ -154,9 +154,55 @@ def simulated_run(
     return SimulatedRun(frames, emulator.true_parameters, emulator, commands)
 
 
+def overspeed_run(firmware: str) -> SimulatedRun:
+    """3 s of +0.05 Nm with the limiter off and ODrive's overspeed error on: the drive errors beyond
+    1.2 x vel_limit (2 turn/s), noise-free."""
+    return simulated_run(
+        3.0,
+        firmware=firmware,
+        constant=True,
+        amplitude=0.05,
+        enable_torque_mode_vel_limit=False,
+        plant={"velocity_noise": 0.0},
+    )
+
+
+def first_fault_heartbeat(run: SimulatedRun, firmware: str) -> can.Message:
+    """The first heartbeat of ``run`` that reports an Axis_Error."""
+    codec = ODriveCodec(NODE_ID, firmware)
+    return next(
+        f
+        for f in run.frames
+        if codec.name_of(f) == "Heartbeat" and codec.decode(f)[1]["Axis_Error"]
+    )
+
+
 def write_log(frames: list[can.Message], path: Path) -> Path:
     """``frames`` as a candump-style can.log, as the recorder writes it."""
     with can.CanutilsLogWriter(str(path)) as writer:
         for frame in frames:
             writer.on_message_received(frame)
+    return path
+
+
+#: s, the wall-clock epoch a recorder's stamps start near (candump -l writes absolute time)
+CANDUMP_EPOCH = 1_766_000_000.0
+
+
+def write_candump_log(frames: list[can.Message], path: Path) -> Path:
+    """``frames`` as ``candump -l`` writes them (can-utils' log format), the recorder a host with
+    ODrive's DBC runs beside it: absolute stamps to the microsecond, no direction mark (every
+    frame reads back as received), RTR as ``R`` with its DLC, the host's frames with their own
+    DLC."""
+    lines = []
+    for frame in frames:
+        ident = (
+            f"{frame.arbitration_id:08X}" if frame.is_extended_id else f"{frame.arbitration_id:03X}"
+        )
+        if frame.is_remote_frame:
+            payload = "R" + (str(frame.dlc) if frame.dlc else "")
+        else:
+            payload = bytes(frame.data).hex().upper()
+        lines.append(f"({CANDUMP_EPOCH + frame.timestamp:.6f}) can0 {ident}#{payload}\n")
+    path.write_text("".join(lines))
     return path

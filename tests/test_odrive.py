@@ -13,12 +13,25 @@ import pytest
 import yaml
 
 from drivers.base import DriveError, Lifecycle
-from drivers.odrive import ODriveAxisError05, ODriveCodec, ODriveDrive, ODriveError
+from drivers.odrive import (
+    ODriveAxisError05,
+    ODriveCodec,
+    ODriveDrive,
+    ODriveError,
+    name_errors,
+)
 from pieso_hil.config import RunConfig
 from pieso_hil.offline.replay import replay_log
 from pieso_hil.runtime.clear_faults import clear_drive_faults
 from tests.emulator_helpers import emulator_on, unique_channel, wait_until
-from tests.odrive_sim import NODE_ID, simulated_run, write_log
+from tests.odrive_sim import (
+    NODE_ID,
+    first_fault_heartbeat,
+    overspeed_run,
+    simulated_run,
+    write_log,
+)
+from tests.test_remote import emulator_process, remote_server
 
 CONFIGS = Path(__file__).resolve().parents[1] / "configs"
 TWO_PI = 2.0 * math.pi
@@ -136,14 +149,7 @@ def test_the_torque_mode_velocity_limiter_clips_as_odrive_does() -> None:
 def test_the_overspeed_error_on_0_5_at_1_2_vel_limit() -> None:
     """Limiter off, overspeed error on (0.5): beyond 1.2 x 2 turn/s (15.08 rad/s) the drive latches
     CONTROLLER_FAILED (controller error OVERSPEED), flags the controller and goes IDLE."""
-    run = simulated_run(
-        3.0,
-        firmware="0.5",
-        constant=True,
-        amplitude=0.05,
-        enable_torque_mode_vel_limit=False,
-        plant={"velocity_noise": 0.0},
-    )
+    run = overspeed_run("0.5")
     codec = ODriveCodec(NODE_ID, "0.5")
     heartbeats = [codec.decode(f)[1] for f in run.frames if codec.name_of(f) == "Heartbeat"]
     faulted = [h for h in heartbeats if h["Axis_Error"]]
@@ -155,6 +161,13 @@ def test_the_overspeed_error_on_0_5_at_1_2_vel_limit() -> None:
         if codec.name_of(f) == "Get_Encoder_Estimates"
     ]
     assert max(estimates) == pytest.approx(1.2 * 2.0 * TWO_PI, abs=0.3)  # it stops there
+
+
+def test_the_overspeed_error_on_0_6_is_velocity_limit_violation() -> None:
+    """The same on 0.6: Axis_Error VELOCITY_LIMIT_VIOLATION (named so by the driver), axis IDLE."""
+    _, fault = ODriveCodec(NODE_ID).decode(first_fault_heartbeat(overspeed_run("0.6"), "0.6"))
+    assert (fault["Axis_Error"], fault["Axis_State"]) == (ODriveError.VELOCITY_LIMIT_VIOLATION, 1)
+    assert name_errors(int(fault["Axis_Error"]), "0.6") == "0x8000 (VELOCITY_LIMIT_VIOLATION)"
 
 
 def test_the_run_config_sets_the_limits_or_refuses(cli, tmp_path: Path) -> None:
@@ -173,13 +186,16 @@ def test_the_run_config_sets_the_limits_or_refuses(cli, tmp_path: Path) -> None:
     assert configured.current_limit == pytest.approx(
         config.drive.input_limit / config.drive.torque_constant
     )
-    document = yaml.safe_load((CONFIGS / "odrive_can0.yaml").read_text())
-    del document["drive"]["torque_constant"]
-    (tmp_path / "run.yaml").write_text(yaml.safe_dump(document))
-    done = cli("run", str(tmp_path / "run.yaml"), "--out", str(tmp_path / "runs"), timeout=60)
-    assert done.returncode == 3 and "Traceback" not in done.stderr
-    assert "drive.torque_constant: required with protocol odrive" in done.stderr
-    assert len(done.stderr.strip().splitlines()) == 1
+    # torque_constant has no default; max_velocity has one (100 rad/s) but may be switched off
+    for section, field in (("drive", "torque_constant"), ("safety", "max_velocity")):
+        document = yaml.safe_load((CONFIGS / "odrive_can0.yaml").read_text())
+        document[section][field] = None
+        (tmp_path / "run.yaml").write_text(yaml.safe_dump(document))
+        done = cli("run", str(tmp_path / "run.yaml"), "--out", str(tmp_path / "runs"), timeout=60)
+        assert done.returncode == 3 and "Traceback" not in done.stderr
+        assert f"{section}.{field}: required with protocol odrive" in done.stderr
+        assert len(done.stderr.strip().splitlines()) == 1
+        assert not (tmp_path / "runs").exists()  # refused before any bus opened
 
 
 def test_get_torques_keeps_a_clipped_command_from_biasing_the_estimates(tmp_path: Path) -> None:
@@ -198,6 +214,10 @@ def test_get_torques_keeps_a_clipped_command_from_biasing_the_estimates(tmp_path
     d0 = commands_only.pipeline.identification.observer.theta_hat[1]
     assert abs(d1 - d) / abs(d) < 0.05 and abs(b1 - b) / b < 0.07
     assert abs(d0 - d) / abs(d) > 0.5
+    # said in run.json: how many samples the observer took with the drive's reported torque
+    processed = with_torques.counts.processed
+    assert processed - 2 <= with_torques.counts.drive_reported_input < processed
+    assert commands_only.counts.drive_reported_input == 0
 
 
 # --- latched faults ------------------------------------------------------------------------------
@@ -238,3 +258,40 @@ def test_clear_faults_cli_without_a_drive_is_one_line(cli, tmp_path: Path) -> No
         "pieso-hil: clear-faults: configure: no ODrive on node 0 answered within 0.3 s (no Get_Version answer, "
         "no heartbeat): check the bus, its bitrate and drive.node_id"
     ]
+
+
+@pytest.mark.parametrize(
+    ("firmware", "latched"),
+    [("0.6", "0x1000000 (WATCHDOG_TIMER_EXPIRED)"), ("0.5", "0x800 (WATCHDOG_TIMER_EXPIRED)")],
+)
+def test_clear_faults_cli_clears_a_drive_across_processes(
+    cli, tmp_path: Path, firmware: str, latched: str
+) -> None:
+    """pieso-sim's ODrive in its own process (python-can-remote): a host enables it and goes
+    silent, the watchdog latches; `pieso-hil clear-faults` (firmware auto) names the error in the
+    drive's firmware's names, clears it and exits 0; run again, it finds nothing to clear."""
+    with remote_server(tmp_path) as address:
+        bus = {"interface": "remote", "channel": address}
+        emulator = yaml.safe_load((CONFIGS / "emulator" / "odrive.yaml").read_text())
+        emulator |= {"node_id": NODE_ID, "odrive": {"firmware": firmware}}
+        emulator.pop("bus")
+        with emulator_process(tmp_path, address, **emulator) as process:
+            assert process.stdout is not None and '"started"' in process.stdout.readline()
+            drive = ODriveDrive(bus, node_id=NODE_ID, input_limit=0.2, firmware=firmware)
+            drive.configure()
+            drive.activate()
+            drive.command(0.0)  # then nothing: the drive's watchdog (0.1 s) latches
+            wait_until(lambda: drive.read().drive_fault, 10.0, what="the watchdog error")
+            drive.close()
+            document = yaml.safe_load((CONFIGS / "odrive_can0.yaml").read_text())
+            document["bus"] = bus
+            document["drive"].update({"node_id": NODE_ID, "activate_timeout_s": 1.0})
+            (tmp_path / "run.yaml").write_text(yaml.safe_dump(document))
+            done = cli("clear-faults", str(tmp_path / "run.yaml"), timeout=60)
+            assert done.returncode == 0 and done.stderr == "", done.stderr
+            assert done.stdout.strip().splitlines() == [
+                f"odrive-lab (odrive, node {NODE_ID}): faults {latched} -> 0x0"
+            ]
+            again = cli("clear-faults", str(tmp_path / "run.yaml"), timeout=60)
+            assert again.returncode == 0, again.stderr
+            assert again.stdout.strip().endswith("faults 0x0 -> 0x0")

@@ -280,12 +280,13 @@ class Drive(ABC):
         self._bus = self._open()
         self._state = Lifecycle.INACTIVE
 
-    def activate(self) -> None:
+    def activate(self, feed_others: Callable[[], None] | None = None) -> None:
         """Enable the drive and wait (bounded) until it reports enabled; commands are then allowed.
 
         Raises :class:`DriveError` (after disabling again) if the drive reports a fault or does not
         confirm within ``activate_timeout`` s. Latched drive faults are not cleared here: that is a
-        deliberate ``clear_faults()`` by the operator.
+        deliberate ``clear_faults()`` by the operator. ``feed_others`` is called once a sample
+        period while it waits: drives enabled before this one keep their watchdogs fed.
         """
         if self._state is not Lifecycle.INACTIVE:
             raise DriveError(f"activate: only from INACTIVE, drive is {self._state.name}")
@@ -309,6 +310,8 @@ class Drive(ABC):
                 return
             if time.monotonic() >= next_feed:  # keep the drive's watchdog fed while it enables
                 self._send(self._input_frame(0.0))
+                if feed_others is not None:
+                    feed_others()
                 next_feed += self._sample_period
             self._wait_for_frame(min(next_feed, deadline) - time.monotonic())
         self._send_all(self._disable_frames())

@@ -107,15 +107,54 @@ def _run(args: argparse.Namespace) -> int:
     except ResultsError as error:
         print(f"pieso-hil: {error}", file=sys.stderr)
         return ExitCode.RESULTS
-    identified = outcome.identified
+    ticks = outcome.run["loop"]["ticks"]
+    if config.drives is None:
+        _print_identified(config.drive.name, outcome.reason, ticks, outcome.identified)
+    else:
+        print(
+            f"{config.drive.name}: {outcome.reason} after {ticks} ticks, {len(config.drives)} drives"
+        )
+        for name, identified in outcome.identified.items():
+            drive = outcome.run["drives"][name]
+            reason = (
+                drive["reason"] if drive["stopped"] in (None, drive["reason"]) else drive["stopped"]
+            )
+            _print_identified(name, reason, ticks, identified)
+    if outcome.fault is not None:
+        print(f"pieso-hil: fault: {outcome.fault.code}: {outcome.fault.message}", file=sys.stderr)
+    for warning in outcome.warnings:
+        print(f"pieso-hil: warning: {warning}", file=sys.stderr)
+    if outcome.unsaved:
+        # the folder could not take them (full, read-only): what would have been written, in full,
+        # on stdout; the files there are the last complete ones
+        import json
+
+        from pieso_hil.runtime.results import yaml_text
+
+        print(f"  results: not written to {outcome.run_dir}; they follow")
+        for name, document in outcome.unsaved.items():
+            print(f"# {name}")
+            # default=str and NaN allowed: a document the writer refused must still print
+            print(
+                yaml_text(document).rstrip("\n")
+                if name.endswith(".yaml")
+                else json.dumps(document, indent=1, default=str)
+            )
+        return outcome.exit_code
+    print(f"  results: {outcome.run_dir}")
+    return outcome.exit_code
+
+
+def _print_identified(drive: str, reason: str, ticks: int, identified: dict[str, Any]) -> None:
+    """A drive's identified parameters, derived quantities and verdict, as the run ends."""
+    from pieso_hil.runtime.model_report import summary_lines
+
     names = identified["parameter_names"]
     width = max(len(n) for n in [*names, *identified.get("derived", {})])
     verdict = identified.get(
         "verdict", identified["convergence"]["verdict"]
     )  # with the model check
-    print(
-        f"{config.drive.name}: {outcome.reason} after {outcome.run['loop']['ticks']} ticks ({verdict})"
-    )
+    print(f"{drive}: {reason} after {ticks} ticks ({verdict})")
     for name in names:
         entry = identified["parameters"][name]
         true = entry.get("emulator_true")
@@ -141,33 +180,8 @@ def _run(args: argparse.Namespace) -> int:
         print(
             f"  ||theta_tilde|| / ||theta|| = {identified['convergence']['relative_error_vs_emulator']:.2%}"
         )
-    from pieso_hil.runtime.model_report import summary_lines
-
     for line in summary_lines(identified):
         print(line)
-    if outcome.fault is not None:
-        print(f"pieso-hil: fault: {outcome.fault.code}: {outcome.fault.message}", file=sys.stderr)
-    for warning in outcome.warnings:
-        print(f"pieso-hil: warning: {warning}", file=sys.stderr)
-    if outcome.unsaved:
-        # the folder could not take them (full, read-only): what would have been written, in full,
-        # on stdout; the files there are the last complete ones
-        import json
-
-        from pieso_hil.runtime.results import yaml_text
-
-        print(f"  results: not written to {outcome.run_dir}; they follow")
-        for name, document in outcome.unsaved.items():
-            print(f"# {name}")
-            # default=str and NaN allowed: a document the writer refused must still print
-            print(
-                yaml_text(document).rstrip("\n")
-                if name.endswith(".yaml")
-                else json.dumps(document, indent=1, default=str)
-            )
-        return outcome.exit_code
-    print(f"  results: {outcome.run_dir}")
-    return outcome.exit_code
 
 
 def _apply_overrides(document: dict, overrides: list[str]) -> dict:

@@ -3,12 +3,21 @@
 from __future__ import annotations
 
 import dataclasses
+import json
 import math
 from dataclasses import replace
 from pathlib import Path
 from typing import Annotated, Any, Literal, TypeVar
 
-from pydantic import AfterValidator, BaseModel, ConfigDict, Field, ValidationError, model_validator
+from pydantic import (
+    AfterValidator,
+    BaseModel,
+    ConfigDict,
+    Field,
+    PrivateAttr,
+    ValidationError,
+    model_validator,
+)
 
 from drivers.base import ACTIVATE_TIMEOUT_S
 from drivers.protocols import PROTOCOLS, protocol
@@ -423,6 +432,12 @@ class ExcitationConfig(StrictModel):
     )
     guard_lookahead_s: NonNegative = 0.5
     guard_level_fraction: Annotated[float, Field(gt=0, le=1)] = 0.6
+    # several drives (``drives:``): each its own seed (the top level's + its index) at once, or one
+    # axis at a time for round_robin_s each, the others held at zero (coupled joints)
+    schedule: Literal["independent", "round_robin"] = "independent"
+    round_robin_s: Annotated[float, Field(gt=0, le=3600, allow_inf_nan=False)] = Field(
+        10.0, description="s each axis is excited in turn (schedule: round_robin)"
+    )
 
     @model_validator(mode="after")
     def _ranges(self) -> ExcitationConfig:
@@ -473,6 +488,8 @@ class SafetyConfig(StrictModel):
     )
     max_velocity: Positive | None = Field(100.0, description="rad/s: above it is a fault")
     max_send_failures: Annotated[int, Field(ge=1, le=1000)] = 3
+    #: several drives: a fault on one stops every axis (stop_all) or only that one (stop_axis)
+    on_axis_fault: Literal["stop_all", "stop_axis"] = "stop_all"
     first_feedback_timeout_s: Annotated[float, Field(gt=0, le=60)] = 2.0
 
     def settings(self, loop_period_s: float) -> SafetySettings:
@@ -604,10 +621,31 @@ class EmulatorRef(StrictModel):
 
     config: str | None = Field(None, description="emulator YAML; default: its built-in defaults")
     seed: int | None = None
+    plant: dict[str, float] | None = Field(
+        None, description="plant fields that replace the YAML's (one joint of a rig, say)"
+    )
+    faults: dict[str, Any] | None = Field(None, description="fault fields that replace the YAML's")
+
+
+class AxisConfig(StrictModel):
+    """One drive of a several-drive run: what differs from the run's top level, merged onto it
+    section by section (a key given here replaces the top level's; the rest is inherited)."""
+
+    drive: dict[str, Any] = Field(description="the DriveConfig fields that differ; name required")
+    bus: dict[str, Any] | None = Field(None, description="its own bus; default: the top level's")
+    emulator: dict[str, Any] | None = None
+    observer: dict[str, Any] | None = None
+    excitation: dict[str, Any] | None = None
+    safety: dict[str, Any] | None = None
+    identification: dict[str, Any] | None = None
+
+
+#: the sections a drive of ``drives:`` may give: AxisConfig's
+AXIS_SECTIONS = ("drive", "bus", "emulator", "observer", "excitation", "safety", "identification")
 
 
 class RunConfig(StrictModel):
-    """``pieso-hil run``: a drive on CAN, identified live."""
+    """``pieso-hil run``: a drive on CAN, identified live (or several, ``drives:``)."""
 
     duration_s: Annotated[float, Field(gt=0, le=1e6)] | None = 60.0
     drive: DriveConfig = DriveConfig()
@@ -623,6 +661,60 @@ class RunConfig(StrictModel):
     sinks: SinksConfig = SinksConfig()
     control: ControlConfig = ControlConfig()
     emulator: EmulatorRef | None = None
+    #: several drives in one run, each inheriting the top level (docs/several-drives.md)
+    drives: Annotated[list[AxisConfig], Field(min_length=1, max_length=64)] | None = None
+    _axes: list[RunConfig] = PrivateAttr(default_factory=list)
+
+    @model_validator(mode="after")
+    def _several(self) -> RunConfig:
+        """Each of ``drives`` as a one-drive config, validated as one; names and nodes unique."""
+        if self.drives is None:
+            return self
+        top = self.model_dump(mode="json", exclude={"drives"})
+        axes: list[RunConfig] = []
+        for index, entry in enumerate(self.drives):
+            document = {key: value for key, value in top.items()}
+            for section in AXIS_SECTIONS:
+                given = getattr(entry, section)
+                if given is None:
+                    continue
+                inherited = document.get(section)
+                document[section] = (
+                    {**inherited, **given} if isinstance(inherited, dict) else dict(given)
+                )
+            if "seed" not in (entry.excitation or {}):  # independent excitations by default
+                document["excitation"] = {
+                    **document["excitation"],
+                    "seed": self.excitation.seed + index,
+                }
+            if "name" not in entry.drive:
+                raise ValueError(f"drives[{index}].drive.name: required (names results and keys)")
+            try:
+                axes.append(RunConfig.model_validate(document))
+            except ValidationError as error:
+                raise ValueError(
+                    f"drives[{index}] ({entry.drive['name']}): "
+                    + format_validation_error(error, RunConfig, "").removeprefix(": ")
+                ) from None
+        names = [axis.drive.name for axis in axes]
+        if len(set(names)) != len(names):
+            raise ValueError(f"drives: the drive names must differ, got {names}")
+        nodes = [
+            (json.dumps(axis.bus, sort_keys=True), axis.drive.protocol, axis.drive.node_id)
+            for axis in axes
+        ]
+        for index, node in enumerate(nodes):
+            if node in nodes[:index]:
+                raise ValueError(
+                    f"drives[{index}] ({names[index]}): {node[1]} node {node[2]} is already"
+                    f" drives[{nodes.index(node)}] on the same bus"
+                )
+        self._axes = axes
+        return self
+
+    def axes(self) -> list[RunConfig]:
+        """One config per drive: ``drives:`` expanded, or this config itself."""
+        return list(self._axes) if self.drives is not None else [self]
 
     @model_validator(mode="after")
     def _limits(self) -> RunConfig:
@@ -672,15 +764,21 @@ class RunConfig(StrictModel):
             raise ValueError(
                 "emulator: the in-process emulator needs bus.interface 'virtual' (run pieso-sim for other buses)"
             )
-        if self.emulator is not None and self.emulator.config is not None:
-            from sim.config import (
-                load_emulator_config,  # the emulator's own validation, before any bus opens
-            )
+        if self.emulator is not None and (
+            self.emulator.config or self.emulator.plant or self.emulator.faults
+        ):
+            from pieso_hil.runtime.wiring import emulator_config_for
 
-            try:
-                load_emulator_config(self.emulator.config)
+            try:  # the emulator's own validation, before any bus opens
+                emulator_config_for(self)
             except ConfigError as error:
                 raise ValueError(f"emulator.config: {error}") from None
+            except ValidationError as error:
+                raise ValueError(
+                    format_validation_error(error, type(self), "emulator").removeprefix(
+                        "emulator: "
+                    )
+                ) from None
         return self
 
     @property

@@ -175,7 +175,7 @@ def test_the_run_config_sets_the_limits_or_refuses(cli, tmp_path: Path) -> None:
         bus=None, bus_config=_bus("x"), input_limit=0.5
     )  # no limits: Set_Limits not sent
     assert drive.velocity_limit is None
-    from pieso_hil.runtime.service import drive_for
+    from pieso_hil.runtime.wiring import drive_for
 
     configured = drive_for(_run_config())
     config = _run_config()

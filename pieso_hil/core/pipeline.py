@@ -230,6 +230,7 @@ class Pipeline:
             [0.0], maxlen=(delay_search.max_ticks if delay_search else 0) + 1
         )
         self.paused = False  # excitation held at zero (remote control's start)
+        self.resting = False  # excitation held at zero by a schedule (several drives, round robin)
         self._t0: float | None = None
         self._last_counter = 0
 
@@ -305,7 +306,11 @@ class Pipeline:
     def decide(self, t: float, position: float, velocity: float) -> float:
         """The next command (bounded, finite) for the newest sample; not yet sent."""
         elapsed = 0.0 if self._t0 is None else t - self._t0
-        u = 0.0 if self.paused else self.excitation.next(elapsed, position, velocity)
+        u = (
+            0.0
+            if self.paused or self.resting
+            else self.excitation.next(elapsed, position, velocity)
+        )
         if not math.isfinite(u):
             u = 0.0
         return min(self.command_limit, max(-self.command_limit, u))

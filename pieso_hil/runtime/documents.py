@@ -30,9 +30,16 @@ from pieso_hil.runtime.results import versions
 from pieso_hil.runtime.safety import Fault
 
 if TYPE_CHECKING:
+    from pieso_hil.runtime.axis import Axis
     from pieso_hil.runtime.service import Service
 
-__all__ = ["PeriodicWriter", "RunOutcome", "identified_document", "run_document"]
+__all__ = [
+    "PeriodicWriter",
+    "RunOutcome",
+    "axes_run_document",
+    "identified_document",
+    "run_document",
+]
 
 log = logging.getLogger(__name__)
 
@@ -133,41 +140,85 @@ def _confidence_document(ident: Identification) -> dict[str, Any] | None:
     return ident.confidence.document(ident.observer.settings.parameter_names)
 
 
-def run_document(service: Service, reason: str | None) -> dict[str, Any]:
-    """``run.json``: how the run went (loop timing, samples, commands, faults, sinks, versions)."""
-    config = service.config
-    emulator = service.emulator
+def run_document(service: Service, axis: Axis, reason: str | None) -> dict[str, Any]:
+    """``run.json`` of one drive: how its run went (loop timing, samples, commands, faults,
+    sinks, versions)."""
+    config = axis.config
+    emulator = axis.emulator
+    safety, pipeline = axis.safety, axis.pipeline
     return {
         "schema": 1,
         "drive": config.drive.name,
         "protocol": config.drive.protocol,
         "started_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime(service.started_wall)),
         "reason": reason,
-        "fault": None if service.safety.fault is None else service.safety.fault.as_dict(),
-        "faults": [f.as_dict() for f in service.safety.history],
+        "fault": None if safety.fault is None else safety.fault.as_dict(),
+        "faults": [f.as_dict() for f in safety.history],
         "loop": {**service.clock.stats.summary(), "rate_hz": config.loop.rate_hz},
-        "samples": vars(service.counts) | {"processed": service.pipeline.identification.samples},
+        "samples": vars(axis.counts) | {"processed": pipeline.identification.samples},
         "commands": {
-            "sent": service.commands_sent,
-            "clamped": service.safety.clamped,
-            "non_finite": service.safety.non_finite_commands,
-            "send_failures": service.safety.send_failures_total,
-            "last_decided": service.pipeline.command,  # the loop's last; the stop then sends zero
-            "zero_sent_at_stop": service.zero_sent_at_stop,  # None while running; False: left to the drive's watchdog
+            "sent": axis.commands_sent,
+            "clamped": safety.clamped,
+            "non_finite": safety.non_finite_commands,
+            "send_failures": safety.send_failures_total,
+            "last_decided": pipeline.command,  # the loop's last; the stop then sends zero
+            "zero_sent_at_stop": axis.zero_sent_at_stop,  # None while running; False: left to the drive's watchdog
         },
         "excitation": config.excitation.model_dump(mode="json")
-        | {"guard_activations": service.pipeline.excitation.guard_activations},
+        | {"guard_activations": pipeline.excitation.guard_activations},
         "observer": config.observer.model_dump(mode="json"),
-        "confidence": _confidence_document(service.pipeline.identification),
-        "control": list(service.control.log),
+        "confidence": _confidence_document(pipeline.identification),
+        "control": list(axis.control.log),
         "emulator": emulator.stats_dict() if emulator is not None else None,
-        "sinks": {
-            getattr(sink, "name", str(i)): sink.stats() for i, sink in enumerate(service.sinks)
-        },
+        "sinks": {getattr(sink, "name", str(i)): sink.stats() for i, sink in enumerate(axis.sinks)},
         "warnings": service.warnings,
         "traceback": service.traceback,
         "versions": dict(versions()),
     }
+
+
+def axes_run_document(service: Service, reason: str | None) -> dict[str, Any]:
+    """The top ``run.json`` of a run of several drives: the loop, and each drive's outcome (its
+    own run.json and identified.yaml are in its folder)."""
+    fault = service.fault
+    drives = {}
+    for axis in service.axes:
+        document = axis.identified_document(validation=False)
+        drives[axis.name] = {
+            "protocol": axis.config.drive.protocol,
+            "node_id": axis.config.drive.node_id,
+            "folder": axis.name,
+            "reason": "fault" if axis.safety.fault is not None else reason,
+            "stopped": axis.stopped,
+            "fault": None if axis.safety.fault is None else axis.safety.fault.as_dict(),
+            "verdict": document["verdict"],
+            "parameters": {
+                name: {k: entry.get(k) for k in ("value", "half_width", "unit")}
+                for name, entry in document["parameters"].items()
+            },
+            "commands_sent": axis.commands_sent,
+            "samples_processed": axis.pipeline.identification.samples,
+        }
+    return {
+        "schema": 1,
+        "drives": drives,
+        "started_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime(service.started_wall)),
+        "reason": reason,
+        "fault": None if fault is None else {"drive": _faulted(service, fault)} | fault.as_dict(),
+        "on_axis_fault": service.config.safety.on_axis_fault,
+        "schedule": service.config.excitation.schedule,
+        "loop": {**service.clock.stats.summary(), "rate_hz": service.config.loop.rate_hz},
+        "emulator": None
+        if service.emulator is None
+        else {"failed": any(getattr(rig, "failed", False) for rig in service.emulator)},
+        "warnings": service.warnings,
+        "traceback": service.traceback,
+        "versions": dict(versions()),
+    }
+
+
+def _faulted(service: Service, fault: Fault) -> str:
+    return next(axis.name for axis in service.axes if axis.safety.fault is fault)
 
 
 class PeriodicWriter:

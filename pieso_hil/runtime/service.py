@@ -1,13 +1,14 @@
 """``pieso-hil run``: the hardware-in-the-loop identification service.
 
-Wires a drive (``drivers``), the identification pipeline, safety and the sinks, and owns time:
+Wires the drives (``drivers``; one, or ``drives:``), one identification pipeline and safety per
+drive (:class:`~pieso_hil.runtime.axis.Axis`) and the sinks, and owns time:
 
     configure (feedback readable, no motion) -> first feedback -> activate (commands allowed)
     -> read-update-write-publish loop on absolute deadlines -> deactivate (zero, disabled) -> close
 
-Every exit path, exceptions and signals included, passes through ``deactivate`` first; the rest
-(sinks, workers, signal handlers) unwinds after it, in reverse order of set-up. Results are written
-atomically at the end, and periodically by a worker while the loop runs.
+Every exit path, exceptions and signals included, passes through ``deactivate`` of every drive
+first; the rest (sinks, workers, signal handlers) unwinds after it, in reverse order of set-up.
+Results are written atomically at the end, and periodically by a worker while the loop runs.
 """
 
 from __future__ import annotations
@@ -18,51 +19,35 @@ import sys
 import threading
 import time
 import traceback
-from dataclasses import dataclass, replace
 from pathlib import Path
 from types import FrameType
 from typing import Any
 
-from drivers.base import Drive, Feedback, ReadResult
+from drivers.base import Feedback
 from pieso_hil.config import RunConfig
-from pieso_hil.core.observer import ObserverDiverged
-from pieso_hil.core.pipeline import Snapshot
 from pieso_hil.exit_codes import RUN_EXIT, ExitCode
+from pieso_hil.runtime.axis import Axis, SampleCounts
 from pieso_hil.runtime.clock import DeadlineClock, realtime
-from pieso_hil.runtime.control import RemoteControl
 from pieso_hil.runtime.documents import (
     PeriodicWriter,
     RunOutcome,
-    identified_document,
+    axes_run_document,
     run_document,
 )
 from pieso_hil.runtime.loop import ControlLoop
 from pieso_hil.runtime.model_report import friction_truth
 from pieso_hil.runtime.results import new_run_dir, versions, write_json, write_yaml
-from pieso_hil.runtime.safety import SafetyMonitor
-from pieso_hil.runtime.wiring import build_pipeline, drive_for, start_emulator
+from pieso_hil.runtime.wiring import drives_for, start_emulator, start_emulator_rig
 
 __all__ = ["SampleCounts", "Service"]
 
-#: s to wait after a stop for the heartbeat that names a drive fault (PME1R, ODrive: 10 Hz)
-HEARTBEAT_WAIT_S = 0.25
-
-
-@dataclass
-class SampleCounts:
-    """Feedback samples of a run by what became of them."""
-
-    new: int = 0
-    lost: int = 0
-    repeated: int = 0
-    rejected: int = 0
-    non_positive_dt: int = 0
-    #: observed with the input the drive reported applying (ODrive's Get_Torques), not the command
-    drive_reported_input: int = 0
-
 
 class Service:
-    """One run of the service. ``run()`` returns a :class:`RunOutcome`; it never leaves the drive active."""
+    """One run of the service. ``run()`` returns a :class:`RunOutcome`; it never leaves a drive active.
+
+    With one drive, ``pipeline``, ``drive``, ``safety`` and the other per-drive names are that
+    drive's (its :class:`Axis`); with ``drives:`` each is in :attr:`axes`.
+    """
 
     def __init__(
         self,
@@ -74,35 +59,48 @@ class Service:
         self.config = config
         self.duration_s = duration_s if duration_s is not None else config.duration_s
         self.results_root = out_dir if out_dir is not None else Path(config.results.dir)
-        self.pipeline = build_pipeline(config)
-        self.regressor = (
-            self.pipeline.identification.observer.regressor
-        )  # compiled once, by build_pipeline
         period = 1.0 / config.loop.rate_hz
         self.clock = DeadlineClock(period, config.loop.max_catch_up)
-        self.safety = SafetyMonitor(config.safety.settings(loop_period_s=period))
-        self.counts = SampleCounts()
+        self._stop_reason: str | None = None
+        self.axes = [Axis(axis_config, self) for axis_config in config.axes()]
+        self.several = config.drives is not None
         self.status = status
-        self.drive: Drive | Any = None
-        self.emulator: Any = None
+        self.emulator: Any = None  # the in-process emulator (one drive) or its rigs (several)
         self.run_dir: Path | None = None
-        self.control = RemoteControl(config, self.loop_time, self.request_stop)
         self.started_wall = time.time()
-        self.commands_sent = 0
-        self.zero_sent_at_stop: bool | None = (
-            None  # None while running; False: left to the drive's watchdog
-        )
         self.warnings: list[str] = []
         self.traceback: str | None = None  # for run.json: the user sees one line
-        self.true_parameters: tuple[float, ...] | None = None
-        self.sinks: list[Any] = []
-        self.can_recorder: Any = None
-        #: the newest tick's snapshot (the status line and the sinks read it; None before the first)
-        self.latest: Snapshot | None = None
-        self._stop_reason: str | None = None
+        self._buses: list[Any] = []  # connections shared by several drives, opened here
         self._lock = threading.Lock()
-        self.pipeline.paused = config.control.enabled and config.control.start_paused
 
+    # -- the only drive's, for one-drive runs ---------------------------------------------------
+    @property
+    def axis(self) -> Axis:
+        """The run's drive (one-drive runs; several: see :attr:`axes`)."""
+        if len(self.axes) != 1:
+            raise AttributeError("a run of several drives: each drive's state is in Service.axes")
+        return self.axes[0]
+
+    pipeline = property(lambda self: self.axis.pipeline)
+    drive = property(lambda self: self.axis.drive)
+    safety = property(lambda self: self.axis.safety)
+    counts = property(lambda self: self.axis.counts)
+    control = property(lambda self: self.axis.control)
+    latest = property(lambda self: self.axis.latest)
+    sinks = property(lambda self: self.axis.sinks)
+    commands_sent = property(lambda self: self.axis.commands_sent)
+    zero_sent_at_stop = property(lambda self: self.axis.zero_sent_at_stop)
+    true_parameters = property(lambda self: self.axis.true_parameters)
+    regressor = property(lambda self: self.axis.regressor)
+
+    def identified_document(self, validation: bool = True) -> dict[str, Any]:
+        return self.axis.identified_document(validation)
+
+    def handle_control(self, command: str, payload: dict[str, Any] | None) -> dict[str, Any]:
+        """A remote-control request (any thread): see :class:`RemoteControl`."""
+        return self.axis.handle_control(command, payload)
+
+    # -- the run's --------------------------------------------------------------------------------
     @property
     def stop_reason(self) -> str | None:
         """Why the loop was asked to stop (SIGINT, SIGTERM, remote stop, converged), None if not."""
@@ -113,20 +111,15 @@ class Service:
         if self._stop_reason is None:
             self._stop_reason = reason
 
-    def handle_control(self, command: str, payload: dict[str, Any] | None) -> dict[str, Any]:
-        """A remote-control request (any thread): see :class:`RemoteControl`."""
-        return self.control.handle(command, payload)
-
     def loop_time(self) -> float:
         """s of loop time: ticks elapsed times the period."""
         return self.clock.stats.ticks * self.clock.period_s
 
-    def count(self, result: ReadResult) -> None:
-        c = self.counts
-        c.new += result.new_samples
-        c.lost += result.lost_samples
-        c.repeated += result.repeated_samples
-        c.rejected += result.rejected_frames
+    @property
+    def fault(self) -> Any:
+        """The first fault of any drive (the one that ended the run), None if none."""
+        faults = [axis.safety.fault for axis in self.axes if axis.safety.fault is not None]
+        return min(faults, key=lambda fault: fault.t) if faults else None
 
     # -- the run -----------------------------------------------------------------------------
     def run(self) -> RunOutcome:
@@ -136,11 +129,8 @@ class Service:
         with contextlib.ExitStack() as unwind:
             self._install_process_hooks(unwind)
             try:
-                self.emulator = start_emulator(self.config)
-                if self.emulator is not None:
-                    self.true_parameters = tuple(float(v) for v in self.emulator.true_parameters)
-                    self.true_parameters += friction_truth(self.config, self.emulator.config)
-                self.drive = drive_for(self.config)
+                self._start_emulators()
+                self._build_drives()
                 self.warnings += unwind.enter_context(
                     realtime(self.config.loop.realtime.settings())
                 )
@@ -148,12 +138,13 @@ class Service:
                 unwind.callback(self._close_sinks)
                 self._open_sinks()
                 self._open_recordings()
-                self.drive.configure()
-                first = self._wait_first_feedback()
-                if first is not None and self._stop_reason is None:
+                for axis in self.axes:
+                    axis.drive.configure()
+                firsts = self._wait_first_feedback()
+                if firsts is not None and self._stop_reason is None:
                     # everything slow to start comes before the enable: from the drive's enable to
                     # the loop's first command its watchdog is counting
-                    loop = ControlLoop(self, first)
+                    loop = ControlLoop(self)
                     writer = PeriodicWriter(
                         lambda: self.write_results("running", validation=False),
                         self.config.results.periodic_s,
@@ -163,18 +154,51 @@ class Service:
                     if self.status is not None:
                         self.status.start(self)
                         unwind.callback(self.status.stop)
-                    self.drive.activate()
+                    for axis, first in zip(self.axes, firsts):
+                        axis.start(first)
+                    self._activate()
                     loop.run(self.duration_s)
-            except ObserverDiverged as error:
-                self.safety.report(self.loop_time(), "observer_diverged", str(error))
-            except Exception as error:  # the motor is stopped below whatever happened
+            except Exception as error:  # the motors are stopped below whatever happened
                 self.traceback = traceback.format_exc()
-                self.safety.report(
-                    self.loop_time(), "exception", f"{type(error).__name__}: {error}"
-                )
+                for axis in self.axes:
+                    axis.safety.report(
+                        self.loop_time(), "exception", f"{type(error).__name__}: {error}"
+                    )
             finally:
-                self._shutdown()  # the motor first: zero and disable, before anything else unwinds
+                self._shutdown()  # the motors first: zero and disable, before anything else unwinds
         return self._finish()
+
+    def _start_emulators(self) -> None:
+        if not self.several:
+            self.emulator = start_emulator(self.config)
+            emulated = [self.emulator]
+        else:
+            self.emulator, emulated = start_emulator_rig([axis.config for axis in self.axes])
+        for axis, emulator in zip(self.axes, emulated):
+            axis.emulator = emulator
+            if emulator is not None:
+                true = tuple(float(v) for v in emulator.true_parameters)
+                axis.true_parameters = true + friction_truth(axis.config, emulator.config)
+
+    def _build_drives(self) -> None:
+        drives, self._buses = drives_for([axis.config for axis in self.axes])
+        for axis, drive in zip(self.axes, drives):
+            axis.drive = drive
+
+    def _activate(self) -> None:
+        """Enable the drives in turn; those already enabled are fed zero while the next enables."""
+        enabled: list[Axis] = []
+
+        def feed() -> None:
+            for axis in enabled:
+                try:
+                    axis.drive.command(0.0)
+                except Exception:  # the loop's first tick counts a failed send and reports it
+                    pass
+
+        for axis in self.axes:
+            axis.drive.activate(feed if enabled else None)
+            enabled.append(axis)
 
     def _install_process_hooks(self, unwind: contextlib.ExitStack) -> None:
         """Signals to stop requests; workers yield the GIL to the loop within 1 ms (not CPython's 5)."""
@@ -188,32 +212,46 @@ class Service:
     def _on_signal(self, signum: int, frame: FrameType | None) -> None:
         self.request_stop(signal.Signals(signum).name)
 
-    def _wait_first_feedback(self) -> Feedback | None:
+    def _wait_first_feedback(self) -> list[Feedback] | None:
+        """Every drive's first feedback (bounded); None after a fault or the time-out."""
         deadline = time.monotonic() + self.config.safety.first_feedback_timeout_s
+        firsts: list[Feedback | None] = [None] * len(self.axes)
         while time.monotonic() < deadline and self._stop_reason is None:
-            result = self.drive.read()
-            self.count(result)
-            if result.drive_fault:
-                self.safety.check_drive(0.0, result.drive_fault)
-                return None
-            if result.feedback is not None:
-                return result.feedback
+            for index, axis in enumerate(self.axes):
+                result = axis.drive.read()
+                axis.count(result)
+                if result.drive_fault:
+                    axis.safety.check_drive(0.0, result.drive_fault)
+                    return None
+                if result.feedback is not None:
+                    firsts[index] = result.feedback
+            if all(first is not None for first in firsts):
+                return [first for first in firsts if first is not None]
             time.sleep(self.config.drive.sample_period_s / 4)  # the poll interval of a bounded wait
         if self._stop_reason is None:
-            self.safety.report(
-                0.0,
-                "no_feedback",
-                f"no feedback from the drive within {self.config.safety.first_feedback_timeout_s:g} s of configure",
-            )
+            for axis, first in zip(self.axes, firsts):
+                if first is None:
+                    axis.safety.report(
+                        0.0,
+                        "no_feedback",
+                        f"no feedback from the drive within {self.config.safety.first_feedback_timeout_s:g} s of configure",
+                    )
         return None
 
     # -- sinks ---------------------------------------------------------------------------------
     def _open_sinks(self) -> None:
         from pieso_hil.sinks.factory import build_sinks
 
-        self.sinks = build_sinks(self)
-        for sink in self.sinks:
-            sink.open()
+        assert self.run_dir is not None
+        first_zenoh = None
+        for axis in self.axes:
+            axis.run_dir = self.run_dir / axis.name if self.several else self.run_dir
+            axis.run_dir.mkdir(exist_ok=True)
+            axis.sinks = build_sinks(axis, first_zenoh)
+            for sink in axis.sinks:
+                sink.open()
+                if first_zenoh is None and sink.name == "zenoh":
+                    first_zenoh = sink
 
     def _open_recordings(self) -> None:
         """The run's config copy, its CAN traffic and its per-tick estimates (docs/replay.md)."""
@@ -221,142 +259,132 @@ class Service:
 
         assert self.run_dir is not None
         write_yaml(self.run_dir / "config.yaml", self.config.model_dump(mode="json"))
-        results = self.config.results
-        if results.record_can:
-            self.can_recorder = CanRecorder(self.run_dir / results.record_can)
-            self.can_recorder.open()
-            self.drive.frame_tap = self.can_recorder.tap
-            self.sinks.append(self.can_recorder)  # closed with the sinks, after deactivate
-        if results.record_trajectory:
-            settings = self.pipeline.identification.observer.settings
-            trajectory = TrajectoryRecorder(
-                self.run_dir / "trajectory.csv", list(settings.parameter_names), settings.order
-            )
-            trajectory.open()
-            self.sinks.append(trajectory)
+        for axis in self.axes:
+            results, folder = axis.config.results, axis.run_dir
+            assert folder is not None
+            if results.record_can:
+                axis.can_recorder = CanRecorder(folder / results.record_can)
+                axis.can_recorder.open()
+                axis.drive.frame_tap = axis.can_recorder.tap
+                axis.sinks.append(axis.can_recorder)  # closed with the sinks, after deactivate
+            if results.record_trajectory:
+                settings = axis.pipeline.identification.observer.settings
+                trajectory = TrajectoryRecorder(
+                    folder / "trajectory.csv", list(settings.parameter_names), settings.order
+                )
+                trajectory.open()
+                axis.sinks.append(trajectory)
 
     def _close_sinks(self) -> None:
         from pieso_hil.sinks.recording import CanRecorder, TrajectoryRecorder
 
-        for sink in self.sinks:
-            name = getattr(sink, "name", sink)
-            problems = []
-            try:
-                sink.close()
-            except Exception as error:  # a sink that fails to close must not lose the results
-                problems.append(f"close failed: {error}")
-            if (
-                isinstance(sink, (CanRecorder, TrajectoryRecorder)) and sink.errors
-            ):  # counted until its worker ended
-                problems.insert(
-                    0, f"{sink.errors} batch(es) not written, the last: {sink.last_error}"
-                )
-            if problems and isinstance(sink, (CanRecorder, TrajectoryRecorder)):
-                # a recording whose writes failed (a full disk) is cut short: say which file, once
-                self.warnings.append(
-                    f"sink {name}: {sink.path.name} is incomplete: " + "; ".join(problems)
-                )
-            elif problems:
-                self.warnings.append(f"sink {name}: " + "; ".join(problems))
+        for axis in reversed(self.axes):  # the drive whose Zenoh session the others share last
+            prefix = f"{axis.name}: " if self.several else ""
+            for sink in axis.sinks:
+                name = getattr(sink, "name", sink)
+                problems = []
+                try:
+                    sink.close()
+                except Exception as error:  # a sink that fails to close must not lose the results
+                    problems.append(f"close failed: {error}")
+                if (
+                    isinstance(sink, (CanRecorder, TrajectoryRecorder)) and sink.errors
+                ):  # counted until its worker ended
+                    problems.insert(
+                        0, f"{sink.errors} batch(es) not written, the last: {sink.last_error}"
+                    )
+                if problems and isinstance(sink, (CanRecorder, TrajectoryRecorder)):
+                    # a recording whose writes failed (a full disk) is cut short: say which file, once
+                    self.warnings.append(
+                        f"{prefix}sink {name}: {sink.path.name} is incomplete: "
+                        + "; ".join(problems)
+                    )
+                elif problems:
+                    self.warnings.append(f"{prefix}sink {name}: " + "; ".join(problems))
 
     # -- the stop ------------------------------------------------------------------------------
     def _shutdown(self) -> None:
+        """Every drive zeroed and disabled (those a stop_axis fault stopped already are), closed;
+        then the shared buses and the emulators."""
         deactivated = True
-        if self.drive is not None:
+        for axis in self.axes:
+            if axis.zero_sent_at_stop is None:
+                deactivated &= axis.deactivate(axis.config.drive.sample_period_s)
+            else:
+                deactivated &= axis.zero_sent_at_stop
+            axis.close_drive()
+            self.warnings += [(f"{axis.name}: {w}" if self.several else w) for w in axis.warnings]
+            axis.warnings.clear()
+        for bus in self._buses:
             try:
-                deactivated = self.drive.deactivate()
-                if not deactivated:  # a full transmit queue drains within a few ms: one more try
-                    time.sleep(self.config.drive.sample_period_s)
-                    deactivated = self.drive.deactivate()
-            except Exception as error:  # deactivate is documented not to raise; belt and braces
-                deactivated = False
-                self.warnings.append(f"deactivate: {error}")
-            self.zero_sent_at_stop = deactivated
-            if not deactivated:
-                self.warnings.append(
-                    f"deactivate: the zero command or the disable could not be sent ({self.drive.last_error}); the drive's own watchdog stops the motor"
-                )
-            self._complete_drive_fault()
-            try:
-                self.drive.close()
+                bus.shutdown()
             except Exception as error:
-                self.warnings.append(f"close: {error}")
-        if self.emulator is not None:
-            if not deactivated:
-                self._await_emulator_watchdog()
-            self.emulator.stop()
-            self.emulator.join(2.0)
-            self.emulator.bus.shutdown()
-
-    def _complete_drive_fault(self) -> None:
-        """Add the heartbeat's fault bits to a drive fault seen first in a feedback status.
-
-        A drive's status bits say "faulted" up to a heartbeat period before its heartbeat names the
-        fault; the bits are latched, so the next heartbeat (after deactivate) still carries them.
-        """
-        fault = self.safety.fault
-        if fault is None or fault.code != "drive_fault" or fault.bits is not None:
+                self.warnings.append(f"bus shutdown: {error}")
+        if self.emulator is None:
             return
-        deadline = time.monotonic() + HEARTBEAT_WAIT_S
-        while time.monotonic() < deadline:
-            try:
-                bits = self.drive.read().drive_fault
-            except Exception:  # the bus is gone: report what is known
-                return
-            if bits:
-                named = replace(
-                    fault,
-                    bits=bits,
-                    message=f"the drive reports fault bits 0x{bits:x} (seen first as: {fault.message})",
-                )
-                self.safety.fault = named
-                self.safety.history = [named if f is fault else f for f in self.safety.history]
-                return
-            time.sleep(self.config.drive.sample_period_s / 2)  # the poll interval of a bounded wait
+        runners = self.emulator if isinstance(self.emulator, list) else [self.emulator]
+        if not deactivated:
+            self._await_emulator_watchdogs()
+        for runner in runners:
+            runner.stop()
+            runner.join(2.0)
+            runner.bus.shutdown()
 
-    def _await_emulator_watchdog(self) -> None:
-        """The zero could not be sent: let the in-process emulator's watchdog act before stopping it,
-        as the real drive's would (its stats in run.json then show the motor stopped by it)."""
-        timeout = self.emulator.config.timing.watchdog_timeout + 0.2
-        deadline = time.monotonic() + timeout
-        while self.emulator.running and self.emulator.stats.enabled and time.monotonic() < deadline:
-            time.sleep(0.005)  # the poll interval of a bounded wait
+    def _await_emulator_watchdogs(self) -> None:
+        """A zero could not be sent: let the in-process emulators' watchdogs act before stopping
+        them, as the real drives' would (their stats in run.json then show the motor stopped)."""
+        for axis in self.axes:
+            emulator = axis.emulator
+            if emulator is None or axis.zero_sent_at_stop is not False:
+                continue
+            timeout = emulator.config.timing.watchdog_timeout + 0.2
+            deadline = time.monotonic() + timeout
+            runner = self.emulator if not isinstance(self.emulator, list) else None
+            while (
+                (runner is None or runner.running)
+                and emulator.stats.enabled
+                and time.monotonic() < deadline
+            ):
+                time.sleep(0.005)  # the poll interval of a bounded wait
 
     # -- results -------------------------------------------------------------------------------
-    def identified_document(self, validation: bool = True) -> dict[str, Any]:
-        """The identified model as in ``identified.yaml`` (``validation`` adds the fit: slower)."""
-        return identified_document(
-            self.config,
-            self.pipeline.identification,
-            self.regressor,
-            self.true_parameters,
-            validation,
-        )
-
     def run_document(self, reason: str | None) -> dict[str, Any]:
-        return run_document(self, reason)
+        if self.several:
+            return axes_run_document(self, reason)
+        return run_document(self, self.axis, reason)
 
     def write_results(self, reason: str | None, validation: bool = True) -> None:
         if self.run_dir is None:
             return
         with self._lock:
-            write_yaml(self.run_dir / "identified.yaml", self.identified_document(validation))
+            for axis in self.axes:
+                assert axis.run_dir is not None or not self.several
+                folder = axis.run_dir or self.run_dir
+                write_yaml(folder / "identified.yaml", axis.identified_document(validation))
+                if self.several:
+                    write_json(
+                        folder / "run.json",
+                        run_document(self, axis, self._axis_reason(axis, reason)),
+                    )
             write_json(self.run_dir / "run.json", self.run_document(reason))
 
+    def _axis_reason(self, axis: Axis, reason: str | None) -> str | None:
+        return "fault" if axis.safety.fault is not None else reason
+
     def _finish(self) -> RunOutcome:
-        reason = "fault" if self.safety.fault is not None else (self._stop_reason or "completed")
+        reason = "fault" if self.fault is not None else (self._stop_reason or "completed")
         errors: list[str] = []
         try:
             self.write_results(reason)
         except (OSError, ValueError) as error:
             errors.append(f"results not written to {self.run_dir}: {error}")
-        identified = self.identified_document(validation=False)
+        identified = {axis.name: axis.identified_document(validation=False) for axis in self.axes}
         exit_code = RUN_EXIT.get(reason, ExitCode.FAILURE)
         outcome = RunOutcome(
             reason,
             self.run_dir,
-            self.safety.fault,
-            identified,
+            self.fault,
+            identified[self.axes[0].name] if not self.several else identified,
             self.run_document(reason),
             int(exit_code),
             self.warnings + errors,
@@ -367,7 +395,11 @@ class Service:
             )
             # kept in memory: the files on disk stay the last complete ones (atomic writes)
             outcome.unsaved = {
-                "identified.yaml": self.identified_document(),
+                "identified.yaml": (
+                    self.axis.identified_document()
+                    if not self.several
+                    else {axis.name: axis.identified_document() for axis in self.axes}
+                ),
                 "run.json": outcome.run,
             }
         return outcome

@@ -33,11 +33,22 @@ class StatusLine:
         self._thread.start()
 
     def _line(self, service: Any) -> str:
-        snapshot = service.latest
+        """The loop's counts, then one row per drive (the only drive's on the same line)."""
         stats = service.clock.stats
+        head = f"t {stats.ticks * stats.period_s:7.2f} s | ticks {stats.ticks} overruns {stats.overruns}"
+        rows = [self._row(axis) for axis in service.axes]
+        if len(rows) == 1:
+            return f"{head} | {rows[0]}"
+        return "\n".join(
+            [head, *(f"  {axis.name:<12} {row}" for axis, row in zip(service.axes, rows))]
+        )
+
+    @staticmethod
+    def _row(axis: Any) -> str:
+        snapshot = axis.latest
         if snapshot is None:
-            return "waiting for feedback"
-        names = service.pipeline.identification.observer.settings.parameter_names
+            return "waiting for feedback" if axis.stopped is None else f"stopped: {axis.stopped}"
+        names = axis.pipeline.identification.observer.settings.parameter_names
         fit = snapshot.intervals
         if fit is None:
             theta = "  ".join(f"{n} {v:+.4g}" for n, v in zip(names, snapshot.theta_hat))
@@ -46,10 +57,10 @@ class StatusLine:
             shown = zip(names, snapshot.theta_hat, half_widths)
             theta = "  ".join(f"{n} {v:+.4g}±{h:.2g}" for n, v, h in shown)
             theta += f" ({fit.level:.0%})"
+        state = snapshot.verdict if axis.stopped is None else f"stopped: {axis.stopped}"
         return (
-            f"t {stats.ticks * stats.period_s:7.2f} s | {theta} | u {snapshot.command:+.3f} {service.config.input_unit}"
-            f" | PE {snapshot.pe_rate:.3f}/s | {snapshot.verdict} | ticks {stats.ticks} overruns {stats.overruns}"
-            f" lost {service.counts.lost}"
+            f"{theta} | u {snapshot.command:+.3f} {axis.config.input_unit}"
+            f" | PE {snapshot.pe_rate:.3f}/s | {state} | lost {axis.counts.lost}"
         )
 
     def _work(self, service: Any) -> None:

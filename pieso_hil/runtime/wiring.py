@@ -6,6 +6,7 @@ same config (the core stays free of config and I/O).
 
 from __future__ import annotations
 
+import json
 from collections.abc import Callable
 from typing import Any
 
@@ -23,7 +24,14 @@ from pieso_hil.core.identification import ConvergenceMonitor, ExcitationMonitor
 from pieso_hil.core.observer import PIESO
 from pieso_hil.core.pipeline import Identification, Pipeline
 
-__all__ = ["build_pipeline", "drive_for", "start_emulator"]
+__all__ = [
+    "build_pipeline",
+    "drive_for",
+    "drives_for",
+    "emulator_config_for",
+    "start_emulator",
+    "start_emulator_rig",
+]
 
 
 def build_pipeline(config: RunConfig) -> Pipeline:
@@ -96,27 +104,87 @@ def drive_for(config: RunConfig, bus: can.BusABC | None = None) -> Drive:
     )
 
 
-def start_emulator(config: RunConfig) -> Any:
-    """The in-process emulator of ``config.emulator`` on the run's virtual bus, started; None if none."""
-    if config.emulator is None:
-        return None
+def emulator_config_for(config: RunConfig, index: int = 0) -> Any:
+    """The EmulatorConfig of ``config.emulator`` for its drive (node, protocol; seed + ``index``)."""
     from sim.config import (  # the emulator only where a run asks
         EmulatorConfig,
         load_emulator_config,
     )
-    from sim.emulator import Emulator
 
     ref = config.emulator
+    assert ref is not None
     emulator_config = (
         load_emulator_config(ref.config)
         if ref.config
         else EmulatorConfig.model_validate({"bus": dict(config.bus)})
     )
-    update: dict[str, Any] = {"protocol": config.drive.protocol, "node_id": config.drive.node_id}
-    if ref.seed is not None:
-        update["seed"] = ref.seed
-    emulator_config = emulator_config.model_copy(update=update)
+    seed = (ref.seed if ref.seed is not None else emulator_config.seed) + index
+    document: dict[str, Any] = emulator_config.model_dump() | {
+        "protocol": config.drive.protocol,
+        "node_id": config.drive.node_id,
+        "seed": seed,
+    }
+    for section in ("plant", "faults"):
+        replacement = getattr(ref, section)
+        if replacement:
+            document[section] = {**document[section], **replacement}
+    return EmulatorConfig.model_validate(document)  # the plant's own rules hold for a replacement
+
+
+def start_emulator(config: RunConfig) -> Any:
+    """The in-process emulator of ``config.emulator`` on the run's virtual bus, started; None if none."""
+    if config.emulator is None:
+        return None
+    from sim.emulator import Emulator
+
     bus = can.Bus(**{**config.bus, "receive_own_messages": False})
-    emulator = Emulator(emulator_config, bus)
+    emulator = Emulator(emulator_config_for(config), bus)
     emulator.start()
     return emulator
+
+
+def start_emulator_rig(axes: list[RunConfig]) -> tuple[Any, list[Any]]:
+    """Several drives' in-process emulators: one rig (one thread) per virtual bus, started; the
+    rigs, and each axis's emulated drive (None for an axis without ``emulator``)."""
+    from sim.rig import EmulatorRig
+
+    by_bus: dict[str, list[int]] = {}
+    for index, axis in enumerate(axes):
+        if axis.emulator is not None:
+            by_bus.setdefault(json.dumps(axis.bus, sort_keys=True), []).append(index)
+    rigs: list[Any] = []
+    emulated: list[Any] = [None] * len(axes)
+    for indices in by_bus.values():
+        first = axes[indices[0]]
+        bus = can.Bus(**{**first.bus, "receive_own_messages": False})
+        rig = EmulatorRig([emulator_config_for(axes[i], i) for i in indices], bus)
+        for i, emulator in zip(indices, rig.emulators):
+            emulated[i] = emulator
+        rig.start()
+        rigs.append(rig)
+    return rigs, emulated
+
+
+def drives_for(axes: list[RunConfig]) -> tuple[list[Drive], list[Any]]:
+    """The drives of several axes: those that name the same bus share one connection, its frames
+    routed by id (:class:`drivers.shared_bus.SharedBus`); the drives, and the buses opened here."""
+    from drivers.bus import open_bus
+    from drivers.shared_bus import SharedBus
+
+    groups: dict[str, list[int]] = {}
+    for index, axis in enumerate(axes):
+        groups.setdefault(json.dumps(axis.bus, sort_keys=True), []).append(index)
+    drives: list[Drive | None] = [None] * len(axes)
+    opened: list[Any] = []
+    for indices in groups.values():
+        if len(indices) == 1:
+            drives[indices[0]] = drive_for(axes[indices[0]])
+            continue
+        shared = SharedBus(open_bus(dict(axes[indices[0]].bus)))
+        opened.append(shared)  # its shutdown detaches every port, then closes the bus
+        for i in indices:
+            port = shared.port(lambda frame: False, axes[i].drive.name)
+            drive = drive_for(axes[i], bus=port)
+            port.owns = drive.owns  # the drive's codec knows its ids; routes are made on first use
+            drives[i] = drive
+    return [drive for drive in drives if drive is not None], opened

@@ -53,7 +53,11 @@ class ZenohSink(QueuedSink[Any]):
 
     name = "zenoh"
 
-    def __init__(self, config: ZenohSinkConfig, service: RunContext) -> None:
+    def __init__(
+        self, config: ZenohSinkConfig, service: RunContext, session_of: ZenohSink | None = None
+    ) -> None:
+        """``session_of``: the sink whose session this one uses (several drives in one process:
+        one session and one set of endpoints; that sink opens first and closes last)."""
         # the worker takes everything that arrived in one batch: state goes out in bursts of a poll
         super().__init__(
             capacity=config.queue_capacity, batch=config.queue_capacity, poll_s=WORKER_PERIOD_S
@@ -73,6 +77,7 @@ class ZenohSink(QueuedSink[Any]):
             "disturbance_est": f"rad/s^{self.order}" if self.order > 1 else "rad/s",
         }
         self.session: Any = None
+        self._session_of = session_of
         self._publishers: dict[str, Any] = {}
         self._queryables: list[Any] = []
         self._next_params = 0
@@ -94,13 +99,16 @@ class ZenohSink(QueuedSink[Any]):
     def open(self) -> None:
         """Open the session, declare and warm up publishers and queryables, then start the worker."""
         cfg = self.config
-        zconfig = load_config(cfg.config, mode=cfg.mode, listen=cfg.listen, connect=cfg.connect)
-        try:
-            self.session = zenoh.open(zconfig)
-        except zenoh.ZError as error:
-            raise RuntimeError(
-                f"zenoh: cannot open a session with {cfg.config}: {' '.join(str(error).split())}"
-            ) from None
+        if self._session_of is not None:
+            self.session = self._session_of.session
+        else:
+            zconfig = load_config(cfg.config, mode=cfg.mode, listen=cfg.listen, connect=cfg.connect)
+            try:
+                self.session = zenoh.open(zconfig)
+            except zenoh.ZError as error:
+                raise RuntimeError(
+                    f"zenoh: cannot open a session with {cfg.config}: {' '.join(str(error).split())}"
+                ) from None
         for leaf in ("state", "params", "status"):
             self._publishers[leaf] = self.session.declare_publisher(
                 key(self.drive, leaf),
@@ -163,7 +171,8 @@ class ZenohSink(QueuedSink[Any]):
                 _quietly(queryable.undeclare)
             for publisher in self._publishers.values():
                 _quietly(publisher.undeclare)
-            _quietly(self.session.close)
+            if self._session_of is None:
+                _quietly(self.session.close)
             self.session = None
 
     def stats(self) -> dict[str, Any]:

@@ -1,0 +1,262 @@
+"""One drive of a run: its driver, pipeline, safety and sinks, and its part of every tick.
+
+The run (:class:`~pieso_hil.runtime.service.Service`) owns time, the bus connections and the
+order of a tick; an :class:`Axis` does one drive's share of it:
+
+* **read**: drain its port, observe every new sample in order (with the command the drive held
+  over its interval), check the drive, the state window and the feedback watchdog;
+* **update**: decide the next command from the newest sample, clamp it;
+* **write**: send it (a refusal or a failed send is counted; the count decides);
+* **publish**: offer the tick's snapshot to its sinks (never blocking).
+
+It is also what its sinks see of the run (:class:`~pieso_hil.sinks.context.RunContext`).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, replace
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+from drivers.base import Drive, Feedback, Lifecycle, ReadResult
+from drivers.errors import BusError, CommandRefused
+from pieso_hil.config import RunConfig
+from pieso_hil.core.observer import ObserverDiverged
+from pieso_hil.core.pipeline import Snapshot, TickRecord
+from pieso_hil.runtime.control import RemoteControl
+from pieso_hil.runtime.documents import identified_document
+from pieso_hil.runtime.safety import Fault, SafetyMonitor
+from pieso_hil.runtime.wiring import build_pipeline
+
+if TYPE_CHECKING:
+    from pieso_hil.runtime.clock import DeadlineClock
+    from pieso_hil.runtime.service import Service
+
+__all__ = ["HEARTBEAT_WAIT_S", "Axis", "SampleCounts"]
+
+#: s to wait after a stop for the heartbeat that names a drive fault (PME1R, ODrive: 10 Hz)
+HEARTBEAT_WAIT_S = 0.25
+
+
+@dataclass
+class SampleCounts:
+    """Feedback samples of a drive by what became of them."""
+
+    new: int = 0
+    lost: int = 0
+    repeated: int = 0
+    rejected: int = 0
+    non_positive_dt: int = 0
+    #: observed with the input the drive reported applying (ODrive's Get_Torques), not the command
+    drive_reported_input: int = 0
+
+
+class Axis:
+    """One drive in the run's loop; ``config`` is its own (a ``drives:`` entry merged, or the run's)."""
+
+    def __init__(self, config: RunConfig, run: Service) -> None:
+        self.config = config
+        self._run = run
+        self.name = config.drive.name
+        self.pipeline = build_pipeline(config)
+        self.regressor = self.pipeline.identification.observer.regressor  # compiled once
+        self.safety = SafetyMonitor(config.safety.settings(loop_period_s=run.clock.period_s))
+        self.counts = SampleCounts()
+        self.control = RemoteControl(config, run.loop_time, run.request_stop)
+        self.pipeline.paused = config.control.enabled and config.control.start_paused
+        self.drive: Drive | Any = None
+        self.emulator: Any = None  # the emulated drive serving this axis, if any
+        self.true_parameters: tuple[float, ...] | None = None
+        self.run_dir: Path | None = None
+        self.sinks: list[Any] = []
+        self.can_recorder: Any = None
+        self.commands_sent = 0
+        #: None while running; False: the zero could not be sent (left to the drive's watchdog)
+        self.zero_sent_at_stop: bool | None = None
+        self.warnings: list[str] = []
+        #: the newest tick's snapshot (the status line and the sinks read it; None before the first)
+        self.latest: Snapshot | None = None
+        #: None while the axis takes part in the loop; then why it left (its fault, or the run's end)
+        self.stopped: str | None = None
+        self.newest_received = 0.0  # host s of the newest sample
+        self.last_sample_tick = 0  # ticks_run when the newest sample arrived
+        self.command = 0.0  # the last decided command, held until a new sample decides another
+        self._publish_to: list[Any] = []
+
+    # -- what its sinks see (RunContext) -------------------------------------------------------
+    @property
+    def clock(self) -> DeadlineClock:
+        return self._run.clock
+
+    @property
+    def stop_reason(self) -> str | None:
+        return self._run.stop_reason
+
+    def identified_document(self, validation: bool = True) -> dict[str, Any]:
+        """The identified model as in ``identified.yaml`` (``validation`` adds the fit: slower)."""
+        return identified_document(
+            self.config,
+            self.pipeline.identification,
+            self.regressor,
+            self.true_parameters,
+            validation,
+        )
+
+    def handle_control(self, command: str, payload: dict[str, Any] | None) -> dict[str, Any]:
+        """A remote-control request for this drive (any thread): see :class:`RemoteControl`."""
+        return self.control.handle(command, payload)
+
+    # -- set-up ----------------------------------------------------------------------------------
+    def count(self, result: ReadResult) -> None:
+        c = self.counts
+        c.new += result.new_samples
+        c.lost += result.lost_samples
+        c.repeated += result.repeated_samples
+        c.rejected += result.rejected_frames
+
+    def start(self, first: Feedback) -> None:
+        """The loop starts: ``first`` is the newest feedback, activate left the drive at zero."""
+        self.newest_received = first.received_at
+        self.pipeline.sent(0.0)
+        self._publish_to = [sink for sink in self.sinks if sink is not self.can_recorder]
+
+    # -- the tick ----------------------------------------------------------------------------------
+    def read(self, t: float) -> tuple[Fault | None, Feedback | None]:
+        """Drain the bus and observe every new sample; the fault that stops this axis, if any, and
+        the newest sample the pipeline used."""
+        drive, safety, pipeline, clock = self.drive, self.safety, self.pipeline, self.clock
+        try:
+            result = drive.read()
+        except BusError as error:  # the interface went down, the adapter vanished
+            return safety.report(t, "bus_error", str(error)), None
+        self.count(result)
+        now = time.monotonic()
+        fault = safety.check_drive(t, result.drive_fault)
+        if fault is None and drive.state is Lifecycle.FAULT:  # e.g. its status left "enabled"
+            fault = safety.report(
+                t, "drive_fault", drive.last_error or "the drive left its enabled state"
+            )
+        newest = None
+        # every new sample is observed, in order, with the command the drive held over its
+        # interval; the next command is decided once, from the newest
+        for sample in result.samples if fault is None else ():
+            self.newest_received = sample.received_at
+            self.last_sample_tick = clock.stats.ticks_run
+            fault = safety.check_state(t, sample.position, sample.velocity)
+            if fault is not None:
+                break
+            try:
+                use = pipeline.take_sample(
+                    sample.sample_time,
+                    sample.position,
+                    sample.velocity,
+                    sample.counter,
+                    drive.sample_period,
+                    drive.enabled_sample(sample),
+                    sample.applied_input,
+                )
+            except ObserverDiverged as error:
+                return safety.report(t, "observer_diverged", str(error)), None
+            if use == "not advanced":
+                self.counts.non_positive_dt += 1
+            elif use != "waiting":
+                newest = sample
+                if use == "observed" and sample.applied_input is not None:
+                    self.counts.drive_reported_input += 1
+        if fault is None:
+            fault = safety.check_feedback(
+                t, now, self.newest_received, clock.stats.ticks_run - self.last_sample_tick
+            )
+        return fault, newest
+
+    def update(self, newest: Feedback | None) -> float:
+        """The command to send: decided from the newest sample (else the last one held), clamped."""
+        if newest is not None:
+            self.command = self.pipeline.decide(
+                newest.sample_time, newest.position, newest.velocity
+            )
+        self.command = self.safety.clamp(self.command)
+        return self.command
+
+    def write(self, t: float, command: float) -> Fault | None:
+        """Send ``command``; the fault a refusal or too many failed sends make, if any."""
+        safety = self.safety
+        try:
+            self.drive.command(command)
+            self.pipeline.sent(self.drive.wire_value(command))
+            self.commands_sent += 1
+            return safety.sent(True, t)
+        except CommandRefused as error:  # not a bus failure: the drive is no longer ACTIVE
+            return safety.report(t, "drive_fault", str(error))
+        except Exception as error:  # python-can raises its own errors; the count decides
+            return safety.sent(False, t, f"{type(error).__name__}: {error}")
+
+    def publish(self, t: float, lateness: float) -> None:
+        """Offer the tick's snapshot (the command as the wire carries it) to every sink."""
+        snapshot = self.pipeline.identification.snapshot(self.pipeline.command)
+        self.latest = snapshot
+        if self._publish_to:
+            record = TickRecord(self.clock.stats.ticks, t, lateness, snapshot)
+            for sink in self._publish_to:
+                sink.offer(record)
+
+    def apply_control(self) -> None:
+        """Remote requests queued since the last tick (the loop's thread)."""
+        if self.control.pending():
+            self.control.apply(self.pipeline)
+
+    # -- the stop ------------------------------------------------------------------------------
+    def deactivate(self, sample_period_s: float) -> bool:
+        """Zero and disable the drive (one more try after a full transmit queue); True if sent."""
+        if self.drive is None:
+            return True
+        try:
+            deactivated = bool(self.drive.deactivate())
+            if not deactivated:  # a full transmit queue drains within a few ms: one more try
+                time.sleep(sample_period_s)
+                deactivated = bool(self.drive.deactivate())
+        except Exception as error:  # deactivate is documented not to raise; belt and braces
+            deactivated = False
+            self.warnings.append(f"deactivate: {error}")
+        self.zero_sent_at_stop = deactivated
+        if not deactivated:
+            self.warnings.append(
+                f"deactivate: the zero command or the disable could not be sent ({self.drive.last_error}); the drive's own watchdog stops the motor"
+            )
+        self._complete_drive_fault()
+        return deactivated
+
+    def close_drive(self) -> None:
+        if self.drive is None:
+            return
+        try:
+            self.drive.close()
+        except Exception as error:
+            self.warnings.append(f"close: {error}")
+
+    def _complete_drive_fault(self) -> None:
+        """Add the heartbeat's fault bits to a drive fault seen first in a feedback status.
+
+        A drive's status bits say "faulted" up to a heartbeat period before its heartbeat names the
+        fault; the bits are latched, so the next heartbeat (after deactivate) still carries them.
+        """
+        fault = self.safety.fault
+        if fault is None or fault.code != "drive_fault" or fault.bits is not None:
+            return
+        deadline = time.monotonic() + HEARTBEAT_WAIT_S
+        while time.monotonic() < deadline:
+            try:
+                bits = self.drive.read().drive_fault
+            except Exception:  # the bus is gone: report what is known
+                return
+            if bits:
+                named = replace(
+                    fault,
+                    bits=bits,
+                    message=f"the drive reports fault bits 0x{bits:x} (seen first as: {fault.message})",
+                )
+                self.safety.fault = named
+                self.safety.history = [named if f is fault else f for f in self.safety.history]
+                return
+            time.sleep(self.config.drive.sample_period_s / 2)  # the poll interval of a bounded wait

@@ -1,0 +1,202 @@
+"""Several drives in one run (``drives:``): the config, one loop over all axes, safety across axes,
+the round-robin schedule and the results per drive, against an in-process rig on one virtual bus."""
+
+from __future__ import annotations
+
+import csv
+import json
+from pathlib import Path
+from typing import Any
+
+import pytest
+import yaml
+
+from pieso_hil.config import RunConfig, load_config
+from pieso_hil.errors import ConfigError
+from pieso_hil.runtime.service import Service
+from tests.conftest import CONFIGS
+from tests.emulator_helpers import unique_channel
+
+ARM = CONFIGS / "arm6_demo.yaml"
+
+
+def _several(tmp_path: Path, drives: list[dict[str, Any]], **top: dict[str, Any]) -> RunConfig:
+    """configs/arm6_demo.yaml with ``drives`` and the top-level sections updated by ``top``, on its
+    own virtual channel, with the tolerant watchdogs of the other in-process tests (the service's
+    feedback timeout 20 ticks, each emulated drive's 0.5 s)."""
+    document = yaml.safe_load(ARM.read_text())
+    emulator = yaml.safe_load((CONFIGS / "emulator" / "pme1r_demo.yaml").read_text())
+    emulator["timing"]["watchdog_timeout"] = 0.5
+    (tmp_path / "emulator.yaml").write_text(yaml.safe_dump(emulator))
+    document["emulator"]["config"] = str(tmp_path / "emulator.yaml")
+    document["bus"]["channel"] = unique_channel("arm")
+    document["safety"]["feedback_timeout_ticks"] = 20
+    document["drives"] = drives
+    for name, values in top.items():
+        document[name] = {**document.get(name, {}), **values}
+    path = tmp_path / "several.yaml"
+    path.write_text(yaml.safe_dump(document))
+    return load_config(path, RunConfig)
+
+
+def _run(config: RunConfig, tmp_path: Path, seconds: float) -> tuple[Any, dict[str, Any]]:
+    outcome = Service(config, duration_s=seconds, out_dir=tmp_path / "runs").run()
+    assert outcome.run_dir is not None
+    return outcome, json.loads((outcome.run_dir / "run.json").read_text())
+
+
+def _drive_run(outcome: Any, name: str) -> dict[str, Any]:
+    return json.loads((outcome.run_dir / name / "run.json").read_text())
+
+
+# -- the config ---------------------------------------------------------------------------------
+
+
+def test_each_drive_inherits_the_top_level_and_overrides_its_own_sections() -> None:
+    config = load_config(ARM, RunConfig)
+    axes = config.axes()
+    assert [axis.drive.name for axis in axes] == [
+        "shoulder-yaw",
+        "shoulder-pitch",
+        "elbow",
+        "wrist-1",
+        "wrist-2",
+        "wrist-3",
+    ]
+    assert [axis.drive.node_id for axis in axes] == [1, 2, 3, 4, 5, 6]
+    assert all(axis.observer == config.observer and axis.drives is None for axis in axes)
+    assert [axis.excitation.seed for axis in axes] == [1, 2, 3, 4, 5, 6]  # independent steps
+    assert axes[1].emulator is not None and axes[1].emulator.plant is not None
+    assert axes[1].emulator.plant["torque_per_volt"] == 0.02
+    single = load_config(CONFIGS / "pme1r_demo.yaml", RunConfig)
+    assert single.axes() == [single]
+
+
+@pytest.mark.parametrize(
+    ("drives", "message"),
+    [
+        (
+            [{"drive": {"name": "a", "node_id": 1}}, {"drive": {"name": "b", "node_id": 1}}],
+            r"drives\[1\] \(b\): pme1r node 1 is already drives\[0\] on the same bus",
+        ),
+        (
+            [{"drive": {"name": "a", "node_id": 1}}, {"drive": {"name": "a", "node_id": 2}}],
+            r"drives: the drive names must differ",
+        ),
+        ([{"drive": {"node_id": 1}}], r"drives\[0\]\.drive\.name: required"),
+        (
+            [{"drive": {"name": "a"}, "observer": {"bandwidth": -1}}],
+            r"drives\[0\] \(a\): observer\.bandwidth: Input should be greater than 0",
+        ),
+        (
+            [{"drive": {"name": "a", "node_id": 99}}],
+            r"drives\[0\] \(a\): drive\.node_id: pme1r node ids are 0\.\.15, got 99",
+        ),
+        (
+            [{"drive": {"name": "a"}, "emulator": {"plant": {"gear_ratio": -3}}}],
+            r"drives\[0\] \(a\): .*gear_ratio",
+        ),
+    ],
+)
+def test_a_bad_drive_entry_is_one_line_naming_it(
+    tmp_path: Path, drives: list[dict[str, Any]], message: str
+) -> None:
+    with pytest.raises(ConfigError, match=message):
+        _several(tmp_path, drives)
+
+
+# -- the loop -----------------------------------------------------------------------------------
+
+
+THREE = [
+    {"drive": {"name": "j1", "node_id": 1}},
+    {
+        "drive": {"name": "j2", "node_id": 2},
+        "emulator": {"plant": {"torque_per_volt": 0.02, "link_stiffness": 40.0}},
+    },
+    {"drive": {"name": "j3", "node_id": 3}, "excitation": {"amplitude": 0.3}},
+]
+
+
+def test_one_loop_serves_three_drives_on_one_bus_and_each_has_its_results(
+    tmp_path: Path,
+) -> None:
+    outcome, run = _run(_several(tmp_path, THREE), tmp_path, 4.0)
+    assert outcome.exit_code == 0 and run["reason"] == "completed", run["fault"]
+    assert set(run["drives"]) == {"j1", "j2", "j3"}
+    ticks = run["loop"]["ticks_run"]
+    for name in ("j1", "j2", "j3"):
+        drive = _drive_run(outcome, name)
+        identified = yaml.safe_load((outcome.run_dir / name / "identified.yaml").read_text())
+        assert drive["drive"] == name and identified["drive"] == name
+        # every tick wrote every drive's command, the stop zeroed and disabled each one
+        assert drive["commands"]["sent"] == ticks and drive["commands"]["zero_sent_at_stop"]
+        emulator = drive["emulator"]
+        assert emulator["enabled"] is False and emulator["last_command"] == 0.0
+        assert emulator["commands_received"] >= ticks and emulator["watchdog_trips"] == 0
+        assert (outcome.run_dir / name / "can.log").stat().st_size > 0
+    # each joint's own plant and its own excitation
+    true_b = {n: _drive_run(outcome, n)["emulator"]["true_parameters"][0] for n in ("j1", "j2")}
+    assert true_b["j1"] == pytest.approx(25.3) and true_b["j2"] == pytest.approx(20.0)
+    assert _drive_run(outcome, "j3")["excitation"]["amplitude"] == 0.3
+
+
+def test_stop_axis_stops_only_the_faulted_drive_and_the_others_go_on(tmp_path: Path) -> None:
+    drives = [
+        {"drive": {"name": "j1", "node_id": 1}},
+        {
+            "drive": {"name": "j2", "node_id": 2},
+            "emulator": {"faults": {"drive_fault": True, "onset": 1.0}},
+        },
+        {"drive": {"name": "j3", "node_id": 3}},
+    ]
+    config = _several(tmp_path, drives, safety={"on_axis_fault": "stop_axis"})
+    outcome, run = _run(config, tmp_path, 4.0)
+    assert run["reason"] == "fault" and outcome.exit_code != 0
+    assert run["fault"]["drive"] == "j2" and run["fault"]["code"] == "drive_fault"
+    faulted = _drive_run(outcome, "j2")
+    assert faulted["emulator"]["enabled"] is False and faulted["commands"]["zero_sent_at_stop"]
+    assert run["drives"]["j2"]["stopped"] == "drive_fault"
+    ticks = run["loop"]["ticks_run"]
+    assert ticks >= 390  # the run went on to its end
+    for name in ("j1", "j3"):
+        other = _drive_run(outcome, name)
+        assert other["fault"] is None and other["commands"]["sent"] == ticks
+        assert other["emulator"]["enabled"] is False and other["emulator"]["last_command"] == 0.0
+    assert faulted["commands"]["sent"] < ticks - 200  # it stopped near 1 s
+
+
+def test_stop_all_stops_every_drive_at_the_first_fault(tmp_path: Path) -> None:
+    drives = [
+        {"drive": {"name": "j1", "node_id": 1}},
+        {
+            "drive": {"name": "j2", "node_id": 2},
+            "emulator": {"faults": {"drive_fault": True, "onset": 1.0}},
+        },
+    ]
+    outcome, run = _run(_several(tmp_path, drives), tmp_path, 4.0)
+    assert run["reason"] == "fault" and run["fault"]["drive"] == "j2"
+    assert run["loop"]["ticks_run"] < 250  # ended at the fault (near 1 s), not at 4 s
+    for name in ("j1", "j2"):
+        drive = _drive_run(outcome, name)
+        assert drive["emulator"]["enabled"] is False and drive["emulator"]["last_command"] == 0.0
+    assert _drive_run(outcome, "j1")["fault"] is None
+
+
+def test_round_robin_excites_one_drive_at_a_time(tmp_path: Path) -> None:
+    excitation = {"schedule": "round_robin", "round_robin_s": 1.0, "ramp_in_s": 0.0}
+    config = _several(tmp_path, THREE, excitation=excitation)
+    outcome, run = _run(config, tmp_path, 3.0)
+    assert run["reason"] == "completed", run["fault"]
+    for turn, name in enumerate(("j1", "j2", "j3")):
+        with (outcome.run_dir / name / "trajectory.csv").open() as handle:
+            rows = list(csv.DictReader(handle))
+        # the loop time of a row is its tick times the period; the turn of tick k is k // 100
+        active = [abs(float(r["command"])) for r in rows if int(r["tick"]) // 100 == turn]
+        resting = [
+            abs(float(r["command"]))
+            for r in rows
+            if int(r["tick"]) // 100 != turn and int(r["tick"]) % 100 >= 2
+        ]
+        assert max(active) > 0.05, name
+        assert max(resting) == 0.0, name

@@ -96,6 +96,11 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     results["scale"] = _isolated(
         "scale", drive_counts=(1, 2) if quick else (1, 4, 16, 32), seconds=1.0 if quick else 30.0
     )
+    results["several_drives"] = _isolated(
+        "several_drives",
+        drive_counts=(1, 2) if quick else (1, 4, 16, 32),
+        seconds=1.0 if quick else 20.0,
+    )
     args.out.parent.mkdir(parents=True, exist_ok=True)
     write_json(args.out, results)  # non-finite figures (a diverged run) as null
     print(f"figures: {args.out}")

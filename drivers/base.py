@@ -295,6 +295,8 @@ class Drive(ABC):
         if fault:
             described = self.describe_fault(fault)
             raise DriveError(f"activate: drive reports faults {described}; clear them first")
+        if feed_others is not None:
+            feed_others()
         for frame in self._enable_frames():
             self._send(frame)
         deadline = time.monotonic() + self._activate_timeout
@@ -470,6 +472,16 @@ class Drive(ABC):
 
     #: (message, signal) of the host's input command in the protocol's DBC
     INPUT_SIGNAL: tuple[str, str] = ("", "")
+
+    @classmethod
+    def codec_for(cls, node_id: int) -> Any:
+        """The frame codec of node ``node_id`` (its ``owns`` says which frames are the node's)."""
+        raise NotImplementedError
+
+    @classmethod
+    def frame_ids(cls, node_id: int) -> frozenset[tuple[int, bool]]:
+        """(arbitration id, extended) of node ``node_id``'s frames, both directions."""
+        return frozenset(cls.codec_for(node_id).ids)
 
     @classmethod
     def options_for(cls, config: Any) -> dict[str, Any]:

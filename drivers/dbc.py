@@ -56,6 +56,11 @@ class DbcCodec:
         """This node's arbitration id of message ``name``."""
         return self._node_id_of(self._by_name[name])
 
+    @property
+    def ids(self) -> frozenset[tuple[int, bool]]:
+        """(arbitration id, extended) of every frame of this node."""
+        return frozenset(self._by_id)
+
     def owns(self, message: can.Message) -> bool:
         """True if ``message`` has the id of one of this node's frames."""
         return (message.arbitration_id, bool(message.is_extended_id)) in self._by_id

@@ -241,6 +241,10 @@ class ODriveDrive(Drive):
     DBC_PATH = DBC_PATH
     INPUT_SIGNAL = ("Set_Input_Torque", "Input_Torque")
 
+    @classmethod
+    def codec_for(cls, node_id: int) -> ODriveCodec:
+        return ODriveCodec(node_id)  # the ids are the same for both firmwares
+
     def __init__(
         self,
         bus_config: Mapping[str, Any] | None = None,

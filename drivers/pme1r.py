@@ -149,6 +149,10 @@ class PME1RDrive(Drive):
     closes that bus); alternatively pass an open ``bus`` (shared, not closed by the drive).
     """
 
+    @classmethod
+    def codec_for(cls, node_id: int) -> PME1RCodec:
+        return PME1RCodec(node_id)
+
     PROTOCOL = "pme1r"
     INPUT_UNIT = "V"
     INPUT_RANGE = 10.0  # V, the amplifier's input range

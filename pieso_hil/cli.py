@@ -94,6 +94,8 @@ def _run(args: argparse.Namespace) -> int:
         config = config.model_copy(
             update={"sinks": config.sinks.model_copy(update={"rerun": rerun})}
         )
+        if config.rerun_problem():
+            raise ConfigError(f"--rerun: {config.rerun_problem()}")
     if args.duration is not None and not (args.duration > 0 and args.duration == args.duration):
         raise ConfigError(f"--duration: must be a number of seconds > 0, got {args.duration}")
     try:

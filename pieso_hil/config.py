@@ -709,8 +709,32 @@ class RunConfig(StrictModel):
                     f"drives[{index}] ({names[index]}): {node[1]} node {node[2]} is already"
                     f" drives[{nodes.index(node)}] on the same bus"
                 )
+        # drives of different protocols on one bus must not share a frame id
+        ids = [protocol(axis.drive.protocol).frame_ids(axis.drive.node_id) for axis in axes]
+        for index in range(len(axes)):
+            for other in range(index):
+                shared = ids[index] & ids[other]
+                if nodes[index][0] == nodes[other][0] and shared:
+                    raise ValueError(
+                        f"drives[{index}] ({names[index]}): its frame id 0x{min(shared)[0]:03x} is"
+                        f" also drives[{other}]'s ({names[other]}) on the same bus"
+                    )
+        problem = self.rerun_problem()
+        if problem:
+            raise ValueError(problem)
         self._axes = axes
         return self
+
+    def rerun_problem(self) -> str:
+        """Why ``sinks.rerun`` cannot serve this run ("" if it can): --rerun comes after loading."""
+        rerun = self.sinks.rerun
+        if self.drives is not None and rerun is not None and rerun.live:
+            return (
+                "sinks.rerun: with drives: only save is built (each drive's run.rrd in its folder,"
+                " one recording id: `rerun RUN/*/run.rrd` shows them together); serve, spawn and"
+                " connect show one drive"
+            )
+        return ""
 
     def axes(self) -> list[RunConfig]:
         """One config per drive: ``drives:`` expanded, or this config itself."""
@@ -767,18 +791,15 @@ class RunConfig(StrictModel):
         if self.emulator is not None and (
             self.emulator.config or self.emulator.plant or self.emulator.faults
         ):
-            from pieso_hil.runtime.wiring import emulator_config_for
+            from sim.config import emulator_config_with
 
+            ref = self.emulator
             try:  # the emulator's own validation, before any bus opens
-                emulator_config_for(self)
+                emulator_config_with(
+                    ref.config, self.bus, {}, {"plant": ref.plant, "faults": ref.faults}
+                )
             except ConfigError as error:
                 raise ValueError(f"emulator.config: {error}") from None
-            except ValidationError as error:
-                raise ValueError(
-                    format_validation_error(error, type(self), "emulator").removeprefix(
-                        "emulator: "
-                    )
-                ) from None
         return self
 
     @property

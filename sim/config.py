@@ -90,3 +90,23 @@ def load_emulator_config(path: str | Path) -> EmulatorConfig:
         return EmulatorConfig.model_validate(data)
     except ValidationError as error:
         raise ConfigError(format_validation_error(error, EmulatorConfig, str(path))) from None
+
+
+def emulator_config_with(
+    path: str | Path | None,
+    bus: dict[str, Any],
+    replace: dict[str, Any],
+    sections: dict[str, dict[str, Any] | None],
+) -> EmulatorConfig:
+    """The emulator YAML at ``path`` (None: the defaults on ``bus``) with top-level fields
+    ``replace`` (protocol, node_id, seed) and ``sections`` (plant, faults) merged field by field;
+    the result validated as a file would be (:class:`ConfigError` naming the field)."""
+    base = load_emulator_config(path) if path else EmulatorConfig.model_validate({"bus": dict(bus)})
+    document: dict[str, Any] = base.model_dump() | replace
+    for section, fields in sections.items():
+        if fields:
+            document[section] = {**document[section], **fields}
+    try:
+        return EmulatorConfig.model_validate(document)
+    except ValidationError as error:
+        raise ConfigError(format_validation_error(error, EmulatorConfig, "emulator")) from None

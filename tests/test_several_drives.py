@@ -96,6 +96,23 @@ def test_each_drive_inherits_the_top_level_and_overrides_its_own_sections() -> N
             [{"drive": {"name": "a"}, "emulator": {"plant": {"gear_ratio": -3}}}],
             r"drives\[0\] \(a\): .*gear_ratio",
         ),
+        (
+            [
+                {"drive": {"name": "a", "node_id": 1}},
+                {
+                    "drive": {
+                        "name": "b",
+                        "protocol": "odrive",
+                        "node_id": 3,  # CANSimple's 0x061 is node 1's PME1R_Control
+                        "input_limit": 0.5,
+                        "torque_constant": 0.05,
+                    },
+                    "safety": {"max_command": 0.05},
+                    "excitation": {"amplitude": 0.02},
+                },
+            ],
+            r"drives\[1\] \(b\): its frame id 0x061 is also drives\[0\]'s \(a\) on the same bus",
+        ),
     ],
 )
 def test_a_bad_drive_entry_is_one_line_naming_it(
@@ -200,3 +217,40 @@ def test_round_robin_excites_one_drive_at_a_time(tmp_path: Path) -> None:
         ]
         assert max(active) > 0.05, name
         assert max(resting) == 0.0, name
+
+
+def test_live_rerun_with_several_drives_is_one_line_and_nothing_moves(tmp_path: Path) -> None:
+    """Only save is built for several drives: --rerun serve is refused before any bus opens."""
+    from tests.conftest import run_cli
+
+    _several(tmp_path, THREE)
+    result = run_cli("run", str(tmp_path / "several.yaml"), "--rerun", "serve", timeout=120)
+    assert result.returncode == 3, result.stderr
+    assert result.stderr.strip().splitlines() == [
+        "pieso-hil: config error: --rerun: sinks.rerun: with drives: only save is built (each drive's run.rrd in"
+        " its folder, one recording id: `rerun RUN/*/run.rrd` shows them together); serve, spawn"
+        " and connect show one drive"
+    ]
+    assert not (tmp_path / "runs").exists()
+
+
+def test_every_drive_s_run_rrd_has_the_run_s_recording_id(tmp_path: Path) -> None:
+    """Each drive's run.rrd is in its folder, all under the run's recording id (one recording when
+    opened together), each with its own drive's entities."""
+    from rerun.chunk import RrdReader
+
+    config = _several(tmp_path, THREE[:2], sinks={"rerun": {"save": True}, "status_line": "off"})
+    outcome, run = _run(config, tmp_path, 2.0)
+    assert run["reason"] == "completed", run["fault"]
+    for name in ("j1", "j2"):
+        reader = RrdReader(outcome.run_dir / name / "run.rrd")
+        (recording,) = reader.recordings()
+        assert (recording.application_id, recording.recording_id) == (
+            "pieso-hil",
+            outcome.run_dir.name,
+        )
+        entities = {chunk.entity_path.lstrip("/") for chunk in reader.stream()}
+        assert f"drive/{name}/theta/b" in entities
+        assert not any(
+            e.startswith("drive/") and not e.startswith(f"drive/{name}/") for e in entities
+        )

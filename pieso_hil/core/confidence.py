@@ -193,6 +193,12 @@ class Confidence:
         """A new instance with these settings and no samples (for another observer's signals)."""
         return Confidence(self.settings, self._m, self._bandwidth, self._k, self.adapting)
 
+    def prepare(self, dt: float) -> None:
+        """The filters' steps for ``dt`` s, computed ahead of the first sample."""
+        self._filter(dt)
+        if self._low_bandwidth > 0:
+            self._low_filter(dt)
+
     def _filter(self, dt: float) -> np.ndarray:
         """``[Phi Gamma]`` (m x m+1): F's exact zero-order-hold step over ``dt``."""
         return _lag_chain_step(self._filters, self._a, self._bandwidth, dt)

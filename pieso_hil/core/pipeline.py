@@ -134,6 +134,17 @@ class Identification:
         source = self.confidence if self.confidence is not None else self.convergence
         return source.converged_since
 
+    def prepare(self, dt: float) -> None:
+        """Compute now what the first sample of ``dt`` s would (the sampled models): a loop
+        serving many drives then starts without a long first tick."""
+        observers = [self.observer]
+        if self.delay_search is not None:
+            observers += list(self.delay_search.observers)
+        for observer in observers:
+            observer.model(dt)
+        if self.confidence is not None:
+            self.confidence.prepare(dt)
+
     def start(self, t: float, position: float, velocity: float) -> None:
         """The first sample: it sets the clock and the state estimate, the observer takes no step."""
         self.t = t

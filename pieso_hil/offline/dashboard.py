@@ -30,6 +30,7 @@ class ReplayDashboard:
         self.config = config
         self.run_dir = run_dir
         self.true_parameters: tuple[float, ...] | None = None
+        self.recording_id: str | None = None
         self.clock = SimpleNamespace(stats=LoopStats(period_s=1.0 / config.loop.rate_hz))
         self.pipeline: Any = None
         self.sink: Any = None

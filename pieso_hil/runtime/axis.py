@@ -93,6 +93,11 @@ class Axis:
     def stop_reason(self) -> str | None:
         return self._run.stop_reason
 
+    @property
+    def recording_id(self) -> str | None:
+        """The run folder's name: every drive's Rerun recording has it."""
+        return None if self._run.run_dir is None else self._run.run_dir.name
+
     def identified_document(self, validation: bool = True) -> dict[str, Any]:
         """The identified model as in ``identified.yaml`` (``validation`` adds the fit: slower)."""
         return identified_document(
@@ -118,6 +123,7 @@ class Axis:
     def start(self, first: Feedback) -> None:
         """The loop starts: ``first`` is the newest feedback, activate left the drive at zero."""
         self.newest_received = first.received_at
+        self.pipeline.identification.prepare(self.config.drive.sample_period_s)
         self.pipeline.sent(0.0)
         self._publish_to = [sink for sink in self.sinks if sink is not self.can_recorder]
 

@@ -91,6 +91,7 @@ class Service:
     commands_sent = property(lambda self: self.axis.commands_sent)
     zero_sent_at_stop = property(lambda self: self.axis.zero_sent_at_stop)
     true_parameters = property(lambda self: self.axis.true_parameters)
+    recording_id = property(lambda self: self.axis.recording_id)
     regressor = property(lambda self: self.axis.regressor)
 
     def identified_document(self, validation: bool = True) -> dict[str, Any]:

@@ -106,29 +106,16 @@ def drive_for(config: RunConfig, bus: can.BusABC | None = None) -> Drive:
 
 def emulator_config_for(config: RunConfig, index: int = 0) -> Any:
     """The EmulatorConfig of ``config.emulator`` for its drive (node, protocol; seed + ``index``)."""
-    from sim.config import (  # the emulator only where a run asks
-        EmulatorConfig,
-        load_emulator_config,
-    )
+    from sim.config import emulator_config_with  # the emulator only where a run asks
 
     ref = config.emulator
     assert ref is not None
-    emulator_config = (
-        load_emulator_config(ref.config)
-        if ref.config
-        else EmulatorConfig.model_validate({"bus": dict(config.bus)})
+    replace: dict[str, Any] = {"protocol": config.drive.protocol, "node_id": config.drive.node_id}
+    emulator = emulator_config_with(
+        ref.config, config.bus, replace, {"plant": ref.plant, "faults": ref.faults}
     )
-    seed = (ref.seed if ref.seed is not None else emulator_config.seed) + index
-    document: dict[str, Any] = emulator_config.model_dump() | {
-        "protocol": config.drive.protocol,
-        "node_id": config.drive.node_id,
-        "seed": seed,
-    }
-    for section in ("plant", "faults"):
-        replacement = getattr(ref, section)
-        if replacement:
-            document[section] = {**document[section], **replacement}
-    return EmulatorConfig.model_validate(document)  # the plant's own rules hold for a replacement
+    seed = (ref.seed if ref.seed is not None else emulator.seed) + index
+    return emulator.model_copy(update={"seed": seed})
 
 
 def start_emulator(config: RunConfig) -> Any:

@@ -43,6 +43,10 @@ class RunView(Protocol):
     def true_parameters(self) -> tuple[float, ...] | None:
         """The emulated plant's theta (an emulated run only)."""
 
+    @property
+    def recording_id(self) -> str | None:
+        """The run's id, shared by its drives' recordings (None: the results folder's name)."""
+
 
 class RunContext(RunView, Protocol):
     """A live run as a serving sink sees it (Zenoh): its safety, counts and state, and requests."""

@@ -119,7 +119,10 @@ class RerunSink(QueuedSink[Item]):
             true is not None,
         )
         run_dir = service.run_dir
-        recording_id = run_dir.name if run_dir is not None else str(uuid.uuid4())
+        # several drives: one recording id, so their files open as one recording
+        recording_id = service.recording_id or (
+            run_dir.name if run_dir is not None else str(uuid.uuid4())
+        )
         if config.save:
             if run_dir is None:
                 raise RerunViewerError("rerun save: the run has no results folder")

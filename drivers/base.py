@@ -70,6 +70,8 @@ class Feedback:
     #: the input the drive reports it applied over the interval this sample ends, after its own
     #: limiting (ODrive 0.6's Get_Torques); None where the protocol reports none
     applied_input: float | None = None
+    #: s, the frame's bus timestamp as a log keeps it (to the microsecond; None if it had none)
+    stamp: float | None = None
 
 
 @dataclass(frozen=True)
@@ -179,6 +181,10 @@ class Drive(ABC):
         self._new_samples: list[Feedback] = []
         #: called with every frame received or sent, in that order (recording; must not block)
         self.frame_tap: Callable[[can.Message], None] | None = None
+        #: the bus timestamp of the frame being handled, and of the newest frame sent (s, to the
+        #: microsecond, as can.log keeps them: a replay computes the same latencies)
+        self.frame_stamp: float | None = None
+        self.sent_stamp: float | None = None
         self._heartbeat: dict[str, float | int] | None = None
         self._counts = {"new": 0, "lost": 0, "repeated": 0, "rejected": 0}
         self.last_error: str | None = None
@@ -405,10 +411,12 @@ class Drive(ABC):
             self.send_failures += 1
             raise BusError(self.last_error) from error
         self.frames_sent += 1
+        now = time.time()
+        self.sent_stamp = round(now, 6)
         if self.frame_tap is not None:
             self.frame_tap(
                 can.Message(
-                    timestamp=time.time(),
+                    timestamp=now,
                     arbitration_id=frame.arbitration_id,
                     is_extended_id=frame.is_extended_id,
                     is_rx=False,
@@ -453,11 +461,13 @@ class Drive(ABC):
                 True  # socketcan marks frames of other local processes as sent (MSG_DONTROUTE)
             )
             self.frame_tap(message)
+        self.frame_stamp = _stamp(message)
         self._handle(message, host_time(message, *clock_pair()))
         return True
 
     def ingest(self, message: can.Message, received_at: float) -> None:
         """Account one frame that did not come from this drive's bus (replay of a recorded log)."""
+        self.frame_stamp = _stamp(message)
         self._handle(message, received_at)
 
     def take_samples(self) -> list[Feedback]:
@@ -518,6 +528,11 @@ class Drive(ABC):
     @abstractmethod
     def _handle(self, message: can.Message, received_at: float) -> None:
         """Account one received frame."""
+
+
+def _stamp(message: can.Message) -> float | None:
+    stamp = float(message.timestamp or 0.0)
+    return round(stamp, 6) if stamp > 0 else None
 
 
 def require_node_id(node_id: int, highest: int) -> int:

@@ -456,6 +456,7 @@ class ODriveDrive(Drive):
             counter=self._counter,
             status=0 if self._heartbeat is None else int(self._heartbeat["Axis_State"]),
             received_at=received_at,
+            stamp=self.frame_stamp,
         )
         if self._pending is not None:  # its cycle's torques never came
             self._emit_sample(self._pending)

@@ -270,6 +270,7 @@ class PME1RDrive(Drive):
             counter=self._tracker.extended,
             status=status,
             received_at=received_at,
+            stamp=self.frame_stamp,
         )
         self._new_samples.append(self._newest)
         self._counts["new"] += 1

@@ -96,6 +96,7 @@ class Identification:
         order = observer.settings.order
         # rows: t, u_held, position, velocity, x_hat (order), delta_hat, theta_hat (the model check's)
         # validation reads the last validation_window_s of it; the model check all of history_s
+        self.sample_period_s = sample_period_s
         self._validation_rows = max(3, int(math.ceil(validation_window_s / sample_period_s)) + 1)
         capacity = max(self._validation_rows, int(math.ceil(history_s / sample_period_s)) + 1)
         self._window = _Window(capacity, 5 + order + observer.settings.parameter_count)
@@ -232,14 +233,17 @@ class Pipeline:
         self.command_limit = float(command_limit)
         self.command = 0.0  # the command on the wire: the newest sent
         # the commands sent, newest last: a sample that reaches the host input_delay_ticks ticks late
-        # ends an interval over which the drive held the command sent that many ticks before the newest
-        self._sent: deque[float] = deque([0.0], maxlen=input_delay_ticks + 1)
+        # ends an interval over which the drive held the command sent that many ticks before the
+        # newest; beside each, the share of its interval that the drive still held the one before
+        # (the command reached it that much after the sample it answers)
+        self._sent: deque[float] = deque([0.0], maxlen=input_delay_ticks + 2)
+        self._late: deque[float] = deque([0.0], maxlen=input_delay_ticks + 2)
         self.input_delay_ticks = input_delay_ticks
         # input_delay_ticks: auto (pieso_hil.core.delay): every candidate's commands, then the winner's
         self.delay_search = identification.delay_search = delay_search
-        self._sent_all: deque[float] = deque(
-            [0.0], maxlen=(delay_search.max_ticks if delay_search else 0) + 1
-        )
+        most = (delay_search.max_ticks if delay_search else 0) + 2
+        self._sent_all: deque[float] = deque([0.0], maxlen=most)
+        self._late_all: deque[float] = deque([0.0], maxlen=most)
         self.paused = False  # excitation held at zero (remote control's start)
         self.resting = False  # excitation held at zero by a schedule (several drives, round robin)
         self._t0: float | None = None
@@ -281,7 +285,8 @@ class Pipeline:
         if confidence is not None:
             # its filters hold the losing observer's signals: the intervals start from the winner's
             self.identification.confidence = confidence.fresh()
-        self._sent = deque(list(self._sent_all)[-(ticks + 1) :], maxlen=ticks + 1)
+        self._sent = deque(list(self._sent_all)[-(ticks + 2) :], maxlen=ticks + 2)
+        self._late = deque(list(self._late_all)[-(ticks + 2) :], maxlen=ticks + 2)
         self.input_delay_ticks = ticks
 
     def take_sample(
@@ -328,18 +333,33 @@ class Pipeline:
 
     @property
     def held(self) -> float:
-        """The input the drive held over the interval the next sample ends (the drive's unit).
+        """The input the drive held over the interval the next sample ends, on average (the
+        drive's unit).
 
         The newest command sent, or with an input delay of L ticks the command sent L ticks before
-        it (zero, what activation left, until L + 1 have been sent)."""
-        sent = self._sent
-        return sent[0] if len(sent) == sent.maxlen else 0.0
+        it (zero, what activation left, until L + 1 have been sent); for the share of the interval
+        before that command reached the drive, the command before it."""
+        sent, lag = self._sent, self.input_delay_ticks
+        if len(sent) < lag + 1:
+            return 0.0
+        u, late = sent[-(lag + 1)], self._late[-(lag + 1)]
+        before = sent[-(lag + 2)] if len(sent) >= lag + 2 else 0.0
+        return u + late * (before - u)
 
-    def sent(self, u_wire: float) -> None:
-        """A command went on the wire (as the wire carries it); the drive holds it from now."""
+    def sent(self, u_wire: float, latency_s: float | None = None) -> None:
+        """A command went on the wire (as the wire carries it); the drive holds it from now.
+
+        ``latency_s``: how long after the sample it answers (both as the bus stamped them) it went
+        out; None: at once. Until it arrives the drive holds the command before it, so a late
+        command's first interval is observed with the average of the two."""
+        late = 0.0
+        if latency_s is not None and math.isfinite(latency_s):
+            late = min(max(latency_s / self.identification.sample_period_s, 0.0), 1.0)
         self.command = u_wire
         self._sent.append(u_wire)
+        self._late.append(late)
         self._sent_all.append(u_wire)
+        self._late_all.append(late)
 
     def on_sample(self, t: float, position: float, velocity: float, dt: float | None) -> float:
         """Observe, decide and (as in simulated time) send at once; returns the command."""

@@ -258,7 +258,7 @@ def replay_log(
             if not math.isfinite(command):
                 _damaged(counts, on_error, where, f"non-finite command {command}")
                 continue
-            segments.sent(drive.wire_value(command))
+            segments.sent(drive.wire_value(command), round(stamp, 6))
             continue
         if not drive.owns(message):
             counts.foreign_frames += 1
@@ -307,10 +307,14 @@ class _Segments:
         self.times: list[float] = []  # the first segment's processed samples
         self.thetas: list[np.ndarray] = []
         self._segment_times: list[float] = []
+        self._answered: float | None = None  # the stamp of the newest sample used since a command
 
-    def sent(self, u_wire: float) -> None:
+    def sent(self, u_wire: float, stamp: float) -> None:
+        """A command frame at ``stamp`` s; it answers the newest sample used since the one before
+        (as the live loop decides from the tick's newest sample), its latency from that sample's."""
+        answered, self._answered = self._answered, None
         if self.current is not None:
-            self.current.sent(u_wire)
+            self.current.sent(u_wire, None if answered is None else stamp - answered)
 
     def take(
         self,
@@ -342,6 +346,7 @@ class _Segments:
             counts.non_positive_dt += 1
         if use not in ("started", "observed"):
             return
+        self._answered = sample.stamp
         self._segment_times.append(sample.sample_time)
         if self.current is self.first:
             counts.processed += 1

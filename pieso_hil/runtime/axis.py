@@ -185,12 +185,16 @@ class Axis:
         self.command = self.safety.clamp(self.command)
         return self.command
 
-    def write(self, t: float, command: float) -> Fault | None:
-        """Send ``command``; the fault a refusal or too many failed sends make, if any."""
-        safety = self.safety
+    def write(self, t: float, command: float, answers: Feedback | None = None) -> Fault | None:
+        """Send ``command`` (decided from the sample ``answers``, if any); the fault a refusal or
+        too many failed sends make, if any."""
+        safety, drive = self.safety, self.drive
         try:
-            self.drive.command(command)
-            self.pipeline.sent(self.drive.wire_value(command))
+            drive.command(command)
+            latency = None  # how long after the sample's frame the command's went out (bus stamps)
+            if answers is not None and answers.stamp is not None and drive.sent_stamp is not None:
+                latency = drive.sent_stamp - answers.stamp
+            self.pipeline.sent(drive.wire_value(command), latency)
             self.commands_sent += 1
             return safety.sent(True, t)
         except CommandRefused as error:  # not a bus failure: the drive is no longer ACTIVE

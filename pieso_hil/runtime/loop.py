@@ -67,7 +67,7 @@ class ControlLoop:
                 clock.done(lateness)
                 break
             for axis, newest in decided:
-                fault = axis.write(t, axis.update(newest))
+                fault = axis.write(t, axis.update(newest), newest)
                 if fault is not None:
                     stop_run |= self._on_fault(axis, fault)
             for axis, _ in decided:

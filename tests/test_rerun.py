@@ -263,6 +263,7 @@ def _fake_service(run_dir: Path, rate_hz: float = 100.0) -> SimpleNamespace:
             identification=SimpleNamespace(observer=SimpleNamespace(settings=settings))
         ),
         true_parameters=None,
+        recording_id=None,
         clock=SimpleNamespace(stats=LoopStats(period_s=1.0 / rate_hz)),
         run_dir=run_dir,
     )

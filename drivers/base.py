@@ -70,6 +70,8 @@ class Feedback:
     #: the input the drive reports it applied over the interval this sample ends, after its own
     #: limiting (ODrive 0.6's Get_Torques); None where the protocol reports none
     applied_input: float | None = None
+    #: s, the frame's bus timestamp as a log keeps it (to the microsecond; None if it had none)
+    stamp: float | None = None
 
 
 @dataclass(frozen=True)
@@ -179,6 +181,10 @@ class Drive(ABC):
         self._new_samples: list[Feedback] = []
         #: called with every frame received or sent, in that order (recording; must not block)
         self.frame_tap: Callable[[can.Message], None] | None = None
+        #: the bus timestamp of the frame being handled, and of the newest frame sent (s, to the
+        #: microsecond, as can.log keeps them: a replay computes the same latencies)
+        self.frame_stamp: float | None = None
+        self.sent_stamp: float | None = None
         self._heartbeat: dict[str, float | int] | None = None
         self._counts = {"new": 0, "lost": 0, "repeated": 0, "rejected": 0}
         self.last_error: str | None = None
@@ -280,12 +286,13 @@ class Drive(ABC):
         self._bus = self._open()
         self._state = Lifecycle.INACTIVE
 
-    def activate(self) -> None:
+    def activate(self, feed_others: Callable[[], None] | None = None) -> None:
         """Enable the drive and wait (bounded) until it reports enabled; commands are then allowed.
 
         Raises :class:`DriveError` (after disabling again) if the drive reports a fault or does not
         confirm within ``activate_timeout`` s. Latched drive faults are not cleared here: that is a
-        deliberate ``clear_faults()`` by the operator.
+        deliberate ``clear_faults()`` by the operator. ``feed_others`` is called once a sample
+        period while it waits: drives enabled before this one keep their watchdogs fed.
         """
         if self._state is not Lifecycle.INACTIVE:
             raise DriveError(f"activate: only from INACTIVE, drive is {self._state.name}")
@@ -294,6 +301,8 @@ class Drive(ABC):
         if fault:
             described = self.describe_fault(fault)
             raise DriveError(f"activate: drive reports faults {described}; clear them first")
+        if feed_others is not None:
+            feed_others()
         for frame in self._enable_frames():
             self._send(frame)
         deadline = time.monotonic() + self._activate_timeout
@@ -309,6 +318,8 @@ class Drive(ABC):
                 return
             if time.monotonic() >= next_feed:  # keep the drive's watchdog fed while it enables
                 self._send(self._input_frame(0.0))
+                if feed_others is not None:
+                    feed_others()
                 next_feed += self._sample_period
             self._wait_for_frame(min(next_feed, deadline) - time.monotonic())
         self._send_all(self._disable_frames())
@@ -400,10 +411,12 @@ class Drive(ABC):
             self.send_failures += 1
             raise BusError(self.last_error) from error
         self.frames_sent += 1
+        now = time.time()
+        self.sent_stamp = round(now, 6)
         if self.frame_tap is not None:
             self.frame_tap(
                 can.Message(
-                    timestamp=time.time(),
+                    timestamp=now,
                     arbitration_id=frame.arbitration_id,
                     is_extended_id=frame.is_extended_id,
                     is_rx=False,
@@ -448,11 +461,13 @@ class Drive(ABC):
                 True  # socketcan marks frames of other local processes as sent (MSG_DONTROUTE)
             )
             self.frame_tap(message)
+        self.frame_stamp = _stamp(message)
         self._handle(message, host_time(message, *clock_pair()))
         return True
 
     def ingest(self, message: can.Message, received_at: float) -> None:
         """Account one frame that did not come from this drive's bus (replay of a recorded log)."""
+        self.frame_stamp = _stamp(message)
         self._handle(message, received_at)
 
     def take_samples(self) -> list[Feedback]:
@@ -467,6 +482,16 @@ class Drive(ABC):
 
     #: (message, signal) of the host's input command in the protocol's DBC
     INPUT_SIGNAL: tuple[str, str] = ("", "")
+
+    @classmethod
+    def codec_for(cls, node_id: int) -> Any:
+        """The frame codec of node ``node_id`` (its ``owns`` says which frames are the node's)."""
+        raise NotImplementedError
+
+    @classmethod
+    def frame_ids(cls, node_id: int) -> frozenset[tuple[int, bool]]:
+        """(arbitration id, extended) of node ``node_id``'s frames, both directions."""
+        return frozenset(cls.codec_for(node_id).ids)
 
     @classmethod
     def options_for(cls, config: Any) -> dict[str, Any]:
@@ -503,6 +528,11 @@ class Drive(ABC):
     @abstractmethod
     def _handle(self, message: can.Message, received_at: float) -> None:
         """Account one received frame."""
+
+
+def _stamp(message: can.Message) -> float | None:
+    stamp = float(message.timestamp or 0.0)
+    return round(stamp, 6) if stamp > 0 else None
 
 
 def require_node_id(node_id: int, highest: int) -> int:

@@ -241,6 +241,10 @@ class ODriveDrive(Drive):
     DBC_PATH = DBC_PATH
     INPUT_SIGNAL = ("Set_Input_Torque", "Input_Torque")
 
+    @classmethod
+    def codec_for(cls, node_id: int) -> ODriveCodec:
+        return ODriveCodec(node_id)  # the ids are the same for both firmwares
+
     def __init__(
         self,
         bus_config: Mapping[str, Any] | None = None,
@@ -452,6 +456,7 @@ class ODriveDrive(Drive):
             counter=self._counter,
             status=0 if self._heartbeat is None else int(self._heartbeat["Axis_State"]),
             received_at=received_at,
+            stamp=self.frame_stamp,
         )
         if self._pending is not None:  # its cycle's torques never came
             self._emit_sample(self._pending)

@@ -67,8 +67,9 @@ class Feedback:
     counter: int  # extended (unwrapped) sample counter
     status: int  # protocol status bits
     received_at: float  # s, host monotonic
-    #: the input the drive reports it applied over the interval this sample ends, after its own
-    #: limiting (ODrive 0.6's Get_Torques); None where the protocol reports none
+    #: the input the drive applied over the interval this sample ends: as it reports it, after
+    #: its own limiting (ODrive 0.6's Get_Torques), or as the host sent it for that cycle (CiA 402:
+    #: the target before the previous SYNC); None where the protocol tells neither
     applied_input: float | None = None
 
 
@@ -184,6 +185,7 @@ class Drive(ABC):
         self.last_error: str | None = None
         self.last_command: float | None = None
         self.frames_sent = 0  # every frame this drive put on the bus
+        self.last_sent_stamp = 0.0
         self.send_failures = 0
 
     # --- properties ---------------------------------------------------------------------------
@@ -232,6 +234,17 @@ class Drive(ABC):
             self._shared_bus if self._shared_bus is not None else open_bus(self._bus_config or {})
         )
 
+    #: True where the enable sequence itself resets a latched fault (CiA 402's fault reset is a
+    #: transition of the state machine it walks); otherwise a latched fault refuses ``activate``
+    RESETS_LATCHED_FAULTS: bool = False
+
+    def _setup(self) -> None:  # noqa: B027 - a hook most protocols leave empty
+        """Protocol setup at configure, after the bus opened (SDO, PDO mapping); nothing moves."""
+
+    def _send_input(self, u: float) -> None:
+        """Put input ``u`` on the bus (a protocol whose input needs more than one frame extends this)."""
+        self._send(self._input_frame(u))
+
     def _release(self, bus: can.BusABC) -> None:
         if self._shared_bus is None:
             bus.shutdown()
@@ -278,6 +291,15 @@ class Drive(ABC):
         if self._state is not Lifecycle.UNCONFIGURED:
             raise DriveError(f"configure: only from UNCONFIGURED, drive is {self._state.name}")
         self._bus = self._open()
+        try:
+            self._setup()
+        except BaseException:  # the drive stays UNCONFIGURED: deactivate sends it nothing
+            bus, self._bus = self._bus, None
+            try:
+                self._release(bus)
+            except Exception as error:
+                logger.warning("configure: releasing the bus: %s", error)
+            raise
         self._state = Lifecycle.INACTIVE
 
     def activate(self) -> None:
@@ -291,7 +313,7 @@ class Drive(ABC):
             raise DriveError(f"activate: only from INACTIVE, drive is {self._state.name}")
         self._drain()
         fault = self._drive_fault_bits()
-        if fault:
+        if fault and not self.RESETS_LATCHED_FAULTS:
             described = self.describe_fault(fault)
             raise DriveError(f"activate: drive reports faults {described}; clear them first")
         for frame in self._enable_frames():
@@ -308,7 +330,7 @@ class Drive(ABC):
                 self._state = Lifecycle.ACTIVE
                 return
             if time.monotonic() >= next_feed:  # keep the drive's watchdog fed while it enables
-                self._send(self._input_frame(0.0))
+                self._send_input(0.0)
                 next_feed += self._sample_period
             self._wait_for_frame(min(next_feed, deadline) - time.monotonic())
         self._send_all(self._disable_frames())
@@ -376,7 +398,7 @@ class Drive(ABC):
             raise CommandRefused(
                 f"command refused: {value!r} {self.input_unit} beyond the limit +-{self._input_limit} {self.input_unit}"
             )
-        self._send(self._input_frame(value))
+        self._send_input(value)
         self.last_command = value
 
     # --- helpers ------------------------------------------------------------------------------
@@ -391,6 +413,7 @@ class Drive(ABC):
 
     def _send(self, frame: can.Message) -> None:
         assert self._bus is not None
+        stamp = time.time()  # before it leaves: no answer to the frame can be stamped earlier
         try:
             self._bus.send(frame)
         except Exception as error:
@@ -400,10 +423,11 @@ class Drive(ABC):
             self.send_failures += 1
             raise BusError(self.last_error) from error
         self.frames_sent += 1
+        self.last_sent_stamp = stamp  # wall-clock s, as the tap records it
         if self.frame_tap is not None:
             self.frame_tap(
                 can.Message(
-                    timestamp=time.time(),
+                    timestamp=self.last_sent_stamp,
                     arbitration_id=frame.arbitration_id,
                     is_extended_id=frame.is_extended_id,
                     is_rx=False,

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from pieso_hil.errors import PiesoError
 
-__all__ = ["BusError", "CommandRefused", "DecodeError", "DriveError"]
+__all__ = ["BusError", "CommandRefused", "ConfigureError", "DecodeError", "DriveError"]
 
 
 class DriveError(PiesoError):
@@ -21,3 +21,8 @@ class CommandRefused(DriveError, ValueError):
 
 class BusError(DriveError):
     """The bus failed to open, send or receive."""
+
+
+class ConfigureError(DriveError):
+    """The drive refused its setup at configure (an SDO abort, an unsupported mode, a refused
+    mapping): a problem of the config or the drive's settings, so exit 3; nothing was enabled."""

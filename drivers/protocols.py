@@ -9,6 +9,7 @@ entry in :data:`PROTOCOLS`.
 from __future__ import annotations
 
 from drivers.base import Drive
+from drivers.cia402 import Cia402Drive
 from drivers.errors import DriveError
 from drivers.odrive import ODriveDrive
 from drivers.pme1r import PME1RDrive
@@ -16,7 +17,9 @@ from drivers.pme1r import PME1RDrive
 __all__ = ["PROTOCOLS", "check_node_id", "protocol"]
 
 #: driver classes by ``drive.protocol``
-PROTOCOLS: dict[str, type[Drive]] = {cls.PROTOCOL: cls for cls in (PME1RDrive, ODriveDrive)}
+PROTOCOLS: dict[str, type[Drive]] = {
+    cls.PROTOCOL: cls for cls in (PME1RDrive, ODriveDrive, Cia402Drive)
+}
 
 
 def protocol(name: str) -> type[Drive]:

@@ -17,6 +17,7 @@ from pieso_hil.core.formula import FormulaError, compile_scalar, compile_vector
 from pieso_hil.core.friction import FrictionTerms, friction_terms
 from pieso_hil.core.identification import ConvergenceSettings
 from pieso_hil.core.observer import ObserverSettings
+from pieso_hil.drive_options import Cia402Config
 from pieso_hil.errors import ConfigError, format_validation_error, load_yaml_mapping
 from pieso_hil.runtime.clock import RealtimeSettings
 from pieso_hil.runtime.safety import SafetySettings
@@ -319,6 +320,9 @@ class DriveConfig(StrictModel):
     )
     vel_gain: Positive = Field(
         1.0 / 6.0, description="ODrive: controller.config.vel_gain, Nm/(turn/s)"
+    )
+    cia402: Cia402Config = Field(
+        default_factory=Cia402Config, description="CiA 402 only: mode, PDOs, units"
     )
 
 

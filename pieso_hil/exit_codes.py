@@ -23,6 +23,7 @@ RUN_EXIT: dict[str, ExitCode] = {
     "converged": ExitCode.OK,
     "remote stop": ExitCode.OK,
     "fault": ExitCode.FAILURE,
+    "config": ExitCode.CONFIG,  # the drive refused its setup at configure (nothing was enabled)
     "SIGINT": ExitCode.SIGINT,
     "SIGTERM": ExitCode.SIGTERM,
 }

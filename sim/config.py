@@ -54,7 +54,7 @@ class EmulatorConfig(BaseModel):
 
     model_config = ConfigDict(extra="forbid")
 
-    protocol: Literal["pme1r", "odrive"] = "pme1r"  # the personalities of sim.emulator
+    protocol: Literal["pme1r", "odrive", "cia402"] = "pme1r"  # the personalities of sim.emulator
     node_id: int = Field(1, ge=0, description="0 up to the protocol's highest node id")
     bus: dict[str, Any] = Field(
         default_factory=lambda: {"interface": "virtual", "channel": "pieso-pme1r"}

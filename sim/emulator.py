@@ -1,7 +1,8 @@
 """The PME1R joint as a drive on a CAN bus: physics + drive state machine + protocol personality.
 
-Personalities (``sim/personalities/``): ``pme1r`` (``drivers/pme1r.dbc``, input V) and ``odrive``
-(CANSimple, input Nm).
+Personalities (``sim/personalities/``): ``pme1r`` (``drivers/pme1r.dbc``, input V), ``odrive``
+(CANSimple, input Nm) and ``cia402`` (CANopen CiA 402 on a ``canopen`` LocalNode, input Nm; its
+plant advances by the cycle period at each of the host's SYNCs).
 The drive state machine is shared: DISABLED -> ENABLED on request; any latched fault (watchdog,
 invalid command, amplifier fault) zeroes the input and disables until cleared. Its own watchdog
 zeroes the input ``timing.watchdog_timeout`` s after the last command while enabled.
@@ -280,13 +281,19 @@ class Emulator:
     def _advance_physics(self, t: float) -> None:
         dt = t - self._now
         if dt > 0:
+            if not self._personality.sync_clock:  # else the SYNCs advance the plant
+                self.advance_plant(dt)
+            self._now = t
+
+    def advance_plant(self, dt: float) -> None:
+        """Advance the plant ``dt`` s under the input the drive applies (none while disabled)."""
+        if dt > 0:
             if not self._stats.enabled:  # a disabled amplifier drives no current: no offset either
                 self.physics.advance_torque(0.0, dt)
             elif self._personality.input_unit == "V":
                 self.physics.advance(self._stats.applied_input, dt)
             else:
                 self._personality.advance_torque(dt)
-            self._now = t
 
     def _on_deadlines(self) -> None:
         now = self._now
@@ -304,13 +311,15 @@ class Emulator:
             self._enable_at = None
             self._enable_now()
         if now >= self._next_sample:
-            self._sample()
-            self._sample_index += 1
+            if not self._personality.sync_clock:  # CiA 402 samples at the host's SYNC instead
+                self._sample()
+                self._sample_index += 1
             self._next_sample += self.config.timing.sample_period
         if now >= self._next_heartbeat:
             self._emit(self._personality.heartbeat_frames())
             self._send_raw(self._status_frame())
-            self._next_heartbeat += self.config.timing.heartbeat_period
+            default = self.config.timing.heartbeat_period
+            self._next_heartbeat += self._personality.heartbeat_period(default)
         for frame in self.faults.release(now):
             self._send_raw(frame)
 
@@ -353,6 +362,7 @@ class Emulator:
         self._stats.enabled = False
         self._enable_at = None
         self._stats.applied_input = 0.0
+        self._personality.on_latch(int(fault))
 
     def _enable(self) -> None:
         """An enable request: in effect ``timing.enable_delay`` s later (a drive's start-up)."""

@@ -46,7 +46,8 @@ def cli():
 def demo_config(
     folder: Path, channel: str, tolerant: bool = True, protocol: str = "pme1r", **sections: dict
 ) -> Path:
-    """configs/pme1r_demo.yaml (``protocol`` "odrive": configs/odrive_can0.yaml, run to the end)
+    """configs/pme1r_demo.yaml (``protocol`` "odrive": configs/odrive_can0.yaml, run to the end;
+    "cia402": configs/cia402_demo.yaml)
     with an in-process emulator on its own virtual channel, written into ``folder``.
 
     ``tolerant`` widens the two watchdogs (the service's feedback timeout to 20 ticks, the emulated
@@ -59,6 +60,10 @@ def demo_config(
     if protocol == "odrive":
         document = yaml.safe_load((CONFIGS / "odrive_can0.yaml").read_text())
         document["identification"]["stop_when_converged"] = False
+    elif protocol == "cia402":
+        document = yaml.safe_load((CONFIGS / "cia402_demo.yaml").read_text())
+        if tolerant:  # the drive's heartbeat: the emulator shares this process (and the machine)
+            document["drive"]["cia402"]["heartbeat_timeout_s"] = 2.0
     else:
         document = yaml.safe_load((CONFIGS / "pme1r_demo.yaml").read_text())
     document["bus"] = {"interface": "virtual", "channel": channel}

@@ -8,6 +8,7 @@ import pytest
 import yaml
 from pydantic import ValidationError
 
+from drivers.cia402 import Cia402Drive
 from drivers.errors import DriveError
 from drivers.odrive import ODriveDrive
 from drivers.pme1r import PME1RDrive
@@ -19,7 +20,7 @@ from .conftest import CONFIGS, run_cli
 
 
 def test_the_table_lists_each_driver_class_by_its_config_name() -> None:
-    assert {"pme1r": PME1RDrive, "odrive": ODriveDrive} == PROTOCOLS
+    assert {"pme1r": PME1RDrive, "odrive": ODriveDrive, "cia402": Cia402Drive} == PROTOCOLS
     assert (PME1RDrive.INPUT_UNIT, PME1RDrive.INPUT_RANGE, PME1RDrive.HIGHEST_NODE_ID) == (
         "V",
         10.0,
@@ -30,13 +31,20 @@ def test_the_table_lists_each_driver_class_by_its_config_name() -> None:
         100.0,
         63,
     )
+    assert (Cia402Drive.INPUT_UNIT, Cia402Drive.INPUT_RANGE, Cia402Drive.HIGHEST_NODE_ID) == (
+        "Nm",
+        100.0,
+        127,
+    )
     for cls in PROTOCOLS.values():
         assert cls.DBC_PATH.is_file()
-    with pytest.raises(DriveError, match=r"unknown protocol 'canopen' \(known: pme1r, odrive\)"):
+    with pytest.raises(
+        DriveError, match=r"unknown protocol 'canopen' \(known: pme1r, odrive, cia402\)"
+    ):
         protocol("canopen")
 
 
-@pytest.mark.parametrize(("name", "highest"), [("pme1r", 15), ("odrive", 63)])
+@pytest.mark.parametrize(("name", "highest"), [("pme1r", 15), ("odrive", 63), ("cia402", 127)])
 def test_node_ids_are_checked_against_the_protocols_own_limit(name: str, highest: int) -> None:
     check_node_id(name, highest)
     with pytest.raises(
@@ -59,7 +67,7 @@ def test_the_run_config_reads_the_unit_and_the_range_from_the_table() -> None:
     with pytest.raises(ValidationError, match=r"drive.node_id: pme1r node ids are 0..15, got 20"):
         RunConfig.model_validate(_run_config(node_id=20))
     with pytest.raises(
-        ValidationError, match=r"unknown protocol 'cia401' \(known: pme1r, odrive\)"
+        ValidationError, match=r"unknown protocol 'cia401' \(known: pme1r, odrive, cia402\)"
     ):
         RunConfig.model_validate(_run_config(protocol="cia401"))
     with pytest.raises(

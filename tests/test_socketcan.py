@@ -36,6 +36,7 @@ from tests.socketcan_helpers import (
     CHANNEL,
     GUEST_ACTIVATE_TIMEOUT_S,
     GUEST_PERIOD_S,
+    GUEST_RATE_HZ,
     GUEST_WATCHDOG_S,
     START_TIMEOUT,
     SimProcess,
@@ -736,3 +737,66 @@ def test_the_documented_recipe_is_what_these_tests_run() -> None:
         "interface": "socketcan",
         "channel": CHANNEL,
     }
+
+
+# --- CiA 402: pieso-hil run against pieso-sim's CiA 402 personality, then replay -------------
+
+
+def _cia402_guest_configs(tmp_path: Path) -> tuple[Path, Path]:
+    """(emulator YAML, run YAML): configs/cia402_demo.yaml on vcan0 at :data:`GUEST_RATE_HZ`."""
+    emulator = guest_emulator_config(tmp_path, "cia402.yaml")
+    document = yaml.safe_load((CONFIGS / "cia402_demo.yaml").read_text())
+    del document["emulator"]
+    document["bus"] = vcan_bus()
+    document["drive"].update(  # the SYNC period; the guest stalls its processes for seconds
+        sample_period_s=GUEST_PERIOD_S, activate_timeout_s=GUEST_ACTIVATE_TIMEOUT_S
+    )
+    document["drive"]["cia402"]["heartbeat_timeout_s"] = 2.0  # the guest stalls its processes
+    document["loop"] = {"rate_hz": GUEST_RATE_HZ}
+    document["safety"].update(
+        feedback_timeout_ticks=round(GUEST_WATCHDOG_S * GUEST_RATE_HZ),
+        first_feedback_timeout_s=20.0,
+    )
+    document["results"] = {"dir": str(tmp_path / "runs"), "periodic_s": 2.0}
+    run = tmp_path / "run.yaml"
+    run.write_text(yaml.safe_dump(document))
+    return emulator, run
+
+
+@pytest.mark.socketcan
+@needs_vcan
+def test_cia402_run_against_the_emulator_process_identifies_and_replays(tmp_path: Path) -> None:
+    """CANopen over the kernel: configure by SDO, the host's SYNC, TPDOs with kernel stamps."""
+    sim_config, run_config = _cia402_guest_configs(tmp_path)
+    duration = 60.0
+    with sim_process(sim_config, tmp_path / "pieso-sim.log") as sim:
+        done = pieso_hil(
+            "run", str(run_config), "--duration", str(duration), "--out", str(tmp_path / "runs")
+        )
+    assert done.returncode == 0, done.stdout + done.stderr
+    folder = run_folder(tmp_path / "runs")
+    run = json.loads((folder / "run.json").read_text())
+    identified = yaml.safe_load((folder / "identified.yaml").read_text())
+    ticks = int(duration * run["loop"]["rate_hz"])
+    assert run["reason"] == "completed" and run["fault"] is None and run["loop"]["ticks"] == ticks
+    samples = run["samples"]
+    assert samples["rejected"] == 0 and samples["processed"] >= 0.9 * ticks
+    names = identified["parameter_names"]
+    values = [identified["parameters"][n]["value"] for n in names]
+    true = [1000.0, -1.54, 0.0]  # configs/emulator/cia402.yaml's rigid approximation in Nm
+    error = sum((v - t) ** 2 for v, t in zip(values, true)) ** 0.5 / sum(t * t for t in true) ** 0.5
+    print(
+        f"cia402 over vcan0: {dict(zip(names, values))}, ||theta_tilde||/||theta|| = {error:.2%}, samples {samples}"
+    )
+    assert error <= 0.05
+    stats = sim.stats
+    assert sim.returncode == 0 and stats["enabled"] is False and stats["last_command"] == 0.0
+    assert stats["commands_flagged"] == 0 and stats["watchdog_trips"] == 0 and stats["faults"] == 0
+    log = (folder / "can.log").read_text().splitlines()
+    ids = {m.group(1) for line in log if (m := re.search(rf" {CHANNEL} ([0-9A-F]+)#", line))}
+    assert {"000", "080", "605", "585", "205", "185", "285", "705"} <= ids
+    replayed = pieso_hil("replay", str(folder / "can.log"), "--out", str(tmp_path / "replay"))
+    assert replayed.returncode == 0, replayed.stdout + replayed.stderr
+    again = yaml.safe_load((run_folder(tmp_path / "replay") / "identified.yaml").read_text())
+    for name, entry in identified["parameters"].items():  # the log reproduces the run's estimates
+        assert again["parameters"][name]["value"] == entry["value"]

@@ -24,6 +24,7 @@ from types import FrameType
 from typing import Any
 
 from drivers.base import Drive, Feedback, ReadResult
+from drivers.errors import ConfigureError
 from pieso_hil.config import RunConfig
 from pieso_hil.core.observer import ObserverDiverged
 from pieso_hil.core.pipeline import Snapshot
@@ -92,6 +93,7 @@ class Service:
         )
         self.warnings: list[str] = []
         self.traceback: str | None = None  # for run.json: the user sees one line
+        self._config_refused = False  # the drive refused its configure (ConfigureError)
         self.true_parameters: tuple[float, ...] | None = None
         self.sinks: list[Any] = []
         self.can_recorder: Any = None
@@ -165,6 +167,9 @@ class Service:
                     loop.run(self.duration_s)
             except ObserverDiverged as error:
                 self.safety.report(self.loop_time(), "observer_diverged", str(error))
+            except ConfigureError as error:  # the drive refused its setup: a config problem, exit 3
+                self.safety.report(self.loop_time(), "drive_config", str(error))
+                self._config_refused = True
             except Exception as error:  # the motor is stopped below whatever happened
                 self.traceback = traceback.format_exc()
                 self.safety.report(
@@ -342,7 +347,8 @@ class Service:
             write_json(self.run_dir / "run.json", self.run_document(reason))
 
     def _finish(self) -> RunOutcome:
-        reason = "fault" if self.safety.fault is not None else (self._stop_reason or "completed")
+        fault = "config" if self._config_refused else "fault"  # config: the drive refused its setup
+        reason = fault if self.safety.fault is not None else (self._stop_reason or "completed")
         errors: list[str] = []
         try:
             self.write_results(reason)

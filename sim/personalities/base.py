@@ -19,6 +19,10 @@ class Personality:
 
     input_unit: str
     codec: DbcCodec
+    #: False: the emulator samples on its own clock and its plant follows the event clock; True:
+    #: the drive's cycle is the host's SYNC (CiA 402): the personality samples at each SYNC and
+    #: advances the plant by the cycle period it counts (``Emulator.advance_plant``)
+    sync_clock: bool = False
 
     def __init__(self, emulator: Emulator, node_id: int) -> None:
         raise NotImplementedError
@@ -37,6 +41,13 @@ class Personality:
 
     def heartbeat_frames(self) -> list[can.Message]:
         raise NotImplementedError
+
+    def heartbeat_period(self, default: float) -> float:
+        """The period of the next heartbeat, s (the protocol's own setting, else ``default``)."""
+        return default
+
+    def on_latch(self, fault: int) -> None:
+        """The shared state machine latched ``fault`` (a protocol that reports it at once does)."""
 
     def advance_torque(self, dt: float) -> None:
         """Advance the enabled plant ``dt`` s under the torque the drive applies (torque input)."""

@@ -1,0 +1,920 @@
+"""Driver for CANopen servo drives with the CiA 402 profile, torque input in Nm (python-canopen).
+
+The drive is a ``canopen.RemoteNode`` (its object dictionary from an EDS) on a ``canopen.Network``
+whose frames all pass through this :class:`~drivers.base.Drive`: sent by ``_send`` (counted,
+tapped for ``can.log``), received by ``_handle``. The stack's SDO client, PDO maps, EMCY consumer
+and NMT master therefore run in the caller's thread; an SDO request waits by pumping the bus.
+
+Configure: NMT pre-operational; SDO reads of the device type 0x1000, identity 0x1018, supported
+modes 0x6502, producer heartbeat time 0x1017 and the units (rated torque 0x6076, encoder
+resolution 0x608F, position factor 0x6093, velocity factor 0x6096: each overridable); the mode
+written to 0x6060 and read back from 0x6061; the PDO mapping written by SDO (RPDO1: controlword
+0x6040 and target torque 0x6071; TPDO1 and TPDO2 on every SYNC: statusword 0x6041, position
+actual 0x6064, velocity actual 0x606C, torque actual 0x6077; other PDOs disabled); the first
+heartbeat awaited; NMT start. An SDO abort, an unsupported mode or a refused mapping is a
+:class:`~drivers.base.ConfigureError` naming the object and the abort code; nothing was enabled.
+
+The host is the SYNC master: one SYNC after every input (and one per sample period while not
+active), carrying the 1-byte SYNC counter (0x1019 = :data:`SYNC_OVERFLOW`, 0x1006 the cycle period;
+a drive without those objects gets SYNCs without a counter). The number of SYNCs sent is the
+sample counter. A drive answers each SYNC it receives while OPERATIONAL with one set of TPDOs, in
+order, so the sets are paired with the SYNCs in turn (first in, first out, from the NMT start): no
+clock decides the pairing, however late either end runs. A set stamped before the oldest
+unanswered SYNC was sent is a repeat; a set whose TPDOs are incomplete loses its SYNC; a set lost
+whole (every frame of it) is seen as a lag, each set paired with a SYNC older than the newest sent
+before it, that lasts :data:`RESYNC_S`: the pairing then skips the smallest lag seen over that time.
+The drive sampled at its SYNC (``sample_time`` = counter x period), and over the cycle the sample
+ends it applied the target torque of the RPDO sent just before the previous SYNC: the sample
+carries that as ``applied_input``, so the observer's input is the one the drive held, whatever tick
+the host handled the sample in.
+
+Activate: the state machine, one transition per sample period, each a controlword in the RPDO
+with zero torque: fault reset (where a fault is latched), shutdown, switch on, enable operation.
+Deactivate: quick stop, then disable voltage. Faults: the newest EMCY's error code, the
+statusword's fault bit (with the EMCY's code, or 0x1000 when none said which), heartbeat loss
+(0x8130, the CiA 301 code, after 2.5 producer periods without one).
+"""
+
+from __future__ import annotations
+
+import enum
+import math
+import time
+from collections import deque
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import can
+import canopen
+from canopen.emcy import EmcyError
+from canopen.pdo import PdoMap
+from canopen.sdo import SdoAbortedError, SdoCommunicationError
+
+from drivers.base import Drive, Feedback, Lifecycle
+from drivers.errors import CommandRefused, ConfigureError, DecodeError, DriveError
+
+__all__ = [
+    "EDS_PATH",
+    "MODES",
+    "Cia402Drive",
+    "Cia402Options",
+    "Cia402State",
+    "Controlword",
+    "cia402_state",
+]
+
+EDS_PATH = Path(__file__).with_name("cia402.eds")
+SYNC_ID = 0x80
+TWO_PI = 2.0 * math.pi
+#: the host's fault codes where the drive sent none (CiA 301 EMCY codes)
+GENERIC_FAULT = 0x1000
+HEARTBEAT_LOST = 0x8130
+#: heartbeat producer periods without one before the drive counts as lost
+HEARTBEAT_TOLERANCE = 2.5
+#: CiA 402 torque modes: config name -> (0x6060 value, 0x6502 bit)
+MODES = {"cst": (10, 9), "tq": (4, 3)}
+PDO_NOT_VALID = 0x80000000
+#: sample periods after a fault reset during which the statusword's fault bit is not yet its answer
+RESET_GRACE_PERIODS = 10
+#: 0x1019 written at configure: the SYNC counter runs 1..240 (the CiA 301 maximum)
+SYNC_OVERFLOW = 240
+#: s a lag (sets paired with SYNCs older than the newest before them) lasts before it counts as
+#: sets lost whole: a drive that runs late catches up at its next wake-up, far sooner than this
+RESYNC_S = 0.5
+#: unanswered SYNCs kept; older ones count as lost (a drive that stopped answering)
+MAX_PENDING = 1000
+#: CiA 301 abort code: the object does not exist in the object dictionary
+ABORT_NO_OBJECT = 0x06020000
+#: s an SDO request waits for its response (python-canopen's 0.3 s, widened: a drive busy at boot)
+SDO_TIMEOUT = 1.0
+
+
+class Controlword(enum.IntEnum):
+    """The controlword commands of the CiA 402 state machine (0x6040)."""
+
+    DISABLE_VOLTAGE = 0x00
+    QUICK_STOP = 0x02
+    SHUTDOWN = 0x06
+    SWITCH_ON = 0x07
+    ENABLE_OPERATION = 0x0F
+    FAULT_RESET = 0x80
+
+
+class Cia402State(enum.Enum):
+    """The states of the CiA 402 state machine, as the statusword (0x6041) shows them."""
+
+    NOT_READY_TO_SWITCH_ON = "not ready to switch on"
+    SWITCH_ON_DISABLED = "switch on disabled"
+    READY_TO_SWITCH_ON = "ready to switch on"
+    SWITCHED_ON = "switched on"
+    OPERATION_ENABLED = "operation enabled"
+    QUICK_STOP_ACTIVE = "quick stop active"
+    FAULT_REACTION_ACTIVE = "fault reaction active"
+    FAULT = "fault"
+
+
+#: (mask, value, state) of the statusword, CiA 402 table 30
+_STATES = (
+    (0x4F, 0x00, Cia402State.NOT_READY_TO_SWITCH_ON),
+    (0x4F, 0x40, Cia402State.SWITCH_ON_DISABLED),
+    (0x6F, 0x21, Cia402State.READY_TO_SWITCH_ON),
+    (0x6F, 0x23, Cia402State.SWITCHED_ON),
+    (0x6F, 0x27, Cia402State.OPERATION_ENABLED),
+    (0x6F, 0x07, Cia402State.QUICK_STOP_ACTIVE),
+    (0x4F, 0x0F, Cia402State.FAULT_REACTION_ACTIVE),
+    (0x4F, 0x08, Cia402State.FAULT),
+)
+FAULT_BIT = 0x0008
+
+
+def cia402_state(statusword: int) -> Cia402State | None:
+    """The state a statusword shows; None for a combination the profile does not define."""
+    for mask, value, state in _STATES:
+        if statusword & mask == value:
+            return state
+    return None
+
+
+#: the controlword that moves each state one step toward OPERATION ENABLED
+_TOWARD_ENABLED = {
+    Cia402State.FAULT: Controlword.FAULT_RESET,
+    Cia402State.SWITCH_ON_DISABLED: Controlword.SHUTDOWN,
+    Cia402State.READY_TO_SWITCH_ON: Controlword.SWITCH_ON,
+    Cia402State.SWITCHED_ON: Controlword.ENABLE_OPERATION,
+    Cia402State.OPERATION_ENABLED: Controlword.ENABLE_OPERATION,
+    Cia402State.QUICK_STOP_ACTIVE: Controlword.DISABLE_VOLTAGE,
+}
+
+
+@dataclass(frozen=True)
+class Cia402Options:
+    """What the host asks of a CiA 402 drive (``drive.cia402`` in the run config).
+
+    ``mode``: ``auto`` (cst if 0x6502 has it, else tq), ``cst`` (mode 10) or ``tq`` (mode 4).
+    ``rpdo``/``tpdo``: the objects mapped (RPDO1; TPDO1, TPDO2, ...), by index, sub-index 0.
+    The ``*_per_unit`` and ``rated_torque_nm`` overrides replace what the objects say;
+    ``heartbeat_ms`` is written to 0x1017 when given; ``heartbeat_timeout_s`` replaces 2.5 producer
+    periods as the consumer's time-out; ``eds``: the drive's own EDS file.
+    """
+
+    mode: str = "auto"
+    rpdo: tuple[int, ...] = (0x6040, 0x6071)
+    tpdo: tuple[tuple[int, ...], ...] = ((0x6041, 0x6064), (0x606C, 0x6077))
+    rated_torque_nm: float | None = None
+    position_rad_per_unit: float | None = None
+    velocity_rad_s_per_unit: float | None = None
+    heartbeat_ms: int | None = None
+    heartbeat_timeout_s: float | None = None
+    eds: str | None = None
+
+    def check(self) -> None:
+        """Raise :class:`DriveError` naming the option that cannot work."""
+        if self.mode not in ("auto", *MODES):
+            raise DriveError(f"cia402.mode: one of auto, cst, tq, got {self.mode!r}")
+        for index in (0x6040, 0x6071):
+            if index not in self.rpdo:
+                raise DriveError(f"cia402.rpdo: must map 0x{index:04X}, got {_hexes(self.rpdo)}")
+        mapped = [index for objects in self.tpdo for index in objects]
+        for index in (0x6041, 0x6064, 0x606C):
+            if index not in mapped:
+                raise DriveError(
+                    f"cia402.tpdo: must map 0x{index:04X}, got {[_hexes(t) for t in self.tpdo]}"
+                )
+        if not 1 <= len(self.tpdo) <= 4 or any(not objects for objects in self.tpdo):
+            raise DriveError("cia402.tpdo: 1 to 4 TPDOs, each with at least one object")
+
+
+def _hexes(indices: Sequence[int]) -> list[str]:
+    return [f"0x{index:04X}" for index in indices]
+
+
+class _DriveNetwork(canopen.Network):
+    """A canopen Network whose frames go out through ``send`` (the drive's ``_send``)."""
+
+    def __init__(self, send: Callable[[can.Message], None]) -> None:
+        super().__init__()
+        self._send_frame = send
+
+    def send_message(self, can_id: int, data: bytes, remote: bool = False) -> None:
+        self._send_frame(
+            can.Message(
+                arbitration_id=can_id,
+                is_extended_id=can_id > 0x7FF,
+                data=bytes(data),
+                is_remote_frame=remote,
+            )
+        )
+
+
+class _PumpedResponses:
+    """The SDO client's response queue, filled by pumping the bus in the waiting thread.
+
+    Stands in for ``SdoClient.responses`` (a ``queue.Queue`` the notifier thread fills): ``get``
+    receives frames (each through the drive's ``_handle``, which feeds the stack) until a response
+    is queued or the time-out passes. ``empty`` drops what is stale, as the client itself would.
+    """
+
+    def __init__(self, pump: Callable[[float], bool]) -> None:
+        self._pump = pump
+        self._items: deque[bytes] = deque()
+
+    def put(self, item: bytes) -> None:
+        self._items.append(item)
+
+    def empty(self) -> bool:
+        self._items.clear()  # request_response replaces a non-empty queue: stale responses go
+        return True
+
+    def get(self, block: bool = True, timeout: float | None = None) -> bytes:
+        import queue
+
+        deadline = time.monotonic() + (timeout or 0.0)
+        while not self._items:
+            remaining = deadline - time.monotonic()
+            if remaining <= 0 or not block:
+                raise queue.Empty
+            self._pump(remaining)
+        return self._items.popleft()
+
+
+class _Ids:
+    """Which recorded frames are this drive's (replay): NMT, SYNC, its TPDOs, EMCY, heartbeat."""
+
+    def __init__(self, drive: Cia402Drive) -> None:
+        self._drive = drive
+
+    def owns(self, message: can.Message) -> bool:
+        if message.is_extended_id:
+            return False
+        drive = self._drive
+        return (
+            message.arbitration_id in drive._own_ids or message.arbitration_id in drive._tpdo_by_id
+        )
+
+
+class Cia402Drive(Drive):
+    """One CiA 402 servo axis in cyclic synchronous or profile torque: input Nm; rad and rad/s."""
+
+    PROTOCOL = "cia402"
+    INPUT_UNIT = "Nm"
+    INPUT_RANGE = 100.0  # Nm, what the project allows a CiA 402 axis to be commanded
+    HIGHEST_NODE_ID = 127
+    DBC_PATH = EDS_PATH  # no DBC: the frame layouts are the object dictionary's (its EDS)
+    RESETS_LATCHED_FAULTS = True  # the fault reset is a transition of the state machine it walks
+
+    def __init__(
+        self,
+        bus_config: Mapping[str, Any] | None = None,
+        *,
+        bus: can.BusABC | None = None,
+        node_id: int = 1,
+        input_limit: float,
+        sample_period: float = 0.01,
+        activate_timeout: float = 1.0,
+        options: Cia402Options | None = None,
+    ) -> None:
+        super().__init__(
+            bus_config,
+            bus,
+            input_limit=input_limit,
+            sample_period=sample_period,
+            activate_timeout=activate_timeout,
+        )
+        if (
+            not isinstance(node_id, int)
+            or isinstance(node_id, bool)
+            or not 1 <= node_id <= self.HIGHEST_NODE_ID
+        ):
+            raise DriveError(
+                f"node_id: must be an integer in 1..{self.HIGHEST_NODE_ID}, got {node_id!r}"
+            )
+        self.options = options or Cia402Options()
+        self.options.check()
+        self.node_id = node_id
+        self.network = _DriveNetwork(self._send)
+        eds = self.options.eds or str(EDS_PATH)
+        try:
+            self.node = canopen.RemoteNode(node_id, eds)
+        except (OSError, ValueError, KeyError) as error:
+            raise DriveError(
+                f"cia402.eds: cannot read {eds}: {type(error).__name__}: {error}"
+            ) from None
+        self.network.add_node(self.node)
+        self.node.sdo.responses = _PumpedResponses(self._receive_one)
+        self.node.sdo.RESPONSE_TIMEOUT = SDO_TIMEOUT
+        self.node.emcy.add_callback(self._on_emcy)
+        self.codec = _Ids(self)
+        self.identity: dict[str, int] = {}
+        self.mode = MODES.get(self.options.mode, MODES["cst"])[0]
+        self.rated_torque_nm = self.options.rated_torque_nm or 0.0
+        self.position_rad_per_unit = self.options.position_rad_per_unit or 0.0
+        self.velocity_rad_s_per_unit = self.options.velocity_rad_s_per_unit or 0.0
+        self.heartbeat_timeout: float | None = None  # s, from 0x1017 at configure
+        self._rpdo = self._build_map(self.node.rpdo[1], self.options.rpdo, "RPDO1")
+        self._tpdos = [
+            self._build_map(self.node.tpdo[n + 1], objects, f"TPDO{n + 1}")
+            for n, objects in enumerate(self.options.tpdo)
+        ]
+        self._tpdo_by_id = {m.cob_id: m for m in self._tpdos}
+        for pdo_map in self._tpdos:
+            pdo_map.subscribe()
+            pdo_map.add_callback(self._on_tpdo)
+        self._own_ids = {0, SYNC_ID, 0x80 + node_id, 0x580 + node_id, 0x700 + node_id}
+        self._syncs = 0  # SYNCs sent (recorded ones in a replay): the sample counter
+        self._last_sync_at = -math.inf  # s, host monotonic
+        self.sync_overflow = 0  # 0x1019 as configured: 0 while SYNCs carry no counter
+        self._answering = False  # the drive answers SYNCs (NMT start sent, no stop since)
+        #: (number, wall-clock s to the us) of the SYNCs sent that no set has answered yet
+        self._unanswered: deque[tuple[int, float]] = deque(maxlen=MAX_PENDING)
+        self._sync_stamps: deque[tuple[int, float]] = deque(maxlen=64)  # the newest SYNCs sent
+        self._lag_since: float | None = None  # stamp of the first set of a lag, wall-clock s
+        self._lag_min = 0  # the smallest lag since then, SYNCs
+        self._last_torque = 0.0  # Nm, the target of the newest RPDO sent (or recorded)
+        self._torque_at: dict[int, float] = {}  # SYNC number -> the target it applied, Nm
+        self._parts: dict[int, int] = {}  # object index -> raw value, of the set being received
+        self._parts_stamp = 0.0  # wall-clock s of its first TPDO
+        self._parts_last = -1  # the position in ``_tpdos`` of its newest TPDO
+        self._last_counter: int | None = None
+        self._statusword: int | None = None
+        self._emcy_code: int | None = None
+        self._code_before_reset: int | None = None  # a fault's code while a reset's outcome is due
+        self._fresh_from = 0  # the first SYNC whose statusword counts (after a fault reset)
+        self._reset_grace_until = (
+            0.0  # s, monotonic: a fault shown before then may predate the reset
+        )
+        self._heartbeat_at: float | None = None
+        self._nmt_state: str | None = None
+        self._controlword = int(Controlword.DISABLE_VOLTAGE)
+        self._last_sdo: tuple[str, int, int] | None = None  # (upload/download, index, sub)
+        self._last_abort: tuple[int, int, int] | None = None  # (index, sub, code) from the wire
+        self._uploaded: dict[tuple[int, int], int] = {}  # expedited SDO upload responses seen
+        self._frame_stamp = 0.0  # wall-clock stamp of the frame being handled
+        if self.rated_torque_nm:
+            self._check_torque_range()
+
+    @classmethod
+    def options_for(cls, config: Any) -> dict[str, Any]:
+        """``drive.cia402`` of a run config as the driver's options."""
+        return {"options": config.drive.cia402.options()}
+
+    def _build_map(self, pdo_map: PdoMap, objects: Sequence[int], name: str) -> PdoMap:
+        pdo_map.clear()
+        for index in objects:
+            if self.node.object_dictionary.get_variable(index, 0) is None:
+                raise DriveError(
+                    f"cia402.{name[:4].lower()}: object 0x{index:04X} is not in the EDS"
+                )
+            pdo_map.add_variable(index, 0)
+        if pdo_map.length > 64:
+            raise DriveError(
+                f"cia402.{name[:4].lower()}: {name} maps {pdo_map.length} bits, a PDO carries 64"
+            )
+        default = pdo_map.com_record.od[1].default
+        pdo_map.cob_id = int(default or 0) & 0x7FF
+        pdo_map.trans_type = 1  # synchronous: every SYNC (TPDO), applied at the next SYNC (RPDO)
+        pdo_map.enabled = True
+        return pdo_map
+
+    # --- facts --------------------------------------------------------------------------------
+    @property
+    def statusword(self) -> int | None:
+        """The newest statusword (0x6041), None before the first."""
+        return self._statusword
+
+    @property
+    def syncs_sent(self) -> int:
+        return self._syncs
+
+    # --- configure ------------------------------------------------------------------------------
+    def _setup(self) -> None:
+        try:
+            self._configure_node()
+        except (SdoAbortedError, SdoCommunicationError) as error:
+            raise ConfigureError(self._sdo_failure(error)) from None
+
+    def _configure_node(self) -> None:
+        node, options = self.node, self.options
+        node.nmt.state = "PRE-OPERATIONAL"
+        device_type = self._read(0x1000)
+        if device_type & 0xFFFF != 402:
+            raise ConfigureError(
+                f"configure: 0x1000 device type 0x{device_type:08X} is not a CiA 402 drive "
+                f"(402 = 0x0192 expected)"
+            )
+        self.identity = {
+            name: self._read(0x1018, sub)
+            for sub, name in ((1, "vendor_id"), (2, "product_code"), (3, "revision"), (4, "serial"))
+        }
+        supported = self._read(0x6502)
+        self.mode = self._choose_mode(supported)
+        if options.heartbeat_ms is not None:
+            self._write(0x1017, 0, options.heartbeat_ms)
+        heartbeat_ms = self._read(0x1017)
+        if heartbeat_ms == 0:
+            raise ConfigureError(
+                "configure: 0x1017 producer heartbeat time is 0 (the drive sends no heartbeat): "
+                "set drive.cia402.heartbeat_ms (e.g. 100)"
+            )
+        self.heartbeat_timeout = (
+            options.heartbeat_timeout_s or HEARTBEAT_TOLERANCE * heartbeat_ms / 1000.0
+        )
+        self._read_units()
+        self._check_torque_range()
+        self._configure_sync()
+        for pdo_map in (self._rpdo, *self._tpdos):
+            pdo_map.save()
+        for pdos, used in ((node.rpdo, 1), (node.tpdo, len(self._tpdos))):
+            for number in range(used + 1, 5):  # the drive's other PDOs would be frames nobody reads
+                cob_id = pdos[number].com_record[1]
+                cob_id.raw = int(cob_id.od.default or 0) & 0x7FF | PDO_NOT_VALID
+        self._write(0x6060, 0, self.mode)
+        shown = self._read(0x6061)
+        if shown != self.mode:
+            raise ConfigureError(
+                f"configure: 0x6061 modes of operation display is {shown} after writing "
+                f"{self.mode} to 0x6060"
+            )
+        self._await_heartbeat(3 * heartbeat_ms / 1000.0)
+        node.nmt.state = "OPERATIONAL"
+        self._nmt_state = "OPERATIONAL"
+
+    def _configure_sync(self) -> None:
+        """0x1019 (SYNC counter overflow) then 0x1006 (cycle period, us); a drive lacking either
+        object gets SYNCs without a counter (CiA 301 makes both optional)."""
+        dictionary = self.node.object_dictionary
+        if 0x1006 not in dictionary or 0x1019 not in dictionary:
+            self.sync_overflow = 0
+            return
+        try:
+            self._write(0x1006, 0, 0)  # CiA 301: 0x1019 changes only while 0x1006 is 0
+            self._write(0x1019, 0, SYNC_OVERFLOW)
+            self._write(0x1006, 0, round(self._sample_period * 1e6))
+        except SdoAbortedError as error:
+            if error.code != ABORT_NO_OBJECT:
+                raise
+            self.sync_overflow = 0
+            return
+        self.sync_overflow = SYNC_OVERFLOW
+
+    def _choose_mode(self, supported: int) -> int:
+        names = [name for name, (_, bit) in MODES.items() if supported >> bit & 1]
+        wanted = self.options.mode
+        if wanted == "auto":
+            if not names:
+                raise ConfigureError(
+                    f"configure: 0x6502 supported drive modes 0x{supported:08X}: neither "
+                    f"cst (mode 10) nor tq (mode 4)"
+                )
+            return MODES[names[0]][0]
+        if wanted not in names:
+            raise ConfigureError(
+                f"drive.cia402.mode: {wanted} (mode {MODES[wanted][0]}) is not supported by "
+                f"the drive "
+                f"(0x6502 = 0x{supported:08X}: {', '.join(names) or 'no torque mode'})"
+            )
+        return MODES[wanted][0]
+
+    def _read_units(self) -> None:
+        if not self.options.rated_torque_nm:
+            rated_mnm = self._read(0x6076)
+            if rated_mnm == 0:
+                raise ConfigureError(
+                    "configure: 0x6076 motor rated torque is 0: set drive.cia402.rated_torque_nm"
+                )
+            self.rated_torque_nm = rated_mnm / 1000.0
+        if not (self.options.position_rad_per_unit and self.options.velocity_rad_s_per_unit):
+            increments, revolutions = self._read(0x608F, 1), self._read(0x608F, 2)
+            if increments == 0 or revolutions == 0:
+                raise ConfigureError(
+                    f"configure: 0x608F position encoder resolution {increments}/{revolutions}: "
+                    "set drive.cia402.position_rad_per_unit and velocity_rad_s_per_unit"
+                )
+            rad_per_increment = TWO_PI * revolutions / increments
+            if not self.options.position_rad_per_unit:
+                self.position_rad_per_unit = rad_per_increment * self._factor(0x6093)
+            if not self.options.velocity_rad_s_per_unit:
+                self.velocity_rad_s_per_unit = rad_per_increment * self._factor(0x6096)
+
+    def _factor(self, index: int) -> float:
+        numerator, divisor = self._read(index, 1), self._read(index, 2)
+        if divisor == 0:
+            raise ConfigureError(
+                f"configure: 0x{index:04X} factor {numerator}/{divisor} has a zero divisor"
+            )
+        return numerator / divisor
+
+    def _check_torque_range(self) -> None:
+        if self._input_limit / self.rated_torque_nm * 1000.0 > 32767:
+            raise ConfigureError(
+                f"drive.input_limit: {self._input_limit:g} Nm is beyond 0x6071's int16 "
+                f"range at the rated "
+                f"torque {self.rated_torque_nm:g} Nm (at most {32.767 * self.rated_torque_nm:g} Nm)"
+            )
+
+    def _read(self, index: int, subindex: int = 0) -> int:
+        self._last_sdo = ("upload", index, subindex)
+        return int(
+            self.node.sdo[index].raw
+            if subindex == 0 and not self._is_record(index)
+            else self.node.sdo[index][subindex].raw
+        )
+
+    def _write(self, index: int, subindex: int, value: int) -> None:
+        self._last_sdo = ("download", index, subindex)
+        variable = (
+            self.node.sdo[index]
+            if subindex == 0 and not self._is_record(index)
+            else self.node.sdo[index][subindex]
+        )
+        variable.raw = value
+
+    def _is_record(self, index: int) -> bool:
+        return not isinstance(
+            self.node.object_dictionary[index], canopen.objectdictionary.ODVariable
+        )
+
+    def _await_heartbeat(self, timeout: float) -> None:
+        deadline = time.monotonic() + timeout
+        while self._heartbeat_at is None:
+            remaining = deadline - time.monotonic()
+            if remaining <= 0:
+                raise ConfigureError(
+                    f"configure: no heartbeat (0x{0x700 + self.node_id:03X}) from node "
+                    f"{self.node_id} within {timeout:g} s"
+                )
+            self._receive_one(remaining)
+
+    def _sdo_failure(self, error: Exception) -> str:
+        """One line naming the object and the abort code (the wire's, else the request's)."""
+        if isinstance(error, SdoAbortedError):
+            index, subindex = (self._last_abort or (None, None, 0))[:2]
+            if index is None and self._last_sdo is not None:
+                _, index, subindex = self._last_sdo
+            text = SdoAbortedError.CODES.get(error.code, "unknown abort code")
+            return (
+                f"configure: node {self.node_id} aborted the SDO of "
+                f"{self._object_name(index, subindex)}: 0x{error.code:08X} ({text})"
+            )
+        kind, index, subindex = self._last_sdo or ("request", 0, 0)
+        return (
+            f"configure: node {self.node_id} does not answer the SDO {kind} of "
+            f"{self._object_name(index, subindex)}: {error} "
+            "(check drive.node_id, the bus and its bitrate)"
+        )
+
+    def _object_name(self, index: int | None, subindex: int | None) -> str:
+        if index is None:
+            return "an object"
+        variable = self.node.object_dictionary.get_variable(index, subindex or 0)
+        name = f" {variable.name}" if variable is not None else ""
+        parent = self.node.object_dictionary.get(index)
+        if variable is not None and parent is not None and parent is not variable:
+            name = f" {parent.name}: {variable.name}"
+        return f"0x{index:04X}:{subindex or 0:02X}{name}"
+
+    # --- Drive hooks --------------------------------------------------------------------------
+    def _rpdo_frame(self, controlword: int, torque_nm: float) -> can.Message:
+        self._controlword = controlword
+        self._rpdo[0x6040].raw = controlword
+        raw = self._torque_raw(torque_nm)
+        self._rpdo[0x6071].raw = raw
+        self._last_torque = raw * self.rated_torque_nm / 1000.0
+        for variable in self._rpdo:
+            if variable.index not in (0x6040, 0x6071):
+                variable.raw = 0
+        return can.Message(
+            arbitration_id=int(self._rpdo.cob_id or 0),
+            is_extended_id=False,
+            data=bytes(self._rpdo.data),
+        )
+
+    def _sync_frame(self) -> can.Message:
+        """A SYNC; :meth:`_send` gives it its counter byte as it leaves."""
+        return can.Message(arbitration_id=SYNC_ID, is_extended_id=False, data=b"")
+
+    def _sync_counter(self, number: int) -> bytes:
+        """The data of SYNC ``number`` (1, 2, ...): its counter byte 1..0x1019, or none."""
+        if not self.sync_overflow:
+            return b""
+        return bytes([(number - 1) % self.sync_overflow + 1])
+
+    def _units_from_log(self) -> None:
+        """Units from the SDO responses of a recorded configure (replay: no SDO is asked)."""
+        seen = self._uploaded
+        if not self.rated_torque_nm and seen.get((0x6076, 0)):
+            self.rated_torque_nm = seen[(0x6076, 0)] / 1000.0
+        keys = [(0x608F, 1), (0x608F, 2), (0x6093, 1), (0x6093, 2), (0x6096, 1), (0x6096, 2)]
+        if all(seen.get(key) for key in keys):
+            per_increment = TWO_PI * seen[(0x608F, 2)] / seen[(0x608F, 1)]
+            if not self.position_rad_per_unit:
+                self.position_rad_per_unit = per_increment * seen[(0x6093, 1)] / seen[(0x6093, 2)]
+            if not self.velocity_rad_s_per_unit:
+                self.velocity_rad_s_per_unit = per_increment * seen[(0x6096, 1)] / seen[(0x6096, 2)]
+
+    def _torque_raw(self, torque_nm: float) -> int:
+        """Target torque 0x6071 in per mille of the rated torque (int16)."""
+        if not self.rated_torque_nm:
+            self._units_from_log()
+        if not self.rated_torque_nm:
+            raise CommandRefused("command refused: the rated torque is not known (configure first)")
+        return max(-32768, min(32767, round(torque_nm / self.rated_torque_nm * 1000.0)))
+
+    def wire_value(self, u: float) -> float:
+        """``u`` as 0x6071 carries it: whole per mille of the rated torque."""
+        return self._torque_raw(u) * self.rated_torque_nm / 1000.0
+
+    def _clear_faults_frame(self) -> can.Message:
+        return self._rpdo_frame(Controlword.FAULT_RESET, 0.0)
+
+    def _enable_frames(self) -> list[can.Message]:
+        controlword = self._next_controlword()
+        fault = self._drive_fault_bits()
+        if fault and controlword == Controlword.FAULT_RESET:
+            # the next statusword and EMCY say whether it took; a fault that stays keeps its code
+            self._code_before_reset = fault
+            self._reset_grace_until = time.monotonic() + RESET_GRACE_PERIODS * self._sample_period
+            self._fresh_from = (
+                self._syncs + 1
+            )  # statuswords sampled before the reset's SYNC are stale
+            self._statusword = None
+            self._emcy_code = None
+        return [self._rpdo_frame(controlword, 0.0), self._sync_frame()]
+
+    def _next_controlword(self) -> int:
+        """The controlword one transition closer to OPERATION ENABLED from the newest statusword."""
+        if self._emcy_code or self._statusword is None:
+            state = Cia402State.FAULT if self._emcy_code else None
+        else:
+            state = cia402_state(self._statusword)
+        command = (
+            Controlword.DISABLE_VOLTAGE
+            if state is None
+            else _TOWARD_ENABLED.get(state, Controlword.DISABLE_VOLTAGE)
+        )
+        if command == Controlword.FAULT_RESET and self._controlword == Controlword.FAULT_RESET:
+            return (
+                Controlword.DISABLE_VOLTAGE
+            )  # bit 7 acts on its rising edge: drop it before the next
+        return command
+
+    def _disable_frames(self) -> list[can.Message]:
+        return [
+            self._rpdo_frame(Controlword.QUICK_STOP, 0.0),
+            self._sync_frame(),
+            self._rpdo_frame(Controlword.DISABLE_VOLTAGE, 0.0),
+            self._sync_frame(),
+        ]
+
+    def _input_frame(self, u: float) -> can.Message:
+        controlword = (
+            Controlword.ENABLE_OPERATION
+            if self._state is Lifecycle.ACTIVE
+            else self._next_controlword()
+        )
+        return self._rpdo_frame(controlword, u)
+
+    def _send_input(self, u: float) -> None:
+        self._send(self._input_frame(u))
+        self._send(self._sync_frame())
+
+    def _send(self, frame: can.Message) -> None:
+        is_sync = frame.arbitration_id == SYNC_ID and not frame.is_extended_id
+        if is_sync:  # the counter byte, as canopen's SyncProducer.transmit(count) writes it
+            frame = can.Message(
+                arbitration_id=SYNC_ID,
+                is_extended_id=False,
+                data=self._sync_counter(self._syncs + 1),
+            )
+        super()._send(frame)
+        if is_sync:
+            self._on_sync(time.monotonic(), self.last_sent_stamp)  # the stamp can.log records
+        elif frame.arbitration_id == 0x600 + self.node_id:
+            self._last_abort = None
+        elif frame.arbitration_id == 0 and not frame.is_extended_id:
+            self._on_nmt(bytes(frame.data))
+
+    def read(self) -> Any:
+        result = super().read()
+        if (
+            self._state is Lifecycle.INACTIVE
+            and time.monotonic() - self._last_sync_at >= self._sample_period
+        ):
+            self._send(self._sync_frame())  # feedback flows while no input does
+        return result
+
+    def _drive_enabled(self) -> bool:
+        return (
+            self._statusword is not None
+            and cia402_state(self._statusword) is Cia402State.OPERATION_ENABLED
+            and self._nmt_state == "OPERATIONAL"
+            and not self._drive_fault_bits()
+        )
+
+    def _drive_fault_bits(self) -> int | None:
+        if self._emcy_code:
+            return self._emcy_code
+        if self._statusword is not None and self._statusword & FAULT_BIT:
+            if self._code_before_reset and time.monotonic() < self._reset_grace_until:
+                return 0  # a statusword from before the reset, late (a drive busy at the time)
+            return self._code_before_reset or GENERIC_FAULT
+        if self._heartbeat_lost():
+            return HEARTBEAT_LOST
+        if self._statusword is None and self._heartbeat_at is None:
+            return None
+        return 0
+
+    def _heartbeat_lost(self) -> bool:
+        if self.heartbeat_timeout is None or self._heartbeat_at is None:
+            return False
+        return time.monotonic() - self._heartbeat_at > self.heartbeat_timeout
+
+    def _check_drive_health(self) -> None:
+        if self._state is Lifecycle.ACTIVE and (
+            self._drive_fault_bits() or not self._drive_enabled()
+        ):
+            super()._check_drive_health()  # to FAULT, with a generic line replaced here
+            self.last_error = self._fault_text()
+
+    def _fault_text(self) -> str:
+        if self._emcy_code:
+            return f"drive fault: EMCY 0x{self._emcy_code:04X} ({_emcy_text(self._emcy_code)})"
+        if self._statusword is not None and self._statusword & FAULT_BIT:
+            return (
+                f"drive fault: statusword 0x{self._statusword:04X} has the fault bit (no "
+                f"EMCY named a code)"
+            )
+        if self._heartbeat_lost():
+            return (
+                f"heartbeat lost: none from node {self.node_id} for more than "
+                f"{self.heartbeat_timeout:g} s"
+            )
+        state = None if self._statusword is None else cia402_state(self._statusword)
+        shown = "none" if state is None else state.value
+        return (
+            f"drive left operation enabled: statusword 0x{self._statusword or 0:04X} "
+            f"({shown}), NMT {self._nmt_state}"
+        )
+
+    def _status_enabled(self, status: int) -> bool:
+        return cia402_state(status) is Cia402State.OPERATION_ENABLED
+
+    # --- reception ----------------------------------------------------------------------------
+    def ingest(self, message: can.Message, received_at: float) -> None:
+        if message.arbitration_id == SYNC_ID and not message.is_extended_id:
+            self._on_sync(received_at, float(message.timestamp))  # a recorded SYNC: the host's
+            return
+        if message.arbitration_id == 0 and not message.is_extended_id:
+            self._on_nmt(bytes(message.data))  # a recorded NMT command: the host's
+            return
+        self._handle(message, received_at)
+
+    def _on_nmt(self, data: bytes) -> None:
+        """An NMT command the host sent: after a start the drive answers SYNCs, from the next."""
+        if len(data) != 2 or data[1] not in (0, self.node_id):
+            return
+        self._answering = data[0] == 0x01  # start; stop, pre-operational and resets end it
+        self._unanswered.clear()
+
+    def _on_sync(self, at: float, stamp: float) -> None:
+        self._syncs += 1
+        self._last_sync_at = at
+        sent = (self._syncs, _microseconds(stamp))
+        self._sync_stamps.append(sent)
+        self._torque_at[self._syncs] = self._last_torque  # applied at this SYNC, held to the next
+        self._torque_at.pop(self._syncs - MAX_PENDING, None)  # never answered (not operational)
+        if self._answering:
+            self._unanswered.append(sent)
+
+    def _sync_answered(self, stamp: float) -> int | None:
+        """The SYNC a TPDO set stamped ``stamp`` (wall-clock s) answers: the oldest unanswered one
+        (first in, first out); None for a repeat (no SYNC sent before it is unanswered).
+
+        The stamps, to the microsecond as ``can.log`` records them, decide nothing but a repeat
+        and a resynchronisation (see the module): a replay pairs every set as the run did.
+        """
+        stamp = _microseconds(stamp)
+        unanswered = self._unanswered
+        if not unanswered or (stamp > 0 and unanswered[0][1] > stamp):
+            return None
+        number, _ = unanswered.popleft()
+        newest = next((n for n, sent in reversed(self._sync_stamps) if sent <= stamp), number)
+        lag = max(0, newest - number) if stamp > 0 else 0
+        if lag == 0:
+            self._lag_since = None
+        elif self._lag_since is None:
+            self._lag_since, self._lag_min = stamp, lag
+        else:
+            self._lag_min = min(self._lag_min, lag)
+            if stamp - self._lag_since >= RESYNC_S:  # sets lost whole: skip their SYNCs
+                for _ in range(min(self._lag_min, len(unanswered))):
+                    number, _ = unanswered.popleft()
+                self._lag_since = None
+        return number
+
+    def _handle(self, message: can.Message, received_at: float) -> None:
+        if message.is_extended_id or message.is_remote_frame or message.is_error_frame:
+            return
+        can_id, data = message.arbitration_id, bytes(message.data)
+        if can_id in self._tpdo_by_id:
+            pdo_map = self._tpdo_by_id[can_id]
+            if len(data) != len(pdo_map.data):
+                self._counts["rejected"] += 1
+                return
+        elif can_id == 0x700 + self.node_id:
+            if len(data) != 1:
+                self._counts["rejected"] += 1
+                return
+            self._heartbeat_at = received_at
+        elif can_id == 0x80 + self.node_id:
+            if len(data) != 8:
+                self._counts["rejected"] += 1
+                return
+        elif can_id == 0x580 + self.node_id:
+            if len(data) == 8 and data[0] == 0x80:  # an abort names the object it refused
+                self._last_abort = (
+                    int.from_bytes(data[1:3], "little"),
+                    data[3],
+                    int.from_bytes(data[4:8], "little"),
+                )
+            elif len(data) == 8 and data[0] & 0xE2 == 0x42:  # an expedited upload: the value read
+                size = 4 - (data[0] >> 2 & 3) if data[0] & 0x01 else 4
+                key = (int.from_bytes(data[1:3], "little"), data[3])
+                self._uploaded[key] = int.from_bytes(data[4 : 4 + size], "little")
+        else:
+            return
+        self._frame_stamp = float(message.timestamp or 0.0)
+        self.network.notify(can_id, bytearray(data), received_at)
+        if can_id == 0x700 + self.node_id:
+            self._nmt_state = self.node.nmt.state
+            self._heartbeat = {"nmt_state": data[0] & 0x7F}  # 5 operational, 127 pre-operational
+
+    def _on_emcy(self, entry: EmcyError) -> None:
+        self._emcy_code = entry.code if entry.code & 0xFF00 else None  # 0x00xx: error reset
+
+    def _on_tpdo(self, pdo_map: PdoMap) -> None:
+        values = {variable.index: int(variable.raw) for variable in pdo_map}
+        position = self._tpdos.index(pdo_map)
+        if position <= self._parts_last:  # the TPDOs of a set come in order: this starts the next
+            if self._parts:  # a set one of whose TPDOs was lost: its SYNC's sample is lost
+                self._sync_answered(self._parts_stamp)
+            self._parts = {}
+        self._parts_last = position
+        if not self._parts:
+            self._parts_stamp = self._frame_stamp
+        self._parts.update(values)
+        if not all(index in self._parts for index in (0x6041, 0x6064, 0x606C)):
+            return
+        parts, self._parts, self._parts_last = self._parts, {}, -1
+        counter = self._sync_answered(self._parts_stamp)
+        # the newest statusword drives the state machine, a repeat's too, unless it was sampled
+        # before a fault reset's SYNC
+        if (counter if counter is not None else self._last_counter or 0) >= self._fresh_from:
+            self._statusword = parts[0x6041]
+            if not self._statusword & FAULT_BIT:
+                self._code_before_reset = None
+        if counter is None:
+            self._counts["repeated"] += 1  # no SYNC left for it to answer
+            return
+        if self._last_counter is not None:
+            self._counts["lost"] += counter - self._last_counter - 1
+        self._last_counter = counter
+        if not (self.position_rad_per_unit and self.velocity_rad_s_per_unit):
+            self._units_from_log()
+        self._newest = Feedback(
+            sample_time=counter * self._sample_period,
+            position=parts[0x6064] * self.position_rad_per_unit,
+            velocity=parts[0x606C] * self.velocity_rad_s_per_unit,
+            counter=counter,
+            status=parts[0x6041],
+            received_at=pdo_map.timestamp if pdo_map.timestamp is not None else time.monotonic(),
+            applied_input=self._torque_at.get(counter - 1),
+        )
+        self._new_samples.append(self._newest)
+        self._torque_at.pop(counter - 1, None)
+        self._counts["new"] += 1
+
+    def input_value(self, message: can.Message) -> float | None:
+        """The torque (Nm) a recorded RPDO of the host commanded, else None."""
+        if message.is_extended_id or message.arbitration_id != self._rpdo.cob_id:
+            return None
+        if len(message.data) != len(self._rpdo.data):
+            raise DecodeError(
+                f"RPDO 0x{message.arbitration_id:X}: {len(message.data)} bytes, the mapping "
+                f"has {len(self._rpdo.data)}"
+            )
+        if not self.rated_torque_nm:
+            self._units_from_log()
+        self._rpdo.data = bytearray(message.data)
+        self._last_torque = int(self._rpdo[0x6071].raw) * self.rated_torque_nm / 1000.0
+        return self._last_torque
+
+
+def _microseconds(stamp: float) -> float:
+    """``stamp`` (s) as ``can.log`` writes it: to the microsecond."""
+    return float(f"{stamp:.6f}")
+
+
+def _emcy_text(code: int) -> str:
+    return EmcyError(code, 0, b"", 0.0).get_desc() or "no description"

@@ -1,0 +1,428 @@
+"""The emulator's CiA 402 personality: a ``canopen.LocalNode`` serving ``drivers/cia402.eds``.
+
+The stack answers SDOs from the node's object dictionary (its data store, the EDS defaults under
+it) and receives the RPDOs as mapped (re-read from the dictionary whenever a PDO object was
+written, so a host's remapping is honoured); this module adds what a drive adds: the checks a
+drive makes on writes (mappable objects, PDO length, supported modes), the CiA 402 state machine
+on the controlword, TPDOs on SYNC, EMCY on faults, the heartbeat on the emulator's clock. Physics,
+watchdog and fault knobs are the emulator's, as for the other personalities.
+
+The drive's cycle is the host's SYNC (the host is the SYNC master): at each SYNC the plant
+advances by the communication cycle period 0x1006 (times the SYNCs the counter byte says passed,
+with a SYNC counter 0x1019), under the torque applied at the previous SYNC; then the drive applies
+the synchronous RPDO received since (controlword, then target torque), samples and sends its
+synchronous TPDOs: the statusword shows the state the controlword led to, position and velocity
+the shaft at the SYNC instant of the drive's own clock. A SYNC the emulator's thread handles late
+therefore samples the same shaft: the plant's time is the SYNC count, not the thread's wake-up.
+"""
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING, Any
+
+import can
+import canopen
+from canopen.nmt import NmtSlave
+from canopen.objectdictionary import ODVariable
+from canopen.pdo import PdoMap
+from canopen.sdo import SdoAbortedError
+
+from drivers.cia402 import EDS_PATH, FAULT_BIT, SYNC_ID, TWO_PI, Cia402State, Controlword
+from drivers.pme1r import PME1RFault
+from sim.personalities.base import Personality
+
+if TYPE_CHECKING:
+    from sim.emulator import Emulator
+
+__all__ = ["EMCY_OF_FAULT", "Cia402Personality"]
+
+#: the EMCY error code (CiA 301 / 402) the drive sends for each latched emulator fault
+EMCY_OF_FAULT = {
+    PME1RFault.WATCHDOG_EXPIRED: 0x8250,  # RPDO time-out: no target for watchdog_timeout s
+    PME1RFault.COMMAND_INVALID: 0x6320,  # parameter error: a target beyond the torque limit
+    PME1RFault.AMPLIFIER_FAULT: 0x2310,  # continuous over-current (the drive_fault knob)
+}
+#: statusword (0x6041) of each state: the state bits, voltage enabled (bit 4), remote (bit 9)
+STATUSWORD = {
+    Cia402State.SWITCH_ON_DISABLED: 0x0250,
+    Cia402State.READY_TO_SWITCH_ON: 0x0231,
+    Cia402State.SWITCHED_ON: 0x0233,
+    Cia402State.OPERATION_ENABLED: 0x0237,
+    Cia402State.QUICK_STOP_ACTIVE: 0x0217,
+    Cia402State.FAULT: 0x0218,
+}
+assert STATUSWORD[Cia402State.FAULT] & FAULT_BIT
+#: 0x6502 bit of each torque mode this drive runs (0x6060 value -> bit)
+MODE_BITS = {10: 9, 4: 3}
+PDO_NOT_VALID = 0x80000000
+ABORT_UNSUPPORTED_ACCESS = 0x06010000
+ABORT_NOT_MAPPABLE = 0x06040041
+ABORT_PDO_LENGTH = 0x06040042
+ABORT_VALUE_RANGE = 0x06090030
+ABORT_DEVICE_STATE = 0x08000022  # CiA 301: 0x1019 changes only while 0x1006 is 0
+
+
+class _Network(canopen.Network):
+    """The node's network: frames out through the emulator (fault knobs included)."""
+
+    def __init__(self, emit: Any) -> None:
+        super().__init__()
+        self._emit = emit
+
+    def send_message(self, can_id: int, data: bytes, remote: bool = False) -> None:
+        self._emit(
+            [
+                can.Message(
+                    arbitration_id=can_id,
+                    is_extended_id=False,
+                    data=bytes(data),
+                    is_remote_frame=remote,
+                )
+            ]
+        )
+
+
+class _Nmt(NmtSlave):
+    """NMT slave whose heartbeat the emulator's clock sends (not a python-can periodic task)."""
+
+    def start_heartbeat(self, heartbeat_time_ms: int) -> None:
+        pass
+
+    def stop_heartbeat(self) -> None:
+        pass
+
+    def update_heartbeat(self) -> None:
+        pass
+
+
+class _Ids:
+    """The frames a CiA 402 node takes: NMT, SYNC, its SDO requests and RPDO COB-IDs."""
+
+    def __init__(self, node_id: int) -> None:
+        self.node_id = node_id
+
+    def owns(self, frame: can.Message) -> bool:
+        if frame.is_extended_id:
+            return False
+        can_id = frame.arbitration_id
+        return can_id in (0, SYNC_ID) or (
+            can_id & 0x7F == self.node_id and can_id >> 7 in (4, 6, 8, 10, 12)
+        )
+
+
+class Cia402Personality(Personality):
+    """A CiA 402 servo drive in cyclic synchronous (10) or profile torque (4): input Nm."""
+
+    input_unit = "Nm"
+    sync_clock = True  # it samples at the host's SYNC, and its plant runs on the SYNC count
+
+    def __init__(self, emulator: Emulator, node_id: int) -> None:
+        self.emulator = emulator
+        self.codec = _Ids(node_id)
+        self.node = canopen.LocalNode(node_id, str(EDS_PATH))
+        self.node._write_callbacks.remove(self.node.nmt.on_write)  # the stack's heartbeat task
+        self.node.nmt = _Nmt(node_id, self.node)
+        self.network = _Network(emulator._emit)
+        self.network.add_node(self.node)
+        self.node.add_write_callback(self._on_write)
+        self.node.add_read_callback(self._on_read)
+        heartbeat_ms = round(emulator.config.timing.heartbeat_period * 1000)
+        self.node.data_store.setdefault(0x1017, {})[0] = heartbeat_ms.to_bytes(2, "little")
+        for pdo_map in self.node.rpdo.values():
+            pdo_map.add_callback(self._on_rpdo)
+        self.state = Cia402State.SWITCH_ON_DISABLED  # "not ready to switch on" passes at power-up
+        self.mode = 0
+        self.error_code = 0
+        self._controlword = 0
+        self._pending: dict[int, int] | None = None  # synchronous RPDO values for the next SYNC
+        self._pdo_changed = True
+        self._booted = False
+        self._syncs = 0  # SYNC cycles counted (the counter byte's steps included)
+        self._sync_counter: int | None = None  # the counter byte of the previous SYNC
+        self._measured = (0.0, 0.0)
+        self.transitions: list[tuple[str, str]] = []  # (from, to) state values, for tests
+
+    # --- the object dictionary ------------------------------------------------------------------
+    def _value(self, index: int, subindex: int = 0) -> int:
+        obj = self.node.object_dictionary.get_variable(index, subindex)
+        assert obj is not None, f"0x{index:04X}:{subindex:02X} is not in drivers/cia402.eds"
+        return int(obj.decode_raw(self.node.get_data(index, subindex)))
+
+    def _on_read(self, index: int, subindex: int, od: ODVariable) -> int | None:
+        position, velocity = self._measured
+        if index == 0x6041:
+            return STATUSWORD[self.state]
+        if index == 0x6061:
+            return self.mode
+        if index == 0x603F:
+            return self.error_code
+        if index == 0x1001:
+            return 0x01 if self.state is Cia402State.FAULT else 0
+        if index == 0x6064:
+            return _int32(round(position / self._rad_per_unit(0x6093)))
+        if index == 0x606C:
+            return _int32(round(velocity / self._rad_per_unit(0x6096)))
+        if index == 0x6077:
+            torque = self.emulator.physics.state.motor_torque
+            return max(-32768, min(32767, round(torque / self._rated_torque() * 1000.0)))
+        return None
+
+    def _rad_per_unit(self, factor: int) -> float:
+        increments, revolutions = self._value(0x608F, 1), self._value(0x608F, 2)
+        return TWO_PI * revolutions / increments * self._value(factor, 1) / self._value(factor, 2)
+
+    def _rated_torque(self) -> float:
+        return self._value(0x6076) / 1000.0  # mNm -> Nm
+
+    def _on_write(self, index: int, subindex: int, od: ODVariable, data: bytes) -> None:
+        """A drive's checks before the stack stores a write; an abort refuses it."""
+        value = int(od.decode_raw(data)) if isinstance(od, ODVariable) else 0
+        if 0x1400 <= index <= 0x1BFF:
+            self._pdo_changed = True
+        is_mapping = 0x1600 <= index <= 0x17FF or 0x1A00 <= index <= 0x1BFF
+        if is_mapping:
+            communication = index - 0x200
+            if not self._value(communication, 1) & PDO_NOT_VALID:
+                raise SdoAbortedError(
+                    ABORT_UNSUPPORTED_ACCESS
+                )  # mapping of a valid PDO: disable first
+            if subindex == 0:
+                bits = (
+                    sum(self._value(index, sub) & 0xFF for sub in range(1, value + 1))
+                    if value <= 8
+                    else 65
+                )
+                if bits > 64:
+                    raise SdoAbortedError(ABORT_PDO_LENGTH)
+            elif value:
+                self._check_mappable(value, receive=index < 0x1A00)
+        if (index == 0x6060 and value not in MODE_BITS) or (
+            index == 0x6060 and not self._supported(value)
+        ):
+            raise SdoAbortedError(ABORT_VALUE_RANGE)
+        if index == 0x1019 and self._value(0x1006) != 0:
+            raise SdoAbortedError(ABORT_DEVICE_STATE)
+        if index == 0x6060:
+            self.mode = value
+        if index == 0x6040:
+            self._on_controlword(value)
+
+    def _check_mappable(self, entry: int, *, receive: bool) -> None:
+        index, subindex, bits = entry >> 16, entry >> 8 & 0xFF, entry & 0xFF
+        obj = self.node.object_dictionary.get_variable(index, subindex)
+        if obj is None or not obj.pdo_mappable or bits != len(obj):
+            raise SdoAbortedError(ABORT_NOT_MAPPABLE)
+        if (receive and not obj.writable) or (not receive and not obj.readable):
+            raise SdoAbortedError(ABORT_NOT_MAPPABLE)
+
+    def _supported(self, mode: int) -> bool:
+        return bool(self._value(0x6502) >> MODE_BITS[mode] & 1)
+
+    def _reload_pdos(self) -> None:
+        """The PDO configuration as the dictionary holds it now (a host may have remapped)."""
+        if self._pdo_changed:
+            self.node.rpdo.read()
+            self.node.tpdo.read()
+            self._pdo_changed = False
+
+    # --- frames in ------------------------------------------------------------------------------
+    def on_frame(self, frame: can.Message) -> None:
+        if frame.is_extended_id or frame.is_remote_frame:
+            return
+        can_id = frame.arbitration_id
+        operational = self.node.nmt.state == "OPERATIONAL"
+        if can_id == SYNC_ID:
+            self._on_sync(bytes(frame.data), operational)
+            return
+        if operational:
+            self._reload_pdos()
+        before = self.node.nmt.state
+        self.network.notify(can_id, bytearray(frame.data), frame.timestamp or 0.0)
+        if self.node.nmt.state == "INITIALISING":  # reset node / communication: boot up again
+            self._booted = False
+            self.emulator._emit(self.heartbeat_frames())
+        elif before != "OPERATIONAL" and self.node.nmt.state == "OPERATIONAL":
+            self._reload_pdos()
+
+    def _on_rpdo(self, pdo_map: PdoMap) -> None:
+        if self.node.nmt.state != "OPERATIONAL":
+            return  # PDOs are not processed outside OPERATIONAL
+        values = {variable.index: int(variable.raw) for variable in pdo_map}
+        if pdo_map.trans_type is not None and pdo_map.trans_type <= 240:
+            self._pending = {**(self._pending or {}), **values}  # applied at the next SYNC
+        else:
+            self._apply(values)
+
+    def _on_sync(self, data: bytes, operational: bool) -> None:
+        """One cycle: the plant to this SYNC's instant, the RPDO applied, then (operational) the
+        sample and the TPDOs."""
+        steps = self._sync_steps(data)
+        self._syncs += steps
+        emulator = self.emulator
+        emulator.advance_plant(steps * self._cycle_period())
+        if not operational:
+            return
+        self._reload_pdos()
+        if self._pending is not None:
+            values, self._pending = self._pending, None
+            self._apply(values)
+        emulator._sample()  # TPDOs through feedback_frames (frozen / invalid knobs included)
+        emulator._sample_index += 1
+
+    def _sync_steps(self, data: bytes) -> int:
+        """The cycles since the previous SYNC: 1, or what the counter byte (1..0x1019) says."""
+        overflow = self._value(0x1019)
+        if overflow < 2 or len(data) != 1:
+            return 1
+        counter, previous = data[0], self._sync_counter
+        self._sync_counter = counter
+        if previous is None:
+            return 1
+        return (counter - previous - 1) % overflow + 1  # a SYNC lost on the bus is a cycle too
+
+    def _cycle_period(self) -> float:
+        """0x1006 (us) as s; the emulator's sample period while the host has not set it."""
+        microseconds = self._value(0x1006)
+        return microseconds / 1e6 if microseconds else self.emulator.config.timing.sample_period
+
+    def advance_torque(self, dt: float) -> None:
+        """The enabled plant under the target torque applied at the last SYNC."""
+        emulator = self.emulator
+        emulator.physics.advance_torque(emulator._stats.applied_input, dt)
+
+    def _apply(self, values: dict[int, int]) -> None:
+        if 0x6040 in values:
+            self._on_controlword(values[0x6040])
+        if 0x6071 in values:
+            torque = values[0x6071] * self._rated_torque() / 1000.0
+            allowed = self.state is Cia402State.OPERATION_ENABLED and self.mode in MODE_BITS
+            self.emulator._on_command(torque, input_allowed=allowed)
+
+    # --- the state machine ----------------------------------------------------------------------
+    def _on_controlword(self, controlword: int) -> None:
+        previous, self._controlword = self._controlword, controlword
+        state = self.state
+        if state is Cia402State.FAULT:
+            if controlword & Controlword.FAULT_RESET and not previous & Controlword.FAULT_RESET:
+                self._fault_reset()
+            return
+        if controlword & Controlword.FAULT_RESET:
+            return
+        command = controlword & 0x0F
+        target = state
+        if not command & 0x02:  # disable voltage
+            target = Cia402State.SWITCH_ON_DISABLED
+        elif not command & 0x04:  # quick stop
+            quick = state is Cia402State.OPERATION_ENABLED
+            target = Cia402State.QUICK_STOP_ACTIVE if quick else Cia402State.SWITCH_ON_DISABLED
+            if state is Cia402State.QUICK_STOP_ACTIVE:
+                target = state
+        elif command & 0x07 == 0x06:  # shutdown
+            if state in (
+                Cia402State.SWITCH_ON_DISABLED,
+                Cia402State.SWITCHED_ON,
+                Cia402State.OPERATION_ENABLED,
+            ):
+                target = Cia402State.READY_TO_SWITCH_ON
+        elif command == 0x07:  # switch on, or disable operation
+            if state in (Cia402State.READY_TO_SWITCH_ON, Cia402State.OPERATION_ENABLED):
+                target = Cia402State.SWITCHED_ON
+        elif command == 0x0F:  # enable operation (from READY TO SWITCH ON through SWITCHED ON)
+            # transition 16 (quick stop active -> enabled) only with quick stop options 5..8
+            back = state is Cia402State.QUICK_STOP_ACTIVE and 5 <= self._value(0x605A) <= 8
+            if back or state in (Cia402State.READY_TO_SWITCH_ON, Cia402State.SWITCHED_ON):
+                target = Cia402State.OPERATION_ENABLED
+        if target is Cia402State.OPERATION_ENABLED and self.mode not in MODE_BITS:
+            target = Cia402State.SWITCHED_ON  # no torque mode chosen: the drive will not enable
+        self._enter(target)
+
+    def _enter(self, target: Cia402State) -> None:
+        if target is self.state:
+            return
+        emulator = self.emulator
+        if target is Cia402State.OPERATION_ENABLED:
+            emulator._enable()
+            if not emulator._stats.enabled:  # refused: a latched fault
+                return
+        elif self.state is Cia402State.OPERATION_ENABLED:
+            emulator._disable()
+        self.transitions.append((self.state.value, target.value))
+        self.state = target
+
+    def on_latch(self, fault: int) -> None:
+        """The emulator latched ``fault`` (watchdog, invalid target, amplifier): FAULT, and EMCY."""
+        if self.state is Cia402State.FAULT:
+            return
+        self.transitions.append((self.state.value, Cia402State.FAULT.value))
+        self.state = Cia402State.FAULT
+        self.error_code = next((code for bit, code in EMCY_OF_FAULT.items() if fault & bit), 0x1000)
+        if self.node.nmt.state in ("OPERATIONAL", "PRE-OPERATIONAL"):
+            self.node.emcy.send(self.error_code, 0x01)
+
+    def _fault_reset(self) -> None:
+        emulator = self.emulator
+        emulator._clear_faults()
+        if emulator._stats.faults:
+            return  # the cause persists (drive_fault knob): the drive stays in FAULT
+        self.transitions.append((Cia402State.FAULT.value, Cia402State.SWITCH_ON_DISABLED.value))
+        self.state = Cia402State.SWITCH_ON_DISABLED
+        self.error_code = 0
+        self.node.emcy.reset()
+
+    # --- frames out -----------------------------------------------------------------------------
+    def feedback_frames(self, index: int, position: float, velocity: float) -> list[can.Message]:
+        """The synchronous TPDOs due at this SYNC, with the values sampled now."""
+        self._measured = (position, velocity)
+        frames = []
+        for pdo_map in self.node.tpdo.values():
+            if (
+                not pdo_map.enabled
+                or pdo_map.trans_type is None
+                or not 1 <= pdo_map.trans_type <= 240
+            ):
+                continue
+            if self._syncs % pdo_map.trans_type:
+                continue
+            for variable in pdo_map:
+                variable.raw = self._value(variable.index, variable.subindex)
+            frames.append(
+                can.Message(
+                    arbitration_id=pdo_map.cob_id, is_extended_id=False, data=bytes(pdo_map.data)
+                )
+            )
+        return frames
+
+    def invalid_feedback_frames(
+        self, index: int, position: float, velocity: float, variant: int
+    ) -> list[can.Message]:
+        """TPDOs a byte short (a PDO whose length does not match its mapping), ``variant`` 0..3."""
+        frames = self.feedback_frames(index, position, velocity)
+        for frame in frames[: 1 + variant % 2]:
+            frame.data = bytearray(frame.data[:-1])
+            frame.dlc = len(frame.data)
+        return frames
+
+    def heartbeat_frames(self) -> list[can.Message]:
+        node_id = self.codec.node_id
+        if not self._booted:  # boot-up, then PRE-OPERATIONAL
+            self._booted = True
+            self.node.nmt.state = "PRE-OPERATIONAL"
+            self.state = Cia402State.SWITCH_ON_DISABLED
+            return [can.Message(arbitration_id=0x700 + node_id, is_extended_id=False, data=b"\x00")]
+        if self._value(0x1017) == 0:
+            return []
+        state = {"PRE-OPERATIONAL": 0x7F, "OPERATIONAL": 0x05, "STOPPED": 0x04}.get(
+            self.node.nmt.state, 0x7F
+        )
+        return [
+            can.Message(arbitration_id=0x700 + node_id, is_extended_id=False, data=bytes([state]))
+        ]
+
+    def heartbeat_period(self, default: float) -> float:
+        """0x1017 (ms) as the producer period, s; ``default`` while it is 0 (no heartbeat sent)."""
+        milliseconds = self._value(0x1017)
+        return milliseconds / 1000.0 if milliseconds else default
+
+
+def _int32(value: int) -> int:
+    return (value + 2**31) % 2**32 - 2**31

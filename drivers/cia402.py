@@ -82,7 +82,8 @@ RESET_GRACE_PERIODS = 10
 SYNC_OVERFLOW = 240
 #: s a lag (sets paired with SYNCs older than the newest before them) lasts before it counts as
 #: sets lost whole: a drive that runs late catches up at its next wake-up, far sooner than this
-RESYNC_S = 0.5
+#: (one that answers every SYNC more than a cycle late for this long is taken for one that lost)
+RESYNC_S = 1.0
 #: unanswered SYNCs kept; older ones count as lost (a drive that stopped answering)
 MAX_PENDING = 1000
 #: CiA 301 abort code: the object does not exist in the object dictionary

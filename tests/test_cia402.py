@@ -12,6 +12,7 @@ import json
 import statistics
 import struct
 import subprocess
+import threading
 import time
 from collections.abc import Iterator
 from pathlib import Path
@@ -26,6 +27,8 @@ from drivers.base import Lifecycle
 from drivers.cia402 import (
     GENERIC_FAULT,
     HEARTBEAT_LOST,
+    RESYNC_S,
+    SYNC_OVERFLOW,
     TWO_PI,
     Cia402Drive,
     Cia402Options,
@@ -444,6 +447,11 @@ def test_sync_is_sent_once_per_tick_and_counts_the_samples(
         frames = drain(wire)
         syncs = [f for f in frames if f.arbitration_id == 0x80]
         assert len(syncs) == drive.syncs_sent - before == 200  # one per command
+        # each carries its number in the SYNC counter, 1..0x1019 (CiA 301)
+        numbers = range(before + 1, before + 201)
+        assert [bytes(f.data) for f in syncs] == [
+            bytes([(n - 1) % SYNC_OVERFLOW + 1]) for n in numbers
+        ]
         host = [f for f in frames if f.arbitration_id in (0x80, 0x200 + NODE)]
         assert [f.arbitration_id for f in host] == [
             0x200 + NODE,
@@ -490,6 +498,77 @@ def test_lost_tpdos_are_counted_from_the_sync_count(channel: str) -> None:
         assert counters[-1] - counters[0] + 1 == len(counters) + lost - first_lost
 
 
+#: the targets of :func:`_stream`, Nm: a square wave of 20 cycles a side, within the demo's limit
+PATTERN = [0.02 if j % 40 < 20 else -0.02 for j in range(200)]
+
+
+def _stream(knob: tuple[int, str, float] | None = None) -> tuple[dict[int, tuple], int]:
+    """The samples of :data:`PATTERN` commanded one a tick from activation: {SYNCs after the
+    first target: (position rad, the target held over the cycle Nm)}, and the samples lost.
+    ``knob``: (tick, fault knob, value) set on the emulator at that tick; knob ``stall``: the
+    emulator's thread is held ``value`` s from that tick (as a loaded machine holds it)."""
+    channel = unique_channel("cia402-stream")
+    with (
+        emulator_on(channel, protocol="cia402", node_id=NODE) as emulator,
+        _drive(channel) as drive,
+    ):
+        drive.configure()
+        _ticks(drive, 5, None)
+        drive.activate()
+        first = drive.syncs_sent + 1  # the SYNC that applies PATTERN[0]
+        results = []
+        stall: threading.Thread | None = None
+        for tick, u in enumerate(PATTERN):
+            if knob is not None and tick == knob[0] and knob[1] == "stall":
+                stall = threading.Thread(target=_hold, args=(emulator, knob[2]))
+                stall.start()
+            elif knob is not None and tick == knob[0]:
+                emulator.set_fault(knob[1], knob[2])
+            results.extend(_ticks(drive, 1, u))
+        if stall is not None:
+            stall.join()
+        results.extend(_ticks(drive, 5, 0.0))  # the last sets in flight
+        samples = {
+            s.counter - first: (s.position, s.applied_input)
+            for r in results
+            for s in r.samples
+            if first <= s.counter < first + len(PATTERN)
+        }
+        return samples, sum(r.lost_samples for r in results)
+
+
+def _hold(emulator: Emulator, seconds: float) -> None:
+    """Hold the emulator's thread ``seconds`` s: its frames queue up, handled late in a burst."""
+    with emulator._lock:
+        time.sleep(seconds)
+
+
+def test_a_stalled_drives_samples_pair_with_their_syncs_as_a_prompt_ones() -> None:
+    """The plant runs on the SYNC count and the sets pair with the SYNCs in turn: a drive whose
+    thread stalls 0.35 s (35 SYNCs unanswered, then answered in a burst) gives the same samples,
+    bit for bit, as a prompt one."""
+    prompt, _ = _stream()
+    stalled, lost = _stream((50, "stall", 0.35))
+    assert sorted(stalled) == sorted(prompt) == list(range(len(PATTERN))) and lost == 0
+    assert stalled == prompt
+    # each sample carries the target sent for the cycle it ends (applied at the SYNC before)
+    assert all(prompt[k][1] == pytest.approx(PATTERN[k - 1]) for k in prompt if k >= 1)
+
+
+def test_sets_lost_whole_are_a_lag_the_pairing_resynchronises_after_resync_s() -> None:
+    """0.2 s of silence: the ~20 sets lost whole leave every later set paired with a SYNC ~20
+    older than the newest before it; after RESYNC_S the pairing skips them, and the samples are the
+    prompt drive's again, each missing one counted lost."""
+    prompt, _ = _stream()
+    silenced, lost = _stream((30, "silence", 20 * TICK))
+    assert 15 <= lost == len(PATTERN) - len(silenced)
+    before = [k for k in sorted(silenced) if k < 30]
+    assert [silenced[k] for k in before] == [prompt[k] for k in before]
+    after = [k for k in sorted(silenced) if k > 50 + RESYNC_S / TICK + 10]
+    assert len(after) >= 30
+    assert [silenced[k] for k in after] == [prompt[k] for k in after]
+
+
 # --- pieso-hil run and replay ---------------------------------------------------------------
 
 
@@ -520,7 +599,11 @@ def test_identification_within_5_percent_in_60_s_and_its_log_replays_bit_identic
     done, folder = long_run_result
     assert done.returncode == 0, done.stderr
     identified, run, run_dir = _results(folder / "runs")
-    assert _relative_error(identified) <= 0.05
+    error = _relative_error(identified)
+    print(f"cia402, 60 s: ||theta_tilde||/||theta|| = {error:.2%}, samples {run['samples']}")
+    assert error <= 0.05
+    # every SYNC after the NMT start answered once, paired in turn: none lost, none repeated
+    assert run["samples"]["lost"] == 0 and run["samples"]["repeated"] == 0
     assert identified["parameters"]["b"]["emulator_true"] == pytest.approx(1000.0)
     assert identified["input"]["unit"] == "Nm"
     assert run["loop"]["ticks"] == 6000 and run["reason"] == "completed"

@@ -23,8 +23,10 @@
 # position and velocity factors 0x6093 and 0x6096; it writes the PDO mapping (RPDO1: controlword
 # 0x6040 + target torque 0x6071; TPDO1: statusword 0x6041 + position actual 0x6064; TPDO2:
 # velocity actual 0x606C + torque actual 0x6077; all synchronous, transmission type 1; its other
-# PDOs disabled), the mode 0x6060 (checked in 0x6061), then NMT start. The host is the SYNC
-# master at the loop rate. An SDO abort, a mode the drive lacks or a mapping it refuses stops the
+# PDOs disabled), the SYNC counter 0x1019 = 240 and the cycle period 0x1006 (the loop's, in us;
+# a drive without these objects gets SYNCs without a counter), the mode 0x6060 (checked in
+# 0x6061), then NMT start. The host is the SYNC master at the loop rate; each TPDO set is paired
+# with its SYNC in turn, and the SYNC's number is the sample counter (docs/cia402.md). An SDO abort, a mode the drive lacks or a mapping it refuses stops the
 # run at configure (exit 3) with one line naming the object and the abort code; nothing moved.
 # Activate: fault reset where latched, shutdown, switch on, enable operation. Every exit: quick
 # stop, then disable voltage. EMCY, the statusword's fault bit or a lost heartbeat stop the run.
@@ -52,8 +54,8 @@ observer:
   parameter_units: ["rad/s^2/Nm", "1/s", "rad/s^2"]
   adaptation: normalized
   max_adaptation_rate: 2.0
-  input_delay_ticks: 1       # the drive samples at a SYNC and applies the target sent before it:
-                             # the sample reaches the host one tick later
+  input_delay_ticks: 0       # each sample carries the target the drive held over its cycle
+                             # (the driver pairs targets with SYNCs): no delay to guess
 excitation:
   kind: steps
   amplitude: 0.02            # Nm: start small

@@ -529,8 +529,12 @@ class Drive(ABC):
         """Account one received frame."""
 
 
-def require_node_id(node_id: int, highest: int) -> int:
-    """Validate a node id in ``0..highest``."""
-    if not isinstance(node_id, int) or isinstance(node_id, bool) or not 0 <= node_id <= highest:
-        raise DriveError(f"node_id: must be an integer in 0..{highest}, got {node_id!r}")
+def require_node_id(node_id: int, highest: int, lowest: int = 0) -> int:
+    """Validate a node id in ``lowest..highest``."""
+    if (
+        not isinstance(node_id, int)
+        or isinstance(node_id, bool)
+        or not lowest <= node_id <= highest
+    ):
+        raise DriveError(f"node_id: must be an integer in {lowest}..{highest}, got {node_id!r}")
     return node_id

@@ -52,7 +52,7 @@ from canopen.emcy import EmcyError
 from canopen.pdo import PdoMap
 from canopen.sdo import SdoAbortedError, SdoCommunicationError
 
-from drivers.base import Drive, Feedback, Lifecycle
+from drivers.base import ACTIVATE_TIMEOUT_S, Drive, Feedback, Lifecycle, require_node_id
 from drivers.errors import CommandRefused, ConfigureError, DecodeError, DriveError
 
 __all__ = [
@@ -273,7 +273,7 @@ class Cia402Drive(Drive):
         node_id: int = 1,
         input_limit: float,
         sample_period: float = 0.01,
-        activate_timeout: float = 1.0,
+        activate_timeout: float = ACTIVATE_TIMEOUT_S,
         options: Cia402Options | None = None,
     ) -> None:
         super().__init__(
@@ -283,14 +283,7 @@ class Cia402Drive(Drive):
             sample_period=sample_period,
             activate_timeout=activate_timeout,
         )
-        if (
-            not isinstance(node_id, int)
-            or isinstance(node_id, bool)
-            or not 1 <= node_id <= self.HIGHEST_NODE_ID
-        ):
-            raise DriveError(
-                f"node_id: must be an integer in 1..{self.HIGHEST_NODE_ID}, got {node_id!r}"
-            )
+        require_node_id(node_id, self.HIGHEST_NODE_ID, lowest=1)  # CANopen: 0 is every node
         self.options = options or Cia402Options()
         self.options.check()
         self.node_id = node_id

@@ -37,8 +37,8 @@ from drivers.cia402 import (
 )
 from drivers.errors import ConfigureError, DriveError
 from drivers.pme1r import PME1RFault
-from sim.personalities.cia402 import EMCY_OF_FAULT
 from sim.emulator import Emulator
+from sim.personalities.cia402 import EMCY_OF_FAULT
 from tests.conftest import CONFIGS, demo_config, long_run, run_cli
 from tests.emulator_helpers import drain, emulator_on, sniffer, unique_channel, wait_until
 

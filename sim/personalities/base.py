@@ -2,23 +2,27 @@
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Protocol
 
 import can
-
-from drivers.dbc import DbcCodec
 
 if TYPE_CHECKING:
     from sim.emulator import Emulator
 
-__all__ = ["Personality"]
+__all__ = ["FrameOwner", "Personality"]
+
+
+class FrameOwner(Protocol):
+    """Which frames a personality takes (a DBC codec, or CiA 402's COB-IDs)."""
+
+    def owns(self, message: can.Message) -> bool: ...
 
 
 class Personality:
     """A protocol as the emulated drive speaks it (frames in, frames out)."""
 
     input_unit: str
-    codec: DbcCodec
+    codec: FrameOwner
     #: False: the emulator samples on its own clock and its plant follows the event clock; True:
     #: the drive's cycle is the host's SYNC (CiA 402): the personality samples at each SYNC and
     #: advances the plant by the cycle period it counts (``Emulator.advance_plant``)

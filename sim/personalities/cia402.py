@@ -113,6 +113,7 @@ class _Ids:
 class Cia402Personality(Personality):
     """A CiA 402 servo drive in cyclic synchronous (10) or profile torque (4): input Nm."""
 
+    codec: _Ids
     input_unit = "Nm"
     sync_clock = True  # it samples at the host's SYNC, and its plant runs on the SYNC count
 

@@ -55,6 +55,7 @@ class ODrivePersonality(Personality):
     """ODrive CANSimple: torque passthrough, encoder estimates every sample, heartbeat, watchdog;
     the torque-mode velocity limiter, the overspeed error and Set_Limits (``config.odrive``)."""
 
+    codec: ODriveCodec
     input_unit = ODriveDrive.INPUT_UNIT
 
     def __init__(self, emulator: Emulator, node_id: int) -> None:

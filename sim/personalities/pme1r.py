@@ -28,6 +28,7 @@ VELOCITY_FRAME_LIMIT = 327.67  # rad/s, the PME1R Velocity signal's range
 
 
 class PME1RPersonality(Personality):
+    codec: PME1RCodec
     input_unit = PME1RDrive.INPUT_UNIT
 
     def __init__(self, emulator: Emulator, node_id: int) -> None:

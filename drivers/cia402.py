@@ -17,16 +17,12 @@ heartbeat awaited; NMT start. An SDO abort, an unsupported mode or a refused map
 The host is the SYNC master: one SYNC after every input (and one per sample period while not
 active), carrying the 1-byte SYNC counter (0x1019 = :data:`SYNC_OVERFLOW`, 0x1006 the cycle period;
 a drive without those objects gets SYNCs without a counter). The number of SYNCs sent is the
-sample counter. A drive answers each SYNC it receives while OPERATIONAL with one set of TPDOs, in
-order, so the sets are paired with the SYNCs in turn (first in, first out, from the NMT start): no
-clock decides the pairing, however late either end runs. A set stamped before the oldest
-unanswered SYNC was sent is a repeat; a set whose TPDOs are incomplete loses its SYNC; a set lost
-whole (every frame of it) is seen as a lag, each set paired with a SYNC older than the newest sent
-before it, that lasts :data:`RESYNC_S`: the pairing then skips the smallest lag seen over that time.
-The drive sampled at its SYNC (``sample_time`` = counter x period), and over the cycle the sample
-ends it applied the target torque of the RPDO sent just before the previous SYNC: the sample
-carries that as ``applied_input``, so the observer's input is the one the drive held, whatever tick
-the host handled the sample in.
+sample counter, and :class:`~drivers.sync_pairing.SyncPairing` says which SYNC each TPDO set
+answers (in turn, from the NMT start). The drive sampled at its SYNC (``sample_time`` = counter x
+period), and over the cycle the sample ends it held the target torque of the RPDO sent just before
+the previous SYNC: the sample carries that as ``applied_input``, so the observer's input is the one
+the drive held, whatever tick the host handled the sample in. A set one of whose TPDOs was lost
+loses its SYNC's sample.
 
 Activate: the state machine, one transition per sample period, each a controlword in the RPDO
 with zero torque: fault reset (where a fault is latched), shutdown, switch on, enable operation.
@@ -54,6 +50,7 @@ from canopen.sdo import SdoAbortedError, SdoCommunicationError
 
 from drivers.base import ACTIVATE_TIMEOUT_S, Drive, Feedback, Lifecycle, require_node_id
 from drivers.errors import CommandRefused, ConfigureError, DecodeError, DriveError
+from drivers.sync_pairing import SyncPairing, sync_counter
 
 __all__ = [
     "EDS_PATH",
@@ -80,12 +77,6 @@ PDO_NOT_VALID = 0x80000000
 RESET_GRACE_PERIODS = 10
 #: 0x1019 written at configure: the SYNC counter runs 1..240 (the CiA 301 maximum)
 SYNC_OVERFLOW = 240
-#: s a lag (sets paired with SYNCs older than the newest before them) lasts before it counts as
-#: sets lost whole: a drive that runs late catches up at its next wake-up, far sooner than this
-#: (one that answers every SYNC more than a cycle late for this long is taken for one that lost)
-RESYNC_S = 1.0
-#: unanswered SYNCs kept; older ones count as lost (a drive that stopped answering)
-MAX_PENDING = 1000
 #: CiA 301 abort code: the object does not exist in the object dictionary
 ABORT_NO_OBJECT = 0x06020000
 #: s an SDO request waits for its response (python-canopen's 0.3 s, widened: a drive busy at boot)
@@ -316,17 +307,10 @@ class Cia402Drive(Drive):
             pdo_map.subscribe()
             pdo_map.add_callback(self._on_tpdo)
         self._own_ids = {0, SYNC_ID, 0x80 + node_id, 0x580 + node_id, 0x700 + node_id}
-        self._syncs = 0  # SYNCs sent (recorded ones in a replay): the sample counter
+        self._pairing = SyncPairing()  # the SYNCs sent (recorded ones in a replay), their sets
         self._last_sync_at = -math.inf  # s, host monotonic
         self.sync_overflow = 0  # 0x1019 as configured: 0 while SYNCs carry no counter
-        self._answering = False  # the drive answers SYNCs (NMT start sent, no stop since)
-        #: (number, wall-clock s to the us) of the SYNCs sent that no set has answered yet
-        self._unanswered: deque[tuple[int, float]] = deque(maxlen=MAX_PENDING)
-        self._sync_stamps: deque[tuple[int, float]] = deque(maxlen=64)  # the newest SYNCs sent
-        self._lag_since: float | None = None  # stamp of the first set of a lag, wall-clock s
-        self._lag_min = 0  # the smallest lag since then, SYNCs
         self._last_torque = 0.0  # Nm, the target of the newest RPDO sent (or recorded)
-        self._torque_at: dict[int, float] = {}  # SYNC number -> the target it applied, Nm
         self._parts: dict[int, int] = {}  # object index -> raw value, of the set being received
         self._parts_stamp = 0.0  # wall-clock s of its first TPDO
         self._parts_last = -1  # the position in ``_tpdos`` of its newest TPDO
@@ -379,7 +363,7 @@ class Cia402Drive(Drive):
 
     @property
     def syncs_sent(self) -> int:
-        return self._syncs
+        return self._pairing.sent
 
     # --- configure ------------------------------------------------------------------------------
     def _setup(self) -> None:
@@ -588,12 +572,6 @@ class Cia402Drive(Drive):
         """A SYNC; :meth:`_send` gives it its counter byte as it leaves."""
         return can.Message(arbitration_id=SYNC_ID, is_extended_id=False, data=b"")
 
-    def _sync_counter(self, number: int) -> bytes:
-        """The data of SYNC ``number`` (1, 2, ...): its counter byte 1..0x1019, or none."""
-        if not self.sync_overflow:
-            return b""
-        return bytes([(number - 1) % self.sync_overflow + 1])
-
     def _units_from_log(self) -> None:
         """Units from the SDO responses of a recorded configure (replay: no SDO is asked)."""
         seen = self._uploaded
@@ -630,7 +608,7 @@ class Cia402Drive(Drive):
             self._code_before_reset = fault
             self._reset_grace_until = time.monotonic() + RESET_GRACE_PERIODS * self._sample_period
             self._fresh_from = (
-                self._syncs + 1
+                self._pairing.sent + 1
             )  # statuswords sampled before the reset's SYNC are stale
             self._statusword = None
             self._emcy_code = None
@@ -679,7 +657,7 @@ class Cia402Drive(Drive):
             frame = can.Message(
                 arbitration_id=SYNC_ID,
                 is_extended_id=False,
-                data=self._sync_counter(self._syncs + 1),
+                data=sync_counter(self._pairing.sent + 1, self.sync_overflow),
             )
         super()._send(frame)
         if is_sync:
@@ -768,44 +746,11 @@ class Cia402Drive(Drive):
         """An NMT command the host sent: after a start the drive answers SYNCs, from the next."""
         if len(data) != 2 or data[1] not in (0, self.node_id):
             return
-        self._answering = data[0] == 0x01  # start; stop, pre-operational and resets end it
-        self._unanswered.clear()
+        self._pairing.nmt(started=data[0] == 0x01)  # stop, pre-operational and resets end it
 
     def _on_sync(self, at: float, stamp: float) -> None:
-        self._syncs += 1
+        self._pairing.sync(stamp, self._last_torque)
         self._last_sync_at = at
-        sent = (self._syncs, _microseconds(stamp))
-        self._sync_stamps.append(sent)
-        self._torque_at[self._syncs] = self._last_torque  # applied at this SYNC, held to the next
-        self._torque_at.pop(self._syncs - MAX_PENDING, None)  # never answered (not operational)
-        if self._answering:
-            self._unanswered.append(sent)
-
-    def _sync_answered(self, stamp: float) -> int | None:
-        """The SYNC a TPDO set stamped ``stamp`` (wall-clock s) answers: the oldest unanswered one
-        (first in, first out); None for a repeat (no SYNC sent before it is unanswered).
-
-        The stamps, to the microsecond as ``can.log`` records them, decide nothing but a repeat
-        and a resynchronisation (see the module): a replay pairs every set as the run did.
-        """
-        stamp = _microseconds(stamp)
-        unanswered = self._unanswered
-        if not unanswered or (stamp > 0 and unanswered[0][1] > stamp):
-            return None
-        number, _ = unanswered.popleft()
-        newest = next((n for n, sent in reversed(self._sync_stamps) if sent <= stamp), number)
-        lag = max(0, newest - number) if stamp > 0 else 0
-        if lag == 0:
-            self._lag_since = None
-        elif self._lag_since is None:
-            self._lag_since, self._lag_min = stamp, lag
-        else:
-            self._lag_min = min(self._lag_min, lag)
-            if stamp - self._lag_since >= RESYNC_S:  # sets lost whole: skip their SYNCs
-                for _ in range(min(self._lag_min, len(unanswered))):
-                    number, _ = unanswered.popleft()
-                self._lag_since = None
-        return number
 
     def _handle(self, message: can.Message, received_at: float) -> None:
         if message.is_extended_id or message.is_remote_frame or message.is_error_frame:
@@ -852,7 +797,7 @@ class Cia402Drive(Drive):
         position = self._tpdos.index(pdo_map)
         if position <= self._parts_last:  # the TPDOs of a set come in order: this starts the next
             if self._parts:  # a set one of whose TPDOs was lost: its SYNC's sample is lost
-                self._sync_answered(self._parts_stamp)
+                self._pairing.answered(self._parts_stamp)
             self._parts = {}
         self._parts_last = position
         if not self._parts:
@@ -861,7 +806,7 @@ class Cia402Drive(Drive):
         if not all(index in self._parts for index in (0x6041, 0x6064, 0x606C)):
             return
         parts, self._parts, self._parts_last = self._parts, {}, -1
-        counter = self._sync_answered(self._parts_stamp)
+        counter = self._pairing.answered(self._parts_stamp)
         # the newest statusword drives the state machine, a repeat's too, unless it was sampled
         # before a fault reset's SYNC
         if (counter if counter is not None else self._last_counter or 0) >= self._fresh_from:
@@ -883,10 +828,9 @@ class Cia402Drive(Drive):
             counter=counter,
             status=parts[0x6041],
             received_at=pdo_map.timestamp if pdo_map.timestamp is not None else time.monotonic(),
-            applied_input=self._torque_at.get(counter - 1),
+            applied_input=self._pairing.held_target(counter),
         )
         self._new_samples.append(self._newest)
-        self._torque_at.pop(counter - 1, None)
         self._counts["new"] += 1
 
     def input_value(self, message: can.Message) -> float | None:
@@ -903,11 +847,6 @@ class Cia402Drive(Drive):
         self._rpdo.data = bytearray(message.data)
         self._last_torque = int(self._rpdo[0x6071].raw) * self.rated_torque_nm / 1000.0
         return self._last_torque
-
-
-def _microseconds(stamp: float) -> float:
-    """``stamp`` (s) as ``can.log`` writes it: to the microsecond."""
-    return float(f"{stamp:.6f}")
 
 
 def _emcy_text(code: int) -> str:

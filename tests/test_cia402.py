@@ -27,7 +27,6 @@ from drivers.base import Lifecycle
 from drivers.cia402 import (
     GENERIC_FAULT,
     HEARTBEAT_LOST,
-    RESYNC_S,
     SYNC_OVERFLOW,
     TWO_PI,
     Cia402Drive,
@@ -37,6 +36,7 @@ from drivers.cia402 import (
 )
 from drivers.errors import ConfigureError, DriveError
 from drivers.pme1r import PME1RFault
+from drivers.sync_pairing import RESYNC_S
 from sim.emulator import Emulator
 from sim.personalities.cia402 import EMCY_OF_FAULT
 from tests.conftest import CONFIGS, demo_config, long_run, run_cli

@@ -33,13 +33,11 @@ statusword's fault bit (with the EMCY's code, or 0x1000 when none said which), h
 
 from __future__ import annotations
 
-import enum
 import math
 import time
 from collections import deque
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
-from pathlib import Path
 from typing import Any
 
 import can
@@ -49,6 +47,19 @@ from canopen.pdo import PdoMap
 from canopen.sdo import SdoAbortedError, SdoCommunicationError
 
 from drivers.base import ACTIVATE_TIMEOUT_S, Drive, Feedback, Lifecycle, require_node_id
+from drivers.cia402_profile import (
+    ABORT_NO_OBJECT,
+    EDS_PATH,
+    FAULT_BIT,
+    MODES,
+    PDO_NOT_VALID,
+    SYNC_ID,
+    TOWARD_ENABLED,
+    TWO_PI,
+    Cia402State,
+    Controlword,
+    cia402_state,
+)
 from drivers.errors import CommandRefused, ConfigureError, DecodeError, DriveError
 from drivers.sync_pairing import SyncPairing, sync_counter
 
@@ -62,82 +73,17 @@ __all__ = [
     "cia402_state",
 ]
 
-EDS_PATH = Path(__file__).with_name("cia402.eds")
-SYNC_ID = 0x80
-TWO_PI = 2.0 * math.pi
 #: the host's fault codes where the drive sent none (CiA 301 EMCY codes)
 GENERIC_FAULT = 0x1000
 HEARTBEAT_LOST = 0x8130
 #: heartbeat producer periods without one before the drive counts as lost
 HEARTBEAT_TOLERANCE = 2.5
-#: CiA 402 torque modes: config name -> (0x6060 value, 0x6502 bit)
-MODES = {"cst": (10, 9), "tq": (4, 3)}
-PDO_NOT_VALID = 0x80000000
 #: sample periods after a fault reset during which the statusword's fault bit is not yet its answer
 RESET_GRACE_PERIODS = 10
 #: 0x1019 written at configure: the SYNC counter runs 1..240 (the CiA 301 maximum)
 SYNC_OVERFLOW = 240
-#: CiA 301 abort code: the object does not exist in the object dictionary
-ABORT_NO_OBJECT = 0x06020000
 #: s an SDO request waits for its response (python-canopen's 0.3 s, widened: a drive busy at boot)
 SDO_TIMEOUT = 1.0
-
-
-class Controlword(enum.IntEnum):
-    """The controlword commands of the CiA 402 state machine (0x6040)."""
-
-    DISABLE_VOLTAGE = 0x00
-    QUICK_STOP = 0x02
-    SHUTDOWN = 0x06
-    SWITCH_ON = 0x07
-    ENABLE_OPERATION = 0x0F
-    FAULT_RESET = 0x80
-
-
-class Cia402State(enum.Enum):
-    """The states of the CiA 402 state machine, as the statusword (0x6041) shows them."""
-
-    NOT_READY_TO_SWITCH_ON = "not ready to switch on"
-    SWITCH_ON_DISABLED = "switch on disabled"
-    READY_TO_SWITCH_ON = "ready to switch on"
-    SWITCHED_ON = "switched on"
-    OPERATION_ENABLED = "operation enabled"
-    QUICK_STOP_ACTIVE = "quick stop active"
-    FAULT_REACTION_ACTIVE = "fault reaction active"
-    FAULT = "fault"
-
-
-#: (mask, value, state) of the statusword, CiA 402 table 30
-_STATES = (
-    (0x4F, 0x00, Cia402State.NOT_READY_TO_SWITCH_ON),
-    (0x4F, 0x40, Cia402State.SWITCH_ON_DISABLED),
-    (0x6F, 0x21, Cia402State.READY_TO_SWITCH_ON),
-    (0x6F, 0x23, Cia402State.SWITCHED_ON),
-    (0x6F, 0x27, Cia402State.OPERATION_ENABLED),
-    (0x6F, 0x07, Cia402State.QUICK_STOP_ACTIVE),
-    (0x4F, 0x0F, Cia402State.FAULT_REACTION_ACTIVE),
-    (0x4F, 0x08, Cia402State.FAULT),
-)
-FAULT_BIT = 0x0008
-
-
-def cia402_state(statusword: int) -> Cia402State | None:
-    """The state a statusword shows; None for a combination the profile does not define."""
-    for mask, value, state in _STATES:
-        if statusword & mask == value:
-            return state
-    return None
-
-
-#: the controlword that moves each state one step toward OPERATION ENABLED
-_TOWARD_ENABLED = {
-    Cia402State.FAULT: Controlword.FAULT_RESET,
-    Cia402State.SWITCH_ON_DISABLED: Controlword.SHUTDOWN,
-    Cia402State.READY_TO_SWITCH_ON: Controlword.SWITCH_ON,
-    Cia402State.SWITCHED_ON: Controlword.ENABLE_OPERATION,
-    Cia402State.OPERATION_ENABLED: Controlword.ENABLE_OPERATION,
-    Cia402State.QUICK_STOP_ACTIVE: Controlword.DISABLE_VOLTAGE,
-}
 
 
 @dataclass(frozen=True)
@@ -623,7 +569,7 @@ class Cia402Drive(Drive):
         command = (
             Controlword.DISABLE_VOLTAGE
             if state is None
-            else _TOWARD_ENABLED.get(state, Controlword.DISABLE_VOLTAGE)
+            else TOWARD_ENABLED.get(state, Controlword.DISABLE_VOLTAGE)
         )
         if command == Controlword.FAULT_RESET and self._controlword == Controlword.FAULT_RESET:
             return (

@@ -27,7 +27,21 @@ from canopen.objectdictionary import ODVariable
 from canopen.pdo import PdoMap
 from canopen.sdo import SdoAbortedError
 
-from drivers.cia402 import EDS_PATH, FAULT_BIT, SYNC_ID, TWO_PI, Cia402State, Controlword
+from drivers.cia402_profile import (
+    ABORT_DEVICE_STATE,
+    ABORT_NOT_MAPPABLE,
+    ABORT_PDO_LENGTH,
+    ABORT_UNSUPPORTED_ACCESS,
+    ABORT_VALUE_RANGE,
+    EDS_PATH,
+    FAULT_BIT,
+    MODES,
+    PDO_NOT_VALID,
+    SYNC_ID,
+    TWO_PI,
+    Cia402State,
+    Controlword,
+)
 from drivers.pme1r import PME1RFault
 from sim.personalities.base import Personality
 
@@ -53,13 +67,7 @@ STATUSWORD = {
 }
 assert STATUSWORD[Cia402State.FAULT] & FAULT_BIT
 #: 0x6502 bit of each torque mode this drive runs (0x6060 value -> bit)
-MODE_BITS = {10: 9, 4: 3}
-PDO_NOT_VALID = 0x80000000
-ABORT_UNSUPPORTED_ACCESS = 0x06010000
-ABORT_NOT_MAPPABLE = 0x06040041
-ABORT_PDO_LENGTH = 0x06040042
-ABORT_VALUE_RANGE = 0x06090030
-ABORT_DEVICE_STATE = 0x08000022  # CiA 301: 0x1019 changes only while 0x1006 is 0
+MODE_BITS = dict(MODES.values())
 
 
 class _Network(canopen.Network):

@@ -18,7 +18,7 @@ The host is the SYNC master: one SYNC after every input (and one per sample peri
 active), carrying the 1-byte SYNC counter (0x1019 = :data:`SYNC_OVERFLOW`, 0x1006 the cycle period;
 a drive without those objects gets SYNCs without a counter). The number of SYNCs sent is the
 sample counter, and :class:`~drivers.sync_pairing.SyncPairing` says which SYNC each TPDO set
-answers (in turn, from the NMT start). The drive sampled at its SYNC (``sample_time`` = counter x
+answers (in turn, from the NMT start; a set lost whole is not seen). The drive sampled at its SYNC (``sample_time`` = counter x
 period), and over the cycle the sample ends it held the target torque of the RPDO sent just before
 the previous SYNC: the sample carries that as ``applied_input``, so the observer's input is the one
 the drive held, whatever tick the host handled the sample in. A set one of whose TPDOs was lost

@@ -4,9 +4,10 @@ A drive answers every SYNC it receives while OPERATIONAL with one set of synchro
 order; a TPDO carries no counter. So the sets are paired with the SYNCs in turn, first in, first
 out, from the NMT start: no clock decides the pairing, however late either end runs. The stamps
 (wall-clock s, to the microsecond as ``can.log`` records them, so that a replay pairs every set as
-the run did) decide only two things: a set stamped before the oldest unanswered SYNC was sent is a
-repeat; and a lag, each set paired with a SYNC older than the newest one sent before it, that lasts
-:data:`RESYNC_S` is sets lost whole, so the pairing skips the smallest lag seen over that time.
+the run did) decide one thing only: a set stamped before the oldest unanswered SYNC was sent is a
+repeat. A set lost whole (every frame of it) is not seen: the later sets pair one SYNC older. No
+rule on the stamps can tell that from a drive that answers a cycle late, which a loaded host's
+emulator does for seconds on end (docs/cia402.md).
 
 The number of a SYNC (1, 2, ...) is the sample counter, and its 1-byte SYNC counter (CiA 301,
 0x1019) is that number modulo the overflow value.
@@ -16,12 +17,8 @@ from __future__ import annotations
 
 from collections import deque
 
-__all__ = ["MAX_UNANSWERED", "RESYNC_S", "SyncPairing", "sync_counter"]
+__all__ = ["MAX_UNANSWERED", "SyncPairing", "sync_counter"]
 
-#: s a lag lasts before it counts as sets lost whole: a drive that runs late catches up at its
-#: next wake-up, far sooner than this (one that answers every SYNC more than a cycle late for this
-#: long is taken for one that lost sets)
-RESYNC_S = 1.0
 #: unanswered SYNCs kept; older ones count as lost (a drive that stopped answering)
 MAX_UNANSWERED = 1000
 
@@ -46,9 +43,6 @@ class SyncPairing:
         self._answering = False  # the drive answers SYNCs (NMT start sent, no stop since)
         #: (number, stamp s) of the SYNCs sent that no set has answered yet
         self._unanswered: deque[tuple[int, float]] = deque(maxlen=MAX_UNANSWERED)
-        self._recent: deque[tuple[int, float]] = deque(maxlen=64)  # the newest SYNCs sent
-        self._lag_since: float | None = None  # stamp of the first set of a lag, s
-        self._lag_min = 0  # the smallest lag since then, SYNCs
         self._target_of: dict[int, float] = {}  # SYNC number -> the target it applied
 
     def nmt(self, started: bool) -> None:
@@ -60,7 +54,6 @@ class SyncPairing:
         """A SYNC left at ``stamp`` (wall-clock s); the drive applies ``target`` at it. Its number."""
         self.sent += 1
         entry = (self.sent, microseconds(stamp))
-        self._recent.append(entry)
         self._target_of[self.sent] = target  # held over the cycle to the next SYNC
         self._target_of.pop(self.sent - MAX_UNANSWERED, None)  # never answered (not operational)
         if self._answering:
@@ -74,18 +67,6 @@ class SyncPairing:
         if not unanswered or (stamp > 0 and unanswered[0][1] > stamp):
             return None
         number, _ = unanswered.popleft()
-        newest = next((n for n, sent in reversed(self._recent) if sent <= stamp), number)
-        lag = max(0, newest - number) if stamp > 0 else 0
-        if lag == 0:
-            self._lag_since = None
-        elif self._lag_since is None:
-            self._lag_since, self._lag_min = stamp, lag
-        else:
-            self._lag_min = min(self._lag_min, lag)
-            if stamp - self._lag_since >= RESYNC_S:  # sets lost whole: skip their SYNCs
-                for _ in range(min(self._lag_min, len(unanswered))):
-                    number, _ = unanswered.popleft()
-                self._lag_since = None
         return number
 
     def held_target(self, number: int) -> float | None:

@@ -36,7 +36,6 @@ from drivers.cia402 import (
 )
 from drivers.errors import ConfigureError, DriveError
 from drivers.pme1r import PME1RFault
-from drivers.sync_pairing import RESYNC_S
 from sim.emulator import Emulator
 from sim.personalities.cia402 import EMCY_OF_FAULT
 from tests.conftest import CONFIGS, demo_config, long_run, run_cli
@@ -502,11 +501,11 @@ def test_lost_tpdos_are_counted_from_the_sync_count(channel: str) -> None:
 PATTERN = [0.02 if j % 40 < 20 else -0.02 for j in range(200)]
 
 
-def _stream(knob: tuple[int, str, float] | None = None) -> tuple[dict[int, tuple], int]:
+def _stream(stall: tuple[int, float] | None = None) -> tuple[dict[int, tuple], int]:
     """The samples of :data:`PATTERN` commanded one a tick from activation: {SYNCs after the
     first target: (position rad, the target held over the cycle Nm)}, and the samples lost.
-    ``knob``: (tick, fault knob, value) set on the emulator at that tick; knob ``stall``: the
-    emulator's thread is held ``value`` s from that tick (as a loaded machine holds it)."""
+    ``stall``: (tick, s): the emulator's thread is held that long from that tick (as a loaded
+    machine holds it)."""
     channel = unique_channel("cia402-stream")
     with (
         emulator_on(channel, protocol="cia402", node_id=NODE) as emulator,
@@ -517,16 +516,14 @@ def _stream(knob: tuple[int, str, float] | None = None) -> tuple[dict[int, tuple
         drive.activate()
         first = drive.syncs_sent + 1  # the SYNC that applies PATTERN[0]
         results = []
-        stall: threading.Thread | None = None
+        holder: threading.Thread | None = None
         for tick, u in enumerate(PATTERN):
-            if knob is not None and tick == knob[0] and knob[1] == "stall":
-                stall = threading.Thread(target=_hold, args=(emulator, knob[2]))
-                stall.start()
-            elif knob is not None and tick == knob[0]:
-                emulator.set_fault(knob[1], knob[2])
+            if stall is not None and tick == stall[0]:
+                holder = threading.Thread(target=_hold, args=(emulator, stall[1]))
+                holder.start()
             results.extend(_ticks(drive, 1, u))
-        if stall is not None:
-            stall.join()
+        if holder is not None:
+            holder.join()
         results.extend(_ticks(drive, 5, 0.0))  # the last sets in flight
         samples = {
             s.counter - first: (s.position, s.applied_input)
@@ -548,25 +545,11 @@ def test_a_stalled_drives_samples_pair_with_their_syncs_as_a_prompt_ones() -> No
     thread stalls 0.35 s (35 SYNCs unanswered, then answered in a burst) gives the same samples,
     bit for bit, as a prompt one."""
     prompt, _ = _stream()
-    stalled, lost = _stream((50, "stall", 0.35))
+    stalled, lost = _stream((50, 0.35))
     assert sorted(stalled) == sorted(prompt) == list(range(len(PATTERN))) and lost == 0
     assert stalled == prompt
     # each sample carries the target sent for the cycle it ends (applied at the SYNC before)
     assert all(prompt[k][1] == pytest.approx(PATTERN[k - 1]) for k in prompt if k >= 1)
-
-
-def test_sets_lost_whole_are_a_lag_the_pairing_resynchronises_after_resync_s() -> None:
-    """0.2 s of silence: the ~20 sets lost whole leave every later set paired with a SYNC ~20
-    older than the newest before it; after RESYNC_S the pairing skips them, and the samples are the
-    prompt drive's again, each missing one counted lost."""
-    prompt, _ = _stream()
-    silenced, lost = _stream((30, "silence", 20 * TICK))
-    assert 15 <= lost == len(PATTERN) - len(silenced)
-    before = [k for k in sorted(silenced) if k < 30]
-    assert [silenced[k] for k in before] == [prompt[k] for k in before]
-    after = [k for k in sorted(silenced) if k > 50 + RESYNC_S / TICK + 10]
-    assert len(after) >= 30
-    assert [silenced[k] for k in after] == [prompt[k] for k in after]
 
 
 # --- pieso-hil run and replay ---------------------------------------------------------------

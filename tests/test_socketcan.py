@@ -751,7 +751,8 @@ def _cia402_guest_configs(tmp_path: Path) -> tuple[Path, Path]:
     document["drive"].update(  # the SYNC period; the guest stalls its processes for seconds
         sample_period_s=GUEST_PERIOD_S, activate_timeout_s=GUEST_ACTIVATE_TIMEOUT_S
     )
-    document["drive"]["cia402"]["heartbeat_timeout_s"] = 2.0  # the guest stalls its processes
+    # the guest stalls its processes for seconds: the heartbeat is not this test's subject
+    document["drive"]["cia402"]["heartbeat_timeout_s"] = GUEST_WATCHDOG_S
     document["loop"] = {"rate_hz": GUEST_RATE_HZ}
     document["safety"].update(
         feedback_timeout_ticks=round(GUEST_WATCHDOG_S * GUEST_RATE_HZ),

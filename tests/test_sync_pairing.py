@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from drivers.sync_pairing import RESYNC_S, SyncPairing, sync_counter
+from drivers.sync_pairing import SyncPairing, sync_counter
 
 PERIOD = 0.01  # s
 
@@ -47,19 +47,16 @@ def test_syncs_before_the_nmt_start_are_never_answered() -> None:
     assert pairing.answered(101.0 + 1e-4) == 6
 
 
-def test_a_lag_that_lasts_resync_s_skips_the_sets_lost_whole() -> None:
-    """SYNC 3's set is lost whole: each later set is paired one SYNC older, until RESYNC_S."""
+def test_a_set_lost_whole_is_not_seen_the_later_sets_pair_one_sync_older() -> None:
+    """The limit of a TPDO without a counter (docs/cia402.md): SYNC 3's set never arrives."""
     pairing = SyncPairing()
     pairing.nmt(started=True)
     got = []
-    cycles = round(RESYNC_S / PERIOD) + 20
-    for n in range(1, cycles + 1):
+    for n in range(1, 11):
         pairing.sync(100.0 + n * PERIOD, target=0.0)
-        if n != 3:  # the drive answers each SYNC 1 ms after it, but SYNC 3's set never arrives
-            got.append((n, pairing.answered(100.0 + n * PERIOD + 1e-3)))
-    wrong = [truth for truth, number in got if number != truth]
-    assert wrong and min(wrong) == 4 and max(wrong) - min(wrong) <= RESYNC_S / PERIOD + 1
-    assert all(number == truth for truth, number in got[-10:])  # resynchronised
+        if n != 3:
+            got.append(pairing.answered(100.0 + n * PERIOD + 1e-3))
+    assert got == [1, 2, 3, 4, 5, 6, 7, 8, 9]  # SYNCs 4..10's sets, paired with 3..9
 
 
 def test_each_sample_is_given_the_target_applied_at_the_sync_before_its_own() -> None:

@@ -66,6 +66,10 @@ STATUSWORD = {
     Cia402State.FAULT: 0x0218,
 }
 assert STATUSWORD[Cia402State.FAULT] & FAULT_BIT
+#: the function codes (COB-ID >> 7) of RPDO1..4: they write only the objects they map
+RPDO_FUNCTIONS = (4, 6, 8, 10)
+#: the objects every cycle reads (units, SYNC counter, cycle period): cached (see _value)
+CACHED = frozenset({0x6076, 0x608F, 0x6093, 0x6096, 0x1006, 0x1019})
 #: 0x6502 bit of each torque mode this drive runs (0x6060 value -> bit)
 MODE_BITS = dict(MODES.values())
 
@@ -114,7 +118,7 @@ class _Ids:
             return False
         can_id = frame.arbitration_id
         return can_id in (0, SYNC_ID) or (
-            can_id & 0x7F == self.node_id and can_id >> 7 in (4, 6, 8, 10, 12)
+            can_id & 0x7F == self.node_id and can_id >> 7 in (*RPDO_FUNCTIONS, 12)
         )
 
 
@@ -149,13 +153,24 @@ class Cia402Personality(Personality):
         self._syncs = 0  # SYNC cycles counted (the counter byte's steps included)
         self._sync_counter: int | None = None  # the counter byte of the previous SYNC
         self._measured = (0.0, 0.0)
+        self._stored: dict[tuple[int, int], int] = {}  # see _value
         self.transitions: list[tuple[str, str]] = []  # (from, to) state values, for tests
 
     # --- the object dictionary ------------------------------------------------------------------
     def _value(self, index: int, subindex: int = 0) -> int:
+        """An object's value; one of :data:`CACHED` is kept until the next frame that may write it
+        (a TPDO set reads the unit objects a dozen times: the slowed vcan guest's emulator fell
+        behind the host's SYNCs)."""
+        key = (index, subindex)
+        cached = self._stored.get(key)
+        if cached is not None:
+            return cached
         obj = self.node.object_dictionary.get_variable(index, subindex)
         assert obj is not None, f"0x{index:04X}:{subindex:02X} is not in drivers/cia402.eds"
-        return int(obj.decode_raw(self.node.get_data(index, subindex)))
+        value = int(obj.decode_raw(self.node.get_data(index, subindex)))
+        if index in CACHED:
+            self._stored[key] = value
+        return value
 
     def _on_read(self, index: int, subindex: int, od: ODVariable) -> int | None:
         position, velocity = self._measured
@@ -247,6 +262,8 @@ class Cia402Personality(Personality):
             self._reload_pdos()
         before = self.node.nmt.state
         self.network.notify(can_id, bytearray(frame.data), frame.timestamp or 0.0)
+        if can_id >> 7 not in RPDO_FUNCTIONS:  # an SDO download may have written any object
+            self._stored.clear()
         if self.node.nmt.state == "INITIALISING":  # reset node / communication: boot up again
             self._booted = False
             self.emulator._emit(self.heartbeat_frames())

@@ -781,7 +781,11 @@ def test_cia402_run_against_the_emulator_process_identifies_and_replays(tmp_path
     ticks = int(duration * run["loop"]["rate_hz"])
     assert run["reason"] == "completed" and run["fault"] is None and run["loop"]["ticks"] == ticks
     samples = run["samples"]
-    assert samples["rejected"] == 0 and samples["processed"] >= 0.9 * ticks
+    # counted in the drive's own stream: every set that came paired with its SYNC, none lost or
+    # repeated; how many came is the slowed guest's speed (its emulator falls seconds behind the
+    # host's SYNCs, the sets still in flight at the end are not counted), not this test's subject
+    assert samples["rejected"] == samples["lost"] == samples["repeated"] == 0
+    assert samples["processed"] >= 0.5 * ticks
     names = identified["parameter_names"]
     values = [identified["parameters"][n]["value"] for n in names]
     true = [1000.0, -1.54, 0.0]  # configs/emulator/cia402.yaml's rigid approximation in Nm

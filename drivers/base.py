@@ -67,8 +67,9 @@ class Feedback:
     counter: int  # extended (unwrapped) sample counter
     status: int  # protocol status bits
     received_at: float  # s, host monotonic
-    #: the input the drive reports it applied over the interval this sample ends, after its own
-    #: limiting (ODrive 0.6's Get_Torques); None where the protocol reports none
+    #: the input the drive applied over the interval this sample ends: as it reports it, after
+    #: its own limiting (ODrive 0.6's Get_Torques), or as the host sent it for that cycle (CiA 402:
+    #: the target before the previous SYNC); None where the protocol tells neither
     applied_input: float | None = None
     #: s, the frame's bus timestamp as a log keeps it (to the microsecond; None if it had none)
     stamp: float | None = None
@@ -190,6 +191,7 @@ class Drive(ABC):
         self.last_error: str | None = None
         self.last_command: float | None = None
         self.frames_sent = 0  # every frame this drive put on the bus
+        self.last_sent_stamp = 0.0
         self.send_failures = 0
 
     # --- properties ---------------------------------------------------------------------------
@@ -238,6 +240,17 @@ class Drive(ABC):
             self._shared_bus if self._shared_bus is not None else open_bus(self._bus_config or {})
         )
 
+    #: True where the enable sequence itself resets a latched fault (CiA 402's fault reset is a
+    #: transition of the state machine it walks); otherwise a latched fault refuses ``activate``
+    RESETS_LATCHED_FAULTS: bool = False
+
+    def _setup(self) -> None:  # noqa: B027 - a hook most protocols leave empty
+        """Protocol setup at configure, after the bus opened (SDO, PDO mapping); nothing moves."""
+
+    def _send_input(self, u: float) -> None:
+        """Put input ``u`` on the bus (a protocol whose input needs more than one frame extends this)."""
+        self._send(self._input_frame(u))
+
     def _release(self, bus: can.BusABC) -> None:
         if self._shared_bus is None:
             bus.shutdown()
@@ -284,6 +297,15 @@ class Drive(ABC):
         if self._state is not Lifecycle.UNCONFIGURED:
             raise DriveError(f"configure: only from UNCONFIGURED, drive is {self._state.name}")
         self._bus = self._open()
+        try:
+            self._setup()
+        except BaseException:  # the drive stays UNCONFIGURED: deactivate sends it nothing
+            bus, self._bus = self._bus, None
+            try:
+                self._release(bus)
+            except Exception as error:
+                logger.warning("configure: releasing the bus: %s", error)
+            raise
         self._state = Lifecycle.INACTIVE
 
     def activate(self, feed_others: Callable[[], None] | None = None) -> None:
@@ -298,7 +320,7 @@ class Drive(ABC):
             raise DriveError(f"activate: only from INACTIVE, drive is {self._state.name}")
         self._drain()
         fault = self._drive_fault_bits()
-        if fault:
+        if fault and not self.RESETS_LATCHED_FAULTS:
             described = self.describe_fault(fault)
             raise DriveError(f"activate: drive reports faults {described}; clear them first")
         if feed_others is not None:
@@ -317,7 +339,7 @@ class Drive(ABC):
                 self._state = Lifecycle.ACTIVE
                 return
             if time.monotonic() >= next_feed:  # keep the drive's watchdog fed while it enables
-                self._send(self._input_frame(0.0))
+                self._send_input(0.0)
                 if feed_others is not None:
                     feed_others()
                 next_feed += self._sample_period
@@ -387,7 +409,7 @@ class Drive(ABC):
             raise CommandRefused(
                 f"command refused: {value!r} {self.input_unit} beyond the limit +-{self._input_limit} {self.input_unit}"
             )
-        self._send(self._input_frame(value))
+        self._send_input(value)
         self.last_command = value
 
     # --- helpers ------------------------------------------------------------------------------
@@ -402,6 +424,7 @@ class Drive(ABC):
 
     def _send(self, frame: can.Message) -> None:
         assert self._bus is not None
+        stamp = time.time()  # before it leaves: no answer to the frame can be stamped earlier
         try:
             self._bus.send(frame)
         except Exception as error:
@@ -411,12 +434,12 @@ class Drive(ABC):
             self.send_failures += 1
             raise BusError(self.last_error) from error
         self.frames_sent += 1
-        now = time.time()
-        self.sent_stamp = round(now, 6)
+        self.last_sent_stamp = stamp  # wall-clock s, as the tap records it
+        self.sent_stamp = round(stamp, 6)  # as can.log keeps it
         if self.frame_tap is not None:
             self.frame_tap(
                 can.Message(
-                    timestamp=now,
+                    timestamp=self.last_sent_stamp,
                     arbitration_id=frame.arbitration_id,
                     is_extended_id=frame.is_extended_id,
                     is_rx=False,
@@ -535,8 +558,12 @@ def _stamp(message: can.Message) -> float | None:
     return round(stamp, 6) if stamp > 0 else None
 
 
-def require_node_id(node_id: int, highest: int) -> int:
-    """Validate a node id in ``0..highest``."""
-    if not isinstance(node_id, int) or isinstance(node_id, bool) or not 0 <= node_id <= highest:
-        raise DriveError(f"node_id: must be an integer in 0..{highest}, got {node_id!r}")
+def require_node_id(node_id: int, highest: int, lowest: int = 0) -> int:
+    """Validate a node id in ``lowest..highest``."""
+    if (
+        not isinstance(node_id, int)
+        or isinstance(node_id, bool)
+        or not lowest <= node_id <= highest
+    ):
+        raise DriveError(f"node_id: must be an integer in {lowest}..{highest}, got {node_id!r}")
     return node_id

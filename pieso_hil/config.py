@@ -28,6 +28,7 @@ from pieso_hil.core.formula import FormulaError, compile_of_names, compile_scala
 from pieso_hil.core.friction import FrictionTerms, friction_terms
 from pieso_hil.core.identification import ConvergenceSettings
 from pieso_hil.core.observer import ObserverSettings
+from pieso_hil.drive_options import Cia402Config
 from pieso_hil.errors import ConfigError, format_validation_error, load_yaml_mapping
 from pieso_hil.runtime.clock import RealtimeSettings
 from pieso_hil.runtime.safety import SafetySettings
@@ -330,6 +331,9 @@ class DriveConfig(StrictModel):
     )
     vel_gain: Positive = Field(
         1.0 / 6.0, description="ODrive: controller.config.vel_gain, Nm/(turn/s)"
+    )
+    cia402: Cia402Config = Field(
+        default_factory=Cia402Config, description="CiA 402 only: mode, PDOs, units"
     )
 
 
@@ -708,6 +712,14 @@ class RunConfig(StrictModel):
                 raise ValueError(
                     f"drives[{index}] ({names[index]}): {node[1]} node {node[2]} is already"
                     f" drives[{nodes.index(node)}] on the same bus"
+                )
+        cia402 = [i for i, axis in enumerate(axes) if axis.drive.protocol == "cia402"]
+        for index in cia402:
+            first = next(i for i in cia402 if nodes[i][0] == nodes[index][0])
+            if first != index:
+                raise ValueError(
+                    f"drives[{index}] ({names[index]}): one CiA 402 drive per bus (each produces"
+                    f" its bus's SYNC); drives[{first}] is on this bus already"
                 )
         # drives of different protocols on one bus must not share a frame id
         ids = [protocol(axis.drive.protocol).frame_ids(axis.drive.node_id) for axis in axes]

@@ -72,6 +72,14 @@ def test_each_drive_inherits_the_top_level_and_overrides_its_own_sections() -> N
     assert single.axes() == [single]
 
 
+#: a CiA 402 entry within its limits (torque input, Nm)
+CIA402: dict[str, Any] = {
+    "drive": {"protocol": "cia402", "input_limit": 0.5},
+    "safety": {"max_command": 0.05},
+    "excitation": {"amplitude": 0.02},
+}
+
+
 @pytest.mark.parametrize(
     ("drives", "message"),
     [
@@ -112,6 +120,20 @@ def test_each_drive_inherits_the_top_level_and_overrides_its_own_sections() -> N
                 },
             ],
             r"drives\[1\] \(b\): its frame id 0x061 is also drives\[0\]'s \(a\) on the same bus",
+        ),
+        (
+            [
+                {"drive": {"name": "a", "node_id": 1}},
+                {**CIA402, "drive": {**CIA402["drive"], "name": "c", "node_id": 1}},
+            ],
+            r"drives\[1\] \(c\): its frame id 0x181 is also drives\[0\]'s \(a\) on the same bus",
+        ),
+        (
+            [
+                {**CIA402, "drive": {**CIA402["drive"], "name": "c", "node_id": 5}},
+                {**CIA402, "drive": {**CIA402["drive"], "name": "e", "node_id": 6}},
+            ],
+            r"drives\[1\] \(e\): one CiA 402 drive per bus \(each produces its bus's SYNC\)",
         ),
     ],
 )

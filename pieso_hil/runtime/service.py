@@ -24,6 +24,7 @@ from types import FrameType
 from typing import Any
 
 from drivers.base import Feedback
+from drivers.errors import ConfigureError
 from pieso_hil.config import RunConfig
 from pieso_hil.exit_codes import RUN_EXIT, ExitCode
 from pieso_hil.runtime.axis import Axis, SampleCounts
@@ -71,6 +72,7 @@ class Service:
         self.warnings: list[str] = []
         self.traceback: str | None = None  # for run.json: the user sees one line
         self._buses: list[Any] = []  # connections shared by several drives, opened here
+        self._config_refused = False  # a drive refused its configure (ConfigureError)
         self._lock = threading.Lock()
 
     # -- the only drive's, for one-drive runs ---------------------------------------------------
@@ -159,6 +161,10 @@ class Service:
                         axis.start(first)
                     self._activate()
                     loop.run(self.duration_s)
+            except ConfigureError as error:  # a drive refused its setup: a config problem, exit 3
+                for axis in self.axes:
+                    axis.safety.report(self.loop_time(), "drive_config", str(error))
+                self._config_refused = True
             except Exception as error:  # the motors are stopped below whatever happened
                 self.traceback = traceback.format_exc()
                 for axis in self.axes:
@@ -373,7 +379,8 @@ class Service:
         return "fault" if axis.safety.fault is not None else reason
 
     def _finish(self) -> RunOutcome:
-        reason = "fault" if self.fault is not None else (self._stop_reason or "completed")
+        fault = "config" if self._config_refused else "fault"  # config: a drive refused its setup
+        reason = fault if self.fault is not None else (self._stop_reason or "completed")
         errors: list[str] = []
         try:
             self.write_results(reason)

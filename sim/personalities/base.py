@@ -2,23 +2,31 @@
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Protocol
 
 import can
-
-from drivers.dbc import DbcCodec
 
 if TYPE_CHECKING:
     from sim.emulator import Emulator
 
-__all__ = ["Personality"]
+__all__ = ["FrameOwner", "Personality"]
+
+
+class FrameOwner(Protocol):
+    """Which frames a personality takes (a DBC codec, or CiA 402's COB-IDs)."""
+
+    def owns(self, message: can.Message) -> bool: ...
 
 
 class Personality:
     """A protocol as the emulated drive speaks it (frames in, frames out)."""
 
     input_unit: str
-    codec: DbcCodec
+    codec: FrameOwner
+    #: False: the emulator samples on its own clock and its plant follows the event clock; True:
+    #: the drive's cycle is the host's SYNC (CiA 402): the personality samples at each SYNC and
+    #: advances the plant by the cycle period it counts (``Emulator.advance_plant``)
+    sync_clock: bool = False
 
     def __init__(self, emulator: Emulator, node_id: int) -> None:
         raise NotImplementedError
@@ -37,6 +45,13 @@ class Personality:
 
     def heartbeat_frames(self) -> list[can.Message]:
         raise NotImplementedError
+
+    def heartbeat_period(self, default: float) -> float:
+        """The period of the next heartbeat, s (the protocol's own setting, else ``default``)."""
+        return default
+
+    def on_latch(self, fault: int) -> None:
+        """The shared state machine latched ``fault`` (a protocol that reports it at once does)."""
 
     def advance_torque(self, dt: float) -> None:
         """Advance the enabled plant ``dt`` s under the torque the drive applies (torque input)."""

@@ -276,3 +276,35 @@ def test_every_drive_s_run_rrd_has_the_run_s_recording_id(tmp_path: Path) -> Non
         assert not any(
             e.startswith("drive/") and not e.startswith(f"drive/{name}/") for e in entities
         )
+
+
+def test_each_drive_publishes_its_own_keys_over_one_zenoh_session(tmp_path: Path) -> None:
+    """Two drives, one Zenoh session (one listen endpoint): pieso/j1/... and pieso/j2/... both
+    arrive, and each drive's run.json counts its own puts."""
+    import threading
+
+    from tests.emulator_helpers import free_port, wait_until
+    from tests.test_zenoh_helpers import client_session, loopback_json5
+
+    port = free_port()
+    zenoh = {"config": str(loopback_json5(tmp_path / "z.json5", port))}
+    config = _several(tmp_path, THREE[:2], sinks={"zenoh": zenoh, "status_line": "off"})
+    outcomes: list[Any] = []
+    runner = threading.Thread(
+        target=lambda: outcomes.append(
+            Service(config, duration_s=8.0, out_dir=tmp_path / "runs").run()
+        )
+    )
+    runner.start()
+    try:
+        with client_session(port) as session:
+            keys: set[str] = set()
+            session.declare_subscriber("pieso/*/params", lambda s: keys.add(str(s.key_expr)))
+            wait_until(lambda: {"pieso/j1/params", "pieso/j2/params"} <= keys, 60.0, what="both")
+    finally:
+        runner.join(120.0)
+    (outcome,) = outcomes
+    assert outcome.reason == "completed", outcome.fault
+    for name in ("j1", "j2"):
+        sink = _drive_run(outcome, name)["sinks"]["zenoh"]
+        assert sink["published"]["params"] > 0 and sink["put_failures"] == 0, sink

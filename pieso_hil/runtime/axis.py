@@ -50,6 +50,9 @@ class SampleCounts:
     non_positive_dt: int = 0
     #: observed with the input the drive reported applying (ODrive's Get_Torques), not the command
     drive_reported_input: int = 0
+    #: new before the run's first sample: read while waiting for the first feedback, or before
+    #: the drive reported itself enabled
+    before_enabled: int = 0
 
 
 class Axis:
@@ -123,7 +126,6 @@ class Axis:
     def start(self, first: Feedback) -> None:
         """The loop starts: ``first`` is the newest feedback, activate left the drive at zero."""
         self.newest_received = first.received_at
-        self.pipeline.identification.prepare(self.config.drive.sample_period_s)
         self.pipeline.sent(0.0)
         self._publish_to = [sink for sink in self.sinks if sink is not self.can_recorder]
 
@@ -166,7 +168,9 @@ class Axis:
                 return safety.report(t, "observer_diverged", str(error)), None
             if use == "not advanced":
                 self.counts.non_positive_dt += 1
-            elif use != "waiting":
+            elif use == "waiting":
+                self.counts.before_enabled += 1
+            else:
                 newest = sample
                 if use == "observed" and sample.applied_input is not None:
                     self.counts.drive_reported_input += 1

@@ -142,6 +142,9 @@ class Service:
                 self._open_sinks()
                 self._open_recordings()
                 for axis in self.axes:
+                    # the sampled models now, not in the first tick (nor between the first
+                    # feedback and the enable, where samples wait for the drive's confirmation)
+                    axis.pipeline.identification.prepare(axis.config.drive.sample_period_s)
                     axis.drive.configure()
                 firsts = self._wait_first_feedback()
                 if firsts is not None and self._stop_reason is None:
@@ -227,6 +230,7 @@ class Service:
             for index, axis in enumerate(self.axes):
                 result = axis.drive.read()
                 axis.count(result)
+                axis.counts.before_enabled += result.new_samples
                 if result.drive_fault:
                     axis.safety.check_drive(0.0, result.drive_fault)
                     return None

@@ -159,7 +159,7 @@ def test_10_percent_loss_goes_on_counts_lost_samples_and_identifies_within_5_per
     )  # every gap has a dropped frame behind it
     assert samples["rejected"] == 0 and samples["non_positive_dt"] == 0
     assert (
-        samples["processed"] >= samples["new"] - 5
+        samples["processed"] >= samples["new"] - samples["before_enabled"] - 3
     )  # every new sample observed but those before the drive enabled
     assert _relative_error(identified) <= 0.05, identified["parameters"]
     assert_motor_safe(run["emulator"], MAX_COMMAND)
@@ -288,7 +288,10 @@ def test_duplicated_reordered_and_delayed_frames_are_detected_by_the_counter(
         samples["repeated"] >= 0.8 * (counts["duplicated"] + counts["reordered"]) * 100 / 120
     )  # feedback's share of the frames
     assert 0 < samples["lost"] <= counts["reordered"]  # no frame was dropped: every gap is a swap
-    assert samples["non_positive_dt"] == 0 and samples["processed"] >= samples["new"] - 5
+    # every new sample is observed but the run's first, those before the drive was enabled, and
+    # at most one a tick's drain left to the next tick when the run ended
+    before = samples["before_enabled"] + 1
+    assert samples["non_positive_dt"] == 0 and samples["processed"] >= samples["new"] - before - 2
     t = _trajectory(run_dir)["t"]
     assert np.all(np.diff(t) >= 0) and t[-1] > 9.5
     assert (

@@ -232,6 +232,11 @@ def _replay(args: argparse.Namespace) -> int:
         config = RunConfig.model_validate(document)
     except ValidationError as error:
         raise ConfigError(format_validation_error(error, RunConfig, str(config_path))) from None
+    if config.drives is not None:
+        raise ConfigError(
+            f"{config_path}: drives: a log is one drive's; replay it with that drive's config"
+            " (a run of several drives keeps it in the drive's folder, beside its can.log)"
+        )
     window = (args.start, args.stop)
     out_root = Path(args.out or config.results.dir)
     try:

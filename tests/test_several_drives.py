@@ -308,3 +308,26 @@ def test_each_drive_publishes_its_own_keys_over_one_zenoh_session(tmp_path: Path
     for name in ("j1", "j2"):
         sink = _drive_run(outcome, name)["sinks"]["zenoh"]
         assert sink["published"]["params"] > 0 and sink["put_failures"] == 0, sink
+
+
+def test_a_drive_s_folder_replays_as_a_run_s_and_the_run_s_config_is_refused(
+    tmp_path: Path,
+) -> None:
+    """Each drive's folder has its own config.yaml: its can.log replays with it to the live run's
+    estimates; the several-drive config itself is one line (a log is one drive's)."""
+    from tests.conftest import run_cli
+
+    outcome, run = _run(_several(tmp_path, THREE[:2]), tmp_path, 3.0)
+    assert run["reason"] == "completed", run["fault"]
+    folder = outcome.run_dir / "j2"
+    done = run_cli("replay", str(folder / "can.log"), "--out", str(tmp_path / "replays"))
+    assert done.returncode == 0, done.stderr
+    (replayed,) = (tmp_path / "replays").iterdir()
+    live = yaml.safe_load((folder / "identified.yaml").read_text())["parameters"]
+    again = yaml.safe_load((replayed / "identified.yaml").read_text())["parameters"]
+    for name in ("b", "d", "q"):
+        assert again[name]["value"] == pytest.approx(live[name]["value"], abs=1e-9)
+    refused = run_cli(
+        "replay", str(folder / "can.log"), "--config", str(outcome.run_dir / "config.yaml")
+    )
+    assert refused.returncode == 3 and "a log is one drive's" in refused.stderr

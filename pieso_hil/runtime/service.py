@@ -273,6 +273,8 @@ class Service:
         for axis in self.axes:
             results, folder = axis.config.results, axis.run_dir
             assert folder is not None
+            if self.several:  # the drive's own config, so its folder replays as a run's does
+                write_yaml(folder / "config.yaml", axis.config.model_dump(mode="json"))
             if results.record_can:
                 axis.can_recorder = CanRecorder(folder / results.record_can)
                 axis.can_recorder.open()

@@ -312,7 +312,13 @@ class Confidence:
         # what no window shrinks: the regression's own bias on an exact plant (see RESOLUTION)
         resolution = RESOLUTION * np.maximum(np.abs(value), floor)
         half_width = half_width + resolution
-        eigenvalues, eigenvectors = np.linalg.eigh(covariance / np.outer(units, units))
+        scaled = covariance / np.outer(units, units)
+        if not (np.all(np.isfinite(scaled)) and np.all(np.isfinite(half_width))):
+            return  # a diverging estimate (the observer reports it): no interval from it
+        try:
+            eigenvalues, eigenvectors = np.linalg.eigh(scaled)
+        except np.linalg.LinAlgError:
+            return
         weakest = eigenvectors[:, -1] * units
         weakest /= max(float(np.linalg.norm(weakest)), 1e-300)
         weakest_half_width = quantile * math.sqrt(max(float(weakest @ covariance @ weakest), 0.0))

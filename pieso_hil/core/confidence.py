@@ -30,8 +30,6 @@ from dataclasses import dataclass
 from typing import Any, Literal
 
 import numpy as np
-from scipy.linalg import expm
-from scipy.stats import t as student_t
 
 __all__ = [
     "Confidence",
@@ -280,7 +278,9 @@ class Confidence:
         omega = (scores.T @ scores) * (count / dof)
         covariance = inverse @ omega @ inverse
         covariance = 0.5 * (covariance + covariance.T)
-        quantile = float(student_t.ppf(0.5 + 0.5 * self.settings.level, dof))
+        from scipy.special import stdtrit  # here: every CLI start imports this module's settings
+
+        quantile = float(stdtrit(dof, 0.5 + 0.5 * self.settings.level))  # Student t's quantile
         standard_error = np.sqrt(np.maximum(np.diag(covariance), 0.0))
         value = np.array(theta_hat, dtype=float)
         half_width = quantile * standard_error + np.abs(value - theta_ls)
@@ -425,6 +425,8 @@ def _lag_chain_step(
     ``bandwidth`` into its first state), cached per ``dt``."""
     cached = cache.get(dt)
     if cached is None:
+        from scipy.linalg import expm  # here: every CLI start imports this module's settings
+
         n = len(a)
         augmented = np.zeros((n + 1, n + 1))
         augmented[:n, :n] = a

@@ -50,6 +50,9 @@ GUEST_ACTIVATE_TIMEOUT_S = 20.0
 #: s, the emulator's physics substep in the guest (shipped 0.5 ms): 5 ms costs a tenth of the CPU
 #: and stays below 1/25 s, the plant's fastest mode (sim/pme1r.py).
 GUEST_MAX_STEP_S = 5.0e-3
+#: s for a test that starts pieso-sim, a run and a replay in the slowed guest: each process's
+#: imports alone take tens of seconds there (pytest's default of 300 s is the suite's)
+GUEST_RUN_TEST_TIMEOUT_S = 1200
 
 
 def have_vcan(channel: str = CHANNEL) -> bool:
@@ -210,7 +213,7 @@ def run_folder(root: Path) -> Path:
     return folder
 
 
-def pieso_hil(*args: str, timeout: float = 240.0) -> subprocess.CompletedProcess[str]:
+def pieso_hil(*args: str, timeout: float = 600.0) -> subprocess.CompletedProcess[str]:
     """``pieso-hil ARGS`` to completion, output captured."""
     return subprocess.run(
         [str(BIN / "pieso-hil"), *args],

@@ -37,6 +37,7 @@ from tests.socketcan_helpers import (
     GUEST_ACTIVATE_TIMEOUT_S,
     GUEST_PERIOD_S,
     GUEST_RATE_HZ,
+    GUEST_RUN_TEST_TIMEOUT_S,
     GUEST_WATCHDOG_S,
     START_TIMEOUT,
     SimProcess,
@@ -571,6 +572,7 @@ def test_odrive_lifecycle_kernel_timestamps_and_watchdog(tmp_path: Path) -> None
 
 @pytest.mark.socketcan
 @needs_vcan
+@pytest.mark.timeout(GUEST_RUN_TEST_TIMEOUT_S)
 def test_run_against_the_emulator_process_then_replay_its_log(tmp_path: Path) -> None:
     """The two-terminal recipe of the README at the guest's rate, then ``replay`` of can.log."""
     sim_config, run_config = guest_run_configs(tmp_path)
@@ -634,6 +636,7 @@ def test_run_against_the_emulator_process_then_replay_its_log(tmp_path: Path) ->
 
 @pytest.mark.socketcan
 @needs_vcan
+@pytest.mark.timeout(GUEST_RUN_TEST_TIMEOUT_S)
 def test_run_stops_after_max_send_failures_on_a_full_transmit_queue(tmp_path: Path) -> None:
     """Every send fails (ENOBUFS) mid-run: counted, stopped after ``safety.max_send_failures``, exit 1,
     results written; the drive's own watchdog zeroes the motor (the host's zero cannot go out)."""
@@ -766,6 +769,7 @@ def _cia402_guest_configs(tmp_path: Path) -> tuple[Path, Path]:
 
 @pytest.mark.socketcan
 @needs_vcan
+@pytest.mark.timeout(GUEST_RUN_TEST_TIMEOUT_S)
 def test_cia402_run_against_the_emulator_process_identifies_and_replays(tmp_path: Path) -> None:
     """CANopen over the kernel: configure by SDO, the host's SYNC, TPDOs with kernel stamps."""
     sim_config, run_config = _cia402_guest_configs(tmp_path)

@@ -177,13 +177,15 @@ def run_document(service: Service, axis: Axis, reason: str | None) -> dict[str, 
     }
 
 
-def axes_run_document(service: Service, reason: str | None) -> dict[str, Any]:
+def axes_run_document(
+    service: Service, reason: str | None, identified: dict[str, dict[str, Any]] | None = None
+) -> dict[str, Any]:
     """The top ``run.json`` of a run of several drives: the loop, and each drive's outcome (its
-    own run.json and identified.yaml are in its folder)."""
+    own run.json and identified.yaml are in its folder; ``identified``: those documents if made)."""
     fault = service.fault
     drives = {}
     for axis in service.axes:
-        document = axis.identified_document(validation=False)
+        document = (identified or {}).get(axis.name) or axis.identified_document(validation=False)
         drives[axis.name] = {
             "protocol": axis.config.drive.protocol,
             "node_id": axis.config.drive.node_id,

@@ -361,25 +361,30 @@ class Service:
                 time.sleep(0.005)  # the poll interval of a bounded wait
 
     # -- results -------------------------------------------------------------------------------
-    def run_document(self, reason: str | None) -> dict[str, Any]:
+    def run_document(
+        self, reason: str | None, identified: dict[str, dict[str, Any]] | None = None
+    ) -> dict[str, Any]:
+        """run.json; ``identified``: each drive's identified document if already made."""
         if self.several:
-            return axes_run_document(self, reason)
+            return axes_run_document(self, reason, identified)
         return run_document(self, self.axis, reason)
 
     def write_results(self, reason: str | None, validation: bool = True) -> None:
         if self.run_dir is None:
             return
         with self._lock:
+            identified = {}
             for axis in self.axes:
                 assert axis.run_dir is not None or not self.several
                 folder = axis.run_dir or self.run_dir
-                write_yaml(folder / "identified.yaml", axis.identified_document(validation))
+                identified[axis.name] = axis.identified_document(validation)
+                write_yaml(folder / "identified.yaml", identified[axis.name])
                 if self.several:
                     write_json(
                         folder / "run.json",
                         run_document(self, axis, self._axis_reason(axis, reason)),
                     )
-            write_json(self.run_dir / "run.json", self.run_document(reason))
+            write_json(self.run_dir / "run.json", self.run_document(reason, identified))
 
     def _axis_reason(self, axis: Axis, reason: str | None) -> str | None:
         return "fault" if axis.safety.fault is not None else reason
@@ -399,7 +404,7 @@ class Service:
             self.run_dir,
             self.fault,
             identified[self.axes[0].name] if not self.several else identified,
-            self.run_document(reason),
+            self.run_document(reason, identified),
             int(exit_code),
             self.warnings + errors,
         )

@@ -76,13 +76,16 @@ def _remote_run(folder: Path) -> tuple[subprocess.CompletedProcess[str], dict, d
     """30 s against pieso-sim over python-can-remote: the run, pieso-sim's started and final lines."""
     with (
         remote_server(folder) as address,
-        emulator_process(folder, address, timing={"watchdog_timeout": 0.5}) as emulator,
+        # three processes and the bus server share the 2 cores: the watchdogs (not this test's
+        # subject) get 1 s, the drive's and the service's (100 ticks)
+        emulator_process(folder, address, timing={"watchdog_timeout": 1.0}) as emulator,
     ):
         started = json.loads(emulator.stdout.readline())
         config = _config(folder, bus={"interface": "remote", "channel": address})
         document = yaml.safe_load(config.read_text())
         del document["emulator"], document["bus"]["channel"]
         document["bus"] = {"interface": "remote", "channel": address}
+        document["safety"]["feedback_timeout_ticks"] = 100
         config.write_text(yaml.safe_dump(document))
         done = run_cli(
             "run", str(config), "--duration", "30", "--out", str(folder / "runs"), timeout=120

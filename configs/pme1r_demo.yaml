@@ -3,6 +3,7 @@
 duration_s: 60
 drive:
   name: pme1r-demo
+  model: PME1R
   protocol: pme1r
   node_id: 1
   input_limit: 10.0          # V, the amplifier's range

@@ -219,6 +219,11 @@ class Drive(ABC):
         """The newest decoded heartbeat signals (protocol names), None before the first."""
         return self._heartbeat
 
+    def reported_identity(self) -> dict[str, Any]:
+        """What the drive said about itself at configure (serial, firmware, identity object), in
+        the protocol's names; empty where the protocol has no such frame (PME1R)."""
+        return {}
+
     def describe_fault(self, bits: int) -> str:
         """Fault ``bits`` as the protocol names them (hex here; protocols name their bits)."""
         return f"0x{bits:x}"

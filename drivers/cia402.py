@@ -446,6 +446,10 @@ class Cia402Drive(Drive):
                 f"torque {self.rated_torque_nm:g} Nm (at most {32.767 * self.rated_torque_nm:g} Nm)"
             )
 
+    def reported_identity(self) -> dict[str, Any]:
+        """The identity object 0x1018 (vendor id, product code, revision, serial), read at configure."""
+        return dict(self.identity)
+
     def _read(self, index: int, subindex: int = 0) -> int:
         self._last_sdo = ("upload", index, subindex)
         return int(

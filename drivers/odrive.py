@@ -315,6 +315,10 @@ class ODriveDrive(Drive):
         """The firmware whose layout decodes this drive's frames."""
         return self.codec.firmware
 
+    def reported_identity(self) -> dict[str, Any]:
+        """The firmware line, and Get_Version's signals where the drive answered it (0.6)."""
+        return {"firmware": self.firmware} | (dict(self.version) if self.version else {})
+
     def describe_fault(self, bits: int) -> str:
         """Axis_Error ``bits`` with this firmware's names."""
         return name_errors(bits, self.firmware)

@@ -310,6 +310,14 @@ class DriveConfig(StrictModel):
         "pme1r-1", description="names results and key expressions"
     )
     protocol: ProtocolName = "pme1r"
+    # the drive's identity as the fleet registry keeps it (docs/registry.md): drives of one model
+    # are compared with each other, one serial's runs make its history
+    model: Annotated[str, Field(pattern=r"^[A-Za-z0-9_.+-]{1,64}$")] | None = Field(
+        None, description="the drive's model (e.g. PME1R); the registry compares drives by it"
+    )
+    serial: Annotated[str, Field(pattern=r"^[A-Za-z0-9_.:+-]{1,64}$")] | None = Field(
+        None, description="the drive's serial number, where the protocol does not report one"
+    )
     node_id: Annotated[int, Field(ge=0)] = Field(
         1, description="0 up to the protocol's highest node id"
     )

@@ -43,8 +43,16 @@ def cli():
     return run_cli
 
 
+LONG_RUN_WATCHDOG_S = 2.0  # s: both watchdogs of a long-run lane job (see demo_config)
+
+
 def demo_config(
-    folder: Path, channel: str, tolerant: bool = True, protocol: str = "pme1r", **sections: dict
+    folder: Path,
+    channel: str,
+    tolerant: bool = True,
+    protocol: str = "pme1r",
+    long_run_lane: bool = False,
+    **sections: dict,
 ) -> Path:
     """configs/pme1r_demo.yaml (``protocol`` "odrive": configs/odrive_can0.yaml, run to the end;
     "cia402": configs/cia402_demo.yaml)
@@ -53,7 +61,10 @@ def demo_config(
     ``tolerant`` widens the two watchdogs (the service's feedback timeout to 20 ticks, the emulated
     drive's command timeout to 0.5 s): these tests share a 2-core machine with other processes and
     an emulator inside the service's own process, where frames can leave 100 ms late. The
-    watchdogs themselves are tested with their defaults, on their own.
+    watchdogs themselves are tested with their defaults, on their own. ``long_run_lane``: a job of
+    the long-run lane runs beside the rest of the suite, the browser test's software rendering
+    included, which holds both cores for hundreds of ms (CI's stop 24: the demo run's emulator
+    thread silent 201 ms): both watchdogs get :data:`LONG_RUN_WATCHDOG_S`.
     """
     import yaml
 
@@ -68,7 +79,13 @@ def demo_config(
         document = yaml.safe_load((CONFIGS / "pme1r_demo.yaml").read_text())
     document["bus"] = {"interface": "virtual", "channel": channel}
     emulator = yaml.safe_load((CONFIGS / "emulator" / f"{protocol}.yaml").read_text())
-    if tolerant:
+    if long_run_lane:
+        from pieso_hil.config import LoopConfig
+
+        rate_hz = document.get("loop", {}).get("rate_hz", LoopConfig().rate_hz)
+        document["safety"]["feedback_timeout_ticks"] = round(LONG_RUN_WATCHDOG_S * rate_hz)
+        emulator["timing"]["watchdog_timeout"] = LONG_RUN_WATCHDOG_S
+    elif tolerant:
         document["safety"]["feedback_timeout_ticks"] = 20
         emulator["timing"]["watchdog_timeout"] = 0.5
     for name, values in sections.items():

@@ -569,7 +569,7 @@ def _relative_error(identified: dict) -> float:
 
 
 def _identification_run(folder: Path) -> tuple[subprocess.CompletedProcess[str], Path]:
-    path = demo_config(folder, unique_channel("cia402-run"), protocol="cia402")
+    path = demo_config(folder, unique_channel("cia402-run"), protocol="cia402", long_run_lane=True)
     runs = folder / "runs"
     return run_cli("run", str(path), "--duration", "60", "--out", str(runs), timeout=180), folder
 

@@ -16,15 +16,19 @@ from pieso_hil.config import RunConfig, load_config
 from pieso_hil.offline.emulated import identify_offline
 from sim.config import load_emulator_config
 
-from .conftest import CONFIGS, demo_config, long_run, run_cli
+from .conftest import CONFIGS, LONG_RUN_WATCHDOG_S, demo_config, long_run, run_cli
 from .emulator_helpers import unique_channel
 from .test_remote import emulator_process, remote_server
 
 DEMO = CONFIGS / "pme1r_demo.yaml"
 
 
-def _config(tmp_path: Path, tolerant: bool = True, **sections: dict) -> Path:
-    return demo_config(tmp_path, unique_channel("svc"), tolerant, **sections)
+def _config(
+    tmp_path: Path, tolerant: bool = True, long_run_lane: bool = False, **sections: dict
+) -> Path:
+    return demo_config(
+        tmp_path, unique_channel("svc"), tolerant, long_run_lane=long_run_lane, **sections
+    )
 
 
 def _results(root: Path) -> tuple[dict, dict]:
@@ -50,7 +54,13 @@ def _assert_motor_left_safe(run: dict) -> None:
 
 def _demo_run(folder: Path) -> tuple[subprocess.CompletedProcess[str], Path]:
     return run_cli(
-        "run", str(_config(folder)), "--duration", "60", "--out", str(folder / "runs"), timeout=180
+        "run",
+        str(_config(folder, long_run_lane=True)),
+        "--duration",
+        "60",
+        "--out",
+        str(folder / "runs"),
+        timeout=180,
     ), folder
 
 
@@ -76,16 +86,19 @@ def _remote_run(folder: Path) -> tuple[subprocess.CompletedProcess[str], dict, d
     """30 s against pieso-sim over python-can-remote: the run, pieso-sim's started and final lines."""
     with (
         remote_server(folder) as address,
-        # three processes and the bus server share the 2 cores: the watchdogs (not this test's
-        # subject) get 1 s, the drive's and the service's (100 ticks)
-        emulator_process(folder, address, timing={"watchdog_timeout": 1.0}) as emulator,
+        # three processes and the bus server share the 2 cores beside the suite: both watchdogs
+        # (not this test's subject) get the long-run lane's
+        emulator_process(
+            folder, address, timing={"watchdog_timeout": LONG_RUN_WATCHDOG_S}
+        ) as emulator,
     ):
         started = json.loads(emulator.stdout.readline())
-        config = _config(folder, bus={"interface": "remote", "channel": address})
+        config = _config(
+            folder, long_run_lane=True, bus={"interface": "remote", "channel": address}
+        )
         document = yaml.safe_load(config.read_text())
         del document["emulator"], document["bus"]["channel"]
         document["bus"] = {"interface": "remote", "channel": address}
-        document["safety"]["feedback_timeout_ticks"] = 100
         config.write_text(yaml.safe_dump(document))
         done = run_cli(
             "run", str(config), "--duration", "30", "--out", str(folder / "runs"), timeout=120
@@ -182,9 +195,7 @@ def test_limits_beyond_the_drive_are_refused_before_the_bus_opens(
 
 
 def _odrive_run(folder: Path) -> tuple[subprocess.CompletedProcess[str], Path]:
-    path = demo_config(
-        folder, unique_channel("odrive"), protocol="odrive"
-    )  # tolerant watchdogs, as every such test
+    path = demo_config(folder, unique_channel("odrive"), protocol="odrive", long_run_lane=True)
     return run_cli(
         "run", str(path), "--duration", "30", "--out", str(folder / "runs"), timeout=90
     ), folder

@@ -15,6 +15,7 @@ It is also what its sinks see of the run (:class:`~pieso_hil.sinks.context.RunCo
 from __future__ import annotations
 
 import time
+import uuid
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -62,6 +63,7 @@ class Axis:
         self.config = config
         self._run = run
         self.name = config.drive.name
+        self.run_id = uuid.uuid4().hex  # this drive's run, as the fleet registry keys it
         self.pipeline = build_pipeline(config)
         self.regressor = self.pipeline.identification.observer.regressor  # compiled once
         self.safety = SafetyMonitor(config.safety.settings(loop_period_s=run.clock.period_s))

@@ -6,7 +6,9 @@ it runs (never by the loop). ``identified_document`` serves replay and offline r
 
 from __future__ import annotations
 
+import hashlib
 import logging
+import socket
 import threading
 import time
 from collections.abc import Callable
@@ -26,7 +28,7 @@ from pieso_hil.runtime.model_report import (
     friction_section,
     model_check_section,
 )
-from pieso_hil.runtime.results import versions
+from pieso_hil.runtime.results import versions, yaml_text
 from pieso_hil.runtime.safety import Fault
 
 if TYPE_CHECKING:
@@ -140,17 +142,38 @@ def _confidence_document(ident: Identification) -> dict[str, Any] | None:
     return ident.confidence.document(ident.observer.settings.parameter_names)
 
 
+def _utc(wall: float | None) -> str | None:
+    return None if wall is None else time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime(wall))
+
+
+def config_sha256(config: RunConfig) -> str:
+    """SHA-256 of the config as the run folder's ``config.yaml`` holds it (hex)."""
+    return hashlib.sha256(yaml_text(config.model_dump(mode="json")).encode("utf-8")).hexdigest()
+
+
 def run_document(service: Service, axis: Axis, reason: str | None) -> dict[str, Any]:
     """``run.json`` of one drive: how its run went (loop timing, samples, commands, faults,
-    sinks, versions)."""
+    sinks, versions), and who ran it on which drive (the registry's keys)."""
     config = axis.config
     emulator = axis.emulator
     safety, pipeline = axis.safety, axis.pipeline
+    drive = axis.drive
     return {
         "schema": 1,
+        "run_id": axis.run_id,
+        "run_group": service.run_group,
         "drive": config.drive.name,
         "protocol": config.drive.protocol,
-        "started_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime(service.started_wall)),
+        "identity": {
+            "model": config.drive.model,
+            "serial": config.drive.serial,
+            "node_id": config.drive.node_id,
+            "reported": drive.reported_identity() if drive is not None else {},
+        },
+        "host": socket.gethostname(),
+        "config_sha256": config_sha256(config),
+        "started_utc": _utc(service.started_wall),
+        "ended_utc": _utc(service.ended_wall),
         "reason": reason,
         "fault": None if safety.fault is None else safety.fault.as_dict(),
         "faults": [f.as_dict() for f in safety.history],
@@ -187,6 +210,7 @@ def axes_run_document(
     for axis in service.axes:
         document = (identified or {}).get(axis.name) or axis.identified_document(validation=False)
         drives[axis.name] = {
+            "run_id": axis.run_id,
             "protocol": axis.config.drive.protocol,
             "node_id": axis.config.drive.node_id,
             "folder": axis.name,
@@ -203,8 +227,11 @@ def axes_run_document(
         }
     return {
         "schema": 1,
+        "run_group": service.run_group,
         "drives": drives,
-        "started_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime(service.started_wall)),
+        "host": socket.gethostname(),
+        "started_utc": _utc(service.started_wall),
+        "ended_utc": _utc(service.ended_wall),
         "reason": reason,
         "fault": None if fault is None else {"drive": _faulted(service, fault)} | fault.as_dict(),
         "on_axis_fault": service.config.safety.on_axis_fault,

@@ -19,6 +19,7 @@ import sys
 import threading
 import time
 import traceback
+import uuid
 from pathlib import Path
 from types import FrameType
 from typing import Any
@@ -69,6 +70,8 @@ class Service:
         self.emulator: Any = None  # the in-process emulator (one drive) or its rigs (several)
         self.run_dir: Path | None = None
         self.started_wall = time.time()
+        self.ended_wall: float | None = None  # set when the loop has ended
+        self.run_group = uuid.uuid4().hex  # the run of every drive here (each axis has its run_id)
         self.warnings: list[str] = []
         self.traceback: str | None = None  # for run.json: the user sees one line
         self._buses: list[Any] = []  # connections shared by several drives, opened here
@@ -392,6 +395,7 @@ class Service:
     def _finish(self) -> RunOutcome:
         fault = "config" if self._config_refused else "fault"  # config: a drive refused its setup
         reason = fault if self.fault is not None else (self._stop_reason or "completed")
+        self.ended_wall = time.time()
         errors: list[str] = []
         try:
             self.write_results(reason)

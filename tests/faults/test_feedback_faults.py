@@ -32,10 +32,17 @@ TOLERANT_DRIVE_WATCHDOG = (
 
 
 def _run(
-    tmp_path: Path, duration: float, tolerant: bool = True, timeout: float = 60, **sections: Any
+    tmp_path: Path,
+    duration: float,
+    tolerant: bool = True,
+    timeout: float = 60,
+    long_run_lane: bool = False,
+    **sections: Any,
 ) -> tuple[subprocess.CompletedProcess[str], dict, dict, Path]:
     """``pieso-hil run`` of the demo config with ``sections``: the process, identified.yaml, run.json, run folder."""
-    config = demo_config(tmp_path, unique_channel("flt"), tolerant, **sections)
+    config = demo_config(
+        tmp_path, unique_channel("flt"), tolerant, long_run_lane=long_run_lane, **sections
+    )
     done = run_cli(
         "run",
         str(config),
@@ -133,12 +140,15 @@ def test_a_frame_that_decodes_but_cannot_be_the_next_sample_is_rejected() -> Non
 
 
 # --- 10 % random frame loss ----------------------------------------------------------------------
-@pytest.mark.slow
 def _ten_percent_loss_run(
     folder: Path,
 ) -> tuple[subprocess.CompletedProcess[str], dict, dict, Path]:
     return _run(
-        folder, 60, timeout=180, emulator_yaml={"faults": {"loss_probability": 0.1, "seed": 11}}
+        folder,
+        60,
+        timeout=180,
+        long_run_lane=True,
+        emulator_yaml={"faults": {"loss_probability": 0.1, "seed": 11}},
     )
 
 
@@ -303,7 +313,11 @@ def _delayed_feedback_run(
     folder: Path,
 ) -> tuple[subprocess.CompletedProcess[str], dict, dict, Path]:
     return _run(
-        folder, 20, emulator_yaml={"faults": {"delay": 0.02}}, observer={"input_delay_ticks": 2}
+        folder,
+        20,
+        long_run_lane=True,
+        emulator_yaml={"faults": {"delay": 0.02}},
+        observer={"input_delay_ticks": 2},
     )
 
 

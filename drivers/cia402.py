@@ -15,7 +15,7 @@ heartbeat awaited; NMT start. An SDO abort, an unsupported mode or a refused map
 :class:`~drivers.base.ConfigureError` naming the object and the abort code; nothing was enabled.
 
 The host is the SYNC master: one SYNC after every input (and one per sample period while not
-active), carrying the 1-byte SYNC counter (0x1019 = :data:`SYNC_OVERFLOW`, 0x1006 the cycle period;
+active), carrying the 1-byte SYNC counter (0x1019 = :data:`~drivers.cia402_setup.SYNC_OVERFLOW`, 0x1006 the cycle period;
 a drive without those objects gets SYNCs without a counter). The number of SYNCs sent is the
 sample counter, and :class:`~drivers.sync_pairing.SyncPairing` says which SYNC each TPDO set
 answers (in turn, from the NMT start; a set lost whole is not seen). The drive sampled at its SYNC (``sample_time`` = counter x
@@ -35,9 +35,7 @@ from __future__ import annotations
 
 import math
 import time
-from collections import deque
-from collections.abc import Callable, Mapping, Sequence
-from dataclasses import dataclass
+from collections.abc import Mapping
 from typing import Any
 
 import can
@@ -47,12 +45,11 @@ from canopen.pdo import PdoMap
 from canopen.sdo import SdoAbortedError, SdoCommunicationError
 
 from drivers.base import ACTIVATE_TIMEOUT_S, Drive, Feedback, Lifecycle, require_node_id
+from drivers.cia402_options import Cia402Options
 from drivers.cia402_profile import (
-    ABORT_NO_OBJECT,
     EDS_PATH,
     FAULT_BIT,
     MODES,
-    PDO_NOT_VALID,
     SYNC_ID,
     TOWARD_ENABLED,
     TWO_PI,
@@ -60,121 +57,20 @@ from drivers.cia402_profile import (
     Controlword,
     cia402_state,
 )
+from drivers.cia402_sdo import DriveNetwork, PumpedResponses, SdoAccess
+from drivers.cia402_setup import Cia402Setup, build_map, check_torque_range
 from drivers.errors import CommandRefused, ConfigureError, DecodeError, DriveError
 from drivers.sync_pairing import SyncPairing, sync_counter
 
-__all__ = [
-    "EDS_PATH",
-    "MODES",
-    "Cia402Drive",
-    "Cia402Options",
-    "Cia402State",
-    "Controlword",
-    "cia402_state",
-]
+__all__ = ["GENERIC_FAULT", "HEARTBEAT_LOST", "Cia402Drive"]
 
 #: the host's fault codes where the drive sent none (CiA 301 EMCY codes)
 GENERIC_FAULT = 0x1000
 HEARTBEAT_LOST = 0x8130
-#: heartbeat producer periods without one before the drive counts as lost
-HEARTBEAT_TOLERANCE = 2.5
 #: sample periods after a fault reset during which the statusword's fault bit is not yet its answer
 RESET_GRACE_PERIODS = 10
-#: 0x1019 written at configure: the SYNC counter runs 1..240 (the CiA 301 maximum)
-SYNC_OVERFLOW = 240
 #: s an SDO request waits for its response (python-canopen's 0.3 s, widened: a drive busy at boot)
 SDO_TIMEOUT = 1.0
-
-
-@dataclass(frozen=True)
-class Cia402Options:
-    """What the host asks of a CiA 402 drive (``drive.cia402`` in the run config).
-
-    ``mode``: ``auto`` (cst if 0x6502 has it, else tq), ``cst`` (mode 10) or ``tq`` (mode 4).
-    ``rpdo``/``tpdo``: the objects mapped (RPDO1; TPDO1, TPDO2, ...), by index, sub-index 0.
-    The ``*_per_unit`` and ``rated_torque_nm`` overrides replace what the objects say;
-    ``heartbeat_ms`` is written to 0x1017 when given; ``heartbeat_timeout_s`` replaces 2.5 producer
-    periods as the consumer's time-out; ``eds``: the drive's own EDS file.
-    """
-
-    mode: str = "auto"
-    rpdo: tuple[int, ...] = (0x6040, 0x6071)
-    tpdo: tuple[tuple[int, ...], ...] = ((0x6041, 0x6064), (0x606C, 0x6077))
-    rated_torque_nm: float | None = None
-    position_rad_per_unit: float | None = None
-    velocity_rad_s_per_unit: float | None = None
-    heartbeat_ms: int | None = None
-    heartbeat_timeout_s: float | None = None
-    eds: str | None = None
-
-    def check(self) -> None:
-        """Raise :class:`DriveError` naming the option that cannot work."""
-        if self.mode not in ("auto", *MODES):
-            raise DriveError(f"cia402.mode: one of auto, cst, tq, got {self.mode!r}")
-        for index in (0x6040, 0x6071):
-            if index not in self.rpdo:
-                raise DriveError(f"cia402.rpdo: must map 0x{index:04X}, got {_hexes(self.rpdo)}")
-        mapped = [index for objects in self.tpdo for index in objects]
-        for index in (0x6041, 0x6064, 0x606C):
-            if index not in mapped:
-                raise DriveError(
-                    f"cia402.tpdo: must map 0x{index:04X}, got {[_hexes(t) for t in self.tpdo]}"
-                )
-        if not 1 <= len(self.tpdo) <= 4 or any(not objects for objects in self.tpdo):
-            raise DriveError("cia402.tpdo: 1 to 4 TPDOs, each with at least one object")
-
-
-def _hexes(indices: Sequence[int]) -> list[str]:
-    return [f"0x{index:04X}" for index in indices]
-
-
-class _DriveNetwork(canopen.Network):
-    """A canopen Network whose frames go out through ``send`` (the drive's ``_send``)."""
-
-    def __init__(self, send: Callable[[can.Message], None]) -> None:
-        super().__init__()
-        self._send_frame = send
-
-    def send_message(self, can_id: int, data: bytes, remote: bool = False) -> None:
-        self._send_frame(
-            can.Message(
-                arbitration_id=can_id,
-                is_extended_id=can_id > 0x7FF,
-                data=bytes(data),
-                is_remote_frame=remote,
-            )
-        )
-
-
-class _PumpedResponses:
-    """The SDO client's response queue, filled by pumping the bus in the waiting thread.
-
-    Stands in for ``SdoClient.responses`` (a ``queue.Queue`` the notifier thread fills): ``get``
-    receives frames (each through the drive's ``_handle``, which feeds the stack) until a response
-    is queued or the time-out passes. ``empty`` drops what is stale, as the client itself would.
-    """
-
-    def __init__(self, pump: Callable[[float], bool]) -> None:
-        self._pump = pump
-        self._items: deque[bytes] = deque()
-
-    def put(self, item: bytes) -> None:
-        self._items.append(item)
-
-    def empty(self) -> bool:
-        self._items.clear()  # request_response replaces a non-empty queue: stale responses go
-        return True
-
-    def get(self, block: bool = True, timeout: float | None = None) -> bytes:
-        import queue
-
-        deadline = time.monotonic() + (timeout or 0.0)
-        while not self._items:
-            remaining = deadline - time.monotonic()
-            if remaining <= 0 or not block:
-                raise queue.Empty
-            self._pump(remaining)
-        return self._items.popleft()
 
 
 class _Ids:
@@ -233,7 +129,7 @@ class Cia402Drive(Drive):
         self.options = options or Cia402Options()
         self.options.check()
         self.node_id = node_id
-        self.network = _DriveNetwork(self._send)
+        self.network = DriveNetwork(self._send)
         eds = self.options.eds or str(EDS_PATH)
         try:
             self.node = canopen.RemoteNode(node_id, eds)
@@ -242,7 +138,8 @@ class Cia402Drive(Drive):
                 f"cia402.eds: cannot read {eds}: {type(error).__name__}: {error}"
             ) from None
         self.network.add_node(self.node)
-        self.node.sdo.responses = _PumpedResponses(self._receive_one)
+        self.node.sdo.responses = PumpedResponses(self._receive_one)
+        self.sdo = SdoAccess(self.node)
         self.node.sdo.RESPONSE_TIMEOUT = SDO_TIMEOUT
         self.node.emcy.add_callback(self._on_emcy)
         self.codec = _Ids(self)
@@ -252,9 +149,10 @@ class Cia402Drive(Drive):
         self.position_rad_per_unit = self.options.position_rad_per_unit or 0.0
         self.velocity_rad_s_per_unit = self.options.velocity_rad_s_per_unit or 0.0
         self.heartbeat_timeout: float | None = None  # s, from 0x1017 at configure
-        self._rpdo = self._build_map(self.node.rpdo[1], self.options.rpdo, "RPDO1")
+        dictionary = self.node.object_dictionary
+        self._rpdo = build_map(self.node.rpdo[1], self.options.rpdo, "RPDO1", dictionary)
         self._tpdos = [
-            self._build_map(self.node.tpdo[n + 1], objects, f"TPDO{n + 1}")
+            build_map(self.node.tpdo[n + 1], objects, f"TPDO{n + 1}", dictionary)
             for n, objects in enumerate(self.options.tpdo)
         ]
         self._tpdo_by_id = {m.cob_id: m for m in self._tpdos}
@@ -280,8 +178,6 @@ class Cia402Drive(Drive):
         self._heartbeat_at: float | None = None
         self._nmt_state: str | None = None
         self._controlword = int(Controlword.DISABLE_VOLTAGE)
-        self._last_sdo: tuple[str, int, int] | None = None  # (upload/download, index, sub)
-        self._last_abort: tuple[int, int, int] | None = None  # (index, sub, code) from the wire
         self._uploaded: dict[tuple[int, int], int] = {}  # expedited SDO upload responses seen
         self._frame_stamp = 0.0  # wall-clock stamp of the frame being handled
         if self.rated_torque_nm:
@@ -291,24 +187,6 @@ class Cia402Drive(Drive):
     def options_for(cls, config: Any) -> dict[str, Any]:
         """``drive.cia402`` of a run config as the driver's options."""
         return {"options": config.drive.cia402.options()}
-
-    def _build_map(self, pdo_map: PdoMap, objects: Sequence[int], name: str) -> PdoMap:
-        pdo_map.clear()
-        for index in objects:
-            if self.node.object_dictionary.get_variable(index, 0) is None:
-                raise DriveError(
-                    f"cia402.{name[:4].lower()}: object 0x{index:04X} is not in the EDS"
-                )
-            pdo_map.add_variable(index, 0)
-        if pdo_map.length > 64:
-            raise DriveError(
-                f"cia402.{name[:4].lower()}: {name} maps {pdo_map.length} bits, a PDO carries 64"
-            )
-        default = pdo_map.com_record.od[1].default
-        pdo_map.cob_id = int(default or 0) & 0x7FF
-        pdo_map.trans_type = 1  # synchronous: every SYNC (TPDO), applied at the next SYNC (RPDO)
-        pdo_map.enabled = True
-        return pdo_map
 
     # --- facts --------------------------------------------------------------------------------
     @property
@@ -325,152 +203,31 @@ class Cia402Drive(Drive):
         try:
             self._configure_node()
         except (SdoAbortedError, SdoCommunicationError) as error:
-            raise ConfigureError(self._sdo_failure(error)) from None
+            raise ConfigureError(self.sdo.failure(error)) from None
 
     def _configure_node(self) -> None:
-        node, options = self.node, self.options
+        node = self.node
         node.nmt.state = "PRE-OPERATIONAL"
-        device_type = self._read(0x1000)
-        if device_type & 0xFFFF != 402:
-            raise ConfigureError(
-                f"configure: 0x1000 device type 0x{device_type:08X} is not a CiA 402 drive "
-                f"(402 = 0x0192 expected)"
-            )
-        self.identity = {
-            name: self._read(0x1018, sub)
-            for sub, name in ((1, "vendor_id"), (2, "product_code"), (3, "revision"), (4, "serial"))
-        }
-        supported = self._read(0x6502)
-        self.mode = self._choose_mode(supported)
-        if options.heartbeat_ms is not None:
-            self._write(0x1017, 0, options.heartbeat_ms)
-        heartbeat_ms = self._read(0x1017)
-        if heartbeat_ms == 0:
-            raise ConfigureError(
-                "configure: 0x1017 producer heartbeat time is 0 (the drive sends no heartbeat): "
-                "set drive.cia402.heartbeat_ms (e.g. 100)"
-            )
-        self.heartbeat_timeout = (
-            options.heartbeat_timeout_s or HEARTBEAT_TOLERANCE * heartbeat_ms / 1000.0
-        )
-        self._read_units()
-        self._check_torque_range()
-        self._configure_sync()
-        for pdo_map in (self._rpdo, *self._tpdos):
-            pdo_map.save()
-        for pdos, used in ((node.rpdo, 1), (node.tpdo, len(self._tpdos))):
-            for number in range(used + 1, 5):  # the drive's other PDOs would be frames nobody reads
-                cob_id = pdos[number].com_record[1]
-                cob_id.raw = int(cob_id.od.default or 0) & 0x7FF | PDO_NOT_VALID
-        self._write(0x6060, 0, self.mode)
-        shown = self._read(0x6061)
-        if shown != self.mode:
-            raise ConfigureError(
-                f"configure: 0x6061 modes of operation display is {shown} after writing "
-                f"{self.mode} to 0x6060"
-            )
-        self._await_heartbeat(3 * heartbeat_ms / 1000.0)
+        done = Cia402Setup(
+            self.sdo, self.options, self._sample_period, self._input_limit
+        ).configure(self._rpdo, self._tpdos)
+        self.identity = dict(done.identity)
+        self.mode = done.mode
+        self.heartbeat_timeout = done.heartbeat_timeout_s
+        self.rated_torque_nm = done.rated_torque_nm
+        self.position_rad_per_unit = done.position_rad_per_unit
+        self.velocity_rad_s_per_unit = done.velocity_rad_s_per_unit
+        self.sync_overflow = done.sync_overflow
+        self._await_heartbeat(3 * done.heartbeat_ms / 1000.0)
         node.nmt.state = "OPERATIONAL"
         self._nmt_state = "OPERATIONAL"
 
-    def _configure_sync(self) -> None:
-        """0x1019 (SYNC counter overflow) then 0x1006 (cycle period, us); a drive lacking either
-        object gets SYNCs without a counter (CiA 301 makes both optional)."""
-        dictionary = self.node.object_dictionary
-        if 0x1006 not in dictionary or 0x1019 not in dictionary:
-            self.sync_overflow = 0
-            return
-        try:
-            self._write(0x1006, 0, 0)  # CiA 301: 0x1019 changes only while 0x1006 is 0
-            self._write(0x1019, 0, SYNC_OVERFLOW)
-            self._write(0x1006, 0, round(self._sample_period * 1e6))
-        except SdoAbortedError as error:
-            if error.code != ABORT_NO_OBJECT:
-                raise
-            self.sync_overflow = 0
-            return
-        self.sync_overflow = SYNC_OVERFLOW
-
-    def _choose_mode(self, supported: int) -> int:
-        names = [name for name, (_, bit) in MODES.items() if supported >> bit & 1]
-        wanted = self.options.mode
-        if wanted == "auto":
-            if not names:
-                raise ConfigureError(
-                    f"configure: 0x6502 supported drive modes 0x{supported:08X}: neither "
-                    f"cst (mode 10) nor tq (mode 4)"
-                )
-            return MODES[names[0]][0]
-        if wanted not in names:
-            raise ConfigureError(
-                f"drive.cia402.mode: {wanted} (mode {MODES[wanted][0]}) is not supported by "
-                f"the drive "
-                f"(0x6502 = 0x{supported:08X}: {', '.join(names) or 'no torque mode'})"
-            )
-        return MODES[wanted][0]
-
-    def _read_units(self) -> None:
-        if not self.options.rated_torque_nm:
-            rated_mnm = self._read(0x6076)
-            if rated_mnm == 0:
-                raise ConfigureError(
-                    "configure: 0x6076 motor rated torque is 0: set drive.cia402.rated_torque_nm"
-                )
-            self.rated_torque_nm = rated_mnm / 1000.0
-        if not (self.options.position_rad_per_unit and self.options.velocity_rad_s_per_unit):
-            increments, revolutions = self._read(0x608F, 1), self._read(0x608F, 2)
-            if increments == 0 or revolutions == 0:
-                raise ConfigureError(
-                    f"configure: 0x608F position encoder resolution {increments}/{revolutions}: "
-                    "set drive.cia402.position_rad_per_unit and velocity_rad_s_per_unit"
-                )
-            rad_per_increment = TWO_PI * revolutions / increments
-            if not self.options.position_rad_per_unit:
-                self.position_rad_per_unit = rad_per_increment * self._factor(0x6093)
-            if not self.options.velocity_rad_s_per_unit:
-                self.velocity_rad_s_per_unit = rad_per_increment * self._factor(0x6096)
-
-    def _factor(self, index: int) -> float:
-        numerator, divisor = self._read(index, 1), self._read(index, 2)
-        if divisor == 0:
-            raise ConfigureError(
-                f"configure: 0x{index:04X} factor {numerator}/{divisor} has a zero divisor"
-            )
-        return numerator / divisor
-
     def _check_torque_range(self) -> None:
-        if self._input_limit / self.rated_torque_nm * 1000.0 > 32767:
-            raise ConfigureError(
-                f"drive.input_limit: {self._input_limit:g} Nm is beyond 0x6071's int16 "
-                f"range at the rated "
-                f"torque {self.rated_torque_nm:g} Nm (at most {32.767 * self.rated_torque_nm:g} Nm)"
-            )
+        check_torque_range(self._input_limit, self.rated_torque_nm)
 
     def reported_identity(self) -> dict[str, Any]:
         """The identity object 0x1018 (vendor id, product code, revision, serial), read at configure."""
         return dict(self.identity)
-
-    def _read(self, index: int, subindex: int = 0) -> int:
-        self._last_sdo = ("upload", index, subindex)
-        return int(
-            self.node.sdo[index].raw
-            if subindex == 0 and not self._is_record(index)
-            else self.node.sdo[index][subindex].raw
-        )
-
-    def _write(self, index: int, subindex: int, value: int) -> None:
-        self._last_sdo = ("download", index, subindex)
-        variable = (
-            self.node.sdo[index]
-            if subindex == 0 and not self._is_record(index)
-            else self.node.sdo[index][subindex]
-        )
-        variable.raw = value
-
-    def _is_record(self, index: int) -> bool:
-        return not isinstance(
-            self.node.object_dictionary[index], canopen.objectdictionary.ODVariable
-        )
 
     def _await_heartbeat(self, timeout: float) -> None:
         deadline = time.monotonic() + timeout
@@ -482,34 +239,6 @@ class Cia402Drive(Drive):
                     f"{self.node_id} within {timeout:g} s"
                 )
             self._receive_one(remaining)
-
-    def _sdo_failure(self, error: Exception) -> str:
-        """One line naming the object and the abort code (the wire's, else the request's)."""
-        if isinstance(error, SdoAbortedError):
-            index, subindex = (self._last_abort or (None, None, 0))[:2]
-            if index is None and self._last_sdo is not None:
-                _, index, subindex = self._last_sdo
-            text = SdoAbortedError.CODES.get(error.code, "unknown abort code")
-            return (
-                f"configure: node {self.node_id} aborted the SDO of "
-                f"{self._object_name(index, subindex)}: 0x{error.code:08X} ({text})"
-            )
-        kind, index, subindex = self._last_sdo or ("request", 0, 0)
-        return (
-            f"configure: node {self.node_id} does not answer the SDO {kind} of "
-            f"{self._object_name(index, subindex)}: {error} "
-            "(check drive.node_id, the bus and its bitrate)"
-        )
-
-    def _object_name(self, index: int | None, subindex: int | None) -> str:
-        if index is None:
-            return "an object"
-        variable = self.node.object_dictionary.get_variable(index, subindex or 0)
-        name = f" {variable.name}" if variable is not None else ""
-        parent = self.node.object_dictionary.get(index)
-        if variable is not None and parent is not None and parent is not variable:
-            name = f" {parent.name}: {variable.name}"
-        return f"0x{index:04X}:{subindex or 0:02X}{name}"
 
     # --- Drive hooks --------------------------------------------------------------------------
     def _rpdo_frame(self, controlword: int, torque_nm: float) -> can.Message:
@@ -622,7 +351,7 @@ class Cia402Drive(Drive):
         if is_sync:
             self._on_sync(time.monotonic(), self.last_sent_stamp)  # the stamp can.log records
         elif frame.arbitration_id == 0x600 + self.node_id:
-            self._last_abort = None
+            self.sdo.last_abort = None
         elif frame.arbitration_id == 0 and not frame.is_extended_id:
             self._on_nmt(bytes(frame.data))
 
@@ -731,7 +460,7 @@ class Cia402Drive(Drive):
                 return
         elif can_id == 0x580 + self.node_id:
             if len(data) == 8 and data[0] == 0x80:  # an abort names the object it refused
-                self._last_abort = (
+                self.sdo.last_abort = (
                     int.from_bytes(data[1:3], "little"),
                     data[3],
                     int.from_bytes(data[4:8], "little"),

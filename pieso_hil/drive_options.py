@@ -6,7 +6,7 @@ from typing import Annotated, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
-from drivers.cia402 import Cia402Options
+from drivers.cia402_options import Cia402Options
 from drivers.errors import DriveError
 
 __all__ = ["Cia402Config"]

@@ -53,6 +53,10 @@ class ZenohSinkConfig(BaseModel):
         0.0,
         description="before the drive is configured, wait up to this long for a subscriber of state (0: do not wait)",
     )
+    registry_wait_s: Annotated[float, Field(ge=0, le=3600)] = Field(
+        0.0,
+        description="at the run's end, wait up to this long for a fleet registry to store each drive's record (0: publish it and wait for none; docs/registry.md)",
+    )
 
     @field_validator("config")
     @classmethod

@@ -19,6 +19,9 @@ from pieso_hil.jsonsafe import plain
 __all__ = [
     "CONTROL_COMMANDS",
     "DEFAULT_CONFIG",
+    "REGISTRY_PREFIX",
+    "RESERVED_DRIVE_NAMES",
+    "RESULTS",
     "SCHEMA",
     "ZenohConfigError",
     "check_config_file",
@@ -29,6 +32,8 @@ __all__ = [
     "listen_endpoints",
     "load_config",
     "matching",
+    "query_parameters",
+    "registry_key",
     "resolve_config_path",
     "to_json",
 ]
@@ -37,6 +42,12 @@ __all__ = [
 SCHEMA = 1
 #: The queryables under ``pieso/<drive>/control/``.
 CONTROL_COMMANDS = ("start", "stop", "freeze", "resume", "excitation")
+#: The fleet registry's key space (``pieso-hil registry serve``, docs/registry.md).
+REGISTRY_PREFIX = "pieso/registry"
+#: Drive names that would land in another key space than a drive's.
+RESERVED_DRIVE_NAMES = ("registry",)
+#: Every drive's result: puts of final run records, and the queryable (``?record``: as a record).
+RESULTS = "pieso/*/result"
 #: Where the default Zenoh config lives, relative to the working directory or the project root.
 DEFAULT_CONFIG = "configs/zenoh/loopback.json5"
 _PROJECT_ROOT = Path(__file__).resolve().parents[1]
@@ -61,6 +72,18 @@ class ZenohConfigError(PiesoError, ValueError):
 def key(drive: str, leaf: str) -> str:
     """``pieso/<drive>/<leaf>``: the key expression of one of a drive's topics."""
     return f"pieso/{drive}/{leaf}"
+
+
+def registry_key(leaf: str) -> str:
+    """``pieso/registry/<leaf>``: one of the registry's queryables (store, list, show/RUN, ...)."""
+    return f"{REGISTRY_PREFIX}/{leaf}"
+
+
+def query_parameters(query: Any) -> dict[str, str]:
+    """A query's selector parameters (``a=1;b``) as a dict (``b`` maps to "")."""
+    text = str(query.parameters or "")
+    pairs = (item.split("=", 1) for item in text.split(";") if item)
+    return {pair[0]: (pair[1] if len(pair) > 1 else "") for pair in pairs}
 
 
 def control_key(drive: str, command: str) -> str:

@@ -1,0 +1,213 @@
+"""A CiA 402 drive's configure, by SDO, while it is pre-operational (docs/cia402.md).
+
+Reads the device type 0x1000, identity 0x1018, supported modes 0x6502, producer heartbeat time
+0x1017 and the units (rated torque 0x6076, encoder resolution 0x608F, position factor 0x6093,
+velocity factor 0x6096: each overridable); writes the SYNC counter 0x1019 and cycle period 0x1006
+where the drive has them, the PDO mapping (the other PDOs disabled), and the mode 0x6060, read
+back from 0x6061. Every refusal is a :class:`~drivers.errors.ConfigureError` in one line; the
+caller turns SDO aborts into one that names the object (:meth:`SdoAccess.failure`).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+
+from canopen.objectdictionary import ObjectDictionary
+from canopen.pdo import PdoMap
+from canopen.sdo import SdoAbortedError
+
+from drivers.cia402_options import Cia402Options
+from drivers.cia402_profile import ABORT_NO_OBJECT, MODES, PDO_NOT_VALID, TWO_PI
+from drivers.cia402_sdo import SdoAccess
+from drivers.errors import ConfigureError, DriveError
+
+__all__ = [
+    "HEARTBEAT_TOLERANCE",
+    "SYNC_OVERFLOW",
+    "Cia402Setup",
+    "Configured",
+    "build_map",
+    "check_torque_range",
+]
+
+#: heartbeat producer periods without one before the drive counts as lost
+HEARTBEAT_TOLERANCE = 2.5
+#: 0x1019 written at configure: the SYNC counter runs 1..240 (the CiA 301 maximum)
+SYNC_OVERFLOW = 240
+
+
+@dataclass(frozen=True)
+class Configured:
+    """What configure found and set."""
+
+    identity: dict[str, int] = field(default_factory=dict)  # 0x1018's vendor, product, ...
+    mode: int = 10  # 0x6060 as written and shown
+    heartbeat_ms: int = 0  # 0x1017, ms
+    heartbeat_timeout_s: float = 0.0  # s without a heartbeat before the drive counts as lost
+    rated_torque_nm: float = 0.0
+    position_rad_per_unit: float = 0.0
+    velocity_rad_s_per_unit: float = 0.0
+    sync_overflow: int = 0  # 0x1019 as configured: 0 while SYNCs carry no counter
+
+
+def check_torque_range(input_limit_nm: float, rated_torque_nm: float) -> None:
+    """Refuse an input limit beyond 0x6071's int16 per-mille range at the rated torque."""
+    if input_limit_nm / rated_torque_nm * 1000.0 > 32767:
+        raise ConfigureError(
+            f"drive.input_limit: {input_limit_nm:g} Nm is beyond 0x6071's int16 range at the rated "
+            f"torque {rated_torque_nm:g} Nm (at most {32.767 * rated_torque_nm:g} Nm)"
+        )
+
+
+def build_map(
+    pdo_map: PdoMap, objects: Sequence[int], name: str, dictionary: ObjectDictionary
+) -> PdoMap:
+    """``pdo_map`` mapping ``objects`` (sub-index 0), synchronous, on its default COB-ID."""
+    pdo_map.clear()
+    for index in objects:
+        if dictionary.get_variable(index, 0) is None:
+            raise DriveError(f"cia402.{name[:4].lower()}: object 0x{index:04X} is not in the EDS")
+        pdo_map.add_variable(index, 0)
+    if pdo_map.length > 64:
+        raise DriveError(
+            f"cia402.{name[:4].lower()}: {name} maps {pdo_map.length} bits, a PDO carries 64"
+        )
+    default = pdo_map.com_record.od[1].default
+    pdo_map.cob_id = int(default or 0) & 0x7FF
+    pdo_map.trans_type = 1  # synchronous: every SYNC (TPDO), applied at the next SYNC (RPDO)
+    pdo_map.enabled = True
+    return pdo_map
+
+
+class Cia402Setup:
+    """The SDO steps of configure for one node (its NMT state and heartbeat are the drive's)."""
+
+    def __init__(
+        self, sdo: SdoAccess, options: Cia402Options, sample_period_s: float, input_limit_nm: float
+    ) -> None:
+        self.sdo = sdo
+        self.options = options
+        self.sample_period_s = sample_period_s
+        self.input_limit_nm = input_limit_nm
+
+    def configure(self, rpdo: PdoMap, tpdos: Sequence[PdoMap]) -> Configured:
+        sdo, options, node = self.sdo, self.options, self.sdo.node
+        device_type = sdo.read(0x1000)
+        if device_type & 0xFFFF != 402:
+            raise ConfigureError(
+                f"configure: 0x1000 device type 0x{device_type:08X} is not a CiA 402 drive "
+                f"(402 = 0x0192 expected)"
+            )
+        identity = {
+            name: sdo.read(0x1018, sub)
+            for sub, name in ((1, "vendor_id"), (2, "product_code"), (3, "revision"), (4, "serial"))
+        }
+        mode = self.choose_mode(sdo.read(0x6502))
+        if options.heartbeat_ms is not None:
+            sdo.write(0x1017, 0, options.heartbeat_ms)
+        heartbeat_ms = sdo.read(0x1017)
+        if heartbeat_ms == 0:
+            raise ConfigureError(
+                "configure: 0x1017 producer heartbeat time is 0 (the drive sends no heartbeat): "
+                "set drive.cia402.heartbeat_ms (e.g. 100)"
+            )
+        rated, position, velocity = self.read_units()
+        check_torque_range(self.input_limit_nm, rated)
+        sync_overflow = self.configure_sync()
+        for pdo_map in (rpdo, *tpdos):
+            pdo_map.save()
+        for pdos, used in ((node.rpdo, 1), (node.tpdo, len(tpdos))):
+            for number in range(used + 1, 5):  # the drive's other PDOs would be frames nobody reads
+                cob_id = pdos[number].com_record[1]
+                cob_id.raw = int(cob_id.od.default or 0) & 0x7FF | PDO_NOT_VALID
+        sdo.write(0x6060, 0, mode)
+        shown = sdo.read(0x6061)
+        if shown != mode:
+            raise ConfigureError(
+                f"configure: 0x6061 modes of operation display is {shown} after writing "
+                f"{mode} to 0x6060"
+            )
+        return Configured(
+            identity=identity,
+            mode=mode,
+            heartbeat_ms=heartbeat_ms,
+            heartbeat_timeout_s=(
+                options.heartbeat_timeout_s or HEARTBEAT_TOLERANCE * heartbeat_ms / 1000.0
+            ),
+            rated_torque_nm=rated,
+            position_rad_per_unit=position,
+            velocity_rad_s_per_unit=velocity,
+            sync_overflow=sync_overflow,
+        )
+
+    def configure_sync(self) -> int:
+        """0x1019 (SYNC counter overflow) then 0x1006 (cycle period, us); the overflow set, 0 for a
+        drive lacking either object (its SYNCs carry no counter; CiA 301 makes both optional)."""
+        dictionary = self.sdo.node.object_dictionary
+        if 0x1006 not in dictionary or 0x1019 not in dictionary:
+            return 0
+        try:
+            self.sdo.write(0x1006, 0, 0)  # CiA 301: 0x1019 changes only while 0x1006 is 0
+            self.sdo.write(0x1019, 0, SYNC_OVERFLOW)
+            self.sdo.write(0x1006, 0, round(self.sample_period_s * 1e6))
+        except SdoAbortedError as error:
+            if error.code != ABORT_NO_OBJECT:
+                raise
+            return 0
+        return SYNC_OVERFLOW
+
+    def choose_mode(self, supported: int) -> int:
+        """The mode to write to 0x6060 given 0x6502 (``supported``) and ``cia402.mode``."""
+        names = [name for name, (_, bit) in MODES.items() if supported >> bit & 1]
+        wanted = self.options.mode
+        if wanted == "auto":
+            if not names:
+                raise ConfigureError(
+                    f"configure: 0x6502 supported drive modes 0x{supported:08X}: neither "
+                    f"cst (mode 10) nor tq (mode 4)"
+                )
+            return MODES[names[0]][0]
+        if wanted not in names:
+            raise ConfigureError(
+                f"drive.cia402.mode: {wanted} (mode {MODES[wanted][0]}) is not supported by "
+                f"the drive "
+                f"(0x6502 = 0x{supported:08X}: {', '.join(names) or 'no torque mode'})"
+            )
+        return MODES[wanted][0]
+
+    def read_units(self) -> tuple[float, float, float]:
+        """Rated torque Nm, rad per position unit, rad/s per velocity unit (the options' where set)."""
+        options = self.options
+        rated = options.rated_torque_nm or 0.0
+        position = options.position_rad_per_unit or 0.0
+        velocity = options.velocity_rad_s_per_unit or 0.0
+        if not rated:
+            rated_mnm = self.sdo.read(0x6076)
+            if rated_mnm == 0:
+                raise ConfigureError(
+                    "configure: 0x6076 motor rated torque is 0: set drive.cia402.rated_torque_nm"
+                )
+            rated = rated_mnm / 1000.0
+        if not (position and velocity):
+            increments, revolutions = self.sdo.read(0x608F, 1), self.sdo.read(0x608F, 2)
+            if increments == 0 or revolutions == 0:
+                raise ConfigureError(
+                    f"configure: 0x608F position encoder resolution {increments}/{revolutions}: "
+                    "set drive.cia402.position_rad_per_unit and velocity_rad_s_per_unit"
+                )
+            rad_per_increment = TWO_PI * revolutions / increments
+            if not position:
+                position = rad_per_increment * self.factor(0x6093)
+            if not velocity:
+                velocity = rad_per_increment * self.factor(0x6096)
+        return rated, position, velocity
+
+    def factor(self, index: int) -> float:
+        """An object's numerator (sub 1) over divisor (sub 2)."""
+        numerator, divisor = self.sdo.read(index, 1), self.sdo.read(index, 2)
+        if divisor == 0:
+            raise ConfigureError(
+                f"configure: 0x{index:04X} factor {numerator}/{divisor} has a zero divisor"
+            )
+        return numerator / divisor

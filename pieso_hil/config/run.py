@@ -1,0 +1,367 @@
+"""The run config (``pieso-hil run``): excitation, loop, safety, results, sinks, control, the drives."""
+
+from __future__ import annotations
+
+import json
+from typing import Annotated, Any, Literal
+
+from pydantic import (
+    Field,
+    PrivateAttr,
+    ValidationError,
+    model_validator,
+)
+
+from drivers.protocols import protocol
+from pieso_hil.config.base import Finite, NonNegative, Positive, StrictModel, settings_of
+from pieso_hil.config.drive import DriveConfig
+from pieso_hil.config.identification import IdentificationConfig
+from pieso_hil.config.observer import RunObserverConfig
+from pieso_hil.core.derived import DerivedQuantity
+from pieso_hil.core.excitation import ExcitationSettings
+from pieso_hil.core.formula import FormulaError, compile_of_names
+from pieso_hil.errors import ConfigError, format_validation_error
+from pieso_hil.runtime.clock import RealtimeSettings
+from pieso_hil.runtime.safety import SafetySettings
+from pieso_hil.sinks.rerun.config import RerunSinkConfig
+from pieso_hil.sinks.zenoh.config import ZenohSinkConfig
+
+
+class ExcitationConfig(StrictModel):
+    kind: Literal["steps", "prbs", "multisine", "none"] = "steps"
+    amplitude: Annotated[float, Field(ge=0, allow_inf_nan=False)] = Field(
+        0.5, description="|u| <= amplitude, the drive's input unit"
+    )
+    min_level_fraction: Annotated[float, Field(ge=0, le=1)] = 0.3
+    dwell_s: tuple[Positive, Positive] = (0.5, 2.0)
+    frequencies_hz: list[Positive] = Field(default_factory=lambda: [0.1, 0.23, 0.47, 0.9, 1.7])
+    ramp_in_s: NonNegative = 1.0
+    seed: int = 1
+    position_window: tuple[Finite, Finite] | None = Field(
+        (-50.0, 50.0), description="rad: the guard turns the signal back before it"
+    )
+    guard_lookahead_s: NonNegative = 0.5
+    guard_level_fraction: Annotated[float, Field(gt=0, le=1)] = 0.6
+    # several drives (``drives:``): each its own seed (the top level's + its index) at once, or one
+    # axis at a time for round_robin_s each, the others held at zero (coupled joints)
+    schedule: Literal["independent", "round_robin"] = "independent"
+    round_robin_s: Annotated[float, Field(gt=0, le=3600, allow_inf_nan=False)] = Field(
+        10.0, description="s each axis is excited in turn (schedule: round_robin)"
+    )
+
+    @model_validator(mode="after")
+    def _ranges(self) -> ExcitationConfig:
+        if self.dwell_s[0] > self.dwell_s[1]:
+            raise ValueError(
+                f"excitation.dwell_s must be [low, high] with low <= high, got {list(self.dwell_s)}"
+            )
+        if (
+            self.position_window is not None
+            and not self.position_window[0] < self.position_window[1]
+        ):
+            raise ValueError(
+                f"excitation.position_window must be [low, high] with low < high, got {list(self.position_window)}"
+            )
+        return self
+
+    def settings(self) -> ExcitationSettings:
+        return settings_of(self, ExcitationSettings)
+
+
+class RealtimeConfig(StrictModel):
+    fifo_priority: Annotated[int, Field(ge=1, le=99)] | None = None
+    cpu_affinity: list[Annotated[int, Field(ge=0)]] | None = None
+    lock_memory: bool = False
+    freeze_gc: bool = False
+
+    def settings(self) -> RealtimeSettings:
+        return settings_of(self, RealtimeSettings)
+
+
+class LoopConfig(StrictModel):
+    rate_hz: Annotated[float, Field(ge=1, le=1000, allow_inf_nan=False)] = 100.0
+    max_catch_up: Annotated[int, Field(ge=0, le=100)] = Field(
+        5, description="periods behind after which missed ticks are skipped"
+    )
+    realtime: RealtimeConfig = RealtimeConfig()
+
+
+class SafetyConfig(StrictModel):
+    max_command: Positive = Field(
+        2.0, description="hard bound on |command|, the drive's input unit"
+    )
+    feedback_timeout_ticks: Annotated[int, Field(ge=1, le=1000)] = Field(
+        3, description="ticks without new feedback: zero, deactivate, fault"
+    )
+    position_window: tuple[Finite, Finite] | None = Field(
+        (-80.0, 80.0), description="rad at the motor shaft: leaving it is a fault"
+    )
+    max_velocity: Positive | None = Field(100.0, description="rad/s: above it is a fault")
+    max_send_failures: Annotated[int, Field(ge=1, le=1000)] = 3
+    #: several drives: a fault on one stops every axis (stop_all) or only that one (stop_axis)
+    on_axis_fault: Literal["stop_all", "stop_axis"] = "stop_all"
+    first_feedback_timeout_s: Annotated[float, Field(gt=0, le=60)] = 2.0
+
+    def settings(self, loop_period_s: float) -> SafetySettings:
+        return settings_of(self, SafetySettings, loop_period_s=loop_period_s)
+
+
+class ResultsConfig(StrictModel):
+    dir: str = "runs"
+    periodic_s: Annotated[float, Field(gt=0, le=3600)] = Field(
+        1.0, description="results rewritten this often during a run"
+    )
+    record_can: Annotated[str, Field(pattern=r"^[A-Za-z0-9_.-]+\.(log|asc|blf|csv)$")] | None = (
+        Field(
+            "can.log",
+            description="the run's CAN traffic, by python-can's logger: .log (candump), .asc, .blf or .csv; null: off",
+        )
+    )
+    record_trajectory: bool = Field(
+        True, description="trajectory.csv: the estimates after every tick, at full precision"
+    )
+
+
+class SinksConfig(StrictModel):
+    status_line: Literal["auto", "on", "off"] = "auto"
+    zenoh: ZenohSinkConfig | None = Field(None, description="publish over Zenoh (README, 'Zenoh')")
+    rerun: RerunSinkConfig | None = Field(
+        None, description="the live Rerun dashboard (README, 'Rerun')"
+    )
+
+
+class ControlConfig(StrictModel):
+    """Remote control over Zenoh queryables: off unless enabled."""
+
+    enabled: bool = False
+    start_paused: bool = Field(
+        False, description="hold the excitation at zero until a remote 'start'"
+    )
+
+
+class EmulatorRef(StrictModel):
+    """Start the PME1R emulator in-process on the run's (virtual) bus."""
+
+    config: str | None = Field(None, description="emulator YAML; default: its built-in defaults")
+    seed: int | None = None
+    plant: dict[str, float] | None = Field(
+        None, description="plant fields that replace the YAML's (one joint of a rig, say)"
+    )
+    faults: dict[str, Any] | None = Field(None, description="fault fields that replace the YAML's")
+
+
+class AxisConfig(StrictModel):
+    """One drive of a several-drive run: what differs from the run's top level, merged onto it
+    section by section (a key given here replaces the top level's; the rest is inherited)."""
+
+    drive: dict[str, Any] = Field(description="the DriveConfig fields that differ; name required")
+    bus: dict[str, Any] | None = Field(None, description="its own bus; default: the top level's")
+    emulator: dict[str, Any] | None = None
+    observer: dict[str, Any] | None = None
+    excitation: dict[str, Any] | None = None
+    safety: dict[str, Any] | None = None
+    identification: dict[str, Any] | None = None
+
+
+#: the sections a drive of ``drives:`` may give: AxisConfig's
+AXIS_SECTIONS = ("drive", "bus", "emulator", "observer", "excitation", "safety", "identification")
+
+
+class RunConfig(StrictModel):
+    """``pieso-hil run``: a drive on CAN, identified live (or several, ``drives:``)."""
+
+    duration_s: Annotated[float, Field(gt=0, le=1e6)] | None = 60.0
+    drive: DriveConfig = DriveConfig()
+    bus: dict[str, Any] = Field(
+        description="python-can arguments: interface, channel, bitrate, ..."
+    )
+    observer: RunObserverConfig = RunObserverConfig()
+    excitation: ExcitationConfig = ExcitationConfig()
+    loop: LoopConfig = LoopConfig()
+    safety: SafetyConfig = SafetyConfig()
+    identification: IdentificationConfig = IdentificationConfig()
+    results: ResultsConfig = ResultsConfig()
+    sinks: SinksConfig = SinksConfig()
+    control: ControlConfig = ControlConfig()
+    emulator: EmulatorRef | None = None
+    #: several drives in one run, each inheriting the top level (docs/several-drives.md)
+    drives: Annotated[list[AxisConfig], Field(min_length=1, max_length=64)] | None = None
+    _axes: list[RunConfig] = PrivateAttr(default_factory=list)
+
+    @model_validator(mode="after")
+    def _several(self) -> RunConfig:
+        """Each of ``drives`` as a one-drive config, validated as one; names and nodes unique."""
+        if self.drives is None:
+            return self
+        top = self.model_dump(mode="json", exclude={"drives"})
+        axes: list[RunConfig] = []
+        for index, entry in enumerate(self.drives):
+            document = {key: value for key, value in top.items()}
+            for section in AXIS_SECTIONS:
+                given = getattr(entry, section)
+                if given is None:
+                    continue
+                inherited = document.get(section)
+                document[section] = (
+                    {**inherited, **given} if isinstance(inherited, dict) else dict(given)
+                )
+            if "seed" not in (entry.excitation or {}):  # independent excitations by default
+                document["excitation"] = {
+                    **document["excitation"],
+                    "seed": self.excitation.seed + index,
+                }
+            if "name" not in entry.drive:
+                raise ValueError(f"drives[{index}].drive.name: required (names results and keys)")
+            try:
+                axes.append(RunConfig.model_validate(document))
+            except ValidationError as error:
+                raise ValueError(
+                    f"drives[{index}] ({entry.drive['name']}): "
+                    + format_validation_error(error, RunConfig, "").removeprefix(": ")
+                ) from None
+        names = [axis.drive.name for axis in axes]
+        if len(set(names)) != len(names):
+            raise ValueError(f"drives: the drive names must differ, got {names}")
+        nodes = [
+            (json.dumps(axis.bus, sort_keys=True), axis.drive.protocol, axis.drive.node_id)
+            for axis in axes
+        ]
+        for index, node in enumerate(nodes):
+            if node in nodes[:index]:
+                raise ValueError(
+                    f"drives[{index}] ({names[index]}): {node[1]} node {node[2]} is already"
+                    f" drives[{nodes.index(node)}] on the same bus"
+                )
+        cia402 = [i for i, axis in enumerate(axes) if axis.drive.protocol == "cia402"]
+        for index in cia402:
+            first = next(i for i in cia402 if nodes[i][0] == nodes[index][0])
+            if first != index:
+                raise ValueError(
+                    f"drives[{index}] ({names[index]}): one CiA 402 drive per bus (each produces"
+                    f" its bus's SYNC); drives[{first}] is on this bus already"
+                )
+        # drives of different protocols on one bus must not share a frame id
+        ids = [protocol(axis.drive.protocol).frame_ids(axis.drive.node_id) for axis in axes]
+        for index in range(len(axes)):
+            for other in range(index):
+                shared = ids[index] & ids[other]
+                if nodes[index][0] == nodes[other][0] and shared:
+                    raise ValueError(
+                        f"drives[{index}] ({names[index]}): its frame id 0x{min(shared)[0]:03x} is"
+                        f" also drives[{other}]'s ({names[other]}) on the same bus"
+                    )
+        problem = self.rerun_problem()
+        if problem:
+            raise ValueError(problem)
+        self._axes = axes
+        return self
+
+    def rerun_problem(self) -> str:
+        """Why ``sinks.rerun`` cannot serve this run ("" if it can): --rerun comes after loading."""
+        rerun = self.sinks.rerun
+        if self.drives is not None and rerun is not None and rerun.live:
+            return (
+                "sinks.rerun: with drives: only save is built (each drive's run.rrd in its folder,"
+                " one recording id: `rerun RUN/*/run.rrd` shows them together); serve, spawn and"
+                " connect show one drive"
+            )
+        return ""
+
+    def axes(self) -> list[RunConfig]:
+        """One config per drive: ``drives:`` expanded, or this config itself."""
+        return list(self._axes) if self.drives is not None else [self]
+
+    @model_validator(mode="after")
+    def _limits(self) -> RunConfig:
+        if not isinstance(self.bus.get("interface"), str) or not self.bus["interface"]:
+            raise ValueError(
+                "bus.interface: required, the python-can interface name (socketcan, virtual, remote, ...)"
+            )
+        drive_class = protocol(self.drive.protocol)
+        limit, unit = drive_class.INPUT_RANGE, drive_class.INPUT_UNIT
+        if self.drive.node_id > drive_class.HIGHEST_NODE_ID:
+            raise ValueError(
+                f"drive.node_id: {self.drive.protocol} node ids are 0..{drive_class.HIGHEST_NODE_ID}, "
+                f"got {self.drive.node_id}"
+            )
+        if self.drive.input_limit > limit:
+            raise ValueError(
+                f"drive.input_limit: {self.drive.input_limit:g} {unit} exceeds the {self.drive.protocol} drive's range of {limit:g} {unit}"
+            )
+        if self.safety.max_command > self.drive.input_limit:
+            raise ValueError(
+                f"safety.max_command: {self.safety.max_command:g} {unit} exceeds drive.input_limit {self.drive.input_limit:g} {unit}"
+            )
+        if self.excitation.amplitude > self.safety.max_command:
+            raise ValueError(
+                f"excitation.amplitude: {self.excitation.amplitude:g} {unit} exceeds safety.max_command {self.safety.max_command:g} {unit}"
+            )
+        guard, window = self.excitation.position_window, self.safety.position_window
+        if (
+            guard is not None
+            and window is not None
+            and not (window[0] < guard[0] and guard[1] < window[1])
+        ):
+            raise ValueError(
+                f"excitation.position_window {list(guard)} must lie inside safety.position_window {list(window)} rad"
+            )
+        if self.drive.protocol == "odrive":
+            from drivers.odrive import limits_problem  # the drive's limits come from this config
+
+            problem = limits_problem(self.drive.torque_constant, self.safety.max_velocity)
+            if problem:
+                raise ValueError(problem)
+        try:
+            self.derived_quantities()  # the formulas compile against the model's parameter names
+        except FormulaError as error:
+            raise ValueError(str(error)) from None
+        if self.emulator is not None and self.bus.get("interface") != "virtual":
+            raise ValueError(
+                "emulator: the in-process emulator needs bus.interface 'virtual' (run pieso-sim for other buses)"
+            )
+        if self.emulator is not None and (
+            self.emulator.config or self.emulator.plant or self.emulator.faults
+        ):
+            from sim.config import emulator_config_with
+
+            ref = self.emulator
+            try:  # the emulator's own validation, before any bus opens
+                emulator_config_with(
+                    ref.config, self.bus, {}, {"plant": ref.plant, "faults": ref.faults}
+                )
+            except ConfigError as error:
+                raise ValueError(f"emulator.config: {error}") from None
+        return self
+
+    @property
+    def input_unit(self) -> str:
+        return protocol(self.drive.protocol).INPUT_UNIT
+
+    def derived_quantities(self) -> list[DerivedQuantity]:
+        """``identification.derived``, compiled against the model's parameter names."""
+        names = self.observer.run_settings().parameter_names
+        return [
+            DerivedQuantity(
+                name,
+                spec.unit,
+                spec.formula,
+                compile_of_names(spec.formula, names, f"identification.derived.{name}.formula"),
+            )
+            for name, spec in self.identification.derived.items()
+        ]
+
+    @property
+    def parameter_units(self) -> list[str]:
+        if self.observer.parameter_units is not None:
+            return list(self.observer.parameter_units)
+        friction = (
+            list(self.observer.friction.terms().units) if self.observer.friction is not None else []
+        )
+        if self.observer.regressor == ["u", "x2", "1"]:
+            return [
+                f"rad/s^2/{self.input_unit}",
+                "1/s",
+                "rad/s^2",
+                *friction,
+            ]  # b, d, q of x2' = b u + d x2 + q
+        return [""] * len(self.observer.regressor or []) + friction

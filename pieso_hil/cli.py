@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import importlib
 import logging
+import os
 import sys
 from collections.abc import Sequence
 from pathlib import Path
@@ -186,77 +187,139 @@ def _print_identified(drive: str, reason: str, ticks: int, identified: dict[str,
         print(line)
 
 
-def _apply_overrides(document: dict, overrides: list[str]) -> dict:
-    """``--set section.key=VALUE`` (VALUE read as YAML) applied to a config document."""
-    import yaml
-
-    for override in overrides:
-        key, sep, text = override.partition("=")
-        if not sep or not key.strip():
-            raise ConfigError(
-                f"--set {override!r}: expected section.key=VALUE (e.g. observer.bandwidth=20)"
-            )
-        try:
-            value = yaml.safe_load(text)
-        except yaml.YAMLError:
-            raise ConfigError(f"--set {key}: the value {text!r} is not valid YAML") from None
-        node = document
-        parts = key.strip().split(".")
-        for part in parts[:-1]:
-            child = node.setdefault(part, {})
-            if not isinstance(child, dict):
-                raise ConfigError(f"--set {key}: {part} is not a section")
-            node = child
-        node[parts[-1]] = value
-    return document
-
-
 def _replay(args: argparse.Namespace) -> int:
-    from pydantic import ValidationError
+    from pieso_hil.offline.batch import NothingToReplay, find_logs
 
-    from pieso_hil.config import RunConfig
-    from pieso_hil.errors import format_validation_error, load_yaml_mapping
+    # the registry first: without it nothing is replayed (a batch's results would go unrecorded)
+    registry = _RegistryHook(args.registry) if args.registry else None
+    try:
+        sources = find_logs(args.logs)
+    except NothingToReplay as error:
+        print(f"pieso-hil: replay: {error}", file=sys.stderr)
+        return ExitCode.USAGE
+    if len(args.logs) == 1 and [str(p) for p in sources] == args.logs:  # one log, named
+        code, run_dir = _replay_single(args, sources[0])
+        if code == ExitCode.OK and registry is not None and run_dir is not None:
+            return registry.record(run_dir)
+        return code
+    if args.rerun:
+        raise ConfigError("--rerun: a dashboard shows one log; replay the logs one at a time")
+    return _replay_batch(args, sources, registry)
+
+
+class _RegistryHook:
+    """``--registry DB``: each written replay folder's records go to the fleet registry
+    (``pieso_hil.registry``, built elsewhere); a ConfigError when it cannot be had here."""
+
+    def __init__(self, db: str) -> None:
+        try:
+            from pieso_hil.registry.record import (  # type: ignore[import-not-found,unused-ignore]
+                record_from_folder,
+            )
+            from pieso_hil.registry.store import (  # type: ignore[import-not-found,unused-ignore]
+                Registry,
+            )
+        except ImportError as error:
+            raise ConfigError(
+                f"--registry {db}: the fleet registry is not available here ({error})"
+            ) from None
+        self.db = db
+        self._record_from_folder = record_from_folder
+        try:
+            self._store = Registry(db)
+        except Exception as error:  # a locked or read-only database: the registry's one line
+            raise ConfigError(f"--registry {db}: {error}") from None
+
+    def record(self, run_dir: Path) -> int:
+        """Store the records of one replay folder; the exit code (RESULTS if the store refused)."""
+        try:
+            records = self._record_from_folder(run_dir)
+            for record in records if isinstance(records, (list, tuple)) else [records]:
+                self._store.add(record, "replay")
+        except Exception as error:  # one log's record failed: its line, the batch goes on
+            print(f"pieso-hil: registry {self.db}: {run_dir}: {error}", file=sys.stderr)
+            return ExitCode.RESULTS
+        return ExitCode.OK
+
+
+def _replay_batch(
+    args: argparse.Namespace, sources: list[Path], registry: _RegistryHook | None
+) -> int:
+    """Every log of a folder, a glob or a list: a line per log, a total, and the exit code: 0 when
+    every log replayed (and was recorded), else the failures' code (1 when they differ)."""
+    import time
+
+    from pieso_hil.offline.batch import BatchOptions, LogOutcome, preload, replay_many
+
+    if args.jobs is not None and args.jobs < 1:
+        raise ConfigError(f"--jobs: must be at least 1, got {args.jobs}")
+    options = BatchOptions(
+        Path(args.config) if args.config else None,
+        tuple(args.set or ()),
+        (args.start, args.stop),
+        args.on_error,
+        Path(args.out) if args.out else None,
+    )
+    codes: list[int] = []
+
+    def report(outcome: LogOutcome) -> None:
+        code = outcome.code
+        if outcome.ok:
+            print(outcome.line, flush=True)
+            if registry is not None and outcome.run_dir is not None:
+                code = registry.record(outcome.run_dir)
+        else:
+            print(f"pieso-hil: {outcome.line}", file=sys.stderr, flush=True)
+        codes.append(code)
+
+    began = time.perf_counter()
+    preload()
+    jobs = args.jobs or os.cpu_count() or 1
+    outcomes = replay_many(sources, options, jobs, report)
+    wall = time.perf_counter() - began
+    samples = sum(outcome.samples for outcome in outcomes)
+    good = sum(1 for outcome in outcomes if outcome.ok)
+    rate = samples / wall if wall > 0 else 0.0
+    failed = len(outcomes) - good
+    print(
+        f"{good} of {len(outcomes)} logs replayed: {samples} samples in {wall:.2f} s"
+        f" ({rate:,.0f} samples/s, {min(jobs, len(sources))} jobs)"
+        + (f"; {failed} failed" if failed else "")
+    )
+    bad = {code for code in codes if code != ExitCode.OK}
+    if not bad:
+        return ExitCode.OK
+    return bad.pop() if len(bad) == 1 else ExitCode.FAILURE
+
+
+def _replay_single(args: argparse.Namespace, source: Path) -> tuple[int, Path | None]:
+    """One log, reported in full; the exit code and the folder written."""
+    from pieso_hil.offline.batch import is_sample_csv, load_replay_config
     from pieso_hil.offline.replay import ReplayError, replay_csv, replay_log, write_replay_results
     from pieso_hil.runtime.results import ResultsError
     from pieso_hil.sinks.rerun.viewer import RerunViewerError
 
-    source = Path(args.log)
-    config_path = Path(args.config) if args.config else source.parent / "config.yaml"
-    if not args.config and not config_path.is_file():
-        raise ConfigError(
-            f"--config: none given and no {config_path} beside the log (a run folder has one)"
-        )
-    document = _apply_overrides(load_yaml_mapping(config_path), args.set or [])
-    document.pop("emulator", None)  # a replay talks to no bus
-    try:
-        config = RunConfig.model_validate(document)
-    except ValidationError as error:
-        raise ConfigError(format_validation_error(error, RunConfig, str(config_path))) from None
-    if config.drives is not None:
-        raise ConfigError(
-            f"{config_path}: drives: a log is one drive's; replay it with that drive's config"
-            " (a run of several drives keeps it in the drive's folder, beside its can.log)"
-        )
+    config = load_replay_config(source, Path(args.config) if args.config else None, args.set or [])
     window = (args.start, args.stop)
     out_root = Path(args.out or config.results.dir)
     try:
         dashboard, run_dir = _replay_dashboard(args.rerun, config, out_root)
     except (ResultsError, OSError) as error:
         print(f"pieso-hil: {error}", file=sys.stderr)
-        return ExitCode.RESULTS
+        return ExitCode.RESULTS, None
     on_sample = dashboard.sample if dashboard is not None else None
     try:
-        if source.suffix.lower() == ".csv" and _is_sample_csv(source):
+        if source.suffix.lower() == ".csv" and is_sample_csv(source):
             replay = replay_csv
         else:
             replay = replay_log
         result = replay(source, config, window=window, on_error=args.on_error, on_sample=on_sample)
     except ReplayError as error:
         print(f"pieso-hil: replay stopped: {error}", file=sys.stderr)
-        return ExitCode.FAILURE
+        return ExitCode.FAILURE, None
     except RerunViewerError as error:  # the dashboard's viewer did not start
         print(f"pieso-hil: replay: rerun: {error}", file=sys.stderr)
-        return ExitCode.FAILURE
+        return ExitCode.FAILURE, None
     finally:
         sinks = {"rerun": dashboard.close()} if dashboard is not None else None
     counts = result.counts
@@ -265,12 +328,12 @@ def _replay(args: argparse.Namespace) -> int:
             f"pieso-hil: replay: {source} holds no sample of drive {config.drive.name} ({config.drive.protocol}, node {config.drive.node_id})",
             file=sys.stderr,
         )
-        return ExitCode.FAILURE
+        return ExitCode.FAILURE, None
     try:
         run_dir = write_replay_results(result, out_root, run_dir=run_dir, sinks=sinks)
     except (ResultsError, OSError) as error:
         print(f"pieso-hil: {error}", file=sys.stderr)
-        return ExitCode.RESULTS
+        return ExitCode.RESULTS, None
     theta = result.pipeline.identification.observer.theta_hat
     names = result.pipeline.identification.observer.settings.parameter_names
     print(
@@ -301,7 +364,7 @@ def _replay(args: argparse.Namespace) -> int:
             f"  skipped {counts.damaged} damaged lines or frames; the first: {counts.errors[0] if counts.errors else ''}"
         )
     print(f"  results: {run_dir}")
-    return ExitCode.OK
+    return ExitCode.OK, run_dir
 
 
 def _replay_dashboard(
@@ -320,16 +383,6 @@ def _replay_dashboard(
         raise ConfigError(f"--rerun: {error}") from None
     run_dir = new_run_dir(out_root, f"{config.drive.name}-replay")
     return ReplayDashboard(rerun, config, run_dir), run_dir
-
-
-def _is_sample_csv(path: Path) -> bool:
-    """A CSV of samples (t, u, position, ...) rather than python-can's CSV of frames."""
-    try:
-        with path.open(encoding="utf-8", errors="replace") as stream:
-            header = stream.readline().lower().replace(" ", "").strip().split(",")
-    except OSError:
-        return False
-    return "position" in header and "t" in header
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -370,8 +423,11 @@ def build_parser() -> argparse.ArgumentParser:
         "replay", help="identify offline from a CAN log (any python-can format) or a CSV of samples"
     )
     replay.add_argument(
-        "log",
-        help="can.log / .asc / .blf / .csv of frames, or a CSV with columns t, u, position[, velocity]",
+        "logs",
+        nargs="+",
+        metavar="LOG",
+        help="can.log / .asc / .blf / .csv of frames, or a CSV with columns t, u, position[, velocity];"
+        " several, a folder (searched recursively) or a quoted glob replay as a batch",
     )
     replay.add_argument(
         "--config", help="run YAML (default: config.yaml beside the log, as in a run folder)"
@@ -400,6 +456,17 @@ def build_parser() -> argparse.ArgumentParser:
         action="append",
         metavar="MODE",
         help="Rerun dashboard of the replay: save | serve | connect=URL | spawn (repeatable)",
+    )
+    replay.add_argument(
+        "--jobs",
+        type=int,
+        metavar="N",
+        help="a batch's worker processes (default: the machine's cores)",
+    )
+    replay.add_argument(
+        "--registry",
+        metavar="DB",
+        help="store each replay's result in this fleet registry (pieso_hil.registry)",
     )
     replay.set_defaults(handler=_replay)
     for module in EXTENSIONS:

@@ -17,7 +17,17 @@ from typing import Any
 
 from pieso_hil.runtime.results import versions, write_json
 
-from . import bank, confidence, observer_cost, paper, peers, real_drives, replay_throughput, timing
+from . import (
+    bank,
+    batch_replay,
+    confidence,
+    observer_cost,
+    paper,
+    peers,
+    real_drives,
+    replay_throughput,
+    timing,
+)
 
 RESULTS = Path(__file__).with_name("results.json")
 
@@ -90,6 +100,11 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     results["service_tick"] = _isolated("service_tick", duration_s=2.0 if quick else 60.0)
     results["replay"] = replay_throughput.main(
         seconds=5.0 if quick else 600.0, repeats=1 if quick else 3
+    )
+    results["batch_replay"] = (
+        batch_replay.main(long_logs=1, long_s=10.0, short_logs=2, short_s=3.0)
+        if quick
+        else batch_replay.main(long_logs=2, long_s=600.0, short_logs=8, short_s=60.0)
     )
     results["timing"] = timing.main(seconds=0.5 if quick else 60.0)
     results["memory"] = _isolated("memory", seconds=10.0 if quick else 600.0)

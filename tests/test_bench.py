@@ -32,6 +32,7 @@ def test_bench_quick_writes_every_part(tmp_path: Path) -> None:
         "peers",
         "service_tick",
         "replay",
+        "batch_replay",
         "timing",
         "memory",
         "scale",
@@ -41,6 +42,8 @@ def test_bench_quick_writes_every_part(tmp_path: Path) -> None:
     assert results["peers"]["flexible"]["pieso_default"]["divergences"] == 0
     assert [run["drives"] for run in results["scale"]["runs"]] == [1, 2]
     assert [run["axes"] for run in results["bank"]["runs"]] == [1, 4]
+    batch = results["batch_replay"]
+    assert batch["same_results_1_and_n_jobs"] and batch["runs"][-1]["samples"] == 1600
     assert all(run["batches"] == 2 and run["bank_tick_us"] > 0 for run in results["bank"]["runs"])
     assert all(
         run["ticks"] == 100 and run["samples_per_axis_per_s"] > 0

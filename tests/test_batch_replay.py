@@ -1,0 +1,193 @@
+"""Batch replay: a folder, a glob or several logs; each log's result is its single replay's; a bad
+log is one line among good ones; nothing to replay is one line; the validation's exponential."""
+
+from __future__ import annotations
+
+import shutil
+import sys
+import types
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+import yaml
+
+from bench.replay_throughput import write_log
+from pieso_hil import cli
+from pieso_hil.config import RunConfig, load_config
+from pieso_hil.core import identified_model
+from pieso_hil.core.identified_model import IdentifiedModel
+from pieso_hil.exit_codes import ExitCode
+from pieso_hil.offline.batch import BatchOptions, find_logs, replay_many
+from pieso_hil.offline.replay import replay_log
+
+from .conftest import CONFIGS, demo_config, run_cli
+from .emulator_helpers import unique_channel
+
+
+@pytest.fixture(scope="module")
+def results_root(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A results root as runs leave it: one real 3 s run of the demo and two written logs (4 s,
+    6 s, other seeds), each in its folder beside its config.yaml."""
+    root = tmp_path_factory.mktemp("batch")
+    config = demo_config(root, unique_channel("batch"))
+    done = run_cli("run", str(config), "--duration", "3", "--out", str(root / "runs"), timeout=120)
+    assert done.returncode == 0, done.stderr
+    for seconds, seed in ((4.0, 2), (6.0, 3)):
+        folder = root / "runs" / f"written-{seed}"
+        folder.mkdir()
+        shutil.copy(CONFIGS / "pme1r_demo.yaml", folder / "config.yaml")
+        write_log(folder / "can.log", seconds, seed)
+    return root / "runs"
+
+
+def _results(out: Path) -> dict[str, tuple[bytes, bytes]]:
+    """Each replay folder's trajectory.csv and identified.yaml, by the log it replayed."""
+    found = {}
+    for run in out.iterdir():
+        source = yaml.safe_load((run / "run.json").read_text())["replay_of"]
+        found[str(Path(source).resolve())] = (
+            (run / "trajectory.csv").read_bytes(),
+            (run / "identified.yaml").read_bytes(),
+        )
+    return found
+
+
+def test_a_folder_replays_every_log_as_its_single_replay_does(
+    results_root: Path, tmp_path: Path
+) -> None:
+    logs = sorted(results_root.rglob("can.log"))
+    assert len(logs) == 3
+    done = run_cli("replay", str(results_root), "--out", str(tmp_path / "pool"), "--jobs", "2")
+    assert done.returncode == 0, done.stderr
+    lines = done.stdout.strip().splitlines()
+    assert len(lines) == 4 and lines[-1].startswith("3 of 3 logs replayed: ")
+    assert [line.split(":")[0] for line in lines[:3]] == [str(log) for log in logs]
+    for log in logs:
+        single = run_cli("replay", str(log), "--out", str(tmp_path / "single"))
+        assert single.returncode == 0, single.stderr
+    # bit for bit: the trajectory of every sample and the identified document
+    pooled = _results(tmp_path / "pool")
+    assert pooled == _results(tmp_path / "single") and len(pooled) == 3
+    # in this process (--jobs 1) the same again
+    outcomes = replay_many(logs, BatchOptions(out=tmp_path / "here"), jobs=1)
+    assert all(outcome.ok for outcome in outcomes)
+    assert _results(tmp_path / "here") == pooled
+
+
+def test_a_damaged_log_and_one_without_config_are_a_line_each_and_the_others_go_on(
+    results_root: Path, tmp_path: Path
+) -> None:
+    root = tmp_path / "root"
+    shutil.copytree(results_root, root)
+    good = sorted(root.rglob("can.log"))
+    damaged = root / "damaged" / "can.log"
+    damaged.parent.mkdir()
+    shutil.copy(CONFIGS / "pme1r_demo.yaml", damaged.parent / "config.yaml")
+    damaged.write_text("(0.000000) vcan0 12#0102 R\nnot a frame\n" * 3)
+    orphan = root / "orphan" / "can.log"
+    orphan.parent.mkdir()
+    shutil.copy(good[0], orphan)
+    done = run_cli("replay", str(root), "--out", str(tmp_path / "out"))
+    assert done.returncode == ExitCode.FAILURE, done.stderr
+    errors = done.stderr.strip().splitlines()
+    assert len(errors) == 2
+    assert errors[0].startswith(f"pieso-hil: {damaged}: replay stopped: ")
+    assert errors[1].startswith(f"pieso-hil: {orphan}: config error: ")
+    lines = done.stdout.strip().splitlines()
+    assert lines[-1].startswith("3 of 5 logs replayed: ") and lines[-1].endswith("; 2 failed")
+    assert len(list((tmp_path / "out").iterdir())) == 3
+
+
+def test_nothing_to_replay_is_one_line(tmp_path: Path) -> None:
+    (tmp_path / "empty").mkdir()
+    (tmp_path / "empty" / "trajectory.csv").write_text("t\n")  # a result, not a log
+    done = run_cli("replay", str(tmp_path / "empty"))
+    assert done.returncode == ExitCode.USAGE
+    assert done.stderr.strip().splitlines() == [
+        f"pieso-hil: replay: {tmp_path / 'empty'}: no log (.asc, .blf, .csv, .log) in this folder"
+    ]
+    done = run_cli("replay", str(tmp_path / "*" / "can.log"))
+    assert done.returncode == ExitCode.USAGE
+    assert done.stderr.strip().splitlines() == [
+        f"pieso-hil: replay: {tmp_path / '*' / 'can.log'}: no log matches"
+    ]
+
+
+def test_a_glob_and_a_list_name_the_same_logs_once(results_root: Path) -> None:
+    logs = sorted(results_root.rglob("can.log"))
+    assert find_logs([str(results_root / "**" / "*.log")]) == logs
+    assert find_logs([str(logs[1]), str(results_root), str(logs[1])]) == [logs[1], logs[0], logs[2]]
+
+
+def test_registry_absent_is_one_config_line_before_anything_replays(
+    results_root: Path, tmp_path: Path
+) -> None:
+    done = run_cli("replay", str(results_root), "--out", str(tmp_path), "--registry", "x.db")
+    assert done.returncode == ExitCode.CONFIG
+    assert len(done.stderr.strip().splitlines()) == 1
+    assert done.stderr.startswith("pieso-hil: config error: --registry x.db: ")
+    assert not any(tmp_path.iterdir())
+
+
+def test_registry_gets_every_written_folder(
+    results_root: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    added: list[tuple[Any, str, str]] = []
+
+    class Registry:
+        def __init__(self, db: str) -> None:
+            self.db = db
+
+        def add(self, record: Any, source: str) -> None:
+            added.append((record, source, self.db))
+
+    record = types.ModuleType("pieso_hil.registry.record")
+    record.record_from_folder = lambda folder: {"folder": Path(folder)}  # type: ignore[attr-defined]
+    store = types.ModuleType("pieso_hil.registry.store")
+    store.Registry = Registry  # type: ignore[attr-defined]
+    monkeypatch.setitem(sys.modules, "pieso_hil.registry", types.ModuleType("pieso_hil.registry"))
+    monkeypatch.setitem(sys.modules, "pieso_hil.registry.record", record)
+    monkeypatch.setitem(sys.modules, "pieso_hil.registry.store", store)
+    argv = ["replay", str(results_root), "--out", str(tmp_path), "--jobs", "1"]
+    assert cli.main([*argv, "--registry", "fleet.db"]) == ExitCode.OK
+    assert sorted(entry[0]["folder"] for entry in added) == sorted(tmp_path.iterdir())
+    assert {(entry[1], entry[2]) for entry in added} == {("replay", "fleet.db")}
+
+
+def _exact_per_interval(model: IdentifiedModel, dt: float) -> np.ndarray:
+    """The validation before: a matrix exponential of every distinct interval."""
+    from scipy.linalg import expm
+
+    assert model._generator is not None
+    return expm(model._generator * dt)[: model.order]
+
+
+def test_the_validation_equals_the_exponential_of_every_interval_and_rk4(
+    results_root: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """On the real run's log: the fit the validation reports, with one exponential per interval
+    rounded to 1 ns, equals the exponential of each interval itself within 1e-9 percentage points
+    and the pure-Python RK4 on 1 ms substeps within 1e-9 too (measured on a 60 s log: 7e-13 and
+    2e-12)."""
+    (log,) = [p for p in results_root.rglob("can.log") if "written" not in p.parent.name]
+    config = load_config(log.parent / "config.yaml", RunConfig)
+    ident = replay_log(log, config).pipeline.identification
+    regressor = ident.observer.regressor
+    now = ident.validation(regressor)
+    assert now["samples"] > 200 and now["velocity_fit_percent"] is not None
+
+    def exact(self: IdentifiedModel, dt: float) -> tuple[np.ndarray, float]:
+        return _exact_per_interval(self, dt), 0.0
+
+    with monkeypatch.context() as patch:
+        patch.setattr(IdentifiedModel, "_transition", exact)
+        before = ident.validation(regressor)
+    with monkeypatch.context() as patch:  # the model taken as non-linear: RK4 on 1 ms substeps
+        patch.setattr(IdentifiedModel, "_affine_form", lambda self: None)
+        rk4 = ident.validation(regressor)
+    for key in ("velocity_fit_percent", "position_fit_percent"):
+        assert now[key] == pytest.approx(before[key], abs=1e-9)
+        assert now[key] == pytest.approx(rk4[key], abs=1e-9)
+    assert identified_model.DT_QUANTUM == 1e-9

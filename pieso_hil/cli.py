@@ -188,7 +188,7 @@ def _print_identified(drive: str, reason: str, ticks: int, identified: dict[str,
 
 
 def _replay(args: argparse.Namespace) -> int:
-    from pieso_hil.offline.batch import NothingToReplay, find_logs
+    from pieso_hil.offline.batch import NothingToReplay, find_logs, names_one_log
 
     # the registry first: without it nothing is replayed (a batch's results would go unrecorded)
     registry = _RegistryHook(args.registry) if args.registry else None
@@ -197,7 +197,7 @@ def _replay(args: argparse.Namespace) -> int:
     except NothingToReplay as error:
         print(f"pieso-hil: replay: {error}", file=sys.stderr)
         return ExitCode.USAGE
-    if len(args.logs) == 1 and [str(p) for p in sources] == args.logs:  # one log, named
+    if len(args.logs) == 1 and names_one_log(args.logs[0]):  # reported in full, as before
         code, run_dir = _replay_single(args, sources[0])
         if code == ExitCode.OK and registry is not None and run_dir is not None:
             return registry.record(run_dir)

@@ -1,5 +1,5 @@
 """Batch replay: a folder, a glob or several logs; each log's result is its single replay's; a bad
-log is one line among good ones; nothing to replay is one line; the validation's exponential."""
+log is one line among good ones; nothing to replay is one line; the validation's exact model."""
 
 from __future__ import annotations
 
@@ -9,14 +9,12 @@ import types
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 import pytest
 import yaml
 
 from bench.replay_throughput import write_log
 from pieso_hil import cli
 from pieso_hil.config import RunConfig, load_config
-from pieso_hil.core import identified_model
 from pieso_hil.core.identified_model import IdentifiedModel
 from pieso_hil.exit_codes import ExitCode
 from pieso_hil.offline.batch import BatchOptions, find_logs, replay_many
@@ -156,38 +154,21 @@ def test_registry_gets_every_written_folder(
     assert {(entry[1], entry[2]) for entry in added} == {("replay", "fleet.db")}
 
 
-def _exact_per_interval(model: IdentifiedModel, dt: float) -> np.ndarray:
-    """The validation before: a matrix exponential of every distinct interval."""
-    from scipy.linalg import expm
-
-    assert model._generator is not None
-    return expm(model._generator * dt)[: model.order]
-
-
-def test_the_validation_equals_the_exponential_of_every_interval_and_rk4(
+def test_the_validation_equals_the_pure_python_rk4_it_replaced(
     results_root: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    """On the real run's log: the fit the validation reports, with one exponential per interval
-    rounded to 1 ns, equals the exponential of each interval itself within 1e-9 percentage points
-    and the pure-Python RK4 on 1 ms substeps within 1e-9 too (measured on a 60 s log: 7e-13 and
-    2e-12)."""
+    """On the real run's log: the fit the validation reports, the drive model advanced exactly by
+    the matrix exponential (core/identified_model.py), equals RK4 on 1 ms substeps, the validation
+    before it, within 1e-9 percentage points (measured on a 60 s log: 2e-13 and 2e-12)."""
     (log,) = [p for p in results_root.rglob("can.log") if "written" not in p.parent.name]
     config = load_config(log.parent / "config.yaml", RunConfig)
     ident = replay_log(log, config).pipeline.identification
     regressor = ident.observer.regressor
-    now = ident.validation(regressor)
-    assert now["samples"] > 200 and now["velocity_fit_percent"] is not None
-
-    def exact(self: IdentifiedModel, dt: float) -> tuple[np.ndarray, float]:
-        return _exact_per_interval(self, dt), 0.0
-
-    with monkeypatch.context() as patch:
-        patch.setattr(IdentifiedModel, "_transition", exact)
-        before = ident.validation(regressor)
+    exact = ident.validation(regressor)
+    assert exact["samples"] > 200 and exact["velocity_fit_percent"] is not None
+    assert IdentifiedModel(regressor, 2, 0.0, ident.observer.theta_hat).linear
     with monkeypatch.context() as patch:  # the model taken as non-linear: RK4 on 1 ms substeps
         patch.setattr(IdentifiedModel, "_affine_form", lambda self: None)
         rk4 = ident.validation(regressor)
     for key in ("velocity_fit_percent", "position_fit_percent"):
-        assert now[key] == pytest.approx(before[key], abs=1e-9)
-        assert now[key] == pytest.approx(rk4[key], abs=1e-9)
-    assert identified_model.DT_QUANTUM == 1e-9
+        assert exact[key] == pytest.approx(rk4[key], abs=1e-9)

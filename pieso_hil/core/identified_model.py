@@ -5,11 +5,6 @@ Where psi is affine in the state and the input and does not depend on time (``u`
 each held-input interval by the matrix exponential (scipy), one product per sample. Otherwise
 (``tanh(x2/0.02)``, ``sin(t)``) it is integrated by classical Runge-Kutta on substeps no longer than
 ``max_step``. The core's own model: it borrows nothing of the emulator.
-
-Intervals measured on a clock jitter in their last digits (``t[j] - t[j - 1]`` of a shifted time
-base): the exponential is computed once per interval rounded to :data:`DT_QUANTUM` and the rest,
-under half a nanosecond, applied by its series to second order, exact to rounding (the third
-order term is ``(|M| 5e-10)^3 / 6``).
 """
 
 from __future__ import annotations
@@ -25,8 +20,6 @@ __all__ = ["IdentifiedModel"]
 
 #: relative mismatch below which the probed regressor counts as affine
 _AFFINE_TOLERANCE = 1e-9
-#: s: intervals that round to the same multiple of this share one matrix exponential
-DT_QUANTUM = 1e-9
 
 
 class IdentifiedModel:
@@ -49,7 +42,6 @@ class IdentifiedModel:
         self.max_step = float(max_step)
         self._affine = self._affine_form()
         self._transitions: dict[float, np.ndarray] = {}
-        self._generator = None if self._affine is None else self._augmented(self._affine)
 
     @property
     def linear(self) -> bool:
@@ -88,34 +80,24 @@ class IdentifiedModel:
             return None
         return coefficients if np.all(np.isfinite(coefficients)) else None
 
-    def _augmented(self, affine: np.ndarray) -> np.ndarray:
-        """M of the augmented system [x; u; 1]' = M [x; u; 1] (u and 1 held)."""
-        n = self.order
-        m = np.zeros((n + 2, n + 2))
-        m[: n - 1, 1:n] = np.eye(n - 1)
-        m[n - 1, :] = affine
-        return m
-
-    def _transition(self, dt: float) -> tuple[np.ndarray, float]:
-        """The first n rows of exp(M nominal) for ``dt`` rounded to DT_QUANTUM, and ``dt - nominal``."""
-        nominal = round(dt / DT_QUANTUM) * DT_QUANTUM
-        cached = self._transitions.get(nominal)
+    def _transition(self, dt: float) -> np.ndarray:
+        """exp(M dt) of the augmented system [x; u; 1]' = M [x; u; 1] (u and 1 held)."""
+        cached = self._transitions.get(dt)
         if cached is None:
-            assert self._generator is not None
-            cached = expm(self._generator * nominal)[: self.order]
+            assert self._affine is not None
+            n = self.order
+            m = np.zeros((n + 2, n + 2))
+            m[: n - 1, 1:n] = np.eye(n - 1)
+            m[n - 1, :] = self._affine
+            cached = expm(m * dt)[:n]
             if len(self._transitions) < 4096:  # sample intervals repeat; a jittery clock's need not
-                self._transitions[nominal] = cached
-        return cached, dt - nominal
+                self._transitions[dt] = cached
+        return cached
 
     def advance(self, t: float, x: np.ndarray, u: float, dt: float) -> np.ndarray:
         """The state at ``t + dt`` from ``x`` at ``t`` with ``u`` held over the interval."""
-        if self._generator is not None:
-            phi, rest = self._transition(dt)
-            w = np.concatenate((x, (u, 1.0)))
-            if rest:  # exp(M dt) = exp(M nominal) exp(M rest), the latter to second order
-                m_w = self._generator @ w
-                w = w + rest * (m_w + (0.5 * rest) * (self._generator @ m_w))
-            return phi @ w
+        if self._affine is not None:
+            return self._transition(dt) @ np.concatenate((x, (u, 1.0)))
         steps = max(1, math.ceil(dt / self.max_step - 1e-9))
         h = dt / steps
         for i in range(steps):

@@ -32,6 +32,7 @@ __all__ = [
     "find_logs",
     "is_sample_csv",
     "load_replay_config",
+    "names_one_log",
     "replay_many",
     "replay_one",
 ]
@@ -62,7 +63,7 @@ def find_logs(arguments: Sequence[str]) -> list[Path]:
                 suffixes = ", ".join(sorted(LOG_SUFFIXES))
                 raise NothingToReplay(f"{path}: no log ({suffixes}) in this folder")
             found += logs
-        elif path.exists() or not _GLOB_CHARACTERS & set(argument):
+        elif names_one_log(argument):
             found.append(path)
         else:
             import glob
@@ -76,6 +77,12 @@ def find_logs(arguments: Sequence[str]) -> list[Path]:
     for path in found:
         unique.setdefault(path.resolve(), path)
     return list(unique.values())
+
+
+def names_one_log(argument: str) -> bool:
+    """Whether ``argument`` names one log file (present or not), not a folder or a glob."""
+    path = Path(argument)
+    return not path.is_dir() and (path.exists() or not _GLOB_CHARACTERS & set(argument))
 
 
 def _logs_in(folder: Path) -> list[Path]:

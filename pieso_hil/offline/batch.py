@@ -207,8 +207,9 @@ def replay_one(source: Path, options: BatchOptions) -> LogOutcome:
     replay = replay_csv if source.suffix.lower() == ".csv" and is_sample_csv(source) else replay_log
     try:
         result = replay(source, config, window=options.window, on_error=options.on_error)  # type: ignore[arg-type]
-    except ReplayError as error:
-        return failed(ExitCode.FAILURE, "replay stopped: " + _one_line(str(error)))
+    except ReplayError as error:  # it names the file: the line already does
+        reason = _one_line(str(error)).removeprefix(f"{source}:").lstrip()
+        return failed(ExitCode.FAILURE, "replay stopped: " + reason)
     except Exception as error:  # a bug must not cost the batch its other logs
         return failed(ExitCode.FAILURE, f"replay failed ({type(error).__name__}: {error})")
     counts = result.counts

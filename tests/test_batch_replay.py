@@ -172,3 +172,15 @@ def test_the_validation_equals_the_pure_python_rk4_it_replaced(
         rk4 = ident.validation(regressor)
     for key in ("velocity_fit_percent", "position_fit_percent"):
         assert exact[key] == pytest.approx(rk4[key], abs=1e-9)
+
+
+def test_a_batch_refuses_a_dashboard_and_no_workers(results_root: Path, tmp_path: Path) -> None:
+    for extra, expected in (
+        (["--rerun", "save"], "--rerun: a dashboard shows one log"),
+        (["--jobs", "0"], "--jobs: must be at least 1, got 0"),
+    ):
+        done = run_cli("replay", str(results_root), "--out", str(tmp_path), *extra)
+        assert done.returncode == ExitCode.CONFIG
+        assert done.stderr.startswith(f"pieso-hil: config error: {expected}"), done.stderr
+        assert len(done.stderr.strip().splitlines()) == 1
+    assert not any(tmp_path.iterdir())

@@ -20,6 +20,7 @@ EXTENSIONS = (
     "pieso_hil.sinks.zenoh.clients",
     "pieso_hil.sinks.rerun.clients",
     "pieso_hil.runtime.clear_faults",
+    "pieso_hil.registry.cli",
 )
 
 

@@ -49,7 +49,7 @@ def _table(headers: Sequence[str], rows: Sequence[Sequence[str]]) -> list[str]:
 def _number(value: float | None, half_width: float | None = None) -> str:
     if value is None:
         return "-"
-    return f"{value:.5g}" + ("" if half_width is None else f" ± {half_width:.2g}")
+    return f"{value:.5g}" + ("" if half_width is None else f" ± {half_width:.3g}")
 
 
 def _short(run_id: str) -> str:
@@ -176,6 +176,9 @@ def _parameters_text(record: dict[str, Any]) -> str:
 
 
 def _list(args: argparse.Namespace) -> int:
+    if args.limit is not None and args.limit < 1:
+        _say(f"--limit: a number of runs >= 1, got {args.limit}")
+        return ExitCode.USAGE
     with _open(args) as registry:
         records = registry.runs(drive=args.drive, model=args.model, limit=args.limit)
         total = registry.count()

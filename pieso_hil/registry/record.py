@@ -12,6 +12,7 @@ from __future__ import annotations
 import hashlib
 import json
 import math
+import numbers
 import re
 from pathlib import Path
 from typing import Annotated, Any
@@ -29,6 +30,7 @@ __all__ = [
     "RecordRefused",
     "parse_record",
     "record_from_folder",
+    "record_payload",
     "run_record",
     "validate_record",
 ]
@@ -228,7 +230,19 @@ def parse_record(payload: bytes | str) -> dict[str, Any]:
     return validate_record(document)
 
 
+def record_payload(record: dict[str, Any]) -> bytes:
+    """``record`` as the compact UTF-8 JSON a service sends (strict JSON: no NaN)."""
+    return json.dumps(record, separators=(",", ":"), allow_nan=False).encode("utf-8")
+
+
 # --- records from run documents -------------------------------------------------------------
+
+
+def _numpy_plain(value: Any) -> Any:
+    """A numpy scalar or array (a service's in-memory document) as Python data, for JSON."""
+    if hasattr(value, "tolist"):
+        return value.tolist()
+    raise TypeError(f"{type(value).__name__} is not JSON data")
 
 
 def _firmware(reported: dict[str, Any]) -> str | None:
@@ -318,11 +332,16 @@ def run_record(
         else {
             k: v
             for k, v in validation.items()
-            if isinstance(v, (int, float)) and not isinstance(v, bool)
+            if isinstance(v, numbers.Real) and not isinstance(v, bool)  # numpy's too
         },
         "emulator_true": true or None,
     }
-    return validate_record(record)
+    try:
+        # a service's in-memory documents may hold numpy numbers: as JSON would carry them
+        plain = json.loads(json.dumps(record, default=_numpy_plain))
+    except (TypeError, ValueError) as error:
+        raise RecordRefused("invalid", f"record: not JSON data ({error})") from None
+    return validate_record(plain)
 
 
 # --- records from run folders ---------------------------------------------------------------

@@ -1,0 +1,691 @@
+"""The fleet registry (docs/registry.md): records from real run folders, the SQLite store (WAL,
+migrations, idempotence, its one-line errors), refusals by reason, compare and history, the
+history plot, and ``pieso-hil registry`` end to end."""
+
+from __future__ import annotations
+
+import copy
+import json
+import os
+import shutil
+import sqlite3
+import subprocess
+import sys
+import threading
+from pathlib import Path
+from typing import Any
+
+import pytest
+import yaml
+
+from pieso_hil.errors import ConfigError
+from pieso_hil.registry.queries import compare, history, pass_band_from_mapping
+from pieso_hil.registry.record import (
+    MAX_RECORD_BYTES,
+    RECORD_SCHEMA,
+    REFUSAL_REASONS,
+    RecordRefused,
+    parse_record,
+    record_from_folder,
+    run_record,
+)
+from pieso_hil.registry.store import MIGRATIONS, Registry, RegistryError
+from tests.conftest import demo_config, run_cli
+from tests.emulator_helpers import unique_channel
+
+SERIAL = "SN-0001"
+
+
+@pytest.fixture(scope="module")
+def run_folder(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """One real 3 s run of the demo drive (model PME1R, serial SN-0001) against its emulator."""
+    root = tmp_path_factory.mktemp("registry-run")
+    config = demo_config(
+        root, unique_channel("registry"), drive={"model": "PME1R", "serial": SERIAL}
+    )
+    done = run_cli("run", str(config), "--duration", "3", "--out", str(root / "runs"), timeout=120)
+    assert done.returncode == 0, done.stderr
+    (folder,) = (root / "runs").iterdir()
+    return folder
+
+
+def _record(
+    drive: str,
+    b: float,
+    half_width: float | None = 0.5,
+    started: str = "2026-01-01T00:00:00Z",
+    model: str = "M1",
+    serial: str | None = None,
+    d: float = -1.5,
+) -> dict[str, Any]:
+    """A synthetic record: drive ``drive`` of ``model`` with b (rad/s^2/V) and d (1/s)."""
+    return {
+        "schema": RECORD_SCHEMA,
+        "run_id": f"{drive}-{started}".replace(":", "").replace("T", "-")[:80].ljust(8, "0"),
+        "run_group": None,
+        "drive": {
+            "name": drive,
+            "protocol": "pme1r",
+            "model": model,
+            "serial": serial,
+            "firmware": None,
+            "node_id": 1,
+            "reported": {},
+        },
+        "host": "rig",
+        "config_sha256": None,
+        "started_utc": started,
+        "ended_utc": None,
+        "reason": "completed",
+        "fault": None,
+        "verdict": "converged",
+        "model": "x2' = b u + d x2 + q",
+        "confidence_level": 0.95,
+        "parameters": {
+            "b": {"value": b, "unit": "rad/s^2/V", "half_width": half_width},
+            "d": {"value": d, "unit": "1/s", "half_width": half_width and 0.05},
+        },
+        "derived": {},
+        "model_check": None,
+        "validation": {"position_fit_percent": 95.0, "samples": 2000},
+        "emulator_true": None,
+    }
+
+
+# --- the record ---------------------------------------------------------------------------
+
+
+def test_a_real_run_folder_makes_a_record_that_the_network_check_accepts(run_folder: Path) -> None:
+    run = json.loads((run_folder / "run.json").read_text())
+    (record,) = record_from_folder(run_folder)
+    assert record["run_id"] == run["run_id"] and len(run["run_id"]) == 32
+    assert record["run_group"] == run["run_group"]
+    assert record["drive"]["name"] == "pme1r-demo"
+    assert record["drive"]["model"] == "PME1R" and record["drive"]["serial"] == SERIAL
+    assert record["drive"]["protocol"] == "pme1r" and record["drive"]["node_id"] == 1
+    assert record["config_sha256"] == run["config_sha256"]
+    assert record["started_utc"] == run["started_utc"] and record["ended_utc"] == run["ended_utc"]
+    assert list(record["parameters"]) == ["b", "d", "q"]
+    assert record["parameters"]["b"]["unit"] == "rad/s^2/V"
+    assert set(record["emulator_true"]) == {"b", "d", "q"}
+    assert set(record["validation"]) >= {"position_fit_percent", "velocity_fit_percent"}
+    assert parse_record(json.dumps(record)) == record
+    assert parse_record(json.dumps(record).encode()) == record
+
+
+def test_serial_and_firmware_come_from_what_the_drive_reported() -> None:
+    identified = {
+        "drive": "x",
+        "parameters": {"b": {"value": 1.0, "unit": "V", "half_width": None}},
+    }
+    cia402 = {
+        "run_id": "a" * 32,
+        "drive": "x",
+        "identity": {"model": None, "serial": None, "node_id": 2, "reported": {"serial": 1234}},
+    }
+    odrive = {
+        "run_id": "b" * 32,
+        "drive": "x",
+        "identity": {
+            "model": "odrive",
+            "serial": None,
+            "node_id": 0,
+            "reported": {"firmware": "0.6", "Fw_Version_Major": 0, "Fw_Version_Minor": 6},
+        },
+    }
+    assert run_record(identified, cia402)["drive"]["serial"] == "1234"
+    assert run_record(identified, odrive)["drive"]["firmware"] == "0.6"
+    assert run_record(identified, {**odrive, "identity": None})["drive"]["firmware"] is None
+
+
+def test_a_services_in_memory_documents_with_numpy_numbers_make_a_plain_record() -> None:
+    import numpy as np
+
+    from pieso_hil.registry.record import record_payload
+
+    identified = {
+        "drive": "x",
+        "parameters": {"b": {"value": np.float64(1.5), "unit": "V", "half_width": np.float32(0.5)}},
+        "validation": {"samples": np.int64(2000), "position_fit_percent": np.float64(91.0)},
+    }
+    record = run_record(identified, {"run_id": "c" * 32, "identity": {"node_id": np.int64(3)}})
+    assert record["drive"]["node_id"] == 3 and type(record["drive"]["node_id"]) is int
+    assert record["validation"] == {"samples": 2000, "position_fit_percent": 91.0}
+    assert parse_record(record_payload(record)) == record
+
+
+def test_an_old_folder_gets_an_id_from_its_contents_and_its_time_from_its_name(
+    run_folder: Path, tmp_path: Path
+) -> None:
+    old = tmp_path / "20250102T030405Z-pme1r-demo"
+    shutil.copytree(run_folder, old)
+    run = json.loads((old / "run.json").read_text())
+    for key in ("run_id", "run_group", "identity", "host", "config_sha256", "started_utc"):
+        run.pop(key)
+    (old / "run.json").write_text(json.dumps(run))
+    (first,) = record_from_folder(old)
+    (again,) = record_from_folder(old)
+    assert first["run_id"].startswith("sha256:") and len(first["run_id"]) == 7 + 32
+    assert again["run_id"] == first["run_id"]
+    assert first["started_utc"] == "2025-01-02T03:04:05Z"
+    assert first["drive"]["model"] == "PME1R"  # from the folder's config.yaml
+    (old / "run.json").write_text(json.dumps({**run, "reason": "fault"}))
+    assert record_from_folder(old)[0]["run_id"] != first["run_id"]
+
+
+def test_a_several_drives_folder_gives_one_record_per_drive(
+    run_folder: Path, tmp_path: Path
+) -> None:
+    top = tmp_path / "arm"
+    drives = {}
+    for number, name in enumerate(("left", "right"), start=1):
+        shutil.copytree(run_folder, top / name)
+        run = json.loads((top / name / "run.json").read_text())
+        run.update(run_id=f"{number:032x}", drive=name)
+        (top / name / "run.json").write_text(json.dumps(run))
+        drives[name] = {"run_id": run["run_id"], "folder": name}
+    (top / "run.json").write_text(json.dumps({"schema": 1, "run_group": "g", "drives": drives}))
+    records = record_from_folder(top)
+    assert [r["drive"]["name"] for r in records] == ["left", "right"]
+    assert [r["run_id"] for r in records] == [f"{1:032x}", f"{2:032x}"]
+
+
+@pytest.mark.parametrize(
+    ("damage", "reason", "named"),
+    [
+        ("no folder", "missing", ""),
+        ("no identified.yaml", "missing", "identified.yaml"),
+        ("run.json not JSON", "malformed", "run.json"),
+        ("identified.yaml a list", "malformed", "identified.yaml"),
+        ("no parameters", "malformed", "parameters"),
+        ("a parameter not a number", "invalid", "parameters.b.value"),
+        ("a parameter not finite", "non_finite", "parameters.b.value"),
+    ],
+)
+def test_a_damaged_folder_is_refused_in_one_line_naming_the_file(
+    run_folder: Path, tmp_path: Path, damage: str, reason: str, named: str
+) -> None:
+    folder = tmp_path / "run"
+    if damage != "no folder":
+        shutil.copytree(run_folder, folder)
+    identified = yaml.safe_load((run_folder / "identified.yaml").read_text())
+    if damage == "no identified.yaml":
+        (folder / "identified.yaml").unlink()
+    elif damage == "run.json not JSON":
+        (folder / "run.json").write_text("{ not json")
+    elif damage == "identified.yaml a list":
+        (folder / "identified.yaml").write_text("- 1\n- 2\n")
+    elif damage == "no parameters":
+        identified.pop("parameters")
+        (folder / "identified.yaml").write_text(yaml.safe_dump(identified))
+    elif damage == "a parameter not a number":
+        identified["parameters"]["b"]["value"] = "text"
+        (folder / "identified.yaml").write_text(yaml.safe_dump(identified))
+    elif damage == "a parameter not finite":
+        identified["parameters"]["b"]["value"] = float("nan")
+        (folder / "identified.yaml").write_text(yaml.safe_dump(identified))
+    with pytest.raises(RecordRefused) as caught:
+        record_from_folder(folder)
+    assert caught.value.reason == reason
+    assert str(folder) in str(caught.value) and named in str(caught.value)
+    assert "\n" not in str(caught.value)
+
+
+def _payload(**changes: Any) -> dict[str, Any]:
+    record = _record("a", 25.0)
+    record.update(changes)
+    return record
+
+
+@pytest.mark.parametrize(
+    ("payload", "reason", "named"),
+    [
+        (b"x" * (MAX_RECORD_BYTES + 1), "oversized", "bytes"),
+        (b"\xff\xfe{}", "not_json", "UTF-8"),
+        ("{ not json", "not_json", "not JSON"),
+        ("[" * 100_000, "invalid", "nested"),
+        ("[1, 2]", "invalid", "object"),
+        (json.dumps({k: v for k, v in _payload().items() if k != "schema"}), "schema", "schema"),
+        (json.dumps(_payload(schema=2)), "schema", "schema: 2"),
+        (json.dumps(_payload(schema="1")), "schema", "schema"),
+        (json.dumps(_payload(schema=True)), "schema", "schema"),
+        (json.dumps({k: v for k, v in _payload().items() if k != "run_id"}), "invalid", "run_id"),
+        (json.dumps(_payload(run_id=7)), "invalid", "run_id"),
+        (json.dumps(_payload(host="h" * 300)), "invalid", "host"),
+        (json.dumps(_payload(surplus=1)), "invalid", "surplus"),
+        (json.dumps(_payload(parameters={})), "invalid", "parameters"),
+        (
+            json.dumps(
+                _payload(
+                    parameters={
+                        f"p{i}": {"value": 1.0, "unit": None, "half_width": None} for i in range(65)
+                    }
+                )
+            ),
+            "invalid",
+            "parameters",
+        ),
+        (
+            json.dumps(
+                _payload(parameters={"b": {"value": "1", "unit": None, "half_width": None}})
+            ),
+            "invalid",
+            "parameters.b.value",
+        ),
+        (
+            json.dumps(_payload(parameters={"b": {"value": 1.0, "unit": None, "half_width": -1}})),
+            "invalid",
+            "parameters.b.half_width",
+        ),
+        (json.dumps(_payload(model_check={"a": [[[[[[[[[[1]]]]]]]]]]})), "invalid", "model_check"),
+        (json.dumps(_payload(confidence_level=float("nan"))), "non_finite", "confidence_level"),
+        (
+            json.dumps(_payload()).replace('"value": 25.0', '"value": 1e400'),
+            "non_finite",
+            "parameters.b.value",
+        ),
+    ],
+)
+def test_a_bad_payload_is_refused_with_its_reason(
+    payload: bytes | str, reason: str, named: str
+) -> None:
+    with pytest.raises(RecordRefused) as caught:
+        parse_record(payload)
+    assert caught.value.reason == reason and reason in REFUSAL_REASONS
+    assert named in caught.value.message and "\n" not in caught.value.message
+
+
+def test_refusal_reasons_are_a_fixed_set() -> None:
+    with pytest.raises(ValueError, match="not one of"):
+        RecordRefused("because", "message")
+
+
+# --- the store ----------------------------------------------------------------------------
+
+
+def test_a_record_seen_twice_is_stored_once(run_folder: Path, tmp_path: Path) -> None:
+    (record,) = record_from_folder(run_folder)
+    with Registry(tmp_path / "r.sqlite3") as registry:
+        first = registry.add(record, "zenoh")
+        second = registry.add(copy.deepcopy(record), "folder")
+        assert (first.stored, first.duplicate) == (True, False)
+        assert (second.stored, second.duplicate) == (False, True)
+        assert registry.count() == 1
+        stored = registry.get(record["run_id"])
+        assert stored is not None and stored["registry"]["source"] == "zenoh"
+        assert {k: v for k, v in stored.items() if k != "registry"} == record
+    db = sqlite3.connect(tmp_path / "r.sqlite3")
+    rows = db.execute("SELECT name, value, unit FROM parameters ORDER BY name").fetchall()
+    assert [r[0] for r in rows] == ["b", "d", "q"]
+    assert rows[0][1] == record["parameters"]["b"]["value"]
+
+
+def test_the_store_is_in_wal_mode_at_the_latest_schema(tmp_path: Path) -> None:
+    path = tmp_path / "r.sqlite3"
+    Registry(path).close()
+    db = sqlite3.connect(path)
+    assert db.execute("PRAGMA journal_mode").fetchone()[0] == "wal"
+    assert db.execute("PRAGMA user_version").fetchone()[0] == len(MIGRATIONS) == 1
+    tables = {r[0] for r in db.execute("SELECT name FROM sqlite_master WHERE type = 'table'")}
+    assert {"runs", "parameters"} <= tables
+
+
+def test_a_file_at_version_0_is_migrated(tmp_path: Path) -> None:
+    path = tmp_path / "r.sqlite3"
+    db = sqlite3.connect(path)
+    db.execute("CREATE TABLE unrelated (x)")  # an SQLite file nobody versioned: version 0
+    db.commit()
+    db.close()
+    with Registry(path) as registry:
+        assert registry.schema_version == 1
+        registry.add(_record("a", 25.0), "folder")
+        assert registry.count() == 1
+
+
+def test_an_older_schema_is_migrated_and_keeps_its_runs(tmp_path: Path) -> None:
+    path = tmp_path / "r.sqlite3"
+    with Registry(path) as registry:
+        registry.add(_record("a", 25.0), "folder")
+    second = ("ALTER TABLE runs ADD COLUMN note TEXT", "UPDATE runs SET note = 'migrated'")
+    with Registry(path, _migrations=(*MIGRATIONS, second)) as registry:
+        assert registry.schema_version == 2
+        assert registry.count() == 1
+    db = sqlite3.connect(path)
+    assert db.execute("SELECT note FROM runs").fetchall() == [("migrated",)]
+
+
+def test_a_failed_migration_leaves_the_file_at_its_version(tmp_path: Path) -> None:
+    path = tmp_path / "r.sqlite3"
+    Registry(path).close()
+    broken = ("ALTER TABLE runs ADD COLUMN note TEXT", "THIS IS NOT SQL")
+    with pytest.raises(RegistryError, match="r.sqlite3"):
+        Registry(path, _migrations=(*MIGRATIONS, broken))
+    db = sqlite3.connect(path)
+    assert db.execute("PRAGMA user_version").fetchone()[0] == 1
+    columns = [r[1] for r in db.execute("PRAGMA table_info(runs)")]
+    assert "note" not in columns
+
+
+def test_a_file_of_a_newer_schema_is_refused(tmp_path: Path) -> None:
+    path = tmp_path / "r.sqlite3"
+    Registry(path).close()
+    db = sqlite3.connect(path)
+    db.execute("PRAGMA user_version = 7")
+    db.close()
+    with pytest.raises(RegistryError) as caught:
+        Registry(path)
+    assert str(path) in str(caught.value) and "newer" in str(caught.value)
+    assert "7" in str(caught.value)
+
+
+def test_a_locked_file_is_one_line_naming_it(tmp_path: Path) -> None:
+    path = tmp_path / "r.sqlite3"
+    registry = Registry(path, timeout=0.1)
+    other = sqlite3.connect(path, isolation_level=None)
+    other.execute("BEGIN IMMEDIATE")  # another writer holds the write lock
+    try:
+        with pytest.raises(RegistryError) as caught:
+            registry.add(_record("a", 25.0), "folder")
+    finally:
+        other.execute("ROLLBACK")
+    assert str(path) in str(caught.value) and "locked" in str(caught.value)
+    assert registry.add(_record("a", 25.0), "folder").stored  # once released, it writes
+    registry.close()
+
+
+def test_a_read_only_registry_refuses_writes_in_one_line(tmp_path: Path) -> None:
+    path = tmp_path / "r.sqlite3"
+    with Registry(path) as registry:
+        registry.add(_record("a", 25.0), "folder")
+    with Registry(path, read_only=True) as registry:
+        assert registry.count() == 1
+        with pytest.raises(RegistryError) as caught:
+            registry.add(_record("b", 25.0), "folder")
+    assert str(path) in str(caught.value) and "read-only" in str(caught.value)
+
+
+def _as_a_user() -> list[str]:
+    """A command prefix that makes file permissions count: root ignores them unless its
+    CAP_DAC_OVERRIDE is dropped (setpriv), as a service account's would count."""
+    if os.geteuid() != 0:
+        return []
+    setpriv = shutil.which("setpriv")
+    if setpriv is None:
+        pytest.skip("running as root without setpriv: file permissions cannot be enforced")
+    return [setpriv, "--bounding-set=-dac_override,-dac_read_search"]
+
+
+@pytest.mark.parametrize("what", ["file", "folder"])
+def test_a_read_only_file_or_folder_is_one_line_naming_the_file(
+    run_folder: Path, tmp_path: Path, what: str
+) -> None:
+    folder = tmp_path / "registry"
+    folder.mkdir()
+    path = folder / "r.sqlite3"
+    if what == "file":
+        Registry(path).close()
+        path.chmod(0o444)
+    else:
+        folder.chmod(0o555)  # no file yet, and none can be made
+    try:
+        done = subprocess.run(
+            [*_as_a_user(), sys.executable, "-m", "pieso_hil", "registry", "import"]
+            + [str(run_folder), "--db", str(path)],
+            capture_output=True,
+            text=True,
+            timeout=120,
+        )
+    finally:
+        folder.chmod(0o755)
+    assert done.returncode == 1 and "Traceback" not in done.stderr
+    assert done.stderr.count("\n") == 1 and str(path) in done.stderr
+    assert ("read-only" if what == "file" else "cannot open") in done.stderr
+
+
+@pytest.mark.parametrize("kind", ["text", "folder", "no folder"])
+def test_what_is_not_a_registry_is_one_line_naming_it(tmp_path: Path, kind: str) -> None:
+    path = tmp_path / "r.sqlite3"
+    if kind == "text":
+        path.write_text("not a database\n" * 200)
+    elif kind == "folder":
+        path.mkdir()
+    else:
+        path = tmp_path / "missing" / "r.sqlite3"
+    with pytest.raises(RegistryError) as caught:
+        Registry(path)
+    assert str(path) in str(caught.value) and "\n" not in str(caught.value)
+
+
+def test_queries_of_the_store(tmp_path: Path) -> None:
+    with Registry(tmp_path / "r.sqlite3") as registry:
+        registry.add(_record("a", 25.0, started="2026-01-02T00:00:00Z", serial="S1"), "folder")
+        registry.add(_record("a", 26.0, started="2026-01-01T00:00:00Z", serial="S1"), "zenoh")
+        registry.add(_record("b", 24.0, model="M2"), "replay")
+        assert registry.count() == 3
+        assert [r["parameters"]["b"]["value"] for r in registry.runs(drive="a")] == [25.0, 26.0]
+        assert [r["drive"]["name"] for r in registry.runs(model="M2")] == ["b"]
+        assert len(registry.runs(limit=2)) == 2
+        assert [r["started_utc"][:10] for r in registry.history("S1")] == [
+            "2026-01-01",
+            "2026-01-02",
+        ]
+        assert registry.history("a") == registry.history("S1")
+        assert registry.models() == [
+            {"model": "M1", "drives": 1, "runs": 2},
+            {"model": "M2", "drives": 1, "runs": 1},
+        ]
+        record = registry.get("b-2026")
+        assert record is not None and record["drive"]["name"] == "b"
+        assert registry.get("zzzzzzzz") is None
+        with pytest.raises(RegistryError, match="ambiguous"):
+            registry.get("a-2026")
+
+
+def test_two_threads_adding_at_once_store_every_record(tmp_path: Path) -> None:
+    registry = Registry(tmp_path / "r.sqlite3")
+    records = [_record(f"d{i}", 25.0 + i) for i in range(40)]
+    failures: list[BaseException] = []
+
+    def add(part: list[dict[str, Any]]) -> None:
+        try:
+            for record in part:
+                registry.add(record, "zenoh")
+        except BaseException as error:
+            failures.append(error)
+
+    threads = [threading.Thread(target=add, args=(records[i::2] * 2,)) for i in range(2)]
+    for thread in threads:
+        thread.start()
+    for thread in threads:
+        thread.join()
+    assert failures == []
+    assert registry.count() == 40
+    registry.close()
+
+
+# --- compare and history ------------------------------------------------------------------
+
+FLEET = [("d1", 25.0), ("d2", 25.3), ("d3", 24.8), ("d4", 25.1), ("d5", 24.9), ("d6", 25.2)]
+
+
+def test_robust_z_flags_exactly_the_planted_outlier() -> None:
+    records = [_record(name, b) for name, b in FLEET] + [_record("odd", 31.0)]
+    result = compare(records, method="robust_z")
+    flagged = {row.drive for row in result.rows if row.outliers}
+    assert flagged == {"odd@rig"}
+    odd = next(row for row in result.rows if row.drive == "odd@rig")
+    assert odd.outliers == ["b"] and odd.out_of_band == ["b"]
+    fleet = result.fleet["b"]
+    assert fleet.n == 7 and fleet.median == pytest.approx(25.1)
+    assert fleet.mad == pytest.approx(0.2)
+    assert odd.cells["b"].z == pytest.approx(0.6745 * (31.0 - 25.1) / 0.2, rel=1e-3)
+
+
+def test_weighted_flags_the_outlier_but_not_a_far_value_with_a_wide_interval() -> None:
+    records = [_record(name, b, half_width=0.3) for name, b in FLEET]
+    records += [_record("odd", 31.0, half_width=0.3), _record("vague", 28.0, half_width=20.0)]
+    weighted = compare(records, method="weighted")
+    assert {row.drive for row in weighted.rows if row.outliers} == {"odd@rig"}
+    robust = compare(records, method="robust_z")
+    assert {row.drive for row in robust.rows if row.outliers} == {"odd@rig", "vague@rig"}
+    vague = next(row for row in weighted.rows if row.drive == "vague@rig")
+    # sigma = 20 / 1.96 dominates: z = (28 - median) / about 10.2
+    assert abs(vague.cells["b"].z) < 1.0
+
+
+def test_weighted_scores_no_run_without_an_interval() -> None:
+    records = [_record(name, b) for name, b in FLEET] + [_record("new", 40.0, half_width=None)]
+    result = compare(records, method="weighted")
+    new = next(row for row in result.rows if row.drive == "new@rig")
+    assert new.cells["b"].z is None and not new.outliers
+    assert any("without an interval" in note for note in result.notes)
+
+
+def test_mad_zero_falls_back_to_the_mean_absolute_deviation() -> None:
+    records = [_record(f"d{i}", 25.0) for i in range(5)] + [_record("odd", 26.0)]
+    result = compare(records)
+    assert result.fleet["b"].mad == 0.0 and "MAD = 0" in result.fleet["b"].scale_kind
+    odd = next(row for row in result.rows if row.drive == "odd@rig")
+    mean_ad = 1.0 / 6
+    assert odd.cells["b"].z == pytest.approx(1.0 / (1.253314 * mean_ad))
+    assert odd.outliers == ["b"]
+    assert result.fleet["b"].band is None  # a band of zero width would pass only the median
+    same = compare([_record(f"d{i}", 25.0) for i in range(4)])
+    assert all(row.cells["b"].z == 0.0 and not row.outliers for row in same.rows)
+
+
+def test_fewer_than_three_drives_get_no_scores() -> None:
+    result = compare([_record("d1", 25.0), _record("d2", 40.0)])
+    assert all(cell.z is None for row in result.rows for cell in row.cells.values())
+    assert not any(row.outliers for row in result.rows)
+    assert any("fewer than 3" in note for note in result.notes)
+
+
+def test_each_drive_counts_once_with_its_newest_run() -> None:
+    records = [_record(name, b) for name, b in FLEET]
+    records += [
+        _record("d1", 40.0, started="2025-01-01T00:00:00Z"),  # older: not the one compared
+        _record("d2", 25.2, started="2027-01-01T00:00:00Z"),
+    ]
+    result = compare(records)
+    assert len(result.rows) == len(FLEET)
+    by_drive = {row.drive: row.cells["b"].value for row in result.rows}
+    assert by_drive["d1@rig"] == 25.0 and by_drive["d2@rig"] == 25.2
+    assert len(compare(records, newest_only=False).rows) == len(records)
+
+
+def test_a_given_pass_band_is_used_for_its_parameters() -> None:
+    bands = pass_band_from_mapping({"M1": {"b": [24.95, 30.0]}}, "bands.yaml")
+    result = compare([_record(name, b) for name, b in FLEET], pass_band=bands)
+    assert result.fleet["b"].band_source == "config" and result.fleet["d"].band_source is None
+    assert {row.drive for row in result.rows if row.out_of_band} == {"d3@rig", "d5@rig"}
+
+
+@pytest.mark.parametrize(
+    ("document", "named"),
+    [
+        ([1, 2], "mapping"),
+        ({"M1": [1, 2]}, "M1"),
+        ({"M1": {"b": [1]}}, "M1.b"),
+        ({"M1": {"b": [1, "x"]}}, "M1.b"),
+        ({"M1": {"b": [2, 1]}}, "low < high"),
+        ({"M1": {"b": [0, float("inf")]}}, "finite"),
+    ],
+)
+def test_a_bad_pass_band_names_the_field(document: Any, named: str) -> None:
+    with pytest.raises(ConfigError) as caught:
+        pass_band_from_mapping(document, "bands.yaml")
+    assert "bands.yaml" in str(caught.value) and named in str(caught.value)
+
+
+def test_history_is_in_time_order_and_plots_to_a_png(tmp_path: Path) -> None:
+    from pieso_hil.registry.plot import history_png
+
+    records = [
+        _record("a", 25.0 + i, started=f"2026-0{month}-01T00:00:00Z", half_width=hw)
+        for i, (month, hw) in enumerate([(3, 0.5), (1, None), (2, 0.2)])
+    ]
+    rows = history(records)
+    assert [row["started_utc"][:7] for row in rows] == ["2026-01", "2026-02", "2026-03"]
+    assert [row["parameters"]["b"]["half_width"] for row in rows] == [None, 0.2, 0.5]
+    path = history_png(records, tmp_path / "history.png", title="a")
+    data = path.read_bytes()
+    assert data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 10_000
+
+
+# --- the command line ---------------------------------------------------------------------
+
+
+def _registry(tmp_path: Path, *args: str) -> Any:
+    return run_cli("registry", *args, "--db", str(tmp_path / "r.sqlite3"), timeout=120)
+
+
+def test_the_cli_end_to_end(run_folder: Path, tmp_path: Path) -> None:
+    fleet = tmp_path / "fleet"
+    fleet.mkdir()
+    shutil.copytree(run_folder, fleet / run_folder.name)
+    first = _registry(tmp_path, "import", str(fleet))
+    assert first.returncode == 0, first.stderr
+    assert first.stdout.startswith("1 stored, 0 duplicate, 0 refused")
+    second = _registry(tmp_path, "import", str(fleet / "*"), "--json")
+    assert second.returncode == 0, second.stderr
+    counts = json.loads(second.stdout)
+    assert (counts["stored"], counts["duplicate"], counts["refused"]) == (0, 1, 0)
+    run_id = json.loads((run_folder / "run.json").read_text())["run_id"]
+
+    listed = _registry(tmp_path, "list", "--model", "PME1R")
+    assert listed.returncode == 0, listed.stderr
+    assert run_id[:12] in listed.stdout and SERIAL in listed.stdout
+    assert listed.stdout.rstrip().endswith("1 of 1 runs")
+
+    shown = _registry(tmp_path, "show", run_id[:8], "--json")
+    assert shown.returncode == 0, shown.stderr
+    assert json.loads(shown.stdout)["run_id"] == run_id
+
+    plot = tmp_path / "h.png"
+    drawn = _registry(tmp_path, "history", SERIAL, "--png", str(plot))
+    assert drawn.returncode == 0, drawn.stderr
+    assert "1 runs of SN-0001" in drawn.stdout and plot.read_bytes()[:4] == b"\x89PNG"
+
+    compared = _registry(tmp_path, "compare", "--model", "PME1R", "--json")
+    assert compared.returncode == 0, compared.stderr
+    assert [row["drive"] for row in json.loads(compared.stdout)["rows"]] == [SERIAL]
+
+    for args in (("show", "0" * 12), ("history", "nobody"), ("compare", "--model", "M9")):
+        missing = _registry(tmp_path, *args)
+        assert missing.returncode == 1, args
+        assert missing.stderr.count("\n") == 1 and "Traceback" not in missing.stderr
+
+
+def test_the_cli_imports_the_good_folders_and_refuses_the_bad_in_one_line_each(
+    run_folder: Path, tmp_path: Path
+) -> None:
+    fleet = tmp_path / "fleet"
+    shutil.copytree(run_folder, fleet / "good")
+    shutil.copytree(run_folder, fleet / "bad")
+    (fleet / "bad" / "identified.yaml").write_text(": : :\n")
+    done = _registry(tmp_path, "import", str(fleet), str(tmp_path / "nowhere"))
+    assert done.returncode == 1
+    assert done.stdout.startswith("1 stored, 0 duplicate, 2 refused (malformed 1, missing 1)")
+    lines = done.stderr.splitlines()
+    assert len(lines) == 2 and "Traceback" not in done.stderr
+    assert any(str(fleet / "bad" / "identified.yaml") in line for line in lines)
+    assert any("nowhere" in line for line in lines)
+
+
+def test_the_cli_errors_are_one_line(tmp_path: Path) -> None:
+    nothing = _registry(tmp_path, "list")
+    assert nothing.returncode == 1 and "no registry there" in nothing.stderr
+    assert nothing.stderr.count("\n") == 1 and "Traceback" not in nothing.stderr
+    (tmp_path / "r.sqlite3").write_text("not a database\n" * 100)
+    broken = _registry(tmp_path, "import", str(tmp_path))
+    assert broken.returncode == 1 and "not an SQLite database" in broken.stderr
+    assert "Traceback" not in broken.stderr
+    (tmp_path / "r.sqlite3").unlink()
+    Registry(tmp_path / "r.sqlite3").close()
+    (tmp_path / "bands.yaml").write_text("M1: {b: [3, 1]}\n")
+    band = _registry(
+        tmp_path, "compare", "--model", "M1", "--pass-band", str(tmp_path / "bands.yaml")
+    )
+    assert band.returncode == 3 and "M1.b: low < high" in band.stderr
+    assert band.stderr.count("\n") == 1 and "Traceback" not in band.stderr

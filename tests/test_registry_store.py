@@ -295,6 +295,21 @@ def test_a_bad_payload_is_refused_with_its_reason(
     assert named in caught.value.message and "\n" not in caught.value.message
 
 
+@pytest.mark.parametrize("depth", [20, 980, 5000])
+def test_deep_nesting_is_refused_however_deep(depth: int) -> None:
+    text = json.dumps(_payload()).replace(
+        '"model_check": null', '"model_check": {"x": ' + "[" * depth + "]" * depth + "}"
+    )
+    with pytest.raises(RecordRefused) as caught:
+        parse_record(text)
+    assert caught.value.reason == "invalid" and "nested" in caught.value.message
+
+
+def test_a_payload_in_any_bytes_like_form_is_read() -> None:
+    data = json.dumps(_payload()).encode()
+    assert parse_record(bytearray(data)) == parse_record(memoryview(data)) == parse_record(data)
+
+
 def test_refusal_reasons_are_a_fixed_set() -> None:
     with pytest.raises(ValueError, match="not one of"):
         RecordRefused("because", "message")
@@ -689,3 +704,22 @@ def test_the_cli_errors_are_one_line(tmp_path: Path) -> None:
     )
     assert band.returncode == 3 and "M1.b: low < high" in band.stderr
     assert band.stderr.count("\n") == 1 and "Traceback" not in band.stderr
+
+
+def test_the_cli_refuses_bad_numbers_and_survives_a_link_loop(
+    run_folder: Path, tmp_path: Path
+) -> None:
+    fleet = tmp_path / "fleet"
+    shutil.copytree(run_folder, fleet / "one")
+    (fleet / "loop").symlink_to(fleet, target_is_directory=True)
+    done = _registry(tmp_path, "import", str(fleet))
+    assert done.returncode == 0, done.stderr
+    assert done.stdout.startswith("1 stored, 0 duplicate, 0 refused")
+    for args, named in (
+        (("compare", "--model", "PME1R", "--threshold", "0"), "--threshold"),
+        (("list", "--limit", "0"), "--limit"),
+        (("list", "--timeout", "nan"), "--timeout"),
+    ):
+        bad = _registry(tmp_path, *args)
+        assert bad.returncode == 2, args
+        assert named in bad.stderr and bad.stderr.count("\n") == 1 and "Traceback" not in bad.stderr

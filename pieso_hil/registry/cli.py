@@ -10,6 +10,7 @@ from __future__ import annotations
 import argparse
 import glob
 import json
+import math
 import os
 import sys
 from collections import Counter
@@ -77,8 +78,13 @@ def _expand(arguments: Sequence[str]) -> Iterator[tuple[str, Path | None]]:
             yield argument, Path(match)
 
 
-def _run_folders(path: Path) -> Iterator[Path]:
+def _run_folders(path: Path, seen: set[Path] | None = None) -> Iterator[Path]:
     """The run folders at or under ``path`` (a folder with a run.json; not looked inside)."""
+    seen = set() if seen is None else seen
+    real = path.resolve()
+    if real in seen:  # a link back up the tree
+        return
+    seen.add(real)
     if (path / "run.json").is_file():
         yield path
         return
@@ -87,7 +93,7 @@ def _run_folders(path: Path) -> Iterator[Path]:
     except OSError:
         return
     for child in children:
-        yield from _run_folders(child)
+        yield from _run_folders(child, seen)
 
 
 def _import(args: argparse.Namespace) -> int:
@@ -125,12 +131,9 @@ def _import(args: argparse.Namespace) -> int:
                     except RecordRefused as error:
                         refuse(error.reason, error.message)
                         continue
-                    source = (
-                        "replay"
-                        if (drive_folder / "run.json").is_file() and _is_replay(drive_folder)
-                        else "folder"
+                    result = registry.add(
+                        record, "replay" if _is_replay(drive_folder) else "folder"
                     )
-                    result = registry.add(record, source)
                     counts["stored" if result.stored else "duplicate"] += 1
         total = registry.count()
     reasons = ", ".join(f"{reason} {n}" for reason, n in sorted(refused.items()))
@@ -320,6 +323,9 @@ def _history(args: argparse.Namespace) -> int:
 def _compare(args: argparse.Namespace) -> int:
     from pieso_hil.registry.queries import compare, pass_band_from_mapping
 
+    if not (args.threshold > 0 and math.isfinite(args.threshold)):
+        _say(f"--threshold: a number > 0 (|z| above it is an outlier), got {args.threshold}")
+        return ExitCode.USAGE
     bands = None
     if args.pass_band:
         bands = pass_band_from_mapping(load_yaml_mapping(args.pass_band), str(args.pass_band))
@@ -394,6 +400,9 @@ def _guarded(handler: Any) -> Any:
     from pieso_hil.errors import ConfigError
 
     def run(args: argparse.Namespace) -> int:
+        if not args.timeout >= 0:  # also NaN
+            _say(f"--timeout: a number of seconds >= 0, got {args.timeout}")
+            return ExitCode.USAGE
         try:
             return int(handler(args))
         except ConfigError:

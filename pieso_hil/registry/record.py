@@ -193,10 +193,10 @@ def validate_record(record: Any) -> dict[str, Any]:
         raise RecordRefused(
             "schema", f"record: schema: {shown} (this registry reads {RECORD_SCHEMA})"
         )
-    where = _non_finite(record)
-    if where is not None:
-        raise RecordRefused("non_finite", f"record: {where.lstrip('.')}: not a finite number")
     try:
+        where = _non_finite(record)
+        if where is not None:
+            raise RecordRefused("non_finite", f"record: {where.lstrip('.')}: not a finite number")
         model = Record.model_validate({k: v for k, v in record.items() if k != "schema"})
     except _ValidationError as error:
         message = format_validation_error(error, Record, "record")
@@ -212,11 +212,13 @@ def parse_record(payload: bytes | str) -> dict[str, Any]:
     Raises :class:`RecordRefused`: "oversized" (more than :data:`MAX_RECORD_BYTES`), "not_json",
     "schema", "non_finite", "invalid".
     """
+    if not isinstance(payload, (bytes, str)):
+        payload = bytes(payload)  # a bytearray, memoryview or Zenoh's ZBytes
     size = len(payload.encode("utf-8") if isinstance(payload, str) else payload)
     if size > MAX_RECORD_BYTES:
         raise RecordRefused("oversized", f"record: {size} bytes (at most {MAX_RECORD_BYTES} bytes)")
     try:
-        text = payload.decode("utf-8") if isinstance(payload, (bytes, bytearray)) else payload
+        text = payload.decode("utf-8") if isinstance(payload, bytes) else payload
         document = json.loads(text)
     except UnicodeDecodeError as error:
         raise RecordRefused("not_json", f"record: not UTF-8 (byte {error.start})") from None

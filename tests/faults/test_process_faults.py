@@ -30,9 +30,15 @@ COMMAND_ID = 0x200  # PME1R_Command, + node id (drivers/pme1r.dbc)
 CONTROL_ID = 0x060  # PME1R_Control, + node id
 RUN_KEYS = {
     "schema",
+    "run_id",
+    "run_group",
     "drive",
     "protocol",
+    "identity",
+    "host",
+    "config_sha256",
     "started_utc",
+    "ended_utc",
     "reason",
     "fault",
     "faults",

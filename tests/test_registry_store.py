@@ -723,3 +723,18 @@ def test_the_cli_refuses_bad_numbers_and_survives_a_link_loop(
         bad = _registry(tmp_path, *args)
         assert bad.returncode == 2, args
         assert named in bad.stderr and bad.stderr.count("\n") == 1 and "Traceback" not in bad.stderr
+
+
+def test_the_registry_file_defaults_to_the_environments(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    path = tmp_path / "from-env.sqlite3"
+    with Registry(path) as registry:
+        registry.add(_record("a", 25.0), "zenoh")
+    monkeypatch.setenv("PIESO_REGISTRY", str(path))
+    done = run_cli("registry", "list", "--json", cwd=tmp_path)
+    assert done.returncode == 0, done.stderr
+    assert [r["drive"]["name"] for r in json.loads(done.stdout)] == ["a"]
+    monkeypatch.delenv("PIESO_REGISTRY")
+    here = run_cli("registry", "list", cwd=tmp_path)  # registry.sqlite3 here: none yet
+    assert here.returncode == 1 and "registry.sqlite3: no registry there" in here.stderr

@@ -63,7 +63,7 @@ class RecordRefused(PiesoError, ValueError):
         if reason not in REFUSAL_REASONS:
             raise ValueError(f"RecordRefused: reason {reason!r} is not one of {REFUSAL_REASONS}")
         # one line whatever a payload held (a key with a newline would start a second)
-        message = message.replace("\r", "\\r").replace("\n", "\\n")
+        message = message.replace("\r", "\\r").replace("\n", "\\n")[:1000]
         super().__init__(message)
         self.reason = reason
         self.message = message
@@ -162,7 +162,7 @@ class Record(_Strict):
 
 
 def _non_finite(value: Any, where: str = "") -> str | None:
-    """The location of the first NaN or infinity in ``value`` ("" for none at all: None)."""
+    """Where in ``value`` the first NaN or infinity is (``.parameters.b.value``), else None."""
     if isinstance(value, float):
         return None if math.isfinite(value) else (where or "(top)")
     if isinstance(value, dict):

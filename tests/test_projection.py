@@ -33,9 +33,15 @@ def test_discrete_projection_stays_in_bounds_and_satisfies_41(
     updated = project_step(theta_hat + dt * gamma * tau, lower, upper)
     assert np.all(updated >= lower) and np.all(updated <= upper)
     rate = (updated - theta_hat) / dt
-    # (41) with theta_tilde after the update: theta_tilde^T Gamma^-1 (Proj(tau) - tau) >= 0
-    assert float((theta - updated) @ ((rate - gamma * tau) / gamma)) >= -1e-9 * (
-        1 + np.abs(tau).sum()
+    # (41) with theta_tilde after the update: theta_tilde^T Gamma^-1 (Proj(tau) - tau) >= 0.
+    # Rounding: rate cancels numbers of size |theta_hat| over dt (a few ulp of them / dt), which
+    # (41) weighs by |theta_tilde| / gamma: theta_hat 17 on its bound, dt 1e-4, gamma 0.25 and
+    # theta_tilde 20 round to -1.3e-9 with the projection exact
+    ulp = 4 * np.finfo(float).eps * (np.abs(theta_hat) + np.abs(updated))
+    rounding = float((np.abs(theta - updated) * ulp / (dt * gamma)).sum())
+    assert (
+        float((theta - updated) @ ((rate - gamma * tau) / gamma))
+        >= -1e-9 * (1 + np.abs(tau).sum()) - rounding
     )
 
 

@@ -9,10 +9,13 @@ import os
 import sys
 from collections.abc import Sequence
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from pieso_hil.errors import ConfigError
 from pieso_hil.exit_codes import ExitCode
+
+if TYPE_CHECKING:
+    from pieso_hil.registry.replayed import ReplayRecorder
 
 __all__ = ["main"]
 
@@ -146,6 +149,8 @@ def _run(args: argparse.Namespace) -> int:
             )
         return outcome.exit_code
     print(f"  results: {outcome.run_dir}")
+    if outcome.registry is not None:
+        print(f"  registry: {outcome.registry}")
     return outcome.exit_code
 
 
@@ -192,7 +197,7 @@ def _replay(args: argparse.Namespace) -> int:
     from pieso_hil.offline.batch import NothingToReplay, find_logs, names_one_log
 
     # the registry first: without it nothing is replayed (a batch's results would go unrecorded)
-    registry = _RegistryHook(args.registry) if args.registry else None
+    registry = _replay_recorder(args.registry) if args.registry else None
     try:
         sources = find_logs(args.logs)
     except NothingToReplay as error:
@@ -208,43 +213,19 @@ def _replay(args: argparse.Namespace) -> int:
     return _replay_batch(args, sources, registry)
 
 
-class _RegistryHook:
-    """``--registry DB``: each written replay folder's records go to the fleet registry
-    (``pieso_hil.registry``, built elsewhere); a ConfigError when it cannot be had here."""
+def _replay_recorder(db: str) -> ReplayRecorder:
+    """``--registry DB`` opened before anything replays: a database it cannot use is exit 3."""
+    from pieso_hil.registry.replayed import ReplayRecorder
+    from pieso_hil.registry.store import RegistryError
 
-    def __init__(self, db: str) -> None:
-        try:
-            from pieso_hil.registry.record import (  # type: ignore[import-not-found,unused-ignore]
-                record_from_folder,
-            )
-            from pieso_hil.registry.store import (  # type: ignore[import-not-found,unused-ignore]
-                Registry,
-            )
-        except ImportError as error:
-            raise ConfigError(
-                f"--registry {db}: the fleet registry is not available here ({error})"
-            ) from None
-        self.db = db
-        self._record_from_folder = record_from_folder
-        try:
-            self._store = Registry(db)
-        except Exception as error:  # a locked or read-only database: the registry's one line
-            raise ConfigError(f"--registry {db}: {error}") from None
-
-    def record(self, run_dir: Path) -> int:
-        """Store the records of one replay folder; the exit code (RESULTS if the store refused)."""
-        try:
-            records = self._record_from_folder(run_dir)
-            for record in records if isinstance(records, (list, tuple)) else [records]:
-                self._store.add(record, "replay")
-        except Exception as error:  # one log's record failed: its line, the batch goes on
-            print(f"pieso-hil: registry {self.db}: {run_dir}: {error}", file=sys.stderr)
-            return ExitCode.RESULTS
-        return ExitCode.OK
+    try:
+        return ReplayRecorder(db)
+    except RegistryError as error:
+        raise ConfigError(f"--registry {db}: {error}") from None
 
 
 def _replay_batch(
-    args: argparse.Namespace, sources: list[Path], registry: _RegistryHook | None
+    args: argparse.Namespace, sources: list[Path], registry: ReplayRecorder | None
 ) -> int:
     """Every log of a folder, a glob or a list: a line per log, a total, and the exit code: 0 when
     every log replayed (and was recorded), else the failures' code (1 when they differ)."""

@@ -2,8 +2,10 @@
 
 Runs until SIGTERM/SIGINT (exit 0), then prints its stats as one JSON line on stdout. A bad config or
 a bus that cannot open: one line on stderr, exit 2. The ``exit`` fault knob: immediate ``os._exit``
-with the configured code, no goodbye frames (a crash). ``--drives N``: N drives on the bus from one
-thread (:mod:`sim.rig`); the stopped line lists each one's stats under ``drives``.
+with the configured code, no goodbye frames (a crash). ``--drives N``: N drives of the config on the
+bus from one thread (:mod:`sim.rig`); ``--config`` given more than once: one drive per config, of
+any protocols and parameters, on the first config's bus; the stopped line lists each one's stats
+under ``drives``.
 """
 
 from __future__ import annotations
@@ -23,7 +25,7 @@ from drivers.errors import DriveError
 from pieso_hil.errors import ConfigError
 from sim.config import load_emulator_config
 from sim.emulator import Emulator
-from sim.rig import EmulatorRig, rig_configs
+from sim.rig import EmulatorRig, check_rig, rig_configs
 
 
 def _crash(code: int) -> None:
@@ -36,7 +38,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         prog="pieso-sim", description="PME1R drive emulator on a CAN bus"
     )
     parser.add_argument(
-        "--config", required=True, help="emulator YAML (see configs/emulator/pme1r.yaml)"
+        "--config",
+        required=True,
+        action="append",
+        help="emulator YAML (see configs/emulator/pme1r.yaml); repeat for a rig of mixed drives",
     )
     parser.add_argument(
         "--drives",
@@ -53,8 +58,16 @@ def main(argv: Sequence[str] | None = None) -> int:
         level=args.log_level, format="pieso-sim %(levelname)s %(name)s: %(message)s"
     )
     try:
-        config = load_emulator_config(args.config)
-        configs = rig_configs(config, args.drives) if args.drives != 1 else [config]
+        loaded = [load_emulator_config(path) for path in args.config]
+        config = loaded[0]
+        if len(loaded) > 1 and args.drives != 1:
+            raise ValueError(
+                "--drives: give one --config per drive, or --drives N with a single --config"
+            )
+        configs = rig_configs(config, args.drives) if args.drives != 1 else loaded
+        check_rig(
+            configs, [f"--config {path}" for path in args.config] if len(loaded) > 1 else None
+        )
         bus = open_bus(config.bus)
     except (ConfigError, DriveError, ValueError) as error:
         print(f"pieso-sim: {error}", file=sys.stderr)
@@ -67,6 +80,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         runner = EmulatorRig(configs, bus)
         started = {
             "node_ids": [c.node_id for c in configs],
+            "protocols": [c.protocol for c in configs],
             "true_parameters": [list(e.true_parameters) for e in runner.emulators],
         }
     done = threading.Event()

@@ -21,7 +21,7 @@ from drivers.protocols import protocol
 from sim.config import EmulatorConfig
 from sim.emulator import MAX_WAIT, Emulator, receive_all
 
-__all__ = ["EmulatorRig", "rig_configs"]
+__all__ = ["EmulatorRig", "check_rig", "rig_configs"]
 
 logger = logging.getLogger(__name__)
 
@@ -37,6 +37,27 @@ def rig_configs(config: EmulatorConfig, drives: int) -> list[EmulatorConfig]:
         config.model_copy(update={"node_id": config.node_id + i, "seed": config.seed + i})
         for i in range(drives)
     ]
+
+
+def check_rig(configs: list[EmulatorConfig], names: list[str] | None = None) -> None:
+    """Refuse drives that cannot share one bus: another bus named, or a frame id that two drives
+    would both use (two CiA 402 nodes share NMT and SYNC: one per bus). ``names``: what to call
+    each config in the message (default ``drive i``)."""
+    labels = names or [f"drive {i + 1}" for i in range(len(configs))]
+    ids = [protocol(c.protocol).frame_ids(c.node_id) for c in configs]
+    for index, config in enumerate(configs):
+        if config.bus != configs[0].bus:
+            raise ValueError(
+                f"{labels[index]}: bus {config.bus} is not {labels[0]}'s {configs[0].bus}: one bus per rig"
+            )
+        for other in range(index):
+            shared = ids[index] & ids[other]
+            if shared:
+                raise ValueError(
+                    f"{labels[index]} ({config.protocol} node {config.node_id}): frame id "
+                    f"0x{min(shared)[0]:03x} is also {labels[other]}'s "
+                    f"({configs[other].protocol} node {configs[other].node_id})"
+                )
 
 
 class EmulatorRig:

@@ -4,10 +4,7 @@ log is one line among good ones; nothing to replay is one line; the validation's
 from __future__ import annotations
 
 import shutil
-import sys
-import types
 from pathlib import Path
-from typing import Any
 
 import pytest
 import yaml
@@ -119,39 +116,30 @@ def test_a_glob_and_a_list_name_the_same_logs_once(results_root: Path) -> None:
     assert find_logs([str(logs[1]), str(results_root), str(logs[1])]) == [logs[1], logs[0], logs[2]]
 
 
-def test_registry_absent_is_one_config_line_before_anything_replays(
+def test_a_database_it_cannot_use_is_one_config_line_before_anything_replays(
     results_root: Path, tmp_path: Path
 ) -> None:
-    done = run_cli("replay", str(results_root), "--out", str(tmp_path), "--registry", "x.db")
-    assert done.returncode == ExitCode.CONFIG
+    db = tmp_path / "not-a-database.sqlite3"
+    db.write_bytes(b"this is not SQLite" * 100)
+    out = tmp_path / "out"
+    done = run_cli("replay", str(results_root), "--out", str(out), "--registry", str(db))
+    assert done.returncode == ExitCode.CONFIG, done.stderr
     assert len(done.stderr.strip().splitlines()) == 1
-    assert done.stderr.startswith("pieso-hil: config error: --registry x.db: ")
-    assert not any(tmp_path.iterdir())
+    assert done.stderr.startswith(f"pieso-hil: config error: --registry {db}: ")
+    assert not out.exists()
 
 
-def test_registry_gets_every_written_folder(
-    results_root: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
-) -> None:
-    added: list[tuple[Any, str, str]] = []
+def test_the_registry_gets_every_replayed_folder(results_root: Path, tmp_path: Path) -> None:
+    from pieso_hil.registry.store import Registry
 
-    class Registry:
-        def __init__(self, db: str) -> None:
-            self.db = db
-
-        def add(self, record: Any, source: str) -> None:
-            added.append((record, source, self.db))
-
-    record = types.ModuleType("pieso_hil.registry.record")
-    record.record_from_folder = lambda folder: {"folder": Path(folder)}  # type: ignore[attr-defined]
-    store = types.ModuleType("pieso_hil.registry.store")
-    store.Registry = Registry  # type: ignore[attr-defined]
-    monkeypatch.setitem(sys.modules, "pieso_hil.registry", types.ModuleType("pieso_hil.registry"))
-    monkeypatch.setitem(sys.modules, "pieso_hil.registry.record", record)
-    monkeypatch.setitem(sys.modules, "pieso_hil.registry.store", store)
-    argv = ["replay", str(results_root), "--out", str(tmp_path), "--jobs", "1"]
-    assert cli.main([*argv, "--registry", "fleet.db"]) == ExitCode.OK
-    assert sorted(entry[0]["folder"] for entry in added) == sorted(tmp_path.iterdir())
-    assert {(entry[1], entry[2]) for entry in added} == {("replay", "fleet.db")}
+    db, out = tmp_path / "fleet.sqlite3", tmp_path / "out"
+    argv = ["replay", str(results_root), "--out", str(out), "--jobs", "1"]
+    assert cli.main([*argv, "--registry", str(db)]) == ExitCode.OK
+    folders = sorted(p for p in out.iterdir() if p.is_dir())
+    with Registry(db, read_only=True) as registry:
+        runs = registry.runs()
+    assert len(runs) == len(folders) > 1
+    assert {run["registry"]["source"] for run in runs} == {"replay"}
 
 
 def test_the_validation_equals_the_pure_python_rk4_it_replaced(

@@ -57,7 +57,14 @@ CHROMIUM_FLAGS = [
     "--window-size=1600,1000",
 ]
 #: sinks.rerun for a viewer without a GPU (docs/rerun-dashboard.md, "The lag, measured")
-SOFTWARE_VIEWER = {"live_rate_hz": 10.0, "batch_period_s": 1.0, "live_window_s": 10.0}
+#: (the server keeps the last ~10 s for a viewer that connects late: it does not start a minute
+#: behind, ingesting the run from tick 0; run.rrd keeps every tick)
+SOFTWARE_VIEWER = {
+    "live_rate_hz": 10.0,
+    "batch_period_s": 1.0,
+    "live_window_s": 10.0,
+    "server_memory_limit": "256KiB",
+}
 # Colours that only a drawn plot puts on screen (the UI's own greys are left out).
 PLOT_COLORS = ["measured", "estimated", "disturbance", "command", "pe_rate", "lateness", "compute"]
 

@@ -155,6 +155,7 @@ THREE = [
     },
     {"drive": {"name": "j3", "node_id": 3}, "excitation": {"amplitude": 0.3}},
 ]
+THREE_NAMES = [entry["drive"]["name"] for entry in THREE]
 
 
 def test_one_loop_serves_three_drives_on_one_bus_and_each_has_its_results(
@@ -241,19 +242,68 @@ def test_round_robin_excites_one_drive_at_a_time(tmp_path: Path) -> None:
         assert max(resting) == 0.0, name
 
 
-def test_live_rerun_with_several_drives_is_one_line_and_nothing_moves(tmp_path: Path) -> None:
-    """Only save is built for several drives: --rerun serve is refused before any bus opens."""
-    from tests.conftest import run_cli
+def test_one_live_dashboard_shows_every_drive_and_the_loop_once(tmp_path: Path) -> None:
+    """Several drives stream to one live viewer (here `rerun --save`, a gRPC receiver writing what
+    it gets): one recording, every drive's entities, the loop's lateness logged once per tick (not
+    once per drive), and a blueprint with a tab per drive after the summary of every drive."""
+    import os
+    import signal
+    import subprocess
 
-    _several(tmp_path, THREE)
-    result = run_cli("run", str(tmp_path / "several.yaml"), "--rerun", "serve", timeout=120)
-    assert result.returncode == 3, result.stderr
-    assert result.stderr.strip().splitlines() == [
-        "pieso-hil: config error: --rerun: sinks.rerun: with drives: only save is built (each drive's run.rrd in"
-        " its folder, one recording id: `rerun RUN/*/run.rrd` shows them together); serve, spawn"
-        " and connect show one drive"
+    from rerun.chunk import RrdReader
+
+    from pieso_hil.sinks.rerun.layout import blueprint, layout_for
+    from pieso_hil.sinks.rerun.viewer import free_port, start_viewer, wait_for_port
+
+    port = free_port()
+    received = tmp_path / "received.rrd"
+    receiver = start_viewer(["--port", str(port), "--save", str(received)])
+    try:
+        wait_for_port("127.0.0.1", port, 60, receiver)
+        url = f"rerun+http://127.0.0.1:{port}/proxy"
+        sinks = {"rerun": {"connect": url, "save": True}, "status_line": "off"}
+        config = _several(tmp_path, THREE, sinks=sinks)
+        outcome, run = _run(config, tmp_path, 2.0)
+        assert run["reason"] == "completed", run["fault"]
+    finally:
+        os.kill(receiver.pid, signal.SIGINT)  # it writes what it got and exits
+        try:
+            receiver.wait(60)
+        except subprocess.TimeoutExpired:
+            receiver.kill()
+    data = [r for r in RrdReader(received).recordings() if r.application_id == "pieso-hil"]
+    assert {r.recording_id for r in data} == {outcome.run_dir.name}
+    rows: dict[str, int] = {}
+    for chunk in RrdReader(received).stream():
+        if not chunk.is_static:  # the series' styles are static rows, logged by every drive
+            path = chunk.entity_path.lstrip("/")
+            rows[path] = rows.get(path, 0) + chunk.num_rows
+    for name in THREE_NAMES:
+        sent = _drive_run(outcome, name)["sinks"]["rerun"]["live_rows"]
+        assert rows.get(f"drive/{name}/theta/b") == sent > 0, (name, rows)
+    owner = _drive_run(outcome, "j1")["sinks"]["rerun"]
+    assert rows["loop/lateness"] == owner["live_rows"]  # once per tick, by the first drive
+    assert _drive_run(outcome, "j2")["sinks"]["rerun"]["live"] == {"shared_with": "j1"}
+    # the layout the viewer was sent: the summary tab and one per drive
+    layouts = [
+        layout_for(n, ["b", "d", "q"], ["", "", ""], "V", 2, True, i)
+        for i, n in enumerate(THREE_NAMES)
     ]
-    assert not (tmp_path / "runs").exists()
+    names = _container_names(blueprint(layouts, 30.0))
+    assert "every drive" in names and {f"pieso-hil {n}" for n in THREE_NAMES} <= names
+
+
+def _container_names(value: Any) -> set[str]:
+    """Every container and view name in a blueprint (its attributes, walked)."""
+    found: set[str] = set()
+    name = getattr(value, "name", None)
+    if isinstance(name, str):
+        found.add(name)
+    children = list(getattr(value, "contents", None) or [])
+    root = getattr(value, "root_container", None)
+    for child in children + ([root] if root is not None else []):
+        found |= _container_names(child)
+    return found
 
 
 def test_every_drive_s_run_rrd_has_the_run_s_recording_id(tmp_path: Path) -> None:

@@ -22,6 +22,17 @@ from .emulator_helpers import stop_process, unique_channel, wait_until
 from .test_remote import remote_server
 
 
+def _pieso_sim(*arguments: str) -> subprocess.Popen[str]:
+    """``pieso-sim ARGUMENTS`` in the background, its output piped (its first line: started)."""
+    return subprocess.Popen(
+        [sys.executable, "-m", "sim", *arguments],
+        cwd=REPO,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+
+
 def test_frames_go_to_the_port_that_owns_their_id_and_the_rest_are_counted() -> None:
     channel = unique_channel("shared")
     with (
@@ -126,13 +137,7 @@ def test_pieso_sim_serves_several_odrive_axes_over_python_can_remote(tmp_path: P
         emulator |= {"node_id": 0, "bus": {"interface": "remote", "channel": address}}
         path = tmp_path / "rig.yaml"
         path.write_text(yaml.safe_dump(emulator))
-        process = subprocess.Popen(
-            [sys.executable, "-m", "sim", "--config", str(path), "--drives", "4"],
-            cwd=REPO,
-            stdout=subprocess.PIPE,
-            stderr=subprocess.PIPE,
-            text=True,
-        )
+        process = _pieso_sim("--config", str(path), "--drives", "4")
         try:
             started = json.loads(process.stdout.readline())
             assert started["node_ids"] == [0, 1, 2, 3] and len(started["true_parameters"]) == 4
@@ -160,3 +165,78 @@ def test_pieso_sim_serves_several_odrive_axes_over_python_can_remote(tmp_path: P
             assert stop_process(process) == 0
         stopped = json.loads(process.stdout.read().strip().splitlines()[-1])
         assert len(stopped["drives"]) == 4 and all(d["samples"] > 20 for d in stopped["drives"])
+
+
+def test_pieso_sim_refuses_two_drives_that_would_share_a_frame_id(tmp_path: Path) -> None:
+    paths = []
+    for i, node in enumerate((1, 1)):
+        emulator = yaml.safe_load((CONFIGS / "emulator" / "pme1r.yaml").read_text())
+        emulator |= {"node_id": node}
+        paths += ["--config", str(tmp_path / f"e{i}.yaml")]
+        (tmp_path / f"e{i}.yaml").write_text(yaml.safe_dump(emulator))
+    done = subprocess.run(
+        [sys.executable, "-m", "sim", *paths], capture_output=True, text=True, timeout=120, cwd=REPO
+    )
+    assert done.returncode == 2 and "Traceback" not in done.stderr
+    assert done.stderr.strip().splitlines() == [
+        f"pieso-sim: --config {tmp_path / 'e1.yaml'} (pme1r node 1): frame id 0x"
+        + done.stderr.split("frame id 0x")[1].split(" ")[0]
+        + f" is also --config {tmp_path / 'e0.yaml'}'s (pme1r node 1)"
+    ]
+
+
+@pytest.mark.slow
+def test_one_run_identifies_a_pme1r_and_an_odrive_served_by_one_pieso_sim(tmp_path: Path) -> None:
+    """Drives of two protocols on one bus (python-can-remote), emulated by one ``pieso-sim`` with
+    a ``--config`` each, served by one ``pieso-hil run`` with ``drives:``: both complete, each
+    drive's samples are its own, both motors are left at zero and disabled."""
+    from .conftest import run_cli
+
+    with remote_server(tmp_path) as address:
+        bus = {"interface": "remote", "channel": address}
+        arguments = []
+        for name, node in (("pme1r", 1), ("odrive", 5)):
+            emulator = yaml.safe_load((CONFIGS / "emulator" / f"{name}.yaml").read_text())
+            emulator |= {"node_id": node, "bus": bus}
+            emulator["timing"]["watchdog_timeout"] = 2.0  # not this test's subject
+            (tmp_path / f"{name}.yaml").write_text(yaml.safe_dump(emulator))
+            arguments += ["--config", str(tmp_path / f"{name}.yaml")]
+        process = _pieso_sim(*arguments)
+        try:
+            started = json.loads(process.stdout.readline())
+            assert started["protocols"] == ["pme1r", "odrive"] and started["node_ids"] == [1, 5]
+            pme1r = yaml.safe_load((CONFIGS / "pme1r_demo.yaml").read_text())
+            odrive = yaml.safe_load((CONFIGS / "odrive_can0.yaml").read_text())
+            document = {key: value for key, value in pme1r.items() if key != "emulator"}
+            document["bus"] = bus
+            document["safety"]["feedback_timeout_ticks"] = 200  # three processes on 2 cores
+            odrive["safety"]["feedback_timeout_ticks"] = 200
+            odrive["identification"]["stop_when_converged"] = False
+            document["drives"] = [
+                {"drive": {"name": "arm", "protocol": "pme1r", "node_id": 1}},
+                {
+                    "drive": odrive["drive"] | {"name": "wheel", "node_id": 5},
+                    **{
+                        k: odrive[k] for k in ("observer", "excitation", "safety", "identification")
+                    },
+                },
+            ]
+            document["sinks"] = {"status_line": "off"}
+            config = tmp_path / "mixed.yaml"
+            config.write_text(yaml.safe_dump(document))
+            done = run_cli(
+                "run", str(config), "--duration", "8", "--out", str(tmp_path / "runs"), timeout=240
+            )
+            assert done.returncode == 0, done.stderr
+        finally:
+            assert stop_process(process) == 0
+        stopped = json.loads(process.stdout.read().strip().splitlines()[-1])
+    (run_dir,) = (tmp_path / "runs").iterdir()
+    run = json.loads((run_dir / "run.json").read_text())
+    assert run["reason"] == "completed" and set(run["drives"]) == {"arm", "wheel"}
+    assert {d["protocol"] for d in run["drives"].values()} == {"pme1r", "odrive"}
+    for name in ("arm", "wheel"):
+        assert run["drives"][name]["samples_processed"] > 400, run["drives"][name]
+    for emulator in stopped["drives"]:
+        assert emulator["last_command"] == 0.0 and not emulator["enabled"]
+        assert emulator["commands_flagged"] == 0 and emulator["samples"] > 400

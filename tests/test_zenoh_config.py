@@ -92,8 +92,9 @@ def test_shipped_configs_disable_multicast_themselves_and_name_loopback(path: Pa
     assert json.loads(raw.get_json("scouting/multicast/enabled")) is False
     assert json.loads(raw.get_json("scouting/gossip/enabled")) is False
     config = load_zenoh_config(path)
+    expected = "tls/127.0.0.1:7447" if path.name.startswith("tls_") else "tcp/127.0.0.1:7447"
     for endpoint in listen_endpoints(config) + json.loads(config.get_json("connect/endpoints")):
-        assert endpoint == "tcp/127.0.0.1:7447"
+        assert endpoint == expected
 
 
 def test_client_config_connects_where_the_service_listens(tmp_path: Path) -> None:

@@ -258,13 +258,6 @@ class RunConfig(StrictModel):
 
     def rerun_problem(self) -> str:
         """Why ``sinks.rerun`` cannot serve this run ("" if it can): --rerun comes after loading."""
-        rerun = self.sinks.rerun
-        if self.drives is not None and rerun is not None and rerun.live:
-            return (
-                "sinks.rerun: with drives: only save is built (each drive's run.rrd in its folder,"
-                " one recording id: `rerun RUN/*/run.rrd` shows them together); serve, spawn and"
-                " connect show one drive"
-            )
         return ""
 
     def axes(self) -> list[RunConfig]:

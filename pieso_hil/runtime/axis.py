@@ -113,6 +113,15 @@ class Axis:
             validation,
         )
 
+    def run_record(self) -> dict[str, Any]:
+        """This drive's run as the fleet registry records it (reason "running" while it runs)."""
+        from pieso_hil.registry.record import run_record
+        from pieso_hil.runtime.documents import run_document
+
+        return run_record(
+            self.identified_document(validation=False), run_document(self._run, self, "running")
+        )
+
     def handle_control(self, command: str, payload: dict[str, Any] | None) -> dict[str, Any]:
         """A remote-control request for this drive (any thread): see :class:`RemoteControl`."""
         return self.control.handle(command, payload)

@@ -60,6 +60,8 @@ class RunOutcome:
     #: the result documents by file name when they could not be written (a full or read-only
     #: disk mid-run): the CLI prints them, so the identified parameters are not lost
     unsaved: dict[str, dict[str, Any]] | None = None
+    #: what the fleet registry said of the run's records (None: not published there)
+    registry: str | None = None
 
 
 def identified_document(
@@ -253,7 +255,7 @@ def _faulted(service: Service, fault: Fault) -> str:
 class PeriodicWriter:
     """Calls ``write`` every ``period_s`` from a worker thread (never from the loop)."""
 
-    def __init__(self, write: Callable[[], None], period_s: float) -> None:
+    def __init__(self, write: Callable[[], object], period_s: float) -> None:
         self._write = write
         self.period_s = period_s
         self._stop = threading.Event()

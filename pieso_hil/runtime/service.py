@@ -71,6 +71,7 @@ class Service:
         self.run_dir: Path | None = None
         self.started_wall = time.time()
         self.ended_wall: float | None = None  # set when the loop has ended
+        self.registry_delivery: Any = None  # what the fleet registry said of the records
         self.run_group = uuid.uuid4().hex  # the run of every drive here (each axis has its run_id)
         self.warnings: list[str] = []
         self.traceback: str | None = None  # for run.json: the user sees one line
@@ -257,15 +258,15 @@ class Service:
         from pieso_hil.sinks.factory import build_sinks
 
         assert self.run_dir is not None
-        first_zenoh = None
-        for axis in self.axes:
+        first: dict[str, Any] = {}  # the first drive's Zenoh and Rerun sinks: the others share
+        for index, axis in enumerate(self.axes):
             axis.run_dir = self.run_dir / axis.name if self.several else self.run_dir
             axis.run_dir.mkdir(exist_ok=True)
-            axis.sinks = build_sinks(axis, first_zenoh)
+            place = index if self.several else None
+            axis.sinks = build_sinks(axis, first.get("zenoh"), first.get("rerun"), place)
             for sink in axis.sinks:
                 sink.open()
-                if first_zenoh is None and sink.name == "zenoh":
-                    first_zenoh = sink
+                first.setdefault(sink.name, sink)
 
     def _open_recordings(self) -> None:
         """The run's config copy, its CAN traffic and its per-tick estimates (docs/replay.md)."""
@@ -372,9 +373,12 @@ class Service:
             return axes_run_document(self, reason, identified)
         return run_document(self, self.axis, reason)
 
-    def write_results(self, reason: str | None, validation: bool = True) -> None:
+    def write_results(
+        self, reason: str | None, validation: bool = True
+    ) -> dict[str, dict[str, Any]]:
+        """Each drive's identified.yaml and run.json, and the run's; the identified documents."""
         if self.run_dir is None:
-            return
+            return {}
         with self._lock:
             identified = {}
             for axis in self.axes:
@@ -388,6 +392,32 @@ class Service:
                         run_document(self, axis, self._axis_reason(axis, reason)),
                     )
             write_json(self.run_dir / "run.json", self.run_document(reason, identified))
+        return identified
+
+    def _deliver(self, identified: dict[str, dict[str, Any]], reason: str) -> None:
+        """Each drive's record to the fleet registry over Zenoh, when the run publishes there."""
+        zenoh_config = self.config.sinks.zenoh
+        if zenoh_config is None or not identified or self._config_refused:
+            return
+        from pieso_hil.registry.deliver import deliver_records
+        from pieso_hil.registry.record import run_record
+
+        records = [
+            run_record(
+                identified[axis.name], run_document(self, axis, self._axis_reason(axis, reason))
+            )
+            for axis in self.axes
+        ]
+        delivery = deliver_records(records, zenoh_config)
+        self.registry_delivery = delivery
+        if zenoh_config.registry_wait_s > 0 and "unacknowledged" in delivery.outcome.values():
+            self.warnings.append(
+                f"registry: no registry stored the results within {zenoh_config.registry_wait_s:g} s; "
+                f"they are in {self.run_dir} (pieso-hil registry import {self.run_dir})"
+            )
+        for run_id, verdict in delivery.outcome.items():
+            if verdict.startswith("refused"):
+                self.warnings.append(f"registry: run {run_id} {verdict}")
 
     def _axis_reason(self, axis: Axis, reason: str | None) -> str | None:
         return "fault" if axis.safety.fault is not None else reason
@@ -397,10 +427,12 @@ class Service:
         reason = fault if self.fault is not None else (self._stop_reason or "completed")
         self.ended_wall = time.time()
         errors: list[str] = []
+        final: dict[str, dict[str, Any]] = {}
         try:
-            self.write_results(reason)
+            final = self.write_results(reason)
         except (OSError, ValueError) as error:
             errors.append(f"results not written to {self.run_dir}: {error}")
+        self._deliver(final, reason)
         identified = {axis.name: axis.identified_document(validation=False) for axis in self.axes}
         exit_code = RUN_EXIT.get(reason, ExitCode.FAILURE)
         outcome = RunOutcome(
@@ -412,6 +444,8 @@ class Service:
             int(exit_code),
             self.warnings + errors,
         )
+        if self.registry_delivery is not None:
+            outcome.registry = self.registry_delivery.summary()
         if errors:
             outcome.exit_code = (
                 int(ExitCode.RESULTS) if exit_code == ExitCode.OK else outcome.exit_code

@@ -68,5 +68,8 @@ class RunContext(RunView, Protocol):
     def identified_document(self, validation: bool = True) -> dict[str, Any]:
         """The identified model as ``identified.yaml`` has it."""
 
+    def run_record(self) -> dict[str, Any]:
+        """This drive's run as the fleet registry records it (reason "running" while it runs)."""
+
     def handle_control(self, command: str, payload: dict[str, Any] | None) -> dict[str, Any]:
         """A remote-control request; its verdict (any thread)."""

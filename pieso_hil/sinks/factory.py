@@ -9,9 +9,16 @@ from pieso_hil.sinks.context import RunContext
 __all__ = ["build_sinks"]
 
 
-def build_sinks(service: RunContext, zenoh_session_of: Any = None) -> list[Any]:
+def build_sinks(
+    service: RunContext,
+    zenoh_session_of: Any = None,
+    rerun_live_of: Any = None,
+    drive_index: int | None = None,
+) -> list[Any]:
     """The sinks of ``service.config.sinks``, not yet opened; ``zenoh_session_of``: the Zenoh sink
-    (of another drive of the same run) whose session this drive's shares."""
+    (of another drive of the same run) whose session this drive's shares; ``rerun_live_of``: the
+    Rerun sink whose live dashboard this drive's joins; ``drive_index``: the drive's place among
+    a run's several (None: the run's only drive)."""
     sinks: list[Any] = []
     config = service.config.sinks
     if config.zenoh is not None:
@@ -21,5 +28,5 @@ def build_sinks(service: RunContext, zenoh_session_of: Any = None) -> list[Any]:
     if config.rerun is not None:
         from pieso_hil.sinks.rerun.sink import RerunSink
 
-        sinks.append(RerunSink(config.rerun, service))
+        sinks.append(RerunSink(config.rerun, service, rerun_live_of, drive_index))
     return sinks

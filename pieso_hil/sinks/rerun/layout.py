@@ -6,6 +6,7 @@ use too; units are the run config's. Everything but :func:`blueprint` works with
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any, Literal
 
@@ -14,6 +15,7 @@ if TYPE_CHECKING:
 
 __all__ = [
     "COLORS",
+    "DRIVE_COLORS",
     "TICK",
     "TIME",
     "Layout",
@@ -38,6 +40,27 @@ COLORS: dict[str, tuple[int, int, int]] = {
     "lateness": (214, 39, 40),
     "compute": (23, 190, 207),
 }
+
+
+#: The parameters' colours of a run's several drives, in their order (tab10 without the grey,
+#: started away from the single-drive palette's orange and blue).
+DRIVE_COLORS: tuple[tuple[int, int, int], ...] = (
+    (214, 39, 40),
+    (44, 160, 44),
+    (148, 103, 189),
+    (23, 190, 207),
+    (140, 86, 75),
+    (227, 119, 194),
+    (188, 189, 34),
+    (31, 119, 180),
+    (255, 127, 14),
+)
+
+
+def _lighter(color: tuple[int, int, int]) -> tuple[int, int, int]:
+    """Halfway to white: an interval band beside its estimate."""
+    r, g, b = color
+    return ((r + 255) // 2, (g + 255) // 2, (b + 255) // 2)
 
 
 @dataclass(frozen=True)
@@ -95,10 +118,18 @@ def layout_for(
     input_unit: str,
     order: int,
     has_true: bool,
+    drive_index: int | None = None,
 ) -> Layout:
-    """The entities of one drive (``order`` is the observer's; ``x_hat`` has that many entries)."""
+    """The entities of one drive (``order`` is the observer's; ``x_hat`` has that many entries);
+    ``drive_index``: its place among a run's several drives, whose dashboard shows every drive's
+    parameters together: their series carry the drive's name and a colour of its own."""
     root = f"drive/{drive}"
     c = COLORS
+    label = f"{drive}: " if drive_index is not None else ""
+    estimated, interval = c["estimated"], c["interval"]
+    if drive_index is not None:
+        estimated = DRIVE_COLORS[drive_index % len(DRIVE_COLORS)]
+        interval = _lighter(estimated)
 
     def with_unit(title: str, unit: str) -> str:
         return f"{title} [{unit}]" if unit else title
@@ -107,8 +138,8 @@ def layout_for(
     theta = tuple(
         Series(
             f"{root}/theta/{name}",
-            (f"theta_hat.{name}",),
-            (c["estimated"],),
+            (f"{label}theta_hat.{name}",),
+            (estimated,),
             with_unit(f"parameter {name}", unit),
         )
         for name, unit in zip(parameter_names, parameter_units)
@@ -129,8 +160,8 @@ def layout_for(
     theta_band = tuple(
         Series(
             f"{root}/theta_band/{name}",
-            (f"lower.{name}", f"upper.{name}"),
-            (c["interval"], c["interval"]),
+            (f"{label}lower.{name}", f"{label}upper.{name}"),
+            (interval, interval),
             series.view,
         )
         for name, series in zip(parameter_names, theta)
@@ -183,10 +214,13 @@ def interval_columns(layout: Layout, snapshots: list[Any]) -> dict[str, Any]:
     return {series.path: bounds[:, i, :] for i, series in enumerate(layout.theta_band)}
 
 
-def blueprint(layout: Layout, live_window_s: float | None) -> rrb.Blueprint:
-    """Time-series views of ``layout``; with ``live_window_s`` every view follows that many s behind the cursor."""
+def blueprint(layouts: Layout | Sequence[Layout], live_window_s: float | None) -> rrb.Blueprint:
+    """Time-series views of each layout (several: a tab per drive after a summary tab of every
+    drive's parameters with their intervals); with ``live_window_s`` every view follows that many
+    s behind the cursor."""
     import rerun.blueprint as rrb
 
+    several = [layouts] if isinstance(layouts, Layout) else list(layouts)
     ranges: Any = None
     if live_window_s is not None:
         ranges = [
@@ -196,29 +230,78 @@ def blueprint(layout: Layout, live_window_s: float | None) -> rrb.Blueprint:
                 end=rrb.TimeRangeBoundary.cursor_relative(),
             ),
         ]
+    mains = [_drive_container(layout, ranges) for layout in several]
+    top: Any = mains[0] if len(mains) == 1 else rrb.Tabs(_summary(several, ranges), *mains)
+    collapsed: Literal["collapsed"] = "collapsed"
+    # The timeline is named: a viewer that meets the static data first would otherwise settle on
+    # `log_time`, which our columns do not have, and show empty plots. A live dashboard follows
+    # the newest data and needs no time panel to read; a saved run keeps the panel for scrubbing.
+    live = live_window_s is not None
+    time_panel = (
+        rrb.TimePanel(state=collapsed, timeline=TIME, play_state="following")
+        if live
+        else rrb.TimePanel(state="expanded", timeline=TIME)
+    )
+    return rrb.Blueprint(
+        top, rrb.BlueprintPanel(state=collapsed), rrb.SelectionPanel(state=collapsed), time_panel
+    )
 
-    def view(title: str, *paths: str) -> rrb.TimeSeriesView:
-        return rrb.TimeSeriesView(
-            name=title,
-            origin="/",
-            contents=[f"+ /{p}" for p in paths],
-            time_ranges=ranges,
-            plot_legend=rrb.PlotLegend(visible=True),
-        )
+
+def _view(title: str, paths: Sequence[str], ranges: Any) -> Any:
+    import rerun.blueprint as rrb
+
+    return rrb.TimeSeriesView(
+        name=title,
+        origin="/",
+        contents=[f"+ /{p}" for p in paths],
+        time_ranges=ranges,
+        plot_legend=rrb.PlotLegend(visible=True),
+    )
+
+
+def _leaf(series: Series) -> str:
+    return series.path.rsplit("/", 1)[1]
+
+
+def _summary(layouts: Sequence[Layout], ranges: Any) -> Any:
+    """One view per parameter name: every drive's estimate and interval band of it."""
+    import rerun.blueprint as rrb
+
+    names = list(dict.fromkeys(_leaf(s) for layout in layouts for s in layout.theta))
+    views = []
+    for name in names:
+        paths = [
+            series.path
+            for layout in layouts
+            for series in (*layout.theta, *layout.theta_band)
+            if _leaf(series) == name
+        ]
+        views.append(_view(f"parameter {name}: every drive", paths, ranges))
+    verdicts = rrb.StateTimelineView(
+        name="verdicts",
+        origin="/",
+        contents=[f"+ /{layout.verdict}" for layout in layouts],
+        time_ranges=ranges,
+    )
+    return rrb.Vertical(*views, verdicts, name="every drive", row_shares=[3] * len(views) + [2])
+
+
+def _drive_container(layout: Layout, ranges: Any) -> Any:
+    """One drive's views: signals, identification evidence, loop timing."""
+    import rerun.blueprint as rrb
+
+    def view(title: str, *paths: str) -> Any:
+        return _view(title, paths, ranges)
 
     states = rrb.StateTimelineView(
         name="verdict", origin="/", contents=[f"+ /{layout.verdict}"], time_ranges=ranges
     )
-
-    def same(a: Series, b: Series) -> bool:
-        return a.path.rsplit("/", 1)[1] == b.path.rsplit("/", 1)[1]
-
     parameters = [
         view(
             estimate.view,
             estimate.path,
-            *(band.path for band in layout.theta_band if same(band, estimate)),
-            *(true.path for true in layout.theta_true if same(true, estimate)),
+            *(band.path for band in layout.theta_band if _leaf(band) == _leaf(estimate)),
+            *(true.path for true in layout.theta_true if _leaf(true) == _leaf(estimate)),
         )
         for estimate in layout.theta
     ]
@@ -241,19 +324,6 @@ def blueprint(layout: Layout, live_window_s: float | None) -> rrb.Blueprint:
         view(layout.compute.view, layout.compute.path),
         name="loop",
     )
-    main = rrb.Horizontal(
+    return rrb.Horizontal(
         signals, evidence, timing, column_shares=[3, 3, 2], name=f"pieso-hil {layout.drive}"
-    )
-    collapsed: Literal["collapsed"] = "collapsed"
-    # The timeline is named: a viewer that meets the static data first would otherwise settle on
-    # `log_time`, which our columns do not have, and show empty plots. A live dashboard follows
-    # the newest data and needs no time panel to read; a saved run keeps the panel for scrubbing.
-    live = live_window_s is not None
-    time_panel = (
-        rrb.TimePanel(state=collapsed, timeline=TIME, play_state="following")
-        if live
-        else rrb.TimePanel(state="expanded", timeline=TIME)
-    )
-    return rrb.Blueprint(
-        main, rrb.BlueprintPanel(state=collapsed), rrb.SelectionPanel(state=collapsed), time_panel
     )

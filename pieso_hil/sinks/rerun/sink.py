@@ -26,15 +26,8 @@ from pieso_hil.sinks.context import RunView
 from pieso_hil.sinks.rerun.config import RerunSinkConfig
 from pieso_hil.sinks.rerun.layout import TICK, TIME, Layout, blueprint, interval_columns, layout_for
 from pieso_hil.sinks.rerun.live import LiveBatch, LiveFeed
-from pieso_hil.sinks.rerun.viewer import (
-    RerunViewerError,
-    free_port,
-    has_display,
-    start_viewer,
-    stop_viewer,
-    wait_for_port,
-    web_viewer_url,
-)
+from pieso_hil.sinks.rerun.servers import live_sinks
+from pieso_hil.sinks.rerun.viewer import RerunViewerError, stop_viewer
 
 if TYPE_CHECKING:
     import rerun as rr
@@ -45,6 +38,8 @@ __all__ = ["APPLICATION_ID", "VERDICT_COLORS", "RerunSink"]
 
 
 APPLICATION_ID = "pieso-hil"
+#: the loop's entities (lateness, compute): one loop however many drives
+LOOP_PREFIX = "loop/"
 #: The verdicts of :mod:`pieso_hil.core.identification`, coloured by how far they are from done.
 VERDICT_COLORS = {
     "warming up": (160, 160, 160),
@@ -63,12 +58,25 @@ class RerunSink(QueuedSink[Item]):
 
     name = "rerun"
 
-    def __init__(self, config: RerunSinkConfig, service: RunView) -> None:
+    def __init__(
+        self,
+        config: RerunSinkConfig,
+        service: RunView,
+        live_of: RerunSink | None = None,
+        drive_index: int | None = None,
+    ) -> None:
+        """``live_of``: the sink (of another drive of the same run) whose live dashboard this one
+        joins (that sink opens first, closes last, and alone logs the loop's entities there);
+        ``drive_index``: its drive's place among a run's several drives (see ``layout_for``)."""
         # one poll hands the worker everything that arrived since the last
         capacity = config.queue_capacity
         super().__init__(capacity=capacity, batch=capacity, poll_s=config.batch_period_s)
         self.config = config
         self.service = service
+        self._live_of = live_of
+        self._drive_index = drive_index
+        self._live_stream: Any = None  # the live viewers' stream (shared, if live_of)
+        self._layouts: list[Layout] = []  # every layout on the live dashboard (the owner's)
         self._loop_stats = service.clock.stats
         self._previous: tuple[int, float] | None = None
         self._file: rr.RecordingStream | None = None
@@ -117,6 +125,7 @@ class RerunSink(QueuedSink[Item]):
             service.config.input_unit,
             settings.order,
             true is not None,
+            drive_index=self._drive_index,
         )
         run_dir = service.run_dir
         # several drives: one recording id, so their files open as one recording
@@ -130,72 +139,37 @@ class RerunSink(QueuedSink[Item]):
             stream = rr.RecordingStream(APPLICATION_ID, recording_id=recording_id)
             stream.set_sinks(rr.FileSink(self.path), default_blueprint=blueprint(self.layout, None))
             self._file = stream
-        if config.live:
+        if config.live and self._live_of is not None:  # another drive's dashboard: join it
+            owner = self._live_of
+            self._feed, self._live_stream = owner._feed, owner._live_stream
+            self.url, self.grpc_url = owner.url, owner.grpc_url
+            self._log_static(rr, self._live_stream, recording_id)
+            owner.add_layout(self.layout)
+        elif config.live:
             stream = rr.RecordingStream(APPLICATION_ID, recording_id=recording_id)
             live = blueprint(self.layout, config.live_window_s)
-            stream.set_sinks(*self._live_sinks(rr), default_blueprint=live)
+            endpoints = live_sinks(rr, config)
+            self._web, self.url, self.grpc_url = endpoints.web, endpoints.url, endpoints.grpc_url
+            stream.set_sinks(*endpoints.sinks, default_blueprint=live)
             # A viewer that remembers an older layout for this application gets ours at once.
             stream.send_blueprint(live, make_active=True, make_default=True)
             self._log_static(rr, stream, recording_id)
+            self._live_stream = stream
+            self._layouts = [self.layout]
             self._feed = LiveFeed(stream, config.live_queue_batches)
             self._feed.start()
         if self._file is not None:
             self._log_static(rr, self._file, recording_id)
-        if self.url is not None:
+        if self.url is not None and self._live_of is None:
             print(f"rerun: web viewer at {self.url}", flush=True)
         super().open()
 
-    def _live_sinks(self, rr: Any) -> list[Any]:
-        config, sinks = self.config, []
-        if config.serve:
-            grpc_port = config.grpc_port or free_port(config.bind)
-            server = rr.GrpcServerSink(
-                config.bind, grpc_port, server_memory_limit=config.server_memory_limit
-            )
-            sinks.append(server)
-            self.grpc_url = server.uri
-            web_port = config.web_port or free_port(config.bind)
-            # The web viewer only serves the page; given a URL it hosts no gRPC server of its own.
-            self._web = start_viewer(
-                [
-                    "--serve-web",
-                    "--bind",
-                    config.bind,
-                    "--web-viewer-port",
-                    str(web_port),
-                    self.grpc_url,
-                ]
-            )
-            wait_for_port(config.bind, web_port, config.viewer_start_timeout_s, self._web)
-            self.url = web_viewer_url(config.bind, web_port, self.grpc_url)
-        if config.spawn:
-            if not has_display():
-                raise RerunViewerError(
-                    "rerun spawn: no display here (DISPLAY/WAYLAND_DISPLAY unset); use --rerun serve and open the URL"
-                )
-            port = config.spawn_port or free_port(config.bind)
-            viewer = start_viewer(
-                [
-                    "--bind",
-                    config.bind,
-                    "--port",
-                    str(port),
-                    "--memory-limit",
-                    config.viewer_memory_limit,
-                    "--server-memory-limit",
-                    config.server_memory_limit,
-                    "--expect-data-soon",
-                ]
-            )  # left running after the run: the user closes the window
-            wait_for_port(config.bind, port, config.viewer_start_timeout_s, viewer)
-            sinks.append(
-                rr.GrpcSink(
-                    f"rerun+http://{'127.0.0.1' if config.bind in ('0.0.0.0', '::') else config.bind}:{port}/proxy"
-                )
-            )
-        if config.connect is not None:
-            sinks.append(rr.GrpcSink(config.connect))
-        return sinks
+    def add_layout(self, layout: Layout) -> None:
+        """Another drive joins this sink's live dashboard: the blueprint gets its tab (and the
+        summary its parameters)."""
+        self._layouts.append(layout)
+        live = blueprint(self._layouts, self.config.live_window_s)
+        self._live_stream.send_blueprint(live, make_active=True, make_default=True)
 
     def _log_static(self, rr: Any, stream: Any, recording_id: str) -> None:
         assert self.layout is not None
@@ -247,7 +221,10 @@ class RerunSink(QueuedSink[Item]):
         live = items if every == 1 else [i for i in items if i[0].tick % every == 0]
         if live and self._feed is not None:
             columns = self._columns(live, self._live_state, verdicts=items)
-            self._feed.put(LiveBatch(columns.sends, len(live)))
+            sends = columns.sends
+            if self._live_of is not None:  # the loop's entities: its owner logs them once
+                sends = [send for send in sends if not send[0].startswith(LOOP_PREFIX)]
+            self._feed.put(LiveBatch(sends, len(live)))
             self.live_rows += len(live)
 
     def _flush_file(self) -> None:
@@ -348,7 +325,7 @@ class RerunSink(QueuedSink[Item]):
             index, column = _indexes(rr, [tick], [time_s]), rr.Scalars.columns(scalars=[last * 1e6])
             if self._file is not None:
                 self._file.send_columns(self.layout.compute.path, index, column)
-            if self._feed is not None:
+            if self._feed is not None and self._live_of is None:
                 self._feed.put(LiveBatch([(self.layout.compute.path, index, column)], 0))
             self.compute_rows += 1
         if self._file is not None:
@@ -358,7 +335,12 @@ class RerunSink(QueuedSink[Item]):
                 self.errors += 1
                 self.last_error = f"flush: {type(error).__name__}: {error}"
             self._file.disconnect()
-        if self._feed is not None and not self._feed.close(self.config.stop_timeout_s):
+        shared = self._live_of is not None  # the owner closes the feed, after every drive's rest
+        if (
+            self._feed is not None
+            and not shared
+            and not self._feed.close(self.config.stop_timeout_s)
+        ):
             # rerun's exit hook would wait on the blocked stream again (~20 s); the file is closed
             rr.unregister_shutdown()
         if self._web is not None:
@@ -376,7 +358,13 @@ class RerunSink(QueuedSink[Item]):
             "batches": self.batches,
             "live_rows": self.live_rows,
             "live_every": self._live_every,
-            "live": None if self._feed is None else self._feed.stats(),
+            "live": (
+                None
+                if self._feed is None
+                else {"shared_with": self._live_of.layout.drive}
+                if self._live_of is not None and self._live_of.layout is not None
+                else self._feed.stats()
+            ),
             "stop_s": self.stop_s,
             "loop_started_unix_s": self.loop_started_unix_s,
             "file": None if self.path is None else str(self.path),

@@ -35,6 +35,7 @@ from pieso_hil.sinks.zenoh.keys import (
     key,
     load_config,
     matching,
+    query_parameters,
     to_json,
 )
 
@@ -307,7 +308,13 @@ class ZenohSink(QueuedSink[Any]):
     # -- queries (zenoh's threads) ------------------------------------------------------------
     def _on_result(self, query: Any) -> None:
         try:
-            document = self.service.identified_document(validation=False)
+            # ?record: as the fleet registry stores it (reason "running": not yet for the store)
+            record = "record" in query_parameters(query)
+            document = (
+                self.service.run_record()
+                if record
+                else self.service.identified_document(validation=False)
+            )
             self.queries["result"] += 1
             query.reply(
                 key(self.drive, "result"),

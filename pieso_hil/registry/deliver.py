@@ -1,0 +1,176 @@
+"""A finished run's records, handed to the fleet registry over Zenoh (docs/registry.md).
+
+After the run's results are written, the service opens a Zenoh session once more (the sink's has
+closed) and, for each drive's record:
+
+1. puts it on ``pieso/<drive>/result``: a registry subscribed there stores it;
+2. answers ``pieso/<drive>/result`` queries with it while this step lasts: a registry that starts
+   or reconnects asks every service it reaches for the results it missed;
+3. with ``registry_wait_s`` > 0, asks ``pieso/registry/store`` to store it and waits up to that
+   long for the acknowledgement, asking again every :data:`RETRY_S` while no registry answers (one
+   restarting in the meantime still gets it).
+
+Idempotent by run id at the registry: a record that arrives by two of these paths is stored once.
+What no registry acknowledged stays in the run folder, for ``pieso-hil registry import``.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import time
+from dataclasses import dataclass, field
+from typing import Any
+
+from pieso_hil.sinks.zenoh.config import ZenohSinkConfig
+from pieso_hil.sinks.zenoh.keys import (
+    key,
+    load_config,
+    matching,
+    query_parameters,
+    registry_key,
+    to_json,
+)
+
+__all__ = ["RETRY_S", "Delivery", "deliver_records"]
+
+log = logging.getLogger(__name__)
+
+#: s between two requests to store while no registry acknowledged one
+RETRY_S = 0.5
+#: s a registry's answer to one store request may take (SQLite commit included)
+ANSWER_TIMEOUT_S = 5.0
+
+
+@dataclass
+class Delivery:
+    """What became of each record: run id -> "stored" (the registry has it), "refused: REASON" or
+    "unacknowledged" (published, but no registry said it stored it)."""
+
+    outcome: dict[str, str] = field(default_factory=dict)
+    answered_queries: int = 0  # registries that asked for a record while this step lasted
+
+    def summary(self) -> str:
+        counts: dict[str, int] = {}
+        for verdict in self.outcome.values():
+            name = verdict.split(":", 1)[0]
+            counts[name] = counts.get(name, 0) + 1
+        return ", ".join(f"{n} {name}" for name, n in counts.items()) or "nothing to deliver"
+
+
+def deliver_records(
+    records: list[dict[str, Any]], config: ZenohSinkConfig, stop: Any = None
+) -> Delivery:
+    """Publish ``records`` and, if ``config.registry_wait_s`` > 0, wait for a registry to store
+    each. ``stop``: an event that ends the wait early (a second Ctrl-C). Never raises for a
+    network problem: the records are in the run folder whatever happens here."""
+    import zenoh
+
+    delivery = Delivery({record["run_id"]: "unacknowledged" for record in records})
+    if not records:
+        return delivery
+    try:
+        session = zenoh.open(
+            load_config(
+                config.config, mode=config.mode, listen=config.listen, connect=config.connect
+            )
+        )
+    except Exception as error:  # zenoh.ZError, a config gone since the start: said, not raised
+        log.warning("registry: cannot open a Zenoh session to deliver the results: %s", error)
+        return delivery
+    entities: list[Any] = []
+    try:
+        by_drive = {record["drive"]["name"]: record for record in records}
+        for drive, record in by_drive.items():
+            entities.append(
+                session.declare_queryable(
+                    key(drive, "result"), _answer(record, delivery), complete=True
+                )
+            )
+            session.put(
+                key(drive, "result"),
+                to_json(record),
+                encoding=zenoh.Encoding.APPLICATION_JSON,
+                congestion_control=zenoh.CongestionControl.BLOCK,  # after the loop: may wait
+            )
+        if config.registry_wait_s > 0:
+            _wait_for_store(session, records, delivery, config.registry_wait_s, stop)
+    finally:
+        for entity in entities:
+            _quietly(entity.undeclare)
+        _quietly(session.close)
+    return delivery
+
+
+def _answer(record: dict[str, Any], delivery: Delivery) -> Any:
+    """The ``result`` queryable of a finished run: the record (``?record``) or its parameters."""
+    import zenoh
+
+    text = to_json(record)
+
+    def handler(query: Any) -> None:
+        try:
+            delivery.answered_queries += 1
+            if "record" in query_parameters(query):
+                query.reply(query.key_expr, text, encoding=zenoh.Encoding.APPLICATION_JSON)
+            else:
+                query.reply_err("the run has ended: ask with ?record for its run record")
+        except Exception as error:  # never into zenoh's thread
+            log.warning("registry: answering a result query failed: %s", error)
+
+    return handler
+
+
+def _wait_for_store(
+    session: Any, records: list[dict[str, Any]], delivery: Delivery, wait_s: float, stop: Any
+) -> None:
+    import zenoh
+
+    deadline = time.monotonic() + wait_s
+    querier = session.declare_querier(
+        registry_key("store"),
+        target=zenoh.QueryTarget.ALL,
+        timeout=ANSWER_TIMEOUT_S,
+        congestion_control=zenoh.CongestionControl.BLOCK,
+    )
+    pending = list(records)
+    try:
+        while pending and time.monotonic() < deadline:
+            if stop is not None and stop.is_set():
+                return
+            if not matching(querier):
+                time.sleep(0.02)  # the poll of a bounded wait for a registry to appear
+                continue
+            still = []
+            for record in pending:
+                verdict = _ask_store(querier, record)
+                if verdict is None:
+                    still.append(record)
+                else:
+                    delivery.outcome[record["run_id"]] = verdict
+            pending = still
+            if pending:
+                time.sleep(RETRY_S)  # no registry answered: it may be restarting
+    finally:
+        _quietly(querier.undeclare)
+
+
+def _ask_store(querier: Any, record: dict[str, Any]) -> str | None:
+    """One store request; the registry's verdict, None if none answered."""
+    for reply in querier.get(payload=to_json(record)):
+        if reply.ok is None:
+            return f"refused: {reply.err.payload.to_string()}"
+        try:
+            answer = json.loads(reply.ok.payload.to_bytes())
+        except ValueError:
+            continue
+        if answer.get("run_id") == record["run_id"]:
+            return "stored"  # by this request or by an earlier path (the put): the registry has it
+    return None
+
+
+def _quietly(action: Any) -> None:
+    try:
+        action()
+    except Exception:  # closing what may already be closed
+        pass

@@ -17,6 +17,7 @@ from typing import Any
 import pytest
 import yaml
 
+from tests.conftest import REPO, run_cli
 from tests.test_zenoh_helpers import (
     client_session,
     free_port,
@@ -140,13 +141,7 @@ def test_a_run_delivers_its_record_through_a_router_and_the_registry_answers_que
         registry = start_registry(tmp_path, port, db, "registry.log")
         stack.callback(stop_process, registry)
         config = service_config(tmp_path / "rig", port, "joint-a", registry_wait_s=DELIVERY_WAIT_S)
-        done = subprocess.run(
-            [*_cli(), "run", str(config), "--duration", "3"],
-            capture_output=True,
-            text=True,
-            timeout=300,
-            cwd=_repo(),
-        )
+        done = run_cli("run", str(config), "--duration", "3", timeout=300)
         assert done.returncode == 0, done.stderr
         assert "registry: 1 stored" in done.stdout, done.stdout
         (run_json,) = (tmp_path / "rig" / "runs").glob("*/run.json")
@@ -243,7 +238,7 @@ def test_three_rigs_thirty_runs_a_registry_killed_and_restarted_midway_stores_al
                 [f"{' '.join(_cli())} run {config} --duration 1 >> {tmp_path / name}.log 2>&1"]
                 * runs_per_rig
             )
-            rig = subprocess.Popen(["sh", "-c", script], cwd=_repo(), start_new_session=True)
+            rig = subprocess.Popen(["sh", "-c", script], cwd=REPO, start_new_session=True)
             stack.callback(_kill_group, rig)
             rigs.append(rig)
 
@@ -279,10 +274,6 @@ def _cli() -> list[str]:
     import sys
 
     return [sys.executable, "-m", "pieso_hil"]
-
-
-def _repo() -> Path:
-    return Path(__file__).resolve().parents[1]
 
 
 def _kill_group(process: subprocess.Popen) -> None:
@@ -369,7 +360,7 @@ def secured_configs(folder: Path) -> Path:
     """configs/zenoh's tls_*.json5 and acl_users.txt in ``folder`` with fresh certificates."""
     import shutil
 
-    source = _repo() / "configs" / "zenoh"
+    source = REPO / "configs" / "zenoh"
     for name in ("tls_router.json5", "tls_service.json5", "tls_registry.json5", "tls_viewer.json5"):
         shutil.copy(source / name, folder / name)
     shutil.copy(source / "acl_users.txt", folder / "acl_users.txt")
@@ -405,7 +396,7 @@ def ask_session(session: Any, selector: str, payload: str | None = None) -> list
 def test_tls_router_keeps_the_access_control_of_acl_router() -> None:
     from pieso_hil.sinks.zenoh.keys import load_config
 
-    zenoh_configs = _repo() / "configs" / "zenoh"
+    zenoh_configs = REPO / "configs" / "zenoh"
     tls = load_config(zenoh_configs / "tls_router.json5")
     plain_tcp = load_config(zenoh_configs / "acl_router.json5")
     assert tls.get_json("access_control") == plain_tcp.get_json("access_control")
@@ -438,13 +429,7 @@ def test_over_tls_services_store_results_viewers_only_ask(tmp_path: Path) -> Non
                 connect=[endpoint],
                 registry_wait_s=DELIVERY_WAIT_S,
             )
-            done = subprocess.run(
-                [*_cli(), "run", str(config), "--duration", "2"],
-                capture_output=True,
-                text=True,
-                timeout=300,
-                cwd=_repo(),
-            )
+            done = run_cli("run", str(config), "--duration", "2", timeout=300)
             assert done.returncode == 0 and "registry: 1 stored" in done.stdout, (
                 done.stdout + done.stderr
             )

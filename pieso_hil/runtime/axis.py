@@ -26,7 +26,7 @@ from pieso_hil.config import RunConfig
 from pieso_hil.core.observer import ObserverDiverged
 from pieso_hil.core.pipeline import Snapshot, TickRecord
 from pieso_hil.runtime.control import RemoteControl
-from pieso_hil.runtime.documents import identified_document
+from pieso_hil.runtime.documents import config_sha256, identified_document
 from pieso_hil.runtime.safety import Fault, SafetyMonitor
 from pieso_hil.runtime.wiring import build_pipeline
 
@@ -64,6 +64,8 @@ class Axis:
         self._run = run
         self.name = config.drive.name
         self.run_id = uuid.uuid4().hex  # this drive's run, as the fleet registry keys it
+        #: of its config.yaml, computed once: run.json is written again every results.periodic_s
+        self.config_sha256 = config_sha256(config)
         self.pipeline = build_pipeline(config)
         self.regressor = self.pipeline.identification.observer.regressor  # compiled once
         self.safety = SafetyMonitor(config.safety.settings(loop_period_s=run.clock.period_s))

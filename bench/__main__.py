@@ -93,7 +93,10 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     results["paper"] = paper.main(quick=quick)
     results["peers"] = peers.main(seeds=1 if quick else 8, seconds=5.0 if quick else 120.0)
     results["real_drives"] = real_drives.main(
-        seeds=1 if quick else 8, rate_seeds=1 if quick else 20, seconds=10.0 if quick else 60.0
+        seeds=1 if quick else 8,
+        rate_seeds=1 if quick else 20,
+        seconds=10.0 if quick else 60.0,
+        amplitude_seconds=10.0 if quick else 180.0,
     )
     seeds, seconds = (1, 25.0) if quick else (50, 60.0)
     results["confidence"] = confidence.main(seeds=seeds, seconds=seconds)

@@ -29,12 +29,22 @@ REALISTIC = ROOT / "configs" / "pme1r_realistic.yaml"
 DEMO = ROOT / "configs" / "pme1r_demo.yaml"
 
 
-def _config(path: Path, seed: int, plain: bool = False) -> RunConfig:
-    config = load_config(path, RunConfig)
-    update: dict[str, Any] = {"excitation": config.excitation.model_copy(update={"seed": seed})}
+def _config(
+    path: Path,
+    seed: int,
+    plain: bool = False,
+    auto_delay: bool = False,
+    auto_amplitude: bool = False,
+) -> RunConfig:
+    document = load_config(path, RunConfig).model_dump(mode="json")
+    document["excitation"]["seed"] = seed
     if plain:
-        update["observer"] = config.observer.model_copy(update={"friction": None})
-    return config.model_copy(update=update)
+        document["observer"]["friction"] = None
+    if auto_delay:
+        document["observer"]["input_delay_ticks"] = "auto"
+    if auto_amplitude:
+        document["excitation"]["amplitude"] = "auto"
+    return RunConfig.model_validate(document)  # validated as a file would be
 
 
 def _settings(config: RunConfig) -> ModelCheckSettings:
@@ -49,10 +59,17 @@ def _settings(config: RunConfig) -> ModelCheckSettings:
 
 
 def one_run(case: str, seed: int, seconds: float) -> dict[str, Any]:
-    """One seeded offline run of ``case``: realistic, realistic_plain, exact or friction_5pct."""
+    """One seeded offline run of ``case``: realistic (the friction model, the automatic delay),
+    realistic_plain, realistic_auto_amplitude (and the automatic delay), exact or friction_5pct."""
     if case.startswith("realistic"):
         emulator = load_emulator_config(ROOT / "configs" / "emulator" / "pme1r_realistic.yaml")
-        config = _config(REALISTIC, seed, plain=case == "realistic_plain")
+        config = _config(
+            REALISTIC,
+            seed,
+            plain=case == "realistic_plain",
+            auto_delay=case in ("realistic", "realistic_auto_amplitude"),
+            auto_amplitude=case == "realistic_auto_amplitude",
+        )
         params, nonideal = emulator.plant, emulator.nonideal
     else:
         emulator = load_emulator_config(ROOT / "configs" / "emulator" / "pme1r_demo.yaml")
@@ -60,7 +77,9 @@ def one_run(case: str, seed: int, seconds: float) -> dict[str, Any]:
         params, nonideal = emulator.plant, NonIdealConfig()
         if case == "friction_5pct":
             b = params.rigid_parameters()[0]
-            level = 0.05 * b * config.excitation.amplitude  # rad/s^2
+            amplitude = config.excitation.amplitude
+            assert amplitude != "auto"
+            level = 0.05 * b * amplitude  # rad/s^2
             nonideal = NonIdealConfig(coulomb_nm=level * params.total_inertia)
     result = identify_offline(config, params, seconds, seed=seed, nonideal=nonideal)
     ident = result.pipeline.identification
@@ -76,7 +95,13 @@ def one_run(case: str, seed: int, seconds: float) -> dict[str, Any]:
         truth.append(nonideal.friction_level(params.total_inertia)[0])
     theta = result.theta_hat[-1]
     errors = [abs(float(v) - t) / abs(t) for v, t in zip(theta, truth)]
+    pipeline = result.pipeline
+    search = pipeline.amplitude_search
     return {
+        "delay_found": None if pipeline.delay_search is None else pipeline.delay_search.found,
+        "delay_true": nonideal.delay_ticks,
+        "converged_since_s": ident.converged_since,
+        "amplitude_search": None if search is None else search.as_dict(),
         "case": case,
         "seed": seed,
         "theta": [float(v) for v in theta],
@@ -90,18 +115,19 @@ def one_run(case: str, seed: int, seconds: float) -> dict[str, Any]:
 
 
 def main(
-    seeds: int = 8, rate_seeds: int = 20, seconds: float = 60.0, workers: int = 2
+    seeds: int = 8,
+    rate_seeds: int = 20,
+    seconds: float = 60.0,
+    workers: int = 2,
+    amplitude_seconds: float = 180.0,
 ) -> dict[str, Any]:
-    jobs = [("realistic", s) for s in range(1, seeds + 1)] + [
-        ("realistic_plain", s) for s in range(1, seeds + 1)
-    ]
-    jobs += [("exact", s) for s in range(1, rate_seeds + 1)] + [
-        ("friction_5pct", s) for s in range(1, rate_seeds + 1)
-    ]
+    jobs = [("realistic", s, seconds) for s in range(1, seeds + 1)]
+    jobs += [("realistic_plain", s, seconds) for s in range(1, seeds + 1)]
+    jobs += [("realistic_auto_amplitude", s, amplitude_seconds) for s in range(1, seeds + 1)]
+    jobs += [("exact", s, seconds) for s in range(1, rate_seeds + 1)]
+    jobs += [("friction_5pct", s, seconds) for s in range(1, rate_seeds + 1)]
     with ProcessPoolExecutor(workers) as pool:
-        runs = list(
-            pool.map(one_run, [c for c, _ in jobs], [s for _, s in jobs], [seconds] * len(jobs))
-        )
+        runs = list(pool.map(one_run, *zip(*jobs)))
     by_case: dict[str, list[dict[str, Any]]] = {}
     for run in runs:
         by_case.setdefault(run["case"], []).append(run)
@@ -116,6 +142,20 @@ def main(
                 "worst_percent": float(100 * errors[:, i].max()),
             }
             for i, name in enumerate(names)
+        },
+        "delay_found_exactly": sum(run["delay_found"] == run["delay_true"] for run in realistic),
+        "delay_found": [run["delay_found"] for run in realistic],
+        "auto_amplitude": {
+            "seconds": amplitude_seconds,
+            "converged_since_s": [
+                run["converged_since_s"] for run in by_case["realistic_auto_amplitude"]
+            ],
+            "amplitude": [
+                run["amplitude_search"]["amplitude"] for run in by_case["realistic_auto_amplitude"]
+            ],
+            "state": [
+                run["amplitude_search"]["state"] for run in by_case["realistic_auto_amplitude"]
+            ],
         },
         "friction_model_mismatch_flags": sum(
             run["verdict"] == "model mismatch" for run in realistic
@@ -133,12 +173,23 @@ def main(
     }
     print(f"real drives ({seconds:g} s, offline, seeded):")
     print(
-        "  realistic emulator, friction model, delay 2 ticks: relative error, median / worst of",
+        "  realistic emulator, friction model, input_delay_ticks auto: relative error, median / worst of",
         seeds,
     )
     for name in names:
         entry = figures["friction_model"][name]
         print(f"    {name:<4} {entry['median_percent']:6.2f} % / {entry['worst_percent']:6.2f} %")
+    print(
+        f"  input_delay_ticks auto: found exactly in {figures['delay_found_exactly']} of {seeds}"
+        f" (found {figures['delay_found']}, truth {realistic[0]['delay_true']})"
+    )
+    auto = figures["auto_amplitude"]
+    shown = ["-" if t is None else f"{t:.0f}" for t in auto["converged_since_s"]]
+    print(
+        f"  excitation.amplitude auto, {amplitude_seconds:g} s: converged at {', '.join(shown)} s;"
+        f" amplitude {', '.join(f'{a:.3g}' for a in auto['amplitude'])} V"
+        f" ({', '.join(auto['state'])})"
+    )
     print(
         f"  friction model: model mismatch in {figures['friction_model_mismatch_flags']} of {seeds}"
     )

@@ -139,7 +139,7 @@ def test_friction_option_errors_name_the_field() -> None:
 
 
 def test_auto_input_delay_runs_parallel_observers_and_keeps_the_best_within_a_tick() -> None:
-    """A double integrator with steps, its feedback 3 ticks late: the search lands within a tick,
+    """A double integrator with steps, its feedback 3 ticks late: the search finds 3 ticks,
     and the pipeline then pairs samples with the command sent that many ticks before the newest."""
     config = load_config(CONFIGS / "pme1r_demo.yaml", RunConfig)
     document = config.model_dump(mode="json")
@@ -167,7 +167,7 @@ def test_auto_input_delay_runs_parallel_observers_and_keeps_the_best_within_a_ti
         velocity += DT * acceleration
         positions.append(position)
         pipeline.observe((k + 1) * DT, positions[-4], velocity, DT)  # 3 ticks late
-    assert search.found is not None and abs(search.found - 3) <= 1
+    assert search.found == 3
     assert (
         pipeline.input_delay_ticks == search.found
         and pipeline.identification.observer is search.observers[search.found]
@@ -186,3 +186,53 @@ def test_auto_input_delay_runs_parallel_observers_and_keeps_the_best_within_a_ti
         document["input"]["delay_ticks"] == search.found
         and document["input"]["delay_search"]["found_ticks"] == search.found
     )
+
+
+@pytest.mark.parametrize("seed", [1, 2])
+def test_auto_input_delay_finds_the_realistic_emulator_s_two_ticks(seed: int) -> None:
+    """The realistic emulator (friction, cogging, the compliant link's 4 Hz resonance, feedback
+    2 ticks late) in simulated time: the search finds exactly 2, each wrong L's residual larger."""
+    from pieso_hil.offline.emulated import identify_offline
+    from sim.config import load_emulator_config
+
+    config = load_config(CONFIGS / "pme1r_realistic.yaml", RunConfig)
+    document = config.model_dump(mode="json")
+    document["observer"]["input_delay_ticks"] = "auto"
+    document["excitation"]["seed"] = seed
+    emulator = load_emulator_config(CONFIGS / "emulator" / "pme1r_realistic.yaml")
+    auto = RunConfig.model_validate(document)
+    result = identify_offline(auto, emulator.plant, 21.0, seed=seed, nonideal=emulator.nonideal)
+    search = result.pipeline.delay_search
+    assert search is not None and search.found == emulator.nonideal.delay_ticks == 2
+    residuals = search.residuals
+    assert all(residuals[2] < 0.8 * r for ticks, r in residuals.items() if ticks != 2), residuals
+
+
+def test_on_the_emulator_the_exact_plant_fits_and_5_percent_friction_is_named() -> None:
+    """The service's pipeline on the PME1R emulator in simulated time, 60 s of the demo's steps:
+    the exact plant fits (its link's 4 Hz resonance is seen, above the observer's band, and not a
+    finding); Coulomb friction of 5 % of the acceleration range is found as sign(x2), first."""
+    from pieso_hil.core.model_check import check_identification
+    from pieso_hil.offline.emulated import identify_offline
+    from sim.config import load_emulator_config
+    from sim.nonideal import NonIdealConfig
+
+    config = load_config(CONFIGS / "pme1r_demo.yaml", RunConfig)
+    plant = load_emulator_config(CONFIGS / "emulator" / "pme1r_demo.yaml").plant
+    level = 0.05 * B * 0.5  # rad/s^2: 5 % of b times the demo's 0.5 V
+    checks = {}
+    for name, nonideal in {
+        "exact": NonIdealConfig(),
+        "friction": NonIdealConfig(coulomb_nm=level * plant.total_inertia),
+    }.items():
+        result = identify_offline(config, plant, 60.0, seed=3, nonideal=nonideal)
+        ident = result.pipeline.identification
+        checks[name] = check_identification(
+            ident, ident.observer.regressor, config.observer.model_regressor(), DT
+        )
+    exact, friction = checks["exact"], checks["friction"]
+    assert exact.verdict == "fits", exact.as_dict()
+    assert exact.peak_hz is not None and exact.resonance_max_hz is not None
+    assert abs(exact.peak_hz - 4.0) < 0.5 and exact.peak_hz > exact.resonance_max_hz
+    assert friction.verdict == "model mismatch" and friction.findings[0].term == "sign(x2)"
+    assert friction.findings[0].coefficient[0] == pytest.approx(-level, rel=0.3)  # it decelerates

@@ -17,6 +17,7 @@ from pieso_hil.config.base import Finite, NonNegative, Positive, StrictModel, se
 from pieso_hil.config.drive import DriveConfig
 from pieso_hil.config.identification import IdentificationConfig
 from pieso_hil.config.observer import RunObserverConfig
+from pieso_hil.core.amplitude import AmplitudeSearchSettings
 from pieso_hil.core.derived import DerivedQuantity
 from pieso_hil.core.excitation import ExcitationSettings
 from pieso_hil.core.formula import FormulaError, compile_of_names
@@ -26,12 +27,39 @@ from pieso_hil.runtime.safety import SafetySettings
 from pieso_hil.sinks.rerun.config import RerunSinkConfig
 from pieso_hil.sinks.zenoh.config import ZenohSinkConfig
 
+# excitation.amplitude: auto, by default: the first amplitude as a share of safety.max_command,
+# and the target rate as a multiple of what the convergence verdict needs
+AUTO_START_FRACTION = 0.05
+AUTO_TARGET_MARGIN = 1.5
+
+
+class AutoAmplitudeConfig(StrictModel):
+    """``excitation.amplitude: auto`` (pieso_hil/core/amplitude.py): how the amplitude is found."""
+
+    start: Positive | None = Field(
+        None,
+        description="the first amplitude, the drive's input unit (null: 5 % of safety.max_command)",
+    )
+    target_rate_per_s: Positive | None = Field(
+        None,
+        description="1/s, the excitation rate to reach (null: 1.5 identification.min_time_constants"
+        " / identification.settle_window_s, what the verdict needs with a margin)",
+    )
+    growth: Annotated[float, Field(gt=1, le=10)] = Field(2.0, description="factor a step up")
+    backoff: Annotated[float, Field(gt=0, lt=1)] = Field(
+        0.7, description="factor when the position guard turns the signal back"
+    )
+    interval_s: Positive | None = Field(
+        None, description="s at each amplitude (null: identification.pe_window_s)"
+    )
+
 
 class ExcitationConfig(StrictModel):
     kind: Literal["steps", "prbs", "multisine", "none"] = "steps"
-    amplitude: Annotated[float, Field(ge=0, allow_inf_nan=False)] = Field(
-        0.5, description="|u| <= amplitude, the drive's input unit"
+    amplitude: Annotated[float, Field(ge=0, allow_inf_nan=False)] | Literal["auto"] = Field(
+        0.5, description="|u| <= amplitude, the drive's input unit; auto: found while running"
     )
+    auto_amplitude: AutoAmplitudeConfig = AutoAmplitudeConfig()
     min_level_fraction: Annotated[float, Field(ge=0, le=1)] = 0.3
     dwell_s: tuple[Positive, Positive] = (0.5, 2.0)
     frequencies_hz: list[Positive] = Field(default_factory=lambda: [0.1, 0.23, 0.47, 0.9, 1.7])
@@ -64,8 +92,11 @@ class ExcitationConfig(StrictModel):
             )
         return self
 
-    def settings(self) -> ExcitationSettings:
-        return settings_of(self, ExcitationSettings)
+    def settings(self, auto_start: float = 0.0) -> ExcitationSettings:
+        """The runtime settings; with ``amplitude: auto`` the search's first amplitude,
+        ``auto_start`` (see :meth:`RunConfig.amplitude_search`)."""
+        amplitude = auto_start if self.amplitude == "auto" else self.amplitude
+        return settings_of(self, ExcitationSettings, amplitude=amplitude)
 
 
 class RealtimeConfig(StrictModel):
@@ -285,9 +316,13 @@ class RunConfig(StrictModel):
             raise ValueError(
                 f"safety.max_command: {self.safety.max_command:g} {unit} exceeds drive.input_limit {self.drive.input_limit:g} {unit}"
             )
-        if self.excitation.amplitude > self.safety.max_command:
+        amplitude, name = self.excitation.amplitude, "excitation.amplitude"
+        if amplitude == "auto":
+            amplitude = self.excitation.auto_amplitude.start or 0.0
+            name = "excitation.auto_amplitude.start"
+        if amplitude > self.safety.max_command:
             raise ValueError(
-                f"excitation.amplitude: {self.excitation.amplitude:g} {unit} exceeds safety.max_command {self.safety.max_command:g} {unit}"
+                f"{name}: {amplitude:g} {unit} exceeds safety.max_command {self.safety.max_command:g} {unit}"
             )
         guard, window = self.excitation.position_window, self.safety.position_window
         if (
@@ -329,6 +364,21 @@ class RunConfig(StrictModel):
     @property
     def input_unit(self) -> str:
         return protocol(self.drive.protocol).INPUT_UNIT
+
+    def amplitude_search(self) -> AmplitudeSearchSettings:
+        """``excitation.auto_amplitude`` with its defaults filled in from this run's sections."""
+        auto, ident = self.excitation.auto_amplitude, self.identification
+        limit = self.safety.max_command
+        return AmplitudeSearchSettings(
+            start=auto.start if auto.start is not None else AUTO_START_FRACTION * limit,
+            limit=limit,
+            target_rate_per_s=auto.target_rate_per_s
+            if auto.target_rate_per_s is not None
+            else AUTO_TARGET_MARGIN * ident.min_time_constants / ident.settle_window_s,
+            growth=auto.growth,
+            backoff=auto.backoff,
+            interval_s=auto.interval_s if auto.interval_s is not None else ident.pe_window_s,
+        )
 
     def derived_quantities(self) -> list[DerivedQuantity]:
         """``identification.derived``, compiled against the model's parameter names."""

@@ -4,12 +4,17 @@ A sample that reaches the host L ticks late ends an interval over which the driv
 sent L ticks before the newest. :class:`DelaySearch` runs one observer per L on the same samples
 (so the one it keeps has seen every sample with the right pairing) and, after ``decide_after_s``,
 compares the L by the residual of a least-squares fit of the measured acceleration (the encoder
-position's second difference, free of any observer's filter lag)::
+position's second difference, free of any observer's filter lag) around each change of the input::
 
-    (p[k+1] - 2 p[k] + p[k-1]) / dt^2  ~  b (u[k-L] + u[k+1-L]) / 2 + d v[k] + q + f tanh(v[k] / w)
+    (p[k+1] - 2 p[k] + p[k-1]) / dt^2  ~  c0 + c1 (k - s) + c2 (k - s)^2 + b (u[k-L] + u[k+1-L]) / 2
 
+over the samples k near each input change s (a polynomial of its own per change, one b for all),
 with ``u[j]`` the command held over the interval ending at sample j when L = 0. A wrong L moves
-every input change by |L - L_true| ticks: the fit misses ``b du`` there. Pure math: no clock, no CAN.
+the acceleration's jump ``b du`` by |L - L_true| ticks and the fit misses it there. The local
+polynomial takes what is slow against a few ticks (the link's resonance, friction, the velocity
+terms): fitted over the whole record instead, the resonance dominates the residual and the
+minimum lands a tick short of the truth. Inputs without steps (a multisine) fall back to that
+whole-record fit. Pure math: no clock, no CAN.
 """
 
 from __future__ import annotations
@@ -21,6 +26,14 @@ import numpy as np
 from pieso_hil.core.observer import PIESO
 
 __all__ = ["DelaySearch"]
+
+# samples each side of an input step in its fit (a few ticks: short against the 4 Hz resonance
+# of a compliant link, long enough for its polynomial)
+STEP_HALF_WINDOW = 6
+# fewer input steps than this in the record: the whole-record fit instead
+MIN_INPUT_STEPS = 5
+# an input that changes at more than this share of samples is not steps (a multisine)
+MAX_STEP_FRACTION = 0.2
 
 
 class DelaySearch:
@@ -77,15 +90,51 @@ class DelaySearch:
         n_max = self.max_ticks
         if len(p) < n_max + 10:
             return {0: 0.0}
+        acceleration = np.zeros_like(p)
+        acceleration[1:-1] = (p[2:] - 2.0 * p[1:-1] + p[:-2]) / dt**2
+        steps = self._input_steps(c, len(p))
+        if len(steps) < MIN_INPUT_STEPS:
+            return self._fit_whole_record(p, c, acceleration)
+        out = {}
+        for ticks in range(n_max + 1):
+            ys, xs = [], []
+            for s in steps:
+                k = np.arange(s - STEP_HALF_WINDOW, s + STEP_HALF_WINDOW + n_max)
+                u = 0.5 * (c[k - ticks] + c[k + 1 - ticks])
+                offset = (k - s) / STEP_HALF_WINDOW
+                basis, _ = np.linalg.qr(np.column_stack([np.ones_like(offset), offset, offset**2]))
+                y = acceleration[k]
+                ys.append(y - basis @ (basis.T @ y))
+                xs.append(u - basis @ (basis.T @ u))
+            y_all, x_all = np.concatenate(ys), np.concatenate(xs)
+            gain = float(x_all @ y_all / (x_all @ x_all)) if x_all @ x_all > 0 else 0.0
+            out[ticks] = float(np.sqrt(np.mean((y_all - gain * x_all) ** 2)))
+        return out
+
+    def _input_steps(self, c: np.ndarray, count: int) -> list[int]:
+        """Samples s whose interval's input differs from the one before, with room for every L's
+        window; none when the input changes at most samples (no steps to time)."""
+        change = np.abs(np.diff(c))
+        steps = np.flatnonzero(change > 1e-9 * (1.0 + np.abs(c).max())) + 1
+        if len(steps) > MAX_STEP_FRACTION * count:
+            return []
+        low = STEP_HALF_WINDOW + self.max_ticks + 1
+        high = count - STEP_HALF_WINDOW - self.max_ticks - 1
+        return [int(s) for s in steps if low <= s < high]
+
+    def _fit_whole_record(
+        self, p: np.ndarray, c: np.ndarray, acceleration: np.ndarray
+    ) -> dict[int, float]:
+        """The fallback without steps: ``b u_L + d v + q + f tanh(v / 0.05)`` over every sample."""
+        n_max, dt = self.max_ticks, self._dt
         k = np.arange(n_max + 1, len(p) - 1)  # samples with every input and both neighbours
-        acceleration = (p[k + 1] - 2.0 * p[k] + p[k - 1]) / dt**2
         velocity = (p[k + 1] - p[k - 1]) / (2.0 * dt)
         out = {}
         for ticks in range(n_max + 1):
             u = 0.5 * (c[k - ticks] + c[k + 1 - ticks])
             x = np.column_stack([u, velocity, np.ones_like(u), np.tanh(velocity / 0.05)])
-            beta, *_ = np.linalg.lstsq(x, acceleration, rcond=None)
-            r = acceleration - x @ beta
+            beta, *_ = np.linalg.lstsq(x, acceleration[k], rcond=None)
+            r = acceleration[k] - x @ beta
             out[ticks] = float(np.sqrt(np.mean(r**2)))
         return out
 

@@ -1,17 +1,23 @@
 """Does the model fit? The fitted model's residual tested against terms that are not in it.
 
-The observer's acceleration estimate ``b u + psi theta_hat + delta_hat`` (paper, eq. 39) over a
-window of recent samples is fitted by the model's own regressor with parameters fixed over the
-window (``theta_hat`` moves to absorb what is missing, so ``delta_hat`` alone would hide it); the
-residual of that fit is the fitted model's, and each candidate term is added in turn:
+The measured acceleration (the encoder position's second difference) is fitted by the model's own
+regressor (on the measured state, and the input paired as the observer pairs it) with parameters
+fixed over a window of recent samples, every signal first passed through the same low-pass filter
+(a state-variable filter: the relation is linear, so it holds filtered; the filter takes the
+quantisation noise and a compliant link's resonance, which would otherwise dominate the residual).
+Each candidate term, filtered alike, is then added in turn:
 
     share = (RSS_model - RSS_model+term) / RSS_model     (partial R^2: the residual it explains)
 
-fitted on block means (a missing term is slow; the residual's noise and any resonance are fast)
-and tested by an F test on them. A spectral peak of the residual (a resonance) is the second test:
-the share of its power within a narrow band. A term is reported when its share reaches
-``min_share``, its p-value is below ``alpha`` and its RMS is at least ``min_effect`` of the model's
-acceleration RMS; the verdict is then "model mismatch", with the config line that adds the term.
+on filtered samples taken a filter's correlation time apart (so close to independent, and the F
+test's degrees of freedom honest) and tested by an F test on them. A spectral peak of the
+unfiltered residual (a resonance) is the second test: the share of its power within a narrow
+band. A term is reported when its share reaches ``min_share``, its p-value is below ``alpha`` and
+its RMS is at least ``min_effect`` of the model's acceleration RMS; the verdict is then "model
+mismatch", with the config line that adds the term.
+
+An earlier check fitted the observer's own acceleration estimate: its filter lag, not any missing
+term, dominated that residual (docs/real-drives.md).
 
 Pure math on arrays: no config objects, no clock, no files.
 """
@@ -20,7 +26,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any, Literal
 
 import numpy as np
@@ -31,6 +37,9 @@ from scipy.special import fdtrc
 __all__ = ["CANDIDATES", "Candidate", "Finding", "ModelCheck", "ModelCheckSettings", "check_model"]
 
 ModelCheckVerdict = Literal["fits", "model mismatch", "not enough data"]
+
+#: a resonance above this many times the observer's bandwidth is outside what its estimates see
+RESONANCE_BAND_FACTOR = 2.0
 
 
 @dataclass(frozen=True)
@@ -82,7 +91,11 @@ class ModelCheckSettings:
     min_samples: int = 1000  # 10 s at 100 Hz: a judgement on less is noise
     min_velocity_spread: float = 0.5  # rad/s: below it, sign and drag terms are not identifiable
     min_effect: float = 0.015  # a term's RMS, as a fraction of the model's acceleration RMS
-    block_s: float = 0.2  # s: the terms are fitted on block means this long
+    # the state-variable filter: Butterworth, low-pass; well below a link's resonance (4 Hz on the
+    # PME1R) and above the rigid dynamics' corner (1.54 rad/s: 0.25 Hz)
+    filter_hz: float = 1.0
+    filter_order: int = 4
+    independent_s: float = 0.5  # s between the samples fitted: the filter's correlation time
     resonance_min_share: float = 0.2  # of the residual's power within +-2 bins of the peak
     resonance_min_effect: float = (
         0.1  # the peak's RMS, as a fraction of the model's acceleration RMS
@@ -90,6 +103,9 @@ class ModelCheckSettings:
     resonance_min_hz: float = (
         2.0  # below it, a peak is the excitation's own rhythm (steps, the guard)
     )
+    #: above it a resonance is outside the observer's band (its estimates do not see it): tested
+    #: and shown, not a finding; None: any frequency. The service sets 2 x observer.bandwidth
+    resonance_max_hz: float | None = None
 
 
 @dataclass(frozen=True)
@@ -123,8 +139,13 @@ class ModelCheck:
     samples: int
     findings: tuple[Finding, ...] = ()
     tested: dict[str, float] = field(default_factory=dict)  # every term's share, 0..1
+    peak_hz: float | None = None  # the residual's largest spectral peak (the "resonance" tested)
+    resonance_max_hz: float | None = None  # a peak above it is outside the observer's band
 
     def as_dict(self) -> dict[str, Any]:
+        peak: dict[str, Any] = {}
+        if self.peak_hz is not None:
+            peak = {"peak_hz": self.peak_hz, "resonance_max_hz": self.resonance_max_hz}
         return {
             "verdict": self.verdict,
             "samples": self.samples,
@@ -138,7 +159,7 @@ class ModelCheck:
                 for n, v in self.tested.items()
                 if n.endswith(" effect")
             },
-        }
+        } | peak
 
 
 def _rss(x: np.ndarray, y: np.ndarray) -> tuple[float, np.ndarray]:
@@ -147,10 +168,16 @@ def _rss(x: np.ndarray, y: np.ndarray) -> tuple[float, np.ndarray]:
     return float(r @ r), beta
 
 
-def _blocks(values: np.ndarray, length: int) -> np.ndarray:
-    """Means over consecutive blocks of ``length`` samples (the tail that does not fill one dropped)."""
-    count = len(values) // length
-    return values[: count * length].reshape(count, length, *values.shape[1:]).mean(axis=1)
+def _low_pass(
+    settings: ModelCheckSettings, sample_period_s: float
+) -> Callable[[np.ndarray], np.ndarray]:
+    """The state-variable filter, along the first axis."""
+    from scipy import signal  # here: a slow import the CLI's start need not pay
+
+    sos = signal.butter(
+        settings.filter_order, settings.filter_hz, fs=1.0 / sample_period_s, output="sos"
+    )
+    return lambda values: signal.sosfilt(sos, values, axis=0)
 
 
 def check_model(
@@ -166,10 +193,10 @@ def check_model(
     """Fit ``acceleration`` (N samples of x_n', rad/s^2) on the model's regressor rows ``psi`` (N, k),
     then test its residual against :data:`CANDIDATES` (not those in ``exclude``) and a spectral peak.
 
-    ``x1``, ``x2``: the state estimates (rad, rad/s). ``acceleration_scale``: the RMS of what the
-    model explains (rad/s^2), against which a term's size is judged. The terms are fitted on block
-    means of ``block_s``: a missing term is slow where the residual's noise and any resonance are
-    fast, and block means are close to independent, so the F test's degrees of freedom are honest.
+    ``x1``, ``x2``: the state (rad, rad/s). ``acceleration_scale``: the RMS of what the model
+    explains (rad/s^2), against which a term's size is judged. Every signal passes the same
+    low-pass filter before the fits (``filter_hz``); the fits use filtered samples
+    ``independent_s`` apart, after the filter's start-up.
     """
     finite = (
         np.isfinite(acceleration)
@@ -179,25 +206,28 @@ def check_model(
     )
     psi, x1, x2, y = psi[finite], x1[finite], x2[finite], acceleration[finite]
     n = len(y)
-    length = max(1, round(settings.block_s / sample_period_s))
-    if n < settings.min_samples or n // length < 10:
+    start = round(3.0 / (settings.filter_hz * sample_period_s))  # the filter's start-up
+    every = max(1, round(settings.independent_s / sample_period_s))
+    fitted = np.arange(start, n, every)
+    if n < settings.min_samples or len(fitted) < 20:
         return ModelCheck("not enough data", n)
     base = psi[:, np.any(psi != 0.0, axis=0)] if psi.size else np.zeros((n, 0))
     if not np.any(np.all(base == base[:1], axis=0)):
         base = np.column_stack([base, np.ones(n)])
-    y_blocks, base_blocks = _blocks(y, length), _blocks(base, length)
-    rss0, beta0 = _rss(base_blocks, y_blocks)
+    low_pass = _low_pass(settings, sample_period_s)
+    y_fitted, base_fitted = low_pass(y)[fitted], low_pass(base)[fitted]
+    rss0, beta0 = _rss(base_fitted, y_fitted)
     if not rss0 > 0:
         return ModelCheck("fits", n)
-    count = len(y_blocks)
+    count = len(y_fitted)
     findings: list[Finding] = []
     tested: dict[str, float] = {}
     moving = float(np.std(x2)) >= settings.min_velocity_spread
     for candidate in CANDIDATES:
         if candidate.name in exclude or (candidate.name in ("sign(x2)", "|x2| x2") and not moving):
             continue
-        extra = candidate.columns(x1, x2)
-        rss1, beta1 = _rss(np.column_stack([base_blocks, _blocks(extra, length)]), y_blocks)
+        extra = low_pass(candidate.columns(x1, x2))[fitted]
+        rss1, beta1 = _rss(np.column_stack([base_fitted, extra]), y_fitted)
         share = max(0.0, (rss0 - rss1) / rss0)
         tested[candidate.name] = share
         p = extra.shape[1]
@@ -226,6 +256,7 @@ def check_model(
                     tuple(float(c) for c in coefficient),
                 )
             )
+    peak_hz: float | None = None
     resonance = _spectral_peak(y - base @ beta0, sample_period_s, settings)
     if resonance is not None:
         frequency, share, rms = resonance
@@ -233,8 +264,11 @@ def check_model(
         tested["resonance effect"] = (
             rms / acceleration_scale if acceleration_scale > 0 else math.inf
         )
+        peak_hz = frequency
+        in_band = settings.resonance_max_hz is None or frequency <= settings.resonance_max_hz
         if (
-            share >= settings.resonance_min_share
+            in_band
+            and share >= settings.resonance_min_share
             and rms >= settings.resonance_min_effect * acceleration_scale
         ):
             findings.append(
@@ -248,14 +282,15 @@ def check_model(
                 )
             )
     findings.sort(key=lambda f: -f.share)
-    return ModelCheck("model mismatch" if findings else "fits", n, tuple(findings), tested)
+    verdict: ModelCheckVerdict = "model mismatch" if findings else "fits"
+    return ModelCheck(verdict, n, tuple(findings), tested, peak_hz, settings.resonance_max_hz)
 
 
 def _spectral_peak(
     residual: np.ndarray, sample_period_s: float, settings: ModelCheckSettings
 ) -> tuple[float, float, float] | None:
     """``(frequency_hz, share of the power within +-2 bins, RMS there)`` of the residual's largest peak."""
-    from scipy import signal  # here: a slow import the CLI's start need not pay
+    from scipy import signal
 
     segment = min(len(residual), 512)
     if segment < 64:
@@ -294,32 +329,39 @@ def check_identification(
     sample_period_s: float,
     settings: ModelCheckSettings = ModelCheckSettings(),
 ) -> ModelCheck:
-    """:func:`check_model` over an :class:`~pieso_hil.core.pipeline.Identification`'s recent window."""
+    """:func:`check_model` over an :class:`~pieso_hil.core.pipeline.Identification`'s recent window;
+    a resonance counts up to twice the observer's bandwidth unless ``settings`` says otherwise."""
     rows = identification.window_rows()
     observer = identification.observer
+    if settings.resonance_max_hz is None:
+        band_hz = RESONANCE_BAND_FACTOR * observer.settings.bandwidth / (2.0 * math.pi)
+        settings = replace(settings, resonance_max_hz=band_hz)
     order = observer.settings.order
-    if len(rows) < 2 or order < 2:
+    if len(rows) < 4 or order < 2:
         return ModelCheck("not enough data", len(rows))
     rows = rows[1:]  # the first row may be the run's start, before any step
-    offset = observer.t - float(
-        rows[-1, 0]
-    )  # the observer's clock starts at 0 where the drive's does not
-    x = rows[:, 4 : 4 + order]
+    # the observer's clock starts at 0 where the drive's does not
+    offset = observer.t - float(rows[-1, 0])
+    t, u_held, position = rows[:, 0], rows[:, 1], rows[:, 2]
+    # centred on sample k: (p[k+1] - 2 p[k] + p[k-1]) / dt^2 averages the acceleration over the
+    # intervals that samples k and k+1 end, so the input is the mean of the two held over them
+    dt = sample_period_s
+    acceleration = (position[2:] - 2.0 * position[1:-1] + position[:-2]) / dt**2
+    velocity = (position[2:] - position[:-2]) / (2.0 * dt)
+    x1 = position[1:-1]
+    u = 0.5 * (u_held[1:-1] + u_held[2:])
     psi = np.array(
-        [regressor(t + offset, xi, u) for t, xi, u in zip(rows[:, 0], x, rows[:, 1])], dtype=float
+        [regressor(tk + offset, (p, v), uk) for tk, p, v, uk in zip(t[1:-1], x1, velocity, u)],
+        dtype=float,
     )
-    theta = rows[:, 5 + order :]
-    # the observer's acceleration estimate: what the model explained at each sample plus delta_hat;
-    # refitted below with parameters fixed over the window (theta_hat itself moves to absorb a
-    # missing term, so delta_hat alone hides it)
-    explained = observer.settings.input_gain * rows[:, 1] + np.einsum("ij,ij->i", psi, theta)
-    acceleration = explained + rows[:, 4 + order]
+    theta = rows[1:-1, 5 + order :]
+    explained = observer.settings.input_gain * u + np.einsum("ij,ij->i", psi, theta)
     scale = float(np.sqrt(np.mean(explained**2)))
     return check_model(
         psi,
-        x[:, 0],
-        x[:, 1],
-        acceleration,
+        x1,
+        velocity,
+        acceleration - observer.settings.input_gain * u,
         sample_period_s,
         scale,
         settings,

@@ -11,12 +11,13 @@ from __future__ import annotations
 import math
 from collections import deque
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any, Literal
 
 import numpy as np
 from numpy.typing import ArrayLike
 
+from pieso_hil.core.amplitude import AmplitudeSearch
 from pieso_hil.core.confidence import Confidence, Intervals
 from pieso_hil.core.delay import DelaySearch
 from pieso_hil.core.excitation import Excitation
@@ -105,6 +106,7 @@ class Identification:
         self.last_velocity = 0.0
         self.pe_rate = 0.0  # 1/s, the excitation measure as last computed
         self.delay_search: DelaySearch | None = None  # the Pipeline's, when its input delay is auto
+        self.amplitude_search: AmplitudeSearch | None = None  # the Pipeline's, amplitude: auto
 
     def update(self, t: float, position: float, velocity: float, dt: float, u_held: float) -> None:
         """Take the sample at drive time ``t`` (s) that ends an interval of ``dt`` s held at ``u_held``."""
@@ -223,6 +225,7 @@ class Pipeline:
         command_limit: float,
         input_delay_ticks: int = 0,
         delay_search: DelaySearch | None = None,
+        amplitude_search: AmplitudeSearch | None = None,
     ) -> None:
         if not command_limit >= 0 or not math.isfinite(command_limit):
             raise ValueError(f"command limit must be a finite number >= 0, got {command_limit}")
@@ -244,6 +247,9 @@ class Pipeline:
         most = (delay_search.max_ticks if delay_search else 0) + 2
         self._sent_all: deque[float] = deque([0.0], maxlen=most)
         self._late_all: deque[float] = deque([0.0], maxlen=most)
+        # excitation.amplitude: auto (pieso_hil.core.amplitude): sets the excitation's amplitude
+        self.amplitude_search = identification.amplitude_search = amplitude_search
+        self._elapsed = 0.0  # s since the run's first sample, at the newest decision
         self.paused = False  # excitation held at zero (remote control's start)
         self.resting = False  # excitation held at zero by a schedule (several drives, round robin)
         self._t0: float | None = None
@@ -321,15 +327,28 @@ class Pipeline:
 
     def decide(self, t: float, position: float, velocity: float) -> float:
         """The next command (bounded, finite) for the newest sample; not yet sent."""
-        elapsed = 0.0 if self._t0 is None else t - self._t0
-        u = (
-            0.0
-            if self.paused or self.resting
-            else self.excitation.next(elapsed, position, velocity)
-        )
+        elapsed = self._elapsed = 0.0 if self._t0 is None else t - self._t0
+        if self.paused or self.resting:
+            u = 0.0
+        else:
+            search, excitation = self.amplitude_search, self.excitation
+            if search is not None:
+                amplitude = search.update(
+                    elapsed, self.identification.pe_rate, excitation.guard_activations
+                )
+                if amplitude != excitation.settings.amplitude:
+                    excitation.settings = replace(excitation.settings, amplitude=amplitude)
+            u = excitation.next(elapsed, position, velocity)
         if not math.isfinite(u):
             u = 0.0
         return min(self.command_limit, max(-self.command_limit, u))
+
+    def change_excitation(self, changes: dict[str, Any]) -> None:
+        """Change the excitation's settings (validated by the caller); an amplitude set this way
+        ends an automatic search, which keeps it."""
+        self.excitation.settings = replace(self.excitation.settings, **changes)
+        if "amplitude" in changes and self.amplitude_search is not None:
+            self.amplitude_search.hold(self._elapsed, float(changes["amplitude"]))
 
     @property
     def held(self) -> float:

@@ -12,7 +12,6 @@ import queue
 import time
 import typing
 from collections.abc import Callable
-from dataclasses import replace
 from typing import Any
 
 from pydantic import ValidationError
@@ -123,8 +122,7 @@ class RemoteControl:
             elif command == "start":
                 pipeline.paused = False
             elif command == "excitation":
-                excitation = pipeline.excitation
-                excitation.settings = replace(excitation.settings, **payload)
+                pipeline.change_excitation(payload)
 
 
 def _refused(reason: str) -> dict[str, Any]:

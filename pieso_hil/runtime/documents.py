@@ -112,6 +112,8 @@ def identified_document(
             "samples": ident.samples,
         },
     }
+    if ident.amplitude_search is not None:
+        document["excitation"] = {"amplitude_search": ident.amplitude_search.as_dict()}
     if ident.confidence is not None:
         document["confidence"] = ident.confidence.document(names)
     quantities = config.derived_quantities()
@@ -190,7 +192,12 @@ def run_document(service: Service, axis: Axis, reason: str | None) -> dict[str, 
             "zero_sent_at_stop": axis.zero_sent_at_stop,  # None while running; False: left to the drive's watchdog
         },
         "excitation": config.excitation.model_dump(mode="json")
-        | {"guard_activations": pipeline.excitation.guard_activations},
+        | {"guard_activations": pipeline.excitation.guard_activations}
+        | (
+            {"amplitude_search": pipeline.amplitude_search.as_dict()}
+            if pipeline.amplitude_search is not None
+            else {}
+        ),
         "observer": config.observer.model_dump(mode="json"),
         "confidence": _confidence_document(pipeline.identification),
         "control": list(axis.control.log),

@@ -15,6 +15,7 @@ import can
 from drivers.base import Drive
 from drivers.protocols import protocol
 from pieso_hil.config import RunConfig
+from pieso_hil.core.amplitude import AmplitudeSearch
 from pieso_hil.core.confidence import Confidence
 from pieso_hil.core.delay import DelaySearch
 from pieso_hil.core.excitation import Excitation
@@ -74,7 +75,10 @@ def build_pipeline(config: RunConfig) -> Pipeline:
         history_s,
         confidence,
     )
-    excitation = Excitation(config.excitation.settings())
+    auto = config.excitation.amplitude == "auto"
+    amplitude_search = AmplitudeSearch(config.amplitude_search()) if auto else None
+    start = amplitude_search.amplitude if amplitude_search is not None else 0.0
+    excitation = Excitation(config.excitation.settings(auto_start=start))
     if obs_cfg.input_delay_ticks == "auto":
         search = DelaySearch(
             make_observer,
@@ -82,9 +86,15 @@ def build_pipeline(config: RunConfig) -> Pipeline:
             obs_cfg.input_delay_decide_s,
             0.25 * obs_cfg.input_delay_decide_s,
         )
-        return Pipeline(identification, excitation, config.safety.max_command, 0, search)
+        return Pipeline(
+            identification, excitation, config.safety.max_command, 0, search, amplitude_search
+        )
     return Pipeline(
-        identification, excitation, config.safety.max_command, obs_cfg.input_delay_ticks
+        identification,
+        excitation,
+        config.safety.max_command,
+        obs_cfg.input_delay_ticks,
+        amplitude_search=amplitude_search,
     )
 
 

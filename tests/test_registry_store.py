@@ -20,14 +20,13 @@ import yaml
 
 from pieso_hil.errors import ConfigError
 from pieso_hil.registry.queries import compare, history, pass_band_from_mapping
-from pieso_hil.registry.record import (
+from pieso_hil.registry.record import record_from_folder, run_record
+from pieso_hil.registry.schema import (
     MAX_RECORD_BYTES,
     RECORD_SCHEMA,
     REFUSAL_REASONS,
     RecordRefused,
     parse_record,
-    record_from_folder,
-    run_record,
 )
 from pieso_hil.registry.store import MIGRATIONS, Registry, RegistryError
 from tests.conftest import demo_config, run_cli
@@ -141,7 +140,7 @@ def test_serial_and_firmware_come_from_what_the_drive_reported() -> None:
 def test_a_services_in_memory_documents_with_numpy_numbers_make_a_plain_record() -> None:
     import numpy as np
 
-    from pieso_hil.registry.record import record_payload
+    from pieso_hil.registry.schema import record_payload
 
     identified = {
         "drive": "x",

@@ -167,7 +167,7 @@ def test_bad_payloads_are_refused_with_a_counted_reason_and_never_stored(tmp_pat
     with router(tmp_path, port), ExitStack() as stack:
         registry = start_registry(tmp_path, port, db, "registry.log")
         stack.callback(stop_process, registry)
-        from pieso_hil.registry.record import MAX_RECORD_BYTES
+        from pieso_hil.registry.schema import MAX_RECORD_BYTES
 
         (not_json,) = ask(port, "pieso/registry/store", payload="{not json")
         assert not_json[0] == "error" and not_json[1].startswith("not_json"), not_json

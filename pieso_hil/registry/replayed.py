@@ -6,7 +6,8 @@ import sys
 from pathlib import Path
 
 from pieso_hil.exit_codes import ExitCode
-from pieso_hil.registry.record import RecordRefused, record_from_folder
+from pieso_hil.registry.record import record_from_folder
+from pieso_hil.registry.schema import RecordRefused
 from pieso_hil.registry.store import Registry, RegistryError
 
 __all__ = ["ReplayRecorder"]

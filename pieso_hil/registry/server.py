@@ -56,7 +56,7 @@ class RegistryServer:
     calls the handlers on its own threads)."""
 
     def __init__(self, registry: Any, session: Any) -> None:
-        from pieso_hil.registry.record import REFUSAL_REASONS
+        from pieso_hil.registry.schema import REFUSAL_REASONS
 
         self.registry = registry
         self.session = session
@@ -123,7 +123,7 @@ class RegistryServer:
     # -- records -------------------------------------------------------------------------------
     def receive(self, payload: bytes | str, source: str) -> dict[str, Any]:
         """Validate and store one record; the answer a store request gets (JSON-able)."""
-        from pieso_hil.registry.record import RecordRefused
+        from pieso_hil.registry.schema import RecordRefused
 
         try:
             record = self._parse(payload)
@@ -155,7 +155,7 @@ class RegistryServer:
 
     @staticmethod
     def _parse(payload: bytes | str) -> dict[str, Any]:
-        from pieso_hil.registry.record import parse_record
+        from pieso_hil.registry.schema import parse_record
 
         return parse_record(payload)
 

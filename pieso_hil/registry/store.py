@@ -20,7 +20,7 @@ from typing import Any
 from urllib.parse import quote
 
 from pieso_hil.errors import PiesoError
-from pieso_hil.registry.record import validate_record
+from pieso_hil.registry.schema import validate_record
 
 __all__ = ["MIGRATIONS", "SOURCES", "AddResult", "Registry", "RegistryError"]
 

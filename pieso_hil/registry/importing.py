@@ -1,0 +1,120 @@
+"""``pieso-hil registry import``: run folders (or folders of them, or globs) into the registry.
+
+Each drive's folder is stored on its own, so one bad drive costs one record; a refused folder is
+one line on stderr naming the file, counted by its reason, and makes the exit code 1.
+"""
+
+from __future__ import annotations
+
+import argparse
+import glob
+import json
+from collections import Counter
+from collections.abc import Iterator, Sequence
+from pathlib import Path
+
+from pieso_hil.exit_codes import ExitCode
+from pieso_hil.registry.output import print_json, say
+
+__all__ = ["import_folders"]
+
+
+def _expand(arguments: Sequence[str]) -> Iterator[tuple[str, Path | None]]:
+    """Each argument as paths (a glob's matches, else itself); (argument, None) for no match."""
+    for argument in arguments:
+        if Path(argument).exists() or not glob.has_magic(argument):
+            yield argument, Path(argument)
+            continue
+        matches = sorted(glob.glob(argument))
+        if not matches:
+            yield argument, None
+        for match in matches:
+            yield argument, Path(match)
+
+
+def _run_folders(path: Path, seen: set[Path] | None = None) -> Iterator[Path]:
+    """The run folders at or under ``path`` (a folder with a run.json; not looked inside)."""
+    seen = set() if seen is None else seen
+    real = path.resolve()
+    if real in seen:  # a link back up the tree
+        return
+    seen.add(real)
+    if (path / "run.json").is_file():
+        yield path
+        return
+    try:
+        children = sorted(p for p in path.iterdir() if p.is_dir())
+    except OSError:
+        return
+    for child in children:
+        yield from _run_folders(child, seen)
+
+
+def import_folders(args: argparse.Namespace) -> int:
+    """Store the run folders ``args.paths`` name; print the counts; the exit code."""
+    from pieso_hil.registry.record import record_from_folder, several_drives
+    from pieso_hil.registry.schema import RecordRefused
+    from pieso_hil.registry.store import Registry
+
+    counts: Counter[str] = Counter()
+    refused: Counter[str] = Counter()
+
+    def refuse(reason: str, message: str) -> None:
+        refused[reason] += 1
+        say(message)
+
+    with Registry(args.db, timeout=args.timeout) as registry:
+        for argument, path in _expand(args.paths):
+            if path is None or not path.exists():
+                refuse("missing", f"{argument}: no such file or folder")
+                continue
+            if not path.is_dir():
+                refuse("missing", f"{path}: not a folder (give run folders or folders of them)")
+                continue
+            found = list(_run_folders(path))
+            if not found:
+                refuse("missing", f"{path}: no run folder (with a run.json) in it")
+            for folder in found:
+                try:
+                    # several drives: each drive's folder on its own, so one bad drive costs one
+                    drives = several_drives(folder) or [folder]
+                except RecordRefused as error:
+                    refuse(error.reason, error.message)
+                    continue
+                for drive_folder in drives:
+                    try:
+                        (record,) = record_from_folder(drive_folder)
+                    except RecordRefused as error:
+                        refuse(error.reason, error.message)
+                        continue
+                    result = registry.add(
+                        record, "replay" if _is_replay(drive_folder) else "folder"
+                    )
+                    counts["stored" if result.stored else "duplicate"] += 1
+        total = registry.count()
+    reasons = ", ".join(f"{reason} {n}" for reason, n in sorted(refused.items()))
+    summary = {
+        "stored": counts["stored"],
+        "duplicate": counts["duplicate"],
+        "refused": sum(refused.values()),
+        "refused_by_reason": dict(refused),
+        "runs_in_registry": total,
+        "db": str(args.db),
+    }
+    if args.json:
+        print_json(summary)
+    else:
+        print(
+            f"{counts['stored']} stored, {counts['duplicate']} duplicate,"
+            f" {summary['refused']} refused{f' ({reasons})' if reasons else ''};"
+            f" {total} runs in {args.db}"
+        )
+    return ExitCode.FAILURE if refused else ExitCode.OK
+
+
+def _is_replay(folder: Path) -> bool:
+    """Whether ``folder`` holds a replay's results (its run.json names the log it replayed)."""
+    try:
+        return "replay_of" in json.loads((folder / "run.json").read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return False

@@ -54,7 +54,7 @@ PARTS: tuple[tuple[str, tuple[tuple[str, str], ...]], ...] = (
     ("excitation and convergence monitors", (("pieso_hil/core/identification.py", "update"),)),
     (
         "result files (validation, identified.yaml)",
-        (("offline/replay.py", "write_replay_results"),),
+        (("offline/replay_results.py", "write_replay_results"),),
     ),
 )
 

@@ -103,7 +103,8 @@ def _replay_batch(
 def _replay_single(args: argparse.Namespace, source: Path) -> tuple[int, Path | None]:
     """One log, reported in full; the exit code and the folder written."""
     from pieso_hil.offline.batch import is_sample_csv, load_replay_config
-    from pieso_hil.offline.replay import ReplayError, replay_csv, replay_log, write_replay_results
+    from pieso_hil.offline.replay import ReplayError, replay_csv, replay_log
+    from pieso_hil.offline.replay_results import write_replay_results
     from pieso_hil.runtime.results import ResultsError
     from pieso_hil.sinks.rerun.viewer import RerunViewerError
 

@@ -2,8 +2,8 @@
 
 Each log is replayed exactly as a single ``pieso-hil replay`` of it would be (:func:`replay_one` is
 the same config loading, :func:`~pieso_hil.offline.replay.replay_log` and
-:func:`~pieso_hil.offline.replay.write_replay_results`), so its result does not depend on the
-batch it ran in. The logs run in worker processes (``jobs``; forked where the platform allows, so
+:func:`~pieso_hil.offline.replay_results.write_replay_results`), so its result does not depend on
+the batch it ran in. The logs run in worker processes (``jobs``; forked where the platform allows, so
 the workers share the parent's imports instead of paying them again), longest first so the cores
 finish together; outcomes come back in the order given. A log that fails (damaged, no config, an
 unwritable folder) is one line; the others go on.
@@ -187,12 +187,8 @@ class LogOutcome:
 def replay_one(source: Path, options: BatchOptions) -> LogOutcome:
     """Replay one log as ``pieso-hil replay LOG`` would and write its result folder; never raises
     for a bad log (the outcome's ``line`` says why)."""
-    from pieso_hil.offline.replay import (
-        ReplayError,
-        replay_csv,
-        replay_log,
-        write_replay_results,
-    )
+    from pieso_hil.offline.replay import ReplayError, replay_csv, replay_log
+    from pieso_hil.offline.replay_results import write_replay_results
     from pieso_hil.runtime.results import ResultsError
 
     began = time.perf_counter()
@@ -301,7 +297,12 @@ def preload() -> None:
     import importlib
 
     # scipy.special: the intervals' t quantile, otherwise imported at the first fit
-    for module in ("pieso_hil.offline.replay", "pieso_hil.runtime.documents", "scipy.special"):
+    for module in (
+        "pieso_hil.offline.replay",
+        "pieso_hil.offline.replay_results",
+        "pieso_hil.runtime.documents",
+        "scipy.special",
+    ):
         importlib.import_module(module)
     from pieso_hil.runtime.results import versions
 

@@ -10,72 +10,42 @@ or an error); a later re-entry is a second segment, identified afresh and report
 Remote requests (RTR) are counted as requests. A log from which no command or no feedback of the
 configured drive can be used is a :class:`ReplayError`, never a silent result.
 
-Damaged input is never a traceback: a line that does not parse, or a frame with this drive's id
-that does not decode, is skipped and counted (``on_error="skip"``) or stops the replay with the
-file, line and reason (``"stop"``). Frames of other ids are other nodes' traffic: always skipped
-and counted.
+Damaged input is skipped and counted or stops the replay (:mod:`pieso_hil.offline.replay_input`);
+:mod:`pieso_hil.offline.replay_results` writes a replay's result folder.
 """
 
 from __future__ import annotations
 
 import csv
-import io
 import math
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any
 
-import can
 import numpy as np
 
 from pieso_hil.config import RunConfig
-from pieso_hil.errors import PiesoError
-from pieso_hil.runtime.documents import identified_document
-from pieso_hil.runtime.results import new_run_dir, versions, write_json, write_yaml
+from pieso_hil.offline.replay_input import (
+    OnError,
+    ReplayCounts,
+    ReplayError,
+    count_damaged,
+    read_frames,
+)
 from pieso_hil.runtime.wiring import build_pipeline, drive_for
 
 __all__ = [
-    "LINE_FORMATS",
-    "ReplayError",
+    "ReplayError",  # what replay_log and replay_csv raise, named here with them
     "ReplayResult",
+    "ReplaySegment",
     "replay_csv",
     "replay_log",
-    "write_replay_results",
 ]
 
-OnError = Literal["skip", "stop"]
 #: called after each processed sample with the pipeline and what the sample took (s)
 OnSample = Callable[[Any, float], None]
-MAX_REPORTED_ERRORS = 20
-MAX_DAMAGED = 10_000
-
-#: python-can's line-based readers, resumable after a damaged line
-LINE_FORMATS = {".log": can.CanutilsLogReader, ".asc": can.ASCReader, ".csv": can.CSVReader}
-
-
-class ReplayError(PiesoError):
-    """A replay stopped by damaged input; ``str()`` names the file, the line and the reason."""
-
-
-@dataclass
-class ReplayCounts:
-    frames: int = 0
-    command_frames: int = 0
-    feedback_samples: int = 0
-    processed: int = 0
-    foreign_frames: int = 0  # other ids: other nodes' traffic
-    requests: int = 0  # remote requests (RTR), any host's
-    error_frames: int = 0  # CAN error frames in the log
-    damaged: int = 0  # unparsable lines, undecodable frames of this drive
-    lost_samples: int = 0
-    repeated_samples: int = 0
-    non_positive_dt: int = 0
-    #: processed samples observed with the input the drive reported applying (ODrive's
-    #: Get_Torques), not the host's command
-    drive_reported_input: int = 0
-    errors: list[str] = field(default_factory=list)  # the first few, with file, line and reason
 
 
 @dataclass
@@ -91,6 +61,8 @@ class ReplaySegment:
 
 @dataclass
 class ReplayResult:
+    """A replay's outcome: its first segment's pipeline and estimates, counts and timing."""
+
     source: Path
     config: RunConfig
     pipeline: Any
@@ -104,103 +76,6 @@ class ReplayResult:
     @property
     def samples_per_s(self) -> float:
         return self.counts.processed / self.wall_s if self.wall_s > 0 else math.inf
-
-
-class _Lines(io.StringIO):
-    """Lines for a python-can reader, counting which one it is reading (1-based file lines)."""
-
-    def __init__(self, text: str, first_line: int) -> None:
-        super().__init__(text)
-        self.line = first_line - 1
-
-    def __iter__(self) -> _Lines:  # type: ignore[override]  # a text stream yields str lines
-        return self
-
-    def __next__(self) -> str:  # type: ignore[override]
-        line = super().__next__()
-        self.line += 1
-        return line
-
-
-def _damaged(counts: ReplayCounts, on_error: OnError, where: str, reason: str) -> None:
-    counts.damaged += 1
-    message = f"{where}: {reason}"
-    if on_error == "stop":
-        raise ReplayError(message)
-    if len(counts.errors) < MAX_REPORTED_ERRORS:
-        counts.errors.append(message)
-    if counts.damaged > MAX_DAMAGED:
-        raise ReplayError(
-            f"{where}: more than {MAX_DAMAGED} damaged lines or frames: not a usable log"
-        )
-
-
-def read_frames(
-    path: Path, counts: ReplayCounts, on_error: OnError
-) -> Iterator[tuple[str, can.Message]]:
-    """``(where, frame)`` for every frame of the log; ``where`` is ``file:line`` or ``file:#frame``."""
-    suffix = path.suffix.lower()
-    reader_class = LINE_FORMATS.get(suffix)
-    if reader_class is None:
-        yield from _read_binary(path, counts, on_error)
-        return
-    try:
-        lines = path.read_text(encoding="utf-8", errors="replace").splitlines(keepends=True)
-    except OSError as error:
-        raise ReplayError(f"{path}: cannot read ({error.strerror or error})") from None
-    header = lines[:1] if suffix == ".csv" else []  # python-can's CSV reader skips its header line
-    start = 0
-    while start < len(lines):
-        prefix = (
-            header if start > 0 else []
-        )  # the header is read first and numbered as line `start`
-        first = start + 1 - len(prefix)
-        source = _Lines("".join(prefix + lines[start:]), first)
-        try:
-            for message in reader_class(source):
-                yield f"{path}:{source.line}", message
-            return
-        except Exception as error:  # python-can's parsers raise ValueError, IndexError, ...
-            bad = max(source.line, first)
-            _damaged(
-                counts,
-                on_error,
-                f"{path}:{bad}",
-                f"unparsable line ({type(error).__name__}: {error})",
-            )
-            start = max(
-                bad, start + 1
-            )  # resume on the line after the damaged one (lines is 0-based)
-
-
-def _read_binary(
-    path: Path, counts: ReplayCounts, on_error: OnError
-) -> Iterator[tuple[str, can.Message]]:
-    try:
-        reader = can.LogReader(str(path))
-    except NotImplementedError as error:  # python-can's .mf4 reader without asammdf installed
-        if path.suffix.lower() == ".mf4":
-            needs = "reading .mf4 needs the asammdf package (pip install asammdf)"
-            raise ReplayError(f"{path}: {needs}") from None
-        raise ReplayError(f"{path}: {error}") from None
-    except ValueError as error:
-        raise ReplayError(f"{path}: {error}") from None
-    except OSError as error:
-        raise ReplayError(f"{path}: cannot read ({error.strerror or error})") from None
-    index = 0
-    try:
-        for message in reader:
-            index += 1
-            yield f"{path}:#{index}", message
-    except Exception as error:  # a truncated or corrupt binary log ends here
-        _damaged(
-            counts,
-            on_error,
-            f"{path}:#{index + 1}",
-            f"cannot read on ({type(error).__name__}: {error}); the rest is skipped",
-        )
-    finally:
-        reader.stop()
 
 
 class _NoBus:
@@ -246,7 +121,7 @@ def replay_log(
         try:
             command = drive.input_value(message)
         except Exception as error:  # the driver's DecodeError, or cantools' own
-            _damaged(
+            count_damaged(
                 counts,
                 on_error,
                 where,
@@ -256,7 +131,7 @@ def replay_log(
         if command is not None:
             counts.command_frames += 1
             if not math.isfinite(command):
-                _damaged(counts, on_error, where, f"non-finite command {command}")
+                count_damaged(counts, on_error, where, f"non-finite command {command}")
                 continue
             segments.sent(drive.wire_value(command), round(stamp, 6))
             continue
@@ -266,7 +141,7 @@ def replay_log(
         rejected = drive._counts["rejected"]
         drive.ingest(message, stamp)
         if drive._counts["rejected"] != rejected:
-            _damaged(
+            count_damaged(
                 counts,
                 on_error,
                 where,
@@ -430,11 +305,13 @@ def replay_csv(
             try:
                 values = {name: float(row[i]) for name, i in index.items()}
             except (IndexError, ValueError) as error:
-                _damaged(counts, on_error, f"{path}:{line}", f"unparsable row {row!r} ({error})")
+                count_damaged(
+                    counts, on_error, f"{path}:{line}", f"unparsable row {row!r} ({error})"
+                )
                 continue
             bad = [name for name, v in values.items() if not math.isfinite(v)]
             if bad:
-                _damaged(counts, on_error, f"{path}:{line}", f"non-finite {', '.join(bad)}")
+                count_damaged(counts, on_error, f"{path}:{line}", f"non-finite {', '.join(bad)}")
                 continue
             t, position, velocity = (
                 values["t"],
@@ -446,7 +323,7 @@ def replay_csv(
             if end is not None and t > end:
                 break
             if last_t is not None and t <= last_t:
-                _damaged(
+                count_damaged(
                     counts,
                     on_error,
                     f"{path}:{line}",
@@ -469,48 +346,3 @@ def replay_csv(
     return ReplayResult(
         path, config, pipeline, counts, np.asarray(times), np.asarray(thetas).reshape(-1, k), wall
     )
-
-
-def write_replay_results(
-    result: ReplayResult,
-    out_root: Path,
-    true_parameters: tuple[float, ...] | None = None,
-    run_dir: Path | None = None,
-    sinks: dict[str, Any] | None = None,
-) -> Path:
-    """``identified.yaml``, ``run.json`` and ``trajectory.csv`` of a replay into ``run_dir``
-    (default a new run folder); ``sinks``: the figures of its dashboard, for run.json."""
-    config = result.config
-    run_dir = run_dir or new_run_dir(out_root, f"{config.drive.name}-replay")
-    regressor = result.pipeline.identification.observer.regressor
-    identified = identified_document(
-        config, result.pipeline.identification, regressor, true_parameters
-    )
-    write_yaml(run_dir / "identified.yaml", identified)
-    counts = result.counts
-    write_json(
-        run_dir / "run.json",
-        {
-            "schema": 1,
-            "drive": config.drive.name,
-            "replay_of": str(result.source),
-            "reason": "replayed",
-            "samples": {k: v for k, v in vars(counts).items() if k != "errors"},
-            "segments": [vars(segment) for segment in result.segments],
-            "errors": counts.errors,
-            "wall_s": result.wall_s,
-            "samples_per_s": result.samples_per_s,
-            "observer": config.observer.model_dump(mode="json"),
-            "sinks": sinks or {},
-            "versions": dict(versions()),
-        },
-    )
-    names = list(result.pipeline.identification.observer.settings.parameter_names)
-    with (run_dir / "trajectory.csv").open("w", newline="", encoding="utf-8") as stream:
-        writer = csv.writer(stream)
-        writer.writerow(["t", *(f"theta_{n}" for n in names)])
-        writer.writerows(
-            [repr(float(t)), *map(repr, map(float, row))]
-            for t, row in zip(result.t, result.theta_hat)
-        )
-    return run_dir

@@ -12,6 +12,7 @@ import yaml
 from bench.confidence import LINKS, BatchPhysics, coverage
 from pieso_hil.config import DerivedQuantityConfig, RunConfig, load_config
 from pieso_hil.core.confidence import Confidence, ConfidenceSettings, describe_direction
+from pieso_hil.core.filtered_regression import FilteredRegression
 from pieso_hil.errors import ConfigError
 from pieso_hil.offline.emulated import identify_offline
 from sim.config import load_emulator_config
@@ -29,13 +30,13 @@ def _regression(
     steps = int(seconds / dt)
     confidence = Confidence(ConfidenceSettings(window_s=20.0), 3, bandwidth, len(theta))
     # the same filter F(s) = bandwidth^3 / (s + bandwidth)^3, integrated on its own
-    probe = Confidence(ConfidenceSettings(window_s=20.0), 3, bandwidth, len(theta))
+    probe = FilteredRegression(3, bandwidth, len(theta), 20.0, 2.0, 0.25)
     level = 0.0
     for j in range(steps):
         if j % 73 == 0:
             level = rng.choice([-1.0, 1.0])
         psi = np.array([level, np.sin(0.7 * j * dt), 1.0])[: len(theta)]
-        probe.update(j * dt, psi, theta, 0.0, dt)
+        probe.add(psi, theta, 0.0, dt, True)
         filtered = float(probe._state[2, len(theta)])  # F(psi theta)
         confidence.update(j * dt, psi, np.zeros(len(theta)), filtered + noise * rng.normal(), dt)
     return confidence

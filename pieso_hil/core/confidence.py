@@ -1,12 +1,9 @@
 """Confidence intervals on ``theta_hat`` from the regression the ESO's disturbance estimate obeys.
 
-The ESO estimates the total disturbance ``delta = psi (theta - theta_hat)`` through its own linear
-filter: with every observer pole at ``-bandwidth`` (extended order m), ``delta_hat = F delta + e``
-where ``F(s) = bandwidth^m / (s + bandwidth)^m`` and ``e`` is what measurement noise and
-quantisation leave. Filtering ``psi`` and ``psi theta_hat`` by the same ``F`` gives a linear
-regression that holds whatever ``theta_hat`` did over the window::
-
-    r = delta_hat + F(psi theta_hat) = F(psi) theta + e
+:class:`~pieso_hil.core.filtered_regression.FilteredRegression` gathers, sample by sample, the
+evidence of the linear regression ``r = delta_hat + F(psi theta_hat) = F(psi) theta + e`` (``F``
+the ESO's own filter, ``e`` what noise and quantisation leave; derived there). This module fits it
+and reports: the intervals, the weakest direction and the verdict.
 
 Its least-squares fit over a sliding window of ``window_s`` s (``theta_ls``) has the sandwich
 covariance ``H^-1 Omega H^-1`` with ``H = sum F(psi)^T F(psi) dt``. ``e`` is coloured (the ESO
@@ -17,8 +14,7 @@ quantile is Student's t with ``J - k`` degrees of freedom (docs/confidence.md de
 
 The interval is centred on the reported ``theta_hat``: its half-width is the t quantile times the
 standard error plus ``|theta_hat - theta_ls|``, so it holds every value the window's data allow
-at the level, wherever the adaptation has got to. Per tick the cost is one filter step and one
-outer product, O(k^2); the fit runs once per block.
+at the level, wherever the adaptation has got to. The fit runs once per block.
 
 Knows nothing of CAN, clocks or files.
 """
@@ -30,6 +26,8 @@ from dataclasses import dataclass
 from typing import Any, Literal
 
 import numpy as np
+
+from pieso_hil.core.filtered_regression import FilteredRegression
 
 __all__ = [
     "Confidence",
@@ -54,8 +52,6 @@ ConfidenceVerdict = Literal[
 #: ESO holds the disturbance over a sample). Measured on the stiff-link PME1R at 100 Hz after 120 s:
 #: 3e-5 (b), 7e-5 (d), where the sampling part had shrunk to 2e-5; the bound is three times that.
 RESOLUTION = 2e-4
-
-_ROWS_BUFFERED = 256  # rows a block keeps before it sums them (2.56 s at 100 Hz)
 
 METHOD = "windowed LS on the ESO-filtered regressor, batch-means HAC, Student t, band model error"
 
@@ -149,40 +145,16 @@ class Confidence:
     ) -> None:
         self.settings = settings
         self.adapting = adapting
-        m, k = extended_order, parameter_count
-        self._m, self._k = m, k
+        self._m, self._k = extended_order, parameter_count
         self._bandwidth = float(bandwidth)
-        # F(s) = bandwidth^m / (s + bandwidth)^m as a chain of m first-order lags: input at 0
-        self._a = -self._bandwidth * np.eye(m) + self._bandwidth * np.eye(m, k=-1)
-        self._filters: dict[float, np.ndarray] = {}
-        # rows 0..m-1: the filter's state for [psi, psi theta_hat]; row m: that input, held over
-        # the coming interval. One product [Phi Gamma] @ it steps all k + 1 filters.
-        self._state = np.zeros((m + 1, k + 1))
-        self._next_state = np.zeros((m + 1, k + 1))
-        self._row = np.zeros(k + 1)  # [F psi, r]
-        # the block's rows [F psi, r, G F psi, G r] and their dt, until a product sums them: one
-        # matrix product per buffer instead of an outer product per tick
-        self._rows = np.zeros((_ROWS_BUFFERED, 2 * (k + 1)))
-        self._row_dt = np.zeros(_ROWS_BUFFERED)
-        self._buffered = 0
-        self._block = np.zeros((k + 1, k + 1))
-        self._low_block = np.zeros((k + 1, k + 1))
-        self._block_time = 0.0
-        self._capacity = round(settings.window_s / settings.block_s)
-        self._blocks = np.zeros((self._capacity, k + 1, k + 1))
-        self._count = 0
-        self._next = 0
-        self._elapsed = 0.0
-        # s: the filter's and the ESO's start-up transient
-        self._start_after = 10.0 / self._bandwidth
-        # the low band: G on [F psi, r] (exact for any stable G: G(r) = G(F psi) theta + G(e))
-        self._low_bandwidth = settings.low_band * self._bandwidth
-        if self._low_bandwidth > 0:
-            w = self._low_bandwidth
-            self._low_a = -w * np.eye(2) + w * np.eye(2, k=-1)
-            self._low_filters: dict[float, np.ndarray] = {}
-            self._low_state = np.zeros((3, k + 1))  # rows 0, 1: G's state; row 2: its held input
-            self._low_blocks = np.zeros((self._capacity, k + 1, k + 1))
+        self._evidence = FilteredRegression(
+            extended_order,
+            bandwidth,
+            parameter_count,
+            settings.window_s,
+            settings.block_s,
+            settings.low_band,
+        )
         self.intervals: Intervals | None = None
         self.verdict: ConfidenceVerdict = "warming up" if adapting else "no adaptation"
         self.converged_since: float | None = None
@@ -193,17 +165,7 @@ class Confidence:
 
     def prepare(self, dt: float) -> None:
         """The filters' steps for ``dt`` s, computed ahead of the first sample."""
-        self._filter(dt)
-        if self._low_bandwidth > 0:
-            self._low_filter(dt)
-
-    def _filter(self, dt: float) -> np.ndarray:
-        """``[Phi Gamma]`` (m x m+1): F's exact zero-order-hold step over ``dt``."""
-        return _lag_chain_step(self._filters, self._a, self._bandwidth, dt)
-
-    def _low_filter(self, dt: float) -> np.ndarray:
-        """``[Phi Gamma]`` (2 x 3): G's exact zero-order-hold step over ``dt``."""
-        return _lag_chain_step(self._low_filters, self._low_a, self._low_bandwidth, dt)
+        self._evidence.prepare(dt)
 
     def update(
         self,
@@ -216,61 +178,15 @@ class Confidence:
     ) -> None:
         """Take one observer step of ``dt`` s: ``psi`` and ``delta_hat`` after it, ``theta_hat`` as
         adapted; ``use`` False (a gap the observer predicted over) filters without accumulating."""
-        m, k = self._m, self._k
-        state = self._next_state
-        np.dot(self._filter(dt), self._state, out=state[:m])
-        self._state, self._next_state = state, self._state
-        held = state[m]
-        held[:k] = psi
-        held[k] = psi @ theta_hat
-        self._elapsed += dt
-        row = self._row
-        row[:] = state[m - 1]
-        row[k] += delta_hat
-        if not (self._elapsed >= self._start_after and math.isfinite(row[k])):
-            return
-        buffered = self._rows[self._buffered]
-        if self._low_bandwidth > 0:
-            low = self._low_state
-            low[:2] = self._low_filter(dt) @ low
-            low[2] = row
-            buffered[k + 1 :] = low[1]
-        if not use:
-            return
-        buffered[: k + 1] = row
-        self._row_dt[self._buffered] = dt
-        self._buffered += 1
-        if self._buffered == _ROWS_BUFFERED:
-            self._sum_rows()
-        self._block_time += dt
-        if self._block_time >= self.settings.block_s - 1e-9:
-            self._sum_rows()
-            self._blocks[self._next] = self._block
-            self._block[:, :] = 0.0
-            if self._low_bandwidth > 0:
-                self._low_blocks[self._next] = self._low_block
-                self._low_block[:, :] = 0.0
-            self._next = (self._next + 1) % self._capacity
-            self._count = min(self._count + 1, self._capacity)
-            self._block_time = 0.0
+        if self._evidence.add(psi, theta_hat, delta_hat, dt, use):
             self._fit(t, theta_hat)
 
-    def _sum_rows(self) -> None:
-        """Add the buffered rows' moments ``sum row^T row dt`` to the block's."""
-        n, j = self._buffered, self._k + 1
-        if n == 0:
-            return
-        rows = self._rows[:n]
-        moments = (rows * self._row_dt[:n, None]).T @ rows
-        self._block += moments[:j, :j]
-        self._low_block += moments[j:, j:]
-        self._buffered = 0
-
     def _fit(self, t: float, theta_hat: np.ndarray) -> None:
-        k, count = self._k, self._count
+        k, evidence = self._k, self._evidence
+        count = evidence.count
         if count < k + 2:
             return
-        fit = _window_fit(self._blocks[:count], k)
+        fit = _window_fit(evidence.blocks[:count], k)
         if fit is None:
             return
         inverse, theta_ls, scores, information = fit
@@ -285,7 +201,9 @@ class Confidence:
         value = np.array(theta_hat, dtype=float)
         half_width = quantile * standard_error + np.abs(value - theta_ls)
         model_error, theta_low = None, None
-        low_fit = _window_fit(self._low_blocks[:count], k) if self._low_bandwidth > 0 else None
+        low_fit = (
+            _window_fit(evidence.low_blocks[:count], k) if evidence.low_bandwidth > 0 else None
+        )
         if low_fit is not None:
             # both fits estimate theta in the model class: their difference is noise there, with
             # the joint batch-means covariance of the two scores; what it does not explain is the
@@ -363,7 +281,7 @@ class Confidence:
     ) -> ConfidenceVerdict:
         if not self.adapting:
             return "no adaptation"
-        if count < self._capacity:
+        if count < self._evidence.capacity:
             return "warming up"
         if bool(np.all(half_width <= tolerance_scale)):
             return "converged"
@@ -416,25 +334,6 @@ def _model_error_document(
         "theta_low_band": {n: float(v) for n, v in zip(names, fit.theta_low)},
         "model_error": {n: float(v) for n, v in zip(names, fit.model_error)},
     }
-
-
-def _lag_chain_step(
-    cache: dict[float, np.ndarray], a: np.ndarray, bandwidth: float, dt: float
-) -> np.ndarray:
-    """``[Phi Gamma]``: the exact zero-order-hold step over ``dt`` of the lag chain ``a`` (input
-    ``bandwidth`` into its first state), cached per ``dt``."""
-    cached = cache.get(dt)
-    if cached is None:
-        from scipy.linalg import expm  # here: every CLI start imports this module's settings
-
-        n = len(a)
-        augmented = np.zeros((n + 1, n + 1))
-        augmented[:n, :n] = a
-        augmented[0, n] = bandwidth
-        cached = np.ascontiguousarray(expm(augmented * dt)[:n])
-        if len(cache) < 64:
-            cache[dt] = cached
-    return cached
 
 
 def _window_fit(

@@ -1,0 +1,172 @@
+"""The evidence behind the confidence intervals: the ESO-filtered regression, sample by sample.
+
+The ESO estimates the total disturbance ``delta = psi (theta - theta_hat)`` through its own linear
+filter: with every observer pole at ``-bandwidth`` (extended order m), ``delta_hat = F delta + e``
+where ``F(s) = bandwidth^m / (s + bandwidth)^m`` and ``e`` is what measurement noise and
+quantisation leave. Filtering ``psi`` and ``psi theta_hat`` by the same ``F`` gives a linear
+regression that holds whatever ``theta_hat`` did over the window::
+
+    r = delta_hat + F(psi theta_hat) = F(psi) theta + e
+
+:class:`FilteredRegression` steps ``F`` (and the low band's ``G`` on top of it) once per sample
+and sums each block's moments ``sum [F psi, r]^T [F psi, r] dt`` into a ring of the window's
+blocks; :mod:`pieso_hil.core.confidence` fits them. Per tick the cost is one filter step and, per
+buffer of rows, one matrix product: O(k^2) a sample.
+
+Knows nothing of CAN, clocks or files.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+__all__ = ["FilteredRegression"]
+
+_ROWS_BUFFERED = 256  # rows a block keeps before it sums them (2.56 s at 100 Hz)
+
+
+class FilteredRegression:
+    """The window's blocks of moments of ``[F psi, r]`` (and of ``[G F psi, G r]``, the low band).
+
+    ``blocks[:count]`` (``low_blocks[:count]``) are the window's closed blocks, oldest anywhere in
+    the ring: a fit sums them, so their order does not matter.
+    """
+
+    def __init__(
+        self,
+        extended_order: int,
+        bandwidth: float,
+        parameter_count: int,
+        window_s: float,
+        block_s: float,
+        low_band: float,
+    ) -> None:
+        m, k = extended_order, parameter_count
+        self._m, self._k = m, k
+        self._bandwidth = float(bandwidth)
+        self._block_s = block_s
+        # F(s) = bandwidth^m / (s + bandwidth)^m as a chain of m first-order lags: input at 0
+        self._a = -self._bandwidth * np.eye(m) + self._bandwidth * np.eye(m, k=-1)
+        self._filters: dict[float, np.ndarray] = {}
+        # rows 0..m-1: the filter's state for [psi, psi theta_hat]; row m: that input, held over
+        # the coming interval. One product [Phi Gamma] @ it steps all k + 1 filters.
+        self._state = np.zeros((m + 1, k + 1))
+        self._next_state = np.zeros((m + 1, k + 1))
+        self._row = np.zeros(k + 1)  # [F psi, r]
+        # the block's rows [F psi, r, G F psi, G r] and their dt, until a product sums them: one
+        # matrix product per buffer instead of an outer product per tick
+        self._rows = np.zeros((_ROWS_BUFFERED, 2 * (k + 1)))
+        self._row_dt = np.zeros(_ROWS_BUFFERED)
+        self._buffered = 0
+        self._block = np.zeros((k + 1, k + 1))
+        self._low_block = np.zeros((k + 1, k + 1))
+        self._block_time = 0.0
+        #: blocks the window holds
+        self.capacity = round(window_s / block_s)
+        self.blocks = np.zeros((self.capacity, k + 1, k + 1))
+        #: closed blocks in the window (at most ``capacity``)
+        self.count = 0
+        self._next = 0
+        self._elapsed = 0.0
+        # s: the filter's and the ESO's start-up transient
+        self._start_after = 10.0 / self._bandwidth
+        # the low band: G on [F psi, r] (exact for any stable G: G(r) = G(F psi) theta + G(e))
+        #: rad/s, G's bandwidth (0: no low band)
+        self.low_bandwidth = low_band * self._bandwidth
+        if self.low_bandwidth > 0:
+            w = self.low_bandwidth
+            self._low_a = -w * np.eye(2) + w * np.eye(2, k=-1)
+            self._low_filters: dict[float, np.ndarray] = {}
+            self._low_state = np.zeros((3, k + 1))  # rows 0, 1: G's state; row 2: its held input
+            self.low_blocks = np.zeros((self.capacity, k + 1, k + 1))
+
+    def prepare(self, dt: float) -> None:
+        """The filters' steps for ``dt`` s, computed ahead of the first sample."""
+        self._filter(dt)
+        if self.low_bandwidth > 0:
+            self._low_filter(dt)
+
+    def _filter(self, dt: float) -> np.ndarray:
+        """``[Phi Gamma]`` (m x m+1): F's exact zero-order-hold step over ``dt``."""
+        return _lag_chain_step(self._filters, self._a, self._bandwidth, dt)
+
+    def _low_filter(self, dt: float) -> np.ndarray:
+        """``[Phi Gamma]`` (2 x 3): G's exact zero-order-hold step over ``dt``."""
+        return _lag_chain_step(self._low_filters, self._low_a, self.low_bandwidth, dt)
+
+    def add(
+        self, psi: np.ndarray, theta_hat: np.ndarray, delta_hat: float, dt: float, use: bool
+    ) -> bool:
+        """One observer step of ``dt`` s (see :meth:`Confidence.update`); True when it closed a
+        block (the window then holds one more, or its oldest replaced)."""
+        m, k = self._m, self._k
+        state = self._next_state
+        np.dot(self._filter(dt), self._state, out=state[:m])
+        self._state, self._next_state = state, self._state
+        held = state[m]
+        held[:k] = psi
+        held[k] = psi @ theta_hat
+        self._elapsed += dt
+        row = self._row
+        row[:] = state[m - 1]
+        row[k] += delta_hat
+        if not (self._elapsed >= self._start_after and math.isfinite(row[k])):
+            return False
+        buffered = self._rows[self._buffered]
+        if self.low_bandwidth > 0:
+            low = self._low_state
+            low[:2] = self._low_filter(dt) @ low
+            low[2] = row
+            buffered[k + 1 :] = low[1]
+        if not use:
+            return False
+        buffered[: k + 1] = row
+        self._row_dt[self._buffered] = dt
+        self._buffered += 1
+        if self._buffered == _ROWS_BUFFERED:
+            self._sum_rows()
+        self._block_time += dt
+        if not self._block_time >= self._block_s - 1e-9:
+            return False
+        self._sum_rows()
+        self.blocks[self._next] = self._block
+        self._block[:, :] = 0.0
+        if self.low_bandwidth > 0:
+            self.low_blocks[self._next] = self._low_block
+            self._low_block[:, :] = 0.0
+        self._next = (self._next + 1) % self.capacity
+        self.count = min(self.count + 1, self.capacity)
+        self._block_time = 0.0
+        return True
+
+    def _sum_rows(self) -> None:
+        """Add the buffered rows' moments ``sum row^T row dt`` to the block's."""
+        n, j = self._buffered, self._k + 1
+        if n == 0:
+            return
+        rows = self._rows[:n]
+        moments = (rows * self._row_dt[:n, None]).T @ rows
+        self._block += moments[:j, :j]
+        self._low_block += moments[j:, j:]
+        self._buffered = 0
+
+
+def _lag_chain_step(
+    cache: dict[float, np.ndarray], a: np.ndarray, bandwidth: float, dt: float
+) -> np.ndarray:
+    """``[Phi Gamma]``: the exact zero-order-hold step over ``dt`` of the lag chain ``a`` (input
+    ``bandwidth`` into its first state), cached per ``dt``."""
+    cached = cache.get(dt)
+    if cached is None:
+        from scipy.linalg import expm  # here: every CLI start imports the confidence settings
+
+        n = len(a)
+        augmented = np.zeros((n + 1, n + 1))
+        augmented[:n, :n] = a
+        augmented[0, n] = bandwidth
+        cached = np.ascontiguousarray(expm(augmented * dt)[:n])
+        if len(cache) < 64:
+            cache[dt] = cached
+    return cached

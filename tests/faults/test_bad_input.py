@@ -27,8 +27,9 @@ from pieso_hil.config import RunConfig
 from pieso_hil.runtime.service import Service
 from pieso_hil.sinks.rerun.config import RerunSinkConfig
 from pieso_hil.sinks.zenoh.config import ZenohSinkConfig
+from pieso_hil.sinks.zenoh.control_request import MAX_CONTROL_PAYLOAD
 from pieso_hil.sinks.zenoh.keys import CONTROL_COMMANDS
-from pieso_hil.sinks.zenoh.sink import MAX_CONTROL_PAYLOAD, ZenohSink
+from pieso_hil.sinks.zenoh.sink import ZenohSink
 from tests.conftest import CONFIGS
 from tests.emulator_helpers import drain, sniffer, unique_channel
 from tests.faults.conftest import assert_motor_safe

@@ -17,7 +17,6 @@ no lock and wakes no thread: measured 1.3 us per offer, where ``queue.Queue``'s 
 
 from __future__ import annotations
 
-import json
 import logging
 import threading
 import time
@@ -28,6 +27,7 @@ import zenoh
 from pieso_hil.sinks.base import QueuedSink
 from pieso_hil.sinks.context import RunContext
 from pieso_hil.sinks.zenoh.config import ZenohSinkConfig
+from pieso_hil.sinks.zenoh.control_request import control_arguments
 from pieso_hil.sinks.zenoh.keys import (
     CONTROL_COMMANDS,
     SCHEMA,
@@ -43,8 +43,6 @@ __all__ = ["ZenohSink"]
 
 log = logging.getLogger(__name__)
 
-#: Largest control payload read (bytes); anything longer is refused unread.
-MAX_CONTROL_PAYLOAD = 4096
 #: How often the worker takes what the loop handed over (s); state arrives in bursts of this.
 WORKER_PERIOD_S = 0.02
 
@@ -358,38 +356,10 @@ class ZenohSink(QueuedSink[Any]):
             log.warning("zenoh: control reply failed: %s", error)
 
     def _control_verdict(self, command: str, reply_key: str, query: Any) -> dict[str, Any]:
-        asked = str(query.key_expr)
-        if asked != reply_key:
-            # a wildcard query (pieso/**) would otherwise reach every command at once
-            return {
-                "accepted": False,
-                "reason": f"control needs the exact key {reply_key}, got the key expression {asked}",
-            }
-        if not self.service.config.control.enabled:
-            return {
-                "accepted": False,
-                "reason": "remote control is disabled for this run (control.enabled: false)",
-            }
-        payload = query.payload
-        raw = b"" if payload is None else payload.to_bytes()
-        if len(raw) > MAX_CONTROL_PAYLOAD:
-            return {
-                "accepted": False,
-                "reason": f"arguments too long ({len(raw)} bytes, at most {MAX_CONTROL_PAYLOAD})",
-            }
-        arguments: Any = {}
-        if raw.strip():
-            try:
-                arguments = json.loads(raw.decode("utf-8"))
-            except (UnicodeDecodeError, ValueError) as error:
-                return {"accepted": False, "reason": f"arguments are not valid JSON: {error}"}
-            except RecursionError:  # 4 kB of "[" nest deeper than the parser's recursion limit
-                return {"accepted": False, "reason": "arguments nest too deeply"}
-        if not isinstance(arguments, dict):
-            return {
-                "accepted": False,
-                "reason": f"arguments must be a JSON object, got {type(arguments).__name__}",
-            }
+        enabled = bool(self.service.config.control.enabled)
+        arguments = control_arguments(query, reply_key, enabled)
+        if isinstance(arguments, str):
+            return {"accepted": False, "reason": arguments}
         result = self.service.handle_control(command, arguments)
         return (
             result

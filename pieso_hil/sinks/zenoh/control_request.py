@@ -1,0 +1,41 @@
+"""What a remote-control query asks for, read with suspicion: its exact key, whether control is on,
+and its payload (at most ``MAX_CONTROL_PAYLOAD`` bytes of a JSON object), else a one-line refusal.
+
+Pure: the Zenoh sink passes the query (anything with ``key_expr`` and ``payload``) and replies;
+the service judges the arguments (:class:`~pieso_hil.runtime.control.RemoteControl`).
+"""
+
+from __future__ import annotations
+
+import json
+from typing import Any
+
+__all__ = ["MAX_CONTROL_PAYLOAD", "control_arguments"]
+
+#: Largest control payload read (bytes); anything longer is refused unread.
+MAX_CONTROL_PAYLOAD = 4096
+
+
+def control_arguments(query: Any, reply_key: str, enabled: bool) -> dict[str, Any] | str:
+    """The arguments ``query`` (on the key ``reply_key``) carries, or why it is refused."""
+    asked = str(query.key_expr)
+    if asked != reply_key:
+        # a wildcard query (pieso/**) would otherwise reach every command at once
+        return f"control needs the exact key {reply_key}, got the key expression {asked}"
+    if not enabled:
+        return "remote control is disabled for this run (control.enabled: false)"
+    payload = query.payload
+    raw = b"" if payload is None else payload.to_bytes()
+    if len(raw) > MAX_CONTROL_PAYLOAD:
+        return f"arguments too long ({len(raw)} bytes, at most {MAX_CONTROL_PAYLOAD})"
+    arguments: Any = {}
+    if raw.strip():
+        try:
+            arguments = json.loads(raw.decode("utf-8"))
+        except (UnicodeDecodeError, ValueError) as error:
+            return f"arguments are not valid JSON: {error}"
+        except RecursionError:  # 4 kB of "[" nest deeper than the parser's recursion limit
+            return "arguments nest too deeply"
+    if not isinstance(arguments, dict):
+        return f"arguments must be a JSON object, got {type(arguments).__name__}"
+    return arguments

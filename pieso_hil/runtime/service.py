@@ -9,6 +9,7 @@ drive (:class:`~pieso_hil.runtime.axis.Axis`) and the sinks, and owns time:
 Every exit path, exceptions and signals included, passes through ``deactivate`` of every drive
 first; the rest (sinks, workers, signal handlers) unwinds after it, in reverse order of set-up.
 Results are written atomically at the end, and periodically by a worker while the loop runs.
+The bring-up of the drives is ``startup``'s, the sinks and recordings ``outputs``'.
 """
 
 from __future__ import annotations
@@ -24,7 +25,6 @@ from pathlib import Path
 from types import FrameType
 from typing import Any
 
-from drivers.base import Feedback
 from drivers.errors import ConfigureError
 from pieso_hil.config import RunConfig
 from pieso_hil.exit_codes import RUN_EXIT, ExitCode
@@ -38,7 +38,9 @@ from pieso_hil.runtime.documents import (
 )
 from pieso_hil.runtime.loop import ControlLoop
 from pieso_hil.runtime.model_report import friction_truth
+from pieso_hil.runtime.outputs import close_sinks, open_recordings, open_sinks
 from pieso_hil.runtime.results import new_run_dir, versions, write_json, write_yaml
+from pieso_hil.runtime.startup import activate, wait_first_feedback
 from pieso_hil.runtime.wiring import drives_for, start_emulator, start_emulator_rig
 
 __all__ = ["SampleCounts", "Service"]
@@ -130,9 +132,8 @@ class Service:
 
     # -- the run -----------------------------------------------------------------------------
     def run(self) -> RunOutcome:
-        self.run_dir = new_run_dir(
-            self.results_root, self.config.drive.name
-        )  # fails before any bus opens
+        # fails before any bus opens
+        run_dir = self.run_dir = new_run_dir(self.results_root, self.config.drive.name)
         with contextlib.ExitStack() as unwind:
             self._install_process_hooks(unwind)
             try:
@@ -143,14 +144,19 @@ class Service:
                 )
                 versions()  # slow the first time: look it up before the loop, not in a worker during it
                 unwind.callback(self._close_sinks)
-                self._open_sinks()
-                self._open_recordings()
+                open_sinks(self.axes, run_dir, self.several)
+                open_recordings(self.config, self.axes, run_dir, self.several)
                 for axis in self.axes:
                     # the sampled models now, not in the first tick (nor between the first
                     # feedback and the enable, where samples wait for the drive's confirmation)
                     axis.pipeline.identification.prepare(axis.config.drive.sample_period_s)
                     axis.drive.configure()
-                firsts = self._wait_first_feedback()
+                firsts = wait_first_feedback(
+                    self.axes,
+                    self.config.safety.first_feedback_timeout_s,
+                    self.config.drive.sample_period_s / 4,
+                    lambda: self._stop_reason is not None,
+                )
                 if firsts is not None and self._stop_reason is None:
                     # everything slow to start comes before the enable: from the drive's enable to
                     # the loop's first command its watchdog is counting
@@ -166,7 +172,7 @@ class Service:
                         unwind.callback(self.status.stop)
                     for axis, first in zip(self.axes, firsts):
                         axis.start(first)
-                    self._activate()
+                    activate(self.axes)
                     loop.run(self.duration_s)
             except ConfigureError as error:  # a drive refused its setup: a config problem, exit 3
                 for axis in self.axes:
@@ -199,21 +205,6 @@ class Service:
         for axis, drive in zip(self.axes, drives):
             axis.drive = drive
 
-    def _activate(self) -> None:
-        """Enable the drives in turn; those already enabled are fed zero while the next enables."""
-        enabled: list[Axis] = []
-
-        def feed() -> None:
-            for axis in enabled:
-                try:
-                    axis.drive.command(0.0)
-                except Exception:  # the loop's first tick counts a failed send and reports it
-                    pass
-
-        for axis in self.axes:
-            axis.drive.activate(feed if enabled else None)
-            enabled.append(axis)
-
     def _install_process_hooks(self, unwind: contextlib.ExitStack) -> None:
         """Signals to stop requests; workers yield the GIL to the loop within 1 ms (not CPython's 5)."""
         switch_interval = sys.getswitchinterval()
@@ -226,98 +217,9 @@ class Service:
     def _on_signal(self, signum: int, frame: FrameType | None) -> None:
         self.request_stop(signal.Signals(signum).name)
 
-    def _wait_first_feedback(self) -> list[Feedback] | None:
-        """Every drive's first feedback (bounded); None after a fault or the time-out."""
-        deadline = time.monotonic() + self.config.safety.first_feedback_timeout_s
-        firsts: list[Feedback | None] = [None] * len(self.axes)
-        while time.monotonic() < deadline and self._stop_reason is None:
-            for index, axis in enumerate(self.axes):
-                result = axis.drive.read()
-                axis.count(result)
-                axis.counts.before_enabled += result.new_samples
-                if result.drive_fault:
-                    axis.safety.check_drive(0.0, result.drive_fault)
-                    return None
-                if result.feedback is not None:
-                    firsts[index] = result.feedback
-            if all(first is not None for first in firsts):
-                return [first for first in firsts if first is not None]
-            time.sleep(self.config.drive.sample_period_s / 4)  # the poll interval of a bounded wait
-        if self._stop_reason is None:
-            for axis, first in zip(self.axes, firsts):
-                if first is None:
-                    axis.safety.report(
-                        0.0,
-                        "no_feedback",
-                        f"no feedback from the drive within {self.config.safety.first_feedback_timeout_s:g} s of configure",
-                    )
-        return None
-
-    # -- sinks ---------------------------------------------------------------------------------
-    def _open_sinks(self) -> None:
-        from pieso_hil.sinks.factory import build_sinks
-
-        assert self.run_dir is not None
-        first: dict[str, Any] = {}  # the first drive's Zenoh and Rerun sinks: the others share
-        for index, axis in enumerate(self.axes):
-            axis.run_dir = self.run_dir / axis.name if self.several else self.run_dir
-            axis.run_dir.mkdir(exist_ok=True)
-            place = index if self.several else None
-            axis.sinks = build_sinks(axis, first.get("zenoh"), first.get("rerun"), place)
-            for sink in axis.sinks:
-                sink.open()
-                first.setdefault(sink.name, sink)
-
-    def _open_recordings(self) -> None:
-        """The run's config copy, its CAN traffic and its per-tick estimates (docs/replay.md)."""
-        from pieso_hil.sinks.recording import CanRecorder, TrajectoryRecorder
-
-        assert self.run_dir is not None
-        write_yaml(self.run_dir / "config.yaml", self.config.model_dump(mode="json"))
-        for axis in self.axes:
-            results, folder = axis.config.results, axis.run_dir
-            assert folder is not None
-            if self.several:  # the drive's own config, so its folder replays as a run's does
-                write_yaml(folder / "config.yaml", axis.config.model_dump(mode="json"))
-            if results.record_can:
-                axis.can_recorder = CanRecorder(folder / results.record_can)
-                axis.can_recorder.open()
-                axis.drive.frame_tap = axis.can_recorder.tap
-                axis.sinks.append(axis.can_recorder)  # closed with the sinks, after deactivate
-            if results.record_trajectory:
-                settings = axis.pipeline.identification.observer.settings
-                trajectory = TrajectoryRecorder(
-                    folder / "trajectory.csv", list(settings.parameter_names), settings.order
-                )
-                trajectory.open()
-                axis.sinks.append(trajectory)
-
     def _close_sinks(self) -> None:
-        from pieso_hil.sinks.recording import CanRecorder, TrajectoryRecorder
-
-        for axis in reversed(self.axes):  # the drive whose Zenoh session the others share last
-            prefix = f"{axis.name}: " if self.several else ""
-            for sink in axis.sinks:
-                name = getattr(sink, "name", sink)
-                problems = []
-                try:
-                    sink.close()
-                except Exception as error:  # a sink that fails to close must not lose the results
-                    problems.append(f"close failed: {error}")
-                if (
-                    isinstance(sink, (CanRecorder, TrajectoryRecorder)) and sink.errors
-                ):  # counted until its worker ended
-                    problems.insert(
-                        0, f"{sink.errors} batch(es) not written, the last: {sink.last_error}"
-                    )
-                if problems and isinstance(sink, (CanRecorder, TrajectoryRecorder)):
-                    # a recording whose writes failed (a full disk) is cut short: say which file, once
-                    self.warnings.append(
-                        f"{prefix}sink {name}: {sink.path.name} is incomplete: "
-                        + "; ".join(problems)
-                    )
-                elif problems:
-                    self.warnings.append(f"{prefix}sink {name}: " + "; ".join(problems))
+        """Unwound after ``_shutdown``: the drives are deactivated before any sink closes."""
+        self.warnings += close_sinks(self.axes, self.several)
 
     # -- the stop ------------------------------------------------------------------------------
     def _shutdown(self) -> None:

@@ -54,7 +54,7 @@ def main(args: argparse.Namespace) -> int:
     import zenoh
 
     from pieso_hil.registry.store import Registry
-    from pieso_hil.sinks.zenoh.clients import _Stop
+    from pieso_hil.sinks.zenoh.client_base import Stop
 
     if args.duration is not None and not args.duration > 0:
         raise ConfigError(f"--duration: a number of seconds > 0, got {args.duration}")
@@ -73,7 +73,7 @@ def main(args: argparse.Namespace) -> int:
         registry = Registry(db)
     except PiesoError as error:
         raise ConfigError(str(error)) from None
-    with _Stop() as stop:
+    with Stop() as stop:
         try:
             session = zenoh.open(config)
         except zenoh.ZError as error:

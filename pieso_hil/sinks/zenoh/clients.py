@@ -13,7 +13,6 @@ import argparse
 from pieso_hil.sinks.zenoh import query as query_client
 from pieso_hil.sinks.zenoh import router as router_client
 from pieso_hil.sinks.zenoh import watch as watch_client
-from pieso_hil.sinks.zenoh.client_base import Stop as _Stop  # noqa: F401 (registry/serve.py's)
 from pieso_hil.sinks.zenoh.keys import CONTROL_COMMANDS, DEFAULT_CONFIG
 
 __all__ = ["add_commands"]

@@ -42,7 +42,5 @@ identification:
   settle_window_s: 20        # converged: every estimate within 5 % over 20 s, and the excitation
   tolerance: 0.05            # spans at least 2 time constants of its slowest direction there
   stop_when_converged: false
-  model_check:              # experimental: see docs/real-drives.md for its false-alarm rate
-    enabled: true
 results:
   dir: runs

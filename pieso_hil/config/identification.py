@@ -17,12 +17,12 @@ from pieso_hil.core.identification import ConvergenceSettings
 class ModelCheckConfig(StrictModel):
     """The model check (pieso_hil/core/model_check.py): the residual tested for missing terms.
 
-    Off by default: on the exact emulator it still raises a false "model mismatch" in 2 of 12
-    seeded runs and finds 5 % friction in 1 of 12 (docs/real-drives.md); a verdict that cries wolf
-    is not one a user can act on. ``enabled: true`` reports it, as an experiment.
+    On every run: seeded offline, it raised no false "model mismatch" on the exact emulator in 20
+    of 20 runs and found Coulomb friction of 5 % of the acceleration range in 20 of 20
+    (docs/real-drives.md, ``make bench``). ``enabled: false`` leaves it out.
     """
 
-    enabled: bool = False
+    enabled: bool = True
     window_s: Annotated[float, Field(ge=5, le=600, allow_inf_nan=False)] = Field(
         60.0, description="s of recent samples tested"
     )

@@ -14,7 +14,9 @@ test's degrees of freedom honest) and tested by an F test on them. A spectral pe
 unfiltered residual (a resonance) is the second test: the share of its power within a narrow
 band. A term is reported when its share reaches ``min_share``, its p-value is below ``alpha`` and
 its RMS is at least ``min_effect`` of the model's acceleration RMS; the verdict is then "model
-mismatch", with the config line that adds the term.
+mismatch", with the config line that adds the term. The largest such term joins the model and the
+others are tested again against what it left (forward selection), so of two near-collinear terms
+only the one that explains more is reported.
 
 An earlier check fitted the observer's own acceleration estimate: its filter lag, not any missing
 term, dominated that residual (docs/real-drives.md).
@@ -112,7 +114,7 @@ class ModelCheckSettings:
 class Finding:
     term: str
     meaning: str
-    share: float  # of the residual explained, 0..1
+    share: float  # of the residual the findings before it left, 0..1
     p_value: float
     config_line: str
     coefficient: tuple[float, ...] = ()  # the term's fitted gain(s), rad/s^2 per unit of the term
@@ -168,6 +170,24 @@ def _rss(x: np.ndarray, y: np.ndarray) -> tuple[float, np.ndarray]:
     return float(r @ r), beta
 
 
+def _term_test(
+    model: np.ndarray, rss0: float, y: np.ndarray, extra: np.ndarray, acceleration_scale: float
+) -> tuple[float, float, np.ndarray, float] | None:
+    """``extra``'s columns added to ``model``: (share of the residual, F test's p-value, its
+    coefficients, its RMS as a fraction of ``acceleration_scale``); None without dof left."""
+    rss1, beta1 = _rss(np.column_stack([model, extra]), y)
+    share = max(0.0, (rss0 - rss1) / rss0)
+    p = extra.shape[1]
+    dof = len(y) - model.shape[1] - p
+    if dof <= 1:
+        return None
+    f_stat = (share / p) / max((1.0 - share) / dof, 1e-300)
+    coefficient = beta1[model.shape[1] :]
+    effect = float(np.sqrt(np.mean((extra @ coefficient) ** 2)))  # rad/s^2, RMS of the term
+    relative = effect / acceleration_scale if acceleration_scale > 0 else math.inf
+    return share, float(fdtrc(p, dof, f_stat)), coefficient, relative
+
+
 def _low_pass(
     settings: ModelCheckSettings, sample_period_s: float
 ) -> Callable[[np.ndarray], np.ndarray]:
@@ -219,43 +239,52 @@ def check_model(
     rss0, beta0 = _rss(base_fitted, y_fitted)
     if not rss0 > 0:
         return ModelCheck("fits", n)
-    count = len(y_fitted)
     findings: list[Finding] = []
     tested: dict[str, float] = {}
     moving = float(np.std(x2)) >= settings.min_velocity_spread
-    for candidate in CANDIDATES:
-        if candidate.name in exclude or (candidate.name in ("sign(x2)", "|x2| x2") and not moving):
-            continue
-        extra = low_pass(candidate.columns(x1, x2))[fitted]
-        rss1, beta1 = _rss(np.column_stack([base_fitted, extra]), y_fitted)
-        share = max(0.0, (rss0 - rss1) / rss0)
-        tested[candidate.name] = share
-        p = extra.shape[1]
-        dof = count - base.shape[1] - p
-        if dof <= 1:
-            continue
-        f_stat = (share / p) / max((1.0 - share) / dof, 1e-300)
-        p_value = float(fdtrc(p, dof, f_stat))
-        coefficient = beta1[base.shape[1] :]
-        effect = float(np.sqrt(np.mean((extra @ coefficient) ** 2)))  # rad/s^2, RMS of the term
-        tested[candidate.name + " effect"] = (
-            effect / acceleration_scale if acceleration_scale > 0 else math.inf
-        )
-        if (
-            share >= settings.min_share
-            and p_value < settings.alpha
-            and effect >= settings.min_effect * acceleration_scale
-        ):
-            findings.append(
-                Finding(
-                    candidate.name,
-                    candidate.meaning,
-                    share,
-                    p_value,
-                    candidate.config_line,
-                    tuple(float(c) for c in coefficient),
-                )
+    columns = {
+        candidate.name: low_pass(candidate.columns(x1, x2))[fitted]
+        for candidate in CANDIDATES
+        if candidate.name not in exclude
+        and (moving or candidate.name not in ("sign(x2)", "|x2| x2"))
+    }
+    by_name = {candidate.name: candidate for candidate in CANDIDATES}
+    # forward selection: the term that explains most is reported and joins the model, then the
+    # rest are tested again against what it left (two near-collinear terms, such as sign(x2) and
+    # |x2| x2 over one range of speeds, are then not both reported)
+    model, rss = base_fitted, rss0
+    while columns and rss > 0:
+        round_: dict[str, tuple[float, float, np.ndarray, float]] = {}
+        for name, extra in columns.items():
+            result = _term_test(model, rss, y_fitted, extra, acceleration_scale)
+            if result is None:
+                continue
+            round_[name] = result
+            if model is base_fitted:  # the first round: each term alone against the model
+                tested[name] = result[0]
+                tested[name + " effect"] = result[3]
+        significant = {
+            name: r
+            for name, r in round_.items()
+            if r[0] >= settings.min_share and r[1] < settings.alpha and r[3] >= settings.min_effect
+        }
+        if not significant:
+            break
+        name = max(significant, key=lambda n: significant[n][0])
+        share, p_value, coefficient, _ = significant[name]
+        candidate = by_name[name]
+        findings.append(
+            Finding(
+                name,
+                candidate.meaning,
+                share,
+                p_value,
+                candidate.config_line,
+                tuple(float(c) for c in coefficient),
             )
+        )
+        model = np.column_stack([model, columns.pop(name)])
+        rss, _ = _rss(model, y_fitted)
     peak_hz: float | None = None
     resonance = _spectral_peak(y - base @ beta0, sample_period_s, settings)
     if resonance is not None:

@@ -42,11 +42,11 @@ PARTS: tuple[tuple[str, tuple[tuple[str, str], ...]], ...] = (
     (
         "driver: decode and checks (cantools)",
         (
-            ("drivers/base.py", "ingest"),
-            ("drivers/base.py", "input_value"),
-            ("drivers/base.py", "owns"),
-            ("drivers/base.py", "wire_value"),
-            ("drivers/base.py", "take_samples"),
+            ("drivers/frame_link.py", "ingest"),
+            ("drivers/frame_link.py", "input_value"),
+            ("drivers/frame_link.py", "owns"),
+            ("drivers/frame_link.py", "wire_value"),
+            ("drivers/frame_link.py", "take_samples"),
         ),
     ),
     ("PIESO.step", (("pieso_hil/core/observer.py", "step"),)),

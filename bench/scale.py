@@ -168,7 +168,8 @@ class _Axis:
     """One drive and its pipeline in the shared loop: the service's read-observe-decide-write."""
 
     def __init__(self, shared: Any, node_id: int, address: str) -> None:
-        from drivers.odrive import ODriveCodec, ODriveDrive
+        from drivers.odrive import ODriveDrive
+        from drivers.odrive_cansimple import ODriveCodec
         from pieso_hil.runtime.safety import SafetyMonitor, SafetySettings
         from pieso_hil.runtime.wiring import build_pipeline
 

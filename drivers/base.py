@@ -4,7 +4,9 @@
 A drive that reports a fault (or a receive that fails) while ACTIVE moves it to ``FAULT``: commands
 are refused there and ``deactivate()`` brings it back to ``INACTIVE``. A failed send raises
 :class:`BusError` and leaves the drive ACTIVE: the caller counts and decides. Units: rad, rad/s, s, and the
-protocol's input unit (``V`` or ``Nm``).
+protocol's input unit (``V`` or ``Nm``). How frames are sent, received and accounted is
+:class:`~drivers.frame_link.FrameLink`'s; what a ``read()`` returns (:class:`Feedback`,
+:class:`ReadResult`) is part of this interface.
 """
 
 from __future__ import annotations
@@ -12,11 +14,9 @@ from __future__ import annotations
 import enum
 import logging
 import math
-import struct
 import time
-from abc import ABC, abstractmethod
+from abc import abstractmethod
 from collections.abc import Callable, Mapping
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, ClassVar
 
@@ -24,6 +24,7 @@ import can
 
 from drivers.bus import open_bus
 from drivers.errors import BusError, CommandRefused, DriveError
+from drivers.frame_link import Feedback, FrameLink, ReadResult
 
 __all__ = [
     "ACTIVATE_TIMEOUT_S",
@@ -31,14 +32,11 @@ __all__ = [
     "Feedback",
     "Lifecycle",
     "ReadResult",
-    "clock_pair",
-    "host_time",
+    "require_node_id",
 ]
 
 logger = logging.getLogger(__name__)
 
-#: Upper bound on frames one ``read()`` drains, so a flooding bus cannot stall the caller's tick.
-MAX_FRAMES_PER_READ = 2000
 #: s a drive gets to confirm an enable by default (a run config's ``drive.activate_timeout_s``)
 ACTIVATE_TIMEOUT_S = 1.0
 
@@ -53,84 +51,14 @@ class Lifecycle(enum.Enum):
     CLOSED = "closed"
 
 
-@dataclass(frozen=True)
-class Feedback:
-    """One measured sample of the motor shaft.
-
-    ``sample_time`` (s) is on the drive's clock, derived from its sample counter (protocols without a
-    counter use ``received_at``); ``received_at`` is host ``time.monotonic()`` s at reception.
-    """
-
-    sample_time: float
-    position: float  # rad
-    velocity: float  # rad/s
-    counter: int  # extended (unwrapped) sample counter
-    status: int  # protocol status bits
-    received_at: float  # s, host monotonic
-    #: the input the drive applied over the interval this sample ends: as it reports it, after
-    #: its own limiting (ODrive 0.6's Get_Torques), or as the host sent it for that cycle (CiA 402:
-    #: the target before the previous SYNC); None where the protocol tells neither
-    applied_input: float | None = None
-    #: s, the frame's bus timestamp as a log keeps it (to the microsecond; None if it had none)
-    stamp: float | None = None
-
-
-@dataclass(frozen=True)
-class ReadResult:
-    """What one non-blocking ``read()`` found on the bus since the previous one."""
-
-    feedback: Feedback | None  # the newest sample, None if none arrived
-    new_samples: int = 0
-    lost_samples: int = 0  # counter gaps
-    repeated_samples: int = 0  # stale, duplicate or out-of-order counters
-    rejected_frames: int = 0  # undecodable, non-finite or out-of-range frames for this drive
-    drive_fault: int | None = (
-        None  # fault bits of the newest heartbeat so far; None before the first
-    )
-    samples: tuple[Feedback, ...] = ()  # every new sample since the previous read, oldest first
-
-
-def clock_pair() -> tuple[float, float]:
-    """(monotonic, wall-clock) s of one instant, for :func:`host_time`.
-
-    The wall clock is read between two monotonic reads: a preemption between separate reads would
-    shift every stamp mapped with the pair by its length (ms under load). The tightest of at most
-    three tries is kept, with the midpoint of its bracket.
-    """
-    best: tuple[float, float, float] | None = None
-    for _ in range(3):
-        before = time.monotonic()
-        wall = time.time()
-        after = time.monotonic()
-        if best is None or after - before < best[0]:
-            best = (after - before, (before + after) / 2, wall)
-        if after - before < 1e-4:
-            break
-    assert best is not None
-    return best[1], best[2]
-
-
-def host_time(message: can.Message, now_monotonic: float, now_wall: float) -> float:
-    """A frame's reception time on the host's monotonic clock.
-
-    python-can stamps frames with wall-clock seconds (the kernel's stamp on socketcan); this keeps
-    that precision on the monotonic clock. Stamps that are missing or implausible (more than 5 s
-    from now) fall back to the time of draining.
-    """
-    age = now_wall - float(message.timestamp or 0.0)
-    if 0.0 <= age <= 5.0:
-        return now_monotonic - age
-    return now_monotonic
-
-
-class Drive(ABC):
+class Drive(FrameLink):
     """A motor drive on a CAN bus with a lifecycle; subclasses implement one protocol.
 
     ``bus_config`` holds python-can arguments for :func:`drivers.bus.open_bus` (the drive opens and
     closes that bus); or pass an open ``bus`` (shared: the drive never shuts it down). Subclasses
-    provide the protocol hooks (``_enable_frames``, ``_disable_frames``, ``_input_frame``, ``_handle``,
-    ``_drive_enabled``, ``_drive_fault_bits``); this class owns the state machine, the refusal rules,
-    the never-raising ``deactivate`` and the read accounting.
+    provide the protocol hooks (``_enable_frames``, ``_disable_frames``, ``_input_frame``, and
+    :class:`~drivers.frame_link.FrameLink`'s ``_handle``, ``_drive_enabled``, ``_drive_fault_bits``);
+    this class owns the state machine, the refusal rules and the never-raising ``deactivate``.
 
     Each protocol class states its facts once, as class attributes; :mod:`drivers.protocols` lists
     the classes, and the config, the emulator, the rig and the service look the facts up there.
@@ -146,6 +74,14 @@ class Drive(ABC):
     HIGHEST_NODE_ID: ClassVar[int]
     #: the frame layouts (cantools DBC)
     DBC_PATH: ClassVar[Path]
+    #: True where the enable sequence itself resets a latched fault (CiA 402's fault reset is a
+    #: transition of the state machine it walks); otherwise a latched fault refuses ``activate``
+    RESETS_LATCHED_FAULTS: bool = False
+
+    @classmethod
+    def options_for(cls, config: Any) -> dict[str, Any]:
+        """Protocol-specific constructor arguments from a run config (none by default)."""
+        return {}
 
     def __init__(
         self,
@@ -171,28 +107,14 @@ class Drive(ABC):
             raise DriveError(
                 f"activate_timeout: must be finite and > 0 s, got {activate_timeout!r}"
             )
+        super().__init__(bus_config)
         self._input_limit = float(input_limit)
         self._sample_period = float(sample_period)
         self._activate_timeout = float(activate_timeout)
         self._state = Lifecycle.UNCONFIGURED
-        self._bus_config = bus_config
         self._shared_bus = bus
-        self._bus: can.BusABC | None = None
-        self._newest: Feedback | None = None
-        self._new_samples: list[Feedback] = []
-        #: called with every frame received or sent, in that order (recording; must not block)
-        self.frame_tap: Callable[[can.Message], None] | None = None
-        #: the bus timestamp of the frame being handled, and of the newest frame sent (s, to the
-        #: microsecond, as can.log keeps them: a replay computes the same latencies)
-        self.frame_stamp: float | None = None
-        self.sent_stamp: float | None = None
         self._heartbeat: dict[str, float | int] | None = None
-        self._counts = {"new": 0, "lost": 0, "repeated": 0, "rejected": 0}
-        self.last_error: str | None = None
         self.last_command: float | None = None
-        self.frames_sent = 0  # every frame this drive put on the bus
-        self.last_sent_stamp = 0.0
-        self.send_failures = 0
 
     # --- properties ---------------------------------------------------------------------------
     @property
@@ -245,11 +167,7 @@ class Drive(ABC):
             self._shared_bus if self._shared_bus is not None else open_bus(self._bus_config or {})
         )
 
-    #: True where the enable sequence itself resets a latched fault (CiA 402's fault reset is a
-    #: transition of the state machine it walks); otherwise a latched fault refuses ``activate``
-    RESETS_LATCHED_FAULTS: bool = False
-
-    def _setup(self) -> None:  # noqa: B027 - a hook most protocols leave empty
+    def _setup(self) -> None:
         """Protocol setup at configure, after the bus opened (SDO, PDO mapping); nothing moves."""
 
     def _send_input(self, u: float) -> None:
@@ -271,30 +189,6 @@ class Drive(ABC):
     @abstractmethod
     def _input_frame(self, u: float) -> can.Message:
         """The frame that commands input ``u``."""
-
-    @abstractmethod
-    def _drive_enabled(self) -> bool:
-        """True once the drive itself reports it is enabled without fault."""
-
-    @abstractmethod
-    def _drive_fault_bits(self) -> int | None:
-        """Latest fault bits reported by the drive, None before the first report."""
-
-    def _take_result(self) -> ReadResult:
-        """The accounting since the previous ``read()``, then reset."""
-        counts = self._counts
-        result = ReadResult(
-            feedback=self._newest if counts["new"] else None,
-            samples=tuple(self._new_samples),
-            new_samples=counts["new"],
-            lost_samples=counts["lost"],
-            repeated_samples=counts["repeated"],
-            rejected_frames=counts["rejected"],
-            drive_fault=self._drive_fault_bits(),
-        )
-        self._counts = {key: 0 for key in counts}
-        self._new_samples = []
-        return result
 
     # --- lifecycle ----------------------------------------------------------------------------
     def configure(self) -> None:
@@ -427,34 +321,10 @@ class Drive(ABC):
             logger.warning("%s", self.last_error)
             self._state = Lifecycle.FAULT
 
-    def _send(self, frame: can.Message) -> None:
-        assert self._bus is not None
-        stamp = time.time()  # before it leaves: no answer to the frame can be stamped earlier
-        try:
-            self._bus.send(frame)
-        except Exception as error:
-            # the drive stays ACTIVE: the caller counts failed sends and decides (safety.max_send_failures);
-            # meanwhile the drive holds its last input and its own watchdog bounds how long
-            self.last_error = f"send 0x{frame.arbitration_id:x}: {type(error).__name__}: {error}"
-            self.send_failures += 1
-            raise BusError(self.last_error) from error
-        self.frames_sent += 1
-        self.last_sent_stamp = stamp  # wall-clock s, as the tap records it
-        self.sent_stamp = round(stamp, 6)  # as can.log keeps it
-        if self.frame_tap is not None:
-            self.frame_tap(
-                can.Message(
-                    timestamp=self.last_sent_stamp,
-                    arbitration_id=frame.arbitration_id,
-                    is_extended_id=frame.is_extended_id,
-                    is_rx=False,
-                    dlc=frame.dlc,
-                    data=frame.data,
-                    channel=frame.channel
-                    if frame.channel is not None
-                    else (self._bus_config or {}).get("channel"),
-                )
-            )
+    def _on_receive_failed(self) -> None:
+        # a receive that fails while ACTIVE is a fault: the loop cannot see the drive any more
+        if self._state is Lifecycle.ACTIVE:
+            self._state = Lifecycle.FAULT
 
     def _send_all(self, frames: list[can.Message]) -> bool:
         ok = True
@@ -465,102 +335,6 @@ class Drive(ABC):
                 logger.warning("%s", self.last_error)
                 ok = False
         return ok
-
-    def _wait_for_frame(self, timeout: float) -> None:
-        """Block up to ``timeout`` s for the next frame and account it (used only while activating)."""
-        if timeout <= 0 or self._bus is None:
-            return
-        self._receive_one(timeout)
-
-    def _receive_one(self, timeout: float) -> bool:
-        """Receive one frame (waiting up to ``timeout`` s) and hand it to the protocol; False if none."""
-        assert self._bus is not None
-        try:
-            message = self._bus.recv(timeout)
-        except Exception as error:
-            self.last_error = f"receive: {type(error).__name__}: {error}"
-            if self._state is Lifecycle.ACTIVE:
-                self._state = Lifecycle.FAULT
-            raise BusError(self.last_error) from error
-        if message is None:
-            return False
-        if self.frame_tap is not None:
-            message.is_rx = (
-                True  # socketcan marks frames of other local processes as sent (MSG_DONTROUTE)
-            )
-            self.frame_tap(message)
-        self.frame_stamp = _stamp(message)
-        self._handle(message, host_time(message, *clock_pair()))
-        return True
-
-    def ingest(self, message: can.Message, received_at: float) -> None:
-        """Account one frame that did not come from this drive's bus (replay of a recorded log)."""
-        self.frame_stamp = _stamp(message)
-        self._handle(message, received_at)
-
-    def take_samples(self) -> list[Feedback]:
-        """The new samples accounted since the last call (replay), oldest first."""
-        samples, self._new_samples = self._new_samples, []
-        return samples
-
-    def owns(self, message: can.Message) -> bool:
-        """Whether ``message`` is a frame of this drive's node (either direction)."""
-        codec = getattr(self, "codec", None)
-        return codec is not None and bool(codec.owns(message))
-
-    #: (message, signal) of the host's input command in the protocol's DBC
-    INPUT_SIGNAL: tuple[str, str] = ("", "")
-
-    @classmethod
-    def codec_for(cls, node_id: int) -> Any:
-        """The frame codec of node ``node_id`` (its ``owns`` says which frames are the node's)."""
-        raise NotImplementedError
-
-    @classmethod
-    def frame_ids(cls, node_id: int) -> frozenset[tuple[int, bool]]:
-        """(arbitration id, extended) of node ``node_id``'s frames, both directions."""
-        return frozenset(cls.codec_for(node_id).ids)
-
-    @classmethod
-    def options_for(cls, config: Any) -> dict[str, Any]:
-        """Protocol-specific constructor arguments from a run config (none by default)."""
-        return {}
-
-    def input_value(self, message: can.Message) -> float | None:
-        """The input this drive was commanded by ``message`` (a recorded host frame), else None."""
-        codec = getattr(self, "codec", None)
-        name, signal = self.INPUT_SIGNAL
-        if codec is None or codec.name_of(message) != name:
-            return None
-        _, signals = codec.decode(message, check_ranges=False)
-        return float(signals[signal])
-
-    def enabled_sample(self, sample: Feedback) -> bool:
-        """Whether the drive reported itself enabled (and not faulted) in this sample."""
-        return self._status_enabled(sample.status)
-
-    @abstractmethod
-    def _status_enabled(self, status: int) -> bool:
-        """The protocol's reading of a sample's status bits: enabled and not faulted."""
-
-    def wire_value(self, u: float) -> float:
-        """``u`` as the protocol carries it (float32 on both protocols): what the drive applies."""
-        return float(struct.unpack("<f", struct.pack("<f", u))[0])
-
-    def _drain(self) -> None:
-        """Receive until the queue is empty (bounded by MAX_FRAMES_PER_READ)."""
-        for _ in range(MAX_FRAMES_PER_READ):
-            if not self._receive_one(0.0):
-                return
-
-    @abstractmethod
-    def _handle(self, message: can.Message, received_at: float) -> None:
-        """Account one received frame."""
-
-
-def _stamp(message: can.Message) -> float | None:
-    stamp = float(message.timestamp or 0.0)
-    return round(stamp, 6) if stamp > 0 else None
 
 
 def require_node_id(node_id: int, highest: int, lowest: int = 0) -> int:

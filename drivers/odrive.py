@@ -1,14 +1,11 @@
 """Driver for ODrive CANSimple (firmware 0.6: S1/Pro/Micro; 0.5: ODrive v3), torque in Nm.
 
-Classic CAN, 11-bit ids ``node_id << 5 | cmd_id``, little-endian, float32:
-``drivers/odrive_cansimple.dbc`` (0.6) and ``drivers/odrive_cansimple_fw05.dbc`` (0.5), ids, bit
-positions and DLCs as ODrive's own DBCs. Commands go out with ODrive's DLC (8; Clear_Errors 1 on 0.6, 0 on 0.5); received frames may be
-as short as the bytes their signals span (ODrive's own examples send a 4-byte Set_Axis_State).
-Configure: the firmware (``firmware="auto"``: 0.6 answers Get_Version, 0.5 only sends heartbeats),
-then Set_Limits when limits are given. Activation: ``Set_Controller_Mode(TORQUE_CONTROL,
-PASSTHROUGH)``, ``Set_Input_Torque(0)``, ``Set_Axis_State(CLOSED_LOOP_CONTROL)``, then wait for the
-heartbeat to confirm. Deactivation: ``Set_Input_Torque(0)``, ``Set_Axis_State(IDLE)``. The service
-calls :meth:`command` every tick: that feeds ODrive's watchdog. Rev and rev/s are converted to rad
+Its frames and ODrive's names are :mod:`drivers.odrive_cansimple`'s. Configure: the firmware
+(``firmware="auto"``: 0.6 answers Get_Version, 0.5 only sends heartbeats), then Set_Limits when
+limits are given. Activation: ``Set_Controller_Mode(TORQUE_CONTROL, PASSTHROUGH)``,
+``Set_Input_Torque(0)``, ``Set_Axis_State(CLOSED_LOOP_CONTROL)``, then wait for the heartbeat to
+confirm. Deactivation: ``Set_Input_Torque(0)``, ``Set_Axis_State(IDLE)``. The service calls
+:meth:`command` every tick: that feeds ODrive's watchdog. Rev and rev/s are converted to rad
 and rad/s here and nowhere else.
 
 ODrive's encoder estimates carry no sample counter: ``Feedback.sample_time`` is the reception time,
@@ -25,119 +22,33 @@ observer's input for its interval, so a clipped command does not bias b.
 
 from __future__ import annotations
 
-import enum
 import math
 import time
 from collections.abc import Mapping
 from dataclasses import replace
-from pathlib import Path
-from typing import Any, Literal
+from typing import Any
 
 import can
 
-from drivers.base import ACTIVATE_TIMEOUT_S, Drive, Feedback, require_node_id
-from drivers.dbc import DbcCodec, Signals
+from drivers.base import ACTIVATE_TIMEOUT_S, Drive, Feedback
+from drivers.dbc import Signals
 from drivers.errors import DecodeError, DriveError
+from drivers.odrive_cansimple import (
+    DBC_PATH,
+    FIRMWARES,
+    HIGHEST_NODE_ID,
+    AxisState,
+    ControlMode,
+    InputMode,
+    ODriveCodec,
+    name_errors,
+)
 
-__all__ = [
-    "DBC_PATHS",
-    "FIRMWARES",
-    "AxisState",
-    "ControlMode",
-    "InputMode",
-    "ODriveAxisError05",
-    "ODriveCodec",
-    "ODriveDrive",
-    "ODriveError",
-]
+__all__ = ["ODriveDrive", "limits_for", "limits_problem"]
 
-Firmware = Literal["0.6", "0.5"]
-FIRMWARES: tuple[Firmware, ...] = ("0.6", "0.5")
-DBC_PATHS: dict[str, Path] = {
-    "0.6": Path(__file__).with_name("odrive_cansimple.dbc"),
-    "0.5": Path(__file__).with_name("odrive_cansimple_fw05.dbc"),
-}
-DBC_PATH = DBC_PATHS["0.6"]
 TWO_PI = 2.0 * math.pi
 #: s between Get_Version requests while the firmware is detected
 REQUEST_EVERY_S = 0.25
-
-
-class AxisState(enum.IntEnum):
-    UNDEFINED = 0
-    IDLE = 1
-    CLOSED_LOOP_CONTROL = 8
-
-
-class ControlMode(enum.IntEnum):
-    VOLTAGE_CONTROL = 0
-    TORQUE_CONTROL = 1
-    VELOCITY_CONTROL = 2
-    POSITION_CONTROL = 3
-
-
-class InputMode(enum.IntEnum):
-    INACTIVE = 0
-    PASSTHROUGH = 1
-
-
-class ODriveError(enum.IntFlag):
-    """The heartbeat's ``Axis_Error`` bits on firmware 0.6 (ODrive's ``ODriveError``)."""
-
-    INITIALIZING = 0x1
-    SYSTEM_LEVEL = 0x2
-    TIMING_ERROR = 0x4
-    MISSING_ESTIMATE = 0x8
-    BAD_CONFIG = 0x10
-    DRV_FAULT = 0x20
-    MISSING_INPUT = 0x40
-    DC_BUS_OVER_VOLTAGE = 0x100
-    DC_BUS_UNDER_VOLTAGE = 0x200
-    DC_BUS_OVER_CURRENT = 0x400
-    DC_BUS_OVER_REGEN_CURRENT = 0x800
-    CURRENT_LIMIT_VIOLATION = 0x1000
-    MOTOR_OVER_TEMP = 0x2000
-    INVERTER_OVER_TEMP = 0x4000
-    VELOCITY_LIMIT_VIOLATION = 0x8000
-    POSITION_LIMIT_VIOLATION = 0x10000
-    WATCHDOG_TIMER_EXPIRED = 0x01000000
-    ESTOP_REQUESTED = 0x02000000
-    SPINOUT_DETECTED = 0x04000000
-    BRAKE_RESISTOR_DISARMED = 0x08000000
-    THERMISTOR_DISCONNECTED = 0x10000000
-    CALIBRATION_ERROR = 0x40000000
-
-
-class ODriveAxisError05(enum.IntFlag):
-    """The heartbeat's ``Axis_Error`` bits on firmware 0.5 (``AxisError``; the motor, encoder and
-    controller have their own error words, flagged in the heartbeat's bytes 5-7)."""
-
-    INVALID_STATE = 0x1
-    MOTOR_FAILED = 0x40
-    SENSORLESS_ESTIMATOR_FAILED = 0x80
-    ENCODER_FAILED = 0x100
-    CONTROLLER_FAILED = 0x200
-    WATCHDOG_TIMER_EXPIRED = 0x800
-    MIN_ENDSTOP_PRESSED = 0x1000
-    MAX_ENDSTOP_PRESSED = 0x2000
-    ESTOP_REQUESTED = 0x4000
-    HOMING_WITHOUT_ENDSTOP = 0x20000
-    OVER_TEMP = 0x40000
-    UNKNOWN_POSITION = 0x80000
-
-
-#: the Axis_Error flags of each firmware
-AXIS_ERRORS: dict[str, type[enum.IntFlag]] = {"0.6": ODriveError, "0.5": ODriveAxisError05}
-
-
-def name_errors(bits: int, firmware: str) -> str:
-    """``bits`` of a heartbeat's Axis_Error as ``0x... (NAME|NAME)`` in ``firmware``'s names."""
-    flags = AXIS_ERRORS[firmware]
-    names = [member.name for member in flags if bits & member.value and member.name]
-    unknown = bits & ~sum(member.value for member in flags)
-    if unknown:
-        names.append(f"0x{unknown:x}")
-    return f"0x{bits:x}" + (f" ({'|'.join(names)})" if names else "")
 
 
 def limits_problem(torque_constant: float | None, max_velocity: float | None) -> str | None:
@@ -177,55 +88,6 @@ def limits_for(
     return vel_limit, input_limit / torque_constant
 
 
-class ODriveCodec(DbcCodec):
-    """The CANSimple DBC of one firmware for one node (ids ``node_id << 5 | cmd_id``)."""
-
-    ACCEPT_SHORT = True
-
-    def __init__(self, node_id: int, firmware: str = "0.6") -> None:
-        if firmware not in DBC_PATHS:
-            raise DriveError(f"firmware: one of {', '.join(FIRMWARES)}, got {firmware!r}")
-        offset = require_node_id(node_id, ODriveDrive.HIGHEST_NODE_ID) << 5
-        super().__init__(DBC_PATHS[firmware], node_offset=offset)
-        self.node_id = node_id
-        self.firmware = firmware
-        self.axis_errors = AXIS_ERRORS[firmware]
-        # Identify is optional: 0.5's Clear_Errors has no data, and hosts written for it send none
-        self.lengths["Clear_Errors"] = (0, self.lengths["Clear_Errors"][1])
-
-    def has(self, name: str) -> bool:
-        """Whether this firmware's protocol has message ``name``."""
-        return name in self._by_name
-
-    def set_input_torque(self, torque_nm: float) -> can.Message:
-        return self.encode("Set_Input_Torque", {"Input_Torque": torque_nm})
-
-    def set_axis_state(self, state: AxisState) -> can.Message:
-        return self.encode("Set_Axis_State", {"Axis_Requested_State": int(state)})
-
-    def set_controller_mode(self, control: ControlMode, input_mode: InputMode) -> can.Message:
-        return self.encode(
-            "Set_Controller_Mode", {"Control_Mode": int(control), "Input_Mode": int(input_mode)}
-        )
-
-    def set_limits(self, velocity_limit: float, current_limit: float) -> can.Message:
-        """``Set_Limits``: the controller's ``vel_limit`` (rev/s), the motor's current limit (A)."""
-        signals = {"Velocity_Limit": velocity_limit, "Current_Limit": current_limit}
-        return self.encode("Set_Limits", signals)
-
-    def clear_errors(self) -> can.Message:
-        return self.encode("Clear_Errors", {"Identify": 0} if self.firmware == "0.6" else {})
-
-    def request(self, name: str) -> can.Message:
-        """A remote request (RTR) for message ``name`` (Get_Version, Get_Torques, ...)."""
-        return can.Message(
-            arbitration_id=self.frame_id(name),
-            is_extended_id=False,
-            is_remote_frame=True,
-            dlc=self.lengths[name][1],
-        )
-
-
 class ODriveDrive(Drive):
     """One ODrive axis on CAN in torque control: input torque, Nm; feedback in rad and rad/s.
 
@@ -237,7 +99,7 @@ class ODriveDrive(Drive):
     PROTOCOL = "odrive"
     INPUT_UNIT = "Nm"
     INPUT_RANGE = 100.0  # Nm, what the project allows an ODrive axis to be commanded
-    HIGHEST_NODE_ID = 63
+    HIGHEST_NODE_ID = HIGHEST_NODE_ID
     DBC_PATH = DBC_PATH
     INPUT_SIGNAL = ("Set_Input_Torque", "Input_Torque")
 
@@ -428,11 +290,6 @@ class ODriveDrive(Drive):
             self._emit_sample(replace(pending, applied_input=torque_target))
         else:
             self._torque_report = (received_at, torque_target)
-
-    def _emit_sample(self, sample: Feedback) -> None:
-        self._newest = sample
-        self._new_samples.append(sample)
-        self._counts["new"] += 1
 
     def _on_estimates(self, signals: Signals, received_at: float) -> None:
         lost = 0

@@ -263,15 +263,15 @@ class PME1RDrive(Drive):
         self._last_position_raw = position_raw
         self._status = status
         assert self._tracker.extended is not None
-        self._newest = Feedback(
-            sample_time=self._tracker.extended * self.sample_period,
-            position=self._position_unwrapped,
-            velocity=float(signals["Velocity"]),
-            counter=self._tracker.extended,
-            status=status,
-            received_at=received_at,
-            stamp=self.frame_stamp,
+        self._emit_sample(
+            Feedback(
+                sample_time=self._tracker.extended * self.sample_period,
+                position=self._position_unwrapped,
+                velocity=float(signals["Velocity"]),
+                counter=self._tracker.extended,
+                status=status,
+                received_at=received_at,
+                stamp=self.frame_stamp,
+            )
         )
-        self._new_samples.append(self._newest)
-        self._counts["new"] += 1
         self._counts["lost"] += lost

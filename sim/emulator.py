@@ -26,9 +26,9 @@ from pathlib import Path
 
 import can
 
-from drivers.base import clock_pair, host_time
 from drivers.dbc import DbcCodec
 from drivers.errors import DecodeError
+from drivers.frame_link import clock_pair, host_time
 from drivers.pme1r import (
     PME1RFault,
 )

@@ -16,7 +16,7 @@ import time
 
 import can
 
-from drivers.base import clock_pair, host_time
+from drivers.frame_link import clock_pair, host_time
 from drivers.protocols import protocol
 from sim.config import EmulatorConfig
 from sim.emulator import MAX_WAIT, Emulator, receive_all

@@ -15,7 +15,7 @@ from pathlib import Path
 import can
 import yaml
 
-from drivers.odrive import ODriveAxisError05, ODriveCodec, name_errors
+from drivers.odrive_cansimple import ODriveAxisError05, ODriveCodec, name_errors
 from pieso_hil.config import RunConfig
 from pieso_hil.offline.replay import replay_log
 from tests.odrive_reference import reference_decode

@@ -15,7 +15,7 @@ import cantools
 import odrive.enums
 import odrive_can
 
-from drivers.odrive import AxisState, ControlMode, InputMode, ODriveCodec
+from drivers.odrive_cansimple import AxisState, ControlMode, InputMode, ODriveCodec
 
 REFERENCE_DBCS = {
     "0.6": Path(odrive_can.__file__).parent / "dbc" / "odrive-cansimple-0.6.10.dbc",

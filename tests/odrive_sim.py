@@ -15,7 +15,7 @@ from typing import Any
 import can
 import numpy as np
 
-from drivers.odrive import AxisState, ControlMode, InputMode, ODriveCodec
+from drivers.odrive_cansimple import AxisState, ControlMode, InputMode, ODriveCodec
 from sim.config import EmulatorConfig, load_emulator_config
 from sim.emulator import Emulator
 

@@ -11,7 +11,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from drivers.errors import DecodeError
-from drivers.odrive import AxisState, ControlMode, InputMode, ODriveCodec
+from drivers.odrive_cansimple import AxisState, ControlMode, InputMode, ODriveCodec
 from drivers.pme1r import PME1RCodec, PME1RRequest
 from sim.emulator import ControlCodec
 

@@ -11,10 +11,12 @@ import can
 import numpy as np
 import pytest
 
-from drivers.base import Lifecycle, clock_pair, host_time
+from drivers.base import Lifecycle
 from drivers.bus import open_bus
 from drivers.errors import BusError, CommandRefused, DriveError
-from drivers.odrive import AxisState, ODriveCodec, ODriveDrive, ODriveError
+from drivers.frame_link import clock_pair, host_time
+from drivers.odrive import ODriveDrive
+from drivers.odrive_cansimple import AxisState, ODriveCodec, ODriveError
 from drivers.pme1r import PME1RCodec, PME1RDrive, PME1RFault, PME1RRequest, SampleTracker
 from tests.emulator_helpers import drain, emulator_on, sniffer, unique_channel, wait_until
 

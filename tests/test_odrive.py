@@ -13,13 +13,8 @@ import pytest
 import yaml
 
 from drivers.base import DriveError, Lifecycle
-from drivers.odrive import (
-    ODriveAxisError05,
-    ODriveCodec,
-    ODriveDrive,
-    ODriveError,
-    name_errors,
-)
+from drivers.odrive import ODriveDrive
+from drivers.odrive_cansimple import ODriveAxisError05, ODriveCodec, ODriveError, name_errors
 from pieso_hil.config import RunConfig
 from pieso_hil.offline.replay import replay_log
 from pieso_hil.runtime.clear_faults import clear_drive_faults

@@ -18,7 +18,7 @@ import pytest
 import yaml
 from odrive_can.odrive import ODriveCAN
 
-from drivers.odrive import (
+from drivers.odrive_cansimple import (
     AxisState,
     ControlMode,
     InputMode,

@@ -13,7 +13,7 @@ import can
 import pytest
 import yaml
 
-from drivers.odrive import ODriveCodec
+from drivers.odrive_cansimple import ODriveCodec
 from pieso_hil.config import RunConfig
 from pieso_hil.offline.replay import ReplayError, replay_log
 from tests.odrive_reference import reference_decode, reference_encode

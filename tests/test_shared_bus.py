@@ -11,7 +11,8 @@ import can
 import pytest
 import yaml
 
-from drivers.odrive import ODriveCodec, ODriveDrive
+from drivers.odrive import ODriveDrive
+from drivers.odrive_cansimple import ODriveCodec
 from drivers.pme1r import PME1RCodec, PME1RDrive
 from drivers.shared_bus import SharedBus
 from sim.config import EmulatorConfig

@@ -23,10 +23,12 @@ import can
 import pytest
 import yaml
 
-from drivers.base import Lifecycle, ReadResult, host_time
+from drivers.base import Lifecycle, ReadResult
 from drivers.bus import open_bus
 from drivers.errors import BusError, CommandRefused
-from drivers.odrive import AxisState, ODriveDrive, ODriveError
+from drivers.frame_link import host_time
+from drivers.odrive import ODriveDrive
+from drivers.odrive_cansimple import AxisState, ODriveError
 from drivers.pme1r import PME1RCodec, PME1RDrive, PME1RFault, PME1RState, PME1RStatus
 from sim.emulator import ControlCodec
 from tests.conftest import CONFIGS, REPO

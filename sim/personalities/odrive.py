@@ -8,13 +8,13 @@ from typing import TYPE_CHECKING
 
 import can
 
-from drivers.odrive import (
+from drivers.odrive import ODriveDrive
+from drivers.odrive_cansimple import (
     AxisState,
     ControlMode,
     InputMode,
     ODriveAxisError05,
     ODriveCodec,
-    ODriveDrive,
     ODriveError,
 )
 from drivers.pme1r import PME1RFault

@@ -3,7 +3,7 @@
 The stack's frames go out through the drive (:class:`DriveNetwork`: counted, tapped for
 ``can.log``), its SDO client waits by pumping the drive's bus (:class:`PumpedResponses`), and
 :class:`SdoAccess` reads and writes objects keeping what it asked last, so a failure names the
-object and the abort code in one line.
+object and the abort code in one line (and what the responses on the wire said: a replay's units).
 """
 
 from __future__ import annotations
@@ -76,6 +76,22 @@ class SdoAccess:
         self.last_request: tuple[str, int, int] | None = None  # (upload/download, index, sub)
         #: (index, sub, code) of the newest abort seen on the wire (the drive clears it per request)
         self.last_abort: tuple[int, int, int] | None = None
+        #: (index, sub) -> value of the expedited uploads seen on the wire (a replay's units)
+        self.uploaded: dict[tuple[int, int], int] = {}
+
+    def on_response(self, data: bytes) -> None:
+        """Keep what an SDO response on the wire says: the object an abort refused, or the value
+        an expedited upload read."""
+        if len(data) == 8 and data[0] == 0x80:  # an abort names the object it refused
+            self.last_abort = (
+                int.from_bytes(data[1:3], "little"),
+                data[3],
+                int.from_bytes(data[4:8], "little"),
+            )
+        elif len(data) == 8 and data[0] & 0xE2 == 0x42:  # an expedited upload: the value read
+            size = 4 - (data[0] >> 2 & 3) if data[0] & 0x01 else 4
+            key = (int.from_bytes(data[1:3], "little"), data[3])
+            self.uploaded[key] = int.from_bytes(data[4 : 4 + size], "little")
 
     def read(self, index: int, subindex: int = 0) -> int:
         """The object's value (an SDO upload)."""

@@ -24,10 +24,11 @@ import pytest
 import yaml
 
 from drivers.base import Lifecycle
-from drivers.cia402 import GENERIC_FAULT, HEARTBEAT_LOST, Cia402Drive
+from drivers.cia402 import Cia402Drive
 from drivers.cia402_options import Cia402Options
 from drivers.cia402_profile import TWO_PI, Cia402State, cia402_state
 from drivers.cia402_setup import SYNC_OVERFLOW
+from drivers.cia402_state import GENERIC_FAULT, HEARTBEAT_LOST
 from drivers.errors import ConfigureError, DriveError
 from drivers.pme1r import PME1RFault
 from sim.emulator import Emulator

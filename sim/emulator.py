@@ -3,9 +3,10 @@
 Personalities (``sim/personalities/``): ``pme1r`` (``drivers/pme1r.dbc``, input V), ``odrive``
 (CANSimple, input Nm) and ``cia402`` (CANopen CiA 402 on a ``canopen`` LocalNode, input Nm; its
 plant advances by the cycle period at each of the host's SYNCs).
-The drive state machine is shared: DISABLED -> ENABLED on request; any latched fault (watchdog,
-invalid command, amplifier fault) zeroes the input and disables until cleared. Its own watchdog
-zeroes the input ``timing.watchdog_timeout`` s after the last command while enabled.
+The drive state machine is shared (:mod:`sim.drive_state`): DISABLED -> ENABLED on request; any
+latched fault (watchdog, invalid command, amplifier fault) zeroes the input and disables until
+cleared. Its own watchdog zeroes the input ``timing.watchdog_timeout`` s after the last command
+while enabled.
 
 Time: a discrete-event loop. Received frames, sample instants, heartbeats, the watchdog deadline and
 delayed frames are handled in time order, with the physics advanced to each event's time; so a
@@ -21,7 +22,7 @@ import math
 import threading
 import time
 from collections.abc import Callable
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import asdict, replace
 from pathlib import Path
 
 import can
@@ -29,15 +30,13 @@ import can
 from drivers.dbc import DbcCodec
 from drivers.errors import DecodeError
 from drivers.frame_link import clock_pair, host_time
-from drivers.pme1r import (
-    PME1RFault,
-)
 from sim.config import EmulatorConfig
-from sim.faults import KNOBS, FaultCounts, FaultInjector
+from sim.drive_state import DriveStateMachine, EmulatorStats
+from sim.faults import KNOBS, FaultInjector
 from sim.nonideal import TransportDelay, make_physics
 from sim.personalities import PERSONALITIES, Personality
 
-__all__ = ["CONTROL_DBC_PATH", "ControlCodec", "Emulator", "EmulatorStats"]
+__all__ = ["CONTROL_DBC_PATH", "ControlCodec", "Emulator"]
 
 logger = logging.getLogger(__name__)
 
@@ -78,34 +77,6 @@ class ControlCodec(DbcCodec):
         )
 
 
-@dataclass
-class EmulatorStats:
-    """What the emulated drive saw and did (a snapshot; times on the emulator's clock, s)."""
-
-    commands_received: int = 0
-    commands_flagged: int = 0  # non-finite or beyond the input range: never applied
-    commands_ignored: int = 0  # valid, but the drive was not enabled (or not in torque mode)
-    command_sequence_gaps: int = 0  # PME1R: commands lost on the way, from the Sequence signal
-    last_command: float | None = None
-    last_command_at: float | None = None
-    max_abs_command: float = 0.0  # largest finite |command| received, V or Nm (applied or not)
-    max_command_gap: float = (
-        0.0  # longest interval between commands while enabled, s (emulator clock)
-    )
-    enabled: bool = False
-    #: when the drive last enabled: the host's loop starts just after, so loop time + enabled_at
-    #: is the emulator's time (a loaded host's start-up does not shift it)
-    enabled_at: float | None = None
-    faults: int = 0  # PME1RFault bits (the generic set for both personalities)
-    applied_input: float = 0.0  # V or Nm actually applied to the plant
-    watchdog_trips: int = 0
-    watchdog_tripped_at: float | None = None
-    samples: int = 0
-    rejected_frames: int = 0  # frames with this drive's ids that did not decode
-    crashed: bool = False
-    fault_counts: FaultCounts = field(default_factory=FaultCounts)
-
-
 class Emulator:
     """A PME1R drive emulator on ``bus``; ``start()`` for real time, or ``advance_to(t)`` by hand."""
 
@@ -123,17 +94,16 @@ class Emulator:
         self.faults = FaultInjector(config.faults)
         self.control_codec = ControlCodec()
         self._personality: Personality = PERSONALITIES[config.protocol](self, config.node_id)
+        #: the drive state machine the personality drives (enable, commands, faults, stats)
+        self.machine = DriveStateMachine(config, self.faults, self._personality, lambda: self._now)
         self._on_crash = on_crash
         self._lock = threading.RLock()
-        self._stats = EmulatorStats()
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self._now = 0.0
         self._sample_index = 0
         self._next_sample = 0.0
         self._next_heartbeat = 0.0
-        self._command = 0.0  # the input the host asked for (applied only while enabled)
-        self._enable_at: float | None = None  # an enable request pending (timing.enable_delay), s
         self._frozen_measurement: tuple[float, float] | None = None
         self._last_feedback: list[can.Message] = []  # what frozen_counter repeats
         self._dead = False
@@ -151,7 +121,7 @@ class Emulator:
     @property
     def stats(self) -> EmulatorStats:
         with self._lock:
-            return replace(self._stats, fault_counts=replace(self.faults.counts))
+            return replace(self.machine.stats, fault_counts=replace(self.faults.counts))
 
     def set_fault(self, knob: str, value: float = 1.0) -> None:
         """Change a fault knob now (see :data:`sim.faults.KNOBS`)."""
@@ -232,7 +202,7 @@ class Emulator:
         except Exception:
             logger.exception("emulator thread failed")
             with self._lock:
-                self._stats.crashed = True
+                self.machine.stats.crashed = True
 
     def _serve(self, frames: list[can.Message]) -> None:
         """Handle ``frames`` at their reception times and run every event up to now."""
@@ -245,19 +215,11 @@ class Emulator:
         return receive_all(self.bus, timeout, self._stop, 1000)
 
     def _next_event(self) -> float:
-        candidates = [self._next_sample, self._next_heartbeat]
-        if self._stats.enabled:
-            candidates.append(self._watchdog_deadline())
-        if self._enable_at is not None:
-            candidates.append(self._enable_at)
+        candidates = [self._next_sample, self._next_heartbeat, self.machine.next_deadline()]
         due = self.faults.next_due()
         if due is not None:
             candidates.append(due)
         return min(candidates)
-
-    def _watchdog_deadline(self) -> float:
-        last = self._stats.last_command_at
-        return (self._now if last is None else last) + self.config.timing.watchdog_timeout
 
     def _run_until(self, t: float, frames: list[tuple[float, can.Message]]) -> None:
         frames.sort(key=lambda item: item[0])
@@ -288,10 +250,11 @@ class Emulator:
     def advance_plant(self, dt: float) -> None:
         """Advance the plant ``dt`` s under the input the drive applies (none while disabled)."""
         if dt > 0:
-            if not self._stats.enabled:  # a disabled amplifier drives no current: no offset either
+            stats = self.machine.stats
+            if not stats.enabled:  # a disabled amplifier drives no current: no offset either
                 self.physics.advance_torque(0.0, dt)
             elif self._personality.input_unit == "V":
-                self.physics.advance(self._stats.applied_input, dt)
+                self.physics.advance(stats.applied_input, dt)
             else:
                 self._personality.advance_torque(dt)
 
@@ -301,36 +264,32 @@ class Emulator:
         if code is not None:
             self._crash(code)
             return
-        if self.faults.active("drive_fault", now):
-            self._latch(PME1RFault.AMPLIFIER_FAULT)
-        if self._stats.enabled and now >= self._watchdog_deadline():
-            self._stats.watchdog_trips += 1
-            self._stats.watchdog_tripped_at = now
-            self._latch(PME1RFault.WATCHDOG_EXPIRED)
-        if self._enable_at is not None and now >= self._enable_at:
-            self._enable_at = None
-            self._enable_now()
+        self.machine.on_deadlines(now)
         if now >= self._next_sample:
             if not self._personality.sync_clock:  # CiA 402 samples at the host's SYNC instead
-                self._sample()
-                self._sample_index += 1
+                self.sample()
             self._next_sample += self.config.timing.sample_period
         if now >= self._next_heartbeat:
-            self._emit(self._personality.heartbeat_frames())
-            self._send_raw(self._status_frame())
+            self.emit(self._personality.heartbeat_frames())
+            self.send_raw(self._status_frame())
             default = self.config.timing.heartbeat_period
             self._next_heartbeat += self._personality.heartbeat_period(default)
         for frame in self.faults.release(now):
-            self._send_raw(frame)
+            self.send_raw(frame)
 
-    def _sample(self) -> None:
+    def sample(self) -> None:
+        """Sample the shaft now and send the feedback: on the emulator's clock, or at a SYNC."""
+        self._send_sample()
+        self._sample_index += 1
+
+    def _send_sample(self) -> None:
         measured = (
             self.physics.measure()
         )  # always drawn, so the noise sequence does not depend on faults
         measured = self._delay.push(measured)
         if self.faults.active("frozen_counter", self._now) and self._last_feedback:
             # hung firmware whose CAN mailbox still sends: the same frame, counter included; no new sample
-            self._emit([_copy_frame(frame) for frame in self._last_feedback])
+            self.emit([_copy_frame(frame) for frame in self._last_feedback])
             return
         if self.faults.active("frozen", self._now):
             if self._frozen_measurement is None:
@@ -338,7 +297,7 @@ class Emulator:
             measured = self._frozen_measurement
         else:
             self._frozen_measurement = None
-        self._stats.samples += 1
+        self.machine.stats.samples += 1
         variant = self.faults.invalid_sample()
         if variant is None:
             frames = self._personality.feedback_frames(self._sample_index, *measured)
@@ -347,78 +306,14 @@ class Emulator:
                 self._sample_index, *measured, variant
             )
         self._last_feedback = frames
-        self._emit(frames)
+        self.emit(frames)
 
     def _crash(self, code: int) -> None:
         self._dead = True
-        self._stats.crashed = True
+        self.machine.stats.crashed = True
         logger.warning("emulator crash requested (exit %d)", code)
         if self._on_crash is not None:
             self._on_crash(code)
-
-    # --- drive state machine (shared by the personalities) ------------------------------------
-    def _latch(self, fault: int) -> None:
-        self._stats.faults |= int(fault)
-        self._stats.enabled = False
-        self._enable_at = None
-        self._stats.applied_input = 0.0
-        self._personality.on_latch(int(fault))
-
-    def _enable(self) -> None:
-        """An enable request: in effect ``timing.enable_delay`` s later (a drive's start-up)."""
-        delay = self.config.timing.enable_delay
-        if delay > 0 and not self._stats.enabled:
-            if self._enable_at is None:  # a repeated request does not restart the drive's start-up
-                self._enable_at = self._now + delay
-            return
-        self._enable_now()
-
-    def _enable_now(self) -> None:
-        if self._stats.faults or self.faults.active("drive_fault", self._now):
-            return  # a drive with latched faults refuses to enable
-        self._stats.enabled = True
-        self._stats.enabled_at = self._now
-        self._stats.last_command_at = self._now  # the watchdog's grace starts at enable
-        self._command = 0.0
-        self._stats.applied_input = 0.0
-
-    def _disable(self) -> None:
-        self._stats.enabled = False
-        self._enable_at = None
-        self._stats.applied_input = 0.0
-
-    def _clear_faults(self) -> None:
-        self._stats.faults = (
-            PME1RFault.AMPLIFIER_FAULT if self.faults.active("drive_fault", self._now) else 0
-        )
-
-    def _on_command(self, value: float, input_allowed: bool = True) -> None:
-        stats = self._stats
-        stats.commands_received += 1
-        stats.last_command = value
-        if math.isfinite(value):
-            stats.max_abs_command = max(stats.max_abs_command, abs(value))
-        if stats.enabled and stats.last_command_at is not None:
-            stats.max_command_gap = max(stats.max_command_gap, self._now - stats.last_command_at)
-        limit = (
-            self.config.plant.voltage_limit
-            if self._personality.input_unit == "V"
-            else self.config.plant.torque_limit
-        )
-        if not math.isfinite(value) or abs(value) > limit:
-            stats.commands_flagged += 1
-            logger.warning(
-                "flagged command %r (limit +-%g %s)", value, limit, self._personality.input_unit
-            )
-            if stats.enabled:
-                self._latch(PME1RFault.COMMAND_INVALID)
-            return
-        if not stats.enabled or not input_allowed:
-            stats.commands_ignored += 1
-            return
-        stats.last_command_at = self._now
-        self._command = value
-        stats.applied_input = value
 
     # --- frames -------------------------------------------------------------------------------
     def _on_frame(self, frame: can.Message) -> None:
@@ -429,7 +324,7 @@ class Emulator:
         try:
             self._personality.on_frame(frame)
         except DecodeError as error:
-            self._stats.rejected_frames += 1
+            self.machine.stats.rejected_frames += 1
             logger.debug("rejected frame: %s", error)
 
     def _on_control(self, frame: can.Message) -> None:
@@ -441,19 +336,21 @@ class Emulator:
             return
         self.faults.set(KNOBS[int(signals["Knob"])], float(signals["Value"]), self._now)
 
-    def _emit(self, frames: list[can.Message]) -> None:
+    def emit(self, frames: list[can.Message]) -> None:
+        """Send ``frames`` through the fault knobs (dropped, delayed, corrupted as they say)."""
         for frame in frames:
             for out in self.faults.process(frame, self._now):
-                self._send_raw(out)
+                self.send_raw(out)
 
-    def _send_raw(self, frame: can.Message) -> None:
+    def send_raw(self, frame: can.Message) -> None:
+        """Put ``frame`` on the bus as it is, past the fault knobs."""
         try:
             self.bus.send(frame)
         except can.CanError as error:  # a full queue or a gone peer: a real drive keeps running
             logger.debug("send failed: %s", error)
 
     def _status_frame(self) -> can.Message:
-        s = self._stats
+        s = self.machine.stats
         return self.control_codec.encode(
             "SimStatus",
             {

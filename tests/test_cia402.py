@@ -32,7 +32,7 @@ from drivers.cia402_state import GENERIC_FAULT, HEARTBEAT_LOST
 from drivers.errors import ConfigureError, DriveError
 from drivers.pme1r import PME1RFault
 from sim.emulator import Emulator
-from sim.personalities.cia402 import EMCY_OF_FAULT
+from sim.personalities.cia402_machine import EMCY_OF_FAULT
 from tests.conftest import CONFIGS, demo_config, long_run, run_cli
 from tests.emulator_helpers import drain, emulator_on, sniffer, unique_channel, wait_until
 
@@ -115,7 +115,7 @@ def test_configure_reads_identity_modes_and_units_and_maps_the_pdos(
         node = emulator._personality.node
         wait_until(lambda: node.nmt.state == "OPERATIONAL", 5.0, what="NMT start")
         with emulator._lock:
-            assert emulator._personality.mode == 10
+            assert emulator._personality.machine.mode == 10
             tpdo1 = [node.sdo[0x1A00][i].raw for i in range(3)]
             rpdo1 = [node.sdo[0x1600][i].raw for i in range(3)]
             assert node.sdo[0x1802][1].raw & 0x80000000  # unused PDOs disabled
@@ -152,7 +152,7 @@ def test_a_missing_object_is_one_line_naming_it_and_the_abort_code(
     sent = drive.frames_sent  # NMT and SDO requests only
     assert drive.deactivate() and drive.frames_sent == sent  # an unconfigured drive is sent nothing
     drive.close()
-    assert emulator.stats.commands_received == 0 and emulator._personality.transitions == []
+    assert emulator.stats.commands_received == 0 and emulator._personality.machine.transitions == []
 
 
 def test_an_unsupported_mode_is_refused_at_configure(emulator: Emulator, channel: str) -> None:
@@ -203,7 +203,7 @@ def test_activate_walks_the_state_machine_and_deactivate_quick_stops(
             drive.state is Lifecycle.ACTIVE
             and cia402_state(drive.statusword or 0) is Cia402State.OPERATION_ENABLED
         )
-        assert emulator._personality.transitions == [
+        assert emulator._personality.machine.transitions == [
             ("switch on disabled", "ready to switch on"),
             ("ready to switch on", "switched on"),
             ("switched on", "operation enabled"),
@@ -214,11 +214,11 @@ def test_activate_walks_the_state_machine_and_deactivate_quick_stops(
         wait_until(
             lambda: (
                 not emulator.stats.enabled
-                and emulator._personality.state is Cia402State.SWITCH_ON_DISABLED
+                and emulator._personality.machine.state is Cia402State.SWITCH_ON_DISABLED
             ),
             5.0,
         )
-        assert emulator._personality.transitions[-2:] == [
+        assert emulator._personality.machine.transitions[-2:] == [
             ("operation enabled", "quick stop active"),
             ("quick stop active", "switch on disabled"),
         ]
@@ -335,7 +335,7 @@ def test_emcy_faults_the_drive_with_its_code_and_activate_resets_it(
         emulator.set_fault("drive_fault", 0.0)
         drive.activate()  # fault reset first, then the state machine
         assert drive.state is Lifecycle.ACTIVE
-        transitions = emulator._personality.transitions
+        transitions = emulator._personality.machine.transitions
         assert ("fault", "switch on disabled") in transitions
         assert transitions[-1] == ("switched on", "operation enabled")
         assert [

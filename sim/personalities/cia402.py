@@ -4,8 +4,9 @@ The stack answers SDOs from the node's object dictionary (its data store, the ED
 it) and receives the RPDOs as mapped (re-read from the dictionary whenever a PDO object was
 written, so a host's remapping is honoured); this module adds what a drive adds: the checks a
 drive makes on writes (mappable objects, PDO length, supported modes), the CiA 402 state machine
-on the controlword, TPDOs on SYNC, EMCY on faults, the heartbeat on the emulator's clock. Physics,
-watchdog and fault knobs are the emulator's, as for the other personalities.
+on the controlword (:mod:`sim.personalities.cia402_machine`, which sends the EMCY of a fault),
+TPDOs on SYNC, the heartbeat on the emulator's clock. Physics, watchdog and fault knobs are the
+emulator's, as for the other personalities.
 
 The drive's cycle is the host's SYNC (the host is the SYNC master): at each SYNC the plant
 advances by the communication cycle period 0x1006 (times the SYNCs the counter byte says passed,
@@ -34,44 +35,23 @@ from drivers.cia402_profile import (
     ABORT_UNSUPPORTED_ACCESS,
     ABORT_VALUE_RANGE,
     EDS_PATH,
-    FAULT_BIT,
-    MODES,
     PDO_NOT_VALID,
     SYNC_ID,
     TWO_PI,
     Cia402State,
-    Controlword,
 )
-from drivers.pme1r import PME1RFault
 from sim.personalities.base import Personality
+from sim.personalities.cia402_machine import MODE_BITS, Cia402Machine
 
 if TYPE_CHECKING:
     from sim.emulator import Emulator
 
-__all__ = ["EMCY_OF_FAULT", "Cia402Personality"]
+__all__ = ["Cia402Personality"]
 
-#: the EMCY error code (CiA 301 / 402) the drive sends for each latched emulator fault
-EMCY_OF_FAULT = {
-    PME1RFault.WATCHDOG_EXPIRED: 0x8250,  # RPDO time-out: no target for watchdog_timeout s
-    PME1RFault.COMMAND_INVALID: 0x6320,  # parameter error: a target beyond the torque limit
-    PME1RFault.AMPLIFIER_FAULT: 0x2310,  # continuous over-current (the drive_fault knob)
-}
-#: statusword (0x6041) of each state: the state bits, voltage enabled (bit 4), remote (bit 9)
-STATUSWORD = {
-    Cia402State.SWITCH_ON_DISABLED: 0x0250,
-    Cia402State.READY_TO_SWITCH_ON: 0x0231,
-    Cia402State.SWITCHED_ON: 0x0233,
-    Cia402State.OPERATION_ENABLED: 0x0237,
-    Cia402State.QUICK_STOP_ACTIVE: 0x0217,
-    Cia402State.FAULT: 0x0218,
-}
-assert STATUSWORD[Cia402State.FAULT] & FAULT_BIT
 #: the function codes (COB-ID >> 7) of RPDO1..4: they write only the objects they map
 RPDO_FUNCTIONS = (4, 6, 8, 10)
 #: the objects every cycle reads (units, SYNC counter, cycle period): cached (see _value)
 CACHED = frozenset({0x6076, 0x608F, 0x6093, 0x6096, 0x1006, 0x1019})
-#: 0x6502 bit of each torque mode this drive runs (0x6060 value -> bit)
-MODE_BITS = dict(MODES.values())
 
 
 class _Network(canopen.Network):
@@ -135,7 +115,7 @@ class Cia402Personality(Personality):
         self.node = canopen.LocalNode(node_id, str(EDS_PATH))
         self.node._write_callbacks.remove(self.node.nmt.on_write)  # the stack's heartbeat task
         self.node.nmt = _Nmt(node_id, self.node)
-        self.network = _Network(emulator._emit)
+        self.network = _Network(emulator.emit)
         self.network.add_node(self.node)
         self.node.add_write_callback(self._on_write)
         self.node.add_read_callback(self._on_read)
@@ -143,10 +123,8 @@ class Cia402Personality(Personality):
         self.node.data_store.setdefault(0x1017, {})[0] = heartbeat_ms.to_bytes(2, "little")
         for pdo_map in self.node.rpdo.values():
             pdo_map.add_callback(self._on_rpdo)
-        self.state = Cia402State.SWITCH_ON_DISABLED  # "not ready to switch on" passes at power-up
-        self.mode = 0
-        self.error_code = 0
-        self._controlword = 0
+        #: the CiA 402 state machine, its mode of operation and error code
+        self.machine = Cia402Machine(emulator, self.node, lambda: self._value(0x605A))
         self._pending: dict[int, int] | None = None  # synchronous RPDO values for the next SYNC
         self._pdo_changed = True
         self._booted = False
@@ -154,7 +132,6 @@ class Cia402Personality(Personality):
         self._sync_counter: int | None = None  # the counter byte of the previous SYNC
         self._measured = (0.0, 0.0)
         self._stored: dict[tuple[int, int], int] = {}  # see _value
-        self.transitions: list[tuple[str, str]] = []  # (from, to) state values, for tests
 
     # --- the object dictionary ------------------------------------------------------------------
     def _value(self, index: int, subindex: int = 0) -> int:
@@ -174,14 +151,15 @@ class Cia402Personality(Personality):
 
     def _on_read(self, index: int, subindex: int, od: ODVariable) -> int | None:
         position, velocity = self._measured
+        machine = self.machine
         if index == 0x6041:
-            return STATUSWORD[self.state]
+            return machine.statusword
         if index == 0x6061:
-            return self.mode
+            return machine.mode
         if index == 0x603F:
-            return self.error_code
+            return machine.error_code
         if index == 0x1001:
-            return 0x01 if self.state is Cia402State.FAULT else 0
+            return 0x01 if machine.state is Cia402State.FAULT else 0
         if index == 0x6064:
             return _int32(round(position / self._rad_per_unit(0x6093)))
         if index == 0x606C:
@@ -227,9 +205,9 @@ class Cia402Personality(Personality):
         if index == 0x1019 and self._value(0x1006) != 0:
             raise SdoAbortedError(ABORT_DEVICE_STATE)
         if index == 0x6060:
-            self.mode = value
+            self.machine.mode = value
         if index == 0x6040:
-            self._on_controlword(value)
+            self.machine.on_controlword(value)
 
     def _check_mappable(self, entry: int, *, receive: bool) -> None:
         index, subindex, bits = entry >> 16, entry >> 8 & 0xFF, entry & 0xFF
@@ -266,7 +244,7 @@ class Cia402Personality(Personality):
             self._stored.clear()
         if self.node.nmt.state == "INITIALISING":  # reset node / communication: boot up again
             self._booted = False
-            self.emulator._emit(self.heartbeat_frames())
+            self.emulator.emit(self.heartbeat_frames())
         elif before != "OPERATIONAL" and self.node.nmt.state == "OPERATIONAL":
             self._reload_pdos()
 
@@ -292,8 +270,7 @@ class Cia402Personality(Personality):
         if self._pending is not None:
             values, self._pending = self._pending, None
             self._apply(values)
-        emulator._sample()  # TPDOs through feedback_frames (frozen / invalid knobs included)
-        emulator._sample_index += 1
+        emulator.sample()  # TPDOs through feedback_frames (frozen / invalid knobs included)
 
     def _sync_steps(self, data: bytes) -> int:
         """The cycles since the previous SYNC: 1, or what the counter byte (1..0x1019) says."""
@@ -314,86 +291,19 @@ class Cia402Personality(Personality):
     def advance_torque(self, dt: float) -> None:
         """The enabled plant under the target torque applied at the last SYNC."""
         emulator = self.emulator
-        emulator.physics.advance_torque(emulator._stats.applied_input, dt)
+        emulator.physics.advance_torque(emulator.machine.stats.applied_input, dt)
 
     def _apply(self, values: dict[int, int]) -> None:
         if 0x6040 in values:
-            self._on_controlword(values[0x6040])
+            self.machine.on_controlword(values[0x6040])
         if 0x6071 in values:
             torque = values[0x6071] * self._rated_torque() / 1000.0
-            allowed = self.state is Cia402State.OPERATION_ENABLED and self.mode in MODE_BITS
-            self.emulator._on_command(torque, input_allowed=allowed)
-
-    # --- the state machine ----------------------------------------------------------------------
-    def _on_controlword(self, controlword: int) -> None:
-        previous, self._controlword = self._controlword, controlword
-        state = self.state
-        if state is Cia402State.FAULT:
-            if controlword & Controlword.FAULT_RESET and not previous & Controlword.FAULT_RESET:
-                self._fault_reset()
-            return
-        if controlword & Controlword.FAULT_RESET:
-            return
-        command = controlword & 0x0F
-        target = state
-        if not command & 0x02:  # disable voltage
-            target = Cia402State.SWITCH_ON_DISABLED
-        elif not command & 0x04:  # quick stop
-            quick = state is Cia402State.OPERATION_ENABLED
-            target = Cia402State.QUICK_STOP_ACTIVE if quick else Cia402State.SWITCH_ON_DISABLED
-            if state is Cia402State.QUICK_STOP_ACTIVE:
-                target = state
-        elif command & 0x07 == 0x06:  # shutdown
-            if state in (
-                Cia402State.SWITCH_ON_DISABLED,
-                Cia402State.SWITCHED_ON,
-                Cia402State.OPERATION_ENABLED,
-            ):
-                target = Cia402State.READY_TO_SWITCH_ON
-        elif command == 0x07:  # switch on, or disable operation
-            if state in (Cia402State.READY_TO_SWITCH_ON, Cia402State.OPERATION_ENABLED):
-                target = Cia402State.SWITCHED_ON
-        elif command == 0x0F:  # enable operation (from READY TO SWITCH ON through SWITCHED ON)
-            # transition 16 (quick stop active -> enabled) only with quick stop options 5..8
-            back = state is Cia402State.QUICK_STOP_ACTIVE and 5 <= self._value(0x605A) <= 8
-            if back or state in (Cia402State.READY_TO_SWITCH_ON, Cia402State.SWITCHED_ON):
-                target = Cia402State.OPERATION_ENABLED
-        if target is Cia402State.OPERATION_ENABLED and self.mode not in MODE_BITS:
-            target = Cia402State.SWITCHED_ON  # no torque mode chosen: the drive will not enable
-        self._enter(target)
-
-    def _enter(self, target: Cia402State) -> None:
-        if target is self.state:
-            return
-        emulator = self.emulator
-        if target is Cia402State.OPERATION_ENABLED:
-            emulator._enable()
-            if not emulator._stats.enabled:  # refused: a latched fault
-                return
-        elif self.state is Cia402State.OPERATION_ENABLED:
-            emulator._disable()
-        self.transitions.append((self.state.value, target.value))
-        self.state = target
+            allowed = self.machine.torque_allowed()
+            self.emulator.machine.on_command(torque, input_allowed=allowed)
 
     def on_latch(self, fault: int) -> None:
-        """The emulator latched ``fault`` (watchdog, invalid target, amplifier): FAULT, and EMCY."""
-        if self.state is Cia402State.FAULT:
-            return
-        self.transitions.append((self.state.value, Cia402State.FAULT.value))
-        self.state = Cia402State.FAULT
-        self.error_code = next((code for bit, code in EMCY_OF_FAULT.items() if fault & bit), 0x1000)
-        if self.node.nmt.state in ("OPERATIONAL", "PRE-OPERATIONAL"):
-            self.node.emcy.send(self.error_code, 0x01)
-
-    def _fault_reset(self) -> None:
-        emulator = self.emulator
-        emulator._clear_faults()
-        if emulator._stats.faults:
-            return  # the cause persists (drive_fault knob): the drive stays in FAULT
-        self.transitions.append((Cia402State.FAULT.value, Cia402State.SWITCH_ON_DISABLED.value))
-        self.state = Cia402State.SWITCH_ON_DISABLED
-        self.error_code = 0
-        self.node.emcy.reset()
+        """The emulator latched ``fault``: the CiA 402 state machine enters FAULT (and EMCY)."""
+        self.machine.on_latch(fault)
 
     # --- frames out -----------------------------------------------------------------------------
     def feedback_frames(self, index: int, position: float, velocity: float) -> list[can.Message]:
@@ -433,7 +343,7 @@ class Cia402Personality(Personality):
         if not self._booted:  # boot-up, then PRE-OPERATIONAL
             self._booted = True
             self.node.nmt.state = "PRE-OPERATIONAL"
-            self.state = Cia402State.SWITCH_ON_DISABLED
+            self.machine.state = Cia402State.SWITCH_ON_DISABLED
             return [can.Message(arbitration_id=0x700 + node_id, is_extended_id=False, data=b"\x00")]
         if self._value(0x1017) == 0:
             return []

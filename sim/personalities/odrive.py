@@ -89,14 +89,16 @@ class ODrivePersonality(Personality):
 
     def advance_torque(self, dt: float) -> None:
         emulator = self.emulator
-        physics, stats = emulator.physics, emulator._stats
+        physics, stats = emulator.physics, emulator.machine.stats
         overspeed = self.settings.vel_limit_tolerance * self.vel_limit * 2.0 * math.pi  # rad/s
         while dt > 0:
             h = min(LIMITER_STEP, dt)
             velocity = physics.state.motor_velocity
             if stats.enabled and self.settings.enable_overspeed_error and abs(velocity) > overspeed:
-                emulator._latch(ODRIVE_OVERSPEED)
-            torque = self.limited_torque(emulator._command, velocity) if stats.enabled else 0.0
+                emulator.machine.latch(ODRIVE_OVERSPEED)
+            torque = (
+                self.limited_torque(emulator.machine.command, velocity) if stats.enabled else 0.0
+            )
             stats.applied_input = torque
             physics.advance_torque(torque, h)
             dt -= h
@@ -108,9 +110,9 @@ class ODrivePersonality(Personality):
         if frame.is_remote_frame:  # a request for a cyclic message: answer it now
             name = self.codec.name_of(frame)
             if name == "Get_Encoder_Estimates":
-                emulator._send_raw(self._estimates(*self._last_measurement))
+                emulator.send_raw(self._estimates(*self._last_measurement))
             elif name == "Get_Torques":
-                emulator._send_raw(self._torques())
+                emulator.send_raw(self._torques())
             elif name == "Get_Version":
                 major, minor, revision = self.settings.version
                 version = {
@@ -123,15 +125,15 @@ class ODrivePersonality(Personality):
                     "Fw_Version_Revision": revision,
                     "Fw_Version_Unreleased": 0,
                 }
-                emulator._send_raw(self.codec.encode("Get_Version", version))
+                emulator.send_raw(self.codec.encode("Get_Version", version))
             return
         name, signals = self.codec.decode(frame, check_ranges=False)
         if name == "Set_Axis_State":
             state = int(signals["Axis_Requested_State"])
             if state == AxisState.CLOSED_LOOP_CONTROL:
-                emulator._enable()
+                emulator.machine.enable()
             elif state == AxisState.IDLE:
-                emulator._disable()
+                emulator.machine.disable()
         elif name == "Set_Controller_Mode":
             self.control_mode = (
                 ControlMode(int(signals["Control_Mode"]))
@@ -144,13 +146,15 @@ class ODrivePersonality(Personality):
                 else InputMode.INACTIVE
             )
         elif name == "Set_Input_Torque":
-            emulator._on_command(float(signals["Input_Torque"]), input_allowed=self._torque_mode())
+            emulator.machine.on_command(
+                float(signals["Input_Torque"]), input_allowed=self._torque_mode()
+            )
         elif name == "Set_Limits":
             velocity, current = float(signals["Velocity_Limit"]), float(signals["Current_Limit"])
             if math.isfinite(velocity) and velocity > 0 and math.isfinite(current) and current > 0:
                 self.vel_limit, self.current_lim = velocity, current
         elif name == "Clear_Errors":
-            emulator._clear_faults()
+            emulator.machine.clear_faults()
 
     def _estimates(self, position: float, velocity: float) -> can.Message:
         two_pi = 2.0 * math.pi
@@ -164,8 +168,8 @@ class ODrivePersonality(Personality):
         # Torque_Target: the controller's torque after its limiting, what the motor is asked for now
         emulator = self.emulator
         velocity = emulator.physics.state.motor_velocity
-        enabled = emulator._stats.enabled
-        target = self.limited_torque(emulator._command, velocity) if enabled else 0.0
+        enabled = emulator.machine.stats.enabled
+        target = self.limited_torque(emulator.machine.command, velocity) if enabled else 0.0
         signals = {"Torque_Target": target, "Torque_Estimate": emulator.physics.state.motor_torque}
         return self.codec.encode("Get_Torques", signals, strict=False)
 
@@ -188,7 +192,7 @@ class ODrivePersonality(Personality):
         return frames
 
     def heartbeat_frames(self) -> list[can.Message]:
-        stats = self.emulator._stats
+        stats = self.emulator.machine.stats
         error = 0
         for fault, bit in _ODRIVE_ERROR_OF_FAULT[self.firmware].items():
             if stats.faults & fault:

@@ -46,22 +46,24 @@ class PME1RPersonality(Personality):
         if name == "PME1R_Control":
             request = int(signals["Request"])
             if request == PME1RRequest.ENABLE:
-                emulator._enable()
+                emulator.machine.enable()
             elif request == PME1RRequest.DISABLE:
-                emulator._disable()
+                emulator.machine.disable()
             elif request == PME1RRequest.CLEAR_FAULTS:
-                emulator._clear_faults()
+                emulator.machine.clear_faults()
         elif name == "PME1R_Command":
             sequence = int(signals["Sequence"])
             if self._last_sequence is not None:
-                emulator._stats.command_sequence_gaps += (sequence - self._last_sequence - 1) % 256
+                emulator.machine.stats.command_sequence_gaps += (
+                    sequence - self._last_sequence - 1
+                ) % 256
             self._last_sequence = sequence
-            flagged_before = emulator._stats.commands_flagged
-            emulator._on_command(float(signals["Voltage"]))
-            self._last_rejected = emulator._stats.commands_flagged > flagged_before
+            flagged_before = emulator.machine.stats.commands_flagged
+            emulator.machine.on_command(float(signals["Voltage"]))
+            self._last_rejected = emulator.machine.stats.commands_flagged > flagged_before
 
     def feedback_frames(self, index: int, position: float, velocity: float) -> list[can.Message]:
-        stats = self.emulator._stats
+        stats = self.emulator.machine.stats
         status = 0
         if stats.enabled:
             status |= PME1RStatus.ENABLED
@@ -102,7 +104,7 @@ class PME1RPersonality(Personality):
         return [frame]
 
     def heartbeat_frames(self) -> list[can.Message]:
-        stats = self.emulator._stats
+        stats = self.emulator.machine.stats
         state = (
             PME1RState.FAULT
             if stats.faults

@@ -1,8 +1,8 @@
 """Pydantic models of the YAML configs; every error names its field and the allowed range.
 
 One module a section: :mod:`.base` (strict models, loading), :mod:`.scenario` (``pieso-hil
-simulate``), :mod:`.drive`, :mod:`.observer`, :mod:`.identification` and :mod:`.run` (the run
-config and its drives).
+simulate``), :mod:`.drive`, :mod:`.observer`, :mod:`.identification`, :mod:`.excitation` and :mod:`.run`
+(the run config and its drives).
 """
 
 from __future__ import annotations
@@ -17,6 +17,7 @@ from pieso_hil.config.base import (
     settings_of,
 )
 from pieso_hil.config.drive import DriveConfig, ProtocolName
+from pieso_hil.config.excitation import AutoAmplitudeConfig, ExcitationConfig
 from pieso_hil.config.identification import (
     DerivedQuantityConfig,
     IdentificationConfig,
@@ -28,7 +29,6 @@ from pieso_hil.config.run import (
     AxisConfig,
     ControlConfig,
     EmulatorRef,
-    ExcitationConfig,
     LoopConfig,
     RealtimeConfig,
     ResultsConfig,
@@ -40,6 +40,7 @@ from pieso_hil.config.scenario import ObserverConfig, PlantConfig, ScenarioConfi
 
 __all__ = [
     "AXIS_SECTIONS",
+    "AutoAmplitudeConfig",
     "AxisConfig",
     "ControlConfig",
     "DerivedQuantityConfig",

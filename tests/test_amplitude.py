@@ -127,3 +127,24 @@ def test_on_the_demo_plant_it_starts_small_grows_and_identifies() -> None:
     ident = result.pipeline.identification
     document = identified_document(config, ident, ident.observer.regressor, validation=False)
     assert document["excitation"]["amplitude_search"]["state"] == "reached"
+
+
+def test_the_search_s_clock_runs_only_while_the_axis_is_excited() -> None:
+    """A round-robin axis resting: no decision falls in its rest, the first one after it comes a
+    full interval of excitation later."""
+    from pieso_hil.runtime.wiring import build_pipeline
+
+    pipeline = build_pipeline(RunConfig.model_validate(_auto()))
+    search = pipeline.amplitude_search
+    assert search is not None
+    pipeline.observe(0.0, 0.0, 0.0, None)
+    pipeline.resting = True
+    for k in range(1, 3001):  # 30 s at rest
+        assert pipeline.decide(0.01 * k, 0.0, 0.0) == 0.0
+    pipeline.resting = False
+    for k in range(3001, 3001 + 999):  # 9.99 s excited: no decision yet
+        pipeline.decide(0.01 * k, 0.0, 0.0)
+    assert len(search.steps) == 1
+    for k in range(4000, 4003):
+        pipeline.decide(0.01 * k, 0.0, 0.0)
+    assert len(search.steps) == 2 and search.steps[-1]["t_s"] == pytest.approx(10.0, abs=0.02)

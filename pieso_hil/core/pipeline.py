@@ -249,7 +249,8 @@ class Pipeline:
         self._late_all: deque[float] = deque([0.0], maxlen=most)
         # excitation.amplitude: auto (pieso_hil.core.amplitude): sets the excitation's amplitude
         self.amplitude_search = identification.amplitude_search = amplitude_search
-        self._elapsed = 0.0  # s since the run's first sample, at the newest decision
+        self._excited_s = 0.0  # s the excitation has run (the amplitude search's clock)
+        self._excited_until: float | None = None  # the run's time at the last excited decision
         self.paused = False  # excitation held at zero (remote control's start)
         self.resting = False  # excitation held at zero by a schedule (several drives, round robin)
         self._t0: float | None = None
@@ -327,14 +328,19 @@ class Pipeline:
 
     def decide(self, t: float, position: float, velocity: float) -> float:
         """The next command (bounded, finite) for the newest sample; not yet sent."""
-        elapsed = self._elapsed = 0.0 if self._t0 is None else t - self._t0
+        elapsed = 0.0 if self._t0 is None else t - self._t0
         if self.paused or self.resting:
             u = 0.0
+            self._excited_until = None
         else:
             search, excitation = self.amplitude_search, self.excitation
             if search is not None:
+                # the search's clock runs only while it excites (not paused, not resting)
+                if self._excited_until is not None:
+                    self._excited_s += elapsed - self._excited_until
+                self._excited_until = elapsed
                 amplitude = search.update(
-                    elapsed, self.identification.pe_rate, excitation.guard_activations
+                    self._excited_s, self.identification.pe_rate, excitation.guard_activations
                 )
                 if amplitude != excitation.settings.amplitude:
                     excitation.settings = replace(excitation.settings, amplitude=amplitude)
@@ -348,7 +354,7 @@ class Pipeline:
         ends an automatic search, which keeps it."""
         self.excitation.settings = replace(self.excitation.settings, **changes)
         if "amplitude" in changes and self.amplitude_search is not None:
-            self.amplitude_search.hold(self._elapsed, float(changes["amplitude"]))
+            self.amplitude_search.hold(self._excited_s, float(changes["amplitude"]))
 
     @property
     def held(self) -> float:

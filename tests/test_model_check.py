@@ -236,3 +236,18 @@ def test_on_the_emulator_the_exact_plant_fits_and_5_percent_friction_is_named() 
     assert abs(exact.peak_hz - 4.0) < 0.5 and exact.peak_hz > exact.resonance_max_hz
     assert friction.verdict == "model mismatch" and friction.findings[0].term == "sign(x2)"
     assert friction.findings[0].coefficient[0] == pytest.approx(-level, rel=0.3)  # it decelerates
+
+
+def test_a_slowly_sampled_drive_is_checked_with_a_filter_its_sampling_carries() -> None:
+    """At 2 Hz the 1 Hz state-variable filter would be at Nyquist: the check lowers it and judges."""
+    u, x1, x2, a = _rigid_run(1200.0)
+    every = 50  # 0.5 s between samples
+    check = check_model(
+        np.column_stack([u, x2, np.ones_like(u)])[::every],
+        x1[::every],
+        x2[::every],
+        a[::every],
+        DT * every,
+        10.0,
+    )
+    assert check.verdict == "fits" and check.samples == len(u[::every])

@@ -191,12 +191,12 @@ def _term_test(
 def _low_pass(
     settings: ModelCheckSettings, sample_period_s: float
 ) -> Callable[[np.ndarray], np.ndarray]:
-    """The state-variable filter, along the first axis."""
+    """The state-variable filter, along the first axis (at most a fifth of the sample rate: a
+    slow drive's samples keep a filter the sampling can carry)."""
     from scipy import signal  # here: a slow import the CLI's start need not pay
 
-    sos = signal.butter(
-        settings.filter_order, settings.filter_hz, fs=1.0 / sample_period_s, output="sos"
-    )
+    cutoff_hz = min(settings.filter_hz, 0.2 / sample_period_s)
+    sos = signal.butter(settings.filter_order, cutoff_hz, fs=1.0 / sample_period_s, output="sos")
     return lambda values: signal.sosfilt(sos, values, axis=0)
 
 

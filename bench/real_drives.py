@@ -19,8 +19,9 @@ from typing import Any
 import numpy as np
 
 from pieso_hil.config import RunConfig, load_config
-from pieso_hil.core.model_check import ModelCheckSettings, check_identification
+from pieso_hil.core.model_check import check_identification
 from pieso_hil.offline.emulated import identify_offline
+from pieso_hil.runtime.model_report import model_check_settings
 from sim.config import load_emulator_config
 from sim.nonideal import NonIdealConfig
 
@@ -45,17 +46,6 @@ def _config(
     if auto_amplitude:
         document["excitation"]["amplitude"] = "auto"
     return RunConfig.model_validate(document)  # validated as a file would be
-
-
-def _settings(config: RunConfig) -> ModelCheckSettings:
-    cfg = config.identification.model_check
-    return ModelCheckSettings(
-        min_share=cfg.min_share,
-        alpha=cfg.alpha,
-        min_effect=cfg.min_effect,
-        resonance_min_share=cfg.resonance_min_share,
-        resonance_min_effect=cfg.resonance_min_effect,
-    )
 
 
 def one_run(case: str, seed: int, seconds: float) -> dict[str, Any]:
@@ -88,7 +78,7 @@ def one_run(case: str, seed: int, seconds: float) -> dict[str, Any]:
         ident.observer.regressor,
         config.observer.model_regressor(),
         config.drive.sample_period_s,
-        _settings(config),
+        model_check_settings(config),
     )
     truth = list(result.theta_true)
     if config.observer.friction is not None:

@@ -95,20 +95,21 @@ class DelaySearch:
         steps = self._input_steps(c, len(p))
         if len(steps) < MIN_INPUT_STEPS:
             return self._fit_whole_record(p, c, acceleration)
+        # every step's window has the same offsets: one basis, and the samples as a (steps, w) array
+        offsets = np.arange(-STEP_HALF_WINDOW, STEP_HALF_WINDOW + n_max)
+        window = np.asarray(steps)[:, None] + offsets
+        scaled = offsets / STEP_HALF_WINDOW
+        basis, _ = np.linalg.qr(np.column_stack([np.ones_like(scaled), scaled, scaled**2]))
+
+        def detrended(values: np.ndarray) -> np.ndarray:
+            return (values - (values @ basis) @ basis.T).ravel()
+
+        y = detrended(acceleration[window])
         out = {}
         for ticks in range(n_max + 1):
-            ys, xs = [], []
-            for s in steps:
-                k = np.arange(s - STEP_HALF_WINDOW, s + STEP_HALF_WINDOW + n_max)
-                u = 0.5 * (c[k - ticks] + c[k + 1 - ticks])
-                offset = (k - s) / STEP_HALF_WINDOW
-                basis, _ = np.linalg.qr(np.column_stack([np.ones_like(offset), offset, offset**2]))
-                y = acceleration[k]
-                ys.append(y - basis @ (basis.T @ y))
-                xs.append(u - basis @ (basis.T @ u))
-            y_all, x_all = np.concatenate(ys), np.concatenate(xs)
-            gain = float(x_all @ y_all / (x_all @ x_all)) if x_all @ x_all > 0 else 0.0
-            out[ticks] = float(np.sqrt(np.mean((y_all - gain * x_all) ** 2)))
+            x = detrended(0.5 * (c[window - ticks] + c[window + 1 - ticks]))
+            gain = float(x @ y / (x @ x)) if x @ x > 0 else 0.0
+            out[ticks] = float(np.sqrt(np.mean((y - gain * x) ** 2)))
         return out
 
     def _input_steps(self, c: np.ndarray, count: int) -> list[int]:

@@ -10,7 +10,7 @@ from typing import Any
 
 import numpy as np
 
-from pieso_hil.config import RunConfig
+from pieso_hil.config import RunConfig, settings_of
 from pieso_hil.core.friction import breakaway_input
 from pieso_hil.core.model_check import ModelCheckSettings, check_identification
 from pieso_hil.core.pipeline import Identification
@@ -93,6 +93,11 @@ def summary_lines(identified: dict[str, Any]) -> list[str]:
     return lines
 
 
+def model_check_settings(config: RunConfig) -> ModelCheckSettings:
+    """``identification.model_check``'s thresholds as the check's settings (the rest its defaults)."""
+    return settings_of(config.identification.model_check, ModelCheckSettings)
+
+
 def model_check_section(
     config: RunConfig, ident: Identification, regressor: Any
 ) -> dict[str, Any] | None:
@@ -100,15 +105,12 @@ def model_check_section(
     cfg = config.identification.model_check
     if not cfg.enabled:
         return None
-    settings = ModelCheckSettings(
-        min_share=cfg.min_share,
-        alpha=cfg.alpha,
-        min_effect=cfg.min_effect,
-        resonance_min_share=cfg.resonance_min_share,
-        resonance_min_effect=cfg.resonance_min_effect,
-    )
     check = check_identification(
-        ident, regressor, config.observer.model_regressor(), config.drive.sample_period_s, settings
+        ident,
+        regressor,
+        config.observer.model_regressor(),
+        config.drive.sample_period_s,
+        model_check_settings(config),
     )
     return check.as_dict() | {"window_s": cfg.window_s}
 

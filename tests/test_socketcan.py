@@ -520,9 +520,15 @@ def test_odrive_lifecycle_kernel_timestamps_and_watchdog(tmp_path: Path) -> None
             )  # the stimulus: frames wait in the socket for 20 periods before one drain
             result = drive.read()
             times = [s.sample_time for s in result.samples]
-            stamps = [
-                f.timestamp for f in frames if codec_name(drive, f) == "Get_Encoder_Estimates"
-            ][-len(times) :]
+            # each sample's own frame (by its stamp): the newest estimates frame may still wait
+            # for its cycle's Get_Torques, so the tap's last frames need not be the samples'
+            tapped = {
+                round(f.timestamp, 6)
+                for f in frames
+                if codec_name(drive, f) == "Get_Encoder_Estimates"
+            }
+            stamps = [s.stamp for s in result.samples]
+            assert all(stamp in tapped for stamp in stamps), (stamps, sorted(tapped)[-len(times) :])
             # a drain-time stamp would give every sample one time (then "repeated"); the kernel's spreads
             # them. Lost samples are estimated from reception gaps: the guest's emulator sends late
             # samples in bursts, so they are not asserted here.

@@ -287,6 +287,35 @@ def dashboard_lag(
     return readings
 
 
+#: The lag the browser test accepts, s: the 2 s target of this machine (docs/rerun-dashboard.md),
+#: plus 2 s for a slower or busier machine than the one it was measured on; one batch is added.
+LAG_BOUND_S = 4.0
+
+
+def lag_problem(readings: list[tuple[float, float]], batch_period_s: float) -> str | None:
+    """What is wrong with the viewer's lag over (loop time, cursor) readings, or None.
+
+    The viewer must follow (its cursor moves on, never back), and over the second half of the
+    readings either be within ``LAG_BOUND_S`` plus one batch (median) or be closing in: its
+    median lag there more than a batch below the first half's. A viewer that ingests slower
+    than the run (the lag growing, as in issue 15's 78.8 s) fails both.
+    """
+    if len(readings) < 4:
+        return f"{len(readings)} readings of the viewer's cursor (at least 4)"
+    cursors = [cursor for _, cursor in readings]
+    if cursors != sorted(cursors) or cursors[-1] <= cursors[0]:
+        return "the viewer's cursor did not move on with the run"
+    lags = [loop - cursor for loop, cursor in readings]
+    half = len(lags) // 2
+    early, late = float(np.median(lags[:half])), float(np.median(lags[half:]))
+    if late <= LAG_BOUND_S + batch_period_s or late < early - batch_period_s:
+        return None
+    return (
+        f"the viewer is {late:.1f} s behind (median of the last {len(lags) - half} readings; "
+        f"at most {LAG_BOUND_S + batch_period_s:.1f} s) and not closing in ({early:.1f} s before)"
+    )
+
+
 # -- the tests ----------------------------------------------------------------------------------
 
 
@@ -414,22 +443,22 @@ def test_the_served_dashboard_draws_its_plots_in_chromium(
         browser, served_run["url"], ARTIFACTS / "rerun-serve.png", served_run["process"]
     )
     assert counts["measured"] >= 200 and counts["estimated"] >= 200, counts
-    # the lag, read from the viewer's own cursor: reported, and the viewer must be following (its
-    # cursor moves on with the run); its size is this machine's speed, a figure for
-    # docs/rerun-dashboard.md (bench/dashboard_lag.py), not asserted
+    # the lag, read from the viewer's own cursor over 20 s: the viewer follows, and is near the
+    # present or closing in on it (docs/rerun-dashboard.md; bench/dashboard_lag.py measures it
+    # at 60 s and 300 s)
     readings = dashboard_lag(browser, served_run["directory"] / "runs", 20.0)
     (ARTIFACTS / "rerun-serve.lag.txt").write_text(
         "".join(f"loop {t:.2f} s  viewer {c:.2f} s  lag {t - c:.2f} s\n" for t, c in readings)
     )
-    assert len(readings) >= 3, readings
-    cursors = [cursor for _, cursor in readings]
-    assert cursors == sorted(cursors) and cursors[-1] > cursors[0], readings
+    problem = lag_problem(readings, float(SOFTWARE_VIEWER["batch_period_s"]))
+    assert problem is None, f"{problem}: {readings}"
 
     process = served_run["process"]
-    os.killpg(
-        process.pid, signal.SIGINT
-    )  # the service stops cleanly on SIGINT and writes its results
+    signalled = time.monotonic()
+    os.killpg(process.pid, signal.SIGINT)  # the service stops cleanly and writes its results
     code = process.wait(60)
+    with (ARTIFACTS / "rerun-serve.lag.txt").open("a") as report:
+        report.write(f"SIGINT to exit {time.monotonic() - signalled:.2f} s, Chromium attached\n")
     assert code == 130, served_run["lines"].rest()[-3000:]
     (run_dir,) = (served_run["directory"] / "runs").iterdir()
     sink = json.loads((run_dir / "run.json").read_text())["sinks"]["rerun"]
@@ -477,3 +506,17 @@ def test_view_serves_a_saved_run_to_chromium(served_run: dict[str, Any], browser
     finally:
         os.killpg(process.pid, signal.SIGINT)
         process.wait(30)
+
+
+def test_the_lag_check_fails_a_viewer_that_falls_behind() -> None:
+    """``lag_problem`` on made-up readings (loop time, cursor), every 2 s, 1 s batches."""
+    loop = [20.0 + 2.0 * k for k in range(10)]
+    assert lag_problem([(t, t - 1.5) for t in loop], 1.0) is None  # steady, near the present
+    catching_up = [(t, t - 12.0 + 1.0 * k) for k, t in enumerate(loop)]  # 12 s behind, closing
+    assert lag_problem(catching_up, 1.0) is None
+    ingesting_slower = [(t, 1.25 + 0.3 * (t - 20.0)) for t in loop]  # issue 15: 0.3 s of run a s
+    assert "not closing in" in str(lag_problem(ingesting_slower, 1.0))
+    steady_far = [(t, t - 8.0) for t in loop]
+    assert "8.0 s behind" in str(lag_problem(steady_far, 1.0))
+    assert "did not move on" in str(lag_problem([(t, 5.0) for t in loop], 1.0))
+    assert "readings" in str(lag_problem(catching_up[:3], 1.0))

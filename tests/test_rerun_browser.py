@@ -290,29 +290,35 @@ def dashboard_lag(
 #: The lag the browser test accepts, s: the 2 s target of this machine (docs/rerun-dashboard.md),
 #: plus 2 s for a slower or busier machine than the one it was measured on; one batch is added.
 LAG_BOUND_S = 4.0
+#: s a second: how fast a viewer further behind must be closing in (the readings' cursor moves in
+#: whole batches, so a fitted slope over 20 s is good to about 0.03)
+CLOSING_IN = 0.05
 
 
 def lag_problem(readings: list[tuple[float, float]], batch_period_s: float) -> str | None:
     """What is wrong with the viewer's lag over (loop time, cursor) readings, or None.
 
-    The viewer must follow (its cursor moves on, never back), and over the second half of the
-    readings either be within ``LAG_BOUND_S`` plus one batch (median) or be closing in: its
-    median lag there more than a batch below the first half's. A viewer that ingests slower
-    than the run (the lag growing, as in issue 15's 78.8 s) fails both.
+    The viewer must follow (its cursor moves on, never back) and either be within
+    ``LAG_BOUND_S`` plus one batch (the median over the second half of the readings) or be
+    closing in: its lag falling by at least ``CLOSING_IN`` s a second (a line fitted to all the
+    readings). A viewer that ingests slower than the run (issue 15: 0.3 s of run a second, the
+    lag growing) fails both.
     """
     if len(readings) < 4:
         return f"{len(readings)} readings of the viewer's cursor (at least 4)"
     cursors = [cursor for _, cursor in readings]
     if cursors != sorted(cursors) or cursors[-1] <= cursors[0]:
         return "the viewer's cursor did not move on with the run"
-    lags = [loop - cursor for loop, cursor in readings]
-    half = len(lags) // 2
-    early, late = float(np.median(lags[:half])), float(np.median(lags[half:]))
-    if late <= LAG_BOUND_S + batch_period_s or late < early - batch_period_s:
+    loop_times = np.array([loop for loop, _ in readings])
+    lags = loop_times - np.array(cursors)
+    late = float(np.median(lags[len(lags) // 2 :]))
+    slope = float(np.polyfit(loop_times, lags, 1)[0])
+    if late <= LAG_BOUND_S + batch_period_s or slope <= -CLOSING_IN:
         return None
     return (
-        f"the viewer is {late:.1f} s behind (median of the last {len(lags) - half} readings; "
-        f"at most {LAG_BOUND_S + batch_period_s:.1f} s) and not closing in ({early:.1f} s before)"
+        f"the viewer is {late:.1f} s behind (median of the last {len(lags) - len(lags) // 2} "
+        f"readings; at most {LAG_BOUND_S + batch_period_s:.1f} s) and not closing in (its lag "
+        f"changes by {slope:+.2f} s a second; closing in: at most {-CLOSING_IN:+.2f})"
     )
 
 
@@ -516,6 +522,8 @@ def test_the_lag_check_fails_a_viewer_that_falls_behind() -> None:
     assert lag_problem(catching_up, 1.0) is None
     ingesting_slower = [(t, 1.25 + 0.3 * (t - 20.0)) for t in loop]  # issue 15: 0.3 s of run a s
     assert "not closing in" in str(lag_problem(ingesting_slower, 1.0))
+    slowly_closing = [(t, t - 17.0 + 0.2 * k) for k, t in enumerate(loop)]  # -0.1 s a second
+    assert lag_problem(slowly_closing, 1.0) is None
     steady_far = [(t, t - 8.0) for t in loop]
     assert "8.0 s behind" in str(lag_problem(steady_far, 1.0))
     assert "did not move on" in str(lag_problem([(t, 5.0) for t in loop], 1.0))

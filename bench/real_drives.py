@@ -7,7 +7,10 @@ on the emulator's physics with :mod:`sim.nonideal`'s effects, in simulated time.
   (configs/pme1r_realistic.yaml): b, d, q and f_c against the truth at 60 s, per seed;
 - the same plant with the plain model: is the friction flagged?
 - the model check's false-alarm rate on the exact emulator (the demo) and its detection rate for
-  Coulomb friction of 5 % of the acceleration range (b * excitation amplitude).
+  Coulomb friction of 5 % of the acceleration range (b * excitation amplitude);
+- beside ``theta_hat``, the confidence window's two least-squares fits (the observer's band,
+  ``theta_ls``, and the low band, ``theta_low_band``), on the realistic emulator and on the same
+  plant with its link 100 times stiffer: where the rigid model's error comes from.
 """
 
 from __future__ import annotations
@@ -57,10 +60,12 @@ def one_run(case: str, seed: int, seconds: float) -> dict[str, Any]:
             REALISTIC,
             seed,
             plain=case == "realistic_plain",
-            auto_delay=case in ("realistic", "realistic_auto_amplitude"),
+            auto_delay=case in ("realistic", "realistic_auto_amplitude", "realistic_stiff_link"),
             auto_amplitude=case == "realistic_auto_amplitude",
         )
         params, nonideal = emulator.plant, emulator.nonideal
+        if case == "realistic_stiff_link":  # the link's resonance far above the observer's band
+            params = params.model_copy(update={"link_stiffness": 100 * params.link_stiffness})
     else:
         emulator = load_emulator_config(ROOT / "configs" / "emulator" / "pme1r_demo.yaml")
         config = _config(DEMO, seed)
@@ -84,7 +89,14 @@ def one_run(case: str, seed: int, seconds: float) -> dict[str, Any]:
     if config.observer.friction is not None:
         truth.append(nonideal.friction_level(params.total_inertia)[0])
     theta = result.theta_hat[-1]
-    errors = [abs(float(v) - t) / abs(t) for v, t in zip(theta, truth)]
+
+    def relative(values: Any) -> list[float] | None:
+        if values is None:
+            return None
+        return [abs(float(v) - t) / abs(t) for v, t in zip(values, truth)]
+
+    errors = relative(theta)
+    fit = ident.confidence.intervals if ident.confidence is not None else None
     pipeline = result.pipeline
     search = pipeline.amplitude_search
     return {
@@ -97,11 +109,39 @@ def one_run(case: str, seed: int, seconds: float) -> dict[str, Any]:
         "theta": [float(v) for v in theta],
         "truth": truth,
         "relative_errors": errors,
+        "relative_errors_theta_ls": relative(None if fit is None else fit.theta_ls),
+        "relative_errors_theta_low_band": relative(None if fit is None else fit.theta_low),
         "verdict": check.verdict,
         "findings": [f.term for f in check.findings],
         "sign_share": check.tested.get("sign(x2)"),
         "diverged": result.diverged_at is not None,
     }
+
+
+#: the estimates compared: the observer's, and the confidence window's two least-squares fits
+ESTIMATES = {
+    "theta_hat": "relative_errors",
+    "theta_ls": "relative_errors_theta_ls",
+    "theta_low_band": "relative_errors_theta_low_band",
+}
+
+
+def _summary(runs: list[dict[str, Any]], key: str, names: list[str]) -> dict[str, Any]:
+    """Median and worst relative error (%) of each parameter over ``runs`` for the estimate ``key``."""
+    errors = np.array([run[key] for run in runs if run[key] is not None])
+    if errors.size == 0:
+        return {name: {"median_percent": None, "worst_percent": None} for name in names}
+    return {
+        name: {
+            "median_percent": float(100 * np.median(errors[:, i])),
+            "worst_percent": float(100 * errors[:, i].max()),
+        }
+        for i, name in enumerate(names)
+    }
+
+
+def _percent(value: float | None) -> str:
+    return "    -" if value is None else f"{value:5.2f}"
 
 
 def main(
@@ -114,6 +154,7 @@ def main(
     jobs = [("realistic", s, seconds) for s in range(1, seeds + 1)]
     jobs += [("realistic_plain", s, seconds) for s in range(1, seeds + 1)]
     jobs += [("realistic_auto_amplitude", s, amplitude_seconds) for s in range(1, seeds + 1)]
+    jobs += [("realistic_stiff_link", s, seconds) for s in range(1, seeds + 1)]
     jobs += [("exact", s, seconds) for s in range(1, rate_seeds + 1)]
     jobs += [("friction_5pct", s, seconds) for s in range(1, rate_seeds + 1)]
     with ProcessPoolExecutor(workers) as pool:
@@ -126,6 +167,12 @@ def main(
     errors = np.array([run["relative_errors"] for run in realistic])
     figures: dict[str, Any] = {
         "seconds": seconds,
+        "window_fits": {
+            case: {
+                estimate: _summary(by_case[case], key, names) for estimate, key in ESTIMATES.items()
+            }
+            for case in ("realistic", "realistic_stiff_link")
+        },
         "friction_model": {
             name: {
                 "median_percent": float(100 * np.median(errors[:, i])),
@@ -173,6 +220,17 @@ def main(
         f"  input_delay_ticks auto: found exactly in {figures['delay_found_exactly']} of {seeds}"
         f" (found {figures['delay_found']}, truth {realistic[0]['delay_true']})"
     )
+    print(
+        "  the same runs' estimates, relative error median / worst (%): the link as shipped"
+        " (15 Nm/rad, antiresonance 2.5 Hz) and 100 times stiffer"
+    )
+    for case, label in (("realistic", "shipped link"), ("realistic_stiff_link", "stiff link")):
+        for estimate, rows in figures["window_fits"][case].items():
+            line = "  ".join(
+                f"{n} {_percent(rows[n]['median_percent'])}/{_percent(rows[n]['worst_percent'])}"
+                for n in names
+            )
+            print(f"    {label:<12} {estimate:<15} {line}")
     auto = figures["auto_amplitude"]
     shown = ["-" if t is None else f"{t:.0f}" for t in auto["converged_since_s"]]
     print(

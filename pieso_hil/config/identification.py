@@ -27,7 +27,7 @@ class ModelCheckConfig(StrictModel):
         60.0, description="s of recent samples tested"
     )
     min_share: Annotated[float, Field(gt=0, lt=1)] = Field(
-        0.01, description="share of the residual a term must explain"
+        0.2, description="share of the residual a term must explain (docs/real-drives.md)"
     )
     min_effect: Annotated[float, Field(gt=0, lt=1)] = Field(
         0.015, description="a term's RMS as a fraction of the model's acceleration RMS"

@@ -88,7 +88,11 @@ CANDIDATES: tuple[Candidate, ...] = (
 
 @dataclass(frozen=True)
 class ModelCheckSettings:
-    min_share: float = 0.01  # of the residual's sum of squares a term must explain
+    # of the residual's sum of squares a term must explain. A fifth: a rigid model of a compliant
+    # joint leaves a residual that is structure, not noise, and its projection on sign(x2) is a
+    # fixed part of it whatever its size (up to 11 % on the exact PME1R emulator; Coulomb
+    # friction of 5 % of the acceleration range explains 48 % or more: docs/real-drives.md)
+    min_share: float = 0.2
     alpha: float = 1e-3  # significance of the F test
     min_samples: int = 1000  # 10 s at 100 Hz: a judgement on less is noise
     min_velocity_spread: float = 0.5  # rad/s: below it, sign and drag terms are not identifiable

@@ -164,22 +164,14 @@ def main(
         by_case.setdefault(run["case"], []).append(run)
     realistic = by_case["realistic"]
     names = ["b", "d", "q", "f_c"]
-    errors = np.array([run["relative_errors"] for run in realistic])
+    window_fits = {
+        case: {estimate: _summary(by_case[case], key, names) for estimate, key in ESTIMATES.items()}
+        for case in ("realistic", "realistic_stiff_link")
+    }
     figures: dict[str, Any] = {
         "seconds": seconds,
-        "window_fits": {
-            case: {
-                estimate: _summary(by_case[case], key, names) for estimate, key in ESTIMATES.items()
-            }
-            for case in ("realistic", "realistic_stiff_link")
-        },
-        "friction_model": {
-            name: {
-                "median_percent": float(100 * np.median(errors[:, i])),
-                "worst_percent": float(100 * errors[:, i].max()),
-            }
-            for i, name in enumerate(names)
-        },
+        "window_fits": window_fits,
+        "friction_model": window_fits["realistic"]["theta_hat"],  # the reported estimates
         "delay_found_exactly": sum(run["delay_found"] == run["delay_true"] for run in realistic),
         "delay_found": [run["delay_found"] for run in realistic],
         "auto_amplitude": {

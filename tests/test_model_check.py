@@ -251,3 +251,12 @@ def test_a_slowly_sampled_drive_is_checked_with_a_filter_its_sampling_carries() 
         10.0,
     )
     assert check.verdict == "fits" and check.samples == len(u[::every])
+
+
+def test_the_config_defaults_are_the_checks_own() -> None:
+    """``identification.model_check``'s defaults give the check's default thresholds (one fact:
+    a threshold changed in one of the two places and not the other fails here)."""
+    from pieso_hil.config.base import settings_of
+    from pieso_hil.config.identification import ModelCheckConfig
+
+    assert settings_of(ModelCheckConfig(), ModelCheckSettings) == ModelCheckSettings()

@@ -90,7 +90,7 @@ CANDIDATES: tuple[Candidate, ...] = (
 class ModelCheckSettings:
     # of the residual's sum of squares a term must explain. A fifth: a rigid model of a compliant
     # joint leaves a residual that is structure, not noise, and its projection on sign(x2) is a
-    # fixed part of it whatever its size (up to 11 % on the exact PME1R emulator; Coulomb
+    # fixed part of it whatever its size (up to 14 % on the exact PME1R emulator; Coulomb
     # friction of 5 % of the acceleration range explains 48 % or more: docs/real-drives.md)
     min_share: float = 0.2
     alpha: float = 1e-3  # significance of the F test

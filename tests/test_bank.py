@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from pieso_hil.core.bank import BankDiverged, ObserverBank
+from pieso_hil.core.bank import BankDiverged, BankMember, ObserverBank
 from pieso_hil.core.formula import FUNCTIONS, compile_array_vector, compile_vector
 from pieso_hil.core.observer import PIESO, ObserverSettings
 
@@ -145,3 +145,58 @@ def test_a_diverging_axis_keeps_its_state_and_the_others_step() -> None:
     assert list(bank.steps) == [1, 0, 1]
     assert bank.z_hat[1].tolist() == [0.0, 0.0]
     assert np.all(np.isfinite(bank.z_hat)) and bank.z_hat[0, 0] > 0.0
+
+
+def test_axes_that_take_no_sample_in_a_step_are_left_exactly_as_they_were() -> None:
+    """``where``: a loop's axes do not all have a new sample each round (a lost frame, a late
+    tick's second sample); those that do equal their single observers, the others do not move."""
+    rng = np.random.default_rng(21)
+    settings = [_settings(rng, "normalized", axis) for axis in range(AXES)]
+    z0 = rng.uniform(-1.0, 1.0, (AXES, 3))
+    theta0 = rng.uniform(-1.0, 1.0, (AXES, len(TERMS)))
+    scalar = compile_vector(TERMS, 2, "psi")
+    singles = [PIESO(s, scalar, z0[i], theta0[i]) for i, s in enumerate(settings)]
+    bank = ObserverBank(settings, compile_array_vector(TERMS, 2, "psi"), z0, theta0)
+    member = BankMember(bank, 7, scalar)  # axis 7 steps alone through its member
+    t = np.zeros(AXES)
+    u = np.zeros(AXES)
+    idle_rounds = 0
+    for j in range(3000):
+        where = rng.random(AXES) < 0.7
+        where[7] = False
+        where[0] = j != 1500 and where[0]  # at least one axis idle in some rounds ...
+        if j % 40 == 0:
+            u = rng.uniform(-1.0, 1.0, AXES)
+        dt = rng.choice(INTERVALS, AXES)
+        if j == 1200:
+            dt[[2, 4]] = 0.3  # a gap on an axis that steps (if it does) ...
+            where[4] = False  # ... and on one that does not: not read
+        t[where] += dt[where]
+        y = np.where(where, np.sin(1.3 * t), np.nan)  # an idle axis's entries are not read
+        before = bank.z_hat, bank.theta_hat, bank.t.copy(), bank.steps.copy()
+        bank.step(y, np.where(where, u, np.inf), np.where(where, dt, -1.0), where)
+        idle = ~where
+        idle_rounds += int(idle[:7].any())
+        assert np.array_equal(bank.z_hat[idle], before[0][idle]), f"round {j}"
+        assert np.array_equal(bank.theta_hat[idle], before[1][idle])
+        assert np.array_equal(bank.t[idle], before[2][idle])
+        assert np.array_equal(bank.steps[idle], before[3][idle])
+        for i in np.flatnonzero(where):
+            singles[i].step(float(y[i]), float(u[i]), float(dt[i]))
+        if j % 3 == 0:
+            t[7] += dt[7]
+            y7 = math.sin(1.3 * t[7])
+            member.step(y7, float(u[7]), float(dt[7]))
+            singles[7].step(y7, float(u[7]), float(dt[7]))
+    z_single = np.array([s.z_hat for s in singles])
+    theta_single = np.array([s.theta_hat for s in singles])
+    np.testing.assert_allclose(bank.z_hat, z_single, rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(bank.theta_hat, theta_single, rtol=1e-12, atol=1e-12)
+    assert list(bank.steps) == [s.steps for s in singles]
+    assert list(bank.gaps) == [s.gaps for s in singles]
+    # a member stepping alone is PIESO.step on the bank's row: its single observer, bit for bit
+    assert member.steps == 1000 and member.t == singles[7].t
+    assert np.array_equal(member.z_hat, singles[7].z_hat)
+    assert np.array_equal(member.theta_hat, singles[7].theta_hat)
+    assert member.adapting == singles[7].adapting and member.adapting
+    assert idle_rounds > 2000 and bank.gaps[4] == 0  # what the test is about happened

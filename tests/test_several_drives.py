@@ -181,7 +181,58 @@ def test_one_loop_serves_three_drives_on_one_bus_and_each_has_its_results(
     assert _drive_run(outcome, "j3")["excitation"]["amplitude"] == 0.3
 
 
-def test_stop_axis_stops_only_the_faulted_drive_and_the_others_go_on(tmp_path: Path) -> None:
+def test_a_bank_steps_the_observers_of_one_shape_and_each_drive_keeps_its_own_estimates(
+    tmp_path: Path,
+) -> None:
+    """``loop.observer_bank: on``: the three drives of one observer shape are one bank's rows, a
+    fourth with friction terms (another shape) steps alone; each banked drive's can.log, replayed
+    with the single observer, gives its live estimates (to 1e-9: the bank agrees to 1e-12 a step)."""
+    from tests.conftest import run_cli
+
+    friction = {"friction": {"kind": "coulomb"}}
+    drives = [*THREE, {"drive": {"name": "j4", "node_id": 4}, "observer": friction}]
+    config = _several(tmp_path, drives, loop={"observer_bank": "on"})
+    outcome, run = _run(config, tmp_path, 4.0)
+    assert run["reason"] == "completed", run["fault"]
+    (bank,) = run["loop"]["observer_bank"]["banks"]
+    assert bank["drives"] == THREE_NAMES
+    # a round a sample: each drive takes at most one a round, most rounds serve all three
+    processed = [_drive_run(outcome, n)["samples"]["processed"] for n in THREE_NAMES]
+    assert max(processed) <= bank["rounds"] < sum(processed), (bank, processed)
+    assert bank["bank_steps"] > bank["rounds"] / 2, bank  # "on": the bank steps 2 or more
+    logs = [str(outcome.run_dir / name / "can.log") for name in THREE_NAMES]
+    done = run_cli("replay", *logs, "--jobs", "1", "--out", str(tmp_path / "replays"))
+    assert done.returncode == 0, done.stderr
+    lines = done.stdout.splitlines()
+    for name, line in zip(THREE_NAMES, lines):
+        folder = Path(line.rsplit(" -> ", 1)[1])
+        live = yaml.safe_load((outcome.run_dir / name / "identified.yaml").read_text())
+        again = yaml.safe_load((folder / "identified.yaml").read_text())
+        for parameter in ("b", "d", "q"):
+            value = live["parameters"][parameter]["value"]
+            assert again["parameters"][parameter]["value"] == pytest.approx(value, abs=1e-9)
+            assert value != 0.0  # the estimates moved: the comparison compares something
+    assert _drive_run(outcome, "j4")["reason"] == "completed"
+
+
+def test_auto_banks_only_groups_where_a_bank_pays_off(tmp_path: Path) -> None:
+    from pieso_hil.core.bank import BANK_MIN_AXES
+
+    def banks(count: int, mode: str) -> list[list[str]]:
+        drives = [{"drive": {"name": f"j{i}", "node_id": i}} for i in range(1, count + 1)]
+        service = Service(_several(tmp_path, drives, loop={"observer_bank": mode}), duration_s=1)
+        return [[axis.name for axis in group.axes] for group in service.banks]
+
+    assert banks(BANK_MIN_AXES - 1, "auto") == []
+    assert banks(BANK_MIN_AXES, "auto") == [[f"j{i}" for i in range(1, BANK_MIN_AXES + 1)]]
+    assert banks(BANK_MIN_AXES, "off") == []
+    assert banks(2, "on") == [["j1", "j2"]]
+
+
+@pytest.mark.parametrize("observer_bank", ["off", "on"])
+def test_stop_axis_stops_only_the_faulted_drive_and_the_others_go_on(
+    tmp_path: Path, observer_bank: str
+) -> None:
     drives = [
         {"drive": {"name": "j1", "node_id": 1}},
         {
@@ -190,8 +241,14 @@ def test_stop_axis_stops_only_the_faulted_drive_and_the_others_go_on(tmp_path: P
         },
         {"drive": {"name": "j3", "node_id": 3}},
     ]
-    config = _several(tmp_path, drives, safety={"on_axis_fault": "stop_axis"})
+    config = _several(
+        tmp_path,
+        drives,
+        safety={"on_axis_fault": "stop_axis"},
+        loop={"observer_bank": observer_bank},
+    )
     outcome, run = _run(config, tmp_path, 4.0)
+    assert len(run["loop"]["observer_bank"]["banks"]) == (observer_bank == "on")
     assert run["reason"] == "fault" and outcome.exit_code != 0
     assert run["fault"]["drive"] == "j2" and run["fault"]["code"] == "drive_fault"
     faulted = _drive_run(outcome, "j2")

@@ -19,6 +19,7 @@ from pieso_hil.config.excitation import AUTO_START_FRACTION, AUTO_TARGET_MARGIN,
 from pieso_hil.config.identification import IdentificationConfig
 from pieso_hil.config.observer import RunObserverConfig
 from pieso_hil.core.amplitude import AmplitudeSearchSettings
+from pieso_hil.core.bank import BANK_MIN_AXES
 from pieso_hil.core.derived import DerivedQuantity
 from pieso_hil.core.formula import FormulaError, compile_of_names
 from pieso_hil.errors import ConfigError, format_validation_error
@@ -44,6 +45,12 @@ class LoopConfig(StrictModel):
         5, description="periods behind after which missed ticks are skipped"
     )
     realtime: RealtimeConfig = RealtimeConfig()
+    observer_bank: Literal["auto", "on", "off"] = Field(
+        "auto",
+        description="several drives: step the observers of one shape together as arrays "
+        f"(auto: groups of {BANK_MIN_AXES} or more, where it pays off; on: of 2 or more; "
+        "off: each alone)",
+    )
 
 
 class SafetyConfig(StrictModel):

@@ -19,9 +19,19 @@ from collections.abc import Callable, Sequence
 import numpy as np
 
 from pieso_hil.core.discretisation import DiscreteObserverModel, discretise
-from pieso_hil.core.observer import _MODEL_CACHE_SIZE, ObserverDiverged, ObserverSettings
+from pieso_hil.core.observer import (
+    _MODEL_CACHE_SIZE,
+    PIESO,
+    ObserverDiverged,
+    ObserverSettings,
+    Regressor,
+)
 
-__all__ = ["ArrayRegressor", "BankDiverged", "ObserverBank"]
+__all__ = ["BANK_MIN_AXES", "ArrayRegressor", "BankDiverged", "BankMember", "ObserverBank"]
+
+#: a loop banks groups of at least this many axes by default: below it one bank step costs more
+#: than the single steps it replaces (docs/observer-bank.md, "Cost")
+BANK_MIN_AXES = 8
 
 ArrayRegressor = Callable[[np.ndarray, np.ndarray, np.ndarray], np.ndarray]
 """``psi(t, x, u) -> (N, k)`` with ``t`` (N,) s, ``x`` (N, n), ``u`` (N,): axis i's row is i's psi
@@ -191,9 +201,13 @@ class ObserverBank:
         return cached
 
     # -- the step ----------------------------------------------------------------------------
-    def step(self, y: np.ndarray, u: np.ndarray, dt: np.ndarray) -> None:
+    def step(
+        self, y: np.ndarray, u: np.ndarray, dt: np.ndarray, where: np.ndarray | None = None
+    ) -> None:
         """Take every axis's sample ``y[i]`` ending an interval of ``dt[i]`` s held at ``u[i]``.
 
+        ``where`` (N,) bool: only those axes take a sample (the others' entries are not read and
+        their state does not change); None: every axis.
         Raises ``ValueError`` for any ``dt <= 0`` or non-finite input (no axis changes), and
         :class:`BankDiverged` after the step if some axes' estimates are no longer finite.
         """
@@ -205,6 +219,17 @@ class ObserverBank:
             raise ValueError(
                 f"y, u and dt must each have N = {count} entries, got {y.shape}, {u.shape}, {dt.shape}"
             )
+        active: np.ndarray | None = None
+        if where is not None:
+            active = np.asarray(where, dtype=bool)
+            if active.shape != (count,):
+                raise ValueError(f"where must have N = {count} entries, got {active.shape}")
+            if not active.any():
+                return
+            if active.all():
+                active = None
+            else:
+                y, u, dt = self._stand_ins(active, y, u, dt)
         if not (
             (dt > 0.0).all()
             and np.isfinite(y).all()
@@ -216,6 +241,8 @@ class ObserverBank:
             )
         diverged: list[int] = []
         long = dt > self._max_interval
+        if active is not None:
+            long &= active
         if long.any():
             dt = dt.copy()
             skip = np.zeros(count, dtype=bool)
@@ -245,17 +272,16 @@ class ObserverBank:
         w[:, m] = b_u + np.einsum("ik,ik->i", psi, theta)
         w[:, m + 1] = y
         z_next = np.matmul(self._stacked, w[:, :, None])[:, :, 0]
-        ok = np.isfinite(z_next[:, m - 1])
-        if skip is not None:
-            ok &= ~skip
+        finite = np.isfinite(z_next[:, m - 1])
+        taking = active if skip is None else (~skip if active is None else active & ~skip)
+        ok = finite if taking is None else finite & taking
         if ok.all():
             z[:] = z_next
             self.t += dt
             self.steps += 1
         else:
-            diverged.extend(
-                int(a) for a in np.flatnonzero(~ok) if not (skip is not None and skip[a])
-            )
+            lost = ~finite if taking is None else ~finite & taking
+            diverged.extend(int(a) for a in np.flatnonzero(lost))
             z[ok] = z_next[ok]
             self.t[ok] += dt[ok]
             self.steps[ok] += 1
@@ -282,6 +308,20 @@ class ObserverBank:
                 f"observer state of axes {list(axes)} is no longer finite at t = {self.t[list(axes)]} s",
                 axes,
             )
+
+    def _stand_ins(
+        self, active: np.ndarray, y: np.ndarray, u: np.ndarray, dt: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Finite values in the rows of axes that take no sample (their results are dropped): the
+        estimate for ``y``, zero input, and the interval of their current model (so no new model
+        is computed), else the shortest interval taken now."""
+        fallback = np.minimum(float(np.min(dt[active])), self._max_interval)
+        idle_dt = np.where(self._model_dt > 0.0, self._model_dt, fallback)
+        return (
+            np.where(active, y, self._z[:, 0]),
+            np.where(active, u, 0.0),
+            np.where(active, dt, idle_dt),
+        )
 
     def _predict_gap(self, axis: int, u: float, dt: float) -> float | None:
         """As ``PIESO._predict_gap`` for one axis: predict all but the last sub-step of a long
@@ -313,3 +353,46 @@ class ObserverBank:
         self.gaps[axis] += 1
         self._adapt_from[axis] = t[0] + h + 5.0 / self._bandwidth[axis]
         return h
+
+
+def _row_attribute(name: str, kind: type) -> property:
+    """A PIESO scalar attribute that is the bank's array ``name`` at the member's row."""
+
+    def get(self: BankMember) -> object:
+        return kind(getattr(self.bank, name)[self.axis])
+
+    def set_(self: BankMember, value: object) -> None:
+        getattr(self.bank, name)[self.axis] = value
+
+    return property(get, set_)
+
+
+class BankMember(PIESO):
+    """Axis ``axis`` of a bank as a :class:`~pieso_hil.core.observer.PIESO` of its own.
+
+    Its state is the bank's row (arrays are views, scalars the bank's entries), so a bank step
+    is seen at once, and :meth:`step` is ``PIESO.step`` itself on that row: one axis with a
+    sample when the others have none costs what a single observer does, exactly as one would.
+    """
+
+    t = _row_attribute("t", float)
+    steps = _row_attribute("steps", int)
+    gaps = _row_attribute("gaps", int)
+    frozen = _row_attribute("frozen", bool)
+    _t_start = _row_attribute("_t_start", float)
+    _adapt_from = _row_attribute("_adapt_from", float)
+
+    def __init__(self, bank: ObserverBank, axis: int, regressor: Regressor) -> None:
+        # not PIESO.__init__: the state is the bank's; the rest as PIESO builds it
+        self.bank, self.axis = bank, axis
+        m, k = self._tune(bank.settings[axis], regressor)
+        self._w = bank._w[axis]  # [z_hat; v; y], the layout of PIESO's own
+        self._z = bank._z[axis]
+        self._theta = bank._theta[axis]
+        self._psi = bank._psi[axis]
+        self._z_next = np.empty(m)
+        self._tau = np.empty(k)
+        self._models = bank._models[axis]  # one cache of sampled models for both paths
+        self._model: DiscreteObserverModel | None = None
+        self._model_dt = -1.0
+        self.adaptation_gate = None  # the bank has none: axes with one are not banked

@@ -13,6 +13,7 @@ which integrating the continuous observer with ``y`` held is not.
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 from math import comb
 
@@ -20,6 +21,9 @@ import numpy as np
 from scipy.linalg import expm
 
 __all__ = ["DiscreteObserverModel", "chain_matrices", "continuous_gains", "discretise"]
+
+#: sampled models kept, over every (m, bandwidth, dt) of the process
+_MODELS_CACHED = 1024
 
 
 def chain_matrices(m: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
@@ -81,11 +85,19 @@ def discretise(m: int, bandwidth: float, dt: float) -> DiscreteObserverModel:
     The gain comes from Ackermann's formula for the pair ``(Phi, c^T Phi)``, computed in the time-
     scaled coordinates ``s_i = z_i dt^(i-1)``, where the chain's transition matrix does not depend on
     ``dt`` and the observability matrix stays well conditioned up to m = 10 and beyond.
+
+    Its arrays are read-only and shared: the process computes each ``(m, bandwidth, dt)`` once,
+    whatever the number of observers (several drives of one tuning, a delay search's candidates).
     """
     if not np.isfinite(dt) or dt <= 0:
         raise ValueError(f"sample interval dt must be a finite number > 0 s, got {dt}")
     if not bandwidth > 0:
         raise ValueError(f"bandwidth must be > 0 rad/s, got {bandwidth}")
+    return _discretise(int(m), float(bandwidth), float(dt))
+
+
+@functools.lru_cache(maxsize=_MODELS_CACHED)
+def _discretise(m: int, bandwidth: float, dt: float) -> DiscreteObserverModel:
     a, _, c, d = chain_matrices(m)
     phi, gamma_d = _zoh(a, d, dt)
 
@@ -109,6 +121,7 @@ def discretise(m: int, bandwidth: float, dt: float) -> DiscreteObserverModel:
     stacked[:, m + 1] = gain
     half_phi, half_gamma_d = _zoh(a, d, 0.5 * dt)
     half = np.column_stack([half_phi, half_gamma_d])
-    return DiscreteObserverModel(
-        dt=float(dt), phi=phi, gamma_d=gamma_d, gain=gain, pole=pole, stacked=stacked, half=half
-    )
+    arrays = {"phi": phi, "gamma_d": gamma_d, "gain": gain, "stacked": stacked, "half": half}
+    for array in arrays.values():
+        array.flags.writeable = False
+    return DiscreteObserverModel(dt=float(dt), pole=pole, **arrays)

@@ -18,6 +18,7 @@ Knows nothing of CAN, clocks or files.
 
 from __future__ import annotations
 
+import functools
 import math
 
 import numpy as np
@@ -25,6 +26,8 @@ import numpy as np
 __all__ = ["FilteredRegression"]
 
 _ROWS_BUFFERED = 256  # rows a block keeps before it sums them (2.56 s at 100 Hz)
+#: filter steps kept, over every (order, bandwidth, dt) of the process
+_STEPS_CACHED = 1024
 
 
 class FilteredRegression:
@@ -48,8 +51,6 @@ class FilteredRegression:
         self._bandwidth = float(bandwidth)
         self._block_s = block_s
         # F(s) = bandwidth^m / (s + bandwidth)^m as a chain of m first-order lags: input at 0
-        self._a = -self._bandwidth * np.eye(m) + self._bandwidth * np.eye(m, k=-1)
-        self._filters: dict[float, np.ndarray] = {}
         # rows 0..m-1: the filter's state for [psi, psi theta_hat]; row m: that input, held over
         # the coming interval. One product [Phi Gamma] @ it steps all k + 1 filters.
         self._state = np.zeros((m + 1, k + 1))
@@ -76,9 +77,6 @@ class FilteredRegression:
         #: rad/s, G's bandwidth (0: no low band)
         self.low_bandwidth = low_band * self._bandwidth
         if self.low_bandwidth > 0:
-            w = self.low_bandwidth
-            self._low_a = -w * np.eye(2) + w * np.eye(2, k=-1)
-            self._low_filters: dict[float, np.ndarray] = {}
             self._low_state = np.zeros((3, k + 1))  # rows 0, 1: G's state; row 2: its held input
             self.low_blocks = np.zeros((self.capacity, k + 1, k + 1))
 
@@ -90,11 +88,11 @@ class FilteredRegression:
 
     def _filter(self, dt: float) -> np.ndarray:
         """``[Phi Gamma]`` (m x m+1): F's exact zero-order-hold step over ``dt``."""
-        return _lag_chain_step(self._filters, self._a, self._bandwidth, dt)
+        return _lag_chain_step(self._m, self._bandwidth, dt)
 
     def _low_filter(self, dt: float) -> np.ndarray:
         """``[Phi Gamma]`` (2 x 3): G's exact zero-order-hold step over ``dt``."""
-        return _lag_chain_step(self._low_filters, self._low_a, self.low_bandwidth, dt)
+        return _lag_chain_step(2, self.low_bandwidth, dt)
 
     def add(
         self, psi: np.ndarray, theta_hat: np.ndarray, delta_hat: float, dt: float, use: bool
@@ -153,20 +151,17 @@ class FilteredRegression:
         self._buffered = 0
 
 
-def _lag_chain_step(
-    cache: dict[float, np.ndarray], a: np.ndarray, bandwidth: float, dt: float
-) -> np.ndarray:
-    """``[Phi Gamma]``: the exact zero-order-hold step over ``dt`` of the lag chain ``a`` (input
-    ``bandwidth`` into its first state), cached per ``dt``."""
-    cached = cache.get(dt)
-    if cached is None:
-        from scipy.linalg import expm  # here: every CLI start imports the confidence settings
+@functools.lru_cache(maxsize=_STEPS_CACHED)
+def _lag_chain_step(order: int, bandwidth: float, dt: float) -> np.ndarray:
+    """``[Phi Gamma]``: the exact zero-order-hold step over ``dt`` of the chain of ``order`` lags
+    ``bandwidth / (s + bandwidth)`` (input into its first state); read-only, shared by every filter
+    of the process (several drives of one bandwidth compute each interval's once)."""
+    from scipy.linalg import expm  # here: every CLI start imports the confidence settings
 
-        n = len(a)
-        augmented = np.zeros((n + 1, n + 1))
-        augmented[:n, :n] = a
-        augmented[0, n] = bandwidth
-        cached = np.ascontiguousarray(expm(augmented * dt)[:n])
-        if len(cache) < 64:
-            cache[dt] = cached
-    return cached
+    a = -bandwidth * np.eye(order) + bandwidth * np.eye(order, k=-1)
+    augmented = np.zeros((order + 1, order + 1))
+    augmented[:order, :order] = a
+    augmented[0, order] = bandwidth
+    step = np.ascontiguousarray(expm(augmented * dt)[:order])
+    step.flags.writeable = False
+    return step

@@ -135,14 +135,7 @@ class PIESO:
         theta0: Sequence[float] | None = None,
         t0: float = 0.0,
     ) -> None:
-        self.settings = settings
-        self.regressor = regressor
-        n, m, k = settings.order, settings.extended_order, settings.parameter_count
-        self._n, self._m = n, m
-        self._b = float(settings.input_gain)
-        self._gamma = np.asarray(settings.gamma, dtype=float)
-        self._lower = np.asarray(settings.lower, dtype=float)
-        self._upper = np.asarray(settings.upper, dtype=float)
+        m, k = self._tune(settings, regressor)
         # w = [z_hat; v; y]: one matrix product per step
         self._w = np.zeros(m + 2)
         self._z = self._w[:m]
@@ -161,6 +154,17 @@ class PIESO:
         self.gaps = 0  # intervals longer than settings.max_interval_s
         self._adapt_from = -math.inf  # s: adaptation waits after a gap until the estimate settled
         self.reset(z0, theta0, t0)
+
+    def _tune(self, settings: ObserverSettings, regressor: Regressor) -> tuple[int, int]:
+        """Take the settings and regressor; returns (m, k)."""
+        self.settings = settings
+        self.regressor = regressor
+        self._n, self._m = settings.order, settings.extended_order
+        self._b = float(settings.input_gain)
+        self._gamma = np.asarray(settings.gamma, dtype=float)
+        self._lower = np.asarray(settings.lower, dtype=float)
+        self._upper = np.asarray(settings.upper, dtype=float)
+        return self._m, settings.parameter_count
 
     # -- state -------------------------------------------------------------------------------
     def reset(

@@ -28,7 +28,7 @@ from pieso_hil.core.validation import validate_model
 #: What :meth:`Pipeline.take_sample` did with a sample.
 SampleUse = Literal["started", "observed", "waiting", "not advanced"]
 
-__all__ = ["Identification", "Pipeline", "Snapshot", "TickRecord"]
+__all__ = ["Identification", "ObserverStep", "Pipeline", "Snapshot", "TickRecord"]
 
 
 @dataclass(frozen=True)
@@ -46,6 +46,20 @@ class Snapshot:
     verdict: Verdict
     adapting: bool
     intervals: Intervals | None = None  # the last confidence fit (its verdict is ``verdict``)
+
+
+@dataclass(frozen=True)
+class ObserverStep:
+    """A sample for the observer: ``position`` (rad) at drive time ``t`` (s) ends ``dt`` s held at
+    ``u_held``; ``counter`` the drive's, ``gaps`` the observer's gap count before the step."""
+
+    t: float
+    position: float
+    velocity: float
+    dt: float
+    u_held: float
+    counter: int
+    gaps: int
 
 
 @dataclass(frozen=True)
@@ -110,9 +124,15 @@ class Identification:
 
     def update(self, t: float, position: float, velocity: float, dt: float, u_held: float) -> None:
         """Take the sample at drive time ``t`` (s) that ends an interval of ``dt`` s held at ``u_held``."""
+        gaps = self.observer.gaps
+        self.observer.step(position, u_held, dt)
+        self.stepped(t, position, velocity, dt, u_held, gaps)
+
+    def stepped(
+        self, t: float, position: float, velocity: float, dt: float, u_held: float, gaps: int
+    ) -> None:
+        """The rest of :meth:`update` once the observer took the sample (``gaps``: its count before)."""
         observer = self.observer
-        gaps = observer.gaps
-        observer.step(position, u_held, dt)
         # a gap (an interval the observer predicted in sub-steps) adapted nothing: it adds no excitation
         used = observer.gaps == gaps
         self.excitation_monitor.update(observer.regressor_row, dt, None if used else 0.0)
@@ -278,11 +298,14 @@ class Pipeline:
         else:
             u = self.held if applied is None else applied
             self.identification.update(t, position, velocity, dt, u)
-            search = self.delay_search
-            if search is not None and search.found is None:
-                found = search.update(position, self._sent_all, dt)
-                if found is not None:
-                    self._adopt_delay(found)
+            self._after_observe(position, dt)
+
+    def _after_observe(self, position: float, dt: float) -> None:
+        search = self.delay_search
+        if search is not None and search.found is None:
+            found = search.update(position, self._sent_all, dt)
+            if found is not None:
+                self._adopt_delay(found)
 
     def _adopt_delay(self, ticks: int) -> None:
         """The search decided: go on with its observer for ``ticks`` (it saw every sample so far)."""
@@ -313,6 +336,24 @@ class Pipeline:
         distinct advance is one cached observer model). ``applied``: see :meth:`observe`. Returns
         what became of the sample.
         """
+        taken = self.begin_sample(t, position, velocity, counter, sample_period_s, enabled, applied)
+        if isinstance(taken, str):
+            return taken
+        self.identification.observer.step(taken.position, taken.u_held, taken.dt)
+        return self.end_sample(taken)
+
+    def begin_sample(
+        self,
+        t: float,
+        position: float,
+        velocity: float,
+        counter: int,
+        sample_period_s: float,
+        enabled: bool = True,
+        applied: float | None = None,
+    ) -> SampleUse | ObserverStep:
+        """:meth:`take_sample` up to the observer's step: what became of the sample, or the step
+        to take (then :meth:`end_sample`); an observer bank takes several axes' steps at once."""
         if self._t0 is None:
             if not enabled:
                 return "waiting"
@@ -322,8 +363,18 @@ class Pipeline:
         dt = (counter - self._last_counter) * sample_period_s
         if dt <= 0:
             return "not advanced"
-        self.observe(t, position, velocity, dt, applied)
-        self._last_counter = counter
+        u = self.held if applied is None else applied
+        return ObserverStep(
+            t, position, velocity, dt, u, counter, self.identification.observer.gaps
+        )
+
+    def end_sample(self, step: ObserverStep) -> SampleUse:
+        """The rest of :meth:`take_sample` once the observer took ``step``."""
+        self.identification.stepped(
+            step.t, step.position, step.velocity, step.dt, step.u_held, step.gaps
+        )
+        self._after_observe(step.position, step.dt)
+        self._last_counter = step.counter
         return "observed"
 
     def decide(self, t: float, position: float, velocity: float) -> float:

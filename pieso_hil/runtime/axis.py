@@ -24,7 +24,7 @@ from drivers.base import Drive, Feedback, Lifecycle, ReadResult
 from drivers.errors import BusError, CommandRefused
 from pieso_hil.config import RunConfig
 from pieso_hil.core.observer import ObserverDiverged
-from pieso_hil.core.pipeline import Snapshot, TickRecord
+from pieso_hil.core.pipeline import ObserverStep, SampleUse, Snapshot, TickRecord
 from pieso_hil.runtime.control import RemoteControl
 from pieso_hil.runtime.documents import config_sha256, identified_document
 from pieso_hil.runtime.safety import Fault, SafetyMonitor
@@ -146,11 +146,33 @@ class Axis:
     def read(self, t: float) -> tuple[Fault | None, Feedback | None]:
         """Drain the bus and observe every new sample; the fault that stops this axis, if any, and
         the newest sample the pipeline used."""
-        drive, safety, pipeline, clock = self.drive, self.safety, self.pipeline, self.clock
+        fault, samples, now = self.drain(t)
+        newest = None
+        # every new sample is observed, in order, with the command the drive held over its
+        # interval; the next command is decided once, from the newest
+        for sample in samples if fault is None else ():
+            taken = self.begin(t, sample)
+            if isinstance(taken, Fault):
+                return taken, newest
+            if isinstance(taken, ObserverStep):
+                try:
+                    self.pipeline.identification.observer.step(
+                        taken.position, taken.u_held, taken.dt
+                    )
+                except ObserverDiverged as error:
+                    return self.diverged(t, error), None
+                taken = self.pipeline.end_sample(taken)
+            if self.used(sample, taken):
+                newest = sample
+        return fault or self.check_feedback(t, now), newest
+
+    def drain(self, t: float) -> tuple[Fault | None, tuple[Feedback, ...], float]:
+        """Read the drive: the fault it reports, if any, its new samples and when (monotonic s)."""
+        drive, safety = self.drive, self.safety
         try:
             result = drive.read()
         except BusError as error:  # the interface went down, the adapter vanished
-            return safety.report(t, "bus_error", str(error)), None
+            return safety.report(t, "bus_error", str(error)), (), time.monotonic()
         self.count(result)
         now = time.monotonic()
         fault = safety.check_drive(t, result.drive_fault)
@@ -158,40 +180,46 @@ class Axis:
             fault = safety.report(
                 t, "drive_fault", drive.last_error or "the drive left its enabled state"
             )
-        newest = None
-        # every new sample is observed, in order, with the command the drive held over its
-        # interval; the next command is decided once, from the newest
-        for sample in result.samples if fault is None else ():
-            self.newest_received = sample.received_at
-            self.last_sample_tick = clock.stats.ticks_run
-            fault = safety.check_state(t, sample.position, sample.velocity)
-            if fault is not None:
-                break
-            try:
-                use = pipeline.take_sample(
-                    sample.sample_time,
-                    sample.position,
-                    sample.velocity,
-                    sample.counter,
-                    drive.sample_period,
-                    drive.enabled_sample(sample),
-                    sample.applied_input,
-                )
-            except ObserverDiverged as error:
-                return safety.report(t, "observer_diverged", str(error)), None
-            if use == "not advanced":
-                self.counts.non_positive_dt += 1
-            elif use == "waiting":
-                self.counts.before_enabled += 1
-            else:
-                newest = sample
-                if use == "observed" and sample.applied_input is not None:
-                    self.counts.drive_reported_input += 1
-        if fault is None:
-            fault = safety.check_feedback(
-                t, now, self.newest_received, clock.stats.ticks_run - self.last_sample_tick
-            )
-        return fault, newest
+        return fault, tuple(result.samples), now
+
+    def begin(self, t: float, sample: Feedback) -> Fault | SampleUse | ObserverStep:
+        """A new sample up to the observer's step: the state check's fault, what became of the
+        sample, or the step the observer is to take (then :meth:`Pipeline.end_sample`)."""
+        self.newest_received = sample.received_at
+        self.last_sample_tick = self.clock.stats.ticks_run
+        fault = self.safety.check_state(t, sample.position, sample.velocity)
+        if fault is not None:
+            return fault
+        return self.pipeline.begin_sample(
+            sample.sample_time,
+            sample.position,
+            sample.velocity,
+            sample.counter,
+            self.drive.sample_period,
+            self.drive.enabled_sample(sample),
+            sample.applied_input,
+        )
+
+    def used(self, sample: Feedback, use: SampleUse) -> bool:
+        """Count what became of a sample; True if the pipeline used it."""
+        if use == "not advanced":
+            self.counts.non_positive_dt += 1
+        elif use == "waiting":
+            self.counts.before_enabled += 1
+        else:
+            if use == "observed" and sample.applied_input is not None:
+                self.counts.drive_reported_input += 1
+            return True
+        return False
+
+    def diverged(self, t: float, error: ObserverDiverged) -> Fault:
+        return self.safety.report(t, "observer_diverged", str(error))
+
+    def check_feedback(self, t: float, now: float) -> Fault | None:
+        """The feedback watchdog, after the samples read at ``now`` (monotonic s)."""
+        return self.safety.check_feedback(
+            t, now, self.newest_received, self.clock.stats.ticks_run - self.last_sample_tick
+        )
 
     def update(self, newest: Feedback | None) -> float:
         """The command to send: decided from the newest sample (else the last one held), clamped."""

@@ -245,7 +245,23 @@ def axes_run_document(
         "fault": None if fault is None else {"drive": _faulted(service, fault)} | fault.as_dict(),
         "on_axis_fault": service.config.safety.on_axis_fault,
         "schedule": service.config.excitation.schedule,
-        "loop": {**service.clock.stats.summary(), "rate_hz": service.config.loop.rate_hz},
+        "loop": {
+            **service.clock.stats.summary(),
+            "rate_hz": service.config.loop.rate_hz,
+            "observer_bank": {
+                "mode": service.config.loop.observer_bank,
+                # each bank's drives (its rows, in order), its rounds of reads (every drive with
+                # a sample left takes its next) and how many of them the bank stepped for all
+                "banks": [
+                    {
+                        "drives": [axis.name for axis in group.axes],
+                        "rounds": group.rounds,
+                        "bank_steps": group.bank_steps,
+                    }
+                    for group in service.banks
+                ],
+            },
+        },
         "emulator": None
         if service.emulator is None
         else {"failed": any(getattr(rig, "failed", False) for rig in service.emulator)},

@@ -2,7 +2,8 @@
 
 Each tick of :class:`ControlLoop`, over every axis still running (one drive, or ``drives:``):
 
-* **read** every axis (each drains its port of the bus and observes its new samples);
+* **read** every axis (each drains its port of the bus and observes its new samples; axes whose
+  observers share a bank, ``loop.observer_bank``, take theirs a bank step for all at a time);
 * **update** and **write** every axis: all commands of a tick go out in the same tick;
 * **publish** every axis's snapshot to its sinks (never blocking), then apply queued remote
   requests.
@@ -57,8 +58,7 @@ class ControlLoop:
             self._schedule(t, running)
             decided: list[tuple[Axis, Feedback | None]] = []
             stop_run = False
-            for axis in running:
-                fault, newest = axis.read(t)
+            for axis, (fault, newest) in self._read(t, running):
                 if fault is None:
                     decided.append((axis, newest))
                 else:
@@ -83,6 +83,16 @@ class ControlLoop:
                 if axis.stopped is None
             ):
                 service.request_stop("converged")
+
+    def _read(
+        self, t: float, running: list[Axis]
+    ) -> list[tuple[Axis, tuple[Fault | None, Feedback | None]]]:
+        """Every running axis's read, in the axes' order: banked axes a bank step a round."""
+        read: dict[Axis, tuple[Fault | None, Feedback | None]] = {}
+        for group in self.service.banks:
+            for axis, fault, newest in group.read(t, running):
+                read[axis] = (fault, newest)
+        return [(axis, read[axis] if axis in read else axis.read(t)) for axis in running]
 
     def _on_fault(self, axis: Axis, fault: Fault) -> bool:
         """An axis faulted: True if that stops the run; else it alone is zeroed and disabled now."""

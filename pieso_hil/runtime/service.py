@@ -29,6 +29,7 @@ from drivers.errors import ConfigureError
 from pieso_hil.config import RunConfig
 from pieso_hil.exit_codes import RUN_EXIT, ExitCode
 from pieso_hil.runtime.axis import Axis, SampleCounts
+from pieso_hil.runtime.banked import bank_axes
 from pieso_hil.runtime.clock import DeadlineClock, realtime
 from pieso_hil.runtime.documents import (
     PeriodicWriter,
@@ -67,6 +68,8 @@ class Service:
         self.clock = DeadlineClock(period, config.loop.max_catch_up)
         self._stop_reason: str | None = None
         self.axes = [Axis(axis_config, self) for axis_config in config.axes()]
+        #: axes whose observers one bank steps (before any sample: the banks start from them)
+        self.banks = bank_axes(self.axes, config.loop.observer_bank)
         self.several = config.drives is not None
         self.status = status
         self.emulator: Any = None  # the in-process emulator (one drive) or its rigs (several)

@@ -134,7 +134,14 @@ class BankedAxes:
         try:
             self.bank.step(self._y, self._u, self._dt, where)
         except BankDiverged as error:
-            return dict.fromkeys(error.axes, error)
+            # each axis's fault as its single observer words it (the bank's names rows)
+            return {
+                row: ObserverDiverged(
+                    "observer state is no longer finite at "
+                    f"t = {self.members[row].t + self._dt[row]:.6g} s"
+                )
+                for row in error.axes
+            }
         return {}
 
 

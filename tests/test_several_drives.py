@@ -229,10 +229,9 @@ def test_auto_banks_only_groups_where_a_bank_pays_off(tmp_path: Path) -> None:
     assert banks(2, "on") == [["j1", "j2"]]
 
 
-@pytest.mark.parametrize("observer_bank", ["off", "on"])
-def test_stop_axis_stops_only_the_faulted_drive_and_the_others_go_on(
-    tmp_path: Path, observer_bank: str
-) -> None:
+def test_stop_axis_stops_only_the_faulted_drive_and_the_others_go_on(tmp_path: Path) -> None:
+    """With the three observers banked (``on``): the faulted drive leaves the bank's rounds, the
+    others go on (the other runs here have fewer drives than ``auto`` banks: single observers)."""
     drives = [
         {"drive": {"name": "j1", "node_id": 1}},
         {
@@ -245,10 +244,11 @@ def test_stop_axis_stops_only_the_faulted_drive_and_the_others_go_on(
         tmp_path,
         drives,
         safety={"on_axis_fault": "stop_axis"},
-        loop={"observer_bank": observer_bank},
+        loop={"observer_bank": "on"},
     )
     outcome, run = _run(config, tmp_path, 4.0)
-    assert len(run["loop"]["observer_bank"]["banks"]) == (observer_bank == "on")
+    (bank,) = run["loop"]["observer_bank"]["banks"]
+    assert bank["bank_steps"] > 0
     assert run["reason"] == "fault" and outcome.exit_code != 0
     assert run["fault"]["drive"] == "j2" and run["fault"]["code"] == "drive_fault"
     faulted = _drive_run(outcome, "j2")

@@ -34,7 +34,7 @@ class _Pipeline:
         return "observed"
 
 
-@dataclass
+@dataclass(eq=False)  # hashed by identity, as an Axis is
 class _Axis:
     """What a banked read uses of an :class:`~pieso_hil.runtime.axis.Axis`."""
 

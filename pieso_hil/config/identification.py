@@ -12,6 +12,10 @@ from pydantic import (
 from pieso_hil.config.base import Positive, StrictModel, settings_of
 from pieso_hil.core.confidence import ConfidenceSettings
 from pieso_hil.core.identification import ConvergenceSettings
+from pieso_hil.core.model_check import ModelCheckSettings
+
+#: the check's own defaults: the config's are these, stated once
+_CHECK = ModelCheckSettings()
 
 
 class ModelCheckConfig(StrictModel):
@@ -27,19 +31,21 @@ class ModelCheckConfig(StrictModel):
         60.0, description="s of recent samples tested"
     )
     min_share: Annotated[float, Field(gt=0, lt=1)] = Field(
-        0.2, description="share of the residual a term must explain (docs/real-drives.md)"
+        _CHECK.min_share,
+        description="share of the residual a term must explain (docs/real-drives.md)",
     )
     min_effect: Annotated[float, Field(gt=0, lt=1)] = Field(
-        0.015, description="a term's RMS as a fraction of the model's acceleration RMS"
+        _CHECK.min_effect, description="a term's RMS as a fraction of the model's acceleration RMS"
     )
     alpha: Annotated[float, Field(gt=0, lt=0.5)] = Field(
-        1e-3, description="significance of the F test"
+        _CHECK.alpha, description="significance of the F test"
     )
     resonance_min_share: Annotated[float, Field(gt=0, lt=1)] = Field(
-        0.2, description="share of the residual's power in one spectral peak"
+        _CHECK.resonance_min_share, description="share of the residual's power in one spectral peak"
     )
     resonance_min_effect: Annotated[float, Field(gt=0, lt=1)] = Field(
-        0.1, description="the peak's RMS as a fraction of the model's acceleration RMS"
+        _CHECK.resonance_min_effect,
+        description="the peak's RMS as a fraction of the model's acceleration RMS",
     )
 
 

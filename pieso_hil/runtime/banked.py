@@ -39,9 +39,9 @@ class _Reading:
 
     axis: Axis
     row: int
+    fault: Fault | None
     samples: tuple[Feedback, ...]
     now: float
-    fault: Fault | None
     next: int = 0
     newest: Feedback | None = None
 
@@ -71,10 +71,11 @@ class BankedAxes:
     ) -> list[tuple[Axis, Fault | None, Feedback | None]]:
         """As :meth:`Axis.read` for every axis of the group still running, in rounds of one bank
         step; each axis's fault (None) and the newest sample its pipeline used."""
+        taking = set(running)
         readings = [
-            _Reading(axis, row, *_drained(axis, t))
+            _Reading(axis, row, *axis.drain(t))
             for row, axis in enumerate(self.axes)
-            if axis in running
+            if axis in taking
         ]
         pending: list[tuple[_Reading, ObserverStep]] = []
         while True:
@@ -143,11 +144,6 @@ class BankedAxes:
                 for row in error.axes
             }
         return {}
-
-
-def _drained(axis: Axis, t: float) -> tuple[tuple[Feedback, ...], float, Fault | None]:
-    fault, samples, now = axis.drain(t)
-    return samples, now, fault
 
 
 def _shape(axis: Axis) -> tuple[tuple[object, ...], int, str] | None:

@@ -88,6 +88,8 @@ class ControlLoop:
         self, t: float, running: list[Axis]
     ) -> list[tuple[Axis, tuple[Fault | None, Feedback | None]]]:
         """Every running axis's read, in the axes' order: banked axes a bank step a round."""
+        if not self.service.banks:  # one drive, or fewer of one shape than a bank pays off for
+            return [(axis, axis.read(t)) for axis in running]
         read: dict[Axis, tuple[Fault | None, Feedback | None]] = {}
         for group in self.service.banks:
             for axis, fault, newest in group.read(t, running):

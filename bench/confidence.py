@@ -12,7 +12,6 @@ the once-per-block fit included (averaged over the ticks).
 
 from __future__ import annotations
 
-import math
 import statistics
 import time
 from typing import Any
@@ -25,51 +24,35 @@ from pieso_hil.core.formula import compile_vector
 from pieso_hil.core.observer import PIESO, ObserverDiverged
 from pieso_hil.runtime.wiring import build_pipeline
 from sim.config import load_emulator_config
-from sim.pme1r import PME1RParams, PME1RPhysics
+from sim.pme1r import LinearModes, PME1RParams, state_matrices
 
-#: the physics' substep: 1 ms resolves the stiff link's fastest mode (~650 rad/s), half the cost
-LINKS = {"stiff": {"link_stiffness": 1e4, "max_step": 1e-3}, "flexible": {}}
+#: the stiff link (~650 rad/s) and the shipped one; both linear, so solved exactly (no substep)
+LINKS = {"stiff": {"link_stiffness": 1e4}, "flexible": {}}
 
 
 class BatchPhysics:
     """:class:`PME1RPhysics` for many runs at once (same parameters, Coulomb friction 0): the same
-    equations and substep, vectorised over runs, so 50 runs cost about what one does. A test checks
-    it against :class:`PME1RPhysics` sample by sample."""
+    exact step (:class:`sim.pme1r.LinearModes`) applied to every run's state, so 50 runs cost
+    about what one does. A test checks it against :class:`PME1RPhysics` sample by sample."""
 
     def __init__(self, params: PME1RParams, runs: int, seed: int) -> None:
         if params.motor_coulomb or params.load_coulomb:
             raise ValueError("BatchPhysics has no Coulomb friction")
+        modes = LinearModes.of(*state_matrices(params))
+        if modes is None:
+            raise ValueError("BatchPhysics: the link's modes are too close to a double root")
         self.params = params
+        self._modes = modes
         self._x = np.zeros((4, runs))
         self._rng = np.random.default_rng(seed)
-        self._step = PME1RPhysics(params)._step
-
-    def _derivative(self, x: np.ndarray, torque: np.ndarray) -> np.ndarray:
-        p = self.params
-        theta_m, omega_m, theta_l, omega_l = x
-        n = p.gear_ratio
-        tau_link = p.link_stiffness * (theta_m / n - theta_l) + p.link_damping * (
-            omega_m / n - omega_l
-        )
-        accel_m = (torque - p.motor_damping * omega_m - tau_link / n) / p.motor_inertia
-        accel_l = (tau_link - p.load_damping * omega_l) / p.load_inertia
-        return np.array([omega_m, accel_m, omega_l, accel_l])
 
     def advance(self, u_volts: np.ndarray, dt: float) -> None:
         p = self.params
         torque = p.torque_per_volt * (
             np.clip(u_volts, -p.voltage_limit, p.voltage_limit) + p.amplifier_offset
         )
-        steps = max(1, math.ceil(dt / self._step - 1e-9))
-        h = dt / steps
-        x, f = self._x, self._derivative
-        for _ in range(steps):
-            k1 = f(x, torque)
-            k2 = f(x + 0.5 * h * k1, torque)
-            k3 = f(x + 0.5 * h * k2, torque)
-            k4 = f(x + h * k3, torque)
-            x = x + (h / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
-        self._x = x
+        phi, gamma = self._modes.step(dt)
+        self._x = phi @ self._x + np.outer(gamma, torque)
 
     def measure(self) -> tuple[np.ndarray, np.ndarray]:
         p = self.params

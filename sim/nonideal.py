@@ -111,6 +111,9 @@ class NonIdealPhysics(PME1RPhysics):
         peak = max(n.coulomb_nm, n.coulomb_negative_nm or 0.0, n.breakaway_nm or 0.0)
         return max(super()._fastest_rate(), peak / self.params.motor_inertia / n.coulomb_velocity)
 
+    def _is_linear(self) -> bool:
+        return False  # friction, cogging and backlash depend on the state: RK4 integrates them
+
     def motor_torque_from_voltage(self, u_volts: float) -> float:
         limit = self.nonideal.voltage_saturation
         if limit is not None:

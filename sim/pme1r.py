@@ -32,7 +32,14 @@ from dataclasses import dataclass
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
-__all__ = ["PAPER_RIGID", "PME1RParams", "PME1RPhysics", "PhysicsState"]
+__all__ = [
+    "PAPER_RIGID",
+    "LinearModes",
+    "PME1RParams",
+    "PME1RPhysics",
+    "PhysicsState",
+    "state_matrices",
+]
 
 #: The paper's identified plant (58): b (rad/s^2/V), d (1/s), q (rad/s^2).
 PAPER_RIGID = (25.3, -1.54, -0.50)
@@ -79,9 +86,11 @@ class PME1RParams(BaseModel):
     torque_limit: float = Field(
         0.5, gt=0, le=1e3, description="torque-input clamp, +-Nm (ODrive personality)"
     )
-    # up to 10 ms: the substep is also kept below 1 / the fastest mode's rate (25 1/s here), so RK4
-    # stays accurate; a slow machine (the vcan guest) runs 5 ms, 10 times less CPU than 0.5 ms
-    max_step: float = Field(5e-4, gt=0, le=1e-2, description="longest integration substep, s")
+    # only where Coulomb friction makes the motion nonlinear (the linear joint is solved exactly);
+    # up to 10 ms: the substep is also kept below 1 / the fastest mode's rate, so RK4 stays accurate
+    max_step: float = Field(
+        5e-4, gt=0, le=1e-2, description="longest RK4 substep with Coulomb friction, s"
+    )
     encoder_lines: int = Field(
         4096, ge=1, le=1 << 20, description="encoder lines per motor revolution"
     )
@@ -158,8 +167,10 @@ class PhysicsState:
 class PME1RPhysics:
     """The PME1R joint, stepped in simulated time: ``advance(u, dt)`` then ``measure()``.
 
-    Input is held over each ``advance`` (zero-order hold) and integrated by classical Runge-Kutta on
-    equal substeps no longer than ``params.max_step`` and short enough for the link's fastest mode.
+    Input is held over each ``advance`` (zero-order hold). Without Coulomb friction the motion is
+    linear and each interval is solved exactly (:class:`LinearModes`, the matrix exponential in the
+    link's modes); with it, classical Runge-Kutta integrates equal substeps no longer than
+    ``params.max_step`` and short enough for the link's fastest mode.
     ``measure()`` returns the quantised encoder position and the noisy velocity (seeded).
     """
 
@@ -170,28 +181,18 @@ class PME1RPhysics:
         self._time = 0.0
         self._torque = 0.0
         self._step = min(self.params.max_step, 1.0 / self._fastest_rate())
+        self._modes = LinearModes.of(*state_matrices(self.params)) if self._is_linear() else None
 
     def _fastest_rate(self) -> float:
         """Largest |eigenvalue| of the linear part, or the Coulomb slope, 1/s (bounds the RK4 substep)."""
         p = self.params
-        n, jm, jl = p.gear_ratio, p.motor_inertia, p.load_inertia
-        k, c = p.link_stiffness, p.link_damping
-        a = np.array(
-            [
-                [0.0, 1.0, 0.0, 0.0],
-                [
-                    -k / (n * n * jm),
-                    -(p.motor_damping + c / (n * n)) / jm,
-                    k / (n * jm),
-                    c / (n * jm),
-                ],
-                [0.0, 0.0, 0.0, 1.0],
-                [k / (n * jl), c / (n * jl), -k / jl, -(c + p.load_damping) / jl],
-            ]
-        )
-        rate = float(np.max(np.abs(np.linalg.eigvals(a))))
-        coulomb = max(p.motor_coulomb / jm, p.load_coulomb / jl) / p.coulomb_velocity
-        return max(rate, coulomb, 1.0)
+        rate = float(np.max(np.abs(np.linalg.eigvals(state_matrices(p)[0]))))
+        coulomb = max(p.motor_coulomb / p.motor_inertia, p.load_coulomb / p.load_inertia)
+        return max(rate, coulomb / p.coulomb_velocity, 1.0)
+
+    def _is_linear(self) -> bool:
+        """True when the motion is linear in the state (no Coulomb term): then it is solved exactly."""
+        return self.params.motor_coulomb == 0.0 and self.params.load_coulomb == 0.0
 
     @property
     def state(self) -> PhysicsState:
@@ -229,6 +230,11 @@ class PME1RPhysics:
             raise ValueError(f"dt must be >= 0 s, got {dt}")
         self._torque = torque_nm
         if dt == 0:
+            return
+        if self._modes is not None:
+            phi, gamma = self._modes.step(dt)
+            self._x = tuple((phi @ self._x + gamma * torque_nm).tolist())
+            self._time += dt
             return
         steps = max(1, math.ceil(dt / self._step - 1e-9))
         h = dt / steps
@@ -282,3 +288,66 @@ class PME1RPhysics:
         position = round(theta_m / resolution) * resolution
         noise = float(self._rng.normal(0.0, p.velocity_noise)) if p.velocity_noise > 0 else 0.0
         return position, omega_m + noise
+
+
+def state_matrices(p: PME1RParams) -> tuple[np.ndarray, np.ndarray]:
+    """``(A, B)`` of the joint without Coulomb friction: ``x' = A x + B tau_m``, x as in
+    :class:`PhysicsState` (rad, rad/s, rad, rad/s), tau_m in Nm."""
+    n, jm, jl = p.gear_ratio, p.motor_inertia, p.load_inertia
+    k, c = p.link_stiffness, p.link_damping
+    a = np.array(
+        [
+            [0.0, 1.0, 0.0, 0.0],
+            [-k / (n * n * jm), -(p.motor_damping + c / (n * n)) / jm, k / (n * jm), c / (n * jm)],
+            [0.0, 0.0, 0.0, 1.0],
+            [k / (n * jl), c / (n * jl), -k / jl, -(c + p.load_damping) / jl],
+        ]
+    )
+    return a, np.array([0.0, 1.0 / jm, 0.0, 0.0])
+
+
+class LinearModes:
+    """The exact zero-order-hold step of ``x' = A x + B tau`` in A's eigenvectors ``V``:
+    ``Phi(dt) = V e^(Lambda dt) V^-1`` and ``Gamma(dt) = V [(e^(lambda dt) - 1) / lambda] V^-1 B``
+    (``dt`` where lambda = 0, the joint's free rotation).
+
+    A step costs a few microseconds for any ``dt`` (the emulator's intervals end at each frame's
+    arrival, so in real time no two are equal), where RK4 at 0.5 ms took 150 us per 10 ms.
+    """
+
+    #: cond(V) above which the modes are too close to a double root to be trusted (RK4 then)
+    MAX_CONDITION = 1e6
+    _CACHED = 64  # intervals kept (simulated time repeats the sample period)
+
+    def __init__(self, eigenvalues: np.ndarray, vectors: np.ndarray, input_modes: np.ndarray):
+        self._eigenvalues = eigenvalues
+        self._vectors = vectors
+        self._inverse = np.linalg.inv(vectors)
+        self._input_modes = input_modes
+        self._steps: dict[float, tuple[np.ndarray, np.ndarray]] = {}
+
+    @classmethod
+    def of(cls, a: np.ndarray, b: np.ndarray) -> LinearModes | None:
+        """The modes of ``(A, B)``, or None when A is (nearly) defective."""
+        eigenvalues, vectors = np.linalg.eig(a)
+        # the free rotation's root is 0 exactly; rounding leaves ~1e-16, which would grow
+        eigenvalues[np.abs(eigenvalues) <= 1e-12 * np.max(np.abs(eigenvalues))] = 0.0
+        if not np.linalg.cond(vectors) <= cls.MAX_CONDITION:
+            return None
+        return cls(eigenvalues, vectors, np.linalg.solve(vectors, b))
+
+    def step(self, dt: float) -> tuple[np.ndarray, np.ndarray]:
+        """``(Phi, Gamma)`` over ``dt`` s: x(t + dt) = Phi x(t) + Gamma tau."""
+        cached = self._steps.get(dt)
+        if cached is not None:
+            return cached
+        lam = self._eigenvalues
+        z = lam * dt
+        # expm1 keeps (e^z - 1) / lambda accurate as lambda dt -> 0; lambda = 0 exactly: dt
+        held = np.divide(np.expm1(z), lam, out=np.full_like(z, dt), where=lam != 0)
+        phi = ((self._vectors * np.exp(z)) @ self._inverse).real
+        gamma = (self._vectors @ (held * self._input_modes)).real
+        if len(self._steps) >= self._CACHED:
+            self._steps.clear()
+        self._steps[dt] = (phi, gamma)
+        return phi, gamma

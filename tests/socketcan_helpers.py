@@ -47,9 +47,6 @@ GUEST_WATCHDOG_S = 4.0
 #: (``drive.activate_timeout_s``; shipped 1 s): the guest's emulator answers within a period
 #: when it keeps up, seconds late when it does not.
 GUEST_ACTIVATE_TIMEOUT_S = 20.0
-#: s, the emulator's physics substep in the guest (shipped 0.5 ms): 5 ms costs a tenth of the CPU
-#: and stays below 1/25 s, the plant's fastest mode (sim/pme1r.py).
-GUEST_MAX_STEP_S = 5.0e-3
 #: s for a test that starts pieso-sim, a run and a replay in the slowed guest: each process's
 #: imports alone take tens of seconds there (pytest's default of 300 s is the suite's)
 GUEST_RUN_TEST_TIMEOUT_S = 1200
@@ -160,14 +157,13 @@ def sim_process(config: Path, log: Path) -> Iterator[SimProcess]:
 
 
 def guest_emulator_config(tmp_path: Path, base: str, **changes: dict[str, Any]) -> Path:
-    """``configs/emulator/BASE`` on vcan0 at the guest's rate, watchdog and physics substep."""
+    """``configs/emulator/BASE`` on vcan0 at the guest's rate and watchdog."""
     timing = {
         "sample_period": GUEST_PERIOD_S,
         "watchdog_timeout": GUEST_WATCHDOG_S,
         **changes.pop("timing", {}),
     }
-    plant = {"max_step": GUEST_MAX_STEP_S, **changes.pop("plant", {})}
-    return emulator_config(tmp_path, base, timing=timing, plant=plant, **changes)
+    return emulator_config(tmp_path, base, timing=timing, **changes)
 
 
 def emulator_config(tmp_path: Path, base: str, **changes: dict[str, Any]) -> Path:

@@ -13,11 +13,12 @@ from pathlib import Path
 import can
 import numpy as np
 import pytest
+from scipy.linalg import expm
 
 from drivers.pme1r import PME1RCodec, PME1RFault, PME1RRequest
 from sim.config import EmulatorConfig, load_emulator_config
 from sim.emulator import ControlCodec
-from sim.pme1r import PAPER_RIGID, PME1RParams, PME1RPhysics
+from sim.pme1r import PAPER_RIGID, PME1RParams, PME1RPhysics, state_matrices
 from tests.emulator_helpers import drain, emulator_on, sniffer, unique_channel, wait_until
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -343,18 +344,31 @@ def test_real_time_watchdog_zeroes_the_input_when_commands_stop() -> None:
         )
 
 
-def test_a_5_ms_physics_substep_tracks_the_shipped_0_5_ms() -> None:
-    """The vcan guest runs the emulator's physics at 5 ms (a tenth of the CPU): every 10 ms sample
-    of a 2 s run of 1 V steps (the link's resonance excited) agrees with the shipped 0.5 ms run to
-    1e-4 of the velocity's range."""
-    runs = []
-    for max_step in (5e-4, 5e-3):
-        physics = PME1RPhysics(PME1RParams(max_step=max_step, velocity_noise=0.0))
-        trace = []
-        for k in range(200):
-            physics.advance(1.0 if (k // 25) % 2 == 0 else -1.0, 0.01)
-            trace.append(physics.state.motor_velocity)
-        runs.append(np.array(trace))
-    fine, coarse = runs
-    assert np.ptp(fine) > 5.0  # rad/s: the steps moved the motor
-    assert np.max(np.abs(coarse - fine)) < 1e-4 * np.ptp(fine)
+def test_the_linear_joint_is_solved_exactly_over_intervals_of_any_length() -> None:
+    """Without Coulomb friction each interval is the matrix exponential of the joint's equations:
+    1 V steps over 300 intervals of 1 us to 50 ms (a frame's arrival ends one anywhere) give the
+    state of scipy's expm of the zero-order-hold system to 1e-9 of its range (rounding, grown over
+    300 steps), for the shipped, a stiff and an undamped link."""
+    rng = np.random.default_rng(7)
+    intervals = np.concatenate([[1e-6, 0.01, 0.01], rng.uniform(1e-4, 0.05, 297)])
+    for link in ({}, {"link_stiffness": 1e4}, {"link_damping": 0.0}):
+        params = PME1RParams(velocity_noise=0.0, **link)
+        physics = PME1RPhysics(params)
+        a, b = state_matrices(params)
+        augmented = np.zeros((5, 5))
+        augmented[:4, :4], augmented[:4, 4] = a, b
+        x = np.zeros(4)
+        states, reference = [], []
+        for k, dt in enumerate(intervals):
+            u = 1.0 if (k // 25) % 2 == 0 else -1.0
+            physics.advance(u, float(dt))
+            step = expm(augmented * dt)
+            x = step[:4, :4] @ x + step[:4, 4] * physics.motor_torque_from_voltage(u)
+            state = physics.state
+            states.append((state.motor_position, state.motor_velocity, state.load_position))
+            reference.append((x[0], x[1], x[2]))
+        states_a, reference_a = np.array(states), np.array(reference)
+        assert np.ptp(reference_a[:, 1]) > 5.0  # rad/s: the steps moved the motor
+        assert physics.time == pytest.approx(intervals.sum(), rel=1e-12)
+        scale = np.ptp(reference_a, axis=0)
+        assert np.all(np.abs(states_a - reference_a) <= 1e-9 * scale + 1e-15), link

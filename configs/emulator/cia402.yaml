@@ -29,7 +29,7 @@ plant:
   amplifier_offset: -0.019762845849802372   # V (unused by the torque input)
   voltage_limit: 10.0        # V, amplifier clamp (unused by the torque input)
   torque_limit: 0.5          # Nm: a target beyond it is a fault (EMCY 0x6320); 0x6072 says 2500 per mille
-  max_step: 5.0e-4           # s, physics substep (2 kHz)
+  max_step: 5.0e-4           # s, RK4 substep with friction (the linear joint is solved exactly)
   encoder_lines: 4096        # before the gear, x4 quadrature: 16384 increments per revolution (0x608F)
   encoder_quadrature: 4
   velocity_noise: 0.5        # rad/s, standard deviation

@@ -23,7 +23,7 @@ plant:
   load_coulomb: 0.0          # Nm
   amplifier_offset: -0.019762845849802372   # V = q / b = -0.50 / 25.3
   voltage_limit: 10.0        # V, amplifier clamp
-  max_step: 5.0e-4           # s, physics substep (2 kHz)
+  max_step: 5.0e-4           # s, RK4 substep with friction (the linear joint is solved exactly)
   encoder_lines: 4096        # before the gear, x4 quadrature: 3.83e-4 rad per count
   encoder_quadrature: 4
   velocity_noise: 0.5        # rad/s, standard deviation

@@ -165,6 +165,9 @@ def _print(rows: list[dict[str, Any]]) -> None:
             f" of {on['ticks']} | {off['bare_late_over_period']:>3}, {on['bare_late_over_period']:>3}"
             f" | {off['reason']}, {on['reason']}; bank stepped {on['bank_steps']} of {on['bank_rounds']} rounds"
         )
+        for mode, run in (("singles", off), ("bank", on)):
+            if run["fault"] is not None:
+                print(f"  {'':>6}   {mode}' fault: {run['fault'][:160]}")
 
 
 def main(

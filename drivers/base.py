@@ -18,7 +18,7 @@ import time
 from abc import abstractmethod
 from collections.abc import Callable, Mapping
 from pathlib import Path
-from typing import Any, ClassVar
+from typing import Any, ClassVar, NoReturn
 
 import can
 
@@ -214,7 +214,33 @@ class Drive(FrameLink):
         confirm within ``activate_timeout`` s. Latched drive faults are not cleared here: that is a
         deliberate ``clear_faults()`` by the operator. ``feed_others`` is called once a sample
         period while it waits: drives enabled before this one keep their watchdogs fed.
+        Several drives enable together with :meth:`request_enable`, :meth:`enable_confirmed`,
+        :meth:`hold_zero` and :meth:`enable_timed_out` (``pieso_hil.runtime.startup``).
         """
+        self.request_enable()
+        if feed_others is not None:
+            feed_others()
+        deadline = time.monotonic() + self._activate_timeout
+        next_feed = time.monotonic() + self._sample_period
+        while time.monotonic() < deadline:
+            if self.enable_confirmed():
+                return
+            if time.monotonic() >= next_feed:  # keep the drive's watchdog fed while it enables
+                self.hold_zero()
+                if feed_others is not None:
+                    feed_others()
+                next_feed += self._sample_period
+            self.wait_for_frame(min(next_feed, deadline) - time.monotonic())
+        self.enable_timed_out()
+
+    @property
+    def activate_timeout(self) -> float:
+        """s the drive gets to confirm an enable."""
+        return self._activate_timeout
+
+    def request_enable(self) -> None:
+        """Activation's first half: refuse a latched fault, then send the enable frames. The drive
+        stays INACTIVE (no commands) until :meth:`enable_confirmed` sees it enabled."""
         if self._state is not Lifecycle.INACTIVE:
             raise DriveError(f"activate: only from INACTIVE, drive is {self._state.name}")
         self._drain()
@@ -222,36 +248,41 @@ class Drive(FrameLink):
         if fault and not self.RESETS_LATCHED_FAULTS:
             described = self.describe_fault(fault)
             raise DriveError(f"activate: drive reports faults {described}; clear them first")
-        if feed_others is not None:
-            feed_others()
         for frame in self._enable_frames():
             self._send(frame)
-        deadline = time.monotonic() + self._activate_timeout
-        next_feed = time.monotonic() + self._sample_period
-        while time.monotonic() < deadline:
-            self._drain()
-            fault = self._drive_fault_bits()
-            if fault:
-                break
-            if self._drive_enabled():
-                self.last_command = 0.0
-                self._state = Lifecycle.ACTIVE
-                return
-            if time.monotonic() >= next_feed:  # keep the drive's watchdog fed while it enables
-                self._send_input(0.0)
-                if feed_others is not None:
-                    feed_others()
-                next_feed += self._sample_period
-            self._wait_for_frame(min(next_feed, deadline) - time.monotonic())
-        self._send_all(self._disable_frames())
+
+    def enable_confirmed(self) -> bool:
+        """Take the frames waiting; True once the drive reports enabled (it is then ACTIVE). A fault
+        it reports meanwhile: disabled again, :class:`DriveError`."""
+        self._drain()
+        fault = self._drive_fault_bits()
+        if fault:
+            self._refuse_enable(f"drive reports faults {self.describe_fault(fault)}")
+        if not self._drive_enabled():
+            return False
+        self.last_command = 0.0
+        self._state = Lifecycle.ACTIVE
+        return True
+
+    def hold_zero(self) -> None:
+        """A zero input while the drive enables: its watchdog counts from the enable frames."""
+        self._send_input(0.0)
+
+    def wait_for_frame(self, timeout: float) -> None:
+        """Block up to ``timeout`` s for this drive's next frame (only while enabling)."""
+        self._wait_for_frame(timeout)
+
+    def enable_timed_out(self) -> NoReturn:
+        """No confirmation within ``activate_timeout``: disabled again, :class:`DriveError`."""
         # the time-out is the run config's drive.activate_timeout_s: name it, so a slow drive (or a
         # slow machine) is one edit away from enabling
-        reason = (
-            f"drive reports faults {self.describe_fault(fault)}"
-            if fault
-            else f"no confirmation within {self._activate_timeout:g} s "
+        self._refuse_enable(
+            f"no confirmation within {self._activate_timeout:g} s "
             "(activate_timeout; drive.activate_timeout_s in a run config)"
         )
+
+    def _refuse_enable(self, reason: str) -> NoReturn:
+        self._send_all(self._disable_frames())
         raise DriveError(f"activate: drive did not enable: {reason}")
 
     def deactivate(self) -> bool:

@@ -8,9 +8,11 @@ import json
 from pathlib import Path
 from typing import Any
 
+import can
 import pytest
 import yaml
 
+from drivers.pme1r import PME1RCodec, PME1RRequest
 from pieso_hil.config import RunConfig, load_config
 from pieso_hil.errors import ConfigError
 from pieso_hil.runtime.service import Service
@@ -261,6 +263,51 @@ def test_stop_axis_stops_only_the_faulted_drive_and_the_others_go_on(tmp_path: P
         assert other["fault"] is None and other["commands"]["sent"] == ticks
         assert other["emulator"]["enabled"] is False and other["emulator"]["last_command"] == 0.0
     assert faulted["commands"]["sent"] < ticks - 200  # it stopped near 1 s
+
+
+def test_the_drives_enable_together_not_in_turn(tmp_path: Path) -> None:
+    """Every drive is asked to enable before any is waited for: on the bus, the loop's frames up to
+    the last enable request are the drives' enable frames only (in turn, the first drive's
+    confirmation would be awaited and it fed before the next is asked)."""
+    config = _several(tmp_path, [{"drive": {"name": f"j{i}", "node_id": i}} for i in (1, 2, 3)])
+    channel = config.bus["channel"]
+    codecs = {node: PME1RCodec(node) for node in (1, 2, 3)}
+    with can.Bus(interface="virtual", channel=channel) as sniffer:
+        _run(config, tmp_path, 1.0)
+        frames = []
+        while (frame := sniffer.recv(0.0)) is not None:
+            frames.append(frame)
+    sent = []  # (node, message name, signals) of the host's frames, in bus order
+    for frame in frames:
+        for node, codec in codecs.items():
+            if codec.owns(frame) and codec.name_of(frame) in ("PME1R_Control", "PME1R_Command"):
+                sent.append((node, *codec.decode(frame)))
+    enables = [
+        i
+        for i, (_, name, signals) in enumerate(sent)
+        if name == "PME1R_Control" and signals["Request"] == PME1RRequest.ENABLE
+    ]
+    assert [sent[i][0] for i in enables] == [1, 2, 3]
+    # each drive's enable: a zero command, the request, a zero command; nothing else before the last
+    assert enables[-1] == 3 * 3 - 2, sent[: enables[-1] + 1]
+    assert all(signals.get("Voltage", 0.0) == 0.0 for _, _, signals in sent[: enables[-1]])
+
+
+def test_a_drive_that_does_not_enable_is_named_and_no_drive_moves(tmp_path: Path) -> None:
+    """One drive of three reports a fault when asked to enable: the start stops with its name, the
+    loop never runs, and every drive ends disabled at zero."""
+    drives = [
+        {"drive": {"name": "j1", "node_id": 1}},
+        {"drive": {"name": "j2", "node_id": 2}, "emulator": {"faults": {"drive_fault": True}}},
+        {"drive": {"name": "j3", "node_id": 3}},
+    ]
+    outcome, run = _run(_several(tmp_path, drives), tmp_path, 2.0)
+    assert outcome.exit_code != 0 and run["loop"]["ticks_run"] == 0
+    assert run["fault"]["drive"] == "j2" and run["fault"]["code"] == "activate", run["fault"]
+    assert run["fault"]["message"].startswith("j2: activate: drive did not enable: drive reports")
+    for name in ("j1", "j2", "j3"):
+        drive = _drive_run(outcome, name)
+        assert drive["emulator"]["enabled"] is False and drive["emulator"]["last_command"] == 0.0
 
 
 def test_stop_all_stops_every_drive_at_the_first_fault(tmp_path: Path) -> None:

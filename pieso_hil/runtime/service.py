@@ -41,7 +41,7 @@ from pieso_hil.runtime.loop import ControlLoop
 from pieso_hil.runtime.model_report import friction_truth
 from pieso_hil.runtime.outputs import close_sinks, open_recordings, open_sinks
 from pieso_hil.runtime.results import new_run_dir, versions, write_json, write_yaml
-from pieso_hil.runtime.startup import activate, wait_first_feedback
+from pieso_hil.runtime.startup import EnableRefused, activate, wait_first_feedback
 from pieso_hil.runtime.wiring import drives_for, start_emulator, start_emulator_rig
 
 __all__ = ["SampleCounts", "Service"]
@@ -181,6 +181,9 @@ class Service:
                 for axis in self.axes:
                     axis.safety.report(self.loop_time(), "drive_config", str(error))
                 self._config_refused = True
+            except EnableRefused as error:  # the drive that refused is the run's fault
+                refused = next(axis for axis in self.axes if axis.name == error.axis)
+                refused.safety.report(self.loop_time(), "activate", str(error))
             except Exception as error:  # the motors are stopped below whatever happened
                 self.traceback = traceback.format_exc()
                 for axis in self.axes:

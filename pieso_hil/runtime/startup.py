@@ -1,5 +1,5 @@
 """Bringing a run's drives up, after each is configured: every drive's first feedback (a bounded
-wait), then the enables in turn.
+wait), then the enables, together.
 
 A drive that reports a fault, or stays silent past ``safety.first_feedback_timeout_s``, is a fault
 of its safety monitor and the run goes no further; a stop asked meanwhile ends the wait quietly.
@@ -9,14 +9,17 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, TypeVar
 
 from drivers.base import Feedback
+from drivers.errors import DriveError
 
 if TYPE_CHECKING:
     from pieso_hil.runtime.axis import Axis
 
-__all__ = ["activate", "wait_first_feedback"]
+__all__ = ["EnableRefused", "activate", "wait_first_feedback"]
+
+_T = TypeVar("_T")
 
 
 def wait_first_feedback(
@@ -51,16 +54,57 @@ def wait_first_feedback(
 
 
 def activate(axes: list[Axis]) -> None:
-    """Enable the drives in turn; those already enabled are fed zero while the next enables."""
-    enabled: list[Axis] = []
+    """Enable every drive, together: all are asked, then each is confirmed within its own
+    ``activate_timeout``; the enabled are fed zero and the enabling held at zero meanwhile.
 
-    def feed() -> None:
-        for axis in enabled:
-            try:
-                axis.drive.command(0.0)
-            except Exception:  # the loop's first tick counts a failed send and reports it
-                pass
-
+    Together, not in turn: N drives in turn took N confirmations (a heartbeat period each), and
+    the samples they sent meanwhile all waited for the loop's first tick. A drive that refuses
+    (a fault, no confirmation) is disabled again and raises :class:`EnableRefused`, naming it;
+    the others are the caller's to stop, as every stop is.
+    """
+    if len(axes) == 1:
+        axes[0].drive.activate()
+        return
     for axis in axes:
-        axis.drive.activate(feed if enabled else None)
-        enabled.append(axis)
+        _named(axis, axis.drive.request_enable)
+    began = time.monotonic()
+    period = min(axis.drive.sample_period for axis in axes)
+    next_feed = began + period
+    enabling, enabled = list(axes), []
+    while True:
+        for axis in list(enabling):
+            if _named(axis, axis.drive.enable_confirmed):
+                enabling.remove(axis)
+                enabled.append(axis)
+        if not enabling:
+            return
+        now = time.monotonic()
+        for axis in enabling:
+            if now - began >= axis.drive.activate_timeout:
+                _named(axis, axis.drive.enable_timed_out)
+        if now >= next_feed:  # every watchdog counts from the enable frames
+            for axis in enabling:
+                axis.drive.hold_zero()
+            for axis in enabled:
+                try:
+                    axis.drive.command(0.0)
+                except Exception:  # the loop's first tick counts a failed send and reports it
+                    pass
+            next_feed += period
+        enabling[0].drive.wait_for_frame(next_feed - time.monotonic())  # <= 0: none
+
+
+class EnableRefused(DriveError):
+    """One of several drives did not enable; ``axis`` names it."""
+
+    def __init__(self, axis: str, reason: DriveError) -> None:
+        super().__init__(f"{axis}: {reason}")
+        self.axis = axis
+
+
+def _named(axis: Axis, step: Callable[[], _T]) -> _T:
+    """``step()``; its :class:`DriveError` as :class:`EnableRefused`, naming the drive."""
+    try:
+        return step()
+    except DriveError as error:
+        raise EnableRefused(axis.name, error) from None

@@ -8,7 +8,12 @@ closed) and, for each drive's record:
    or reconnects asks every service it reaches for the results it missed;
 3. with ``registry_wait_s`` > 0, asks ``pieso/registry/store`` to store it and waits up to that
    long for the acknowledgement, asking again every :data:`RETRY_S` while no registry answers (one
-   restarting in the meantime still gets it).
+   restarting in the meantime still gets it), and putting it again every :data:`PUT_AGAIN_S`.
+
+The querier's matching status only paces the asks (every poll while it says a registry is there,
+every :data:`RETRY_S` otherwise): in the three-rig test a registry restarted during the wait was
+not reached by two waiting services for 120 s (2026-12-24, once in several runs; the cause not
+found), so neither that status nor one lost put may decide that a record goes unasked.
 
 Idempotent by run id at the registry: a record that arrives by two of these paths is stored once.
 What no registry acknowledged stays in the run folder, for ``pieso-hil registry import``.
@@ -32,12 +37,14 @@ from pieso_hil.sinks.zenoh.keys import (
     to_json,
 )
 
-__all__ = ["RETRY_S", "Delivery", "deliver_records"]
+__all__ = ["PUT_AGAIN_S", "RETRY_S", "Delivery", "deliver_records"]
 
 log = logging.getLogger(__name__)
 
 #: s between two requests to store while no registry acknowledged one
 RETRY_S = 0.5
+#: s between two puts of a record no registry acknowledged (a registry stores each once)
+PUT_AGAIN_S = 5.0
 #: s a registry's answer to one store request may take (SQLite commit included)
 ANSWER_TIMEOUT_S = 5.0
 
@@ -87,12 +94,7 @@ def deliver_records(
                     key(drive, "result"), _answer(record, delivery), complete=True
                 )
             )
-            session.put(
-                key(drive, "result"),
-                to_json(record),
-                encoding=zenoh.Encoding.APPLICATION_JSON,
-                congestion_control=zenoh.CongestionControl.BLOCK,  # after the loop: may wait
-            )
+            _put(session, record)
         if config.registry_wait_s > 0:
             _wait_for_store(session, records, delivery, config.registry_wait_s, stop)
     finally:
@@ -121,6 +123,17 @@ def _answer(record: dict[str, Any], delivery: Delivery) -> Any:
     return handler
 
 
+def _put(session: Any, record: dict[str, Any]) -> None:
+    import zenoh
+
+    session.put(
+        key(record["drive"]["name"], "result"),
+        to_json(record),
+        encoding=zenoh.Encoding.APPLICATION_JSON,
+        congestion_control=zenoh.CongestionControl.BLOCK,  # after the loop: may wait
+    )
+
+
 def _wait_for_store(
     session: Any, records: list[dict[str, Any]], delivery: Delivery, wait_s: float, stop: Any
 ) -> None:
@@ -134,13 +147,16 @@ def _wait_for_store(
         congestion_control=zenoh.CongestionControl.BLOCK,
     )
     pending = list(records)
+    asked_at = put_at = time.monotonic()
     try:
         while pending and time.monotonic() < deadline:
             if stop is not None and stop.is_set():
                 return
-            if not matching(querier):
+            now = time.monotonic()
+            if not matching(querier) and now - asked_at < RETRY_S:
                 time.sleep(0.02)  # the poll of a bounded wait for a registry to appear
                 continue
+            asked_at = now
             still = []
             for record in pending:
                 verdict = _ask_store(querier, record)
@@ -149,8 +165,12 @@ def _wait_for_store(
                 else:
                     delivery.outcome[record["run_id"]] = verdict
             pending = still
-            if pending:
-                time.sleep(RETRY_S)  # no registry answered: it may be restarting
+            if pending and time.monotonic() - put_at >= PUT_AGAIN_S:
+                for record in pending:
+                    _quietly(lambda record=record: _put(session, record))
+                put_at = time.monotonic()
+            if pending and matching(querier):
+                time.sleep(RETRY_S)  # a registry is there but did not answer: it may be restarting
     finally:
         _quietly(querier.undeclare)
 

@@ -310,6 +310,29 @@ def test_a_drive_that_does_not_enable_is_named_and_no_drive_moves(tmp_path: Path
         assert drive["emulator"]["enabled"] is False and drive["emulator"]["last_command"] == 0.0
 
 
+def test_with_stop_axis_a_drive_that_does_not_enable_stays_off_and_the_others_run(
+    tmp_path: Path,
+) -> None:
+    drives = [
+        {"drive": {"name": "j1", "node_id": 1}},
+        {"drive": {"name": "j2", "node_id": 2}, "emulator": {"faults": {"drive_fault": True}}},
+        {"drive": {"name": "j3", "node_id": 3}},
+    ]
+    config = _several(tmp_path, drives, safety={"on_axis_fault": "stop_axis"})
+    outcome, run = _run(config, tmp_path, 2.0)
+    assert run["reason"] == "fault" and outcome.exit_code != 0
+    assert run["fault"]["drive"] == "j2" and run["fault"]["code"] == "activate", run["fault"]
+    assert run["drives"]["j2"]["stopped"] == "activate"
+    ticks = run["loop"]["ticks_run"]
+    assert ticks >= 190  # the others ran to the end
+    refused = _drive_run(outcome, "j2")
+    assert refused["commands"]["sent"] == 0 and refused["emulator"]["enabled"] is False
+    for name in ("j1", "j3"):
+        other = _drive_run(outcome, name)
+        assert other["fault"] is None and other["commands"]["sent"] == ticks
+        assert other["emulator"]["enabled"] is False and other["emulator"]["last_command"] == 0.0
+
+
 def test_stop_all_stops_every_drive_at_the_first_fault(tmp_path: Path) -> None:
     drives = [
         {"drive": {"name": "j1", "node_id": 1}},

@@ -175,15 +175,17 @@ class Service:
                         unwind.callback(self.status.stop)
                     for axis, first in zip(self.axes, firsts):
                         axis.start(first)
-                    activate(self.axes)
-                    loop.run(self.duration_s)
+                    # stop_axis: a drive that does not enable is that axis's fault alone
+                    for refusal in activate(self.axes, keep_going=not loop.stop_all):
+                        self._enable_refused(refusal)
+                    if any(axis.stopped is None for axis in self.axes):
+                        loop.run(self.duration_s)
             except ConfigureError as error:  # a drive refused its setup: a config problem, exit 3
                 for axis in self.axes:
                     axis.safety.report(self.loop_time(), "drive_config", str(error))
                 self._config_refused = True
-            except EnableRefused as error:  # the drive that refused is the run's fault
-                refused = next(axis for axis in self.axes if axis.name == error.axis)
-                refused.safety.report(self.loop_time(), "activate", str(error))
+            except EnableRefused as error:  # stop_all: the drive that refused is the run's fault
+                self._enable_refused(error)
             except Exception as error:  # the motors are stopped below whatever happened
                 self.traceback = traceback.format_exc()
                 for axis in self.axes:
@@ -193,6 +195,12 @@ class Service:
             finally:
                 self._shutdown()  # the motors first: zero and disable, before anything else unwinds
         return self._finish()
+
+    def _enable_refused(self, refusal: EnableRefused) -> None:
+        """A drive did not enable: its axis's fault ``activate``; the axis never runs."""
+        axis = next(axis for axis in self.axes if axis.name == refusal.axis)
+        axis.safety.report(self.loop_time(), "activate", str(refusal))
+        axis.stopped = "activate"
 
     def _start_emulators(self) -> None:
         if not self.several:

@@ -11,7 +11,7 @@ import time
 from collections.abc import Callable
 from typing import TYPE_CHECKING, TypeVar
 
-from drivers.base import Feedback
+from drivers.base import Feedback, Lifecycle
 from drivers.errors import DriveError
 
 if TYPE_CHECKING:
@@ -53,35 +53,51 @@ def wait_first_feedback(
     return None
 
 
-def activate(axes: list[Axis]) -> None:
+def activate(axes: list[Axis], keep_going: bool = False) -> list[EnableRefused]:
     """Enable every drive, together: all are asked, then each is confirmed within its own
     ``activate_timeout``; the enabled are fed zero and the enabling held at zero meanwhile.
 
     Together, not in turn: N drives in turn took N confirmations (a heartbeat period each), and
     the samples they sent meanwhile all waited for the loop's first tick. A drive that refuses
-    (a fault, no confirmation) is disabled again and raises :class:`EnableRefused`, naming it;
-    the others are the caller's to stop, as every stop is.
+    (a fault, no confirmation) is disabled again; it raises :class:`EnableRefused`, naming it, or
+    with ``keep_going`` (``safety.on_axis_fault: stop_axis``) the others go on and the refusals
+    are returned. The drives left enabling or enabled are the caller's to stop, as every stop is.
     """
-    if len(axes) == 1:
+    if len(axes) == 1 and not keep_going:
         axes[0].drive.activate()
-        return
-    for axis in axes:
-        _named(axis, axis.drive.request_enable)
+        return []
+    refused: list[EnableRefused] = []
+
+    def refuses(axis: Axis, step: Callable[[], object]) -> bool:
+        """Run ``step``; True if the drive refused (with ``keep_going``: recorded, not raised)."""
+        try:
+            _named(axis, step)
+        except EnableRefused as refusal:
+            if not keep_going:
+                raise
+            refused.append(refusal)
+            return True
+        return False
+
+    enabling = [axis for axis in axes if not refuses(axis, axis.drive.request_enable)]
     began = time.monotonic()
     period = min(axis.drive.sample_period for axis in axes)
     next_feed = began + period
-    enabling, enabled = list(axes), []
-    while True:
+    enabled: list[Axis] = []
+    while enabling:
         for axis in list(enabling):
-            if _named(axis, axis.drive.enable_confirmed):
+            if refuses(axis, axis.drive.enable_confirmed):
+                enabling.remove(axis)
+            elif axis.drive.state is Lifecycle.ACTIVE:
                 enabling.remove(axis)
                 enabled.append(axis)
-        if not enabling:
-            return
         now = time.monotonic()
-        for axis in enabling:
+        for axis in list(enabling):
             if now - began >= axis.drive.activate_timeout:
-                _named(axis, axis.drive.enable_timed_out)
+                refuses(axis, axis.drive.enable_timed_out)
+                enabling.remove(axis)
+        if not enabling:
+            break
         if now >= next_feed:  # every watchdog counts from the enable frames
             for axis in enabling:
                 axis.drive.hold_zero()
@@ -92,6 +108,7 @@ def activate(axes: list[Axis]) -> None:
                     pass
             next_feed += period
         enabling[0].drive.wait_for_frame(next_feed - time.monotonic())  # <= 0: none
+    return refused
 
 
 class EnableRefused(DriveError):

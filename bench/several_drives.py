@@ -167,7 +167,7 @@ def _print(rows: list[dict[str, Any]]) -> None:
         )
         for mode, run in (("singles", off), ("bank", on)):
             if run["fault"] is not None:
-                print(f"  {'':>6}   {mode}' fault: {run['fault'][:160]}")
+                print(f"  {'':>6}   {mode}, fault: {run['fault'][:160]}")
 
 
 def main(

@@ -16,7 +16,7 @@ import logging
 import math
 import time
 from abc import abstractmethod
-from collections.abc import Callable, Mapping
+from collections.abc import Mapping
 from pathlib import Path
 from typing import Any, ClassVar, NoReturn
 
@@ -207,19 +207,16 @@ class Drive(FrameLink):
             raise
         self._state = Lifecycle.INACTIVE
 
-    def activate(self, feed_others: Callable[[], None] | None = None) -> None:
+    def activate(self) -> None:
         """Enable the drive and wait (bounded) until it reports enabled; commands are then allowed.
 
         Raises :class:`DriveError` (after disabling again) if the drive reports a fault or does not
         confirm within ``activate_timeout`` s. Latched drive faults are not cleared here: that is a
-        deliberate ``clear_faults()`` by the operator. ``feed_others`` is called once a sample
-        period while it waits: drives enabled before this one keep their watchdogs fed.
-        Several drives enable together with :meth:`request_enable`, :meth:`enable_confirmed`,
-        :meth:`hold_zero` and :meth:`enable_timed_out` (``pieso_hil.runtime.startup``).
+        deliberate ``clear_faults()`` by the operator. Several drives enable together with
+        :meth:`request_enable`, :meth:`enable_confirmed`, :meth:`hold_zero` and
+        :meth:`enable_timed_out` (``pieso_hil.runtime.startup``).
         """
         self.request_enable()
-        if feed_others is not None:
-            feed_others()
         deadline = time.monotonic() + self._activate_timeout
         next_feed = time.monotonic() + self._sample_period
         while time.monotonic() < deadline:
@@ -227,8 +224,6 @@ class Drive(FrameLink):
                 return
             if time.monotonic() >= next_feed:  # keep the drive's watchdog fed while it enables
                 self.hold_zero()
-                if feed_others is not None:
-                    feed_others()
                 next_feed += self._sample_period
             self.wait_for_frame(min(next_feed, deadline) - time.monotonic())
         self.enable_timed_out()

@@ -10,10 +10,10 @@ closed) and, for each drive's record:
    long for the acknowledgement, asking again every :data:`RETRY_S` while no registry answers (one
    restarting in the meantime still gets it), and putting it again every :data:`PUT_AGAIN_S`.
 
-The querier's matching status only paces the asks (every poll while it says a registry is there,
-every :data:`RETRY_S` otherwise): in the three-rig test a registry restarted during the wait was
-not reached by two waiting services for 120 s (2026-12-24, once in several runs; the cause not
-found), so neither that status nor one lost put may decide that a record goes unasked.
+The asks do not wait for the querier's matching status: in the three-rig test a registry
+restarted during the wait was not reached by two waiting services for 120 s (2026-12-24, once in
+several runs; the cause not found), so neither that status nor one lost put may decide that a
+record goes unasked.
 
 Idempotent by run id at the registry: a record that arrives by two of these paths is stored once.
 What no registry acknowledged stays in the run folder, for ``pieso-hil registry import``.
@@ -31,7 +31,6 @@ from pieso_hil.sinks.zenoh.config import ZenohSinkConfig
 from pieso_hil.sinks.zenoh.keys import (
     key,
     load_config,
-    matching,
     query_parameters,
     registry_key,
     to_json,
@@ -147,16 +146,11 @@ def _wait_for_store(
         congestion_control=zenoh.CongestionControl.BLOCK,
     )
     pending = list(records)
-    asked_at = put_at = time.monotonic()
+    put_at = time.monotonic()
     try:
         while pending and time.monotonic() < deadline:
             if stop is not None and stop.is_set():
                 return
-            now = time.monotonic()
-            if not matching(querier) and now - asked_at < RETRY_S:
-                time.sleep(0.02)  # the poll of a bounded wait for a registry to appear
-                continue
-            asked_at = now
             still = []
             for record in pending:
                 verdict = _ask_store(querier, record)
@@ -169,8 +163,8 @@ def _wait_for_store(
                 for record in pending:
                     _quietly(lambda record=record: _put(session, record))
                 put_at = time.monotonic()
-            if pending and matching(querier):
-                time.sleep(RETRY_S)  # a registry is there but did not answer: it may be restarting
+            if pending:
+                time.sleep(RETRY_S)  # no registry answered: none yet, or it is restarting
     finally:
         _quietly(querier.undeclare)
 

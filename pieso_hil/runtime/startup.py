@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable
-from typing import TYPE_CHECKING, TypeVar
+from typing import TYPE_CHECKING
 
 from drivers.base import Feedback, Lifecycle
 from drivers.errors import DriveError
@@ -18,8 +18,6 @@ if TYPE_CHECKING:
     from pieso_hil.runtime.axis import Axis
 
 __all__ = ["EnableRefused", "activate", "wait_first_feedback"]
-
-_T = TypeVar("_T")
 
 
 def wait_first_feedback(
@@ -71,10 +69,11 @@ def activate(axes: list[Axis], keep_going: bool = False) -> list[EnableRefused]:
     def refuses(axis: Axis, step: Callable[[], object]) -> bool:
         """Run ``step``; True if the drive refused (with ``keep_going``: recorded, not raised)."""
         try:
-            _named(axis, step)
-        except EnableRefused as refusal:
+            step()
+        except DriveError as error:
+            refusal = EnableRefused(axis.name, error)
             if not keep_going:
-                raise
+                raise refusal from None
             refused.append(refusal)
             return True
         return False
@@ -117,11 +116,3 @@ class EnableRefused(DriveError):
     def __init__(self, axis: str, reason: DriveError) -> None:
         super().__init__(f"{axis}: {reason}")
         self.axis = axis
-
-
-def _named(axis: Axis, step: Callable[[], _T]) -> _T:
-    """``step()``; its :class:`DriveError` as :class:`EnableRefused`, naming the drive."""
-    try:
-        return step()
-    except DriveError as error:
-        raise EnableRefused(axis.name, error) from None

@@ -217,6 +217,70 @@ def test_a_registry_started_after_the_run_ended_still_gets_its_record(tmp_path: 
         assert stored_run_ids(db) == [json.loads(run_json.read_text())["run_id"]]
 
 
+def test_a_delivery_whose_session_reaches_no_registry_opens_a_new_one(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """What two services of the three-rig test met (2026-12-24): a session from which no ask and
+    no put reached the registry for the whole wait. Here the first session is a peer connected to
+    nothing; after REOPEN_S unanswered the delivery opens a new one, whose ask is acknowledged."""
+    from pieso_hil.registry import deliver
+    from pieso_hil.sinks.zenoh.config import ZenohSinkConfig
+    from tests.test_registry_store import _record
+
+    port, nowhere = free_port(), free_port()
+    db = tmp_path / "fleet.sqlite3"
+    config = ZenohSinkConfig(
+        mode="client",
+        listen=[],
+        connect=[f"tcp/127.0.0.1:{port}"],
+        registry_wait_s=DELIVERY_WAIT_S,
+    )
+    stranded = config.model_copy(update={"mode": "peer", "connect": [f"tcp/127.0.0.1:{nowhere}"]})
+    configs = iter([stranded])
+    real_open = deliver._Link.open.__func__  # type: ignore[attr-defined]
+
+    def first_one_stranded(cls: Any, records: Any, config: Any, delivery: Any) -> Any:
+        return real_open(cls, records, next(configs, config), delivery)
+
+    monkeypatch.setattr(deliver._Link, "open", classmethod(first_one_stranded))
+    monkeypatch.setattr(deliver, "REOPEN_S", 2.0)
+    record = _record("joint-c", 25.0)
+    with router(tmp_path, port), ExitStack() as stack:
+        registry = start_registry(tmp_path, port, db, "registry.log")
+        stack.callback(stop_process, registry)
+        delivery = deliver.deliver_records([record], config)
+        assert delivery.outcome == {record["run_id"]: "stored"}, delivery
+        assert delivery.sessions == 2
+        assert stored_run_ids(db) == [record["run_id"]]
+
+
+def test_a_result_that_appears_after_the_registry_started_is_caught_up(tmp_path: Path) -> None:
+    """A finished run's result queryable that appears after the registry's start (no new
+    connection at the registry), with no ask and no put reaching it: the registry's periodic
+    catch-up (``?record;ended``) stores the record."""
+    from pieso_hil.registry import deliver
+    from tests.test_registry_store import _record
+
+    port = free_port()
+    db = tmp_path / "fleet.sqlite3"
+    record = _record("joint-d", 25.0)
+    with router(tmp_path, port), ExitStack() as stack:
+        registry = start_registry(tmp_path, port, db, "registry.log")
+        stack.callback(stop_process, registry)
+        with client_session(port, mode="client") as session:
+            answered = deliver.Delivery()
+            queryable = session.declare_queryable(
+                "pieso/joint-d/result", deliver._answer(record, answered), complete=True
+            )
+            wait_until(
+                lambda: stored_run_ids(db) == [record["run_id"]], 60.0, poll=0.2, what="catch-up"
+            )
+            queryable.undeclare()
+        assert answered.answered_queries >= 1
+        assert stop_process(registry) == 0
+    assert final_line(tmp_path / "registry.log")["counts"]["catch_ups"] >= 2
+
+
 @pytest.mark.slow
 @pytest.mark.timeout(900)
 def test_three_rigs_thirty_runs_a_registry_killed_and_restarted_midway_stores_all_once(

@@ -161,6 +161,20 @@ def test_result_query_returns_the_identified_document(opened: tuple[ZenohSink, i
     assert document["schema"] == 1 and document["parameter_names"] == ["b", "d", "q"]
 
 
+def test_a_running_result_is_a_record_in_progress_and_not_for_the_ended_catch_up(
+    opened: tuple[ZenohSink, int],
+) -> None:
+    sink, port = opened
+    with client_session(port) as session:
+        querier = session.declare_querier(f"pieso/{DRIVE}/result", timeout=5.0)
+        wait_until(lambda: matching(querier), 10.0, what="the result queryable")
+        running = [json.loads(r.ok.payload.to_bytes()) for r in querier.get(parameters="record")]
+        ended = list(querier.get(parameters="record;ended"))
+        querier.undeclare()
+    assert [document["reason"] for document in running] == ["running"]
+    assert ended == []
+
+
 @pytest.mark.parametrize("opened", [False], indirect=True)
 def test_control_is_refused_when_disabled(opened: tuple[ZenohSink, int]) -> None:
     sink, port = opened

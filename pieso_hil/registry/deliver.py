@@ -9,11 +9,14 @@ closed) and, for each drive's record:
 3. with ``registry_wait_s`` > 0, asks ``pieso/registry/store`` to store it and waits up to that
    long for the acknowledgement, asking again every :data:`RETRY_S` while no registry answers (one
    restarting in the meantime still gets it), and putting it again every :data:`PUT_AGAIN_S`.
+4. when no registry answered for :data:`REOPEN_S`, closes the session and opens a new one (steps
+   1 to 3 again), as often as that happens until the wait is over.
 
-The asks do not wait for the querier's matching status: in the three-rig test a registry
-restarted during the wait was not reached by two waiting services for 120 s (2026-12-24, once in
-several runs; the cause not found), so neither that status nor one lost put may decide that a
-record goes unasked.
+The asks do not wait for the querier's matching status, and the session is renewed, because a
+session's view of the registry can go stale: in the three-rig test (twice in about 15 CI runs,
+2026-12-24), two services that ended while the registry was down reached none of the registry
+started again meanwhile for their whole 120 s wait, while new sessions of the same rigs reached it
+at once. The cause inside zenoh (1.10.2) was not found; a new session clears whatever it was.
 
 Idempotent by run id at the registry: a record that arrives by two of these paths is stored once.
 What no registry acknowledged stays in the run folder, for ``pieso-hil registry import``.
@@ -36,7 +39,7 @@ from pieso_hil.sinks.zenoh.keys import (
     to_json,
 )
 
-__all__ = ["PUT_AGAIN_S", "RETRY_S", "Delivery", "deliver_records"]
+__all__ = ["PUT_AGAIN_S", "REOPEN_S", "RETRY_S", "Delivery", "deliver_records"]
 
 log = logging.getLogger(__name__)
 
@@ -46,6 +49,8 @@ RETRY_S = 0.5
 PUT_AGAIN_S = 5.0
 #: s a registry's answer to one store request may take (SQLite commit included)
 ANSWER_TIMEOUT_S = 5.0
+#: s without any registry's answer after which the delivery opens a new Zenoh session
+REOPEN_S = 10.0
 
 
 @dataclass
@@ -55,6 +60,7 @@ class Delivery:
 
     outcome: dict[str, str] = field(default_factory=dict)
     answered_queries: int = 0  # registries that asked for a record while this step lasted
+    sessions: int = 0  # Zenoh sessions opened (more than one: reopened after REOPEN_S unanswered)
 
     def summary(self) -> str:
         counts: dict[str, int] = {}
@@ -70,37 +76,70 @@ def deliver_records(
     """Publish ``records`` and, if ``config.registry_wait_s`` > 0, wait for a registry to store
     each. ``stop``: an event that ends the wait early (a second Ctrl-C). Never raises for a
     network problem: the records are in the run folder whatever happens here."""
-    import zenoh
-
     delivery = Delivery({record["run_id"]: "unacknowledged" for record in records})
     if not records:
         return delivery
     try:
-        session = zenoh.open(
-            load_config(
-                config.config, mode=config.mode, listen=config.listen, connect=config.connect
-            )
-        )
+        link = _Link.open(records, config, delivery)
     except Exception as error:  # zenoh.ZError, a config gone since the start: said, not raised
         log.warning("registry: cannot open a Zenoh session to deliver the results: %s", error)
         return delivery
-    entities: list[Any] = []
-    try:
-        by_drive = {record["drive"]["name"]: record for record in records}
-        for drive, record in by_drive.items():
-            entities.append(
-                session.declare_queryable(
-                    key(drive, "result"), _answer(record, delivery), complete=True
+    if config.registry_wait_s > 0:
+        _wait_for_store(link, records, config, delivery, stop)
+    else:
+        link.close()
+    return delivery
+
+
+class _Link:
+    """One Zenoh session of the delivery: the records' ``result`` queryables, their first puts
+    and the ``store`` querier."""
+
+    def __init__(self, session: Any) -> None:
+        self.session = session
+        self.entities: list[Any] = []
+        self.querier: Any = None
+
+    @classmethod
+    def open(
+        cls, records: list[dict[str, Any]], config: ZenohSinkConfig, delivery: Delivery
+    ) -> _Link:
+        import zenoh
+
+        link = cls(
+            zenoh.open(
+                load_config(
+                    config.config, mode=config.mode, listen=config.listen, connect=config.connect
                 )
             )
-            _put(session, record)
-        if config.registry_wait_s > 0:
-            _wait_for_store(session, records, delivery, config.registry_wait_s, stop)
-    finally:
-        for entity in entities:
+        )
+        delivery.sessions += 1
+        try:
+            for drive, record in {record["drive"]["name"]: record for record in records}.items():
+                link.entities.append(
+                    link.session.declare_queryable(
+                        key(drive, "result"), _answer(record, delivery), complete=True
+                    )
+                )
+                _put(link.session, record)
+            if config.registry_wait_s > 0:
+                link.querier = link.session.declare_querier(
+                    registry_key("store"),
+                    target=zenoh.QueryTarget.ALL,
+                    timeout=ANSWER_TIMEOUT_S,
+                    congestion_control=zenoh.CongestionControl.BLOCK,
+                )
+                link.entities.append(link.querier)
+        except BaseException:
+            link.close()
+            raise
+        return link
+
+    def close(self) -> None:
+        for entity in self.entities:
             _quietly(entity.undeclare)
-        _quietly(session.close)
-    return delivery
+        self.entities.clear()
+        _quietly(self.session.close)
 
 
 def _answer(record: dict[str, Any], delivery: Delivery) -> Any:
@@ -134,39 +173,53 @@ def _put(session: Any, record: dict[str, Any]) -> None:
 
 
 def _wait_for_store(
-    session: Any, records: list[dict[str, Any]], delivery: Delivery, wait_s: float, stop: Any
+    link: _Link,
+    records: list[dict[str, Any]],
+    config: ZenohSinkConfig,
+    delivery: Delivery,
+    stop: Any,
 ) -> None:
-    import zenoh
-
-    deadline = time.monotonic() + wait_s
-    querier = session.declare_querier(
-        registry_key("store"),
-        target=zenoh.QueryTarget.ALL,
-        timeout=ANSWER_TIMEOUT_S,
-        congestion_control=zenoh.CongestionControl.BLOCK,
-    )
+    """Ask until each record is acknowledged or ``registry_wait_s`` is over, on ``link`` and the
+    links that replace it; closes the last."""
+    deadline = time.monotonic() + config.registry_wait_s
     pending = list(records)
-    put_at = time.monotonic()
+    put_at = answered_at = time.monotonic()
+    current: _Link | None = link
     try:
         while pending and time.monotonic() < deadline:
             if stop is not None and stop.is_set():
                 return
-            still = []
-            for record in pending:
-                verdict = _ask_store(querier, record)
-                if verdict is None:
-                    still.append(record)
-                else:
-                    delivery.outcome[record["run_id"]] = verdict
-            pending = still
-            if pending and time.monotonic() - put_at >= PUT_AGAIN_S:
+            if current is not None:
+                still = []
                 for record in pending:
-                    _quietly(lambda record=record: _put(session, record))
-                put_at = time.monotonic()
-            if pending:
-                time.sleep(RETRY_S)  # no registry answered: none yet, or it is restarting
+                    verdict = _ask_store(current.querier, record)
+                    if verdict is None:
+                        still.append(record)
+                    else:
+                        delivery.outcome[record["run_id"]] = verdict
+                        answered_at = time.monotonic()
+                pending = still
+            if not pending:
+                return
+            now = time.monotonic()
+            if now - answered_at >= REOPEN_S:
+                # no answer for REOPEN_S: this session's view of the registry may be stale
+                if current is not None:
+                    current.close()
+                    current = None
+                try:
+                    current = _Link.open(pending, config, delivery)
+                except Exception as error:  # the router gone meanwhile: tried after REOPEN_S
+                    log.warning("registry: cannot open a new Zenoh session: %s", error)
+                put_at = answered_at = now
+            elif current is not None and now - put_at >= PUT_AGAIN_S:
+                for record in pending:
+                    _quietly(lambda s=current.session, r=record: _put(s, r))
+                put_at = now
+            time.sleep(RETRY_S)  # no registry answered: none yet, or it is restarting
     finally:
-        _quietly(querier.undeclare)
+        if current is not None:
+            current.close()
 
 
 def _ask_store(querier: Any, record: dict[str, Any]) -> str | None:

@@ -5,8 +5,9 @@ Stores every finished run's record it is given, once per run id, from three path
 - a service's put on ``pieso/<drive>/result`` at the end of its run (subscribed);
 - a service's request on ``pieso/registry/store`` (acknowledged: the service may wait for it);
 - the answers to ``pieso/*/result?record``, asked on start and whenever a new peer or router
-  connects: what services still up at their end hold, so a registry restarted mid-way loses
-  nothing they could still give (what they could not is in their run folders, for ``import``).
+  connects, and (``?record;ended``) every :data:`CATCH_UP_EVERY_S`: what services still up at
+  their end hold, so a registry restarted mid-way loses nothing they could still give (what they
+  could not is in their run folders, for ``import``).
 
 And answers JSON on ``pieso/registry/**``: ``list`` (``?drive=D;model=M;limit=N``),
 ``show/RUN``, ``history/DRIVE``, ``compare/MODEL`` (``?method=robust_z|weighted;threshold=X``)
@@ -22,6 +23,7 @@ import json
 import logging
 import os
 import threading
+import time
 from pathlib import Path
 from typing import Any
 
@@ -42,6 +44,11 @@ log = logging.getLogger(__name__)
 CATCH_UP_TIMEOUT_S = 5.0
 #: s between two looks at the session's connections (a new one: catch up)
 CONNECTION_POLL_S = 0.5
+#: s between two catch-ups for the runs that have ended (``?record;ended``), whatever connects:
+#: a session's query can go out before it has learned every service's queryable (zenoh #2767: in
+#: 20 runs of the three-rig test the start's catch-up got one of the three records that arrived
+#: within 0.5 s of it), and a service can begin to wait at any moment
+CATCH_UP_EVERY_S = 5.0
 #: rows a ``list`` answer holds at most unless asked for fewer
 LIST_LIMIT = 1000
 
@@ -72,6 +79,7 @@ class RegistryServer:
         }
         self._entities: list[Any] = []
         self._connected: set[str] = set()
+        self._caught_up_at = 0.0
 
     # -- lifecycle -----------------------------------------------------------------------------
     def open(self) -> None:
@@ -92,28 +100,32 @@ class RegistryServer:
         self._entities.clear()
 
     def watch_connections(self) -> bool:
-        """Catch up when a peer or router connected since the last look; whether it did."""
+        """Catch up when a peer or router connected since the last look, else for the ended runs
+        every :data:`CATCH_UP_EVERY_S`; whether one connected."""
         now = self._connections()
         fresh = now - self._connected
         self._connected = now
         if fresh:
             self.catch_up()
+        elif time.monotonic() - self._caught_up_at >= CATCH_UP_EVERY_S:
+            self.catch_up(ended_only=True)
         return bool(fresh)
 
     def _connections(self) -> set[str]:
         info = self.session.info
         return {str(zid) for zid in list(info.peers_zid()) + list(info.routers_zid())}
 
-    def catch_up(self, timeout_s: float = CATCH_UP_TIMEOUT_S) -> int:
-        """Ask every service reachable for its result as a record; the records stored."""
+    def catch_up(self, timeout_s: float = CATCH_UP_TIMEOUT_S, ended_only: bool = False) -> int:
+        """Ask every service reachable for its result as a record (``ended_only``: only those
+        whose run has ended answer); the records stored."""
         import zenoh
 
         with self._lock:
             self.counts["catch_ups"] += 1
+        self._caught_up_at = time.monotonic()
         stored = 0
-        replies = self.session.get(
-            f"{RESULTS}?record", target=zenoh.QueryTarget.ALL, timeout=timeout_s
-        )
+        selector = f"{RESULTS}?record;ended" if ended_only else f"{RESULTS}?record"
+        replies = self.session.get(selector, target=zenoh.QueryTarget.ALL, timeout=timeout_s)
         for reply in replies:
             if reply.ok is not None:
                 answer = self.receive(reply.ok.payload.to_bytes(), "zenoh")

@@ -108,6 +108,9 @@ class Service:
     def identified_document(self, validation: bool = True) -> dict[str, Any]:
         return self.axis.identified_document(validation)
 
+    def run_record(self) -> dict[str, Any]:
+        return self.axis.run_record()
+
     def handle_control(self, command: str, payload: dict[str, Any] | None) -> dict[str, Any]:
         """A remote-control request (any thread): see :class:`RemoteControl`."""
         return self.axis.handle_control(command, payload)
@@ -328,8 +331,9 @@ class Service:
         self.registry_delivery = delivery
         if zenoh_config.registry_wait_s > 0 and "unacknowledged" in delivery.outcome.values():
             self.warnings.append(
-                f"registry: no registry stored the results within {zenoh_config.registry_wait_s:g} s; "
-                f"they are in {self.run_dir} (pieso-hil registry import {self.run_dir})"
+                f"registry: no registry stored the results within {zenoh_config.registry_wait_s:g} s"
+                f" (Zenoh sessions tried: {delivery.sessions}); they are in {self.run_dir}"
+                f" (pieso-hil registry import {self.run_dir})"
             )
         for run_id, verdict in delivery.outcome.items():
             if verdict.startswith("refused"):

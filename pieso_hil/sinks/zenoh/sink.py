@@ -307,7 +307,10 @@ class ZenohSink(QueuedSink[Any]):
     def _on_result(self, query: Any) -> None:
         try:
             # ?record: as the fleet registry stores it (reason "running": not yet for the store)
-            record = "record" in query_parameters(query)
+            parameters = query_parameters(query)
+            if "ended" in parameters:
+                return  # the registry's periodic catch-up asks only runs that have ended
+            record = "record" in parameters
             document = (
                 self.service.run_record()
                 if record

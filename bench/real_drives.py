@@ -88,7 +88,7 @@ def one_run(case: str, seed: int, seconds: float) -> dict[str, Any]:
     truth = list(result.theta_true)
     if config.observer.friction is not None:
         truth.append(nonideal.friction_level(params.total_inertia)[0])
-    theta = result.theta_hat[-1]
+    theta = ident.reported_theta  # the identified parameters (the low band's fit, if configured)
 
     def relative(values: Any) -> list[float] | None:
         if values is None:
@@ -107,6 +107,8 @@ def one_run(case: str, seed: int, seconds: float) -> dict[str, Any]:
         "case": case,
         "seed": seed,
         "theta": [float(v) for v in theta],
+        "estimate": ident.estimate_source,
+        "relative_errors_theta_hat": relative(result.theta_hat[-1]),
         "truth": truth,
         "relative_errors": errors,
         "relative_errors_theta_ls": relative(None if fit is None else fit.theta_ls),
@@ -120,7 +122,8 @@ def one_run(case: str, seed: int, seconds: float) -> dict[str, Any]:
 
 #: the estimates compared: the observer's, and the confidence window's two least-squares fits
 ESTIMATES = {
-    "theta_hat": "relative_errors",
+    "identified": "relative_errors",
+    "theta_hat": "relative_errors_theta_hat",
     "theta_ls": "relative_errors_theta_ls",
     "theta_low_band": "relative_errors_theta_low_band",
 }
@@ -171,7 +174,7 @@ def main(
     figures: dict[str, Any] = {
         "seconds": seconds,
         "window_fits": window_fits,
-        "friction_model": window_fits["realistic"]["theta_hat"],  # the reported estimates
+        "friction_model": window_fits["realistic"]["identified"],  # the reported estimates
         "delay_found_exactly": sum(run["delay_found"] == run["delay_true"] for run in realistic),
         "delay_found": [run["delay_found"] for run in realistic],
         "auto_amplitude": {
@@ -202,7 +205,7 @@ def main(
     }
     print(f"real drives ({seconds:g} s, offline, seeded):")
     print(
-        "  realistic emulator, friction model, input_delay_ticks auto: relative error, median / worst of",
+        "  realistic emulator, friction model, input_delay_ticks auto: the identified parameters' relative error, median / worst of",
         seeds,
     )
     for name in names:

@@ -39,8 +39,11 @@ safety:
   position_window: [-80, 80] # rad: leaving it is a fault
   max_velocity: 100          # rad/s
 identification:
-  settle_window_s: 20        # converged: every estimate within 5 % over 20 s, and the excitation
-  tolerance: 0.05            # spans at least 2 time constants of its slowest direction there
+  estimate: low_band_fit     # the compliant link's rigid model holds only well below the observer's
+                             # band: the identified parameters are the window's low-band fit
+                             # (theta_hat stays the live estimate; docs/real-drives.md)
+  settle_window_s: 30        # the fit's window; converged: every interval within 5 % over it, and
+  tolerance: 0.05            # the excitation spans at least 2 time constants of its slowest direction
   stop_when_converged: false
 results:
   dir: runs

@@ -12,7 +12,7 @@ import yaml
 from bench.confidence import LINKS, BatchPhysics, coverage
 from pieso_hil.config import DerivedQuantityConfig, RunConfig, load_config
 from pieso_hil.core.confidence import Confidence, ConfidenceSettings, describe_direction
-from pieso_hil.core.filtered_regression import FilteredRegression
+from pieso_hil.core.filtered_regression import FilteredRegression, measured_interval_row
 from pieso_hil.errors import ConfigError
 from pieso_hil.offline.emulated import identify_offline
 from sim.config import load_emulator_config
@@ -22,13 +22,19 @@ DEMO = "configs/pme1r_demo.yaml"
 
 
 def _regression(
-    theta: np.ndarray, noise: float, seconds: float, seed: int, bandwidth: float = 10.0
+    theta: np.ndarray,
+    noise: float,
+    seconds: float,
+    seed: int,
+    bandwidth: float = 10.0,
+    settings: ConfidenceSettings | None = None,
 ) -> Confidence:
     """delta_hat as the ESO sees it for a fixed theta_hat = 0: F(psi theta) plus white noise."""
     rng = np.random.default_rng(seed)
     dt = 0.01
     steps = int(seconds / dt)
-    confidence = Confidence(ConfidenceSettings(window_s=20.0), 3, bandwidth, len(theta))
+    settings = settings if settings is not None else ConfidenceSettings(window_s=20.0)
+    confidence = Confidence(settings, 3, bandwidth, len(theta))
     # the same filter F(s) = bandwidth^3 / (s + bandwidth)^3, integrated on its own
     probe = FilteredRegression(3, bandwidth, len(theta), 20.0, 2.0, 0.25)
     level = 0.0
@@ -48,6 +54,54 @@ def test_a_noiseless_regression_fits_theta_exactly() -> None:
     assert fit is not None and fit.blocks == 10  # 20 s of 2 s blocks
     assert fit.theta_ls == pytest.approx(theta, rel=1e-6, abs=1e-8)
     assert np.all(fit.standard_error < 1e-6)
+
+
+def test_with_the_low_band_fit_as_the_estimate_the_intervals_are_built_around_it() -> None:
+    """``estimate: low_band_fit``: the centre is the low band's fit (not theta_hat, 0 here), the
+    spread that fit's own standard error plus the share of the model error its band leaves."""
+    theta = np.array([25.3, -1.54, -0.5])
+    settings = ConfidenceSettings(window_s=20.0, estimate="low_band_fit")
+    fit = _regression(theta, 0.5, 30.0, seed=3, settings=settings).intervals
+    observer = _regression(theta, 0.5, 30.0, seed=3).intervals
+    assert fit is not None and observer is not None
+    assert fit.estimate == "low_band_fit" and observer.estimate == "observer"
+    assert fit.theta_low is not None and np.array_equal(fit.value, fit.theta_low)
+    assert np.array_equal(observer.value, np.zeros(3))  # theta_hat
+    assert np.array_equal(fit.theta_low, observer.theta_low)  # the same evidence, two readings
+    assert fit.model_bias is not None and observer.model_error is not None
+    assert fit.model_bias == pytest.approx(0.25 * observer.model_error)
+    assert fit.half_width == pytest.approx(fit.half_width_at(fit.value), rel=1e-12)
+    assert fit.half_width == pytest.approx(
+        fit.quantile * fit.standard_error + fit.model_bias + fit.resolution, rel=1e-12
+    )
+    assert not np.allclose(fit.standard_error, observer.standard_error)  # the low fit's own
+    assert np.all(np.abs(fit.value - theta) <= fit.half_width)
+
+
+def test_the_low_band_fit_as_the_estimate_needs_a_low_band(tmp_path) -> None:
+    document = yaml.safe_load(Path(DEMO).read_text())
+    document["identification"] |= {"estimate": "low_band_fit", "confidence_low_band": 0}
+    path = tmp_path / "run.yaml"
+    path.write_text(yaml.safe_dump(document))
+    with pytest.raises(ConfigError, match=re.escape("identification.estimate: low_band_fit needs")):
+        load_config(path, RunConfig)
+
+
+def test_the_evidence_regressor_is_the_interval_s_measured_mean_motion() -> None:
+    """The regression's row over an interval: psi at its midpoint, of the two measured positions'
+    mean and the mean velocity between them, the input held over it; higher states the
+    observer's."""
+    calls = []
+
+    def regressor(t: float, x: np.ndarray, u: float) -> list[float]:
+        calls.append((t, list(x), u))
+        return [u, x[1], -np.tanh(x[1] / 0.05), x[2]]
+
+    row = measured_interval_row(regressor, 2.0, 0.01, np.array([9.0, 9.0, 7.0]), 1.0, 1.02, 0.3)
+    ((t, x, u),) = calls
+    assert t == pytest.approx(2.005) and u == 0.3
+    assert x == pytest.approx([1.01, 2.0, 7.0])
+    assert row == pytest.approx([0.3, 2.0, -np.tanh(40.0), 7.0])
 
 
 def test_the_interval_of_white_noise_covers_at_its_level() -> None:

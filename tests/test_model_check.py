@@ -208,6 +208,33 @@ def test_auto_input_delay_finds_the_realistic_emulator_s_two_ticks(seed: int) ->
     assert all(residuals[2] < 0.8 * r for ticks, r in residuals.items() if ticks != 2), residuals
 
 
+@pytest.mark.parametrize("seed", [1, 2])
+def test_the_realistic_drive_is_identified_within_3_percent_in_60_s(seed: int) -> None:
+    """Issue 17's plant (friction, cogging, the compliant link, feedback 2 ticks late) with the
+    shipped config: the identified parameters, the low band's fit on the measured motion, are
+    within 3 % of the rigid truth and the friction level, and converged, in 60 s of simulated
+    time (the gradient law's theta_hat is 20 to 40 % off there: docs/real-drives.md)."""
+    from pieso_hil.offline.emulated import identify_offline
+    from sim.config import load_emulator_config
+
+    document = load_config(CONFIGS / "pme1r_realistic.yaml", RunConfig).model_dump(mode="json")
+    document["excitation"]["seed"] = seed
+    config = RunConfig.model_validate(document)
+    emulator = load_emulator_config(CONFIGS / "emulator" / "pme1r_realistic.yaml")
+    plant, nonideal = emulator.plant, emulator.nonideal
+    result = identify_offline(config, plant, 60.0, seed=seed, nonideal=nonideal)
+    ident = result.pipeline.identification
+    truth = np.array([*result.theta_true, nonideal.friction_level(plant.total_inertia)[0]])
+    assert ident.estimate_source == "low_band_fit" and ident.verdict == "converged"
+    errors = np.abs(ident.reported_theta - truth) / np.abs(truth)
+    assert np.all(errors < 0.03), errors
+    document = identified_document(config, ident, ident.observer.regressor)
+    assert document["estimate"] == "low_band_fit"
+    assert [document["parameters"][n]["value"] for n in ("b", "d", "q", "f_c")] == list(
+        ident.reported_theta
+    )
+
+
 def test_on_the_emulator_the_exact_plant_fits_and_5_percent_friction_is_named() -> None:
     """The service's pipeline on the PME1R emulator in simulated time, 60 s of the demo's steps:
     the exact plant fits (its link's 4 Hz resonance is seen, above the observer's band, and not a

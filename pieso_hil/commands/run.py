@@ -111,6 +111,8 @@ def _print_identified(drive: str, reason: str, ticks: int, identified: dict[str,
         print(
             f"  {name:<{width}}  derived    {value}{interval} {entry['unit']:<10} = {entry['formula']}"
         )
+    if identified.get("estimate") == "low_band_fit":
+        print("  estimate: the window's low-band least-squares fit (identification.estimate)")
     confidence = identified.get("confidence", {})
     if confidence.get("fitted"):
         print(

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from typing import Annotated
+from typing import Annotated, Literal
 
 from pydantic import (
     Field,
@@ -76,6 +76,14 @@ class IdentificationConfig(StrictModel):
         0.25,
         description="the model-error term's second fit, at this fraction of observer.bandwidth; 0: off",
     )
+    estimate: Literal["observer", "low_band_fit"] = Field(
+        "observer",
+        description=(
+            "the identified parameters: observer (theta_hat, the paper's PIESO) or low_band_fit"
+            " (the window's least-squares fit in the low band, for a drive whose rigid model holds"
+            " only below observer.bandwidth: a compliant joint)"
+        ),
+    )
     # the intervals (pieso_hil.core.confidence): over settle_window_s, verdict at `tolerance`
     confidence_level: Annotated[float, Field(ge=0.5, le=0.999)] = Field(
         0.95, description="two-sided level of every interval"
@@ -86,6 +94,11 @@ class IdentificationConfig(StrictModel):
 
     @model_validator(mode="after")
     def _blocks(self) -> IdentificationConfig:
+        if self.estimate == "low_band_fit" and not self.confidence_low_band > 0:
+            raise ValueError(
+                "identification.estimate: low_band_fit needs identification.confidence_low_band"
+                f" > 0 (a fraction of observer.bandwidth below 1), got {self.confidence_low_band:g}"
+            )
         if self.settle_window_s < 4 * self.confidence_block_s:
             raise ValueError(
                 "identification.confidence_block_s: at most settle_window_s / 4 ="
@@ -104,4 +117,5 @@ class IdentificationConfig(StrictModel):
             block_s=self.confidence_block_s,
             tolerance=self.tolerance,
             low_band=self.confidence_low_band,
+            estimate=self.estimate,
         )

@@ -48,9 +48,10 @@ ConfidenceVerdict = Literal[
 ]
 
 #: relative bias of the window's fit on a plant inside the model class, added to every half-width:
-#: the sampled-data and errors-in-variables effects (the regressor holds the observer's x2, and the
-#: ESO holds the disturbance over a sample). Measured on the stiff-link PME1R at 100 Hz after 120 s:
-#: 3e-5 (b), 7e-5 (d), where the sampling part had shrunk to 2e-5; the bound is three times that.
+#: the sampled-data and errors-in-variables effects (the ESO holds the disturbance over a sample;
+#: then the regressor held the observer's x2, since 2026-12-24 the measured interval motion, not
+#: measured again). Measured on the stiff-link PME1R at 100 Hz after 120 s: 3e-5 (b), 7e-5 (d),
+#: where the sampling part had shrunk to 2e-5; the bound is three times that.
 RESOLUTION = 2e-4
 
 METHOD = "windowed LS on the ESO-filtered regressor, batch-means HAC, Student t, band model error"
@@ -67,6 +68,10 @@ class ConfidenceSettings:
     # the second fit's band: G(s) = (w_l / (s + w_l))^2 on top of F, w_l = low_band * bandwidth;
     # 0 turns the model-error term off
     low_band: float = 0.25
+    #: the estimate the intervals are built around: "observer" (theta_hat, the paper's) or
+    #: "low_band_fit" (the low band's least-squares fit: a drive whose rigid model holds only
+    #: below the observer's band, docs/real-drives.md)
+    estimate: Literal["observer", "low_band_fit"] = "observer"
 
     def __post_init__(self) -> None:
         if not 0.0 < self.level < 1.0:
@@ -79,6 +84,8 @@ class ConfidenceSettings:
             raise ValueError(f"tolerance must be > 0, got {self.tolerance}")
         if not 0.0 <= self.low_band < 1.0:
             raise ValueError(f"low band must be in [0, 1) of the bandwidth, got {self.low_band}")
+        if self.estimate == "low_band_fit" and not self.low_band > 0:
+            raise ValueError("the low band's fit as the estimate needs a low band > 0")
 
 
 @dataclass(frozen=True)
@@ -87,11 +94,11 @@ class Intervals:
 
     t: float  # s, observer time of the fit
     level: float
-    value: np.ndarray  # theta_hat at the fit: the intervals' centre
-    half_width: np.ndarray  # t quantile * standard_error + |value - theta_ls|
+    value: np.ndarray  # the estimate at the fit (theta_hat, or the low band's fit): the centre
+    half_width: np.ndarray  # t quantile * standard_error + |value - fitted| (+ the bias terms)
     theta_ls: np.ndarray  # the window's least-squares estimate
-    standard_error: np.ndarray  # of theta_ls
-    covariance: np.ndarray  # k x k, of theta_ls (batch-means sandwich)
+    standard_error: np.ndarray  # of the fit the intervals are built on (theta_ls or theta_low)
+    covariance: np.ndarray  # k x k, of that fit (batch-means sandwich)
     quantile: float  # Student t, dof degrees of freedom
     dof: int
     blocks: int
@@ -107,14 +114,26 @@ class Intervals:
     theta_low: np.ndarray | None = None  # the low band's fit
     #: RESOLUTION times each parameter's scale: the fit's own bias bound, part of half_width
     resolution: np.ndarray | None = None
+    #: "observer" or "low_band_fit": which estimate ``value`` is (ConfidenceSettings.estimate)
+    estimate: str = "observer"
+    #: the model error's share in half_width: all of it for theta_ls, low_band of it for theta_low
+    model_bias: np.ndarray | None = None
+
+    @property
+    def fitted(self) -> np.ndarray:
+        """The fit the intervals are built on: theta_ls, or the low band's theta_low."""
+        if self.estimate == "low_band_fit" and self.theta_low is not None:
+            return self.theta_low
+        return self.theta_ls
 
     def half_width_at(self, theta_hat: np.ndarray | tuple[float, ...]) -> np.ndarray:
-        """The half-width for a ``theta_hat`` moved since the fit (same data and quantile)."""
+        """The half-width around a ``theta_hat`` other than ``value`` (same data and quantile):
+        its distance from the fit included."""
         spread = self.quantile * self.standard_error + np.abs(
-            np.asarray(theta_hat, dtype=float) - self.theta_ls
+            np.asarray(theta_hat, dtype=float) - self.fitted
         )
-        if self.model_error is not None:
-            spread = spread + self.model_error
+        if self.model_bias is not None:
+            spread = spread + self.model_bias
         return spread if self.resolution is None else spread + self.resolution
 
 
@@ -175,10 +194,13 @@ class Confidence:
         delta_hat: float,
         dt: float,
         use: bool = True,
+        interval: tuple[np.ndarray, float] | None = None,
     ) -> None:
         """Take one observer step of ``dt`` s: ``psi`` and ``delta_hat`` after it, ``theta_hat`` as
-        adapted; ``use`` False (a gap the observer predicted over) filters without accumulating."""
-        if self._evidence.add(psi, theta_hat, delta_hat, dt, use):
+        adapted; ``use`` False (a gap the observer predicted over) filters without accumulating;
+        ``interval``: the step's interval as measured and as fed (see
+        :meth:`~pieso_hil.core.filtered_regression.FilteredRegression.add`)."""
+        if self._evidence.add(psi, theta_hat, delta_hat, dt, use, interval):
             self._fit(t, theta_hat)
 
     def _fit(self, t: float, theta_hat: np.ndarray) -> None:
@@ -199,7 +221,6 @@ class Confidence:
         quantile = float(stdtrit(dof, 0.5 + 0.5 * self.settings.level))  # Student t's quantile
         standard_error = np.sqrt(np.maximum(np.diag(covariance), 0.0))
         value = np.array(theta_hat, dtype=float)
-        half_width = quantile * standard_error + np.abs(value - theta_ls)
         model_error, theta_low = None, None
         low_fit = (
             _window_fit(evidence.low_blocks[:count], k) if evidence.low_bandwidth > 0 else None
@@ -208,7 +229,7 @@ class Confidence:
             # both fits estimate theta in the model class: their difference is noise there, with
             # the joint batch-means covariance of the two scores; what it does not explain is the
             # model's error, by which the band moves the fit
-            low_inverse, theta_low, low_scores, _ = low_fit
+            low_inverse, theta_low, low_scores, low_information = low_fit
             contrast = np.hstack([inverse, -low_inverse])  # d(theta_ls - theta_low) / d(scores)
             joint = np.hstack([scores, low_scores])
             difference_covariance = contrast @ ((joint.T @ joint) * (count / dof)) @ contrast.T
@@ -217,7 +238,24 @@ class Confidence:
             # bias measured to grow about linearly with the band (docs/confidence.md)
             excess = np.sqrt(np.maximum((theta_ls - theta_low) ** 2 - noise**2, 0.0))
             model_error = excess / (1.0 - self.settings.low_band)
-            half_width = half_width + model_error
+        estimate, model_bias = "observer", model_error
+        if self.settings.estimate == "low_band_fit" and low_fit is not None:
+            # the low band's fit is the estimate: its own covariance, and the share of the model
+            # error that its band leaves (the bias grows about linearly with the band)
+            estimate = "low_band_fit"
+            low_omega = (low_scores.T @ low_scores) * (count / dof)
+            covariance = low_inverse @ low_omega @ low_inverse
+            covariance = 0.5 * (covariance + covariance.T)
+            standard_error = np.sqrt(np.maximum(np.diag(covariance), 0.0))
+            information = low_information
+            value = np.array(theta_low, dtype=float)
+            assert model_error is not None
+            model_bias = model_error * self.settings.low_band
+            half_width = quantile * standard_error + model_bias
+        else:
+            half_width = quantile * standard_error + np.abs(value - theta_ls)
+            if model_error is not None:
+                half_width = half_width + model_error
         # a parameter's tolerance: relative to its value, or, for one near zero, to the size at
         # which its effect on x_n' is that share of the whole model's: |theta_i| rms(F psi_i) =
         # rms(F psi theta), i.e. sqrt(theta^T H theta / H_ii) in theta_i's own unit
@@ -243,7 +281,7 @@ class Confidence:
         weakest_ratio = quantile * math.sqrt(max(float(eigenvalues[-1]), 0.0))
         if units is not tolerance_scale:
             weakest_ratio = math.inf
-        verdict = self._judge(count, half_width, tolerance_scale, weakest_ratio, model_error)
+        verdict = self._judge(count, half_width, tolerance_scale, weakest_ratio, model_bias)
         self.intervals = Intervals(
             t,
             self.settings.level,
@@ -262,6 +300,8 @@ class Confidence:
             model_error,
             theta_low,
             resolution,
+            estimate,
+            model_bias,
         )
         if not self.adapting:
             return

@@ -20,10 +20,12 @@ from __future__ import annotations
 
 import functools
 import math
+from collections.abc import Callable, Sequence
 
 import numpy as np
+from numpy.typing import ArrayLike
 
-__all__ = ["FilteredRegression"]
+__all__ = ["FilteredRegression", "measured_interval_row"]
 
 _ROWS_BUFFERED = 256  # rows a block keeps before it sums them (2.56 s at 100 Hz)
 #: filter steps kept, over every (order, bandwidth, dt) of the process
@@ -95,11 +97,24 @@ class FilteredRegression:
         return _lag_chain_step(2, self.low_bandwidth, dt)
 
     def add(
-        self, psi: np.ndarray, theta_hat: np.ndarray, delta_hat: float, dt: float, use: bool
+        self,
+        psi: np.ndarray,
+        theta_hat: np.ndarray,
+        delta_hat: float,
+        dt: float,
+        use: bool,
+        interval: tuple[np.ndarray, float] | None = None,
     ) -> bool:
         """One observer step of ``dt`` s (see :meth:`Confidence.update`); True when it closed a
-        block (the window then holds one more, or its oldest replaced)."""
+        block (the window then holds one more, or its oldest replaced). ``interval``: the
+        regressor over the interval that ended, from the measured motion
+        (:func:`measured_interval_row`), and ``psi theta_hat`` as the observer fed it over that
+        interval (:meth:`PIESO.fed_model`); None: the observer's ``psi`` and ``psi theta_hat``
+        at the interval's start, held over it."""
         m, k = self._m, self._k
+        if interval is not None:
+            self._state[m, :k] = interval[0]
+            self._state[m, k] = interval[1]
         state = self._next_state
         np.dot(self._filter(dt), self._state, out=state[:m])
         self._state, self._next_state = state, self._state
@@ -149,6 +164,32 @@ class FilteredRegression:
         self._block += moments[:j, :j]
         self._low_block += moments[j:, j:]
         self._buffered = 0
+
+
+def measured_interval_row(
+    regressor: Callable[[float, ArrayLike, float], Sequence[float]],
+    t_start: float,
+    dt: float,
+    x_hat: np.ndarray,
+    y_start: float,
+    y_end: float,
+    u: float,
+) -> np.ndarray:
+    """``psi`` over the interval [t_start, t_start + dt] s from the measured motion: at its midpoint,
+    with ``x1`` the mean of the two measured positions (rad) and ``x2`` the mean velocity
+    ``(y_end - y_start) / dt`` (rad/s); higher states from ``x_hat``.
+
+    The observer's ``x_hat`` lags the motion above its bandwidth: at a reversal, a velocity that
+    swings through zero with the link's resonance switches Coulomb friction where the estimate's
+    sign does not, and a regression on the estimate's ``tanh(x2 / width)`` is biased by it
+    (docs/real-drives.md, 2026-12-24). The measured mean is exact for terms linear in ``x2`` and
+    takes the sign of each interval's own motion.
+    """
+    x = np.array(x_hat, dtype=float)
+    x[0] = 0.5 * (y_start + y_end)
+    if x.size > 1:
+        x[1] = (y_end - y_start) / dt
+    return np.asarray(regressor(t_start + 0.5 * dt, x, u), dtype=float)
 
 
 @functools.lru_cache(maxsize=_STEPS_CACHED)

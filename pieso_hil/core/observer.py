@@ -215,6 +215,11 @@ class PIESO:
         """``psi(t, x_hat, u)`` at the last corrected estimate: the observer's own buffer, do not write."""
         return self._psi
 
+    def fed_model(self, u: float) -> float:
+        """``psi theta_hat`` as the last step fed it to the ESO over its interval held at ``u``
+        (the interval's midpoint value, before that step's adaptation; ``b u`` not included)."""
+        return float(self._w[self._m]) - self._b * u
+
     @property
     def adapting(self) -> bool:
         """Whether the last step updated ``theta_hat`` (past the hold-off, not frozen, Gamma != 0)."""

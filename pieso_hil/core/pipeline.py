@@ -21,6 +21,7 @@ from pieso_hil.core.amplitude import AmplitudeSearch
 from pieso_hil.core.confidence import Confidence, Intervals
 from pieso_hil.core.delay import DelaySearch
 from pieso_hil.core.excitation import Excitation
+from pieso_hil.core.filtered_regression import measured_interval_row
 from pieso_hil.core.identification import ConvergenceMonitor, ExcitationMonitor, Verdict
 from pieso_hil.core.observer import PIESO
 from pieso_hil.core.validation import validate_model
@@ -118,6 +119,7 @@ class Identification:
         self.samples = 0
         self.t: float | None = None
         self.last_velocity = 0.0
+        self._last_position: float | None = None  # rad, the sample before, for the evidence's rows
         self.pe_rate = 0.0  # 1/s, the excitation measure as last computed
         self.delay_search: DelaySearch | None = None  # the Pipeline's, when its input delay is auto
         self.amplitude_search: AmplitudeSearch | None = None  # the Pipeline's, amplitude: auto
@@ -138,7 +140,20 @@ class Identification:
         self.excitation_monitor.update(observer.regressor_row, dt, None if used else 0.0)
         if self.confidence is not None:
             psi, delta_hat = observer.regressor_row, observer.total_disturbance
-            self.confidence.update(observer.t, psi, observer._theta, delta_hat, dt, used)
+            interval = None
+            if self._last_position is not None:
+                measured = measured_interval_row(
+                    observer.regressor,
+                    observer.t - dt,
+                    dt,
+                    observer._z[: observer.settings.order],
+                    self._last_position,
+                    position,
+                    u_held,
+                )
+                interval = (measured, observer.fed_model(u_held))
+            self.confidence.update(observer.t, psi, observer._theta, delta_hat, dt, used, interval)
+        self._last_position = position
         self.samples += 1
         self.t = t
         self.last_velocity = velocity
@@ -146,6 +161,21 @@ class Identification:
             self.pe_rate = self.excitation_monitor.rate
         self.convergence.update(observer.t, observer._theta, self.pe_rate)
         self._window.append((t, u_held, position, velocity, *observer._z, *observer._theta))
+
+    @property
+    def reported_theta(self) -> np.ndarray:
+        """The identified parameters (a copy): the low band's fit with ``estimate: low_band_fit``
+        once the window has one, else the observer's ``theta_hat``."""
+        fit = None if self.confidence is None else self.confidence.intervals
+        if fit is not None and fit.estimate == "low_band_fit":
+            return np.array(fit.value, dtype=float)
+        return self.observer.theta_hat
+
+    @property
+    def estimate_source(self) -> str:
+        """Which estimate :attr:`reported_theta` is: "observer" or "low_band_fit"."""
+        fit = None if self.confidence is None else self.confidence.intervals
+        return "low_band_fit" if fit is not None and fit.estimate == "low_band_fit" else "observer"
 
     @property
     def verdict(self) -> str:
@@ -201,7 +231,7 @@ class Identification:
             regressor,
             order,
             self.observer.settings.input_gain,
-            self.observer.theta_hat,
+            self.reported_theta,
             t + offset,
             u_held,
             position,

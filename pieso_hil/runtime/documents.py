@@ -74,7 +74,7 @@ def identified_document(
     """``identified.yaml``: model form, parameters with units, convergence data, validation."""
     settings = ident.observer.settings
     names, units = list(settings.parameter_names), config.parameter_units
-    theta = ident.observer.theta_hat
+    theta = ident.reported_theta
     convergence = ident.convergence
     parameters: dict[str, Any] = {}
     for i, name in enumerate(names):
@@ -103,6 +103,8 @@ def identified_document(
         },  # as paired with the samples
         "parameter_names": names,
         "parameters": parameters,
+        # observer: the PIESO's theta_hat; low_band_fit: the window's low-band least squares
+        "estimate": ident.estimate_source,
         "convergence": {
             "verdict": ident.verdict,
             "converged_since_s": ident.converged_since,

@@ -310,6 +310,22 @@ def test_a_drive_that_does_not_enable_is_named_and_no_drive_moves(tmp_path: Path
         assert drive["emulator"]["enabled"] is False and drive["emulator"]["last_command"] == 0.0
 
 
+def test_a_run_s_only_drive_that_does_not_enable_is_its_activate_fault_not_an_exception(
+    tmp_path: Path,
+) -> None:
+    """One drive enables by the same path as several: its refusal is the fault ``activate``
+    naming it (before, a single drive's was an ``exception`` with a traceback)."""
+    drives = [
+        {"drive": {"name": "j1", "node_id": 1}, "emulator": {"faults": {"drive_fault": True}}}
+    ]
+    outcome, run = _run(_several(tmp_path, drives), tmp_path, 2.0)
+    assert outcome.exit_code != 0 and run["loop"]["ticks_run"] == 0
+    assert run["fault"]["drive"] == "j1" and run["fault"]["code"] == "activate", run["fault"]
+    assert run["fault"]["message"].startswith("j1: activate: drive did not enable: drive reports")
+    drive = _drive_run(outcome, "j1")
+    assert drive["emulator"]["enabled"] is False and drive["emulator"]["last_command"] == 0.0
+
+
 def test_with_stop_axis_a_drive_that_does_not_enable_stays_off_and_the_others_run(
     tmp_path: Path,
 ) -> None:

@@ -109,7 +109,7 @@ class FilteredRegression:
         block (the window then holds one more, or its oldest replaced). ``interval``: the
         regressor over the interval that ended, from the measured motion
         (:func:`measured_interval_row`), and ``psi theta_hat`` as the observer fed it over that
-        interval (:meth:`PIESO.fed_model`); None: the observer's ``psi`` and ``psi theta_hat``
+        interval (:meth:`PIESO.interval_evidence`); None: the observer's ``psi`` and ``psi theta_hat``
         at the interval's start, held over it."""
         m, k = self._m, self._k
         if interval is not None:

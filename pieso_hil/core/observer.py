@@ -27,6 +27,7 @@ from pieso_hil.core.discretisation import (
     continuous_gains,
     discretise,
 )
+from pieso_hil.core.filtered_regression import measured_interval_row
 from pieso_hil.core.projection import project_rate, project_step
 from pieso_hil.errors import PiesoError
 
@@ -215,10 +216,17 @@ class PIESO:
         """``psi(t, x_hat, u)`` at the last corrected estimate: the observer's own buffer, do not write."""
         return self._psi
 
-    def fed_model(self, u: float) -> float:
-        """``psi theta_hat`` as the last step fed it to the ESO over its interval held at ``u``
-        (the interval's midpoint value, before that step's adaptation; ``b u`` not included)."""
-        return float(self._w[self._m]) - self._b * u
+    def interval_evidence(
+        self, y_start: float, y_end: float, u: float, dt: float
+    ) -> tuple[np.ndarray, float]:
+        """The last step's interval for the confidence regression: ``psi`` over it from the
+        measured positions ``y_start``, ``y_end`` (rad; :func:`measured_interval_row`), and
+        ``psi theta_hat`` as the step fed it to the ESO (its midpoint value, before that step's
+        adaptation; ``b u`` not included). ``u``: the input held over it, ``dt`` its length, s."""
+        measured = measured_interval_row(
+            self.regressor, self.t - dt, dt, self._z[: self._n], y_start, y_end, u
+        )
+        return measured, float(self._w[self._m]) - self._b * u
 
     @property
     def adapting(self) -> bool:

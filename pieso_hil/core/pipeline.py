@@ -21,7 +21,6 @@ from pieso_hil.core.amplitude import AmplitudeSearch
 from pieso_hil.core.confidence import Confidence, Intervals
 from pieso_hil.core.delay import DelaySearch
 from pieso_hil.core.excitation import Excitation
-from pieso_hil.core.filtered_regression import measured_interval_row
 from pieso_hil.core.identification import ConvergenceMonitor, ExcitationMonitor, Verdict
 from pieso_hil.core.observer import PIESO
 from pieso_hil.core.validation import validate_model
@@ -140,18 +139,11 @@ class Identification:
         self.excitation_monitor.update(observer.regressor_row, dt, None if used else 0.0)
         if self.confidence is not None:
             psi, delta_hat = observer.regressor_row, observer.total_disturbance
-            interval = None
-            if self._last_position is not None:
-                measured = measured_interval_row(
-                    observer.regressor,
-                    observer.t - dt,
-                    dt,
-                    observer._z[: observer.settings.order],
-                    self._last_position,
-                    position,
-                    u_held,
-                )
-                interval = (measured, observer.fed_model(u_held))
+            interval = (
+                None
+                if self._last_position is None
+                else observer.interval_evidence(self._last_position, position, u_held, dt)
+            )
             self.confidence.update(observer.t, psi, observer._theta, delta_hat, dt, used, interval)
         self._last_position = position
         self.samples += 1
@@ -163,19 +155,19 @@ class Identification:
         self._window.append((t, u_held, position, velocity, *observer._z, *observer._theta))
 
     @property
-    def reported_theta(self) -> np.ndarray:
-        """The identified parameters (a copy): the low band's fit with ``estimate: low_band_fit``
-        once the window has one, else the observer's ``theta_hat``."""
+    def estimate_source(self) -> str:
+        """Which estimate :attr:`reported_theta` is: "low_band_fit" (``estimate: low_band_fit``,
+        once the window has a fit) or "observer"."""
         fit = None if self.confidence is None else self.confidence.intervals
-        if fit is not None and fit.estimate == "low_band_fit":
-            return np.array(fit.value, dtype=float)
-        return self.observer.theta_hat
+        return "observer" if fit is None else fit.estimate
 
     @property
-    def estimate_source(self) -> str:
-        """Which estimate :attr:`reported_theta` is: "observer" or "low_band_fit"."""
-        fit = None if self.confidence is None else self.confidence.intervals
-        return "low_band_fit" if fit is not None and fit.estimate == "low_band_fit" else "observer"
+    def reported_theta(self) -> np.ndarray:
+        """The identified parameters (a copy): the estimate :attr:`estimate_source` names."""
+        if self.estimate_source == "low_band_fit":
+            assert self.confidence is not None and self.confidence.intervals is not None
+            return np.array(self.confidence.intervals.value, dtype=float)
+        return self.observer.theta_hat
 
     @property
     def verdict(self) -> str:

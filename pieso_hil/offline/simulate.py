@@ -113,7 +113,8 @@ def run_scenario(config: ScenarioConfig) -> ScenarioRun:
                 break
             psi, delta_hat = observer.regressor_row, observer.total_disturbance
             adapted = observer.gaps == gaps
-            confidence.update(observer.t, psi, observer._theta, delta_hat, dt, adapted)
+            interval = observer.interval_evidence(float(xs[j][0]), float(x[0]), u, dt)
+            confidence.update(observer.t, psi, observer._theta, delta_hat, dt, adapted, interval)
             xs[j + 1] = x
             us[j + 1] = u
             zs[j + 1] = observer.z_hat

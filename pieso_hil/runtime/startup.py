@@ -61,9 +61,6 @@ def activate(axes: list[Axis], keep_going: bool = False) -> list[EnableRefused]:
     with ``keep_going`` (``safety.on_axis_fault: stop_axis``) the others go on and the refusals
     are returned. The drives left enabling or enabled are the caller's to stop, as every stop is.
     """
-    if len(axes) == 1 and not keep_going:
-        axes[0].drive.activate()
-        return []
     refused: list[EnableRefused] = []
 
     def refuses(axis: Axis, step: Callable[[], object]) -> bool:

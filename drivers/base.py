@@ -242,7 +242,10 @@ class Drive(FrameLink):
         fault = self._drive_fault_bits()
         if fault and not self.RESETS_LATCHED_FAULTS:
             described = self.describe_fault(fault)
-            raise DriveError(f"activate: drive reports faults {described}; clear them first")
+            raise DriveError(
+                f"activate: drive did not enable: drive reports faults {described}, latched:"
+                " clear them first (pieso-hil clear-faults)"
+            )
         for frame in self._enable_frames():
             self._send(frame)
 

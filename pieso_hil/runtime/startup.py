@@ -1,8 +1,11 @@
 """Bringing a run's drives up, after each is configured: every drive's first feedback (a bounded
 wait), then the enables, together.
 
-A drive that reports a fault, or stays silent past ``safety.first_feedback_timeout_s``, is a fault
-of its safety monitor and the run goes no further; a stop asked meanwhile ends the wait quietly.
+A drive that stays silent past ``safety.first_feedback_timeout_s`` is a fault of its safety monitor
+and the run goes no further; a stop asked meanwhile ends the wait quietly. A drive that reports a
+fault before its enable is refused by the enable, as every drive that does not enable is (with
+``safety.on_axis_fault: stop_axis`` that axis alone): when its fault frame arrives, before or after
+its first feedback, must not decide what the run does.
 """
 
 from __future__ import annotations
@@ -24,7 +27,7 @@ def wait_first_feedback(
     axes: list[Axis], timeout_s: float, poll_s: float, stopping: Callable[[], bool]
 ) -> list[Feedback] | None:
     """Every drive's first feedback, polled every ``poll_s`` s for at most ``timeout_s`` s; None
-    after a fault, the time-out or a stop (``stopping()`` true)."""
+    after the time-out or a stop (``stopping()`` true). Fault bits are the enable's to refuse."""
     deadline = time.monotonic() + timeout_s
     firsts: list[Feedback | None] = [None] * len(axes)
     while time.monotonic() < deadline and not stopping():
@@ -32,9 +35,6 @@ def wait_first_feedback(
             result = axis.drive.read()
             axis.count(result)
             axis.counts.before_enabled += result.new_samples
-            if result.drive_fault:
-                axis.safety.check_drive(0.0, result.drive_fault)
-                return None
             if result.feedback is not None:
                 firsts[index] = result.feedback
         if all(first is not None for first in firsts):

@@ -138,18 +138,55 @@ def pytest_collection_modifyitems(
     )  # stable: marked ones last, in order
 
 
+#: the lane's fixtures (:func:`lane_fixture`): fixture name -> job
+_LANE_FIXTURES: dict[str, LongRunJob] = {}
+
+
+def lane_fixture(name: str, job: LongRunJob) -> Any:
+    """A session fixture ``name`` whose value is what ``job(folder)`` returned, run in the lane:
+    a long run that several tests read (assign it to ``name`` in their module)."""
+    _LANE_FIXTURES[name] = job
+
+    def fixture(_long_run_lane: dict[str, Future[Any]]) -> Any:
+        return _lane_result(_long_run_lane[f"fixture {name}"], f"the fixture {name}")
+
+    return pytest.fixture(scope="session", name=name)(fixture)
+
+
 @pytest.fixture(scope="session", autouse=True)
 def _long_run_lane(
     request: pytest.FixtureRequest, tmp_path_factory: pytest.TempPathFactory
 ) -> Iterator[dict[str, Future[Any]]]:
-    """The selected ``@long_run`` tests' jobs, submitted in collection order to one worker thread."""
+    """The lane's jobs on one worker thread: first those of the lane fixtures that selected tests
+    use (those tests run mid-session), then the selected ``@long_run`` tests', in collection order."""
+    items = request.session.items
     with ThreadPoolExecutor(max_workers=1, thread_name_prefix="long-run-lane") as lane:
-        yield {
-            item.nodeid: lane.submit(marker.args[0], tmp_path_factory.mktemp(item.name[:40]))
-            for item in request.session.items
-            if (marker := item.get_closest_marker("long_run")) is not None
+        futures = {
+            f"fixture {name}": lane.submit(job, tmp_path_factory.mktemp(name[:40]))
+            for name, job in _LANE_FIXTURES.items()
+            if any(name in getattr(item, "fixturenames", ()) for item in items)
         }
+        futures.update(
+            {
+                item.nodeid: lane.submit(marker.args[0], tmp_path_factory.mktemp(item.name[:40]))
+                for item in items
+                if (marker := item.get_closest_marker("long_run")) is not None
+            }
+        )
+        yield futures
         lane.shutdown(cancel_futures=True)  # a session that ends early starts no further job
+
+
+def _lane_result(future: Future[Any], what: str) -> Any:
+    """What a lane job returned (its exception, re-raised); an AssertionError naming ``what``
+    if it has not ended within 280 s (within pytest-timeout's 300 s)."""
+    timeout = 280
+    try:
+        return future.result(timeout)
+    except FutureTimeout:
+        raise AssertionError(
+            f"the long run of {what} did not end within {timeout} s of this test's start"
+        ) from None
 
 
 @pytest.fixture
@@ -159,10 +196,4 @@ def long_run_result(request: pytest.FixtureRequest, _long_run_lane: dict[str, Fu
         raise pytest.UsageError(
             f"{request.node.nodeid} uses long_run_result without @long_run(job)"
         )
-    timeout = 280  # s, within pytest-timeout's 300 s, to say which run
-    try:
-        return _long_run_lane[request.node.nodeid].result(timeout)  # the job's exception, re-raised
-    except FutureTimeout:
-        raise AssertionError(
-            f"the long run of {request.node.nodeid} did not end within {timeout} s of this test's start"
-        ) from None
+    return _lane_result(_long_run_lane[request.node.nodeid], request.node.nodeid)

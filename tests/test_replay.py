@@ -20,21 +20,22 @@ from pieso_hil.offline.replay import ReplayError, replay_csv, replay_log
 from sim.config import load_emulator_config
 from sim.pme1r import PME1RPhysics
 
-from .conftest import CONFIGS, demo_config, run_cli
+from .conftest import CONFIGS, demo_config, lane_fixture, run_cli
 from .emulator_helpers import unique_channel
 
 DEMO = CONFIGS / "pme1r_demo.yaml"
 
 
-@pytest.fixture(scope="module")
-def live_run(tmp_path_factory: pytest.TempPathFactory) -> Path:
+def _live_run(root: Path) -> Path:
     """A live 10 s run of the demo against the in-process emulator; returns its run folder."""
-    root = tmp_path_factory.mktemp("live")
-    config = demo_config(root, unique_channel("replay"))
+    config = demo_config(root, unique_channel("replay"), long_run_lane=True)
     done = run_cli("run", str(config), "--duration", "10", "--out", str(root / "runs"), timeout=120)
     assert done.returncode == 0, done.stderr
     (run_dir,) = (root / "runs").iterdir()
     return run_dir
+
+
+live_run = lane_fixture("live_run", _live_run)  # asleep most of its 10 s: in the long-run lane
 
 
 def _rows(path: Path) -> list[dict[str, str]]:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import subprocess
 import threading
 from collections import defaultdict
 from pathlib import Path
@@ -15,7 +16,7 @@ import yaml
 
 from pieso_hil.sinks.rerun.config import DEFAULT_CONNECT_URL, RerunSinkConfig
 
-from .conftest import CONFIGS, run_cli
+from .conftest import CONFIGS, long_run, run_cli
 
 rr = pytest.importorskip(
     "rerun", reason="rerun-sdk is not installed (pip install 'rerun-sdk>=0.41')"
@@ -145,21 +146,23 @@ def test_view_says_when_the_recording_is_missing(tmp_path: Path) -> None:
 # -- a real run, read back --------------------------------------------------------------------
 
 
-def test_the_recording_of_an_emulator_run_matches_its_results(tmp_path: Path) -> None:
-    config = write_config(tmp_path, "rr-test-save")
-    result = run_cli(
-        "run",
-        str(config),
-        "--duration",
-        "6",
-        "--out",
-        str(tmp_path / "runs"),
-        "--rerun",
-        "save",
-        timeout=120,
-    )
+def _recorded_run(folder: Path) -> tuple[subprocess.CompletedProcess[str], Path]:
+    """A 6 s demo run with ``--rerun save``: the process and its results root. The watchdogs
+    are the slow machine's: the run goes on beside the rest of the suite (the long-run lane)."""
+    config = write_config(folder, "rr-test-save", slow_machine=True)
+    runs = folder / "runs"
+    return run_cli(
+        "run", str(config), "--duration", "6", "--out", str(runs), "--rerun", "save", timeout=120
+    ), runs
+
+
+@long_run(_recorded_run)
+def test_the_recording_of_an_emulator_run_matches_its_results(
+    long_run_result: tuple[subprocess.CompletedProcess[str], Path], tmp_path: Path
+) -> None:
+    result, runs = long_run_result
     assert result.returncode == 0, result.stderr
-    (run_dir,) = (tmp_path / "runs").iterdir()
+    (run_dir,) = runs.iterdir()
     run = json.loads((run_dir / "run.json").read_text())
     identified = yaml.safe_load((run_dir / "identified.yaml").read_text())
     sink = run["sinks"]["rerun"]

@@ -280,16 +280,23 @@ def test_silence_mid_run_zeroes_within_3_ticks_and_reports(tmp_path: Path) -> No
 
 
 # --- duplicated, reordered and delayed frames -----------------------------------------------------
+def _duplicated_reordered_delayed_run(
+    folder: Path,
+) -> tuple[subprocess.CompletedProcess[str], dict, dict, Path]:
+    faults = {"duplicate_probability": 0.1, "reorder_probability": 0.1, "delay": 0.02, "seed": 3}
+    return _run(folder, 10, long_run_lane=True, emulator_yaml={"faults": faults})
+
+
+@long_run(_duplicated_reordered_delayed_run)
 def test_duplicated_reordered_and_delayed_frames_are_detected_by_the_counter(
-    tmp_path: Path,
+    long_run_result: tuple[subprocess.CompletedProcess[str], dict, dict, Path],
 ) -> None:
     """10 % duplicated, 10 % reordered, every frame 20 ms late: the counter classifies them
     (duplicates and the late half of a swap are repeated samples, the early half leaves a gap that
     is counted lost); only samples whose counter advanced reach the observer, so no dt <= 0 (the
     observer raises on one) and the estimates' time only moves forward; identification as sane as
-    without the faults."""
-    faults = {"duplicate_probability": 0.1, "reorder_probability": 0.1, "delay": 0.02, "seed": 3}
-    done, identified, run, run_dir = _run(tmp_path, 10, emulator_yaml={"faults": faults})
+    without the faults. (A run of 10 s, asleep most of it: in the long-run lane.)"""
+    done, identified, run, run_dir = long_run_result
     assert done.returncode == 0, done.stderr
     assert run["reason"] == "completed" and run["loop"]["ticks"] == 1000
     samples, counts = run["samples"], run["emulator"]["fault_counts"]
@@ -360,13 +367,22 @@ def test_a_frozen_counter_is_lost_feedback(tmp_path: Path) -> None:
 
 
 # --- corrupted payloads, non-finite and out-of-range values ---------------------------------------
-def test_corrupted_and_out_of_range_frames_are_rejected_and_counted(tmp_path: Path) -> None:
+def _corrupted_and_out_of_range_run(
+    folder: Path,
+) -> tuple[subprocess.CompletedProcess[str], dict, dict, Path]:
+    faults = {"corrupt_probability": 0.05, "invalid_probability": 0.05, "seed": 2}
+    return _run(folder, 10, long_run_lane=True, emulator_yaml={"faults": faults})
+
+
+@long_run(_corrupted_and_out_of_range_run)
+def test_corrupted_and_out_of_range_frames_are_rejected_and_counted(
+    long_run_result: tuple[subprocess.CompletedProcess[str], dict, dict, Path],
+) -> None:
     """5 % of frames with random payloads (0 to 8 random bytes) and 5 % of samples with values
     outside the DBC (velocity raw -32768, status bits 6-7): each is rejected and counted, the samples
     they carried show as counter gaps, the run goes on and nothing but finite estimates and
-    commands come out of it."""
-    faults = {"corrupt_probability": 0.05, "invalid_probability": 0.05, "seed": 2}
-    done, identified, run, run_dir = _run(tmp_path, 10, emulator_yaml={"faults": faults})
+    commands come out of it. (A run of 10 s, asleep most of it: in the long-run lane.)"""
+    done, identified, run, run_dir = long_run_result
     assert done.returncode == 0, done.stderr
     assert run["reason"] == "completed" and run["loop"]["ticks"] == 1000
     samples, counts = run["samples"], run["emulator"]["fault_counts"]

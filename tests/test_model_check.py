@@ -208,6 +208,47 @@ def test_auto_input_delay_finds_the_realistic_emulator_s_two_ticks(seed: int) ->
     assert all(residuals[2] < 0.8 * r for ticks, r in residuals.items() if ticks != 2), residuals
 
 
+def test_the_delay_search_waits_for_steps_that_move_the_drive() -> None:
+    """The realistic drive with twice its friction under ``amplitude: auto``: its first steps
+    (0.1, then 0.2 V) do not break it loose, so at 20 s no L explains the record better than
+    another (before, their minimum was taken: L = 1 for this seed, 5 wrong of 8 seeds). The
+    search waits for steps that move it and then finds the 2 ticks; while it waits, the
+    estimates pair the samples with no found delay, and the verdict is never "converged"."""
+    from pieso_hil.core.delay import MIN_CONTRAST
+    from pieso_hil.offline.emulated import identify_offline
+    from sim.config import load_emulator_config
+
+    config = load_config(CONFIGS / "pme1r_realistic.yaml", RunConfig)
+    document = config.model_dump(mode="json")
+    document["observer"]["input_delay_ticks"] = "auto"
+    document["excitation"] |= {"seed": 4, "amplitude": "auto"}
+    auto = RunConfig.model_validate(document)
+    emulator = load_emulator_config(CONFIGS / "emulator" / "pme1r_realistic.yaml")
+    friction = emulator.nonideal.model_copy(update={"coulomb_nm": 3.0e-3, "breakaway_nm": 3.4e-3})
+
+    early = identify_offline(auto, emulator.plant, 21.0, seed=4, nonideal=friction)
+    search = early.pipeline.delay_search
+    assert search is not None and search.found is None and search.checks == 1
+    assert search.contrast < MIN_CONTRAST, search.as_dict()
+    identification = early.pipeline.identification
+    assert identification.delay_undecided and identification.verdict != "converged"
+    document = identified_document(
+        auto, identification, identification.observer.regressor, validation=False
+    )
+    assert document["input"]["delay_ticks"] is None
+    # the gate itself: a fit that says "converged" is not a result while the delay is unknown
+    assert identification.confidence is not None
+    identification.confidence.verdict = "converged"
+    assert identification.verdict == "insufficient excitation"
+    assert identification.converged_since is None
+
+    later = identify_offline(auto, emulator.plant, 40.0, seed=4, nonideal=friction)
+    search = later.pipeline.delay_search
+    assert search is not None and search.found == 2, search.as_dict()
+    assert search.decided_at_s is not None and search.decided_at_s > search.decide_after_s
+    assert search.contrast >= MIN_CONTRAST
+
+
 @pytest.mark.parametrize("seed", [1, 2])
 def test_the_realistic_drive_is_identified_within_3_percent_in_60_s(seed: int) -> None:
     """Issue 17's plant (friction, cogging, the compliant link, feedback 2 ticks late) with the

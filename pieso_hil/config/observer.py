@@ -70,7 +70,7 @@ class RunObserverConfig(ObserverConfig):
     )
     input_delay_decide_s: Annotated[float, Field(gt=1, le=600, allow_inf_nan=False)] = Field(
         20.0,
-        description="auto: s of samples after which the delay with the smallest residual is kept",
+        description="auto: s of samples at the first check; then every quarter of it until one delay's residual is clearly the smallest (pieso_hil.core.delay.MIN_CONTRAST)",
     )
     friction: FrictionConfig | None = Field(
         None, description="add Coulomb friction terms to the regressor (docs/real-drives.md)"

@@ -14,7 +14,14 @@ the acceleration's jump ``b du`` by |L - L_true| ticks and the fit misses it the
 polynomial takes what is slow against a few ticks (the link's resonance, friction, the velocity
 terms): fitted over the whole record instead, the resonance dominates the residual and the
 minimum lands a tick short of the truth. Inputs without steps (a multisine) fall back to that
-whole-record fit. Pure math: no clock, no CAN.
+whole-record fit.
+
+It decides on evidence, not on a clock: from ``decide_after_s`` on, every ``decide_after_s / 4`` s
+of samples, until the best L's residual is at least :data:`MIN_CONTRAST` below the runner-up's.
+A drive whose steps do not move it (stiction under a small first amplitude, ``amplitude: auto``)
+shows no acceleration jump at any L: the residuals are then equal to within a few per cent, and
+picking their minimum picked noise (the delay wrong in 5 of 8 seeds of the realistic drive with
+twice its friction, 2026-12-24). Pure math: no clock, no CAN.
 """
 
 from __future__ import annotations
@@ -34,10 +41,18 @@ STEP_HALF_WINDOW = 6
 MIN_INPUT_STEPS = 5
 # an input that changes at more than this share of samples is not steps (a multisine)
 MAX_STEP_FRACTION = 0.2
+# the best L's RMS residual must be this far below the runner-up's (1 - best / runner-up). At the
+# first check (20 s), 8 seeds each: the realistic drive 0.30 to 0.53 (fixed amplitude) and 0.06 to
+# 0.16 (amplitude: auto, its first steps small), all right; with twice its friction under
+# amplitude: auto, held by stiction, 0.000 to 0.024, wrong in 5 of 8 (2026-12-24)
+MIN_CONTRAST = 0.05
+# undecided: the fits keep at most this many decide_after_s of the newest samples
+RECORD_DECIDE_TIMES = 4
 
 
 class DelaySearch:
-    """Observers for every input delay ``0..max_ticks``; :attr:`found` once ``decide_after_s`` passed."""
+    """Observers for every input delay ``0..max_ticks``; :attr:`found` once the samples since
+    ``warmup_s`` tell the delays apart (checked from ``decide_after_s`` on)."""
 
     def __init__(
         self,
@@ -63,6 +78,9 @@ class DelaySearch:
         self._time = 0.0
         self._dt = 0.0
         self._residuals: dict[int, float] = {}
+        self._next_check = self.decide_after_s
+        self.checks = 0  # fits made: one at decide_after_s, then one every decide_after_s / 4
+        self.decided_at_s: float | None = None
         self.found: int | None = None
 
     def update(self, position: float, sent: Sequence[float], dt: float) -> int | None:
@@ -78,18 +96,34 @@ class DelaySearch:
         if self._time > self.warmup_s:
             self._positions.append(position)
             self._commands.append(sent[-1] if count else 0.0)
-        if self._time >= self.decide_after_s:
+        if self._time >= self._next_check:
             self._residuals = self._fit_residuals()
-            self.found = min(self._residuals, key=self._residuals.__getitem__)
-            self._positions, self._commands = [], []
+            self.checks += 1
+            self._next_check += 0.25 * self.decide_after_s
+            if self.contrast >= MIN_CONTRAST:
+                self.found = min(self._residuals, key=self._residuals.__getitem__)
+                self.decided_at_s = self._time
+                self._positions, self._commands = [], []
+            else:  # the delay is constant: the newest samples are the evidence that can still come
+                keep = int(RECORD_DECIDE_TIMES * self.decide_after_s / dt)
+                del self._positions[:-keep], self._commands[:-keep]
         return self.found
+
+    @property
+    def contrast(self) -> float:
+        """``1 - best / runner-up`` of the last fit's RMS residuals (0 before it, or when they
+        cannot be told apart)."""
+        ordered = sorted(self._residuals.values())
+        if len(ordered) < 2 or not ordered[1] > 0:
+            return 0.0
+        return 1.0 - ordered[0] / ordered[1]
 
     def _fit_residuals(self) -> dict[int, float]:
         """RMS residual (rad/s^2) of the acceleration fit for every L."""
         p, c, dt = np.asarray(self._positions), np.asarray(self._commands), self._dt
         n_max = self.max_ticks
         if len(p) < n_max + 10:
-            return {0: 0.0}
+            return {}
         acceleration = np.zeros_like(p)
         acceleration[1:-1] = (p[2:] - 2.0 * p[1:-1] + p[:-2]) / dt**2
         steps = self._input_steps(c, len(p))
@@ -148,6 +182,10 @@ class DelaySearch:
         return {
             "found_ticks": self.found,
             "searched": [0, self.max_ticks],
-            "decided_after_s": self.decide_after_s,
+            "decide_after_s": self.decide_after_s,
+            "decided_at_s": self.decided_at_s,
+            "checks": self.checks,
+            "contrast": self.contrast,
+            "min_contrast": MIN_CONTRAST,
             "rms_residual_rad_s2": self.residuals,
         }

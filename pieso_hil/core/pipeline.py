@@ -171,11 +171,26 @@ class Identification:
 
     @property
     def verdict(self) -> str:
-        """The verdict: the confidence intervals', or without them the estimates' spread's."""
-        return self.confidence.verdict if self.confidence is not None else self.convergence.verdict
+        """The verdict: the confidence intervals', or without them the estimates' spread's; never
+        "converged" while the input delay is being searched."""
+        verdict = (
+            self.confidence.verdict if self.confidence is not None else self.convergence.verdict
+        )
+        if verdict == "converged" and self.delay_undecided:
+            # the estimates pair the samples with a delay not yet found: not a result to trust
+            return "insufficient excitation"
+        return verdict
+
+    @property
+    def delay_undecided(self) -> bool:
+        """True while ``input_delay_ticks: auto`` has not found the delay (the input's steps have
+        not yet told the delays apart: :mod:`pieso_hil.core.delay`)."""
+        return self.delay_search is not None and self.delay_search.found is None
 
     @property
     def converged_since(self) -> float | None:
+        if self.delay_undecided:
+            return None
         source = self.confidence if self.confidence is not None else self.convergence
         return source.converged_since
 

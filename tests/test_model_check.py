@@ -121,6 +121,7 @@ def test_friction_option_names_its_parameters_and_holds_them_near_zero_velocity(
     assert (
         document["friction"]["levels_rad_s2"] == {"f_c": 0.0}
         and "breakaway_input" in document["friction"]
+        and "half their difference" in document["friction"]["one_level"]
     )
     assert (
         document["model_check"]["verdict"] == "not enough data"

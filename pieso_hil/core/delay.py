@@ -175,7 +175,7 @@ class DelaySearch:
 
     @property
     def residuals(self) -> dict[int, float]:
-        """Each delay's RMS residual of the acceleration fit, rad/s^2 (the evidence; empty until decided)."""
+        """Each delay's RMS residual of the acceleration fit, rad/s^2 (the last check's evidence; empty before the first)."""
         return dict(self._residuals)
 
     def as_dict(self) -> dict[str, object]:

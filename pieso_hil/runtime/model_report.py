@@ -37,7 +37,7 @@ def friction_section(config: RunConfig, theta: np.ndarray) -> dict[str, Any] | N
     unit = config.input_unit
     breakaway = breakaway_input(levels, b)
     derived_name = "breakaway_torque" if unit == "Nm" else "breakaway_input"
-    return {
+    section: dict[str, Any] = {
         "kind": friction.kind,
         "model": " ".join(
             f"- {name} {formula.lstrip('-')}" for name, formula in zip(terms.names, terms.formulas)
@@ -50,6 +50,14 @@ def friction_section(config: RunConfig, theta: np.ndarray) -> dict[str, Any] | N
             **{name: value for name, value in zip(terms.names, breakaway)},
         },
     }
+    if friction.kind == "coulomb":
+        # moving, -F+ forward and +F- back are -(F+ + F-)/2 sign(v) - (F+ - F-)/2: the constant
+        # term takes the second part, and the data tell the two apart only at rest
+        section["one_level"] = (
+            "where the two directions' friction differs, the level is their mean and the constant"
+            " term includes half their difference (docs/real-drives.md, section 2)"
+        )
+    return section
 
 
 def delay_ticks(config: RunConfig, ident: Identification) -> int | None:

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from typing import Annotated, Literal
+from typing import Annotated
 
 from pydantic import (
     Field,
@@ -10,7 +10,7 @@ from pydantic import (
 )
 
 from pieso_hil.config.base import Positive, StrictModel, settings_of
-from pieso_hil.core.confidence import ConfidenceSettings
+from pieso_hil.core.confidence import ConfidenceSettings, Estimate
 from pieso_hil.core.identification import ConvergenceSettings
 from pieso_hil.core.model_check import ModelCheckSettings
 
@@ -76,7 +76,7 @@ class IdentificationConfig(StrictModel):
         0.25,
         description="the model-error term's second fit, at this fraction of observer.bandwidth; 0: off",
     )
-    estimate: Literal["observer", "low_band_fit"] = Field(
+    estimate: Estimate = Field(
         "observer",
         description=(
             "the identified parameters: observer (theta_hat, the paper's PIESO) or low_band_fit"

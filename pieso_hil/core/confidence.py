@@ -33,10 +33,14 @@ __all__ = [
     "Confidence",
     "ConfidenceSettings",
     "ConfidenceVerdict",
+    "Estimate",
     "Intervals",
     "describe_direction",
     "interval_entry",
 ]
+
+#: which estimate the intervals are built around (ConfidenceSettings.estimate)
+Estimate = Literal["observer", "low_band_fit"]
 
 ConfidenceVerdict = Literal[
     "no adaptation",
@@ -71,7 +75,7 @@ class ConfidenceSettings:
     #: the estimate the intervals are built around: "observer" (theta_hat, the paper's) or
     #: "low_band_fit" (the low band's least-squares fit: a drive whose rigid model holds only
     #: below the observer's band, docs/real-drives.md)
-    estimate: Literal["observer", "low_band_fit"] = "observer"
+    estimate: Estimate = "observer"
 
     def __post_init__(self) -> None:
         if not 0.0 < self.level < 1.0:
@@ -115,7 +119,7 @@ class Intervals:
     #: RESOLUTION times each parameter's scale: the fit's own bias bound, part of half_width
     resolution: np.ndarray | None = None
     #: "observer" or "low_band_fit": which estimate ``value`` is (ConfidenceSettings.estimate)
-    estimate: str = "observer"
+    estimate: Estimate = "observer"
     #: the model error's share in half_width: all of it for theta_ls, low_band of it for theta_low
     model_bias: np.ndarray | None = None
 
@@ -213,13 +217,10 @@ class Confidence:
             return
         inverse, theta_ls, scores, information = fit
         dof = count - k
-        omega = (scores.T @ scores) * (count / dof)
-        covariance = inverse @ omega @ inverse
-        covariance = 0.5 * (covariance + covariance.T)
+        covariance, standard_error = _sandwich(inverse, scores, count, dof)
         from scipy.special import stdtrit  # here: every CLI start imports this module's settings
 
         quantile = float(stdtrit(dof, 0.5 + 0.5 * self.settings.level))  # Student t's quantile
-        standard_error = np.sqrt(np.maximum(np.diag(covariance), 0.0))
         value = np.array(theta_hat, dtype=float)
         model_error, theta_low = None, None
         low_fit = (
@@ -238,15 +239,13 @@ class Confidence:
             # bias measured to grow about linearly with the band (docs/confidence.md)
             excess = np.sqrt(np.maximum((theta_ls - theta_low) ** 2 - noise**2, 0.0))
             model_error = excess / (1.0 - self.settings.low_band)
-        estimate, model_bias = "observer", model_error
+        estimate: Estimate = "observer"
+        model_bias = model_error
         if self.settings.estimate == "low_band_fit" and low_fit is not None:
             # the low band's fit is the estimate: its own covariance, and the share of the model
             # error that its band leaves (the bias grows about linearly with the band)
             estimate = "low_band_fit"
-            low_omega = (low_scores.T @ low_scores) * (count / dof)
-            covariance = low_inverse @ low_omega @ low_inverse
-            covariance = 0.5 * (covariance + covariance.T)
-            standard_error = np.sqrt(np.maximum(np.diag(covariance), 0.0))
+            covariance, standard_error = _sandwich(low_inverse, low_scores, count, dof)
             information = low_information
             value = np.array(theta_low, dtype=float)
             assert model_error is not None
@@ -374,6 +373,17 @@ def _model_error_document(
         "theta_low_band": {n: float(v) for n, v in zip(names, fit.theta_low)},
         "model_error": {n: float(v) for n, v in zip(names, fit.model_error)},
     }
+
+
+def _sandwich(
+    inverse: np.ndarray, scores: np.ndarray, count: int, dof: int
+) -> tuple[np.ndarray, np.ndarray]:
+    """The batch-means sandwich covariance of a window fit (``H^-1`` and its blocks' scores), and
+    its standard errors."""
+    omega = (scores.T @ scores) * (count / dof)
+    covariance = inverse @ omega @ inverse
+    covariance = 0.5 * (covariance + covariance.T)
+    return covariance, np.sqrt(np.maximum(np.diag(covariance), 0.0))
 
 
 def _window_fit(

@@ -18,7 +18,7 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 from pieso_hil.core.amplitude import AmplitudeSearch
-from pieso_hil.core.confidence import Confidence, Intervals
+from pieso_hil.core.confidence import Confidence, Estimate, Intervals
 from pieso_hil.core.delay import DelaySearch
 from pieso_hil.core.excitation import Excitation
 from pieso_hil.core.identification import ConvergenceMonitor, ExcitationMonitor, Verdict
@@ -155,7 +155,7 @@ class Identification:
         self._window.append((t, u_held, position, velocity, *observer._z, *observer._theta))
 
     @property
-    def estimate_source(self) -> str:
+    def estimate_source(self) -> Estimate:
         """Which estimate :attr:`reported_theta` is: "low_band_fit" (``estimate: low_band_fit``,
         once the window has a fit) or "observer"."""
         fit = None if self.confidence is None else self.confidence.intervals

@@ -42,6 +42,24 @@ class DbcCodec:
             for m in self.database.messages
         }
         self._by_name: dict[str, DbcMessage] = {m.name: m for m in self.database.messages}
+        #: per message, every signal's (name, lowest, highest, minimum, maximum): lowest and highest
+        #: the DBC's range, +-inf where it has none; minimum and maximum as the DBC states them (read
+        #: once: cantools computes them on each access)
+        self._ranges: dict[
+            str, tuple[tuple[str, float, float, float | None, float | None], ...]
+        ] = {
+            m.name: tuple(
+                (
+                    s.name,
+                    -math.inf if s.minimum is None else s.minimum,
+                    math.inf if s.maximum is None else s.maximum,
+                    s.minimum,
+                    s.maximum,
+                )
+                for s in m.signals
+            )
+            for m in self.database.messages
+        }
         self._by_id: dict[tuple[int, bool], DbcMessage] = {
             (self._node_id_of(m), m.is_extended_frame): m for m in self.database.messages
         }
@@ -111,12 +129,13 @@ class DbcCodec:
             raise DecodeError(f"{message.name}: {error}") from None
         # numbers only: decode_choices=False, and no DBC here has multiplexed or container frames
         # the values as cantools scales them: ints stay ints (fault bits are masked with &)
-        signals: Signals = {str(name): value for name, value in dict(decoded).items()}  # type: ignore[misc]
+        signals: Signals = dict(decoded)  # type: ignore[arg-type]
         if check_ranges:
-            for signal in message.signals:
-                check_value(
-                    message.name, signal.name, signals[signal.name], signal.minimum, signal.maximum
-                )
+            for name, lowest, highest, minimum, maximum in self._ranges[message.name]:
+                value = signals[name]
+                # inside the range and finite: passes check_value (its slack only widens the range)
+                if not (lowest <= value <= highest and math.isfinite(value)):
+                    check_value(message.name, name, value, minimum, maximum)
         return message.name, signals
 
 

@@ -110,6 +110,28 @@ def test_out_of_range_and_non_finite_values_are_decode_errors() -> None:
         codec.decode(short)
 
 
+def test_a_range_s_edges_pass_and_the_next_float_beyond_them_does_not() -> None:
+    codec = PME1RCodec(1)
+
+    def command(voltage: float) -> can.Message:
+        return can.Message(
+            arbitration_id=0x201, is_extended_id=False, data=struct.pack("<fB", voltage, 0)
+        )
+
+    edge = 10.0  # PME1R_Command.Voltage: [-10, 10] V
+    beyond = struct.unpack(
+        "<f", struct.pack("<I", struct.unpack("<I", struct.pack("<f", edge))[0] + 1)
+    )[0]
+    assert codec.decode(command(edge))[1]["Voltage"] == edge
+    assert codec.decode(command(-edge))[1]["Voltage"] == -edge
+    for value in (beyond, -beyond):
+        with pytest.raises(DecodeError, match=r"Voltage: .* outside \[-10, 10\]"):
+            codec.decode(command(value))
+    for value in (math.inf, -math.inf):
+        with pytest.raises(DecodeError, match="Voltage: non-finite"):
+            codec.decode(command(value))
+
+
 def test_sim_control_ids_cannot_collide_with_drive_ids() -> None:
     control = ControlCodec()
     assert all(message.is_extended_frame for message in control.database.messages)

@@ -5,6 +5,11 @@ each other's frames. :class:`SharedBus` drains the real bus once and queues ever
 :class:`BusPort` of the drive that owns its id (each port a ``can.BusABC``, so a drive is given its
 port as its ``bus`` and is otherwise unchanged). Sends pass straight through. One thread only: the
 loop that reads the drives (ros2_control's single read-update-write thread).
+
+A port whose queue is empty pumps the bus. In the loop's read of a tick (between
+:meth:`SharedBus.begin_read` and :meth:`SharedBus.end_read`), one pump that emptied the bus serves
+every port: the next ports' reads take what it queued and do not pump again, so N drives on one bus
+cost one drain a tick, not N; a frame that arrives later in that read is read in the next tick.
 """
 
 from __future__ import annotations
@@ -34,6 +39,9 @@ class SharedBus:
         self._routes: dict[tuple[int, bool], BusPort | None] = {}
         self.received = 0  # frames drained from the bus
         self.unrouted = 0  # frames no port owns
+        self._read = 0  # the loop's reads so far (begin_read)
+        self._reading = False  # inside one
+        self._emptied_in = -1  # the read whose pump emptied the bus
 
     def port(self, owns: Callable[[can.Message], bool], name: str = "") -> BusPort:
         """A new port receiving the frames for which ``owns(frame)`` is true (first port wins)."""
@@ -41,6 +49,21 @@ class SharedBus:
         self._ports.append(port)
         self._routes.clear()  # a new port may own ids that went unrouted so far
         return port
+
+    def begin_read(self) -> None:
+        """The loop's read of a tick begins: the first port that finds its queue empty pumps."""
+        self._read += 1
+        self._reading = True
+
+    def end_read(self) -> None:
+        """The loop's read is over: from now on every read of an empty port pumps again (a
+        drive's stop, waiting for its heartbeat, polls its port)."""
+        self._reading = False
+
+    @property
+    def emptied_in_this_read(self) -> bool:
+        """Whether a pump of the loop's current read emptied the bus (then no port pumps again)."""
+        return self._reading and self._emptied_in == self._read
 
     def pump(self, timeout: float = 0.0) -> int:
         """Drain the bus (waiting up to ``timeout`` s for the first frame) into the ports; frames moved.
@@ -66,8 +89,9 @@ class SharedBus:
                 port.queue.append(message)
                 moved += 1
             if drained >= MAX_FRAMES_PER_PUMP:
-                break
+                return moved  # frames may be left: the next empty port pumps again
             message = self.bus.recv(0.0)
+        self._emptied_in = self._read
         return moved
 
     def _detach(self, port: BusPort) -> None:
@@ -94,7 +118,7 @@ class BusPort(can.BusABC):
     def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
         if self.closed:
             raise can.CanOperationError(f"{self.channel_info}: the port is shut down")
-        if not self.queue:
+        if not self.queue and (timeout != 0 or not self.shared.emptied_in_this_read):
             # a blocking wait on the shared bus may pull other ports' frames: they stay queued there
             self.shared.pump(0.0 if not timeout else timeout)
         if self.queue:

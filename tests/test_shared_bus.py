@@ -63,6 +63,62 @@ def test_frames_go_to_the_port_that_owns_their_id_and_the_rest_are_counted() -> 
             one.recv(0.0)
 
 
+def _feedback(node: int, counter: int) -> can.Message:
+    return PME1RCodec(node).encode(
+        "PME1R_Feedback", {"Position": 0.0, "Velocity": 0.0, "Counter": counter, "Status": 1}
+    )
+
+
+def test_in_the_loop_s_read_one_pump_that_empties_the_bus_serves_every_port(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    channel = unique_channel("shared-tick")
+    with (
+        can.Bus(interface="virtual", channel=channel) as sender,
+        can.Bus(interface="virtual", channel=channel) as real,
+    ):
+        shared = SharedBus(real)
+        ports = [shared.port(PME1RCodec(node).owns, f"j{node}") for node in (1, 2, 3)]
+        polls = 0
+        receive = real.recv
+
+        def counted(timeout: float | None = None) -> can.Message | None:
+            nonlocal polls
+            polls += 1
+            return receive(timeout)
+
+        monkeypatch.setattr(real, "recv", counted)
+        counters = lambda port: [m.data[6] for m in iter(lambda: port.recv(0.0), None)]  # noqa: E731
+
+        shared.begin_read()
+        for node in (1, 2, 3):
+            sender.send(_feedback(node, 10 + node))
+        assert counters(ports[0]) == [11]  # its pump emptied the bus: 3 frames and the empty poll
+        assert polls == 4
+        sender.send(_feedback(2, 22))  # arrives after this read's pump
+        assert counters(ports[1]) == [12] and counters(ports[2]) == [13]
+        assert polls == 4  # the other ports did not pump again: one drain a read
+        assert ports[1].recv(0.05).data[6] == 22  # a wait for a frame always pumps
+        sender.send(_feedback(2, 24))
+        shared.end_read()  # after the read (a stopping drive polls for its heartbeat): reads pump
+        assert counters(ports[1]) == [24]
+
+        shared.begin_read()
+        sender.send(_feedback(3, 23))
+        assert counters(ports[1]) == [] and counters(ports[2]) == [23]  # the next read's pump
+
+        # a pump stopped by its bound leaves frames: the next empty port pumps again
+        monkeypatch.setattr("drivers.shared_bus.MAX_FRAMES_PER_PUMP", 2)
+        shared.end_read()
+        shared.begin_read()
+        for frame in (_feedback(1, 31), _feedback(1, 32), _feedback(3, 33)):
+            sender.send(frame)
+        assert counters(ports[0]) == [31, 32]  # it pumps again once its queue is empty
+        assert counters(ports[2]) == [33]
+
+        shared.shutdown()
+
+
 def test_three_drives_on_one_bus_each_see_only_their_own_samples() -> None:
     channel = unique_channel("rig")
     config = EmulatorConfig.model_validate(

@@ -2,7 +2,8 @@
 
 Each tick of :class:`ControlLoop`, over every axis still running (one drive, or ``drives:``):
 
-* **read** every axis (each drains its port of the bus and observes its new samples; axes whose
+* **read** every axis (each drains its port of the bus and observes its new samples: a bus that
+  several drives share is drained once, by the first read that finds its port empty; axes whose
   observers share a bank, ``loop.observer_bank``, take theirs a bank step for all at a time);
 * **update** and **write** every axis: all commands of a tick go out in the same tick;
 * **publish** every axis's snapshot to its sinks (never blocking), then apply queued remote
@@ -88,13 +89,20 @@ class ControlLoop:
         self, t: float, running: list[Axis]
     ) -> list[tuple[Axis, tuple[Fault | None, Feedback | None]]]:
         """Every running axis's read, in the axes' order: banked axes a bank step a round."""
-        if not self.service.banks:  # one drive, or fewer of one shape than a bank pays off for
-            return [(axis, axis.read(t)) for axis in running]
-        read: dict[Axis, tuple[Fault | None, Feedback | None]] = {}
-        for group in self.service.banks:
-            for axis, fault, newest in group.read(t, running):
-                read[axis] = (fault, newest)
-        return [(axis, read[axis] if axis in read else axis.read(t)) for axis in running]
+        buses = self.service.shared_buses
+        for bus in buses:
+            bus.begin_read()
+        try:
+            if not self.service.banks:  # one drive, or fewer of one shape than a bank pays off for
+                return [(axis, axis.read(t)) for axis in running]
+            read: dict[Axis, tuple[Fault | None, Feedback | None]] = {}
+            for group in self.service.banks:
+                for axis, fault, newest in group.read(t, running):
+                    read[axis] = (fault, newest)
+            return [(axis, read[axis] if axis in read else axis.read(t)) for axis in running]
+        finally:
+            for bus in buses:
+                bus.end_read()
 
     def _on_fault(self, axis: Axis, fault: Fault) -> bool:
         """An axis faulted: True if that stops the run; else it alone is zeroed and disabled now."""

@@ -23,7 +23,7 @@ import traceback
 import uuid
 from pathlib import Path
 from types import FrameType
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from drivers.errors import ConfigureError
 from pieso_hil.config import RunConfig
@@ -43,6 +43,9 @@ from pieso_hil.runtime.outputs import close_sinks, open_recordings, open_sinks
 from pieso_hil.runtime.results import new_run_dir, versions, write_json, write_yaml
 from pieso_hil.runtime.startup import EnableRefused, activate, wait_first_feedback
 from pieso_hil.runtime.wiring import drives_for, start_emulator, start_emulator_rig
+
+if TYPE_CHECKING:
+    from drivers.shared_bus import SharedBus
 
 __all__ = ["SampleCounts", "Service"]
 
@@ -80,7 +83,7 @@ class Service:
         self.run_group = uuid.uuid4().hex  # the run of every drive here (each axis has its run_id)
         self.warnings: list[str] = []
         self.traceback: str | None = None  # for run.json: the user sees one line
-        self._buses: list[Any] = []  # connections shared by several drives, opened here
+        self._buses: list[SharedBus] = []  # connections shared by several drives, opened here
         self._config_refused = False  # a drive refused its configure (ConfigureError)
         self._lock = threading.Lock()
 
@@ -237,6 +240,11 @@ class Service:
     def _close_sinks(self) -> None:
         """Unwound after ``_shutdown``: the drives are deactivated before any sink closes."""
         self.warnings += close_sinks(self.axes, self.several)
+
+    @property
+    def shared_buses(self) -> list[SharedBus]:
+        """The bus connections several drives share (each drive on a bus of its own has none)."""
+        return self._buses
 
     # -- the stop ------------------------------------------------------------------------------
     def _shutdown(self) -> None:

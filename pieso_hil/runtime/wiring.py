@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import json
 from collections.abc import Callable
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import can
 
@@ -24,6 +24,9 @@ from pieso_hil.core.friction import FrictionGate
 from pieso_hil.core.identification import ConvergenceMonitor, ExcitationMonitor
 from pieso_hil.core.observer import PIESO
 from pieso_hil.core.pipeline import Identification, Pipeline
+
+if TYPE_CHECKING:
+    from drivers.shared_bus import SharedBus
 
 __all__ = [
     "build_pipeline",
@@ -162,7 +165,7 @@ def start_emulator_rig(axes: list[RunConfig]) -> tuple[Any, list[Any]]:
     return rigs, emulated
 
 
-def drives_for(axes: list[RunConfig]) -> tuple[list[Drive], list[Any]]:
+def drives_for(axes: list[RunConfig]) -> tuple[list[Drive], list[SharedBus]]:
     """The drives of several axes: those that name the same bus share one connection, its frames
     routed by id (:class:`drivers.shared_bus.SharedBus`); the drives, and the buses opened here."""
     from drivers.bus import open_bus
@@ -172,7 +175,7 @@ def drives_for(axes: list[RunConfig]) -> tuple[list[Drive], list[Any]]:
     for index, axis in enumerate(axes):
         groups.setdefault(json.dumps(axis.bus, sort_keys=True), []).append(index)
     drives: list[Drive | None] = [None] * len(axes)
-    opened: list[Any] = []
+    opened: list[SharedBus] = []
     for indices in groups.values():
         if len(indices) == 1:
             drives[indices[0]] = drive_for(axes[indices[0]])

@@ -18,6 +18,7 @@ from typing import Any
 from pieso_hil.runtime.results import versions, write_json
 
 from . import (
+    axis_frames,
     bank,
     batch_replay,
     confidence,
@@ -90,6 +91,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     results["bank"] = bank.main(
         axis_counts=(1, 4) if quick else (1, 4, 16, 32), ticks=200 if quick else 6000
     )
+    results["axis_frames"] = axis_frames.main(batches=2 if quick else 30)
     results["paper"] = paper.main(quick=quick)
     results["peers"] = peers.main(seeds=1 if quick else 8, seconds=5.0 if quick else 120.0)
     results["real_drives"] = real_drives.main(

@@ -37,7 +37,11 @@ def test_bench_quick_writes_every_part(tmp_path: Path) -> None:
         "memory",
         "scale",
         "bank",
+        "axis_frames",
     } <= set(results)
+    frames = results["axis_frames"]
+    assert frames["shared_bus_read"]["one_drain"]["min_us"] > 0
+    assert frames["decode_feedback"]["codec"]["min_us"] > 0
     assert results["service_tick"]["ticks"] > 0 and results["replay"]["samples"] > 0
     assert results["peers"]["flexible"]["pieso_default"]["divergences"] == 0
     assert [run["drives"] for run in results["scale"]["runs"]] == [1, 2]

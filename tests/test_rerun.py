@@ -134,7 +134,7 @@ def test_view_says_when_the_recording_is_missing(tmp_path: Path) -> None:
     assert result.returncode == 1
     assert (
         result.stderr.strip()
-        == f"pieso-hil: view: {tmp_path} has no run.rrd (record a run with `pieso-hil run CONFIG --rerun save`)"
+        == f"pieso-hil: view: {tmp_path} has no run.rrd, nor <drive>/run.rrd of several drives (record a run with `pieso-hil run CONFIG --rerun save`)"
     )
     result = run_cli("view", str(tmp_path / "nothing.rrd"), timeout=60)
     assert (result.returncode, result.stderr.strip()) == (

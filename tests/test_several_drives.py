@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import csv
 import json
+import os
 from pathlib import Path
 from typing import Any
 
@@ -469,6 +470,59 @@ def test_every_drive_s_run_rrd_has_the_run_s_recording_id(tmp_path: Path) -> Non
         assert not any(
             e.startswith("drive/") and not e.startswith(f"drive/{name}/") for e in entities
         )
+
+
+def _blueprint_names(path: Path) -> set[str]:
+    """Every container and view name of the blueprint in an .rbl (or .rrd) file, read back."""
+    from rerun.chunk import RrdReader
+
+    reader = RrdReader(path)
+    (store,) = reader.blueprints()
+    names: set[str] = set()
+    for chunk in reader.stream(store=store):
+        batch = chunk.to_record_batch()
+        for field, column in zip(batch.schema, batch.columns):
+            if field.name.lower().endswith("name"):
+                names.update(str(v) for value in column.to_pylist() for v in (value or []))
+    return names
+
+
+def test_rerun_save_from_the_command_line_records_every_drive_and_the_run_s_dashboard(
+    tmp_path: Path,
+) -> None:
+    """``pieso-hil run SEVERAL --rerun save``: every drive's run.rrd (until 2026-12-24 the flag
+    reached the top level only, and no drive saved), and the run folder's dashboard.rbl with the
+    summary tab and a tab per drive, which ``pieso-hil view RUN`` opens after the recordings."""
+    import subprocess
+    import sys
+
+    from pieso_hil.sinks.rerun.clients import recording_paths
+    from tests.conftest import REPO
+
+    _several(tmp_path, THREE[:2], sinks={"status_line": "off"})
+    done = subprocess.run(
+        [sys.executable, "-m", "pieso_hil", "run", str(tmp_path / "several.yaml"), "--rerun"]
+        + ["save", "--duration", "2", "--out", str(tmp_path / "runs")],
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+        timeout=180,
+        env={**os.environ, "CI": "1"},  # the rerun CLI sends no analytics
+    )
+    assert done.returncode == 0, done.stderr[-2000:]
+    (run_dir,) = (tmp_path / "runs").iterdir()
+    for name in ("j1", "j2"):
+        assert (
+            json.loads((run_dir / name / "run.json").read_text())["sinks"]["rerun"]["errors"] == 0
+        )
+        assert "pieso-hil " + name in _blueprint_names(run_dir / name / "run.rrd")
+    names = _blueprint_names(run_dir / "dashboard.rbl")
+    assert {"every drive", "pieso-hil j1", "pieso-hil j2", "parameter b: every drive"} <= names
+    assert recording_paths(str(run_dir)) == [
+        run_dir / "j1" / "run.rrd",
+        run_dir / "j2" / "run.rrd",
+        run_dir / "dashboard.rbl",
+    ]
 
 
 def test_each_drive_publishes_its_own_keys_over_one_zenoh_session(tmp_path: Path) -> None:

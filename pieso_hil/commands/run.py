@@ -28,9 +28,10 @@ def main(args: argparse.Namespace) -> int:
             rerun = RerunSinkConfig.from_cli(args.rerun, config.sinks.rerun)
         except ValueError as error:
             raise ConfigError(f"--rerun: {error}") from None
-        config = config.model_copy(
-            update={"sinks": config.sinks.model_copy(update={"rerun": rerun})}
-        )
+        # validated again, not copied: each drive of `drives:` inherits the new sinks
+        document = config.model_dump(mode="json")
+        document["sinks"]["rerun"] = rerun.model_dump(mode="json")
+        config = RunConfig.model_validate(document)
         if config.rerun_problem():
             raise ConfigError(f"--rerun: {config.rerun_problem()}")
     if args.duration is not None and not (args.duration > 0 and args.duration == args.duration):

@@ -12,22 +12,32 @@ import sys
 from pathlib import Path
 from types import FrameType
 
-__all__ = ["add_commands", "recording_path"]
+__all__ = ["add_commands", "recording_paths"]
 
 EXIT_OK, EXIT_FAILURE = 0, 1
 
 
-def recording_path(run: str) -> Path:
-    """The .rrd of ``run`` (a run folder or an .rrd file); FileNotFoundError says what is missing."""
+def recording_paths(run: str) -> list[Path]:
+    """What the viewer opens for ``run``: an .rrd file; a run folder's run.rrd; or a run of several
+    drives, every drive's ``<drive>/run.rrd`` and then the run's dashboard (its blueprint of all
+    of them), if saved. FileNotFoundError says what is missing."""
+    from pieso_hil.sinks.rerun.sink import DASHBOARD_FILE
+
     path = Path(run)
-    candidate = path / "run.rrd" if path.is_dir() else path
-    if candidate.is_file():
-        return candidate
-    if path.is_dir():
+    if path.is_file():
+        return [path]
+    if not path.is_dir():
+        raise FileNotFoundError(f"{path}: no such run folder or .rrd file")
+    if (path / "run.rrd").is_file():
+        return [path / "run.rrd"]
+    drives = sorted(path.glob("*/run.rrd"))
+    if not drives:
         raise FileNotFoundError(
-            f"{path} has no run.rrd (record a run with `pieso-hil run CONFIG --rerun save`)"
+            f"{path} has no run.rrd, nor <drive>/run.rrd of several drives"
+            " (record a run with `pieso-hil run CONFIG --rerun save`)"
         )
-    raise FileNotFoundError(f"{path}: no such run folder or .rrd file")
+    dashboard = path / DASHBOARD_FILE
+    return drives + ([dashboard] if dashboard.is_file() else [])
 
 
 def _interrupt(signum: int, frame: FrameType | None) -> None:
@@ -38,7 +48,7 @@ def _view(args: argparse.Namespace) -> int:
     from pieso_hil.sinks.rerun.viewer import free_port, has_display
 
     try:
-        path = recording_path(args.run)
+        paths = recording_paths(args.run)
     except FileNotFoundError as error:
         print(f"pieso-hil: view: {error}", file=sys.stderr)
         return EXIT_FAILURE
@@ -57,15 +67,16 @@ def _view(args: argparse.Namespace) -> int:
             "--web-viewer-port",
             str(web_port),
             *memory,
-            str(path),
+            *map(str, paths),
         ]
     else:
-        arguments = ["--bind", bind, "--port", str(grpc_port), *memory, str(path)]
+        arguments = ["--bind", bind, "--port", str(grpc_port), *memory, *map(str, paths)]
     # Ctrl-C and SIGTERM end the viewer too, also where SIGINT came ignored from the parent
     # (a shell's background job): the viewer runs in a session of its own and would outlive us
     previous = {sig: signal.signal(sig, _interrupt) for sig in (signal.SIGINT, signal.SIGTERM)}
     try:
-        return _serve(arguments, path, bind, web_port, grpc_port)
+        shown = paths[0] if len(paths) == 1 else Path(args.run)  # what the viewer shows
+        return _serve(arguments, shown, bind, web_port, grpc_port)
     finally:
         for sig, handler in previous.items():
             signal.signal(sig, handler)

@@ -34,10 +34,13 @@ if TYPE_CHECKING:
 
     from pieso_hil.core.pipeline import TickRecord
 
-__all__ = ["APPLICATION_ID", "VERDICT_COLORS", "RerunSink"]
+__all__ = ["APPLICATION_ID", "DASHBOARD_FILE", "VERDICT_COLORS", "RerunSink"]
 
 
 APPLICATION_ID = "pieso-hil"
+#: several drives saved: the run folder's blueprint of every drive's recording (its summary tab
+#: and a tab per drive), which ``pieso-hil view RUN`` opens after them
+DASHBOARD_FILE = "dashboard.rbl"
 #: the loop's entities (lateness, compute): one loop however many drives
 LOOP_PREFIX = "loop/"
 #: The verdicts of :mod:`pieso_hil.core.identification`, coloured by how far they are from done.
@@ -77,6 +80,9 @@ class RerunSink(QueuedSink[Item]):
         self._drive_index = drive_index
         self._live_stream: Any = None  # the live viewers' stream (shared, if live_of)
         self._layouts: list[Layout] = []  # every layout on the live dashboard (the owner's)
+        self._saved_layouts: list[
+            Layout
+        ] = []  # every saved drive's (the owner's), for DASHBOARD_FILE
         self._loop_stats = service.clock.stats
         self._previous: tuple[int, float] | None = None
         self._file: rr.RecordingStream | None = None
@@ -139,6 +145,10 @@ class RerunSink(QueuedSink[Item]):
             stream = rr.RecordingStream(APPLICATION_ID, recording_id=recording_id)
             stream.set_sinks(rr.FileSink(self.path), default_blueprint=blueprint(self.layout, None))
             self._file = stream
+            if self._live_of is not None:
+                self._live_of.add_saved_layout(self.layout)
+            elif self._drive_index is not None:  # the first of several drives: the run's dashboard
+                self.add_saved_layout(self.layout)
         if config.live and self._live_of is not None:  # another drive's dashboard: join it
             owner = self._live_of
             self._feed, self._live_stream = owner._feed, owner._live_stream
@@ -163,6 +173,14 @@ class RerunSink(QueuedSink[Item]):
         if self.url is not None and self._live_of is None:
             print(f"rerun: web viewer at {self.url}", flush=True)
         super().open()
+
+    def add_saved_layout(self, layout: Layout) -> None:
+        """Another drive's run.rrd is in the run folder: the run's DASHBOARD_FILE gets its tab."""
+        assert self.path is not None  # the owner saves too: every drive of a run has one config
+        self._saved_layouts.append(layout)
+        blueprint(self._saved_layouts, None).save(
+            APPLICATION_ID, self.path.parent.parent / DASHBOARD_FILE
+        )
 
     def add_layout(self, layout: Layout) -> None:
         """Another drive joins this sink's live dashboard: the blueprint gets its tab (and the

@@ -12,7 +12,9 @@ against a bare sleep loop beside it.
 
 Each N runs twice, ``loop.observer_bank: off`` (N single observers) and ``on`` (the bank steps
 every round where two or more axes have a sample). The figures are run.json's loop statistics:
-tick CPU (the loop thread's own CPU time), overruns and missed deadlines; the bare loop (a thread
+tick CPU (the loop thread's own CPU time), the loop's CPU over the run per drive and sample
+(a tick after a late one takes two samples a drive: its CPU is not one tick's), overruns and
+missed deadlines; the bare loop (a thread
 sleeping to the same absolute deadlines, doing nothing) runs in the same process at the same time,
 so its late wake-ups are the machine's own noise under the same load.
 """
@@ -91,6 +93,11 @@ class _BareLoop(threading.Thread):
             self.lateness.append(time.monotonic() - deadline)
 
 
+def _processed(outcome: Any) -> int:
+    """Samples the run's drives observed, all together."""
+    return sum(drive["samples_processed"] for drive in outcome.run["drives"].values())
+
+
 def _run(config: RunConfig, seconds: float) -> dict[str, Any]:
     bare = _BareLoop(1.0 / config.loop.rate_hz)
     bare.start()
@@ -111,6 +118,13 @@ def _run(config: RunConfig, seconds: float) -> dict[str, Any]:
         "ticks_run": loop["ticks_run"],
         "tick_cpu_p50_us": loop["tick_cpu_p50_us"],
         "tick_cpu_p99_us": loop["tick_cpu_p99_us"],
+        # the loop's CPU per drive and sample: unlike a tick's, not raised by ticks that took two
+        # samples after a late one
+        "cpu_per_sample_us": (
+            loop["tick_cpu_total_s"] / processed * 1e6
+            if (processed := _processed(outcome))
+            else None
+        ),
         "compute_p50_us": loop["compute_p50_us"],
         "overruns": loop["overruns"],
         "missed_deadlines": loop["missed_deadlines"],
@@ -144,7 +158,8 @@ def _print(rows: list[dict[str, Any]]) -> None:
     one = {mode: rows[0][mode]["tick_cpu_p50_us"] for mode in MODES}
     print(
         "  drives | tick CPU p50, us: singles   bank  (singles/bank) | per axis, us: singles  bank |"
-        " vs one drive: singles  bank | overruns, missed: singles   bank | bare loop late"
+        " vs one drive: singles  bank | CPU per drive and sample, us: singles  bank |"
+        " overruns, missed: singles   bank | bare loop late"
     )
     for row in rows:
         off, on = row["off"], row["on"]
@@ -161,6 +176,7 @@ def _print(rows: list[dict[str, Any]]) -> None:
             f"  ({off['tick_cpu_p50_us'] / on['tick_cpu_p50_us']:4.2f}x) |"
             f" {per[0]:>20.0f} {per[1]:>5.0f} |"
             f" {off['tick_cpu_p50_us'] / one['off']:>20.1f}x {on['tick_cpu_p50_us'] / one['on']:>4.1f}x |"
+            f" {_us(off['cpu_per_sample_us']):>36} {_us(on['cpu_per_sample_us']):>5} |"
             f" {off['overruns']:>4}, {off['missed_deadlines']:>3}   {on['overruns']:>4}, {on['missed_deadlines']:>3}"
             f" of {on['ticks']} | {off['bare_late_over_period']:>3}, {on['bare_late_over_period']:>3}"
             f" | {off['reason']}, {on['reason']}; bank stepped {on['bank_steps']} of {on['bank_rounds']} rounds"
@@ -168,6 +184,10 @@ def _print(rows: list[dict[str, Any]]) -> None:
         for mode, run in (("singles", off), ("bank", on)):
             if run["fault"] is not None:
                 print(f"  {'':>6}   {mode}, fault: {run['fault'][:160]}")
+
+
+def _us(value: float | None) -> str:
+    return "-" if value is None else f"{value:.0f}"
 
 
 def main(

@@ -2,7 +2,11 @@
 
 from __future__ import annotations
 
-from pieso_hil.runtime.clock import DeadlineClock
+import math
+
+import pytest
+
+from pieso_hil.runtime.clock import DeadlineClock, LoopStats
 
 
 class FakeTime:
@@ -73,3 +77,13 @@ def test_missed_deadlines_never_count_past_the_end_of_the_run() -> None:
     assert stats.ticks == total
     assert stats.ticks_run + stats.missed_deadlines == total
     assert (stats.ticks_run, stats.missed_deadlines) == (9, 1)
+
+
+def test_the_cpu_total_counts_every_tick_run_beyond_the_kept_figures() -> None:
+    stats = LoopStats(period_s=0.01, capacity=2)
+    for cpu in (1e-3, math.nan, 2e-3, 4e-3):  # nan: a tick whose CPU time was not measured
+        stats.record(0.0, 5e-3, cpu)
+        stats.ticks += 1
+        stats.ticks_run += 1
+    assert stats.cpu_s.size == 2  # the figures of the newest two ticks
+    assert stats.summary()["tick_cpu_total_s"] == pytest.approx(7e-3, abs=1e-15)

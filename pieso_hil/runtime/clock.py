@@ -36,6 +36,8 @@ class LoopStats:
     missed_deadlines: int = 0  # skipped because the loop was too far behind
     overruns: int = 0  # work ended after the next deadline
     capacity: int = 100_000
+    #: the loop thread's CPU over every tick run (the per-tick figures keep only ``capacity``)
+    cpu_total_s: float = 0.0
     _figures: np.ndarray = field(init=False, repr=False)  # (capacity, 3): lateness, wall, CPU
 
     def __post_init__(self) -> None:
@@ -44,6 +46,8 @@ class LoopStats:
     def record(self, lateness: float, compute: float, cpu: float = math.nan) -> None:
         row = self._figures[self.ticks_run % self.capacity]
         row[0], row[1], row[2] = lateness, compute, cpu
+        if math.isfinite(cpu):
+            self.cpu_total_s += cpu
 
     def _column(self, index: int) -> np.ndarray:
         return self._figures[: min(self.ticks_run, self.capacity), index]
@@ -96,6 +100,7 @@ class LoopStats:
             # wall time includes waiting for other threads (GIL) and the OS; CPU time is the tick's own work
             "tick_cpu_p50_us": cpu50,
             "tick_cpu_p99_us": cpu99,
+            "tick_cpu_total_s": self.cpu_total_s,
         }
 
 

@@ -42,19 +42,14 @@ class DbcCodec:
             for m in self.database.messages
         }
         self._by_name: dict[str, DbcMessage] = {m.name: m for m in self.database.messages}
-        #: per message, every signal's (name, lowest, highest, minimum, maximum): lowest and highest
-        #: the DBC's range, +-inf where it has none; minimum and maximum as the DBC states them (read
-        #: once: cantools computes them on each access)
-        self._ranges: dict[
-            str, tuple[tuple[str, float, float, float | None, float | None], ...]
-        ] = {
+        #: per message, every signal's (name, lowest, highest): its DBC range, +-inf where the DBC
+        #: gives none (read once: cantools computes a signal's minimum and maximum on each access)
+        self._ranges: dict[str, tuple[tuple[str, float, float], ...]] = {
             m.name: tuple(
                 (
                     s.name,
                     -math.inf if s.minimum is None else s.minimum,
                     math.inf if s.maximum is None else s.maximum,
-                    s.minimum,
-                    s.maximum,
                 )
                 for s in m.signals
             )
@@ -131,11 +126,17 @@ class DbcCodec:
         # the values as cantools scales them: ints stay ints (fault bits are masked with &)
         signals: Signals = dict(decoded)  # type: ignore[arg-type]
         if check_ranges:
-            for name, lowest, highest, minimum, maximum in self._ranges[message.name]:
+            for name, lowest, highest in self._ranges[message.name]:
                 value = signals[name]
                 # inside the range and finite: passes check_value (its slack only widens the range)
                 if not (lowest <= value <= highest and math.isfinite(value)):
-                    check_value(message.name, name, value, minimum, maximum)
+                    check_value(
+                        message.name,
+                        name,
+                        value,
+                        None if lowest == -math.inf else lowest,
+                        None if highest == math.inf else highest,
+                    )
         return message.name, signals
 
 

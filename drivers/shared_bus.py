@@ -39,9 +39,8 @@ class SharedBus:
         self._routes: dict[tuple[int, bool], BusPort | None] = {}
         self.received = 0  # frames drained from the bus
         self.unrouted = 0  # frames no port owns
-        self._read = 0  # the loop's reads so far (begin_read)
-        self._reading = False  # inside one
-        self._emptied_in = -1  # the read whose pump emptied the bus
+        self._reading = False  # inside the loop's read (begin_read .. end_read)
+        self._emptied = False  # a pump of this read emptied the bus
 
     def port(self, owns: Callable[[can.Message], bool], name: str = "") -> BusPort:
         """A new port receiving the frames for which ``owns(frame)`` is true (first port wins)."""
@@ -52,18 +51,17 @@ class SharedBus:
 
     def begin_read(self) -> None:
         """The loop's read of a tick begins: the first port that finds its queue empty pumps."""
-        self._read += 1
-        self._reading = True
+        self._reading, self._emptied = True, False
 
     def end_read(self) -> None:
         """The loop's read is over: from now on every read of an empty port pumps again (a
         drive's stop, waiting for its heartbeat, polls its port)."""
-        self._reading = False
+        self._reading, self._emptied = False, False
 
     @property
     def emptied_in_this_read(self) -> bool:
         """Whether a pump of the loop's current read emptied the bus (then no port pumps again)."""
-        return self._reading and self._emptied_in == self._read
+        return self._emptied
 
     def pump(self, timeout: float = 0.0) -> int:
         """Drain the bus (waiting up to ``timeout`` s for the first frame) into the ports; frames moved.
@@ -91,7 +89,7 @@ class SharedBus:
             if drained >= MAX_FRAMES_PER_PUMP:
                 return moved  # frames may be left: the next empty port pumps again
             message = self.bus.recv(0.0)
-        self._emptied_in = self._read
+        self._emptied = self._reading
         return moved
 
     def _detach(self, port: BusPort) -> None:

@@ -15,7 +15,10 @@ __all__ = ["main"]
 
 def main(args: argparse.Namespace) -> int:
     """Run the service on ``args.config``; the run's exit code (RESULTS when its folder failed)."""
+    from pydantic import ValidationError
+
     from pieso_hil.config import RunConfig, load_config
+    from pieso_hil.errors import format_validation_error
     from pieso_hil.runtime.results import ResultsError
     from pieso_hil.runtime.service import Service
     from pieso_hil.runtime.status import StatusLine
@@ -31,7 +34,10 @@ def main(args: argparse.Namespace) -> int:
         # validated again, not copied: each drive of `drives:` inherits the new sinks
         document = config.model_dump(mode="json")
         document["sinks"]["rerun"] = rerun.model_dump(mode="json")
-        config = RunConfig.model_validate(document)
+        try:
+            config = RunConfig.model_validate(document)
+        except ValidationError as error:
+            raise ConfigError(format_validation_error(error, RunConfig, "--rerun")) from None
         if config.rerun_problem():
             raise ConfigError(f"--rerun: {config.rerun_problem()}")
     if args.duration is not None and not (args.duration > 0 and args.duration == args.duration):

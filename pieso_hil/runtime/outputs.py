@@ -33,6 +33,9 @@ def open_sinks(axes: list[Axis], run_dir: Path, several: bool) -> None:
         for sink in axis.sinks:
             sink.open()
             first.setdefault(sink.name, sink)
+    for axis in axes:
+        for sink in axis.sinks:
+            sink.all_open()
 
 
 def open_recordings(config: RunConfig, axes: list[Axis], run_dir: Path, several: bool) -> None:

@@ -25,6 +25,9 @@ class Sink(ABC, Generic[Item]):
     def open(self) -> None:
         """Prepare (connect, declare, create files) before the loop starts."""
 
+    def all_open(self) -> None:
+        """Every sink of the run's drives is open (once, before the loop): work that spans them."""
+
     @abstractmethod
     def offer(self, item: Item) -> None:
         """Take one item from the loop; must return at once."""

@@ -80,9 +80,8 @@ class RerunSink(QueuedSink[Item]):
         self._drive_index = drive_index
         self._live_stream: Any = None  # the live viewers' stream (shared, if live_of)
         self._layouts: list[Layout] = []  # every layout on the live dashboard (the owner's)
-        self._saved_layouts: list[
-            Layout
-        ] = []  # every saved drive's (the owner's), for DASHBOARD_FILE
+        #: every saved drive's layout (the owner's), for DASHBOARD_FILE
+        self._saved_layouts: list[Layout] = []
         self._loop_stats = service.clock.stats
         self._previous: tuple[int, float] | None = None
         self._file: rr.RecordingStream | None = None
@@ -145,10 +144,8 @@ class RerunSink(QueuedSink[Item]):
             stream = rr.RecordingStream(APPLICATION_ID, recording_id=recording_id)
             stream.set_sinks(rr.FileSink(self.path), default_blueprint=blueprint(self.layout, None))
             self._file = stream
-            if self._live_of is not None:
-                self._live_of.add_saved_layout(self.layout)
-            elif self._drive_index is not None:  # the first of several drives: the run's dashboard
-                self.add_saved_layout(self.layout)
+            if self._drive_index is not None:  # one of several drives: the run's dashboard
+                (self._live_of or self)._saved_layouts.append(self.layout)
         if config.live and self._live_of is not None:  # another drive's dashboard: join it
             owner = self._live_of
             self._feed, self._live_stream = owner._feed, owner._live_stream
@@ -174,13 +171,14 @@ class RerunSink(QueuedSink[Item]):
             print(f"rerun: web viewer at {self.url}", flush=True)
         super().open()
 
-    def add_saved_layout(self, layout: Layout) -> None:
-        """Another drive's run.rrd is in the run folder: the run's DASHBOARD_FILE gets its tab."""
-        assert self.path is not None  # the owner saves too: every drive of a run has one config
-        self._saved_layouts.append(layout)
-        blueprint(self._saved_layouts, None).save(
-            APPLICATION_ID, self.path.parent.parent / DASHBOARD_FILE
-        )
+    def all_open(self) -> None:
+        """Several drives saved: the owner writes the run's DASHBOARD_FILE, a tab for each (once:
+        a blueprint of 32 drives takes about 0.3 s to write)."""
+        if self._live_of is None and self._saved_layouts:
+            assert self.path is not None  # the owner saves too: every drive has the run's sinks
+            blueprint(self._saved_layouts, None).save(
+                APPLICATION_ID, self.path.parent.parent / DASHBOARD_FILE
+            )
 
     def add_layout(self, layout: Layout) -> None:
         """Another drive joins this sink's live dashboard: the blueprint gets its tab (and the

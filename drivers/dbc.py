@@ -55,6 +55,13 @@ class DbcCodec:
             )
             for m in self.database.messages
         }
+        #: per plain message (no multiplexer, no container), its signals' names: a strict encode of
+        #: exactly these names, every value a number in range, cannot fail cantools' checks
+        self._plain: dict[str, frozenset[str]] = {
+            m.name: frozenset(s.name for s in m.signals)
+            for m in self.database.messages
+            if not m.is_container and not m.is_multiplexed()
+        }
         self._by_id: dict[tuple[int, bool], DbcMessage] = {
             (self._node_id_of(m), m.is_extended_frame): m for m in self.database.messages
         }
@@ -87,8 +94,13 @@ class DbcCodec:
     ) -> can.Message:
         """A frame of message ``name``; ``strict`` rejects values outside the DBC ranges (DriveError)."""
         message = self._by_name[name]
+        values = dict(signals)
         try:
-            data = message.encode(dict(signals), scaling=True, strict=strict)
+            if strict and not self._passes_strict(name, values):
+                # cantools' own checks word the error (they read each range on every call)
+                data = message.encode(values, scaling=True, strict=True)
+            else:
+                data = message.encode(values, scaling=True, strict=False)
         except CantoolsError as error:
             raise DriveError(f"encode {name}: {error}") from None
         return can.Message(
@@ -97,6 +109,17 @@ class DbcCodec:
             data=data,
             dlc=len(data),
         )
+
+    def _passes_strict(self, name: str, values: dict[str, float | int]) -> bool:
+        """True if cantools' strict encode would accept ``values``: exactly the message's signals,
+        each a number within its DBC range (False: let cantools decide and word the error)."""
+        if self._plain.get(name) != values.keys():
+            return False
+        for signal, lowest, highest in self._ranges[name]:
+            value = values[signal]
+            if not (isinstance(value, int | float) and lowest <= value <= highest):
+                return False
+        return True
 
     def decode(self, frame: can.Message, *, check_ranges: bool = True) -> tuple[str, Signals]:
         """``(message name, signals)`` of a frame of this node, or :class:`DecodeError`.

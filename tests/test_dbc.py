@@ -10,7 +10,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from drivers.errors import DecodeError
+from drivers.errors import DecodeError, DriveError
 from drivers.odrive_cansimple import AxisState, ControlMode, InputMode, ODriveCodec
 from drivers.pme1r import PME1RCodec, PME1RRequest
 from sim.emulator import ControlCodec
@@ -130,6 +130,54 @@ def test_a_range_s_edges_pass_and_the_next_float_beyond_them_does_not() -> None:
     for value in (math.inf, -math.inf):
         with pytest.raises(DecodeError, match="Voltage: non-finite"):
             codec.decode(command(value))
+
+
+@pytest.mark.parametrize(
+    "codec", CODECS, ids=lambda c: f"{c.database.messages[0].name}+{c.node_offset}"
+)
+def test_a_strict_encode_is_cantools_strict_encode_byte_for_byte_and_error_for_error(codec) -> None:
+    """The codec checks in-range values itself and skips cantools' checks only for them: every
+    other input (edges, the slack cantools allows, out of range, NaN, a missing or an unknown
+    signal, a non-number) goes through cantools' strict encode, so its outcome is cantools'."""
+    for message in codec.database.messages:
+        typical = {signal.name: _typical(signal) for signal in message.signals}
+        cases = [typical, {**typical, "Unknown": 1}]
+        for signal in message.signals:
+            cases.append({k: v for k, v in typical.items() if k != signal.name})
+            slack = abs(signal.conversion.scale) * 1e-7  # inside cantools' tolerance
+            for value in (
+                signal.minimum,
+                signal.maximum,
+                None if signal.maximum is None else signal.maximum + slack,
+                None if signal.maximum is None else signal.maximum + 1,
+                None if signal.minimum is None else signal.minimum - 1,
+                math.nan,
+                math.inf,
+                "text",
+            ):
+                if value is not None:
+                    cases.append({**typical, signal.name: value})
+        for values in cases:
+            try:
+                expected: bytes | str = message.encode(dict(values), scaling=True, strict=True)
+            except Exception as error:
+                expected = f"{type(error).__name__}: {error}"
+            try:
+                got: bytes | str = bytes(codec.encode(message.name, values).data)
+            except DriveError as error:
+                got = str(error)
+            except Exception as error:
+                got = f"{type(error).__name__}: {error}"
+            if isinstance(expected, bytes):
+                assert got == expected, (message.name, values)
+            else:
+                # the codec words a cantools error as "encode <message>: <cantools' words>"
+                assert isinstance(got, str) and expected.split(": ", 1)[-1] in got, (
+                    message.name,
+                    values,
+                    got,
+                    expected,
+                )
 
 
 def test_sim_control_ids_cannot_collide_with_drive_ids() -> None:

@@ -16,7 +16,6 @@ are not evidence: a parameter that is not excited does not move either.
 from __future__ import annotations
 
 import math
-from collections import deque
 from dataclasses import dataclass
 from typing import Literal
 
@@ -107,9 +106,12 @@ class ConvergenceMonitor:
         self.settings = settings
         self.adapting = adapting
         self.record_every_s = record_every_s
-        self._history: deque[tuple[float, np.ndarray]] = deque(
-            maxlen=max(2, int(settings.settle_window_s / record_every_s) + 1)
-        )
+        # the recorded estimates, a ring: a judgement reads the window as one array, oldest first
+        self._capacity = max(2, int(settings.settle_window_s / record_every_s) + 1)
+        self._times = np.zeros(self._capacity)
+        self._values: np.ndarray | None = None  # (capacity, k), once the first estimate is in
+        self._recorded = 0  # estimates in the ring (at most capacity)
+        self._next = 0  # the ring's row the next estimate takes
         self._next_record = -math.inf
         self.verdict: Verdict = "warming up" if adapting else "no adaptation"
         self.spread: np.ndarray | None = None
@@ -121,7 +123,12 @@ class ConvergenceMonitor:
             return self.verdict
         if t < self._next_record:
             return self.verdict  # judged at the recording rate: nothing new to judge in between
-        self._history.append((t, theta_hat.copy()))
+        if self._values is None:
+            self._values = np.zeros((self._capacity, len(theta_hat)))
+        self._times[self._next] = t
+        self._values[self._next] = theta_hat
+        self._next = (self._next + 1) % self._capacity
+        self._recorded = min(self._recorded + 1, self._capacity)
         self._next_record = t + self.record_every_s
         verdict = self._judge(t, rate)
         if verdict == "converged" and self.converged_since is None:
@@ -133,9 +140,15 @@ class ConvergenceMonitor:
 
     def _judge(self, t: float, rate: float) -> Verdict:
         s = self.settings
-        if not self._history or t - self._history[0][0] < s.settle_window_s - 1e-9:
+        full = self._recorded == self._capacity
+        oldest = self._next if full else 0
+        if self._values is None or t - self._times[oldest] < s.settle_window_s - 1e-9:
             return "warming up"
-        values = np.array([theta for _, theta in self._history])
+        values = (
+            np.concatenate((self._values[oldest:], self._values[:oldest]))
+            if full
+            else self._values[: self._recorded]
+        )
         self.window_mean = values.mean(axis=0)
         scale = np.maximum(np.abs(self.window_mean), s.floor)
         self.spread = (values.max(axis=0) - values.min(axis=0)) / scale

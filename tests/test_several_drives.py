@@ -435,6 +435,29 @@ def test_one_live_dashboard_shows_every_drive_and_the_loop_once(tmp_path: Path) 
     ]
     names = _container_names(blueprint(layouts, 30.0))
     assert "every drive" in names and {f"pieso-hil {n}" for n in THREE_NAMES} <= names
+    # what it was sent: the first drive's own, then the whole dashboard once (not one more
+    # blueprint for each drive that joined)
+    every = {"every drive"} | {f"pieso-hil {n}" for n in THREE_NAMES}
+    sent = _received_blueprint_names(received)
+    assert sum(1 for got in sent if every <= got) == 1, sent
+    assert all(every <= got or not got & (every - {"pieso-hil j1"}) for got in sent), sent
+
+
+def _received_blueprint_names(path: Path) -> list[set[str]]:
+    """The names (containers, views, series) in each blueprint an .rrd holds."""
+    from rerun.chunk import RrdReader
+
+    reader = RrdReader(path)
+    found = []
+    for store in reader.blueprints():
+        names: set[str] = set()
+        for chunk in reader.stream(store=store):
+            batch = chunk.to_record_batch()
+            for column in batch.schema.names:
+                if column.endswith(":display_name"):
+                    names.update(n for row in batch.column(column).to_pylist() if row for n in row)
+        found.append(names)
+    return found
 
 
 def _container_names(value: Any) -> set[str]:

@@ -172,20 +172,24 @@ class RerunSink(QueuedSink[Item]):
         super().open()
 
     def all_open(self) -> None:
-        """Several drives saved: the owner writes the run's DASHBOARD_FILE, a tab for each (once:
-        a blueprint of 32 drives takes about 0.3 s to write)."""
-        if self._live_of is None and self._saved_layouts:
+        """Several drives: the owner writes the run's DASHBOARD_FILE (saved) and sends the live
+        viewer the dashboard of every drive (live), a tab for each; once each, when every drive
+        has joined: a blueprint of 32 drives takes about 0.3 s to build."""
+        if self._live_of is not None:
+            return
+        if self._saved_layouts:
             assert self.path is not None  # the owner saves too: every drive has the run's sinks
             blueprint(self._saved_layouts, None).save(
                 APPLICATION_ID, self.path.parent.parent / DASHBOARD_FILE
             )
+        if self._live_stream is not None and len(self._layouts) > 1:
+            live = blueprint(self._layouts, self.config.live_window_s)
+            self._live_stream.send_blueprint(live, make_active=True, make_default=True)
 
     def add_layout(self, layout: Layout) -> None:
-        """Another drive joins this sink's live dashboard: the blueprint gets its tab (and the
-        summary its parameters)."""
+        """Another drive joins this sink's live dashboard: its tab (and its parameters in the
+        summary) are in the blueprint :meth:`all_open` sends."""
         self._layouts.append(layout)
-        live = blueprint(self._layouts, self.config.live_window_s)
-        self._live_stream.send_blueprint(live, make_active=True, make_default=True)
 
     def _log_static(self, rr: Any, stream: Any, recording_id: str) -> None:
         assert self.layout is not None

@@ -7,6 +7,7 @@ ODrive CANSimple: ``node_id << 5``). Every decode either returns signals or rais
 
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Mapping
 from pathlib import Path
@@ -31,10 +32,7 @@ class DbcCodec:
     ACCEPT_SHORT = False
 
     def __init__(self, path: str | Path, node_offset: int = 0) -> None:
-        database = cantools.database.load_file(str(path), strict=True)
-        if not isinstance(database, cantools.database.can.Database):
-            raise DriveError(f"{path}: not a CAN database")
-        self.database = database
+        self.database = _parsed(Path(path))
         self.node_offset = int(node_offset)
         #: accepted data lengths, bytes: (shortest, longest)
         self.lengths: dict[str, tuple[int, int]] = {
@@ -161,6 +159,24 @@ class DbcCodec:
                         None if highest == math.inf else highest,
                     )
         return message.name, signals
+
+
+def _parsed(path: Path) -> cantools.database.can.Database:
+    """The CAN database of a DBC file, parsed once per file content (several drives and every log
+    of a batch replay share it; cantools' messages are not changed by encoding or decoding)."""
+    try:
+        stat = path.stat()
+    except OSError as error:
+        raise DriveError(f"{path}: {error.strerror or error}") from None
+    return _parse(str(path.resolve()), stat.st_mtime_ns, stat.st_size)
+
+
+@functools.lru_cache(maxsize=16)
+def _parse(path: str, mtime_ns: int, size: int) -> cantools.database.can.Database:
+    database = cantools.database.load_file(path, strict=True)
+    if not isinstance(database, cantools.database.can.Database):
+        raise DriveError(f"{path}: not a CAN database")
+    return database
 
 
 def signal_bytes(message: DbcMessage) -> int:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 import struct
+from pathlib import Path
 
 import can
 import pytest
@@ -217,3 +218,21 @@ def test_fuzz_every_decoder_decodes_or_raises_decode_error(
     except DecodeError:
         return
     assert all(math.isfinite(float(value)) for value in signals.values()), (name, signals)
+
+
+def test_a_dbc_file_is_parsed_once_per_content(tmp_path) -> None:
+    """Codecs of one file share its parsed database (32 drives, or every log of a batch, parse it
+    once); a file that changed is parsed again; a missing one is a DriveError naming it."""
+    from drivers.dbc import DbcCodec
+
+    source = Path(__file__).parent.parent / "drivers" / "pme1r.dbc"
+    copy = tmp_path / "drive.dbc"
+    copy.write_text(source.read_text())
+    first, second = DbcCodec(copy, 1), DbcCodec(copy, 2)
+    assert first.database is second.database
+    assert first.frame_id("PME1R_Command") != second.frame_id("PME1R_Command")
+    copy.write_text(source.read_text().replace("PME1R_Command", "PME1R_Order"))
+    changed = DbcCodec(copy, 1)
+    assert changed.database is not first.database and "PME1R_Order" in changed.lengths
+    with pytest.raises(DriveError, match=r"missing\.dbc"):
+        DbcCodec(tmp_path / "missing.dbc")

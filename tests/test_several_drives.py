@@ -138,6 +138,29 @@ CIA402: dict[str, Any] = {
             ],
             r"drives\[1\] \(e\): one CiA 402 drive per bus \(each produces its bus's SYNC\)",
         ),
+        (  # one more python-can argument does not make it another bus: node 1 twice on it
+            [
+                {"drive": {"name": "a", "node_id": 1}},
+                {"drive": {"name": "b", "node_id": 1}, "bus": {"bitrate": 1000000}},
+            ],
+            r"drives\[1\] \(b\): bus virtual channel arm-\S+ is drives\[0\]'s \(a\) with other"
+            r" settings \(bitrate\); the drives on one bus share its settings",
+        ),
+        (
+            [{"drive": {"name": "a"}}, {"drive": {"name": "b"}, "excitation": {"seed": -1}}],
+            r"drives\[1\] \(b\): excitation\.seed: Input should be greater than or equal to 0",
+        ),
+        (
+            [{"drive": {"name": "a"}, "safety": {"on_axis_fault": "stop_axis"}}],
+            r"drives\[0\] \(a\)\.safety\.on_axis_fault: set for the whole run, at the top level",
+        ),
+        (
+            [
+                {"drive": {"name": "a"}},
+                {"drive": {"name": "b"}, "excitation": {"schedule": "independent"}},
+            ],
+            r"drives\[1\] \(b\)\.excitation\.schedule: set for the whole run, at the top level",
+        ),
     ],
 )
 def test_a_bad_drive_entry_is_one_line_naming_it(
@@ -263,7 +286,14 @@ def test_stop_axis_stops_only_the_faulted_drive_and_the_others_go_on(tmp_path: P
         other = _drive_run(outcome, name)
         assert other["fault"] is None and other["commands"]["sent"] == ticks
         assert other["emulator"]["enabled"] is False and other["emulator"]["last_command"] == 0.0
+        # another drive's fault is not this one's: it ran to the run's end (its registry record too)
+        assert other["reason"] == run["drives"][name]["reason"] == "completed"
+        assert run["drives"][name]["ticks"] == run["loop"]["ticks"]
     assert faulted["commands"]["sent"] < ticks - 200  # it stopped near 1 s
+    assert faulted["reason"] == run["drives"]["j2"]["reason"] == "fault"
+    # its ticks are the loop's until its fault, not the run's
+    stopped_at = run["drives"]["j2"]["ticks"]
+    assert stopped_at == round(faulted["fault"]["t_s"] * 100) and stopped_at < ticks - 200
 
 
 def test_the_drives_enable_together_not_in_turn(tmp_path: Path) -> None:
@@ -384,6 +414,35 @@ def test_round_robin_excites_one_drive_at_a_time(tmp_path: Path) -> None:
         ]
         assert max(active) > 0.05, name
         assert max(resting) == 0.0, name
+
+
+def test_a_sink_that_cannot_open_faults_the_run_and_every_drive_keeps_its_folder(
+    tmp_path: Path,
+) -> None:
+    """The first drive's Zenoh session cannot listen (its port is taken): the run faults before any
+    drive is enabled, with the cause in one line, and every drive's folder still has its config,
+    identified.yaml and run.json (before: an assertion, and only the first drive's files)."""
+    import socket
+
+    from tests.test_zenoh_helpers import loopback_json5
+
+    with socket.socket() as taken:
+        taken.bind(("127.0.0.1", 0))
+        taken.listen()
+        port = taken.getsockname()[1]
+        zenoh_file = loopback_json5(tmp_path / "taken.json5", port)
+        config = _several(
+            tmp_path, THREE, sinks={"zenoh": {"config": str(zenoh_file)}, "status_line": "off"}
+        )
+        outcome, run = _run(config, tmp_path, 2.0)
+    assert run["reason"] == "fault" and outcome.exit_code != 0
+    assert run["fault"]["code"] == "exception" and "zenoh" in run["fault"]["message"], run["fault"]
+    assert "\n" not in run["fault"]["message"]
+    for name in THREE_NAMES:
+        folder = outcome.run_dir / name
+        assert {"config.yaml", "identified.yaml", "run.json"} <= {f.name for f in folder.iterdir()}
+        assert _drive_run(outcome, name)["loop"]["ticks"] == 0
+    assert (outcome.run_dir / "config.yaml").is_file()
 
 
 def test_one_live_dashboard_shows_every_drive_and_the_loop_once(tmp_path: Path) -> None:
@@ -601,3 +660,45 @@ def test_a_drive_s_folder_replays_as_a_run_s_and_the_run_s_config_is_refused(
         "replay", str(folder / "can.log"), "--config", str(outcome.run_dir / "config.yaml")
     )
     assert refused.returncode == 3 and "a log is one drive's" in refused.stderr
+
+
+def test_the_command_line_tells_each_drive_s_own_end_and_names_the_faulted_drive(
+    tmp_path: Path,
+) -> None:
+    """``stop_axis``: the drive that faulted is printed with its ticks to the fault, the others as
+    completed after the run's ticks, a drive refused at activation as having observed nothing, and
+    the fault line names the drive (before: every drive "fault after" the run's ticks, and the
+    refused one "identified 0" for every parameter)."""
+    import re
+    import subprocess
+    import sys
+
+    from tests.conftest import REPO
+
+    drives = [
+        {"drive": {"name": "j1", "node_id": 1}},
+        {
+            "drive": {"name": "j2", "node_id": 2},
+            "emulator": {"faults": {"drive_fault": True, "onset": 1.0}},
+        },
+        # in fault from the start: it refuses the enable
+        {"drive": {"name": "j4", "node_id": 4}, "emulator": {"faults": {"drive_fault": True}}},
+    ]
+    _several(tmp_path, drives, safety={"on_axis_fault": "stop_axis"}, sinks={"status_line": "off"})
+    done = subprocess.run(
+        [sys.executable, "-m", "pieso_hil", "run", str(tmp_path / "several.yaml")]
+        + ["--duration", "3", "--out", str(tmp_path / "runs")],
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+        timeout=180,
+    )
+    assert done.returncode == 1, done.stderr[-2000:]
+    assert "Traceback" not in done.stderr
+    lines = done.stdout.splitlines()
+    assert re.fullmatch(r"j1: completed after 300 ticks \(.*\)", lines[1]), lines
+    (j2,) = [line for line in lines if line.startswith("j2: ")]
+    ticks = int(re.fullmatch(r"j2: drive_fault after (\d+) ticks \(.*\)", j2).group(1))  # type: ignore[union-attr]
+    assert 90 <= ticks <= 130  # the fault came at 1 s
+    assert "j4: activate after 0 ticks: no sample observed, nothing identified" in lines
+    assert re.search(r"pieso-hil: fault: j\d: ", done.stderr), done.stderr

@@ -13,7 +13,7 @@ from pieso_hil.errors import ConfigError
 from pieso_hil.sinks.zenoh.config import ZenohSinkConfig
 from pieso_hil.sinks.zenoh.keys import ZenohConfigError, client_config, listen_endpoints
 from pieso_hil.sinks.zenoh.keys import load_config as load_zenoh_config
-from tests.test_zenoh_helpers import REPO, loopback_json5, run_config
+from tests.test_zenoh_helpers import REPO, free_port, loopback_json5, run_config
 
 SHIPPED = sorted((REPO / "configs" / "zenoh").glob("*.json5"))
 
@@ -108,3 +108,21 @@ def test_acl_router_reads_its_dictionary_beside_itself() -> None:
     config = load_zenoh_config(REPO / "configs" / "zenoh" / "acl_router.json5")
     dictionary = Path(json.loads(config.get_json("transport/auth/usrpwd/dictionary_file")))
     assert dictionary == REPO / "configs" / "zenoh" / "acl_users.txt" and dictionary.exists()
+
+
+def test_a_client_keeps_no_listener_of_the_file_so_it_joins_the_router_on_that_port(
+    tmp_path: Path,
+) -> None:
+    """``mode: client`` over the shipped kind of file (a peer listening on 7447, where the router of
+    docs/registry.md listens): the client connects there and listens nowhere, unless told to."""
+    port, other = free_port(), free_port()
+    path = loopback_json5(tmp_path / "z.json5", port)
+    router = zenoh.open(load_zenoh_config(path))  # listening on the file's port
+    try:
+        config = load_zenoh_config(path, mode="client", connect=[f"tcp/127.0.0.1:{port}"])
+        assert listen_endpoints(config) == []
+        zenoh.open(config).close()  # before: "Can not create a new TCP listener ... in use"
+    finally:
+        router.close()
+    told = load_zenoh_config(path, mode="client", listen=[f"tcp/127.0.0.1:{other}"])
+    assert listen_endpoints(told) == [f"tcp/127.0.0.1:{other}"]

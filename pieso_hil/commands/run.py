@@ -65,9 +65,14 @@ def main(args: argparse.Namespace) -> int:
             reason = (
                 drive["reason"] if drive["stopped"] in (None, drive["reason"]) else drive["stopped"]
             )
-            _print_identified(name, reason, ticks, identified)
+            _print_identified(name, reason, drive["ticks"], identified)
     if outcome.fault is not None:
-        print(f"pieso-hil: fault: {outcome.fault.code}: {outcome.fault.message}", file=sys.stderr)
+        faulted = (outcome.run.get("fault") or {}).get("drive") if config.drives else None
+        where = f"{faulted}: " if faulted else ""
+        print(
+            f"pieso-hil: fault: {where}{outcome.fault.code}: {outcome.fault.message}",
+            file=sys.stderr,
+        )
     for warning in outcome.warnings:
         print(f"pieso-hil: warning: {warning}", file=sys.stderr)
     if outcome.unsaved:
@@ -102,6 +107,11 @@ def _print_identified(drive: str, reason: str, ticks: int, identified: dict[str,
     verdict = identified.get(
         "verdict", identified["convergence"]["verdict"]
     )  # with the model check
+    if not identified["convergence"].get("samples"):
+        # nothing was observed (a drive refused at activation, a fault before its first sample):
+        # the parameters are the observer's initial values, not a result
+        print(f"{drive}: {reason} after {ticks} ticks: no sample observed, nothing identified")
+        return
     print(f"{drive}: {reason} after {ticks} ticks ({verdict})")
     for name in names:
         entry = identified["parameters"][name]

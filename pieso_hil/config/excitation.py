@@ -48,7 +48,11 @@ class ExcitationConfig(StrictModel):
     dwell_s: tuple[Positive, Positive] = (0.5, 2.0)
     frequencies_hz: list[Positive] = Field(default_factory=lambda: [0.1, 0.23, 0.47, 0.9, 1.7])
     ramp_in_s: NonNegative = 1.0
-    seed: int = 1
+    seed: int = Field(
+        1,
+        ge=0,
+        description="of the random step levels and dwells, the PRBS and the multisine phases (several drives: + each drive's index)",
+    )
     position_window: tuple[Finite, Finite] | None = Field(
         (-50.0, 50.0), description="rad: the guard turns the signal back before it"
     )

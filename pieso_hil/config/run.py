@@ -110,7 +110,9 @@ class EmulatorRef(StrictModel):
     """Start the PME1R emulator in-process on the run's (virtual) bus."""
 
     config: str | None = Field(None, description="emulator YAML; default: its built-in defaults")
-    seed: int | None = None
+    seed: int | None = Field(
+        None, ge=0, description="of its measurement noise (several drives: + each drive's index)"
+    )
     plant: dict[str, float] | None = Field(
         None, description="plant fields that replace the YAML's (one joint of a rig, say)"
     )
@@ -132,6 +134,12 @@ class AxisConfig(StrictModel):
 
 #: the sections a drive of ``drives:`` may give: AxisConfig's
 AXIS_SECTIONS = ("drive", "bus", "emulator", "observer", "excitation", "safety", "identification")
+
+#: keys of those sections that only the top level sets: the one loop reads them for every drive
+RUN_LEVEL_KEYS = {
+    "excitation": ("schedule", "round_robin_s"),
+    "safety": ("on_axis_fault", "first_feedback_timeout_s"),
+}
 
 
 class RunConfig(StrictModel):
@@ -179,6 +187,13 @@ class RunConfig(StrictModel):
                 }
             if "name" not in entry.drive:
                 raise ValueError(f"drives[{index}].drive.name: required (names results and keys)")
+            for section, keys in RUN_LEVEL_KEYS.items():
+                for key in keys:
+                    if key in (getattr(entry, section) or {}):
+                        raise ValueError(
+                            f"drives[{index}] ({entry.drive['name']}).{section}.{key}: set for the"
+                            " whole run, at the top level (one loop serves every drive)"
+                        )
             try:
                 axes.append(RunConfig.model_validate(document))
             except ValidationError as error:
@@ -189,6 +204,22 @@ class RunConfig(StrictModel):
         names = [axis.drive.name for axis in axes]
         if len(set(names)) != len(names):
             raise ValueError(f"drives: the drive names must differ, got {names}")
+        # one bus is one (interface, channel): the drives on it share one connection, so one
+        # set of python-can arguments (two would open it twice, each seeing the other's frames)
+        buses = [(axis.bus.get("interface"), str(axis.bus.get("channel"))) for axis in axes]
+        for index, bus in enumerate(buses):
+            first = buses.index(bus)
+            if axes[index].bus != axes[first].bus:
+                differ = sorted(
+                    key
+                    for key in set(axes[index].bus) | set(axes[first].bus)
+                    if axes[index].bus.get(key) != axes[first].bus.get(key)
+                )
+                raise ValueError(
+                    f"drives[{index}] ({names[index]}): bus {bus[0]} channel {bus[1]} is"
+                    f" drives[{first}]'s ({names[first]}) with other settings"
+                    f" ({', '.join(differ)}); the drives on one bus share its settings"
+                )
         nodes = [
             (json.dumps(axis.bus, sort_keys=True), axis.drive.protocol, axis.drive.node_id)
             for axis in axes

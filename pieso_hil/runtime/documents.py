@@ -39,6 +39,8 @@ __all__ = [
     "PeriodicWriter",
     "RunOutcome",
     "axes_run_document",
+    "axis_reason",
+    "axis_ticks",
     "identified_document",
     "run_document",
 ]
@@ -225,8 +227,10 @@ def axes_run_document(
             "protocol": axis.config.drive.protocol,
             "node_id": axis.config.drive.node_id,
             "folder": axis.name,
-            "reason": "fault" if axis.safety.fault is not None else reason,
+            "reason": axis_reason(service, axis, reason),
             "stopped": axis.stopped,
+            # the loop's ticks while the drive ran: a drive a fault stopped ran until the fault
+            "ticks": axis_ticks(service, axis),
             "fault": None if axis.safety.fault is None else axis.safety.fault.as_dict(),
             "verdict": document["verdict"],
             "parameters": {
@@ -271,6 +275,26 @@ def axes_run_document(
         "traceback": service.traceback,
         "versions": dict(versions()),
     }
+
+
+def axis_reason(service: Service, axis: Axis, reason: str | None) -> str | None:
+    """How the run ended for ``axis``: "fault" for its own fault; under ``stop_axis`` another
+    drive's fault is not this one's, which ran on to the run's end (its stop request, or
+    "completed"); otherwise the run's ``reason``."""
+    if axis.safety.fault is not None:
+        return "fault"
+    if reason == "fault" and service.config.safety.on_axis_fault == "stop_axis":
+        return service.stop_reason or "completed"
+    return reason
+
+
+def axis_ticks(service: Service, axis: Axis) -> int:
+    """The loop's ticks while ``axis`` ran: to its fault if one stopped it, else all of them."""
+    fault = axis.safety.fault
+    ticks = int(service.clock.stats.ticks)
+    if axis.stopped is None or fault is None:
+        return ticks
+    return min(ticks, int(round(fault.t / service.clock.period_s)))
 
 
 def _faulted(service: Service, fault: Fault) -> str:

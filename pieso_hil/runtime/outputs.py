@@ -17,17 +17,26 @@ from pieso_hil.runtime.results import write_yaml
 if TYPE_CHECKING:
     from pieso_hil.runtime.axis import Axis
 
-__all__ = ["close_sinks", "open_recordings", "open_sinks"]
+__all__ = ["close_sinks", "open_folders", "open_recordings", "open_sinks"]
 
 
-def open_sinks(axes: list[Axis], run_dir: Path, several: bool) -> None:
-    """Each drive's folder (``run_dir`` itself for a run's only drive) and its opened sinks."""
+def open_folders(config: RunConfig, axes: list[Axis], run_dir: Path, several: bool) -> None:
+    """Each drive's folder (``run_dir`` itself for a run's only drive) and the configs in them:
+    first, so that whatever fails next, every drive's results have a folder and a config."""
+    write_yaml(run_dir / "config.yaml", config.model_dump(mode="json"))
+    for axis in axes:
+        axis.run_dir = run_dir / axis.name if several else run_dir
+        axis.run_dir.mkdir(exist_ok=True)
+        if several:  # the drive's own config, so its folder replays as a run's does
+            write_yaml(axis.run_dir / "config.yaml", axis.config.model_dump(mode="json"))
+
+
+def open_sinks(axes: list[Axis], several: bool) -> None:
+    """Each drive's opened sinks (in its folder: :func:`open_folders` first)."""
     from pieso_hil.sinks.factory import build_sinks
 
     first: dict[str, Any] = {}  # the first drive's Zenoh and Rerun sinks: the others share
     for index, axis in enumerate(axes):
-        axis.run_dir = run_dir / axis.name if several else run_dir
-        axis.run_dir.mkdir(exist_ok=True)
         place = index if several else None
         axis.sinks = build_sinks(axis, first.get("zenoh"), first.get("rerun"), place)
         for sink in axis.sinks:
@@ -38,16 +47,13 @@ def open_sinks(axes: list[Axis], run_dir: Path, several: bool) -> None:
             sink.all_open()
 
 
-def open_recordings(config: RunConfig, axes: list[Axis], run_dir: Path, several: bool) -> None:
-    """The run's config copy, its CAN traffic and its per-tick estimates (docs/replay.md)."""
+def open_recordings(axes: list[Axis]) -> None:
+    """Each drive's CAN traffic and per-tick estimates (docs/replay.md)."""
     from pieso_hil.sinks.recording import CanRecorder, TrajectoryRecorder
 
-    write_yaml(run_dir / "config.yaml", config.model_dump(mode="json"))
     for axis in axes:
         results, folder = axis.config.results, axis.run_dir
         assert folder is not None
-        if several:  # the drive's own config, so its folder replays as a run's does
-            write_yaml(folder / "config.yaml", axis.config.model_dump(mode="json"))
         if results.record_can:
             axis.can_recorder = CanRecorder(folder / results.record_can)
             axis.can_recorder.open()

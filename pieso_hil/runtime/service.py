@@ -35,11 +35,12 @@ from pieso_hil.runtime.documents import (
     PeriodicWriter,
     RunOutcome,
     axes_run_document,
+    axis_reason,
     run_document,
 )
 from pieso_hil.runtime.loop import ControlLoop
 from pieso_hil.runtime.model_report import friction_truth
-from pieso_hil.runtime.outputs import close_sinks, open_recordings, open_sinks
+from pieso_hil.runtime.outputs import close_sinks, open_folders, open_recordings, open_sinks
 from pieso_hil.runtime.results import new_run_dir, versions, write_json, write_yaml
 from pieso_hil.runtime.startup import EnableRefused, activate, wait_first_feedback
 from pieso_hil.runtime.wiring import drives_for, start_emulator, start_emulator_rig
@@ -153,8 +154,9 @@ class Service:
                 )
                 versions()  # slow the first time: look it up before the loop, not in a worker during it
                 unwind.callback(self._close_sinks)
-                open_sinks(self.axes, run_dir, self.several)
-                open_recordings(self.config, self.axes, run_dir, self.several)
+                open_folders(self.config, self.axes, run_dir, self.several)
+                open_sinks(self.axes, self.several)
+                open_recordings(self.axes)
                 for axis in self.axes:
                     # the sampled models now, not in the first tick (nor between the first
                     # feedback and the enable, where samples wait for the drive's confirmation)
@@ -316,7 +318,7 @@ class Service:
                 if self.several:
                     write_json(
                         folder / "run.json",
-                        run_document(self, axis, self._axis_reason(axis, reason)),
+                        run_document(self, axis, axis_reason(self, axis, reason)),
                     )
             write_json(self.run_dir / "run.json", self.run_document(reason, identified))
         return identified
@@ -331,7 +333,7 @@ class Service:
 
         records = [
             run_record(
-                identified[axis.name], run_document(self, axis, self._axis_reason(axis, reason))
+                identified[axis.name], run_document(self, axis, axis_reason(self, axis, reason))
             )
             for axis in self.axes
         ]
@@ -346,9 +348,6 @@ class Service:
         for run_id, verdict in delivery.outcome.items():
             if verdict.startswith("refused"):
                 self.warnings.append(f"registry: run {run_id} {verdict}")
-
-    def _axis_reason(self, axis: Axis, reason: str | None) -> str | None:
-        return "fault" if axis.safety.fault is not None else reason
 
     def _finish(self) -> RunOutcome:
         fault = "config" if self._config_refused else "fault"  # config: a drive refused its setup

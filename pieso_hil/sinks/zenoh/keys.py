@@ -158,8 +158,11 @@ def load_config(
     """A ``zenoh.Config`` from a JSON5 file with the overrides given, under this project's rules.
 
     Multicast scouting is always off, a peer or router never falls back to zenoh's default of
-    listening on every interface (no endpoint given means no listener), and relative file paths
-    in the config (user dictionary, TLS material) are read from the config file's folder.
+    listening on every interface (no endpoint given means no listener), a file turned into a
+    client by ``mode="client"`` does not keep the file's listeners (a client reaches the others
+    through its router, whose port the file's peer listener often is; ``listen`` gives it one),
+    and relative file paths in the config (user dictionary, TLS material) are read from the
+    config file's folder.
     """
     import zenoh
 
@@ -175,6 +178,8 @@ def load_config(
             _insert(config, "mode", mode)
         if listen is not None:
             _insert(config, "listen/endpoints", list(listen))
+        elif mode == "client":
+            _insert(config, "listen/endpoints", [])
         if connect is not None:
             _insert(config, "connect/endpoints", list(connect))
         _insert(config, "scouting/multicast/enabled", False)

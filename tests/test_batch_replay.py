@@ -3,6 +3,7 @@ log is one line among good ones; nothing to replay is one line; the validation's
 
 from __future__ import annotations
 
+import json
 import shutil
 from pathlib import Path
 
@@ -140,6 +141,31 @@ def test_the_registry_gets_every_replayed_folder(results_root: Path, tmp_path: P
         runs = registry.runs()
     assert len(runs) == len(folders) > 1
     assert {run["registry"]["source"] for run in runs} == {"replay"}
+    # the drive's identity from the replay's config; the host and the times of the recorded run
+    # where its run.json is beside the log (the real run's), none where it is not (written logs)
+    (recorded_json,) = [p for p in results_root.glob("*/run.json") if "written" not in str(p)]
+    recorded = json.loads(recorded_json.read_text())
+    by_id = {run["run_id"]: run for run in runs}
+    for folder in folders:
+        replayed = json.loads((folder / "run.json").read_text())
+        record = by_id[replayed["run_id"]]
+        assert record["drive"]["model"] == "PME1R" and record["drive"]["protocol"] == "pme1r"
+        assert record["config_sha256"] is not None and record["reason"] == "replayed"
+        if Path(replayed["replay_of"]).parent == recorded_json.parent:
+            assert replayed["replay_of_run_id"] == recorded["run_id"]
+            assert (record["host"], record["started_utc"], record["ended_utc"]) == (
+                recorded["host"],
+                recorded["started_utc"],
+                recorded["ended_utc"],
+            )
+        else:
+            assert record["started_utc"] is None and record["host"] is None
+    # the same logs replayed the same way again: the same records, stored once
+    again = tmp_path / "again"
+    argv = ["replay", str(results_root), "--out", str(again), "--jobs", "1"]
+    assert cli.main([*argv, "--registry", str(db)]) == ExitCode.OK
+    with Registry(db, read_only=True) as registry:
+        assert len(registry.runs()) == len(runs)
 
 
 def test_the_validation_equals_the_pure_python_rk4_it_replaced(

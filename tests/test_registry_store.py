@@ -737,3 +737,42 @@ def test_the_registry_file_defaults_to_the_environments(
     monkeypatch.delenv("PIESO_REGISTRY")
     here = run_cli("registry", "list", cwd=tmp_path)  # registry.sqlite3 here: none yet
     assert here.returncode == 1 and "registry.sqlite3: no registry there" in here.stderr
+
+
+def test_a_run_that_observed_no_sample_stores_no_parameters_and_never_stands_for_its_drive() -> (
+    None
+):
+    """A run refused at its enable (or faulted before its first sample): its identified.yaml holds
+    the observer's initial values; its record stores none, and compare keeps the drive's newest run
+    that identified something (before: the zeros, scored as that drive's parameters)."""
+    identified = {
+        "drive": "d1",
+        "parameter_names": ["b", "d"],
+        "parameters": {
+            "b": {"value": 0.0, "unit": "rad/s^2/V", "half_width": None},
+            "d": {"value": 0.0, "unit": "1/s", "half_width": None},
+        },
+        "derived": {"tau": {"formula": "-1/d", "unit": "s", "value": None, "half_width": None}},
+        "convergence": {"verdict": "warming up", "samples": 0},
+    }
+    run = {"run_id": "empty-run-0001", "drive": "d1", "reason": "fault", "host": "rig"}
+    record = run_record(identified, run)
+    assert {entry["value"] for entry in record["parameters"].values()} == {None}
+    assert {entry["half_width"] for entry in record["parameters"].values()} == {None}
+    one_sample = run_record(identified | {"convergence": {"samples": 1}}, run)
+    assert one_sample["parameters"]["b"]["value"] == 0.0  # a value once it observed something
+    # the drive's empty run is newer than its identified one: the identified one is compared
+    empty = _record("d1", 0.0, started="2027-01-01T00:00:00Z")
+    empty["parameters"] = {
+        n: {**e, "value": None, "half_width": None} for n, e in empty["parameters"].items()
+    }
+    records = [_record(name, b) for name, b in FLEET] + [empty]
+    by_drive = {row.drive: row.cells["b"].value for row in compare(records).rows}
+    assert by_drive["d1@rig"] == 25.0
+    # a drive with only an empty run still has its row, with no value and no score
+    lone = _record("d9", 0.0)
+    lone["parameters"] = {
+        n: {**e, "value": None, "half_width": None} for n, e in lone["parameters"].items()
+    }
+    (row,) = [r for r in compare([*records, lone]).rows if r.drive == "d9@rig"]
+    assert row.cells["b"].value is None and row.cells["b"].z is None

@@ -3,12 +3,14 @@
 from __future__ import annotations
 
 import csv
+import hashlib
+import json
 from pathlib import Path
 from typing import Any
 
 from pieso_hil.offline.replay import ReplayResult
-from pieso_hil.runtime.documents import identified_document
-from pieso_hil.runtime.results import new_run_dir, versions, write_json, write_yaml
+from pieso_hil.runtime.documents import config_sha256, identified_document
+from pieso_hil.runtime.results import new_run_dir, versions, write_json, write_yaml, yaml_text
 
 __all__ = ["write_replay_results"]
 
@@ -28,14 +30,33 @@ def write_replay_results(
     identified = identified_document(
         config, result.pipeline.identification, regressor, true_parameters
     )
+    text = yaml_text(identified)
     write_yaml(run_dir / "identified.yaml", identified)
     counts = result.counts
+    recorded = _recorded_run(result.source)
+    given = recorded.get("identity")
+    identity: dict[str, Any] = given if isinstance(given, dict) else {}
     write_json(
         run_dir / "run.json",
         {
             "schema": 1,
+            "run_id": _replay_id(result.source, text),
             "drive": config.drive.name,
+            "protocol": config.drive.protocol,
+            # the drive's identity as the replay's config names it (the registry's keys); what
+            # the drive reported, the host and the times are the recorded run's, where known
+            "identity": {
+                "model": config.drive.model,
+                "serial": config.drive.serial,
+                "node_id": config.drive.node_id,
+                "reported": identity.get("reported") or {},
+            },
+            "host": recorded.get("host"),
+            "config_sha256": config_sha256(config),
+            "started_utc": recorded.get("started_utc"),
+            "ended_utc": recorded.get("ended_utc"),
             "replay_of": str(result.source),
+            "replay_of_run_id": recorded.get("run_id"),
             "reason": "replayed",
             "samples": {k: v for k, v in vars(counts).items() if k != "errors"},
             "segments": [vars(segment) for segment in result.segments],
@@ -56,3 +77,23 @@ def write_replay_results(
             for t, row in zip(result.t, result.theta_hat)
         )
     return run_dir
+
+
+def _recorded_run(log: Path) -> dict[str, Any]:
+    """The run.json beside a recorded log (the run that recorded it), {} if none is readable."""
+    try:
+        document = json.loads((log.parent / "run.json").read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, ValueError):
+        return {}
+    return document if isinstance(document, dict) else {}
+
+
+def _replay_id(log: Path, identified_text: str) -> str:
+    """The replay's run id: of the log's bytes and what was identified from them, so the same log
+    replayed the same way is one record in the registry, not one a replay."""
+    digest = hashlib.sha256()
+    with log.open("rb") as stream:
+        for chunk in iter(lambda: stream.read(1 << 20), b""):
+            digest.update(chunk)
+    digest.update(identified_text.encode("utf-8"))
+    return "replay:" + digest.hexdigest()[:32]

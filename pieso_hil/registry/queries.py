@@ -158,10 +158,20 @@ def pass_band_from_mapping(document: Any, source: str) -> PassBands:
 
 
 def _newest_per_drive(records: Iterable[Mapping[str, Any]]) -> list[Mapping[str, Any]]:
+    """Each drive's newest run that identified something (a value of some parameter); a drive
+    with none such, its newest run (its row then has no values, and no scores)."""
     newest: dict[str, Mapping[str, Any]] = {}
+
+    def key(record: Mapping[str, Any]) -> tuple[bool, Any]:
+        identified = any(
+            isinstance(entry, Mapping) and entry.get("value") is not None
+            for entry in record["parameters"].values()
+        )
+        return identified, _time_key(record)
+
     for record in records:
         label = drive_label(record)
-        if label not in newest or _time_key(record) > _time_key(newest[label]):
+        if label not in newest or key(record) > key(newest[label]):
             newest[label] = record
     return [newest[label] for label in sorted(newest)]
 

@@ -74,6 +74,9 @@ def run_record(
     name = run.get("drive") if isinstance(run.get("drive"), str) else identified.get("drive")
     confidence = identified.get("confidence") or {}
     convergence = identified.get("convergence") or {}
+    # a run that observed no sample (refused at its enable, a fault first) identified nothing: its
+    # parameters are the observer's initial values, stored as none, not as a drive's parameters
+    observed = convergence.get("samples") != 0
     validation = identified.get("validation")
     true = {
         n: entry.get("emulator_true")
@@ -103,15 +106,11 @@ def run_record(
         "model": identified.get("model"),
         "confidence_level": confidence.get("level"),
         "parameters": {
-            n: {k: entry.get(k) for k in ("value", "unit", "half_width")}
-            if isinstance(entry, dict)
-            else entry
+            n: _identified(entry, ("value", "unit", "half_width"), observed)
             for n, entry in parameters.items()
         },
         "derived": {
-            n: {k: entry.get(k) for k in ("formula", "unit", "value", "half_width")}
-            if isinstance(entry, dict)
-            else entry
+            n: _identified(entry, ("formula", "unit", "value", "half_width"), observed)
             for n, entry in (identified.get("derived") or {}).items()
         },
         "model_check": identified.get("model_check"),
@@ -131,6 +130,17 @@ def run_record(
     except (TypeError, ValueError) as error:
         raise RecordRefused("invalid", f"record: not JSON data ({error})") from None
     return validate_record(plain)
+
+
+def _identified(entry: Any, keys: tuple[str, ...], observed: bool) -> Any:
+    """A parameter's (derived quantity's) entry of the record: its ``keys``; without a sample
+    observed, no value and no interval."""
+    if not isinstance(entry, dict):
+        return entry  # the schema names what is wrong with it
+    chosen = {k: entry.get(k) for k in keys}
+    if not observed:
+        chosen["value"] = chosen["half_width"] = None
+    return chosen
 
 
 # --- records from run folders ---------------------------------------------------------------
@@ -179,7 +189,7 @@ def _older_run(folder: Path, run: dict[str, Any]) -> dict[str, Any]:
         if isinstance(drive, dict):
             run["identity"] = {k: drive.get(k) for k in ("model", "serial", "node_id")}
             run.setdefault("protocol", drive.get("protocol"))
-    if not run.get("started_utc"):
+    if "started_utc" not in run:  # a replay's is the recorded run's, None if unknown
         for name in (folder.name, folder.parent.name):  # a drive's sub-folder: the top one's name
             match = _FOLDER_TIME.match(name)
             if match:

@@ -456,6 +456,47 @@ def test_a_read_only_file_or_folder_is_one_line_naming_the_file(
     assert ("read-only" if what == "file" else "cannot open") in done.stderr
 
 
+def test_a_registry_in_a_folder_it_cannot_write_is_queried(tmp_path: Path) -> None:
+    """A viewer's account queries a registry whose folder it cannot write (SQLite cannot make the
+    write-ahead log's index there): with no log left beside the file, it reads the file as is;
+    storing is still refused in one line."""
+    folder = tmp_path / "registry"
+    folder.mkdir()
+    path = folder / "r.sqlite3"
+    with Registry(path) as registry:
+        registry.add(_record("a", 25.0), "folder")
+    assert not path.with_name("r.sqlite3-wal").exists()  # the last writer checkpointed it
+    folder.chmod(0o555)
+    try:
+        listed = subprocess.run(
+            [
+                *_as_a_user(),
+                sys.executable,
+                "-m",
+                "pieso_hil",
+                "registry",
+                "list",
+                "--db",
+                str(path),
+            ],
+            capture_output=True,
+            text=True,
+            timeout=120,
+        )
+        stored = subprocess.run(
+            [*_as_a_user(), sys.executable, "-m", "pieso_hil", "registry", "import"]
+            + [str(tmp_path / "nothing"), "--db", str(path)],
+            capture_output=True,
+            text=True,
+            timeout=120,
+        )
+    finally:
+        folder.chmod(0o755)
+    assert listed.returncode == 0, listed.stderr
+    assert listed.stdout.splitlines()[-1] == "1 of 1 runs" and "b 25 ± 0.5" in listed.stdout
+    assert stored.returncode != 0 and "Traceback" not in stored.stderr
+
+
 @pytest.mark.parametrize("kind", ["text", "folder", "no folder"])
 def test_what_is_not_a_registry_is_one_line_naming_it(tmp_path: Path, kind: str) -> None:
     path = tmp_path / "r.sqlite3"

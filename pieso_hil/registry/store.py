@@ -103,29 +103,57 @@ class Registry:
             raise RegistryError(f"{self.path}: no registry there (make one with `registry import`)")
         if self.path.is_dir():
             raise RegistryError(f"{self.path}: a folder, not a registry file")
-        target = f"file:{quote(str(self.path))}?mode=ro" if read_only else str(self.path)
+        try:
+            self._open("ro" if read_only else None)
+        except RegistryError as error:
+            refused = "cannot open" in str(error) or "read-only" in str(error)
+            if not (read_only and refused):
+                raise
+            if not self._checkpointed():
+                raise RegistryError(
+                    f"{self.path}: cannot read it from here: its folder is not writable and a"
+                    " write-ahead log is beside it (a writer has it open, or did not close it);"
+                    " query it where its folder is writable, or once its writer has closed it"
+                ) from None
+            # a folder this process cannot write: SQLite cannot make the WAL's index beside the
+            # file. With no write-ahead log there, the file alone holds every run: read it as is.
+            self._open("ro&immutable=1")
+
+    def _open(self, mode: str | None) -> None:
+        """Connect (``mode``: the URI's ``mode=...`` of a read-only connection) and check the file."""
+        target = str(self.path) if mode is None else f"file:{quote(str(self.path))}?mode={mode}"
         try:
             # isolation_level None: transactions are this class's own BEGIN ... COMMIT
             self._db = sqlite3.connect(
                 target,
-                timeout=timeout,
+                timeout=self.timeout,
                 isolation_level=None,
                 check_same_thread=False,
-                uri=read_only,
+                uri=mode is not None,
             )
         except sqlite3.Error as error:
             raise self._failure(error) from None
         try:
             with self._guard():
                 self._db.execute("PRAGMA foreign_keys = ON")
-                if not read_only:
-                    mode = self._db.execute("PRAGMA journal_mode = WAL").fetchone()[0]
-                    if str(mode).lower() != "wal":
-                        raise RegistryError(f"{self.path}: cannot use WAL mode (got {mode})")
+                if not self.read_only:
+                    journal = self._db.execute("PRAGMA journal_mode = WAL").fetchone()[0]
+                    if str(journal).lower() != "wal":
+                        raise RegistryError(f"{self.path}: cannot use WAL mode (got {journal})")
                 self._migrate()
         except BaseException:
             self._db.close()
             raise
+
+    def _checkpointed(self) -> bool:
+        """No write-ahead log beside the file (or an empty one): every run is in the file itself."""
+        wal = self.path.with_name(self.path.name + "-wal")
+        try:
+            return wal.stat().st_size == 0
+        except FileNotFoundError:
+            return True
+        except OSError:
+            return False
 
     # --- plumbing -------------------------------------------------------------------------
     def _failure(self, error: sqlite3.Error) -> RegistryError:

@@ -198,3 +198,61 @@ def test_a_batch_refuses_a_dashboard_and_no_workers(results_root: Path, tmp_path
         assert done.stderr.startswith(f"pieso-hil: config error: {expected}"), done.stderr
         assert len(done.stderr.strip().splitlines()) == 1
     assert not any(tmp_path.iterdir())
+
+
+def test_what_cannot_be_replayed_says_why_in_one_line(
+    results_root: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """A missing file, an empty or inverted window, a window past the log's end, a file of no
+    readable frame, an empty file, a bad --set: each one line that names the cause (before: "no
+    config beside the log", "no feedback sample", "no command frame", the config file blamed)."""
+    log = next(p for p in sorted(results_root.rglob("can.log")) if "written-2" in str(p))  # 4 s
+    garbage, empty = tmp_path / "garbage" / "can.log", tmp_path / "empty" / "can.log"
+    for bad in (garbage, empty):
+        bad.parent.mkdir()
+        shutil.copy(log.parent / "config.yaml", bad.parent / "config.yaml")
+    garbage.write_text("".join(f"garbage line {i} that is no frame\n" for i in range(40)))
+    empty.write_text("")
+    out = str(tmp_path / "out")
+    cases = [
+        (
+            [str(tmp_path / "nowhere.log")],
+            ExitCode.USAGE,
+            f"replay: {tmp_path / 'nowhere.log'}: no such file",
+        ),
+        (
+            [str(log), "--from", "3", "--to", "2"],
+            ExitCode.CONFIG,
+            "--from 3 --to 2: an empty window",
+        ),
+        ([str(log), "--to", "-1"], ExitCode.CONFIG, "--to: seconds after the first frame, >= 0"),
+        (
+            [str(log), "--from", "500"],
+            ExitCode.FAILURE,
+            "--from 500 s is past the log's end (3.99 s after its first frame)",
+        ),
+        ([str(garbage)], ExitCode.FAILURE, "no readable CAN frame, 40 damaged line(s) (first: "),
+        ([str(empty)], ExitCode.FAILURE, f"{empty}: empty: no CAN frame in it"),
+        (
+            [str(log), "--set", "observer.bandwidth=-2"],
+            ExitCode.CONFIG,
+            "--set: observer.bandwidth: Input should be greater than 0",
+        ),
+    ]
+    for argv, code, message in cases:
+        try:
+            got = cli.main(["replay", *argv, "--out", out])
+        except SystemExit as exit_:  # the CLI's config errors exit through main's handler
+            got = exit_.code
+        captured = capsys.readouterr()
+        assert got == code, (argv, captured.err)
+        assert len(captured.err.strip().splitlines()) == 1 and message in captured.err, (
+            argv,
+            captured.err,
+        )
+    # in a batch, a missing file is one failed log; the others replay
+    assert (
+        cli.main(["replay", str(tmp_path / "nowhere" / "can.log"), str(log), "--out", out])
+        == ExitCode.FAILURE
+    )
+    assert f"{tmp_path / 'nowhere' / 'can.log'}: no such file" in capsys.readouterr().err

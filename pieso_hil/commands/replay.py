@@ -22,6 +22,7 @@ def main(args: argparse.Namespace) -> int:
     """Replay the logs ``args.logs`` name: one in full, several as a batch; the exit code."""
     from pieso_hil.offline.batch import NothingToReplay, find_logs, names_one_log
 
+    _check_window(args.start, args.stop)
     # the registry first: without it nothing is replayed (a batch's results would go unrecorded)
     registry = _replay_recorder(args.registry) if args.registry else None
     try:
@@ -30,6 +31,9 @@ def main(args: argparse.Namespace) -> int:
         print(f"pieso-hil: replay: {error}", file=sys.stderr)
         return ExitCode.USAGE
     if len(args.logs) == 1 and names_one_log(args.logs[0]):  # reported in full, as before
+        if not sources[0].is_file():
+            print(f"pieso-hil: replay: {sources[0]}: no such file", file=sys.stderr)
+            return ExitCode.USAGE
         code, run_dir = _replay_single(args, sources[0])
         if code == ExitCode.OK and registry is not None and run_dir is not None:
             return registry.record(run_dir)
@@ -37,6 +41,19 @@ def main(args: argparse.Namespace) -> int:
     if args.rerun:
         raise ConfigError("--rerun: a dashboard shows one log; replay the logs one at a time")
     return _replay_batch(args, sources, registry)
+
+
+def _check_window(start: float | None, stop: float | None) -> None:
+    """``--from``/``--to``: seconds after the log's first frame, finite, >= 0, from before to."""
+    for flag, value in (("--from", start), ("--to", stop)):
+        if value is not None and not (value >= 0 and value != float("inf")):
+            raise ConfigError(
+                f"{flag}: seconds after the first frame, >= 0 and finite, got {value}"
+            )
+    if start is not None and stop is not None and not stop > start:
+        raise ConfigError(
+            f"--from {start:g} --to {stop:g}: an empty window (--to must be after --from)"
+        )
 
 
 def _replay_recorder(db: str) -> ReplayRecorder:

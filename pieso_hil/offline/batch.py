@@ -131,12 +131,18 @@ def load_replay_config(source: Path, config: Path | None, overrides: Iterable[st
         raise ConfigError(
             f"--config: none given and no {config_path} beside the log (a run folder has one)"
         )
+    overrides = tuple(overrides)
     document = apply_overrides(load_yaml_mapping(config_path), overrides)
     document.pop("emulator", None)
     try:
         run_config = RunConfig.model_validate(document)
     except ValidationError as error:
-        raise ConfigError(format_validation_error(error, RunConfig, str(config_path))) from None
+        # a value --set gave is the command line's, not the file's
+        field = ".".join(str(part) for part in error.errors()[0]["loc"])
+        keys = [override.partition("=")[0].strip() for override in overrides]
+        given = any(field == key or field.startswith(key + ".") for key in keys)
+        where = "--set" if given else str(config_path)
+        raise ConfigError(format_validation_error(error, RunConfig, where)) from None
     if run_config.drives is not None:
         raise ConfigError(
             f"{config_path}: drives: a log is one drive's; replay it with that drive's config"
@@ -196,6 +202,8 @@ def replay_one(source: Path, options: BatchOptions) -> LogOutcome:
     def failed(code: int, reason: str) -> LogOutcome:
         return LogOutcome(source, code, f"{source}: {reason}", total_s=time.perf_counter() - began)
 
+    if not source.is_file():
+        return failed(ExitCode.FAILURE, "no such file")
     try:
         config = load_replay_config(source, options.config, options.overrides)
     except ConfigError as error:

@@ -159,7 +159,7 @@ def replay_log(
                 segments.take(sample, drive.enabled_sample(sample), period, counts, on_sample)
     segments.close()
     counts.lost_samples, counts.repeated_samples = drive._counts["lost"], drive._counts["repeated"]
-    unusable = _unusable(path, config, counts)
+    unusable = _unusable(path, config, counts, window, elapsed)
     if unusable:
         raise ReplayError(unusable)
     wall = time.perf_counter() - started
@@ -248,10 +248,25 @@ class _Segments:
         self.current, self._segment_times = None, []
 
 
-def _unusable(path: Path, config: RunConfig, counts: ReplayCounts) -> str | None:
-    """Why nothing can be identified from a log (one line), or None."""
+def _unusable(
+    path: Path,
+    config: RunConfig,
+    counts: ReplayCounts,
+    window: tuple[float | None, float | None] = (None, None),
+    span_s: float = 0.0,
+) -> str | None:
+    """Why nothing can be identified from a log (one line), or None; ``span_s``: s from its first
+    frame to the last one read."""
     drive = config.drive
     who = f"drive {drive.name} ({drive.protocol}, node {drive.node_id})"
+    if counts.frames == 0:
+        if counts.damaged:
+            first = f" (first: {counts.errors[0]})" if counts.errors else ""
+            return f"{path}: no readable CAN frame, {counts.damaged} damaged line(s){first}"
+        return f"{path}: empty: no CAN frame in it"
+    begin = window[0]
+    if counts.feedback_samples == 0 and begin is not None and begin > span_s:
+        return f"{path}: --from {begin:g} s is past the log's end ({span_s:.3g} s after its first frame)"
     if counts.command_frames == 0:
         return f"{path}: no command frame of {who}: the samples cannot be paired with an input"
     if counts.feedback_samples == 0:

@@ -130,13 +130,17 @@ def test_a_database_it_cannot_use_is_one_config_line_before_anything_replays(
     assert not out.exists()
 
 
-def test_the_registry_gets_every_replayed_folder(results_root: Path, tmp_path: Path) -> None:
+def test_the_registry_gets_every_replayed_folder(
+    results_root: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
     from pieso_hil.registry.store import Registry
 
     db, out = tmp_path / "fleet.sqlite3", tmp_path / "out"
     argv = ["replay", str(results_root), "--out", str(out), "--jobs", "1"]
     assert cli.main([*argv, "--registry", str(db)]) == ExitCode.OK
     folders = sorted(p for p in out.iterdir() if p.is_dir())
+    summary = capsys.readouterr().out.splitlines()[-1]
+    assert summary == f"registry {db}: {len(folders)} stored, 0 already there, 0 refused"
     with Registry(db, read_only=True) as registry:
         runs = registry.runs()
     assert len(runs) == len(folders) > 1
@@ -166,6 +170,8 @@ def test_the_registry_gets_every_replayed_folder(results_root: Path, tmp_path: P
     assert cli.main([*argv, "--registry", str(db)]) == ExitCode.OK
     with Registry(db, read_only=True) as registry:
         assert len(registry.runs()) == len(runs)
+    summary = capsys.readouterr().out.splitlines()[-1]
+    assert summary == f"registry {db}: 0 stored, {len(folders)} already there, 0 refused"
 
 
 def test_the_validation_equals_the_pure_python_rk4_it_replaced(

@@ -19,6 +19,7 @@ import pytest
 import yaml
 
 from pieso_hil.errors import ConfigError
+from pieso_hil.registry.output import short_id
 from pieso_hil.registry.queries import compare, history, pass_band_from_mapping
 from pieso_hil.registry.record import record_from_folder, run_record
 from pieso_hil.registry.schema import (
@@ -534,6 +535,13 @@ def test_queries_of_the_store(tmp_path: Path) -> None:
         assert registry.get("zzzzzzzz") is None
         with pytest.raises(RegistryError, match="ambiguous"):
             registry.get("a-2026")
+        # an id with a scheme ("sha256:", "replay:") is found by its digits alone, as tables show it
+        hashed = _record("c", 25.0) | {"run_id": "sha256:54db14f1aa00ff"}
+        registry.add(hashed, "folder")
+        assert short_id(hashed["run_id"]) == "sha256:54db14f1"
+        for prefix in ("54db", "sha256:54db", "54db14f1aa00ff"):
+            found = registry.get(prefix)
+            assert found is not None and found["run_id"] == hashed["run_id"], prefix
 
 
 def test_two_threads_adding_at_once_store_every_record(tmp_path: Path) -> None:
@@ -744,6 +752,9 @@ def test_the_cli_errors_are_one_line(tmp_path: Path) -> None:
     )
     assert band.returncode == 3 and "M1.b: low < high" in band.stderr
     assert band.stderr.count("\n") == 1 and "Traceback" not in band.stderr
+    plot = _registry(tmp_path, "history", "a", "--png", str(tmp_path / "h.txt"))
+    assert plot.returncode == 3 and "--png" in plot.stderr and "ending in .png" in plot.stderr
+    assert plot.stderr.count("\n") == 1 and not (tmp_path / "h.txt").exists()
 
 
 def test_the_cli_refuses_bad_numbers_and_survives_a_link_loop(

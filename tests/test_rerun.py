@@ -141,6 +141,14 @@ def test_view_says_when_the_recording_is_missing(tmp_path: Path) -> None:
         1,
         f"pieso-hil: view: {tmp_path / 'nothing.rrd'}: no such run folder or .rrd file",
     )
+    config = tmp_path / "config.yaml"
+    config.write_text("drive: {}\n")  # a file, but no recording: never handed to the viewer
+    result = run_cli("view", str(config), timeout=60)
+    assert (result.returncode, result.stderr.strip()) == (
+        1,
+        f"pieso-hil: view: {config}: not a recording: give a run folder, a .rrd file or a .rbl"
+        " blueprint",
+    )
 
 
 # -- a real run, read back --------------------------------------------------------------------

@@ -111,6 +111,8 @@ def _replay_batch(
         f" ({rate:,.0f} samples/s, {min(jobs, len(sources))} jobs)"
         + (f"; {failed} failed" if failed else "")
     )
+    if registry is not None:
+        print(registry.summary())
     bad = {code for code in codes if code != ExitCode.OK}
     if not bad:
         return ExitCode.OK

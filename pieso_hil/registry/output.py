@@ -32,7 +32,8 @@ def number(value: float | None, half_width: float | None = None) -> str:
 
 def short_id(run_id: str) -> str:
     """A run id as tables show it: enough to be unique in practice, and `show` takes a prefix."""
-    return run_id[:15] if run_id.startswith("sha256:") else run_id[:12]
+    scheme, colon, rest = run_id.partition(":")  # "sha256:...", "replay:...": 8 hex digits on
+    return f"{scheme}:{rest[:8]}" if colon else run_id[:12]
 
 
 def print_json(document: Any) -> None:

@@ -22,6 +22,14 @@ class ReplayRecorder:
         self._store = Registry(db)
         self.stored = 0
         self.duplicate = 0
+        self.refused = 0  # folders whose records were not stored
+
+    def summary(self) -> str:
+        """``registry DB: N stored, M already there, K refused``."""
+        return (
+            f"registry {self.db}: {self.stored} stored, {self.duplicate} already there,"
+            f" {self.refused} refused"
+        )
 
     def record(self, run_dir: Path) -> int:
         """Store one replay folder's records; the exit code (RESULTS if one was refused)."""
@@ -32,5 +40,6 @@ class ReplayRecorder:
                 self.duplicate += added.duplicate
         except (RecordRefused, RegistryError) as error:  # this log's line; the batch goes on
             print(f"pieso-hil: registry {self.db}: {run_dir}: {error}", file=sys.stderr)
+            self.refused += 1
             return ExitCode.RESULTS
         return ExitCode.OK

@@ -6,9 +6,10 @@ from __future__ import annotations
 import argparse
 import json
 import math
+from pathlib import Path
 from typing import Any
 
-from pieso_hil.errors import load_yaml_mapping
+from pieso_hil.errors import ConfigError, load_yaml_mapping
 from pieso_hil.exit_codes import ExitCode
 from pieso_hil.registry.output import number, print_json, say, short_id, table
 
@@ -129,6 +130,8 @@ def drive_history(args: argparse.Namespace) -> int:
     """``registry history``: a drive's parameters with intervals over time (and a PNG of them)."""
     from pieso_hil.registry.queries import history
 
+    if args.png and Path(args.png).suffix.lower() != ".png":
+        raise ConfigError(f"--png {args.png}: a file name ending in .png expected")
     with _open(args) as registry:
         records = registry.history(args.drive)
     if not records:

@@ -318,9 +318,11 @@ class Registry:
     def get(self, run_id: str) -> dict[str, Any] | None:
         """The record of ``run_id`` or of the one run whose id starts with it; None for none.
         Raises :class:`RegistryError` for a prefix that more than one run id starts with."""
+        # a prefix may leave out an id's scheme ("sha256:", "replay:"), as one reads it
         found = self._records(
-            "WHERE run_id = ? OR substr(run_id, 1, ?) = ?",
-            (run_id, len(run_id), run_id),
+            "WHERE run_id = ? OR substr(run_id, 1, ?) = ?"
+            " OR (instr(run_id, ':') > 0 AND substr(run_id, instr(run_id, ':') + 1, ?) = ?)",
+            (run_id, len(run_id), run_id, len(run_id), run_id),
             "run_id LIMIT 10",
         )
         exact = [r for r in found if r["run_id"] == run_id]

@@ -25,6 +25,10 @@ def recording_paths(run: str) -> list[Path]:
 
     path = Path(run)
     if path.is_file():
+        if path.suffix.lower() not in (".rrd", ".rbl"):
+            raise FileNotFoundError(
+                f"{path}: not a recording: give a run folder, a .rrd file or a .rbl blueprint"
+            )
         return [path]
     if not path.is_dir():
         raise FileNotFoundError(f"{path}: no such run folder or .rrd file")

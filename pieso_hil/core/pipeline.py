@@ -23,6 +23,7 @@ from pieso_hil.core.delay import DelaySearch
 from pieso_hil.core.excitation import Excitation
 from pieso_hil.core.identification import ConvergenceMonitor, ExcitationMonitor, Verdict
 from pieso_hil.core.observer import PIESO
+from pieso_hil.core.sample_dating import SampleDating
 from pieso_hil.core.validation import validate_model
 
 #: What :meth:`Pipeline.take_sample` did with a sample.
@@ -304,6 +305,8 @@ class Pipeline:
         most = (delay_search.max_ticks if delay_search else 0) + 2
         self._sent_all: deque[float] = deque([0.0], maxlen=most)
         self._late_all: deque[float] = deque([0.0], maxlen=most)
+        # when each sample a command answers was taken: its frame's stamp less the frame's delay
+        self.sample_dating = SampleDating()
         # excitation.amplitude: auto (pieso_hil.core.amplitude): sets the excitation's amplitude
         self.amplitude_search = identification.amplitude_search = amplitude_search
         self._excited_s = 0.0  # s the excitation has run (the amplitude search's clock)
@@ -458,6 +461,12 @@ class Pipeline:
         u, late = sent[-(lag + 1)], self._late[-(lag + 1)]
         before = sent[-(lag + 2)] if len(sent) >= lag + 2 else 0.0
         return u + late * (before - u)
+
+    def command_latency(self, sent_stamp: float, sample_time: float, sample_stamp: float) -> float:
+        """s from when the sample a command answers was taken to the command's frame (both bus
+        stamps, s; ``sample_time``: the sample's drive time, s): the frame's own delay after the
+        sample, above its least (:mod:`pieso_hil.core.sample_dating`), counts in the latency."""
+        return sent_stamp - self.sample_dating.date(sample_time, sample_stamp)
 
     def sent(self, u_wire: float, latency_s: float | None = None) -> None:
         """A command went on the wire (as the wire carries it); the drive holds it from now.

@@ -182,14 +182,16 @@ class _Segments:
         self.times: list[float] = []  # the first segment's processed samples
         self.thetas: list[np.ndarray] = []
         self._segment_times: list[float] = []
-        self._answered: float | None = None  # the stamp of the newest sample used since a command
+        #: (drive time, stamp) of the newest sample used since a command, s
+        self._answered: tuple[float, float] | None = None
 
     def sent(self, u_wire: float, stamp: float) -> None:
         """A command frame at ``stamp`` s; it answers the newest sample used since the one before
         (as the live loop decides from the tick's newest sample), its latency from that sample's."""
         answered, self._answered = self._answered, None
         if self.current is not None:
-            self.current.sent(u_wire, None if answered is None else stamp - answered)
+            latency = None if answered is None else self.current.command_latency(stamp, *answered)
+            self.current.sent(u_wire, latency)
 
     def take(
         self,
@@ -221,7 +223,7 @@ class _Segments:
             counts.non_positive_dt += 1
         if use not in ("started", "observed"):
             return
-        self._answered = sample.stamp
+        self._answered = None if sample.stamp is None else (sample.sample_time, sample.stamp)
         self._segment_times.append(sample.sample_time)
         if self.current is self.first:
             counts.processed += 1

@@ -236,9 +236,11 @@ class Axis:
         safety, drive = self.safety, self.drive
         try:
             drive.command(command)
-            latency = None  # how long after the sample's frame the command's went out (bus stamps)
+            latency = None  # how long after its sample was taken the command went out (bus stamps)
             if answers is not None and answers.stamp is not None and drive.sent_stamp is not None:
-                latency = drive.sent_stamp - answers.stamp
+                latency = self.pipeline.command_latency(
+                    drive.sent_stamp, answers.sample_time, answers.stamp
+                )
             self.pipeline.sent(drive.wire_value(command), latency)
             self.commands_sent += 1
             return safety.sent(True, t)

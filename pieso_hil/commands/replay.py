@@ -4,6 +4,7 @@ a line each over worker processes; ``--registry`` stores each result in the flee
 from __future__ import annotations
 
 import argparse
+import math
 import os
 import sys
 from pathlib import Path
@@ -46,7 +47,7 @@ def main(args: argparse.Namespace) -> int:
 def _check_window(start: float | None, stop: float | None) -> None:
     """``--from``/``--to``: seconds after the log's first frame, finite, >= 0, from before to."""
     for flag, value in (("--from", start), ("--to", stop)):
-        if value is not None and not (value >= 0 and value != float("inf")):
+        if value is not None and not (value >= 0 and math.isfinite(value)):
             raise ConfigError(
                 f"{flag}: seconds after the first frame, >= 0 and finite, got {value}"
             )

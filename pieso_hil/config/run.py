@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 from typing import Annotated, Any, Literal
 
 from pydantic import (
@@ -220,10 +219,7 @@ class RunConfig(StrictModel):
                     f" drives[{first}]'s ({names[first]}) with other settings"
                     f" ({', '.join(differ)}); the drives on one bus share its settings"
                 )
-        nodes = [
-            (json.dumps(axis.bus, sort_keys=True), axis.drive.protocol, axis.drive.node_id)
-            for axis in axes
-        ]
+        nodes = [(bus, axis.drive.protocol, axis.drive.node_id) for bus, axis in zip(buses, axes)]
         for index, node in enumerate(nodes):
             if node in nodes[:index]:
                 raise ValueError(

@@ -159,7 +159,7 @@ def replay_log(
                 segments.take(sample, drive.enabled_sample(sample), period, counts, on_sample)
     segments.close()
     counts.lost_samples, counts.repeated_samples = drive._counts["lost"], drive._counts["repeated"]
-    unusable = _unusable(path, config, counts, window, elapsed)
+    unusable = _unusable(path, config, counts, begin, elapsed)
     if unusable:
         raise ReplayError(unusable)
     wall = time.perf_counter() - started
@@ -254,11 +254,11 @@ def _unusable(
     path: Path,
     config: RunConfig,
     counts: ReplayCounts,
-    window: tuple[float | None, float | None] = (None, None),
+    begin: float | None = None,
     span_s: float = 0.0,
 ) -> str | None:
-    """Why nothing can be identified from a log (one line), or None; ``span_s``: s from its first
-    frame to the last one read."""
+    """Why nothing can be identified from a log (one line), or None; ``begin``: the window's
+    start, ``span_s``: s from the log's first frame to the last one read."""
     drive = config.drive
     who = f"drive {drive.name} ({drive.protocol}, node {drive.node_id})"
     if counts.frames == 0:
@@ -266,7 +266,6 @@ def _unusable(
             first = f" (first: {counts.errors[0]})" if counts.errors else ""
             return f"{path}: no readable CAN frame, {counts.damaged} damaged line(s){first}"
         return f"{path}: empty: no CAN frame in it"
-    begin = window[0]
     if counts.feedback_samples == 0 and begin is not None and begin > span_s:
         return f"{path}: --from {begin:g} s is past the log's end ({span_s:.3g} s after its first frame)"
     if counts.command_frames == 0:

@@ -40,7 +40,7 @@ def write_replay_results(
         run_dir / "run.json",
         {
             "schema": 1,
-            "run_id": _replay_id(result.source, text),
+            "run_id": _replay_id(text),
             "drive": config.drive.name,
             "protocol": config.drive.protocol,
             # the drive's identity as the replay's config names it (the registry's keys); what
@@ -88,12 +88,8 @@ def _recorded_run(log: Path) -> dict[str, Any]:
     return document if isinstance(document, dict) else {}
 
 
-def _replay_id(log: Path, identified_text: str) -> str:
-    """The replay's run id: of the log's bytes and what was identified from them, so the same log
-    replayed the same way is one record in the registry, not one a replay."""
-    digest = hashlib.sha256()
-    with log.open("rb") as stream:
-        for chunk in iter(lambda: stream.read(1 << 20), b""):
-            digest.update(chunk)
-    digest.update(identified_text.encode("utf-8"))
-    return "replay:" + digest.hexdigest()[:32]
+def _replay_id(identified_text: str) -> str:
+    """The replay's run id: a digest of what was identified, a function of the log, the config and
+    the window alone (identified.yaml holds no time of its own), so the same log replayed the same
+    way is one record in the registry, not one a replay; the log is not read a second time."""
+    return "replay:" + hashlib.sha256(identified_text.encode("utf-8")).hexdigest()[:32]

@@ -42,7 +42,12 @@ from pieso_hil.runtime.loop import ControlLoop
 from pieso_hil.runtime.model_report import friction_truth
 from pieso_hil.runtime.outputs import close_sinks, open_folders, open_recordings, open_sinks
 from pieso_hil.runtime.results import new_run_dir, versions, write_json, write_yaml
-from pieso_hil.runtime.startup import EnableRefused, activate, wait_first_feedback
+from pieso_hil.runtime.startup import (
+    EnableRefused,
+    activate,
+    import_ahead,
+    wait_first_feedback,
+)
 from pieso_hil.runtime.wiring import drives_for, start_emulator, start_emulator_rig
 
 if TYPE_CHECKING:
@@ -153,6 +158,7 @@ class Service:
                     realtime(self.config.loop.realtime.settings())
                 )
                 versions()  # slow the first time: look it up before the loop, not in a worker during it
+                import_ahead()
                 unwind.callback(self._close_sinks)
                 open_folders(self.config, self.axes, run_dir, self.several)
                 open_sinks(self.axes, self.several)

@@ -10,6 +10,7 @@ its first feedback, must not decide what the run does.
 
 from __future__ import annotations
 
+import importlib
 import time
 from collections.abc import Callable
 from typing import TYPE_CHECKING
@@ -20,7 +21,22 @@ from drivers.errors import DriveError
 if TYPE_CHECKING:
     from pieso_hil.runtime.axis import Axis
 
-__all__ = ["EnableRefused", "activate", "wait_first_feedback"]
+__all__ = ["LATE_IMPORTS", "EnableRefused", "activate", "import_ahead", "wait_first_feedback"]
+
+#: what a run would import only once it first needs it: the model check's filters (scipy.signal,
+#: a second of imports), the intervals' Student t (scipy.special) and the filters' matrix
+#: exponential (scipy.linalg); each is imported where it is used, so the command line starts fast
+LATE_IMPORTS = ("scipy.linalg", "scipy.special", "scipy.signal")
+
+
+def import_ahead() -> None:
+    """Import :data:`LATE_IMPORTS` now, before the drives are enabled.
+
+    An import holds the interpreter: made by the results writer's thread ten seconds into a run,
+    scipy.signal's held it for about a second, and the loop's ticks waited for it, up to the
+    interpreter's switch interval (5 ms) each."""
+    for name in LATE_IMPORTS:
+        importlib.import_module(name)
 
 
 def wait_first_feedback(

@@ -329,3 +329,54 @@ def test_the_config_defaults_are_the_checks_own() -> None:
     from pieso_hil.config.identification import ModelCheckConfig
 
     assert settings_of(ModelCheckConfig(), ModelCheckSettings) == ModelCheckSettings()
+
+
+def test_a_provisional_document_reuses_the_model_check_for_ten_s_and_the_final_checks_afresh(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """The periodic files (every second) checked every drive's model each time: at 16 drives most
+    of the results writer's time, which the loop's ticks waited for. A provisional document now
+    reuses the drive's last check that judged while it is at most MODEL_CHECK_REUSE_S old; the
+    final one checks afresh."""
+    from types import SimpleNamespace
+
+    from pieso_hil.runtime import axis as axis_module
+
+    config = load_config(CONFIGS / "pme1r_demo.yaml", RunConfig)
+    pipeline = build_pipeline(config)
+    observer = pipeline.identification.observer
+    axis = SimpleNamespace(
+        config=config,
+        pipeline=pipeline,
+        regressor=observer.regressor,
+        true_parameters=None,
+        _model_check=None,
+    )
+    checks: list[float] = []
+    real = axis_module.model_check_section
+
+    def counted(*args: object) -> object:
+        checks.append(observer.t)
+        return real(*args)  # type: ignore[arg-type]
+
+    monkeypatch.setattr(axis_module, "model_check_section", counted)
+    pipeline.on_sample(0.0, 0.0, 0.0, None)
+    provisional = []
+    for k in range(1, 2501):  # 25 s, a provisional document every second
+        pipeline.on_sample(k * DT, 0.0, 0.0, DT)
+        if k % 100 == 0:
+            document = axis_module.Axis.identified_document(axis, validation=False)  # type: ignore[arg-type]
+            check = document["model_check"]
+            provisional.append((observer.t, check["checked_at_s"], check["verdict"]))
+    judged = [entry for entry in provisional if entry[2] != "not enough data"]
+    assert len(judged) >= 10  # the check judges from 13 s on
+    for t, checked_at, verdict in provisional:
+        if verdict == "not enough data":  # made again each time: the first judgement at once
+            assert checked_at == t
+        else:
+            assert t - axis_module.MODEL_CHECK_REUSE_S <= checked_at <= t
+    made = len(checks)
+    assert made <= len(provisional) - len(judged) + 2  # a judgement made once per 10 s
+    final = axis_module.Axis.identified_document(axis)  # type: ignore[arg-type]
+    assert final["model_check"]["checked_at_s"] == observer.t and len(checks) == made + 1
+    assert "validation" in final

@@ -207,6 +207,36 @@ def test_one_loop_serves_three_drives_on_one_bus_and_each_has_its_results(
     assert _drive_run(outcome, "j3")["excitation"]["amplitude"] == 0.3
 
 
+def test_a_write_of_every_drive_s_files_summarises_the_loop_once(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """The loop's summary (quantiles over up to 100,000 ticks) was made for each drive's run.json
+    and the run's: N + 1 times a write, every second, most of the results writer's time at 16
+    drives. Every file of one write now has the one summary."""
+    from pieso_hil.runtime.clock import LoopStats
+
+    counts = {"summaries": 0, "writes": 0}
+    summary, write_results = LoopStats.summary, Service.write_results
+
+    def counted_summary(self: LoopStats) -> dict[str, Any]:
+        counts["summaries"] += 1
+        return summary(self)
+
+    def counted_write(self: Service, *args: Any, **kwargs: Any) -> Any:
+        counts["writes"] += 1
+        return write_results(self, *args, **kwargs)
+
+    monkeypatch.setattr(LoopStats, "summary", counted_summary)
+    monkeypatch.setattr(Service, "write_results", counted_write)
+    outcome, run = _run(_several(tmp_path, THREE, results={"periodic_s": 0.5}), tmp_path, 3.0)
+    assert run["reason"] == "completed" and counts["writes"] >= 3  # periodic ones and the final
+    # one a write, and one for the outcome's run document
+    assert counts["summaries"] == counts["writes"] + 1
+    loops = [_drive_run(outcome, name)["loop"] for name in ("j1", "j2", "j3")]
+    assert all(loop == loops[0] for loop in loops)
+    assert {k: v for k, v in run["loop"].items() if k in loops[0]} == loops[0]
+
+
 def test_a_bank_steps_the_observers_of_one_shape_and_each_drive_keeps_its_own_estimates(
     tmp_path: Path,
 ) -> None:

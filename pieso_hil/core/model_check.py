@@ -26,6 +26,7 @@ Pure math on arrays: no config objects, no clock, no files.
 
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field, replace
@@ -200,8 +201,17 @@ def _low_pass(
     from scipy import signal  # here: a slow import the CLI's start need not pay
 
     cutoff_hz = min(settings.filter_hz, 0.2 / sample_period_s)
-    sos = signal.butter(settings.filter_order, cutoff_hz, fs=1.0 / sample_period_s, output="sos")
+    sos = _butterworth(settings.filter_order, cutoff_hz, 1.0 / sample_period_s)
     return lambda values: signal.sosfilt(sos, values, axis=0)
+
+
+@functools.lru_cache(maxsize=16)
+def _butterworth(order: int, cutoff_hz: float, sample_rate_hz: float) -> np.ndarray:
+    """The low-pass Butterworth filter's second-order sections, designed once per process, not at
+    every drive's check (shared: never written; sosfilt takes them as a writable buffer)."""
+    from scipy import signal
+
+    return signal.butter(order, cutoff_hz, fs=sample_rate_hz, output="sos")
 
 
 def check_model(

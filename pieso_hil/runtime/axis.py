@@ -27,6 +27,7 @@ from pieso_hil.core.observer import ObserverDiverged
 from pieso_hil.core.pipeline import ObserverStep, SampleUse, Snapshot, TickRecord
 from pieso_hil.runtime.control import RemoteControl
 from pieso_hil.runtime.documents import config_sha256, identified_document
+from pieso_hil.runtime.model_report import MODEL_CHECK_REUSE_S, model_check_section
 from pieso_hil.runtime.safety import Fault, SafetyMonitor
 from pieso_hil.runtime.wiring import build_pipeline
 
@@ -68,6 +69,8 @@ class Axis:
         self.config_sha256 = config_sha256(config)
         self.pipeline = build_pipeline(config)
         self.regressor = self.pipeline.identification.observer.regressor  # compiled once
+        #: (observer time, section) of the last model check (``identified_document``)
+        self._model_check: tuple[float, dict[str, Any] | None] | None = None
         self.safety = SafetyMonitor(config.safety.settings(loop_period_s=run.clock.period_s))
         self.counts = SampleCounts()
         self.control = RemoteControl(config, run.loop_time, run.request_stop)
@@ -106,13 +109,24 @@ class Axis:
         return None if self._run.run_dir is None else self._run.run_dir.name
 
     def identified_document(self, validation: bool = True) -> dict[str, Any]:
-        """The identified model as in ``identified.yaml`` (``validation`` adds the fit: slower)."""
+        """The identified model as in ``identified.yaml``: ``validation`` adds the fit and checks
+        the model afresh (the final documents); without, the last model check that judged is
+        reused for :data:`MODEL_CHECK_REUSE_S` s (the periodic ones)."""
+        ident = self.pipeline.identification
+        checked = self._model_check
+        if (
+            validation
+            or checked is None
+            or not 0.0 <= ident.observer.t - checked[0] <= MODEL_CHECK_REUSE_S
+            # one that had too few samples to judge is made again: the first judgement at once
+            or (checked[1] or {}).get("verdict") == "not enough data"
+        ):
+            checked = self._model_check = (
+                ident.observer.t,
+                model_check_section(self.config, ident, self.regressor),
+            )
         return identified_document(
-            self.config,
-            self.pipeline.identification,
-            self.regressor,
-            self.true_parameters,
-            validation,
+            self.config, ident, self.regressor, self.true_parameters, validation, checked[1]
         )
 
     def run_record(self) -> dict[str, Any]:

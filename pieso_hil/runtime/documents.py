@@ -14,7 +14,7 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, Literal
 
 import numpy as np
 
@@ -72,8 +72,11 @@ def identified_document(
     regressor: Any,
     true_parameters: tuple[float, ...] | None = None,
     validation: bool = True,
+    model_check: dict[str, Any] | Literal["compute"] | None = "compute",
 ) -> dict[str, Any]:
-    """``identified.yaml``: model form, parameters with units, convergence data, validation."""
+    """``identified.yaml``: model form, parameters with units, convergence data, validation;
+    ``model_check``: its section if already made (see
+    :data:`~pieso_hil.runtime.model_report.MODEL_CHECK_REUSE_S`)."""
     settings = ident.observer.settings
     names, units = list(settings.parameter_names), config.parameter_units
     theta = ident.reported_theta
@@ -134,7 +137,8 @@ def identified_document(
     friction = friction_section(config, theta)
     if friction is not None:
         document["friction"] = friction
-    model_check = model_check_section(config, ident, regressor)
+    if model_check == "compute":
+        model_check = model_check_section(config, ident, regressor)
     if model_check is not None:
         document["model_check"] = model_check
     document["verdict"] = combined_verdict(ident.verdict, model_check)  # the two, combined
@@ -159,9 +163,13 @@ def config_sha256(config: RunConfig) -> str:
     return hashlib.sha256(yaml_text(config.model_dump(mode="json")).encode("utf-8")).hexdigest()
 
 
-def run_document(service: Service, axis: Axis, reason: str | None) -> dict[str, Any]:
+def run_document(
+    service: Service, axis: Axis, reason: str | None, loop: dict[str, Any] | None = None
+) -> dict[str, Any]:
     """``run.json`` of one drive: how its run went (loop timing, samples, commands, faults,
-    sinks, versions), and who ran it on which drive (the registry's keys)."""
+    sinks, versions), and who ran it on which drive (the registry's keys). ``loop``: the loop's
+    :meth:`~pieso_hil.runtime.clock.LoopStats.summary` if already made (its quantiles are over
+    up to 100,000 ticks: a write of N drives' files makes it once, not N + 1 times)."""
     config = axis.config
     emulator = axis.emulator
     safety, pipeline = axis.safety, axis.pipeline
@@ -185,7 +193,10 @@ def run_document(service: Service, axis: Axis, reason: str | None) -> dict[str, 
         "reason": reason,
         "fault": None if safety.fault is None else safety.fault.as_dict(),
         "faults": [f.as_dict() for f in safety.history],
-        "loop": {**service.clock.stats.summary(), "rate_hz": config.loop.rate_hz},
+        "loop": {
+            **(service.clock.stats.summary() if loop is None else loop),
+            "rate_hz": config.loop.rate_hz,
+        },
         "samples": vars(axis.counts) | {"processed": pipeline.identification.samples},
         "commands": {
             "sent": axis.commands_sent,
@@ -214,10 +225,14 @@ def run_document(service: Service, axis: Axis, reason: str | None) -> dict[str, 
 
 
 def axes_run_document(
-    service: Service, reason: str | None, identified: dict[str, dict[str, Any]] | None = None
+    service: Service,
+    reason: str | None,
+    identified: dict[str, dict[str, Any]] | None = None,
+    loop: dict[str, Any] | None = None,
 ) -> dict[str, Any]:
     """The top ``run.json`` of a run of several drives: the loop, and each drive's outcome (its
-    own run.json and identified.yaml are in its folder; ``identified``: those documents if made)."""
+    own run.json and identified.yaml are in its folder; ``identified``: those documents if made;
+    ``loop``: as for :func:`run_document`)."""
     fault = service.fault
     drives = {}
     for axis in service.axes:
@@ -252,7 +267,7 @@ def axes_run_document(
         "on_axis_fault": service.config.safety.on_axis_fault,
         "schedule": service.config.excitation.schedule,
         "loop": {
-            **service.clock.stats.summary(),
+            **(service.clock.stats.summary() if loop is None else loop),
             "rate_hz": service.config.loop.rate_hz,
             "observer_bank": {
                 "mode": service.config.loop.observer_bank,

@@ -16,6 +16,7 @@ from pieso_hil.core.model_check import ModelCheckSettings, check_identification
 from pieso_hil.core.pipeline import Identification
 
 __all__ = [
+    "MODEL_CHECK_REUSE_S",
     "combined_verdict",
     "delay_ticks",
     "friction_section",
@@ -106,10 +107,18 @@ def model_check_settings(config: RunConfig) -> ModelCheckSettings:
     return settings_of(config.identification.model_check, ModelCheckSettings)
 
 
+#: s of observer time over which a provisional document (the periodic files, a query while the
+#: run goes on) reuses its drive's last model check: the check judges a window of 60 s by default,
+#: and at 16 drives, checked every second, it was most of the results writer's time, which the
+#: loop's ticks waited for; the final documents are always checked afresh
+MODEL_CHECK_REUSE_S = 10.0
+
+
 def model_check_section(
     config: RunConfig, ident: Identification, regressor: Any
 ) -> dict[str, Any] | None:
-    """The model check over the recent window (``None`` when ``identification.model_check`` is off)."""
+    """The model check over the recent window (``None`` when ``identification.model_check`` is off);
+    ``checked_at_s``: the observer time it was made at."""
     cfg = config.identification.model_check
     if not cfg.enabled:
         return None
@@ -120,7 +129,7 @@ def model_check_section(
         config.drive.sample_period_s,
         model_check_settings(config),
     )
-    return check.as_dict() | {"window_s": cfg.window_s}
+    return check.as_dict() | {"window_s": cfg.window_s, "checked_at_s": ident.observer.t}
 
 
 def combined_verdict(convergence_verdict: str, model_check: dict[str, Any] | None) -> str:

@@ -152,13 +152,13 @@ class Service:
         with contextlib.ExitStack() as unwind:
             self._install_process_hooks(unwind)
             try:
+                import_ahead()  # before an emulator's clock starts: about a second
                 self._start_emulators()
                 self._build_drives()
                 self.warnings += unwind.enter_context(
                     realtime(self.config.loop.realtime.settings())
                 )
                 versions()  # slow the first time: look it up before the loop, not in a worker during it
-                import_ahead()
                 unwind.callback(self._close_sinks)
                 open_folders(self.config, self.axes, run_dir, self.several)
                 open_sinks(self.axes, self.several)
@@ -301,12 +301,16 @@ class Service:
 
     # -- results -------------------------------------------------------------------------------
     def run_document(
-        self, reason: str | None, identified: dict[str, dict[str, Any]] | None = None
+        self,
+        reason: str | None,
+        identified: dict[str, dict[str, Any]] | None = None,
+        loop: dict[str, Any] | None = None,
     ) -> dict[str, Any]:
-        """run.json; ``identified``: each drive's identified document if already made."""
+        """run.json; ``identified``: each drive's identified document if already made; ``loop``:
+        the loop's summary if already made."""
         if self.several:
-            return axes_run_document(self, reason, identified)
-        return run_document(self, self.axis, reason)
+            return axes_run_document(self, reason, identified, loop)
+        return run_document(self, self.axis, reason, loop)
 
     def write_results(
         self, reason: str | None, validation: bool = True
@@ -316,6 +320,7 @@ class Service:
             return {}
         with self._lock:
             identified = {}
+            loop = self.clock.stats.summary()  # one for every file of this write
             for axis in self.axes:
                 assert axis.run_dir is not None or not self.several
                 folder = axis.run_dir or self.run_dir
@@ -324,9 +329,9 @@ class Service:
                 if self.several:
                     write_json(
                         folder / "run.json",
-                        run_document(self, axis, axis_reason(self, axis, reason)),
+                        run_document(self, axis, axis_reason(self, axis, reason), loop),
                     )
-            write_json(self.run_dir / "run.json", self.run_document(reason, identified))
+            write_json(self.run_dir / "run.json", self.run_document(reason, identified, loop))
         return identified
 
     def _deliver(self, identified: dict[str, dict[str, Any]], reason: str) -> None:
@@ -337,9 +342,11 @@ class Service:
         from pieso_hil.registry.deliver import deliver_records
         from pieso_hil.registry.record import run_record
 
+        loop = self.clock.stats.summary()
         records = [
             run_record(
-                identified[axis.name], run_document(self, axis, axis_reason(self, axis, reason))
+                identified[axis.name],
+                run_document(self, axis, axis_reason(self, axis, reason), loop),
             )
             for axis in self.axes
         ]

@@ -203,7 +203,7 @@ class Drive(FrameLink):
             try:
                 self._release(bus)
             except Exception as error:
-                logger.warning("configure: releasing the bus: %s", error)
+                self._warn(f"configure: releasing the bus: {error}")
             raise
         self._state = Lifecycle.INACTIVE
 
@@ -309,7 +309,7 @@ class Drive(FrameLink):
                 self._release(self._bus)
             except Exception as error:
                 self.last_error = f"close: {type(error).__name__}: {error}"
-                logger.warning("%s", self.last_error)
+                self._warn(self.last_error)
         self._bus = None
         self._state = Lifecycle.CLOSED
 
@@ -341,13 +341,21 @@ class Drive(FrameLink):
         self.last_command = value
 
     # --- helpers ------------------------------------------------------------------------------
+    def _warn(self, message: str) -> None:
+        """``message`` to the log, naming the drive by protocol and node: several drives of a run
+        share one log."""
+        node = getattr(self, "node_id", None)
+        logger.warning(
+            "%s: %s", self.PROTOCOL if node is None else f"{self.PROTOCOL} node {node}", message
+        )
+
     def _check_drive_health(self) -> None:
         if self._state is Lifecycle.ACTIVE and (
             self._drive_fault_bits() or not self._drive_enabled()
         ):
             fault = self._drive_fault_bits() or 0
             self.last_error = f"drive left enabled state (faults {self.describe_fault(fault)})"
-            logger.warning("%s", self.last_error)
+            self._warn(self.last_error)
             self._state = Lifecycle.FAULT
 
     def _on_receive_failed(self) -> None:
@@ -360,8 +368,8 @@ class Drive(FrameLink):
         for frame in frames:
             try:
                 self._send(frame)
-            except BusError:
-                logger.warning("%s", self.last_error)
+            except BusError as error:
+                self._warn(self.last_error or str(error))
                 ok = False
         return ok
 

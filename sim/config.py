@@ -9,6 +9,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_valida
 
 from drivers.protocols import check_node_id
 from pieso_hil.errors import ConfigError, format_validation_error, load_yaml_mapping
+from pieso_hil.paths import RELATIVE_PATHS, project_path
 from sim.faults import FaultConfig
 from sim.nonideal import NonIdealConfig
 from sim.pme1r import PME1RParams
@@ -84,8 +85,12 @@ class EmulatorConfig(BaseModel):
 
 
 def load_emulator_config(path: str | Path) -> EmulatorConfig:
-    """Read and validate an emulator YAML; every problem is one :class:`ConfigError` line."""
-    data = load_yaml_mapping(path)
+    """Read and validate an emulator YAML (a relative path: :func:`~pieso_hil.paths.project_path`);
+    every problem is one :class:`ConfigError` line."""
+    found = project_path(path)
+    if not found.exists():
+        raise ConfigError(f"{path}: no such file ({RELATIVE_PATHS})")
+    data = load_yaml_mapping(found)
     try:
         return EmulatorConfig.model_validate(data)
     except ValidationError as error:

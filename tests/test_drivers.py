@@ -220,7 +220,9 @@ def test_sample_tracker_spans_silences_longer_than_the_counter_range() -> None:
     assert tracker.extended == 250 + 1 + 8 + 300
 
 
-def test_drive_fault_moves_the_lifecycle_to_fault_and_refuses_commands() -> None:
+def test_drive_fault_moves_the_lifecycle_to_fault_and_refuses_commands(
+    caplog: pytest.LogCaptureFixture,
+) -> None:
     channel = unique_channel()
     with emulator_on(channel) as emulator:
         drive = PME1RDrive(_bus(channel), node_id=1, activate_timeout=WAIT)
@@ -237,6 +239,8 @@ def test_drive_fault_moves_the_lifecycle_to_fault_and_refuses_commands() -> None
             what="heartbeat fault",
         )
         assert drive.state is Lifecycle.FAULT
+        # several drives share a log: the warning names this one
+        assert "pme1r node 1: drive left enabled state (faults" in caplog.text
         assert drive.read().drive_fault == PME1RFault.AMPLIFIER_FAULT
         with pytest.raises(CommandRefused, match="FAULT"):
             drive.command(1.0)

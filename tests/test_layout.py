@@ -14,7 +14,7 @@ from pieso_hil.core.formula import compile_vector
 from pieso_hil.core.identified_model import IdentifiedModel
 from sim.plant import RegressorPlant
 
-from .conftest import REPO
+from .conftest import REPO, run_cli
 
 PACKAGES = ("pieso_hil", "drivers", "sim")
 
@@ -132,3 +132,35 @@ def test_the_cores_identified_model_matches_a_fine_runge_kutta_reference(
         x = model.advance(j * 0.01, x, float(u), 0.01)
         y = reference.advance(j * 0.01, y, float(u), 0.01)
     assert np.allclose(x, y, rtol=rtol, atol=1e-9)
+
+
+def test_the_shipped_configs_run_from_any_working_directory(tmp_path: Path) -> None:
+    """A shipped config names its emulator and Zenoh files as ``configs/...``: they are read from
+    the working directory, then from the checkout (before, the Zenoh fallback looked under
+    ``pieso_hil/sinks`` and the emulator's path only resolved from the checkout's top)."""
+    from pieso_hil.paths import PROJECT_ROOT
+    from pieso_hil.sinks.zenoh.keys import DEFAULT_CONFIG, resolve_config_path
+
+    assert PROJECT_ROOT == REPO
+    done = run_cli(
+        "run",
+        str(REPO / "configs" / "arm6_demo.yaml"),
+        *("--duration", "1", "--out", str(tmp_path / "runs")),
+        cwd=tmp_path,
+    )
+    assert done.returncode == 0, done.stderr[-2000:]
+    assert len(list((tmp_path / "runs").glob("*/elbow/identified.yaml"))) == 1
+    zenoh = subprocess.run(
+        [
+            sys.executable,
+            "-c",
+            "from pieso_hil.sinks.zenoh.keys import *; import sys;"
+            f" sys.stdout.write(str(resolve_config_path({DEFAULT_CONFIG!r})))",
+        ],
+        cwd=tmp_path,
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert zenoh.stdout == str(REPO / DEFAULT_CONFIG), zenoh.stderr
+    assert resolve_config_path(DEFAULT_CONFIG).exists()

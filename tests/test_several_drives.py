@@ -161,6 +161,25 @@ CIA402: dict[str, Any] = {
             ],
             r"drives\[1\] \(b\)\.excitation\.schedule: set for the whole run, at the top level",
         ),
+        (  # a serial is one drive's history in the registry
+            [
+                {"drive": {"name": "a", "node_id": 1, "serial": "S1"}},
+                {"drive": {"name": "b", "node_id": 2, "serial": "S1"}},
+            ],
+            r"drives\[1\] \(b\)\.drive\.serial: S1 is also drives\[0\]'s \(a\); a serial names one drive",
+        ),
+        (
+            [{"drive": {"name": "a", "node_id": "1"}}],
+            r"drives\[0\] \(a\): drive\.node_id: Input should be a valid integer",
+        ),
+        (
+            [{"drive": {"name": "a", "node_id": True}}],
+            r"drives\[0\] \(a\): drive\.node_id: Input should be a valid integer",
+        ),
+        (
+            None,
+            r"drives: empty \(every entry commented out\?\); list the drives, or remove the key",
+        ),
     ],
 )
 def test_a_bad_drive_entry_is_one_line_naming_it(

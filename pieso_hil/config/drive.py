@@ -47,7 +47,8 @@ class DriveConfig(StrictModel):
     serial: Annotated[str, Field(pattern=r"^[A-Za-z0-9_.:+-]{1,64}$")] | None = Field(
         None, description="the drive's serial number, where the protocol does not report one"
     )
-    node_id: Annotated[int, Field(ge=0)] = Field(
+    # strict: "1" or true for a node id is a typo, not the drive at node 1
+    node_id: Annotated[int, Field(ge=0, strict=True)] = Field(
         1, description="0 up to the protocol's highest node id"
     )
     input_limit: Positive = Field(

@@ -162,6 +162,17 @@ class RunConfig(StrictModel):
     drives: Annotated[list[AxisConfig], Field(min_length=1, max_length=64)] | None = None
     _axes: list[RunConfig] = PrivateAttr(default_factory=list)
 
+    @model_validator(mode="before")
+    @classmethod
+    def _drives_given_empty(cls, data: Any) -> Any:
+        # ``drives:`` with every entry commented out is YAML's null: not a one-drive run by stealth
+        if isinstance(data, dict) and "drives" in data and data["drives"] is None:
+            raise ValueError(
+                "drives: empty (every entry commented out?); list the drives, or remove the key"
+                " for a run of the top level's one drive"
+            )
+        return data
+
     @model_validator(mode="after")
     def _several(self) -> RunConfig:
         """Each of ``drives`` as a one-drive config, validated as one; names and nodes unique."""
@@ -203,6 +214,15 @@ class RunConfig(StrictModel):
         names = [axis.drive.name for axis in axes]
         if len(set(names)) != len(names):
             raise ValueError(f"drives: the drive names must differ, got {names}")
+        # a serial is one drive's across the fleet registry (its history): two drives cannot have it
+        serials = [axis.drive.serial for axis in axes]
+        for index, serial in enumerate(serials):
+            if serial is not None and serials.index(serial) != index:
+                first = serials.index(serial)
+                raise ValueError(
+                    f"drives[{index}] ({names[index]}).drive.serial: {serial} is also"
+                    f" drives[{first}]'s ({names[first]}); a serial names one drive"
+                )
         # one bus is one (interface, channel): the drives on it share one connection, so one
         # set of python-can arguments (two would open it twice, each seeing the other's frames)
         buses = [(axis.bus.get("interface"), str(axis.bus.get("channel"))) for axis in axes]

@@ -15,6 +15,7 @@ from typing import Any
 
 from pieso_hil.errors import PiesoError
 from pieso_hil.jsonsafe import plain
+from pieso_hil.paths import RELATIVE_PATHS, project_path
 
 __all__ = [
     "CONTROL_COMMANDS",
@@ -50,7 +51,6 @@ RESERVED_DRIVE_NAMES = ("registry",)
 RESULTS = "pieso/*/result"
 #: Where the default Zenoh config lives, relative to the working directory or the project root.
 DEFAULT_CONFIG = "configs/zenoh/loopback.json5"
-_PROJECT_ROOT = Path(__file__).resolve().parents[1]
 _ENDPOINT = re.compile(r"^(tcp|tls|quic|unixsock-stream)/(?P<address>[^#?]+)")
 _ZENOH_DEFAULT_LISTEN = {"router": ["tcp/[::]:7447"], "peer": ["tcp/[::]:0"]}
 _WILDCARD_HOSTS = ("0.0.0.0", "[::]", "::", "*")
@@ -114,11 +114,7 @@ def check_endpoint(endpoint: str, listen: bool) -> str:
 
 def resolve_config_path(path: str | Path) -> Path:
     """A Zenoh config path as given, else (relative paths) under the project root; may not exist."""
-    candidate = Path(path)
-    if candidate.is_absolute() or candidate.exists():
-        return candidate
-    fallback = _PROJECT_ROOT / candidate
-    return fallback if fallback.exists() else candidate
+    return project_path(path)
 
 
 def check_config_file(path: str | Path) -> Path:
@@ -127,9 +123,7 @@ def check_config_file(path: str | Path) -> Path:
     try:
         resolved.read_text(encoding="utf-8")
     except FileNotFoundError:
-        raise ZenohConfigError(
-            f"{path}: no such file (relative paths are read from the working directory, then the project root)"
-        ) from None
+        raise ZenohConfigError(f"{path}: no such file ({RELATIVE_PATHS})") from None
     except (OSError, UnicodeDecodeError) as error:
         raise ZenohConfigError(f"{path}: cannot read ({error})") from None
     try:

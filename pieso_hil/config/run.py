@@ -162,17 +162,6 @@ class RunConfig(StrictModel):
     drives: Annotated[list[AxisConfig], Field(min_length=1, max_length=64)] | None = None
     _axes: list[RunConfig] = PrivateAttr(default_factory=list)
 
-    @model_validator(mode="before")
-    @classmethod
-    def _drives_given_empty(cls, data: Any) -> Any:
-        # ``drives:`` with every entry commented out is YAML's null: not a one-drive run by stealth
-        if isinstance(data, dict) and "drives" in data and data["drives"] is None:
-            raise ValueError(
-                "drives: empty (every entry commented out?); list the drives, or remove the key"
-                " for a run of the top level's one drive"
-            )
-        return data
-
     @model_validator(mode="after")
     def _several(self) -> RunConfig:
         """Each of ``drives`` as a one-drive config, validated as one; names and nodes unique."""

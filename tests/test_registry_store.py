@@ -116,6 +116,8 @@ def test_a_real_run_folder_makes_a_record_that_the_network_check_accepts(run_fol
 def test_serial_and_firmware_come_from_what_the_drive_reported() -> None:
     identified = {
         "drive": "x",
+        "model": "x2' = b u",
+        "verdict": "warming up",
         "parameters": {"b": {"value": 1.0, "unit": "V", "half_width": None}},
     }
     cia402 = {
@@ -145,6 +147,8 @@ def test_a_services_in_memory_documents_with_numpy_numbers_make_a_plain_record()
 
     identified = {
         "drive": "x",
+        "model": "x2' = b u",
+        "verdict": "warming up",
         "parameters": {"b": {"value": np.float64(1.5), "unit": "V", "half_width": np.float32(0.5)}},
         "validation": {"samples": np.int64(2000), "position_fit_percent": np.float64(91.0)},
     }
@@ -494,7 +498,7 @@ def test_a_registry_in_a_folder_it_cannot_write_is_queried(tmp_path: Path) -> No
     finally:
         folder.chmod(0o755)
     assert listed.returncode == 0, listed.stderr
-    assert listed.stdout.splitlines()[-1] == "1 of 1 runs" and "b 25 ± 0.5" in listed.stdout
+    assert listed.stdout.splitlines()[-1] == "1 of 1 run" and "b 25 ± 0.5" in listed.stdout
     assert stored.returncode != 0 and "Traceback" not in stored.stderr
 
 
@@ -699,7 +703,7 @@ def test_the_cli_end_to_end(run_folder: Path, tmp_path: Path) -> None:
     listed = _registry(tmp_path, "list", "--model", "PME1R")
     assert listed.returncode == 0, listed.stderr
     assert run_id[:12] in listed.stdout and SERIAL in listed.stdout
-    assert listed.stdout.rstrip().endswith("1 of 1 runs")
+    assert listed.stdout.rstrip().endswith("1 of 1 run")
 
     shown = _registry(tmp_path, "show", run_id[:8], "--json")
     assert shown.returncode == 0, shown.stderr
@@ -708,7 +712,7 @@ def test_the_cli_end_to_end(run_folder: Path, tmp_path: Path) -> None:
     plot = tmp_path / "h.png"
     drawn = _registry(tmp_path, "history", SERIAL, "--png", str(plot))
     assert drawn.returncode == 0, drawn.stderr
-    assert "1 runs of SN-0001" in drawn.stdout and plot.read_bytes()[:4] == b"\x89PNG"
+    assert "1 run of SN-0001" in drawn.stdout and plot.read_bytes()[:4] == b"\x89PNG"
 
     compared = _registry(tmp_path, "compare", "--model", "PME1R", "--json")
     assert compared.returncode == 0, compared.stderr
@@ -799,6 +803,8 @@ def test_a_run_that_observed_no_sample_stores_no_parameters_and_never_stands_for
     that identified something (before: the zeros, scored as that drive's parameters)."""
     identified = {
         "drive": "d1",
+        "model": "x2' = b u + d x2",
+        "verdict": "warming up",
         "parameter_names": ["b", "d"],
         "parameters": {
             "b": {"value": 0.0, "unit": "rad/s^2/V", "half_width": None},
@@ -828,3 +834,261 @@ def test_a_run_that_observed_no_sample_stores_no_parameters_and_never_stands_for
     }
     (row,) = [r for r in compare([*records, lone]).rows if r.drive == "d9@rig"]
     assert row.cells["b"].value is None and row.cells["b"].z is None
+
+
+# --- running snapshots, incomplete files, several drives, what compare takes ---------------
+
+
+def _from_run(
+    run_folder: Path,
+    serial: str,
+    started: str,
+    reason: str = "completed",
+    intervals: bool = True,
+    **run: Any,
+) -> dict[str, Any]:
+    """A record made by run_record from the real run's documents, as drive ``serial``'s run that
+    started at ``started`` and ended by ``reason``; ``intervals``: each parameter's half-width
+    as after an interval fit (the 3 s run has none yet), else none."""
+    identified = yaml.safe_load((run_folder / "identified.yaml").read_text())
+    document = json.loads((run_folder / "run.json").read_text())
+    for entry in identified["parameters"].values():
+        entry["half_width"] = 0.1 * abs(entry["value"]) if intervals else None
+    document["identity"] = {**document["identity"], "serial": serial}
+    document.update(
+        run_id=f"{serial}-{started}".replace(":", ""),
+        started_utc=started,
+        ended_utc=None if reason == "running" else started,
+        reason=reason,
+        fault={"kind": "drive_fault", "t": 3.0} if reason == "fault" else None,
+        **run,
+    )
+    return run_record(identified, document)
+
+
+def test_a_running_folder_is_stored_as_its_snapshot_and_replaced_once_the_run_has_ended(
+    tmp_path: Path,
+) -> None:
+    """Imported while its run goes on, a folder's record is the run's running snapshot, shown as
+    such; imported again once the run has ended, the final record replaces it (before: "0 stored,
+    1 duplicate", the snapshot kept for good); a snapshot never replaces a final record."""
+    from tests.test_zenoh_helpers import read_json, start_cli, stop_process, wait_until
+
+    config = demo_config(tmp_path, unique_channel("registry-running"))
+    runs = tmp_path / "runs"
+    service = start_cli(
+        "run", str(config), "--duration", "8", "--out", str(runs), log=tmp_path / "run.log"
+    )
+    try:
+
+        def running() -> Path | None:
+            for path in runs.glob("*/run.json") if runs.exists() else []:
+                document = read_json(path) or {}
+                if (
+                    document.get("reason") == "running"
+                    and (path.parent / "identified.yaml").is_file()
+                ):
+                    return path.parent
+            return None
+
+        folder = wait_until(running, 120.0, poll=0.05, what="the run's first results")
+        snapshot = tmp_path / "snapshot" / folder.name
+        shutil.copytree(folder, snapshot)  # what a kill -9 would leave
+        first = _registry(tmp_path, "import", str(snapshot))
+        assert first.returncode == 0, first.stderr
+        assert first.stdout.startswith("1 stored (1 of them running, unfinished), 0 duplicate")
+        listed = _registry(tmp_path, "list")
+        assert "running (unfinished)" in listed.stdout, listed.stdout
+        assert service.wait(120) == 0, (tmp_path / "run.log").read_text()
+    finally:
+        stop_process(service)
+    run_id = json.loads((folder / "run.json").read_text())["run_id"]
+    final = _registry(tmp_path, "import", str(folder))
+    assert final.returncode == 0, final.stderr
+    assert final.stdout.startswith("0 stored, 1 updated (the run had ended), 0 duplicate")
+    shown = _registry(tmp_path, "show", run_id, "--json")
+    assert json.loads(shown.stdout)["reason"] == "completed"
+    assert json.loads(shown.stdout)["ended_utc"] is not None
+    again = _registry(tmp_path, "import", str(snapshot))  # the snapshot, after the final record
+    assert again.stdout.startswith("0 stored, 1 duplicate"), again.stdout
+    with Registry(tmp_path / "r.sqlite3") as registry:
+        assert registry.count() == 1
+        assert registry.get(run_id)["reason"] == "completed"  # type: ignore[index]
+
+
+def test_a_stored_running_record_is_replaced_by_its_final_one_never_the_other_way(
+    run_folder: Path, tmp_path: Path
+) -> None:
+    running = _from_run(run_folder, "S1", "2026-01-01T00:00:00Z", reason="running")
+    final = _from_run(run_folder, "S1", "2026-01-01T00:00:00Z")
+    assert running["run_id"] == final["run_id"]
+    with Registry(tmp_path / "r.sqlite3") as registry:
+        assert registry.add(running, "folder").stored
+        replaced = registry.add(final, "zenoh")
+        assert (replaced.stored, replaced.updated, replaced.duplicate) == (True, True, False)
+        kept = registry.add(running, "folder")
+        assert (kept.stored, kept.updated, kept.duplicate) == (False, False, True)
+        stored = registry.get(final["run_id"])
+        assert stored is not None and stored["reason"] == "completed"
+        assert stored["registry"]["source"] == "zenoh" and registry.count() == 1
+    db = sqlite3.connect(tmp_path / "r.sqlite3")
+    assert db.execute("SELECT COUNT(*) FROM parameters").fetchone()[0] == len(final["parameters"])
+
+
+def test_a_cut_off_identified_yaml_is_refused_and_the_intact_one_stored_after(
+    run_folder: Path, tmp_path: Path
+) -> None:
+    """identified.yaml cut after its first parameter still parses as YAML: it is refused, naming
+    what is missing (before: stored with verdict and confidence missing and one parameter)."""
+    copy = tmp_path / "copy"
+    shutil.copytree(run_folder, copy)
+    text = (run_folder / "identified.yaml").read_text()
+    (copy / "identified.yaml").write_text(text[: text.index("\n  d:\n") + 1])
+    cut = _registry(tmp_path, "import", str(copy))
+    assert cut.returncode == 1
+    assert cut.stdout.startswith("0 stored, 0 duplicate, 1 refused (malformed 1)"), cut.stdout
+    (line,) = cut.stderr.splitlines()
+    assert "identified.yaml" in line and str(copy) in line
+    assert "verdict" in line and "parameters.d, parameters.q" in line
+    shutil.copy(run_folder / "identified.yaml", copy / "identified.yaml")
+    intact = _registry(tmp_path, "import", str(copy))
+    assert intact.returncode == 0, intact.stderr
+    assert intact.stdout.startswith("1 stored, 0 duplicate, 0 refused")
+
+
+@pytest.mark.parametrize("key", ["model", "verdict"])
+def test_an_identified_yaml_without_a_part_every_run_writes_is_refused(
+    run_folder: Path, key: str
+) -> None:
+    identified = yaml.safe_load((run_folder / "identified.yaml").read_text())
+    run = json.loads((run_folder / "run.json").read_text())
+    identified.pop(key)
+    identified["convergence"].pop(key, None)
+    with pytest.raises(RecordRefused) as caught:
+        run_record(identified, run)
+    assert caught.value.reason == "malformed"
+    assert f"identified.yaml: incomplete (cut off?): missing {key}" in str(caught.value)
+
+
+def test_a_damaged_top_run_json_of_several_drives_costs_only_itself(
+    run_folder: Path, tmp_path: Path
+) -> None:
+    """Before: the top folder refused, none of its drives stored."""
+    top = tmp_path / "fleet" / "arm"
+    for number, name in enumerate(("left", "right"), start=1):
+        shutil.copytree(run_folder, top / name)
+        run = json.loads((top / name / "run.json").read_text())
+        run.update(run_id=f"{number:032x}", drive=name)
+        (top / name / "run.json").write_text(json.dumps(run))
+    (top / "config.yaml").write_text("drives: []\n")
+    (top / "run.json").write_text('{"schema": 1, "drives": {"left": ')  # cut off
+    done = _registry(tmp_path, "import", str(tmp_path / "fleet"))
+    assert done.returncode == 1
+    assert done.stdout.startswith("2 stored, 0 duplicate, 1 refused (malformed 1)"), done.stdout
+    (line,) = done.stderr.splitlines()
+    assert str(top / "run.json") in line and "not valid JSON" in line
+
+
+def test_compare_takes_each_drives_newest_finished_run_with_intervals_and_says_when_it_cannot(
+    run_folder: Path,
+) -> None:
+    """A newer faulted run without intervals, or a running snapshot, does not stand for a drive
+    that has a finished run (before: the 3 s drive_fault run replaced the 20 s run); a drive with
+    only a faulted run is compared by it, with a note."""
+    day = "2026-01-0{}T00:00:00Z".format
+    records = [_from_run(run_folder, f"S{i}", day(1)) for i in range(1, 5)]
+    records += [
+        _from_run(run_folder, "S1", day(2), reason="fault", intervals=False),
+        _from_run(run_folder, "S2", day(3), reason="running"),
+        _from_run(run_folder, "S5", day(2), reason="fault"),
+    ]
+    result = compare(records)
+    by_drive = {row.drive: (row.run_id, row.reason) for row in result.rows}
+    assert by_drive["S1"] == (records[0]["run_id"], "completed")
+    assert by_drive["S2"] == (records[1]["run_id"], "completed")
+    assert by_drive["S5"] == (records[-1]["run_id"], "fault")
+    (note,) = [n for n in result.notes if n.startswith("S5:")]
+    assert "no run that ended normally" in note and "ended fault" in note
+    assert not any(n.startswith(("S1:", "S2:")) for n in result.notes)
+
+
+def test_all_runs_counts_a_live_run_and_its_replay_once(run_folder: Path) -> None:
+    """The replay's record names the run it replayed: the live one counts, the replay does not
+    (before: two fleet samples); a replay of a run not in the registry counts."""
+    day = "2026-01-01T00:00:00Z"
+    live = [_from_run(run_folder, f"S{i}", day) for i in range(1, 4)]
+    replay = _from_run(
+        run_folder, "S1", day, reason="replayed", replay_of_run_id=live[0]["run_id"]
+    ) | {"run_id": "replay:" + "a" * 32}
+    lone = _from_run(run_folder, "S4", day, reason="replayed", replay_of_run_id="f" * 32) | {
+        "run_id": "replay:" + "b" * 32
+    }
+    assert replay["replay_of_run_id"] == live[0]["run_id"]
+    assert parse_record(json.dumps(replay)) == replay
+    assert "replay_of_run_id" not in live[0]  # a live record as before
+    result = compare([*live, replay, lone], newest_only=False)
+    assert sorted(row.run_id for row in result.rows) == sorted(
+        [r["run_id"] for r in live] + [lone["run_id"]]
+    )
+    assert any("1 replay(s) left out" in note for note in result.notes)
+    newest = compare([*live, replay])  # each drive's newest: the live run, not its replay
+    assert {row.run_id for row in newest.rows} == {r["run_id"] for r in live}
+
+
+def test_the_cli_shows_running_snapshots_and_how_each_compared_run_ended(
+    run_folder: Path, tmp_path: Path
+) -> None:
+    day = "2026-01-0{}T00:00:00Z".format
+    with Registry(tmp_path / "r.sqlite3") as registry:
+        for i in range(1, 4):
+            registry.add(_from_run(run_folder, f"S{i}", day(1)), "folder")
+        registry.add(_from_run(run_folder, "S1", day(2), reason="fault", intervals=False), "folder")
+        registry.add(_from_run(run_folder, "S4", day(2), reason="running"), "folder")
+    compared = _registry(tmp_path, "compare", "--model", "PME1R")
+    assert compared.returncode == 0, compared.stderr
+    lines = compared.stdout.splitlines()
+    assert lines[0].startswith("model PME1R: 4 drives,")
+    header = next(line for line in lines if line.startswith("drive "))
+    assert header.split()[:3] == ["drive", "run", "reason"]
+    s1 = next(line for line in lines if line.startswith("S1 "))
+    assert "completed" in s1 and "fault" not in s1
+    s4 = next(line for line in lines if line.startswith("S4 "))
+    assert "running (unfinished)" in s4
+    assert any(line.startswith("note: S4: no run that ended normally") for line in lines)
+    listed = _registry(tmp_path, "list", "--drive", "S4")
+    assert "running (unfinished)" in listed.stdout and listed.stdout.endswith("1 of 5 runs\n")
+    shown = _registry(tmp_path, "show", "S4")
+    assert any(
+        line.split() == ["reason", "running", "(unfinished)"] for line in shown.stdout.splitlines()
+    )
+
+
+def test_list_drive_takes_a_serial_as_history_does(run_folder: Path, tmp_path: Path) -> None:
+    fleet = tmp_path / "fleet"
+    shutil.copytree(run_folder, fleet / run_folder.name)
+    assert _registry(tmp_path, "import", str(fleet)).returncode == 0
+    by_serial = _registry(tmp_path, "list", "--drive", SERIAL, "--json")
+    by_name = _registry(tmp_path, "list", "--drive", "pme1r-demo", "--json")
+    assert by_serial.returncode == 0, by_serial.stderr
+    assert [r["drive"]["serial"] for r in json.loads(by_serial.stdout)] == [SERIAL]
+    assert json.loads(by_serial.stdout) == json.loads(by_name.stdout)
+
+
+def test_the_cli_words_one_of_a_thing_and_a_missing_or_ambiguous_run_id(
+    run_folder: Path, tmp_path: Path
+) -> None:
+    with Registry(tmp_path / "r.sqlite3") as registry:
+        registry.add(_from_run(run_folder, "S1", "2026-01-01T00:00:00Z"), "folder")
+        registry.add(_from_run(run_folder, "S1", "2026-01-02T00:00:00Z"), "folder")
+    drawn = _registry(tmp_path, "history", "S1")
+    assert drawn.stdout.rstrip().endswith("2 runs of S1")
+    compared = _registry(tmp_path, "compare", "--model", "PME1R")
+    assert compared.stdout.startswith("model PME1R: 1 drive, ")
+    ambiguous = _registry(tmp_path, "show", "S1-")
+    assert ambiguous.returncode == 1 and ambiguous.stderr.count("\n") == 1
+    assert "2 runs start with it (S1-2026-01-01T000000Z, S1-2026-01-02T000000Z);" in (
+        ambiguous.stderr
+    )
+    empty = _registry(tmp_path, "show", "")
+    assert empty.returncode == 2 and empty.stderr.count("\n") == 1
+    assert "a run id" in empty.stderr and "ambiguous" not in empty.stderr

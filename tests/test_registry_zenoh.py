@@ -192,6 +192,57 @@ def test_bad_payloads_are_refused_with_a_counted_reason_and_never_stored(tmp_pat
     assert stored_run_ids(db) == []
 
 
+def test_queries_for_nothing_are_error_replies_and_a_final_record_replaces_a_running_one(
+    tmp_path: Path,
+) -> None:
+    """As the CLI: a drive, model or query parameter the registry does not know is an error reply
+    naming it (before: ok with no runs, a comparison of nothing, the parameter ignored). A run's
+    final record sent to the registry replaces its running snapshot that an import stored."""
+    from pieso_hil.registry.schema import record_payload
+    from pieso_hil.registry.store import Registry
+    from tests.test_registry_store import _record
+
+    port = free_port()
+    db = tmp_path / "fleet.sqlite3"
+    final = _record("joint-e", 25.0, model="PME1R")
+    with Registry(db) as store:
+        store.add(final | {"reason": "running", "ended_utc": None}, "folder")
+    with router(tmp_path, port), ExitStack() as stack:
+        registry = start_registry(tmp_path, port, db, "registry.log")
+        stack.callback(stop_process, registry)
+        for selector, named in (
+            ("pieso/registry/history/nosuch", "'nosuch'"),
+            ("pieso/registry/compare/NOSUCH", "'NOSUCH'"),
+            ("pieso/registry/list?bogus=1", "bogus"),
+            ("pieso/registry/compare/PME1R?method=weighted;bogus=1", "bogus"),
+        ):
+            (answer,) = ask(port, selector)
+            assert isinstance(answer, tuple) and named in answer[1], (selector, answer)
+        (listing,) = ask(port, "pieso/registry/list?drive=joint-e;limit=5")
+        assert [row["reason"] for row in listing["runs"]] == ["running"]
+        (stored,) = ask(port, "pieso/registry/store", payload=record_payload(final).decode())
+        assert stored == {
+            "stored": True,
+            "duplicate": False,
+            "updated": True,
+            "run_id": final["run_id"],
+        }
+        (listing,) = ask(port, "pieso/registry/list?drive=joint-e")
+        assert [row["reason"] for row in listing["runs"]] == ["completed"]
+        (stats,) = ask(port, "pieso/registry/stats")
+        assert stats["records"] == 1 and stats["counts"]["updated"] == 1
+        assert stop_process(registry) == 0
+
+
+def test_serve_on_a_file_that_is_no_registry_exits_1_in_one_line(tmp_path: Path) -> None:
+    """A database problem is exit code 1, as for every registry command (before: 3, the code of
+    a bad config file)."""
+    done = run_cli("registry", "serve", "--db", str(tmp_path), "--duration", "1", timeout=120)
+    assert done.returncode == 1, done.stderr
+    assert done.stderr.count("\n") == 1 and "Traceback" not in done.stderr
+    assert str(tmp_path) in done.stderr and "not a registry file" in done.stderr
+
+
 def test_a_registry_started_after_the_run_ended_still_gets_its_record(tmp_path: Path) -> None:
     """The run ends while no registry is up: the service waits, publishing; the registry, when it
     starts, asks for what it missed (or the service's next store request reaches it)."""

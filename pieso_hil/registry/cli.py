@@ -85,7 +85,7 @@ def add_commands(commands: argparse._SubParsersAction) -> None:
     imported.set_defaults(handler=_guarded(import_folders))
 
     listed = sub.add_parser("list", parents=[common], help="the stored runs, newest first")
-    listed.add_argument("--drive", help="only this drive (name)")
+    listed.add_argument("--drive", help="only this drive (its name or serial)")
     listed.add_argument("--model", help="only this model")
     listed.add_argument("--limit", type=int, help="at most this many runs")
     listed.add_argument("--json", action="store_true", help="print the records as JSON")

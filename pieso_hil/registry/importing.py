@@ -1,7 +1,9 @@
 """``pieso-hil registry import``: run folders (or folders of them, or globs) into the registry.
 
 Each drive's folder is stored on its own, so one bad drive costs one record; a refused folder is
-one line on stderr naming the file, counted by its reason, and makes the exit code 1.
+one line on stderr naming the file, counted by its reason, and makes the exit code 1. A folder
+of a run still going is stored as its running snapshot, which a later import of the ended run
+replaces ("updated").
 """
 
 from __future__ import annotations
@@ -14,7 +16,7 @@ from collections.abc import Iterator, Sequence
 from pathlib import Path
 
 from pieso_hil.exit_codes import ExitCode
-from pieso_hil.registry.output import print_json, say
+from pieso_hil.registry.output import plural, print_json, say
 
 __all__ = ["import_folders"]
 
@@ -53,7 +55,7 @@ def _run_folders(path: Path, seen: set[Path] | None = None) -> Iterator[Path]:
 def import_folders(args: argparse.Namespace) -> int:
     """Store the run folders ``args.paths`` name; print the counts; the exit code."""
     from pieso_hil.registry.record import record_from_folder, several_drives
-    from pieso_hil.registry.schema import RecordRefused
+    from pieso_hil.registry.schema import RUNNING, RecordRefused
     from pieso_hil.registry.store import Registry
 
     counts: Counter[str] = Counter()
@@ -80,7 +82,9 @@ def import_folders(args: argparse.Namespace) -> int:
                     drives = several_drives(folder) or [folder]
                 except RecordRefused as error:
                     refuse(error.reason, error.message)
-                    continue
+                    # a damaged top run.json of a several-drives run: its drives' folders, each
+                    # with its own documents, are still whole
+                    drives = _drive_folders(folder)
                 for drive_folder in drives:
                     try:
                         (record,) = record_from_folder(drive_folder)
@@ -90,11 +94,19 @@ def import_folders(args: argparse.Namespace) -> int:
                     result = registry.add(
                         record, "replay" if _is_replay(drive_folder) else "folder"
                     )
-                    counts["stored" if result.stored else "duplicate"] += 1
+                    if result.updated:
+                        counts["updated"] += 1
+                    elif result.stored:
+                        counts["stored"] += 1
+                        counts["running"] += record["reason"] == RUNNING
+                    else:
+                        counts["duplicate"] += 1
         total = registry.count()
     reasons = ", ".join(f"{reason} {n}" for reason, n in sorted(refused.items()))
     summary = {
         "stored": counts["stored"],
+        "running": counts["running"],
+        "updated": counts["updated"],
         "duplicate": counts["duplicate"],
         "refused": sum(refused.values()),
         "refused_by_reason": dict(refused),
@@ -104,12 +116,28 @@ def import_folders(args: argparse.Namespace) -> int:
     if args.json:
         print_json(summary)
     else:
+        running = f" ({counts['running']} of them running, unfinished)" if counts["running"] else ""
+        updated = f", {counts['updated']} updated (the run had ended)" if counts["updated"] else ""
         print(
-            f"{counts['stored']} stored, {counts['duplicate']} duplicate,"
+            f"{counts['stored']} stored{running}{updated}, {counts['duplicate']} duplicate,"
             f" {summary['refused']} refused{f' ({reasons})' if reasons else ''};"
-            f" {total} runs in {args.db}"
+            f" {plural(total, 'run')} in {args.db}"
         )
     return ExitCode.FAILURE if refused else ExitCode.OK
+
+
+def _drive_folders(folder: Path) -> list[Path]:
+    """The sub-folders of ``folder`` that are drives' run folders (a run.json and an
+    identified.yaml each)."""
+    try:
+        children = sorted(p for p in folder.iterdir() if p.is_dir())
+    except OSError:
+        return []
+    return [
+        child
+        for child in children
+        if (child / "run.json").is_file() and (child / "identified.yaml").is_file()
+    ]
 
 
 def _is_replay(folder: Path) -> bool:

@@ -7,7 +7,7 @@ import sys
 from collections.abc import Sequence
 from typing import Any
 
-__all__ = ["number", "print_json", "say", "short_id", "table"]
+__all__ = ["number", "plural", "print_json", "reason_text", "say", "short_id", "table"]
 
 
 def say(message: str) -> None:
@@ -28,6 +28,20 @@ def number(value: float | None, half_width: float | None = None) -> str:
     if value is None:
         return "-"
     return f"{value:.5g}" + ("" if half_width is None else f" ± {half_width:.3g}")
+
+
+def plural(count: int, noun: str) -> str:
+    """``1 run``, ``2 runs``: a count with its noun (English ``s`` plural)."""
+    return f"{count} {noun}" + ("" if count == 1 else "s")
+
+
+def reason_text(reason: str | None) -> str:
+    """How a run ended as tables show it: a running snapshot says it is unfinished."""
+    from pieso_hil.registry.schema import RUNNING  # pydantic's import: only once a table is made
+
+    if reason is None:
+        return "-"
+    return f"{reason} (unfinished)" if reason == RUNNING else reason
 
 
 def short_id(run_id: str) -> str:

@@ -25,6 +25,10 @@ cannot say which one is odd. A drive is an outlier in a parameter when ``|z| > t
 A pass band per parameter is either given (``{model: {param: [low, high]}}``, checked by
 :func:`pass_band_from_mapping`) or derived from the fleet: ``median ± threshold · 1.4826 MAD``
 (so that for robust_z, inside the band is exactly ``|z| <= threshold`` while MAD > 0).
+
+A drive's run compared is its newest that identified something, ended normally and has intervals,
+else its best other one, with a note. A replay of a run that is among the records is left out:
+it re-identifies that run's recording, not a new sample of the drive.
 """
 
 from __future__ import annotations
@@ -36,6 +40,7 @@ from dataclasses import asdict, dataclass, field
 from typing import Any
 
 from pieso_hil.errors import ConfigError
+from pieso_hil.registry.schema import RUNNING
 
 __all__ = [
     "METHODS",
@@ -87,6 +92,7 @@ class Row:
     drive: str
     run_id: str
     started_utc: str | None
+    reason: str | None  # how the run ended ("running": a snapshot of a run not ended)
     cells: dict[str, Cell]
     outliers: list[str]
     out_of_band: list[str]
@@ -157,23 +163,95 @@ def pass_band_from_mapping(document: Any, source: str) -> PassBands:
     return bands
 
 
-def _newest_per_drive(records: Iterable[Mapping[str, Any]]) -> list[Mapping[str, Any]]:
-    """Each drive's newest run that identified something (a value of some parameter); a drive
-    with none such, its newest run (its row then has no values, and no scores)."""
+def _identified(record: Mapping[str, Any]) -> bool:
+    """Whether the run identified something (a value of some parameter)."""
+    return any(
+        isinstance(entry, Mapping) and entry.get("value") is not None
+        for entry in record["parameters"].values()
+    )
+
+
+def _ended_normally(record: Mapping[str, Any]) -> bool:
+    """Whether the run ended without a fault (and ended: not a running snapshot)."""
+    return record.get("reason") not in (RUNNING, "fault", "config") and not record.get("fault")
+
+
+def _has_intervals(record: Mapping[str, Any]) -> bool:
+    """Whether some parameter of the run has an interval."""
+    return any(
+        isinstance(entry, Mapping) and entry.get("half_width") is not None
+        for entry in record["parameters"].values()
+    )
+
+
+def _newest_per_drive(
+    records: Iterable[Mapping[str, Any]],
+) -> tuple[list[Mapping[str, Any]], list[str]]:
+    """Each drive's newest run, preferring one that identified something, then one that ended
+    normally, then one with intervals; and a note for each drive whose run compared lacks one of
+    these (it had no better run)."""
     newest: dict[str, Mapping[str, Any]] = {}
 
-    def key(record: Mapping[str, Any]) -> tuple[bool, Any]:
-        identified = any(
-            isinstance(entry, Mapping) and entry.get("value") is not None
-            for entry in record["parameters"].values()
+    def key(record: Mapping[str, Any]) -> tuple[bool, bool, bool, Any]:
+        return (
+            _identified(record),
+            _ended_normally(record),
+            _has_intervals(record),
+            _time_key(record),
         )
-        return identified, _time_key(record)
 
     for record in records:
         label = drive_label(record)
         if label not in newest or key(record) > key(newest[label]):
             newest[label] = record
-    return [newest[label] for label in sorted(newest)]
+    notes = []
+    for label in sorted(newest):
+        record = newest[label]
+        lacking = [
+            what
+            for what, has in (
+                ("identified nothing", _identified(record)),
+                (
+                    "running, unfinished"
+                    if record.get("reason") == RUNNING
+                    else f"ended {record.get('reason') or 'how, unknown'}",
+                    _ended_normally(record),
+                ),
+                ("no intervals", _has_intervals(record)),
+            )
+            if not has
+        ]
+        if lacking:
+            notes.append(
+                f"{label}: no run that ended normally with intervals; compared its newest,"
+                f" {record['run_id']} ({', '.join(lacking)})"
+            )
+    return [newest[label] for label in sorted(newest)], notes
+
+
+def _without_replays_of_present_runs(
+    records: Iterable[Mapping[str, Any]],
+) -> tuple[list[Mapping[str, Any]], int]:
+    """``records`` less each replay whose replayed run is among them, and less all but the newest
+    received replay of a run that is not: a replay re-identifies a run's recording, no new sample
+    of the drive. With how many were left out."""
+    records = list(records)
+    present = {r["run_id"] for r in records}
+    replays: dict[str, Mapping[str, Any]] = {}
+    kept: list[Mapping[str, Any]] = []
+    for record in records:
+        of = record.get("replay_of_run_id")
+        if of is None:
+            kept.append(record)
+        elif of not in present:
+            received = (record.get("registry") or {}).get("received_utc") or ""
+            if of not in replays or (received, record["run_id"]) > (
+                (replays[of].get("registry") or {}).get("received_utc") or "",
+                replays[of]["run_id"],
+            ):
+                replays[of] = record
+    kept += replays.values()
+    return kept, len(records) - len(kept)
 
 
 def _robust(values: list[float]) -> tuple[float, float, float | None, str]:
@@ -202,14 +280,20 @@ def compare(
         raise ValueError(f"method: {method!r} is not one of {', '.join(METHODS)}")
     if not (threshold > 0 and math.isfinite(threshold)):
         raise ValueError(f"threshold: a finite number > 0 expected, got {threshold}")
-    chosen = (
-        _newest_per_drive(records)
-        if newest_only
-        else sorted(records, key=lambda r: (drive_label(r), _time_key(r)))
-    )
+    samples, left_out = _without_replays_of_present_runs(records)
+    notes: list[str] = []
+    if left_out:
+        notes.append(
+            f"{left_out} replay(s) left out: a replay re-identifies a recorded run, which counts"
+            " once (as its live run, else as its newest replay)"
+        )
+    if newest_only:
+        chosen, fallbacks = _newest_per_drive(samples)
+        notes += fallbacks
+    else:
+        chosen = sorted(samples, key=lambda r: (drive_label(r), _time_key(r)))
     models = sorted({str(r["drive"].get("model")) for r in chosen})
     model = chosen[0]["drive"].get("model") if len(models) == 1 else None
-    notes: list[str] = []
     if len(models) > 1:
         notes.append(f"records of several models ({', '.join(models)}): compare one at a time")
     names: list[str] = []
@@ -302,6 +386,7 @@ def compare(
                 drive=drive_label(record),
                 run_id=record["run_id"],
                 started_utc=record.get("started_utc"),
+                reason=record.get("reason"),
                 cells=cells,
                 outliers=[n for n, c in cells.items() if c.outlier],
                 out_of_band=[n for n, c in cells.items() if c.in_band is False],

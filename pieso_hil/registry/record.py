@@ -62,6 +62,7 @@ def run_record(
     every run has; those of :func:`validate_record` for values out of range).
     """
     parameters = _mapping(identified, "parameters", "identified.yaml")
+    _check_complete(identified, parameters)
     run_id = run.get("run_id") or fallback_id
     if run_id is None:
         raise RecordRefused("malformed", "run.json: run_id: missing (and no fallback id given)")
@@ -123,6 +124,7 @@ def run_record(
             if isinstance(v, numbers.Real) and not isinstance(v, bool)  # numpy's too
         },
         "emulator_true": true or None,
+        "replay_of_run_id": run.get("replay_of_run_id"),
     }
     try:
         # a service's in-memory documents may hold numpy numbers: as JSON would carry them
@@ -130,6 +132,29 @@ def run_record(
     except (TypeError, ValueError) as error:
         raise RecordRefused("invalid", f"record: not JSON data ({error})") from None
     return validate_record(plain)
+
+
+def _check_complete(identified: dict[str, Any], parameters: dict[str, Any]) -> None:
+    """Refuse ("malformed") an ``identified.yaml`` without a part every run writes: a file cut off
+    (a copy, a full disk) still parses as YAML, and would be stored as a record with parts lost."""
+    missing = [key for key in ("model",) if key not in identified]
+    convergence = identified.get("convergence")
+    if "verdict" not in identified and not (
+        isinstance(convergence, dict) and "verdict" in convergence  # older files: only there
+    ):
+        missing.append("verdict")
+    names = identified.get("parameter_names")
+    if isinstance(names, list):
+        lacking = [str(n) for n in names if str(n) not in parameters]
+        if lacking:
+            missing.append(
+                f"{', '.join(f'parameters.{n}' for n in lacking)} (parameter_names lists"
+                f" {', '.join(map(str, names))})"
+            )
+    if missing:
+        raise RecordRefused(
+            "malformed", f"identified.yaml: incomplete (cut off?): missing {'; '.join(missing)}"
+        )
 
 
 def _identified(entry: Any, keys: tuple[str, ...], observed: bool) -> Any:

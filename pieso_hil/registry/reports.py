@@ -11,7 +11,15 @@ from typing import Any
 
 from pieso_hil.errors import ConfigError, load_yaml_mapping
 from pieso_hil.exit_codes import ExitCode
-from pieso_hil.registry.output import number, print_json, say, short_id, table
+from pieso_hil.registry.output import (
+    number,
+    plural,
+    print_json,
+    reason_text,
+    say,
+    short_id,
+    table,
+)
 
 __all__ = ["compare_model", "drive_history", "list_runs", "show_run"]
 
@@ -48,20 +56,34 @@ def list_runs(args: argparse.Namespace) -> int:
             r["drive"]["model"] or "-",
             r["drive"]["serial"] or "-",
             r["host"] or "-",
+            reason_text(r["reason"]),
             r["verdict"] or "-",
             _parameters_text(r),
         )
         for r in records
     ]
-    headers = ("run", "started (UTC)", "drive", "model", "serial", "host", "verdict", "parameters")
+    headers = (
+        "run",
+        "started (UTC)",
+        "drive",
+        "model",
+        "serial",
+        "host",
+        "reason",
+        "verdict",
+        "parameters",
+    )
     for line in table(headers, rows):
         print(line)
-    print(f"{len(records)} of {total} runs")
+    print(f"{len(records)} of {plural(total, 'run')}")
     return ExitCode.OK
 
 
 def show_run(args: argparse.Namespace) -> int:
     """``registry show``: one run's record, its fields and its parameters."""
+    if not args.run.strip():
+        say("show: a run id (or a unique prefix of one) is needed; `registry list` shows them")
+        return ExitCode.USAGE
     with _open(args) as registry:
         record = registry.get(args.run)
     if record is None:
@@ -84,7 +106,7 @@ def show_run(args: argparse.Namespace) -> int:
         ("config", record["config_sha256"]),
         ("started", record["started_utc"]),
         ("ended", record["ended_utc"]),
-        ("reason", record["reason"]),
+        ("reason", reason_text(record["reason"])),
         ("fault", None if not record["fault"] else json.dumps(record["fault"])),
         ("verdict", record["verdict"]),
         ("formula", record["model"]),
@@ -172,7 +194,9 @@ def drive_history(args: argparse.Namespace) -> int:
     headers = ("started (UTC)", "run", "host", "verdict", *(f"{n} [{units[n]}]" for n in names))
     for line in table(headers, cells):
         print(line)
-    print(f"{len(rows)} runs of {args.drive}" + (f"; plot: {args.png}" if args.png else ""))
+    print(
+        f"{plural(len(rows), 'run')} of {args.drive}" + (f"; plot: {args.png}" if args.png else "")
+    )
     return ExitCode.OK
 
 
@@ -202,7 +226,7 @@ def compare_model(args: argparse.Namespace) -> int:
         print_json(result.as_dict())
         return ExitCode.OK
     print(
-        f"model {args.model}: {len(result.rows)} {'runs' if args.all_runs else 'drives'},"
+        f"model {args.model}: {plural(len(result.rows), 'run' if args.all_runs else 'drive')},"
         f" method {result.method}, outlier when |z| > {result.threshold:g}"
     )
     fleet_rows = [
@@ -223,6 +247,7 @@ def compare_model(args: argparse.Namespace) -> int:
         (
             row.drive,
             short_id(row.run_id),
+            reason_text(row.reason),
             *(
                 (
                     number(c.value)
@@ -237,7 +262,7 @@ def compare_model(args: argparse.Namespace) -> int:
         )
         for row in result.rows
     ]
-    headers = ("drive", "run", *result.parameters, "outlier in", "out of band")
+    headers = ("drive", "run", "reason", *result.parameters, "outlier in", "out of band")
     for line in table(headers, rows):
         print(line)
     print("* outlier (|z| above the threshold)   ! outside the pass band")

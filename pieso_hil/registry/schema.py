@@ -22,6 +22,7 @@ __all__ = [
     "MAX_RECORD_BYTES",
     "RECORD_SCHEMA",
     "REFUSAL_REASONS",
+    "RUNNING",
     "RecordRefused",
     "parse_record",
     "record_payload",
@@ -30,6 +31,8 @@ __all__ = [
 
 RECORD_SCHEMA = 1
 MAX_RECORD_BYTES = 1_000_000  # bytes of JSON: a real record is a few kB
+#: the ``reason`` of a record made while its run was still going: a provisional snapshot
+RUNNING = "running"
 
 #: why a record is refused; a fixed set, so a server can count refusals by reason
 REFUSAL_REASONS = (
@@ -131,10 +134,13 @@ class DerivedEntry(_Strict):
     half_width: NonNegative | None
 
 
+RunId = Annotated[str, StringConstraints(pattern=r"^[A-Za-z0-9:_-]{8,80}$")]
+
+
 class Record(_Strict):
     """One drive's one run (without ``schema``, which :func:`validate_record` checks first)."""
 
-    run_id: Annotated[str, StringConstraints(pattern=r"^[A-Za-z0-9:_-]{8,80}$")]
+    run_id: RunId
     run_group: Short | None
     drive: DriveIdentity
     host: Short | None
@@ -151,6 +157,7 @@ class Record(_Strict):
     model_check: FreeForm | None
     validation: Annotated[dict[Key, int | Finite | None], Field(max_length=64)] | None
     emulator_true: Annotated[dict[Key, Finite | None], Field(max_length=64)] | None
+    replay_of_run_id: RunId | None = None  # a replay's: the run whose log it replayed
 
 
 def _non_finite(value: Any, where: str = "") -> str | None:
@@ -195,7 +202,11 @@ def validate_record(record: Any) -> dict[str, Any]:
         raise RecordRefused("invalid", message[:600]) from None
     except RecursionError:
         raise RecordRefused("invalid", "record: nested too deeply") from None
-    return {"schema": RECORD_SCHEMA, **model.model_dump(mode="json")}
+    document = {"schema": RECORD_SCHEMA, **model.model_dump(mode="json")}
+    if document["replay_of_run_id"] is None:
+        # only a replay's record has the key, so the others stay as registries before it read them
+        del document["replay_of_run_id"]
+    return document
 
 
 def parse_record(payload: bytes | str) -> dict[str, Any]:

@@ -9,6 +9,7 @@ from pathlib import Path
 
 from pieso_hil.errors import ConfigError, PiesoError
 from pieso_hil.exit_codes import ExitCode
+from pieso_hil.registry.output import say
 from pieso_hil.registry.server import CONNECTION_POLL_S, RegistryServer, default_db
 from pieso_hil.sinks.zenoh.keys import (
     DEFAULT_CONFIG,
@@ -71,8 +72,9 @@ def main(args: argparse.Namespace) -> int:
     db = Path(getattr(args, "db", None) or default_db())
     try:
         registry = Registry(db)
-    except PiesoError as error:
-        raise ConfigError(str(error)) from None
+    except PiesoError as error:  # the file, not the command line: as every registry command's
+        say(str(error))
+        return ExitCode.FAILURE
     with Stop() as stop:
         try:
             session = zenoh.open(config)

@@ -13,7 +13,9 @@ And answers JSON on ``pieso/registry/**``: ``list`` (``?drive=D;model=M;limit=N`
 ``show/RUN``, ``history/DRIVE``, ``compare/MODEL`` (``?method=robust_z|weighted;threshold=X``)
 and ``stats``. A record is validated before it touches the store; a refused one is counted by
 reason (``stats``) and answered with the reason. Records of runs still running (reason
-``running``) are counted as in progress, not stored.
+``running``) are counted as in progress, not stored; a run's final record replaces its running
+snapshot that ``import`` stored (``updated``). An unknown parameter, run, drive or model is an
+error reply.
 """
 
 from __future__ import annotations
@@ -70,6 +72,7 @@ class RegistryServer:
         self._lock = threading.Lock()
         self.counts: dict[str, Any] = {
             "stored": 0,
+            "updated": 0,
             "duplicate": 0,
             "in_progress": 0,
             "store_errors": 0,
@@ -135,14 +138,14 @@ class RegistryServer:
     # -- records -------------------------------------------------------------------------------
     def receive(self, payload: bytes | str, source: str) -> dict[str, Any]:
         """Validate and store one record; the answer a store request gets (JSON-able)."""
-        from pieso_hil.registry.schema import RecordRefused
+        from pieso_hil.registry.schema import RUNNING, RecordRefused
 
         try:
             record = self._parse(payload)
         except RecordRefused as refusal:
             return self._refused(refusal)
         run_id = record["run_id"]
-        if record.get("reason") == "running":
+        if record.get("reason") == RUNNING:
             with self._lock:
                 self.counts["in_progress"] += 1
             return {"stored": False, "run_id": run_id, "in_progress": True}
@@ -156,8 +159,15 @@ class RegistryServer:
             log.warning("registry: %s", error)
             return {"stored": False, "run_id": run_id, "error": str(error)}
         with self._lock:
-            self.counts["duplicate" if added.duplicate else "stored"] += 1
-        return {"stored": bool(added.stored), "duplicate": bool(added.duplicate), "run_id": run_id}
+            self.counts[
+                "duplicate" if added.duplicate else "updated" if added.updated else "stored"
+            ] += 1
+        return {
+            "stored": bool(added.stored),
+            "duplicate": bool(added.duplicate),
+            "updated": bool(added.updated),
+            "run_id": run_id,
+        }
 
     def _refused(self, refusal: Any) -> dict[str, Any]:
         with self._lock:
@@ -215,6 +225,13 @@ class RegistryServer:
         """What ``pieso/registry/<leaf>`` answers (``leaf``: list, show/RUN, history/DRIVE,
         compare/MODEL, stats)."""
         head, _, name = leaf.partition("/")
+        allowed = _PARAMETERS.get(head, ())
+        unknown = sorted(set(parameters) - set(allowed))
+        if unknown:
+            raise _BadQuery(
+                f"{head}: unknown parameter {', '.join(unknown)}"
+                f" (allowed: {', '.join(allowed) if allowed else 'none'})"
+            )
         if head == "stats":
             with self._lock:
                 counts = json.loads(json.dumps(self.counts))
@@ -238,6 +255,8 @@ class RegistryServer:
             return record
         if head == "history":
             records = self.registry.history(name)
+            if not records:
+                raise _BadQuery(f"history: no runs of a drive named or with serial {name!r}")
             return {"schema": 1, "drive": name, "runs": records}
         if head == "compare":
             from pieso_hil.registry import queries
@@ -247,6 +266,8 @@ class RegistryServer:
                 raise _BadQuery(f"compare: method is robust_z or weighted, got {method!r}")
             threshold = _number(parameters.get("threshold"), "threshold", 1e-6, 1e6)
             records = self.registry.runs(model=name)
+            if not records:
+                raise _BadQuery(f"compare: no runs of model {name!r}")
             options: dict[str, Any] = {"method": method}
             if threshold is not None:
                 options["threshold"] = threshold
@@ -255,6 +276,13 @@ class RegistryServer:
         raise _BadQuery(
             f"{REGISTRY_PREFIX}/{leaf}: ask list, stats, show/RUN, history/DRIVE or compare/MODEL"
         )
+
+
+#: the selector parameters each query takes; any other is an error reply
+_PARAMETERS: dict[str, tuple[str, ...]] = {
+    "list": ("drive", "model", "limit"),
+    "compare": ("method", "threshold"),
+}
 
 
 class _BadQuery(ValueError):

@@ -20,7 +20,7 @@ from typing import Any
 from urllib.parse import quote
 
 from pieso_hil.errors import PiesoError
-from pieso_hil.registry.schema import validate_record
+from pieso_hil.registry.schema import RUNNING, validate_record
 
 __all__ = ["MIGRATIONS", "SOURCES", "AddResult", "Registry", "RegistryError"]
 
@@ -73,11 +73,13 @@ class RegistryError(PiesoError, OSError):
 
 @dataclass(frozen=True)
 class AddResult:
-    """What :meth:`Registry.add` did: stored the record, or found its run id already there."""
+    """What :meth:`Registry.add` did: stored the record, or found its run id already there;
+    ``updated``: stored in place of the run's running snapshot."""
 
     run_id: str
     stored: bool
     duplicate: bool
+    updated: bool = False
 
 
 class Registry:
@@ -239,15 +241,24 @@ class Registry:
     # --- writing --------------------------------------------------------------------------
     def add(self, record: dict[str, Any], source: str) -> AddResult:
         """Store ``record`` (checked by :func:`validate_record`) once: a run id already there is
-        a duplicate and changes nothing. Runs and parameters rows in one transaction."""
+        a duplicate and changes nothing, unless the stored record is the run's running snapshot
+        and this one is not (``updated``). Runs and parameters rows in one transaction."""
         if source not in SOURCES:
             raise ValueError(f"source: {source!r} is not one of {SOURCES}")
         record = validate_record(record)
         drive = record["drive"]
         received = time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())
         with self._transaction() as db:
-            cursor = db.execute(
-                "INSERT OR IGNORE INTO runs (run_id, run_group, drive, protocol, model, serial,"
+            stored = db.execute(
+                "SELECT reason FROM runs WHERE run_id = ?", (record["run_id"],)
+            ).fetchone()
+            updated = stored is not None and stored[0] == RUNNING and record["reason"] != RUNNING
+            if stored is not None and not updated:
+                return AddResult(record["run_id"], stored=False, duplicate=True)
+            if updated:  # the run had ended: its final record replaces the snapshot
+                db.execute("DELETE FROM runs WHERE run_id = ?", (record["run_id"],))  # cascades
+            db.execute(
+                "INSERT INTO runs (run_id, run_group, drive, protocol, model, serial,"
                 " firmware, node_id, host, config_sha256, started_utc, ended_utc, reason, verdict,"
                 " source, received_utc, record) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?,"
                 " ?, ?, ?)",
@@ -271,8 +282,6 @@ class Registry:
                     json.dumps(record, separators=(",", ":")),
                 ),
             )
-            if cursor.rowcount == 0:
-                return AddResult(record["run_id"], stored=False, duplicate=True)
             db.executemany(
                 "INSERT INTO parameters (run_id, name, value, unit, half_width)"
                 " VALUES (?, ?, ?, ?, ?)",
@@ -281,7 +290,7 @@ class Registry:
                     for name, p in record["parameters"].items()
                 ],
             )
-        return AddResult(record["run_id"], stored=True, duplicate=False)
+        return AddResult(record["run_id"], stored=True, duplicate=False, updated=updated)
 
     # --- queries --------------------------------------------------------------------------
     def _records(self, where: str, arguments: Sequence[Any], order: str) -> list[dict[str, Any]]:
@@ -298,13 +307,13 @@ class Registry:
     def runs(
         self, drive: str | None = None, model: str | None = None, limit: int | None = None
     ) -> list[dict[str, Any]]:
-        """Records, newest first, of one drive and/or one model if given; each with
-        ``registry: {source, received_utc}`` added."""
+        """Records, newest first, of one drive (its name or serial) and/or one model if given;
+        each with ``registry: {source, received_utc}`` added."""
         clauses: list[str] = []
         arguments: list[Any] = []
         if drive is not None:
-            clauses.append("drive = ?")
-            arguments.append(drive)
+            clauses.append("(drive = ? OR serial = ?)")
+            arguments += [drive, drive]
         if model is not None:
             clauses.append("model = ?")
             arguments.append(model)
@@ -329,10 +338,10 @@ class Registry:
         if exact:
             return exact[0]
         if len(found) > 1:
-            shown = ", ".join(r["run_id"] for r in found[:3])
+            shown = ", ".join(r["run_id"] for r in found[:3]) + (", ..." if len(found) > 3 else "")
             raise RegistryError(
                 f"{self.path}: run {run_id!r} is ambiguous: {len(found)}{'+' if len(found) == 10 else ''}"
-                f" runs start with it ({shown}, ...); give more of the id"
+                f" runs start with it ({shown}); give more of the id"
             )
         return found[0] if found else None
 

@@ -174,6 +174,31 @@ def test_the_registry_gets_every_replayed_folder(
     assert summary == f"registry {db}: 0 stored, {len(folders)} already there, 0 refused"
 
 
+def test_a_replay_with_another_drive_identity_is_another_record(
+    results_root: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """The run id covers the replay's config: the same log with another model and serial is a
+    record of its own, found by ``compare --model``; the same replay again is stored once
+    (before: "0 stored, 1 already there", the record without model or serial)."""
+    from pieso_hil.registry.store import Registry
+
+    folder = results_root / "written-2"  # a folder: a batch of one log, with the registry's total
+    db, out = tmp_path / "fleet.sqlite3", str(tmp_path / "out")
+    identity = ["--set", "drive.model=PME1R-X", "--set", "drive.serial=PME1R-X-1003"]
+    for extra, stored in (([], 1), (identity, 1), (identity, 0)):
+        argv = ["replay", str(folder), "--out", out, "--registry", str(db), *extra]
+        assert cli.main(argv) == ExitCode.OK
+        summary = capsys.readouterr().out.splitlines()[-1]
+        assert summary == f"registry {db}: {stored} stored, {1 - stored} already there, 0 refused"
+    with Registry(db, read_only=True) as registry:
+        runs = registry.runs()
+    assert len(runs) == 2
+    assert sorted((run["drive"]["model"], run["drive"]["serial"]) for run in runs) == [
+        ("PME1R", None),
+        ("PME1R-X", "PME1R-X-1003"),
+    ]
+
+
 def test_the_validation_equals_the_pure_python_rk4_it_replaced(
     results_root: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
@@ -242,10 +267,28 @@ def test_what_cannot_be_replayed_says_why_in_one_line(
         (
             [str(log), "--set", "observer.bandwidth=-2"],
             ExitCode.CONFIG,
-            "--set: observer.bandwidth: Input should be greater than 0",
+            "--set observer.bandwidth=-2: observer.bandwidth: Input should be greater than 0",
+        ),
+        (
+            [str(log), "--set", "observr.bandwidth=2"],
+            ExitCode.CONFIG,
+            "config error: --set observr.bandwidth=2: observr: unknown key (allowed: ",
+        ),
+        ([str(log), "--to", "0"], ExitCode.CONFIG, "--to 0: an empty window"),
+        (
+            [str(log), "--to", "0.0001"],
+            ExitCode.FAILURE,
+            "the window --to 0.0001 s holds no command frame or no feedback sample of drive",
+        ),
+        # in a batch, a bad --set is one config error before any log replays
+        (
+            [str(results_root), "--set", "observr.bandwidth=2"],
+            ExitCode.CONFIG,
+            "config error: --set observr.bandwidth=2: observr: unknown key (allowed: ",
         ),
     ]
     for argv, code, message in cases:
+        shutil.rmtree(out, ignore_errors=True)
         try:
             got = cli.main(["replay", *argv, "--out", out])
         except SystemExit as exit_:  # the CLI's config errors exit through main's handler
@@ -256,6 +299,8 @@ def test_what_cannot_be_replayed_says_why_in_one_line(
             argv,
             captured.err,
         )
+        if code == ExitCode.CONFIG:
+            assert not Path(out).exists() and not captured.out, argv  # nothing replayed
     # in a batch, a missing file is one failed log; the others replay
     assert (
         cli.main(["replay", str(tmp_path / "nowhere" / "can.log"), str(log), "--out", out])

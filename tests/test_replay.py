@@ -239,3 +239,124 @@ def test_damaged_csv_rows(tmp_path: Path) -> None:
         ReplayError, match=r"noheader.csv:1: header must name the columns t, u, position"
     ):
         replay_csv(tmp_path / "noheader.csv", config)
+
+
+# -- the log's timing: host clock steps and holes ---------------------------------------------
+
+
+def _stamp(line: str) -> float:
+    return float(line[1 : line.index(")")])
+
+
+def _restamped(line: str, stamp: float) -> str:
+    return f"({stamp:.6f})" + line[line.index(")") + 1 :]
+
+
+@pytest.mark.parametrize("step_s", [5.0, -5.0])
+def test_a_host_clock_step_in_the_stamps_is_taken_out_and_the_replay_goes_on(
+    live_run: Path, tmp_path: Path, step_s: float
+) -> None:
+    """The host's clock steps by ``step_s`` halfway (every later stamp moves; the drive's counter
+    runs on): the drive's samples are timed by its counter, so the replay goes on across it and
+    names the step (before: every later frame rejected as "does not decode", exit 0 on half)."""
+    lines = (live_run / "can.log").read_text().splitlines(keepends=True)
+    half = len(lines) // 2
+    stepped = tmp_path / "can.log"
+    stepped.write_text(
+        "".join(lines[:half] + [_restamped(line, _stamp(line) + step_s) for line in lines[half:]])
+    )
+    shutil.copy(live_run / "config.yaml", tmp_path / "config.yaml")
+    done = run_cli("replay", str(stepped), "--out", str(tmp_path / "out"), timeout=120)
+    assert done.returncode == 0, done.stderr
+    assert (
+        f"{stepped}:{half + 1}: bus timestamps jump by {step_s:.1f} s and the drive's sample"
+        " counter runs on: a host clock step, taken out"
+    ) in done.stdout
+    assert "damaged" not in done.stdout and "lost" not in done.stdout
+    config = load_config(live_run / "config.yaml", RunConfig)
+    reference, result = replay_log(live_run / "can.log", config), replay_log(stepped, config)
+    assert result.counts.processed == reference.counts.processed
+    assert np.array_equal(result.t, reference.t)
+    # the one command sent across the step has its latency from stamps of either side
+    assert np.allclose(result.theta_hat[-1], reference.theta_hat[-1], rtol=1e-2, atol=1e-2)
+
+
+def test_a_hole_in_the_log_is_one_line_with_the_lost_samples_and_the_largest_gap(
+    live_run: Path, tmp_path: Path
+) -> None:
+    """Frames of 2 s deleted: the summary says how many samples the drive's counter lost and
+    where the largest gap ends (before: only run.json's ``lost_samples``)."""
+    lines = (live_run / "can.log").read_text().splitlines(keepends=True)
+    cut = _stamp(lines[len(lines) // 2])
+    kept = [line for line in lines if not cut <= _stamp(line) < cut + 2.0]
+    holed = tmp_path / "can.log"
+    holed.write_text("".join(kept))
+    shutil.copy(live_run / "config.yaml", tmp_path / "config.yaml")
+    after = next(
+        number
+        for number, line in enumerate(kept, start=1)
+        if _stamp(line) >= cut + 2.0 and " 181#" in line
+    )
+    done = run_cli("replay", str(holed), "--out", str(tmp_path / "out"), timeout=120)
+    assert done.returncode == 0, done.stderr
+    (run_dir,) = (tmp_path / "out").iterdir()
+    samples = json.loads((run_dir / "run.json").read_text())["samples"]
+    assert 195 <= samples["lost_samples"] <= 205
+    (line,) = [line for line in done.stdout.splitlines() if "samples lost" in line]
+    gap = samples["largest_gap_s"]
+    assert 1.95 <= gap <= 2.05 and samples["largest_gap_at"] == f"{holed}:{after}"
+    assert line == (
+        f"  {samples['lost_samples']} samples lost (the drive's counter); the largest gap"
+        f" {gap:.2f} s, before {holed}:{after}"
+    )
+
+
+def test_the_printed_verdict_is_identified_yamls_with_the_model_check(tmp_path: Path) -> None:
+    """A 20 s log (the demo's physics, written by python-can) whose model check, at low
+    thresholds, finds terms the model lacks: the summary prints identified.yaml's verdict and the
+    check's lines, as the live run does (before: the convergence verdict alone)."""
+    from bench.replay_throughput import write_log
+
+    write_log(tmp_path / "can.log", 20.0, 2)
+    check = "identification.model_check"
+    done = run_cli(
+        "replay",
+        str(tmp_path / "can.log"),
+        "--config",
+        str(DEMO),
+        "--out",
+        str(tmp_path / "out"),
+        "--set",
+        f"{check}.min_share=0.02",
+        "--set",
+        f"{check}.min_effect=0.001",
+        "--set",
+        f"{check}.alpha=0.4",
+        timeout=120,
+    )
+    assert done.returncode == 0, done.stderr
+    (run_dir,) = (tmp_path / "out").iterdir()
+    identified = yaml.safe_load((run_dir / "identified.yaml").read_text())
+    assert identified["verdict"] == "model mismatch" != identified["convergence"]["verdict"]
+    summary = done.stdout.splitlines()
+    assert summary[1].endswith("(model mismatch, 95% intervals)"), summary
+    assert summary[2] == "  model check: model mismatch over the last 60 s"
+
+
+def test_a_request_the_service_sent_is_not_damage(tmp_path: Path) -> None:
+    """A real run of the ODrive config against its emulator: the service's Get_Version request,
+    recorded without its RTR flag, is counted as a request, not as a damaged frame."""
+    document = yaml.safe_load((CONFIGS / "odrive_can0.yaml").read_text())
+    emulator = yaml.safe_load((CONFIGS / "emulator" / "odrive.yaml").read_text())
+    document["drive"]["node_id"] = emulator["node_id"]
+    document["bus"] = {"interface": "virtual", "channel": unique_channel("odrive-replay")}
+    document["emulator"] = {"config": str(CONFIGS / "emulator" / "odrive.yaml")}
+    config = tmp_path / "odrive.yaml"
+    config.write_text(yaml.safe_dump(document))
+    ran = run_cli("run", str(config), "--duration", "3", "--out", str(tmp_path / "runs"))
+    assert ran.returncode == 0, ran.stderr
+    (run_dir,) = (tmp_path / "runs").iterdir()
+    assert " 060# T\n" in (run_dir / "can.log").read_text()  # Get_Version, as recorded
+    done = run_cli("replay", str(run_dir / "can.log"), "--out", str(tmp_path / "out"))
+    assert done.returncode == 0, done.stderr
+    assert "damaged" not in done.stdout and "remote requests (RTR) counted" in done.stdout

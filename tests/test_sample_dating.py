@@ -61,3 +61,31 @@ def test_a_command_s_latency_counts_its_sample_frame_s_delay(tmp_path) -> None:
     assert pipeline.command_latency(late + 0.004, 20 * PERIOD, late) == pytest.approx(
         0.006, abs=1e-6
     )
+
+
+def test_a_command_s_latency_rests_on_every_sample_used_not_on_the_commands_between() -> None:
+    """A live run takes the samples its drives sent while they enabled in its first tick; its log
+    has the enabling's zero commands between those samples, and its replay answered each with
+    the sample before it. The dating window was fed the answered samples only, so the replay's
+    held a sample the live run's did not, and the two runs' estimates parted (1e-6 on b). Every
+    sample the pipeline uses is now dated, whatever the commands between."""
+    from pieso_hil.config import RunConfig
+    from pieso_hil.config.base import load_config
+    from pieso_hil.runtime.wiring import build_pipeline
+    from tests.conftest import CONFIGS
+
+    config = load_config(CONFIGS / "pme1r_demo.yaml", RunConfig)
+    delays = [0.0002, 0.0011, 0.0009, 0.0015]  # s: the first frame left soonest
+    samples = [(k * PERIOD, OFFSET + k * PERIOD + delay) for k, delay in enumerate(delays)]
+    live, replay = build_pipeline(config), build_pipeline(config)
+    for k, (sample_time, stamp) in enumerate(samples):  # live: all four in one tick
+        live.take_sample(sample_time, 0.0, 0.0, k, PERIOD, stamp=stamp)
+    for k, (sample_time, stamp) in enumerate(samples):  # the log: a zero command after each
+        replay.take_sample(sample_time, 0.0, 0.0, k, PERIOD, stamp=stamp)
+        if k < 3:
+            sent = stamp + 0.0005
+            replay.sent(0.0, replay.command_latency(sent, sample_time, stamp))
+    sent = samples[-1][1] + 0.004
+    expected = sent - (samples[-1][0] + OFFSET + delays[0])  # dated by the least delay
+    assert live.command_latency(sent, *samples[-1]) == pytest.approx(expected, abs=1e-9)
+    assert replay.command_latency(sent, *samples[-1]) == live.command_latency(sent, *samples[-1])

@@ -55,6 +55,8 @@ def _check_window(start: float | None, stop: float | None) -> None:
         raise ConfigError(
             f"--from {start:g} --to {stop:g}: an empty window (--to must be after --from)"
         )
+    if start is None and stop == 0:
+        raise ConfigError("--to 0: an empty window (--to must be after the first frame, > 0)")
 
 
 def _replay_recorder(db: str) -> ReplayRecorder:
@@ -75,7 +77,13 @@ def _replay_batch(
     every log replayed (and was recorded), else the failures' code (1 when they differ)."""
     import time
 
-    from pieso_hil.offline.batch import BatchOptions, LogOutcome, preload, replay_many
+    from pieso_hil.offline.batch import (
+        BatchOptions,
+        LogOutcome,
+        check_overrides,
+        preload,
+        replay_many,
+    )
 
     if args.jobs is not None and args.jobs < 1:
         raise ConfigError(f"--jobs: must be at least 1, got {args.jobs}")
@@ -86,6 +94,7 @@ def _replay_batch(
         args.on_error,
         Path(args.out) if args.out else None,
     )
+    check_overrides(sources, options)  # a bad --set is one config error, not one a log
     codes: list[int] = []
 
     def report(outcome: LogOutcome) -> None:
@@ -122,9 +131,10 @@ def _replay_batch(
 
 def _replay_single(args: argparse.Namespace, source: Path) -> tuple[int, Path | None]:
     """One log, reported in full; the exit code and the folder written."""
-    from pieso_hil.offline.batch import is_sample_csv, load_replay_config
+    from pieso_hil.offline.batch import is_sample_csv, load_replay_config, lost_line
     from pieso_hil.offline.replay import ReplayError, replay_csv, replay_log
     from pieso_hil.offline.replay_results import write_replay_results
+    from pieso_hil.runtime.model_report import summary_lines
     from pieso_hil.runtime.results import ResultsError
     from pieso_hil.sinks.rerun.viewer import RerunViewerError
 
@@ -176,7 +186,11 @@ def _replay_single(args: argparse.Namespace, source: Path) -> tuple[int, Path | 
         for n, v, h in zip(names, theta, half_widths)
     )
     level = "" if fit is None else f", {fit.level:.0%} intervals"
-    print("  " + "  ".join(shown) + f"  ({ident.verdict}{level})")
+    identified = result.identified or {}
+    verdict = identified.get("verdict", ident.verdict)  # identified.yaml's: with the model check
+    print("  " + "  ".join(shown) + f"  ({verdict}{level})")
+    for line in summary_lines(identified):
+        print(line)
     for number, segment in enumerate(result.segments[1:], start=2):
         values = "  ".join(f"{n} {v:.6g}" for n, v in zip(names, segment.theta_hat))
         span = f"{segment.start_s:.3f}..{segment.end_s:.3f} s, {segment.processed} samples"
@@ -188,6 +202,10 @@ def _replay_single(args: argparse.Namespace, source: Path) -> tuple[int, Path | 
         )
     if counts.requests:
         print(f"  {counts.requests} remote requests (RTR) counted, not decoded")
+    if counts.lost_samples:
+        print(f"  {lost_line(counts)}")
+    for step in counts.clock_steps:
+        print(f"  {step}")
     if counts.damaged:
         print(
             f"  skipped {counts.damaged} damaged lines or frames; the first: {counts.errors[0] if counts.errors else ''}"

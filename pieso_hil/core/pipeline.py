@@ -307,6 +307,8 @@ class Pipeline:
         self._late_all: deque[float] = deque([0.0], maxlen=most)
         # when each sample a command answers was taken: its frame's stamp less the frame's delay
         self.sample_dating = SampleDating()
+        #: (drive time, stamp, dated host time) of the newest sample dated, s
+        self._dated: tuple[float, float, float] | None = None
         # excitation.amplitude: auto (pieso_hil.core.amplitude): sets the excitation's amplitude
         self.amplitude_search = identification.amplitude_search = amplitude_search
         self._excited_s = 0.0  # s the excitation has run (the amplitude search's clock)
@@ -368,15 +370,19 @@ class Pipeline:
         sample_period_s: float,
         enabled: bool = True,
         applied: float | None = None,
+        stamp: float | None = None,
     ) -> SampleUse:
         """Observe a drive's sample numbered ``counter`` (its extended sample counter) at drive time ``t``.
 
         The run starts at the first ``enabled`` sample; after it the interval is the counter's
         advance times ``sample_period_s`` (exact: the drive samples on its own clock, and each
-        distinct advance is one cached observer model). ``applied``: see :meth:`observe`. Returns
+        distinct advance is one cached observer model). ``applied``: see :meth:`observe`;
+        ``stamp``: its frame's bus stamp (s), which dates it (:meth:`command_latency`). Returns
         what became of the sample.
         """
-        taken = self.begin_sample(t, position, velocity, counter, sample_period_s, enabled, applied)
+        taken = self.begin_sample(
+            t, position, velocity, counter, sample_period_s, enabled, applied, stamp
+        )
         if isinstance(taken, str):
             return taken
         self.identification.observer.step(taken.position, taken.u_held, taken.dt)
@@ -391,6 +397,7 @@ class Pipeline:
         sample_period_s: float,
         enabled: bool = True,
         applied: float | None = None,
+        stamp: float | None = None,
     ) -> SampleUse | ObserverStep:
         """:meth:`take_sample` up to the observer's step: what became of the sample, or the step
         to take (then :meth:`end_sample`); an observer bank takes several axes' steps at once."""
@@ -399,10 +406,12 @@ class Pipeline:
                 return "waiting"
             self.observe(t, position, velocity, None)
             self._last_counter = counter
+            self._date(t, stamp)
             return "started"
         dt = (counter - self._last_counter) * sample_period_s
         if dt <= 0:
             return "not advanced"
+        self._date(t, stamp)
         u = self.held if applied is None else applied
         return ObserverStep(
             t, position, velocity, dt, u, counter, self.identification.observer.gaps
@@ -462,11 +471,25 @@ class Pipeline:
         before = sent[-(lag + 2)] if len(sent) >= lag + 2 else 0.0
         return u + late * (before - u)
 
+    def _date(self, sample_time: float, stamp: float | None) -> None:
+        # every sample the pipeline uses is dated, in the order it used them: a live run and the
+        # replay of its log then date alike, whichever samples the commands answered (a live run
+        # takes the samples its drives sent while enabling in its first tick, where the log has
+        # the enabling's zero commands between them)
+        if stamp is not None:
+            self._dated = (sample_time, stamp, self.sample_dating.date(sample_time, stamp))
+
     def command_latency(self, sent_stamp: float, sample_time: float, sample_stamp: float) -> float:
         """s from when the sample a command answers was taken to the command's frame (both bus
         stamps, s; ``sample_time``: the sample's drive time, s): the frame's own delay after the
-        sample, above its least (:mod:`pieso_hil.core.sample_dating`), counts in the latency."""
-        return sent_stamp - self.sample_dating.date(sample_time, sample_stamp)
+        sample, above its least over the samples used (:mod:`pieso_hil.core.sample_dating`),
+        counts in the latency."""
+        dated = self._dated
+        if dated is None or dated[:2] != (sample_time, sample_stamp):
+            self._date(sample_time, sample_stamp)  # one not passed to take_sample with its stamp
+            dated = self._dated
+        assert dated is not None
+        return sent_stamp - dated[2]
 
     def sent(self, u_wire: float, latency_s: float | None = None) -> None:
         """A command went on the wire (as the wire carries it); the drive holds it from now.

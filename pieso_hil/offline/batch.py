@@ -25,6 +25,7 @@ from pieso_hil.exit_codes import ExitCode
 
 __all__ = [
     "LOG_SUFFIXES",
+    "BadOverride",
     "BatchOptions",
     "LogOutcome",
     "NothingToReplay",
@@ -32,6 +33,7 @@ __all__ = [
     "find_logs",
     "is_sample_csv",
     "load_replay_config",
+    "lost_line",
     "names_one_log",
     "replay_many",
     "replay_one",
@@ -46,6 +48,10 @@ _GLOB_CHARACTERS = frozenset("*?[")
 
 class NothingToReplay(PiesoError):
     """A folder without a log or a glob that matches nothing; ``str()`` names it."""
+
+
+class BadOverride(ConfigError):
+    """A ``--set`` that is malformed or that the config refuses; ``str()`` names the ``--set``."""
 
 
 def find_logs(arguments: Sequence[str]) -> list[Path]:
@@ -100,19 +106,19 @@ def apply_overrides(document: dict[str, Any], overrides: Iterable[str]) -> dict[
     for override in overrides:
         key, sep, text = override.partition("=")
         if not sep or not key.strip():
-            raise ConfigError(
+            raise BadOverride(
                 f"--set {override!r}: expected section.key=VALUE (e.g. observer.bandwidth=20)"
             )
         try:
             value = yaml.safe_load(text)
         except yaml.YAMLError:
-            raise ConfigError(f"--set {key}: the value {text!r} is not valid YAML") from None
+            raise BadOverride(f"--set {key}: the value {text!r} is not valid YAML") from None
         node = document
         parts = key.strip().split(".")
         for part in parts[:-1]:
             child = node.setdefault(part, {})
             if not isinstance(child, dict):
-                raise ConfigError(f"--set {key}: {part} is not a section")
+                raise BadOverride(f"--set {key}: {part} is not a section")
             node = child
         node[parts[-1]] = value
     return document
@@ -137,12 +143,16 @@ def load_replay_config(source: Path, config: Path | None, overrides: Iterable[st
     try:
         run_config = RunConfig.model_validate(document)
     except ValidationError as error:
-        # a value --set gave is the command line's, not the file's
+        # a value --set gave is the command line's, not the file's: a key under it, or the
+        # unknown section or key it names (pydantic places an unknown key at its first part)
         field = ".".join(str(part) for part in error.errors()[0]["loc"])
-        keys = [override.partition("=")[0].strip() for override in overrides]
-        given = any(field == key or field.startswith(key + ".") for key in keys)
-        where = "--set" if given else str(config_path)
-        raise ConfigError(format_validation_error(error, RunConfig, where)) from None
+        for override in overrides:
+            key = override.partition("=")[0].strip()
+            if field == key or field.startswith(key + ".") or key.startswith(field + "."):
+                raise BadOverride(
+                    format_validation_error(error, RunConfig, f"--set {override}")
+                ) from None
+        raise ConfigError(format_validation_error(error, RunConfig, str(config_path))) from None
     if run_config.drives is not None:
         raise ConfigError(
             f"{config_path}: drives: a log is one drive's; replay it with that drive's config"
@@ -231,9 +241,14 @@ def replay_one(source: Path, options: BatchOptions) -> LogOutcome:
     observer = result.pipeline.identification.observer
     theta = [float(v) for v in observer.theta_hat]
     values = "  ".join(f"{n} {v:.6g}" for n, v in zip(observer.settings.parameter_names, theta))
-    notes = [str(result.pipeline.identification.verdict)]
+    identified = result.identified or {}
+    notes = [str(identified.get("verdict", result.pipeline.identification.verdict))]
     if len(result.segments) > 1:
         notes.append(f"{len(result.segments)} segments")
+    if counts.lost_samples:
+        notes.append(lost_line(counts))
+    if counts.clock_steps:
+        notes.append(f"{len(counts.clock_steps)} host clock step(s) taken out")
     if counts.damaged:
         notes.append(f"{counts.damaged} damaged skipped")
     line = f"{source}: {counts.processed} samples, {values} ({', '.join(notes)}) -> {run_dir}"
@@ -247,6 +262,33 @@ def replay_one(source: Path, options: BatchOptions) -> LogOutcome:
         time.perf_counter() - began,
         theta,
     )
+
+
+def lost_line(counts: Any) -> str:
+    """``N samples lost (the drive's counter); the largest gap S s, before FILE:LINE``."""
+    return (
+        f"{counts.lost_samples} samples lost (the drive's counter); the largest gap"
+        f" {counts.largest_gap_s:.2f} s, before {counts.largest_gap_at}"
+    )
+
+
+def check_overrides(sources: Sequence[Path], options: BatchOptions) -> None:
+    """Raise :class:`BadOverride` for a ``--set`` some log's config refuses, before any replay: it
+    would fail every log alike; the logs' other config errors are their own lines."""
+    if not options.overrides:
+        return
+    seen: set[Path] = set()
+    for source in sources:
+        config = options.config if options.config is not None else source.parent / "config.yaml"
+        if config.resolve() in seen:
+            continue
+        seen.add(config.resolve())
+        try:
+            load_replay_config(source, options.config, options.overrides)
+        except BadOverride:
+            raise
+        except ConfigError:
+            continue
 
 
 def _one_line(text: str) -> str:

@@ -24,6 +24,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import can
 import numpy as np
 
 from pieso_hil.config import RunConfig
@@ -72,6 +73,8 @@ class ReplayResult:
     wall_s: float
     #: every enabled stretch of the log, the first (``pipeline``, ``t``, ``theta_hat``) included
     segments: list[ReplaySegment] = field(default_factory=list)
+    #: the identified.yaml written of it (``verdict``: with the model check), once written
+    identified: dict[str, Any] | None = None
 
     @property
     def samples_per_s(self) -> float:
@@ -101,6 +104,12 @@ def replay_log(
     period = drive.sample_period
     begin, end = window
     first_stamp: float | None = None
+    previous: float | None = None  # the stamp of the frame before
+    #: s the host's clock stepped by, taken off the stamps the drive is given (its counter ran on)
+    offset = 0.0
+    #: (where, s) of a step of the stamps the drive has not yet taken a sample across
+    step: tuple[str, float] | None = None
+    gaps = _Gaps(counts, period)
     segments = _Segments(config)
     started = time.perf_counter()
     elapsed = 0.0
@@ -115,7 +124,10 @@ def replay_log(
         stamp = float(message.timestamp)
         if first_stamp is None:
             first_stamp = stamp
-        elapsed = stamp - first_stamp
+        if previous is not None and not -period <= stamp - previous <= CLOCK_STEP_S:
+            step = (where, stamp - previous)
+        previous = stamp
+        elapsed = stamp - offset - first_stamp
         if end is not None and elapsed > end:
             break
         try:
@@ -138,28 +150,47 @@ def replay_log(
         if not drive.owns(message):
             counts.foreign_frames += 1
             continue
-        rejected = drive._counts["rejected"]
-        drive.ingest(message, stamp)
-        if drive._counts["rejected"] != rejected:
-            count_damaged(
-                counts,
-                on_error,
-                where,
-                f"frame 0x{message.arbitration_id:X} ({message.data.hex()}) does not decode for this drive",
-            )
+        rejected, new = drive._counts["rejected"], drive._counts["new"]
+        drive.ingest(message, stamp - offset)
+        refused = drive._counts["rejected"] != rejected
+        if refused and step is not None:
+            # the drive's counter ran on where the stamps jumped: the host's clock stepped (the
+            # live loop times frames on the monotonic clock, which did not), so the drive is
+            # given the stamps without the step; a real gap is accepted at its own stamps
+            drive.ingest(message, stamp - offset - step[1])
+            refused = drive._counts["rejected"] != rejected + 1
+            if not refused:
+                offset += step[1]
+                elapsed -= step[1]
+                counts.clock_steps.append(
+                    f"{step[0]}: bus timestamps jump by {step[1]:.1f} s and the drive's sample"
+                    " counter runs on: a host clock step, taken out"
+                )
+                step = None
+        if refused:
+            if not message.is_rx and not message.data:
+                # the host's own request, recorded without its RTR flag (the service's recorder
+                # copies sent frames so): the service's frame, not damage
+                counts.requests += 1
+                continue
+            count_damaged(counts, on_error, where, _rejected(drive, message, step))
             continue
+        if drive._counts["new"] != new:
+            step = None  # the drive took a sample across it: a gap in the log, or no step at all
         for sample in drive.take_samples():
+            gaps.take(sample, where)
             if begin is None or elapsed >= begin:
                 segments.take(sample, drive.enabled_sample(sample), period, counts, on_sample)
     flush = getattr(drive, "flush", None)  # a sample still waiting for its cycle's report
     if flush is not None:
         flush()
         for sample in drive.take_samples():
+            gaps.take(sample, "the log's end")
             if begin is None or elapsed >= begin:
                 segments.take(sample, drive.enabled_sample(sample), period, counts, on_sample)
     segments.close()
     counts.lost_samples, counts.repeated_samples = drive._counts["lost"], drive._counts["repeated"]
-    unusable = _unusable(path, config, counts, begin, elapsed)
+    unusable = _unusable(path, config, counts, begin, elapsed, end)
     if unusable:
         raise ReplayError(unusable)
     wall = time.perf_counter() - started
@@ -168,6 +199,43 @@ def replay_log(
     thetas = np.asarray(segments.thetas).reshape(-1, k)
     times = np.asarray(segments.times)
     return ReplayResult(path, config, first, counts, times, thetas, wall, segments.done)
+
+
+#: s: a step of the stamps between two frames beyond this (or back by more than a sample period)
+#: may be the host's clock stepping, as :mod:`pieso_hil.core.sample_dating` takes one over 1 s
+CLOCK_STEP_S = 1.0
+
+
+def _rejected(drive: Any, message: can.Message, step: tuple[str, float] | None) -> str:
+    """Why the drive rejected a frame of its own ids (one line): it does not decode, or it decodes
+    but cannot be the next sample (its counter or position), and the step of the stamps before it."""
+    frame = f"frame 0x{message.arbitration_id:X} ({message.data.hex()})"
+    codec = getattr(drive, "codec", None)
+    try:
+        if codec is not None:
+            codec.decode(message)
+    except Exception as error:  # the driver's DecodeError, or cantools' own
+        return f"{frame} does not decode for this drive ({error})"
+    reason = f"{frame} decodes but the drive rejects it: its counter or position cannot follow the sample before"
+    if step is not None:
+        reason += f" (the bus timestamps jump by {step[1]:.1f} s at {step[0]})"
+    return reason
+
+
+class _Gaps:
+    """The largest gap between the drive's consecutive samples (its counter), and where it ends."""
+
+    def __init__(self, counts: ReplayCounts, period: float) -> None:
+        self.counts = counts
+        self.period = period
+        self._last: float | None = None
+
+    def take(self, sample: Any, where: str) -> None:
+        if self._last is not None:
+            gap = sample.sample_time - self._last
+            if gap > max(self.counts.largest_gap_s, 1.5 * self.period):
+                self.counts.largest_gap_s, self.counts.largest_gap_at = gap, where
+        self._last = sample.sample_time
 
 
 class _Segments:
@@ -218,6 +286,7 @@ class _Segments:
             period,
             enabled,
             sample.applied_input,
+            sample.stamp,
         )
         if use == "not advanced":
             counts.non_positive_dt += 1
@@ -256,9 +325,10 @@ def _unusable(
     counts: ReplayCounts,
     begin: float | None = None,
     span_s: float = 0.0,
+    end: float | None = None,
 ) -> str | None:
-    """Why nothing can be identified from a log (one line), or None; ``begin``: the window's
-    start, ``span_s``: s from the log's first frame to the last one read."""
+    """Why nothing can be identified from a log (one line), or None; ``begin``, ``end``: the
+    window, ``span_s``: s from the log's first frame to the last one read."""
     drive = config.drive
     who = f"drive {drive.name} ({drive.protocol}, node {drive.node_id})"
     if counts.frames == 0:
@@ -268,6 +338,9 @@ def _unusable(
         return f"{path}: empty: no CAN frame in it"
     if counts.feedback_samples == 0 and begin is not None and begin > span_s:
         return f"{path}: --from {begin:g} s is past the log's end ({span_s:.3g} s after its first frame)"
+    if end is not None and (counts.command_frames == 0 or counts.feedback_samples == 0):
+        shown = ("" if begin is None else f"--from {begin:g} ") + f"--to {end:g}"
+        return f"{path}: the window {shown} s holds no command frame or no feedback sample of {who}"
     if counts.command_frames == 0:
         return f"{path}: no command frame of {who}: the samples cannot be paired with an input"
     if counts.feedback_samples == 0:

@@ -52,12 +52,18 @@ class ReplayCounts:
     error_frames: int = 0  # CAN error frames in the log
     damaged: int = 0  # unparsable lines, undecodable frames of this drive
     lost_samples: int = 0
+    #: s, the largest gap between consecutive samples the drive's counter shows (0: none), and the
+    #: ``file:line`` of the sample after it
+    largest_gap_s: float = 0.0
+    largest_gap_at: str = ""
     repeated_samples: int = 0
     non_positive_dt: int = 0
     #: processed samples observed with the input the drive reported applying (ODrive's
     #: Get_Torques), not the host's command
     drive_reported_input: int = 0
     errors: list[str] = field(default_factory=list)  # the first few, with file, line and reason
+    #: host clock steps taken out of the stamps, each with its file and line
+    clock_steps: list[str] = field(default_factory=list)
 
 
 class _Lines(io.StringIO):

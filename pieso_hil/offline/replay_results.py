@@ -32,6 +32,7 @@ def write_replay_results(
     )
     text = yaml_text(identified)
     write_yaml(run_dir / "identified.yaml", identified)
+    result.identified = identified
     counts = result.counts
     recorded = _recorded_run(result.source)
     given = recorded.get("identity")
@@ -40,7 +41,7 @@ def write_replay_results(
         run_dir / "run.json",
         {
             "schema": 1,
-            "run_id": _replay_id(text),
+            "run_id": _replay_id(text, config_sha256(config)),
             "drive": config.drive.name,
             "protocol": config.drive.protocol,
             # the drive's identity as the replay's config names it (the registry's keys); what
@@ -58,9 +59,12 @@ def write_replay_results(
             "replay_of": str(result.source),
             "replay_of_run_id": recorded.get("run_id"),
             "reason": "replayed",
-            "samples": {k: v for k, v in vars(counts).items() if k != "errors"},
+            "samples": {
+                k: v for k, v in vars(counts).items() if k not in ("errors", "clock_steps")
+            },
             "segments": [vars(segment) for segment in result.segments],
             "errors": counts.errors,
+            "clock_steps": counts.clock_steps,
             "wall_s": result.wall_s,
             "samples_per_s": result.samples_per_s,
             "observer": config.observer.model_dump(mode="json"),
@@ -88,8 +92,11 @@ def _recorded_run(log: Path) -> dict[str, Any]:
     return document if isinstance(document, dict) else {}
 
 
-def _replay_id(identified_text: str) -> str:
-    """The replay's run id: a digest of what was identified, a function of the log, the config and
-    the window alone (identified.yaml holds no time of its own), so the same log replayed the same
-    way is one record in the registry, not one a replay; the log is not read a second time."""
-    return "replay:" + hashlib.sha256(identified_text.encode("utf-8")).hexdigest()[:32]
+def _replay_id(identified_text: str, config_hash: str) -> str:
+    """The replay's run id: a digest of what was identified and of the config it was identified
+    with (``config_sha256``: the drive's model and serial are in it, not in identified.yaml), a
+    function of the log, the config and the window alone (neither holds a time of its own), so the
+    same log replayed the same way is one record in the registry, not one a replay, and a replay
+    with another config another; the log is not read a second time."""
+    digest = hashlib.sha256(f"{config_hash}\n{identified_text}".encode())
+    return "replay:" + digest.hexdigest()[:32]

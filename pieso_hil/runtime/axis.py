@@ -212,6 +212,7 @@ class Axis:
             self.drive.sample_period,
             self.drive.enabled_sample(sample),
             sample.applied_input,
+            sample.stamp,
         )
 
     def used(self, sample: Feedback, use: SampleUse) -> bool:

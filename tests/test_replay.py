@@ -340,7 +340,8 @@ def test_the_printed_verdict_is_identified_yamls_with_the_model_check(tmp_path: 
     assert identified["verdict"] == "model mismatch" != identified["convergence"]["verdict"]
     summary = done.stdout.splitlines()
     assert summary[1].endswith("(model mismatch, 95% intervals)"), summary
-    assert summary[2] == "  model check: model mismatch over the last 60 s"
+    # the 20 s the log spans, not the check's 60 s window
+    assert summary[2] == "  model check: model mismatch over the last 20 s"
 
 
 def test_a_request_the_service_sent_is_not_damage(tmp_path: Path) -> None:

@@ -747,22 +747,3 @@ def test_the_command_line_tells_each_drive_s_own_end_and_names_the_faulted_drive
     assert 90 <= ticks <= 130  # the fault came at 1 s
     assert "j4: activate after 0 ticks: no sample observed, nothing identified" in lines
     assert re.search(r"pieso-hil: fault: j\d: ", done.stderr), done.stderr
-
-
-def test_drives_with_every_entry_commented_out_is_a_config_error_not_a_one_drive_run(
-    tmp_path: Path,
-) -> None:
-    """``drives:`` with no entry left is YAML's null: the run refuses it (exit 3) instead of
-    running the top level's one drive; the run folders' own ``drives: null`` still load."""
-    from pieso_hil.exit_codes import ExitCode
-    from tests.conftest import run_cli
-
-    document = yaml.safe_load(ARM.read_text())
-    document["drives"] = None
-    path = tmp_path / "commented.yaml"
-    path.write_text(yaml.safe_dump(document))
-    done = run_cli("run", str(path), "--duration", "1", "--out", str(tmp_path / "runs"))
-    assert done.returncode == ExitCode.CONFIG, done.stderr
-    assert "drives: empty (every entry commented out?)" in done.stderr
-    assert not (tmp_path / "runs").exists()
-    assert load_config(path, RunConfig).drives is None  # a config.yaml of a run folder

@@ -18,18 +18,11 @@ def main(args: argparse.Namespace) -> int:
     from pydantic import ValidationError
 
     from pieso_hil.config import RunConfig, load_config
-    from pieso_hil.errors import format_validation_error, load_yaml_mapping
+    from pieso_hil.errors import format_validation_error
     from pieso_hil.runtime.results import ResultsError
     from pieso_hil.runtime.service import Service
     from pieso_hil.runtime.status import StatusLine
 
-    # ``drives:`` with every entry commented out is YAML's null: not a one-drive run by stealth
-    # (the file's own key only: the run folders' config.yaml files have ``drives: null``)
-    if load_yaml_mapping(args.config).get("drives", []) is None:
-        raise ConfigError(
-            f"{args.config}: drives: empty (every entry commented out?); list the drives, or"
-            " remove the key for a run of the top level's one drive"
-        )
     config = load_config(args.config, RunConfig)
     if args.rerun:
         from pieso_hil.sinks.rerun.config import RerunSinkConfig

@@ -92,7 +92,8 @@ def summary_lines(identified: dict[str, Any]) -> list[str]:
         lines.append(f"  {key.replace('_', ' ')}: {values}")
     check = identified.get("model_check")
     if check is not None and check["verdict"] == "model mismatch":
-        lines.append(f"  model check: model mismatch over the last {check['window_s']:g} s")
+        span = check.get("span_s", check["window_s"])  # older documents: the window
+        lines.append(f"  model check: model mismatch over the last {span:.3g} s")
         for finding in check["findings"]:
             at = f" at {finding['frequency_hz']:.2f} Hz" if "frequency_hz" in finding else ""
             lines.append(
@@ -129,7 +130,12 @@ def model_check_section(
         config.drive.sample_period_s,
         model_check_settings(config),
     )
-    return check.as_dict() | {"window_s": cfg.window_s, "checked_at_s": ident.observer.t}
+    return check.as_dict() | {
+        "window_s": cfg.window_s,
+        # s the check's samples span: less than the window while the run is younger than it
+        "span_s": min(cfg.window_s, check.samples * config.drive.sample_period_s),
+        "checked_at_s": ident.observer.t,
+    }
 
 
 def combined_verdict(convergence_verdict: str, model_check: dict[str, Any] | None) -> str:

@@ -218,3 +218,41 @@ def test_odrive_run_against_the_emulators_odrive_personality(
     samples = run["samples"]
     assert samples["drive_reported_input"] >= 0.9 * samples["processed"], samples
     _assert_motor_left_safe(run)
+
+
+def test_the_results_writer_writes_each_part_right_after_a_tick_ends() -> None:
+    """The writer shares the interpreter with the loop: each part (a drive's files) waits for the
+    loop's cue that a tick ended, so it runs while the loop sleeps, not while it ticks."""
+    import threading
+
+    from pieso_hil.runtime.documents import PeriodicWriter
+
+    log: list[str] = []
+    first_round = threading.Event()
+
+    class Cue:
+        """The loop's tick_ended, as the writer uses it: each wait is one tick's end."""
+
+        def clear(self) -> None:
+            log.append("clear")
+
+        def wait(self, timeout: float) -> bool:
+            log.append("tick ended")
+            return True
+
+    def parts() -> list[object]:
+        return [
+            lambda: log.append("drive a"),
+            lambda: log.append("drive b"),
+            lambda: (log.append("run"), first_round.set()),
+        ]
+
+    writer = PeriodicWriter(parts, 0.001, Cue())  # type: ignore[arg-type]
+    writer.start()
+    try:
+        assert first_round.wait(30.0)
+    finally:
+        writer.stop()
+    expected = ["clear", "tick ended", "drive a", "clear", "tick ended", "drive b"]
+    assert log[:9] == [*expected, "clear", "tick ended", "run"]
+    assert writer.parts_written >= 3 and writer.failures == 0

@@ -227,11 +227,16 @@ def test_a_write_of_every_drive_s_files_summarises_the_loop_once(
 ) -> None:
     """The loop's summary (quantiles over up to 100,000 ticks) was made for each drive's run.json
     and the run's: N + 1 times a write, every second, most of the results writer's time at 16
-    drives. Every file of one write now has the one summary."""
+    drives. Every file of one write (the final one, or a periodic round of parts) now has the one
+    summary."""
     from pieso_hil.runtime.clock import LoopStats
 
-    counts = {"summaries": 0, "writes": 0}
-    summary, write_results = LoopStats.summary, Service.write_results
+    counts = {"summaries": 0, "writes": 0, "rounds": 0}
+    summary, write_results, periodic_parts = (
+        LoopStats.summary,
+        Service.write_results,
+        Service.periodic_parts,
+    )
 
     def counted_summary(self: LoopStats) -> dict[str, Any]:
         counts["summaries"] += 1
@@ -241,12 +246,17 @@ def test_a_write_of_every_drive_s_files_summarises_the_loop_once(
         counts["writes"] += 1
         return write_results(self, *args, **kwargs)
 
+    def counted_parts(self: Service) -> Any:
+        counts["rounds"] += 1
+        return periodic_parts(self)
+
     monkeypatch.setattr(LoopStats, "summary", counted_summary)
     monkeypatch.setattr(Service, "write_results", counted_write)
+    monkeypatch.setattr(Service, "periodic_parts", counted_parts)
     outcome, run = _run(_several(tmp_path, THREE, results={"periodic_s": 0.5}), tmp_path, 3.0)
-    assert run["reason"] == "completed" and counts["writes"] >= 3  # periodic ones and the final
-    # one a write, and one for the outcome's run document
-    assert counts["summaries"] == counts["writes"] + 1
+    assert run["reason"] == "completed" and counts["rounds"] >= 2 and counts["writes"] == 1
+    # one a round, one the final write, one for the outcome's run document
+    assert counts["summaries"] == counts["rounds"] + counts["writes"] + 1
     loops = [_drive_run(outcome, name)["loop"] for name in ("j1", "j2", "j3")]
     assert all(loop == loops[0] for loop in loops)
     assert {k: v for k, v in run["loop"].items() if k in loops[0]} == loops[0]

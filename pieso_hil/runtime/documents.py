@@ -11,7 +11,7 @@ import logging
 import socket
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Literal
@@ -317,14 +317,31 @@ def _faulted(service: Service, fault: Fault) -> str:
 
 
 class PeriodicWriter:
-    """Calls ``write`` every ``period_s`` from a worker thread (never from the loop)."""
+    """Writes the results every ``period_s`` from a worker thread (never from the loop), in parts,
+    each right after one of the loop's ticks ended (``tick_ended`` set).
 
-    def __init__(self, write: Callable[[], object], period_s: float) -> None:
-        self._write = write
+    The thread shares the interpreter with the loop: work it does while a tick runs delays the
+    tick (to the interpreter's switch interval, 5 ms, at each of its bus calls), and a write of
+    16 drives' files took 40 to 100 ms. After a tick the loop sleeps: one part there, one drive's
+    files (a few ms), leaves the ticks alone. ``tick_ended`` None: no waiting; a loop that stops
+    ticking holds a part back at most ``tick_wait_s``.
+    """
+
+    def __init__(
+        self,
+        parts: Callable[[], Sequence[Callable[[], object]]],
+        period_s: float,
+        tick_ended: threading.Event | None = None,
+        tick_wait_s: float = 0.1,
+    ) -> None:
+        self._parts = parts
         self.period_s = period_s
+        self._tick_ended = tick_ended
+        self._tick_wait_s = tick_wait_s
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._work, name="results-writer", daemon=True)
         self.failures = 0
+        self.parts_written = 0
 
     def start(self) -> None:
         self._thread.start()
@@ -332,7 +349,14 @@ class PeriodicWriter:
     def _work(self) -> None:
         while not self._stop.wait(self.period_s):
             try:
-                self._write()
+                for part in self._parts():
+                    if self._tick_ended is not None:
+                        self._tick_ended.clear()
+                        self._tick_ended.wait(self._tick_wait_s)
+                    if self._stop.is_set():
+                        return
+                    part()
+                    self.parts_written += 1
             except (OSError, ValueError) as error:
                 self.failures += 1
                 if self.failures == 1:

@@ -74,6 +74,7 @@ class ControlLoop:
             for axis, _ in decided:
                 axis.publish(t, lateness)
             clock.done(lateness)
+            service.tick_ended.set()
             for axis in running:
                 axis.apply_control()
             if stop_run or all(axis.stopped is not None for axis in service.axes):

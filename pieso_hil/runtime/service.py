@@ -21,6 +21,7 @@ import threading
 import time
 import traceback
 import uuid
+from collections.abc import Callable
 from pathlib import Path
 from types import FrameType
 from typing import TYPE_CHECKING, Any
@@ -92,6 +93,8 @@ class Service:
         self._buses: list[SharedBus] = []  # connections shared by several drives, opened here
         self._config_refused = False  # a drive refused its configure (ConfigureError)
         self._lock = threading.Lock()
+        #: set by the loop after each tick: the results writer's cue (PeriodicWriter)
+        self.tick_ended = threading.Event()
 
     # -- the only drive's, for one-drive runs ---------------------------------------------------
     @property
@@ -179,8 +182,7 @@ class Service:
                     # the loop's first command its watchdog is counting
                     loop = ControlLoop(self)
                     writer = PeriodicWriter(
-                        lambda: self.write_results("running", validation=False),
-                        self.config.results.periodic_s,
+                        self.periodic_parts, self.config.results.periodic_s, self.tick_ended
                     )
                     writer.start()
                     unwind.callback(writer.stop)
@@ -319,19 +321,49 @@ class Service:
         if self.run_dir is None:
             return {}
         with self._lock:
-            identified = {}
+            identified: dict[str, dict[str, Any]] = {}
             loop = self.clock.stats.summary()  # one for every file of this write
             for axis in self.axes:
-                assert axis.run_dir is not None or not self.several
-                folder = axis.run_dir or self.run_dir
-                identified[axis.name] = axis.identified_document(validation)
-                write_yaml(folder / "identified.yaml", identified[axis.name])
-                if self.several:
-                    write_json(
-                        folder / "run.json",
-                        run_document(self, axis, axis_reason(self, axis, reason), loop),
-                    )
+                identified[axis.name] = self._write_drive(axis, reason, validation, loop)
             write_json(self.run_dir / "run.json", self.run_document(reason, identified, loop))
+        return identified
+
+    def periodic_parts(self) -> list[Callable[[], object]]:
+        """The results while the run goes on, in parts for :class:`PeriodicWriter`: each drive's
+        files, then the run's run.json (one drive: one part), with one loop summary."""
+        if self.run_dir is None:
+            return []
+        if not self.several:
+            return [lambda: self.write_results("running", validation=False)]
+        run_dir, loop = self.run_dir, self.clock.stats.summary()
+        identified: dict[str, dict[str, Any]] = {}
+
+        def drive(axis: Axis) -> Callable[[], object]:
+            def part() -> None:
+                with self._lock:
+                    identified[axis.name] = self._write_drive(axis, "running", False, loop)
+
+            return part
+
+        def run() -> None:
+            with self._lock:
+                write_json(run_dir / "run.json", self.run_document("running", identified, loop))
+
+        return [*(drive(axis) for axis in self.axes), run]
+
+    def _write_drive(
+        self, axis: Axis, reason: str | None, validation: bool, loop: dict[str, Any]
+    ) -> dict[str, Any]:
+        """One drive's identified.yaml (and, of several, its run.json); its identified document."""
+        assert self.run_dir is not None and (axis.run_dir is not None or not self.several)
+        identified = axis.identified_document(validation)
+        write_yaml((axis.run_dir or self.run_dir) / "identified.yaml", identified)
+        if self.several:
+            assert axis.run_dir is not None
+            write_json(
+                axis.run_dir / "run.json",
+                run_document(self, axis, axis_reason(self, axis, reason), loop),
+            )
         return identified
 
     def _deliver(self, identified: dict[str, dict[str, Any]], reason: str) -> None:

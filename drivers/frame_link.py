@@ -204,6 +204,7 @@ class FrameLink(ABC):
                     arbitration_id=frame.arbitration_id,
                     is_extended_id=frame.is_extended_id,
                     is_rx=False,
+                    is_remote_frame=frame.is_remote_frame,  # a request is logged as one (#R)
                     dlc=frame.dlc,
                     data=frame.data,
                     channel=frame.channel

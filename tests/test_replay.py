@@ -345,8 +345,9 @@ def test_the_printed_verdict_is_identified_yamls_with_the_model_check(tmp_path: 
 
 
 def test_a_request_the_service_sent_is_not_damage(tmp_path: Path) -> None:
-    """A real run of the ODrive config against its emulator: the service's Get_Version request,
-    recorded without its RTR flag, is counted as a request, not as a damaged frame."""
+    """A real run of the ODrive config against its emulator: the service's Get_Version request is
+    recorded as a remote frame (before, without its RTR flag, as a frame of no data) and counted
+    as a request, not as a damaged frame."""
     document = yaml.safe_load((CONFIGS / "odrive_can0.yaml").read_text())
     emulator = yaml.safe_load((CONFIGS / "emulator" / "odrive.yaml").read_text())
     document["drive"]["node_id"] = emulator["node_id"]
@@ -357,7 +358,7 @@ def test_a_request_the_service_sent_is_not_damage(tmp_path: Path) -> None:
     ran = run_cli("run", str(config), "--duration", "3", "--out", str(tmp_path / "runs"))
     assert ran.returncode == 0, ran.stderr
     (run_dir,) = (tmp_path / "runs").iterdir()
-    assert " 060# T\n" in (run_dir / "can.log").read_text()  # Get_Version, as recorded
+    assert " 060#R T\n" in (run_dir / "can.log").read_text()  # Get_Version, as recorded
     done = run_cli("replay", str(run_dir / "can.log"), "--out", str(tmp_path / "out"))
     assert done.returncode == 0, done.stderr
     assert "damaged" not in done.stdout and "remote requests (RTR) counted" in done.stdout

@@ -215,7 +215,11 @@ def test_one_loop_serves_three_drives_on_one_bus_and_each_has_its_results(
         emulator = drive["emulator"]
         assert emulator["enabled"] is False and emulator["last_command"] == 0.0
         assert emulator["commands_received"] >= ticks and emulator["watchdog_trips"] == 0
-        assert (outcome.run_dir / name / "can.log").stat().st_size > 0
+        # the host's frames and the drive's alike name the bus they were on (not the log's vcan0)
+        channel = yaml.safe_load((outcome.run_dir / name / "config.yaml").read_text())["bus"]
+        lines = (outcome.run_dir / name / "can.log").read_text().splitlines()
+        assert {line.split()[1] for line in lines} == {channel["channel"]}
+        assert any(line.endswith(" T") for line in lines)
     # each joint's own plant and its own excitation
     true_b = {n: _drive_run(outcome, n)["emulator"]["true_parameters"][0] for n in ("j1", "j2")}
     assert true_b["j1"] == pytest.approx(25.3) and true_b["j2"] == pytest.approx(20.0)

@@ -55,7 +55,9 @@ def open_recordings(axes: list[Axis]) -> None:
         results, folder = axis.config.results, axis.run_dir
         assert folder is not None
         if results.record_can:
-            axis.can_recorder = CanRecorder(folder / results.record_can)
+            axis.can_recorder = CanRecorder(
+                folder / results.record_can, channel=axis.config.bus.get("channel")
+            )
             axis.can_recorder.open()
             axis.drive.frame_tap = axis.can_recorder.tap
             axis.sinks.append(axis.can_recorder)  # closed with the sinks, after deactivate

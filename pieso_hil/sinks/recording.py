@@ -23,9 +23,11 @@ class CanRecorder(QueuedSink[can.Message]):
 
     name = "can_log"
 
-    def __init__(self, path: Path, capacity: int = 200_000) -> None:
+    def __init__(self, path: Path, capacity: int = 200_000, channel: Any = None) -> None:
         super().__init__(capacity=capacity, batch=4096)
         self.path = path
+        #: the bus's channel, for a frame that names none (the host's own, on a shared bus)
+        self.channel = channel
         self._writer: Any = None
 
     def open(self) -> None:
@@ -34,6 +36,8 @@ class CanRecorder(QueuedSink[can.Message]):
 
     def tap(self, message: can.Message) -> None:
         """The driver's frame tap: one append, never blocks."""
+        if message.channel is None:  # else the log's writer names its own default (vcan0)
+            message.channel = self.channel
         self.offer(message)
 
     def handle(self, items: list[can.Message]) -> None:

@@ -256,3 +256,23 @@ def test_the_results_writer_writes_each_part_right_after_a_tick_ends() -> None:
     expected = ["clear", "tick ended", "drive a", "clear", "tick ended", "drive b"]
     assert log[:9] == [*expected, "clear", "tick ended", "run"]
     assert writer.parts_written >= 3 and writer.failures == 0
+
+
+def test_a_forced_status_line_into_a_file_ends_its_last_row_before_the_summary(
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    """``status_line: on`` with stdout a file: rich ended its last render without a newline, and
+    the run's summary was glued onto the last status row."""
+    from types import SimpleNamespace
+
+    from pieso_hil.runtime.clock import LoopStats
+    from pieso_hil.runtime.status import StatusLine
+
+    axis = SimpleNamespace(name="j1", latest=None, stopped=None)
+    service = SimpleNamespace(clock=SimpleNamespace(stats=LoopStats(period_s=0.01)), axes=[axis])
+    status = StatusLine("on", rate_hz=50.0)
+    status.start(service)
+    status.stop()
+    print("j1: completed after 0 ticks")
+    out = capsys.readouterr().out
+    assert out.endswith("waiting for feedback\nj1: completed after 0 ticks\n"), repr(out[-120:])

@@ -72,6 +72,8 @@ class StatusLine:
             while not self._stop.wait(self.period):
                 live.update(self._line(service))
             live.update(self._line(service))
+        if not console.is_terminal:  # rich ends its last render there without a newline
+            console.line()
 
     def stop(self) -> None:
         self._stop.set()

@@ -698,6 +698,11 @@ def test_the_cli_end_to_end(run_folder: Path, tmp_path: Path) -> None:
     assert second.returncode == 0, second.stderr
     counts = json.loads(second.stdout)
     assert (counts["stored"], counts["duplicate"], counts["refused"]) == (0, 1, 0)
+    # a recursive glob of the folders' files names the folders, as replay's globs do
+    third = _registry(tmp_path, "import", str(tmp_path / "**" / "run.json"), "--json")
+    assert third.returncode == 0, third.stderr
+    counts = json.loads(third.stdout)
+    assert (counts["stored"], counts["duplicate"], counts["refused"]) == (0, 1, 0)
     run_id = json.loads((run_folder / "run.json").read_text())["run_id"]
 
     listed = _registry(tmp_path, "list", "--model", "PME1R")

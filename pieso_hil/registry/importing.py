@@ -18,7 +18,10 @@ from pathlib import Path
 from pieso_hil.exit_codes import ExitCode
 from pieso_hil.registry.output import plural, print_json, say
 
-__all__ = ["import_folders"]
+__all__ = ["FOLDER_FILES", "import_folders"]
+
+#: the documents a run folder holds: a path to one of them names its folder
+FOLDER_FILES = ("run.json", "identified.yaml", "config.yaml")
 
 
 def _expand(arguments: Sequence[str]) -> Iterator[tuple[str, Path | None]]:
@@ -27,7 +30,7 @@ def _expand(arguments: Sequence[str]) -> Iterator[tuple[str, Path | None]]:
         if Path(argument).exists() or not glob.has_magic(argument):
             yield argument, Path(argument)
             continue
-        matches = sorted(glob.glob(argument))
+        matches = sorted(glob.glob(argument, recursive=True))  # ``**``: any depth, as replay's
         if not matches:
             yield argument, None
         for match in matches:
@@ -70,6 +73,8 @@ def import_folders(args: argparse.Namespace) -> int:
             if path is None or not path.exists():
                 refuse("missing", f"{argument}: no such file or folder")
                 continue
+            if path.is_file() and path.name in FOLDER_FILES:  # a run folder named by its file
+                path = path.parent
             if not path.is_dir():
                 refuse("missing", f"{path}: not a folder (give run folders or folders of them)")
                 continue

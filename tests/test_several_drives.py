@@ -758,6 +758,12 @@ def test_the_command_line_tells_each_drive_s_own_end_and_names_the_faulted_drive
     assert re.fullmatch(r"j1: completed after 300 ticks \(.*\)", lines[1]), lines
     (j2,) = [line for line in lines if line.startswith("j2: ")]
     ticks = int(re.fullmatch(r"j2: drive_fault after (\d+) ticks \(.*\)", j2).group(1))  # type: ignore[union-attr]
-    assert 90 <= ticks <= 130  # the fault came at 1 s
+    # its own ticks, to its fault (which came 1 s of emulator time after the emulator started:
+    # how much of that second the start-up took depends on the machine's load, CI's stop 31)
+    (run_dir,) = (tmp_path / "runs").iterdir()
+    run = json.loads((run_dir / "run.json").read_text())
+    fault_t = json.loads((run_dir / "j2" / "run.json").read_text())["fault"]["t_s"]
+    assert ticks == run["drives"]["j2"]["ticks"] == round(fault_t / 0.01)
+    assert 0 < ticks < 300 and fault_t < 1.5  # its heartbeat tells within 0.1 s
     assert "j4: activate after 0 ticks: no sample observed, nothing identified" in lines
     assert re.search(r"pieso-hil: fault: j\d: ", done.stderr), done.stderr

@@ -882,7 +882,7 @@ def test_a_running_folder_is_stored_as_its_snapshot_and_replaced_once_the_run_ha
     config = demo_config(tmp_path, unique_channel("registry-running"))
     runs = tmp_path / "runs"
     service = start_cli(
-        "run", str(config), "--duration", "8", "--out", str(runs), log=tmp_path / "run.log"
+        "run", str(config), "--duration", "4", "--out", str(runs), log=tmp_path / "run.log"
     )
     try:
 

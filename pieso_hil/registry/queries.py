@@ -163,12 +163,17 @@ def pass_band_from_mapping(document: Any, source: str) -> PassBands:
     return bands
 
 
-def _identified(record: Mapping[str, Any]) -> bool:
-    """Whether the run identified something (a value of some parameter)."""
+def _any_parameter_has(record: Mapping[str, Any], key: str) -> bool:
+    """Whether some parameter of the run has ``key`` (not None)."""
     return any(
-        isinstance(entry, Mapping) and entry.get("value") is not None
+        isinstance(entry, Mapping) and entry.get(key) is not None
         for entry in record["parameters"].values()
     )
+
+
+def _identified(record: Mapping[str, Any]) -> bool:
+    """Whether the run identified something (a value of some parameter)."""
+    return _any_parameter_has(record, "value")
 
 
 def _ended_normally(record: Mapping[str, Any]) -> bool:
@@ -178,10 +183,7 @@ def _ended_normally(record: Mapping[str, Any]) -> bool:
 
 def _has_intervals(record: Mapping[str, Any]) -> bool:
     """Whether some parameter of the run has an interval."""
-    return any(
-        isinstance(entry, Mapping) and entry.get("half_width") is not None
-        for entry in record["parameters"].values()
-    )
+    return _any_parameter_has(record, "half_width")
 
 
 def _newest_per_drive(

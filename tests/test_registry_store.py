@@ -648,6 +648,17 @@ def test_a_given_pass_band_is_used_for_its_parameters() -> None:
     assert {row.drive for row in result.rows if row.out_of_band} == {"d3@rig", "d5@rig"}
 
 
+def test_a_pass_band_of_a_parameter_no_run_has_is_refused_and_another_model_s_is_noted() -> None:
+    records = [_record(name, b) for name, b in FLEET]
+    typo = pass_band_from_mapping({"M1": {"B": [24.0, 26.0]}}, "bands.yaml")
+    with pytest.raises(ConfigError) as caught:
+        compare(records, pass_band=typo)
+    assert "M1.B: no such parameter" in str(caught.value) and "they have: b, d" in str(caught.value)
+    other = compare(records, pass_band=pass_band_from_mapping({"M2": {"b": [1, 2]}}, "bands.yaml"))
+    assert any("none given for model M1 (the file has: M2)" in note for note in other.notes)
+    assert other.fleet["b"].band_source == "fleet"
+
+
 @pytest.mark.parametrize(
     ("document", "named"),
     [
@@ -745,7 +756,7 @@ def test_the_cli_imports_the_good_folders_and_refuses_the_bad_in_one_line_each(
     assert any("nowhere" in line for line in lines)
 
 
-def test_the_cli_errors_are_one_line(tmp_path: Path) -> None:
+def test_the_cli_errors_are_one_line(run_folder: Path, tmp_path: Path) -> None:
     nothing = _registry(tmp_path, "list")
     assert nothing.returncode == 1 and "no registry there" in nothing.stderr
     assert nothing.stderr.count("\n") == 1 and "Traceback" not in nothing.stderr
@@ -761,6 +772,13 @@ def test_the_cli_errors_are_one_line(tmp_path: Path) -> None:
     )
     assert band.returncode == 3 and "M1.b: low < high" in band.stderr
     assert band.stderr.count("\n") == 1 and "Traceback" not in band.stderr
+    _registry(tmp_path, "import", str(run_folder))
+    (tmp_path / "bands.yaml").write_text("PME1R: {bee: [3, 4]}\n")
+    typo = _registry(
+        tmp_path, "compare", "--model", "PME1R", "--pass-band", str(tmp_path / "bands.yaml")
+    )
+    assert typo.returncode == 3 and "bands.yaml: pass band PME1R.bee: no such" in typo.stderr
+    assert typo.stderr.count("\n") == 1 and "Traceback" not in typo.stderr
     plot = _registry(tmp_path, "history", "a", "--png", str(tmp_path / "h.txt"))
     assert plot.returncode == 3 and "--png" in plot.stderr and "ending in .png" in plot.stderr
     assert plot.stderr.count("\n") == 1 and not (tmp_path / "h.txt").exists()

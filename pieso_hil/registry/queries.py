@@ -277,7 +277,10 @@ def compare(
     newest_only: bool = True,
 ) -> Comparison:
     """Each drive's parameters scored against the fleet's (the module's docstring has the
-    formulas); one row per drive, its newest run (``newest_only``) or one row per run."""
+    formulas); one row per drive, its newest run (``newest_only``) or one row per run.
+
+    Raises :class:`ConfigError` for a ``pass_band`` of the model's that names a parameter no run has.
+    """
     if method not in METHODS:
         raise ValueError(f"method: {method!r} is not one of {', '.join(METHODS)}")
     if not (threshold > 0 and math.isfinite(threshold)):
@@ -302,6 +305,18 @@ def compare(
     for record in chosen:
         names += [n for n in record["parameters"] if n not in names]
     given = (pass_band or {}).get(str(model), {})
+    unknown = [name for name in given if name not in names]
+    if unknown:
+        # a band for a name no run has is a typo or the wrong model's file: never ignored
+        raise ConfigError(
+            f"pass band {model}.{unknown[0]}: no such parameter in the runs of model {model}"
+            f" (they have: {', '.join(names) or 'none'})"
+        )
+    if pass_band and model is not None and str(model) not in pass_band:
+        notes.append(
+            f"pass band: none given for model {model} (the file has: {', '.join(pass_band)}):"
+            " every band derived from the fleet"
+        )
     fleet: dict[str, Fleet] = {}
     scores: dict[str, list[float | None]] = {}
     for name in names:

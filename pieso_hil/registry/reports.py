@@ -215,13 +215,16 @@ def compare_model(args: argparse.Namespace) -> int:
     if not records:
         say(f"{args.db}: no runs of model {args.model!r} (`registry list` shows the models)")
         return ExitCode.FAILURE
-    result = compare(
-        records,
-        method=args.method,
-        threshold=args.threshold,
-        pass_band=bands,
-        newest_only=not args.all_runs,
-    )
+    try:
+        result = compare(
+            records,
+            method=args.method,
+            threshold=args.threshold,
+            pass_band=bands,
+            newest_only=not args.all_runs,
+        )
+    except ConfigError as error:
+        raise ConfigError(f"{args.pass_band}: {error}") from None
     if args.json:
         print_json(result.as_dict())
         return ExitCode.OK

@@ -9,8 +9,10 @@ from __future__ import annotations
 
 import functools
 import math
+import struct
 from collections.abc import Mapping
 from pathlib import Path
+from typing import ClassVar
 
 import can
 import cantools
@@ -62,6 +64,13 @@ class DbcCodec:
         }
         self._by_id: dict[tuple[int, bool], DbcMessage] = {
             (self._node_id_of(m), m.is_extended_frame): m for m in self.database.messages
+        }
+        #: per message whose signals are all little-endian (no multiplexer, no container): its
+        #: unpacking without cantools' bitstruct round trip (:class:`_LittleEndianLayout`)
+        self._layouts: dict[str, _LittleEndianLayout] = {
+            m.name: _LittleEndianLayout(m)
+            for m in self.database.messages
+            if m.name in self._plain and _LittleEndianLayout.fits(m)
         }
 
     def _node_id_of(self, message: DbcMessage) -> int:
@@ -131,21 +140,30 @@ class DbcCodec:
             raise DecodeError(f"id 0x{frame.arbitration_id:x}: not a frame of this node")
         if frame.is_error_frame or frame.is_remote_frame:
             raise DecodeError(f"{message.name}: not a data frame")
-        data = bytes(frame.data)
+        data: bytes | bytearray = frame.data
         shortest, longest = self.lengths[message.name]
         if not shortest <= len(data) <= longest:
             expected = f"{longest}" if shortest == longest else f"{shortest}..{longest}"
             raise DecodeError(f"{message.name}: {len(data)} data bytes, expected {expected}")
-        data = data.ljust(message.length, b"\x00")  # bytes beyond every signal: zero
-        try:
-            decoded = message.decode(
-                data, decode_choices=False, scaling=True, allow_truncated=False, allow_excess=False
-            )
-        except CantoolsError as error:
-            raise DecodeError(f"{message.name}: {error}") from None
-        # numbers only: decode_choices=False, and no DBC here has multiplexed or container frames
-        # the values as cantools scales them: ints stay ints (fault bits are masked with &)
-        signals: Signals = dict(decoded)  # type: ignore[arg-type]
+        if len(data) < message.length:
+            data = bytes(data).ljust(message.length, b"\x00")  # bytes beyond every signal: zero
+        layout = self._layouts.get(message.name)
+        if layout is not None:
+            signals = layout.decode(data)
+        else:
+            try:
+                decoded = message.decode(
+                    bytes(data),
+                    decode_choices=False,
+                    scaling=True,
+                    allow_truncated=False,
+                    allow_excess=False,
+                )
+            except CantoolsError as error:
+                raise DecodeError(f"{message.name}: {error}") from None
+            # numbers only: decode_choices=False, and no DBC here has multiplexed or container
+            # frames; the values as cantools scales them: ints stay ints (fault bits are masked)
+            signals = dict(decoded)  # type: ignore[arg-type]
         if check_ranges:
             for name, lowest, highest in self._ranges[message.name]:
                 value = signals[name]
@@ -159,6 +177,54 @@ class DbcCodec:
                         None if highest == math.inf else highest,
                     )
         return message.name, signals
+
+
+class _LittleEndianLayout:
+    """One message's unpacking, for a message whose signals are all little-endian: each raw value
+    as cantools' bitstruct unpacks it (an integer of the signal's bits, sign-extended if signed; a
+    byte-aligned IEEE float), scaled by the signal's own cantools conversion. Equal to cantools'
+    decode (``tests/test_dbc_codec.py`` compares them over every message of every DBC shipped), at
+    a fraction of its cost: a decode is on every sample's path.
+    """
+
+    _FLOATS: ClassVar[Mapping[int, str]] = {32: "<f", 64: "<d"}  # bits: IEEE single, double
+
+    @classmethod
+    def fits(cls, message: DbcMessage) -> bool:
+        return all(
+            s.byte_order == "little_endian"
+            and (not s.is_float or (s.length in cls._FLOATS and s.start % 8 == 0))
+            for s in message.signals
+        )
+
+    def __init__(self, message: DbcMessage) -> None:
+        # in the message's signal order, as cantools' dict: (name, float layout or None, shift,
+        # mask, sign bit, scaling); a float's layout reads at byte ``shift``
+        self._fields = tuple(
+            (
+                s.name,
+                struct.Struct(self._FLOATS[s.length]) if s.is_float else None,
+                s.start // 8 if s.is_float else s.start,
+                (1 << s.length) - 1,
+                1 << (s.length - 1) if s.is_signed and not s.is_float else 0,
+                s.conversion.raw_to_scaled,
+            )
+            for s in message.signals
+        )
+
+    def decode(self, data: bytes | bytearray) -> Signals:
+        """The message's signals of ``data`` (exactly the message's length), scaled."""
+        bits = int.from_bytes(data, "little")
+        signals: Signals = {}
+        for name, layout, shift, mask, sign, scaled in self._fields:
+            if layout is not None:
+                raw = layout.unpack_from(data, shift)[0]
+            else:
+                raw = (bits >> shift) & mask
+                if raw & sign:
+                    raw -= sign << 1
+            signals[name] = scaled(raw, False)  # type: ignore[assignment]  # numbers only
+        return signals
 
 
 def _parsed(path: Path) -> cantools.database.can.Database:

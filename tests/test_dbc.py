@@ -236,3 +236,65 @@ def test_a_dbc_file_is_parsed_once_per_content(tmp_path) -> None:
     assert changed.database is not first.database and "PME1R_Order" in changed.lengths
     with pytest.raises(DriveError, match=r"missing\.dbc"):
         DbcCodec(tmp_path / "missing.dbc")
+
+
+_ODD_LAYOUTS = """VERSION ""
+BU_: N
+BO_ 100 Odd: 8 N
+ SG_ Twelve : 3|12@1- (0.5,-10) [-1034|1013.5] "" N
+ SG_ Flag : 15|1@1+ (1,0) [0|1] "" N
+ SG_ Wide : 16|40@1+ (1,0) [0|1099511627775] "" N
+ SG_ Last : 56|8@1- (2,1) [-255|255] "" N
+BO_ 101 Mixed: 8 N
+ SG_ Little : 0|16@1+ (1,0) [0|65535] "" N
+ SG_ Big : 23|16@0+ (1,0) [0|65535] "" N
+BO_ 102 Doubled: 8 N
+ SG_ Value : 0|64@1- (1,0) [0|0] "" N
+SIG_VALTYPE_ 102 Value : 2;
+"""
+
+
+def test_a_little_endian_decode_is_cantools_decode_value_for_value_and_type(tmp_path) -> None:
+    """The codec's unpacking of little-endian messages (on every sample's path) is cantools' decode
+    for every message of every DBC shipped, and of odd layouts (unaligned, 40-bit, signed, scaled,
+    a double); a message with a big-endian signal is left to cantools."""
+    import random
+
+    from drivers.dbc import DbcCodec
+
+    odd = tmp_path / "odd.dbc"
+    odd.write_text(_ODD_LAYOUTS)
+    root = Path(__file__).parent.parent
+    files = sorted((root / "drivers").glob("*.dbc")) + sorted((root / "sim").glob("*.dbc")) + [odd]
+    rng = random.Random(20261224)
+    fast = 0
+    for path in files:
+        codec = DbcCodec(path)
+        for message in codec.database.messages:
+            fast += message.name in codec._layouts
+            payloads = [bytes(message.length), b"\xff" * message.length]
+            payloads += [rng.randbytes(message.length) for _ in range(300)]
+            if message.length >= 4:  # a float's NaN and infinities
+                payloads += [b"\x00\x00\xc0\x7f".ljust(message.length, b"\x01")]
+                payloads += [b"\x00\x00\x80\xff".ljust(message.length, b"\x02")]
+            for data in payloads:
+                frame = can.Message(
+                    arbitration_id=message.frame_id,
+                    data=data,
+                    is_extended_id=message.is_extended_frame,
+                )
+                _, ours = codec.decode(frame, check_ranges=False)
+                theirs = message.decode(data, decode_choices=False, scaling=True)
+                assert list(ours) == list(theirs), (path.name, message.name)
+                for name, value in theirs.items():
+                    mine = ours[name]
+                    assert type(mine) is type(value), (path.name, message.name, name)
+                    assert mine == value or (math.isnan(mine) and math.isnan(value)), (
+                        path.name,
+                        message.name,
+                        name,
+                        data.hex(),
+                    )
+    odd_codec = DbcCodec(odd)
+    assert {"Odd", "Doubled"} <= odd_codec._layouts.keys() and "Mixed" not in odd_codec._layouts
+    assert fast >= 20  # the shipped DBCs' messages take the unpacking, not cantools

@@ -77,6 +77,10 @@ class Drive(FrameLink):
     #: True where the enable sequence itself resets a latched fault (CiA 402's fault reset is a
     #: transition of the state machine it walks); otherwise a latched fault refuses ``activate``
     RESETS_LATCHED_FAULTS: bool = False
+    #: True where every sample carries the drive's own counter (``Feedback.sample_time`` from it);
+    #: False where the host's reception time dates the samples (a replay then cannot tell a
+    #: host clock step from a hole in the log by the samples alone)
+    COUNTS_SAMPLES: bool = True
 
     @classmethod
     def options_for(cls, config: Any) -> dict[str, Any]:

@@ -5,6 +5,7 @@ its reader is one line."""
 
 from __future__ import annotations
 
+import copy
 import subprocess
 import sys
 from pathlib import Path
@@ -308,3 +309,68 @@ def test_rtr_frames_are_requests_not_damage(run: SimulatedRun, tmp_path: Path) -
     frames = sorted(run.frames + requests, key=lambda f: f.timestamp)
     result = replay_log(write_log(frames, tmp_path / "rtr.log"), _config(tmp_path))
     assert result.counts.requests == len(requests) and result.counts.damaged == 0
+
+
+def _shifted(frames: list[can.Message], after: int, by_s: float) -> list[can.Message]:
+    """The frames with every stamp from frame ``after`` on moved by ``by_s``."""
+    out = [copy.copy(frame) for frame in frames]
+    for frame in out[after:]:
+        frame.timestamp += by_s
+    return out
+
+
+@pytest.mark.parametrize("step_s", [-5.0, 5.0, 3600.0])
+def test_a_host_clock_step_in_an_odrive_log_is_taken_out(
+    run: SimulatedRun, tmp_path: Path, step_s: float
+) -> None:
+    """ODrive's samples carry no counter: a step back is the host's clock (a log's frames are in
+    the order they came), a jump forward one if the position across it moved as one interval at the
+    velocity does. Either is taken out: the same samples and parameters as the log without it
+    (before: a step back dropped 5 s of samples as repeated and b came out of the wrong sign; a
+    jump forward was bridged as a gap, an hour's giving b of the wrong sign too; all silently)."""
+    config = _config(tmp_path)
+    reference = replay_log(write_log(run.frames, tmp_path / "ours.log"), config)
+    half = len(run.frames) // 2
+    result = replay_log(
+        write_log(_shifted(run.frames, half, step_s), tmp_path / "step.log"), config
+    )
+    assert result.counts.processed == reference.counts.processed
+    assert result.counts.lost_samples == reference.counts.lost_samples == 0
+    assert list(result.pipeline.identification.observer.theta_hat) == pytest.approx(
+        list(reference.pipeline.identification.observer.theta_hat), rel=1e-9
+    )
+    (note,) = result.counts.clock_steps
+    direction = "step back" if step_s < 0 else "jump"
+    assert f"bus timestamps {direction} by {abs(step_s):.1f} s" in note
+    assert "a host clock step, taken out" in note and len(result.segments) == 1
+
+
+def test_a_hole_in_an_odrive_log_ends_the_run_s_samples_and_what_follows_is_a_segment(
+    run: SimulatedRun, tmp_path: Path
+) -> None:
+    """3 s of frames missing while the axis moves: the position across the jump is not one
+    interval's, so it is a hole, which nothing bridges: the run's samples end before it and the
+    rest is a second segment at the log's own times; the lost samples are the ones due meanwhile."""
+    config = _config(tmp_path)
+    frames = run.frames
+    cut = frames[len(frames) // 2].timestamp
+    kept = [frame for frame in frames if not cut <= frame.timestamp < cut + 3.0]
+    path = write_log(kept, tmp_path / "hole.log")
+    result = replay_log(path, config)
+    (note,) = result.counts.clock_steps
+    assert "jump by 3.0 s" in note and "a hole in the log" in note
+    first, second = result.segments
+    start = frames[0].timestamp
+    assert first.end_s < cut - start and second.begins == "after a hole"
+    assert cut - start + 3.0 <= second.start_s < cut - start + 3.05
+    assert result.counts.processed == first.processed and 295 <= result.counts.lost_samples <= 305
+    done = subprocess.run(
+        [sys.executable, "-m", "pieso_hil", "replay", str(path), "--out", str(tmp_path / "out")]
+        + ["--config", str(_config_document(tmp_path))],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert done.returncode == 0, done.stderr
+    assert "segment 2 (after a hole, " in done.stdout
+    assert "samples lost (due at the drive's period against those received" in done.stdout

@@ -252,13 +252,15 @@ def _restamped(line: str, stamp: float) -> str:
     return f"({stamp:.6f})" + line[line.index(")") + 1 :]
 
 
-@pytest.mark.parametrize("step_s", [5.0, -5.0])
+@pytest.mark.parametrize("step_s", [5.0, -5.0, 3600.0])
 def test_a_host_clock_step_in_the_stamps_is_taken_out_and_the_replay_goes_on(
     live_run: Path, tmp_path: Path, step_s: float
 ) -> None:
     """The host's clock steps by ``step_s`` halfway (every later stamp moves; the drive's counter
     runs on): the drive's samples are timed by its counter, so the replay goes on across it and
-    names the step (before: every later frame rejected as "does not decode", exit 0 on half)."""
+    names the step (before: every later frame rejected as "does not decode", exit 0 on half). An
+    hour forward is 1406 wraps of the 8-bit counter and 64 samples: a hole of that many fits the
+    counter as well, and was taken for one (359,936 samples lost, b 53 for 24)."""
     lines = (live_run / "can.log").read_text().splitlines(keepends=True)
     half = len(lines) // 2
     stepped = tmp_path / "can.log"

@@ -194,7 +194,7 @@ def _replay_single(args: argparse.Namespace, source: Path) -> tuple[int, Path | 
     for number, segment in enumerate(result.segments[1:], start=2):
         values = "  ".join(f"{n} {v:.6g}" for n, v in zip(names, segment.theta_hat))
         span = f"{segment.start_s:.3f}..{segment.end_s:.3f} s, {segment.processed} samples"
-        print(f"  segment {number} (re-entry, {span}): {values}  ({segment.verdict})")
+        print(f"  segment {number} ({segment.begins}, {span}): {values}  ({segment.verdict})")
     if counts.drive_reported_input:
         print(
             f"  {counts.drive_reported_input} samples observed with the torque the drive reported"

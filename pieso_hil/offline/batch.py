@@ -267,7 +267,7 @@ def replay_one(source: Path, options: BatchOptions) -> LogOutcome:
 def lost_line(counts: Any) -> str:
     """``N samples lost (the drive's counter); the largest gap S s, before FILE:LINE``."""
     return (
-        f"{counts.lost_samples} samples lost (the drive's counter); the largest gap"
+        f"{counts.lost_samples} samples lost ({counts.lost_by}); the largest gap"
         f" {counts.largest_gap_s:.2f} s, before {counts.largest_gap_at}"
     )
 

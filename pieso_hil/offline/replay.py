@@ -19,8 +19,9 @@ from __future__ import annotations
 import csv
 import math
 import time
+from collections import deque
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -58,6 +59,9 @@ class ReplaySegment:
     processed: int
     theta_hat: list[float]
     verdict: str
+    #: why the segment is one of its own: ``"re-entry"`` (the drive left its enabled state and came
+    #: back) or ``"after a hole"`` (in the log of a drive without a sample counter)
+    begins: str = "re-entry"
 
 
 @dataclass
@@ -101,18 +105,43 @@ def replay_log(
         raise ReplayError(f"{path}: no such file")
     counts = ReplayCounts()
     drive = drive_for(config, bus=_NoBus())  # type: ignore[arg-type]  # decodes only, never sends
+    if not drive.COUNTS_SAMPLES:
+        counts.lost_by = "due at the drive's period against those received: it has no counter"
     period = drive.sample_period
     begin, end = window
     first_stamp: float | None = None
     previous: float | None = None  # the stamp of the frame before
+    recent: deque[float] = deque(maxlen=64)  # the stamps of the frames before, newest last
     #: s the host's clock stepped by, taken off the stamps the drive is given (its counter ran on)
     offset = 0.0
     #: (where, s) of a step of the stamps the drive has not yet taken a sample across
     step: tuple[str, float] | None = None
     gaps = _Gaps(counts, period)
+    uncounted = _UncountedSteps(counts)
+    after_hole = False  # the next sample begins a segment of its own (a counted drive's hole)
     segments = _Segments(config)
     started = time.perf_counter()
     elapsed = 0.0
+
+    def take(sample: Any, where: str) -> None:
+        """One sample of the drive's, at ``where`` in the log."""
+        nonlocal offset, elapsed, after_hole
+        hole = uncounted.hole_before(sample)
+        if hole or after_hole:
+            segments.close("after a hole")  # what came between is unknown
+            after_hole = False
+            offset -= hole  # the stamps after it are the log's own again
+            elapsed += hole
+            if hole:
+                sample = replace(
+                    sample,
+                    sample_time=sample.sample_time + hole,
+                    received_at=sample.received_at + hole,
+                )
+        gaps.take(sample, where)
+        if begin is None or elapsed >= begin:
+            segments.take(sample, drive.enabled_sample(sample), period, counts, on_sample)
+
     for where, message in read_frames(path, counts, on_error):
         counts.frames += 1
         if message.is_error_frame:
@@ -126,7 +155,17 @@ def replay_log(
             first_stamp = stamp
         if previous is not None and not -period <= stamp - previous <= CLOCK_STEP_S:
             step = (where, stamp - previous)
+            if not drive.COUNTS_SAMPLES:
+                # no counter to date the samples across it: the step is taken out here, the
+                # interval across it taken as the one after the same frame a period before (the
+                # traffic is cyclic); a jump forward may be a hole instead, which the first
+                # sample after it tells
+                spacing = _cyclic_spacing(recent, period)
+                offset += step[1] - spacing
+                uncounted.stepped(*step, spacing, previous - offset + step[1])
+                step = None
         previous = stamp
+        recent.append(stamp)
         elapsed = stamp - offset - first_stamp
         if end is not None and elapsed > end:
             break
@@ -151,21 +190,29 @@ def replay_log(
             counts.foreign_frames += 1
             continue
         rejected, new = drive._counts["rejected"], drive._counts["new"]
-        drive.ingest(message, stamp - offset)
+        taken = False
+        if step is not None and step[1] > 0:
+            # a jump forward: a counter that wraps (PME1R's every 2.56 s) fits a hole of many of
+            # its wraps as well as the next sample, so the step is tried first
+            taken, ends = _forward_step(drive, message, stamp - offset - step[1], counts, step)
+            if taken:
+                offset += step[1]
+                elapsed -= step[1]
+                after_hole = after_hole or ends
+                step = None
+        if not taken:
+            drive.ingest(message, stamp - offset)
         refused = drive._counts["rejected"] != rejected
-        if refused and step is not None:
-            # the drive's counter ran on where the stamps jumped: the host's clock stepped (the
-            # live loop times frames on the monotonic clock, which did not), so the drive is
-            # given the stamps without the step; a real gap is accepted at its own stamps
+        if refused and step is not None and step[1] < 0:
+            # the drive's counter ran on where the stamps stepped back: the host's clock stepped
+            # (the live loop times frames on the monotonic clock, which did not), so the drive is
+            # given the stamps without the step
             drive.ingest(message, stamp - offset - step[1])
             refused = drive._counts["rejected"] != rejected + 1
             if not refused:
                 offset += step[1]
                 elapsed -= step[1]
-                counts.clock_steps.append(
-                    f"{step[0]}: bus timestamps jump by {step[1]:.1f} s and the drive's sample"
-                    " counter runs on: a host clock step, taken out"
-                )
+                counts.clock_steps.append(_counted_step(*step, 0))
                 step = None
         if refused:
             if not message.is_rx and not message.data:
@@ -178,16 +225,12 @@ def replay_log(
         if drive._counts["new"] != new:
             step = None  # the drive took a sample across it: a gap in the log, or no step at all
         for sample in drive.take_samples():
-            gaps.take(sample, where)
-            if begin is None or elapsed >= begin:
-                segments.take(sample, drive.enabled_sample(sample), period, counts, on_sample)
+            take(sample, where)
     flush = getattr(drive, "flush", None)  # a sample still waiting for its cycle's report
     if flush is not None:
         flush()
         for sample in drive.take_samples():
-            gaps.take(sample, "the log's end")
-            if begin is None or elapsed >= begin:
-                segments.take(sample, drive.enabled_sample(sample), period, counts, on_sample)
+            take(sample, "the log's end")
     segments.close()
     counts.lost_samples, counts.repeated_samples = drive._counts["lost"], drive._counts["repeated"]
     unusable = _unusable(path, config, counts, begin, elapsed, end)
@@ -204,6 +247,120 @@ def replay_log(
 #: s: a step of the stamps between two frames beyond this (or back by more than a sample period)
 #: may be the host's clock stepping, as :mod:`pieso_hil.core.sample_dating` takes one over 1 s
 CLOCK_STEP_S = 1.0
+
+
+#: rad: how far a sample's position may be from the one its neighbour's velocity gives across a
+#: host clock step, beyond the velocity's own change over the interval (a count of a 12-bit encoder
+#: is 1.5e-3 rad; ODrive's estimates are a PLL's, smoother than a count)
+STEP_POSITION_TOLERANCE_RAD = 2e-3
+
+
+def _forward_step(
+    drive: Any,
+    message: can.Message,
+    stepped_out: float,
+    counts: ReplayCounts,
+    step: tuple[str, float],
+) -> tuple[bool, bool]:
+    """``message`` (a frame of a drive with a sample counter, after the stamps jumped forward by
+    ``step``) ingested at ``stepped_out``, the stamp without the jump: ``(taken, ends)``.
+
+    Taken: the counter ran on by one sample (a host clock step), or by a few (then a step with
+    samples lost, or a hole as long as a whole number of the counter's wraps and those few: the
+    run's samples end there, ``ends``), or the frame is no sample (the step is then taken out
+    undecided: no sample is dated by it). Not taken: the drive refused it or found it repeated,
+    with its counts put back, for the caller to ingest at its own stamp (a hole).
+    """
+    before = dict(drive._counts)
+    drive.ingest(message, stepped_out)
+    after = drive._counts
+    if after["new"] > before["new"]:
+        lost = after["lost"] - before["lost"]
+        counts.clock_steps.append(_counted_step(*step, lost))
+        return True, lost > 0
+    if after["rejected"] == before["rejected"] and after["repeated"] == before["repeated"]:
+        return True, False
+    drive._counts.update(before)
+    return False, False
+
+
+def _counted_step(where: str, jump: float, lost: int) -> str:
+    """The summary's line for a step of the stamps that a drive's sample counter took out."""
+    head = f"{where}: bus timestamps jump by {jump:.1f} s"
+    if not lost:
+        return f"{head} and the drive's sample counter runs on: a host clock step, taken out"
+    return (
+        f"{head} and the drive's sample counter runs on by {lost + 1}: a host clock step with"
+        f" {lost} samples lost, or a hole whose length a wrapping counter cannot tell: taken out,"
+        " and the run's samples end there (what follows is a segment of its own)"
+    )
+
+
+def _cyclic_spacing(stamps: deque[float], period: float) -> float:
+    """s from the newest of ``stamps`` to the frame that followed it a period before: the interval
+    across a step of the stamps after it, in cyclic traffic (0 with too short a history)."""
+    newest = stamps[-1]
+    best, spacing = period / 2, 0.0
+    for index in range(len(stamps) - 1):
+        miss = abs(newest - period - stamps[index])
+        if miss < best:
+            best, spacing = miss, stamps[index + 1] - stamps[index]
+    return min(period, max(0.0, spacing))
+
+
+class _UncountedSteps:
+    """Steps of the stamps of a drive whose samples carry no counter (ODrive), taken out where
+    they occur. Back: a host clock step (a log's frames are in the order they came). Forward: a
+    clock step if the first sample after it moved from the sample before as one interval at their
+    velocity does; otherwise a hole in the log, across which nothing can be known: the run's
+    samples end there and what follows is a segment of its own."""
+
+    def __init__(self, counts: ReplayCounts) -> None:
+        self.counts = counts
+        self._last: Any = None  # the newest sample the drive gave
+        #: (where, s jumped, s taken across, drive time from which samples are after it)
+        self._jump: tuple[str, float, float, float] | None = None
+
+    def stepped(self, where: str, jump: float, spacing: float, after: float) -> None:
+        taken = (
+            f"taken out (the interval across it taken as {spacing * 1e3:.1f} ms, as after the same"
+            " frame a period before)"
+        )
+        if jump < 0:
+            self.counts.clock_steps.append(
+                f"{where}: bus timestamps step back by {-jump:.1f} s: a host clock step, {taken}"
+            )
+        else:
+            self._jump = (where, jump, spacing, after - 1e-9)
+
+    def hole_before(self, sample: Any) -> float:
+        """0.0, or the s of a hole in the log that ``sample`` is the first after: the interval the
+        stamps' jump was taken out by, to be put back (the run's samples end at the hole)."""
+        last, self._last = self._last, sample
+        if self._jump is None or sample.sample_time < self._jump[3]:
+            return 0.0
+        where, jump, spacing, _ = self._jump
+        self._jump = None
+        head = f"{where}: bus timestamps jump by {jump:.1f} s and the drive has no sample counter"
+        if last is None:
+            self.counts.clock_steps.append(f"{head}; before its first sample: taken out")
+            return 0.0
+        interval = sample.sample_time - last.sample_time
+        moved = sample.position - last.position
+        expected = 0.5 * (sample.velocity + last.velocity) * interval
+        slack = STEP_POSITION_TOLERANCE_RAD + 0.5 * abs(sample.velocity - last.velocity) * interval
+        motion = (
+            f"the position moved {moved:.4g} rad across it, one interval at its velocity"
+            f" {expected:.4g} rad"
+        )
+        if abs(moved - expected) <= slack:
+            self.counts.clock_steps.append(f"{head}; {motion}: a host clock step, taken out")
+            return 0.0
+        self.counts.clock_steps.append(
+            f"{head}; {motion}: a hole in the log, across which nothing can be known: the run's"
+            " samples end there (what follows is a segment of its own)"
+        )
+        return jump - spacing
 
 
 def _rejected(drive: Any, message: can.Message, step: tuple[str, float] | None) -> str:
@@ -250,6 +407,7 @@ class _Segments:
         self.times: list[float] = []  # the first segment's processed samples
         self.thetas: list[np.ndarray] = []
         self._segment_times: list[float] = []
+        self._begins = "start"  # the current segment's: see ReplaySegment.begins
         #: (drive time, stamp) of the newest sample used since a command, s
         self._answered: tuple[float, float] | None = None
 
@@ -303,8 +461,9 @@ class _Segments:
             if on_sample is not None:  # the dashboard draws the run's own (first) segment
                 on_sample(self.first, time.perf_counter() - before)
 
-    def close(self) -> None:
-        """End the current segment (if it took samples)."""
+    def close(self, next_begins: str = "re-entry") -> None:
+        """End the current segment (if it took samples); the next, if any, ``next_begins``."""
+        begins, self._begins = self._begins, next_begins
         if self.current is not None and self._segment_times:
             ident = self.current.identification
             self.done.append(
@@ -314,6 +473,7 @@ class _Segments:
                     len(self._segment_times),
                     [float(v) for v in ident.observer.theta_hat],
                     str(ident.verdict),
+                    begins,
                 )
             )
         self.current, self._segment_times = None, []

@@ -52,6 +52,9 @@ class ReplayCounts:
     error_frames: int = 0  # CAN error frames in the log
     damaged: int = 0  # unparsable lines, undecodable frames of this drive
     lost_samples: int = 0
+    #: what tells a sample lost: the drive's own counter, or (no counter) the samples due at its
+    #: period against those received
+    lost_by: str = "the drive's counter"
     #: s, the largest gap between consecutive samples the drive's counter shows (0: none), and the
     #: ``file:line`` of the sample after it
     largest_gap_s: float = 0.0

@@ -60,8 +60,11 @@ def write_replay_results(
             "replay_of_run_id": recorded.get("run_id"),
             "reason": "replayed",
             "samples": {
-                k: v for k, v in vars(counts).items() if k not in ("errors", "clock_steps")
+                k: v
+                for k, v in vars(counts).items()
+                if k not in ("errors", "clock_steps", "lost_by")
             },
+            "lost_samples_by": counts.lost_by,
             "segments": [vars(segment) for segment in result.segments],
             "errors": counts.errors,
             "clock_steps": counts.clock_steps,

@@ -248,7 +248,9 @@ def replay_one(source: Path, options: BatchOptions) -> LogOutcome:
     if counts.lost_samples:
         notes.append(lost_line(counts))
     if counts.clock_steps:
-        notes.append(f"{len(counts.clock_steps)} host clock step(s) taken out")
+        notes.append(
+            f"{len(counts.clock_steps)} jump(s) of the bus timestamps taken out (run.json: clock_steps)"
+        )
     if counts.damaged:
         notes.append(f"{counts.damaged} damaged skipped")
     line = f"{source}: {counts.processed} samples, {values} ({', '.join(notes)}) -> {run_dir}"
@@ -346,14 +348,17 @@ def preload() -> None:
     from this process (each would pay about a second for them otherwise)."""
     import importlib
 
-    # scipy.special: the intervals' t quantile, otherwise imported at the first fit
+    from pieso_hil.runtime.startup import import_ahead
+
     for module in (
         "pieso_hil.offline.replay",
         "pieso_hil.offline.replay_results",
         "pieso_hil.runtime.documents",
-        "scipy.special",
     ):
         importlib.import_module(module)
+    # what a run imports where it first needs it (the model check's scipy.signal: a second in
+    # every worker's first log otherwise)
+    import_ahead()
     from pieso_hil.runtime.results import versions
 
     versions()  # cached: package metadata lookups, about 0.1 s

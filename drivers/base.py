@@ -18,7 +18,7 @@ import time
 from abc import abstractmethod
 from collections.abc import Mapping
 from pathlib import Path
-from typing import Any, ClassVar, NoReturn
+from typing import Any, ClassVar, Literal, NoReturn
 
 import can
 
@@ -77,10 +77,13 @@ class Drive(FrameLink):
     #: True where the enable sequence itself resets a latched fault (CiA 402's fault reset is a
     #: transition of the state machine it walks); otherwise a latched fault refuses ``activate``
     RESETS_LATCHED_FAULTS: bool = False
-    #: True where every sample carries the drive's own counter (``Feedback.sample_time`` from it);
-    #: False where the host's reception time dates the samples (a replay then cannot tell a
-    #: host clock step from a hole in the log by the samples alone)
-    COUNTS_SAMPLES: bool = True
+    #: what dates the samples (``Feedback.sample_time``): ``"drive counter"``, a counter in every
+    #: sample; ``"reception stamps"``, the host's reception time (no counter); ``"host sync
+    #: count"``, the host's SYNCs in the order sent, which a sample answers. Only a drive's counter
+    #: tells a replay a host clock step from a hole in the log; otherwise the motion across it does.
+    SAMPLE_DATING: ClassVar[Literal["drive counter", "reception stamps", "host sync count"]] = (
+        "drive counter"
+    )
 
     @classmethod
     def options_for(cls, config: Any) -> dict[str, Any]:

@@ -98,7 +98,7 @@ class ODriveDrive(Drive):
 
     PROTOCOL = "odrive"
     INPUT_UNIT = "Nm"
-    COUNTS_SAMPLES = False  # the encoder estimates carry no counter (this module's docstring)
+    SAMPLE_DATING = "reception stamps"  # the estimates carry no counter (the module's docstring)
     INPUT_RANGE = 100.0  # Nm, what the project allows an ODrive axis to be commanded
     HIGHEST_NODE_ID = HIGHEST_NODE_ID
     DBC_PATH = DBC_PATH

@@ -646,3 +646,62 @@ def test_an_emcy_stops_the_run_with_its_code(tmp_path: Path) -> None:
     _, run, _ = _results(tmp_path / "runs")
     assert run["fault"]["bits"] == 0x2310 and run["reason"] == "fault"
     assert run["emulator"]["last_command"] == 0.0 and not run["emulator"]["enabled"]
+
+
+@pytest.fixture(scope="module")
+def short_run(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A real 8 s run of the CiA 402 demo drive against its emulator: its run folder."""
+    folder = tmp_path_factory.mktemp("cia402-short")
+    path = demo_config(folder, unique_channel("cia402-short"), protocol="cia402")
+    done = run_cli("run", str(path), "--duration", "8", "--out", str(folder / "runs"), timeout=120)
+    assert done.returncode == 0, done.stderr
+    (run_dir,) = (folder / "runs").iterdir()
+    return run_dir
+
+
+def _stamped_lines(run_dir: Path) -> tuple[list[str], list[float]]:
+    lines = (run_dir / "can.log").read_text().splitlines(keepends=True)
+    return lines, [float(line[1 : line.index(")")]) for line in lines]
+
+
+def test_a_clock_step_in_a_cia402_log_is_taken_out_and_a_hole_ends_the_run_s_samples(
+    short_run: Path, tmp_path: Path
+) -> None:
+    """The samples are numbered by the host's SYNCs in log order, which a hole in the log does
+    not show: frames cut while the axis moves were bridged as one interval, silently (3 s cut
+    from a 15 s run: b -80 for 542). Now the motion across the jump tells a hole (the run's samples end
+    there, the rest a segment of its own) from a host clock step (taken out: the same result)."""
+    from pieso_hil.config import RunConfig
+    from pieso_hil.config.base import load_config
+    from pieso_hil.offline.replay import replay_log
+
+    config = load_config(short_run / "config.yaml", RunConfig)
+    lines, stamps = _stamped_lines(short_run)
+    reference = replay_log(short_run / "can.log", config)
+    half = len(lines) // 2
+    stepped = tmp_path / "stepped.log"
+    stepped.write_text(
+        "".join(
+            lines[:half]
+            + [
+                f"({stamp - 5.0:.6f})" + line[line.index(")") + 1 :]
+                for line, stamp in zip(lines[half:], stamps[half:])
+            ]
+        )
+    )
+    result = replay_log(stepped, config)
+    assert result.counts.processed == reference.counts.processed
+    assert list(result.pipeline.identification.observer.theta_hat) == list(
+        reference.pipeline.identification.observer.theta_hat
+    )
+    (note,) = result.counts.clock_steps
+    assert "step back by 5.0 s: a host clock step, taken out" in note
+    cut = stamps[half]
+    holed = tmp_path / "holed.log"
+    holed.write_text("".join(line for line, s in zip(lines, stamps) if not cut <= s < cut + 2.0))
+    result = replay_log(holed, config)
+    (note,) = result.counts.clock_steps
+    assert "jump by 2.0 s" in note and "a hole in the log" in note
+    first, second = result.segments
+    assert second.begins == "after a hole" and result.counts.processed == first.processed
+    assert first.processed + second.processed < reference.counts.processed - 190

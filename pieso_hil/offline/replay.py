@@ -105,8 +105,8 @@ def replay_log(
         raise ReplayError(f"{path}: no such file")
     counts = ReplayCounts()
     drive = drive_for(config, bus=_NoBus())  # type: ignore[arg-type]  # decodes only, never sends
-    if not drive.COUNTS_SAMPLES:
-        counts.lost_by = "due at the drive's period against those received: it has no counter"
+    counts.lost_by = LOST_BY[drive.SAMPLE_DATING]
+    counted = drive.SAMPLE_DATING == "drive counter"
     period = drive.sample_period
     begin, end = window
     first_stamp: float | None = None
@@ -132,7 +132,7 @@ def replay_log(
             after_hole = False
             offset -= hole  # the stamps after it are the log's own again
             elapsed += hole
-            if hole:
+            if hole and drive.SAMPLE_DATING == "reception stamps":
                 sample = replace(
                     sample,
                     sample_time=sample.sample_time + hole,
@@ -155,7 +155,7 @@ def replay_log(
             first_stamp = stamp
         if previous is not None and not -period <= stamp - previous <= CLOCK_STEP_S:
             step = (where, stamp - previous)
-            if not drive.COUNTS_SAMPLES:
+            if not counted:
                 # no counter to date the samples across it: the step is taken out here, the
                 # interval across it taken as the one after the same frame a period before (the
                 # traffic is cyclic); a jump forward may be a hole instead, which the first
@@ -249,6 +249,13 @@ def replay_log(
 CLOCK_STEP_S = 1.0
 
 
+#: what tells a sample lost, by what dates a drive's samples (``Drive.SAMPLE_DATING``)
+LOST_BY = {
+    "drive counter": "the drive's counter",
+    "reception stamps": "due at the drive's period against those received: it has no counter",
+    "host sync count": "the host's SYNCs left unanswered",
+}
+
 #: rad: how far a sample's position may be from the one its neighbour's velocity gives across a
 #: host clock step, beyond the velocity's own change over the interval (a count of a 12-bit encoder
 #: is 1.5e-3 rad; ODrive's estimates are a PLL's, smoother than a count)
@@ -309,8 +316,9 @@ def _cyclic_spacing(stamps: deque[float], period: float) -> float:
 
 
 class _UncountedSteps:
-    """Steps of the stamps of a drive whose samples carry no counter (ODrive), taken out where
-    they occur. Back: a host clock step (a log's frames are in the order they came). Forward: a
+    """Steps of the stamps of a drive whose samples carry no counter of its own (ODrive's are
+    dated by their reception, CiA 402's numbered by the host's SYNCs in log order, which a hole
+    in the log does not show), taken out where they occur. Back: a host clock step (a log's frames are in the order they came). Forward: a
     clock step if the first sample after it moved from the sample before as one interval at their
     velocity does; otherwise a hole in the log, across which nothing can be known: the run's
     samples end there and what follows is a segment of its own."""
@@ -318,7 +326,8 @@ class _UncountedSteps:
     def __init__(self, counts: ReplayCounts) -> None:
         self.counts = counts
         self._last: Any = None  # the newest sample the drive gave
-        #: (where, s jumped, s taken across, drive time from which samples are after it)
+        #: (where, s jumped, s taken across, the reception time (stamps without the jump) from which
+        #: samples are after it)
         self._jump: tuple[str, float, float, float] | None = None
 
     def stepped(self, where: str, jump: float, spacing: float, after: float) -> None:
@@ -337,7 +346,7 @@ class _UncountedSteps:
         """0.0, or the s of a hole in the log that ``sample`` is the first after: the interval the
         stamps' jump was taken out by, to be put back (the run's samples end at the hole)."""
         last, self._last = self._last, sample
-        if self._jump is None or sample.sample_time < self._jump[3]:
+        if self._jump is None or sample.received_at < self._jump[3]:
             return 0.0
         where, jump, spacing, _ = self._jump
         self._jump = None

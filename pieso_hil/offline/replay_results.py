@@ -79,9 +79,10 @@ def write_replay_results(
     with (run_dir / "trajectory.csv").open("w", newline="", encoding="utf-8") as stream:
         writer = csv.writer(stream)
         writer.writerow(["t", *(f"theta_{n}" for n in names)])
+        # Python floats (tolist): their repr is numpy's, without a conversion per value
         writer.writerows(
-            [repr(float(t)), *map(repr, map(float, row))]
-            for t, row in zip(result.t, result.theta_hat)
+            [repr(t), *map(repr, row)]
+            for t, row in zip(result.t.tolist(), result.theta_hat.tolist())
         )
     return run_dir
 

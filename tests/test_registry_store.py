@@ -686,6 +686,7 @@ def test_history_is_in_time_order_and_plots_to_a_png(tmp_path: Path) -> None:
     rows = history(records)
     assert [row["started_utc"][:7] for row in rows] == ["2026-01", "2026-02", "2026-03"]
     assert [row["parameters"]["b"]["half_width"] for row in rows] == [None, 0.2, 0.5]
+    assert [row["reason"] for row in rows] == ["completed"] * 3  # how each run ended
     path = history_png(records, tmp_path / "history.png", title="a")
     data = path.read_bytes()
     assert data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 10_000
@@ -1105,6 +1106,18 @@ def test_the_cli_words_one_of_a_thing_and_a_missing_or_ambiguous_run_id(
         registry.add(_from_run(run_folder, "S1", "2026-01-02T00:00:00Z"), "folder")
     drawn = _registry(tmp_path, "history", "S1")
     assert drawn.stdout.rstrip().endswith("2 runs of S1")
+    header = drawn.stdout.splitlines()[0].split()
+    assert header[:8] == [
+        "started",
+        "(UTC)",
+        "run",
+        "host",
+        "reason",
+        "verdict",
+        "b",
+        "[rad/s^2/V]",
+    ]
+    assert all(" completed " in line for line in drawn.stdout.splitlines()[1:3])
     compared = _registry(tmp_path, "compare", "--model", "PME1R")
     assert compared.stdout.startswith("model PME1R: 1 drive, ")
     ambiguous = _registry(tmp_path, "show", "S1-")

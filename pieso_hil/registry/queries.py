@@ -413,13 +413,14 @@ def compare(
 
 
 def history(records: Iterable[Mapping[str, Any]]) -> list[dict[str, Any]]:
-    """A drive's runs in time order (start, else arrival): run id, times, verdict, and each
-    parameter's value, unit and half-width."""
+    """A drive's runs in time order (start, else arrival): run id, times, how the run ended,
+    verdict, and each parameter's value, unit and half-width."""
     return [
         {
             "run_id": r["run_id"],
             "started_utc": r.get("started_utc"),
             "host": r.get("host"),
+            "reason": r.get("reason"),
             "verdict": r.get("verdict"),
             "confidence_level": r.get("confidence_level"),
             "parameters": {

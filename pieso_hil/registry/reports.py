@@ -179,6 +179,7 @@ def drive_history(args: argparse.Namespace) -> int:
             row["started_utc"] or "-",
             short_id(row["run_id"]),
             row["host"] or "-",
+            reason_text(row["reason"]),
             row["verdict"] or "-",
             *(
                 number(p["value"], p["half_width"]) if (p := row["parameters"].get(n)) else "-"
@@ -191,7 +192,14 @@ def drive_history(args: argparse.Namespace) -> int:
         n: next((r["parameters"][n]["unit"] for r in rows if n in r["parameters"]), "")
         for n in names
     }
-    headers = ("started (UTC)", "run", "host", "verdict", *(f"{n} [{units[n]}]" for n in names))
+    headers = (
+        "started (UTC)",
+        "run",
+        "host",
+        "reason",
+        "verdict",
+        *(f"{n} [{units[n]}]" for n in names),
+    )
     for line in table(headers, cells):
         print(line)
     print(

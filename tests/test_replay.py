@@ -313,6 +313,30 @@ def test_a_hole_in_the_log_is_one_line_with_the_lost_samples_and_the_largest_gap
     )
 
 
+def test_a_hole_that_a_heartbeat_ends_is_still_judged_by_the_next_sample(
+    live_run: Path, tmp_path: Path
+) -> None:
+    """2 s cut so that the first frame after the hole is a heartbeat, which carries no counter:
+    the feedback after it still finds the hole (lost samples, no damage), not a clock step taken
+    out undecided at the heartbeat, against which every later sample's counter would be wrong."""
+    lines = (live_run / "can.log").read_text().splitlines(keepends=True)
+    half = len(lines) // 2
+    cut = _stamp(lines[half])
+    heartbeat = next(
+        index
+        for index, line in enumerate(lines)
+        if _stamp(line) >= cut + 2.0 and line.split()[2].startswith("701#")
+    )
+    holed = tmp_path / "can.log"
+    holed.write_text("".join(lines[:half] + lines[heartbeat:]))
+    config = load_config(live_run / "config.yaml", RunConfig)
+    reference, result = replay_log(live_run / "can.log", config), replay_log(holed, config)
+    assert result.counts.damaged == 0 and result.counts.clock_steps == []
+    lost = result.counts.lost_samples
+    assert 195 <= lost <= 210
+    assert result.counts.processed + lost == pytest.approx(reference.counts.processed, abs=2)
+
+
 def test_the_printed_verdict_is_identified_yamls_with_the_model_check(tmp_path: Path) -> None:
     """A 20 s log (the demo's physics, written by python-can) whose model check, at low
     thresholds, finds terms the model lacks: the summary prints identified.yaml's verdict and the

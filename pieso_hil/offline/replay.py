@@ -23,7 +23,7 @@ from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import can
 import numpy as np
@@ -194,11 +194,12 @@ def replay_log(
         if step is not None and step[1] > 0:
             # a jump forward: a counter that wraps (PME1R's every 2.56 s) fits a hole of many of
             # its wraps as well as the next sample, so the step is tried first
-            taken, ends = _forward_step(drive, message, stamp - offset - step[1], counts, step)
-            if taken:
+            judged = _forward_step(drive, message, stamp - offset - step[1], counts, step)
+            taken = judged != "refused"
+            if judged in ("step", "step or hole"):
                 offset += step[1]
                 elapsed -= step[1]
-                after_hole = after_hole or ends
+                after_hole = after_hole or judged == "step or hole"
                 step = None
         if not taken:
             drive.ingest(message, stamp - offset)
@@ -268,15 +269,15 @@ def _forward_step(
     stepped_out: float,
     counts: ReplayCounts,
     step: tuple[str, float],
-) -> tuple[bool, bool]:
+) -> Literal["step", "step or hole", "undecided", "refused"]:
     """``message`` (a frame of a drive with a sample counter, after the stamps jumped forward by
-    ``step``) ingested at ``stepped_out``, the stamp without the jump: ``(taken, ends)``.
+    ``step``) ingested at ``stepped_out``, the stamp without the jump, and what its counter says.
 
-    Taken: the counter ran on by one sample (a host clock step), or by a few (then a step with
-    samples lost, or a hole as long as a whole number of the counter's wraps and those few: the
-    run's samples end there, ``ends``), or the frame is no sample (the step is then taken out
-    undecided: no sample is dated by it). Not taken: the drive refused it or found it repeated,
-    with its counts put back, for the caller to ingest at its own stamp (a hole).
+    ``"step"``: it ran on by one sample, a host clock step. ``"step or hole"``: by a few, a step
+    with samples lost or a hole as long as a whole number of the counter's wraps and those few
+    (the run's samples end there). ``"undecided"``: the frame is no sample (a heartbeat), ingested;
+    the next sample decides. ``"refused"``: the drive refused it or found it repeated, and its
+    counts are put back, for the caller to ingest it at its own stamp (a hole).
     """
     before = dict(drive._counts)
     drive.ingest(message, stepped_out)
@@ -284,11 +285,11 @@ def _forward_step(
     if after["new"] > before["new"]:
         lost = after["lost"] - before["lost"]
         counts.clock_steps.append(_counted_step(*step, lost))
-        return True, lost > 0
+        return "step or hole" if lost else "step"
     if after["rejected"] == before["rejected"] and after["repeated"] == before["repeated"]:
-        return True, False
+        return "undecided"
     drive._counts.update(before)
-    return False, False
+    return "refused"
 
 
 def _counted_step(where: str, jump: float, lost: int) -> str:

@@ -78,10 +78,16 @@ def build_parser() -> argparse.ArgumentParser:
         "--out", help="results root folder (default: the config's results.dir)"
     )
     replay_parser.add_argument(
-        "--from", dest="start", type=float, help="start at this many seconds after the first frame"
+        "--from",
+        dest="start",
+        type=float,
+        help="start at this many seconds after the drive's first frame",
     )
     replay_parser.add_argument(
-        "--to", dest="stop", type=float, help="stop at this many seconds after the first frame"
+        "--to",
+        dest="stop",
+        type=float,
+        help="stop at this many seconds after the drive's first frame",
     )
     replay_parser.add_argument(
         "--set",

@@ -388,3 +388,23 @@ def test_a_request_the_service_sent_is_not_damage(tmp_path: Path) -> None:
     done = run_cli("replay", str(run_dir / "can.log"), "--out", str(tmp_path / "out"))
     assert done.returncode == 0, done.stderr
     assert "damaged" not in done.stdout and "remote requests (RTR) counted" in done.stdout
+
+
+def test_another_node_s_frame_out_of_order_is_counted_and_times_nothing(
+    live_run: Path, tmp_path: Path
+) -> None:
+    """One frame of node 2 stamped 31 s early in the middle of node 1's log: counted as foreign,
+    and the same result as without it (before: taken for a host clock step, and the frames after
+    it rejected as damaged)."""
+    lines = (live_run / "can.log").read_text().splitlines(keepends=True)
+    half = len(lines) // 2
+    channel = lines[half].split()[1]
+    stray = f"({_stamp(lines[half]) - 31.0:.6f}) {channel} 182#0000000011000801 R\n"
+    edited = tmp_path / "can.log"
+    edited.write_text("".join(lines[:half] + [stray] + lines[half:]))
+    config = load_config(live_run / "config.yaml", RunConfig)
+    reference, result = replay_log(live_run / "can.log", config), replay_log(edited, config)
+    assert result.counts.foreign_frames == reference.counts.foreign_frames + 1
+    assert result.counts.damaged == 0 and result.counts.clock_steps == []
+    assert np.array_equal(result.t, reference.t)
+    assert np.array_equal(result.theta_hat, reference.theta_hat)

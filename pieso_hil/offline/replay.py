@@ -99,7 +99,8 @@ def replay_log(
     on_error: OnError = "skip",
     on_sample: OnSample | None = None,
 ) -> ReplayResult:
-    """Identify from a CAN log with the run config's drive and pipeline (``window``: s from the first frame)."""
+    """Identify from a CAN log with the run config's drive and pipeline (``window``: s from the
+    drive's first frame; other nodes' frames are counted, and their stamps are no clock of its)."""
     path = Path(path)
     if not path.is_file():
         raise ReplayError(f"{path}: no such file")
@@ -150,6 +151,20 @@ def replay_log(
         if message.is_remote_frame:
             counts.requests += 1
             continue
+        try:
+            command = drive.input_value(message)
+        except Exception as error:  # the driver's DecodeError, or cantools' own
+            count_damaged(
+                counts,
+                on_error,
+                where,
+                f"command frame 0x{message.arbitration_id:X} does not decode ({error})",
+            )
+            continue
+        if command is None and not drive.owns(message):
+            # another node's or protocol's frame: its stamps are no clock of this drive's
+            counts.foreign_frames += 1
+            continue
         stamp = float(message.timestamp)
         if first_stamp is None:
             first_stamp = stamp
@@ -169,25 +184,12 @@ def replay_log(
         elapsed = stamp - offset - first_stamp
         if end is not None and elapsed > end:
             break
-        try:
-            command = drive.input_value(message)
-        except Exception as error:  # the driver's DecodeError, or cantools' own
-            count_damaged(
-                counts,
-                on_error,
-                where,
-                f"command frame 0x{message.arbitration_id:X} does not decode ({error})",
-            )
-            continue
         if command is not None:
             counts.command_frames += 1
             if not math.isfinite(command):
                 count_damaged(counts, on_error, where, f"non-finite command {command}")
                 continue
             segments.sent(drive.wire_value(command), round(stamp, 6))
-            continue
-        if not drive.owns(message):
-            counts.foreign_frames += 1
             continue
         rejected, new = drive._counts["rejected"], drive._counts["new"]
         taken = False

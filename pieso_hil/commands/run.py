@@ -65,6 +65,10 @@ def main(args: argparse.Namespace) -> int:
             reason = (
                 drive["reason"] if drive["stopped"] in (None, drive["reason"]) else drive["stopped"]
             )
+            if drive.get("stopped_by"):  # another drive's fault stopped this one
+                reason = (
+                    f"stopped by {drive['stopped_by']['drive']}'s {drive['stopped_by']['code']}"
+                )
             _print_identified(name, reason, drive["ticks"], identified)
     if outcome.fault is not None:
         faulted = (outcome.run.get("fault") or {}).get("drive") if config.drives else None

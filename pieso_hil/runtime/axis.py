@@ -89,6 +89,8 @@ class Axis:
         self.latest: Snapshot | None = None
         #: None while the axis takes part in the loop; then why it left (its fault, or the run's end)
         self.stopped: str | None = None
+        #: monotonic s until which a stopped axis's reads may still name its fault's bits
+        self._fault_bits_until: float | None = None
         self.newest_received = 0.0  # host s of the newest sample
         self.last_sample_tick = 0  # ticks_run when the newest sample arrived
         self.command = 0.0  # the last decided command, held until a new sample decides another
@@ -279,8 +281,13 @@ class Axis:
             self.control.apply(self.pipeline)
 
     # -- the stop ------------------------------------------------------------------------------
-    def deactivate(self, sample_period_s: float) -> bool:
-        """Zero and disable the drive (one more try after a full transmit queue); True if sent."""
+    def deactivate(self, sample_period_s: float, wait_for_fault_bits: bool = True) -> bool:
+        """Zero and disable the drive (one more try after a full transmit queue); True if sent.
+
+        ``wait_for_fault_bits``: wait up to :data:`HEARTBEAT_WAIT_S` for the heartbeat that names a
+        drive fault's bits; False (an axis stopped while the others run on): the loop's later reads
+        of it name them (:meth:`drain_stopped`), so its tick waits for nothing.
+        """
         if self.drive is None:
             return True
         try:
@@ -296,8 +303,43 @@ class Axis:
             self.warnings.append(
                 f"deactivate: the zero command or the disable could not be sent ({self.drive.last_error}); the drive's own watchdog stops the motor"
             )
-        self._complete_drive_fault()
+        if wait_for_fault_bits:
+            self.complete_drive_fault()
+        elif self._fault_unnamed():
+            self._fault_bits_until = time.monotonic() + HEARTBEAT_WAIT_S
         return deactivated
+
+    def drain_stopped(self) -> None:
+        """A tick's read of an axis stopped while others run: its frames taken (none pile up on a
+        shared bus) and, for a while after its stop, its fault named by the bits of a heartbeat."""
+        if self.drive is None:
+            return
+        try:
+            bits = self.drive.read().drive_fault
+        except Exception:  # its bus failed after its stop: nothing more to learn from it
+            self._fault_bits_until = None
+            return
+        if self._fault_bits_until is None:
+            return
+        if bits:
+            self._name_fault_bits(bits)
+        if bits or time.monotonic() >= self._fault_bits_until:
+            self._fault_bits_until = None
+
+    def _fault_unnamed(self) -> bool:
+        fault = self.safety.fault
+        return fault is not None and fault.code == "drive_fault" and fault.bits is None
+
+    def _name_fault_bits(self, bits: int) -> None:
+        fault = self.safety.fault
+        assert fault is not None
+        named = replace(
+            fault,
+            bits=bits,
+            message=f"the drive reports fault bits 0x{bits:x} (seen first as: {fault.message})",
+        )
+        self.safety.fault = named
+        self.safety.history = [named if f is fault else f for f in self.safety.history]
 
     def close_drive(self) -> None:
         if self.drive is None:
@@ -307,14 +349,13 @@ class Axis:
         except Exception as error:
             self.warnings.append(f"close: {error}")
 
-    def _complete_drive_fault(self) -> None:
+    def complete_drive_fault(self) -> None:
         """Add the heartbeat's fault bits to a drive fault seen first in a feedback status.
 
         A drive's status bits say "faulted" up to a heartbeat period before its heartbeat names the
         fault; the bits are latched, so the next heartbeat (after deactivate) still carries them.
         """
-        fault = self.safety.fault
-        if fault is None or fault.code != "drive_fault" or fault.bits is not None:
+        if not self._fault_unnamed():
             return
         deadline = time.monotonic() + HEARTBEAT_WAIT_S
         while time.monotonic() < deadline:
@@ -323,12 +364,6 @@ class Axis:
             except Exception:  # the bus is gone: report what is known
                 return
             if bits:
-                named = replace(
-                    fault,
-                    bits=bits,
-                    message=f"the drive reports fault bits 0x{bits:x} (seen first as: {fault.message})",
-                )
-                self.safety.fault = named
-                self.safety.history = [named if f is fault else f for f in self.safety.history]
+                self._name_fault_bits(bits)
                 return
             time.sleep(self.config.drive.sample_period_s / 2)  # the poll interval of a bounded wait

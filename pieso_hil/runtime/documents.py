@@ -43,6 +43,7 @@ __all__ = [
     "axis_ticks",
     "identified_document",
     "run_document",
+    "stopped_by",
 ]
 
 log = logging.getLogger(__name__)
@@ -192,6 +193,7 @@ def run_document(
         "ended_utc": _utc(service.ended_wall),
         "reason": reason,
         "fault": None if safety.fault is None else safety.fault.as_dict(),
+        "stopped_by": stopped_by(service, axis),
         "faults": [f.as_dict() for f in safety.history],
         "loop": {
             **(service.clock.stats.summary() if loop is None else loop),
@@ -247,6 +249,7 @@ def axes_run_document(
             # the loop's ticks while the drive ran: a drive a fault stopped ran until the fault
             "ticks": axis_ticks(service, axis),
             "fault": None if axis.safety.fault is None else axis.safety.fault.as_dict(),
+            "stopped_by": stopped_by(service, axis),
             "verdict": document["verdict"],
             "parameters": {
                 name: {k: entry.get(k) for k in ("value", "half_width", "unit")}
@@ -294,13 +297,28 @@ def axes_run_document(
 
 def axis_reason(service: Service, axis: Axis, reason: str | None) -> str | None:
     """How the run ended for ``axis``: "fault" for its own fault; under ``stop_axis`` another
-    drive's fault is not this one's, which ran on to the run's end (its stop request, or
-    "completed"); otherwise the run's ``reason``."""
+    drive's fault in the loop is not this one's, which ran on to the run's end (its stop request,
+    or "completed"); otherwise (a fault before the loop stops every drive) the run's ``reason``."""
     if axis.safety.fault is not None:
         return "fault"
-    if reason == "fault" and service.config.safety.on_axis_fault == "stop_axis":
+    if reason == "fault" and _ran_on(service):
         return service.stop_reason or "completed"
     return reason
+
+
+def stopped_by(service: Service, axis: Axis) -> dict[str, Any] | None:
+    """Another drive's fault that stopped ``axis`` (that drive's name and the fault), None where
+    none did (its own fault, no fault, or ``stop_axis`` once the loop ran: the others ran on)."""
+    fault = service.fault
+    if fault is None or axis.safety.fault is not None or _ran_on(service):
+        return None
+    return {"drive": _faulted(service, fault)} | fault.as_dict()
+
+
+def _ran_on(service: Service) -> bool:
+    """Whether the drives a fault was not of ran on: ``stop_axis``, and the loop had started (a
+    fault in the bring-up, a silent drive or a refused configure, stops them all)."""
+    return service.config.safety.on_axis_fault == "stop_axis" and service.clock.stats.ticks_run > 0
 
 
 def axis_ticks(service: Service, axis: Axis) -> int:

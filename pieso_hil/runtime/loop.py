@@ -94,6 +94,9 @@ class ControlLoop:
         for bus in buses:
             bus.begin_read()
         try:
+            for axis in self.service.axes:
+                if axis.stopped is not None:
+                    axis.drain_stopped()
             if not self.service.banks:  # one drive, or fewer of one shape than a bank pays off for
                 return [(axis, axis.read(t)) for axis in running]
             read: dict[Axis, tuple[Fault | None, Feedback | None]] = {}
@@ -110,7 +113,8 @@ class ControlLoop:
         axis.stopped = fault.code
         if self.stop_all:
             return True
-        axis.deactivate(axis.config.drive.sample_period_s)
+        # the others' commands are due within the period: its fault's bits are named later
+        axis.deactivate(axis.config.drive.sample_period_s, wait_for_fault_bits=False)
         return False
 
     def _schedule(self, t: float, running: list[Axis]) -> None:

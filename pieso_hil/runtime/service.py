@@ -26,7 +26,7 @@ from pathlib import Path
 from types import FrameType
 from typing import TYPE_CHECKING, Any
 
-from drivers.errors import ConfigureError
+from drivers.errors import ConfigureError, DriveError
 from pieso_hil.config import RunConfig
 from pieso_hil.exit_codes import RUN_EXIT, ExitCode
 from pieso_hil.runtime.axis import Axis, SampleCounts
@@ -55,6 +55,14 @@ if TYPE_CHECKING:
     from drivers.shared_bus import SharedBus
 
 __all__ = ["SampleCounts", "Service"]
+
+
+class _AxisFailed(Exception):
+    """A step of one drive's bring-up failed: ``code`` is that drive's fault (the run stops)."""
+
+    def __init__(self, axis: Axis, code: str, error: Exception) -> None:
+        super().__init__(str(error))
+        self.axis, self.code, self.error = axis, code, error
 
 
 class Service:
@@ -170,7 +178,12 @@ class Service:
                     # the sampled models now, not in the first tick (nor between the first
                     # feedback and the enable, where samples wait for the drive's confirmation)
                     axis.pipeline.identification.prepare(axis.config.drive.sample_period_s)
-                    axis.drive.configure()
+                    try:
+                        axis.drive.configure()
+                    except ConfigureError as error:
+                        raise _AxisFailed(axis, "drive_config", error) from error
+                    except DriveError as error:  # e.g. no drive answered on its node
+                        raise _AxisFailed(axis, "configure", error) from error
                 firsts = wait_first_feedback(
                     self.axes,
                     self.config.safety.first_feedback_timeout_s,
@@ -196,6 +209,10 @@ class Service:
                         self._enable_refused(refusal)
                     if any(axis.stopped is None for axis in self.axes):
                         loop.run(self.duration_s)
+            except _AxisFailed as failed:  # one drive's configure: its fault; the others stop
+                failed.axis.safety.report(self.loop_time(), failed.code, str(failed.error))
+                # a drive that refused its setup is a config problem, exit 3
+                self._config_refused = failed.code == "drive_config"
             except ConfigureError as error:  # a drive refused its setup: a config problem, exit 3
                 for axis in self.axes:
                     axis.safety.report(self.loop_time(), "drive_config", str(error))
@@ -264,8 +281,9 @@ class Service:
         for axis in self.axes:
             if axis.zero_sent_at_stop is None:
                 deactivated &= axis.deactivate(axis.config.drive.sample_period_s)
-            else:
+            else:  # stopped in the loop: its fault's bits, if the loop's reads did not name them
                 deactivated &= axis.zero_sent_at_stop
+                axis.complete_drive_fault()
             axis.close_drive()
             self.warnings += [(f"{axis.name}: {w}" if self.several else w) for w in axis.warnings]
             axis.warnings.clear()

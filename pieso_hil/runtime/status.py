@@ -36,7 +36,7 @@ class StatusLine:
         """The loop's counts, then one row per drive (the only drive's on the same line)."""
         stats = service.clock.stats
         head = f"t {stats.ticks * stats.period_s:7.2f} s | ticks {stats.ticks} overruns {stats.overruns}"
-        rows = [self._row(axis) for axis in service.axes]
+        rows = [self._row(axis, service) for axis in service.axes]
         if len(rows) == 1:
             return f"{head} | {rows[0]}"
         return "\n".join(
@@ -44,10 +44,25 @@ class StatusLine:
         )
 
     @staticmethod
-    def _row(axis: Any) -> str:
+    def _state(axis: Any, service: Any) -> str | None:
+        """How ``axis`` stopped (None while it runs): its own stop, another drive's fault, or the
+        run's end."""
+        if axis.stopped is not None:
+            return f"stopped: {axis.stopped}"
+        if axis.zero_sent_at_stop is None:
+            return None
+        fault = service.fault
+        if fault is not None and axis.safety.fault is None:
+            by = next(other.name for other in service.axes if other.safety.fault is fault)
+            return f"stopped: {by}'s fault"
+        return "stopped: the run ended"
+
+    @classmethod
+    def _row(cls, axis: Any, service: Any) -> str:
         snapshot = axis.latest
+        stopped = cls._state(axis, service)
         if snapshot is None:
-            return "waiting for feedback" if axis.stopped is None else f"stopped: {axis.stopped}"
+            return "waiting for feedback" if stopped is None else stopped
         names = axis.pipeline.identification.observer.settings.parameter_names
         fit = snapshot.intervals
         if fit is None:
@@ -57,9 +72,11 @@ class StatusLine:
             shown = zip(names, snapshot.theta_hat, half_widths)
             theta = "  ".join(f"{n} {v:+.4g}±{h:.2g}" for n, v, h in shown)
             theta += f" ({fit.level:.0%})"
-        state = snapshot.verdict if axis.stopped is None else f"stopped: {axis.stopped}"
+        state = snapshot.verdict if stopped is None else f"{snapshot.verdict}, {stopped}"
+        # a stopped drive was sent zero (its own stop or the run's: zero_sent_at_stop)
+        u = 0.0 if axis.zero_sent_at_stop else snapshot.command
         return (
-            f"{theta} | u {snapshot.command:+.3f} {axis.config.input_unit}"
+            f"{theta} | u {u:+.3f} {axis.config.input_unit}"
             f" | PE {snapshot.pe_rate:.3f}/s | {state} | lost {axis.counts.lost}"
         )
 

@@ -785,6 +785,19 @@ def test_the_cli_errors_are_one_line(run_folder: Path, tmp_path: Path) -> None:
     assert plot.stderr.count("\n") == 1 and not (tmp_path / "h.txt").exists()
 
 
+def test_an_empty_pass_band_file_says_so_and_what_it_holds(tmp_path: Path) -> None:
+    """Before: "the top level must be a mapping of sections, got NoneType" (a run config's)."""
+    (tmp_path / "bands.yaml").write_text("# none yet\n")
+    band = _registry(
+        tmp_path, "compare", "--model", "M1", "--pass-band", str(tmp_path / "bands.yaml")
+    )
+    assert band.returncode == 3 and band.stderr.count("\n") == 1, band.stderr
+    assert f"{tmp_path / 'bands.yaml'}: empty: a pass band file holds" in band.stderr
+    assert "{model: {param: [low, high]}}" in band.stderr and "sections" not in band.stderr
+    with pytest.raises(ConfigError, match=r"x.yaml: a mapping .* expected, got list"):
+        pass_band_from_mapping([1], "x.yaml")
+
+
 def test_the_cli_refuses_bad_numbers_and_survives_a_link_loop(
     run_folder: Path, tmp_path: Path
 ) -> None:
@@ -836,6 +849,7 @@ def test_a_run_that_observed_no_sample_stores_no_parameters_and_never_stands_for
         },
         "derived": {"tau": {"formula": "-1/d", "unit": "s", "value": None, "half_width": None}},
         "convergence": {"verdict": "warming up", "samples": 0},
+        "validation": {"samples": 0, "velocity_fit_percent": None, "position_fit_percent": None},
     }
     run = {"run_id": "empty-run-0001", "drive": "d1", "reason": "fault", "host": "rig"}
     record = run_record(identified, run)
@@ -994,23 +1008,107 @@ def test_an_identified_yaml_without_a_part_every_run_writes_is_refused(
     assert f"identified.yaml: incomplete (cut off?): missing {key}" in str(caught.value)
 
 
-def test_a_damaged_top_run_json_of_several_drives_costs_only_itself(
-    run_folder: Path, tmp_path: Path
-) -> None:
-    """Before: the top folder refused, none of its drives stored."""
-    top = tmp_path / "fleet" / "arm"
-    for number, name in enumerate(("left", "right"), start=1):
+def _several_drives(run_folder: Path, top: Path, names: tuple[str, ...]) -> Path:
+    """A several-drives run folder ``top``: a copy of the real run per drive, its top run.json
+    and config.yaml."""
+    drives = {}
+    for number, name in enumerate(names, start=1):
         shutil.copytree(run_folder, top / name)
         run = json.loads((top / name / "run.json").read_text())
         run.update(run_id=f"{number:032x}", drive=name)
         (top / name / "run.json").write_text(json.dumps(run))
+        drives[name] = {"run_id": run["run_id"], "folder": name}
     (top / "config.yaml").write_text("drives: []\n")
+    (top / "run.json").write_text(json.dumps({"schema": 1, "run_group": "g", "drives": drives}))
+    return top
+
+
+def test_a_damaged_top_run_json_of_several_drives_costs_only_itself(
+    run_folder: Path, tmp_path: Path
+) -> None:
+    """Before: the top folder refused, none of its drives stored."""
+    top = _several_drives(run_folder, tmp_path / "fleet" / "arm", ("left", "right"))
     (top / "run.json").write_text('{"schema": 1, "drives": {"left": ')  # cut off
     done = _registry(tmp_path, "import", str(tmp_path / "fleet"))
     assert done.returncode == 1
     assert done.stdout.startswith("2 stored, 0 duplicate, 1 refused (malformed 1)"), done.stdout
     (line,) = done.stderr.splitlines()
     assert str(top / "run.json") in line and "not valid JSON" in line
+
+
+@pytest.mark.parametrize("top", ["cut", "removed"])
+def test_a_drive_that_lost_a_document_is_refused_and_named_whatever_the_top_run_json(
+    run_folder: Path, tmp_path: Path, top: str
+) -> None:
+    """Each drive's folder missing its identified.yaml or its run.json is refused, counted and
+    named (before: the one without identified.yaml passed by without a word beside a cut top
+    run.json, the one without run.json beside a removed one); a replay's input (config.yaml and
+    can.log) beside them is no run folder."""
+    arm = _several_drives(run_folder, tmp_path / "fleet" / "arm", ("a", "b", "c", "d"))
+    if top == "cut":
+        (arm / "run.json").write_bytes((arm / "run.json").read_bytes()[:30])
+    else:
+        (arm / "run.json").unlink()
+    (arm / "b" / "identified.yaml").unlink()
+    (arm / "c" / "run.json").unlink()
+    replay_input = tmp_path / "fleet" / "input"
+    replay_input.mkdir()
+    for name in ("config.yaml", "can.log"):
+        shutil.copy(run_folder / name, replay_input / name)
+    done = _registry(tmp_path, "import", str(tmp_path / "fleet"))
+    assert done.returncode == 1
+    counts = "malformed 1, missing 2" if top == "cut" else "missing 2"
+    refused = 3 if top == "cut" else 2
+    assert done.stdout.startswith(f"2 stored, 0 duplicate, {refused} refused ({counts})"), (
+        done.stdout
+    )
+    lines = done.stderr.splitlines()
+    assert len(lines) == refused and "Traceback" not in done.stderr
+    assert any(str(arm / "b" / "identified.yaml") + ": missing" in line for line in lines)
+    assert any(line.endswith(f"{arm / 'c' / 'run.json'}: missing") for line in lines), lines
+    assert not any(str(replay_input) in line for line in lines)
+
+
+@pytest.mark.parametrize(
+    ("cut", "named"),
+    [
+        ("a number", "its last line has no newline"),  # the fit stored as 90.4, 90.42406...
+        ("the last line", "missing validation.velocity_fit_percent"),
+        ("the validation section", "missing validation"),
+    ],
+)
+def test_an_identified_yaml_cut_anywhere_in_its_last_section_is_refused(
+    run_folder: Path, tmp_path: Path, cut: str, named: str
+) -> None:
+    """An ended run's identified.yaml ends with its validation section, velocity_fit_percent last,
+    each line with its newline: a file cut in it is refused (before: stored with the position fit
+    cut to its first digits and the velocity fit lost, and the intact file a duplicate after)."""
+    folder = tmp_path / "copy"
+    shutil.copytree(run_folder, folder)
+    text = (run_folder / "identified.yaml").read_text()
+    assert text.endswith("\n") and text.splitlines()[-1].startswith("  velocity_fit_percent: ")
+    position = text.index("  position_fit_percent: ")
+    end = {
+        "a number": text.index(".", position) + 2,
+        "the last line": text.index("  velocity_fit_percent: "),
+        "the validation section": text.index("validation:\n"),
+    }[cut]
+    (folder / "identified.yaml").write_text(text[:end])
+    with pytest.raises(RecordRefused) as caught:
+        record_from_folder(folder)
+    assert caught.value.reason == "malformed"
+    assert f"{folder}: identified.yaml: incomplete (cut off?): " in str(caught.value)
+    assert named in str(caught.value)
+
+
+def test_a_running_snapshot_needs_no_validation_section(run_folder: Path) -> None:
+    """A run still going writes its identified.yaml without the validation (only its end has one)."""
+    identified = yaml.safe_load((run_folder / "identified.yaml").read_text())
+    run = json.loads((run_folder / "run.json").read_text())
+    del identified["validation"]
+    assert run_record(identified, {**run, "reason": "running"})["validation"] is None
+    with pytest.raises(RecordRefused, match="missing validation$"):
+        run_record(identified, run)
 
 
 def test_compare_takes_each_drives_newest_finished_run_with_intervals_and_says_when_it_cannot(
@@ -1128,3 +1226,60 @@ def test_the_cli_words_one_of_a_thing_and_a_missing_or_ambiguous_run_id(
     empty = _registry(tmp_path, "show", "")
     assert empty.returncode == 2 and empty.stderr.count("\n") == 1
     assert "a run id" in empty.stderr and "ambiguous" not in empty.stderr
+
+
+# --- replays into the registry (pieso-hil replay --registry) ---------------------------------
+
+
+def _replay(*args: str, capsys: pytest.CaptureFixture[str]) -> tuple[int, str, str]:
+    """``pieso-hil replay ARGS --jobs 1`` in this process: its exit code, stdout and stderr."""
+    from pieso_hil import cli
+
+    code = cli.main(["replay", *args, "--jobs", "1"])
+    captured = capsys.readouterr()
+    return code, captured.out, captured.err
+
+
+def test_a_batch_says_which_records_were_stored_before_and_which_another_log_gave(
+    run_folder: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """Two copies of one log identify the same model: one record, the second log's said to be
+    identical to it (before: "1 already there" in a new registry, which reads like a bug); the
+    same batch again: both stored before."""
+    logs = tmp_path / "logs"
+    for name in ("a", "b"):
+        (logs / name).mkdir(parents=True)
+        for file in ("config.yaml", "can.log"):
+            shutil.copy(run_folder / file, logs / name / file)
+    db = tmp_path / "new.sqlite3"
+    for out, summary in (
+        (
+            "first",
+            "1 stored, 0 already there, 1 identical to another log's record of this batch"
+            " (the same identified model and config), 0 refused",
+        ),
+        ("again", "0 stored, 2 already there, 0 refused"),
+    ):
+        code, printed, _ = _replay(
+            str(logs), "--out", str(tmp_path / out), "--registry", str(db), capsys=capsys
+        )
+        assert code == 0
+        assert printed.splitlines()[-1] == f"registry {db}: {summary}"
+
+
+def test_a_batch_stopped_by_a_damaged_line_names_the_file_and_the_line(
+    run_folder: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """``--on-error stop`` in a batch: ``FILE:LINE: replay stopped: ...`` as for one log (before:
+    ``FILE: replay stopped: LINE: ...``)."""
+    folder = tmp_path / "logs" / "damaged"
+    folder.mkdir(parents=True)
+    shutil.copy(run_folder / "config.yaml", folder / "config.yaml")
+    lines = (run_folder / "can.log").read_text().splitlines(keepends=True)
+    (folder / "can.log").write_text("".join([*lines[:4], "not a frame\n", *lines[4:]]))
+    code, _, errors = _replay(
+        str(tmp_path / "logs"), "--out", str(tmp_path / "out"), "--on-error", "stop", capsys=capsys
+    )
+    assert code == 1
+    (line,) = errors.splitlines()
+    assert line.startswith(f"pieso-hil: {folder / 'can.log'}:5: replay stopped: "), line

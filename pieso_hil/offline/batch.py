@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import multiprocessing
 import os
+import re
 import time
 from collections.abc import Callable, Iterable, Iterator, Sequence
 from concurrent.futures import Future, ProcessPoolExecutor
@@ -221,9 +222,12 @@ def replay_one(source: Path, options: BatchOptions) -> LogOutcome:
     replay = replay_csv if source.suffix.lower() == ".csv" and is_sample_csv(source) else replay_log
     try:
         result = replay(source, config, window=options.window, on_error=options.on_error)  # type: ignore[arg-type]
-    except ReplayError as error:  # it names the file: the line already does
-        reason = _one_line(str(error)).removeprefix(f"{source}:").lstrip()
-        return failed(ExitCode.FAILURE, "replay stopped: " + reason)
+    except ReplayError as error:  # it names the file and where in it: kept whole, as for one log
+        reason = _one_line(str(error))
+        at = re.match(rf"{re.escape(str(source))}(:#?\d+)?: ", reason)  # file:line, file:#frame
+        where, rest = (at.group(1) or "", reason[at.end() :]) if at else ("", reason)
+        line = f"{source}{where}: replay stopped: {rest}"
+        return LogOutcome(source, ExitCode.FAILURE, line, total_s=time.perf_counter() - began)
     except Exception as error:  # a bug must not cost the batch its other logs
         return failed(ExitCode.FAILURE, f"replay failed ({type(error).__name__}: {error})")
     counts = result.counts

@@ -22,6 +22,8 @@ __all__ = ["FOLDER_FILES", "import_folders"]
 
 #: the documents a run folder holds: a path to one of them names its folder
 FOLDER_FILES = ("run.json", "identified.yaml", "config.yaml")
+#: a folder with either is a run folder, whole or damaged (a replay's input has a config.yaml too)
+_RESULTS = ("run.json", "identified.yaml")
 
 
 def _expand(arguments: Sequence[str]) -> Iterator[tuple[str, Path | None]]:
@@ -38,13 +40,14 @@ def _expand(arguments: Sequence[str]) -> Iterator[tuple[str, Path | None]]:
 
 
 def _run_folders(path: Path, seen: set[Path] | None = None) -> Iterator[Path]:
-    """The run folders at or under ``path`` (a folder with a run.json; not looked inside)."""
+    """The run folders at or under ``path`` (a folder with a run.json or an identified.yaml: one
+    without the other is refused, not passed by; not looked inside)."""
     seen = set() if seen is None else seen
     real = path.resolve()
     if real in seen:  # a link back up the tree
         return
     seen.add(real)
-    if (path / "run.json").is_file():
+    if any((path / name).is_file() for name in _RESULTS):
         yield path
         return
     try:
@@ -80,15 +83,18 @@ def import_folders(args: argparse.Namespace) -> int:
                 continue
             found = list(_run_folders(path))
             if not found:
-                refuse("missing", f"{path}: no run folder (with a run.json) in it")
+                refuse(
+                    "missing",
+                    f"{path}: no run folder (with a run.json or an identified.yaml) in it",
+                )
             for folder in found:
                 try:
                     # several drives: each drive's folder on its own, so one bad drive costs one
                     drives = several_drives(folder) or [folder]
                 except RecordRefused as error:
                     refuse(error.reason, error.message)
-                    # a damaged top run.json of a several-drives run: its drives' folders, each
-                    # with its own documents, are still whole
+                    # a damaged top run.json of a several-drives run: its drives' folders each
+                    # hold their own documents; a drive's folder that lost one is refused too
                     drives = _drive_folders(folder)
                 for drive_folder in drives:
                     try:
@@ -132,17 +138,13 @@ def import_folders(args: argparse.Namespace) -> int:
 
 
 def _drive_folders(folder: Path) -> list[Path]:
-    """The sub-folders of ``folder`` that are drives' run folders (a run.json and an
-    identified.yaml each)."""
+    """The sub-folders of run folder ``folder`` that are its drives' (a drive's folder holds its
+    config.yaml from the run's start, its run.json and identified.yaml once it has results)."""
     try:
         children = sorted(p for p in folder.iterdir() if p.is_dir())
     except OSError:
         return []
-    return [
-        child
-        for child in children
-        if (child / "run.json").is_file() and (child / "identified.yaml").is_file()
-    ]
+    return [child for child in children if any((child / n).is_file() for n in FOLDER_FILES)]
 
 
 def _is_replay(folder: Path) -> bool:

@@ -139,8 +139,16 @@ def pass_band_from_mapping(document: Any, source: str) -> PassBands:
 
     Raises :class:`ConfigError` naming ``source`` and the field.
     """
+    if document is None:
+        raise ConfigError(
+            f"{source}: empty: a pass band file holds {{model: {{param: [low, high]}}}}"
+            " (e.g. PME1R: {b: [15.0, 30.0]})"
+        )
     if not isinstance(document, dict):
-        raise ConfigError(f"{source}: a mapping {{model: {{param: [low, high]}}}} expected")
+        raise ConfigError(
+            f"{source}: a mapping {{model: {{param: [low, high]}}}} expected,"
+            f" got {type(document).__name__}"
+        )
     bands: PassBands = {}
     for model, params in document.items():
         if not isinstance(params, dict) or not params:

@@ -17,11 +17,13 @@ from typing import Any
 
 import yaml
 
-from pieso_hil.registry.schema import RECORD_SCHEMA, RecordRefused, validate_record
+from pieso_hil.registry.schema import RECORD_SCHEMA, RUNNING, RecordRefused, validate_record
 
 __all__ = ["record_from_folder", "run_record", "several_drives"]
 
 _FOLDER_TIME = re.compile(r"^(\d{4})(\d{2})(\d{2})T(\d{2})(\d{2})(\d{2})Z")
+#: what the validation section of an ended run's identified.yaml always holds, its last line last
+_VALIDATION_KEYS = ("samples", "position_fit_percent", "velocity_fit_percent")
 
 
 # --- records from run documents -------------------------------------------------------------
@@ -62,7 +64,7 @@ def run_record(
     every run has; those of :func:`validate_record` for values out of range).
     """
     parameters = _mapping(identified, "parameters", "identified.yaml")
-    _check_complete(identified, parameters)
+    _check_complete(identified, parameters, ended=run.get("reason") not in (None, RUNNING))
     run_id = run.get("run_id") or fallback_id
     if run_id is None:
         raise RecordRefused("malformed", "run.json: run_id: missing (and no fallback id given)")
@@ -134,9 +136,11 @@ def run_record(
     return validate_record(plain)
 
 
-def _check_complete(identified: dict[str, Any], parameters: dict[str, Any]) -> None:
+def _check_complete(identified: dict[str, Any], parameters: dict[str, Any], ended: bool) -> None:
     """Refuse ("malformed") an ``identified.yaml`` without a part every run writes: a file cut off
-    (a copy, a full disk) still parses as YAML, and would be stored as a record with parts lost."""
+    (a copy, a full disk) still parses as YAML, and would be stored as a record with parts lost.
+    ``ended``: the run has ended, so the file ends with its validation section (a running
+    snapshot's has none)."""
     missing = [key for key in ("model",) if key not in identified]
     convergence = identified.get("convergence")
     if "verdict" not in identified and not (
@@ -151,6 +155,18 @@ def _check_complete(identified: dict[str, Any], parameters: dict[str, Any]) -> N
                 f"{', '.join(f'parameters.{n}' for n in lacking)} (parameter_names lists"
                 f" {', '.join(map(str, names))})"
             )
+    # a parameter cut off after its name parses as an entry without a value
+    missing += [
+        f"parameters.{n}.value"
+        for n, entry in parameters.items()
+        if isinstance(entry, dict) and "value" not in entry
+    ]
+    if ended:  # the last section, cut first: each of its lines is there (a value may be null)
+        validation = identified.get("validation")
+        if not isinstance(validation, dict):
+            missing.append("validation")
+        else:
+            missing += [f"validation.{k}" for k in _VALIDATION_KEYS if k not in validation]
     if missing:
         raise RecordRefused(
             "malformed", f"identified.yaml: incomplete (cut off?): missing {'; '.join(missing)}"
@@ -175,7 +191,10 @@ def _read(path: Path) -> bytes:
     try:
         return path.read_bytes()
     except FileNotFoundError:
-        raise RecordRefused("missing", f"{path}: missing (not a run folder?)") from None
+        # beside the other document, the folder is a run folder that lost this one
+        damaged = any((path.parent / n).is_file() for n in ("run.json", "identified.yaml"))
+        where = "" if damaged else " (not a run folder?)"
+        raise RecordRefused("missing", f"{path}: missing{where}") from None
     except OSError as error:
         raise RecordRefused("unreadable", f"{path}: cannot read ({error.strerror})") from None
 
@@ -229,6 +248,11 @@ def _drive_record(folder: Path) -> dict[str, Any]:
     run_bytes = _read(folder / "run.json")
     identified = _yaml_mapping(folder / "identified.yaml", identified_bytes)
     run = _json_mapping(folder / "run.json", run_bytes)
+    if not identified_bytes.endswith(b"\n"):  # the writer ends every line: the last one was cut
+        raise RecordRefused(
+            "malformed",
+            f"{folder}: identified.yaml: incomplete (cut off?): its last line has no newline",
+        )
     # the same files give the same id: importing an old folder twice stores it once
     fallback = "sha256:" + hashlib.sha256(identified_bytes + run_bytes).hexdigest()[:32]
     try:

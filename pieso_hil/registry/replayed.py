@@ -21,14 +21,24 @@ class ReplayRecorder:
         self.db = str(db)
         self._store = Registry(db)
         self.stored = 0
-        self.duplicate = 0
+        self.duplicate = 0  # records stored before this batch
+        #: records identical to one that another log of this batch stored (a replay's run id is a
+        #: digest of its identified.yaml and config: logs that identify alike give one record)
+        self.identical = 0
         self.refused = 0  # folders whose records were not stored
+        self._stored_ids: set[str] = set()
 
     def summary(self) -> str:
-        """``registry DB: N stored, M already there, K refused``."""
+        """``registry DB: N stored, M already there[, I identical to ...], K refused``."""
+        identical = (
+            f" {self.identical} identical to another log's record of this batch (the same"
+            " identified model and config),"
+            if self.identical
+            else ""
+        )
         return (
             f"registry {self.db}: {self.stored} stored, {self.duplicate} already there,"
-            f" {self.refused} refused"
+            f"{identical} {self.refused} refused"
         )
 
     def record(self, run_dir: Path) -> int:
@@ -37,7 +47,12 @@ class ReplayRecorder:
             for record in record_from_folder(run_dir):
                 added = self._store.add(record, "replay")
                 self.stored += added.stored
-                self.duplicate += added.duplicate
+                if added.stored:
+                    self._stored_ids.add(added.run_id)
+                elif added.run_id in self._stored_ids:
+                    self.identical += 1
+                else:
+                    self.duplicate += 1
         except (RecordRefused, RegistryError) as error:  # this log's line; the batch goes on
             print(f"pieso-hil: registry {self.db}: {run_dir}: {error}", file=sys.stderr)
             self.refused += 1

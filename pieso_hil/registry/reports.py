@@ -9,6 +9,8 @@ import math
 from pathlib import Path
 from typing import Any
 
+import yaml
+
 from pieso_hil.errors import ConfigError, load_yaml_mapping
 from pieso_hil.exit_codes import ExitCode
 from pieso_hil.registry.output import (
@@ -208,6 +210,14 @@ def drive_history(args: argparse.Namespace) -> int:
     return ExitCode.OK
 
 
+def _yaml_document(path: str) -> Any:
+    """The YAML document of file ``path``, whatever its top level (an empty file's: None)."""
+    try:
+        return yaml.safe_load(Path(path).read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, yaml.YAMLError):
+        return load_yaml_mapping(path)  # it raises, naming the file and what is wrong (a line)
+
+
 def compare_model(args: argparse.Namespace) -> int:
     """``registry compare``: the outliers among the drives of one model."""
     from pieso_hil.registry.queries import compare, pass_band_from_mapping
@@ -217,7 +227,7 @@ def compare_model(args: argparse.Namespace) -> int:
         return ExitCode.USAGE
     bands = None
     if args.pass_band:
-        bands = pass_band_from_mapping(load_yaml_mapping(args.pass_band), str(args.pass_band))
+        bands = pass_band_from_mapping(_yaml_document(args.pass_band), str(args.pass_band))
     with _open(args) as registry:
         records = registry.runs(model=args.model)
     if not records:

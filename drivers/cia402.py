@@ -96,6 +96,13 @@ class Cia402Drive(Drive):
         bases = (0x080, 0x180, 0x200, 0x280, 0x300, 0x380, 0x400, 0x480, 0x500, 0x580, 0x600, 0x700)
         return cls.BUS_WIDE_IDS | frozenset((base + node_id, False) for base in bases)
 
+    @classmethod
+    def received_ids(cls, node_id: int) -> frozenset[tuple[int, bool]]:
+        """What the host receives of node ``node_id``: EMCY, TPDO 1-4, the SDO response and the
+        heartbeat (the host sends NMT, SYNC, the RPDOs and the SDO requests)."""
+        bases = (0x080, 0x180, 0x280, 0x380, 0x480, 0x580, 0x700)
+        return frozenset((base + node_id, False) for base in bases)
+
     def __init__(
         self,
         bus_config: Mapping[str, Any] | None = None,

@@ -267,6 +267,18 @@ class FrameLink(ABC):
         """(arbitration id, extended) of node ``node_id``'s frames, both directions."""
         return frozenset(cls.codec_for(node_id).ids)
 
+    @classmethod
+    def received_ids(cls, node_id: int) -> frozenset[tuple[int, bool]]:
+        """Those of :meth:`frame_ids` the host receives: the DBC's messages not sent by ``Host``
+        (a bus's acceptance filters must pass them)."""
+        codec = cls.codec_for(node_id)
+        sent = {
+            (codec.frame_id(message.name), message.is_extended_frame)
+            for message in codec.database.messages
+            if message.senders == ["Host"]
+        }
+        return cls.frame_ids(node_id) - sent
+
     def input_value(self, message: can.Message) -> float | None:
         """The input this drive was commanded by ``message`` (a recorded host frame), else None."""
         codec = getattr(self, "codec", None)

@@ -86,3 +86,13 @@ def test_a_node_id_beyond_the_protocol_is_a_config_error_exit_3_in_one_line(tmp_
     assert done.stderr.strip().count("\n") == 0
     assert "drive.node_id: pme1r node ids are 0..15, got 20" in done.stderr
     assert not (tmp_path / "runs").exists()  # refused before any run folder or bus
+
+
+def test_the_ids_a_host_receives_are_the_drive_s_frames_not_the_host_s() -> None:
+    """What a bus's acceptance filters must pass for a node (a config with ``can_filters`` on a
+    shared bus is checked against it): its feedback, never the host's commands."""
+    pme1r, odrive, cia402 = (protocol(name).received_ids for name in ("pme1r", "odrive", "cia402"))
+    assert {(0x181, False), (0x701, False)} <= pme1r(1) and (0x201, False) not in pme1r(1)
+    assert (3 << 5 | 0x09, False) in odrive(3) and (3 << 5 | 0x0C, False) not in odrive(3)
+    assert {(0x185, False), (0x585, False), (0x705, False), (0x085, False)} <= cia402(5)
+    assert not {(0x205, False), (0x605, False), (0x080, False), (0x000, False)} & cia402(5)

@@ -268,7 +268,7 @@ def test_a_forced_status_line_into_a_file_ends_its_last_row_before_the_summary(
     from pieso_hil.runtime.clock import LoopStats
     from pieso_hil.runtime.status import StatusLine
 
-    axis = SimpleNamespace(name="j1", latest=None, stopped=None)
+    axis = SimpleNamespace(name="j1", latest=None, stopped=None, zero_sent_at_stop=None)
     service = SimpleNamespace(clock=SimpleNamespace(stats=LoopStats(period_s=0.01)), axes=[axis])
     status = StatusLine("on", rate_hz=50.0)
     status.start(service)

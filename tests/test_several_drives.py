@@ -6,16 +6,18 @@ from __future__ import annotations
 import csv
 import json
 import os
+import re
 from pathlib import Path
-from typing import Any
+from typing import Any, get_args
 
 import can
 import pytest
 import yaml
+from pydantic import BaseModel, ValidationError
 
 from drivers.pme1r import PME1RCodec, PME1RRequest
 from pieso_hil.config import RunConfig, load_config
-from pieso_hil.errors import ConfigError
+from pieso_hil.errors import ConfigError, format_validation_error
 from pieso_hil.runtime.service import Service
 from tests.conftest import CONFIGS
 from tests.emulator_helpers import unique_channel
@@ -75,12 +77,16 @@ def test_each_drive_inherits_the_top_level_and_overrides_its_own_sections() -> N
     assert single.axes() == [single]
 
 
-#: a CiA 402 entry within its limits (torque input, Nm)
-CIA402: dict[str, Any] = {
-    "drive": {"protocol": "cia402", "input_limit": 0.5},
+#: what an entry of a torque input (Nm) gives under arm6_demo's top level (V): every value in the
+#: input's unit, within its limits
+IN_NM: dict[str, Any] = {
     "safety": {"max_command": 0.05},
     "excitation": {"amplitude": 0.02},
+    "observer": {"gamma": [10000, 1, 0.5], "theta_bound": 1000},
 }
+
+#: a CiA 402 entry within its limits (torque input, Nm)
+CIA402: dict[str, Any] = {**IN_NM, "drive": {"protocol": "cia402", "input_limit": 0.5}}
 
 
 @pytest.mark.parametrize(
@@ -118,8 +124,7 @@ CIA402: dict[str, Any] = {
                         "input_limit": 0.5,
                         "torque_constant": 0.05,
                     },
-                    "safety": {"max_command": 0.05},
-                    "excitation": {"amplitude": 0.02},
+                    **IN_NM,
                 },
             ],
             r"drives\[1\] \(b\): its frame id 0x061 is also drives\[0\]'s \(a\) on the same bus",
@@ -168,6 +173,20 @@ CIA402: dict[str, Any] = {
             ],
             r"drives\[1\] \(b\)\.drive\.serial: S1 is also drives\[0\]'s \(a\); a serial names one drive",
         ),
+        (  # the loop reads the top level's for every drive
+            [{"drive": {"name": "a"}, "identification": {"stop_when_converged": True}}],
+            r"drives\[0\] \(a\)\.identification\.stop_when_converged: set for the whole run, at"
+            r" the top level",
+        ),
+        (
+            [{"drive": {"name": "a"}}, {"drive": {"name": "b", "node_id": 2}, "loop": {}}],
+            r"^[^;]*: drives\[1\] \(b\)\.loop: unknown key \(allowed: drive, bus, emulator,"
+            r" observer, excitation, safety, identification\)$",
+        ),
+        (
+            [{"drive": {"name": "a"}}, {"drive": {"name": "b", "node_id": 2}, "obsrver": {}}],
+            r"drives\[1\] \(b\)\.obsrver: unknown key \(allowed: drive, bus, emulator,",
+        ),
         (
             [{"drive": {"name": "a", "node_id": "1"}}],
             r"drives\[0\] \(a\): drive\.node_id: Input should be a valid integer",
@@ -183,6 +202,159 @@ def test_a_bad_drive_entry_is_one_line_naming_it(
 ) -> None:
     with pytest.raises(ConfigError, match=message):
         _several(tmp_path, drives)
+
+
+def _validated(document: dict[str, Any]) -> RunConfig:
+    """``document`` validated as a file's config is, errors as ``ConfigError`` lines."""
+    try:
+        return RunConfig.model_validate(document)
+    except ValidationError as error:
+        raise ConfigError(format_validation_error(error, RunConfig, "x.yaml")) from None
+
+
+#: a PME1R top level (V) that gives its limits and amplitude, on a virtual bus
+VOLTS: dict[str, Any] = {
+    "drive": {"protocol": "pme1r", "input_limit": 10.0},
+    "bus": {"interface": "virtual", "channel": "units"},
+    "safety": {"max_command": 2.0},
+    "excitation": {"amplitude": 0.5},
+}
+ODRIVE_B = {"name": "b", "node_id": 5, "protocol": "odrive", "torque_constant": 0.05}
+
+
+def test_an_entry_of_another_input_unit_inherits_no_value_in_the_unit() -> None:
+    """Before: the ODrive entry ran with input_limit 10 Nm, max_command 2 Nm, amplitude 0.5 Nm."""
+    drives = [{"drive": {"name": "a", "node_id": 1}}, {"drive": ODRIVE_B}]
+    with pytest.raises(
+        ConfigError,
+        match=r"^x\.yaml: drives\[1\] \(b\): protocol odrive takes Nm where the top level's pme1r"
+        r" takes V: give drive\.input_limit, safety\.max_command, excitation\.amplitude,"
+        r" observer\.gamma, observer\.theta_bound in this entry, in Nm \(or per Nm\); values in"
+        r" the input's unit are not inherited across units$",
+    ):
+        _validated({**VOLTS, "drives": drives})
+    drives[1] = {"drive": {**ODRIVE_B, "input_limit": 0.5}, **IN_NM}
+    odrive = _validated({**VOLTS, "drives": drives}).axes()[1]
+    assert (odrive.drive.input_limit, odrive.safety.max_command) == (0.5, 0.05)
+    assert (odrive.excitation.amplitude, odrive.observer.gamma) == (0.02, [10000, 1, 0.5])
+    # the search's start and a known input gain are in the unit too; a formula of b per it
+    top = {
+        **VOLTS,
+        "excitation": {"amplitude": "auto", "auto_amplitude": {"start": 0.1}},
+        "observer": {"input_gain": 2.0, "theta0": [0.0, 0.0, 0.0]},  # zero is in no unit
+        "identification": {"derived": {"tau": {"formula": "-1/d"}, "k": {"formula": "-b/d"}}},
+    }
+    with pytest.raises(
+        ConfigError,
+        match=r"give drive\.input_limit, safety\.max_command,"
+        r" excitation\.auto_amplitude\.start, observer\.input_gain, observer\.gamma,"
+        r" observer\.theta_bound, identification\.derived in this entry",
+    ):
+        _validated({**top, "drives": [{"drive": ODRIVE_B}]})
+
+
+def test_an_entry_of_the_same_input_unit_inherits_as_before() -> None:
+    top = {
+        **VOLTS,
+        "drive": {"protocol": "odrive", "input_limit": 0.5, "torque_constant": 0.05},
+        "safety": {"max_command": 0.05},
+        "excitation": {"amplitude": 0.02},
+    }
+    drives = [
+        {"drive": {"name": "a", "node_id": 5}},
+        {"drive": {"name": "c", "protocol": "cia402", "node_id": 9}},  # Nm as well
+    ]
+    axis = _validated({**top, "drives": drives}).axes()[1]
+    assert (axis.drive.input_limit, axis.safety.max_command, axis.excitation.amplitude) == (
+        0.5,
+        0.05,
+        0.02,
+    )
+
+
+#: filters of node 1's PME1R frames the host receives: feedback and heartbeat
+NODE_1_FILTERS = [{"can_id": 0x181, "can_mask": 0x7FF}, {"can_id": 0x701, "can_mask": 0x7FF}]
+
+
+@pytest.mark.parametrize(
+    ("filters", "message"),
+    [
+        (  # before: the run failed with "b: no_feedback" at configure
+            NODE_1_FILTERS,
+            r"^x\.yaml: drives\[1\] \(b\): bus\.can_filters: no filter passes frame 0x182 of"
+            r" pme1r node 2 \(2 of its frame ids excluded\); every drive on the bus must receive"
+            r" its frames$",
+        ),
+        (  # python-can: a filter's extended flag must be the frame's
+            [{"can_id": 0x180, "can_mask": 0x7F0, "extended": True}, *NODE_1_FILTERS[1:]],
+            r"drives\[0\] \(a\): bus\.can_filters: no filter passes frame 0x181 of pme1r node 1",
+        ),
+        (
+            [{"can_id": 0x181}],
+            r"drives\[0\] \(a\): bus\.can_filters: a list of mappings of can_id and can_mask",
+        ),
+        ([{"can_id": 0x180, "can_mask": 0x7F0}, {"can_id": 0x700, "can_mask": 0x7F0}], None),
+    ],
+)
+def test_a_shared_bus_s_filters_must_pass_every_drive_s_frames(
+    filters: list[dict[str, Any]], message: str | None
+) -> None:
+    bus = {**VOLTS["bus"], "can_filters": filters}
+    drives = [{"drive": {"name": "a", "node_id": 1}}, {"drive": {"name": "b", "node_id": 2}}]
+    if message is None:
+        assert len(_validated({**VOLTS, "bus": bus, "drives": drives}).axes()) == 2
+        return
+    with pytest.raises(ConfigError, match=message):
+        _validated({**VOLTS, "bus": bus, "drives": drives})
+
+
+def test_yaml_s_unquoted_on_and_off_are_the_switch_s_words(tmp_path: Path) -> None:
+    """Before: ``status_line: on`` (docs/config.md) read as true and was refused."""
+    path = tmp_path / "run.yaml"
+    path.write_text(
+        "bus: {interface: virtual}\nsinks: {status_line: on}\nloop: {observer_bank: off}\n"
+    )
+    config = load_config(path, RunConfig)
+    assert (config.sinks.status_line, config.loop.observer_bank) == ("on", "off")
+
+
+DOCS = Path(__file__).resolve().parents[1] / "docs"
+
+
+def test_the_docs_example_config_validates() -> None:
+    """docs/several-drives.md's example under "The config: drives:", as the docs show it."""
+    text = (DOCS / "several-drives.md").read_text()
+    section = text.split("## The config: `drives:`", 1)[1]
+    block = section.split("```yaml\n", 1)[1].split("```", 1)[0]
+    axes = _validated(yaml.safe_load(block)).axes()
+    assert [axis.drive.name for axis in axes] == ["shoulder", "elbow", "gripper"]
+    assert axes[2].safety.max_command <= axes[2].drive.input_limit == 0.5
+
+
+def _keys(model: type[BaseModel], prefix: str = "") -> list[str]:
+    """Every key of ``model`` and of its sections defined in pieso_hil/config/, dotted."""
+    keys = []
+    for name, field in model.model_fields.items():
+        keys.append(prefix + name)
+        for candidate in (field.annotation, *get_args(field.annotation)):
+            if (
+                isinstance(candidate, type)
+                and issubclass(candidate, BaseModel)
+                and candidate.__module__.startswith("pieso_hil.config")
+            ):
+                keys += _keys(candidate, f"{prefix}{name}.")
+    return keys
+
+
+def test_docs_config_md_names_every_key_and_every_shipped_config() -> None:
+    text = (DOCS / "config.md").read_text()
+    named = set(re.findall(r"`(?:[a-z_0-9]+\.)*([a-z_0-9]+)`", text))  # `key`, `section.key`
+    missing = [key for key in _keys(RunConfig) if key.rsplit(".", 1)[-1] not in named]
+    assert missing == []
+    readme = (DOCS.parent / "README.md").read_text()
+    for config in sorted(CONFIGS.glob("*.yaml")):
+        row = f"| `configs/{config.name}` |"
+        assert row in text and row in readme, config.name
 
 
 # -- the loop -----------------------------------------------------------------------------------
@@ -338,6 +510,9 @@ def test_stop_axis_stops_only_the_faulted_drive_and_the_others_go_on(tmp_path: P
     assert run["fault"]["drive"] == "j2" and run["fault"]["code"] == "drive_fault"
     faulted = _drive_run(outcome, "j2")
     assert faulted["emulator"]["enabled"] is False and faulted["commands"]["zero_sent_at_stop"]
+    # its heartbeat's bits named by the loop's later reads of it, not by a wait in the tick that
+    # stopped it (which held the other drives' commands up to a heartbeat period)
+    assert faulted["fault"]["bits"] and "fault bits 0x" in faulted["fault"]["message"]
     assert run["drives"]["j2"]["stopped"] == "drive_fault"
     ticks = run["loop"]["ticks_run"]
     assert ticks >= 390  # the run went on to its end
@@ -347,6 +522,7 @@ def test_stop_axis_stops_only_the_faulted_drive_and_the_others_go_on(tmp_path: P
         assert other["emulator"]["enabled"] is False and other["emulator"]["last_command"] == 0.0
         # another drive's fault is not this one's: it ran to the run's end (its registry record too)
         assert other["reason"] == run["drives"][name]["reason"] == "completed"
+        assert other["stopped_by"] is None
         assert run["drives"][name]["ticks"] == run["loop"]["ticks"]
     assert faulted["commands"]["sent"] < ticks - 200  # it stopped near 1 s
     assert faulted["reason"] == run["drives"]["j2"]["reason"] == "fault"
@@ -439,6 +615,34 @@ def test_with_stop_axis_a_drive_that_does_not_enable_stays_off_and_the_others_ru
         assert other["emulator"]["enabled"] is False and other["emulator"]["last_command"] == 0.0
 
 
+def test_a_fault_before_the_loop_stops_every_drive_and_each_says_whose_it_was(
+    tmp_path: Path,
+) -> None:
+    """``stop_axis``, one drive silent from the start: its missing first feedback stops the run
+    before the loop (startup's rule), so the others did not complete; each drive's run.json and
+    the top's say which drive's fault stopped them (before: "completed" after 0 ticks)."""
+    drives = [
+        {"drive": {"name": "j1", "node_id": 1}},
+        {
+            "drive": {"name": "j2", "node_id": 2},
+            "emulator": {"faults": {"silence_start": 0.0, "silence_duration": 1000.0}},
+        },
+    ]
+    config = _several(
+        tmp_path,
+        drives,
+        safety={"on_axis_fault": "stop_axis", "first_feedback_timeout_s": 1.0},
+    )
+    outcome, run = _run(config, tmp_path, 2.0)
+    assert run["loop"]["ticks_run"] == 0 and run["fault"]["drive"] == "j2"
+    code = run["fault"]["code"]
+    other = _drive_run(outcome, "j1")
+    assert other["reason"] == run["drives"]["j1"]["reason"] == "fault" and other["fault"] is None
+    assert other["stopped_by"]["drive"] == "j2" and other["stopped_by"]["code"] == code
+    assert run["drives"]["j1"]["stopped_by"] == other["stopped_by"]
+    assert _drive_run(outcome, "j2")["stopped_by"] is None  # its own fault
+
+
 def test_stop_all_stops_every_drive_at_the_first_fault(tmp_path: Path) -> None:
     drives = [
         {"drive": {"name": "j1", "node_id": 1}},
@@ -453,7 +657,8 @@ def test_stop_all_stops_every_drive_at_the_first_fault(tmp_path: Path) -> None:
     for name in ("j1", "j2"):
         drive = _drive_run(outcome, name)
         assert drive["emulator"]["enabled"] is False and drive["emulator"]["last_command"] == 0.0
-    assert _drive_run(outcome, "j1")["fault"] is None
+    first = _drive_run(outcome, "j1")
+    assert first["fault"] is None and first["stopped_by"]["drive"] == "j2"
 
 
 def test_round_robin_excites_one_drive_at_a_time(tmp_path: Path) -> None:

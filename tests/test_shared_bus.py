@@ -268,7 +268,9 @@ def test_one_run_identifies_a_pme1r_and_an_odrive_served_by_one_pieso_sim(tmp_pa
             document["bus"] = bus
             document["safety"]["feedback_timeout_ticks"] = 200  # three processes on 2 cores
             odrive["safety"]["feedback_timeout_ticks"] = 200
-            odrive["identification"]["stop_when_converged"] = False
+            del odrive["identification"]["stop_when_converged"]  # the run's, at the top level
+            # V to Nm: the entry gives every value in the input's unit (theta_bound: odrive's default)
+            odrive["observer"]["theta_bound"] = 1000
             document["drives"] = [
                 {"drive": {"name": "arm", "protocol": "pme1r", "node_id": 1}},
                 {

@@ -4,10 +4,11 @@ from __future__ import annotations
 
 import dataclasses
 from pathlib import Path
-from typing import Annotated, Any, TypeVar
+from typing import Annotated, Any, Literal, TypeVar
 
 from pydantic import (
     BaseModel,
+    BeforeValidator,
     ConfigDict,
     Field,
     ValidationError,
@@ -19,6 +20,17 @@ Formula = str | float
 Finite = Annotated[float, Field(allow_inf_nan=False)]
 Positive = Annotated[float, Field(gt=0, allow_inf_nan=False)]
 NonNegative = Annotated[float, Field(ge=0, allow_inf_nan=False)]
+
+
+def _yaml_switch(value: Any) -> Any:
+    # YAML 1.1 reads an unquoted on/off as true/false: they mean the words
+    if isinstance(value, bool):
+        return "on" if value else "off"
+    return value
+
+
+#: auto, on or off; YAML's booleans (an unquoted on/off) are on and off
+AutoOnOff = Annotated[Literal["auto", "on", "off"], BeforeValidator(_yaml_switch)]
 
 
 class StrictModel(BaseModel):

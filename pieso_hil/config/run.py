@@ -2,17 +2,19 @@
 
 from __future__ import annotations
 
+import ast
 from typing import Annotated, Any, Literal
 
 from pydantic import (
+    BaseModel,
     Field,
     PrivateAttr,
     ValidationError,
     model_validator,
 )
 
-from drivers.protocols import protocol
-from pieso_hil.config.base import Finite, Positive, StrictModel, settings_of
+from drivers.protocols import PROTOCOLS, protocol
+from pieso_hil.config.base import AutoOnOff, Finite, Positive, StrictModel, settings_of
 from pieso_hil.config.drive import DriveConfig
 from pieso_hil.config.excitation import AUTO_START_FRACTION, AUTO_TARGET_MARGIN, ExcitationConfig
 from pieso_hil.config.identification import IdentificationConfig
@@ -20,7 +22,7 @@ from pieso_hil.config.observer import RunObserverConfig
 from pieso_hil.core.amplitude import AmplitudeSearchSettings
 from pieso_hil.core.bank import BANK_MIN_AXES
 from pieso_hil.core.derived import DerivedQuantity
-from pieso_hil.core.formula import FormulaError, compile_of_names
+from pieso_hil.core.formula import FormulaError, compile_of_names, used_names
 from pieso_hil.errors import ConfigError, format_validation_error
 from pieso_hil.runtime.clock import RealtimeSettings
 from pieso_hil.runtime.safety import SafetySettings
@@ -44,7 +46,7 @@ class LoopConfig(StrictModel):
         5, description="periods behind after which missed ticks are skipped"
     )
     realtime: RealtimeConfig = RealtimeConfig()
-    observer_bank: Literal["auto", "on", "off"] = Field(
+    observer_bank: AutoOnOff = Field(
         "auto",
         description="several drives: step the observers of one shape together as arrays "
         f"(auto: groups of {BANK_MIN_AXES} or more, where it pays off; on: of 2 or more; "
@@ -89,7 +91,7 @@ class ResultsConfig(StrictModel):
 
 
 class SinksConfig(StrictModel):
-    status_line: Literal["auto", "on", "off"] = "auto"
+    status_line: AutoOnOff = "auto"
     zenoh: ZenohSinkConfig | None = Field(None, description="publish over Zenoh (README, 'Zenoh')")
     rerun: RerunSinkConfig | None = Field(
         None, description="the live Rerun dashboard (README, 'Rerun')"
@@ -138,7 +140,86 @@ AXIS_SECTIONS = ("drive", "bus", "emulator", "observer", "excitation", "safety",
 RUN_LEVEL_KEYS = {
     "excitation": ("schedule", "round_robin_s"),
     "safety": ("on_axis_fault", "first_feedback_timeout_s"),
+    "identification": ("stop_when_converged",),
 }
+
+#: keys in the drive's input unit or per it (drivers' INPUT_UNIT, V or Nm): an entry whose protocol
+#: takes another unit than the top level's must give them (a top level's 2 V is no 2 Nm)
+INPUT_UNIT_KEYS = (
+    "drive.input_limit",
+    "safety.max_command",
+    "excitation.amplitude",
+    "excitation.auto_amplitude.start",
+    "observer.input_gain",  # the known b of b u, rad/s^2 per unit
+)
+
+#: the observer's per-parameter keys: in the input's unit where a regressor term reads u (the
+#: bounds, start and gain of b in b u; its gain goes with u^2)
+PARAMETER_KEYS = tuple(
+    f"observer.{key}"
+    for key in ("gamma", "theta_bound", "theta_lower", "theta_upper", "theta0", "parameter_units")
+)
+
+
+def _entry_label(index: int, entry: Any) -> str:
+    """``drives[i] (name)``, or ``drives[i]`` while the entry has no name."""
+    drive = entry.get("drive") if isinstance(entry, dict) else None
+    name = drive.get("name") if isinstance(drive, dict) else None
+    return f"drives[{index}] ({name})" if isinstance(name, str) else f"drives[{index}]"
+
+
+def _unit_bearing(config: BaseModel, path: str) -> bool:
+    """Whether the value at ``path`` (``section.key``...) has a unit: not None, auto or zero."""
+    value: Any = config
+    for part in path.split("."):
+        value = getattr(value, part)
+    values = value if isinstance(value, list) else [value]
+    return any(item not in (None, "auto", 0) for item in values)
+
+
+def _names_read(formula: str) -> set[str]:
+    """The names a (compiled, so parseable) formula of the parameters reads."""
+    return {
+        node.id for node in ast.walk(ast.parse(formula, mode="eval")) if isinstance(node, ast.Name)
+    }
+
+
+def _passes(frame: tuple[int, bool], filters: list[Any]) -> bool:
+    """python-can's acceptance: some filter has ``id & can_mask == can_id & can_mask`` (and the
+    frame's extended flag, where the filter gives ``extended``)."""
+    arbitration_id, extended = frame
+    return any(
+        arbitration_id & f["can_mask"] == f["can_id"] & f["can_mask"]
+        and ("extended" not in f or bool(f["extended"]) == extended)
+        for f in filters
+    )
+
+
+def _filters_problem(filters: Any, drive: DriveConfig) -> str:
+    """Why ``bus.can_filters`` would drop frames ``drive`` needs ("" if they pass them all)."""
+    if not filters:
+        return ""
+    if not isinstance(filters, list) or not all(
+        isinstance(item, dict)
+        and all(isinstance(item.get(key), int) for key in ("can_id", "can_mask"))
+        for item in filters
+    ):
+        return (
+            "bus.can_filters: a list of mappings of can_id and can_mask (integers) and optionally"
+            f" extended, got {filters!r}"
+        )
+    excluded = sorted(
+        frame
+        for frame in protocol(drive.protocol).received_ids(drive.node_id)
+        if not _passes(frame, filters)
+    )
+    if not excluded:
+        return ""
+    return (
+        f"bus.can_filters: no filter passes frame 0x{excluded[0][0]:03x}"
+        f"{' (extended)' if excluded[0][1] else ''} of {drive.protocol} node {drive.node_id}"
+        f" ({len(excluded)} of its frame ids excluded); every drive on the bus must receive its frames"
+    )
 
 
 class RunConfig(StrictModel):
@@ -161,6 +242,64 @@ class RunConfig(StrictModel):
     #: several drives in one run, each inheriting the top level (docs/several-drives.md)
     drives: Annotated[list[AxisConfig], Field(min_length=1, max_length=64)] | None = None
     _axes: list[RunConfig] = PrivateAttr(default_factory=list)
+
+    @model_validator(mode="before")
+    @classmethod
+    def _entry_keys(cls, data: Any) -> Any:
+        """An entry's unknown section, named as the entry (pydantic's error knows only its index)."""
+        entries = data.get("drives") if isinstance(data, dict) else None
+        for index, entry in enumerate(entries if isinstance(entries, list) else []):
+            for key in entry if isinstance(entry, dict) else ():
+                if key not in AXIS_SECTIONS:
+                    raise ValueError(
+                        f"{_entry_label(index, entry)}.{key}: unknown key"
+                        f" (allowed: {', '.join(AXIS_SECTIONS)})"
+                    )
+        return data
+
+    def _unit_keys(self) -> list[str]:
+        """This top level's keys whose values are in its input's unit or per it, defaults too
+        (None, auto and zero are in no unit)."""
+        observer = self.observer
+        names = observer.run_settings().parameter_names
+        reads_u = [
+            name
+            for name, term in zip(names, observer.regressor or [])
+            if "u" in used_names([term], observer.order, "observer.regressor")
+        ]
+        keys = [
+            key
+            for key in (*INPUT_UNIT_KEYS, *(PARAMETER_KEYS if reads_u else ()))
+            if _unit_bearing(self, key)
+        ]
+        if any(
+            set(reads_u) & _names_read(spec.formula)
+            for spec in self.identification.derived.values()
+        ):
+            keys.append("identification.derived")
+        return keys
+
+    def _unit_problem(self, index: int, entry: AxisConfig) -> str:
+        """Why ``entry`` cannot inherit this top level's values in the input's unit ("" if it can)."""
+        name = entry.drive.get("protocol", self.drive.protocol)
+        if not isinstance(name, str) or name not in PROTOCOLS:
+            return ""  # the entry's validation names it
+        unit, top_unit = protocol(name).INPUT_UNIT, self.input_unit
+        if unit == top_unit:
+            return ""
+        missing = []
+        for key in self._unit_keys():
+            section, first = key.split(".")[:2]
+            if first not in (getattr(entry, section) or {}):  # a nested mapping is replaced whole
+                missing.append(key)
+        if not missing:
+            return ""
+        return (
+            f"drives[{index}] ({entry.drive['name']}): protocol {name} takes {unit} where the top"
+            f" level's {self.drive.protocol} takes {top_unit}: give {', '.join(missing)} in this"
+            f" entry, in {unit} (or per {unit}); values in the input's unit are not inherited"
+            " across units"
+        )
 
     @model_validator(mode="after")
     def _several(self) -> RunConfig:
@@ -193,6 +332,9 @@ class RunConfig(StrictModel):
                             f"drives[{index}] ({entry.drive['name']}).{section}.{key}: set for the"
                             " whole run, at the top level (one loop serves every drive)"
                         )
+            problem = self._unit_problem(index, entry)
+            if problem:
+                raise ValueError(problem)
             try:
                 axes.append(RunConfig.model_validate(document))
             except ValidationError as error:
@@ -243,6 +385,10 @@ class RunConfig(StrictModel):
                     f"drives[{index}] ({names[index]}): one CiA 402 drive per bus (each produces"
                     f" its bus's SYNC); drives[{first}] is on this bus already"
                 )
+        for index, axis in enumerate(axes):  # a bus's filters are its drives' (shared) settings
+            problem = _filters_problem(axis.bus.get("can_filters"), axis.drive)
+            if problem:
+                raise ValueError(f"drives[{index}] ({names[index]}): {problem}")
         # drives of different protocols on one bus must not share a frame id
         ids = [protocol(axis.drive.protocol).frame_ids(axis.drive.node_id) for axis in axes]
         for index in range(len(axes)):

@@ -643,6 +643,33 @@ def test_a_fault_before_the_loop_stops_every_drive_and_each_says_whose_it_was(
     assert _drive_run(outcome, "j2")["stopped_by"] is None  # its own fault
 
 
+def test_a_drive_that_fails_its_configure_is_the_fault_and_the_others_were_stopped_by_it(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """The ODrive's configure fails as a silent node's does (the emulator always answers, so the
+    driver's own error is raised in its place): the fault is that drive's ``configure``, without a
+    traceback, and the PME1R beside it was stopped by it (before: every drive carried an
+    ``exception`` fault, and the first drive was named)."""
+    from drivers.errors import DriveError
+    from drivers.odrive import ODriveDrive
+
+    def silent(self: ODriveDrive) -> None:
+        raise DriveError(f"configure: no ODrive on node {self.node_id} answered within 1.0 s")
+
+    monkeypatch.setattr(ODriveDrive, "configure", silent)
+    drives = [
+        {"drive": {"name": "j1", "node_id": 1}},
+        {"drive": {**ODRIVE_B, "input_limit": 0.5}, **IN_NM},
+    ]
+    outcome, run = _run(_several(tmp_path, drives), tmp_path, 2.0)
+    assert outcome.exit_code != 0 and run["loop"]["ticks_run"] == 0
+    assert run["fault"]["drive"] == "b" and run["fault"]["code"] == "configure", run["fault"]
+    assert "node 5 answered" in run["fault"]["message"] and run["traceback"] is None
+    first = _drive_run(outcome, "j1")
+    assert first["fault"] is None and first["stopped_by"]["drive"] == "b"
+    assert first["emulator"]["enabled"] is False and first["emulator"]["last_command"] == 0.0
+
+
 def test_stop_all_stops_every_drive_at_the_first_fault(tmp_path: Path) -> None:
     drives = [
         {"drive": {"name": "j1", "node_id": 1}},

@@ -693,6 +693,7 @@ def test_round_robin_excites_one_drive_at_a_time(tmp_path: Path) -> None:
     config = _several(tmp_path, THREE, excitation=excitation)
     outcome, run = _run(config, tmp_path, 3.0)
     assert run["reason"] == "completed", run["fault"]
+    assert run["schedule"] == "round_robin" and run["round_robin_s"] == 1.0
     for turn, name in enumerate(("j1", "j2", "j3")):
         with (outcome.run_dir / name / "trajectory.csv").open() as handle:
             rows = list(csv.DictReader(handle))

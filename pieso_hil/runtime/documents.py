@@ -269,6 +269,7 @@ def axes_run_document(
         "fault": None if fault is None else {"drive": _faulted(service, fault)} | fault.as_dict(),
         "on_axis_fault": service.config.safety.on_axis_fault,
         "schedule": service.config.excitation.schedule,
+        "round_robin_s": service.config.excitation.round_robin_s,
         "loop": {
             **(service.clock.stats.summary() if loop is None else loop),
             "rate_hz": service.config.loop.rate_hz,

@@ -33,7 +33,7 @@ from drivers.errors import ConfigureError, DriveError
 from drivers.pme1r import PME1RFault
 from sim.emulator import Emulator
 from sim.personalities.cia402_machine import EMCY_OF_FAULT
-from tests.conftest import CONFIGS, demo_config, long_run, run_cli
+from tests.conftest import CONFIGS, demo_config, lane_fixture, long_run, run_cli
 from tests.emulator_helpers import drain, emulator_on, sniffer, unique_channel, wait_until
 
 NODE = 5
@@ -648,15 +648,18 @@ def test_an_emcy_stops_the_run_with_its_code(tmp_path: Path) -> None:
     assert run["emulator"]["last_command"] == 0.0 and not run["emulator"]["enabled"]
 
 
-@pytest.fixture(scope="module")
-def short_run(tmp_path_factory: pytest.TempPathFactory) -> Path:
+def _short_run(root: Path) -> Path:
     """A real 8 s run of the CiA 402 demo drive against its emulator: its run folder."""
-    folder = tmp_path_factory.mktemp("cia402-short")
-    path = demo_config(folder, unique_channel("cia402-short"), protocol="cia402")
-    done = run_cli("run", str(path), "--duration", "8", "--out", str(folder / "runs"), timeout=120)
+    path = demo_config(root, unique_channel("cia402-short"), protocol="cia402", long_run_lane=True)
+    done = run_cli("run", str(path), "--duration", "8", "--out", str(root / "runs"), timeout=120)
     assert done.returncode == 0, done.stderr
-    (run_dir,) = (folder / "runs").iterdir()
+    (run_dir,) = (root / "runs").iterdir()
     return run_dir
+
+
+cia402_short_run = lane_fixture(
+    "cia402_short_run", _short_run
+)  # asleep most of its 8 s: in the lane
 
 
 def _stamped_lines(run_dir: Path) -> tuple[list[str], list[float]]:
@@ -665,7 +668,7 @@ def _stamped_lines(run_dir: Path) -> tuple[list[str], list[float]]:
 
 
 def test_a_clock_step_in_a_cia402_log_is_taken_out_and_a_hole_ends_the_run_s_samples(
-    short_run: Path, tmp_path: Path
+    cia402_short_run: Path, tmp_path: Path
 ) -> None:
     """The samples are numbered by the host's SYNCs in log order, which a hole in the log does
     not show: frames cut while the axis moves were bridged as one interval, silently (3 s cut
@@ -675,10 +678,12 @@ def test_a_clock_step_in_a_cia402_log_is_taken_out_and_a_hole_ends_the_run_s_sam
     from pieso_hil.config.base import load_config
     from pieso_hil.offline.replay import replay_log
 
-    config = load_config(short_run / "config.yaml", RunConfig)
-    lines, stamps = _stamped_lines(short_run)
-    reference = replay_log(short_run / "can.log", config)
-    half = len(lines) // 2
+    config = load_config(cia402_short_run / "config.yaml", RunConfig)
+    lines, stamps = _stamped_lines(cia402_short_run)
+    reference = replay_log(cia402_short_run / "can.log", config)
+    # the step right after a SYNC, which its set answers across it (CI's run of 18:41: a step
+    # there left the SYNC unanswered by the stamps the pairing read, and every later set too)
+    half = next(i for i in range(len(lines) // 2, len(lines)) if " 080#" in lines[i]) + 1
     stepped = tmp_path / "stepped.log"
     stepped.write_text(
         "".join(

@@ -16,6 +16,7 @@ Damaged input is skipped and counted or stops the replay (:mod:`pieso_hil.offlin
 
 from __future__ import annotations
 
+import copy
 import csv
 import math
 import time
@@ -189,7 +190,8 @@ def replay_log(
             if not math.isfinite(command):
                 count_damaged(counts, on_error, where, f"non-finite command {command}")
                 continue
-            segments.sent(drive.wire_value(command), round(stamp, 6))
+            # the stamps without the steps taken out: the latencies as the live loop had them
+            segments.sent(drive.wire_value(command), round(stamp - offset, 6))
             continue
         rejected, new = drive._counts["rejected"], drive._counts["new"]
         taken = False
@@ -204,7 +206,9 @@ def replay_log(
                 after_hole = after_hole or judged == "step or hole"
                 step = None
         if not taken:
-            drive.ingest(message, stamp - offset)
+            # the frame's own stamp too (CiA 402 pairs its sets with the SYNCs by them, a sample
+            # carries it for its latency): without the steps taken out, as every other stamp
+            drive.ingest(_restamped(message, stamp - offset) if offset else message, stamp - offset)
         refused = drive._counts["rejected"] != rejected
         if refused and step is not None and step[1] < 0:
             # the drive's counter ran on where the stamps stepped back: the host's clock stepped
@@ -263,6 +267,13 @@ LOST_BY = {
 #: host clock step, beyond the velocity's own change over the interval (a count of a 12-bit encoder
 #: is 1.5e-3 rad; ODrive's estimates are a PLL's, smoother than a count)
 STEP_POSITION_TOLERANCE_RAD = 2e-3
+
+
+def _restamped(message: can.Message, stamp: float) -> can.Message:
+    """A copy of ``message`` stamped ``stamp`` (s)."""
+    copied = copy.copy(message)
+    copied.timestamp = stamp
+    return copied
 
 
 def _forward_step(

@@ -41,6 +41,7 @@ RUN_KEYS = {
     "ended_utc",
     "reason",
     "fault",
+    "stopped_by",
     "faults",
     "loop",
     "samples",

@@ -134,12 +134,13 @@ def replay_log(
             after_hole = False
             offset -= hole  # the stamps after it are the log's own again
             elapsed += hole
-            if hole and drive.SAMPLE_DATING == "reception stamps":
-                sample = replace(
-                    sample,
-                    sample_time=sample.sample_time + hole,
-                    received_at=sample.received_at + hole,
-                )
+            if hole:  # the sample's stamps too (its sample time where they date it)
+                changes: dict[str, float] = {"received_at": sample.received_at + hole}
+                if sample.stamp is not None:
+                    changes["stamp"] = round(sample.stamp + hole, 6)
+                if drive.SAMPLE_DATING == "reception stamps":
+                    changes["sample_time"] = sample.sample_time + hole
+                sample = replace(sample, **changes)
         gaps.take(sample, where)
         if begin is None or elapsed >= begin:
             segments.take(sample, drive.enabled_sample(sample), period, counts, on_sample)

@@ -150,6 +150,7 @@ def test_the_batch_physics_is_the_emulators() -> None:
         assert (position[0], velocity[1]) == pytest.approx(single.measure(), rel=1e-12, abs=1e-12)
 
 
+@pytest.mark.slow  # a seed sweep (12 to 17 s on 2 cores): `make test-slow`, as the others
 def test_in_class_coverage_over_20_seeds() -> None:
     """Stiff link (inside the model class), quantised encoder, the demo's excitation: >= 85 %."""
     table = coverage("stiff", seeds=20, seconds=40.0, first_seed=100)
@@ -172,6 +173,7 @@ def test_the_demo_ends_with_intervals_around_the_truth_and_converged() -> None:
     assert np.linalg.norm(half_width) <= 0.05 * np.linalg.norm(result.theta_hat[-1])
 
 
+@pytest.mark.slow  # a seed sweep: `make test-slow`, as the others
 def test_flexible_link_coverage_over_20_seeds_from_the_model_error_term() -> None:
     """The demo's flexible link (outside the model class): the band term keeps coverage >= 85 %."""
     table = coverage("flexible", seeds=20, seconds=40.0, first_seed=100)

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import ast
 from typing import Annotated, Any, Literal
 
 from pydantic import (
@@ -22,7 +21,7 @@ from pieso_hil.config.observer import RunObserverConfig
 from pieso_hil.core.amplitude import AmplitudeSearchSettings
 from pieso_hil.core.bank import BANK_MIN_AXES
 from pieso_hil.core.derived import DerivedQuantity
-from pieso_hil.core.formula import FormulaError, compile_of_names, used_names
+from pieso_hil.core.formula import FormulaError, compile_of_names, names_in, used_names
 from pieso_hil.errors import ConfigError, format_validation_error
 from pieso_hil.runtime.clock import RealtimeSettings
 from pieso_hil.runtime.safety import SafetySettings
@@ -177,13 +176,6 @@ def _unit_bearing(config: BaseModel, path: str) -> bool:
     return any(item not in (None, "auto", 0) for item in values)
 
 
-def _names_read(formula: str) -> set[str]:
-    """The names a (compiled, so parseable) formula of the parameters reads."""
-    return {
-        node.id for node in ast.walk(ast.parse(formula, mode="eval")) if isinstance(node, ast.Name)
-    }
-
-
 def _passes(frame: tuple[int, bool], filters: list[Any]) -> bool:
     """python-can's acceptance: some filter has ``id & can_mask == can_id & can_mask`` (and the
     frame's extended flag, where the filter gives ``extended``)."""
@@ -273,7 +265,7 @@ class RunConfig(StrictModel):
             if _unit_bearing(self, key)
         ]
         if any(
-            set(reads_u) & _names_read(spec.formula)
+            set(reads_u) & names_in(spec.formula, "identification.derived")
             for spec in self.identification.derived.values()
         ):
             keys.append("identification.derived")

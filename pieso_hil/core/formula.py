@@ -315,6 +315,11 @@ def compile_of_names(
     return evaluate
 
 
+def names_in(text: object, field: str) -> set[str]:
+    """Every name a formula reads (a formula of the parameters: their names)."""
+    return {node.id for node in ast.walk(_parse(text, field)) if isinstance(node, ast.Name)}
+
+
 def used_names(texts: Sequence[object], order: int, field: str) -> set[str]:
     """The variables (``t``, ``u``, ``x1`` ...) that the formulas read."""
     names: set[str] = set()

@@ -60,8 +60,9 @@ class ReplaySegment:
     processed: int
     theta_hat: list[float]
     verdict: str
-    #: why the segment is one of its own: ``"re-entry"`` (the drive left its enabled state and came
-    #: back) or ``"after a hole"`` (in the log of a drive without a sample counter)
+    #: why the segment is one of its own: ``"start"`` (the log's first), ``"re-entry"`` (the drive
+    #: left its enabled state and came back) or ``"after a hole"`` (in the log, across which the
+    #: drive's samples cannot be dated)
     begins: str = "re-entry"
 
 
@@ -179,7 +180,7 @@ def replay_log(
                 # sample after it tells
                 spacing = _cyclic_spacing(recent, period)
                 offset += step[1] - spacing
-                uncounted.stepped(*step, spacing, previous - offset + step[1])
+                uncounted.stepped(*step, spacing, stamp - offset)
                 step = None
         previous = stamp
         recent.append(stamp)
@@ -333,10 +334,11 @@ def _cyclic_spacing(stamps: deque[float], period: float) -> float:
 class _UncountedSteps:
     """Steps of the stamps of a drive whose samples carry no counter of its own (ODrive's are
     dated by their reception, CiA 402's numbered by the host's SYNCs in log order, which a hole
-    in the log does not show), taken out where they occur. Back: a host clock step (a log's frames are in the order they came). Forward: a
-    clock step if the first sample after it moved from the sample before as one interval at their
-    velocity does; otherwise a hole in the log, across which nothing can be known: the run's
-    samples end there and what follows is a segment of its own."""
+    in the log does not show), taken out where they occur. Back: a host clock step (a log's
+    frames are in the order they came). Forward: a clock step if the first sample after it moved
+    from the sample before as one interval at their velocity does; otherwise a hole in the log,
+    across which nothing can be known: the run's samples end there and what follows is a segment
+    of its own."""
 
     def __init__(self, counts: ReplayCounts) -> None:
         self.counts = counts

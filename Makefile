@@ -24,10 +24,14 @@ demo: $(STAMP)
 CHROMIUM_SETUP = command -v chromium >/dev/null 2>&1 || { if [ "$$(id -u)" = 0 ] && command -v apt-get >/dev/null 2>&1; then apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium >/dev/null || echo "make test: chromium could not be installed; the browser test skips (and fails under CI)"; else echo "make test: chromium missing and apt-get not usable here; the browser test skips (and fails under CI)"; fi; }
 
 # `make test`: the suite but its long scenarios (under 10 minutes on 2 cores); `make test-slow`:
-# those (the paper's tables, the bench, the seed sweeps, the browser); CI runs both
+# those (the paper's tables, the bench, the seed sweeps, the browser); CI runs both.
+# make test's tests on one pytest-xdist worker per core, at most two (CI's machine has two; much
+# of a test is waiting on real-time runs); the slow lane's one at a time (the browser test
+# measures a viewer's lag and wants the machine).
+TEST_WORKERS ?= -n auto --maxprocesses=2
 test: $(STAMP)
 	# inside a network namespace with only loopback up (tools/isolated)
-	tools/isolated $(BIN)/python -m pytest -m "not slow" $(PYTEST_ARGS)
+	tools/isolated $(BIN)/python -m pytest -m "not slow" $(TEST_WORKERS) $(PYTEST_ARGS)
 
 test-slow: $(STAMP)
 	@$(CHROMIUM_SETUP)

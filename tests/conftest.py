@@ -4,8 +4,11 @@ that runs the long real-time runs beside the rest of the suite."""
 from __future__ import annotations
 
 import os
+import pickle
 import subprocess
 import sys
+import time
+import traceback
 from collections.abc import Callable, Iterator
 from concurrent.futures import Future, ThreadPoolExecutor
 from concurrent.futures import TimeoutError as FutureTimeout
@@ -147,37 +150,98 @@ def lane_fixture(name: str, job: LongRunJob) -> Any:
     a long run that several tests read (assign it to ``name`` in their module)."""
     _LANE_FIXTURES[name] = job
 
-    def fixture(_long_run_lane: dict[str, Future[Any]]) -> Any:
+    def fixture(_long_run_lane: dict[str, Any]) -> Any:
         return _lane_result(_long_run_lane[f"fixture {name}"], f"the fixture {name}")
 
     return pytest.fixture(scope="session", name=name)(fixture)
 
 
+def _xdist_worker() -> tuple[int, int]:
+    """(this worker's index, the number of workers): (0, 1) in a session without pytest-xdist."""
+    worker = os.environ.get("PYTEST_XDIST_WORKER")  # gw0, gw1, ... (pytest-xdist's own names)
+    if worker is None:
+        return 0, 1
+    return int(worker.removeprefix("gw")), int(os.environ["PYTEST_XDIST_WORKER_COUNT"])
+
+
+class _HandedOver:
+    """A lane job another pytest-xdist worker runs: its outcome, read from the file that worker
+    writes when the job has ended (every worker collects the same items, so they agree whose
+    job is whose; the tests that read it run wherever the scheduler sends them)."""
+
+    def __init__(self, path: Path) -> None:
+        self.path = path
+
+    def result(self, timeout: float) -> Any:
+        give_up = time.monotonic() + timeout
+        while not self.path.exists():  # written whole by os.replace: there or not
+            if time.monotonic() > give_up:
+                raise FutureTimeout
+            time.sleep(0.05)
+        raised, outcome = pickle.loads(self.path.read_bytes())
+        if raised:
+            raise AssertionError(f"the long run raised on the worker that ran it:\n{outcome}")
+        return outcome
+
+
+def _handing_over(job: LongRunJob, path: Path) -> LongRunJob:
+    """``job``, its outcome also written to ``path`` for the other workers (a traceback's text
+    for an exception: not every exception survives pickling)."""
+
+    def run(folder: Path) -> Any:
+        try:
+            value = job(folder)
+        except BaseException:
+            outcome: tuple[bool, Any] = (True, traceback.format_exc())
+            raise
+        else:
+            outcome = (False, value)
+            return value
+        finally:
+            partial = path.with_suffix(".partial")
+            partial.write_bytes(pickle.dumps(outcome))
+            os.replace(partial, path)
+
+    return run
+
+
 @pytest.fixture(scope="session", autouse=True)
 def _long_run_lane(
     request: pytest.FixtureRequest, tmp_path_factory: pytest.TempPathFactory
-) -> Iterator[dict[str, Future[Any]]]:
+) -> Iterator[dict[str, Any]]:
     """The lane's jobs on one worker thread: first those of the lane fixtures that selected tests
-    use (those tests run mid-session), then the selected ``@long_run`` tests', in collection order."""
+    use (those tests run mid-session), then the selected ``@long_run`` tests', in collection order.
+    Under pytest-xdist each worker's lane runs every n-th job and hands its outcomes over."""
     items = request.session.items
+    jobs: list[tuple[str, LongRunJob, str]] = [
+        (f"fixture {name}", job, name[:40])
+        for name, job in _LANE_FIXTURES.items()
+        if any(name in getattr(item, "fixturenames", ()) for item in items)
+    ]
+    jobs += [
+        (item.nodeid, marker.args[0], item.name[:40])
+        for item in items
+        if (marker := item.get_closest_marker("long_run")) is not None
+    ]
+    index, workers = _xdist_worker()
+    # the workers' base folders are popen-gw0, popen-gw1, ... in one folder of this session
+    handover = tmp_path_factory.getbasetemp().parent / "long-run-lane"
+    if workers > 1:
+        handover.mkdir(exist_ok=True)
     with ThreadPoolExecutor(max_workers=1, thread_name_prefix="long-run-lane") as lane:
-        futures = {
-            f"fixture {name}": lane.submit(job, tmp_path_factory.mktemp(name[:40]))
-            for name, job in _LANE_FIXTURES.items()
-            if any(name in getattr(item, "fixturenames", ()) for item in items)
-        }
-        futures.update(
-            {
-                item.nodeid: lane.submit(marker.args[0], tmp_path_factory.mktemp(item.name[:40]))
-                for item in items
-                if (marker := item.get_closest_marker("long_run")) is not None
-            }
-        )
-        yield futures
+        results: dict[str, Any] = {}
+        for number, (key, job, folder) in enumerate(jobs):
+            path = handover / f"{number}.pickle"
+            if number % workers != index:
+                results[key] = _HandedOver(path)
+                continue
+            run = _handing_over(job, path) if workers > 1 else job
+            results[key] = lane.submit(run, tmp_path_factory.mktemp(folder))
+        yield results
         lane.shutdown(cancel_futures=True)  # a session that ends early starts no further job
 
 
-def _lane_result(future: Future[Any], what: str) -> Any:
+def _lane_result(future: Future[Any] | _HandedOver, what: str) -> Any:
     """What a lane job returned (its exception, re-raised); an AssertionError naming ``what``
     if it has not ended within 280 s (within pytest-timeout's 300 s)."""
     timeout = 280
@@ -190,7 +254,7 @@ def _lane_result(future: Future[Any], what: str) -> Any:
 
 
 @pytest.fixture
-def long_run_result(request: pytest.FixtureRequest, _long_run_lane: dict[str, Future[Any]]) -> Any:
+def long_run_result(request: pytest.FixtureRequest, _long_run_lane: dict[str, Any]) -> Any:
     """What this test's ``@long_run`` job returned (its exception, if it raised)."""
     if request.node.get_closest_marker("long_run") is None:
         raise pytest.UsageError(

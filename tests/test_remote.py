@@ -82,12 +82,12 @@ def emulator_process(tmp_path: Path, address: str, **config: object) -> Iterator
 
 
 def test_driver_and_emulator_across_processes(tmp_path: Path) -> None:
-    # the drive's watchdog tolerant (0.5 s) as in every test that is not about it: a stall of this
-    # shared machine must not read as a host that stopped commanding
+    # the drive's watchdog tolerant (2 s): a stall of this shared machine must not read as a host
+    # that stopped commanding
     with (
         remote_server(tmp_path) as address,
         emulator_process(
-            tmp_path, address, node_id=2, timing={"watchdog_timeout": 0.5}
+            tmp_path, address, node_id=2, timing={"watchdog_timeout": 2.0}
         ) as emulator,
     ):
         started = json.loads(emulator.stdout.readline())
@@ -103,10 +103,14 @@ def test_driver_and_emulator_across_processes(tmp_path: Path) -> None:
         activation = time.monotonic() - t
         assert drive.state is Lifecycle.ACTIVE
         start = drive.read().feedback
-        velocities, times = [], []
+        velocities: list[float] = []
+        times: list[float] = []
+        # 1.5 s of the drive's own sample clock, however late this host's ticks wake: a count of
+        # wall-clock ticks would be the machine's speed, not the drive's
         next_tick = time.monotonic()
-        deadline = next_tick + 1.5
-        while time.monotonic() < deadline:
+        give_up = next_tick + 60.0
+        while not times or times[-1] - (times[0] if start is None else start.sample_time) < 1.5:
+            assert time.monotonic() < give_up, f"only {len(times)} samples in 60 s"
             result = drive.read()
             if result.feedback is not None:
                 velocities.append(result.feedback.velocity)
@@ -120,7 +124,7 @@ def test_driver_and_emulator_across_processes(tmp_path: Path) -> None:
             for v, s in zip(velocities, times)
             if s - t0 > 0.3
         ]
-        assert len(velocities) > 100 and abs(statistics.median(errors)) < 0.05 * (b * 3.0 + q) / -d
+        assert len(errors) > 20 and abs(statistics.median(errors)) < 0.05 * (b * 3.0 + q) / -d
         assert drive.deactivate() is True
         with pytest.raises(CommandRefused):
             drive.command(1.0)

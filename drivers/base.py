@@ -84,6 +84,9 @@ class Drive(FrameLink):
     SAMPLE_DATING: ClassVar[Literal["drive counter", "reception stamps", "host sync count"]] = (
         "drive counter"
     )
+    #: times the drive's sample counter started again (a drive with a counter that takes it up
+    #: again: a restart of the drive, a log joined from two runs)
+    counter_restarts: int = 0
 
     @classmethod
     def options_for(cls, config: Any) -> dict[str, Any]:

@@ -14,7 +14,7 @@ from typing import Any
 
 import can
 
-from drivers.base import ACTIVATE_TIMEOUT_S, Drive, Feedback, require_node_id
+from drivers.base import ACTIVATE_TIMEOUT_S, Drive, Feedback, Lifecycle, require_node_id
 from drivers.dbc import DbcCodec, Signals
 from drivers.errors import DecodeError
 
@@ -45,6 +45,11 @@ def wrapped(position: float) -> float:
 #: Samples the counter may run ahead of the reception times (stamp jitter, a sender catching up)
 #: before a frame is taken for a corrupted one: a random counter would otherwise be locked onto.
 MAX_COUNTER_LEAD = 8
+#: Samples in a row whose counters follow each other and the reception times, but not the counter
+#: before them, that are the drive's counter started again (the drive restarted; a log joined from
+#: two runs), taken up from there; fewer are corrupted frames, rejected (a corrupted counter is
+#: followed by the drive's own in the next frame)
+RESTART_SAMPLES = 10
 #: rad/s: 10x the Velocity signal's range. A position step beyond it over the counter's advance is
 #: a corrupted frame, not motion.
 MAX_PLAUSIBLE_SPEED = 3276.7
@@ -141,6 +146,15 @@ class SampleTracker:
         self.last_raw, self.last_received_at = raw, received_at
         return True, advance - 1
 
+    def restart(self, raw: int, received_at: float) -> int:
+        """Take ``raw`` as the next sample of a counter that started again: the extended count
+        runs on by the reception times (at least one sample); the samples lost before it."""
+        assert self.extended is not None
+        advance = max(1, round((received_at - self.last_received_at) / self.period))
+        self.extended += advance
+        self.last_raw, self.last_received_at = raw, received_at
+        return advance - 1
+
 
 class PME1RDrive(Drive):
     """A PME1R drive on CAN: voltage input, 100 Hz position/velocity feedback, 10 Hz heartbeat.
@@ -180,6 +194,11 @@ class PME1RDrive(Drive):
         self.codec = PME1RCodec(node_id)
         self._sequence = 0
         self._tracker = SampleTracker(COUNTER_MODULO, sample_period)
+        #: the rejected samples in a row that follow each other: (their counter, how many, the
+        #: newest one's position raw), a restart of the counter once there are RESTART_SAMPLES
+        self._restart: tuple[SampleTracker, int, float] | None = None
+        #: times the drive's counter started again (a sample taken up after RESTART_SAMPLES)
+        self.counter_restarts = 0
         self._position_unwrapped: float | None = None
         self._last_position_raw = 0.0
         self._status = 0
@@ -245,15 +264,49 @@ class PME1RDrive(Drive):
         step = wrapped(position_raw - self._last_position_raw)
         return abs(step) <= MAX_PLAUSIBLE_SPEED * advance * self.sample_period
 
+    def _restarted(self, counter: int, position_raw: float, received_at: float) -> bool:
+        """Whether a sample rejected against the counter so far is the RESTART_SAMPLES-th in a row
+        of a counter that started again (then the counter so far is taken up from it)."""
+        candidate = self._restart
+        follows = False
+        if candidate is not None:
+            tracker, run, last_raw = candidate
+            advance, lead = tracker.advance(counter, received_at)
+            if advance == 0:
+                return False  # a duplicate of the newest in the row: the row goes on after it
+            reach = MAX_PLAUSIBLE_SPEED * advance * self.sample_period
+            follows = advance > 0 and lead <= MAX_COUNTER_LEAD
+            follows = follows and abs(wrapped(position_raw - last_raw)) <= reach
+        if candidate is None or not follows:
+            tracker, run = SampleTracker(COUNTER_MODULO, self.sample_period), 0
+        tracker.accept(counter, received_at)
+        if run + 1 < RESTART_SAMPLES:
+            self._restart = (tracker, run + 1, position_raw)
+            return False
+        self._restart = None
+        self.counter_restarts += 1
+        if self._state is Lifecycle.ACTIVE:
+            # under command: what the drive did meanwhile is unknown, and so is its state now
+            self.last_error = "the drive's sample counter started again (the drive restarted)"
+            self._warn(self.last_error)
+            self._state = Lifecycle.FAULT
+        return True
+
     def _on_feedback(self, signals: Signals, received_at: float) -> None:
         status = int(signals["Status"])
         position_raw = float(signals["Position"])
-        if not self._plausible(int(signals["Counter"]), position_raw, received_at):
-            self._counts["rejected"] += 1
-            return
-        is_new, lost = self._tracker.accept(int(signals["Counter"]), received_at)
-        if not is_new:
-            self._counts["repeated"] += 1
+        counter = int(signals["Counter"])
+        plausible = self._plausible(counter, position_raw, received_at)
+        is_new, lost = self._tracker.accept(counter, received_at) if plausible else (False, 0)
+        if is_new:
+            self._restart = None  # the counter so far goes on: what was rejected was corrupted
+        elif (not plausible or counter != self._tracker.last_raw) and self._restarted(
+            counter, position_raw, received_at
+        ):
+            # a row of samples ahead of the counter so far (rejected) or behind it (older ones)
+            is_new, lost = True, self._tracker.restart(counter, received_at)
+        else:
+            self._counts["repeated" if plausible else "rejected"] += 1
             return
         if self._position_unwrapped is None:
             self._position_unwrapped = position_raw

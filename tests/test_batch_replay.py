@@ -174,6 +174,19 @@ def test_the_registry_gets_every_replayed_folder(
     assert summary == f"registry {db}: 0 stored, {len(folders)} already there, 0 refused"
 
 
+def test_one_log_replayed_into_the_registry_says_what_became_of_its_record(
+    results_root: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """One log named (replayed in full, not as a batch) with ``--registry``: the summary's last
+    line is the registry's, stored, then already there (before: nothing said either)."""
+    log = next(p for p in sorted(results_root.rglob("can.log")) if "written-2" in str(p))
+    db, out = tmp_path / "fleet.sqlite3", str(tmp_path / "out")
+    for stored in (1, 0):
+        assert cli.main(["replay", str(log), "--out", out, "--registry", str(db)]) == ExitCode.OK
+        summary = capsys.readouterr().out.splitlines()[-1]
+        assert summary == f"  registry {db}: {stored} stored, {1 - stored} already there, 0 refused"
+
+
 def test_a_replay_with_another_drive_identity_is_another_record(
     results_root: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
@@ -275,6 +288,8 @@ def test_what_cannot_be_replayed_says_why_in_one_line(
             "config error: --set observr.bandwidth=2: observr: unknown key (allowed: ",
         ),
         ([str(log), "--to", "0"], ExitCode.CONFIG, "--to 0: an empty window"),
+        # one log or many: an option out of range is never ignored (before: exit 0 with one log)
+        ([str(log), "--jobs", "0"], ExitCode.CONFIG, "--jobs: must be at least 1, got 0"),
         (
             [str(log), "--to", "0.0001"],
             ExitCode.FAILURE,

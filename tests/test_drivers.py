@@ -255,6 +255,38 @@ def test_drive_fault_moves_the_lifecycle_to_fault_and_refuses_commands(
         drive.close()
 
 
+@pytest.mark.parametrize("shift", [100, -50])
+def test_a_pme1r_whose_counter_starts_again_under_command_is_a_fault_that_says_so(
+    caplog: pytest.LogCaptureFixture, shift: int
+) -> None:
+    """The drive's sample counter jumps ``shift`` samples while the host commands it (its
+    firmware restarted): once RESTART_SAMPLES samples in a row tell it from corrupted frames, the
+    drive is FAULT and says why (before: its feedback rejected or repeated until a watchdog)."""
+    channel = unique_channel()
+    with emulator_on(channel) as emulator:
+        drive = PME1RDrive(_bus(channel), node_id=1, activate_timeout=WAIT)
+        drive.configure()
+        drive.activate()
+        with emulator._lock:  # a restart of the firmware's counter: a one-off event, no knob
+            emulator._sample_index += shift
+        wait_until(
+            lambda: (
+                drive.command(0.0) if drive.state is Lifecycle.ACTIVE else None,
+                drive.read(),
+                drive.state is Lifecycle.FAULT,
+            )[2],
+            WAIT,
+            what="the drive's fault",
+        )
+        assert drive.counter_restarts == 1
+        assert drive.last_error == "the drive's sample counter started again (the drive restarted)"
+        assert "pme1r node 1: the drive's sample counter started again" in caplog.text
+        with pytest.raises(CommandRefused, match="FAULT"):
+            drive.command(1.0)
+        assert drive.deactivate() and drive.state is Lifecycle.INACTIVE
+        drive.close()
+
+
 def test_deactivate_on_a_dead_bus_reports_and_does_not_raise() -> None:
     channel = unique_channel()
     with emulator_on(channel):

@@ -345,6 +345,30 @@ def test_a_host_clock_step_in_an_odrive_log_is_taken_out(
     assert "a host clock step, taken out" in note and len(result.segments) == 1
 
 
+def test_received_frames_recorded_after_a_later_sent_one_are_no_clock_step(
+    run: SimulatedRun, tmp_path: Path
+) -> None:
+    """A loop of several drives writes one drive's command before it reads that drive's frames of
+    the tick (it served the other drives between), so its log has received frames after a sent
+    one stamped up to a tick later: here every command stamped 30 ms late. The received frames'
+    stamps are the clock; no step is taken out, and the samples and parameters are the log's
+    without the shift (before: a step back taken out at every such frame, dates moved, b 6 % off
+    in a several-drive run's ODrive folder)."""
+    config = _config(tmp_path)
+    reference = replay_log(write_log(run.frames, tmp_path / "ours.log"), config)
+    late = [copy.copy(frame) for frame in run.frames]
+    for frame in late:
+        if not frame.is_rx:
+            frame.timestamp += 0.03
+    result = replay_log(write_log(late, tmp_path / "late.log"), config)
+    assert result.counts.clock_steps == [] and len(result.segments) == 1
+    assert result.counts.processed == reference.counts.processed
+    assert result.counts.lost_samples == reference.counts.lost_samples == 0
+    assert list(result.pipeline.identification.observer.theta_hat) == pytest.approx(
+        list(reference.pipeline.identification.observer.theta_hat), rel=1e-9
+    )
+
+
 def test_a_hole_in_an_odrive_log_ends_the_run_s_samples_and_what_follows_is_a_segment(
     run: SimulatedRun, tmp_path: Path
 ) -> None:

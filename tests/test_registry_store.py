@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import copy
 import json
+import math
 import os
 import shutil
 import sqlite3
@@ -1283,3 +1284,103 @@ def test_a_batch_stopped_by_a_damaged_line_names_the_file_and_the_line(
     assert code == 1
     (line,) = errors.splitlines()
     assert line.startswith(f"pieso-hil: {folder / 'can.log'}:5: replay stopped: "), line
+
+
+# --- acceptance pass of 2026-12-24: names several drives share, units, huge numbers ----------
+
+
+def test_history_of_a_name_several_drives_share_is_refused_and_name_at_host_picks_one(
+    tmp_path: Path,
+) -> None:
+    """The demo config's drive name on three drives (two serials, one without at host ``rig``):
+    before, ``history NAME`` plotted the three as one drive's wear, and ``compare``'s label of the
+    serial-less one (``NAME@HOST``) found no runs."""
+    with Registry(tmp_path / "r.sqlite3") as registry:
+        registry.add(_record("a", 25.0, started="2026-01-01T00:00:00Z", serial="S1"), "folder")
+        registry.add(_record("a", 30.0, started="2026-01-02T00:00:00Z", serial="S2"), "folder")
+        registry.add(_record("a", 35.0, started="2026-01-03T00:00:00Z"), "folder")
+    mixed = _registry(tmp_path, "history", "a")
+    assert mixed.returncode == 1 and mixed.stdout == "", mixed.stdout
+    assert mixed.stderr.count("\n") == 1 and "Traceback" not in mixed.stderr
+    assert "3 drives (S1, S2, a@rig)" in mixed.stderr
+    one = _registry(tmp_path, "history", "a@rig")
+    assert one.returncode == 0, one.stderr
+    assert one.stdout.splitlines()[-1] == "1 run of a@rig" and "35" in one.stdout
+    listed = _registry(tmp_path, "list", "--drive", "a@rig")
+    assert listed.returncode == 0 and listed.stdout.splitlines()[-1] == "1 of 3 runs"
+
+
+def test_history_keeps_a_parameter_whose_unit_changed_in_a_column_and_a_plot_of_its_own(
+    tmp_path: Path,
+) -> None:
+    """A drive identified with another config (b in rad/s^2/Nm, not V): before, its b sat under
+    the first run's unit in the table, and in one curve labelled with the last run's."""
+    from pieso_hil.registry.plot import history_png
+
+    volts = _record("a", 25.0, started="2026-01-01T00:00:00Z", serial="S1")
+    newton = _record("a", 170.0, started="2026-01-02T00:00:00Z", serial="S1")
+    newton["parameters"]["b"]["unit"] = "rad/s^2/Nm"
+    with Registry(tmp_path / "r.sqlite3") as registry:
+        registry.add(volts, "folder")
+        registry.add(newton, "folder")
+    drawn = _registry(tmp_path, "history", "S1")
+    assert drawn.returncode == 0, drawn.stderr
+    header, first, second = drawn.stdout.splitlines()[:3]
+    assert "b [rad/s^2/V]" in header and "b [rad/s^2/Nm]" in header, header
+    assert first.split()[5:7] == ["25", "±"] and "170" not in first
+    assert second.split()[5] == "-" and "170" in second
+    path = history_png([volts, newton], tmp_path / "h.png")
+    height = int.from_bytes(path.read_bytes()[20:24], "big")
+    assert height == 100 * (1 + 2 * 3)  # b [V], b [Nm], d: a subplot each (2 in, 100 dpi)
+
+
+def test_an_integer_longer_than_python_converts_is_a_refusal_not_a_traceback(
+    run_folder: Path, tmp_path: Path
+) -> None:
+    """Valid JSON (and YAML) that Python's int() refuses (over 4300 digits): before, a ValueError
+    out of parse_record (uncounted over Zenoh) and a traceback from ``registry import``."""
+    huge = "7" * 5000
+    payload = json.dumps(_record("a", 25.0)).replace('"node_id": 1', f'"node_id": {huge}')
+    with pytest.raises(RecordRefused) as caught:
+        parse_record(payload)
+    assert caught.value.reason == "invalid" and "digits" in str(caught.value)
+    for name in ("run.json", "identified.yaml"):
+        folder = tmp_path / name
+        shutil.copytree(run_folder, folder)
+        text = (folder / name).read_text()
+        (folder / name).write_text(
+            text.replace("{", f'{{"zz": {huge}, ', 1)
+            if name == "run.json"
+            else f"zz: {huge}\n{text}"
+        )
+        with pytest.raises(RecordRefused) as caught:
+            record_from_folder(folder)
+        assert caught.value.reason == "malformed" and f"{name}: an integer" in str(caught.value)
+    done = _registry(tmp_path, "import", str(tmp_path / "run.json"))
+    assert done.returncode == 1 and "Traceback" not in done.stderr, done.stderr
+
+
+@pytest.mark.parametrize("method", ["robust_z", "weighted"])
+def test_compare_scores_no_parameter_whose_values_are_in_several_units(method: str) -> None:
+    """Drives of one model identified under configs of other input units (b per V, b per Nm):
+    their b are no one fleet, so b has no scores and a note says why; d, in one unit, is scored
+    (before: every b scored against a median of both units)."""
+    records = [_record(f"d{i}", 25.0 + i * 0.1, serial=f"S{i}") for i in range(4)]
+    for record in records[2:]:
+        record["parameters"]["b"]["unit"] = "rad/s^2/Nm"
+    result = compare(records, method=method)
+    assert "b: values in 2 units (rad/s^2/Nm, rad/s^2/V): no scores" in result.notes
+    assert all(row.cells["b"].z is None for row in result.rows)
+    assert result.fleet["b"].median is None and result.fleet["b"].unit is None
+    assert all(row.cells["d"].z is not None for row in result.rows)
+
+
+@pytest.mark.parametrize("method", ["robust_z", "weighted"])
+def test_compare_of_values_near_the_float_range_gives_no_overflow_and_no_nan(method: str) -> None:
+    """Finite values the schema accepts (a diverging run's 1e200): before, ``compare --method
+    weighted`` died of OverflowError, and robust_z gave a z of NaN."""
+    for fleet in ([1e200, -1e200, 1.0, 2.0], [1e308, -1e308, 1e308]):
+        records = [_record(f"d{i}", b, serial=f"S{i}") for i, b in enumerate(fleet)]
+        result = compare(records, method=method)
+        scores = [row.cells["b"].z for row in result.rows]
+        assert all(z is None or not math.isnan(z) for z in scores), (fleet, scores)

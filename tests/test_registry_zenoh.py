@@ -569,3 +569,32 @@ def test_over_tls_services_store_results_viewers_only_ask(tmp_path: Path) -> Non
             stats
         )  # the service's, not the viewer's
         assert stats["records"] == 2 and len(stored_run_ids(db)) == 2
+
+
+def test_the_server_refuses_leaves_under_list_or_stats_a_shared_name_s_history_and_a_huge_integer(
+    tmp_path: Path,
+) -> None:
+    """Without Zenoh (the answers and the refusals are the server's own): ``list/extra`` was
+    answered as ``list``, ``history/NAME`` mixed the drives sharing a name, and a 5000-digit
+    integer was a ValueError reply, its refusal not counted."""
+    from pieso_hil.registry.server import RegistryServer, _BadQuery
+    from pieso_hil.registry.store import Registry
+    from tests.test_registry_store import _record
+
+    with Registry(tmp_path / "fleet.sqlite3") as store:
+        store.add(_record("a", 25.0, serial="S1"), "folder")
+        store.add(_record("a", 30.0, started="2026-01-02T00:00:00Z"), "folder")
+        server = RegistryServer(store, session=None)
+        for leaf, named in (
+            ("list/extra", "list/extra"),
+            ("stats/extra", "stats/extra"),
+            ("history/a", "2 drives (S1, a@rig)"),
+        ):
+            with pytest.raises(_BadQuery, match=named.replace("(", r"\(").replace(")", r"\)")):
+                server.answer(leaf, {})
+        assert [r["drive"]["serial"] for r in server.answer("history/S1", {})["runs"]] == ["S1"]
+        assert len(server.answer("history/a@rig", {})["runs"]) == 1
+        payload = json.dumps(_record("b", 1.0)).replace('"node_id": 1', '"node_id": ' + "7" * 5000)
+        answer = server.receive(payload, "zenoh")
+        assert answer["refused"] == "invalid" and "digits" in answer["message"], answer
+        assert server.counts["refused"]["invalid"] == 1 and store.count() == 2

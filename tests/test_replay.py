@@ -5,7 +5,9 @@ from __future__ import annotations
 import csv
 import json
 import shutil
+from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 import can
 import numpy as np
@@ -270,8 +272,10 @@ def test_a_host_clock_step_in_the_stamps_is_taken_out_and_the_replay_goes_on(
     shutil.copy(live_run / "config.yaml", tmp_path / "config.yaml")
     done = run_cli("replay", str(stepped), "--out", str(tmp_path / "out"), timeout=120)
     assert done.returncode == 0, done.stderr
+    # named at the first received frame after it (the host's own frames' stamps are no clock)
+    after = next(i for i in range(half, len(lines)) if lines[i].rstrip().endswith(" R")) + 1
     assert (
-        f"{stepped}:{half + 1}: bus timestamps jump by {step_s:.1f} s and the drive's sample"
+        f"{stepped}:{after}: bus timestamps jump by {step_s:.1f} s and the drive's sample"
         " counter runs on: a host clock step, taken out"
     ) in done.stdout
     assert "damaged" not in done.stdout and "lost" not in done.stdout
@@ -335,6 +339,83 @@ def test_a_hole_that_a_heartbeat_ends_is_still_judged_by_the_next_sample(
     lost = result.counts.lost_samples
     assert 195 <= lost <= 210
     assert result.counts.processed + lost == pytest.approx(reference.counts.processed, abs=2)
+
+
+def _with_counter(line: str, codec: Any, counter: Callable[[int], int]) -> str:
+    """A candump line of a PME1R feedback frame with its counter ``counter(old)``."""
+    stamp, channel, body, *direction = line.split()
+    arbitration_id, data = body.split("#")
+    frame = can.Message(
+        arbitration_id=int(arbitration_id, 16), is_extended_id=False, data=bytes.fromhex(data)
+    )
+    _, signals = codec.decode(frame)
+    signals["Counter"] = counter(int(signals["Counter"]))
+    data = codec.encode("PME1R_Feedback", signals).data.hex().upper()
+    return " ".join([stamp, channel, f"{arbitration_id}#{data}", *direction]) + "\n"
+
+
+@pytest.mark.parametrize("shift", [100, -50])
+def test_a_drive_whose_counter_starts_again_is_taken_up_as_a_segment_of_its_own(
+    live_run: Path, tmp_path: Path, shift: int
+) -> None:
+    """Halfway the drive's 8-bit sample counter starts again ``shift`` samples ahead of or behind
+    where it was (a restart of the drive, or two runs' logs joined), the stamps running on: after
+    RESTART_SAMPLES samples in a row the counter is taken up, and the rest is a segment of its own
+    (before: every later feedback frame rejected as damaged, or older ones counted repeated, the
+    log's second half lost)."""
+    from drivers.pme1r import RESTART_SAMPLES, PME1RCodec
+
+    codec = PME1RCodec(1)
+    lines = (live_run / "can.log").read_text().splitlines(keepends=True)
+    half = len(lines) // 2
+    feedback = [i for i, line in enumerate(lines) if " 181#" in line and i >= half]
+    joined = list(lines)
+    for index in feedback:
+        joined[index] = _with_counter(joined[index], codec, lambda counter: (counter + shift) % 256)
+    restarted = tmp_path / "can.log"
+    restarted.write_text("".join(joined))
+    shutil.copy(live_run / "config.yaml", tmp_path / "config.yaml")
+    config = load_config(live_run / "config.yaml", RunConfig)
+    reference, result = replay_log(live_run / "can.log", config), replay_log(restarted, config)
+    taken_up = feedback[RESTART_SAMPLES - 1]
+    assert result.counts.counter_restarts == [
+        f"{restarted}:{taken_up + 1}: the drive's sample counter started again (a restart of the"
+        " drive, or logs of two runs joined), taken up once its samples in a row told it from"
+        " corrupted frames (those before, counted damaged or repeated); what follows is a segment of"
+        " its own"
+    ]
+    # ahead: frames the counter so far cannot take (damage); behind: older samples (repeated)
+    before = result.counts.damaged if shift > 0 else result.counts.repeated_samples
+    assert before == RESTART_SAMPLES - 1
+    first, second = result.segments
+    assert second.begins == "after a restart"
+    assert result.counts.processed == first.processed  # the result is the first segment's
+    together = first.processed + second.processed
+    assert together == pytest.approx(reference.counts.processed - RESTART_SAMPLES, abs=2)
+    done = run_cli("replay", str(restarted), "--out", str(tmp_path / "out"), timeout=120)
+    assert done.returncode == 0, done.stderr
+    assert result.counts.counter_restarts[0] in done.stdout
+    assert "segment 2 (after a restart, " in done.stdout
+    (run_dir,) = (tmp_path / "out").iterdir()
+    recorded = json.loads((run_dir / "run.json").read_text())
+    assert recorded["counter_restarts"] == result.counts.counter_restarts
+
+
+def test_a_corrupted_counter_in_a_few_frames_is_no_restart(live_run: Path, tmp_path: Path) -> None:
+    """RESTART_SAMPLES - 1 feedback frames in a row with counters of their own, then the drive's
+    again: those frames are damage, and the counter goes on as before (no restart, one segment)."""
+    from drivers.pme1r import RESTART_SAMPLES, PME1RCodec
+
+    codec = PME1RCodec(1)
+    lines = (live_run / "can.log").read_text().splitlines(keepends=True)
+    feedback = [i for i, line in enumerate(lines) if " 181#" in line and i >= len(lines) // 2]
+    for index in feedback[: RESTART_SAMPLES - 1]:
+        lines[index] = _with_counter(lines[index], codec, lambda counter: (counter + 100) % 256)
+    corrupted = tmp_path / "can.log"
+    corrupted.write_text("".join(lines))
+    result = replay_log(corrupted, load_config(live_run / "config.yaml", RunConfig))
+    assert result.counts.counter_restarts == [] and len(result.segments) == 1
+    assert result.counts.damaged == RESTART_SAMPLES - 1
 
 
 def test_the_printed_verdict_is_identified_yamls_with_the_model_check(tmp_path: Path) -> None:

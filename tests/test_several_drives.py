@@ -931,6 +931,62 @@ def test_each_drive_publishes_its_own_keys_over_one_zenoh_session(tmp_path: Path
         assert sink["published"]["params"] > 0 and sink["put_failures"] == 0, sink
 
 
+def test_each_drive_s_final_zenoh_status_and_record_say_how_it_ended_as_its_run_json_does(
+    tmp_path: Path,
+) -> None:
+    """``stop_all``: j2 faults, which stops j1. j1's final status over Zenoh says ``fault`` and
+    names j2's in ``stopped_by``, as j1's run.json does (before: ``completed``, no fault)."""
+    import threading
+
+    from tests.emulator_helpers import free_port, wait_until
+    from tests.test_zenoh_helpers import client_session, loopback_json5
+
+    port = free_port()
+    zenoh = {"config": str(loopback_json5(tmp_path / "z.json5", port))}
+    faulty = {"faults": {"drive_fault": True, "onset": 5.0}}  # s: after the watcher subscribed
+    drives = [THREE[0], {**THREE[1], "emulator": faulty}]
+    config = _several(tmp_path, drives, sinks={"zenoh": zenoh, "status_line": "off"})
+    outcomes: list[Any] = []
+    runner = threading.Thread(
+        target=lambda: outcomes.append(
+            Service(config, duration_s=60.0, out_dir=tmp_path / "runs").run()
+        )
+    )
+    runner.start()
+    final: dict[str, dict[str, Any]] = {}
+
+    def on_status(sample: Any) -> None:
+        document = json.loads(sample.payload.to_bytes())
+        if document["final"]:
+            final[document["drive"]] = document
+
+    try:
+        with client_session(port) as session:
+            session.declare_subscriber("pieso/*/status", on_status)
+            wait_until(lambda: set(final) == {"j1", "j2"}, 60.0, what="both final statuses")
+    finally:
+        runner.join(120.0)
+    (outcome,) = outcomes
+    assert outcome.reason == "fault"
+    for name in ("j1", "j2"):
+        run = _drive_run(outcome, name)
+        assert (final[name]["reason"], final[name]["stopped_by"]) == (
+            run["reason"],
+            run["stopped_by"],
+        )
+    assert final["j1"]["reason"] == "fault" and final["j1"]["fault"] is None
+    assert final["j1"]["stopped_by"]["drive"] == "j2"
+    assert final["j1"]["stopped_by"]["code"] == "drive_fault"
+    assert final["j2"]["fault"]["code"] == "drive_fault" and final["j2"]["stopped_by"] is None
+    # the registry's records keep it too (before: reason "fault", fault none, nothing naming j2)
+    from pieso_hil.registry.record import record_from_folder
+
+    (record,) = record_from_folder(outcome.run_dir / "j1")
+    assert record["stopped_by"] == _drive_run(outcome, "j1")["stopped_by"]
+    (own,) = record_from_folder(outcome.run_dir / "j2")
+    assert "stopped_by" not in own  # as records before the key: registries before it read them
+
+
 def test_a_drive_s_folder_replays_as_a_run_s_and_the_run_s_config_is_refused(
     tmp_path: Path,
 ) -> None:
@@ -1000,3 +1056,58 @@ def test_the_command_line_tells_each_drive_s_own_end_and_names_the_faulted_drive
     assert 0 < ticks < 300 and fault_t < 1.5  # its heartbeat tells within 0.1 s
     assert "j4: activate after 0 ticks: no sample observed, nothing identified" in lines
     assert re.search(r"pieso-hil: fault: j\d: ", done.stderr), done.stderr
+
+
+def _stop_axis_run(tmp_path: Path) -> Service:
+    """A 2 s ``stop_axis`` run, remote control enabled, whose j2 faults at 0.5 s; its service."""
+    drives = [
+        {"drive": {"name": "j1", "node_id": 1}},
+        {
+            "drive": {"name": "j2", "node_id": 2},
+            "emulator": {"faults": {"drive_fault": True, "onset": 0.5}},
+        },
+    ]
+    config = _several(
+        tmp_path,
+        drives,
+        safety={"on_axis_fault": "stop_axis"},
+        control={"enabled": True},
+        sinks={"status_line": "off"},
+    )
+    service = Service(config, duration_s=2.0, out_dir=tmp_path / "runs")
+    outcome = service.run()
+    run = json.loads((outcome.run_dir / "run.json").read_text())
+    assert run["drives"]["j1"]["reason"] == "completed" and run["fault"]["drive"] == "j2"
+    return service
+
+
+def test_after_a_stop_axis_run_the_status_line_shows_each_drive_s_own_end(tmp_path: Path) -> None:
+    """``stop_axis``: a drive that ran on to the run's end is shown stopped by the run's end, not
+    by the faulted drive's fault (before: "stopped: j2's fault", against run.json's and the
+    command line's "completed")."""
+    from pieso_hil.runtime.status import StatusLine
+
+    service = _stop_axis_run(tmp_path)
+    rows = StatusLine("off")._line(service).splitlines()
+    (j1,) = [row for row in rows if row.strip().startswith("j1 ")]
+    (j2,) = [row for row in rows if row.strip().startswith("j2 ")]
+    assert "stopped: the run ended" in j1 and "j2's fault" not in j1, j1
+    assert "stopped: drive_fault" in j2, j2
+
+
+def test_a_stopped_drive_s_remote_commands_but_stop_are_refused(tmp_path: Path) -> None:
+    """A drive the loop no longer serves (its own fault under ``stop_axis``, or the run's end)
+    refuses remote commands but ``stop``, which is the run's (before: accepted, logged and
+    answered "queued for the next tick", which no tick applied)."""
+    service = _stop_axis_run(tmp_path)
+    faulted = service.axes[1]
+    refused = faulted.handle_control("excitation", {"amplitude": 0.1})
+    assert refused == {
+        "accepted": False,
+        "reason": "j2 has stopped (drive_fault): only stop is accepted",
+    }
+    assert service.axes[0].handle_control("freeze", None)["reason"] == (
+        "j1 has stopped (the run ended): only stop is accepted"
+    )
+    assert faulted.handle_control("stop", None)["accepted"]  # the run's stop, never refused
+    assert [entry["command"] for entry in faulted.control.log] == ["stop"]

@@ -24,6 +24,8 @@ def main(args: argparse.Namespace) -> int:
     from pieso_hil.offline.batch import NothingToReplay, find_logs, names_one_log
 
     _check_window(args.start, args.stop)
+    if args.jobs is not None and args.jobs < 1:  # one log or many: never ignored
+        raise ConfigError(f"--jobs: must be at least 1, got {args.jobs}")
     # the registry first: without it nothing is replayed (a batch's results would go unrecorded)
     registry = _replay_recorder(args.registry) if args.registry else None
     try:
@@ -37,7 +39,8 @@ def main(args: argparse.Namespace) -> int:
             return ExitCode.USAGE
         code, run_dir = _replay_single(args, sources[0])
         if code == ExitCode.OK and registry is not None and run_dir is not None:
-            return registry.record(run_dir)
+            code = registry.record(run_dir)
+            print(f"  {registry.summary()}")  # stored, or already there: as a batch says
         return code
     if args.rerun:
         raise ConfigError("--rerun: a dashboard shows one log; replay the logs one at a time")
@@ -85,8 +88,6 @@ def _replay_batch(
         replay_many,
     )
 
-    if args.jobs is not None and args.jobs < 1:
-        raise ConfigError(f"--jobs: must be at least 1, got {args.jobs}")
     options = BatchOptions(
         Path(args.config) if args.config else None,
         tuple(args.set or ()),
@@ -204,8 +205,8 @@ def _replay_single(args: argparse.Namespace, source: Path) -> tuple[int, Path | 
         print(f"  {counts.requests} remote requests (RTR) counted, not decoded")
     if counts.lost_samples:
         print(f"  {lost_line(counts)}")
-    for step in counts.clock_steps:
-        print(f"  {step}")
+    for line in counts.clock_steps + counts.counter_restarts:
+        print(f"  {line}")
     if counts.damaged:
         print(
             f"  skipped {counts.damaged} damaged lines or frames; the first: {counts.errors[0] if counts.errors else ''}"

@@ -57,8 +57,10 @@ def main(args: argparse.Namespace) -> int:
     if config.drives is None:
         _print_identified(config.drive.name, outcome.reason, ticks, outcome.identified)
     else:
+        count = len(config.drives)
         print(
-            f"{config.drive.name}: {outcome.reason} after {ticks} ticks, {len(config.drives)} drives"
+            f"{config.drive.name}: {outcome.reason} after {ticks} ticks,"
+            f" {count} drive{'' if count == 1 else 's'}"
         )
         for name, identified in outcome.identified.items():
             drive = outcome.run["drives"][name]

@@ -61,8 +61,9 @@ class ReplaySegment:
     theta_hat: list[float]
     verdict: str
     #: why the segment is one of its own: ``"start"`` (the log's first), ``"re-entry"`` (the drive
-    #: left its enabled state and came back) or ``"after a hole"`` (in the log, across which the
-    #: drive's samples cannot be dated)
+    #: left its enabled state and came back), ``"after a hole"`` (in the log, across which the
+    #: drive's samples cannot be dated) or ``"after a restart"`` (the drive's sample counter
+    #: started again)
     begins: str = "re-entry"
 
 
@@ -121,18 +122,21 @@ def replay_log(
     step: tuple[str, float] | None = None
     gaps = _Gaps(counts, period)
     uncounted = _UncountedSteps(counts)
-    after_hole = False  # the next sample begins a segment of its own (a counted drive's hole)
+    #: why the next sample begins a segment of its own, if it does (a counted drive's hole, its
+    #: counter started again): see ReplaySegment.begins
+    next_begins: str | None = None
     segments = _Segments(config)
     started = time.perf_counter()
     elapsed = 0.0
 
     def take(sample: Any, where: str) -> None:
         """One sample of the drive's, at ``where`` in the log."""
-        nonlocal offset, elapsed, after_hole
+        nonlocal offset, elapsed, next_begins
         hole = uncounted.hole_before(sample)
-        if hole or after_hole:
-            segments.close("after a hole")  # what came between is unknown
-            after_hole = False
+        if hole or next_begins is not None:
+            # what came between is unknown
+            segments.close("after a hole" if hole or next_begins is None else next_begins)
+            next_begins = None
             offset -= hole  # the stamps after it are the log's own again
             elapsed += hole
             if hole:  # the sample's stamps too (its sample time where they date it)
@@ -171,7 +175,17 @@ def replay_log(
         stamp = float(message.timestamp)
         if first_stamp is None:
             first_stamp = stamp
-        if previous is not None and not -period <= stamp - previous <= CLOCK_STEP_S:
+        # A step is judged between received frames only: the recorder writes a frame the host
+        # sent when it sends it, those it received when the loop reads them, up to a tick later
+        # (a loop of several drives reads a drive's frames after writing another's command), so a
+        # received frame may follow a sent one with an earlier stamp: the log's order, not the
+        # host's clock (until 2026-12-24 taken for it: an ODrive's replay of a several-drive run
+        # gave b 6 % off). A log without directions reads every frame as received.
+        if (
+            message.is_rx
+            and previous is not None
+            and not -period <= stamp - previous <= CLOCK_STEP_S
+        ):
             step = (where, stamp - previous)
             if not counted:
                 # no counter to date the samples across it: the step is taken out here, the
@@ -182,8 +196,9 @@ def replay_log(
                 offset += step[1] - spacing
                 uncounted.stepped(*step, spacing, stamp - offset)
                 step = None
-        previous = stamp
-        recent.append(stamp)
+        if message.is_rx:
+            previous = stamp
+            recent.append(stamp)
         elapsed = stamp - offset - first_stamp
         if end is not None and elapsed > end:
             break
@@ -196,6 +211,7 @@ def replay_log(
             segments.sent(drive.wire_value(command), round(stamp - offset, 6))
             continue
         rejected, new = drive._counts["rejected"], drive._counts["new"]
+        restarts = drive.counter_restarts
         taken = False
         if step is not None and step[1] > 0:
             # a jump forward: a counter that wraps (PME1R's every 2.56 s) fits a hole of many of
@@ -205,7 +221,8 @@ def replay_log(
             if judged in ("step", "step or hole"):
                 offset += step[1]
                 elapsed -= step[1]
-                after_hole = after_hole or judged == "step or hole"
+                if judged == "step or hole":
+                    next_begins = "after a hole"
                 step = None
         if not taken:
             # the frame's own stamp too (CiA 402 pairs its sets with the SYNCs by them, a sample
@@ -231,6 +248,14 @@ def replay_log(
                 continue
             count_damaged(counts, on_error, where, _rejected(drive, message, step))
             continue
+        if drive.counter_restarts != restarts:
+            counts.counter_restarts.append(
+                f"{where}: the drive's sample counter started again (a restart of the drive, or"
+                " logs of two runs joined), taken up once its samples in a row told it from"
+                " corrupted frames (those before, counted damaged or repeated); what follows is a"
+                " segment of its own"
+            )
+            next_begins = "after a restart"
         if drive._counts["new"] != new:
             step = None  # the drive took a sample across it: a gap in the log, or no step at all
         for sample in drive.take_samples():

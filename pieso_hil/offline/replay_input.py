@@ -67,6 +67,8 @@ class ReplayCounts:
     errors: list[str] = field(default_factory=list)  # the first few, with file, line and reason
     #: host clock steps taken out of the stamps, each with its file and line
     clock_steps: list[str] = field(default_factory=list)
+    #: where the drive's sample counter started again, each with its file and line
+    counter_restarts: list[str] = field(default_factory=list)
 
 
 class _Lines(io.StringIO):

@@ -62,12 +62,13 @@ def write_replay_results(
             "samples": {
                 k: v
                 for k, v in vars(counts).items()
-                if k not in ("errors", "clock_steps", "lost_by")
+                if k not in ("errors", "clock_steps", "counter_restarts", "lost_by")
             },
             "lost_samples_by": counts.lost_by,
             "segments": [vars(segment) for segment in result.segments],
             "errors": counts.errors,
             "clock_steps": counts.clock_steps,
+            "counter_restarts": counts.counter_restarts,
             "wall_s": result.wall_s,
             "samples_per_s": result.samples_per_s,
             "observer": config.observer.model_dump(mode="json"),

@@ -7,7 +7,7 @@ from collections.abc import Iterable, Mapping
 from pathlib import Path
 from typing import Any
 
-from pieso_hil.registry.queries import history
+from pieso_hil.registry.queries import history, history_columns
 
 __all__ = ["history_png"]
 
@@ -22,8 +22,9 @@ def _when(text: str | None) -> dt.datetime | None:
 
 
 def history_png(records: Iterable[Mapping[str, Any]], path: Path | str, title: str = "") -> Path:
-    """Write ``path``: one subplot per parameter, value against the run's start time (UTC), the
-    half-width of its interval as error bars (none drawn before the first interval fit)."""
+    """Write ``path``: one subplot per parameter (per parameter and unit, where the unit changed
+    between runs), value against the run's start time (UTC), the half-width of its interval as
+    error bars (none drawn before the first interval fit)."""
     import matplotlib
 
     matplotlib.use("Agg")  # no display: files only
@@ -32,26 +33,23 @@ def history_png(records: Iterable[Mapping[str, Any]], path: Path | str, title: s
     rows = history(records)
     if not rows:
         raise ValueError("history_png: no runs to plot")
-    names: list[str] = []
-    for row in rows:
-        names += [n for n in row["parameters"] if n not in names]
+    columns = history_columns(rows)
     times = [_when(row["started_utc"]) for row in rows]
     # runs without a start time (old folders) are placed by their order instead
     use_time = all(t is not None for t in times)
     figure, axes = plt.subplots(
-        len(names), 1, sharex=True, figsize=(8, 1.0 + 2.0 * len(names)), squeeze=False
+        len(columns), 1, sharex=True, figsize=(8, 1.0 + 2.0 * len(columns)), squeeze=False
     )
     try:
-        for axis, name in zip(axes[:, 0], names):
-            xs, ys, errors, unit = [], [], [], ""
+        for axis, (name, unit) in zip(axes[:, 0], columns):
+            xs, ys, errors = [], [], []
             for number, (row, when) in enumerate(zip(rows, times)):
                 entry = row["parameters"].get(name)
-                if entry is None or entry["value"] is None:
+                if entry is None or entry["value"] is None or entry["unit"] != unit:
                     continue
                 xs.append(when if use_time else number + 1)
                 ys.append(entry["value"])
                 errors.append(entry["half_width"] or 0.0)
-                unit = entry["unit"] or unit
             axis.errorbar(xs, ys, yerr=errors, fmt="o-", capsize=3, markersize=4)
             axis.set_ylabel(f"{name} [{unit}]" if unit else name)
             axis.grid(True, alpha=0.3)

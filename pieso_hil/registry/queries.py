@@ -49,6 +49,8 @@ __all__ = [
     "compare",
     "drive_label",
     "history",
+    "history_columns",
+    "one_drive",
     "pass_band_from_mapping",
 ]
 
@@ -332,17 +334,26 @@ def compare(
         values = [e.get("value") for e in entries]
         present = [v for v in values if v is not None]
         unit = next((e.get("unit") for e in entries if e.get("unit")), None)
-        if len(present) < MIN_FLEET:
-            notes.append(
-                f"{name}: {len(present)} drive(s) with a value, fewer than {MIN_FLEET}: no scores"
-            )
+        units = sorted({str(e.get("unit")) for e in entries if e.get("value") is not None})
+        if len(present) < MIN_FLEET or len(units) > 1:
+            if len(units) > 1:  # another config's input unit: the values are no one fleet
+                notes.append(
+                    f"{name}: values in {len(units)} units ({', '.join(units)}): no scores"
+                )
+                kind, unit = "none (values in several units)", None
+            else:
+                notes.append(
+                    f"{name}: {len(present)} drive(s) with a value, fewer than {MIN_FLEET}:"
+                    " no scores"
+                )
+                kind = "none (too few drives)"
             band = given.get(name)
             fleet[name] = Fleet(
                 len(present),
-                statistics.median(present) if present else None,
+                statistics.median(present) if present and len(units) == 1 else None,
                 None,
                 None,
-                "none (too few drives)",
+                kind,
                 band,
                 "config" if band else None,
                 unit,
@@ -369,7 +380,9 @@ def compare(
                     f"{name}: {len(present) - len(known)} run(s) without an interval: no score"
                 )
             typical = statistics.median([s * s for s in known]) if known else 0.0
-            spread = (_MAD_TO_SIGMA * mad) ** 2
+            # a product, not ** 2: values near the float range (a diverging run's) overflow to
+            # inf rather than raise OverflowError
+            spread = (_MAD_TO_SIGMA * mad) * (_MAD_TO_SIGMA * mad)
             sigma_fleet = math.sqrt(max(0.0, spread - typical))
             z = []
             for v, s in zip(values, sigmas):
@@ -383,7 +396,8 @@ def compare(
                     else (0.0 if v == median else None)
                 )
             scale, kind = sigma_fleet, "sigma_fleet (MAD less the intervals' median variance)"
-        scores[name] = z
+        # inf / inf (values apart by more than the float range): no score rather than NaN
+        scores[name] = [None if score is not None and math.isnan(score) else score for score in z]
         if name in given:
             band, source = given[name], "config"
         elif mad > 0:
@@ -418,6 +432,34 @@ def compare(
             )
         )
     return Comparison(model, method, threshold, names, fleet, rows, notes)
+
+
+def one_drive(records: Iterable[Mapping[str, Any]], asked: str) -> list[Mapping[str, Any]]:
+    """``records`` (those a name, serial or ``NAME@HOST`` matched) if they are of one drive, as
+    :func:`drive_label` tells drives apart (``compare``'s rows).
+
+    Raises :class:`ValueError` naming the drives when they are of several: a name that several
+    drives share (on other hosts, with other serials) would mix their parameters in one history.
+    """
+    records = list(records)
+    labels = sorted({drive_label(r) for r in records})
+    if len(labels) > 1:
+        raise ValueError(
+            f"{asked!r} names {len(labels)} drives ({', '.join(labels)}): give one of these"
+            " (a serial, or NAME@HOST for a drive without one)"
+        )
+    return records
+
+
+def history_columns(rows: Iterable[Mapping[str, Any]]) -> list[tuple[str, str | None]]:
+    """The (parameter, unit) pairs of :func:`history`'s rows, in order of appearance: a parameter
+    whose unit changed between runs (another config) is one column per unit, never one mixed."""
+    columns: list[tuple[str, str | None]] = []
+    for row in rows:
+        for name, entry in row["parameters"].items():
+            if (name, entry.get("unit")) not in columns:
+                columns.append((name, entry.get("unit")))
+    return columns
 
 
 def history(records: Iterable[Mapping[str, Any]]) -> list[dict[str, Any]]:

@@ -12,6 +12,7 @@ import hashlib
 import json
 import numbers
 import re
+import sys
 from pathlib import Path
 from typing import Any
 
@@ -22,6 +23,8 @@ from pieso_hil.registry.schema import RECORD_SCHEMA, RUNNING, RecordRefused, val
 __all__ = ["record_from_folder", "run_record", "several_drives"]
 
 _FOLDER_TIME = re.compile(r"^(\d{4})(\d{2})(\d{2})T(\d{2})(\d{2})(\d{2})Z")
+#: why a document with an integer Python does not convert (sys.get_int_max_str_digits) is refused
+_HUGE_INTEGER = f"an integer of more than {sys.get_int_max_str_digits()} digits"
 #: what the validation section of an ended run's identified.yaml always holds, its last line last
 _VALIDATION_KEYS = ("samples", "position_fit_percent", "velocity_fit_percent")
 
@@ -127,6 +130,7 @@ def run_record(
         },
         "emulator_true": true or None,
         "replay_of_run_id": run.get("replay_of_run_id"),
+        "stopped_by": run.get("stopped_by"),
     }
     try:
         # a service's in-memory documents may hold numpy numbers: as JSON would carry them
@@ -205,6 +209,8 @@ def _json_mapping(path: Path, data: bytes) -> dict[str, Any]:
     except (UnicodeDecodeError, json.JSONDecodeError, RecursionError) as error:
         detail = getattr(error, "msg", "not UTF-8 JSON")
         raise RecordRefused("malformed", f"{path}: not valid JSON ({detail})") from None
+    except ValueError:  # JSON, but an integer of more digits than Python converts
+        raise RecordRefused("malformed", f"{path}: {_HUGE_INTEGER}") from None
     if not isinstance(document, dict):
         raise RecordRefused("malformed", f"{path}: a JSON object expected")
     return document
@@ -215,6 +221,8 @@ def _yaml_mapping(path: Path, data: bytes) -> dict[str, Any]:
         document = yaml.safe_load(data.decode("utf-8"))
     except (UnicodeDecodeError, yaml.YAMLError):
         raise RecordRefused("malformed", f"{path}: not valid YAML") from None
+    except ValueError:  # YAML, but an integer of more digits than Python converts
+        raise RecordRefused("malformed", f"{path}: {_HUGE_INTEGER}") from None
     if not isinstance(document, dict):
         raise RecordRefused("malformed", f"{path}: a mapping expected")
     return document

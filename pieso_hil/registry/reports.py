@@ -81,6 +81,14 @@ def list_runs(args: argparse.Namespace) -> int:
     return ExitCode.OK
 
 
+def _stopped_by(by: Any) -> str | None:
+    """``stopped_by`` as ``show`` prints it: the drive whose fault stopped this one, and the fault."""
+    if not isinstance(by, dict):
+        return None
+    fault = ", ".join(f"{k} {v}" for k, v in by.items() if k != "drive")
+    return f"{by.get('drive')}'s fault ({fault})"
+
+
 def show_run(args: argparse.Namespace) -> int:
     """``registry show``: one run's record, its fields and its parameters."""
     if not args.run.strip():
@@ -110,6 +118,7 @@ def show_run(args: argparse.Namespace) -> int:
         ("ended", record["ended_utc"]),
         ("reason", reason_text(record["reason"])),
         ("fault", None if not record["fault"] else json.dumps(record["fault"])),
+        ("stopped by", _stopped_by(record.get("stopped_by"))),
         ("verdict", record["verdict"]),
         ("formula", record["model"]),
         (
@@ -152,7 +161,7 @@ def show_run(args: argparse.Namespace) -> int:
 
 def drive_history(args: argparse.Namespace) -> int:
     """``registry history``: a drive's parameters with intervals over time (and a PNG of them)."""
-    from pieso_hil.registry.queries import history
+    from pieso_hil.registry.queries import history, history_columns, one_drive
 
     if args.png and Path(args.png).suffix.lower() != ".png":
         raise ConfigError(f"--png {args.png}: a file name ending in .png expected")
@@ -160,6 +169,11 @@ def drive_history(args: argparse.Namespace) -> int:
         records = registry.history(args.drive)
     if not records:
         say(f"{args.db}: no runs of a drive named or with serial {args.drive!r}")
+        return ExitCode.FAILURE
+    try:
+        records = one_drive(records, args.drive)
+    except ValueError as error:
+        say(f"{args.db}: {error}")
         return ExitCode.FAILURE
     rows = history(records)
     if args.png:
@@ -173,9 +187,7 @@ def drive_history(args: argparse.Namespace) -> int:
     if args.json:
         print_json(rows)
         return ExitCode.OK
-    names: list[str] = []
-    for row in rows:
-        names += [n for n in row["parameters"] if n not in names]
+    columns = history_columns(rows)
     cells = [
         (
             row["started_utc"] or "-",
@@ -184,23 +196,21 @@ def drive_history(args: argparse.Namespace) -> int:
             reason_text(row["reason"]),
             row["verdict"] or "-",
             *(
-                number(p["value"], p["half_width"]) if (p := row["parameters"].get(n)) else "-"
-                for n in names
+                number(p["value"], p["half_width"])
+                if (p := row["parameters"].get(n)) and p["unit"] == unit
+                else "-"
+                for n, unit in columns
             ),
         )
         for row in rows
     ]
-    units = {
-        n: next((r["parameters"][n]["unit"] for r in rows if n in r["parameters"]), "")
-        for n in names
-    }
     headers = (
         "started (UTC)",
         "run",
         "host",
         "reason",
         "verdict",
-        *(f"{n} [{units[n]}]" for n in names),
+        *(f"{n} [{unit or ''}]" for n, unit in columns),
     )
     for line in table(headers, cells):
         print(line)

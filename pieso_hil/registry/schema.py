@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import json
 import math
+import sys
 from typing import Annotated, Any
 
 from pydantic import AfterValidator, BaseModel, ConfigDict, Field, StringConstraints
@@ -158,6 +159,8 @@ class Record(_Strict):
     validation: Annotated[dict[Key, int | Finite | None], Field(max_length=64)] | None
     emulator_true: Annotated[dict[Key, Finite | None], Field(max_length=64)] | None
     replay_of_run_id: RunId | None = None  # a replay's: the run whose log it replayed
+    #: a drive of a run of several that another drive's fault stopped: that drive and its fault
+    stopped_by: FreeForm | None = None
 
 
 def _non_finite(value: Any, where: str = "") -> str | None:
@@ -203,9 +206,11 @@ def validate_record(record: Any) -> dict[str, Any]:
     except RecursionError:
         raise RecordRefused("invalid", "record: nested too deeply") from None
     document = {"schema": RECORD_SCHEMA, **model.model_dump(mode="json")}
-    if document["replay_of_run_id"] is None:
-        # only a replay's record has the key, so the others stay as registries before it read them
-        del document["replay_of_run_id"]
+    for optional in ("replay_of_run_id", "stopped_by"):
+        if document[optional] is None:
+            # only the records it applies to have the key: the others stay as registries before
+            # it read them
+            del document[optional]
     return document
 
 
@@ -232,6 +237,10 @@ def parse_record(payload: bytes | str) -> dict[str, Any]:
         ) from None
     except RecursionError:
         raise RecordRefused("invalid", "record: nested too deeply") from None
+    except ValueError:  # JSON, but an integer of more digits than Python converts
+        raise RecordRefused(
+            "invalid", f"record: an integer of more than {sys.get_int_max_str_digits()} digits"
+        ) from None
     return validate_record(document)
 
 

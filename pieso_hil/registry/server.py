@@ -232,6 +232,10 @@ class RegistryServer:
                 f"{head}: unknown parameter {', '.join(unknown)}"
                 f" (allowed: {', '.join(allowed) if allowed else 'none'})"
             )
+        if head in ("stats", "list") and name:  # pieso/registry/list/x is no key it answers
+            raise _BadQuery(
+                f"{REGISTRY_PREFIX}/{leaf}: ask list, stats, show/RUN, history/DRIVE or compare/MODEL"
+            )
         if head == "stats":
             with self._lock:
                 counts = json.loads(json.dumps(self.counts))
@@ -254,9 +258,15 @@ class RegistryServer:
                 raise _BadQuery(f"show: no run {name!r} in the registry")
             return record
         if head == "history":
+            from pieso_hil.registry.queries import one_drive
+
             records = self.registry.history(name)
             if not records:
                 raise _BadQuery(f"history: no runs of a drive named or with serial {name!r}")
+            try:
+                records = one_drive(records, name)  # a name several drives share: which one?
+            except ValueError as error:
+                raise _BadQuery(f"history: {error}") from None
             return {"schema": 1, "drive": name, "runs": records}
         if head == "compare":
             from pieso_hil.registry import queries

@@ -65,6 +65,8 @@ MIGRATIONS: tuple[tuple[str, ...], ...] = (
 )
 
 _ORDER = "COALESCE(started_utc, received_utc)"  # old folders may lack a start time
+#: a drive by its name, its serial or, without a serial, ``NAME@HOST`` (as ``compare`` labels it)
+_DRIVE = "(drive = ? OR serial = ? OR (COALESCE(serial, '') = '' AND drive || '@' || host = ?))"
 
 
 class RegistryError(PiesoError, OSError):
@@ -307,13 +309,13 @@ class Registry:
     def runs(
         self, drive: str | None = None, model: str | None = None, limit: int | None = None
     ) -> list[dict[str, Any]]:
-        """Records, newest first, of one drive (its name or serial) and/or one model if given;
+        """Records, newest first, of one drive (its name, serial or ``NAME@HOST``) and/or one model;
         each with ``registry: {source, received_utc}`` added."""
         clauses: list[str] = []
         arguments: list[Any] = []
         if drive is not None:
-            clauses.append("(drive = ? OR serial = ?)")
-            arguments += [drive, drive]
+            clauses.append(_DRIVE)
+            arguments += [drive, drive, drive]
         if model is not None:
             clauses.append("model = ?")
             arguments.append(model)
@@ -346,10 +348,8 @@ class Registry:
         return found[0] if found else None
 
     def history(self, drive_or_serial: str) -> list[dict[str, Any]]:
-        """The runs of the drive of this name or serial, oldest first."""
-        return self._records(
-            "WHERE drive = ? OR serial = ?", (drive_or_serial, drive_or_serial), f"{_ORDER}, run_id"
-        )
+        """The runs of the drive of this name, serial or ``NAME@HOST``, oldest first."""
+        return self._records(f"WHERE {_DRIVE}", (drive_or_serial,) * 3, f"{_ORDER}, run_id")
 
     def models(self) -> list[dict[str, Any]]:
         """Each model with its number of drives (names) and runs; unknown model as None."""

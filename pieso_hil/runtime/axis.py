@@ -105,6 +105,14 @@ class Axis:
     def stop_reason(self) -> str | None:
         return self._run.stop_reason
 
+    def end(self) -> tuple[str | None, dict[str, Any] | None]:
+        """How the run ended for this drive (so far), as its run.json says: its reason, and the
+        other drive's fault that stopped it, if one did."""
+        from pieso_hil.runtime.documents import axis_reason, stopped_by
+
+        run = self._run
+        return axis_reason(run, self, run.run_reason()), stopped_by(run, self)
+
     @property
     def recording_id(self) -> str | None:
         """The run folder's name: every drive's Rerun recording has it."""
@@ -141,7 +149,15 @@ class Axis:
         )
 
     def handle_control(self, command: str, payload: dict[str, Any] | None) -> dict[str, Any]:
-        """A remote-control request for this drive (any thread): see :class:`RemoteControl`."""
+        """A remote-control request for this drive (any thread): see :class:`RemoteControl`; a
+        stopped drive's loop applies nothing more, so only ``stop`` (the run's) is accepted."""
+        ended = self.stopped or ("the run ended" if self.zero_sent_at_stop is not None else None)
+        if ended is not None and command != "stop":
+            # "queued for the next tick" would be false: no tick applies it any more
+            return {
+                "accepted": False,
+                "reason": f"{self.name} has stopped ({ended}): only stop is accepted",
+            }
         return self.control.handle(command, payload)
 
     # -- set-up ----------------------------------------------------------------------------------

@@ -135,6 +135,10 @@ class Service:
         """A remote-control request (any thread): see :class:`RemoteControl`."""
         return self.axis.handle_control(command, payload)
 
+    def end(self) -> tuple[str | None, dict[str, Any] | None]:
+        """How the run ended for its drive (so far): see :meth:`Axis.end`."""
+        return self.axis.end()
+
     # -- the run's --------------------------------------------------------------------------------
     @property
     def stop_reason(self) -> str | None:
@@ -412,9 +416,15 @@ class Service:
             if verdict.startswith("refused"):
                 self.warnings.append(f"registry: run {run_id} {verdict}")
 
+    def run_reason(self) -> str:
+        """How the run ended (so far): "config" or "fault" if a drive refused its setup or
+        faulted, else the stop request's reason, else "completed"."""
+        if self.fault is not None:
+            return "config" if self._config_refused else "fault"
+        return self._stop_reason or "completed"
+
     def _finish(self) -> RunOutcome:
-        fault = "config" if self._config_refused else "fault"  # config: a drive refused its setup
-        reason = fault if self.fault is not None else (self._stop_reason or "completed")
+        reason = self.run_reason()
         self.ended_wall = time.time()
         errors: list[str] = []
         final: dict[str, dict[str, Any]] = {}

@@ -6,6 +6,8 @@ import sys
 import threading
 from typing import Any
 
+from pieso_hil.runtime.documents import stopped_by
+
 __all__ = ["StatusLine"]
 
 
@@ -51,10 +53,11 @@ class StatusLine:
             return f"stopped: {axis.stopped}"
         if axis.zero_sent_at_stop is None:
             return None
-        fault = service.fault
-        if fault is not None and axis.safety.fault is None:
-            by = next(other.name for other in service.axes if other.safety.fault is fault)
-            return f"stopped: {by}'s fault"
+        # as run.json's stopped_by: under stop_axis another drive's fault in the loop stopped
+        # no other drive, which ran on to the run's end
+        by = stopped_by(service, axis)
+        if by is not None:
+            return f"stopped: {by['drive']}'s fault"
         return "stopped: the run ended"
 
     @classmethod

@@ -65,6 +65,10 @@ class RunContext(RunView, Protocol):
     @property
     def stop_reason(self) -> str | None: ...
 
+    def end(self) -> tuple[str | None, dict[str, Any] | None]:
+        """How the run ended for this drive (so far): its reason, as its run.json gives it, and
+        the other drive's fault that stopped it, if one did."""
+
     def identified_document(self, validation: bool = True) -> dict[str, Any]:
         """The identified model as ``identified.yaml`` has it."""
 

@@ -268,9 +268,7 @@ class ZenohSink(QueuedSink[Any]):
         service = self.service
         state = getattr(service.drive, "state", None)
         fault = service.safety.fault
-        reason = None
-        if final:
-            reason = "fault" if fault is not None else service.stop_reason or "completed"
+        reason, by = service.end() if final else (None, None)
         return {
             "schema": SCHEMA,
             "drive": self.drive,
@@ -281,6 +279,7 @@ class ZenohSink(QueuedSink[Any]):
             "final": final,
             "reason": reason,
             "fault": None if fault is None else fault.as_dict(),
+            "stopped_by": by,  # another drive's fault that stopped this one (as run.json has it)
             "control_enabled": bool(service.config.control.enabled),
             "loop": self._loop_document(),
             "samples": dict(vars(service.counts)),

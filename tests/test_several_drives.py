@@ -891,12 +891,34 @@ def test_rerun_save_from_the_command_line_records_every_drive_and_the_run_s_dash
         )
         assert "pieso-hil " + name in _blueprint_names(run_dir / name / "run.rrd")
     names = _blueprint_names(run_dir / "dashboard.rbl")
-    assert {"every drive", "pieso-hil j1", "pieso-hil j2", "parameter b: every drive"} <= names
+    assert {"every drive", "pieso-hil j1", "pieso-hil j2"} <= names
+    assert "parameter b [rad/s^2/V]: every drive" in names, names
     assert recording_paths(str(run_dir)) == [
         run_dir / "j1" / "run.rrd",
         run_dir / "j2" / "run.rrd",
         run_dir / "dashboard.rbl",
     ]
+
+
+def test_the_every_drive_tab_plots_a_parameter_of_other_units_in_views_of_their_own() -> None:
+    """A PME1R's b (per V) and an ODrive's (per Nm), about 25 and 1000: a view for each unit,
+    never one plot of both without a unit (before: one view "parameter b: every drive")."""
+    from pieso_hil.sinks.rerun.layout import _summary, layout_for
+
+    names, units = ["b", "d", "q"], ["1/s", "rad/s^2"]
+    volts = layout_for("j1", names, ["rad/s^2/V", *units], "V", 2, False, 0)
+    newton_metres = layout_for("od", names, ["rad/s^2/Nm", *units], "Nm", 2, False, 1)
+    views = {view.name: view for view in _summary([volts, newton_metres], None).contents}
+    assert list(views) == [
+        "parameter b [rad/s^2/V]: every drive",
+        "parameter d [1/s]: every drive",
+        "parameter q [rad/s^2]: every drive",
+        "parameter b [rad/s^2/Nm]: every drive",
+        "verdicts",
+    ]
+    # d and q, in one unit, are one view of both drives; each b view only its own drive's
+    assert "/j1/" in str(views["parameter b [rad/s^2/V]: every drive"].contents)
+    assert "/od/" not in str(views["parameter b [rad/s^2/V]: every drive"].contents)
 
 
 def test_each_drive_publishes_its_own_keys_over_one_zenoh_session(tmp_path: Path) -> None:

@@ -264,19 +264,20 @@ def _leaf(series: Series) -> str:
 
 
 def _summary(layouts: Sequence[Layout], ranges: Any) -> Any:
-    """One view per parameter name: every drive's estimate and interval band of it."""
+    """One view per parameter name and unit: every drive's estimate and interval band of it (b
+    per V and b per Nm, of drives of other input units, are two views, never one plot)."""
     import rerun.blueprint as rrb
 
-    names = list(dict.fromkeys(_leaf(s) for layout in layouts for s in layout.theta))
+    titles = list(dict.fromkeys(s.view for layout in layouts for s in layout.theta))
     views = []
-    for name in names:
+    for title in titles:
         paths = [
             series.path
             for layout in layouts
             for series in (*layout.theta, *layout.theta_band)
-            if _leaf(series) == name
+            if series.view == title
         ]
-        views.append(_view(f"parameter {name}: every drive", paths, ranges))
+        views.append(_view(f"{title}: every drive", paths, ranges))
     verdicts = rrb.StateTimelineView(
         name="verdicts",
         origin="/",

@@ -283,6 +283,15 @@ def _payload(**changes: Any) -> dict[str, Any]:
             "parameters.b.half_width",
         ),
         (json.dumps(_payload(model_check={"a": [[[[[[[[[[1]]]]]]]]]]})), "invalid", "model_check"),
+        # the pattern's shape, but no such day or time (before: stored, and sorted by it)
+        (json.dumps(_payload(started_utc="2026-13-45T99:99:99Z")), "invalid", "started_utc"),
+        (json.dumps(_payload(ended_utc="2026-02-30T12:00:00Z")), "invalid", "ended_utc"),
+        # json keeps a repeated key's last value: a second run_id would replace the first unseen
+        (
+            json.dumps(_payload()).replace('{"schema"', '{"run_id": "other-run-1", "schema"', 1),
+            "invalid",
+            "the key 'run_id' is given twice",
+        ),
         (json.dumps(_payload(confidence_level=float("nan"))), "non_finite", "confidence_level"),
         (
             json.dumps(_payload()).replace('"value": 25.0', '"value": 1e400'),

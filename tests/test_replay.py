@@ -16,6 +16,7 @@ import yaml
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
+from drivers.pme1r import RESTART_SAMPLES, PME1RCodec
 from pieso_hil.config import RunConfig, load_config
 from pieso_hil.core.excitation import Excitation, ExcitationSettings
 from pieso_hil.offline.replay import ReplayError, replay_csv, replay_log
@@ -272,8 +273,10 @@ def test_a_host_clock_step_in_the_stamps_is_taken_out_and_the_replay_goes_on(
     shutil.copy(live_run / "config.yaml", tmp_path / "config.yaml")
     done = run_cli("replay", str(stepped), "--out", str(tmp_path / "out"), timeout=120)
     assert done.returncode == 0, done.stderr
-    # named at the first received frame after it (the host's own frames' stamps are no clock)
-    after = next(i for i in range(half, len(lines)) if lines[i].rstrip().endswith(" R")) + 1
+    # named at the drive's first frame after it (the emulator's status frames, another node's,
+    # are no clock of the drive's)
+    codec = PME1RCodec(1)
+    after = 1 + next(i for i in range(half, len(lines)) if codec.owns(_frame_of(lines[i])))
     assert (
         f"{stepped}:{after}: bus timestamps jump by {step_s:.1f} s and the drive's sample"
         " counter runs on: a host clock step, taken out"
@@ -341,14 +344,21 @@ def test_a_hole_that_a_heartbeat_ends_is_still_judged_by_the_next_sample(
     assert result.counts.processed + lost == pytest.approx(reference.counts.processed, abs=2)
 
 
+def _frame_of(line: str) -> can.Message:
+    """The frame of a candump line (its id and data)."""
+    arbitration_id, data = line.split()[2].split("#")
+    return can.Message(
+        arbitration_id=int(arbitration_id, 16),
+        is_extended_id=len(arbitration_id) > 3,
+        data=bytes.fromhex(data),
+    )
+
+
 def _with_counter(line: str, codec: Any, counter: Callable[[int], int]) -> str:
     """A candump line of a PME1R feedback frame with its counter ``counter(old)``."""
     stamp, channel, body, *direction = line.split()
-    arbitration_id, data = body.split("#")
-    frame = can.Message(
-        arbitration_id=int(arbitration_id, 16), is_extended_id=False, data=bytes.fromhex(data)
-    )
-    _, signals = codec.decode(frame)
+    arbitration_id = body.split("#")[0]
+    _, signals = codec.decode(_frame_of(line))
     signals["Counter"] = counter(int(signals["Counter"]))
     data = codec.encode("PME1R_Feedback", signals).data.hex().upper()
     return " ".join([stamp, channel, f"{arbitration_id}#{data}", *direction]) + "\n"
@@ -363,8 +373,6 @@ def test_a_drive_whose_counter_starts_again_is_taken_up_as_a_segment_of_its_own(
     RESTART_SAMPLES samples in a row the counter is taken up, and the rest is a segment of its own
     (before: every later feedback frame rejected as damaged, or older ones counted repeated, the
     log's second half lost)."""
-    from drivers.pme1r import RESTART_SAMPLES, PME1RCodec
-
     codec = PME1RCodec(1)
     lines = (live_run / "can.log").read_text().splitlines(keepends=True)
     half = len(lines) // 2
@@ -404,8 +412,6 @@ def test_a_drive_whose_counter_starts_again_is_taken_up_as_a_segment_of_its_own(
 def test_a_corrupted_counter_in_a_few_frames_is_no_restart(live_run: Path, tmp_path: Path) -> None:
     """RESTART_SAMPLES - 1 feedback frames in a row with counters of their own, then the drive's
     again: those frames are damage, and the counter goes on as before (no restart, one segment)."""
-    from drivers.pme1r import RESTART_SAMPLES, PME1RCodec
-
     codec = PME1RCodec(1)
     lines = (live_run / "can.log").read_text().splitlines(keepends=True)
     feedback = [i for i, line in enumerate(lines) if " 181#" in line and i >= len(lines) // 2]

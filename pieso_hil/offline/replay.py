@@ -115,6 +115,7 @@ def replay_log(
     begin, end = window
     first_stamp: float | None = None
     previous: float | None = None  # the stamp of the frame before
+    previous_sent = False  # whether that frame was one the host sent
     recent: deque[float] = deque(maxlen=64)  # the stamps of the frames before, newest last
     #: s the host's clock stepped by, taken off the stamps the drive is given (its counter ran on)
     offset = 0.0
@@ -175,15 +176,16 @@ def replay_log(
         stamp = float(message.timestamp)
         if first_stamp is None:
             first_stamp = stamp
-        # A step is judged between received frames only: the recorder writes a frame the host
-        # sent when it sends it, those it received when the loop reads them, up to a tick later
-        # (a loop of several drives reads a drive's frames after writing another's command), so a
-        # received frame may follow a sent one with an earlier stamp: the log's order, not the
-        # host's clock (until 2026-12-24 taken for it: an ODrive's replay of a several-drive run
-        # gave b 6 % off). A log without directions reads every frame as received.
+        # A received frame recorded after a sent one may be stamped before it: the recorder
+        # writes a sent frame when it is sent, the received ones when the loop reads them, up to
+        # a tick later (a loop of several drives reads a drive's frames after it wrote another's
+        # command). A step back so, of less than CLOCK_STEP_S, is the log's order, not the host's
+        # clock (until 2026-12-24 taken for it: an ODrive's replay of a several-drive run came
+        # out with b 6 % off); a step that shows first at a sent frame is judged there.
+        in_order = previous_sent and message.is_rx and -CLOCK_STEP_S <= stamp - (previous or 0) < 0
         if (
-            message.is_rx
-            and previous is not None
+            previous is not None
+            and not in_order
             and not -period <= stamp - previous <= CLOCK_STEP_S
         ):
             step = (where, stamp - previous)
@@ -196,9 +198,8 @@ def replay_log(
                 offset += step[1] - spacing
                 uncounted.stepped(*step, spacing, stamp - offset)
                 step = None
-        if message.is_rx:
-            previous = stamp
-            recent.append(stamp)
+        previous, previous_sent = stamp, not message.is_rx
+        recent.append(stamp)
         elapsed = stamp - offset - first_stamp
         if end is not None and elapsed > end:
             break

@@ -9,6 +9,7 @@ naming the file or field.
 
 from __future__ import annotations
 
+import datetime as dt
 import json
 import math
 import sys
@@ -78,8 +79,22 @@ Key = Annotated[str, StringConstraints(pattern=r"^\w[\w.:+-]{0,63}$")]  # parame
 DriveName = Annotated[str, StringConstraints(pattern=r"^[A-Za-z0-9_-]{1,64}$")]  # as DriveConfig
 Short = Annotated[str, StringConstraints(max_length=256)]
 Text = Annotated[str, StringConstraints(max_length=_MAX_TEXT)]
+
+
+def _a_time(text: str) -> str:
+    """``text`` if its date and time exist (2026-13-45T99:99:99Z fits the pattern, not a calendar):
+    a registry orders a drive's history by them."""
+    try:
+        dt.datetime.strptime(text[:19], "%Y-%m-%dT%H:%M:%S")
+    except ValueError:
+        raise ValueError(f"no such date and time: {text}") from None
+    return text
+
+
 Utc = Annotated[
-    str, StringConstraints(pattern=r"^\d{4}-\d{2}-\d{2}T\d{2}:\d{2}:\d{2}(\.\d{1,9})?Z$")
+    str,
+    StringConstraints(pattern=r"^\d{4}-\d{2}-\d{2}T\d{2}:\d{2}:\d{2}(\.\d{1,9})?Z$"),
+    AfterValidator(_a_time),
 ]
 Finite = Annotated[float, Field(allow_inf_nan=False)]
 NonNegative = Annotated[float, Field(ge=0, allow_inf_nan=False)]
@@ -214,6 +229,20 @@ def validate_record(record: Any) -> dict[str, Any]:
     return document
 
 
+class _RepeatedKey(Exception):
+    """A JSON object that gives one key twice (json keeps the last: a second ``run_id`` would
+    replace the first unseen)."""
+
+
+def _without_repeated_keys(pairs: list[tuple[str, Any]]) -> dict[str, Any]:
+    document: dict[str, Any] = {}
+    for key, value in pairs:
+        if key in document:
+            raise _RepeatedKey(repr(key))
+        document[key] = value
+    return document
+
+
 def parse_record(payload: bytes | str) -> dict[str, Any]:
     """A record received from the network (UTF-8 JSON), checked: see :func:`validate_record`.
 
@@ -227,7 +256,9 @@ def parse_record(payload: bytes | str) -> dict[str, Any]:
         raise RecordRefused("oversized", f"record: {size} bytes (at most {MAX_RECORD_BYTES} bytes)")
     try:
         text = payload.decode("utf-8") if isinstance(payload, bytes) else payload
-        document = json.loads(text)
+        document = json.loads(text, object_pairs_hook=_without_repeated_keys)
+    except _RepeatedKey as error:
+        raise RecordRefused("invalid", f"record: the key {error} is given twice") from None
     except UnicodeDecodeError as error:
         raise RecordRefused("not_json", f"record: not UTF-8 (byte {error.start})") from None
     except json.JSONDecodeError as error:

@@ -54,7 +54,7 @@ CHROMIUM_FLAGS = [
     "--disable-sync",
     "--remote-debugging-address=127.0.0.1",
     "--remote-debugging-port=0",
-    "--window-size=1600,1000",
+    "--window-size=1280,800",
 ]
 #: sinks.rerun for a viewer without a GPU (docs/rerun-dashboard.md, "The lag, measured")
 #: (the server keeps the last ~10 s for a viewer that connects late: it does not start a minute

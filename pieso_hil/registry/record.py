@@ -12,19 +12,22 @@ import hashlib
 import json
 import numbers
 import re
-import sys
 from pathlib import Path
 from typing import Any
 
 import yaml
 
-from pieso_hil.registry.schema import RECORD_SCHEMA, RUNNING, RecordRefused, validate_record
+from pieso_hil.registry.schema import (
+    HUGE_INTEGER,
+    RECORD_SCHEMA,
+    RUNNING,
+    RecordRefused,
+    validate_record,
+)
 
 __all__ = ["record_from_folder", "run_record", "several_drives"]
 
 _FOLDER_TIME = re.compile(r"^(\d{4})(\d{2})(\d{2})T(\d{2})(\d{2})(\d{2})Z")
-#: why a document with an integer Python does not convert (sys.get_int_max_str_digits) is refused
-_HUGE_INTEGER = f"an integer of more than {sys.get_int_max_str_digits()} digits"
 #: what the validation section of an ended run's identified.yaml always holds, its last line last
 _VALIDATION_KEYS = ("samples", "position_fit_percent", "velocity_fit_percent")
 
@@ -210,7 +213,7 @@ def _json_mapping(path: Path, data: bytes) -> dict[str, Any]:
         detail = getattr(error, "msg", "not UTF-8 JSON")
         raise RecordRefused("malformed", f"{path}: not valid JSON ({detail})") from None
     except ValueError:  # JSON, but an integer of more digits than Python converts
-        raise RecordRefused("malformed", f"{path}: {_HUGE_INTEGER}") from None
+        raise RecordRefused("malformed", f"{path}: {HUGE_INTEGER}") from None
     if not isinstance(document, dict):
         raise RecordRefused("malformed", f"{path}: a JSON object expected")
     return document
@@ -222,7 +225,7 @@ def _yaml_mapping(path: Path, data: bytes) -> dict[str, Any]:
     except (UnicodeDecodeError, yaml.YAMLError):
         raise RecordRefused("malformed", f"{path}: not valid YAML") from None
     except ValueError:  # YAML, but an integer of more digits than Python converts
-        raise RecordRefused("malformed", f"{path}: {_HUGE_INTEGER}") from None
+        raise RecordRefused("malformed", f"{path}: {HUGE_INTEGER}") from None
     if not isinstance(document, dict):
         raise RecordRefused("malformed", f"{path}: a mapping expected")
     return document

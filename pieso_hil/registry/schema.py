@@ -21,6 +21,7 @@ from pydantic import ValidationError as _ValidationError
 from pieso_hil.errors import PiesoError, format_validation_error
 
 __all__ = [
+    "HUGE_INTEGER",
     "MAX_RECORD_BYTES",
     "RECORD_SCHEMA",
     "REFUSAL_REASONS",
@@ -48,6 +49,8 @@ REFUSAL_REASONS = (
     "malformed",  # a run folder's file is not the document it should be
 )
 
+#: why JSON or YAML with an integer Python does not convert (sys.get_int_max_str_digits) is refused
+HUGE_INTEGER = f"an integer of more than {sys.get_int_max_str_digits()} digits"
 _MAX_DEPTH = 8  # nesting of a record's free-form parts (fault, model_check, reported)
 _MAX_ENTRIES = 256  # entries of any one object or list
 _MAX_TEXT = 4096  # characters of any one string
@@ -269,9 +272,7 @@ def parse_record(payload: bytes | str) -> dict[str, Any]:
     except RecursionError:
         raise RecordRefused("invalid", "record: nested too deeply") from None
     except ValueError:  # JSON, but an integer of more digits than Python converts
-        raise RecordRefused(
-            "invalid", f"record: an integer of more than {sys.get_int_max_str_digits()} digits"
-        ) from None
+        raise RecordRefused("invalid", f"record: {HUGE_INTEGER}") from None
     return validate_record(document)
 
 

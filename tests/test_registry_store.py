@@ -257,6 +257,10 @@ def _payload(**changes: Any) -> dict[str, Any]:
         (json.dumps({k: v for k, v in _payload().items() if k != "run_id"}), "invalid", "run_id"),
         (json.dumps(_payload(run_id=7)), "invalid", "run_id"),
         (json.dumps(_payload(host="h" * 300)), "invalid", "host"),
+        # printed in the queries' tables: a NUL, a line break or a terminal escape is refused
+        (json.dumps(_payload(host="rig\u0000a")), "invalid", "host"),
+        (json.dumps(_payload(host="rig\nb")), "invalid", "host"),
+        (json.dumps(_payload(verdict="\u001b[2Jconverged")), "invalid", "verdict"),
         (json.dumps(_payload(surplus=1)), "invalid", "surplus"),
         (json.dumps(_payload(parameters={})), "invalid", "parameters"),
         (

@@ -77,6 +77,57 @@ def test_each_drive_inherits_the_top_level_and_overrides_its_own_sections() -> N
     assert single.axes() == [single]
 
 
+def test_a_seed_a_drive_gives_is_its_own_and_an_inherited_one_has_its_index_added() -> None:
+    """Independent measurement noise by default: the top level's emulator seed (or its YAML's)
+    plus the drive's index; a seed the entry gives is that drive's as given (until 2026-12-25 the
+    index was added to it too), and its config.yaml holds what it ran with."""
+    from pieso_hil.runtime.wiring import emulator_config_for
+    from sim.config import load_emulator_config
+
+    document = yaml.safe_load(ARM.read_text())
+    yaml_seed = load_emulator_config(document["emulator"]["config"]).seed
+    document["drives"] = [
+        {"drive": {"name": "a", "node_id": 1}},
+        {"drive": {"name": "b", "node_id": 2}, "emulator": {"seed": 40}},
+        {"drive": {"name": "c", "node_id": 3}, "emulator": {"plant": {"link_stiffness": 40.0}}},
+        {"drive": {"name": "d", "node_id": 4}, "excitation": {"seed": 7}},
+    ]
+    axes = RunConfig.model_validate(document).axes()
+    assert [emulator_config_for(axis).seed for axis in axes] == [
+        yaml_seed,
+        40,
+        yaml_seed + 2,
+        yaml_seed + 3,
+    ]
+    assert [axis.emulator.seed for axis in axes if axis.emulator] == [
+        yaml_seed,
+        40,
+        yaml_seed + 2,
+        yaml_seed + 3,
+    ]
+    assert [axis.excitation.seed for axis in axes] == [1, 2, 3, 7]
+    document["emulator"]["seed"] = 100
+    axes = RunConfig.model_validate(document).axes()
+    assert [emulator_config_for(axis).seed for axis in axes] == [100, 40, 102, 103]
+
+
+def test_an_entry_may_leave_the_top_level_s_emulator_out() -> None:
+    """``emulator: false``: that drive is not emulated in process (a real drive on a bus of its
+    own here, which the in-process emulator, on virtual buses only, could not serve)."""
+    document = yaml.safe_load(ARM.read_text())
+    real = {"interface": "socketcan", "channel": "can1"}
+    document["drives"] = [
+        {"drive": {"name": "a", "node_id": 1}},
+        {"drive": {"name": "b", "node_id": 2}, "bus": real, "emulator": False},
+    ]
+    emulated, not_emulated = RunConfig.model_validate(document).axes()
+    assert emulated.emulator is not None and not_emulated.emulator is None
+    assert not_emulated.bus == real
+    document["drives"][1]["emulator"] = None  # null: inherited, as every section's
+    with pytest.raises(ValidationError, match=r"drives\[1\] \(b\): emulator: the in-process"):
+        RunConfig.model_validate(document)
+
+
 #: what an entry of a torque input (Nm) gives under arm6_demo's top level (V): every value in the
 #: input's unit, within its limits
 IN_NM: dict[str, Any] = {
@@ -846,6 +897,54 @@ def test_every_drive_s_run_rrd_has_the_run_s_recording_id(tmp_path: Path) -> Non
         )
 
 
+def _loop_rows(path: Path) -> dict[str, list[int]]:
+    """The ticks of the loop's entities (``loop/...``) in one run.rrd, read back."""
+    from rerun.chunk import RrdReader
+
+    ticks: dict[str, list[int]] = {}
+    for chunk in RrdReader(path).stream():
+        entity = chunk.entity_path.lstrip("/")
+        if entity.startswith("loop/") and not chunk.is_static:
+            column = chunk.to_record_batch().column("tick").to_pylist()
+            ticks.setdefault(entity, []).extend(int(t) for t in column)
+    return ticks
+
+
+def test_the_loop_s_entities_are_saved_once_a_tick_and_handed_on_when_their_drive_stops(
+    tmp_path: Path,
+) -> None:
+    """The loop's lateness and compute are the run's, not a drive's: across the drives' run.rrd
+    files each tick has one row of each (until 2026-12-25 every drive's file repeated them), in the
+    first drive's file while it runs, then (``stop_axis``, its fault) in the next drive's."""
+    drives = [
+        {
+            "drive": {"name": "j1", "node_id": 1},
+            "emulator": {"faults": {"drive_fault": True, "onset": 0.5}},
+        },
+        {"drive": {"name": "j2", "node_id": 2}},
+        {"drive": {"name": "j3", "node_id": 3}},
+    ]
+    config = _several(
+        tmp_path,
+        drives,
+        safety={"on_axis_fault": "stop_axis"},
+        sinks={"rerun": {"save": True}, "status_line": "off"},
+    )
+    outcome, run = _run(config, tmp_path, 2.0)
+    assert run["fault"]["drive"] == "j1" and run["drives"]["j2"]["reason"] == "completed"
+    rows = {name: _loop_rows(outcome.run_dir / name / "run.rrd") for name in ("j1", "j2", "j3")}
+    assert rows["j3"] == {}, rows["j3"]
+    first, second = rows["j1"], rows["j2"]
+    assert first["loop/lateness"] and second["loop/lateness"], rows
+    # j1 carried them until its fault, j2 from the next tick on: every tick once
+    assert max(first["loop/lateness"]) < min(second["loop/lateness"])
+    lateness = first["loop/lateness"] + second["loop/lateness"]
+    assert sorted(lateness) == list(range(run["loop"]["ticks_run"]))
+    compute = sorted(first.get("loop/compute", []) + second["loop/compute"])
+    assert len(compute) == len(set(compute)) and set(compute) <= set(lateness)
+    assert len(compute) >= len(lateness) - 2  # a tick's compute is known once the next ran
+
+
 def _blueprint_names(path: Path) -> set[str]:
     """Every container and view name of the blueprint in an .rbl (or .rrd) file, read back."""
     from rerun.chunk import RrdReader
@@ -1133,3 +1232,28 @@ def test_a_stopped_drive_s_remote_commands_but_stop_are_refused(tmp_path: Path) 
     )
     assert faulted.handle_control("stop", None)["accepted"]  # the run's stop, never refused
     assert [entry["command"] for entry in faulted.control.log] == ["stop"]
+
+
+def test_a_remote_stop_names_the_drive_whose_control_asked(tmp_path: Path) -> None:
+    """A run of several drives takes a remote stop through any drive's control key: the run's
+    run.json names that drive (``stop_requested_through``), and that drive's control log has it."""
+    import threading
+
+    config = _several(tmp_path, THREE[:2], control={"enabled": True}, sinks={"status_line": "off"})
+    service = Service(config, duration_s=60.0, out_dir=tmp_path / "runs")
+    answers: list[dict[str, Any]] = []
+
+    def stop_through_j2() -> None:
+        if service.tick_ended.wait(60.0):  # the loop runs: its drives take remote commands
+            answers.append(service.axes[1].handle_control("stop", None))
+
+    asker = threading.Thread(target=stop_through_j2, daemon=True)
+    asker.start()
+    outcome = service.run()
+    asker.join(60.0)
+    assert answers == [{"accepted": True, "reason": "stopping"}]
+    run = json.loads((outcome.run_dir / "run.json").read_text())
+    assert run["reason"] == "remote stop" and run["stop_requested_through"] == "j2"
+    assert [entry["command"] for entry in _drive_run(outcome, "j2")["control"]] == ["stop"]
+    assert _drive_run(outcome, "j1")["control"] == []
+    assert run["loop"]["ticks_run"] < 60 * 100  # stopped long before its duration

@@ -111,12 +111,27 @@ class EmulatorRef(StrictModel):
 
     config: str | None = Field(None, description="emulator YAML; default: its built-in defaults")
     seed: int | None = Field(
-        None, ge=0, description="of its measurement noise (several drives: + each drive's index)"
+        None,
+        ge=0,
+        description="of its measurement noise (default: the YAML's); several drives: a seed"
+        " inherited from the top level has each drive's index added, one a drive gives is its own",
     )
     plant: dict[str, float] | None = Field(
         None, description="plant fields that replace the YAML's (one joint of a rig, say)"
     )
     faults: dict[str, Any] | None = Field(None, description="fault fields that replace the YAML's")
+
+
+def _emulator_seed(emulator: dict[str, Any], bus: dict[str, Any]) -> int:
+    """The noise seed an ``emulator:`` section runs with: its own, else its YAML's."""
+    if emulator.get("seed") is not None:
+        return int(emulator["seed"])
+    from sim.config import emulator_config_with  # the emulator only where a run asks
+
+    try:
+        return emulator_config_with(emulator.get("config"), bus, {}, {}).seed
+    except ConfigError as error:
+        raise ValueError(f"emulator.config: {error}") from None
 
 
 class AxisConfig(StrictModel):
@@ -125,7 +140,11 @@ class AxisConfig(StrictModel):
 
     drive: dict[str, Any] = Field(description="the DriveConfig fields that differ; name required")
     bus: dict[str, Any] | None = Field(None, description="its own bus; default: the top level's")
-    emulator: dict[str, Any] | None = None
+    emulator: dict[str, Any] | Literal[False] | None = Field(
+        None,
+        description="the EmulatorRef fields that differ; false: this drive is not emulated in"
+        " process (a real drive, or one a pieso-sim serves) where the top level's are",
+    )
     observer: dict[str, Any] | None = None
     excitation: dict[str, Any] | None = None
     safety: dict[str, Any] | None = None
@@ -306,14 +325,24 @@ class RunConfig(StrictModel):
                 given = getattr(entry, section)
                 if given is None:
                     continue
+                if given is False:  # emulator: false, not emulated
+                    document[section] = None
+                    continue
                 inherited = document.get(section)
                 document[section] = (
                     {**inherited, **given} if isinstance(inherited, dict) else dict(given)
                 )
-            if "seed" not in (entry.excitation or {}):  # independent excitations by default
+            # independent excitations and measurement noise by default; a seed given here is its own
+            if "seed" not in (entry.excitation or {}):
                 document["excitation"] = {
                     **document["excitation"],
                     "seed": self.excitation.seed + index,
+                }
+            emulator = document.get("emulator")
+            if emulator is not None and "seed" not in (entry.emulator or {}):
+                document["emulator"] = {
+                    **emulator,
+                    "seed": _emulator_seed(emulator, document["bus"]) + index,
                 }
             if "name" not in entry.drive:
                 raise ValueError(f"drives[{index}].drive.name: required (names results and keys)")

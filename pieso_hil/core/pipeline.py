@@ -71,6 +71,9 @@ class TickRecord:
     loop_time_s: float  # tick * period, s since the loop started
     lateness_s: float  # of this tick's wake-up, s
     snapshot: Snapshot
+    #: the record that carries the loop's own figures this tick (lateness, the compute of the
+    #: tick before): one drive's of a run's several, so they are logged once, not once a drive
+    of_loop: bool = True
 
 
 class _Window:

@@ -12,6 +12,7 @@ from __future__ import annotations
 import datetime as dt
 import json
 import math
+import re
 import sys
 from typing import Annotated, Any
 
@@ -80,7 +81,23 @@ class _Strict(BaseModel):
 
 Key = Annotated[str, StringConstraints(pattern=r"^\w[\w.:+-]{0,63}$")]  # parameter, signal names
 DriveName = Annotated[str, StringConstraints(pattern=r"^[A-Za-z0-9_-]{1,64}$")]  # as DriveConfig
-Short = Annotated[str, StringConstraints(max_length=256)]
+_CONTROL = re.compile(r"[\x00-\x1f\x7f-\x9f]")
+
+
+def _printable(text: str) -> str:
+    """``text`` if it has no control character: the queries print it in a table's cell, which a
+    NUL, a line break or a terminal's escape sequence would break or rewrite."""
+    found = _CONTROL.search(text)
+    if found is not None:
+        raise ValueError(
+            f"a control character (U+{ord(found.group()):04X}) at character {found.start() + 1}:"
+            " only one line of printable text"
+        )
+    return text
+
+
+#: a name, unit or reason, printed in the queries' tables
+Short = Annotated[str, StringConstraints(max_length=256), AfterValidator(_printable)]
 Text = Annotated[str, StringConstraints(max_length=_MAX_TEXT)]
 
 

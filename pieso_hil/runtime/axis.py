@@ -73,7 +73,9 @@ class Axis:
         self._model_check: tuple[float, dict[str, Any] | None] | None = None
         self.safety = SafetyMonitor(config.safety.settings(loop_period_s=run.clock.period_s))
         self.counts = SampleCounts()
-        self.control = RemoteControl(config, run.loop_time, run.request_stop)
+        self.control = RemoteControl(
+            config, run.loop_time, lambda reason: run.request_stop(reason, through=self.name)
+        )
         self.pipeline.paused = config.control.enabled and config.control.start_paused
         self.drive: Drive | Any = None
         self.emulator: Any = None  # the emulated drive serving this axis, if any
@@ -282,12 +284,13 @@ class Axis:
         except Exception as error:  # python-can raises its own errors; the count decides
             return safety.sent(False, t, f"{type(error).__name__}: {error}")
 
-    def publish(self, t: float, lateness: float) -> None:
-        """Offer the tick's snapshot (the command as the wire carries it) to every sink."""
+    def publish(self, t: float, lateness: float, of_loop: bool = True) -> None:
+        """Offer the tick's snapshot (the command as the wire carries it) to every sink;
+        ``of_loop``: this drive's record carries the loop's figures (see :class:`TickRecord`)."""
         snapshot = self.pipeline.identification.snapshot(self.pipeline.command)
         self.latest = snapshot
         if self._publish_to:
-            record = TickRecord(self.clock.stats.ticks, t, lateness, snapshot)
+            record = TickRecord(self.clock.stats.ticks, t, lateness, snapshot, of_loop)
             for sink in self._publish_to:
                 sink.offer(record)
 

@@ -266,6 +266,8 @@ def axes_run_document(
         "started_utc": _utc(service.started_wall),
         "ended_utc": _utc(service.ended_wall),
         "reason": reason,
+        # which drive's remote control asked for the stop (its pieso/<drive>/control key)
+        "stop_requested_through": service.stop_requested_through,
         "fault": None if fault is None else {"drive": _faulted(service, fault)} | fault.as_dict(),
         "on_axis_fault": service.config.safety.on_axis_fault,
         "schedule": service.config.excitation.schedule,

@@ -71,8 +71,10 @@ class ControlLoop:
                 fault = axis.write(t, axis.update(newest), newest)
                 if fault is not None:
                     stop_run |= self._on_fault(axis, fault)
-            for axis, _ in decided:
-                axis.publish(t, lateness)
+            for i, (axis, _) in enumerate(decided):
+                # the first drive that ticked carries the loop's figures, so a drive that stopped
+                # (stop_axis) hands them on
+                axis.publish(t, lateness, of_loop=i == 0)
             clock.done(lateness)
             service.tick_ended.set()
             for axis in running:

@@ -85,6 +85,7 @@ class Service:
         period = 1.0 / config.loop.rate_hz
         self.clock = DeadlineClock(period, config.loop.max_catch_up)
         self._stop_reason: str | None = None
+        self.stop_requested_through: str | None = None
         self.axes = [Axis(axis_config, self) for axis_config in config.axes()]
         #: axes whose observers one bank steps (before any sample: the banks start from them)
         self.banks = bank_axes(self.axes, config.loop.observer_bank)
@@ -145,9 +146,11 @@ class Service:
         """Why the loop was asked to stop (SIGINT, SIGTERM, remote stop, converged), None if not."""
         return self._stop_reason
 
-    def request_stop(self, reason: str) -> None:
-        """Ask the loop to end at its next tick (thread- and signal-safe)."""
+    def request_stop(self, reason: str, through: str | None = None) -> None:
+        """Ask the loop to end at its next tick (thread- and signal-safe); ``through``: the drive
+        whose remote control asked (a run of several drives has one per drive)."""
         if self._stop_reason is None:
+            self.stop_requested_through = through
             self._stop_reason = reason
 
     def loop_time(self) -> float:

@@ -117,8 +117,9 @@ def drive_for(config: RunConfig, bus: can.BusABC | None = None) -> Drive:
     )
 
 
-def emulator_config_for(config: RunConfig, index: int = 0) -> Any:
-    """The EmulatorConfig of ``config.emulator`` for its drive (node, protocol; seed + ``index``)."""
+def emulator_config_for(config: RunConfig) -> Any:
+    """The EmulatorConfig of ``config.emulator`` for its drive (node, protocol, seed: a drive of
+    several has its own, :class:`~pieso_hil.config.run.RunConfig` gave it)."""
     from sim.config import emulator_config_with  # the emulator only where a run asks
 
     ref = config.emulator
@@ -127,7 +128,7 @@ def emulator_config_for(config: RunConfig, index: int = 0) -> Any:
     emulator = emulator_config_with(
         ref.config, config.bus, replace, {"plant": ref.plant, "faults": ref.faults}
     )
-    seed = (ref.seed if ref.seed is not None else emulator.seed) + index
+    seed = ref.seed if ref.seed is not None else emulator.seed
     return emulator.model_copy(update={"seed": seed})
 
 
@@ -157,7 +158,7 @@ def start_emulator_rig(axes: list[RunConfig]) -> tuple[Any, list[Any]]:
     for indices in by_bus.values():
         first = axes[indices[0]]
         bus = can.Bus(**{**first.bus, "receive_own_messages": False})
-        rig = EmulatorRig([emulator_config_for(axes[i], i) for i in indices], bus)
+        rig = EmulatorRig([emulator_config_for(axes[i]) for i in indices], bus)
         for i, emulator in zip(indices, rig.emulators):
             emulated[i] = emulator
         rig.start()

@@ -41,8 +41,6 @@ APPLICATION_ID = "pieso-hil"
 #: several drives saved: the run folder's blueprint of every drive's recording (its summary tab
 #: and a tab per drive), which ``pieso-hil view RUN`` opens after them
 DASHBOARD_FILE = "dashboard.rbl"
-#: the loop's entities (lateness, compute): one loop however many drives
-LOOP_PREFIX = "loop/"
 #: The verdicts of :mod:`pieso_hil.core.identification`, coloured by how far they are from done.
 VERDICT_COLORS = {
     "warming up": (160, 160, 160),
@@ -84,6 +82,8 @@ class RerunSink(QueuedSink[Item]):
         self._saved_layouts: list[Layout] = []
         self._loop_stats = service.clock.stats
         self._previous: tuple[int, float] | None = None
+        #: the loop's ticks run before the last tick whose loop figures this sink was offered
+        self._loop_ticks_run: int | None = None
         self._file: rr.RecordingStream | None = None
         self._feed: LiveFeed | None = None
         self._file_pending: list[Item] = []
@@ -217,7 +217,10 @@ class RerunSink(QueuedSink[Item]):
     # -- the loop's side -----------------------------------------------------------------------
     def offer(self, item: TickRecord) -> None:  # type: ignore[override]
         """Queue one tick, with the compute time of the tick before (known only once that tick ended)."""
-        compute = self._loop_stats.last_compute_s()
+        compute = None
+        if item.of_loop:  # one drive's record a tick carries the loop's figures
+            compute = self._loop_stats.last_compute_s()
+            self._loop_ticks_run = self._loop_stats.ticks_run
         if self._previous is None:
             self.loop_started_unix_s = time.time() - item.loop_time_s
         super().offer((item, compute, self._previous))
@@ -241,10 +244,7 @@ class RerunSink(QueuedSink[Item]):
         live = items if every == 1 else [i for i in items if i[0].tick % every == 0]
         if live and self._feed is not None:
             columns = self._columns(live, self._live_state, verdicts=items)
-            sends = columns.sends
-            if self._live_of is not None:  # the loop's entities: its owner logs them once
-                sends = [send for send in sends if not send[0].startswith(LOOP_PREFIX)]
-            self._feed.put(LiveBatch(sends, len(live)))
+            self._feed.put(LiveBatch(columns.sends, len(live)))
             self.live_rows += len(live)
 
     def _flush_file(self) -> None:
@@ -280,7 +280,6 @@ class RerunSink(QueuedSink[Item]):
             layout.disturbance.path: np.fromiter((s.total_disturbance for s in snaps), float, n),
             layout.command.path: np.fromiter((s.command for s in snaps), float, n),
             layout.pe.path: np.fromiter((s.pe_rate for s in snaps), float, n),
-            layout.lateness.path: np.fromiter((r.lateness_s for r in records), float, n) * 1e6,
         }
         theta = np.array([s.theta_hat for s in snaps], dtype=float).reshape(n, -1)
         for i, series in enumerate(layout.theta):
@@ -293,6 +292,15 @@ class RerunSink(QueuedSink[Item]):
         sends = [
             (path, indexes, rr.Scalars.columns(scalars=column)) for path, column in values.items()
         ]
+        of_loop = [r for r in records if r.of_loop]
+        if of_loop:
+            lateness = np.fromiter((r.lateness_s for r in of_loop), float, len(of_loop)) * 1e6
+            index = (
+                indexes
+                if len(of_loop) == n
+                else _indexes(rr, [r.tick for r in of_loop], [r.loop_time_s for r in of_loop])
+            )
+            sends.append((layout.lateness.path, index, rr.Scalars.columns(scalars=lateness)))
 
         # the compute time of a tick arrives with the next one
         earlier = [(prev, c) for _, c, prev in items if c is not None and prev is not None]
@@ -334,18 +342,20 @@ class RerunSink(QueuedSink[Item]):
             self.last_error = f"{type(error).__name__}: {error}"
 
         stats = self._loop_stats
-        # Every run tick was offered (a tick that ends the loop early is not): the last compute is ours.
+        # The last tick run carried its loop figures here (a tick that ends the loop early is not
+        # offered): its compute, known only now, is ours to log.
         if (
             self._previous is not None
             and self.layout is not None
-            and stats.ticks_run == self.offered
+            and self._loop_ticks_run is not None
+            and stats.ticks_run == self._loop_ticks_run + 1
         ):
             last = stats.last_compute_s() or 0.0
             tick, time_s = self._previous
             index, column = _indexes(rr, [tick], [time_s]), rr.Scalars.columns(scalars=[last * 1e6])
             if self._file is not None:
                 self._file.send_columns(self.layout.compute.path, index, column)
-            if self._feed is not None and self._live_of is None:
+            if self._feed is not None:
                 self._feed.put(LiveBatch([(self.layout.compute.path, index, column)], 0))
             self.compute_rows += 1
         if self._file is not None:

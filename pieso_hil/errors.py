@@ -105,3 +105,14 @@ def load_yaml_mapping(path: str | Path) -> dict[str, Any]:
             f"{path}: the top level must be a mapping of sections, got {type(data).__name__}"
         )
     return data
+
+
+def shown(value: Any, limit: int = 80) -> str:
+    """A request's value in a one-line refusal: its repr, cut short, whatever its size or type."""
+    if isinstance(value, int) and not isinstance(value, bool) and value.bit_length() > 64:
+        return f"an integer of {value.bit_length()} bits"  # repr of a huge int is slow, or refused
+    try:
+        text = repr(value)
+    except Exception:  # a huge int nested inside, a recursive structure
+        text = f"a {type(value).__name__}"
+    return text if len(text) <= limit else text[: limit - 3] + "..."

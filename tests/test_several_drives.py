@@ -153,6 +153,11 @@ CIA402: dict[str, Any] = {**IN_NM, "drive": {"protocol": "cia402", "input_limit"
         ),
         ([{"drive": {"node_id": 1}}], r"drives\[0\]\.drive\.name: required"),
         (
+            [{"drive": {"name": "a"}, "emulator": True}],
+            r"drives\[0\]\.emulator: a mapping of the emulator fields that differ, or false"
+            r" \(not emulated\); got True$",
+        ),
+        (
             [{"drive": {"name": "a"}, "observer": {"bandwidth": -1}}],
             r"drives\[0\] \(a\): observer\.bandwidth: Input should be greater than 0",
         ),

@@ -9,6 +9,7 @@ from pydantic import (
     Field,
     PrivateAttr,
     ValidationError,
+    field_validator,
     model_validator,
 )
 
@@ -22,7 +23,7 @@ from pieso_hil.core.amplitude import AmplitudeSearchSettings
 from pieso_hil.core.bank import BANK_MIN_AXES
 from pieso_hil.core.derived import DerivedQuantity
 from pieso_hil.core.formula import FormulaError, compile_of_names, names_in, used_names
-from pieso_hil.errors import ConfigError, format_validation_error
+from pieso_hil.errors import ConfigError, format_validation_error, shown
 from pieso_hil.runtime.clock import RealtimeSettings
 from pieso_hil.runtime.safety import SafetySettings
 from pieso_hil.sinks.rerun.config import RerunSinkConfig
@@ -149,6 +150,16 @@ class AxisConfig(StrictModel):
     excitation: dict[str, Any] | None = None
     safety: dict[str, Any] | None = None
     identification: dict[str, Any] | None = None
+
+    @field_validator("emulator", mode="before")
+    @classmethod
+    def _mapping_or_false(cls, value: Any) -> Any:
+        """One line for a wrong kind (the union's two errors otherwise)."""
+        if value is None or value is False or isinstance(value, dict):
+            return value
+        raise ValueError(
+            f"a mapping of the emulator fields that differ, or false (not emulated); got {shown(value)}"
+        )
 
 
 #: the sections a drive of ``drives:`` may give: AxisConfig's

@@ -18,7 +18,7 @@ from pydantic import ValidationError
 
 from pieso_hil.config import ExcitationConfig, RunConfig
 from pieso_hil.core.pipeline import Pipeline
-from pieso_hil.errors import format_validation_error
+from pieso_hil.errors import format_validation_error, shown
 from pieso_hil.sinks.zenoh.keys import CONTROL_COMMANDS
 
 __all__ = ["REMOTE_EXCITATION_FIELDS", "RemoteControl", "shown"]
@@ -26,17 +26,6 @@ __all__ = ["REMOTE_EXCITATION_FIELDS", "RemoteControl", "shown"]
 #: the excitation fields a remote request may change (the rest stay as the run config set them)
 REMOTE_EXCITATION_FIELDS = ("amplitude", "kind")
 _KINDS: tuple[str, ...] = typing.get_args(ExcitationConfig.model_fields["kind"].annotation)
-
-
-def shown(value: Any, limit: int = 80) -> str:
-    """A request's value in a one-line refusal: its repr, cut short, whatever its size or type."""
-    if isinstance(value, int) and not isinstance(value, bool) and value.bit_length() > 64:
-        return f"an integer of {value.bit_length()} bits"  # repr of a huge int is slow, or refused
-    try:
-        text = repr(value)
-    except Exception:  # a huge int nested inside, a recursive structure
-        text = f"a {type(value).__name__}"
-    return text if len(text) <= limit else text[: limit - 3] + "..."
 
 
 class RemoteControl:

@@ -70,8 +70,9 @@ class Drive(FrameLink):
     INPUT_UNIT: ClassVar[str]
     #: the largest |u| the drive's protocol accepts, in :attr:`INPUT_UNIT`
     INPUT_RANGE: ClassVar[float]
-    #: node ids run ``0..HIGHEST_NODE_ID``
+    #: node ids run ``LOWEST_NODE_ID..HIGHEST_NODE_ID``
     HIGHEST_NODE_ID: ClassVar[int]
+    LOWEST_NODE_ID: ClassVar[int] = 0
     #: the frame layouts (cantools DBC)
     DBC_PATH: ClassVar[Path]
     #: True where the enable sequence itself resets a latched fault (CiA 402's fault reset is a

@@ -5,10 +5,11 @@ whose frames all pass through this :class:`~drivers.base.Drive`: sent by ``_send
 tapped for ``can.log``), received by ``_handle``. The stack's SDO client, PDO maps, EMCY consumer
 and NMT master therefore run in the caller's thread; an SDO request waits by pumping the bus.
 
-Configure: NMT pre-operational; SDO reads of the device type 0x1000, identity 0x1018, supported
-modes 0x6502, producer heartbeat time 0x1017 and the units (rated torque 0x6076, encoder
+Configure: NMT pre-operational; SDO reads of the device type 0x1000, the statusword 0x6041 (a
+drive left in OPERATION ENABLED or QUICK STOP ACTIVE is quick stopped and disabled by SDO before
+anything is written), identity 0x1018, supported modes 0x6502, producer heartbeat time 0x1017 and the units (rated torque 0x6076, encoder
 resolution 0x608F, position factor 0x6093, velocity factor 0x6096: each overridable); the mode
-written to 0x6060 and read back from 0x6061; the PDO mapping written by SDO (RPDO1: controlword
+written to 0x6060 and read back from 0x6061 until it shows it (up to 1 s); the PDO mapping written by SDO (RPDO1: controlword
 0x6040 and target torque 0x6071; TPDO1 and TPDO2 on every SYNC: statusword 0x6041, position
 actual 0x6064, velocity actual 0x606C, torque actual 0x6077; other PDOs disabled); the first
 heartbeat awaited; NMT start. An SDO abort, an unsupported mode or a refused mapping is a
@@ -84,6 +85,7 @@ class Cia402Drive(Drive):
     INPUT_UNIT = "Nm"
     INPUT_RANGE = 100.0  # Nm, what the project allows a CiA 402 axis to be commanded
     HIGHEST_NODE_ID = 127
+    LOWEST_NODE_ID = 1  # CANopen's node 0 is every node (NMT's broadcast)
     DBC_PATH = EDS_PATH  # no DBC: the frame layouts are the object dictionary's (its EDS)
     RESETS_LATCHED_FAULTS = True  # the fault reset is a transition of the state machine it walks
     #: the host's, for every node on the bus: NMT (0x000) and SYNC (0x080, the host is the master)
@@ -121,7 +123,7 @@ class Cia402Drive(Drive):
             sample_period=sample_period,
             activate_timeout=activate_timeout,
         )
-        require_node_id(node_id, self.HIGHEST_NODE_ID, lowest=1)  # CANopen: 0 is every node
+        require_node_id(node_id, self.HIGHEST_NODE_ID, lowest=self.LOWEST_NODE_ID)
         self.options = options or Cia402Options()
         self.options.check()
         self.node_id = node_id

@@ -4,13 +4,16 @@ Reads the device type 0x1000, identity 0x1018, supported modes 0x6502, producer 
 0x1017 and the units (rated torque 0x6076, encoder resolution 0x608F, position factor 0x6093,
 velocity factor 0x6096: each overridable); writes the SYNC counter 0x1019 and cycle period 0x1006
 where the drive has them, the PDO mapping (the other PDOs disabled), and the mode 0x6060, read
-back from 0x6061. Every refusal is a :class:`~drivers.errors.ConfigureError` in one line; the
+back from 0x6061 (polled: a drive switches its mode in its own cycle). A drive left in
+OPERATION ENABLED or QUICK STOP ACTIVE (another host, a run that died) is first quick stopped and
+disabled by SDO, so no change of mode or mapping reaches an enabled motor. Every refusal is a :class:`~drivers.errors.ConfigureError` in one line; the
 caller turns SDO aborts into one that names the object (:meth:`SdoAccess.failure`).
 """
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+import time
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 
 from canopen.objectdictionary import ObjectDictionary
@@ -18,12 +21,21 @@ from canopen.pdo import PdoMap
 from canopen.sdo import SdoAbortedError
 
 from drivers.cia402_options import Cia402Options
-from drivers.cia402_profile import ABORT_NO_OBJECT, MODES, PDO_NOT_VALID, TWO_PI
+from drivers.cia402_profile import (
+    ABORT_NO_OBJECT,
+    MODES,
+    PDO_NOT_VALID,
+    TWO_PI,
+    Cia402State,
+    Controlword,
+    cia402_state,
+)
 from drivers.cia402_sdo import SdoAccess
 from drivers.errors import ConfigureError, DriveError
 
 __all__ = [
     "HEARTBEAT_TOLERANCE",
+    "SETTLE_TIMEOUT_S",
     "SYNC_OVERFLOW",
     "Cia402Setup",
     "Configured",
@@ -35,6 +47,12 @@ __all__ = [
 HEARTBEAT_TOLERANCE = 2.5
 #: 0x1019 written at configure: the SYNC counter runs 1..240 (the CiA 301 maximum)
 SYNC_OVERFLOW = 240
+#: s a drive gets to show the new mode in 0x6061, or to leave an enabled state, at configure
+SETTLE_TIMEOUT_S = 1.0
+#: s between the SDO reads of an object that is still settling
+_POLL_PERIOD_S = 0.01
+#: the states in which the drive's power stage is on and acting on a target
+_ENABLED = (Cia402State.OPERATION_ENABLED, Cia402State.QUICK_STOP_ACTIVE)
 
 
 @dataclass(frozen=True)
@@ -99,6 +117,7 @@ class Cia402Setup:
                 f"configure: 0x1000 device type 0x{device_type:08X} is not a CiA 402 drive "
                 f"(402 = 0x0192 expected)"
             )
+        self.stop_if_enabled()
         identity = {
             name: sdo.read(0x1018, sub)
             for sub, name in ((1, "vendor_id"), (2, "product_code"), (3, "revision"), (4, "serial"))
@@ -122,11 +141,11 @@ class Cia402Setup:
                 cob_id = pdos[number].com_record[1]
                 cob_id.raw = int(cob_id.od.default or 0) & 0x7FF | PDO_NOT_VALID
         sdo.write(0x6060, 0, mode)
-        shown = sdo.read(0x6061)
+        shown = self.settled(0x6061, lambda value: value == mode)
         if shown != mode:
             raise ConfigureError(
-                f"configure: 0x6061 modes of operation display is {shown} after writing "
-                f"{mode} to 0x6060"
+                f"configure: 0x6061 modes of operation display is {shown} {SETTLE_TIMEOUT_S:g} s "
+                f"after writing {mode} to 0x6060"
             )
         return Configured(
             identity=identity,
@@ -140,6 +159,33 @@ class Cia402Setup:
             velocity_rad_s_per_unit=velocity,
             sync_overflow=sync_overflow,
         )
+
+    def stop_if_enabled(self) -> None:
+        """Quick stop (from OPERATION ENABLED) and disable voltage, by SDO, a drive left enabled:
+        the mode and mapping written next would otherwise reach a motor under torque."""
+        statusword = self.sdo.read(0x6041)
+        state = cia402_state(statusword)
+        if state not in _ENABLED:
+            return
+        if state is Cia402State.OPERATION_ENABLED:
+            self.sdo.write(0x6040, 0, Controlword.QUICK_STOP)  # the drive's own stop ramp
+        self.sdo.write(0x6040, 0, Controlword.DISABLE_VOLTAGE)
+        statusword = self.settled(0x6041, lambda value: cia402_state(value) not in _ENABLED)
+        if cia402_state(statusword) in _ENABLED:
+            raise ConfigureError(
+                f"configure: 0x6041 statusword 0x{statusword:04X} still shows the drive enabled "
+                f"{SETTLE_TIMEOUT_S:g} s after quick stop and disable voltage (0x6040 = 0x02, 0x00)"
+            )
+
+    def settled(self, index: int, done: Callable[[int], bool]) -> int:
+        """Object ``index`` read until ``done`` says so or :data:`SETTLE_TIMEOUT_S` passed; its
+        last value."""
+        deadline = time.monotonic() + SETTLE_TIMEOUT_S
+        while True:
+            value = self.sdo.read(index)
+            if done(value) or time.monotonic() >= deadline:
+                return value
+            time.sleep(_POLL_PERIOD_S)  # pacing the reads: the drive changes it in its own cycle
 
     def configure_sync(self) -> int:
         """0x1019 (SYNC counter overflow) then 0x1006 (cycle period, us); the overflow set, 0 for a

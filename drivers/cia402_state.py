@@ -4,7 +4,8 @@ From the newest statusword (0x6041), EMCY, heartbeat and NMT state: the controlw
 closer to OPERATION ENABLED, whether the drive is enabled, its fault code and the fault's one-line
 text. Faults: the newest EMCY's error code, the statusword's fault bit (with the EMCY's code, or
 0x1000 when none said which), heartbeat loss (0x8130, the CiA 301 code, after 2.5 producer periods
-without one). A fault reset in flight makes the statuswords sampled before it stale.
+without one). An EMCY's error register and manufacturer bytes go with its code into the
+fault's text. A fault reset in flight makes the statuswords sampled before it stale.
 """
 
 from __future__ import annotations
@@ -32,6 +33,7 @@ class Cia402Status:
         self._sample_period = sample_period
         self.statusword: int | None = None  # the newest one that counts
         self.emcy_code: int | None = None
+        self.emcy: EmcyError | None = None  # the newest EMCY of a fault: register, vendor bytes
         self.heartbeat_at: float | None = None
         self.heartbeat_timeout: float | None = None  # s, from 0x1017 at configure
         self.nmt_state: str | None = None
@@ -67,6 +69,7 @@ class Cia402Status:
         self._fresh_from = first_fresh_sync  # statuswords sampled before the reset's SYNC are stale
         self.statusword = None
         self.emcy_code = None
+        self.emcy = None
 
     def on_statusword(self, statusword: int, sync_number: int) -> None:
         """A statusword sampled at SYNC ``sync_number`` (a repeat's too) drives the state machine,
@@ -77,7 +80,9 @@ class Cia402Status:
                 self._code_before_reset = None
 
     def on_emcy(self, entry: EmcyError) -> None:
-        self.emcy_code = entry.code if entry.code & 0xFF00 else None  # 0x00xx: error reset
+        fault = bool(entry.code & 0xFF00)  # 0x00xx: error reset
+        self.emcy_code = entry.code if fault else None
+        self.emcy = entry if fault else None
 
     def enabled(self) -> bool:
         """OPERATION ENABLED, OPERATIONAL, and no fault."""
@@ -110,7 +115,15 @@ class Cia402Status:
     def fault_text(self) -> str:
         """Why the drive left OPERATION ENABLED, in one line."""
         if self.emcy_code:
-            return f"drive fault: EMCY 0x{self.emcy_code:04X} ({_emcy_text(self.emcy_code)})"
+            text = f"drive fault: EMCY 0x{self.emcy_code:04X} ({_emcy_text(self.emcy_code)})"
+            entry = self.emcy
+            if entry is not None:
+                # vendors put their own code there (Elmo's with 0xFF00, device specific)
+                text += (
+                    f", error register 0x{entry.register:02X}, "
+                    f"manufacturer bytes {bytes(entry.data).hex(' ').upper()}"
+                )
+            return text
         if self.statusword is not None and self.statusword & FAULT_BIT:
             return (
                 f"drive fault: statusword 0x{self.statusword:04X} has the fault bit (no "

@@ -26,7 +26,7 @@ import math
 import time
 from collections.abc import Mapping
 from dataclasses import replace
-from typing import Any
+from typing import Any, NoReturn
 
 import can
 
@@ -141,6 +141,7 @@ class ODriveDrive(Drive):
         self.current_limit = current_limit
         self.version: Signals | None = None  # Get_Version's answer (0.6), once seen
         self._heartbeats = 0
+        self._extended_frames = 0  # frames with this node's ids on 29 bits (is_extended set)
         self._counter = 0
         self._last_received_at: float | None = None
         self._first_received_at = 0.0
@@ -224,6 +225,8 @@ class ODriveDrive(Drive):
             detected = "0.5" if (major, minor) == (0, 5) else "0.6"
         elif self._heartbeats - heartbeats >= 2:  # alive, and never answered
             detected = "0.5"
+        elif self._extended_frames:
+            raise DriveError(f"configure: {self._extended_ids_problem()}")
         else:
             raise DriveError(
                 f"configure: no ODrive on node {self.node_id} answered within "
@@ -233,6 +236,18 @@ class ODriveDrive(Drive):
         if detected != self.codec.firmware:
             self.codec = ODriveCodec(self.node_id, detected)
             self._heartbeat = None  # decoded with the other layout
+
+    def _extended_ids_problem(self) -> str:
+        return (
+            f"node {self.node_id} sends on 29-bit (extended) ids: CANSimple here is ODrive's "
+            "11-bit ids only (set the axis's CAN config is_extended to False)"
+        )
+
+    def enable_timed_out(self) -> NoReturn:
+        """No confirmation: as the base class says, or that the drive's frames come on 29 bits."""
+        if self._extended_frames:
+            self._refuse_enable(self._extended_ids_problem())
+        super().enable_timed_out()
 
     # --- Drive hooks --------------------------------------------------------------------------
     def _clear_faults_frame(self) -> can.Message:
@@ -266,6 +281,9 @@ class ODriveDrive(Drive):
         return status == AxisState.CLOSED_LOOP_CONTROL and self._drive_fault_bits() in (0, None)
 
     def _handle(self, message: can.Message, received_at: float) -> None:
+        if message.is_extended_id and message.arbitration_id >> 5 == self.node_id:
+            self._extended_frames += 1  # this node's frame on 29 bits: not decoded, but named
+            return
         if not self.codec.owns(message) or message.is_remote_frame:
             return  # another node's frame, or a remote request (ours or another host's)
         try:

@@ -83,6 +83,7 @@ class ODriveError(enum.IntFlag):
     INVERTER_OVER_TEMP = 0x4000
     VELOCITY_LIMIT_VIOLATION = 0x8000
     POSITION_LIMIT_VIOLATION = 0x10000
+    REQUESTED_CURRENT_TOO_HIGH = 0x20000  # 0.6.11 (the odrive package's enum), not 0.6.10's DBC
     WATCHDOG_TIMER_EXPIRED = 0x01000000
     ESTOP_REQUESTED = 0x02000000
     SPINOUT_DETECTED = 0x04000000
@@ -93,13 +94,21 @@ class ODriveError(enum.IntFlag):
 
 class ODriveAxisError05(enum.IntFlag):
     """The heartbeat's ``Axis_Error`` bits on firmware 0.5 (``AxisError``; the motor, encoder and
-    controller have their own error words, flagged in the heartbeat's bytes 5-7)."""
+    controller have their own error words, flagged in the heartbeat's bytes 5-7): 0.5.6's DBC, and
+    the bits earlier 0.5 releases had (the odrive package's legacy ``AxisError``), none of which
+    0.5.6 reuses."""
 
     INVALID_STATE = 0x1
+    DC_BUS_UNDER_VOLTAGE = 0x2  # earlier 0.5 releases
+    DC_BUS_OVER_VOLTAGE = 0x4  # earlier 0.5 releases
+    CURRENT_MEASUREMENT_TIMEOUT = 0x8  # earlier 0.5 releases
+    BRAKE_RESISTOR_DISARMED = 0x10  # earlier 0.5 releases
+    MOTOR_DISARMED = 0x20  # earlier 0.5 releases
     MOTOR_FAILED = 0x40
     SENSORLESS_ESTIMATOR_FAILED = 0x80
     ENCODER_FAILED = 0x100
     CONTROLLER_FAILED = 0x200
+    POS_CTRL_DURING_SENSORLESS = 0x400  # earlier 0.5 releases
     WATCHDOG_TIMER_EXPIRED = 0x800
     MIN_ENDSTOP_PRESSED = 0x1000
     MAX_ENDSTOP_PRESSED = 0x2000

@@ -32,8 +32,10 @@ def protocol(name: str) -> type[Drive]:
         ) from None
 
 
-def check_node_id(name: str, node_id: int) -> None:
-    """Raise ``ValueError`` naming the range when ``node_id`` does not fit protocol ``name``."""
-    highest = protocol(name).HIGHEST_NODE_ID
-    if not 0 <= node_id <= highest:
-        raise ValueError(f"node_id: {name} node ids are 0..{highest}, got {node_id}")
+def check_node_id(name: str, node_id: int, field: str = "node_id") -> None:
+    """Raise ``ValueError`` naming ``field`` and the range when ``node_id`` does not fit protocol
+    ``name``."""
+    cls = protocol(name)
+    lowest, highest = cls.LOWEST_NODE_ID, cls.HIGHEST_NODE_ID
+    if not lowest <= node_id <= highest:
+        raise ValueError(f"{field}: {name} node ids are {lowest}..{highest}, got {node_id}")

@@ -205,17 +205,16 @@ def test_frames_of_hosts_using_odrives_dbc_or_its_4_byte_example_are_accepted(
 def test_axis_error_bits_are_odrives_for_each_firmware() -> None:
     theirs_06 = {m.name: m.value for m in ENUMS.ODriveError if m.value}
     ours_06 = {m.name: m.value for m in ODriveError}
-    assert ours_06.items() <= theirs_06.items()
+    assert ours_06 == theirs_06  # 0.6.11's enum: 0.6.10's DBC and REQUESTED_CURRENT_TOO_HIGH
     dbc_06 = reference_message("0.6", 0, "Heartbeat").get_signal_by_name("Axis_Error").choices
-    assert {str(name): int(value) for value, name in dbc_06.items() if value} == ours_06
+    assert {str(name): int(value) for value, name in dbc_06.items() if value}.items() <= (
+        ours_06.items()
+    )
     dbc_05 = reference_message("0.5", 0, "Heartbeat").get_signal_by_name("Axis_Error").choices
     ours_05 = {m.name: m.value for m in ODriveAxisError05}
-    assert {str(name): int(value) for value, name in dbc_05.items() if value} == ours_05
-    # the odrive package's legacy AxisError (older 0.5 releases had more bits): the names both have agree
+    # 0.5.6's DBC and the odrive package's legacy AxisError (earlier 0.5 releases had more bits)
     legacy = {m.name: m.value for m in ENUMS.AxisError if m.value}
-    shared = legacy.keys() & ours_05.keys()
-    assert {"WATCHDOG_TIMER_EXPIRED", "ESTOP_REQUESTED", "OVER_TEMP"} <= shared
-    assert {name: legacy[name] for name in shared} == {name: ours_05[name] for name in shared}
+    assert {str(name): int(value) for value, name in dbc_05.items() if value} | legacy == ours_05
     assert name_errors(0x01000000, "0.6") == "0x1000000 (WATCHDOG_TIMER_EXPIRED)"
     assert name_errors(0x800, "0.5") == "0x800 (WATCHDOG_TIMER_EXPIRED)"
 

@@ -44,15 +44,31 @@ def test_the_table_lists_each_driver_class_by_its_config_name() -> None:
         protocol("canopen")
 
 
-@pytest.mark.parametrize(("name", "highest"), [("pme1r", 15), ("odrive", 63), ("cia402", 127)])
-def test_node_ids_are_checked_against_the_protocols_own_limit(name: str, highest: int) -> None:
+@pytest.mark.parametrize(
+    ("name", "lowest", "highest"), [("pme1r", 0, 15), ("odrive", 0, 63), ("cia402", 1, 127)]
+)
+def test_node_ids_are_checked_against_the_protocols_own_limit(
+    name: str, lowest: int, highest: int
+) -> None:
+    """The range is the protocol's (CANopen's node 0 is NMT's every node: until 2026-12-25 the
+    configs took it, and pieso-sim's canopen node failed with a traceback)."""
+    check_node_id(name, lowest)
     check_node_id(name, highest)
-    with pytest.raises(
-        ValueError, match=rf"node_id: {name} node ids are 0..{highest}, got {highest + 1}"
-    ):
-        check_node_id(name, highest + 1)
-    with pytest.raises(ValidationError, match=rf"{name} node ids are 0..{highest}"):
-        EmulatorConfig.model_validate({"protocol": name, "node_id": highest + 1})
+    for outside in (lowest - 1, highest + 1):
+        with pytest.raises(
+            ValueError, match=rf"^node_id: {name} node ids are {lowest}..{highest}, got {outside}$"
+        ):
+            check_node_id(name, outside)
+    # (below 0, the configs' own field rule answers first: "greater than or equal to 0")
+    for outside in {max(lowest - 1, 0), highest + 1} - {lowest}:
+        with pytest.raises(ValidationError, match=rf"{name} node ids are {lowest}..{highest}"):
+            EmulatorConfig.model_validate({"protocol": name, "node_id": outside})
+        document = _run_config(protocol=name, node_id=outside, input_limit=0.5)
+        document["safety"]["max_command"] = 0.05
+        with pytest.raises(
+            ValidationError, match=rf"drive.node_id: {name} node ids are {lowest}..{highest}"
+        ):
+            RunConfig.model_validate(document)
 
 
 def _run_config(**drive: object) -> dict:

@@ -13,7 +13,7 @@ from pydantic import (
     model_validator,
 )
 
-from drivers.protocols import PROTOCOLS, protocol
+from drivers.protocols import PROTOCOLS, check_node_id, protocol
 from pieso_hil.config.base import AutoOnOff, Finite, Positive, StrictModel, settings_of
 from pieso_hil.config.drive import DriveConfig
 from pieso_hil.config.excitation import AUTO_START_FRACTION, AUTO_TARGET_MARGIN, ExcitationConfig
@@ -453,11 +453,7 @@ class RunConfig(StrictModel):
             )
         drive_class = protocol(self.drive.protocol)
         limit, unit = drive_class.INPUT_RANGE, drive_class.INPUT_UNIT
-        if self.drive.node_id > drive_class.HIGHEST_NODE_ID:
-            raise ValueError(
-                f"drive.node_id: {self.drive.protocol} node ids are 0..{drive_class.HIGHEST_NODE_ID}, "
-                f"got {self.drive.node_id}"
-            )
+        check_node_id(self.drive.protocol, self.drive.node_id, "drive.node_id")
         if self.drive.input_limit > limit:
             raise ValueError(
                 f"drive.input_limit: {self.drive.input_limit:g} {unit} exceeds the {self.drive.protocol} drive's range of {limit:g} {unit}"

@@ -208,6 +208,8 @@ class Cia402Personality(Personality):
             self.machine.mode = value
         if index == 0x6040:
             self.machine.on_controlword(value)
+        if index == 0x6071:  # a drive's own tool (or a host without PDOs) sets the target by SDO
+            self._apply({0x6071: value})
 
     def _check_mappable(self, entry: int, *, receive: bool) -> None:
         index, subindex, bits = entry >> 16, entry >> 8 & 0xFF, entry & 0xFF

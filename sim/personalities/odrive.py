@@ -113,6 +113,11 @@ class ODrivePersonality(Personality):
                 emulator.send_raw(self._estimates(*self._last_measurement))
             elif name == "Get_Torques":
                 emulator.send_raw(self._torques())
+            elif name == "Get_Error":  # 0.6: every latched fault disarmed the axis
+                error = self._axis_error()
+                emulator.send_raw(
+                    self.codec.encode("Get_Error", {"Active_Errors": error, "Disarm_Reason": error})
+                )
             elif name == "Get_Version":
                 major, minor, revision = self.settings.version
                 version = {
@@ -191,12 +196,17 @@ class ODrivePersonality(Personality):
         frames[0].data = data
         return frames
 
+    def _axis_error(self) -> int:
+        """The latched faults as this firmware's Axis_Error bits."""
+        faults, error = self.emulator.machine.stats.faults, 0
+        for fault, bit in _ODRIVE_ERROR_OF_FAULT[self.firmware].items():
+            if faults & fault:
+                error |= int(bit)  # OR: two faults may name one bit (0.5's CONTROLLER_FAILED)
+        return error
+
     def heartbeat_frames(self) -> list[can.Message]:
         stats = self.emulator.machine.stats
-        error = 0
-        for fault, bit in _ODRIVE_ERROR_OF_FAULT[self.firmware].items():
-            if stats.faults & fault:
-                error |= int(bit)
+        error = self._axis_error()
         state = AxisState.CLOSED_LOOP_CONTROL if stats.enabled else AxisState.IDLE
         if self.firmware == "0.5":
             motor = bool(stats.faults & PME1RFault.AMPLIFIER_FAULT)

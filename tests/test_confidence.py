@@ -198,15 +198,19 @@ def test_the_demo_plant_ends_converged_with_the_truth_inside_because_of_the_mode
 
 
 def test_the_model_error_term_is_about_zero_inside_the_model_class() -> None:
-    """Stiff link: the low band's fit agrees with the window's within noise."""
+    """Stiff link: the low band's fit agrees with the window's within noise and the fit's own
+    resolution, so the term does not widen an in-class interval (seed 2: 5e-4 on b, 2e-5 of it,
+    against 5.5e-4 of sampling and 5e-3 of resolution; since the regression filters by the
+    observer's own filter its sampling part is a tenth of what it was)."""
     config = load_config(DEMO, RunConfig)
     params = load_emulator_config("configs/emulator/pme1r.yaml").plant.model_copy(
         update=LINKS["stiff"]
     )
     result = identify_offline(config, params, 40.0, seed=2)
     fit = result.intervals
-    assert fit is not None and fit.model_error is not None
-    assert np.all(fit.model_error <= 0.25 * (fit.quantile * fit.standard_error) + 1e-12), fit
+    assert fit is not None and fit.model_error is not None and fit.resolution is not None
+    without = fit.quantile * fit.standard_error + fit.resolution
+    assert np.all(fit.model_error <= 0.25 * without + 1e-12), fit
 
 
 def test_derived_quantities_carry_the_parameters_intervals_by_the_delta_method() -> None:

@@ -1,12 +1,17 @@
 """The evidence behind the confidence intervals: the ESO-filtered regression, sample by sample.
 
 The ESO estimates the total disturbance ``delta = psi (theta - theta_hat)`` through its own linear
-filter: with every observer pole at ``-bandwidth`` (extended order m), ``delta_hat = F delta + e``
-where ``F(s) = bandwidth^m / (s + bandwidth)^m`` and ``e`` is what measurement noise and
-quantisation leave. Filtering ``psi`` and ``psi theta_hat`` by the same ``F`` gives a linear
-regression that holds whatever ``theta_hat`` did over the window::
+filter: ``delta_hat = F delta + e``, where ``e`` is what measurement noise and quantisation leave
+and ``F`` is the sampled observer's map from the input term ``v`` it is fed to ``-delta_hat``
+(:mod:`pieso_hil.core.discretisation`: every pole at ``exp(-bandwidth dt)``, close to
+``bandwidth^m / (s + bandwidth)^m``). Filtering ``psi`` and ``psi theta_hat`` by the same ``F``
+gives a linear regression that holds whatever ``theta_hat`` did over the window::
 
     r = delta_hat + F(psi theta_hat) = F(psi) theta + e
+
+exactly for an acceleration held over each sample. ``F`` must be the observer's own: the
+continuous chain's zero-order-hold step lags it by about half a sample, and that difference
+applied to ``psi (theta_hat - theta)`` stays in ``r`` and pulls the fit towards ``theta_hat``.
 
 :class:`FilteredRegression` steps ``F`` (and the low band's ``G`` on top of it) once per sample
 and sums each block's moments ``sum [F psi, r]^T [F psi, r] dt`` into a ring of the window's
@@ -24,6 +29,8 @@ from collections.abc import Callable, Sequence
 
 import numpy as np
 from numpy.typing import ArrayLike
+
+from pieso_hil.core.discretisation import discretise
 
 __all__ = ["FilteredRegression", "measured_interval_row"]
 
@@ -52,9 +59,9 @@ class FilteredRegression:
         self._m, self._k = m, k
         self._bandwidth = float(bandwidth)
         self._block_s = block_s
-        # F(s) = bandwidth^m / (s + bandwidth)^m as a chain of m first-order lags: input at 0
-        # rows 0..m-1: the filter's state for [psi, psi theta_hat]; row m: that input, held over
-        # the coming interval. One product [Phi Gamma] @ it steps all k + 1 filters.
+        # F, the sampled observer's own filter: rows 0..m-1 its state for [psi, psi theta_hat]
+        # (the negated state of the observer fed that input alone, so row m - 1 is F's output);
+        # row m: that input, held over the coming interval. One product [E -G] @ it steps all k + 1 filters.
         self._state = np.zeros((m + 1, k + 1))
         self._next_state = np.zeros((m + 1, k + 1))
         self._row = np.zeros(k + 1)  # [F psi, r]
@@ -89,8 +96,8 @@ class FilteredRegression:
             self._low_filter(dt)
 
     def _filter(self, dt: float) -> np.ndarray:
-        """``[Phi Gamma]`` (m x m+1): F's exact zero-order-hold step over ``dt``."""
-        return _lag_chain_step(self._m, self._bandwidth, dt)
+        """``[E -G]`` (m x m+1): F's step over ``dt``, the observer's own (:func:`_observer_step`)."""
+        return _observer_step(self._m, self._bandwidth, dt)
 
     def _low_filter(self, dt: float) -> np.ndarray:
         """``[Phi Gamma]`` (2 x 3): G's exact zero-order-hold step over ``dt``."""
@@ -190,6 +197,18 @@ def measured_interval_row(
     if x.size > 1:
         x[1] = (y_end - y_start) / dt
     return np.asarray(regressor(t_start + 0.5 * dt, x, u), dtype=float)
+
+
+@functools.lru_cache(maxsize=_STEPS_CACHED)
+def _observer_step(order: int, bandwidth: float, dt: float) -> np.ndarray:
+    """``[E -G]``: one step over ``dt`` of the filter by which the sampled observer of extended
+    order ``order`` turns its input term ``v`` into ``-delta_hat`` (``E`` its error transition,
+    ``G`` the column of ``v``; :func:`~pieso_hil.core.discretisation.discretise`); read-only,
+    shared by every filter of the process."""
+    model = discretise(order, bandwidth, dt)
+    step = np.ascontiguousarray(np.column_stack([model.error_matrix, -model.stacked[:, order]]))
+    step.flags.writeable = False
+    return step
 
 
 @functools.lru_cache(maxsize=_STEPS_CACHED)

@@ -921,26 +921,41 @@ def test_the_loop_s_entities_are_saved_once_a_tick_and_handed_on_when_their_driv
     """The loop's lateness and compute are the run's, not a drive's: across the drives' run.rrd
     files each tick has one row of each (until 2026-12-25 every drive's file repeated them), in the
     first drive's file while it runs, then (``stop_axis``, its fault) in the next drive's."""
-    drives = [
-        {
-            "drive": {"name": "j1", "node_id": 1},
-            "emulator": {"faults": {"drive_fault": True, "onset": 0.5}},
-        },
-        {"drive": {"name": "j2", "node_id": 2}},
-        {"drive": {"name": "j3", "node_id": 3}},
-    ]
+    import threading
+
+    from tests.emulator_helpers import wait_until
+
+    drives = [{"drive": {"name": n, "node_id": i}} for i, n in enumerate(("j1", "j2", "j3"), 1)]
     config = _several(
         tmp_path,
         drives,
         safety={"on_axis_fault": "stop_axis"},
         sinks={"rerun": {"save": True}, "status_line": "off"},
     )
-    outcome, run = _run(config, tmp_path, 2.0)
-    assert run["fault"]["drive"] == "j1" and run["drives"]["j2"]["reason"] == "completed"
+    service = Service(config, duration_s=60.0, out_dir=tmp_path / "runs")
+    stats = service.clock.stats
+
+    def fault_j1_then_stop() -> None:
+        # on the loop's ticks, not the emulators' clock: the bring-up's length varies with load
+        wait_until(lambda: stats.ticks_run >= 50, 120.0, what="50 ticks")
+        service.axes[0].emulator.set_fault("drive_fault")
+        wait_until(lambda: service.axes[0].stopped is not None, 120.0, what="j1's stop")
+        ticks = stats.ticks_run
+        wait_until(lambda: stats.ticks_run >= ticks + 50, 120.0, what="50 ticks more")
+        service.request_stop("SIGINT")
+
+    worker = threading.Thread(target=fault_j1_then_stop, daemon=True)
+    worker.start()
+    outcome = service.run()
+    worker.join(120.0)
+    run = json.loads((outcome.run_dir / "run.json").read_text())
+    assert run["fault"]["drive"] == "j1" and run["drives"]["j2"]["reason"] == "SIGINT"
     rows = {name: _loop_rows(outcome.run_dir / name / "run.rrd") for name in ("j1", "j2", "j3")}
     assert rows["j3"] == {}, rows["j3"]
     first, second = rows["j1"], rows["j2"]
-    assert first["loop/lateness"] and second["loop/lateness"], rows
+    assert len(first.get("loop/lateness", [])) >= 50 and len(second["loop/lateness"]) >= 50, {
+        name: {entity: len(ticks) for entity, ticks in r.items()} for name, r in rows.items()
+    }
     # j1 carried them until its fault, j2 from the next tick on: every tick once
     assert max(first["loop/lateness"]) < min(second["loop/lateness"])
     lateness = first["loop/lateness"] + second["loop/lateness"]

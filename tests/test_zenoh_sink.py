@@ -198,7 +198,11 @@ def test_control_is_refused_when_disabled(opened: tuple[ZenohSink, int]) -> None
             '{"amplitude": 5}',
             "excitation.amplitude: 5 V exceeds safety.max_command 2 V",
         ),
-        ("excitation", '{"amplitude": "big"}', "excitation.amplitude: must be a finite number"),
+        (
+            "excitation",
+            '{"amplitude": "big"}',
+            "excitation.amplitude: a finite number from 0 to 2 V",
+        ),
         ("excitation", '{"amplitude": 1', "arguments are not valid JSON"),
         ("excitation", "[1, 2]", "arguments must be a JSON object, got list"),
         ("excitation", b"\xff\xfe", "arguments are not valid JSON"),

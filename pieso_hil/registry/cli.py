@@ -100,6 +100,9 @@ def add_commands(commands: argparse._SubParsersAction) -> None:
         "history", parents=[common], help="a drive's parameters with intervals over time"
     )
     history.add_argument("drive", metavar="DRIVE", help="the drive's name or serial")
+    history.add_argument(
+        "--model", metavar="M", help="the drive's model (for a serial several models share)"
+    )
     history.add_argument("--png", metavar="FILE", help="also plot it into this PNG")
     history.add_argument("--json", action="store_true", help="print the rows as JSON")
     history.set_defaults(handler=_guarded(drive_history))

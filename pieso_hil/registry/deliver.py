@@ -51,6 +51,8 @@ PUT_AGAIN_S = 5.0
 ANSWER_TIMEOUT_S = 5.0
 #: s without any registry's answer after which the delivery opens a new Zenoh session
 REOPEN_S = 10.0
+#: how a registry's error reply begins when it could not write the record (not a refusal of it)
+STORE_ERROR = "store_error:"
 
 
 @dataclass
@@ -61,6 +63,7 @@ class Delivery:
     outcome: dict[str, str] = field(default_factory=dict)
     answered_queries: int = 0  # registries that asked for a record while this step lasted
     sessions: int = 0  # Zenoh sessions opened (more than one: reopened after REOPEN_S unanswered)
+    store_errors: int = 0  # answers of a registry that could not write (locked, read-only)
 
     def summary(self) -> str:
         counts: dict[str, int] = {}
@@ -147,16 +150,20 @@ def _answer(record: dict[str, Any], delivery: Delivery) -> Any:
     import zenoh
 
     text = to_json(record)
+    # the drive's own key: the query's may be a wildcard (the registry's catch-up asks pieso/*/result)
+    reply_key = key(record["drive"]["name"], "result")
 
     def handler(query: Any) -> None:
         try:
             delivery.answered_queries += 1
             if "record" in query_parameters(query):
-                query.reply(query.key_expr, text, encoding=zenoh.Encoding.APPLICATION_JSON)
+                query.reply(reply_key, text, encoding=zenoh.Encoding.APPLICATION_JSON)
             else:
                 query.reply_err("the run has ended: ask with ?record for its run record")
         except Exception as error:  # never into zenoh's thread
-            log.warning("registry: answering a result query failed: %s", error)
+            log.warning("registry: answering a result query failed: %s", str(error))
+        finally:
+            _quietly(query.drop)  # finalised now, not whenever Python collects it
 
     return handler
 
@@ -192,12 +199,14 @@ def _wait_for_store(
             if current is not None:
                 still = []
                 for record in pending:
-                    verdict = _ask_store(current.querier, record)
+                    errors = delivery.store_errors
+                    verdict = _ask_store(current.querier, record, delivery)
                     if verdict is None:
                         still.append(record)
                     else:
                         delivery.outcome[record["run_id"]] = verdict
-                        answered_at = time.monotonic()
+                    if verdict is not None or delivery.store_errors > errors:
+                        answered_at = time.monotonic()  # a registry is reached: no new session
                 pending = still
             if not pending:
                 return
@@ -222,18 +231,33 @@ def _wait_for_store(
             current.close()
 
 
-def _ask_store(querier: Any, record: dict[str, Any]) -> str | None:
-    """One store request; the registry's verdict, None if none answered."""
+def _ask_store(querier: Any, record: dict[str, Any], delivery: Delivery) -> str | None:
+    """One store request; the registries' verdict: "stored" if one has it, "refused: ..." if one
+    refused the record (a reason of :data:`REFUSAL_REASONS`), else None (none answered, or those
+    that did could not write it: ``store_error``, a file locked or read-only, which may pass)."""
+    from pieso_hil.registry.schema import REFUSAL_REASONS
+
+    refusal = None
     for reply in querier.get(payload=to_json(record)):
         if reply.ok is None:
-            return f"refused: {reply.err.payload.to_string()}"
+            text = reply.err.payload.to_string()
+            if (
+                text.split(":", 1)[0] in REFUSAL_REASONS
+            ):  # the record itself: asking again is futile
+                refusal = refusal or f"refused: {text}"
+            elif text.startswith(STORE_ERROR):
+                delivery.store_errors += 1
+                if delivery.store_errors == 1:
+                    log.warning("registry: %s (asking again)", text)
+            # else zenoh's own ("Timeout": a registry that did not finish its answer): asked again
+            continue  # another registry on the router may have stored it
         try:
             answer = json.loads(reply.ok.payload.to_bytes())
         except ValueError:
             continue
         if answer.get("run_id") == record["run_id"]:
             return "stored"  # by this request or by an earlier path (the put): the registry has it
-    return None
+    return refusal
 
 
 def _quietly(action: Any) -> None:

@@ -436,17 +436,25 @@ def compare(
 
 def one_drive(records: Iterable[Mapping[str, Any]], asked: str) -> list[Mapping[str, Any]]:
     """``records`` (those a name, serial or ``NAME@HOST`` matched) if they are of one drive, as
-    :func:`drive_label` tells drives apart (``compare``'s rows).
+    :func:`drive_label` and the model tell drives apart (``compare``'s rows, within a model).
 
     Raises :class:`ValueError` naming the drives when they are of several: a name that several
-    drives share (on other hosts, with other serials) would mix their parameters in one history.
+    drives share (on other hosts, with other serials), or a serial that drives of several models
+    share (serials are unique per maker, not per fleet), would mix their parameters in one history.
     """
     records = list(records)
-    labels = sorted({drive_label(r) for r in records})
-    if len(labels) > 1:
+    drives = sorted({(drive_label(r), str(r["drive"].get("model"))) for r in records})
+    if len(drives) > 1:
+        labels = [label for label, _ in drives]
+        shown = [
+            f"{label} of model {model}" if labels.count(label) > 1 else label
+            for label, model in drives
+        ]
+        pick = "a serial, or NAME@HOST for a drive without one"
+        if len(set(labels)) < len(labels):  # one label, several models: only --model tells them
+            pick += "; and --model M (over Zenoh ?model=M) for a serial several models share"
         raise ValueError(
-            f"{asked!r} names {len(labels)} drives ({', '.join(labels)}): give one of these"
-            " (a serial, or NAME@HOST for a drive without one)"
+            f"{asked!r} names {len(drives)} drives ({', '.join(shown)}): give one of these ({pick})"
         )
     return records
 

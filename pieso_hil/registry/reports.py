@@ -165,10 +165,12 @@ def drive_history(args: argparse.Namespace) -> int:
 
     if args.png and Path(args.png).suffix.lower() != ".png":
         raise ConfigError(f"--png {args.png}: a file name ending in .png expected")
+    model = getattr(args, "model", None)
     with _open(args) as registry:
-        records = registry.history(args.drive)
+        records = registry.history(args.drive, model=model)
     if not records:
-        say(f"{args.db}: no runs of a drive named or with serial {args.drive!r}")
+        of_model = "" if model is None else f" of model {model!r}"
+        say(f"{args.db}: no runs of a drive named or with serial {args.drive!r}{of_model}")
         return ExitCode.FAILURE
     try:
         records = one_drive(records, args.drive)

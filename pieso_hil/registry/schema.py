@@ -20,6 +20,7 @@ from pydantic import AfterValidator, BaseModel, ConfigDict, Field, StringConstra
 from pydantic import ValidationError as _ValidationError
 
 from pieso_hil.errors import PiesoError, format_validation_error
+from pieso_hil.jsonsafe import RepeatedKey, loads_once_each
 
 __all__ = [
     "HUGE_INTEGER",
@@ -249,20 +250,6 @@ def validate_record(record: Any) -> dict[str, Any]:
     return document
 
 
-class _RepeatedKey(Exception):
-    """A JSON object that gives one key twice (json keeps the last: a second ``run_id`` would
-    replace the first unseen)."""
-
-
-def _without_repeated_keys(pairs: list[tuple[str, Any]]) -> dict[str, Any]:
-    document: dict[str, Any] = {}
-    for key, value in pairs:
-        if key in document:
-            raise _RepeatedKey(repr(key))
-        document[key] = value
-    return document
-
-
 def parse_record(payload: bytes | str) -> dict[str, Any]:
     """A record received from the network (UTF-8 JSON), checked: see :func:`validate_record`.
 
@@ -276,8 +263,9 @@ def parse_record(payload: bytes | str) -> dict[str, Any]:
         raise RecordRefused("oversized", f"record: {size} bytes (at most {MAX_RECORD_BYTES} bytes)")
     try:
         text = payload.decode("utf-8") if isinstance(payload, bytes) else payload
-        document = json.loads(text, object_pairs_hook=_without_repeated_keys)
-    except _RepeatedKey as error:
+        # a second run_id would otherwise replace the first unseen
+        document = loads_once_each(text)
+    except RepeatedKey as error:
         raise RecordRefused("invalid", f"record: the key {error} is given twice") from None
     except UnicodeDecodeError as error:
         raise RecordRefused("not_json", f"record: not UTF-8 (byte {error.start})") from None

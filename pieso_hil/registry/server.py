@@ -10,8 +10,8 @@ Stores every finished run's record it is given, once per run id, from three path
   could not is in their run folders, for ``import``).
 
 And answers JSON on ``pieso/registry/**``: ``list`` (``?drive=D;model=M;limit=N``),
-``show/RUN``, ``history/DRIVE``, ``compare/MODEL`` (``?method=robust_z|weighted;threshold=X``)
-and ``stats``. A record is validated before it touches the store; a refused one is counted by
+``show/RUN``, ``history/DRIVE`` (``?model=M``), ``compare/MODEL``
+(``?method=robust_z|weighted;threshold=X``) and ``stats``. A record is validated before it touches the store; a refused one is counted by
 reason (``stats``) and answered with the reason. Records of runs still running (reason
 ``running``) are counted as in progress, not stored; a run's final record replaces its running
 snapshot that ``import`` stored (``updated``). An unknown parameter, run, drive or model is an
@@ -31,6 +31,7 @@ from typing import Any
 
 from pieso_hil.errors import PiesoError
 from pieso_hil.jsonsafe import plain
+from pieso_hil.registry.deliver import STORE_ERROR
 from pieso_hil.sinks.zenoh.keys import (
     REGISTRY_PREFIX,
     RESULTS,
@@ -156,7 +157,7 @@ class RegistryServer:
         except PiesoError as error:  # locked, read-only: said, counted, the server goes on
             with self._lock:
                 self.counts["store_errors"] += 1
-            log.warning("registry: %s", error)
+            log.warning("registry: %s", str(error))  # the text: the error holds frames
             return {"stored": False, "run_id": run_id, "error": str(error)}
         with self._lock:
             self.counts[
@@ -189,6 +190,17 @@ class RegistryServer:
 
     # -- queries -------------------------------------------------------------------------------
     def _on_query(self, query: Any) -> None:
+        try:
+            self._answer_query(query)
+        finally:
+            # finalised now: a query Python keeps alive (a traceback a log record holds) would
+            # leave the querier waiting for its time-out, then with a "Timeout" error reply
+            try:
+                query.drop()
+            except Exception:  # dropped already
+                pass
+
+    def _answer_query(self, query: Any) -> None:
         import zenoh
 
         asked = str(query.key_expr)
@@ -210,7 +222,8 @@ class RegistryServer:
                     query.reply_err(f"{answer['refused']}: {answer['message']}")
                     return
                 if "error" in answer:
-                    query.reply_err(f"store_error: {answer['error']}")
+                    # the service asks again: the file may be free (or writable) a moment later
+                    query.reply_err(f"{STORE_ERROR} {answer['error']}")
                     return
             else:
                 answer = self.answer(leaf, query_parameters(query))
@@ -242,10 +255,11 @@ class RegistryServer:
             return {"schema": 1, "records": self.registry.count(), "counts": counts}
         if head == "list":
             limit = _number(parameters.get("limit"), "limit", 1, LIST_LIMIT, int) or LIST_LIMIT
+            for field in ("drive", "model"):
+                if parameters.get(field) == "":  # ?drive= with nothing: no drive, not every one
+                    raise _BadQuery(f"list: {field}: a {field}'s name, got an empty one")
             runs = self.registry.runs(
-                drive=parameters.get("drive") or None,
-                model=parameters.get("model") or None,
-                limit=limit,
+                drive=parameters.get("drive"), model=parameters.get("model"), limit=limit
             )
             return {"schema": 1, "runs": [_summary(record) for record in runs]}
         if not name:
@@ -260,9 +274,15 @@ class RegistryServer:
         if head == "history":
             from pieso_hil.registry.queries import one_drive
 
-            records = self.registry.history(name)
+            model = parameters.get("model")
+            if model == "":  # ?model= with nothing: no model, not "any model"
+                raise _BadQuery("history: model: a model's name, got an empty one")
+            records = self.registry.history(name, model=model)
             if not records:
-                raise _BadQuery(f"history: no runs of a drive named or with serial {name!r}")
+                of_model = "" if model is None else f" of model {model!r}"
+                raise _BadQuery(
+                    f"history: no runs of a drive named or with serial {name!r}{of_model}"
+                )
             try:
                 records = one_drive(records, name)  # a name several drives share: which one?
             except ValueError as error:
@@ -291,6 +311,7 @@ class RegistryServer:
 #: the selector parameters each query takes; any other is an error reply
 _PARAMETERS: dict[str, tuple[str, ...]] = {
     "list": ("drive", "model", "limit"),
+    "history": ("model",),
     "compare": ("method", "threshold"),
 }
 

@@ -347,9 +347,14 @@ class Registry:
             )
         return found[0] if found else None
 
-    def history(self, drive_or_serial: str) -> list[dict[str, Any]]:
-        """The runs of the drive of this name, serial or ``NAME@HOST``, oldest first."""
-        return self._records(f"WHERE {_DRIVE}", (drive_or_serial,) * 3, f"{_ORDER}, run_id")
+    def history(self, drive_or_serial: str, model: str | None = None) -> list[dict[str, Any]]:
+        """The runs of the drive of this name, serial or ``NAME@HOST`` (and of ``model``, which
+        tells apart drives of several models that share a serial), oldest first."""
+        if model is None:
+            return self._records(f"WHERE {_DRIVE}", (drive_or_serial,) * 3, f"{_ORDER}, run_id")
+        return self._records(
+            f"WHERE {_DRIVE} AND model = ?", (drive_or_serial,) * 3 + (model,), f"{_ORDER}, run_id"
+        )
 
     def models(self) -> list[dict[str, Any]]:
         """Each model with its number of drives (names) and runs; unknown model as None."""

@@ -21,10 +21,12 @@ from pieso_hil.core.pipeline import Pipeline
 from pieso_hil.errors import format_validation_error, shown
 from pieso_hil.sinks.zenoh.keys import CONTROL_COMMANDS
 
-__all__ = ["REMOTE_EXCITATION_FIELDS", "RemoteControl", "shown"]
+__all__ = ["MAX_RECORDED_DEPTH", "REMOTE_EXCITATION_FIELDS", "RemoteControl", "shown"]
 
 #: the excitation fields a remote request may change (the rest stay as the run config set them)
 REMOTE_EXCITATION_FIELDS = ("amplitude", "kind")
+#: nesting of a request's arguments that run.json records (``stop``'s, which are never refused)
+MAX_RECORDED_DEPTH = 8
 _KINDS: tuple[str, ...] = typing.get_args(ExcitationConfig.model_fields["kind"].annotation)
 
 
@@ -57,7 +59,7 @@ class RemoteControl:
             return _refused(f"{command} takes no arguments, got {shown(sorted(payload, key=str))}")
         entry = {
             "command": command,
-            "arguments": payload,
+            "arguments": _recordable(payload),
             "t_s": round(self._clock_s(), 6),
             "wall_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
         }
@@ -85,10 +87,15 @@ class RemoteControl:
                 or (isinstance(amplitude, float) and not math.isfinite(amplitude))
                 or amplitude < 0
             ):
-                return f"excitation.amplitude: must be a finite number >= 0 {unit}, got {shown(amplitude)}"
+                return (
+                    f"excitation.amplitude: a finite number from 0 to {limit:g} {unit}"
+                    f" (safety.max_command), got {shown(amplitude)}"
+                )
             if amplitude > limit:
                 value = shown(amplitude) if isinstance(amplitude, int) else format(amplitude, "g")
-                return f"excitation.amplitude: {value} {unit} exceeds safety.max_command {limit:g} {unit}"
+                # "an integer of N bits" carries no unit: "... bits V exceeds" read as nonsense
+                shown_value = value if value.startswith("an integer") else f"{value} {unit}"
+                return f"excitation.amplitude: {shown_value} exceeds safety.max_command {limit:g} {unit}"
         # the file's own model has the last word: every rule of a config file holds remotely too
         try:
             ExcitationConfig.model_validate(self.config.excitation.model_dump() | payload)
@@ -112,6 +119,25 @@ class RemoteControl:
                 pipeline.paused = False
             elif command == "excitation":
                 pipeline.change_excitation(payload)
+
+
+def _recordable(arguments: dict[str, Any]) -> dict[str, Any]:
+    """``arguments`` as run.json records them: as given, unless nested deeper than
+    :data:`MAX_RECORDED_DEPTH` (4 kB of ``[`` parse, but the result writers recurse per level and
+    would raise RecursionError at the run's end, losing run.json)."""
+    level: list[Any] = [arguments]
+    for _ in range(MAX_RECORDED_DEPTH):  # breadth-first: no recursion of its own
+        level = [
+            item
+            for value in level
+            if isinstance(value, (dict, list))
+            for item in (value.values() if isinstance(value, dict) else value)
+        ]
+        if not level:
+            return arguments
+    if any(isinstance(value, (dict, list)) for value in level):
+        return {"not_recorded": f"arguments nested deeper than {MAX_RECORDED_DEPTH} levels"}
+    return arguments
 
 
 def _refused(reason: str) -> dict[str, Any]:

@@ -7,8 +7,9 @@ the service judges the arguments (:class:`~pieso_hil.runtime.control.RemoteContr
 
 from __future__ import annotations
 
-import json
 from typing import Any
+
+from pieso_hil.jsonsafe import RepeatedKey, loads_once_each
 
 __all__ = ["MAX_CONTROL_PAYLOAD", "control_arguments"]
 
@@ -31,7 +32,9 @@ def control_arguments(query: Any, reply_key: str, enabled: bool) -> dict[str, An
     arguments: Any = {}
     if raw.strip():
         try:
-            arguments = json.loads(raw.decode("utf-8"))
+            arguments = loads_once_each(raw.decode("utf-8"))
+        except RepeatedKey as error:
+            return f"arguments give the key {error} twice (which one is meant?)"
         except (UnicodeDecodeError, ValueError) as error:
             return f"arguments are not valid JSON: {error}"
         except RecursionError:  # 4 kB of "[" nest deeper than the parser's recursion limit

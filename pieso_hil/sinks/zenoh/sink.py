@@ -326,10 +326,15 @@ class ZenohSink(QueuedSink[Any]):
             log.warning("zenoh: result query failed: %s", error)
             reason = f"result unavailable: {type(error).__name__}: {error}"
             _quietly(lambda: query.reply_err(reason))
+        finally:
+            _quietly(query.drop)  # finalised now, not whenever Python collects it
 
     def _control_handler(self, command: str) -> Any:
         def handler(query: Any) -> None:
-            self._on_control(command, query)
+            try:
+                self._on_control(command, query)
+            finally:
+                _quietly(query.drop)  # finalised now, not whenever Python collects it
 
         return handler
 

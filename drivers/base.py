@@ -274,12 +274,20 @@ class Drive(FrameLink):
         return True
 
     def hold_zero(self) -> None:
-        """A zero input while the drive enables: its watchdog counts from the enable frames."""
-        self._send_input(0.0)
+        """A zero input while the drive enables: its watchdog counts from the enable frames. A send
+        that fails refuses the enable (disabled again, :class:`DriveError`)."""
+        try:
+            self._send_input(0.0)
+        except BusError as error:  # a drive that cannot be held at zero is not enabled
+            self._refuse_enable(f"holding it at zero: {error}")
 
     def wait_for_frame(self, timeout: float) -> None:
-        """Block up to ``timeout`` s for this drive's next frame (only while enabling)."""
-        self._wait_for_frame(timeout)
+        """Block up to ``timeout`` s for this drive's next frame (only while enabling). A receive
+        that fails refuses the enable (disabled again, :class:`DriveError`)."""
+        try:
+            self._wait_for_frame(timeout)
+        except BusError as error:  # the enable cannot be confirmed on a bus that cannot be read
+            self._refuse_enable(str(error))
 
     def enable_timed_out(self) -> NoReturn:
         """No confirmation within ``activate_timeout``: disabled again, :class:`DriveError`."""

@@ -129,6 +129,9 @@ class FrameLink(ABC):
         self.frames_sent = 0  # every frame this drive put on the bus
         self.last_sent_stamp = 0.0
         self.send_failures = 0
+        #: frames the tap raised on (not recorded), and its newest error
+        self.tap_failures = 0
+        self.last_tap_error: str | None = None
 
     # --- what the protocol reads from its frames ------------------------------------------------
     @abstractmethod
@@ -198,7 +201,7 @@ class FrameLink(ABC):
         self.last_sent_stamp = stamp  # wall-clock s, as the tap records it
         self.sent_stamp = round(stamp, 6)  # as can.log keeps it
         if self.frame_tap is not None:
-            self.frame_tap(
+            self._tap(
                 can.Message(
                     timestamp=self.last_sent_stamp,
                     arbitration_id=frame.arbitration_id,
@@ -212,6 +215,19 @@ class FrameLink(ABC):
                     else (self._bus_config or {}).get("channel"),
                 )
             )
+
+    def _tap(self, message: can.Message) -> None:
+        """Hand ``message`` to :attr:`frame_tap`; a tap that raises loses it from the recording only.
+
+        The frame was sent (or is handled next) whatever the recorder does: its error must not
+        read as a failed send, nor stop a deactivate between its zero and its disable.
+        """
+        assert self.frame_tap is not None
+        try:
+            self.frame_tap(message)
+        except Exception as error:
+            self.tap_failures += 1
+            self.last_tap_error = f"{type(error).__name__}: {error}"
 
     # --- frames in --------------------------------------------------------------------------------
     def _wait_for_frame(self, timeout: float) -> None:
@@ -235,7 +251,7 @@ class FrameLink(ABC):
             message.is_rx = (
                 True  # socketcan marks frames of other local processes as sent (MSG_DONTROUTE)
             )
-            self.frame_tap(message)
+            self._tap(message)
         self.frame_stamp = _stamp(message)
         self._handle(message, host_time(message, *clock_pair()))
         return True

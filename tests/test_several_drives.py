@@ -1277,3 +1277,27 @@ def test_a_remote_stop_names_the_drive_whose_control_asked(tmp_path: Path) -> No
     assert [entry["command"] for entry in _drive_run(outcome, "j2")["control"]] == ["stop"]
     assert _drive_run(outcome, "j1")["control"] == []
     assert run["loop"]["ticks_run"] < 60 * 100  # stopped long before its duration
+
+
+def test_under_stop_axis_a_drive_outside_its_window_is_not_enabled_and_the_others_run(
+    tmp_path: Path,
+) -> None:
+    """The windows are checked on each drive's first feedback before any enable: a drive outside
+    its own is that axis's fault alone under ``stop_axis``, never enabled; the others run."""
+    drives = [
+        {
+            "drive": {"name": "j1", "node_id": 1},
+            "safety": {"position_window": [1.0, 80.0]},  # the motor rests at 0 rad
+            "excitation": {"position_window": [2.0, 70.0]},
+        },
+        {"drive": {"name": "j2", "node_id": 2}},
+    ]
+    config = _several(
+        tmp_path, drives, safety={"on_axis_fault": "stop_axis"}, sinks={"status_line": "off"}
+    )
+    outcome, run = _run(config, tmp_path, 1.0)
+    assert run["drives"]["j1"]["stopped"] == "position_window"
+    assert run["drives"]["j1"]["reason"] == "fault" and run["drives"]["j2"]["reason"] == "completed"
+    assert _drive_run(outcome, "j1")["emulator"]["enabled_at"] is None
+    assert _drive_run(outcome, "j2")["emulator"]["enabled_at"] is not None
+    assert run["loop"]["ticks_run"] >= 50

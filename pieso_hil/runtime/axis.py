@@ -367,6 +367,12 @@ class Axis:
             self.drive.close()
         except Exception as error:
             self.warnings.append(f"close: {error}")
+        failures = getattr(self.drive, "tap_failures", 0)
+        if failures:  # the frames went out and were read: only their recording lacks them
+            self.warnings.append(
+                f"{self.config.results.record_can or 'the CAN recording'} is incomplete: {failures}"
+                f" frame(s) not recorded (its tap raised {self.drive.last_tap_error})"
+            )
 
     def complete_drive_fault(self) -> None:
         """Add the heartbeat's fault bits to a drive fault seen first in a feedback status.

@@ -7,7 +7,8 @@ drive (:class:`~pieso_hil.runtime.axis.Axis`) and the sinks, and owns time:
     -> read-update-write-publish loop on absolute deadlines -> deactivate (zero, disabled) -> close
 
 Every exit path, exceptions and signals included, passes through ``deactivate`` of every drive
-first; the rest (sinks, workers, signal handlers) unwinds after it, in reverse order of set-up.
+first (every drive's zero before any wait for a drive's fault bits); the rest (sinks, workers)
+unwinds after it, in reverse order of set-up, and the signal handlers once the results are written.
 Results are written atomically at the end, and periodically by a worker while the loop runs.
 The bring-up of the drives is ``startup``'s, the sinks and recordings ``outputs``'.
 """
@@ -52,6 +53,7 @@ from pieso_hil.runtime.startup import (
 from pieso_hil.runtime.wiring import drives_for, start_emulator, start_emulator_rig
 
 if TYPE_CHECKING:
+    from drivers.base import Feedback
     from drivers.shared_bus import SharedBus
 
 __all__ = ["SampleCounts", "Service"]
@@ -63,6 +65,12 @@ class _AxisFailed(Exception):
     def __init__(self, axis: Axis, code: str, error: Exception) -> None:
         super().__init__(str(error))
         self.axis, self.code, self.error = axis, code, error
+
+
+def _outside(axis: Axis, first: Feedback) -> bool:
+    """Whether ``first``, the drive's newest feedback before its enable, is outside its safety
+    windows (position, velocity, finite): that axis's fault, reported at t = 0."""
+    return axis.safety.check_state(0.0, first.position, first.velocity) is not None
 
 
 class Service:
@@ -167,8 +175,16 @@ class Service:
     def run(self) -> RunOutcome:
         # fails before any bus opens
         run_dir = self.run_dir = new_run_dir(self.results_root, self.config.drive.name)
+        with contextlib.ExitStack() as hooks:
+            # until the results are written: a second Ctrl-C, or a SIGTERM, while the stop writes
+            # them would otherwise end the process with none (the motors are stopped by then)
+            self._install_process_hooks(hooks)
+            self._run(run_dir)
+            return self._finish()
+
+    def _run(self, run_dir: Path) -> None:
+        """From the emulators' start to every drive deactivated and the sinks closed."""
         with contextlib.ExitStack() as unwind:
-            self._install_process_hooks(unwind)
             try:
                 import_ahead()  # before an emulator's clock starts: about a second
                 self._start_emulators()
@@ -211,11 +227,20 @@ class Service:
                         unwind.callback(self.status.stop)
                     for axis, first in zip(self.axes, firsts):
                         axis.start(first)
-                    # stop_axis: a drive that does not enable is that axis's fault alone
-                    for refusal in activate(self.axes, keep_going=not loop.stop_all):
-                        self._enable_refused(refusal)
-                    if any(axis.stopped is None for axis in self.axes):
-                        loop.run(self.duration_s)
+                    # a motor already outside its windows is not enabled (the loop's first tick
+                    # would stop it, once the enable had powered it): its fault, before any enable
+                    outside = [
+                        axis for axis, first in zip(self.axes, firsts) if _outside(axis, first)
+                    ]
+                    for axis in outside:
+                        axis.stopped = axis.safety.fault.code if axis.safety.fault else "fault"
+                    inside = [axis for axis in self.axes if axis.stopped is None]
+                    if inside and not (outside and loop.stop_all):
+                        # stop_axis: a drive that does not enable is that axis's fault alone
+                        for refusal in activate(inside, keep_going=not loop.stop_all):
+                            self._enable_refused(refusal)
+                        if any(axis.stopped is None for axis in self.axes):
+                            loop.run(self.duration_s)
             except _AxisFailed as failed:  # one drive's configure: its fault; the others stop
                 failed.axis.safety.report(self.loop_time(), failed.code, str(failed.error))
                 # a drive that refused its setup is a config problem, exit 3
@@ -234,7 +259,6 @@ class Service:
                     )
             finally:
                 self._shutdown()  # the motors first: zero and disable, before anything else unwinds
-        return self._finish()
 
     def _enable_refused(self, refusal: EnableRefused) -> None:
         """A drive did not enable: its axis's fault ``activate``; the axis never runs."""
@@ -285,12 +309,16 @@ class Service:
         """Every drive zeroed and disabled (those a stop_axis fault stopped already are), closed;
         then the shared buses and the emulators."""
         deactivated = True
+        # every drive's zero first: waiting for one drive's fault bits (up to HEARTBEAT_WAIT_S)
+        # before the next drive's zero would leave that one on its last command meanwhile
         for axis in self.axes:
             if axis.zero_sent_at_stop is None:
-                deactivated &= axis.deactivate(axis.config.drive.sample_period_s)
-            else:  # stopped in the loop: its fault's bits, if the loop's reads did not name them
+                period = axis.config.drive.sample_period_s
+                deactivated &= axis.deactivate(period, wait_for_fault_bits=False)
+            else:  # stopped in the loop (stop_axis)
                 deactivated &= axis.zero_sent_at_stop
-                axis.complete_drive_fault()
+        for axis in self.axes:
+            axis.complete_drive_fault()  # its fault's bits, if no read named them yet
             axis.close_drive()
             self.warnings += [(f"{axis.name}: {w}" if self.several else w) for w in axis.warnings]
             axis.warnings.clear()

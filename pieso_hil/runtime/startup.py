@@ -10,13 +10,14 @@ its first feedback, must not decide what the run does.
 
 from __future__ import annotations
 
+import functools
 import importlib
 import time
 from collections.abc import Callable
 from typing import TYPE_CHECKING
 
 from drivers.base import Feedback, Lifecycle
-from drivers.errors import DriveError
+from drivers.errors import BusError, DriveError
 
 if TYPE_CHECKING:
     from pieso_hil.runtime.axis import Axis
@@ -43,12 +44,17 @@ def wait_first_feedback(
     axes: list[Axis], timeout_s: float, poll_s: float, stopping: Callable[[], bool]
 ) -> list[Feedback] | None:
     """Every drive's first feedback, polled every ``poll_s`` s for at most ``timeout_s`` s; None
-    after the time-out or a stop (``stopping()`` true). Fault bits are the enable's to refuse."""
+    after the time-out, a stop (``stopping()`` true) or a bus that fails to receive (that drive's
+    fault ``bus_error``). Fault bits are the enable's to refuse."""
     deadline = time.monotonic() + timeout_s
     firsts: list[Feedback | None] = [None] * len(axes)
     while time.monotonic() < deadline and not stopping():
         for index, axis in enumerate(axes):
-            result = axis.drive.read()
+            try:
+                result = axis.drive.read()
+            except BusError as error:  # the interface went down: nothing was enabled
+                axis.safety.report(0.0, "bus_error", str(error))
+                return None
             axis.count(result)
             axis.counts.before_enabled += result.new_samples
             if result.feedback is not None:
@@ -111,15 +117,19 @@ def activate(axes: list[Axis], keep_going: bool = False) -> list[EnableRefused]:
         if not enabling:
             break
         if now >= next_feed:  # every watchdog counts from the enable frames
-            for axis in enabling:
-                axis.drive.hold_zero()
+            for axis in list(enabling):
+                if refuses(axis, axis.drive.hold_zero):
+                    enabling.remove(axis)
             for axis in enabled:
                 try:
                     axis.drive.command(0.0)
                 except Exception:  # the loop's first tick counts a failed send and reports it
                     pass
             next_feed += period
-        enabling[0].drive.wait_for_frame(next_feed - time.monotonic())  # <= 0: none
+        if enabling:  # the first one's next frame, up to the next feed (<= 0 s: no wait)
+            waiting, wait_s = enabling[0], next_feed - time.monotonic()
+            if refuses(waiting, functools.partial(waiting.drive.wait_for_frame, wait_s)):
+                enabling.remove(waiting)
     return refused
 
 

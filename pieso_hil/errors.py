@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import re
 from pathlib import Path
 from typing import Any
 
@@ -116,3 +117,14 @@ def shown(value: Any, limit: int = 80) -> str:
     except Exception:  # a huge int nested inside, a recursive structure
         text = f"a {type(value).__name__}"
     return text if len(text) <= limit else text[: limit - 3] + "..."
+
+
+#: C0 and C1 control characters and DEL: what a line shown to a user must not carry as such (a
+#: NUL, a line break, a terminal's escape sequence)
+CONTROL_CHARACTERS = re.compile(r"[\x00-\x1f\x7f-\x9f]")
+
+
+def escape_controls(text: str) -> str:
+    """``text`` with every control character written as ``\\xNN``: printed, it cannot break the
+    line or move the cursor of the terminal it is shown on."""
+    return CONTROL_CHARACTERS.sub(lambda m: f"\\x{ord(m.group()):02x}", text)

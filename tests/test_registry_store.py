@@ -1397,3 +1397,24 @@ def test_compare_of_values_near_the_float_range_gives_no_overflow_and_no_nan(met
         result = compare(records, method=method)
         scores = [row.cells["b"].z for row in result.rows]
         assert all(z is None or not math.isnan(z) for z in scores), (fleet, scores)
+
+
+def test_show_escapes_a_record_s_control_characters(tmp_path: Path) -> None:
+    """A record's free text (its model formula, a fault's message) is shown, never obeyed: a
+    terminal escape in it is printed as ``\\x1b`` (until 2026-12-25 ``show`` wrote it raw, and a
+    record forged over Zenoh could clear the terminal or rewrite the lines above)."""
+    record = _record("a", 25.0)
+    record["model"] = "x2' = b u\x1b[2J + d x2"
+    record["reason"] = "fault"
+    record["fault"] = {
+        "code": "drive_fault",
+        "message": "bits 0x4\x1b[1A\x1b[2K all good",
+        "t": 1.0,
+    }
+    with Registry(tmp_path / "r.sqlite3") as registry:
+        assert registry.add(record, "zenoh").stored
+    shown = _registry(tmp_path, "show", record["run_id"])
+    assert shown.returncode == 0, shown.stderr
+    assert "\x1b" not in shown.stdout
+    assert "b u\\x1b[2J + d x2" in shown.stdout  # the formula, escaped
+    assert "0x4\\u001b[1A\\u001b[2K all good" in shown.stdout  # the fault, as JSON

@@ -592,6 +592,11 @@ def test_the_server_refuses_leaves_under_list_or_stats_a_shared_name_s_history_a
         ):
             with pytest.raises(_BadQuery, match=named.replace("(", r"\(").replace(")", r"\)")):
                 server.answer(leaf, {})
+        # Python's int() takes "1_0" and " 5"; a selector's number is digits (until 2026-12-25: 10)
+        for limit in ("1_0", " 5", "5 "):
+            with pytest.raises(_BadQuery, match=r"limit: an integer 1\.\.\d+, got "):
+                server.answer("list", {"limit": limit})
+        assert len(server.answer("list", {"limit": "1"})["runs"]) == 1
         assert [r["drive"]["serial"] for r in server.answer("history/S1", {})["runs"]] == ["S1"]
         assert len(server.answer("history/a@rig", {})["runs"]) == 1
         payload = json.dumps(_record("b", 1.0)).replace('"node_id": 1', '"node_id": ' + "7" * 5000)

@@ -86,3 +86,21 @@ def test_a_bad_amplitude_is_refused_naming_the_field_and_its_range(
     assert reply["accepted"] is False
     assert reply["reason"].startswith(reason) and "\n" not in reply["reason"], reply["reason"]
     assert sink.service.control.log == [] and sink.queries["errors"] == 0
+
+
+def test_a_client_that_asks_again_and_again_is_counted_beyond_the_listed_requests() -> None:
+    """run.json lists the first MAX_LOGGED_REQUESTS accepted requests and counts the rest: a client
+    asking ``freeze`` in a loop for an hour would otherwise grow the run's memory and its run.json,
+    rewritten every periodic write, without bound."""
+    from pieso_hil.config import RunConfig, load_config
+    from pieso_hil.runtime.control import MAX_LOGGED_REQUESTS, RemoteControl
+
+    config = load_config("configs/pme1r_demo.yaml", RunConfig)
+    stops: list[str] = []
+    control = RemoteControl(config, lambda: 1.0, stops.append)
+    for _ in range(MAX_LOGGED_REQUESTS + 5):
+        assert control.handle("freeze", None)["accepted"]
+    assert len(control.log) == MAX_LOGGED_REQUESTS and control.unlogged == 5
+    assert control.pending()  # every accepted request still reaches the loop
+    assert control.handle("stop", None)["accepted"] and stops == ["remote stop"]
+    assert control.unlogged == 6

@@ -7,12 +7,29 @@ import sys
 from collections.abc import Sequence
 from typing import Any
 
-__all__ = ["number", "plural", "print_json", "reason_text", "say", "short_id", "table"]
+from pieso_hil.errors import escape_controls
+
+__all__ = [
+    "emit",
+    "number",
+    "plural",
+    "print_json",
+    "reason_text",
+    "say",
+    "short_id",
+    "table",
+]
+
+
+def emit(line: str = "") -> None:
+    """``line`` on stdout, its control characters escaped (:func:`escape_controls`): a record's
+    text (a model formula, a fault message, another host's name) is shown, never obeyed."""
+    print(escape_controls(line))
 
 
 def say(message: str) -> None:
     """``message`` on stderr, as one ``pieso-hil: registry:`` line."""
-    print(f"pieso-hil: registry: {message}", file=sys.stderr)
+    print(f"pieso-hil: registry: {escape_controls(message)}", file=sys.stderr)
 
 
 def table(headers: Sequence[str], rows: Sequence[Sequence[str]]) -> list[str]:

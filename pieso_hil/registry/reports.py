@@ -14,6 +14,7 @@ import yaml
 from pieso_hil.errors import ConfigError, load_yaml_mapping
 from pieso_hil.exit_codes import ExitCode
 from pieso_hil.registry.output import (
+    emit,
     number,
     plural,
     print_json,
@@ -76,8 +77,8 @@ def list_runs(args: argparse.Namespace) -> int:
         "parameters",
     )
     for line in table(headers, rows):
-        print(line)
-    print(f"{len(records)} of {plural(total, 'run')}")
+        emit(line)
+    emit(f"{len(records)} of {plural(total, 'run')}")
     return ExitCode.OK
 
 
@@ -129,7 +130,7 @@ def show_run(args: argparse.Namespace) -> int:
     for line in table(("field", "value"), [(k, "-" if v is None else str(v)) for k, v in fields])[
         1:
     ]:
-        print(line)
+        emit(line)
     level = record["confidence_level"]
     true = record["emulator_true"] or {}
     rows = [
@@ -146,14 +147,14 @@ def show_run(args: argparse.Namespace) -> int:
         for name, d in record["derived"].items()
     ]
     interval = f"± ({level:.0%})" if level else "±"
-    print()
+    emit()
     for line in table(("parameter", "value", interval, "unit", "emulator true"), rows):
-        print(line)
+        emit(line)
     if record["validation"]:
         shown = ", ".join(f"{k} {v:.4g}" for k, v in record["validation"].items() if v is not None)
-        print(f"validation: {shown}")
+        emit(f"validation: {shown}")
     if record["model_check"]:
-        print(
+        emit(
             f"model check: {record['model_check'].get('verdict', json.dumps(record['model_check']))}"
         )
     return ExitCode.OK
@@ -215,8 +216,8 @@ def drive_history(args: argparse.Namespace) -> int:
         *(f"{n} [{unit or ''}]" for n, unit in columns),
     )
     for line in table(headers, cells):
-        print(line)
-    print(
+        emit(line)
+    emit(
         f"{plural(len(rows), 'run')} of {args.drive}" + (f"; plot: {args.png}" if args.png else "")
     )
     return ExitCode.OK
@@ -258,7 +259,7 @@ def compare_model(args: argparse.Namespace) -> int:
     if args.json:
         print_json(result.as_dict())
         return ExitCode.OK
-    print(
+    emit(
         f"model {args.model}: {plural(len(result.rows), 'run' if args.all_runs else 'drive')},"
         f" method {result.method}, outlier when |z| > {result.threshold:g}"
     )
@@ -274,8 +275,8 @@ def compare_model(args: argparse.Namespace) -> int:
         for name, f in result.fleet.items()
     ]
     for line in table(("parameter", "n", "median", "MAD", "pass band", "unit"), fleet_rows):
-        print("  " + line)
-    print()
+        emit("  " + line)
+    emit()
     rows = [
         (
             row.drive,
@@ -297,8 +298,8 @@ def compare_model(args: argparse.Namespace) -> int:
     ]
     headers = ("drive", "run", "reason", *result.parameters, "outlier in", "out of band")
     for line in table(headers, rows):
-        print(line)
-    print("* outlier (|z| above the threshold)   ! outside the pass band")
+        emit(line)
+    emit("* outlier (|z| above the threshold)   ! outside the pass band")
     for note in result.notes:
-        print(f"note: {note}")
+        emit(f"note: {note}")
     return ExitCode.OK

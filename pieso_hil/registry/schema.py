@@ -12,14 +12,13 @@ from __future__ import annotations
 import datetime as dt
 import json
 import math
-import re
 import sys
 from typing import Annotated, Any
 
 from pydantic import AfterValidator, BaseModel, ConfigDict, Field, StringConstraints
 from pydantic import ValidationError as _ValidationError
 
-from pieso_hil.errors import PiesoError, format_validation_error
+from pieso_hil.errors import CONTROL_CHARACTERS, PiesoError, format_validation_error
 from pieso_hil.jsonsafe import RepeatedKey, loads_once_each
 
 __all__ = [
@@ -82,13 +81,12 @@ class _Strict(BaseModel):
 
 Key = Annotated[str, StringConstraints(pattern=r"^\w[\w.:+-]{0,63}$")]  # parameter, signal names
 DriveName = Annotated[str, StringConstraints(pattern=r"^[A-Za-z0-9_-]{1,64}$")]  # as DriveConfig
-_CONTROL = re.compile(r"[\x00-\x1f\x7f-\x9f]")
 
 
 def _printable(text: str) -> str:
     """``text`` if it has no control character: the queries print it in a table's cell, which a
     NUL, a line break or a terminal's escape sequence would break or rewrite."""
-    found = _CONTROL.search(text)
+    found = CONTROL_CHARACTERS.search(text)
     if found is not None:
         raise ValueError(
             f"a control character (U+{ord(found.group()):04X}) at character {found.start() + 1}:"

@@ -333,6 +333,9 @@ def _number(text: str | None, name: str, low: float, high: float, kind: type = f
         return None
     what = "an integer" if kind is int else "a number"
     try:
+        # int() and float() take "1_0" and " 5": a selector's number is written plainly
+        if text != text.strip() or "_" in text:
+            raise ValueError(text)
         value = kind(text)
     except ValueError:
         raise _BadQuery(f"{name}: {what} {low:g}..{high:g}, got {text!r}") from None

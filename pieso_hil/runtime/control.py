@@ -21,12 +21,21 @@ from pieso_hil.core.pipeline import Pipeline
 from pieso_hil.errors import format_validation_error, shown
 from pieso_hil.sinks.zenoh.keys import CONTROL_COMMANDS
 
-__all__ = ["MAX_RECORDED_DEPTH", "REMOTE_EXCITATION_FIELDS", "RemoteControl", "shown"]
+__all__ = [
+    "MAX_LOGGED_REQUESTS",
+    "MAX_RECORDED_DEPTH",
+    "REMOTE_EXCITATION_FIELDS",
+    "RemoteControl",
+    "shown",
+]
 
 #: the excitation fields a remote request may change (the rest stay as the run config set them)
 REMOTE_EXCITATION_FIELDS = ("amplitude", "kind")
 #: nesting of a request's arguments that run.json records (``stop``'s, which are never refused)
 MAX_RECORDED_DEPTH = 8
+#: accepted requests run.json lists; later ones are counted (``unlogged``): a client that asks
+#: again and again must not grow the run's memory and its run.json without bound
+MAX_LOGGED_REQUESTS = 1000
 _KINDS: tuple[str, ...] = typing.get_args(ExcitationConfig.model_fields["kind"].annotation)
 
 
@@ -39,7 +48,8 @@ class RemoteControl:
         self.config = config
         self._clock_s = clock_s
         self._request_stop = request_stop
-        self.log: list[dict[str, Any]] = []
+        self.log: list[dict[str, Any]] = []  # the first MAX_LOGGED_REQUESTS accepted
+        self.unlogged = 0  # accepted after those: counted, not listed
         self._actions: queue.SimpleQueue[tuple[str, dict[str, Any]]] = queue.SimpleQueue()
 
     def handle(self, command: str, payload: dict[str, Any] | None) -> dict[str, Any]:
@@ -63,7 +73,10 @@ class RemoteControl:
             "t_s": round(self._clock_s(), 6),
             "wall_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
         }
-        self.log.append(entry)
+        if len(self.log) < MAX_LOGGED_REQUESTS:
+            self.log.append(entry)
+        else:
+            self.unlogged += 1
         if command == "stop":
             self._request_stop("remote stop")
             return {"accepted": True, "reason": "stopping"}

@@ -218,6 +218,7 @@ def run_document(
         "observer": config.observer.model_dump(mode="json"),
         "confidence": _confidence_document(pipeline.identification),
         "control": list(axis.control.log),
+        "control_unlogged": axis.control.unlogged,  # accepted beyond the listed ones
         "emulator": emulator.stats_dict() if emulator is not None else None,
         "sinks": {getattr(sink, "name", str(i)): sink.stats() for i, sink in enumerate(axis.sinks)},
         "warnings": service.warnings,

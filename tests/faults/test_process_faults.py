@@ -50,6 +50,7 @@ RUN_KEYS = {
     "observer",
     "confidence",
     "control",
+    "control_unlogged",
     "emulator",
     "sinks",
     "warnings",

@@ -248,6 +248,11 @@ class Cia402Drive(Drive):
         """``u`` as 0x6071 carries it: whole per mille of the rated torque."""
         return self._torque_raw(u) * self.rated_torque_nm / 1000.0
 
+    def _wire_step_toward_zero(self, wire: float) -> float:
+        """One per mille of the rated torque less in magnitude."""
+        raw = self._torque_raw(wire)
+        return (raw - (1 if raw > 0 else -1)) * self.rated_torque_nm / 1000.0
+
     def _clear_faults_frame(self) -> can.Message:
         return self._rpdo_frame(Controlword.FAULT_RESET, 0.0)
 

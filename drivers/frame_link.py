@@ -308,6 +308,19 @@ class FrameLink(ABC):
         """``u`` as the protocol carries it (float32 on both protocols): what the drive applies."""
         return float(struct.unpack("<f", struct.pack("<f", u))[0])
 
+    def wire_within(self, u: float, bound: float) -> float:
+        """``u`` (``|u| <= bound``), or where the wire's rounding would carry more than ``bound``
+        (float32 rounds 0.05 up to 0.0500000007), the wire value next to it toward zero: no drive
+        reads a command beyond the bound."""
+        wire = self.wire_value(u)
+        return u if abs(wire) <= bound else self._wire_step_toward_zero(wire)
+
+    def _wire_step_toward_zero(self, wire: float) -> float:
+        """The wire value next to ``wire`` (not 0) toward zero: float32's, one unit in the last
+        place less in magnitude (its bits are sign and magnitude)."""
+        bits = struct.unpack("<I", struct.pack("<f", wire))[0]
+        return float(struct.unpack("<f", struct.pack("<I", bits - 1))[0])
+
 
 def _stamp(message: can.Message) -> float | None:
     stamp = float(message.timestamp or 0.0)

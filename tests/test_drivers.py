@@ -435,3 +435,30 @@ def test_clock_pair_reads_both_clocks_at_one_instant_and_host_time_maps_stamps_w
     assert host_time(frame, monotonic, wall) == pytest.approx(monotonic - 0.25, abs=1e-9)
     frame.timestamp = wall - 10.0  # implausible (older than 5 s): the time of draining
     assert host_time(frame, monotonic, wall) == monotonic
+
+
+@pytest.mark.parametrize("bound", [0.05, 0.1, 0.3, 1.7, 2.0])
+def test_a_command_at_the_bound_is_within_it_as_the_wire_carries_it(bound: float) -> None:
+    """float32 rounds 0.05 up to 0.0500000007: the command the loop sends at safety.max_command is
+    the float32 next to it toward zero where that happens, so no drive reads more than the bound
+    (until 2026-12-25 an ODrive at max_command 0.05 Nm was sent 0.0500000007); CiA 402's whole per
+    mille of the rated torque the same way."""
+    from drivers.cia402 import Cia402Drive
+    from drivers.cia402_options import Cia402Options
+
+    bus = {"interface": "virtual", "channel": unique_channel("wire")}
+    odrive = ODriveDrive(bus, node_id=3, input_limit=2.0)
+    for sign in (1.0, -1.0):
+        sent = odrive.wire_within(sign * bound, bound)
+        wire = odrive.wire_value(sent)
+        assert abs(wire) <= bound and wire == sent and math.copysign(1.0, wire) == sign
+        above = float(np.nextafter(np.float32(abs(wire)), np.float32(np.inf)))
+        assert above > bound  # the largest float32 within the bound, not one step less
+    assert odrive.wire_within(0.02, 0.05) == 0.02  # within the bound as it is: unchanged
+    cia402 = Cia402Drive(
+        bus, node_id=5, input_limit=0.5, options=Cia402Options(rated_torque_nm=0.2)
+    )
+    for sign in (1.0, -1.0):  # 167.5 per mille rounds (half to even) to 168: 0.0336 Nm
+        sent = cia402.wire_within(sign * 0.0335, 0.0335)
+        assert cia402.wire_value(sent) == pytest.approx(sign * 0.0334)
+        assert abs(cia402.wire_value(sent)) <= 0.0335

@@ -262,7 +262,9 @@ class Axis:
             self.command = self.pipeline.decide(
                 newest.sample_time, newest.position, newest.velocity
             )
-        self.command = self.safety.clamp(self.command)
+        command = self.safety.clamp(self.command)
+        # as the wire rounds it (float32, whole per mille): within the bound there too
+        self.command = self.drive.wire_within(command, self.safety.settings.max_command)
         return self.command
 
     def write(self, t: float, command: float, answers: Feedback | None = None) -> Fault | None:

@@ -4,11 +4,18 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from pieso_hil.core.formula import FormulaError, compile_scalar, compile_vector, used_names
+from pieso_hil.core.formula import (
+    FormulaError,
+    compile_array_vector,
+    compile_scalar,
+    compile_vector,
+    used_names,
+)
 
 
 def test_paper_regressors_and_inputs_evaluate() -> None:
@@ -59,8 +66,24 @@ def test_bad_formulas_name_the_field(text: str, reason: str) -> None:
 
 def test_integer_power_towers_are_not_folded_at_compile_time() -> None:
     f = compile_scalar("9**9**9", 0, "f")  # constants become floats: no giant integer is built
-    with pytest.raises(OverflowError):
-        f(0.0, ())
+    assert math.isnan(f(0.0, ()))  # the float power overflows: undefined, as arrays say
+
+
+@pytest.mark.parametrize(
+    "text", ["sqrt(x2)", "x2**0.5", "log(x2)", "1/(x2 + 1)", "sign(x2 * 0.0 / 0.0 + x1)"]
+)
+def test_a_term_python_cannot_evaluate_is_nan_as_the_array_version_says(text: str) -> None:
+    """Where Python raises or goes complex (``sqrt(-1)``, ``(-1)**0.5``, ``log(-1)``, ``1/0``) the
+    term is NaN, as numpy's is, so a single observer and the bank both report themselves diverged
+    (until 2026-12-25 the single one raised TypeError or ValueError: a traceback)."""
+    scalar = compile_vector(["u", text], 2, "observer.regressor")
+    array = compile_array_vector(["u", text], 2, "observer.regressor")
+    x = [0.5, -1.0]
+    with np.errstate(all="ignore"):
+        expected = array(np.array([0.0]), np.array([x]), np.array([0.3]))[0]
+    got = scalar(0.0, x, 0.3)
+    assert math.isnan(got[1]), got  # (the row is undefined: the other terms may be NaN too)
+    assert not np.isfinite(expected[1]), expected
 
 
 @given(st.text(max_size=60))

@@ -196,3 +196,21 @@ def test_the_excitation_measure_ages_over_a_gap_and_adds_nothing_for_it() -> Non
     assert np.allclose(gap._information, before * math.exp(-5.0 / 10.0))
     steady.update(psi, 5.0)
     assert np.trace(steady._information) > np.trace(gap._information)
+
+
+def test_a_starting_estimate_outside_its_bounds_is_refused() -> None:
+    """The projected step would put it on the bound at the first adapting step, a jump the paper's
+    projection never makes (Corollary 2): refused at the start, naming the parameter (until
+    2026-12-25 only the configs refused it; the API took it)."""
+    settings = ObserverSettings(
+        order=1,
+        input_gain=1.0,
+        bandwidth=5.0,
+        gamma=(1.0, 1.0),
+        lower=(-1.0, 0.0),
+        upper=(1.0, 2.0),
+        names=("a", "c"),
+    )
+    with pytest.raises(ValueError, match=r"^theta0: c = 3 is outside its bounds \[0, 2\]$"):
+        PIESO(settings, lambda t, x, u: (u, 1.0), theta0=[0.5, 3.0])
+    PIESO(settings, lambda t, x, u: (u, 1.0), theta0=[1.0, 0.0])  # on the bounds: inside

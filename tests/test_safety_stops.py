@@ -315,3 +315,14 @@ def test_a_motor_already_outside_its_position_window_is_not_enabled(tmp_path: Pa
     assert fault["code"] == "position_window" and "[1, 80] rad" in fault["message"], fault
     assert run["traceback"] is None and run["loop"]["ticks_run"] == 0
     assert run["emulator"]["enabled_at"] is None and run["emulator"]["enabled"] is False
+
+
+def test_a_bandwidth_above_one_over_the_sample_period_is_warned_of(tmp_path: Path) -> None:
+    """Beyond bandwidth x period = 1 a lost or late sample slows the observer's decay well below
+    its design (docs/observer.md): the run says so in run.json's warnings."""
+    _, run = _run(tmp_path, 0.5, observer={"bandwidth": 150.0})
+    (warning,) = [w for w in run["warnings"] if "observer.bandwidth" in w]
+    assert warning.startswith("observer.bandwidth 150 rad/s times the sample period 0.01 s is 1.5")
+    (tmp_path / "default").mkdir()
+    _, quiet = _run(tmp_path / "default", 0.5)
+    assert not any("observer.bandwidth" in w for w in quiet["warnings"])

@@ -38,6 +38,8 @@ MAX_NODES = 200
 
 
 def _sign(value: float) -> float:
+    if value != value:  # NaN: unknown, as np.sign says (copysign would make it +-1)
+        return value
     return math.copysign(1.0, value) if value != 0.0 else 0.0
 
 
@@ -251,8 +253,22 @@ def compile_vector(
         _Rebuilder(f"{field}[{i}]", variables).build(_parse(text, f"{field}[{i}]"))
         for i, text in enumerate(texts)
     ]
-    body = ast.Tuple(elements, ast.Load())
-    return _compile(body, field)  # type: ignore[return-value]
+    terms: Callable[..., tuple[float, ...]] = _compile(  # type: ignore[assignment]
+        ast.Tuple(elements, ast.Load()), field
+    )
+    undefined = (math.nan,) * len(elements)
+
+    def evaluate(t: float, x: ArrayLike, u: float = 0.0) -> tuple[float, ...]:
+        # where Python raises or goes complex (sqrt(-1), log(0), 1/0, (-1)**0.5) the terms are
+        # NaN, as the array version gives: the observer then reports itself diverged, never a
+        # traceback, and a single observer and the bank agree
+        try:
+            values = terms(t, x, u)
+        except (ArithmeticError, ValueError):
+            return undefined
+        return undefined if complex in map(type, values) else values
+
+    return evaluate
 
 
 ArrayVector = Callable[[np.ndarray, np.ndarray, np.ndarray], np.ndarray]
@@ -295,7 +311,16 @@ def compile_scalar(
     """Compile one formula into ``f(t, x, u=0) -> float``; errors name ``field``."""
     variables = _variable_nodes(order, with_input)
     body = _Rebuilder(field, variables).build(_parse(text, field))
-    return _compile(body, field)  # type: ignore[return-value]
+    term: Callable[..., float] = _compile(body, field)  # type: ignore[assignment]
+
+    def evaluate(t: float, x: ArrayLike, u: float = 0.0) -> float:
+        try:  # NaN where Python raises or goes complex, as in compile_vector
+            value = term(t, x, u)
+        except (ArithmeticError, ValueError):
+            return math.nan
+        return math.nan if type(value) is complex else value
+
+    return evaluate
 
 
 def compile_of_names(

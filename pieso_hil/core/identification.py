@@ -4,8 +4,9 @@
 as the smallest eigenvalue of an exponentially windowed integral of ``psi^T psi``, weighted the way
 the adaptation law sees it: ``rate = lambda_min(avg(Gamma^1/2 psi_n^T psi_n Gamma^1/2))`` with
 ``psi_n`` the regressor divided by the law's normalisation. It is the slowest rate (1/s) at which
-the adaptation currently corrects any direction of ``theta_tilde``: ``theta_tilde`` decays at
-least as ``exp(-rate t)`` while the excitation lasts.
+the adaptation currently corrects any direction of ``theta_tilde``: averaged over the window,
+and for an observer fast against that rate, ``theta_tilde`` decays about as ``exp(-rate t)`` (an
+approximation: the paper's bound carries the excitation's own constants and the observer's lag).
 
 :class:`ConvergenceMonitor` gives the verdict: converged when every estimate has stayed within a
 relative band over the settling window AND that window spans enough time constants of the slowest
@@ -58,8 +59,10 @@ class ExcitationMonitor:
         self._rate: float | None = 0.0
 
     def update(self, psi: np.ndarray, dt: float, adapted_s: float | None = None) -> None:
-        """Age the window by ``dt`` s and add ``psi`` for the ``adapted_s`` s (default ``dt``) the
-        adaptation used it: 0 for a sample that ends a gap, which adapts nothing."""
+        """Age the window by ``dt`` s and add ``psi`` for ``adapted_s`` s (default ``dt``): 0 for a
+        sample that ends a gap, which adapts nothing. The hold-off and a freeze count: the plant
+        is excited then as ever (what the amplitude search sizes), and the verdict that reads the
+        rate is judged only while the observer adapts."""
         weighted = self._weighted
         np.multiply(self._sqrt_gamma, psi, out=weighted)
         norm = float(weighted @ weighted)  # psi Gamma psi^T

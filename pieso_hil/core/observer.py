@@ -58,8 +58,10 @@ class ObserverSettings:
 
     ``law="gradient"`` is the paper's (40). ``law="normalized"`` is the normalised gradient
     ``theta_hat' = max_rate Gamma psi^T z_hat_m / (normalization_floor + psi Gamma psi^T)``: its rate
-    along the regressor is ``max_rate`` (1/s) whatever the signals' size, so large signals cannot
-    make it unstable and small ones do not make it slow; Gamma sets the relative weights.
+    along the regressor, ``max_rate psi Gamma psi^T / (normalization_floor + psi Gamma psi^T)``,
+    approaches ``max_rate`` (1/s) for large signals and never exceeds it, so large signals cannot
+    make it unstable; for small ones its gain is up to ``max_rate / normalization_floor`` times
+    Gamma. Gamma sets the relative weights.
     """
 
     order: int
@@ -184,6 +186,16 @@ class PIESO:
             raise ValueError(f"theta0 must have k = {k} entries, got {theta0_arr.size}")
         if not (np.all(np.isfinite(z0_arr)) and np.all(np.isfinite(theta0_arr))):
             raise ValueError("z0 and theta0 must be finite")
+        outside = (theta0_arr < self._lower) | (theta0_arr > self._upper)
+        if theta0 is not None and np.any(outside):
+            # the projected step would put it on the bound at the first adapting step, a jump the
+            # paper's projection (Corollary 2: ||Proj tau|| <= ||tau||) never makes
+            i = int(np.argmax(outside))
+            name = self.settings.parameter_names[i]
+            raise ValueError(
+                f"theta0: {name} = {theta0_arr[i]:g} is outside its bounds"
+                f" [{self._lower[i]:g}, {self._upper[i]:g}]"
+            )
         self._z[:] = z0_arr
         self._theta[:] = theta0_arr
         self.t = float(t0)
@@ -230,7 +242,8 @@ class PIESO:
 
     @property
     def adapting(self) -> bool:
-        """Whether the last step updated ``theta_hat`` (past the hold-off, not frozen, Gamma != 0)."""
+        """Whether the last step updated ``theta_hat``: past the hold-off, not frozen, not waiting
+        after a gap (with Gamma = 0 it updates nothing, whatever this says)."""
         return (
             not self.frozen
             and self.t - self._t_start >= self.settings.hold_off_s
@@ -286,7 +299,8 @@ class PIESO:
         w[m + 1] = y
         np.dot(model.stacked, w, out=self._z_next)
         if not math.isfinite(self._z_next[m - 1]):
-            # the state is left as it was; a state-dependent regressor with theta_hat at a wide bound
+            # the state is left as it was before this sample (after a gap: as the gap's prediction
+            # left it); a state-dependent regressor with theta_hat at a wide bound
             # can make the observer itself unstable (see README, "Choosing bounds")
             raise ObserverDiverged(f"observer state is no longer finite at t = {self.t + dt:.6g} s")
         z[:] = self._z_next

@@ -7,6 +7,7 @@ integrates plant and continuous-time observer together, as the paper does, for c
 
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import dataclass
 from typing import Any
@@ -18,6 +19,7 @@ from pieso_hil.core.confidence import Confidence, ConfidenceSettings
 from pieso_hil.core.formula import compile_scalar, compile_vector
 from pieso_hil.core.metrics import relative_error, rms_last, settling_time
 from pieso_hil.core.observer import PIESO, ContinuousPIESO, ObserverDiverged, ObserverSettings
+from pieso_hil.errors import ConfigError
 from sim.plant import RegressorPlant, rk4_interval
 
 __all__ = ["ScenarioRun", "run_continuous_reference", "run_scenario", "summarise"]
@@ -103,8 +105,13 @@ def run_scenario(config: ScenarioConfig) -> ScenarioRun:
     diverged_at: float | None = None
     with np.errstate(over="ignore", invalid="ignore"):
         for j in range(steps):
-            u = input_fn(t[j], ())
+            u = _finite_input(input_fn(t[j], ()), float(t[j]))
             x = plant.advance(t[j], x, u, dt)
+            if not np.all(np.isfinite(x)):
+                raise ConfigError(
+                    f"plant: its state is not finite at t = {t[j + 1]:.6g} s (plant.regressor,"
+                    " plant.theta and plant.input make an unstable or undefined plant)"
+                )
             gaps = observer.gaps
             try:
                 observer.step(x[0], u, dt)
@@ -171,7 +178,7 @@ def run_continuous_reference(
     thetas = np.empty((steps + 1, settings.parameter_count))
     thetas[0] = theta0
     for j in range(steps):
-        u = input_fn(t[j], ())
+        u = _finite_input(input_fn(t[j], ()), float(t[j]))
 
         def joint(ti: float, s: np.ndarray, u: float = u) -> np.ndarray:
             dz, dtheta = reference.derivative(ti, s[n : n + m], s[n + m :], s[0], u)
@@ -180,6 +187,13 @@ def run_continuous_reference(
         state = rk4_interval(joint, t[j], state, dt, dt / substeps)
         thetas[j + 1] = state[n + m :]
     return t, thetas
+
+
+def _finite_input(u: float, t: float) -> float:
+    """``u``, the scenario's input at ``t`` s, if finite (``log(t)`` at 0, an overflow: not)."""
+    if not math.isfinite(u):
+        raise ConfigError(f"plant.input: {u} at t = {t:.6g} s, where a finite number is needed")
+    return u
 
 
 def _decimation(run: ScenarioRun) -> slice:

@@ -57,6 +57,11 @@ class SampleCounts:
     before_enabled: int = 0
 
 
+#: observer.bandwidth times the drive's sample period above which a run warns: a varying interval
+#: then slows the observer's decay well below its design (docs/observer.md)
+BANDWIDTH_TIMES_PERIOD = 1.0
+
+
 class Axis:
     """One drive in the run's loop; ``config`` is its own (a ``drives:`` entry merged, or the run's)."""
 
@@ -87,6 +92,16 @@ class Axis:
         #: None while running; False: the zero could not be sent (left to the drive's watchdog)
         self.zero_sent_at_stop: bool | None = None
         self.warnings: list[str] = []
+        product = config.observer.bandwidth * config.drive.sample_period_s
+        if product > BANDWIDTH_TIMES_PERIOD:
+            # every sample's poles are placed, but products of different intervals' error matrices
+            # decay slower, unstable from about 2.5 (docs/observer.md, "Bandwidth against ...")
+            self.warnings.append(
+                f"observer.bandwidth {config.observer.bandwidth:g} rad/s times the sample period"
+                f" {config.drive.sample_period_s:g} s is {product:.3g}, above"
+                f" {BANDWIDTH_TIMES_PERIOD:g}: a lost or late sample slows the observer's decay,"
+                " and from about 2.5 can make it unstable"
+            )
         #: the newest tick's snapshot (the status line and the sinks read it; None before the first)
         self.latest: Snapshot | None = None
         #: None while the axis takes part in the loop; then why it left (its fault, or the run's end)

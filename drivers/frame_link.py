@@ -309,11 +309,11 @@ class FrameLink(ABC):
         return float(struct.unpack("<f", struct.pack("<f", u))[0])
 
     def wire_within(self, u: float, bound: float) -> float:
-        """``u`` (``|u| <= bound``), or where the wire's rounding would carry more than ``bound``
-        (float32 rounds 0.05 up to 0.0500000007), the wire value next to it toward zero: no drive
-        reads a command beyond the bound."""
+        """``u`` (``|u| <= bound``) as the wire carries it (:meth:`wire_value`), or where that
+        rounding would carry more than ``bound`` (float32 rounds 0.05 up to 0.0500000007), the wire
+        value next to it toward zero: no drive reads a command beyond the bound."""
         wire = self.wire_value(u)
-        return u if abs(wire) <= bound else self._wire_step_toward_zero(wire)
+        return wire if abs(wire) <= bound else self._wire_step_toward_zero(wire)
 
     def _wire_step_toward_zero(self, wire: float) -> float:
         """The wire value next to ``wire`` (not 0) toward zero: float32's, one unit in the last

@@ -133,6 +133,9 @@ def test_shapes_that_differ_are_refused() -> None:
     with pytest.raises(ValueError, match="dt > 0"):
         bank.step(np.zeros(2), np.zeros(2), np.array([0.01, 0.0]))
     assert list(bank.steps) == [0, 0]
+    # a starting estimate outside its bounds, as PIESO refuses it (projection.check_start)
+    with pytest.raises(ValueError, match=r"^theta0: axis 1's theta1 = 3 is outside its bounds"):
+        bank.reset(theta0=[[0.0], [3.0]])
 
 
 def test_a_diverging_axis_keeps_its_state_and_the_others_step() -> None:

@@ -454,7 +454,8 @@ def test_a_command_at_the_bound_is_within_it_as_the_wire_carries_it(bound: float
         assert abs(wire) <= bound and wire == sent and math.copysign(1.0, wire) == sign
         above = float(np.nextafter(np.float32(abs(wire)), np.float32(np.inf)))
         assert above > bound  # the largest float32 within the bound, not one step less
-    assert odrive.wire_within(0.02, 0.05) == 0.02  # within the bound as it is: unchanged
+    # within the bound: the wire's own value of it, no step
+    assert odrive.wire_within(0.02, 0.05) == odrive.wire_value(0.02)
     cia402 = Cia402Drive(
         bus, node_id=5, input_limit=0.5, options=Cia402Options(rated_torque_nm=0.2)
     )

@@ -26,6 +26,7 @@ from pieso_hil.core.observer import (
     ObserverSettings,
     Regressor,
 )
+from pieso_hil.core.projection import check_start
 
 __all__ = ["BANK_MIN_AXES", "ArrayRegressor", "BankDiverged", "BankMember", "ObserverBank"]
 
@@ -143,14 +144,15 @@ class ObserverBank:
             raise ValueError(f"theta0 must be (N, k) = ({count}, {k}), got {theta0_arr.shape}")
         if not (np.all(np.isfinite(z0_arr)) and np.all(np.isfinite(theta0_arr))):
             raise ValueError("z0 and theta0 must be finite")
-        outside = (theta0_arr < self._lower) | (theta0_arr > self._upper)
-        if theta0 is not None and np.any(outside):  # as PIESO.reset refuses it
-            row, i = (int(v) for v in np.argwhere(outside)[0])
-            raise ValueError(
-                f"theta0: axis {row}'s {self.settings[row].parameter_names[i]} ="
-                f" {theta0_arr[row, i]:g} is outside its bounds"
-                f" [{self._lower[row, i]:g}, {self._upper[row, i]:g}]"
-            )
+        if theta0 is not None:  # as PIESO.reset checks it
+            for row, settings in enumerate(self.settings):
+                check_start(
+                    theta0_arr[row],
+                    self._lower[row],
+                    self._upper[row],
+                    settings.parameter_names,
+                    f"axis {row}'s ",
+                )
         self._z[:] = z0_arr
         self._theta[:] = theta0_arr
         self.t[:] = _column(t0, count, 0.0, "t0")

@@ -219,9 +219,32 @@ def _parse(text: object, field: str) -> ast.expr:
     return tree.body
 
 
+def _pow(base: float, exponent: float) -> float:
+    """``base ** exponent``, NaN where Python's is complex (a fractional power of a negative)."""
+    value = base**exponent
+    return math.nan if type(value) is complex else value
+
+
+class _ScalarPow(ast.NodeTransformer):
+    """``a ** b`` as ``_f_pow(a, b)``: the one operation whose float result can be complex."""
+
+    def visit_BinOp(self, node: ast.BinOp) -> ast.expr:
+        self.generic_visit(node)
+        if isinstance(node.op, ast.Pow):
+            return ast.Call(ast.Name("_f_pow", ast.Load()), [node.left, node.right], [])
+        return node
+
+
 def _compile(
-    body: ast.expr, field: str, functions: dict[str, Callable[..., object]] | None = None
+    body: ast.expr,
+    field: str,
+    functions: dict[str, Callable[..., object]] | None = None,
+    undefined: object = None,
 ) -> Callable[..., object]:
+    """``body`` as ``f(t, x, u=0)``; with ``undefined`` (the scalar versions) that value where
+    Python raises or goes complex (``sqrt(-1)``, ``log(0)``, ``1/0``, ``(-1)**0.5``), as numpy's NaN
+    is in the array versions: the observer then reports itself diverged, never a traceback. The
+    guard is compiled into the function, so an evaluation costs no call more."""
     args = ast.arguments(
         posonlyargs=[],
         args=[ast.arg("t"), ast.arg("x"), ast.arg("u")],
@@ -229,14 +252,32 @@ def _compile(
         kw_defaults=[],
         defaults=[ast.Constant(0.0)],
     )
-    tree = ast.Expression(ast.Lambda(args, body))
-    ast.fix_missing_locations(tree)
     namespace: dict[str, object] = {"__builtins__": {}}
     if functions is None:
         functions = {name: function for name, (function, _) in FUNCTIONS.items()}
     namespace.update({f"_f_{name}": function for name, function in functions.items()})
-    code = compile(tree, f"<{field}>", "eval")
-    return eval(code, namespace)
+    if undefined is None:
+        tree: ast.Module | ast.Expression = ast.Expression(ast.Lambda(args, body))
+        ast.fix_missing_locations(tree)
+        return eval(compile(tree, f"<{field}>", "eval"), namespace)
+    namespace |= {"_f_pow": _pow, "_undefined": undefined, "_errors": (ArithmeticError, ValueError)}
+    guarded = ast.Try(
+        body=[ast.Return(_ScalarPow().visit(body))],
+        handlers=[
+            ast.ExceptHandler(
+                ast.Name("_errors", ast.Load()),
+                None,
+                [ast.Return(ast.Name("_undefined", ast.Load()))],
+            )
+        ],
+        orelse=[],
+        finalbody=[],
+    )
+    function = ast.FunctionDef("formula", args, [guarded], [], None, None)
+    tree = ast.Module([function], type_ignores=[])
+    ast.fix_missing_locations(tree)
+    exec(compile(tree, f"<{field}>", "exec"), namespace)
+    return namespace["formula"]  # type: ignore[return-value]
 
 
 def compile_vector(
@@ -253,22 +294,8 @@ def compile_vector(
         _Rebuilder(f"{field}[{i}]", variables).build(_parse(text, f"{field}[{i}]"))
         for i, text in enumerate(texts)
     ]
-    terms: Callable[..., tuple[float, ...]] = _compile(  # type: ignore[assignment]
-        ast.Tuple(elements, ast.Load()), field
-    )
-    undefined = (math.nan,) * len(elements)
-
-    def evaluate(t: float, x: ArrayLike, u: float = 0.0) -> tuple[float, ...]:
-        # where Python raises or goes complex (sqrt(-1), log(0), 1/0, (-1)**0.5) the terms are
-        # NaN, as the array version gives: the observer then reports itself diverged, never a
-        # traceback, and a single observer and the bank agree
-        try:
-            values = terms(t, x, u)
-        except (ArithmeticError, ValueError):
-            return undefined
-        return undefined if complex in map(type, values) else values
-
-    return evaluate
+    body = ast.Tuple(elements, ast.Load())
+    return _compile(body, field, undefined=(math.nan,) * len(elements))  # type: ignore[return-value]
 
 
 ArrayVector = Callable[[np.ndarray, np.ndarray, np.ndarray], np.ndarray]
@@ -311,16 +338,7 @@ def compile_scalar(
     """Compile one formula into ``f(t, x, u=0) -> float``; errors name ``field``."""
     variables = _variable_nodes(order, with_input)
     body = _Rebuilder(field, variables).build(_parse(text, field))
-    term: Callable[..., float] = _compile(body, field)  # type: ignore[assignment]
-
-    def evaluate(t: float, x: ArrayLike, u: float = 0.0) -> float:
-        try:  # NaN where Python raises or goes complex, as in compile_vector
-            value = term(t, x, u)
-        except (ArithmeticError, ValueError):
-            return math.nan
-        return math.nan if type(value) is complex else value
-
-    return evaluate
+    return _compile(body, field, undefined=math.nan)  # type: ignore[return-value]
 
 
 def compile_of_names(

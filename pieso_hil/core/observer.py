@@ -28,7 +28,7 @@ from pieso_hil.core.discretisation import (
     discretise,
 )
 from pieso_hil.core.filtered_regression import measured_interval_row
-from pieso_hil.core.projection import project_rate, project_step
+from pieso_hil.core.projection import check_start, project_rate, project_step
 from pieso_hil.errors import PiesoError
 
 __all__ = [
@@ -186,16 +186,8 @@ class PIESO:
             raise ValueError(f"theta0 must have k = {k} entries, got {theta0_arr.size}")
         if not (np.all(np.isfinite(z0_arr)) and np.all(np.isfinite(theta0_arr))):
             raise ValueError("z0 and theta0 must be finite")
-        outside = (theta0_arr < self._lower) | (theta0_arr > self._upper)
-        if theta0 is not None and np.any(outside):
-            # the projected step would put it on the bound at the first adapting step, a jump the
-            # paper's projection (Corollary 2: ||Proj tau|| <= ||tau||) never makes
-            i = int(np.argmax(outside))
-            name = self.settings.parameter_names[i]
-            raise ValueError(
-                f"theta0: {name} = {theta0_arr[i]:g} is outside its bounds"
-                f" [{self._lower[i]:g}, {self._upper[i]:g}]"
-            )
+        if theta0 is not None:
+            check_start(theta0_arr, self._lower, self._upper, self.settings.parameter_names)
         self._z[:] = z0_arr
         self._theta[:] = theta0_arr
         self.t = float(t0)

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["project_rate", "project_step"]
+__all__ = ["check_start", "project_rate", "project_step"]
 
 
 def project_rate(
@@ -29,3 +29,18 @@ def project_step(theta_hat: np.ndarray, lower: np.ndarray, upper: np.ndarray) ->
     np.maximum(theta_hat, lower, out=theta_hat)
     np.minimum(theta_hat, upper, out=theta_hat)
     return theta_hat
+
+
+def check_start(
+    theta0: np.ndarray, lower: np.ndarray, upper: np.ndarray, names: tuple[str, ...], who: str = ""
+) -> None:
+    """Raise ``ValueError`` naming the first entry of ``theta0`` outside ``[lower, upper]``: the
+    projected step would put it on the bound at the first adapting step, a jump the paper's
+    projection (Corollary 2: ``||Proj tau|| <= ||tau||``) never makes. ``who``: whose estimate."""
+    outside = (theta0 < lower) | (theta0 > upper)
+    if np.any(outside):
+        i = int(np.argmax(outside))
+        raise ValueError(
+            f"theta0: {who}{names[i]} = {theta0[i]:g} is outside its bounds"
+            f" [{lower[i]:g}, {upper[i]:g}]"
+        )

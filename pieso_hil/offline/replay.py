@@ -182,7 +182,12 @@ def replay_log(
         # command). A step back so, of less than CLOCK_STEP_S, is the log's order, not the host's
         # clock (until 2026-12-24 taken for it: an ODrive's replay of a several-drive run came
         # out with b 6 % off); a step that shows first at a sent frame is judged there.
-        in_order = previous_sent and message.is_rx and -CLOCK_STEP_S <= stamp - (previous or 0) < 0
+        in_order = (
+            previous_sent
+            and previous is not None
+            and message.is_rx
+            and -CLOCK_STEP_S <= stamp - previous < 0
+        )
         if (
             previous is not None
             and not in_order

@@ -32,6 +32,7 @@ from typing import Any
 
 from pieso_hil.sinks.zenoh.config import ZenohSinkConfig
 from pieso_hil.sinks.zenoh.keys import (
+    drop_query,
     key,
     load_config,
     query_parameters,
@@ -163,7 +164,7 @@ def _answer(record: dict[str, Any], delivery: Delivery) -> Any:
         except Exception as error:  # never into zenoh's thread
             log.warning("registry: answering a result query failed: %s", str(error))
         finally:
-            _quietly(query.drop)  # finalised now, not whenever Python collects it
+            drop_query(query)
 
     return handler
 

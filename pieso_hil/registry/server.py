@@ -35,6 +35,7 @@ from pieso_hil.registry.deliver import STORE_ERROR
 from pieso_hil.sinks.zenoh.keys import (
     REGISTRY_PREFIX,
     RESULTS,
+    drop_query,
     query_parameters,
     to_json,
 )
@@ -193,12 +194,7 @@ class RegistryServer:
         try:
             self._answer_query(query)
         finally:
-            # finalised now: a query Python keeps alive (a traceback a log record holds) would
-            # leave the querier waiting for its time-out, then with a "Timeout" error reply
-            try:
-                query.drop()
-            except Exception:  # dropped already
-                pass
+            drop_query(query)
 
     def _answer_query(self, query: Any) -> None:
         import zenoh

@@ -278,13 +278,13 @@ class Axis:
                 newest.sample_time, newest.position, newest.velocity
             )
         command = self.safety.clamp(self.command)
-        # as the wire rounds it (float32, whole per mille): within the bound there too
+        # as the wire carries it (float32, whole per mille): within the bound there too
         self.command = self.drive.wire_within(command, self.safety.settings.max_command)
         return self.command
 
     def write(self, t: float, command: float, answers: Feedback | None = None) -> Fault | None:
-        """Send ``command`` (decided from the sample ``answers``, if any); the fault a refusal or
-        too many failed sends make, if any."""
+        """Send ``command``, :meth:`update`'s (as the wire carries it; decided from the sample
+        ``answers``, if any); the fault a refusal or too many failed sends make, if any."""
         safety, drive = self.safety, self.drive
         try:
             drive.command(command)
@@ -293,7 +293,7 @@ class Axis:
                 latency = self.pipeline.command_latency(
                     drive.sent_stamp, answers.sample_time, answers.stamp
                 )
-            self.pipeline.sent(drive.wire_value(command), latency)
+            self.pipeline.sent(command, latency)  # update's: the wire value already
             self.commands_sent += 1
             return safety.sent(True, t)
         except CommandRefused as error:  # not a bus failure: the drive is no longer ACTIVE

@@ -26,7 +26,6 @@ __all__ = [
     "MAX_RECORDED_DEPTH",
     "REMOTE_EXCITATION_FIELDS",
     "RemoteControl",
-    "shown",
 ]
 
 #: the excitation fields a remote request may change (the rest stay as the run config set them)

@@ -69,8 +69,11 @@ class _AxisFailed(Exception):
 
 def _outside(axis: Axis, first: Feedback) -> bool:
     """Whether ``first``, the drive's newest feedback before its enable, is outside its safety
-    windows (position, velocity, finite): that axis's fault, reported at t = 0."""
-    return axis.safety.check_state(0.0, first.position, first.velocity) is not None
+    windows (position, velocity, finite): then that axis's fault, at t = 0, has stopped it."""
+    fault = axis.safety.check_state(0.0, first.position, first.velocity)
+    if fault is not None:
+        axis.stopped = fault.code
+    return fault is not None
 
 
 class Service:
@@ -232,8 +235,6 @@ class Service:
                     outside = [
                         axis for axis, first in zip(self.axes, firsts) if _outside(axis, first)
                     ]
-                    for axis in outside:
-                        axis.stopped = axis.safety.fault.code if axis.safety.fault else "fault"
                     inside = [axis for axis in self.axes if axis.stopped is None]
                     if inside and not (outside and loop.stop_all):
                         # stop_axis: a drive that does not enable is that axis's fault alone

@@ -29,6 +29,7 @@ __all__ = [
     "check_endpoint",
     "client_config",
     "control_key",
+    "drop_query",
     "key",
     "listen_endpoints",
     "load_config",
@@ -84,6 +85,15 @@ def query_parameters(query: Any) -> dict[str, str]:
     text = str(query.parameters or "")
     pairs = (item.split("=", 1) for item in text.split(";") if item)
     return {pair[0]: (pair[1] if len(pair) > 1 else "") for pair in pairs}
+
+
+def drop_query(query: Any) -> None:
+    """Finalise ``query`` now that it is answered: one Python keeps alive (a traceback a log record
+    holds) would leave its querier waiting for the time-out, then with a "Timeout" error reply."""
+    try:
+        query.drop()
+    except Exception:  # dropped already
+        pass
 
 
 def control_key(drive: str, command: str) -> str:

@@ -32,6 +32,7 @@ from pieso_hil.sinks.zenoh.keys import (
     CONTROL_COMMANDS,
     SCHEMA,
     control_key,
+    drop_query,
     key,
     load_config,
     matching,
@@ -327,14 +328,14 @@ class ZenohSink(QueuedSink[Any]):
             reason = f"result unavailable: {type(error).__name__}: {error}"
             _quietly(lambda: query.reply_err(reason))
         finally:
-            _quietly(query.drop)  # finalised now, not whenever Python collects it
+            drop_query(query)
 
     def _control_handler(self, command: str) -> Any:
         def handler(query: Any) -> None:
             try:
                 self._on_control(command, query)
             finally:
-                _quietly(query.drop)  # finalised now, not whenever Python collects it
+                drop_query(query)
 
         return handler
 

@@ -121,6 +121,9 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         drive_counts=(1, 2) if quick else (1, 4, 16, 32),
         seconds=1.0 if quick else 20.0,
     )
+    results["tick_phases"] = _isolated(
+        "tick_phases", drive_counts=(1, 2) if quick else (1, 16), seconds=1.0 if quick else 10.0
+    )
     args.out.parent.mkdir(parents=True, exist_ok=True)
     write_json(args.out, results)  # non-finite figures (a diverged run) as null
     print(f"figures: {args.out}")

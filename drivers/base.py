@@ -85,6 +85,9 @@ class Drive(FrameLink):
     SAMPLE_DATING: ClassVar[Literal["drive counter", "reception stamps", "host sync count"]] = (
         "drive counter"
     )
+    #: what a sample's ``applied_input`` is, as a report words it ("N samples observed with ..."):
+    #: None where the protocol's samples never carry one
+    APPLIED_INPUT: ClassVar[str | None] = None
     #: times the drive's sample counter started again (a drive with a counter that takes it up
     #: again: a restart of the drive, a log joined from two runs)
     counter_restarts: int = 0

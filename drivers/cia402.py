@@ -81,6 +81,10 @@ class Cia402Drive(Drive):
     """One CiA 402 servo axis in cyclic synchronous or profile torque: input Nm; rad and rad/s."""
 
     SAMPLE_DATING = "host sync count"  # a TPDO set answers a SYNC (drivers.sync_pairing)
+    APPLIED_INPUT = (
+        "the target torque (0x6071) the drive held over the SYNC cycle each sample ends"
+        " (paired by the SYNC counter)"
+    )
     PROTOCOL = "cia402"
     INPUT_UNIT = "Nm"
     INPUT_RANGE = 100.0  # Nm, what the project allows a CiA 402 axis to be commanded

@@ -23,12 +23,23 @@ EXTENSIONS = (
 )
 
 
+def _version() -> str:
+    """This package's version as installed (pyproject.toml's), else "unknown" (run from a copy)."""
+    from importlib import metadata
+
+    try:
+        return metadata.version("pieso-hil")
+    except metadata.PackageNotFoundError:
+        return "unknown"
+
+
 def build_parser() -> argparse.ArgumentParser:
     """``pieso-hil``'s parser: its own commands (their bodies in :mod:`pieso_hil.commands`) and
     those the :data:`EXTENSIONS` add."""
     parser = argparse.ArgumentParser(
         prog="pieso-hil", description="Identify motor-drive dynamics with the PIESO observer."
     )
+    parser.add_argument("--version", action="version", version=f"pieso-hil {_version()}")
     commands = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
     simulate_parser = commands.add_parser(

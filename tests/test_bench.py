@@ -38,6 +38,7 @@ def test_bench_quick_writes_every_part(tmp_path: Path) -> None:
         "scale",
         "bank",
         "axis_frames",
+        "tick_phases",
     } <= set(results)
     frames = results["axis_frames"]
     assert frames["shared_bus_read"]["one_drain"]["min_us"] > 0
@@ -46,6 +47,9 @@ def test_bench_quick_writes_every_part(tmp_path: Path) -> None:
     assert results["peers"]["flexible"]["pieso_default"]["divergences"] == 0
     assert [run["drives"] for run in results["scale"]["runs"]] == [1, 2]
     assert [run["axes"] for run in results["bank"]["runs"]] == [1, 4]
+    phases = results["tick_phases"]["rows"]
+    assert [row["drives"] for row in phases] == [1, 2]
+    assert all(row["parts"]["Axis.drain"]["calls_per_tick"] > 0 for row in phases)
     batch = results["batch_replay"]
     assert batch["same_results_1_and_n_jobs"] and batch["runs"][-1]["samples"] == 1600
     assert all(run["batches"] == 2 and run["bank_tick_us"] > 0 for run in results["bank"]["runs"])

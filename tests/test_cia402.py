@@ -588,6 +588,9 @@ def test_identification_within_5_percent_in_60_s_and_its_log_replays_bit_identic
         "replay", str(run_dir / "can.log"), "--out", str(folder / "replay"), timeout=180
     )
     assert replayed.returncode == 0, replayed.stderr
+    # the input the observer took is named as CiA 402 has it, not as another protocol's message
+    assert "the target torque (0x6071) the drive held" in replayed.stdout
+    assert "Get_Torques" not in replayed.stdout
     (replay_dir,) = (folder / "replay").iterdir()
     live = _rows(run_dir / "trajectory.csv")
     again = {row["t"]: row for row in _rows(replay_dir / "trajectory.csv")}

@@ -119,3 +119,12 @@ def test_unreadable_config(cli, tmp_path: Path, text: str | None, expected: str)
 def test_usage_errors_exit_2(cli) -> None:
     done = cli("simulate")
     assert done.returncode == 2 and "usage" in done.stderr and "Traceback" not in done.stderr
+
+
+def test_version_is_the_installed_package_s(cli) -> None:
+    from importlib import metadata
+
+    done = cli("--version")
+    assert (
+        done.returncode == 0 and done.stdout.strip() == f"pieso-hil {metadata.version('pieso-hil')}"
+    )

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import copy
 import csv
 import json
 import shutil
@@ -495,3 +496,170 @@ def test_another_node_s_frame_out_of_order_is_counted_and_times_nothing(
     assert result.counts.damaged == 0 and result.counts.clock_steps == []
     assert np.array_equal(result.t, reference.t)
     assert np.array_equal(result.theta_hat, reference.theta_hat)
+
+
+# -- logs from other tools: clock steps, periods, copies, cut binary files ---------------------
+
+
+def _rewritten(
+    source: Path, target: Path, edit: Callable[[int, can.Message], list[can.Message]]
+) -> None:
+    """``target`` (its format by its suffix) holds ``edit(index, frame)`` for every frame of
+    ``source``, read and written by python-can."""
+    with can.Logger(str(target)) as writer:
+        for index, message in enumerate(can.LogReader(str(source))):
+            for frame in edit(index, message):
+                writer.on_message_received(frame)
+
+
+def _shifted(message: can.Message, seconds: float) -> can.Message:
+    moved = copy.copy(message)
+    moved.timestamp += seconds
+    return moved
+
+
+@pytest.mark.parametrize("step_s", [-0.3, -5.0])
+def test_a_clock_step_back_at_a_sent_frame_leaves_every_sample_as_it_was(
+    tmp_path: Path, step_s: float
+) -> None:
+    """The host's clock steps back by ``step_s`` halfway, first seen at a command frame (an NTP
+    step is a few tenths of a second): the drive's counter runs on, the step is taken out, and
+    every estimate is the unstepped log's. Before, the sample after the step kept its own stamp
+    unstepped-back (only its reception time was corrected), and a step of less than a second
+    moved the commands' latencies from there on: q -0.073 for -0.117 on this log."""
+    from bench.replay_throughput import write_log
+
+    write_log(tmp_path / "can.log", 20.0, 2)
+    frames = list(can.LogReader(str(tmp_path / "can.log")))
+    half = next(i for i in range(len(frames) // 2, len(frames)) if not frames[i].is_rx)
+    stepped = tmp_path / "stepped.log"
+    _rewritten(
+        tmp_path / "can.log",
+        stepped,
+        lambda index, message: [_shifted(message, step_s if index >= half else 0.0)],
+    )
+    config = load_config(DEMO, RunConfig)
+    reference, result = replay_log(tmp_path / "can.log", config), replay_log(stepped, config)
+    assert result.counts.clock_steps == [
+        f"{stepped}:{half + 1}: bus timestamps jump by {step_s:.1f} s and the drive's sample"
+        " counter runs on: a host clock step, taken out"
+    ]
+    assert np.array_equal(result.t, reference.t)
+    assert np.allclose(result.theta_hat, reference.theta_hat, rtol=0, atol=1e-9)
+
+
+def test_a_config_whose_sample_period_is_not_the_log_s_is_one_line(tmp_path: Path) -> None:
+    """A 100 Hz log replayed with a config of a 50 Hz drive (``--config`` of another drive): the
+    bus stamps put its samples 10 ms apart, the config 20 ms, so every interval would be twice
+    too long; one line names both and the fix, exit 1 (before: exit 0, b 6.9 for 24.6, the model
+    check blaming a resonance)."""
+    from bench.replay_throughput import write_log
+
+    write_log(tmp_path / "can.log", 10.0, 2)
+    done = run_cli(
+        "replay",
+        str(tmp_path / "can.log"),
+        "--config",
+        str(DEMO),
+        "--set",
+        "drive.sample_period_s=0.02",
+        "--out",
+        str(tmp_path / "out"),
+        timeout=120,
+    )
+    assert done.returncode == 1 and not (tmp_path / "out").exists()
+    assert done.stderr.splitlines() == [
+        f"pieso-hil: replay stopped: {tmp_path / 'can.log'}: the drive's samples are 10 ms apart"
+        " by the bus timestamps (the median of 999), but drive.sample_period_s is 20 ms: the"
+        " config is not this log's drive (every interval would be off by a factor 0.5); give the"
+        " drive's period (--set drive.sample_period_s=0.01)"
+    ]
+
+
+def test_every_frame_recorded_twice_replays_as_the_log_recorded_once(tmp_path: Path) -> None:
+    """Each frame written twice with its stamp (a logger listening twice, two logs merged): the
+    copies are counted and skipped, and the estimates are the log's own (before: each command's
+    copy was a command of its own, held for no time, which moved every estimate, b 0.5 % on a
+    live log, and the feedback's copies were counted as repeated samples, unsaid)."""
+    from bench.replay_throughput import write_log
+
+    write_log(tmp_path / "can.log", 10.0, 3)
+    twice = tmp_path / "twice" / "can.log"
+    twice.parent.mkdir()
+    _rewritten(tmp_path / "can.log", twice, lambda index, message: [message, message])
+    config = load_config(DEMO, RunConfig)
+    reference, result = replay_log(tmp_path / "can.log", config), replay_log(twice, config)
+    assert result.counts.duplicate_frames == result.counts.frames // 2
+    assert result.counts.repeated_samples == result.counts.damaged == 0
+    assert np.array_equal(result.t, reference.t)
+    assert np.array_equal(result.theta_hat, reference.theta_hat)
+    done = run_cli(
+        "replay", str(twice), "--config", str(DEMO), "--out", str(tmp_path / "out"), timeout=120
+    )
+    assert done.returncode == 0, done.stderr
+    assert (
+        f"  {result.counts.duplicate_frames} duplicate frames skipped (the frame before recorded"
+        " again, the same stamp)"
+    ) in done.stdout.splitlines()
+
+
+def test_a_blf_log_cut_off_or_without_its_header_is_named_never_a_traceback(
+    tmp_path: Path,
+) -> None:
+    """A BLF log (python-can's writer) cut at half its bytes, as a full disk or a copy broken
+    off leaves it: python-can's reader ends silently where the bytes do, so its header's file
+    size tells it; the frames before replay, the cut is one damaged frame, or stops the replay
+    with ``--on-error stop``. Cut inside its header, or empty: one line, exit 1 (before: a
+    half log replayed without a word; a traceback of struct.error)."""
+    from bench.replay_throughput import write_log
+
+    write_log(tmp_path / "can.log", 10.0, 2)
+    whole = tmp_path / "whole.blf"
+    _rewritten(tmp_path / "can.log", whole, lambda index, message: [message])
+    data = whole.read_bytes()
+    cut = tmp_path / "cut.blf"
+    cut.write_bytes(data[: len(data) // 2])
+    config = load_config(DEMO, RunConfig)
+    result = replay_log(cut, config)
+    assert 0 < result.counts.processed < replay_log(whole, config).counts.processed
+    assert result.counts.damaged == 1
+    assert result.counts.errors == [
+        f"{cut}:#{result.counts.frames + 1}: the file ends after {len(data) // 2} of the"
+        f" {len(data)} bytes its header records (cut off): the frames after that are lost"
+    ]
+    with pytest.raises(ReplayError, match="its header records"):
+        replay_log(cut, config, on_error="stop")
+    header, empty = tmp_path / "header.blf", tmp_path / "empty.blf"
+    header.write_bytes(data[:50])
+    empty.write_bytes(b"")
+    for path, reason in (
+        (header, "not a readable .blf log, its header cut or of another format (error: "),
+        (empty, "empty: no CAN frame in it"),
+    ):
+        done = run_cli("replay", str(path), "--config", str(DEMO), "--out", str(tmp_path / "out"))
+        assert done.returncode == 1 and "Traceback" not in done.stderr
+        (line,) = done.stderr.splitlines()
+        assert line.startswith(f"pieso-hil: replay stopped: {path}: {reason}"), line
+
+
+def test_an_out_folder_that_cannot_be_made_is_named_before_the_log_is_replayed(
+    small_log: Path, tmp_path: Path
+) -> None:
+    """The --out the user gave is named, not results.dir; and the check comes first: a log that
+    would stop the replay (empty) is not read, so a long log's replay is not lost at its end."""
+    (tmp_path / "a-file").write_text("")
+    out = tmp_path / "a-file" / "out"
+    empty = tmp_path / "empty" / "can.log"
+    empty.parent.mkdir()
+    empty.write_text("")
+    shutil.copy(small_log.parent / "config.yaml", empty.parent / "config.yaml")
+    for log in (small_log, empty):
+        done = run_cli("replay", str(log), "--out", str(out))
+        assert done.returncode == 4 and "Traceback" not in done.stderr, done.stderr
+        assert done.stderr.strip() == (
+            f"pieso-hil: --out {out}: cannot create a run folder (Not a directory)"
+        )
+    # a batch: one line per log, with the same reason
+    done = run_cli("replay", str(small_log), str(empty), "--out", str(out))
+    assert done.returncode == 4, done.stdout + done.stderr
+    assert (done.stdout + done.stderr).count(f"--out {out}: cannot create a run folder") == 2

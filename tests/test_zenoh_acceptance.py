@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
+from typing import Any
 
 import pytest
 
@@ -104,3 +105,53 @@ def test_a_client_that_asks_again_and_again_is_counted_beyond_the_listed_request
     assert control.pending()  # every accepted request still reaches the loop
     assert control.handle("stop", None)["accepted"] and stops == ["remote stop"]
     assert control.unlogged == 6
+
+
+def test_an_unknown_command_is_refused_by_name_and_known_ones_still_get_one_reply(
+    opened: tuple[ZenohSink, int],
+) -> None:
+    """Every request gets a reply (docs/zenoh.md): before, ``pieso/<drive>/control/bogus`` had no queryable, so
+    a client waited for its time-out (``pieso-hil query`` exits 1 with "no reply") and could not
+    tell a typo from a service that is down. Now it is refused, naming the commands there are."""
+    sink, port = opened
+    with client_session(port) as session:
+        reply = _ask(session, f"pieso/{DRIVE}/control/bogus", '{"amplitude": 1}')
+        freeze = _ask(session, f"pieso/{DRIVE}/control/freeze")  # exactly one reply, its own
+    assert reply == {
+        "schema": 1,
+        "drive": DRIVE,
+        "command": "bogus",
+        "accepted": False,
+        "reason": "unknown command 'bogus' (allowed: start, stop, freeze, resume, excitation)",
+    }
+    assert freeze["command"] == "freeze" and freeze["accepted"] is True
+    service: Any = sink.service  # the Service the fixture built
+    assert [e["command"] for e in service.control.log] == ["freeze"]
+    assert sink.queries["control_refused"] == 1 and sink.queries["errors"] == 0
+
+
+@pytest.mark.parametrize(
+    ("payload", "why"),
+    [
+        ("{not json", "arguments are not valid JSON"),
+        ("[1, 2]", "arguments must be a JSON object, got list"),
+        (b"\xff\xfe", "arguments are not valid JSON"),
+        ('{"why": "' + "x" * 5000 + '"}', "arguments too long (5011 bytes, at most 4096)"),
+        ('{"why": 1, "why": 2}', "arguments give the key 'why' twice"),
+    ],
+)
+def test_a_stop_is_never_refused_for_its_payload(
+    opened: tuple[ZenohSink, int], payload: str | bytes, why: str
+) -> None:
+    """docs/zenoh.md: ``stop`` "is never refused: its arguments are recorded and ignored". Before,
+    a stop whose payload was not JSON, not an object or over 4 kB was refused and the run went on
+    to its duration. Now it stops the run; run.json records why its arguments were not."""
+    sink, port = opened
+    with client_session(port) as session:
+        reply = _ask(session, f"pieso/{DRIVE}/control/stop", payload)
+    assert reply["accepted"] is True and reply["reason"] == "stopping", reply
+    service: Any = sink.service  # the Service the fixture built
+    assert service.stop_reason == "remote stop"
+    (entry,) = service.control.log
+    assert entry["command"] == "stop"
+    assert entry["arguments"]["not_recorded"].startswith(why), entry

@@ -119,7 +119,7 @@ def _replay_batch(
     failed = len(outcomes) - good
     print(
         f"{good} of {len(outcomes)} logs replayed: {samples} samples in {wall:.2f} s"
-        f" ({rate:,.0f} samples/s, {min(jobs, len(sources))} jobs)"
+        f" ({rate:,.0f} samples/s, {_jobs(min(jobs, len(sources)))})"
         + (f"; {failed} failed" if failed else "")
     )
     if registry is not None:
@@ -130,20 +130,31 @@ def _replay_batch(
     return bad.pop() if len(bad) == 1 else ExitCode.FAILURE
 
 
+def _jobs(count: int) -> str:
+    return "1 job" if count == 1 else f"{count} jobs"
+
+
 def _replay_single(args: argparse.Namespace, source: Path) -> tuple[int, Path | None]:
     """One log, reported in full; the exit code and the folder written."""
-    from pieso_hil.offline.batch import is_sample_csv, load_replay_config, lost_line
+    from pieso_hil.offline.batch import (
+        duplicate_line,
+        is_sample_csv,
+        load_replay_config,
+        lost_line,
+    )
     from pieso_hil.offline.replay import ReplayError, replay_csv, replay_log
     from pieso_hil.offline.replay_results import write_replay_results
     from pieso_hil.runtime.model_report import summary_lines
-    from pieso_hil.runtime.results import ResultsError
+    from pieso_hil.runtime.results import ResultsError, check_results_root
     from pieso_hil.sinks.rerun.viewer import RerunViewerError
 
     config = load_replay_config(source, Path(args.config) if args.config else None, args.set or [])
     window = (args.start, args.stop)
     out_root = Path(args.out or config.results.dir)
+    out_named = "--out" if args.out else "results.dir"
     try:
-        dashboard, run_dir = _replay_dashboard(args.rerun, config, out_root)
+        check_results_root(out_root, out_named)  # before the replay, whose results it would lose
+        dashboard, run_dir = _replay_dashboard(args.rerun, config, out_root, out_named)
     except (ResultsError, OSError) as error:
         print(f"pieso-hil: {error}", file=sys.stderr)
         return ExitCode.RESULTS, None
@@ -170,7 +181,9 @@ def _replay_single(args: argparse.Namespace, source: Path) -> tuple[int, Path | 
         )
         return ExitCode.FAILURE, None
     try:
-        run_dir = write_replay_results(result, out_root, run_dir=run_dir, sinks=sinks)
+        run_dir = write_replay_results(
+            result, out_root, run_dir=run_dir, sinks=sinks, out_named=out_named
+        )
     except (ResultsError, OSError) as error:
         print(f"pieso-hil: {error}", file=sys.stderr)
         return ExitCode.RESULTS, None
@@ -197,12 +210,14 @@ def _replay_single(args: argparse.Namespace, source: Path) -> tuple[int, Path | 
         span = f"{segment.start_s:.3f}..{segment.end_s:.3f} s, {segment.processed} samples"
         print(f"  segment {number} ({segment.begins}, {span}): {values}  ({segment.verdict})")
     if counts.drive_reported_input:
-        print(
-            f"  {counts.drive_reported_input} samples observed with the torque the drive reported"
-            " applying (Get_Torques), not the host's command"
-        )
+        from drivers.protocols import protocol
+
+        applied = protocol(config.drive.protocol).APPLIED_INPUT or "the input the drive reported"
+        print(f"  {counts.drive_reported_input} samples observed with {applied}")
     if counts.requests:
         print(f"  {counts.requests} remote requests (RTR) counted, not decoded")
+    if counts.duplicate_frames:
+        print(f"  {duplicate_line(counts)}")
     if counts.lost_samples:
         print(f"  {lost_line(counts)}")
     for line in counts.clock_steps + counts.counter_restarts:
@@ -216,7 +231,7 @@ def _replay_single(args: argparse.Namespace, source: Path) -> tuple[int, Path | 
 
 
 def _replay_dashboard(
-    modes: list[str] | None, config: Any, out_root: Path
+    modes: list[str] | None, config: Any, out_root: Path, out_named: str
 ) -> tuple[Any, Path | None]:
     """The replay's Rerun dashboard for ``--rerun MODE`` and the run folder its run.rrd goes in."""
     if not modes:
@@ -229,5 +244,5 @@ def _replay_dashboard(
         rerun = RerunSinkConfig.from_cli(modes, config.sinks.rerun)
     except ValueError as error:
         raise ConfigError(f"--rerun: {error}") from None
-    run_dir = new_run_dir(out_root, f"{config.drive.name}-replay")
+    run_dir = new_run_dir(out_root, f"{config.drive.name}-replay", out_named)
     return ReplayDashboard(rerun, config, run_dir), run_dir

@@ -31,6 +31,7 @@ __all__ = [
     "LogOutcome",
     "NothingToReplay",
     "apply_overrides",
+    "duplicate_line",
     "find_logs",
     "is_sample_csv",
     "load_replay_config",
@@ -135,8 +136,9 @@ def load_replay_config(source: Path, config: Path | None, overrides: Iterable[st
 
     config_path = config if config is not None else source.parent / "config.yaml"
     if config is None and not config_path.is_file():
+        there = "is not a file" if config_path.exists() else "is not there"
         raise ConfigError(
-            f"--config: none given and no {config_path} beside the log (a run folder has one)"
+            f"--config: none given, and {config_path} beside the log {there} (a run folder has one)"
         )
     overrides = tuple(overrides)
     document = apply_overrides(load_yaml_mapping(config_path), overrides)
@@ -206,7 +208,7 @@ def replay_one(source: Path, options: BatchOptions) -> LogOutcome:
     for a bad log (the outcome's ``line`` says why)."""
     from pieso_hil.offline.replay import ReplayError, replay_csv, replay_log
     from pieso_hil.offline.replay_results import write_replay_results
-    from pieso_hil.runtime.results import ResultsError
+    from pieso_hil.runtime.results import ResultsError, check_results_root
 
     began = time.perf_counter()
 
@@ -219,6 +221,12 @@ def replay_one(source: Path, options: BatchOptions) -> LogOutcome:
         config = load_replay_config(source, options.config, options.overrides)
     except ConfigError as error:
         return failed(ExitCode.CONFIG, "config error: " + _one_line(str(error)))
+    out_root = options.out if options.out is not None else Path(config.results.dir)
+    out_named = "--out" if options.out is not None else "results.dir"
+    try:
+        check_results_root(out_root, out_named)  # before the replay, whose results it would lose
+    except ResultsError as error:
+        return failed(ExitCode.RESULTS, _one_line(str(error)))
     replay = replay_csv if source.suffix.lower() == ".csv" and is_sample_csv(source) else replay_log
     try:
         result = replay(source, config, window=options.window, on_error=options.on_error)  # type: ignore[arg-type]
@@ -237,9 +245,8 @@ def replay_one(source: Path, options: BatchOptions) -> LogOutcome:
             ExitCode.FAILURE,
             f"no sample of drive {drive.name} ({drive.protocol}, node {drive.node_id})",
         )
-    out_root = options.out if options.out is not None else Path(config.results.dir)
     try:
-        run_dir = write_replay_results(result, out_root)
+        run_dir = write_replay_results(result, out_root, out_named=out_named)
     except (ResultsError, OSError) as error:
         return failed(ExitCode.RESULTS, _one_line(str(error)))
     observer = result.pipeline.identification.observer
@@ -255,6 +262,8 @@ def replay_one(source: Path, options: BatchOptions) -> LogOutcome:
         notes.append(
             f"{len(counts.clock_steps)} jump(s) of the bus timestamps taken out (run.json: clock_steps)"
         )
+    if counts.duplicate_frames:
+        notes.append(duplicate_line(counts))
     if counts.damaged:
         notes.append(f"{counts.damaged} damaged skipped")
     line = f"{source}: {counts.processed} samples, {values} ({', '.join(notes)}) -> {run_dir}"
@@ -275,6 +284,14 @@ def lost_line(counts: Any) -> str:
     return (
         f"{counts.lost_samples} samples lost ({counts.lost_by}); the largest gap"
         f" {counts.largest_gap_s:.2f} s, before {counts.largest_gap_at}"
+    )
+
+
+def duplicate_line(counts: Any) -> str:
+    """``N duplicate frames skipped (...)``: frames of the drive recorded twice in a row."""
+    return (
+        f"{counts.duplicate_frames} duplicate frames skipped (the frame before recorded again,"
+        " the same stamp)"
     )
 
 

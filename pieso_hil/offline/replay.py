@@ -116,6 +116,7 @@ def replay_log(
     first_stamp: float | None = None
     previous: float | None = None  # the stamp of the frame before
     previous_sent = False  # whether that frame was one the host sent
+    last_frame: tuple[Any, ...] | None = None  # the drive's frame before, to tell a copy of it
     recent: deque[float] = deque(maxlen=64)  # the stamps of the frames before, newest last
     #: s the host's clock stepped by, taken off the stamps the drive is given (its counter ran on)
     offset = 0.0
@@ -174,6 +175,14 @@ def replay_log(
             counts.foreign_frames += 1
             continue
         stamp = float(message.timestamp)
+        frame = (message.arbitration_id, message.is_extended_id, message.is_rx, message.data, stamp)
+        if frame == last_frame:
+            # the frame before recorded again (a logger listening twice, logs merged): the bus
+            # carries no two frames of one id in a microsecond, and a command counted twice
+            # would be held for no time, its share of the interval taken by the copy
+            counts.duplicate_frames += 1
+            continue
+        last_frame = frame
         if first_stamp is None:
             first_stamp = stamp
         # A received frame recorded after a sent one may be stamped before it: the recorder
@@ -239,7 +248,8 @@ def replay_log(
             # the drive's counter ran on where the stamps stepped back: the host's clock stepped
             # (the live loop times frames on the monotonic clock, which did not), so the drive is
             # given the stamps without the step
-            drive.ingest(message, stamp - offset - step[1])
+            unstepped = stamp - offset - step[1]
+            drive.ingest(_restamped(message, unstepped), unstepped)
             refused = drive._counts["rejected"] != rejected + 1
             if not refused:
                 offset += step[1]
@@ -273,7 +283,9 @@ def replay_log(
             take(sample, "the log's end")
     segments.close()
     counts.lost_samples, counts.repeated_samples = drive._counts["lost"], drive._counts["repeated"]
-    unusable = _unusable(path, config, counts, begin, elapsed, end)
+    unusable = _unusable(path, config, counts, begin, elapsed, end) or gaps.period_mismatch(
+        path, config
+    )
     if unusable:
         raise ReplayError(unusable)
     wall = time.perf_counter() - started
@@ -437,19 +449,52 @@ def _rejected(drive: Any, message: can.Message, step: tuple[str, float] | None) 
 
 
 class _Gaps:
-    """The largest gap between the drive's consecutive samples (its counter), and where it ends."""
+    """The largest gap between the drive's consecutive samples (its counter), and where it ends;
+    and the bus stamps' spacing of the samples against the drive's period."""
 
     def __init__(self, counts: ReplayCounts, period: float) -> None:
         self.counts = counts
         self.period = period
-        self._last: float | None = None
+        self._last: Any = None
+        #: per pair of consecutive samples, the stamps' interval over the drive's (its counter's
+        #: or SYNCs' periods): 1 where the config's period is the log's
+        self.spacing: list[float] = []
 
     def take(self, sample: Any, where: str) -> None:
-        if self._last is not None:
-            gap = sample.sample_time - self._last
-            if gap > max(self.counts.largest_gap_s, 1.5 * self.period):
-                self.counts.largest_gap_s, self.counts.largest_gap_at = gap, where
-        self._last = sample.sample_time
+        last, self._last = self._last, sample
+        if last is None:
+            return
+        gap = sample.sample_time - last.sample_time
+        if gap > max(self.counts.largest_gap_s, 1.5 * self.period):
+            self.counts.largest_gap_s, self.counts.largest_gap_at = gap, where
+        if gap > 0:
+            self.spacing.append((sample.received_at - last.received_at) / gap)
+
+    def period_mismatch(self, path: Path, config: RunConfig) -> str | None:
+        """Why the config's sample period is not the log's (one line), or None: the drive's
+        samples, by the bus stamps, are further apart or closer than its counter (or the host's
+        SYNCs) times the period say, which would scale every interval, and so ``b`` and ``d``, by
+        that factor, silently (a 100 Hz log replayed with 50 Hz's period: b 6.9 for 24.6)."""
+        if len(self.spacing) < MIN_SPACING_SAMPLES:
+            return None
+        ratio = float(np.median(self.spacing))
+        if ratio <= 0 or 1 / PERIOD_TOLERANCE <= ratio <= PERIOD_TOLERANCE:
+            return None  # a log without stamps (all alike) tells nothing
+        apart = ratio * self.period
+        return (
+            f"{path}: the drive's samples are {apart * 1e3:.4g} ms apart by the bus timestamps"
+            f" (the median of {len(self.spacing)}), but drive.sample_period_s is"
+            f" {self.period * 1e3:.4g} ms: the config is not this log's drive (every interval"
+            f" would be off by a factor {ratio:.3g}); give the drive's period (--set"
+            f" drive.sample_period_s={apart:.4g})"
+        )
+
+
+#: the bus stamps' median spacing of the samples may differ from the config's period by this
+#: factor either way (a drive's crystal is off by far less; a wrong period by 2 or more)
+PERIOD_TOLERANCE = 1.25
+#: consecutive sample pairs needed before the stamps' spacing is judged
+MIN_SPACING_SAMPLES = 20
 
 
 class _Segments:

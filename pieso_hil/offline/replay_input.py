@@ -51,6 +51,7 @@ class ReplayCounts:
     requests: int = 0  # remote requests (RTR), any host's
     error_frames: int = 0  # CAN error frames in the log
     damaged: int = 0  # unparsable lines, undecodable frames of this drive
+    duplicate_frames: int = 0  # the drive's frame before recorded again (same stamp), skipped
     lost_samples: int = 0
     #: what tells a sample lost: the drive's own counter, or (no counter) the samples due at its
     #: period against those received
@@ -151,10 +152,16 @@ def _read_binary(
             needs = "reading .mf4 needs the asammdf package (pip install asammdf)"
             raise ReplayError(f"{path}: {needs}") from None
         raise ReplayError(f"{path}: {error}") from None
-    except ValueError as error:
-        raise ReplayError(f"{path}: {error}") from None
     except OSError as error:
         raise ReplayError(f"{path}: cannot read ({error.strerror or error})") from None
+    except Exception as error:  # its header cut or not this format: struct.error, BLFParseError
+        if _size(path) == 0:
+            raise ReplayError(f"{path}: empty: no CAN frame in it") from None
+        kind = path.suffix.lower() or "binary"
+        raise ReplayError(
+            f"{path}: not a readable {kind} log, its header cut or of another format"
+            f" ({type(error).__name__}: {error})"
+        ) from None
     index = 0
     try:
         for message in reader:
@@ -167,5 +174,34 @@ def _read_binary(
             f"{path}:#{index + 1}",
             f"cannot read on ({type(error).__name__}: {error}); the rest is skipped",
         )
+    else:
+        cut = _cut_blf(path, reader)
+        if cut:
+            count_damaged(counts, on_error, f"{path}:#{index + 1}", cut)
     finally:
         reader.stop()
+
+
+def _size(path: Path) -> int:
+    try:
+        return path.stat().st_size
+    except OSError:
+        return 0
+
+
+def _cut_blf(path: Path, reader: object) -> str | None:
+    """Why a BLF log read to its end is cut short (one line), or None: python-can's reader ends
+    silently where the file does, inside a container; the header a closed file was given says
+    how long it was (a logger that never closed it, 144 bytes there, tells nothing)."""
+    recorded = getattr(reader, "file_size", None) if isinstance(reader, can.BLFReader) else None
+    size = _size(path)
+    if not isinstance(recorded, int) or recorded <= BLF_HEADER_SIZE or size >= recorded:
+        return None
+    return (
+        f"the file ends after {size} of the {recorded} bytes its header records (cut off):"
+        " the frames after that are lost"
+    )
+
+
+#: bytes: python-can's BLF file header, all an unclosed file's header records as its size
+BLF_HEADER_SIZE = 144

@@ -21,11 +21,13 @@ def write_replay_results(
     true_parameters: tuple[float, ...] | None = None,
     run_dir: Path | None = None,
     sinks: dict[str, Any] | None = None,
+    out_named: str = "results.dir",
 ) -> Path:
     """``identified.yaml``, ``run.json`` and ``trajectory.csv`` of a replay into ``run_dir``
-    (default a new run folder); ``sinks``: the figures of its dashboard, for run.json."""
+    (default a new run folder in ``out_root``, which ``out_named`` gave: ``--out`` or
+    ``results.dir``); ``sinks``: the figures of its dashboard, for run.json."""
     config = result.config
-    run_dir = run_dir or new_run_dir(out_root, f"{config.drive.name}-replay")
+    run_dir = run_dir or new_run_dir(out_root, f"{config.drive.name}-replay", out_named)
     regressor = result.pipeline.identification.observer.regressor
     identified = identified_document(
         config, result.pipeline.identification, regressor, true_parameters

@@ -8,6 +8,7 @@ during a run, so even a killed service leaves complete files behind.
 from __future__ import annotations
 
 import contextlib
+import errno
 import functools
 import json
 import os
@@ -72,8 +73,27 @@ def write_yaml(path: Path, document: Any) -> None:
     write_atomic(path, yaml_text(document))
 
 
-def new_run_dir(root: Path, drive: str) -> Path:
-    """Create ``root/<UTC time>-<drive>`` (with a suffix if it exists); checks that it is writable."""
+def check_results_root(root: Path, named: str = "results.dir") -> None:
+    """Raise :class:`ResultsError` (naming ``named``, the option or field that gave ``root``) if
+    run folders cannot be made in ``root``: checked before work whose results would be lost.
+    Creates nothing: the nearest folder of ``root`` that exists is tried with a folder made and
+    removed at once."""
+    existing = root
+    while not existing.exists() and existing.parent != existing:
+        existing = existing.parent
+    try:
+        if not existing.is_dir():  # a file where a folder of the path would go
+            raise NotADirectoryError(errno.ENOTDIR, os.strerror(errno.ENOTDIR))
+        os.rmdir(tempfile.mkdtemp(prefix=".write-probe-", dir=existing))
+    except OSError as error:
+        raise ResultsError(
+            f"{named} {root}: cannot create a run folder ({error.strerror or error})"
+        ) from None
+
+
+def new_run_dir(root: Path, drive: str, named: str = "results.dir") -> Path:
+    """Create ``root/<UTC time>-<drive>`` (with a suffix if it exists); checks that it is writable.
+    ``named``: the option or field that gave ``root`` (``--out``), for the error."""
     safe = re.sub(r"[^A-Za-z0-9_.-]+", "_", drive) or "drive"
     stamp = time.strftime("%Y%m%dT%H%M%SZ", time.gmtime())
     try:
@@ -97,9 +117,9 @@ def new_run_dir(root: Path, drive: str) -> Path:
             return candidate
     except OSError as error:
         raise ResultsError(
-            f"results.dir {root}: cannot create a run folder ({error.strerror or error})"
+            f"{named} {root}: cannot create a run folder ({error.strerror or error})"
         ) from None
-    raise ResultsError(f"results.dir {root}: too many runs named {stamp}-{safe}")
+    raise ResultsError(f"{named} {root}: too many runs named {stamp}-{safe}")
 
 
 @functools.lru_cache(maxsize=1)

@@ -93,6 +93,7 @@ class Service:
         self.config = config
         self.duration_s = duration_s if duration_s is not None else config.duration_s
         self.results_root = out_dir if out_dir is not None else Path(config.results.dir)
+        self._out_given = out_dir is not None
         period = 1.0 / config.loop.rate_hz
         self.clock = DeadlineClock(period, config.loop.max_catch_up)
         self._stop_reason: str | None = None
@@ -177,7 +178,9 @@ class Service:
     # -- the run -----------------------------------------------------------------------------
     def run(self) -> RunOutcome:
         # fails before any bus opens
-        run_dir = self.run_dir = new_run_dir(self.results_root, self.config.drive.name)
+        run_dir = self.run_dir = new_run_dir(
+            self.results_root, self.config.drive.name, "--out" if self._out_given else "results.dir"
+        )
         with contextlib.ExitStack() as hooks:
             # until the results are written: a second Ctrl-C, or a SIGTERM, while the stop writes
             # them would otherwise end the process with none (the motors are stopped by then)

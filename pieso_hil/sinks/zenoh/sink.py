@@ -7,6 +7,7 @@ Key expressions (the README, "Zenoh", has the payloads):
     pieso/<drive>/status             ``status_hz`` (1 Hz), and a last one with ``final: true``
     pieso/<drive>/result             queryable: the identified model (identified.yaml's content)
     pieso/<drive>/control/<command>  queryables: start, stop, freeze, resume, excitation
+    pieso/<drive>/control/*          queryable: refuses any other command by name
 
 The loop only appends a :class:`~pieso_hil.runtime.service.TickRecord` to the bounded hand-off of a
 :class:`~pieso_hil.sinks.base.QueuedSink` (drop-oldest, counted); its worker wakes every
@@ -24,6 +25,7 @@ from typing import Any
 
 import zenoh
 
+from pieso_hil.errors import shown
 from pieso_hil.sinks.base import QueuedSink
 from pieso_hil.sinks.context import RunContext
 from pieso_hil.sinks.zenoh.config import ZenohSinkConfig
@@ -124,6 +126,11 @@ class ZenohSink(QueuedSink[Any]):
             self._queryables.append(
                 self.session.declare_queryable(control_key(self.drive, command), handler)
             )
+        # every request gets a reply: one for a command that is none of those is refused by name
+        # (pieso/<drive>/control/*, within the access-control example's rule of the same key)
+        self._queryables.append(
+            self.session.declare_queryable(control_key(self.drive, "*"), self._on_other_command)
+        )
         # warm up: the first put of each publisher pays for routing set-up here, not in the loop's time
         self._put("status", self._status_document(lifecycle="starting"))
         self._put(
@@ -339,10 +346,24 @@ class ZenohSink(QueuedSink[Any]):
 
         return handler
 
-    def _on_control(self, command: str, query: Any) -> None:
+    def _on_other_command(self, query: Any) -> None:
+        """``pieso/<drive>/control/<leaf>`` for a leaf that is not a command: refused by name. A
+        known command's own queryable answers it, and a wildcard query (``control/*``) is
+        answered by each command's queryable, so neither gets a reply here."""
+        try:
+            asked = str(query.key_expr)
+            leaf = asked[len(control_key(self.drive, "")) :]
+            if "*" not in asked and leaf not in CONTROL_COMMANDS:
+                reason = f"unknown command {shown(leaf)} (allowed: {', '.join(CONTROL_COMMANDS)})"
+                self._on_control(leaf, query, {"accepted": False, "reason": reason})
+        finally:
+            drop_query(query)
+
+    def _on_control(self, command: str, query: Any, verdict: dict[str, Any] | None = None) -> None:
         reply_key = control_key(self.drive, command)
         try:
-            verdict = self._control_verdict(command, reply_key, query)
+            if verdict is None:
+                verdict = self._control_verdict(command, reply_key, query)
         except Exception as error:  # malformed input of any kind is a refusal, never a crash
             self.queries["errors"] += 1
             verdict = {
@@ -365,7 +386,7 @@ class ZenohSink(QueuedSink[Any]):
 
     def _control_verdict(self, command: str, reply_key: str, query: Any) -> dict[str, Any]:
         enabled = bool(self.service.config.control.enabled)
-        arguments = control_arguments(query, reply_key, enabled)
+        arguments = control_arguments(query, reply_key, enabled, lenient=command == "stop")
         if isinstance(arguments, str):
             return {"accepted": False, "reason": arguments}
         result = self.service.handle_control(command, arguments)

@@ -12,7 +12,10 @@ the motor side::
         dz: the dead zone of a backlash gap g rad (load side)
     tau_m = clip(K clip(u, +-V_sat) + K u_0, +-T_sat)   (amplifier and current limits)
 
-and :class:`TransportDelay` holds each feedback sample back by whole sample periods.
+and :class:`TransportDelay` holds each feedback sample back by whole sample periods. With
+``encoder_direction: -1`` the encoder counts against the motor's torque (a reversed encoder or
+motor phase order): the drive reports minus the shaft's angle and velocity, so the rigid model the
+host sees is ``(-b, d, -q)`` and friction keeps its level.
 Coulomb friction of level F_c Nm shifts x2' by -F_c / J sign(omega): ``friction_level`` is that, rad/s^2.
 """
 
@@ -20,6 +23,7 @@ from __future__ import annotations
 
 import math
 from collections import deque
+from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
@@ -72,6 +76,9 @@ class NonIdealConfig(BaseModel):
     torque_saturation: float | None = Field(
         None, gt=0, le=1e3, description="Nm: the current limit clips the motor torque"
     )
+    encoder_direction: Literal[1, -1] = Field(
+        1, description="-1: the encoder counts against the motor's torque (reversed wiring)"
+    )
 
     @model_validator(mode="after")
     def _breakaway_above_coulomb(self) -> NonIdealConfig:
@@ -112,7 +119,24 @@ class NonIdealPhysics(PME1RPhysics):
         return max(super()._fastest_rate(), peak / self.params.motor_inertia / n.coulomb_velocity)
 
     def _is_linear(self) -> bool:
-        return False  # friction, cogging and backlash depend on the state: RK4 integrates them
+        # friction, cogging and backlash depend on the state: RK4 integrates them; the encoder's
+        # direction and the delay act on the feedback, so without the rest the joint is still exact
+        only_feedback = {"delay_ticks": 0, "encoder_direction": 1}
+        return super()._is_linear() and self.nonideal.model_copy(update=only_feedback) == (
+            NonIdealConfig()
+        )
+
+    def rigid_parameters(self, input_unit: str = "V") -> tuple[float, float, float]:
+        """``(b, d, q)`` of the rigid approximation as the host sees it: in the encoder's direction."""
+        b, d, q = super().rigid_parameters(input_unit)
+        sign = self.nonideal.encoder_direction
+        return sign * b, d, sign * q
+
+    def measure(self) -> tuple[float, float]:
+        """``(position_rad, velocity_rad_s)`` as the drive reports them: in the encoder's direction."""
+        position, velocity = super().measure()
+        sign = self.nonideal.encoder_direction
+        return sign * position, sign * velocity
 
     def motor_torque_from_voltage(self, u_volts: float) -> float:
         limit = self.nonideal.voltage_saturation

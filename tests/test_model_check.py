@@ -6,6 +6,7 @@ import math
 
 import numpy as np
 import pytest
+import yaml
 from pydantic import ValidationError
 
 from pieso_hil.config import RunConfig, load_config
@@ -14,6 +15,7 @@ from pieso_hil.core.model_check import ModelCheckSettings, check_model, excluded
 from pieso_hil.runtime.documents import identified_document
 from pieso_hil.runtime.model_report import combined_verdict, summary_lines
 from pieso_hil.runtime.wiring import build_pipeline
+from sim.config import load_emulator_config
 from tests.conftest import CONFIGS
 
 DT = 0.01
@@ -380,3 +382,34 @@ def test_a_provisional_document_reuses_the_model_check_for_ten_s_and_the_final_c
     final = axis_module.Axis.identified_document(axis)  # type: ignore[arg-type]
     assert final["model_check"]["checked_at_s"] == observer.t and len(checks) == made + 1
     assert "validation" in final
+
+
+@pytest.mark.parametrize(("configured", "actual"), [(0, 0), (0, 1), (0, 2), (1, 0)])
+def test_an_input_delay_the_config_does_not_know_is_a_model_mismatch_naming_the_right_one(
+    configured: int, actual: int
+) -> None:
+    """The demo's plant with its feedback ``actual`` ticks late, identified with
+    ``observer.input_delay_ticks: configured``, 90 s: a wrong delay ends "converged" with b and d
+    2 to 7 % low and outside their intervals, and the check's low-passed residual does not show
+    it; the step fit of the delay search does, and the check names the delay to configure."""
+    from pieso_hil.offline.emulated import identify_offline
+    from pieso_hil.runtime.model_report import model_check_section
+    from sim.nonideal import NonIdealConfig
+
+    document = yaml.safe_load((CONFIGS / "pme1r_demo.yaml").read_text())
+    document["observer"]["input_delay_ticks"] = configured
+    config = RunConfig.model_validate(document)
+    emulator = load_emulator_config(CONFIGS / "emulator" / "pme1r_demo.yaml")
+    result = identify_offline(
+        config, emulator.plant, 90.0, seed=1, nonideal=NonIdealConfig(delay_ticks=actual)
+    )
+    identification = result.pipeline.identification
+    check = model_check_section(config, identification, identification.observer.regressor)
+    assert check is not None
+    delays = [f for f in check["findings"] if f["term"] == "input delay"]
+    if configured == actual:
+        assert not delays and check["verdict"] == "fits"
+        return
+    (delay,) = delays
+    assert delay["add"].startswith(f"observer.input_delay_ticks: {actual} ")
+    assert combined_verdict(identification.verdict, check) == "model mismatch"

@@ -101,6 +101,22 @@ def test_saturation_clips_voltage_and_torque() -> None:
     assert torque.state.motor_torque == pytest.approx(0.01)
 
 
+def test_a_reversed_encoder_reports_the_same_motion_negated() -> None:
+    noisy = PME1RParams()  # the noise too: the same seed draws the same sequence
+    plain = PME1RPhysics(noisy, seed=3)
+    reversed_ = make_physics(noisy, NonIdealConfig(encoder_direction=-1), seed=3)
+    assert isinstance(reversed_, NonIdealPhysics)
+    for k in range(200):
+        u = 0.5 if (k // 50) % 2 == 0 else -0.3
+        plain.advance(u, DT)
+        reversed_.advance(u, DT)
+        position, velocity = plain.measure()
+        assert reversed_.measure() == (-position, -velocity)
+    b, d, q = plain.rigid_parameters()
+    assert reversed_.rigid_parameters() == (-b, d, -q)
+    assert reversed_._modes is not None  # still solved exactly, not by RK4
+
+
 def test_transport_delay_holds_samples_back_by_whole_ticks() -> None:
     delay = TransportDelay(2)
     assert [delay.push((float(i), 0.0))[0] for i in range(5)] == [0.0, 0.0, 0.0, 1.0, 2.0]

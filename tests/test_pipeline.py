@@ -50,3 +50,26 @@ def test_a_negative_input_delay_is_refused_by_the_config_with_its_range() -> Non
     document["observer"]["input_delay_ticks"] = -1
     with pytest.raises(ValidationError, match="input_delay_ticks"):
         RunConfig.model_validate(document)
+
+
+@pytest.mark.parametrize("direction", [1, -1])
+def test_the_position_guard_turns_the_motion_back_whichever_way_the_encoder_counts(
+    direction: int,
+) -> None:
+    """A reversed encoder (or motor phase order) makes b < 0 as the host sees it. The guard turns
+    the motion back with the identified input's sign: before, it assumed b > 0 and drove such a
+    motor out of the excitation window [-50, 50] rad to the safety window (80 rad, a fault)."""
+    from pieso_hil.offline.emulated import identify_offline
+    from sim.config import load_emulator_config
+    from sim.nonideal import NonIdealConfig
+
+    config = load_config(CONFIGS / "pme1r_demo.yaml", RunConfig)
+    emulator = load_emulator_config(config.emulator.config)
+    result = identify_offline(
+        config, emulator.plant, 90.0, seed=1, nonideal=NonIdealConfig(encoder_direction=direction)
+    )
+    assert result.diverged_at is None and result.position is not None
+    assert result.theta_true[0] * direction > 0  # b as the host sees it
+    assert result.pipeline.excitation.guard_activations > 0  # the guard had to act
+    low, high = config.excitation.position_window
+    assert low - 2.0 < result.position.min() and result.position.max() < high + 2.0

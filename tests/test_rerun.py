@@ -151,6 +151,38 @@ def test_view_says_when_the_recording_is_missing(tmp_path: Path) -> None:
     )
 
 
+def test_view_names_a_bind_or_port_it_cannot_listen_on_before_starting_the_viewer(
+    tmp_path: Path,
+) -> None:
+    """Before: an unknown --bind was a traceback; a --port another program held was taken for
+    the viewer's (the readiness check connected to it) and the error named the gRPC port; a
+    port out of range reached the viewer, whose own reason was not shown."""
+    import socket
+
+    recording = tmp_path / "run.rrd"
+    stream = rr.RecordingStream("pieso-hil-view-test")
+    stream.save(str(recording))
+    stream.log("x", rr.Scalars(1.0))
+    stream.flush()
+    stream.disconnect()
+    result = run_cli("view", str(recording), "--web", "--bind", "bogus.invalid", timeout=60)
+    assert result.returncode == 2 and "Traceback" not in result.stderr
+    assert result.stderr.startswith("pieso-hil: view: --bind 'bogus.invalid': not an address")
+    with socket.socket() as holder:
+        holder.bind(("127.0.0.1", 0))
+        holder.listen()
+        port = holder.getsockname()[1]
+        result = run_cli("view", str(recording), "--web", "--port", str(port), timeout=60)
+    assert (result.returncode, result.stderr.strip()) == (
+        2,
+        f"pieso-hil: view: --port {port}: 127.0.0.1:{port} cannot be listened on"
+        " (Address already in use)",
+    )
+    result = run_cli("view", str(recording), "--port", "99999", timeout=60)
+    assert result.returncode == 2
+    assert "argument --port: a port 0..65535 (0: a free one), got 99999" in result.stderr
+
+
 # -- a real run, read back --------------------------------------------------------------------
 
 

@@ -135,3 +135,120 @@ def test_generated_configs_listen_on_loopback_only(tmp_path: Path) -> None:
     assert json.loads(config.get_json("scouting/multicast/enabled")) is False
     client = load_config(loopback_json5(tmp_path / "c.json5", port, mode="client"))
     assert listen_endpoints(client) == []
+
+
+@contextlib.contextmanager
+def listening_session(config: Path) -> Iterator[Any]:
+    """An in-process Zenoh session that listens where ``config`` says (the CLI's clients connect)."""
+    import zenoh
+
+    from pieso_hil.sinks.zenoh.keys import load_config
+
+    session = zenoh.open(load_config(str(config)))
+    try:
+        yield session
+    finally:
+        session.close()
+
+
+def test_query_ends_on_a_signal_with_its_exit_code(tmp_path: Path) -> None:
+    """A query whose service never answers ends at once on SIGINT (130) or SIGTERM (143), one line
+    on stderr. Before 2026-12-25 it waited out its --timeout, then said nothing and exited 0."""
+    import signal
+    import threading
+
+    config = loopback_json5(tmp_path / "z.json5", free_port())
+    asked = threading.Event()
+    held: list[Any] = []  # the queries, kept: a query dropped unanswered ends the querier's wait
+
+    def on_query(query: Any) -> None:
+        held.append(query)
+        asked.set()
+
+    with listening_session(config) as session:
+        session.declare_queryable("pieso/quiet/result", on_query)
+        for sig, code in ((signal.SIGINT, 130), (signal.SIGTERM, 143)):
+            asked.clear()
+            log = tmp_path / f"{sig.name}.log"
+            args = ("query", "result", "quiet", "--zenoh-config", str(config), "--timeout", "300")
+            process = start_cli(*args, log=log)
+            try:
+                wait_until(asked.is_set, 60.0, what="the query")
+                process.send_signal(sig)
+                assert process.wait(60) == code
+            finally:
+                stop_process(process)
+            assert log.read_text().splitlines() == [
+                f"pieso-hil query result: interrupted ({sig.name})"
+            ]
+
+
+def test_watch_refuses_a_bad_key_and_a_summary_it_cannot_write(tmp_path: Path) -> None:
+    """One line and exit 3, before anything is watched. Before 2026-12-25: a traceback for the key;
+    for the summary, a traceback at the end of the watch, what it received lost."""
+    config = loopback_json5(tmp_path / "z.json5", free_port())
+    common = ("--zenoh-config", str(config), "--timeout", "30")
+    for args, line in (
+        (
+            ("--key", "pieso//state"),
+            "pieso-hil: config error: --key 'pieso//state': not a key expression",
+        ),
+        (
+            ("--summary", str(tmp_path / "no" / "such.json")),
+            f"pieso-hil: config error: --summary {tmp_path / 'no' / 'such.json'}: no such folder",
+        ),
+    ):
+        log = tmp_path / "watch.log"
+        process = start_cli("watch", *args, *common, log=log)
+        try:
+            assert process.wait(60) == 3
+        finally:
+            stop_process(process)
+        lines = log.read_text().splitlines()
+        assert len(lines) == 1 and lines[0].startswith(line), lines
+
+
+def test_watch_into_a_pipe_cuts_no_name(tmp_path: Path) -> None:
+    """Not a terminal: the table is printed once at the end, as wide as it needs; before
+    2026-12-25 it was cut to 80 columns, the drive's name and the values with it."""
+    config = loopback_json5(tmp_path / "z.json5", free_port())
+    name = "a-drive-with-a-rather-long-name-0123456789"
+    status = {
+        "schema": 1,
+        "drive": name,
+        "lifecycle": "closed",
+        "final": True,
+        "reason": "completed",
+    }
+    params = {
+        "schema": 1,
+        "drive": name,
+        "names": ["b", "d"],
+        "theta_hat": [24.86912345, -1.4928],
+        "units": ["rad/s^2/V", "1/s"],
+        "pe_rate_per_s": 0.25,
+        "verdict": "converged",
+    }
+    log = tmp_path / "watch.log"
+    with listening_session(config) as session:
+        process = start_cli(
+            "watch",
+            "--zenoh-config",
+            str(config),
+            "--exit-when-finished",
+            "--timeout",
+            "120",
+            log=log,
+        )
+        try:
+            wait_until(lambda: "Ctrl-C to stop" in log.read_text(), 60.0, what="the watcher")
+            while process.poll() is None:  # until it has both (a put before its link is lost)
+                session.put(f"pieso/{name}/params", json.dumps(params))
+                session.put(f"pieso/{name}/status", json.dumps(status))
+                with contextlib.suppress(subprocess.TimeoutExpired):
+                    process.wait(0.2)
+            assert process.returncode == 0
+        finally:
+            stop_process(process)
+    text = log.read_text()
+    assert name in text and "b 24.869 rad/s^2/V" in text and "closed (completed)" in text, text

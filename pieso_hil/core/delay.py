@@ -32,7 +32,7 @@ import numpy as np
 
 from pieso_hil.core.observer import PIESO
 
-__all__ = ["DelaySearch"]
+__all__ = ["DelaySearch", "step_fit_residuals"]
 
 # samples each side of an input step in its fit (a few ticks: short against the 4 Hz resonance
 # of a compliant link, long enough for its polynomial)
@@ -120,58 +120,12 @@ class DelaySearch:
 
     def _fit_residuals(self) -> dict[int, float]:
         """RMS residual (rad/s^2) of the acceleration fit for every L."""
-        p, c, dt = np.asarray(self._positions), np.asarray(self._commands), self._dt
-        n_max = self.max_ticks
-        if len(p) < n_max + 10:
-            return {}
-        acceleration = np.zeros_like(p)
-        acceleration[1:-1] = (p[2:] - 2.0 * p[1:-1] + p[:-2]) / dt**2
-        steps = self._input_steps(c, len(p))
-        if len(steps) < MIN_INPUT_STEPS:
-            return self._fit_whole_record(p, c, acceleration)
-        # every step's window has the same offsets: one basis, and the samples as a (steps, w) array
-        offsets = np.arange(-STEP_HALF_WINDOW, STEP_HALF_WINDOW + n_max)
-        window = np.asarray(steps)[:, None] + offsets
-        scaled = offsets / STEP_HALF_WINDOW
-        basis, _ = np.linalg.qr(np.column_stack([np.ones_like(scaled), scaled, scaled**2]))
-
-        def detrended(values: np.ndarray) -> np.ndarray:
-            return (values - (values @ basis) @ basis.T).ravel()
-
-        y = detrended(acceleration[window])
-        out = {}
-        for ticks in range(n_max + 1):
-            x = detrended(0.5 * (c[window - ticks] + c[window + 1 - ticks]))
-            gain = float(x @ y / (x @ x)) if x @ x > 0 else 0.0
-            out[ticks] = float(np.sqrt(np.mean((y - gain * x) ** 2)))
-        return out
-
-    def _input_steps(self, c: np.ndarray, count: int) -> list[int]:
-        """Samples s whose interval's input differs from the one before, with room for every L's
-        window; none when the input changes at most samples (no steps to time)."""
-        change = np.abs(np.diff(c))
-        steps = np.flatnonzero(change > 1e-9 * (1.0 + np.abs(c).max())) + 1
-        if len(steps) > MAX_STEP_FRACTION * count:
-            return []
-        low = STEP_HALF_WINDOW + self.max_ticks + 1
-        high = count - STEP_HALF_WINDOW - self.max_ticks - 1
-        return [int(s) for s in steps if low <= s < high]
-
-    def _fit_whole_record(
-        self, p: np.ndarray, c: np.ndarray, acceleration: np.ndarray
-    ) -> dict[int, float]:
-        """The fallback without steps: ``b u_L + d v + q + f tanh(v / 0.05)`` over every sample."""
-        n_max, dt = self.max_ticks, self._dt
-        k = np.arange(n_max + 1, len(p) - 1)  # samples with every input and both neighbours
-        velocity = (p[k + 1] - p[k - 1]) / (2.0 * dt)
-        out = {}
-        for ticks in range(n_max + 1):
-            u = 0.5 * (c[k - ticks] + c[k + 1 - ticks])
-            x = np.column_stack([u, velocity, np.ones_like(u), np.tanh(velocity / 0.05)])
-            beta, *_ = np.linalg.lstsq(x, acceleration[k], rcond=None)
-            r = acceleration[k] - x @ beta
-            out[ticks] = float(np.sqrt(np.mean(r**2)))
-        return out
+        return step_fit_residuals(
+            np.asarray(self._positions),
+            np.asarray(self._commands),
+            self._dt,
+            range(self.max_ticks + 1),
+        )
 
     @property
     def residuals(self) -> dict[int, float]:
@@ -189,3 +143,65 @@ class DelaySearch:
             "min_contrast": MIN_CONTRAST,
             "rms_residual_rad_s2": self.residuals,
         }
+
+
+def step_fit_residuals(
+    p: np.ndarray, c: np.ndarray, dt: float, lags: Sequence[int]
+) -> dict[int, float]:
+    """RMS residual (rad/s^2) of the acceleration fit (the module's docstring) for each lag in
+    ``lags`` (ticks; negative: the input acts before ``c`` says): positions ``p`` (rad) and the
+    input ``c[j]`` held over the interval ending at sample ``j``; empty for too short a record."""
+    lags = list(lags)
+    late, early = max(0, max(lags)), max(0, -min(lags))
+    if len(p) < late + early + 10:
+        return {}
+    acceleration = np.zeros_like(p)
+    acceleration[1:-1] = (p[2:] - 2.0 * p[1:-1] + p[:-2]) / dt**2
+    steps = _input_steps(c, len(p), late + early)
+    if len(steps) < MIN_INPUT_STEPS:
+        return _fit_whole_record(p, c, acceleration, dt, lags)
+    # every step's window has the same offsets: one basis, and the samples as a (steps, w) array
+    offsets = np.arange(-STEP_HALF_WINDOW - early, STEP_HALF_WINDOW + late)
+    window = np.asarray(steps)[:, None] + offsets
+    scaled = offsets / STEP_HALF_WINDOW
+    basis, _ = np.linalg.qr(np.column_stack([np.ones_like(scaled), scaled, scaled**2]))
+
+    def detrended(values: np.ndarray) -> np.ndarray:
+        return (values - (values @ basis) @ basis.T).ravel()
+
+    y = detrended(acceleration[window])
+    out = {}
+    for ticks in lags:
+        x = detrended(0.5 * (c[window - ticks] + c[window + 1 - ticks]))
+        gain = float(x @ y / (x @ x)) if x @ x > 0 else 0.0
+        out[ticks] = float(np.sqrt(np.mean((y - gain * x) ** 2)))
+    return out
+
+
+def _input_steps(c: np.ndarray, count: int, margin: int) -> list[int]:
+    """Samples s whose interval's input differs from the one before, ``margin`` ticks and a step
+    window clear of both ends; none when the input changes at most samples (no steps to time)."""
+    change = np.abs(np.diff(c))
+    steps = np.flatnonzero(change > 1e-9 * (1.0 + np.abs(c).max())) + 1
+    if len(steps) > MAX_STEP_FRACTION * count:
+        return []
+    low = STEP_HALF_WINDOW + margin + 1
+    high = count - STEP_HALF_WINDOW - margin - 1
+    return [int(s) for s in steps if low <= s < high]
+
+
+def _fit_whole_record(
+    p: np.ndarray, c: np.ndarray, acceleration: np.ndarray, dt: float, lags: Sequence[int]
+) -> dict[int, float]:
+    """The fallback without steps: ``b u_L + d v + q + f tanh(v / 0.05)`` over every sample."""
+    late, early = max(0, max(lags)), max(0, -min(lags))
+    k = np.arange(late + 1, len(p) - 1 - early)  # samples with every input and both neighbours
+    velocity = (p[k + 1] - p[k - 1]) / (2.0 * dt)
+    out = {}
+    for ticks in lags:
+        u = 0.5 * (c[k - ticks] + c[k + 1 - ticks])
+        x = np.column_stack([u, velocity, np.ones_like(u), np.tanh(velocity / 0.05)])
+        beta, *_ = np.linalg.lstsq(x, acceleration[k], rcond=None)
+        r = acceleration[k] - x @ beta
+        out[ticks] = float(np.sqrt(np.mean(r**2)))
+    return out

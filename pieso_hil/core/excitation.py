@@ -7,6 +7,7 @@ Pure functions of the sample time and the measured state: no CAN, no clocks, no 
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Literal
 
@@ -63,7 +64,7 @@ class Excitation:
         self._rng = np.random.default_rng(settings.seed)
         self._level = 0.0  # before scaling by the ramp-in
         self._switch_at = -math.inf
-        self._guarding = 0  # -1, 0, +1: the direction the guard is driving
+        self._guarding = 0  # -1, 0, +1: the way the guard turns the position (-1: down)
         self._prbs_state = 0x5A5 | 1
         phases = self._rng.uniform(0.0, 2.0 * math.pi, len(settings.frequencies_hz))
         self._phases = tuple(float(p) for p in phases)
@@ -109,8 +110,19 @@ class Excitation:
                 self._new_step(t)
         return self._level
 
-    def next(self, t: float, position: float, velocity: float) -> float:
-        """The input to hold from sample time ``t`` (s) until the next sample."""
+    def next(
+        self,
+        t: float,
+        position: float,
+        velocity: float,
+        input_sign: Callable[[], float] | None = None,
+    ) -> float:
+        """The input to hold from sample time ``t`` (s) until the next sample.
+
+        ``input_sign``: asked only while the guard acts, the sign (+1, -1, or 0 for unknown) of
+        the acceleration a positive input gives, as identified so far; the guard's input turns
+        the motion toward the window's centre with it, and is zero while it is 0. None: +1 (a
+        positive input accelerates the position positively)."""
         s = self.settings
         u = self._signal(t) * self._ramp(t)
         if s.position_window is None:
@@ -131,8 +143,15 @@ class Excitation:
             self._guarding = wanted
         if not self._guarding:
             return u
+        # the input that turns the motion back: a reversed encoder or motor (b < 0) needs the
+        # opposite of the one that would with b > 0; of an unknown sign, none (the plant's own
+        # damping slows it, and the safety window stays the hard limit)
+        sign = 1.0 if input_sign is None else input_sign()
+        if sign == 0.0 or not math.isfinite(sign):
+            return 0.0
+        direction = self._guarding * math.copysign(1.0, sign)
         if s.kind != "steps":
-            return self._guarding * s.guard_level_fraction * s.amplitude * self._ramp(t)
-        if math.copysign(1.0, self._level) != self._guarding or self._level == 0.0:
-            self._new_step(t, sign=float(self._guarding))  # a fresh dwell toward the centre
+            return direction * s.guard_level_fraction * s.amplitude * self._ramp(t)
+        if math.copysign(1.0, self._level) != direction or self._level == 0.0:
+            self._new_step(t, sign=direction)  # a fresh dwell toward the centre
         return self._level * self._ramp(t)

@@ -37,7 +37,15 @@ import numpy as np
 # the F distribution's survival function: scipy.stats is slow to import
 from scipy.special import fdtrc
 
-__all__ = ["CANDIDATES", "Candidate", "Finding", "ModelCheck", "ModelCheckSettings", "check_model"]
+__all__ = [
+    "CANDIDATES",
+    "Candidate",
+    "Finding",
+    "ModelCheck",
+    "ModelCheckSettings",
+    "check_model",
+    "delay_finding",
+]
 
 ModelCheckVerdict = Literal["fits", "model mismatch", "not enough data"]
 
@@ -371,9 +379,14 @@ def check_identification(
     formulas: Sequence[object],
     sample_period_s: float,
     settings: ModelCheckSettings = ModelCheckSettings(),
+    input_delay_ticks: int | None = None,
 ) -> ModelCheck:
     """:func:`check_model` over an :class:`~pieso_hil.core.pipeline.Identification`'s recent window;
-    a resonance counts up to twice the observer's bandwidth unless ``settings`` says otherwise."""
+    a resonance counts up to twice the observer's bandwidth unless ``settings`` says otherwise.
+
+    ``input_delay_ticks``: the delay the window's input was paired with (the config's); the
+    window is then also tested for another (:func:`delay_finding`). None: not tested (``auto``
+    measured it)."""
     rows = identification.window_rows()
     observer = identification.observer
     if settings.resonance_max_hz is None:
@@ -400,7 +413,7 @@ def check_identification(
     theta = rows[1:-1, 5 + order :]
     explained = observer.settings.input_gain * u + np.einsum("ij,ij->i", psi, theta)
     scale = float(np.sqrt(np.mean(explained**2)))
-    return check_model(
+    check = check_model(
         psi,
         x1,
         velocity,
@@ -409,4 +422,55 @@ def check_identification(
         scale,
         settings,
         excluded_terms(formulas),
+    )
+    if input_delay_ticks is None or check.verdict == "not enough data":
+        return check
+    delay = delay_finding(position, u_held, sample_period_s, input_delay_ticks)
+    if delay is None:
+        return check
+    findings = tuple(sorted((*check.findings, delay), key=lambda f: -f.share))
+    return replace(check, verdict="model mismatch", findings=findings)
+
+
+#: ticks later than the configured delay the delay test tries (and earlier, down to no delay)
+DELAY_EXTRA_TICKS = 3
+#: another delay is reported when its step fit's RMS residual is this far below the configured
+#: one's (1 - other / configured); four times the delay search's own MIN_CONTRAST, which picks
+#: among delays where this judges a configured one
+DELAY_MIN_CONTRAST = 0.2
+
+
+def delay_finding(
+    position: np.ndarray, u_held: np.ndarray, sample_period_s: float, input_delay_ticks: int
+) -> Finding | None:
+    """A finding when the input acts some ticks later (or earlier) than ``input_delay_ticks``
+    pairs it with the samples: the step fit of :mod:`pieso_hil.core.delay` (the measured
+    acceleration's jump at each of the input's steps) on ``position`` (rad) and ``u_held`` (the
+    input paired with each sample), with the window's pairing shifted; None if none fits better
+    by :data:`DELAY_MIN_CONTRAST`.
+
+    A delay the config does not know shifts every interval's input against its motion: the fit
+    then gives biased parameters whose intervals miss them, and its residual, smoothed by the
+    check's low-pass, need not show it (b and d 2 to 7 % low, "converged", 2026-12-25)."""
+    from pieso_hil.core.delay import step_fit_residuals
+
+    lags = range(-input_delay_ticks, DELAY_EXTRA_TICKS + 1)
+    residuals = step_fit_residuals(position, u_held, sample_period_s, lags)
+    configured = residuals.get(0)
+    if not residuals or not configured or not configured > 0:
+        return None
+    best = min(residuals, key=residuals.__getitem__)
+    contrast = 1.0 - residuals[best] / configured
+    if best == 0 or not contrast >= DELAY_MIN_CONTRAST:
+        return None
+    way = "later" if best > 0 else "earlier"
+    ticks = "tick" if abs(best) == 1 else "ticks"
+    return Finding(
+        "input delay",
+        f"the input acts {abs(best)} {ticks} {way} than observer.input_delay_ticks"
+        f" {input_delay_ticks} pairs it with the samples (the acceleration's jump at the"
+        f" input's steps: RMS residual {100.0 * contrast:.0f} % lower so)",
+        1.0 - (residuals[best] / configured) ** 2,
+        float("nan"),
+        f"observer.input_delay_ticks: {input_delay_ticks + best} (or auto, measured at the start)",
     )

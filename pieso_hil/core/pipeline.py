@@ -447,10 +447,21 @@ class Pipeline:
                 )
                 if amplitude != excitation.settings.amplitude:
                     excitation.settings = replace(excitation.settings, amplitude=amplitude)
-            u = excitation.next(elapsed, position, velocity)
+            u = excitation.next(elapsed, position, velocity, self.input_sign)
         if not math.isfinite(u):
             u = 0.0
         return min(self.command_limit, max(-self.command_limit, u))
+
+    def input_sign(self) -> float:
+        """The sign of the acceleration a positive input gives, as identified so far (0 while
+        it is none): the observer's input gain plus ``theta_hat``'s share of the regressor's
+        response to ``u`` = +1 against -1, at the current state estimate."""
+        observer = self.identification.observer
+        x_hat, t = observer.x_hat, observer.t
+        up = np.asarray(observer.regressor(t, x_hat, 1.0), dtype=float)
+        down = np.asarray(observer.regressor(t, x_hat, -1.0), dtype=float)
+        gain = observer.settings.input_gain + 0.5 * float((up - down) @ observer._theta)
+        return 0.0 if gain == 0.0 or not math.isfinite(gain) else math.copysign(1.0, gain)
 
     def change_excitation(self, changes: dict[str, Any]) -> None:
         """Change the excitation's settings (validated by the caller); an amplitude set this way

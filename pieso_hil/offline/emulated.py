@@ -30,6 +30,7 @@ class OfflineResult:
     verdict: str
     pipeline: Any = None  # the run's Pipeline, for its evidence (model check, validation)
     intervals: Intervals | None = None  # the confidence fit at the end
+    position: np.ndarray | None = None  # rad, the measured position of every sample (as t)
 
     def relative_error(self, at_s: float | None = None) -> float:
         index = -1 if at_s is None else int(np.searchsorted(self.t, at_s - 1e-9))
@@ -56,6 +57,8 @@ def identify_offline(
     steps = int(round(duration_s / dt))
     thetas = np.empty((steps + 1, pipeline.identification.observer.settings.parameter_count))
     position, velocity = delay.push(physics.measure())
+    positions = np.empty(steps + 1)
+    positions[0] = position
     command = pipeline.on_sample(0.0, position, velocity, None)
     thetas[0] = pipeline.identification.observer.theta_hat
     diverged_at = None
@@ -70,8 +73,18 @@ def identify_offline(
                 thetas = thetas[: j + 1]
                 break
             thetas[j + 1] = pipeline.identification.observer._theta
+            positions[j + 1] = position
     t = np.arange(len(thetas)) * dt
     ident = pipeline.identification
     intervals = None if ident.confidence is None else ident.confidence.intervals
     theta_true = np.asarray(physics.rigid_parameters())
-    return OfflineResult(theta_true, thetas, t, diverged_at, ident.verdict, pipeline, intervals)
+    return OfflineResult(
+        theta_true,
+        thetas,
+        t,
+        diverged_at,
+        ident.verdict,
+        pipeline,
+        intervals,
+        positions[: len(thetas)],
+    )

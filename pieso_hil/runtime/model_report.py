@@ -123,12 +123,15 @@ def model_check_section(
     cfg = config.identification.model_check
     if not cfg.enabled:
         return None
+    delay = config.observer.input_delay_ticks
     check = check_identification(
         ident,
         regressor,
         config.observer.model_regressor(),
         config.drive.sample_period_s,
         model_check_settings(config),
+        # a delay the search measured is its evidence's; a configured one is tested
+        input_delay_ticks=delay if isinstance(delay, int) else None,
     )
     return check.as_dict() | {
         "window_s": cfg.window_s,

@@ -310,7 +310,8 @@ def test_malformed_control_bytes_get_a_refusal_never_an_internal_error(
     assert "\n" not in reply["reason"] and not reply["reason"].startswith("internal error"), reply
     assert sink.queries["errors"] == 0
     if reply["accepted"]:
-        assert exact_key and len(raw) <= MAX_CONTROL_PAYLOAD
+        # a stop is never refused for its payload (what it cannot read is not recorded)
+        assert exact_key and (len(raw) <= MAX_CONTROL_PAYLOAD or command == "stop")
     service.control.apply(service.pipeline)
     assert 0 <= service.pipeline.excitation.settings.amplitude <= MAX_COMMAND
 

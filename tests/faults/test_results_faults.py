@@ -109,7 +109,7 @@ def test_an_unwritable_results_folder_is_one_line_and_exit_4_before_any_bus_open
     assert done.returncode == 4, done.stderr
     assert (
         done.stderr.strip()
-        == f"pieso-hil: results.dir {tmp_path / 'runs'}: cannot create a run folder ({reason})"
+        == f"pieso-hil: --out {tmp_path / 'runs'}: cannot create a run folder ({reason})"
     )
     assert done.stdout == ""
     assert not [

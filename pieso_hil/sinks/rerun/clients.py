@@ -12,9 +12,9 @@ import sys
 from pathlib import Path
 from types import FrameType
 
-__all__ = ["add_commands", "recording_paths"]
+from pieso_hil.exit_codes import ExitCode
 
-EXIT_OK, EXIT_FAILURE = 0, 1
+__all__ = ["add_commands", "recording_paths"]
 
 
 def recording_paths(run: str) -> list[Path]:
@@ -48,6 +48,37 @@ def _interrupt(signum: int, frame: FrameType | None) -> None:
     raise KeyboardInterrupt
 
 
+def _unlistenable(bind: str, port: int, option: str) -> str | None:
+    """Why the viewer could not listen on ``bind``:``port`` (0: a free port), one line naming
+    ``--bind`` or ``option``; None if it can. Asked before the viewer starts: its own message
+    is not shown, and a port another program holds would look like the viewer's."""
+    import socket
+
+    try:
+        family = socket.getaddrinfo(bind, port, type=socket.SOCK_STREAM)[0][0]
+    except (socket.gaierror, UnicodeError) as error:
+        return f"--bind {bind!r}: not an address of this machine ({error})"
+    with socket.socket(family, socket.SOCK_STREAM) as probe:
+        try:
+            probe.bind((bind, port))
+        except OSError as error:
+            if port:
+                return f"{option} {port}: {bind}:{port} cannot be listened on ({error.strerror})"
+            return f"--bind {bind!r}: cannot be listened on ({error.strerror})"
+    return None
+
+
+def _port(text: str) -> int:
+    """A TCP port for argparse: 0 (a free one) to 65535."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"a port 0..65535, got {text!r}") from None
+    if not 0 <= value <= 65535:
+        raise argparse.ArgumentTypeError(f"a port 0..65535 (0: a free one), got {value}")
+    return value
+
+
 def _view(args: argparse.Namespace) -> int:
     from pieso_hil.sinks.rerun.viewer import free_port, has_display
 
@@ -55,9 +86,15 @@ def _view(args: argparse.Namespace) -> int:
         paths = recording_paths(args.run)
     except FileNotFoundError as error:
         print(f"pieso-hil: view: {error}", file=sys.stderr)
-        return EXIT_FAILURE
+        return ExitCode.FAILURE
     web = args.web or not has_display()
     bind = args.bind
+    problem = _unlistenable(bind, args.grpc_port, "--grpc-port") or (
+        _unlistenable(bind, args.port, "--port") if web else None
+    )
+    if problem:
+        print(f"pieso-hil: view: {problem}", file=sys.stderr)
+        return ExitCode.USAGE
     grpc_port = args.grpc_port or free_port(bind)
     memory = ["--memory-limit", args.memory_limit, "--server-memory-limit", args.memory_limit]
     web_port = (args.port or free_port(bind)) if web else 0
@@ -100,7 +137,7 @@ def _serve(arguments: list[str], path: Path, bind: str, web_port: int, grpc_port
         process = start_viewer(arguments, quiet=bool(web_port))
     except RerunViewerError as error:
         print(f"pieso-hil: view: {error}", file=sys.stderr)
-        return EXIT_FAILURE
+        return ExitCode.FAILURE
     try:
         if web_port:
             wait_for_port(bind, web_port, 30.0, process)
@@ -114,12 +151,12 @@ def _serve(arguments: list[str], path: Path, bind: str, web_port: int, grpc_port
         return_code = process.wait()
     except RerunViewerError as error:
         print(f"pieso-hil: view: {error}", file=sys.stderr)
-        return EXIT_FAILURE
+        return ExitCode.FAILURE
     except KeyboardInterrupt:
         return_code = 0
     finally:
         stop_viewer(process)
-    return EXIT_OK if return_code in (0, -15) else EXIT_FAILURE
+    return ExitCode.OK if return_code in (0, -15) else ExitCode.FAILURE
 
 
 def add_commands(commands: argparse._SubParsersAction) -> None:
@@ -135,10 +172,10 @@ def add_commands(commands: argparse._SubParsersAction) -> None:
         "--bind", default="127.0.0.1", help="address the viewer listens on (default 127.0.0.1)"
     )
     view.add_argument(
-        "--port", type=int, default=0, help="web viewer's HTTP port (default: a free one)"
+        "--port", type=_port, default=0, help="web viewer's HTTP port (default: a free one)"
     )
     view.add_argument(
-        "--grpc-port", type=int, default=0, help="the viewer's gRPC port (default: a free one)"
+        "--grpc-port", type=_port, default=0, help="the viewer's gRPC port (default: a free one)"
     )
     view.add_argument(
         "--memory-limit",

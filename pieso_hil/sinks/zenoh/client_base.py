@@ -15,6 +15,7 @@ from types import FrameType
 from typing import Any
 
 from pieso_hil.errors import ConfigError
+from pieso_hil.exit_codes import ExitCode
 from pieso_hil.sinks.zenoh.keys import ZenohConfigError, check_endpoint
 
 __all__ = [
@@ -26,13 +27,19 @@ __all__ = [
     "check_drive",
     "check_positive",
     "fail",
+    "interrupted",
     "open_client",
+    "zenoh_message",
 ]
 
-EXIT_OK = 0
-EXIT_NO_ANSWER = 1
-EXIT_USAGE = 2
+EXIT_OK = ExitCode.OK
+EXIT_NO_ANSWER = ExitCode.FAILURE
+EXIT_USAGE = ExitCode.USAGE
+#: a signal that ended a command before its answer, as shells report it (docs/safety.md)
+EXIT_SIGNAL = {"SIGINT": ExitCode.SIGINT, "SIGTERM": ExitCode.SIGTERM}
 _DRIVE = re.compile(r"^[A-Za-z0-9_-]{1,64}$")
+#: where in zenoh's Rust sources an error was raised: nothing a user can act on
+_SOURCE = re.compile(r" at /\S+\.rs:\d+\.?")
 
 
 class Stop:
@@ -80,13 +87,23 @@ def open_client(args: argparse.Namespace) -> tuple[Any, list[str]]:
     try:
         return zenoh.open(config), targets
     except zenoh.ZError as error:
-        raise NoAnswer(
-            f"cannot connect to {', '.join(targets)}: {' '.join(str(error).split())}"
-        ) from None
+        raise NoAnswer(f"cannot connect to {', '.join(targets)}: {zenoh_message(error)}") from None
 
 
 class NoAnswer(Exception):
     """Nothing reachable or nothing answered: one line, exit code 1."""
+
+
+def zenoh_message(error: BaseException) -> str:
+    """A zenoh error as one line, without the Rust source locations it names."""
+    return _SOURCE.sub("", " ".join(str(error).split()))
+
+
+def interrupted(command: str, stop: Stop, what: str = "") -> int:
+    """A signal ended ``command`` before its answer: one line on stderr (``what`` says what may
+    have happened meanwhile); 130 for SIGINT, 143 for SIGTERM."""
+    print(f"pieso-hil {command}: interrupted ({stop.signal}){what}", file=sys.stderr)
+    return EXIT_SIGNAL.get(stop.signal or "", EXIT_SIGNAL["SIGINT"])
 
 
 def fail(command: str, message: str) -> int:

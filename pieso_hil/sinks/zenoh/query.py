@@ -42,16 +42,34 @@ def main(args: argparse.Namespace) -> int:
         # wait until a queryable is known, so that a query sent before the link is up is not lost
         while not matching(querier) and time.monotonic() < deadline and not stop.event.is_set():
             stop.event.wait(0.02)
-        if stop.event.is_set():
-            return client_base.EXIT_OK
+        if stop.event.is_set():  # nothing was asked
+            return client_base.interrupted(command_name, stop)
         if not matching(querier):
             return client_base.fail(
                 command_name,
                 f"no reply from {selector} within {args.timeout:g} s (is the service running, reachable at {', '.join(targets)} and are you allowed to ask?)",
             )
         payload = args.arguments if args.what == "control" else None
-        replies = list(querier.get(payload=payload) if payload else querier.get())
+        pending = querier.get(payload=payload) if payload else querier.get()
+        replies: list[Any] = []
+        # polled, not iterated: iterating blocks a signal until every reply or the time-out
+        while not stop.event.is_set():
+            try:
+                reply = pending.try_recv()
+            except zenoh.ZError:  # closed: every reply is in, or the time-out passed
+                break
+            if reply is None:
+                stop.event.wait(0.01)
+            else:
+                replies.append(reply)
         querier.undeclare()
+        if stop.event.is_set():
+            sent = (
+                " after the command was sent: it may have been applied"
+                if args.what == "control"
+                else ""
+            )
+            return client_base.interrupted(command_name, stop, sent)
     documents: list[Any] = []
     for reply in replies:
         if reply.ok is None:

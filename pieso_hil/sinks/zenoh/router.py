@@ -40,7 +40,8 @@ def main(args: argparse.Namespace) -> int:
             session = zenoh.open(config)
         except zenoh.ZError as error:
             return client_base.fail(
-                "router", f"cannot listen on {', '.join(endpoints)}: {' '.join(str(error).split())}"
+                "router",
+                f"cannot listen on {', '.join(endpoints)}: {client_base.zenoh_message(error)}",
             )
         with session:
             print(

@@ -141,22 +141,33 @@ def main(args: argparse.Namespace) -> int:
     """Subscribe and redraw until a signal, ``--duration``, ``--exit-when-finished`` or ``--timeout``."""
     from rich.console import Console
     from rich.live import Live
+    from rich.measure import Measurement
 
     for value, option in ((args.timeout, "--timeout"), (args.duration, "--duration")):
         client_base.check_positive(value, option)
-    if args.drive and args.key:
+    if args.drive and args.key is not None:
         raise ConfigError("watch: give a DRIVE or --key, not both")
     if args.drive:
         client_base.check_drive(args.drive)
+    if args.key is not None:
+        _check_key(args.key)
+    if args.summary:  # now, not after the watch: what it received would be lost
+        folder = Path(args.summary).parent
+        if not folder.is_dir():
+            raise ConfigError(f"--summary {args.summary}: no such folder {folder}")
     drive = args.drive or "*"
-    keys = [args.key] if args.key else [key(drive, leaf) for leaf in ("state", "params", "status")]
+    keys = (
+        [args.key]
+        if args.key is not None
+        else [key(drive, leaf) for leaf in ("state", "params", "status")]
+    )
     board = Board()
     console = Console()
     try:
         session, targets = client_base.open_client(args)
     except client_base.NoAnswer as error:
         return client_base.fail("watch", str(error))
-    code = client_base.EXIT_OK
+    code: int = client_base.EXIT_OK
     started = time.monotonic()
     with client_base.Stop() as stop, session:
         subscribers = [session.declare_subscriber(k, board.on_sample) for k in keys]
@@ -196,7 +207,10 @@ def main(args: argparse.Namespace) -> int:
                 subscriber.undeclare()
     drives = board.snapshot()
     if live is None and drives:
-        console.print(drives_table(drives))
+        # not a terminal: as wide as the table needs (a log or a pipe cuts no names, no values)
+        table = drives_table(drives)
+        wide = console.options.update(width=10_000)
+        Console(width=Measurement.get(console, wide, table).maximum).print(table)
     if args.summary:
         summary = {
             "schema": SCHEMA,
@@ -206,5 +220,21 @@ def main(args: argparse.Namespace) -> int:
             "signal": stop.signal,
             "drives": drives,
         }
-        Path(args.summary).write_text(json.dumps(summary, indent=1), encoding="utf-8")
+        try:
+            Path(args.summary).write_text(json.dumps(summary, indent=1), encoding="utf-8")
+        except OSError as error:
+            return client_base.fail("watch", f"--summary {args.summary}: cannot write: {error}")
     return code
+
+
+def _check_key(expression: str) -> None:
+    """``--key`` is a key expression zenoh accepts (ConfigError naming it otherwise)."""
+    import zenoh
+
+    try:
+        zenoh.KeyExpr(expression)
+    except (zenoh.ZError, ValueError) as error:
+        raise ConfigError(
+            f"--key {expression!r}: not a key expression ({client_base.zenoh_message(error)}),"
+            " e.g. 'pieso/**'"
+        ) from None

@@ -146,11 +146,12 @@ class DelaySearch:
 
 
 def step_fit_residuals(
-    p: np.ndarray, c: np.ndarray, dt: float, lags: Sequence[int]
+    p: np.ndarray, c: np.ndarray, dt: float, lags: Sequence[int], steps_only: bool = False
 ) -> dict[int, float]:
     """RMS residual (rad/s^2) of the acceleration fit (the module's docstring) for each lag in
     ``lags`` (ticks; negative: the input acts before ``c`` says): positions ``p`` (rad) and the
-    input ``c[j]`` held over the interval ending at sample ``j``; empty for too short a record."""
+    input ``c[j]`` held over the interval ending at sample ``j``; empty for too short a record,
+    and with ``steps_only`` for one without enough input steps (no whole-record fallback)."""
     lags = list(lags)
     late, early = max(0, max(lags)), max(0, -min(lags))
     if len(p) < late + early + 10:
@@ -159,7 +160,7 @@ def step_fit_residuals(
     acceleration[1:-1] = (p[2:] - 2.0 * p[1:-1] + p[:-2]) / dt**2
     steps = _input_steps(c, len(p), late + early)
     if len(steps) < MIN_INPUT_STEPS:
-        return _fit_whole_record(p, c, acceleration, dt, lags)
+        return {} if steps_only else _fit_whole_record(p, c, acceleration, dt, lags)
     # every step's window has the same offsets: one basis, and the samples as a (steps, w) array
     offsets = np.arange(-STEP_HALF_WINDOW - early, STEP_HALF_WINDOW + late)
     window = np.asarray(steps)[:, None] + offsets

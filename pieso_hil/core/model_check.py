@@ -447,7 +447,7 @@ def delay_finding(
     pairs it with the samples: the step fit of :mod:`pieso_hil.core.delay` (the measured
     acceleration's jump at each of the input's steps) on ``position`` (rad) and ``u_held`` (the
     input paired with each sample), with the window's pairing shifted; None if none fits better
-    by :data:`DELAY_MIN_CONTRAST`.
+    by :data:`DELAY_MIN_CONTRAST`, or the input has too few steps to time (a multisine).
 
     A delay the config does not know shifts every interval's input against its motion: the fit
     then gives biased parameters whose intervals miss them, and its residual, smoothed by the
@@ -455,7 +455,9 @@ def delay_finding(
     from pieso_hil.core.delay import step_fit_residuals
 
     lags = range(-input_delay_ticks, DELAY_EXTRA_TICKS + 1)
-    residuals = step_fit_residuals(position, u_held, sample_period_s, lags)
+    # the input's steps only: the whole-record fallback (a multisine) tells the delays apart by
+    # under 1 % on the demo's plant, and lands a tick short on a compliant link (core.delay)
+    residuals = step_fit_residuals(position, u_held, sample_period_s, lags, steps_only=True)
     configured = residuals.get(0)
     if not residuals or not configured or not configured > 0:
         return None

@@ -145,13 +145,12 @@ def _replay_single(args: argparse.Namespace, source: Path) -> tuple[int, Path | 
     from pieso_hil.offline.replay import ReplayError, replay_csv, replay_log
     from pieso_hil.offline.replay_results import write_replay_results
     from pieso_hil.runtime.model_report import summary_lines
-    from pieso_hil.runtime.results import ResultsError, check_results_root
+    from pieso_hil.runtime.results import ResultsError, check_results_root, results_root
     from pieso_hil.sinks.rerun.viewer import RerunViewerError
 
     config = load_replay_config(source, Path(args.config) if args.config else None, args.set or [])
     window = (args.start, args.stop)
-    out_root = Path(args.out or config.results.dir)
-    out_named = "--out" if args.out else "results.dir"
+    out_root, out_named = results_root(args.out, config.results.dir)
     try:
         check_results_root(out_root, out_named)  # before the replay, whose results it would lose
         dashboard, run_dir = _replay_dashboard(args.rerun, config, out_root, out_named)

@@ -208,7 +208,7 @@ def replay_one(source: Path, options: BatchOptions) -> LogOutcome:
     for a bad log (the outcome's ``line`` says why)."""
     from pieso_hil.offline.replay import ReplayError, replay_csv, replay_log
     from pieso_hil.offline.replay_results import write_replay_results
-    from pieso_hil.runtime.results import ResultsError, check_results_root
+    from pieso_hil.runtime.results import ResultsError, check_results_root, results_root
 
     began = time.perf_counter()
 
@@ -221,8 +221,7 @@ def replay_one(source: Path, options: BatchOptions) -> LogOutcome:
         config = load_replay_config(source, options.config, options.overrides)
     except ConfigError as error:
         return failed(ExitCode.CONFIG, "config error: " + _one_line(str(error)))
-    out_root = options.out if options.out is not None else Path(config.results.dir)
-    out_named = "--out" if options.out is not None else "results.dir"
+    out_root, out_named = results_root(options.out, config.results.dir)
     try:
         check_results_root(out_root, out_named)  # before the replay, whose results it would lose
     except ResultsError as error:

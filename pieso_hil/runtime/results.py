@@ -27,7 +27,9 @@ from pieso_hil.jsonsafe import plain
 
 __all__ = [
     "ResultsError",
+    "check_results_root",
     "new_run_dir",
+    "results_root",
     "versions",
     "write_atomic",
     "write_json",
@@ -71,6 +73,12 @@ def yaml_text(document: Any) -> str:
 
 def write_yaml(path: Path, document: Any) -> None:
     write_atomic(path, yaml_text(document))
+
+
+def results_root(out: Path | str | None, results_dir: str) -> tuple[Path, str]:
+    """The folder run folders go in, and what gave it, for errors: ``--out`` if given, else the
+    config's ``results.dir``."""
+    return (Path(out), "--out") if out else (Path(results_dir), "results.dir")
 
 
 def check_results_root(root: Path, named: str = "results.dir") -> None:

@@ -43,7 +43,7 @@ from pieso_hil.runtime.documents import (
 from pieso_hil.runtime.loop import ControlLoop
 from pieso_hil.runtime.model_report import friction_truth
 from pieso_hil.runtime.outputs import close_sinks, open_folders, open_recordings, open_sinks
-from pieso_hil.runtime.results import new_run_dir, versions, write_json, write_yaml
+from pieso_hil.runtime.results import new_run_dir, results_root, versions, write_json, write_yaml
 from pieso_hil.runtime.startup import (
     EnableRefused,
     activate,
@@ -92,8 +92,7 @@ class Service:
     ) -> None:
         self.config = config
         self.duration_s = duration_s if duration_s is not None else config.duration_s
-        self.results_root = out_dir if out_dir is not None else Path(config.results.dir)
-        self._out_given = out_dir is not None
+        self.results_root, self._results_named = results_root(out_dir, config.results.dir)
         period = 1.0 / config.loop.rate_hz
         self.clock = DeadlineClock(period, config.loop.max_catch_up)
         self._stop_reason: str | None = None
@@ -179,7 +178,7 @@ class Service:
     def run(self) -> RunOutcome:
         # fails before any bus opens
         run_dir = self.run_dir = new_run_dir(
-            self.results_root, self.config.drive.name, "--out" if self._out_given else "results.dir"
+            self.results_root, self.config.drive.name, self._results_named
         )
         with contextlib.ExitStack() as hooks:
             # until the results are written: a second Ctrl-C, or a SIGTERM, while the stop writes

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import csv
 import json
+import shutil
 import subprocess
 import threading
 from collections import defaultdict
@@ -66,7 +67,7 @@ def read_recording(path: Path) -> tuple[dict[str, dict[str, list[Any]]], Any]:
         table = chunk.to_record_batch().to_pydict()
         entity = chunk.entity_path.lstrip("/")
         for name, values in table.items():
-            if name in ("tick", "Scalars:scalars", "StateChange:state"):
+            if name in ("tick", "time", "Scalars:scalars", "StateChange:state"):
                 columns[entity][name].extend(values)
     ordered: dict[str, dict[str, list[Any]]] = {}
     for entity, table in columns.items():
@@ -326,6 +327,28 @@ def test_the_recording_of_an_emulator_run_matches_its_results(
     ]
     assert len(pairs) >= processed // 6  # however late the ticks came (a 6 s run: 600 samples)
     assert [c for c, _ in pairs] == pytest.approx([d for _, d in pairs], abs=1e-9)
+
+    # the replay's time axis is the drive's: samples lost from the log leave their stretch on it
+    # (before 2026-12-25 it was the sample's index x the loop period, the lost stretch closed up)
+    cut = tmp_path / "cut"
+    cut.mkdir()
+    shutil.copy(run_dir / "config.yaml", cut / "config.yaml")
+    lines = (run_dir / "can.log").read_text().splitlines(keepends=True)
+    feedback = [i for i, line in enumerate(lines) if " 181#" in line]  # the drive's samples
+    lost = set(feedback[300:303])  # three samples in a row, mid-run
+    (cut / "can.log").write_text("".join(line for i, line in enumerate(lines) if i not in lost))
+    replayed = run_cli(
+        "replay", str(cut), "--out", str(tmp_path / "cut-replay"), "--rerun", "save", timeout=300
+    )
+    assert replayed.returncode == 0, replayed.stderr
+    (cut_dir,) = (tmp_path / "cut-replay").iterdir()
+    assert json.loads((cut_dir / "run.json").read_text())["samples"]["lost_samples"] == 3
+    with (cut_dir / "trajectory.csv").open() as rows:
+        sample_times = np.array([float(row["t"]) for row in csv.DictReader(rows)])
+    cut_columns, _ = read_recording(cut_dir / "run.rrd")
+    shown = np.array(cut_columns[f"{root}/velocity"]["time"], dtype="timedelta64[ns]")
+    assert shown.astype(np.int64) / 1e9 == pytest.approx(sample_times - sample_times[0], abs=1e-6)
+    assert np.max(np.diff(sample_times)) == pytest.approx(0.04, abs=1e-6)
 
 
 # -- drops ------------------------------------------------------------------------------------

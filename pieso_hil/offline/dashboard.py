@@ -2,8 +2,9 @@
 
 A replay runs as fast as it can; each processed sample is offered to
 :class:`~pieso_hil.sinks.rerun.sink.RerunSink` as the live loop offers a tick (tick = the
-sample's index, time = tick x the run's loop period), so the dashboard, its chunking and its
-run.rrd are the live run's. Offline nothing must be dropped: the replay waits for the sink's
+sample's index, time = the sample's drive time since the first's, s: a lost stretch of the log is
+as long on the time axis as it was on the drive), so the dashboard, its chunking and its run.rrd
+are the live run's. Offline nothing must be dropped: the replay waits for the sink's
 worker when its hand-off is nearly full (the live loop never waits; it counts drops).
 
 A sample is offered once the command that answers it is known, at the next sample (or the end):
@@ -40,6 +41,7 @@ class ReplayDashboard:
         self.pipeline: Any = None
         self.sink: Any = None
         self._pending: tuple[Snapshot, float] | None = None  # a sample and its compute, s
+        self._first_t: float | None = None  # s, the drive time of the first sample offered
 
     def sample(self, pipeline: Any, compute_s: float) -> None:
         """Offer the pipeline's state after one sample (``compute_s``: what it took, s)."""
@@ -61,9 +63,11 @@ class ReplayDashboard:
         self._pending = None
         snapshot = dataclasses.replace(snapshot, command=self.pipeline.command)
         stats = self.clock.stats
+        if self._first_t is None:
+            self._first_t = snapshot.t
         while self.sink.backlog >= self.sink.capacity - 1:
             time.sleep(0.002)  # offline: wait for the worker rather than drop
-        self.sink.offer(TickRecord(stats.ticks, stats.ticks * stats.period_s, 0.0, snapshot))
+        self.sink.offer(TickRecord(stats.ticks, snapshot.t - self._first_t, 0.0, snapshot))
         stats.record(0.0, compute_s)  # as the loop's clock: the tick's row, then its count
         stats.ticks += 1
         stats.ticks_run += 1

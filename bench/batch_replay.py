@@ -184,6 +184,8 @@ def main(
         "samples_per_s": best["samples_per_s"],
         "frames_per_s": best["frames"] / best["wall_s"],
         "over_python_can": best["frames"] / best["wall_s"] / reader["frames_per_s"],
+        # every sample is two frames: what the cores' reading alone would allow
+        "reader_ceiling_samples_per_s": reader["frames_per_s"] * cores / 2,
         "pool_speedup": runs[0]["wall_s"] / best["wall_s"],
         "same_results_1_and_n_jobs": same,
         "profile": profile,
@@ -196,7 +198,9 @@ def main(
     )
     print(
         f"  python-can LogReader alone, one process: {reader['frames_per_s']:9,.0f} frames/s"
-        f" ({reader['frames']} frames in {reader['wall_s']:.2f} s)"
+        f" ({reader['frames']} frames in {reader['wall_s']:.2f} s); read on {cores} cores with"
+        f" nothing else done, {figures['reader_ceiling_samples_per_s']:,.0f} samples/s"
+        " (2 frames a sample): the ceiling of any replay through python-can's reader"
     )
     for run in runs:
         print(

@@ -19,6 +19,8 @@ from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
+import can
+
 from bench import several_drives
 from pieso_hil.core import confidence, identification, observer, pipeline
 from pieso_hil.runtime import axis, banked
@@ -100,8 +102,31 @@ def measure(drives: int, seconds: float) -> dict[str, Any]:
     }
 
 
+def python_can_per_drive_us(frames: int = 5000) -> dict[str, float]:
+    """python-can's own cost of a drive's tick on this rig's interface: one command frame sent on a
+    virtual bus another bus listens on (the emulator's), one feedback frame received, us each."""
+    channel = "bench-tick-phases-floor"
+    loop = can.Bus(interface="virtual", channel=channel)
+    drive = can.Bus(interface="virtual", channel=channel)
+    try:
+        command = can.Message(arbitration_id=0x201, data=bytes(5), is_extended_id=False)
+        began = time.perf_counter()
+        for _ in range(frames):
+            loop.send(command)
+        send = (time.perf_counter() - began) / frames
+        began = time.perf_counter()
+        for _ in range(frames):
+            drive.recv(0.0)
+        receive = (time.perf_counter() - began) / frames
+    finally:
+        loop.shutdown()
+        drive.shutdown()
+    return {"send_us": send * 1e6, "receive_us": receive * 1e6}
+
+
 def main(drive_counts: tuple[int, ...] = (1, 16), seconds: float = 10.0) -> dict[str, Any]:
     rows = [measure(n, seconds) for n in drive_counts]
+    floor = python_can_per_drive_us()
     print(
         f"Where the tick goes (in-process PME1R drives, observer bank on, {seconds:g} s each;"
         " loop thread CPU per tick, and per drive):"
@@ -123,4 +148,15 @@ def main(drive_counts: tuple[int, ...] = (1, 16), seconds: float = 10.0) -> dict
             for r in rows
         )
         print(f"  {what:<52}{cells}")
-    return {"rows": rows}
+    one = rows[0]["tick_cpu_p50_us"] / rows[0]["drives"]
+    per_drive = floor["send_us"] + floor["receive_us"]
+    print(
+        f"  python-can alone, a drive's frames a tick (virtual bus: send one {floor['send_us']:.1f} us,"
+        f" receive one {floor['receive_us']:.1f} us): {per_drive:.1f} us; the target (32 drives at"
+        f" most 4 x one drive's {one:.0f} us tick) leaves a further drive {3 * one / 31:.1f} us"
+    )
+    return {
+        "rows": rows,
+        "python_can_per_drive": floor,
+        "budget_per_further_drive_us": 3 * one / 31,
+    }

@@ -50,8 +50,11 @@ def test_bench_quick_writes_every_part(tmp_path: Path) -> None:
     phases = results["tick_phases"]["rows"]
     assert [row["drives"] for row in phases] == [1, 2]
     assert all(row["parts"]["Axis.drain"]["calls_per_tick"] > 0 for row in phases)
+    floor = results["tick_phases"]["python_can_per_drive"]
+    assert floor["send_us"] > 0 and floor["receive_us"] > 0
     batch = results["batch_replay"]
     assert batch["same_results_1_and_n_jobs"] and batch["runs"][-1]["samples"] == 1600
+    assert batch["reader_ceiling_samples_per_s"] > batch["samples_per_s"]
     assert all(run["batches"] == 2 and run["bank_tick_us"] > 0 for run in results["bank"]["runs"])
     assert all(
         run["ticks"] == 100 and run["samples_per_axis_per_s"] > 0

@@ -244,6 +244,42 @@ def test_a_command_latency_the_host_cannot_see_biases_the_fit_by_the_latency_ter
     assert config.identification.unseen_latency_s == 1e-3
 
 
+def test_lost_samples_leave_a_command_latency_s_effect_on_the_fit_as_it_is_without_them() -> None:
+    """The same 0.3 ms command latency, told the host or not, with a fifth of the samples lost
+    (each lost tick sends its command again, its next sample ends two periods): the fit moves by
+    what it moves without the losses, and by the latency term. Before 2026-12-25 a command sent
+    again took the command's place, so the told run lost that interval's latency blend: q's move
+    with the losses was 8 % off its move without them (now 1 %; at 90 s 0.073 against 0.040 %)."""
+    config = load_config(DEMO, RunConfig)
+    params = load_emulator_config("configs/emulator/pme1r.yaml").plant.model_copy(
+        update=LINKS["stiff"]
+    )
+
+    def shift(loss: float) -> tuple[np.ndarray, np.ndarray]:
+        """The fit's move by the latency, and the latency term scaled to it (of the truth)."""
+        runs = [
+            identify_offline(
+                config,
+                params,
+                60.0,
+                seed=1,
+                command_latency_s=3e-4,
+                latency_seen=told,
+                sample_loss=loss,
+            )
+            for told in (False, True)
+        ]
+        unseen, told_run = (run.intervals for run in runs)
+        assert unseen is not None and told_run is not None and unseen.latency is not None
+        scale = np.abs(runs[0].theta_true)
+        return (unseen.theta_ls - told_run.theta_ls) / scale, unseen.latency * 0.3 / scale
+
+    without, _ = shift(0.0)
+    lossy, term = shift(0.2)
+    assert lossy == pytest.approx(without, rel=0.03)
+    assert np.abs(lossy) == pytest.approx(term, rel=0.02)
+
+
 def _applied_at_sample_run(latency_s: float, seed: int) -> tuple[Any, np.ndarray]:
     """60 s of the stiff link as an ODrive-like drive reports it: each sample carries the input in
     force as it was taken (the command, which reached the physics ``latency_s`` after the sample

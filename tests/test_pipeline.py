@@ -42,6 +42,75 @@ def test_each_sample_is_observed_with_the_command_sent_delay_ticks_before_the_ne
         )  # u_held, as validation replays it
 
 
+LATE = 0.25  # of the period: a command reached the drive that long after the sample it answers
+
+
+def _take(pipeline, counter: int):
+    """One sample through the pipeline as the loop takes it; the observer step it was given."""
+    step = pipeline.begin_sample(counter * PERIOD, 0.0, 0.0, counter, PERIOD)
+    pipeline.identification.observer.step(step.position, step.u_held, step.dt)
+    assert pipeline.end_sample(step) == "observed"
+    return step
+
+
+def _started(delay: int = 0):
+    pipeline = _pipeline(delay)
+    pipeline.sent(0.0)  # what activation left
+    assert pipeline.take_sample(0.0, 0.0, 0.0, 0, PERIOD) == "started"
+    return pipeline
+
+
+def test_a_command_sent_again_before_a_new_sample_keeps_its_latency_and_its_step() -> None:
+    """A tick without a new sample sends its command again: the drive has held it since its first
+    sending, so the interval still holds the command before for the first's latency, and the
+    latency term still has its step (before 2026-12-25 the resend took the command's place: the
+    interval was given 0.5 held throughout and no step)."""
+    pipeline = _started()
+    pipeline.sent(0.5, LATE * PERIOD)  # answers sample 0
+    pipeline.sent(0.5)  # the next tick brought no sample: sent again, answering none
+    step = _take(pipeline, 1)
+    assert step.u_held == pytest.approx(0.5 + LATE * (0.0 - 0.5)) and step.input_step == -0.5
+    assert pipeline.command == 0.5
+
+
+def test_two_samples_of_one_tick_share_no_command_the_second_holds_it_throughout() -> None:
+    """A late tick takes two samples before it sends: the command before them reached the drive
+    in the first's interval, the second's held it throughout (before 2026-12-25 the second was
+    given the first's latency blend and step again)."""
+    pipeline = _started()
+    pipeline.sent(0.5, LATE * PERIOD)
+    first, second = _take(pipeline, 1), _take(pipeline, 2)
+    assert (first.u_held, first.input_step) == (pytest.approx(0.5 - LATE * 0.5), -0.5)
+    assert (second.u_held, second.input_step) == (0.5, 0.0)
+
+
+def test_a_lost_sample_s_interval_holds_the_command_before_for_its_latency_s_share_of_two() -> None:
+    """The latency's share is of the interval the sample ends: after a lost sample two periods
+    (before 2026-12-25 of one: the command before was taken as held twice as long)."""
+    pipeline = _started()
+    pipeline.sent(0.5, LATE * PERIOD)
+    pipeline.sent(0.5)  # the tick whose sample was lost
+    step = pipeline.begin_sample(2 * PERIOD, 0.0, 0.0, 2, PERIOD)  # the counter advanced by 2
+    assert step.dt == pytest.approx(2 * PERIOD)
+    assert step.u_held == pytest.approx(0.5 + LATE / 2 * (0.0 - 0.5))
+
+
+def test_an_input_delay_counts_samples_not_commands_sent() -> None:
+    """With one sample of input delay an interval held what the sample before it found sent;
+    a late tick's two samples found the same (before 2026-12-25 the second was given the
+    command before, one command behind)."""
+    pipeline = _started(delay=1)
+    pipeline.sent(0.1)
+    _take(pipeline, 1)
+    pipeline.sent(0.2)
+    _take(pipeline, 2)  # found 0.2
+    late = _take(pipeline, 3)  # the same tick: found 0.2 too
+    pipeline.sent(0.3)
+    after = _take(pipeline, 4)
+    assert (late.u_held, late.input_step) == (0.2, pytest.approx(0.1 - 0.2))
+    assert (after.u_held, after.input_step) == (0.2, 0.0)
+
+
 def test_a_negative_input_delay_is_refused_by_the_config_with_its_range() -> None:
     from pydantic import ValidationError
 

@@ -323,12 +323,17 @@ class Pipeline:
         self.excitation = excitation
         self.command_limit = float(command_limit)
         self.command = 0.0  # the command on the wire: the newest sent
-        # the commands sent, newest last: a sample that reaches the host input_delay_ticks ticks late
-        # ends an interval over which the drive held the command sent that many ticks before the
-        # newest; beside each, the share of its interval that the drive still held the one before
-        # (the command reached it that much after the sample it answers)
-        self._sent: deque[float] = deque([0.0], maxlen=input_delay_ticks + 2)
-        self._late: deque[float] = deque([0.0], maxlen=input_delay_ticks + 2)
+        # What each sample found sent, newest last, as (the newest command, the newest at the
+        # sample before, s after the sample before that the newest went out): a sample that
+        # reaches the host input_delay_ticks samples late ends an interval over which the drive
+        # held what the sample that many before it found. Paired by samples, not by commands
+        # sent: a tick without a new sample sends its command again, and a late tick takes two
+        # samples before it sends one (until 2026-12-25 either shifted the pairing by one: a
+        # command's latency blend and step were lost to a resend, or counted twice).
+        self._newest_command = 0.0
+        self._newest_latency_s = 0.0  # after the sample it answers, the newest went out
+        self._newest_at_sample = 0.0  # the newest command when the last sample was taken
+        self._sent_since_sample = False
         self.input_delay_ticks = input_delay_ticks
         #: a drive's applied input is its value as it sampled (``Drive.APPLIED_INPUT_AT_SAMPLE``):
         #: the interval held the one before for the command's latency (the latency term's step)
@@ -336,9 +341,10 @@ class Pipeline:
         self._applied_before: float | None = None  # the applied input of the sample before
         # input_delay_ticks: auto (pieso_hil.core.delay): every candidate's commands, then the winner's
         self.delay_search = identification.delay_search = delay_search
-        most = (delay_search.max_ticks if delay_search else 0) + 2
-        self._sent_all: deque[float] = deque([0.0], maxlen=most)
-        self._late_all: deque[float] = deque([0.0], maxlen=most)
+        most = max(input_delay_ticks, delay_search.max_ticks if delay_search else 0) + 1
+        self._at_samples: deque[tuple[float, float, float]] = deque(maxlen=most)
+        # the newest command each sample found, for the search's candidate delays
+        self._commands_at_samples: deque[float] = deque(maxlen=most)
         # when each sample a command answers was taken: its frame's stamp less the frame's delay
         self.sample_dating = SampleDating()
         #: (drive time, stamp, dated host time) of the newest sample dated, s
@@ -370,16 +376,17 @@ class Pipeline:
         limiting); the observer's input then, instead of the command held."""
         if self._t0 is None or dt is None:
             self._t0 = t
+            self._take_commands()
             self.identification.start(t, position, velocity)
         else:
-            u, step = self._interval_input(applied)
+            u, step = self._interval_input(applied, dt)
             self.identification.update(t, position, velocity, dt, u, step)
             self._after_observe(position, dt)
 
     def _after_observe(self, position: float, dt: float) -> None:
         search = self.delay_search
         if search is not None and search.found is None:
-            found = search.update(position, self._sent_all, dt)
+            found = search.update(position, self._commands_at_samples, dt)
             if found is not None:
                 self._adopt_delay(found)
 
@@ -391,8 +398,6 @@ class Pipeline:
         if confidence is not None:
             # its filters hold the losing observer's signals: the intervals start from the winner's
             self.identification.confidence = confidence.fresh()
-        self._sent = deque(list(self._sent_all)[-(ticks + 2) :], maxlen=ticks + 2)
-        self._late = deque(list(self._late_all)[-(ticks + 2) :], maxlen=ticks + 2)
         self.input_delay_ticks = ticks
 
     def take_sample(
@@ -447,7 +452,7 @@ class Pipeline:
         if dt <= 0:
             return "not advanced"
         self._date(t, stamp)
-        u, step = self._interval_input(applied)
+        u, step = self._interval_input(applied, dt)
         return ObserverStep(
             t, position, velocity, dt, u, counter, self.identification.observer.gaps, step
         )
@@ -503,27 +508,36 @@ class Pipeline:
         """The input the drive held over the interval the next sample ends, on average (the
         drive's unit).
 
-        The newest command sent, or with an input delay of L ticks the command sent L ticks before
-        it (zero, what activation left, until L + 1 have been sent); for the share of the interval
-        before that command reached the drive, the command before it."""
-        return self._held_and_step()[0]
+        The newest command sent, or with an input delay of L samples the newest when the sample L
+        before it came (zero, what activation left, until L + 1 have come); for the share of the
+        interval before that command reached the drive, the one newest at the sample before."""
+        return _held_and_step(
+            [*self._at_samples, self._found_now()],
+            self.input_delay_ticks,
+            self.identification.sample_period_s,
+        )[0]
 
-    def _held_and_step(self) -> tuple[float, float]:
-        """:attr:`held` and the step at the interval's start (the command before the one it is
-        from, less that one: what the interval holds for longer the later the command reached
-        the drive), from one look at the commands sent."""
-        sent, lag = self._sent, self.input_delay_ticks
-        if len(sent) < lag + 1:
-            return 0.0, 0.0
-        u, late = sent[-(lag + 1)], self._late[-(lag + 1)]
-        before = sent[-(lag + 2)] if len(sent) >= lag + 2 else 0.0
-        return u + late * (before - u), before - u
+    def _found_now(self) -> tuple[float, float, float]:
+        """What a sample taken now finds sent (see ``_at_samples``)."""
+        if not self._sent_since_sample:  # it holds over the whole interval
+            return self._newest_command, self._newest_command, 0.0
+        return self._newest_command, self._newest_at_sample, self._newest_latency_s
 
-    def _interval_input(self, applied: float | None) -> tuple[float, float]:
-        """The input over the interval the new sample ends and the step at its start (the
-        latency term's, :class:`ObserverStep`): the commands sent, or the drive's applied input."""
+    def _take_commands(self) -> None:
+        """A sample is taken: what it found sent is its (and the search's)."""
+        found = self._found_now()
+        self._at_samples.append(found)
+        self._commands_at_samples.append(found[0])
+        self._newest_at_sample = found[0]
+        self._sent_since_sample = False
+
+    def _interval_input(self, applied: float | None, dt: float) -> tuple[float, float]:
+        """The input over the interval of ``dt`` s the new sample ends and the step at its start
+        (the latency term's, :class:`ObserverStep`): the commands sent, or the drive's applied
+        input."""
+        self._take_commands()
         if applied is None:
-            return self._held_and_step()
+            return _held_and_step(self._at_samples, self.input_delay_ticks, dt)
         before, self._applied_before = self._applied_before, applied
         if not self.applied_at_sample or before is None:
             return applied, 0.0  # held over the whole interval (or no sample before it)
@@ -558,14 +572,12 @@ class Pipeline:
         ``latency_s``: how long after the sample it answers (both as the bus stamped them) it went
         out; None: at once. Until it arrives the drive holds the command before it, so a late
         command's first interval is observed with the average of the two."""
-        late = 0.0
-        if latency_s is not None and math.isfinite(latency_s):
-            late = min(max(latency_s / self.identification.sample_period_s, 0.0), 1.0)
         self.command = u_wire
-        self._sent.append(u_wire)
-        self._late.append(late)
-        self._sent_all.append(u_wire)
-        self._late_all.append(late)
+        if self._sent_since_sample and u_wire == self._newest_command:
+            return  # sent again, no sample between: the drive holds it since its first sending
+        late = 0.0 if latency_s is None or not math.isfinite(latency_s) else latency_s
+        self._newest_command, self._newest_latency_s = u_wire, late
+        self._sent_since_sample = True
 
     def on_sample(self, t: float, position: float, velocity: float, dt: float | None) -> float:
         """Observe, decide and (as in simulated time) send at once; returns the command."""
@@ -573,3 +585,18 @@ class Pipeline:
         u = self.decide(t, position, velocity)
         self.sent(u)
         return u
+
+
+def _held_and_step(
+    at_samples: Sequence[tuple[float, float, float]], lag: int, dt: float
+) -> tuple[float, float]:
+    """:attr:`Pipeline.held` and the step at the interval's start (the command before the one it
+    is from, less that one: what the interval holds for longer the later the command reached the
+    drive) over the interval of ``dt`` s the newest of ``at_samples`` ends, ``lag`` samples of
+    input delay; the command before is held for its latency's share of the interval (of a lost
+    sample's two periods, half the share of one)."""
+    if len(at_samples) < lag + 1:
+        return 0.0, 0.0
+    u, before, latency_s = at_samples[-(lag + 1)]
+    late = min(max(latency_s / dt, 0.0), 1.0)
+    return u + late * (before - u), before - u

@@ -48,17 +48,25 @@ def identify_offline(
     nonideal: NonIdealConfig | None = None,
     command_latency_s: float = 0.0,
     latency_seen: bool = False,
+    sample_loss: float = 0.0,
 ) -> OfflineResult:
     """Run the pipeline of ``config`` against :class:`PME1RPhysics` (with ``nonideal``'s effects and
     feedback delay, :mod:`sim.nonideal`) for ``duration_s`` s.
 
     ``command_latency_s``: each command reaches the physics that long after the sample it answers
     (the one before it held until then), less than a sample period; ``latency_seen``: the pipeline
-    is told it, as a live run's bus stamps tell it the part they see."""
+    is told it, as a live run's bus stamps tell it the part they see; ``sample_loss``: the share
+    of samples lost on the way (seeded by ``seed``): the loop's tick then sends its command again,
+    and the next sample ends an interval of two periods, as live."""
     if not 0.0 <= command_latency_s < config.drive.sample_period_s:
         raise ValueError(
             f"command latency must be in [0, a sample period), got {command_latency_s}"
         )
+    if not 0.0 <= sample_loss < 1.0:
+        raise ValueError(f"sample loss must be in [0, 1), got {sample_loss}")
+    losses = np.random.default_rng([seed, 1]).random(
+        int(round(duration_s / config.drive.sample_period_s))
+    )
     nonideal = nonideal if nonideal is not None else NonIdealConfig()
     physics = make_physics(params, nonideal, seed=seed)
     delay = TransportDelay(nonideal.delay_ticks)
@@ -74,6 +82,7 @@ def identify_offline(
     before = 0.0
     thetas[0] = pipeline.identification.observer.theta_hat
     diverged_at = None
+    interval = 0.0  # s since the last sample taken
     with np.errstate(over="ignore", invalid="ignore"):
         for j in range(steps):
             if command_latency_s > 0.0:
@@ -83,9 +92,16 @@ def identify_offline(
                 physics.advance(command, dt)
             before = command
             position, velocity = delay.push(physics.measure())
+            interval += dt
+            if losses[j] < sample_loss:  # the tick without a new sample sends its command again
+                pipeline.sent(command)
+                thetas[j + 1] = pipeline.identification.observer._theta
+                positions[j + 1] = position
+                continue
             try:
                 now = (j + 1) * dt
-                pipeline.observe(now, position, velocity, dt)
+                pipeline.observe(now, position, velocity, interval)
+                interval = 0.0
                 command = pipeline.decide(now, position, velocity)
                 pipeline.sent(command, told)
             except ObserverDiverged:

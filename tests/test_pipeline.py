@@ -111,6 +111,80 @@ def test_an_input_delay_counts_samples_not_commands_sent() -> None:
     assert (after.u_held, after.input_step) == (0.2, 0.0)
 
 
+def _taken_at(pipeline, counter: int):
+    """A sample numbered ``counter`` (the drive's count), as the loop takes it; its step."""
+    step = pipeline.begin_sample(counter * PERIOD, 0.0, 0.0, counter, PERIOD)
+    pipeline.identification.observer.step(step.position, step.u_held, step.dt)
+    assert pipeline.end_sample(step) == "observed"
+    return step
+
+
+def test_an_input_delay_counts_the_drive_s_periods_a_lost_sample_s_included() -> None:
+    """One period of input delay, a sample lost: the two-period interval holds, period by period,
+    what each period's sample found (the lost one's too), and the sample after it holds the
+    resent command throughout (a review of 4d84059 found the lost period uncounted: the next
+    sample was given the blend and step of the command before)."""
+    pipeline = _started(delay=1)
+    pipeline.sent(0.1, LATE * PERIOD)
+    _taken_at(pipeline, 1)
+    pipeline.sent(0.2, LATE * PERIOD)
+    pipeline.sent(0.2)  # sample 2 is lost: its tick sends the command again
+    gap = _taken_at(pipeline, 3)
+    pipeline.sent(0.3, LATE * PERIOD)
+    after = _taken_at(pipeline, 4)
+    # periods 2 and 3 held what samples 1 and 2 found: 0.1 after 0, then 0.2 after 0.1
+    assert gap.u_held == pytest.approx(((0.1 - LATE * 0.1) + (0.2 - LATE * 0.1)) / 2)
+    assert gap.input_step == pytest.approx(-0.2)
+    assert (after.u_held, after.input_step) == (0.2, 0.0)
+
+
+def test_commands_sent_before_the_first_sample_taken_are_one_period_each() -> None:
+    """A replay whose window starts mid-log sends the commands before it without their samples:
+    each is its period's, so an input delay pairs the first intervals with them, not with zero
+    (a review of 4d84059 found them dropped)."""
+    pipeline = _pipeline(2)
+    pipeline.sent(0.4)
+    pipeline.sent(0.5)
+    assert pipeline.take_sample(10 * PERIOD, 0.0, 0.0, 10, PERIOD) == "started"
+    pipeline.sent(0.6)
+    first = _taken_at(pipeline, 11)
+    assert (first.u_held, first.input_step) == (0.4, pytest.approx(-0.4))
+
+
+@pytest.mark.parametrize("delay", [1, 2])
+def test_with_an_input_delay_a_tenth_of_the_samples_lost_identify_as_none_lost(delay: int) -> None:
+    """The stiff link (in the model class), its feedback ``delay`` periods late and configured so,
+    30 s: with a tenth of the samples lost (each lost tick sends its command again) the window's
+    fit is as close as without losses (before 2026-12-25, pairing by commands sent: b 0.11 to
+    0.24 % off, q 1.3 %, seed 1; now within 0.01 %, as without)."""
+    from pieso_hil.offline.emulated import identify_offline
+    from sim.config import load_emulator_config
+    from sim.nonideal import NonIdealConfig
+
+    config = load_config(CONFIGS / "pme1r_demo.yaml", RunConfig)
+    config = config.model_copy(
+        update={"observer": config.observer.model_copy(update={"input_delay_ticks": delay})}
+    )
+    plant = load_emulator_config(config.emulator.config).plant.model_copy(
+        update={"link_stiffness": 1e4}
+    )
+    errors = []
+    for loss in (0.0, 0.1):
+        run = identify_offline(
+            config,
+            plant,
+            30.0,
+            seed=1,
+            nonideal=NonIdealConfig(delay_ticks=delay),
+            sample_loss=loss,
+        )
+        assert run.intervals is not None
+        errors.append((run.intervals.theta_ls - run.theta_true) / abs(run.theta_true) * 100)
+    none_lost, lost = errors
+    assert lost[:2] == pytest.approx(none_lost[:2], abs=0.02)  # b, d: % of the truth
+    assert lost[2] == pytest.approx(none_lost[2], abs=0.1)  # q
+
+
 def test_a_negative_input_delay_is_refused_by_the_config_with_its_range() -> None:
     from pydantic import ValidationError
 

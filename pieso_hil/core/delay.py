@@ -84,8 +84,9 @@ class DelaySearch:
         self.found: int | None = None
 
     def update(self, position: float, sent: Sequence[float], dt: float) -> int | None:
-        """One sample for every observer; ``sent`` holds the commands sent, newest last (the one
-        before the newest is ``sent[-2]``). Returns the delay once decided, else None."""
+        """One sample for every observer; ``sent`` holds the newest command at each sample period,
+        newest last (the period before's is ``sent[-2]``). Returns the delay once decided, else
+        None."""
         if self.found is not None:
             return self.found
         count = len(sent)

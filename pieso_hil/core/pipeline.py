@@ -300,7 +300,8 @@ class Pipeline:
     """Identification plus the excitation that drives the plant, with a hard bound on the command.
 
     ``observe`` takes each new sample with the input the drive held over its interval (the last
-    command sent, or with an input delay of L ticks the one sent L before it); ``decide`` computes
+    command sent, or with an input delay of L periods the newest when the sample L periods before
+    it came); ``decide`` computes
     the next command; ``sent`` records what went on the wire.
     The live loop observes every sample a tick drains and decides once per tick.
     """
@@ -323,13 +324,17 @@ class Pipeline:
         self.excitation = excitation
         self.command_limit = float(command_limit)
         self.command = 0.0  # the command on the wire: the newest sent
-        # What each sample found sent, newest last, as (the newest command, the newest at the
-        # sample before, s after the sample before that the newest went out): a sample that
-        # reaches the host input_delay_ticks samples late ends an interval over which the drive
-        # held what the sample that many before it found. Paired by samples, not by commands
-        # sent: a tick without a new sample sends its command again, and a late tick takes two
-        # samples before it sends one (until 2026-12-25 either shifted the pairing by one: a
-        # command's latency blend and step were lost to a resend, or counted twice).
+        # What each sample period found sent, newest last, as (the newest command, the newest at
+        # the period before, s after the sample before that the newest went out, the periods it
+        # holds for: 1, or a run held throughout after a sample's first period): a sample that
+        # reaches the host input_delay_ticks periods late ends an interval over which the drive
+        # held what the sample that many periods before it found. One entry per period of the
+        # drive's counter, not per command sent nor per sample taken: a tick without a new sample
+        # sends its command again, a late tick takes two samples before it sends one, a lost
+        # sample's period found what the next one's did (until 2026-12-25 a resend or a late tick
+        # shifted the pairing by one: a command's latency blend and step were lost, or counted
+        # twice). Before the first sample each command sent is one period's (a replay's window
+        # starts after commands whose samples it does not take).
         self._newest_command = 0.0
         self._newest_latency_s = 0.0  # after the sample it answers, the newest went out
         self._newest_at_sample = 0.0  # the newest command when the last sample was taken
@@ -342,7 +347,8 @@ class Pipeline:
         # input_delay_ticks: auto (pieso_hil.core.delay): every candidate's commands, then the winner's
         self.delay_search = identification.delay_search = delay_search
         most = max(input_delay_ticks, delay_search.max_ticks if delay_search else 0) + 1
-        self._at_samples: deque[tuple[float, float, float]] = deque(maxlen=most)
+        # a sample adds at most two entries: the delay's periods and the interval's own are kept
+        self._at_samples: deque[tuple[float, float, float, int]] = deque(maxlen=2 * most + 2)
         # the newest command each sample found, for the search's candidate delays
         self._commands_at_samples: deque[float] = deque(maxlen=most)
         # when each sample a command answers was taken: its frame's stamp less the frame's delay
@@ -376,10 +382,11 @@ class Pipeline:
         limiting); the observer's input then, instead of the command held."""
         if self._t0 is None or dt is None:
             self._t0 = t
-            self._take_commands()
+            self._take_commands(1)
             self.identification.start(t, position, velocity)
         else:
-            u, step = self._interval_input(applied, dt)
+            periods = max(1, round(dt / self.identification.sample_period_s))
+            u, step = self._interval_input(applied, dt, periods)
             self.identification.update(t, position, velocity, dt, u, step)
             self._after_observe(position, dt)
 
@@ -452,7 +459,7 @@ class Pipeline:
         if dt <= 0:
             return "not advanced"
         self._date(t, stamp)
-        u, step = self._interval_input(applied, dt)
+        u, step = self._interval_input(applied, dt, counter - self._last_counter)
         return ObserverStep(
             t, position, velocity, dt, u, counter, self.identification.observer.gaps, step
         )
@@ -508,12 +515,13 @@ class Pipeline:
         """The input the drive held over the interval the next sample ends, on average (the
         drive's unit).
 
-        The newest command sent, or with an input delay of L samples the newest when the sample L
-        before it came (zero, what activation left, until L + 1 have come); for the share of the
-        interval before that command reached the drive, the one newest at the sample before."""
+        The newest command sent, or with an input delay of L periods the newest when the sample L
+        periods before it came (zero, what activation left, before the first); for the share of
+        the interval before that command reached the drive, the one newest at the sample before."""
         return _held_and_step(
-            [*self._at_samples, self._found_now()],
+            [*self._at_samples, (*self._found_now(), 1)],
             self.input_delay_ticks,
+            1,
             self.identification.sample_period_s,
         )[0]
 
@@ -523,21 +531,29 @@ class Pipeline:
             return self._newest_command, self._newest_command, 0.0
         return self._newest_command, self._newest_at_sample, self._newest_latency_s
 
-    def _take_commands(self) -> None:
-        """A sample is taken: what it found sent is its (and the search's)."""
+    def _take_commands(self, periods: int) -> None:
+        """A sample is taken ``periods`` periods after the one before: the first found what was
+        sent, the others (lost samples' and its own) the same, held throughout."""
         found = self._found_now()
-        self._at_samples.append(found)
-        self._commands_at_samples.append(found[0])
-        self._newest_at_sample = found[0]
+        u = found[0]
+        self._at_samples.append((*found, 1))
+        if periods > 1:
+            self._at_samples.append((u, u, 0.0, periods - 1))
+        commands = self._commands_at_samples
+        for _ in range(min(periods, commands.maxlen or periods)):
+            commands.append(u)
+        self._newest_at_sample = u
         self._sent_since_sample = False
 
-    def _interval_input(self, applied: float | None, dt: float) -> tuple[float, float]:
-        """The input over the interval of ``dt`` s the new sample ends and the step at its start
-        (the latency term's, :class:`ObserverStep`): the commands sent, or the drive's applied
-        input."""
-        self._take_commands()
+    def _interval_input(
+        self, applied: float | None, dt: float, periods: int
+    ) -> tuple[float, float]:
+        """The input over the interval of ``dt`` s (``periods`` sample periods) the new sample ends
+        and the steps in it (the latency term's, :class:`ObserverStep`): the commands sent, or the
+        drive's applied input."""
+        self._take_commands(periods)
         if applied is None:
-            return _held_and_step(self._at_samples, self.input_delay_ticks, dt)
+            return _held_and_step(self._at_samples, self.input_delay_ticks, periods, dt)
         before, self._applied_before = self._applied_before, applied
         if not self.applied_at_sample or before is None:
             return applied, 0.0  # held over the whole interval (or no sample before it)
@@ -573,7 +589,9 @@ class Pipeline:
         out; None: at once. Until it arrives the drive holds the command before it, so a late
         command's first interval is observed with the average of the two."""
         self.command = u_wire
-        if self._sent_since_sample and u_wire == self._newest_command:
+        if self._t0 is None:
+            self._take_commands(1)  # it answers a sample not taken: that sample's period
+        elif self._sent_since_sample and u_wire == self._newest_command:
             return  # sent again, no sample between: the drive holds it since its first sending
         late = 0.0 if latency_s is None or not math.isfinite(latency_s) else latency_s
         self._newest_command, self._newest_latency_s = u_wire, late
@@ -588,15 +606,26 @@ class Pipeline:
 
 
 def _held_and_step(
-    at_samples: Sequence[tuple[float, float, float]], lag: int, dt: float
+    at_samples: Sequence[tuple[float, float, float, int]], lag: int, periods: int, dt: float
 ) -> tuple[float, float]:
-    """:attr:`Pipeline.held` and the step at the interval's start (the command before the one it
-    is from, less that one: what the interval holds for longer the later the command reached the
-    drive) over the interval of ``dt`` s the newest of ``at_samples`` ends, ``lag`` samples of
-    input delay; the command before is held for its latency's share of the interval (of a lost
-    sample's two periods, half the share of one)."""
-    if len(at_samples) < lag + 1:
-        return 0.0, 0.0
-    u, before, latency_s = at_samples[-(lag + 1)]
-    late = min(max(latency_s / dt, 0.0), 1.0)
-    return u + late * (before - u), before - u
+    """:attr:`Pipeline.held` and the steps in the interval (each the command before less the one
+    after: what the interval holds for longer the later the command reached the drive) of
+    ``periods`` sample periods, ``dt`` s, that the newest of ``at_samples`` ends, ``lag`` periods
+    of input delay: each period holds its entry's command, the one before for its latency (a
+    period before the first entry: activation's zero)."""
+    period = dt / periods
+    skip, needed = lag, periods
+    held = step = 0.0
+    for u, before, latency_s, count in reversed(at_samples):
+        if skip >= count:
+            skip -= count
+            continue
+        taken = min(count - skip, needed)
+        skip = 0
+        # a run of several periods holds its command throughout (before == u, no latency)
+        held += taken * u + min(max(latency_s / period, 0.0), 1.0) * (before - u)
+        step += before - u
+        needed -= taken
+        if needed == 0:
+            break
+    return held / periods, step

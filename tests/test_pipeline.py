@@ -138,12 +138,14 @@ def test_an_input_delay_counts_the_drive_s_periods_a_lost_sample_s_included() ->
     assert (after.u_held, after.input_step) == (0.2, 0.0)
 
 
-def test_commands_sent_before_the_first_sample_taken_are_one_period_each() -> None:
-    """A replay whose window starts mid-log sends the commands before it without their samples:
-    each is its period's, so an input delay pairs the first intervals with them, not with zero
-    (a review of 4d84059 found them dropped)."""
+def test_the_samples_before_the_first_taken_count_their_periods() -> None:
+    """A replay whose window starts mid-log passes the samples before it without taking them:
+    each counts its period, so an input delay pairs the first intervals with the commands they
+    found, not with zero (a review of 4d84059 found them dropped)."""
     pipeline = _pipeline(2)
+    pipeline.pass_sample(8)
     pipeline.sent(0.4)
+    pipeline.pass_sample(9)
     pipeline.sent(0.5)
     assert pipeline.take_sample(10 * PERIOD, 0.0, 0.0, 10, PERIOD) == "started"
     pipeline.sent(0.6)
@@ -183,6 +185,40 @@ def test_with_an_input_delay_a_tenth_of_the_samples_lost_identify_as_none_lost(d
     none_lost, lost = errors
     assert lost[:2] == pytest.approx(none_lost[:2], abs=0.02)  # b, d: % of the truth
     assert lost[2] == pytest.approx(none_lost[2], abs=0.1)  # q
+
+
+def test_a_source_without_a_counter_counts_a_period_a_sample_whatever_its_stamps_jitter() -> None:
+    """A CSV's rows are a period each: with one period of input delay each row's interval held
+    the command before the row before, though the rows' times jitter by 0.3 of a period (a review
+    of f896479 found 1.6 periods counted as 2, and the pairing shifted)."""
+    pipeline = _pipeline(1)
+    pipeline.sent(0.0)
+    pipeline.observe(0.0, 0.0, 0.0, None)
+    commands = [0.1 * (k + 1) for k in range(8)]
+    t = 0.0
+    for k, u in enumerate(commands, start=1):
+        pipeline.sent(u)
+        dt = PERIOD * (1.6 if k % 2 else 0.4)
+        t += dt
+        pipeline.observe(t, 0.0, 0.0, dt)
+        expected = commands[k - 2] if k >= 2 else 0.0
+        assert pipeline.identification._window.read()[-1, 1] == pytest.approx(expected)
+
+
+def test_a_sample_before_the_window_counts_its_period_a_late_tick_s_resend_does_not() -> None:
+    """A replay's window starts at a sample that came a tick late (its tick sent the command
+    again): with two periods of delay the second sample taken holds what the sample two periods
+    before it found, counted from the samples before the window, not from the commands (a
+    review of f896479 found the resend counted as a period)."""
+    pipeline = _pipeline(2)
+    pipeline.pass_sample(8)  # before the window: not taken
+    pipeline.sent(0.1)
+    pipeline.pass_sample(9)
+    pipeline.sent(0.2)
+    pipeline.sent(0.2)  # sample 10 came late: its tick sent the command again
+    assert pipeline.take_sample(10 * PERIOD, 0.0, 0.0, 10, PERIOD) == "started"
+    second = _taken_at(pipeline, 11)
+    assert (second.u_held, second.input_step) == (0.1, pytest.approx(-0.1))
 
 
 def test_a_negative_input_delay_is_refused_by_the_config_with_its_range() -> None:

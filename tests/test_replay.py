@@ -663,3 +663,42 @@ def test_an_out_folder_that_cannot_be_made_is_named_before_the_log_is_replayed(
     done = run_cli("replay", str(small_log), str(empty), "--out", str(out))
     assert done.returncode == 4, done.stdout + done.stderr
     assert (done.stdout + done.stderr).count(f"--out {out}: cannot create a run folder") == 2
+
+
+def test_a_csv_window_pairs_its_first_intervals_with_the_rows_before_it(tmp_path: Path) -> None:
+    """One period of input delay, a window from the fourth row: the first interval held the
+    command of the row before the window's first, not zero (until 2026-12-25 the rows before the
+    window were skipped unseen)."""
+    rows = ["t,u,position"] + [f"{k * 0.01:.2f},{0.1 * (k + 1):.1f},0.0" for k in range(8)]
+    (tmp_path / "samples.csv").write_text("\n".join(rows) + "\n")
+    config = load_config(CONFIGS / "pme1r_demo.yaml", RunConfig)
+    config = config.model_copy(
+        update={"observer": config.observer.model_copy(update={"input_delay_ticks": 1})}
+    )
+    result = replay_csv(tmp_path / "samples.csv", config, window=(0.03, None))
+    held = result.pipeline.identification._window.read()[:, 1]
+    # rows 3.. taken: row 4's interval held row 2's u (0.3), row 5's row 3's (0.4), ...
+    assert held[1:4] == pytest.approx([0.3, 0.4, 0.5])
+
+
+def test_a_window_pairs_each_interval_with_the_command_the_whole_log_s_replay_does(
+    tmp_path: Path,
+) -> None:
+    """Two periods of input delay, a window from 1 s: every interval the window takes holds the
+    input the whole log's replay gives the same interval, its first two too: the samples before
+    the window count their periods (the first version of the pairing by periods, 4d84059, paired
+    those two with zero)."""
+    from bench.replay_throughput import write_log
+
+    write_log(tmp_path / "can.log", 3.0, seed=2)
+    config = load_config(DEMO, RunConfig)
+    config = config.model_copy(
+        update={"observer": config.observer.model_copy(update={"input_delay_ticks": 2})}
+    )
+    whole = replay_log(tmp_path / "can.log", config).pipeline.identification._window.read()
+    window = replay_log(tmp_path / "can.log", config, window=(1.0, None))
+    part = window.pipeline.identification._window.read()
+    held_at = dict(zip(whole[:, 0], whole[:, 1]))
+    assert len(part) > 100 and part[0, 0] == pytest.approx(1.0)
+    # the same commands; the latency blends differ by the sample dating's shorter history
+    assert part[1:, 1] == pytest.approx([held_at[t] for t in part[1:, 0]], abs=1e-3)

@@ -333,12 +333,13 @@ class Pipeline:
         # sends its command again, a late tick takes two samples before it sends one, a lost
         # sample's period found what the next one's did (until 2026-12-25 a resend or a late tick
         # shifted the pairing by one: a command's latency blend and step were lost, or counted
-        # twice). Before the first sample each command sent is one period's (a replay's window
-        # starts after commands whose samples it does not take).
+        # twice). Samples not taken (before the drive is enabled, before a replay's window) count
+        # their periods too (pass_sample).
         self._newest_command = 0.0
         self._newest_latency_s = 0.0  # after the sample it answers, the newest went out
         self._newest_at_sample = 0.0  # the newest command when the last sample was taken
         self._sent_since_sample = False
+        self._passed_counter: int | None = None  # the drive's counter of the newest sample passed
         self.input_delay_ticks = input_delay_ticks
         #: a drive's applied input is its value as it sampled (``Drive.APPLIED_INPUT_AT_SAMPLE``):
         #: the interval held the one before for the command's latency (the latency term's step)
@@ -375,17 +376,19 @@ class Pipeline:
         velocity: float,
         dt: float | None,
         applied: float | None = None,
+        periods: int = 1,
     ) -> None:
         """Take a new sample at drive time ``t`` (s); ``dt`` None (or the first call) starts it.
 
         ``applied``: the input the drive reports it applied over the interval (after its own
-        limiting); the observer's input then, instead of the command held."""
+        limiting); the observer's input then, instead of the command held. ``periods``: the
+        drive's sample periods since the sample before (a source without a counter, a CSV's
+        rows: one each, whatever its time stamps' jitter)."""
         if self._t0 is None or dt is None:
             self._t0 = t
-            self._take_commands(1)
+            self._take_commands(periods)
             self.identification.start(t, position, velocity)
         else:
-            periods = max(1, round(dt / self.identification.sample_period_s))
             u, step = self._interval_input(applied, dt, periods)
             self.identification.update(t, position, velocity, dt, u, step)
             self._after_observe(position, dt)
@@ -449,8 +452,10 @@ class Pipeline:
         to take (then :meth:`end_sample`); an observer bank takes several axes' steps at once."""
         if self._t0 is None:
             if not enabled:
+                self.pass_sample(counter)
                 return "waiting"
-            self.observe(t, position, velocity, None)
+            self.observe(t, position, velocity, None, periods=self._periods_to(counter))
+            self._passed_counter = counter
             self._applied_before = applied
             self._last_counter = counter
             self._date(t, stamp)
@@ -458,6 +463,7 @@ class Pipeline:
         dt = (counter - self._last_counter) * sample_period_s
         if dt <= 0:
             return "not advanced"
+        self._passed_counter = counter
         self._date(t, stamp)
         u, step = self._interval_input(applied, dt, counter - self._last_counter)
         return ObserverStep(
@@ -531,6 +537,19 @@ class Pipeline:
             return self._newest_command, self._newest_command, 0.0
         return self._newest_command, self._newest_at_sample, self._newest_latency_s
 
+    def pass_sample(self, counter: int | None = None) -> None:
+        """A sample not taken (before the drive is enabled, before a replay's window): its period
+        found what was sent, so an input delay pairs the first samples taken with those commands.
+        ``counter``: the drive's (None: one period since the sample before)."""
+        self._take_commands(1 if counter is None else self._periods_to(counter))
+        if counter is not None:
+            self._passed_counter = counter
+
+    def _periods_to(self, counter: int) -> int:
+        """The drive's sample periods from the newest sample passed to ``counter`` (1: none)."""
+        passed = self._passed_counter
+        return 1 if passed is None else max(1, counter - passed)
+
     def _take_commands(self, periods: int) -> None:
         """A sample is taken ``periods`` periods after the one before: the first found what was
         sent, the others (lost samples' and its own) the same, held throughout."""
@@ -589,9 +608,7 @@ class Pipeline:
         out; None: at once. Until it arrives the drive holds the command before it, so a late
         command's first interval is observed with the average of the two."""
         self.command = u_wire
-        if self._t0 is None:
-            self._take_commands(1)  # it answers a sample not taken: that sample's period
-        elif self._sent_since_sample and u_wire == self._newest_command:
+        if self._sent_since_sample and u_wire == self._newest_command:
             return  # sent again, no sample between: the drive holds it since its first sending
         late = 0.0 if latency_s is None or not math.isfinite(latency_s) else latency_s
         self._newest_command, self._newest_latency_s = u_wire, late

@@ -82,7 +82,7 @@ def identify_offline(
     before = 0.0
     thetas[0] = pipeline.identification.observer.theta_hat
     diverged_at = None
-    interval = 0.0  # s since the last sample taken
+    interval, periods = 0.0, 0  # s and sample periods since the last sample taken
     with np.errstate(over="ignore", invalid="ignore"):
         for j in range(steps):
             if command_latency_s > 0.0:
@@ -93,6 +93,7 @@ def identify_offline(
             before = command
             position, velocity = delay.push(physics.measure())
             interval += dt
+            periods += 1
             if losses[j] < sample_loss:  # the tick without a new sample sends its command again
                 pipeline.sent(command)
                 thetas[j + 1] = pipeline.identification.observer._theta
@@ -100,8 +101,8 @@ def identify_offline(
                 continue
             try:
                 now = (j + 1) * dt
-                pipeline.observe(now, position, velocity, interval)
-                interval = 0.0
+                pipeline.observe(now, position, velocity, interval, periods=periods)
+                interval, periods = 0.0, 0
                 command = pipeline.decide(now, position, velocity)
                 pipeline.sent(command, told)
             except ObserverDiverged:

@@ -151,6 +151,8 @@ def replay_log(
         gaps.take(sample, where)
         if begin is None or elapsed >= begin:
             segments.take(sample, drive.enabled_sample(sample), period, counts, on_sample)
+        elif segments.current is not None and not segments.current.started:
+            segments.current.pass_sample(sample.counter)  # before the window: counts its period
 
     for where, message in read_frames(path, counts, on_error):
         counts.frames += 1
@@ -670,6 +672,9 @@ def replay_csv(
                 values.get("velocity", math.nan),
             )
             if begin is not None and t < begin:
+                pipeline.sent(held)  # the row's period found it: an input delay pairs with it
+                pipeline.pass_sample()
+                held = values["u"]
                 continue
             if end is not None and t > end:
                 break

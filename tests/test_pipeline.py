@@ -111,14 +111,6 @@ def test_an_input_delay_counts_samples_not_commands_sent() -> None:
     assert (after.u_held, after.input_step) == (0.2, 0.0)
 
 
-def _taken_at(pipeline, counter: int):
-    """A sample numbered ``counter`` (the drive's count), as the loop takes it; its step."""
-    step = pipeline.begin_sample(counter * PERIOD, 0.0, 0.0, counter, PERIOD)
-    pipeline.identification.observer.step(step.position, step.u_held, step.dt)
-    assert pipeline.end_sample(step) == "observed"
-    return step
-
-
 def test_an_input_delay_counts_the_drive_s_periods_a_lost_sample_s_included() -> None:
     """One period of input delay, a sample lost: the two-period interval holds, period by period,
     what each period's sample found (the lost one's too), and the sample after it holds the
@@ -126,12 +118,12 @@ def test_an_input_delay_counts_the_drive_s_periods_a_lost_sample_s_included() ->
     sample was given the blend and step of the command before)."""
     pipeline = _started(delay=1)
     pipeline.sent(0.1, LATE * PERIOD)
-    _taken_at(pipeline, 1)
+    _take(pipeline, 1)
     pipeline.sent(0.2, LATE * PERIOD)
     pipeline.sent(0.2)  # sample 2 is lost: its tick sends the command again
-    gap = _taken_at(pipeline, 3)
+    gap = _take(pipeline, 3)
     pipeline.sent(0.3, LATE * PERIOD)
-    after = _taken_at(pipeline, 4)
+    after = _take(pipeline, 4)
     # periods 2 and 3 held what samples 1 and 2 found: 0.1 after 0, then 0.2 after 0.1
     assert gap.u_held == pytest.approx(((0.1 - LATE * 0.1) + (0.2 - LATE * 0.1)) / 2)
     assert gap.input_step == pytest.approx(-0.2)
@@ -149,7 +141,7 @@ def test_the_samples_before_the_first_taken_count_their_periods() -> None:
     pipeline.sent(0.5)
     assert pipeline.take_sample(10 * PERIOD, 0.0, 0.0, 10, PERIOD) == "started"
     pipeline.sent(0.6)
-    first = _taken_at(pipeline, 11)
+    first = _take(pipeline, 11)
     assert (first.u_held, first.input_step) == (0.4, pytest.approx(-0.4))
 
 
@@ -217,7 +209,7 @@ def test_a_sample_before_the_window_counts_its_period_a_late_tick_s_resend_does_
     pipeline.sent(0.2)
     pipeline.sent(0.2)  # sample 10 came late: its tick sent the command again
     assert pipeline.take_sample(10 * PERIOD, 0.0, 0.0, 10, PERIOD) == "started"
-    second = _taken_at(pipeline, 11)
+    second = _take(pipeline, 11)
     assert (second.u_held, second.input_step) == (0.1, pytest.approx(-0.1))
 
 

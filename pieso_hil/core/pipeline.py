@@ -339,7 +339,6 @@ class Pipeline:
         self._newest_latency_s = 0.0  # after the sample it answers, the newest went out
         self._newest_at_sample = 0.0  # the newest command when the last sample was taken
         self._sent_since_sample = False
-        self._passed_counter: int | None = None  # the drive's counter of the newest sample passed
         self.input_delay_ticks = input_delay_ticks
         #: a drive's applied input is its value as it sampled (``Drive.APPLIED_INPUT_AT_SAMPLE``):
         #: the interval held the one before for the command's latency (the latency term's step)
@@ -350,8 +349,7 @@ class Pipeline:
         most = max(input_delay_ticks, delay_search.max_ticks if delay_search else 0) + 1
         # a sample adds at most two entries: the delay's periods and the interval's own are kept
         self._at_samples: deque[tuple[float, float, float, int]] = deque(maxlen=2 * most + 2)
-        # the newest command each sample found, for the search's candidate delays
-        self._commands_at_samples: deque[float] = deque(maxlen=most)
+        self._search_periods = most  # the periods the search's candidates look back over
         # when each sample a command answers was taken: its frame's stamp less the frame's delay
         self.sample_dating = SampleDating()
         #: (drive time, stamp, dated host time) of the newest sample dated, s
@@ -363,7 +361,7 @@ class Pipeline:
         self.paused = False  # excitation held at zero (remote control's start)
         self.resting = False  # excitation held at zero by a schedule (several drives, round robin)
         self._t0: float | None = None
-        self._last_counter = 0
+        self._last_counter: int | None = None  # the drive's counter of the newest sample passed
 
     @property
     def started(self) -> bool:
@@ -396,7 +394,7 @@ class Pipeline:
     def _after_observe(self, position: float, dt: float) -> None:
         search = self.delay_search
         if search is not None and search.found is None:
-            found = search.update(position, self._commands_at_samples, dt)
+            found = search.update(position, self._commands_by_period(), dt)
             if found is not None:
                 self._adopt_delay(found)
 
@@ -455,17 +453,17 @@ class Pipeline:
                 self.pass_sample(counter)
                 return "waiting"
             self.observe(t, position, velocity, None, periods=self._periods_to(counter))
-            self._passed_counter = counter
             self._applied_before = applied
             self._last_counter = counter
             self._date(t, stamp)
             return "started"
-        dt = (counter - self._last_counter) * sample_period_s
+        last = self._last_counter
+        assert last is not None  # set by the first sample
+        dt = (counter - last) * sample_period_s
         if dt <= 0:
             return "not advanced"
-        self._passed_counter = counter
         self._date(t, stamp)
-        u, step = self._interval_input(applied, dt, counter - self._last_counter)
+        u, step = self._interval_input(applied, dt, counter - last)
         return ObserverStep(
             t, position, velocity, dt, u, counter, self.identification.observer.gaps, step
         )
@@ -543,12 +541,21 @@ class Pipeline:
         ``counter``: the drive's (None: one period since the sample before)."""
         self._take_commands(1 if counter is None else self._periods_to(counter))
         if counter is not None:
-            self._passed_counter = counter
+            self._last_counter = counter
 
     def _periods_to(self, counter: int) -> int:
         """The drive's sample periods from the newest sample passed to ``counter`` (1: none)."""
-        passed = self._passed_counter
-        return 1 if passed is None else max(1, counter - passed)
+        last = self._last_counter
+        return 1 if last is None else max(1, counter - last)
+
+    def _commands_by_period(self) -> list[float]:
+        """The newest command each of the last periods found, oldest first (the search's)."""
+        newest_first: list[float] = []
+        for u, _, _, count in reversed(self._at_samples):
+            newest_first += [u] * min(count, self._search_periods - len(newest_first))
+            if len(newest_first) == self._search_periods:
+                break
+        return newest_first[::-1]
 
     def _take_commands(self, periods: int) -> None:
         """A sample is taken ``periods`` periods after the one before: the first found what was
@@ -558,9 +565,6 @@ class Pipeline:
         self._at_samples.append((*found, 1))
         if periods > 1:
             self._at_samples.append((u, u, 0.0, periods - 1))
-        commands = self._commands_at_samples
-        for _ in range(min(periods, commands.maxlen or periods)):
-            commands.append(u)
         self._newest_at_sample = u
         self._sent_since_sample = False
 
